@@ -1,0 +1,109 @@
+"""Controller interface shared by the NMPC, the RTI and the PI."""
+
+from __future__ import annotations
+
+import tomllib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from icndm_mpc._validate import from_mapping
+from icndm_mpc.errors import ConfigError
+
+__all__ = ["Action", "Controller", "STATUSES", "load_settings"]
+
+#: Per-step solver status: ``ok`` solved, ``fallback`` a flagged substitute was applied,
+#: ``failed`` nothing usable (only reported just before :class:`SolverError` is raised).
+STATUSES = ("ok", "fallback", "failed")
+
+S = TypeVar("S")
+
+
+@dataclass(frozen=True)
+class Action:
+    """What a controller returns for one sample.
+
+    Attributes
+    ----------
+    u
+        The input to apply (for the PMSM: ``[v_d, v_q]`` in V), float64, shape (m,).
+    status
+        One of :data:`STATUSES`.
+    iterations
+        Solver iterations spent on this sample (0 for the PI).
+    compute_time_s
+        Wall-clock time of the step in seconds (``time.perf_counter``).
+    info
+        Free-form diagnostics (predicted trajectory, cost, solver message).
+    """
+
+    u: np.ndarray
+    status: str = "ok"
+    iterations: int = 0
+    compute_time_s: float = 0.0
+    info: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ConfigError(f"Action.status: expected one of {STATUSES}, got {self.status!r}")
+
+
+class Controller(ABC):
+    """``reset()`` then ``step(measurement, reference, exogenous) -> Action`` every sample."""
+
+    name: str = "controller"
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Forget all internal state (integrators, warm starts, disturbance estimates)."""
+
+    @abstractmethod
+    def step(
+        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray
+    ) -> Action:
+        """Compute the input for this sample.
+
+        Parameters
+        ----------
+        measurement
+            Measured state (PMSM: ``[i_d, i_q]`` in A).
+        reference
+            Reference for the state (PMSM: ``[i_d*, i_q*]`` in A).
+        exogenous
+            Measured exogenous inputs (PMSM: ``[omega_e]`` in rad/s).
+        """
+
+
+def load_settings(cls: type[S], path: str | Path, section: str | None = None) -> S:
+    """Read a frozen settings dataclass from a TOML file, rejecting unknown keys.
+
+    Parameters
+    ----------
+    cls
+        The settings dataclass.
+    path
+        TOML file.
+    section
+        Table to read (``None``: the whole file).
+
+    Raises
+    ------
+    ConfigError
+        On a missing file, invalid TOML, a missing section or unknown keys.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: expected a TOML settings file, found nothing") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: expected valid TOML, got a parse error: {exc}") from exc
+    where = str(path)
+    if section is not None:
+        if section not in data:
+            raise ConfigError(f"{path}: expected a [{section}] table, found {sorted(data)}")
+        data, where = data[section], f"{path} [{section}]"
+    return from_mapping(cls, data, where)

@@ -1,0 +1,78 @@
+"""Base class of every learned dynamics model: normalisation folded in, physical units out."""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from icndm_mpc.errors import ShapeError
+
+__all__ = ["DynamicsModel"]
+
+
+class DynamicsModel(nn.Module):
+    """A learned ``xdot = f(x, u)`` that takes and returns physical units.
+
+    Subclasses implement :meth:`f_normalized`, the vector field on normalised coordinates
+    ``xn = (x - x_mean) / x_std``, ``un = (u - u_mean) / u_std``, whose output is scaled back
+    by ``dx_scale`` (per-state typical rate, from the training data):
+    ``xdot = dx_scale * f_normalized(xn, un)``. Export to CasADi reproduces exactly this chain.
+
+    Parameters
+    ----------
+    n_states, n_inputs
+        Dimensions of ``x`` and ``u``.
+    norm
+        Mapping with ``x_mean``, ``x_std``, ``u_mean``, ``u_std``, ``dx_scale`` (arrays); identity
+        normalisation when omitted.
+    """
+
+    #: Registry key written into checkpoints (``--model`` name on the CLI).
+    model_type: ClassVar[str] = ""
+
+    def __init__(self, n_states: int, n_inputs: int, norm: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.n_states = int(n_states)
+        self.n_inputs = int(n_inputs)
+        norm = norm or {}
+        shapes = {
+            "x_mean": (n_states, 0.0),
+            "x_std": (n_states, 1.0),
+            "u_mean": (n_inputs, 0.0),
+            "u_std": (n_inputs, 1.0),
+            "dx_scale": (n_states, 1.0),
+        }
+        for key, (size, default) in shapes.items():
+            value = np.asarray(norm.get(key, np.full(size, default)), dtype=np.float64)
+            if value.shape != (size,):
+                raise ShapeError(f"norm[{key!r}]: expected shape ({size},), got {value.shape}")
+            self.register_buffer(key, torch.as_tensor(value, dtype=torch.float32))
+
+    @abstractmethod
+    def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
+        """Vector field on normalised coordinates, (B, n) x (B, m) -> (B, n)."""
+
+    def hparams(self) -> dict[str, Any]:
+        """Constructor keyword arguments other than dimensions and normalisation."""
+        return {}
+
+    def normalization(self) -> dict[str, np.ndarray]:
+        """The folded-in normalisation as float64 numpy arrays."""
+        keys = ("x_mean", "x_std", "u_mean", "u_std", "dx_scale")
+        return {k: getattr(self, k).detach().cpu().double().numpy() for k in keys}
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``xdot`` in physical units for batched ``x`` (B, n) and ``u`` (B, m)."""
+        if x.ndim != 2 or x.shape[1] != self.n_states:
+            raise ShapeError(f"x: expected shape (B, {self.n_states}), got {tuple(x.shape)}")
+        if u.ndim != 2 or u.shape[1] != self.n_inputs or u.shape[0] != x.shape[0]:
+            raise ShapeError(
+                f"u: expected shape ({x.shape[0]}, {self.n_inputs}), got {tuple(u.shape)}"
+            )
+        xn = (x - self.x_mean) / self.x_std
+        un = (u - self.u_mean) / self.u_std
+        return self.dx_scale * self.f_normalized(xn, un)
