@@ -50,6 +50,24 @@ def _run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark grid (system x model x seed) and report")
+    p.add_argument("suite", choices=["paper"], help="the grid: `paper` (the seed paper's)")
+    p.add_argument("--quick", action="store_true", help="the 10-minute configuration")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler tcp://HOST:PORT (default: "
+                   "a local process pool)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes")
+    p.add_argument("--out", required=True, help="report folder (cells cached in OUT/cells)")
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from icndm_mpc.bench import run_paper
+
+    path = run_paper(args.out, quick=args.quick, scheduler=args.scheduler, n_workers=args.workers)
+    print(f"wrote {path}")
+    return 0
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -57,6 +75,7 @@ class _UsageError(IcndmError, ValueError):
 #: name -> (add parser, run). Order is the order in ``--help``.
 COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "simulate": (_add_simulate, _run_simulate),
+    "bench": (_add_bench, _run_bench),
 }
 
 

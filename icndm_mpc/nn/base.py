@@ -76,3 +76,49 @@ class DynamicsModel(nn.Module):
         xn = (x - self.x_mean) / self.x_std
         un = (u - self.u_mean) / self.u_std
         return self.dx_scale * self.f_normalized(xn, un)
+
+    def rollout(
+        self, x0: torch.Tensor, u: torch.Tensor, ts: float, substeps: int = 1, method: str = "rk4"
+    ) -> torch.Tensor:
+        """Open-loop simulation with zero-order-hold inputs (torchdiffeq, fixed grid).
+
+        Each sample period is integrated on its own with the input held, on the grid
+        ``linspace(0, ts, substeps + 1)``, so that no solver stage ever sees the next input.
+        torchdiffeq's ``rk4`` is the 3/8-rule variant of fourth-order Runge-Kutta.
+
+        Parameters
+        ----------
+        x0
+            Initial states, shape (B, n), physical units.
+        u
+            Inputs, shape (B, T, m); ``u[:, k]`` is held on ``[k ts, (k + 1) ts)``.
+        ts
+            Sample time in seconds.
+        substeps
+            Solver steps per sample period.
+        method
+            A fixed-grid torchdiffeq method (``rk4``, ``midpoint``, ``euler``, ...).
+
+        Returns
+        -------
+        torch.Tensor
+            States at the sample instants, shape (B, T + 1, n).
+        """
+        from torchdiffeq import odeint
+
+        if x0.ndim != 2 or x0.shape[1] != self.n_states:
+            raise ShapeError(f"x0: expected shape (B, {self.n_states}), got {tuple(x0.shape)}")
+        if u.ndim != 3 or u.shape[0] != x0.shape[0] or u.shape[2] != self.n_inputs:
+            raise ShapeError(
+                f"u: expected shape ({x0.shape[0]}, T, {self.n_inputs}), got {tuple(u.shape)}"
+            )
+        if int(substeps) < 1:
+            raise ShapeError(f"substeps: expected an integer >= 1, got {substeps}")
+        grid = torch.linspace(0.0, float(ts), int(substeps) + 1, dtype=x0.dtype, device=x0.device)
+        states = [x0]
+        x = x0
+        for k in range(u.shape[1]):
+            uk = u[:, k]
+            x = odeint(lambda _t, y, uk=uk: self(y, uk), x, grid, method=method)[-1]
+            states.append(x)
+        return torch.stack(states, dim=1)

@@ -1,0 +1,154 @@
+"""The Input-Contraction Neural Differential Model (ICNDM), DESIGN.md section 4.
+
+The model is ``xdot = f_theta(x, E_phi(u))`` with a Riemannian metric ``M_omega(x)`` trained with
+it so that the learned system contracts for every admissible input. Everything is computed on
+normalised coordinates (``xn = (x - x_mean) / x_std``, ``un = (u - u_mean) / u_std``) and the
+output is scaled back by ``dx_scale`` (see :class:`~icndm_mpc.nn.base.DynamicsModel`):
+
+``xdot = dx_scale * field(cat[xn, encoder(un)])``
+
+``encoder``, ``field`` and ``metric_net`` are plain :func:`~icndm_mpc.nn.mlp.mlp` Sequentials
+so that the CasADi exporter can re-express them layer by layer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+from icndm_mpc._validate import positive
+from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc.nn.base import DynamicsModel
+from icndm_mpc.nn.mlp import mlp
+
+__all__ = ["ICNDM"]
+
+
+def _widths(value: Sequence[int], name: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(v) for v in value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name}: expected a list of layer widths, got {value!r}") from exc
+    if any(w < 1 for w in out):
+        raise ConfigError(f"{name}: expected widths >= 1, got {list(out)}")
+    return out
+
+
+class ICNDM(DynamicsModel):
+    """Input-contraction neural differential model with a learned metric.
+
+    Parameters
+    ----------
+    n_states, n_inputs
+        Dimensions of ``x`` and ``u`` (all inputs, exogenous ones included).
+    norm
+        Normalisation (see :class:`~icndm_mpc.nn.base.DynamicsModel`).
+    latent
+        Width ``k`` of the input encoding ``E_phi(u)``.
+    hidden
+        Hidden widths of the vector field ``f_theta`` (a 2x32 tanh MLP suits the RTI's budget).
+    encoder_hidden
+        Hidden widths of the encoder (empty: an affine encoder).
+    metric_hidden
+        Hidden widths of the metric network.
+    activation
+        Activation of all three networks (a key of :data:`~icndm_mpc.nn.mlp.ACTIVATIONS`).
+    metric_eps
+        ``eps`` in ``M = L L^T + eps I``: the floor of the metric's smallest eigenvalue.
+
+    Notes
+    -----
+    The metric lives on *normalised* state coordinates ``z = (x - x_mean) / x_std``; see
+    :meth:`metric_normalized` for the exact formula that the exporter mirrors.
+    """
+
+    model_type = "icndm"
+
+    def __init__(
+        self,
+        n_states: int,
+        n_inputs: int,
+        norm: dict[str, Any] | None = None,
+        *,
+        latent: int = 8,
+        hidden: Sequence[int] = (32, 32),
+        encoder_hidden: Sequence[int] = (16,),
+        metric_hidden: Sequence[int] = (16,),
+        activation: str = "tanh",
+        metric_eps: float = 0.1,
+    ) -> None:
+        super().__init__(n_states, n_inputs, norm)
+        if int(latent) < 1:
+            raise ConfigError(f"latent: expected an integer >= 1, got {latent!r}")
+        self.latent = int(latent)
+        self.hidden = _widths(hidden, "hidden")
+        self.encoder_hidden = _widths(encoder_hidden, "encoder_hidden")
+        self.metric_hidden = _widths(metric_hidden, "metric_hidden")
+        self.activation = str(activation)
+        self.metric_eps = positive(metric_eps, "metric_eps")
+        n = self.n_states
+        self.encoder = mlp(self.n_inputs, self.latent, self.encoder_hidden, self.activation)
+        self.field = mlp(n + self.latent, n, self.hidden, self.activation)
+        self.metric_net = mlp(n, n * (n + 1) // 2, self.metric_hidden, self.activation)
+        rows, cols = torch.tril_indices(n, n)
+        self.register_buffer("_tril_rows", rows, persistent=False)
+        self.register_buffer("_tril_cols", cols, persistent=False)
+        # Start from L = I (bias 1 on the diagonal entries): an initial metric near identity.
+        with torch.no_grad():
+            last = self.metric_net[-1]
+            last.bias.zero_()
+            last.bias[rows == cols] = 1.0
+
+    def hparams(self) -> dict[str, Any]:
+        return {
+            "latent": self.latent,
+            "hidden": list(self.hidden),
+            "encoder_hidden": list(self.encoder_hidden),
+            "metric_hidden": list(self.metric_hidden),
+            "activation": self.activation,
+            "metric_eps": self.metric_eps,
+        }
+
+    def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
+        """``field(cat[xn, encoder(un)])``: the vector field on normalised coordinates."""
+        return self.field(torch.cat([xn, self.encoder(un)], dim=-1))
+
+    def metric_normalized(self, z: torch.Tensor) -> torch.Tensor:
+        """The metric on normalised states, ``M(z) = L(z) L(z)^T + eps I``.
+
+        ``l = metric_net(z)`` has ``n (n + 1) / 2`` entries that fill the lower triangle of ``L``
+        in row-major order: ``(0,0), (1,0), (1,1), (2,0), ...`` (``torch.tril_indices``).
+
+        Parameters
+        ----------
+        z
+            Normalised states ``(x - x_mean) / x_std``, shape (B, n).
+
+        Returns
+        -------
+        torch.Tensor
+            Symmetric positive definite matrices, shape (B, n, n), with ``M >= eps I``.
+        """
+        n = self.n_states
+        if z.ndim != 2 or z.shape[1] != n:
+            raise ShapeError(f"z: expected shape (B, {n}), got {tuple(z.shape)}")
+        vec = self.metric_net(z)
+        low = _fill_tril(vec, self._tril_rows, self._tril_cols, n)
+        eye = torch.eye(n, dtype=z.dtype, device=z.device)
+        return low @ low.transpose(-1, -2) + self.metric_eps * eye
+
+    def metric(self, x: torch.Tensor) -> torch.Tensor:
+        """The metric at physical states ``x`` (B, n), on normalised state coordinates."""
+        if x.ndim != 2 or x.shape[1] != self.n_states:
+            raise ShapeError(f"x: expected shape (B, {self.n_states}), got {tuple(x.shape)}")
+        return self.metric_normalized((x - self.x_mean) / self.x_std)
+
+
+def _fill_tril(vec: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, n: int) -> torch.Tensor:
+    """Scatter ``vec`` (B, n(n+1)/2) into lower-triangular matrices (B, n, n), vmap-safe."""
+    flat = rows * n + cols
+    out = vec.new_zeros(vec.shape[:-1] + (n * n,))
+    out = out.index_copy(-1, flat, vec)
+    return out.reshape(vec.shape[:-1] + (n, n))

@@ -1,0 +1,195 @@
+"""Benchmark grids: records, failures, cache/resume, report, and Dask parity with the local run."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+from pathlib import Path
+
+import pytest
+
+from icndm_mpc.bench import (
+    BenchConfig,
+    DataSpec,
+    cells_of,
+    paper_config,
+    run_grid,
+    write_report,
+)
+from icndm_mpc.errors import ConfigError
+
+TINY_TRAIN = {
+    "epochs": 2,
+    "steps_per_epoch": 3,
+    "window": 5,
+    "batch_size": 8,
+    "val_horizon": 20,
+    "val_windows": 4,
+    "monitor_samples": 16,
+    "n_contraction": 8,
+    "cert_samples": 0,
+}
+
+
+def _tiny(**over) -> BenchConfig:
+    kw = dict(
+        name="tiny",
+        systems=("duffing",),
+        models=("node", "dnn"),
+        seeds=(0, 1),
+        data={"duffing": DataSpec(4, 40)},
+        train=TINY_TRAIN,
+        model_hparams={"node": {"hidden": [8]}, "dnn": {"width": 8, "input_width": 2}},
+        horizons=(20,),
+        noise_sigmas=(0.0, 0.1),
+        noise_horizon=20,
+    )
+    kw.update(over)
+    return BenchConfig(**kw)
+
+
+def _numbers(records: list[dict]) -> list[tuple]:
+    return [
+        (r["system"], r["model"], r["seed"], r["status"], r.get("mse_1step"), r.get("mse_20"),
+         tuple(sorted(r.get("noise", {}).items())))
+        for r in records
+    ]
+
+
+class _Counting(cf.ThreadPoolExecutor):
+    """One in-process worker that counts submissions (cheap, and shows what a rerun computes)."""
+
+    def __init__(self) -> None:
+        super().__init__(max_workers=1)
+        self.submitted = 0
+
+    def submit(self, fn, /, *args, **kwargs):  # noqa: ANN001, ANN201 - Executor signature
+        self.submitted += 1
+        return super().submit(fn, *args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> tuple[list[dict], Path]:
+    out = tmp_path_factory.mktemp("local")
+    with _Counting() as ex:
+        records = run_grid(_tiny(), out, ex, log=None)
+    return records, out
+
+
+def test_grid_records_every_cell(local_run) -> None:
+    records, _ = local_run
+    assert [(r["model"], r["seed"]) for r in records] == [
+        ("node", 0), ("node", 1), ("dnn", 0), ("dnn", 1)
+    ]
+    for r in records:
+        assert r["status"] == "ok", r.get("error")
+        for key in ("mse_1step", "mse_20"):
+            assert isinstance(r[key], float) and r[key] >= 0.0
+        assert set(r["noise"]) == {"0.0", "0.1"}
+        assert r["spec"]["train"]["seed"] if "seed" in r["spec"]["train"] else True
+    # different seeds mean different data and weights: the numbers must differ
+    assert records[0]["mse_20"] != records[1]["mse_20"]
+    # noise-free sweep point is the plain rollout error of the same horizon
+    for r in records:
+        assert r["noise"]["0.0"] == r["mse_20"]
+
+
+def test_same_seed_is_reproducible_in_process(local_run, tmp_path) -> None:
+    records, _ = local_run
+    with _Counting() as ex:
+        again = run_grid(_tiny(), tmp_path, ex, log=None)
+    assert _numbers(again) == _numbers(records)
+
+
+def test_resume_uses_the_cache(local_run) -> None:
+    records, out = local_run
+    cells = sorted((out / "cells").glob("*.json"))
+    assert len(cells) == 4
+    with _Counting() as ex:
+        again = run_grid(_tiny(), out, ex, log=None)
+    assert ex.submitted == 0
+    assert all(r["cached"] for r in again)
+    assert _numbers(again) == _numbers(records)
+    # an interrupted grid: one cell missing, only that one is computed
+    cells[0].unlink()
+    with _Counting() as ex:
+        again = run_grid(_tiny(), out, ex, log=None)
+    assert ex.submitted == 1
+    assert sum(not r["cached"] for r in again) == 1
+    assert _numbers(again) == _numbers(records)
+    # a changed budget is a different cell: nothing is reused
+    with _Counting() as ex:
+        run_grid(_tiny(train={**TINY_TRAIN, "epochs": 1}), out, ex, log=None)
+    assert ex.submitted == 4
+
+
+def test_failing_cell_is_reported_and_the_rest_completes(tmp_path) -> None:
+    bad = _tiny(model_hparams={"node": {"hidden": [8]}, "dnn": {"activation": "bogus"}})
+    with _Counting() as ex:
+        records = run_grid(bad, tmp_path, ex, log=None)
+    by_model = {}
+    for r in records:
+        by_model.setdefault(r["model"], []).append(r)
+    assert [r["status"] for r in by_model["node"]] == ["ok", "ok"]
+    assert [r["status"] for r in by_model["dnn"]] == ["failed", "failed"]
+    for r in by_model["dnn"]:
+        assert "ConfigError" in r["error"] and "bogus" in r["error"]
+        assert r.get("mse_20") is None
+    path = write_report(records, bad, tmp_path / "report")
+    text = path.read_text()
+    assert "| duffing | dnn |" in text and "2/2 |" in text  # in the table, not dropped
+    assert "## Failed cells" in text and "bogus" in text
+    saved = json.loads((tmp_path / "report" / "results.json").read_text())
+    assert [c["status"] for c in saved["cells"]] == ["ok", "ok", "failed", "failed"]
+    assert saved["config"]["models"] == ["node", "dnn"]
+    # a failed cell is retried on resume (it may have been transient)
+    with _Counting() as ex:
+        run_grid(bad, tmp_path, ex, log=None)
+    assert ex.submitted == 2
+
+
+def test_report_states_table_and_budget(local_run, tmp_path) -> None:
+    records, _ = local_run
+    path = write_report(records, _tiny(), tmp_path)
+    text = path.read_text()
+    assert "mse_1step" in text and "mse_20" in text and "+-" in text
+    assert json.dumps(TINY_TRAIN, sort_keys=True) in text
+    assert (tmp_path / "noise_sweep.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "results.json").read_text())
+    for cell in saved["cells"]:
+        assert {"system", "model", "seed", "status", "mse_1step", "mse_20"} <= set(cell)
+
+
+def test_dask_local_cluster_matches_local_run(local_run, tmp_path) -> None:
+    distributed = pytest.importorskip("distributed")
+    records, _ = local_run
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster, distributed.Client(cluster) as client:
+        dask_records = run_grid(_tiny(), tmp_path, client.get_executor(), log=None)
+    assert all(r["status"] == "ok" for r in dask_records)
+    assert _numbers(dask_records) == _numbers(records)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="n_steps"):
+        _tiny(data={"duffing": DataSpec(4, 10)})  # shorter than the 20-step horizon
+    with pytest.raises(ConfigError, match="model_hparams"):
+        _tiny(model_hparams={"icode": {}})
+    with pytest.raises(ConfigError, match="fractions"):
+        DataSpec(4, 40, (0.5, 0.5, 0.5))
+    with pytest.raises(ConfigError, match="seeds"):
+        _tiny(seeds=())
+
+
+def test_paper_configs_cover_the_paper_grid() -> None:
+    for quick in (True, False):
+        cfg = paper_config(quick)
+        assert cfg.systems == ("duffing", "duffing_chaotic", "vanderpol", "lorenz", "pmsm")
+        assert set(cfg.models) == {"icndm", "node", "ncde", "icode", "csode", "dnn"}
+        cells = cells_of(cfg)
+        assert len(cells) == 5 * 6 * len(cfg.seeds)
+        pmsm = [c for c in cells if c.system == "pmsm"]
+        assert all(500 in c.horizons and 200 in c.horizons for c in pmsm)
+        # one budget for every model of a grid
+        assert len({json.dumps(c.train, sort_keys=True) for c in cells}) == 1

@@ -1,0 +1,417 @@
+"""Parity of the CasADi exports with torch autograd and the numpy plants (float64)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from icndm_mpc.errors import ConfigError, ExportError, ModelFileError, ShapeError
+from icndm_mpc.export import (
+    EXPORTERS,
+    PredictionModel,
+    load_prediction_model,
+    mlp_to_casadi,
+    register_exporter,
+    to_casadi,
+)
+from icndm_mpc.nn import DNN, ICNDM, ICODE, ControlSynthNODE, NeuralCDE, NeuralODE
+from icndm_mpc.nn.base import DynamicsModel
+from icndm_mpc.nn.mlp import mlp
+from icndm_mpc.systems.base import rk4_zoh
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMTruth, current_derivative, excite
+
+TOL = 1e-12
+TS = 1e-4
+
+
+def rel(got, ref) -> float:
+    """Max-norm relative error ``max|got - ref| / max|ref|``."""
+    got, ref = np.asarray(got, dtype=float), np.asarray(ref, dtype=float)
+    return float(np.max(np.abs(got - ref.reshape(got.shape))) / np.max(np.abs(ref)))
+
+
+def torch_rk4(fun, x, u, ts, substeps):
+    h = ts / substeps
+    for _ in range(substeps):
+        k1 = fun(x, u)
+        k2 = fun(x + 0.5 * h * k1, u)
+        k3 = fun(x + 0.5 * h * k2, u)
+        k4 = fun(x + h * k3, u)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def torch_reference(fun, x, u, ts, substeps):
+    """``f``, ``x_next``, ``A``, ``B`` per sample by torch autograd (fun is batched)."""
+    out = []
+    for xi, ui in zip(torch.tensor(x), torch.tensor(u), strict=True):
+
+        def step(a, b):
+            return torch_rk4(fun, a[None], b[None], ts, substeps)[0]
+
+        a_jac, b_jac = torch.func.jacrev(step, argnums=(0, 1))(xi, ui)
+        with torch.no_grad():
+            out.append(
+                (
+                    fun(xi[None], ui[None])[0].numpy(),
+                    step(xi, ui).numpy(),
+                    a_jac.detach().numpy(),
+                    b_jac.detach().numpy(),
+                )
+            )
+    return out
+
+
+def assert_parity(pm: PredictionModel, fun, x, u, ts, substeps):
+    FJ = pm.jacobians(ts, substeps)
+    F = pm.discrete(ts, substeps=substeps)
+    fJ = pm.continuous_jacobians()
+    for (f_ref, xn_ref, a_ref, b_ref), xi, ui in zip(
+        torch_reference(fun, x, u, ts, substeps), x, u, strict=True
+    ):
+        xn, a, b = FJ(xi, ui)
+        assert rel(pm.f(xi, ui), f_ref) <= TOL
+        assert rel(fJ(xi, ui)[0], f_ref) <= TOL
+        assert rel(F(xi, ui), xn_ref) <= TOL
+        assert rel(xn, xn_ref) <= TOL
+        assert rel(a, a_ref) <= TOL
+        assert rel(b, b_ref) <= TOL
+
+
+# ------------------------------------------------------------------ data and models
+
+
+@pytest.fixture(scope="module")
+def pmsm_data():
+    """Data-like PMSM states and inputs from the closed-loop excitation."""
+    x, u = excite(2, 120, seed=3)
+    idx = np.random.default_rng(0).choice(x.shape[1] - 1, 4, replace=False)
+    return x[:, idx].reshape(-1, 2), u[:, idx].reshape(-1, 3), x, u
+
+
+def pmsm_norm(x, u):
+    dx = np.diff(x, axis=1) / TS
+    return {
+        "x_mean": x.reshape(-1, 2).mean(0),
+        "x_std": x.reshape(-1, 2).std(0),
+        "u_mean": u.reshape(-1, 3).mean(0),
+        "u_std": u.reshape(-1, 3).std(0),
+        "dx_scale": dx.reshape(-1, 2).std(0),
+    }
+
+
+MODELS = {
+    "icndm": lambda n, m, norm: ICNDM(n, m, norm, hidden=(32, 32)),
+    "icndm-softplus": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="softplus"),
+    "icndm-silu": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="silu"),
+    "icndm-relu": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="relu"),
+    "icndm-sigmoid": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="sigmoid"),
+    "node": lambda n, m, norm: NeuralODE(n, m, norm, hidden=(16, 16)),
+    "icode": lambda n, m, norm: ICODE(n, m, norm, hidden=(16,)),
+    "csode": lambda n, m, norm: ControlSynthNODE(n, m, norm, width=8),
+    "dnn": lambda n, m, norm: DNN(n, m, norm, width=8, input_width=4),
+}
+
+
+def random_model(name: str, n: int, m: int, norm=None, seed: int = 0) -> DynamicsModel:
+    torch.manual_seed(seed)
+    model = MODELS[name](n, m, norm).double().eval()
+    with torch.no_grad():  # move away from the structured initialisation (zero skew etc.)
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return model
+
+
+# ------------------------------------------------------------------ physics
+
+
+@pytest.mark.parametrize("plant_cls", [PMSMNominal, PMSMTruth])
+def test_physics_export_matches_numpy_plant(plant_cls, pmsm_data):
+    plant = plant_cls()
+    pm = to_casadi(plant)
+    assert pm.state_names == ("i_d", "i_q") and pm.input_names == ("v_d", "v_q", "omega_e")
+    assert pm.input_units == ("V", "V", "rad/s") and pm.n_exogenous == 1
+    assert pm.metric is None
+    rng = np.random.default_rng(1)
+    x_rand = rng.uniform(-400, 400, (6, 2))
+    u_rand = np.c_[rng.uniform(-170, 170, (6, 2)), rng.uniform(-1250, 1250, 6)]
+    x_data, u_data, _, _ = pmsm_data
+    for x, u in ((x_rand, u_rand), (x_data, u_data)):
+        got = np.array(pm.f.map(len(x))(x.T, u.T)).T
+        assert rel(got, plant.f(x, u)) <= TOL
+        for k in (1, 10):
+            ref = rk4_zoh(plant.f, x, u[:, None, :], TS, k)[:, 1]
+            got = np.array(pm.discrete(TS, substeps=k).map(len(x))(x.T, u.T)).T
+            assert rel(got, ref) <= TOL
+
+
+def test_pmsm_truth_jacobians_match_torch_autograd(pmsm_data):
+    plant = PMSMTruth()
+
+    def fun(x, u):  # the same physics in torch, batched
+        did, diq = current_derivative(
+            x[:, 0], x[:, 1], u[:, 0], u[:, 1], u[:, 2], plant.motor_params, xp=torch
+        )
+        return torch.stack([did, diq], dim=1)
+
+    x, u, _, _ = pmsm_data
+    assert_parity(to_casadi(plant), fun, x[:3], u[:3], TS, 2)
+
+
+def test_pmsm_nominal_continuous_jacobian_is_analytic():
+    p = PMSMNominal().motor_params
+    x, u = np.array([-120.0, 200.0]), np.array([10.0, 40.0, 900.0])
+    _, a, b = to_casadi(PMSMNominal()).continuous_jacobians()(x, u)
+    w = u[2]
+    a_ref = [[-p.r_s / p.l_d, w * p.l_q / p.l_d], [-w * p.l_d / p.l_q, -p.r_s / p.l_q]]
+    b_ref = [
+        [1 / p.l_d, 0.0, p.l_q * x[1] / p.l_d],
+        [0.0, 1 / p.l_q, -(p.l_d * x[0] + p.psi_p) / p.l_q],
+    ]
+    assert rel(a, a_ref) <= TOL
+    assert rel(b, b_ref) <= TOL
+
+
+# ------------------------------------------------------------------ neural models
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_neural_parity_random_states(name):
+    rng = np.random.default_rng(5)
+    n, m = 2, 3
+    norm = {
+        "x_mean": rng.normal(size=n),
+        "x_std": rng.uniform(0.5, 2.0, n),
+        "u_mean": rng.normal(size=m),
+        "u_std": rng.uniform(0.5, 2.0, m),
+        "dx_scale": rng.uniform(0.5, 2.0, n),
+    }
+    model = random_model(name, n, m, norm)
+    pm = to_casadi(model)
+    assert_parity(pm, model, rng.normal(size=(3, n)), rng.normal(size=(3, m)), 0.05, 3)
+
+
+@pytest.mark.parametrize("name", ["icndm", "node", "icode", "csode", "dnn"])
+@pytest.mark.parametrize("symbolic", ["SX", "MX"])
+def test_neural_parity_pmsm_data(name, symbolic, pmsm_data):
+    x, u, x_all, u_all = pmsm_data
+    model = random_model(name, 2, 3, pmsm_norm(x_all, u_all), seed=2)
+    pm = to_casadi(model, symbolic=symbolic)
+    assert pm.symbolic == symbolic
+    assert_parity(pm, model, x[:3], u[:3], TS, 1)
+
+
+def test_icndm_metric_matches_torch():
+    model = random_model("icndm", 3, 2, seed=4)
+    pm = to_casadi(model)
+    x = np.random.default_rng(2).normal(size=(5, 3))
+    ref = model.metric(torch.tensor(x)).detach().numpy()
+    for xi, mi in zip(x, ref, strict=True):
+        got = np.array(pm.metric(xi))
+        assert rel(got, mi) <= TOL
+        assert np.all(np.linalg.eigvalsh(got) >= model.metric_eps * (1 - 1e-12))
+
+
+def test_models_without_metric_have_none():
+    assert to_casadi(random_model("node", 2, 1)).metric is None
+
+
+def test_names_and_card():
+    model = random_model("icndm", 2, 3)
+    pm = to_casadi(
+        model,
+        state_names=["i_d", "i_q"],
+        input_names=["v_d", "v_q", "omega_e"],
+        state_units=["A", "A"],
+        input_units=["V", "V", "rad/s"],
+        n_exogenous=1,
+    )
+    card = pm.card
+    assert card["model_type"] == "icndm" and card["n_exogenous"] == 1
+    assert card["hparams"] == model.hparams() and card["has_metric"]
+    json.dumps(card)
+    with pytest.raises(ShapeError, match="expected 2 entries"):
+        to_casadi(model, state_names=["a"])
+    with pytest.raises(ConfigError, match=r"n_exogenous: expected an integer in \[0, 3\]"):
+        to_casadi(model, n_exogenous=4)
+
+
+def test_register_exporter_for_a_new_model_type():
+    class Residual(DynamicsModel):
+        model_type = "test_residual_node"
+
+        def __init__(self):
+            super().__init__(2, 1)
+            self.net = mlp(3, 2, (6,), "tanh")
+
+        def f_normalized(self, xn, un):
+            return -xn + self.net(torch.cat([xn, un], dim=-1))
+
+    with pytest.raises(ExportError, match="test_residual_node"):
+        to_casadi(Residual())
+
+    @register_exporter("test_residual_node")
+    def _residual(model, xn, un):
+        return -xn + mlp_to_casadi(model.net, ca.vertcat(xn, un))
+
+    try:
+        torch.manual_seed(0)
+        model = Residual().double()
+        rng = np.random.default_rng(0)
+        assert_parity(to_casadi(model), model, rng.normal(size=(2, 2)), rng.normal(size=(2, 1)),
+                      0.1, 2)
+    finally:
+        EXPORTERS.pop("test_residual_node")
+
+
+# ------------------------------------------------------------------ mlp_to_casadi and errors
+
+
+def test_softplus_beta_threshold_semantics():
+    seq = nn.Sequential(nn.Linear(1, 1), nn.Softplus(beta=2.0, threshold=3.0)).double()
+    with torch.no_grad():
+        seq[0].weight.fill_(1.0)
+        seq[0].bias.zero_()
+    z = ca.SX.sym("z")
+    fun = ca.Function("g", [z], [mlp_to_casadi(seq, z)])
+    for v in (-30.0, -1.0, 0.3, 1.49, 1.51, 40.0):  # both sides of beta * x = threshold
+        ref = seq(torch.tensor([[v]], dtype=torch.float64)).item()
+        assert abs(float(fun(v)) - ref) <= TOL * max(1.0, abs(ref))
+
+
+@pytest.mark.parametrize("layer", [nn.LayerNorm(4), nn.Dropout(0.1), nn.GELU()])
+def test_unsupported_layer_raises_naming_it(layer):
+    seq = nn.Sequential(nn.Linear(2, 4), layer, nn.Linear(4, 1))
+    with pytest.raises(ExportError, match=rf"net\.1: layer {type(layer).__name__}"):
+        mlp_to_casadi(seq, ca.SX.sym("z", 2), "net")
+
+
+def test_layer_width_mismatch_is_a_shape_error():
+    with pytest.raises(ShapeError, match=r"expected input \(3, 1\)"):
+        mlp_to_casadi(mlp(3, 1, (4,)), ca.MX.sym("z", 2))
+
+
+def test_non_exportable_objects():
+    with pytest.raises(ExportError, match="expected a DynamicsModel"):
+        to_casadi("not a model")
+    with pytest.raises(ExportError, match="expected a DynamicsModel"):
+        to_casadi(nn.Linear(2, 2))
+    with pytest.raises(ExportError, match="controlled differential equation"):
+        to_casadi(NeuralCDE(2, 3))
+    with pytest.raises(ConfigError, match="symbolic"):
+        to_casadi(PMSMNominal(), symbolic="DM")
+
+
+def test_step_settings_are_validated_and_cached():
+    pm = to_casadi(PMSMNominal())
+    assert pm.discrete(TS, substeps=2) is pm.discrete(TS, "rk4", 2)
+    assert pm.jacobians(TS, 2) is pm.jacobians(TS, 2)
+    assert pm.discrete(TS) is not pm.discrete(2 * TS)
+    with pytest.raises(ConfigError, match="ts: expected a finite number > 0"):
+        pm.discrete(0.0)
+    with pytest.raises(ConfigError, match="substeps: expected an integer >= 1"):
+        pm.discrete(TS, substeps=0)
+    with pytest.raises(ConfigError, match="method: expected one of"):
+        pm.discrete(TS, method="rk45")
+    F = pm.discrete(TS)
+    assert F.name_in() == ["x", "u"] and F.name() == "F"
+    assert pm.jacobians(TS).name_out() == ["x_next", "A", "B"]
+
+
+def test_euler_step_is_one_forward_euler_step():
+    pm = to_casadi(PMSMNominal())
+    x, u = np.array([10.0, -50.0]), np.array([5.0, 20.0, 600.0])
+    ref = x + 3 * TS * PMSMNominal().f(x[None], u[None])[0]
+    assert rel(pm.discrete(3 * TS, method="euler")(x, u), ref) <= TOL
+
+
+# ------------------------------------------------------------------ files
+
+
+def test_save_load_roundtrip_and_fresh_process(tmp_path):
+    model = random_model("icndm", 2, 3, seed=7)
+    pm = to_casadi(model, state_names=["i_d", "i_q"], n_exogenous=1)
+    path = pm.save(tmp_path / "m.casadi", ts=TS, substeps=2)
+    card = json.loads((tmp_path / "m.json").read_text())
+    assert card["ts"] == TS and card["substeps"] == 2 and card["main"] == "F"
+    x, u = np.array([0.3, -1.2]), np.array([0.5, 2.0, -0.7])
+    ref = pm.jacobians(TS, 2)(x, u)
+
+    back = load_prediction_model(path)
+    assert back.state_names == ("i_d", "i_q") and back.n_exogenous == 1
+    assert back.hash == pm.hash
+    assert np.array_equal(np.array(back.f(x, u)), np.array(pm.f(x, u)))
+    for got, want in zip(back.jacobians(TS, 2)(x, u), ref, strict=True):
+        assert np.array_equal(np.array(got), np.array(want))
+    assert np.array_equal(np.array(back.metric(x)), np.array(pm.metric(x)))
+
+    script = (
+        "import sys, json, casadi\n"
+        f"F = casadi.Function.load({str(path)!r})\n"
+        f"y = F({x.tolist()!r}, {u.tolist()!r})\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'icndm_mpc'))\n"
+        "print(json.dumps({'y': y.full().ravel().tolist(), 'names': F.name_in(), 'bad': bad}))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True
+    )
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["names"] == ["x", "u"] and out["bad"] == []
+    assert out["y"] == np.array(ref[0]).ravel().tolist()
+
+
+def test_save_continuous_and_load(tmp_path):
+    pm = to_casadi(PMSMTruth())
+    back = PredictionModel.load(pm.save(tmp_path / "truth.casadi"))
+    x, u = np.array([-100.0, 150.0]), np.array([20.0, 60.0, 1000.0])
+    assert np.array_equal(np.array(back.f(x, u)), np.array(pm.f(x, u)))
+    assert back.card["source"] == "plant:PMSMTruth" and back.metric is None
+
+
+def test_foreign_and_corrupt_files_raise_model_file_error(tmp_path):
+    with pytest.raises(ModelFileError, match="found none"):
+        PredictionModel.load(tmp_path / "missing.casadi")
+    (tmp_path / "empty.casadi").write_bytes(b"")
+    with pytest.raises(ModelFileError, match="empty file"):
+        PredictionModel.load(tmp_path / "empty.casadi")
+    (tmp_path / "junk.casadi").write_bytes(b"not a casadi file at all " * 10)
+    with pytest.raises(ModelFileError, match="could not read it"):
+        PredictionModel.load(tmp_path / "junk.casadi")
+    x = ca.SX.sym("x")
+    ca.Function("g", [x], [2 * x]).save(str(tmp_path / "foreign.casadi"))
+    with pytest.raises(ModelFileError):
+        PredictionModel.load(tmp_path / "foreign.casadi")
+    good = to_casadi(PMSMNominal()).save(tmp_path / "good.casadi", ts=TS)
+    data = good.read_bytes()
+    (tmp_path / "cut.casadi").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelFileError):
+        PredictionModel.load(tmp_path / "cut.casadi")
+
+
+# ------------------------------------------------------------------ C code
+
+
+def test_generated_c_matches_and_is_cached(tmp_path, pmsm_data):
+    x, u, x_all, u_all = pmsm_data
+    model = random_model("icndm", 2, 3, pmsm_norm(x_all, u_all), seed=1)
+    pm = to_casadi(model)
+    code = pm.generate_c(tmp_path, TS, 2)
+    assert code.compiled and code.library.exists() and code.source.suffix == ".c"
+    FJ = pm.jacobians(TS, 2)
+    for xi, ui in zip(x[:4], u[:4], strict=True):
+        assert rel(code.F(xi, ui), pm.discrete(TS, substeps=2)(xi, ui)) <= TOL
+        for got, want in zip(code.FJ(xi, ui), FJ(xi, ui), strict=True):
+            assert rel(got, want) <= TOL
+    again = pm.generate_c(tmp_path, TS, 2)
+    assert not again.compiled and again.library == code.library
+    # a fresh PredictionModel of the same network finds the library on disk
+    other = to_casadi(model).generate_c(tmp_path, TS, 2)
+    assert not other.compiled and other.library == code.library
+    assert pm.generate_c(tmp_path, TS, 3).library != code.library

@@ -1,0 +1,132 @@
+"""ICNDM module: forward pass, metric, normalisation, held-input rollout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc.nn import MODEL_TYPES, ICNDM
+
+torch.set_num_threads(1)
+
+NORM = {
+    "x_mean": np.array([1.0, -2.0]),
+    "x_std": np.array([2.0, 0.5]),
+    "u_mean": np.array([0.5]),
+    "u_std": np.array([3.0]),
+    "dx_scale": np.array([4.0, 0.25]),
+}
+
+
+def test_registry_holds_icndm():
+    assert MODEL_TYPES["icndm"] is ICNDM
+
+
+def test_forward_is_scaled_field_of_normalised_inputs():
+    torch.manual_seed(0)
+    m = ICNDM(2, 1, NORM).double()
+    x = torch.randn(7, 2, dtype=torch.float64)
+    u = torch.randn(7, 1, dtype=torch.float64)
+    xn = (x - torch.tensor(NORM["x_mean"])) / torch.tensor(NORM["x_std"])
+    un = (u - torch.tensor(NORM["u_mean"])) / torch.tensor(NORM["u_std"])
+    want = torch.tensor(NORM["dx_scale"]) * m.field(torch.cat([xn, m.encoder(un)], -1))
+    torch.testing.assert_close(m(x, u), want, rtol=0, atol=0)
+
+
+def test_metric_positive_definite_for_random_weights():
+    for seed in range(5):
+        torch.manual_seed(seed)
+        m = ICNDM(3, 2, metric_eps=0.05).double()
+        with torch.no_grad():
+            for p in m.metric_net.parameters():
+                p.normal_(0.0, 3.0)  # far from the L = I initialisation
+        z = 4.0 * torch.randn(500, 3, dtype=torch.float64)
+        mm = m.metric_normalized(z)
+        torch.testing.assert_close(mm, mm.transpose(-1, -2), rtol=0, atol=0)
+        ev = torch.linalg.eigvalsh(mm)
+        assert float(ev.min()) >= 0.05 * (1 - 1e-9)
+
+
+def test_metric_formula_row_major_lower_triangle():
+    torch.manual_seed(1)
+    m = ICNDM(3, 1, metric_eps=0.2).double()
+    z = torch.randn(4, 3, dtype=torch.float64)
+    vec = m.metric_net(z)
+    low = torch.zeros(4, 3, 3, dtype=torch.float64)
+    k = 0
+    for i in range(3):
+        for j in range(i + 1):
+            low[:, i, j] = vec[:, k]
+            k += 1
+    want = low @ low.transpose(-1, -2) + 0.2 * torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(m.metric_normalized(z), want)
+    # metric(x) is the same formula on normalised states.
+    m2 = ICNDM(2, 1, NORM).double()
+    x = torch.randn(3, 2, dtype=torch.float64)
+    zx = (x - torch.tensor(NORM["x_mean"])) / torch.tensor(NORM["x_std"])
+    torch.testing.assert_close(m2.metric(x), m2.metric_normalized(zx))
+
+
+def test_initial_metric_is_near_identity():
+    m = ICNDM(2, 1, metric_eps=0.1)
+    with torch.no_grad():
+        for layer in m.metric_net:
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.zero_()
+    torch.testing.assert_close(m.metric_normalized(torch.zeros(1, 2)), 1.1 * torch.eye(2)[None])
+
+
+def test_bad_shapes_and_settings_are_rejected():
+    m = ICNDM(2, 1)
+    with pytest.raises(ShapeError, match=r"expected shape \(B, 2\)"):
+        m(torch.zeros(3, 3), torch.zeros(3, 1))
+    with pytest.raises(ShapeError, match=r"u: expected shape \(3, 1\)"):
+        m(torch.zeros(3, 2), torch.zeros(2, 1))
+    with pytest.raises(ConfigError, match="metric_eps"):
+        ICNDM(2, 1, metric_eps=0.0)
+    with pytest.raises(ConfigError, match="activation"):
+        ICNDM(2, 1, activation="gelu")
+    with pytest.raises(ConfigError, match="hidden"):
+        ICNDM(2, 1, hidden=(0,))
+    with pytest.raises(ShapeError, match="x_std"):
+        ICNDM(2, 1, {"x_std": np.ones(3)})
+
+
+def _linear_icndm(a: np.ndarray, b: np.ndarray) -> ICNDM:
+    """An ICNDM whose field is exactly xdot = a x + b u (affine nets, identity normalisation)."""
+    n, m = b.shape
+    model = ICNDM(n, m, latent=m, hidden=(), encoder_hidden=(), metric_hidden=()).double()
+    with torch.no_grad():
+        model.encoder[0].weight.copy_(torch.eye(m))
+        model.encoder[0].bias.zero_()
+        model.field[0].weight.copy_(torch.as_tensor(np.hstack([a, b])))
+        model.field[0].bias.zero_()
+    return model
+
+
+def test_rollout_holds_inputs_and_matches_exact_zoh():
+    a = np.array([[-1.0, 2.0], [-3.0, -0.5]])
+    b = np.array([[0.0], [1.5]])
+    model = _linear_icndm(a, b)
+    ts, steps = 0.05, 40
+    rng = np.random.default_rng(0)
+    x0 = rng.normal(size=(3, 2))
+    u = rng.uniform(-1, 1, (3, steps, 1))
+    # Exact zero-order-hold discretisation.
+    big = np.zeros((3, 3))
+    big[:2, :2], big[:2, 2:] = a, b
+    e = scipy.linalg.expm(big * ts)
+    ad, bd = e[:2, :2], e[:2, 2:]
+    want = np.empty((3, steps + 1, 2))
+    want[:, 0] = x0
+    for k in range(steps):
+        want[:, k + 1] = want[:, k] @ ad.T + u[:, k] @ bd.T
+    with torch.no_grad():
+        got = model.rollout(torch.as_tensor(x0), torch.as_tensor(u), ts, substeps=2).numpy()
+    # RK4 local error ~ (|a| h)^5 / 120 with h = ts / 2: far below 1e-7 here.
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-7)
+    with pytest.raises(ShapeError, match="u: expected shape"):
+        model.rollout(torch.zeros(3, 2), torch.zeros(2, 5, 1), ts)
