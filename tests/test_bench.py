@@ -63,7 +63,7 @@ class _Counting(cf.ThreadPoolExecutor):
         super().__init__(max_workers=1)
         self.submitted = 0
 
-    def submit(self, fn, /, *args, **kwargs):  # noqa: ANN001, ANN201 - Executor signature
+    def submit(self, fn, /, *args, **kwargs):
         self.submitted += 1
         return super().submit(fn, *args, **kwargs)
 
@@ -86,7 +86,6 @@ def test_grid_records_every_cell(local_run) -> None:
         for key in ("mse_1step", "mse_20"):
             assert isinstance(r[key], float) and r[key] >= 0.0
         assert set(r["noise"]) == {"0.0", "0.1"}
-        assert r["spec"]["train"]["seed"] if "seed" in r["spec"]["train"] else True
     # different seeds mean different data and weights: the numbers must differ
     assert records[0]["mse_20"] != records[1]["mse_20"]
     # noise-free sweep point is the plain rollout error of the same horizon

@@ -69,8 +69,8 @@ class RTISettings:
     max_failures: int = 5
     sqp_iterations: int = 0
     polygon_sides: int = 16
-    osqp_eps_abs: float = 1e-5
-    osqp_eps_rel: float = 1e-5
+    osqp_eps_abs: float = 1e-4
+    osqp_eps_rel: float = 1e-4
     osqp_max_iter: int = 200
     osqp_polishing: bool = False
     osqp_check_termination: int = 5

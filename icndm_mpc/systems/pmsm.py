@@ -26,6 +26,7 @@ speed rad/s, mechanical speed rpm.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -221,21 +222,86 @@ def current_derivative(
     return (l_qq * a - l_dq * b) / det, (l_dd * b - l_dq * a) / det
 
 
-def _flux_and_inductance(i_d: np.ndarray, i_q: np.ndarray, p: PMSMParams) -> tuple[np.ndarray, ...]:
-    """numpy: :func:`flux_linkage` and :func:`differential_inductance` sharing the
-    transcendental evaluations (the inner loop of the flux-coordinate simulation)."""
-    t_d = np.tanh(i_d / p.i_sat_d)
-    t_q = np.tanh(i_q / p.i_sat_q)
+def _flux_and_inductance(i_d: Any, i_q: Any, p: PMSMParams, xp: Any = np) -> tuple[Any, ...]:
+    """:func:`flux_linkage` and :func:`differential_inductance` sharing the transcendental
+    evaluations (the inner loop of the flux-coordinate simulation; ``xp=math`` for scalars)."""
+    t_d = xp.tanh(i_d / p.i_sat_d)
+    t_q = xp.tanh(i_q / p.i_sat_q)
     xc = i_q / p.i_cross
-    t_c = np.tanh(xc)
+    t_c = xp.tanh(xc)
     psi_d = (p.psi_p + p.l_d_inf * i_d + (p.l_d - p.l_d_inf) * p.i_sat_d * t_d
-             - p.l_cross * p.i_cross * np.log(np.cosh(xc)))
+             - p.l_cross * p.i_cross * xp.log(xp.cosh(xc)))
     psi_q = p.l_q_inf * i_q + (p.l_q - p.l_q_inf) * p.i_sat_q * t_q - p.l_cross * i_d * t_c
     l_dd = p.l_d_inf + (p.l_d - p.l_d_inf) * (1.0 - t_d * t_d)
     l_dq = -p.l_cross * t_c
     l_qq = (p.l_q_inf + (p.l_q - p.l_q_inf) * (1.0 - t_q * t_q)
             - p.l_cross / p.i_cross * i_d * (1.0 - t_c * t_c))
     return psi_d, psi_q, l_dd, l_dq, l_qq
+
+
+def _all(cond: Any) -> bool:
+    return cond if isinstance(cond, bool) else bool(np.all(cond))
+
+
+def _newton_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, p: PMSMParams, xp: Any = np,
+               tol: float = 1e-8, max_iter: int = 50) -> tuple[Any, Any]:
+    """Newton on ``flux_linkage(i) = psi`` from ``(i_d, i_q)``, on arrays or (``xp=math``)
+    floats. Stops when every step is below ``tol max(|i|, 1 A)``: with quadratic convergence
+    the error left is then of order ``tol^2`` relative."""
+    s_d = s_q = 0.0
+    for _ in range(max_iter):
+        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
+        r_d, r_q = f_d - psi_d, f_q - psi_q
+        det = l_dd * l_qq - l_dq * l_dq
+        s_d = (l_qq * r_d - l_dq * r_q) / det
+        s_q = (l_dd * r_q - l_dq * r_d) / det
+        i_d = i_d - s_d
+        i_q = i_q - s_q
+        if _all(s_d * s_d + s_q * s_q <= tol * tol * (i_d * i_d + i_q * i_q + 1.0)):
+            return i_d, i_q
+    raise SolverError(
+        f"current_from_flux: Newton did not converge in {max_iter} iterations "
+        f"(largest step {float(np.max(np.hypot(s_d, s_q))):.3g} A)"
+    )
+
+
+def _rk4_flux_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, v_d: Any, v_q: Any, w: Any,
+                 ts: float, substeps: int, p: PMSMParams, xp: Any = np) -> tuple[Any, ...]:
+    """One sample of classical RK4 in flux coordinates (ZOH input), on components.
+
+    Returns ``(psi_d, psi_q, i_d, i_q)`` at the end of the sample. Each stage's current comes
+    from Newton warm-started at the previous stage's current.
+    """
+    h, r = ts / substeps, p.r_s
+    for _ in range(substeps):
+        a1, b1 = v_d - r * i_d + w * psi_q, v_q - r * i_q - w * psi_d
+        pd, pq = psi_d + 0.5 * h * a1, psi_q + 0.5 * h * b1
+        j_d, j_q = _newton_dq(pd, pq, i_d, i_q, p, xp)
+        a2, b2 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
+        pd, pq = psi_d + 0.5 * h * a2, psi_q + 0.5 * h * b2
+        j_d, j_q = _newton_dq(pd, pq, j_d, j_q, p, xp)
+        a3, b3 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
+        pd, pq = psi_d + h * a3, psi_q + h * b3
+        j_d, j_q = _newton_dq(pd, pq, j_d, j_q, p, xp)
+        a4, b4 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
+        psi_d = psi_d + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        psi_q = psi_q + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        i_d, i_q = _newton_dq(psi_d, psi_q, j_d, j_q, p, xp)
+    return psi_d, psi_q, i_d, i_q
+
+
+def _rk4_nominal_dq(i_d: Any, i_q: Any, v_d: Any, v_q: Any, w: Any, ts: float, substeps: int,
+                    p: PMSMParams) -> tuple[Any, Any]:
+    """One sample of classical RK4 of the nominal model (ZOH input), on components."""
+    h = ts / substeps
+    for _ in range(substeps):
+        a1, b1 = nominal_current_derivative(i_d, i_q, v_d, v_q, w, p)
+        a2, b2 = nominal_current_derivative(i_d + 0.5 * h * a1, i_q + 0.5 * h * b1, v_d, v_q, w, p)
+        a3, b3 = nominal_current_derivative(i_d + 0.5 * h * a2, i_q + 0.5 * h * b2, v_d, v_q, w, p)
+        a4, b4 = nominal_current_derivative(i_d + h * a3, i_q + h * b3, v_d, v_q, w, p)
+        i_d = i_d + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        i_q = i_q + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+    return i_d, i_q
 
 
 def nominal_flux_linkage(i_d: Any, i_q: Any, params: PMSMParams) -> tuple[Any, Any]:
@@ -256,8 +322,7 @@ def nominal_current_derivative(
 def project_to_circle(v: np.ndarray, u_max: float) -> np.ndarray:
     """Scale voltages ``v (..., 2)`` onto the circle ``|v| <= u_max``, preserving their angle."""
     norm = np.hypot(v[..., 0], v[..., 1])
-    scale = np.minimum(1.0, u_max / np.maximum(norm, np.finfo(float).tiny))
-    return v * scale[..., None]
+    return v * (u_max / np.maximum(norm, u_max))[..., None]
 
 
 def _params_from(params: PMSMParams | None, overrides: dict[str, Any]) -> PMSMParams:
@@ -374,45 +439,19 @@ class PMSMTruth(_PMSMBase):
     def _newton(self, psi: np.ndarray, i0: np.ndarray | None, tol: float = 1e-8,
                 max_iter: int = 50) -> np.ndarray:
         p = self.motor_params
-        if i0 is None:
-            i_d = (psi[:, 0] - p.psi_p) / p.l_d
-            i_q = psi[:, 1] / p.l_q
+        if i0 is None:  # the nominal inverse
+            i_d, i_q = (psi[:, 0] - p.psi_p) / p.l_d, psi[:, 1] / p.l_q
         else:
-            i_d, i_q = i0[:, 0].copy(), i0[:, 1].copy()
-        for _ in range(max_iter):
-            f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p)
-            r_d, r_q = f_d - psi[:, 0], f_q - psi[:, 1]
-            det = l_dd * l_qq - l_dq * l_dq
-            s_d = (l_qq * r_d - l_dq * r_q) / det
-            s_q = (l_dd * r_q - l_dq * r_d) / det
-            i_d = i_d - s_d
-            i_q = i_q - s_q
-            # Quadratic convergence: after a step of relative size tol the error is ~tol^2.
-            if np.all(np.hypot(s_d, s_q) <= tol * np.maximum(np.hypot(i_d, i_q), 1.0)):
-                return np.stack([i_d, i_q], axis=1)
-        raise SolverError(
-            f"current_from_flux: Newton did not converge in {max_iter} iterations "
-            f"(largest step {float(np.max(np.hypot(s_d, s_q))):.3g} A)"
-        )
+            i_d, i_q = i0[:, 0], i0[:, 1]
+        i_d, i_q = _newton_dq(psi[:, 0], psi[:, 1], i_d, i_q, p, np, tol, max_iter)
+        return np.stack([i_d, i_q], axis=1)
 
     def _advance(self, psi: np.ndarray, i: np.ndarray, uk: np.ndarray, ts: float,
                  substeps: int) -> tuple[np.ndarray, np.ndarray]:
         """One sample of RK4 in flux coordinates; returns (psi, i) at the end of the sample."""
-        h = ts / substeps
-        for _ in range(substeps):
-            k1 = self._dpsi(psi, i, uk)
-            p2 = psi + 0.5 * h * k1
-            i2 = self._newton(p2, i)
-            k2 = self._dpsi(p2, i2, uk)
-            p3 = psi + 0.5 * h * k2
-            i3 = self._newton(p3, i2)
-            k3 = self._dpsi(p3, i3, uk)
-            p4 = psi + h * k3
-            i4 = self._newton(p4, i3)
-            k4 = self._dpsi(p4, i4, uk)
-            psi = psi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            i = self._newton(psi, i4)
-        return psi, i
+        pd, pq, i_d, i_q = _rk4_flux_dq(psi[:, 0], psi[:, 1], i[:, 0], i[:, 1], uk[:, 0],
+                                        uk[:, 1], uk[:, 2], ts, substeps, self.motor_params)
+        return np.stack([pd, pq], axis=1), np.stack([i_d, i_q], axis=1)
 
     def simulate(
         self,
@@ -474,20 +513,9 @@ class PMSMNominal(_PMSMBase):
 
     def _advance(self, psi: np.ndarray | None, i: np.ndarray, uk: np.ndarray, ts: float,
                  substeps: int) -> tuple[None, np.ndarray]:
-        h = ts / substeps
-        p = self.motor_params
-
-        def f(x: np.ndarray) -> np.ndarray:
-            return np.stack(nominal_current_derivative(x[:, 0], x[:, 1], uk[:, 0], uk[:, 1],
-                                                       uk[:, 2], p), axis=1)
-
-        for _ in range(substeps):
-            k1 = f(i)
-            k2 = f(i + 0.5 * h * k1)
-            k3 = f(i + 0.5 * h * k2)
-            k4 = f(i + h * k3)
-            i = i + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return None, i
+        i_d, i_q = _rk4_nominal_dq(i[:, 0], i[:, 1], uk[:, 0], uk[:, 1], uk[:, 2], ts, substeps,
+                                   self.motor_params)
+        return None, np.stack([i_d, i_q], axis=1)
 
 
 def _motor_state(motor: _PMSMBase, i: np.ndarray) -> np.ndarray | None:
@@ -563,7 +591,7 @@ class PMSMPlant:
     @property
     def i_true(self) -> np.ndarray:
         """True (noise-free) currents (2,) in A."""
-        return self._i[0].copy()
+        return np.array(self._state[-2:])
 
     @property
     def last_applied_voltage(self) -> np.ndarray:
@@ -577,8 +605,15 @@ class PMSMPlant:
         ``v0`` is the voltage pending in the delay line (acts during the first sample when
         ``delay_steps = 1``); ``seed`` replaces the constructor's noise seed for this run.
         """
-        self._i = as_array(i0, "i0", (2,))[None].copy()
-        self._psi = _motor_state(self.motor, self._i)
+        i_d, i_q = (float(c) for c in as_array(i0, "i0", (2,)))
+        p = self.motor.motor_params
+        # The plant steps one motor: plain floats and the math module are ~20x faster than
+        # numpy on size-1 arrays, with the same (array-generic) model functions.
+        if isinstance(self.motor, PMSMTruth):
+            psi_d, psi_q = flux_linkage(i_d, i_q, p, math)
+            self._state: tuple[float, ...] = (psi_d, psi_q, i_d, i_q)
+        else:
+            self._state = (i_d, i_q)
         self._pending = project_to_circle(as_array(v0, "v0", (2,)), self.u_max)
         self._v_applied = np.zeros(2)
         self._rng = np.random.default_rng(self.seed if seed is None else seed)
@@ -586,20 +621,40 @@ class PMSMPlant:
         return self._measure()
 
     def _measure(self) -> np.ndarray:
-        y = self._i[0] + self.offset
+        y = np.array(self._state[-2:]) + self.offset
         if self.noise_std > 0:
             y = y + self.noise_std * self._rng.standard_normal(2)
         return y
 
     def step(self, v_cmd: Any, omega_e: float) -> np.ndarray:
         """Apply the command ``v_cmd`` (2,) in V at electrical speed ``omega_e`` (rad/s) for one
-        sample and return the measured current (2,) in A at the next sample instant."""
+        sample and return the measured current (2,) in A at the next sample instant.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            For a command that is not two finite numbers or a speed that is not one.
+        SolverError
+            If the motor state diverges (non-finite currents).
+        """
         v = project_to_circle(as_array(v_cmd, "v_cmd", (2,)), self.u_max)
         w = float(as_array(omega_e, "omega_e", ()))
         if self.delay_steps:
             v, self._pending = self._pending, v
-        uk = np.array([[v[0], v[1], w]])
-        self._psi, self._i = self.motor._advance(self._psi, self._i, uk, self.ts, self.substeps)
+        v_d, v_q = float(v[0]), float(v[1])
+        p = self.motor.motor_params
+        try:
+            if isinstance(self.motor, PMSMTruth):
+                state = _rk4_flux_dq(*self._state, v_d, v_q, w, self.ts, self.substeps, p, math)
+            else:
+                state = _rk4_nominal_dq(*self._state, v_d, v_q, w, self.ts, self.substeps, p)
+        except (OverflowError, ZeroDivisionError) as exc:
+            raise SolverError(f"PMSMPlant.step: the motor state diverged at sample {self.k} "
+                              f"({exc})") from exc
+        if not all(math.isfinite(c) for c in state):
+            raise SolverError(f"PMSMPlant.step: expected finite currents, got {state[-2:]} at "
+                              f"sample {self.k}")
+        self._state = state
         self._v_applied = v.copy()
         self.k += 1
         return self._measure()
