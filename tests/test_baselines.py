@@ -9,7 +9,7 @@ import torch
 from icndm_mpc.data import Dataset, Normalization
 from icndm_mpc.errors import ConfigError, ExportError
 from icndm_mpc.nn import MODEL_TYPES
-from icndm_mpc.nn.baselines import BASELINES, DNN, ICODE, ControlSynthNODE, NeuralCDE
+from icndm_mpc.nn.baselines import BASELINES, DNN, ControlSynthNODE, NeuralCDE
 from icndm_mpc.systems.base import System
 
 torch.set_num_threads(1)
@@ -20,7 +20,7 @@ ALL = ["node", "ncde", "icode", "csode", "dnn"]
 # Small architectures: the tests check the classes, not capacity.
 SMALL = {
     "node": {"hidden": [16, 16]},
-    "ncde": {"latent": 8, "hidden": [16]},
+    "ncde": {"latent": 16, "hidden": [32]},
     "icode": {"hidden": [16]},
     "csode": {"width": 16, "input_hidden": [8]},
     "dnn": {"width": 16, "input_width": 4},

@@ -44,7 +44,8 @@ def test_metric_positive_definite_for_random_weights():
             for p in m.metric_net.parameters():
                 p.normal_(0.0, 3.0)  # far from the L = I initialisation
         z = 4.0 * torch.randn(500, 3, dtype=torch.float64)
-        mm = m.metric_normalized(z)
+        with torch.no_grad():
+            mm = m.metric_normalized(z)
         torch.testing.assert_close(mm, mm.transpose(-1, -2), rtol=0, atol=0)
         ev = torch.linalg.eigvalsh(mm)
         assert float(ev.min()) >= 0.05 * (1 - 1e-9)
@@ -124,9 +125,14 @@ def test_rollout_holds_inputs_and_matches_exact_zoh():
     want[:, 0] = x0
     for k in range(steps):
         want[:, k + 1] = want[:, k] @ ad.T + u[:, k] @ bd.T
-    with torch.no_grad():
-        got = model.rollout(torch.as_tensor(x0), torch.as_tensor(u), ts, substeps=2).numpy()
-    # RK4 local error ~ (|a| h)^5 / 120 with h = ts / 2: far below 1e-7 here.
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-7)
+    err = {}
+    for sub in (1, 2, 4):
+        with torch.no_grad():
+            got = model.rollout(torch.as_tensor(x0), torch.as_tensor(u), ts, substeps=sub).numpy()
+        err[sub] = np.abs(got - want).max()
+    # Fourth order with held inputs: halving h divides the error by ~16 (a stage that saw the
+    # next sample's input would leave an O(h) error that does not shrink like this).
+    assert err[1] / err[2] > 12 and err[2] / err[4] > 12
+    assert err[4] < 2e-8
     with pytest.raises(ShapeError, match="u: expected shape"):
         model.rollout(torch.zeros(3, 2), torch.zeros(2, 5, 1), ts)

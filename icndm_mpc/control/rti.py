@@ -398,24 +398,23 @@ class RTIController(MPCBase):
             self._qpd = qpd.expand() if _expandable(qpd) else qpd
         Ps = sp.csc_matrix(np.triu(cost * (Dz[:, None] * P * Dz[None, :])))
         Ax0, l0, u0, qs0 = (np.asarray(v).ravel() for v in qpd(*zero))
-        self._qp = osqp.OSQP()
-        self._qp.setup(
+        self._setup_args = (
             Ps, qs0, sp.csc_matrix((Ax0, A.indices, A.indptr), shape=(m, nz)), l0, u0,
-            verbose=False,
-            eps_abs=s.osqp_eps_abs,
-            eps_rel=s.osqp_eps_rel,
-            max_iter=s.osqp_max_iter,
-            polishing=s.osqp_polishing,
-            warm_starting=True,
-            check_termination=s.osqp_check_termination,
-            scaling=0,  # scaled once above
-            # A fixed interval: the default (0) adapts rho on wall-clock time, which would make
-            # closed-loop runs depend on machine load.
-            adaptive_rho_interval=25,
+            {
+                "verbose": False,
+                "eps_abs": s.osqp_eps_abs,
+                "eps_rel": s.osqp_eps_rel,
+                "max_iter": s.osqp_max_iter,
+                "polishing": s.osqp_polishing,
+                "warm_starting": True,
+                "check_termination": s.osqp_check_termination,
+                "scaling": 0,  # scaled once above
+                # A fixed interval: the default (0) adapts rho on wall-clock time, which would
+                # make closed-loop runs depend on machine load.
+                "adaptive_rho_interval": 25,
+            },
         )
-        # Fast path: the extension object behind the Python wrapper (osqp 1.1) skips the
-        # wrapper's per-call bookkeeping (~40 us per step); the public API is the fallback.
-        self._raw = getattr(self._qp, "_solver", None)
+        self._new_qp()
 
         def shift(blocks: list[tuple[int, int]]) -> np.ndarray:
             idx, off = [], 0
@@ -430,7 +429,18 @@ class RTIController(MPCBase):
         self._zratio = Dz[self._zshift] / Dz
         self._yratio = Ec[self._yshift] / Ec
 
+    def _new_qp(self) -> None:
+        """(Re)create the OSQP workspace: a reset run must not inherit an adapted rho."""
+        P, q, A, lo, up, opts = self._setup_args
+        self._qp = osqp.OSQP()
+        self._qp.setup(P, q, A, lo, up, **opts)
+        # Fast path: the extension object behind the Python wrapper (osqp 1.1) skips the
+        # wrapper's per-call bookkeeping (~40 us per step); the public API is the fallback.
+        self._raw = getattr(self._qp, "_solver", None)
+
     def _reset_solver(self) -> None:
+        if hasattr(self, "_setup_args"):
+            self._new_qp()
         self._zs: np.ndarray | None = None  # scaled primal of the last QP
         self._ys: np.ndarray | None = None  # scaled dual of the last QP
         self.timings: dict[str, list[float]] = {"linearize": [], "qp": [], "total": []}

@@ -244,21 +244,31 @@ def _all(cond: Any) -> bool:
 
 
 def _newton_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, p: PMSMParams, xp: Any = np,
-               tol: float = 1e-8, max_iter: int = 50) -> tuple[Any, Any]:
+               tol: float = 1e-8, max_iter: int = 50, last: tuple | None = None) -> tuple:
     """Newton on ``flux_linkage(i) = psi`` from ``(i_d, i_q)``, on arrays or (``xp=math``)
     floats. Stops when every step is below ``tol max(|i|, 1 A)``: with quadratic convergence
-    the error left is then of order ``tol^2`` relative."""
+    the error left is then of order ``tol^2`` relative.
+
+    ``last`` is the evaluation returned by a previous call (``(i_d, i_q, psi_d, psi_q, L_dd,
+    L_dq, L_qq)`` at its last iterate): the first step towards the new flux then reuses it
+    instead of evaluating the flux map again. Returns ``(i_d, i_q, last)``.
+    """
+    if last is not None:
+        i_d, i_q, f_d, f_q, l_dd, l_dq, l_qq = last
+    else:
+        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
     s_d = s_q = 0.0
     for _ in range(max_iter):
-        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
         r_d, r_q = f_d - psi_d, f_q - psi_q
         det = l_dd * l_qq - l_dq * l_dq
         s_d = (l_qq * r_d - l_dq * r_q) / det
         s_q = (l_dd * r_q - l_dq * r_d) / det
+        last = (i_d, i_q, f_d, f_q, l_dd, l_dq, l_qq)
         i_d = i_d - s_d
         i_q = i_q - s_q
         if _all(s_d * s_d + s_q * s_q <= tol * tol * (i_d * i_d + i_q * i_q + 1.0)):
-            return i_d, i_q
+            return i_d, i_q, last
+        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
     raise SolverError(
         f"current_from_flux: Newton did not converge in {max_iter} iterations "
         f"(largest step {float(np.max(np.hypot(s_d, s_q))):.3g} A)"
@@ -270,23 +280,24 @@ def _rk4_flux_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, v_d: Any, v_q: Any,
     """One sample of classical RK4 in flux coordinates (ZOH input), on components.
 
     Returns ``(psi_d, psi_q, i_d, i_q)`` at the end of the sample. Each stage's current comes
-    from Newton warm-started at the previous stage's current.
+    from Newton continued from the previous solve (its last evaluation is reused).
     """
     h, r = ts / substeps, p.r_s
+    last = None
     for _ in range(substeps):
         a1, b1 = v_d - r * i_d + w * psi_q, v_q - r * i_q - w * psi_d
         pd, pq = psi_d + 0.5 * h * a1, psi_q + 0.5 * h * b1
-        j_d, j_q = _newton_dq(pd, pq, i_d, i_q, p, xp)
+        j_d, j_q, last = _newton_dq(pd, pq, i_d, i_q, p, xp, last=last)
         a2, b2 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
         pd, pq = psi_d + 0.5 * h * a2, psi_q + 0.5 * h * b2
-        j_d, j_q = _newton_dq(pd, pq, j_d, j_q, p, xp)
+        j_d, j_q, last = _newton_dq(pd, pq, j_d, j_q, p, xp, last=last)
         a3, b3 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
         pd, pq = psi_d + h * a3, psi_q + h * b3
-        j_d, j_q = _newton_dq(pd, pq, j_d, j_q, p, xp)
+        j_d, j_q, last = _newton_dq(pd, pq, j_d, j_q, p, xp, last=last)
         a4, b4 = v_d - r * j_d + w * pq, v_q - r * j_q - w * pd
         psi_d = psi_d + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
         psi_q = psi_q + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        i_d, i_q = _newton_dq(psi_d, psi_q, j_d, j_q, p, xp)
+        i_d, i_q, last = _newton_dq(psi_d, psi_q, j_d, j_q, p, xp, last=last)
     return psi_d, psi_q, i_d, i_q
 
 
@@ -443,7 +454,7 @@ class PMSMTruth(_PMSMBase):
             i_d, i_q = (psi[:, 0] - p.psi_p) / p.l_d, psi[:, 1] / p.l_q
         else:
             i_d, i_q = i0[:, 0], i0[:, 1]
-        i_d, i_q = _newton_dq(psi[:, 0], psi[:, 1], i_d, i_q, p, np, tol, max_iter)
+        i_d, i_q, _ = _newton_dq(psi[:, 0], psi[:, 1], i_d, i_q, p, np, tol, max_iter)
         return np.stack([i_d, i_q], axis=1)
 
     def _advance(self, psi: np.ndarray, i: np.ndarray, uk: np.ndarray, ts: float,
@@ -754,14 +765,28 @@ def excite(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Training data: the PMSM in closed loop with a PI tracking random current references.
 
-    Each trajectory has its own speed profile (constant, ramp, steps, or near nominal speed with
-    ripple; up to ``n_max``, 20 % negative), PI bandwidth (100-400 Hz, pole-zero cancellation,
-    decoupling feed-forward from the motor's flux map, back-calculation anti-windup) and voltage
-    dither (piecewise constant, amplitude up to 8 V, held 1-10 samples). References are
-    piecewise constant (held 3-30 ms), uniform in ``|i| <= 0.95 i_max`` with a bias to
-    ``i_d <= 0``; 85 % are feasible at the segment's top speed (field weakening: negative
-    ``i_d`` at high speed), the rest drive the PI into the voltage limit. The inverter's voltage
-    circle is applied; the *applied* voltages and the speed are recorded.
+    An open-loop voltage step of a few volts would drive hundreds of amperes (R_s = 18 mOhm),
+    so the motor is excited in closed loop (DESIGN.md section 7):
+
+    - speed (exogenous, held by a load machine), one profile per trajectory: constant, a ramp,
+      steps, or nominal speed with a slow 5 % ripple; speeds up to ``n_max``, 40 % of the draws
+      at 0.85-1.12 ``n_nom``, 20 % negative;
+    - references: piecewise constant, held 30-300 samples, uniform in ``|i| <= 0.95 i_max``
+      (``i_d`` folded to ``<= 0`` with probability 0.6, 5 % zero), each one feasible (steady-state
+      voltage within 95 % of the circle) at the segment's top speed incl. the next 300 samples,
+      so that at high speed they are field-weakening points with negative ``i_d``;
+    - the PI: discrete, on the flux error ``psi(i_ref) - psi(i)`` with the motor's own flux map,
+      i.e. a current PI with gains ``L_diff omega_c`` (bandwidth ``omega_c`` drawn per trajectory
+      in 2 pi [100, 500] rad/s, integral corner a decade lower), decoupling feed-forward
+      ``R i + omega_e J psi``, conditional-integration anti-windup;
+    - the voltage limit: the PI part is shortened (feed-forward kept) until the command fits
+      in the inverter's circle, so that saturated transients keep the direction of the
+      correction (an angle-preserving clip of the sum loses the flux at high speed);
+    - voltage dither: piecewise constant, held 1-10 samples, amplitude drawn per trajectory in
+      [0, 8] V, added to the PI output.
+
+    The *applied* voltages (inside the circle) and the speed are recorded as ``u``; the
+    currents stay within about 1.03 ``i_max`` (the dither's excursions).
 
     Parameters
     ----------

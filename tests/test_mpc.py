@@ -1,0 +1,207 @@
+"""NMPC: settings, offset-free tracking, the voltage circle, delay compensation, fallbacks."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.disturbance import DisturbanceEstimator
+from icndm_mpc.control.mpc import NMPC, NMPCSettings
+from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
+from icndm_mpc.export import to_casadi
+from icndm_mpc.sim import SimSettings, closed_loop
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+
+ROOT = Path(__file__).resolve().parents[1]
+NOMINAL = PMSMNominal()
+U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
+W_NOM = NOMINAL.motor_params.omega_e_nom  # 3000 rpm, electrical rad/s
+
+
+@pytest.fixture(autouse=True)
+def _quiet():
+    # The plant's circle projection divides by |v| = 0 on the first zero command (harmless).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+@pytest.fixture(scope="module")
+def nominal_model():
+    return to_casadi(NOMINAL)
+
+
+def run(ctrl, plant, ref, w, steps):
+    """Closed loop by hand: returns measurements (steps, 2), commands, actions."""
+    y = plant.reset()
+    ctrl.reset()
+    ys, us, acts = [], [], []
+    for _ in range(steps):
+        a = ctrl.step(y, ref, np.array([w]))
+        y = plant.step(a.u, w)
+        ys.append(y)
+        us.append(a.u)
+        acts.append(a)
+    return np.array(ys), np.array(us), acts
+
+
+# --------------------------------------------------------------------------- settings
+def test_toml_files_load_and_unknown_keys_are_rejected(tmp_path):
+    s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    assert s == NMPCSettings()  # the file documents the defaults
+    bad = tmp_path / "bad.toml"
+    bad.write_text((ROOT / "controllers" / "nmpc.toml").read_text() + "\nhorizn = 4\n")
+    with pytest.raises(ConfigError, match="horizn"):
+        load_settings(NMPCSettings, bad)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"horizon": 0},
+        {"horizon": 2.0},
+        {"solver": "snopt"},
+        {"move_weights": (0.0, 1e-3)},
+        {"current_weights": (0.0, 0.0)},
+        {"terminal_weights": (1.0,)},
+        {"disturbance_gain": 1.5},
+        {"delay_compensation": 1},
+        {"max_failures": 0},
+        {"tol": -1.0},
+    ],
+)
+def test_settings_reject_bad_values(kwargs):
+    with pytest.raises(ConfigError):
+        NMPCSettings(**kwargs)
+
+
+def test_weights_must_match_the_model(nominal_model):
+    with pytest.raises(ConfigError, match="current_weights"):
+        NMPC(nominal_model, NMPCSettings(current_weights=(1.0, 1.0, 1.0),
+                                         terminal_weights=(0.0, 0.0, 0.0)), U_MAX, I_MAX)
+
+
+def test_disturbance_estimator_is_the_filtered_prediction_error():
+    est = DisturbanceEstimator(2, 0.25)
+    d1 = est.update(np.array([1.0, 2.0]), np.array([0.0, 0.0]))
+    np.testing.assert_allclose(d1, [0.25, 0.5])
+    d2 = est.update(np.array([1.0, 2.0]), np.array([1.0, 0.0]))
+    np.testing.assert_allclose(d2, [0.75 * 0.25 + 0.0, 0.75 * 0.5 + 0.25 * 2.0])
+    off = DisturbanceEstimator(2, 0.25, enabled=False)
+    np.testing.assert_array_equal(off.update(np.ones(2), np.zeros(2)), np.zeros(2))
+    with pytest.raises(ConfigError):
+        DisturbanceEstimator(2, 0.0)
+
+
+# --------------------------------------------------------------------------- tracking
+@pytest.mark.parametrize("solver", ["ipopt", "sqpmethod"])
+def test_nmpc_tracks_a_reachable_step_without_offset(nominal_model, solver):
+    """Nominal plant with its own model, one-step delay, no noise: exact steady state."""
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=8, solver=solver), U_MAX, I_MAX)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    ref = np.array([-50.0, 100.0])
+    ys, us, acts = run(ctrl, plant, ref, W_NOM, 150)
+    assert all(a.status == "ok" for a in acts)
+    # settled after 100 samples (10 ms); tolerance = solver accuracy, 1e-6 of the step
+    assert np.max(np.abs(ys[100:] - ref)) < 1e-4
+    assert np.max(np.linalg.norm(us, axis=1)) <= U_MAX + 1e-9
+    # the transient uses the full voltage (the circle is active, not a loose constraint)
+    assert np.max(np.linalg.norm(us, axis=1)) > U_MAX - 1e-3
+
+
+def test_nmpc_respects_the_circle_on_an_unreachable_reference(nominal_model):
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=6), U_MAX, I_MAX)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    ys, us, _ = run(ctrl, plant, np.array([0.0, 350.0]), W_NOM, 60)
+    norms = np.linalg.norm(us, axis=1)
+    assert norms.max() <= U_MAX + 1e-9
+    assert np.all(norms[10:] > U_MAX - 1e-3)  # saturated while the reference is unreachable
+
+
+def test_delay_compensation_predicts_the_next_measurement(nominal_model):
+    """With the exact model, x0 (the one-step prediction) equals the next measurement."""
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=6), U_MAX, I_MAX)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    y = plant.reset()
+    for _ in range(20):
+        a = ctrl.step(y, np.array([-20.0, 60.0]), np.array([W_NOM]))
+        y = plant.step(a.u, W_NOM)
+        np.testing.assert_allclose(a.info["x0"], y, rtol=0, atol=1e-9)
+
+
+def test_disturbance_estimator_removes_the_model_mismatch_offset(nominal_model):
+    """Saturating truth plant, nominal model: offset-free only with the estimator."""
+    ref = np.array([-50.0, 100.0])
+    err = {}
+    for est in (True, False):
+        ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, disturbance_estimator=est),
+                    U_MAX, I_MAX)
+        plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=1)
+        ys, _, _ = run(ctrl, plant, ref, W_NOM, 250)
+        err[est] = np.max(np.abs(ys[-20:] - ref))
+    assert err[True] < 1e-3
+    assert err[False] > 0.1  # the nominal model alone leaves an offset
+
+
+# --------------------------------------------------------------------------- robustness
+def test_non_finite_or_misshaped_measurement_raises(nominal_model):
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=5), U_MAX, I_MAX)
+    ref, w = np.zeros(2), np.array([100.0])
+    with pytest.raises(NonFiniteError, match="measurement"):
+        ctrl.step(np.array([np.nan, 0.0]), ref, w)
+    with pytest.raises(ShapeError, match="measurement"):
+        ctrl.step(np.zeros(3), ref, w)
+    with pytest.raises(NonFiniteError, match="exogenous"):
+        ctrl.step(np.zeros(2), ref, np.array([np.inf]))
+    with pytest.raises(ShapeError, match="reference"):
+        ctrl.step(np.zeros(2), [[0.0, 0.0]], w)
+
+
+def test_injected_failures_fall_back_to_the_shifted_plan_then_raise(nominal_model):
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, max_failures=4), U_MAX, I_MAX)
+    ref, w = np.array([-30.0, 80.0]), np.array([W_NOM])
+    y = np.zeros(2)
+    a = ctrl.step(y, ref, w)
+    assert a.status == "ok"
+    plan = ctrl._plan.copy()
+    ctrl.fail_next(3)
+    for k in (1, 2, 3):
+        a = ctrl.step(y, ref, w)
+        assert a.status == "fallback"
+        np.testing.assert_array_equal(a.u, plan[k])  # the shifted previous solution
+    assert ctrl.step(y, ref, w).status == "ok"  # the count resets on success
+    ctrl.fail_next(4)
+    for _ in range(3):
+        assert ctrl.step(y, ref, w).status == "fallback"
+    with pytest.raises(SolverError, match="4"):
+        ctrl.step(y, ref, w)
+
+
+def test_a_real_solver_failure_is_flagged(nominal_model):
+    """ipopt stopped after one iteration on a large step: not converged -> fallback."""
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, max_iter=1), U_MAX, I_MAX)
+    a = ctrl.step(np.zeros(2), np.array([-100.0, 200.0]), np.array([W_NOM]))
+    assert a.status == "fallback"
+    np.testing.assert_array_equal(a.u, np.zeros(2))  # no plan yet: zero voltage change
+    assert "Maximum" in a.info["message"]
+
+
+def test_closed_loop_is_deterministic_per_seed(nominal_model):
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=5, solver="sqpmethod"), U_MAX, I_MAX)
+    T = 40
+    refs = np.tile([-20.0, 60.0], (T, 1))
+    speed = np.full(T, W_NOM)
+
+    def once(seed):
+        sim = SimSettings(noise_std=0.5, seed=seed, progress=False)
+        return closed_loop(PMSMNominal(), ctrl, refs, speed, sim)
+
+    a, b, c = once(3), once(3), once(4)
+    np.testing.assert_array_equal(a.v_cmd, b.v_cmd)
+    np.testing.assert_array_equal(a.i_meas, b.i_meas)
+    assert not np.array_equal(a.v_cmd, c.v_cmd)
+    assert set(a.status) == {"ok"}

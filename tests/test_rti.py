@@ -1,0 +1,147 @@
+"""SQP/OSQP RTI: convergence to the NMPC, polygon, compiled vs CasADi linearisation, fallbacks."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.mpc import NMPC, NMPCSettings
+from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.errors import ConfigError, NonFiniteError, SolverError
+from icndm_mpc.export import to_casadi
+from icndm_mpc.sim import SimSettings, closed_loop
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+
+ROOT = Path(__file__).resolve().parents[1]
+NOMINAL = PMSMNominal()
+U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
+W_NOM = NOMINAL.motor_params.omega_e_nom
+
+
+@pytest.fixture(autouse=True)
+def _quiet():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+@pytest.fixture(scope="module")
+def nominal_model():
+    return to_casadi(NOMINAL)
+
+
+@pytest.fixture(scope="module")
+def truth_model():
+    return to_casadi(PMSMTruth())
+
+
+@pytest.fixture(scope="module")
+def codegen_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("codegen"))
+
+
+def rti(model, codegen_dir, **kw):
+    return RTIController(model, RTISettings(codegen_dir=codegen_dir, **kw), U_MAX, I_MAX)
+
+
+def test_toml_file_loads_and_bad_values_are_rejected():
+    assert load_settings(RTISettings, ROOT / "controllers" / "rti.toml") == RTISettings()
+    for kw in ({"polygon_sides": 3}, {"sqp_iterations": -1}, {"linearization": "jax"},
+               {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"}):
+        with pytest.raises(ConfigError):
+            RTISettings(**kw)
+
+
+def test_sqp_iterations_converge_to_the_nmpc_solution(truth_model, codegen_dir):
+    """Same nonlinear (saturating) model and problem; constraints inactive -> same optimum."""
+    common = {"horizon": 8, "move_weights": (1e-2, 1e-2)}
+    y, ref, w = np.array([-40.0, 150.0]), np.array([-45.0, 160.0]), np.array([400.0])
+    nmpc = NMPC(truth_model, NMPCSettings(tol=1e-12, **common), U_MAX, I_MAX)
+    a_n = nmpc.step(y, ref, w)
+    assert a_n.status == "ok"
+    plan = nmpc._plan
+    # precondition: the optimum is strictly inside the polygon and the current limit
+    h = np.cos(np.pi / RTISettings().polygon_sides) * U_MAX
+    assert np.max(np.linalg.norm(plan, axis=1)) < 0.9 * h
+    assert np.max(np.linalg.norm(a_n.info["x_pred"], axis=1)) < 0.9 * I_MAX
+    tight = {"osqp_eps_abs": 1e-11, "osqp_eps_rel": 1e-11, "osqp_max_iter": 200000,
+             "osqp_polishing": True}
+    err = {}
+    for iters in (0, 15):
+        ctrl = rti(truth_model, codegen_dir, sqp_iterations=iters, **tight, **common)
+        a_r = ctrl.step(y, ref, w)
+        assert a_r.status == "ok"
+        err[iters] = np.linalg.norm(a_r.u - a_n.u) / np.linalg.norm(a_n.u)
+    assert err[15] < 1e-4
+    assert err[0] > 10 * err[15]  # the extra iterations are what closes the gap
+
+
+def test_compiled_and_casadi_linearisations_agree(truth_model, codegen_dir):
+    kw = {"horizon": 6, "osqp_eps_abs": 1e-9, "osqp_eps_rel": 1e-9, "osqp_max_iter": 100000}
+    c1 = rti(truth_model, codegen_dir, linearization="c", **kw)
+    c2 = rti(truth_model, codegen_dir, linearization="casadi", **kw)
+    y, w = np.array([-10.0, 30.0]), np.array([W_NOM])
+    for ref in ([-40.0, 120.0], [-40.0, 120.0], [0.0, 50.0]):
+        a1, a2 = c1.step(y, np.array(ref), w), c2.step(y, np.array(ref), w)
+        np.testing.assert_allclose(a1.u, a2.u, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
+
+
+def test_rti_tracks_without_offset_and_stays_in_the_polygon(nominal_model, codegen_dir):
+    ctrl = rti(nominal_model, codegen_dir, horizon=8)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    y = plant.reset()
+    ref = np.array([-50.0, 100.0])
+    ys, us = [], []
+    for k in range(250):
+        r = ref if k < 150 else np.array([0.0, 350.0])  # then an unreachable one
+        a = ctrl.step(y, r, np.array([W_NOM]))
+        assert a.status == "ok"
+        y = plant.step(a.u, W_NOM)
+        ys.append(y)
+        us.append(a.u)
+    ys, norms = np.array(ys), np.linalg.norm(us, axis=1)
+    assert np.max(np.abs(ys[100:150] - ref)) < 1e-3
+    assert norms.max() <= U_MAX + 1e-9
+    h = np.cos(np.pi / ctrl.settings.polygon_sides) * U_MAX
+    assert np.all(norms[170:] > h - 1e-2)  # saturated on the polygon
+
+
+def test_nan_measurement_raises(nominal_model, codegen_dir):
+    ctrl = rti(nominal_model, codegen_dir, horizon=5)
+    with pytest.raises(NonFiniteError):
+        ctrl.step(np.array([0.0, np.nan]), np.zeros(2), np.array([10.0]))
+
+
+def test_injected_failure_fallbacks_then_solver_error(nominal_model, codegen_dir):
+    ctrl = rti(nominal_model, codegen_dir, horizon=5, max_failures=3)
+    y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
+    assert ctrl.step(y, ref, w).status == "ok"
+    plan = ctrl._plan.copy()
+    ctrl.fail_next(3)
+    for k in (1, 2):
+        a = ctrl.step(y, ref, w)
+        assert a.status == "fallback"
+        np.testing.assert_array_equal(a.u, plan[k])
+    with pytest.raises(SolverError):
+        ctrl.step(y, ref, w)
+
+
+def test_closed_loop_is_deterministic_per_seed(truth_model, codegen_dir):
+    ctrl = rti(truth_model, codegen_dir, horizon=6)
+    T = 60
+    refs = np.tile([-40.0, 120.0], (T, 1))
+    speed = np.full(T, W_NOM)
+
+    def once(seed):
+        sim = SimSettings(noise_std=1.0, seed=seed, substeps=2, progress=False)
+        return closed_loop(PMSMTruth(), ctrl, refs, speed, sim)
+
+    a, b, c = once(7), once(7), once(8)
+    np.testing.assert_array_equal(a.v_cmd, b.v_cmd)
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    assert not np.array_equal(a.v_cmd, c.v_cmd)
