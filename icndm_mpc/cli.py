@@ -68,6 +68,19 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="render a closed-loop report again from saved results")
+    p.add_argument("result_dir", help="folder with config.json and results/ (a scenario's --out)")
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from icndm_mpc.report import render_report
+
+    path = render_report(args.result_dir)
+    print(f"wrote {path}")
+    return 0
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -76,6 +89,7 @@ class _UsageError(IcndmError, ValueError):
 COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "simulate": (_add_simulate, _run_simulate),
     "bench": (_add_bench, _run_bench),
+    "report": (_add_report, _run_report),
 }
 
 

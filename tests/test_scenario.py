@@ -1,0 +1,86 @@
+"""End-to-end: the PMSM tracking scenario on a short profile writes a consistent report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from icndm_mpc.report import _MAIN_COLUMNS, format_value, render_report
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scenarios" / "pmsm_tracking.py"
+MODELS_SHIPPED = (ROOT / "models" / "pmsm_icndm" / "card.json").exists() and (
+    ROOT / "models" / "pmsm_node" / "card.json"
+).exists()
+
+
+def _run(out: Path, controllers: str, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(SCRIPT), "--controllers", controllers, "--duration", "0.03",
+           "--out", str(out), "--quiet", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+
+
+def _table_rows(report: str) -> dict[str, list[str]]:
+    lines = report.split("## Per controller", 1)[1].strip().splitlines()
+    rows = {}
+    for line in lines[2:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("pmsm_tracking")
+    names = "pi,nominal-nmpc,oracle-nmpc,icndm-rti" if MODELS_SHIPPED else "pi,nominal-nmpc"
+    proc = _run(out, names)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
+    for name in ("report.md", "metrics.json", "config.json", "currents_all.png",
+                 "compute_time.png"):
+        assert (report_dir / name).stat().st_size > 0, name
+    metrics = json.loads((report_dir / "metrics.json").read_text())
+    ctrl = metrics["controllers"]
+    assert "pi" in ctrl and "nominal-nmpc" in ctrl and "nominal-nmpc-noest" in ctrl
+    for m in ctrl.values():
+        for key in ("rmse_id", "rmse_iq", "voltage_violations", "current_violations",
+                    "step_time_median_s", "step_time_p99_s", "fallbacks"):
+            assert key in m
+        assert m["voltage_violations"] == 0
+        assert m["n_steps"] == 300
+    rows = _table_rows((report_dir / "report.md").read_text())
+    assert set(rows) == set(ctrl)
+    for name, cells in rows.items():
+        want = [format_value(ctrl[name].get(key), scale, fmt) for _, key, scale, fmt in
+                _MAIN_COLUMNS]
+        assert cells == want, name
+
+
+def test_report_renders_again_identically(report_dir: Path) -> None:
+    before = json.loads((report_dir / "metrics.json").read_text())
+    render_report(report_dir)
+    after = json.loads((report_dir / "metrics.json").read_text())
+    assert before == after
+
+
+def test_unknown_controller_is_rejected(tmp_path: Path) -> None:
+    proc = _run(tmp_path, "pi,warp-drive")
+    assert proc.returncode == 2
+    assert "warp-drive" in proc.stderr
+
+
+def test_too_short_duration_is_rejected(tmp_path: Path) -> None:
+    cmd = [sys.executable, str(SCRIPT), "--controllers", "pi", "--duration", "0.001", "--out",
+           str(tmp_path), "--quiet"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert "duration" in proc.stderr
