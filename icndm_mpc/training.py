@@ -217,8 +217,12 @@ def load_train_config(path: str | Path) -> tuple[TrainConfig, dict[str, Any]]:
     return from_mapping(TrainConfig, data, str(path)), dict(model_kwargs)
 
 
-def build_model(model_type: str, train: Dataset, **hparams: Any) -> DynamicsModel:
+def build_model(
+    model_type: str, train: Dataset, seed: int = 0, **hparams: Any
+) -> DynamicsModel:
     """A fresh model of ``model_type`` with the normalisation of the training split.
+
+    The weights are initialised after ``torch.manual_seed(seed)``.
 
     Raises
     ------
@@ -230,6 +234,7 @@ def build_model(model_type: str, train: Dataset, **hparams: Any) -> DynamicsMode
     if model_type not in MODEL_TYPES:
         raise ConfigError(f"model: expected one of {sorted(MODEL_TYPES)}, got {model_type!r}")
     norm = Normalization.from_dataset(train).as_dict()
+    torch.manual_seed(int(seed))
     try:
         return MODEL_TYPES[model_type](train.n_states, train.n_inputs, norm, **hparams)
     except TypeError as exc:
