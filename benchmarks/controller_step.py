@@ -14,8 +14,8 @@ ICNDM (checkpoint folder, or a file written by ``PredictionModel.save``), ``--ra
 random-weight ICNDM of the PMSM size (2x32 tanh field) to time an MLP-sized model.
 
 Usage: ``python benchmarks/controller_step.py [--horizons 5 10 20] [--steps 1000]
-[--model PATH | --random-icndm] [--no-nmpc] [--json FILE]``. Times depend on the machine and
-on its load: the script prints the load average next to the table.
+[--model PATH | --random-icndm] [--linearization-points 0 1 2] [--no-nmpc] [--json FILE]``.
+Times depend on the machine and on its load: the script prints the load average with the table.
 """
 
 from __future__ import annotations
@@ -105,6 +105,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--model", default="", help="ICNDM checkpoint folder or exported file")
     ap.add_argument("--random-icndm", action="store_true")
     ap.add_argument("--no-nmpc", action="store_true", help="skip the (slow) NMPC rows")
+    ap.add_argument("--linearization-points", type=int, nargs="+", default=[0],
+                    help="RTI rows for these linearization_points (0 = all N)")
     ap.add_argument("--json", default="", help="also write the figures to this file")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)  # plant: |v| = 0 on the first sample
@@ -125,7 +127,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                "rmse_A": float(np.sqrt(np.mean(err**2))), "steps": int(res.n_steps),
                "error": res.error, "run_s": wall, **(extra or {})}
         rows.append(row)
-        print(f"  done {name:16s} N={n!s:4s} median {row['median_us']:9.1f} us", flush=True)
+        print(f"  done {name:16s} N={'-' if n is None else n:<4} "
+              f"median {row['median_us']:9.1f} us", flush=True)
 
     print(f"model: {what}; {args.steps} samples; load average {os.getloadavg()}")
     for n in args.horizons:
@@ -135,18 +138,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 ctrl = NMPC(model, s, u_max, i_max)
                 res, wall = _run(ctrl, args.steps)
                 record(f"nmpc-{solver}", n, res, wall)
-        s = RTISettings(**{**_fields(rti_base), "horizon": n, "codegen_dir": codegen})
-        ctrl = RTIController(model, s, u_max, i_max)
-        res, wall = _run(ctrl, args.steps)
-        m = res.n_steps
-        lin = np.array(ctrl.timings["linearize"][:m])
-        qp = np.array(ctrl.timings["qp"][:m])
-        rest = res.compute_time_s - lin - qp
-        record("rti", n, res, wall, {
-            "qp_data_median_us": float(np.median(lin) * 1e6),
-            "osqp_median_us": float(np.median(qp) * 1e6),
-            "python_rest_median_us": float(np.median(rest) * 1e6),
-        })
+        for k in args.linearization_points:
+            if k > n:
+                continue
+            s = RTISettings(**{**_fields(rti_base), "horizon": n, "codegen_dir": codegen,
+                               "linearization_points": k})
+            ctrl = RTIController(model, s, u_max, i_max)
+            res, wall = _run(ctrl, args.steps)
+            m = res.n_steps
+            lin = np.array(ctrl.timings["linearize"][:m])
+            qp = np.array(ctrl.timings["qp"][:m])
+            rest = res.compute_time_s - lin - qp
+            record("rti" if k == 0 else f"rti-K{k}", n, res, wall, {
+                "qp_data_median_us": float(np.median(lin) * 1e6),
+                "osqp_median_us": float(np.median(qp) * 1e6),
+                "python_rest_median_us": float(np.median(rest) * 1e6),
+                "qp_max_iter": int(np.sum(np.array(ctrl.qp_status[:m]) == 7)),
+            })
     try:
         from icndm_mpc.control.pi import PIController, PISettings
 
@@ -169,12 +177,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{r['iterations_mean']:7.1f} {r['fallbacks']:6d} {r['rmse_A']:7.2f}"
               + ("" if r["error"] is None else f"  stopped: {r['error']}"))
     print("\nRTI: where the median step goes (us)")
-    print(f"{'N':>3s} {'QP data (C: FJ.map + assembly)':>31s} {'OSQP update+solve':>18s} "
-          f"{'Python rest':>12s} {'step':>8s}")
+    print(f"{'controller':10s} {'N':>3s} {'QP data (C: FJ.map + assembly)':>31s} "
+          f"{'OSQP update+solve':>18s} "
+          f"{'Python rest':>12s} {'step':>8s} {'QPs at max_iter':>16s}")
     for r in rows:
-        if r["controller"] == "rti":
-            print(f"{r['N']:3d} {r['qp_data_median_us']:31.1f} {r['osqp_median_us']:18.1f} "
-                  f"{r['python_rest_median_us']:12.1f} {r['median_us']:8.1f}")
+        if r["controller"].startswith("rti"):
+            print(f"{r['controller']:10s} {r['N']:3d} {r['qp_data_median_us']:31.1f} "
+                  f"{r['osqp_median_us']:18.1f} "
+                  f"{r['python_rest_median_us']:12.1f} {r['median_us']:8.1f} "
+                  f"{r['qp_max_iter']:16d}")
     out = {"model": what, "steps": args.steps, "ts": TS, "rows": rows,
            "load_average": os.getloadavg()}
     if args.json:

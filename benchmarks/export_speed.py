@@ -7,7 +7,9 @@ Ts = 100 us. For each case the script times, side by side in one run:
 - torch (float64): the batched RK4 step under ``no_grad``, and its Jacobians ``(A, B)`` by
   ``torch.func.jacrev`` (``vmap``-ed for batches);
 - CasADi SX and MX exports: ``F`` and ``FJ`` called from Python, batches through ``Function.map``;
-- the CasADi-generated C of the default (SX) export, compiled with ``gcc -O3``.
+- the CasADi-generated C of the default (MX) export, compiled with ``gcc -O3``, from the MX
+  graph (``C``, the default of ``generate_c``) and from its SX expansion (``C-SX``,
+  ``generate_c(expand=True)``), with their compile times.
 
 Times are medians over repeats of a timed loop, per call (a batched call counts once).
 Usage: ``python benchmarks/export_speed.py [--repeats 7] [--substeps 1] [--quick]``.
@@ -97,7 +99,13 @@ def main(argv: list[str] | None = None) -> None:
     exports = {s: to_casadi(model, symbolic=s) for s in ("SX", "MX")}
     rng = np.random.default_rng(args.seed + 1)
     with tempfile.TemporaryDirectory() as tmp:
-        code = exports[DEFAULT_SYMBOLIC].generate_c(tmp, ts, k)
+        pm = exports[DEFAULT_SYMBOLIC]
+        t0 = time.perf_counter()
+        code = pm.generate_c(tmp, ts, k)
+        t_c = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        code_sx = pm.generate_c(tmp, ts, k, expand=True)
+        t_csx = time.perf_counter() - t0
         rows = []
         for batch in (1, 10, 100):
             x = rng.normal(0.0, 100.0, (batch, 2))
@@ -107,16 +115,20 @@ def main(argv: list[str] | None = None) -> None:
             for what in ("eval", "jacobian"):
                 res: dict[str, float] = {}
                 if what == "eval":
-                    def t_fn() -> object:
+                    def t_fn(xt=xt, ut=ut) -> object:
                         with torch.no_grad():
                             return step(xt, ut)
+                elif batch == 1:
+                    def t_fn(xt=xt, ut=ut) -> object:
+                        return jac1(xt[0], ut[0])
                 else:
-                    def t_fn() -> object:
-                        return jac1(xt[0], ut[0]) if batch == 1 else jac_b(xt, ut)
+                    def t_fn(xt=xt, ut=ut) -> object:
+                        return jac_b(xt, ut)
                 res["torch"] = _time(t_fn, args.repeats, budget)
                 cands = {s: (e.discrete(ts, substeps=k), e.jacobians(ts, k)) for s, e in
                          exports.items()}
                 cands["C"] = (code.F, code.FJ)
+                cands["C-SX"] = (code_sx.F, code_sx.FJ)
                 for name, (fd, fj) in cands.items():
                     fun = fd if what == "eval" else fj
                     if batch > 1:
@@ -124,17 +136,20 @@ def main(argv: list[str] | None = None) -> None:
                     a, b = (x[0], u[0]) if batch == 1 else (xc, uc)
                     res[name] = _time(lambda fun=fun, a=a, b=b: fun(a, b), args.repeats, budget)
                 rows.append((what, batch, res))
-    _check_parity(exports, code, model, step1, ts, k)
+    _check_parity(exports, {"C": code, "C-SX": code_sx}, model, step1, ts, k)
     _print(rows, ts, k)
+    print(f"compile time (gcc -O3): C {t_c:.1f} s, C-SX {t_csx:.1f} s")
 
 
-def _check_parity(exports: dict, code: object, model: ICNDM, step1: Callable, ts: float,
+def _check_parity(exports: dict, codes: dict, model: ICNDM, step1: Callable, ts: float,
                   k: int) -> None:
     """Sanity check that every timed variant computes the same numbers (else timing is moot)."""
     x, u = np.array([35.0, -80.0]), np.array([12.0, -30.0, 900.0])
     a, b = torch.func.jacrev(step1, argnums=(0, 1))(torch.tensor(x), torch.tensor(u))
     ref = np.concatenate([a.detach().numpy().ravel(), b.detach().numpy().ravel()])
-    for name, fj in [*((s, e.jacobians(ts, k)) for s, e in exports.items()), ("C", code.FJ)]:
+    funs = {**{s: e.jacobians(ts, k) for s, e in exports.items()},
+            **{s: c.FJ for s, c in codes.items()}}
+    for name, fj in funs.items():
         _, ga, gb = fj(x, u)
         got = np.concatenate([np.array(ga).ravel(), np.array(gb).ravel()])
         err = np.max(np.abs(got - ref)) / np.max(np.abs(ref))
@@ -144,26 +159,24 @@ def _check_parity(exports: dict, code: object, model: ICNDM, step1: Callable, ts
 
 def _print(rows: list, ts: float, k: int) -> None:
     us = 1e6
+    cols = ["torch", "SX", "MX", "C", "C-SX"]
     print(f"ICNDM 2 states x 3 inputs, field 2x32 tanh; RK4 Ts={ts:g} s, substeps={k}; "
           f"casadi {ca.__version__}, torch {torch.__version__} (1 thread); "
-          f"time per call in us (median)")
-    head = (f"| {'what':8} | {'N':>3} | {'torch':>9} | {'SX':>9} | {'MX':>9} | {'C (SX)':>9} "
-            f"| {'torch/SX':>8} | {'torch/MX':>8} | {'torch/C':>8} | {'MX/SX':>6} |")
+          "time per call in us (median); ratios = torch time / CasADi time")
+    head = ("| what     |   N | " + " | ".join(f"{c:>8}" for c in cols) + " | "
+            + " | ".join(f"{'t/' + c:>7}" for c in cols[1:]) + " |  MX/SX |")
     print(head)
-    print("|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|")
+    print("|" + "|".join("-" * len(c) for c in head.split("|")[1:-1]) + "|")
     for what, batch, r in rows:
-        print(
-            f"| {what:8} | {batch:>3} | {r['torch'] * us:9.1f} | {r['SX'] * us:9.1f} | "
-            f"{r['MX'] * us:9.1f} | {r['C'] * us:9.1f} | {r['torch'] / r['SX']:8.1f} | "
-            f"{r['torch'] / r['MX']:8.1f} | {r['torch'] / r['C']:8.1f} | "
-            f"{r['MX'] / r['SX']:6.2f} |"
-        )
-    jac = [r for w, _, r in rows if w == "jacobian"]
-    faster = "SX" if all(r["SX"] <= r["MX"] for w, _, r in rows) else "mixed"
-    print(f"default symbolic: {DEFAULT_SYMBOLIC}; faster in every row: {faster}")
-    worst = min(r["torch"] / r[DEFAULT_SYMBOLIC] for r in jac)
-    print(f"worst torch/{DEFAULT_SYMBOLIC} Jacobian ratio: {worst:.1f}x (target >= 5x): "
-          f"{'met' if worst >= 5 else 'NOT met'}")
+        print(f"| {what:8} | {batch:>3} | " + " | ".join(f"{r[c] * us:8.1f}" for c in cols)
+              + " | " + " | ".join(f"{r['torch'] / r[c]:7.1f}" for c in cols[1:])
+              + f" | {r['MX'] / r['SX']:6.2f} |")
+    jac = [(b, r) for w, b, r in rows if w == "jacobian"]
+    mx_wins = sum(r["MX"] < r["SX"] for _, _, r in rows)
+    print(f"default symbolic: {DEFAULT_SYMBOLIC}; MX faster than SX in {mx_wins}/{len(rows)} rows")
+    for c in ("MX", "C", "C-SX"):
+        ratios = ", ".join(f"N={b}: {r['torch'] / r[c]:.1f}x" for b, r in jac)
+        print(f"Jacobian speed-up over torch, {c}: {ratios} (target >= 5x)")
 
 
 if __name__ == "__main__":

@@ -127,7 +127,7 @@ class BenchConfig:
         ``system -> DataSpec``; systems not listed use ``DataSpec()``.
     train
         Keyword arguments of :class:`icndm_mpc.training.TrainConfig`, the same for every model
-        (this *is* the common budget).
+        (this *is* the common budget); its ``seed`` is replaced by each cell's seed.
     model_hparams
         ``model -> constructor keyword arguments`` (architecture only).
     horizons
@@ -594,31 +594,31 @@ def summarize(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         for name in _metric_names(ok):
             vals = [r.get(name) for r in ok if name in r]
             finite = [float(v) for v in vals if v is not None]
+            std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
             row[name] = {
                 "mean": float(np.mean(finite)) if finite else None,
-                "std": float(np.std(finite, ddof=1))
-                if len(finite) > 1
-                else 0.0
-                if finite
-                else None,
+                "std": std if finite else None,
                 "n": len(finite),
                 "n_diverged": len(vals) - len(finite),
             }
         sigmas = sorted({float(s) for r in ok for s in r.get("noise", {})})
         row["noise"] = {}
         for s in sigmas:
-            finite = [
-                r["noise"][repr(s)] for r in ok if r.get("noise", {}).get(repr(s)) is not None
-            ]
-            row["noise"][repr(s)] = float(np.mean(finite)) if finite else None
-        row["train_s"] = float(np.mean([r["train_s"] for r in ok])) if ok else None
-        row["wall_s"] = float(np.mean([r["wall_s"] for r in ok])) if ok else None
+            vals = [r.get("noise", {}).get(repr(s)) for r in ok]
+            finite = [v for v in vals if v is not None]
+            row["noise"][repr(s)] = {
+                "mean": float(np.mean(finite)) if finite else None,
+                "n_diverged": len(vals) - len(finite),
+            }
+        for key in ("train_s", "cpu_s", "wall_s"):
+            vals = [r[key] for r in ok if key in r]
+            row[key] = float(np.mean(vals)) if vals else None
         row["n_params"] = ok[0].get("n_params") if ok else None
         out.append(row)
     return out
 
 
-def _fmt(stat: Mapping[str, Any] | None, n_seeds: int) -> str:
+def _fmt(stat: Mapping[str, Any] | None) -> str:
     if not stat or stat["mean"] is None:
         return "diverged" if stat and stat["n_diverged"] else "-"
     s = f"{stat['mean']:.3g} +- {stat['std']:.2g}"
@@ -627,12 +627,24 @@ def _fmt(stat: Mapping[str, Any] | None, n_seeds: int) -> str:
     return s
 
 
+def _budget(train: Mapping[str, Any]) -> dict[str, Any]:
+    """The full training settings (defaults filled in), as every cell ran them."""
+    from icndm_mpc.training import TrainConfig
+
+    try:
+        full = asdict(from_mapping(TrainConfig, dict(train), "train"))
+    except ConfigError:
+        return dict(train)
+    full.pop("seed", None)  # per cell: the cell's seed
+    return full
+
+
 def write_report(
     records: Sequence[Mapping[str, Any]],
     config: BenchConfig,
     out_dir: str | os.PathLike,
     *,
-    wall_s: float | None = None,
+    runs: Sequence[Mapping[str, Any]] = (),
     notes: str = "",
 ) -> Path:
     """Write ``report.md``, ``results.json`` and the figures of a grid; return ``report.md``.
@@ -645,39 +657,52 @@ def write_report(
         The grid that made them (stored in ``results.json``).
     out_dir
         Report folder.
-    wall_s
-        Wall time of the whole grid, if measured.
+    runs
+        One entry per invocation that built the grid (``wall_s``, ``computed``, ``reused``,
+        ``where``), so that a resumed grid still states what its cells cost.
     notes
         Markdown appended to the report (setup, machine).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(records)
-    lean = [{k: v for k, v in r.items() if k not in ("traceback",)} for r in records]
+    budget = _budget(config.train)
+    lean = [{k: v for k, v in r.items() if k != "traceback"} for r in records]
     _write_json(
         out / "results.json",
         {
             "config": config.to_json(),
+            "train_config": budget,
             "cells": lean,
             "summary": summary,
-            "wall_s": wall_s,
+            "runs": list(runs),
         },
     )
     figures = _figures(records, summary, config, out)
-    metrics = _metric_names([r for r in records if r.get("status") == "ok"]) or ["mse_1step"]
+    ok = [r for r in records if r.get("status") == "ok"]
+    metrics = _metric_names(ok) or ["mse_1step", *[f"mse_{h}" for h in config.horizons]]
+    main = f"mse_{config.horizons[0]}"
+    steps = budget.get("epochs", 0) * budget.get("steps_per_epoch", 0)
     lines = [f"# Benchmark: {config.name}", ""]
     lines += [
         "Open-loop prediction error on the **test** split (trajectories never seen in training "
-        "or validation), on states normalised by the training split's mean and std. "
-        "`mse_H`: mean squared error of H-step rollouts from measured initial states with the "
-        "recorded inputs; `mse_1step`: the same for one step. Mean +- sample std over seeds "
-        f"{list(config.seeds)}; the seed drives the data, the split, the initialisation and the "
-        "input noise. Nothing was tuned on the test split.",
+        "or validation), on states normalised by the training split's mean and std "
+        "(`icndm_mpc.training.evaluate`). `mse_H`: mean squared error over every predicted "
+        "sample of H-step rollouts started from the measured state, over consecutive "
+        "non-overlapping windows, with the recorded (zero-order-held) inputs; `mse_1step`: the "
+        "same for one step. Mean +- sample std over seeds "
+        f"{list(config.seeds)}; the seed drives the data, the split, the initialisation, the "
+        "training windows and the input noise. The kept checkpoint is the epoch with the lowest "
+        "validation rollout error; nothing was tuned on the test split.",
         "",
         "## Budget (identical for every model)",
         "",
-        f"- training: `{json.dumps(config.train, sort_keys=True)}` "
-        "(`icndm_mpc.training.TrainConfig`; the ICNDM alone adds its contraction loss)",
+        f"- training per cell: {budget.get('epochs')} epochs x {budget.get('steps_per_epoch')} "
+        f"AdamW steps = {steps} steps of {budget.get('batch_size')} windows x "
+        f"{budget.get('window')} samples, lr {budget.get('lr')} cosine to "
+        f"{budget.get('lr_min')}; the same `TrainConfig` for all models, the ICNDM alone adds "
+        "its contraction and input-Jacobian losses (the baselines have none)",
+        f"- full `TrainConfig`: `{json.dumps(budget, sort_keys=True)}`",
     ]
     for s in config.systems:
         d = config.data_for(s)
@@ -687,51 +712,86 @@ def write_report(
         )
     lines.append(
         f"- architectures: `{json.dumps(config.model_hparams, sort_keys=True)}` "
-        "(defaults of each class elsewhere)"
+        "(each class's defaults otherwise; parameter counts in the table)"
     )
-    if wall_s is not None:
-        lines.append(f"- grid wall time: {wall_s:.0f} s")
+    cpu = [r["cpu_s"] for r in records if r.get("cpu_s") is not None]
+    if cpu:
+        lines.append(
+            f"- cost: {sum(cpu):.0f} CPU core-s over {len(cpu)} cells (mean {np.mean(cpu):.1f} s, "
+            f"max {max(cpu):.1f} s per cell, one thread each), i.e. about "
+            f"{sum(cpu) / 120:.1f} min on 2 free cores"
+        )
+    for i, run in enumerate(runs, 1):
+        lines.append(
+            f"- run {i}: wall {run.get('wall_s', 0):.0f} s, {run.get('computed')} cells computed, "
+            f"{run.get('reused')} reused from the cache ({run.get('where', '?')})"
+        )
     lines += ["", "## Results", ""]
-    header = "| system | model | params | " + " | ".join(metrics) + " | train s/cell | failed |"
-    lines += [header, "|" + "---|" * (len(metrics) + 5)]
+    header = "| system | model | params | " + " | ".join(metrics)
+    lines += [header + " | train s | cpu s/cell | failed |", "|" + "---|" * (len(metrics) + 6)]
     for row in summary:
-        cells = [_fmt(row.get(m), row["n_seeds"]) for m in metrics]
+        cells = [_fmt(row.get(m)) for m in metrics]
         train = f"{row['train_s']:.1f}" if row["train_s"] is not None else "-"
+        cpu = f"{row['cpu_s']:.1f}" if row["cpu_s"] is not None else "-"
         lines.append(
             f"| {row['system']} | {row['model']} | {row['n_params'] or '-'} | "
             + " | ".join(cells)
-            + f" | {train} | {row['n_failed']}/{row['n_seeds']} |"
+            + f" | {train} | {cpu} | {row['n_failed']}/{row['n_seeds']} |"
         )
-    lines += ["", "## Per system", ""]
+    sigmas = [repr(float(s)) for s in config.noise_sigmas]
+    if sigmas:
+        lines += [
+            "",
+            f"## Input-noise sweep ({config.noise_horizon}-step rollout MSE, mean over seeds)",
+            "",
+            "Zero-mean Gaussian noise of std `sigma_u` x (training input std, per channel) is "
+            "added to the model's inputs; the truth is the recorded trajectory (clean inputs).",
+            "",
+            "| system | model | " + " | ".join(f"sigma_u={s}" for s in sigmas) + " |",
+            "|" + "---|" * (len(sigmas) + 2),
+        ]
+        for row in summary:
+            vals = []
+            for s in sigmas:
+                st = row["noise"].get(s)
+                vals.append(
+                    "-" if not st else "diverged" if st["mean"] is None else f"{st['mean']:.3g}"
+                )
+            lines.append(f"| {row['system']} | {row['model']} | " + " | ".join(vals) + " |")
+    lines += ["", f"## Per system ({main})", ""]
     for s in config.systems:
         rows = {r["model"]: r for r in summary if r["system"] == s}
-        best = _ranking(rows, "mse_200")
-        if best:
-            lines.append(
-                f"- **{s}**: lowest 200-step MSE: `{best[0]}`; order "
-                + " < ".join(f"`{m}`" for m in best)
+        ranked, unranked = _ranking(rows, main)
+        text = f"- **{s}**: "
+        if ranked:
+            text += "ranking " + " < ".join(f"`{m}`" for m in ranked) + "."
+        if unranked:
+            text += (
+                " Diverged or failed in some seed (not ranked): "
+                + ", ".join(f"`{m}`" for m in unranked)
                 + "."
             )
-            if "icndm" in rows and "icndm" in best:
-                beaten = best[best.index("icndm") + 1 :]
-                lines.append(
-                    f"  ICNDM {'wins' if best[0] == 'icndm' else 'does not win'}; it beats "
-                    + (", ".join(f"`{m}`" for m in beaten) or "none")
-                    + "."
-                )
+        lines.append(text)
+        if "icndm" in ranked:
+            beaten = ranked[ranked.index("icndm") + 1 :] + unranked
+            lines.append(
+                f"  ICNDM {'wins' if ranked[0] == 'icndm' else 'does not win'}"
+                + (f" (best: `{ranked[0]}`)" if ranked[0] != "icndm" else "")
+                + "; it beats "
+                + (", ".join(f"`{m}`" for m in beaten) or "none")
+                + "."
+            )
         if s in NON_CONTRACTING_SYSTEMS:
             lines.append(
                 f"  Note: at constant input this system has {NON_CONTRACTING_SYSTEMS[s]}. A "
-                "model contracting for every constant input has one globally attracting "
+                "model that is contracting for every constant input has one globally attracting "
                 "trajectory per input, so it *cannot* represent this behaviour; the ICNDM's "
                 "error here is the price of its prior, not a training failure."
             )
         if s in PAPER_TABLE1:
             ref = ", ".join(f"{m} {v:.3g}" for m, v in PAPER_TABLE1[s].items())
             ours = ", ".join(
-                f"{m} {_fmt(rows[m].get('mse_200'), rows[m]['n_seeds'])}"
-                for m in PAPER_TABLE1[s]
-                if m in rows
+                f"{m} {_fmt(rows[m].get('mse_200'))}" for m in PAPER_TABLE1[s] if m in rows
             )
             lines.append(f"  Seed paper, Table 1 (200-step MSE): {ref}; here: {ours or '-'}.")
     failed = [r for r in records if r.get("status") != "ok"]
@@ -750,16 +810,15 @@ def write_report(
     return path
 
 
-def _ranking(rows: Mapping[str, Mapping[str, Any]], metric: str) -> list[str]:
-    """Models ordered by mean ``metric`` (diverged or failed last, so never ranked ahead)."""
-
-    def key(m: str) -> float:
-        stat = rows[m].get(metric)
-        if not stat or stat["mean"] is None or stat["n_diverged"] or rows[m]["n_failed"]:
-            return math.inf
-        return stat["mean"]
-
-    return sorted(rows, key=key)
+def _ranking(rows: Mapping[str, Mapping[str, Any]], metric: str) -> tuple[list[str], list[str]]:
+    """Models ordered by mean ``metric``, and those not ranked (failed or diverged seeds)."""
+    ranked, unranked = [], []
+    for m, row in rows.items():
+        stat = row.get(metric)
+        bad = not stat or stat["mean"] is None or stat["n_diverged"] or row["n_failed"]
+        (unranked if bad else ranked).append(m)
+    ranked.sort(key=lambda m: rows[m][metric]["mean"])
+    return ranked, unranked
 
 
 def _figures(
@@ -780,8 +839,8 @@ def _figures(
         for ax, s in zip(axes[0], systems, strict=True):
             for row in (r for r in summary if r["system"] == s):
                 sig = sorted(float(k) for k in row["noise"])
-                val = [row["noise"][repr(k)] for k in sig]
-                val = [np.nan if v is None else v for v in val]
+                val = [row["noise"][repr(k)]["mean"] for k in sig]
+                val = [np.nan if v is None else v for v in val]  # diverged: a gap
                 ax.plot(sig, val, marker="o", label=row["model"])
             ax.set_yscale("log")
             ax.set_title(s)
@@ -838,22 +897,33 @@ PAPER_MODELS = ("icndm", "node", "ncde", "icode", "csode", "dnn")
 def paper_config(quick: bool = False) -> BenchConfig:
     """The seed paper's benchmark: 5 systems x 6 models, quick (10 min) or full (90 min).
 
-    Sized for 2 CPU cores (two cells at a time, one thread each); the measured time per cell is
-    in ``reports/``. The quick grid is a smoke-scale version with one seed and a short budget:
-    its numbers show the pipeline, not the models' capability.
+    Sized for 2 free CPU cores (two cells at a time, one torch thread each) from the measured
+    CPU time per optimiser step (about 0.05 s for the baselines, 0.13 s for the ICNDM with its
+    contraction loss, batch 64 x 20 samples). The quick grid (one seed, 200 steps per cell) is a
+    smoke-scale run: its numbers show the pipeline and coarse trends, not converged models. The
+    full grid: three seeds, 900 steps of 30-sample windows per cell.
     """
+    common = {
+        "batch_size": 64,
+        "lr": 5e-3,
+        "lr_min": 1e-5,
+        "val_horizon": 100,
+        "val_windows": 16,
+        "monitor_samples": 512,
+        "n_contraction": 128,
+        "cert_samples": 0,  # certification is not part of the benchmark (see `certify`)
+    }
     if quick:
-        train = {"epochs": 15, "window": 20, "batch_size": 32, "lr": 3e-3}
-        data = {s: DataSpec(8, 260) for s in PAPER_SYSTEMS}
-        data["pmsm"] = DataSpec(8, 560)
+        train = {**common, "epochs": 10, "steps_per_epoch": 20, "window": 20}
+        data = {s: DataSpec(10, 260) for s in PAPER_SYSTEMS}
+        data["pmsm"] = DataSpec(10, 560)
         seeds: tuple[int, ...] = (0,)
-        hparams: dict[str, dict[str, Any]] = {}
     else:
-        train = {"epochs": 60, "window": 40, "batch_size": 32, "lr": 3e-3}
+        train = {**common, "epochs": 30, "steps_per_epoch": 30, "window": 30}
         data = {s: DataSpec(20, 400) for s in PAPER_SYSTEMS}
         data["pmsm"] = DataSpec(20, 600)
         seeds = (0, 1, 2)
-        hparams = {}
+    hparams: dict[str, dict[str, Any]] = {}
     return BenchConfig(
         name="paper benchmarks (quick)" if quick else "paper benchmarks",
         systems=PAPER_SYSTEMS,
@@ -883,12 +953,36 @@ def run_paper(
     t0 = time.perf_counter()
     with make_executor(scheduler, n_workers) as ex:
         records = run_grid(config, out_dir, ex, log=log)
-    wall = time.perf_counter() - t0
     where = (
         f"Dask scheduler {scheduler}" if scheduler else f"local process pool, {n_workers} workers"
     )
-    notes = (
-        f"Run on: {where}, one torch thread per cell, {os.cpu_count()} CPU cores visible. "
-        "Cells reused from the cache count ~0 s in the wall time."
-    )
-    return write_report(records, config, out_dir, wall_s=wall, notes=notes)
+    run = {
+        "wall_s": time.perf_counter() - t0,
+        "computed": sum(not r.get("cached") for r in records),
+        "reused": sum(bool(r.get("cached")) for r in records),
+        "where": f"{where}, {os.cpu_count()} CPU cores visible",
+    }
+    return write_report(records, config, out_dir, runs=[*_previous_runs(out_dir, config), run])
+
+
+def _previous_runs(out_dir: str | os.PathLike, config: BenchConfig) -> list[dict[str, Any]]:
+    """The run history of an earlier report of the same grid in ``out_dir`` (else empty)."""
+    try:
+        old = json.loads((Path(out_dir) / "results.json").read_text())
+    except (OSError, ValueError):
+        return []
+    if old.get("config") != config.to_json():
+        return []
+    if "runs" in old:
+        return list(old["runs"])
+    if old.get("wall_s") is not None:  # reports written before run histories existed
+        cells = old.get("cells", [])
+        return [
+            {
+                "wall_s": old["wall_s"],
+                "computed": sum(not c.get("cached") for c in cells),
+                "reused": sum(bool(c.get("cached")) for c in cells),
+                "where": "local process pool, 2 workers",
+            }
+        ]
+    return []

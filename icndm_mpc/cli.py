@@ -81,6 +81,122 @@ def _run_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export a trained model to CasADi (discrete step F(x, u))")
+    p.add_argument("model_dir", help="checkpoint folder (models/NAME)")
+    p.add_argument("--ts", type=float, required=True, help="sample time in s")
+    p.add_argument("--substeps", type=int, default=1, help="RK4 steps per sample")
+    p.add_argument("--out", required=True, help="output file (.casadi; card in the .json beside)")
+    p.add_argument("--c-code", default=None, help="folder for generated and compiled C of F, FJ")
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from icndm_mpc.export import export_checkpoint
+
+    pm, path, code = export_checkpoint(
+        args.model_dir, args.out, args.ts, args.substeps, c_code=args.c_code
+    )
+    print(
+        f"wrote {path} (+ {path.with_suffix('.json').name}): F(x, u), x={list(pm.state_names)}, "
+        f"u={list(pm.input_names)}, ts={args.ts:g} s, substeps={args.substeps}"
+    )
+    if code is not None:
+        print(f"wrote {code.library} ({'compiled' if code.compiled else 'cached'})")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a dynamics model on a dataset (writes a model folder)")
+    p.add_argument("data", help="dataset (.npz), split by trajectory into train/val/test")
+    p.add_argument("--model", default="icndm", help="model type (see icndm_mpc.nn.MODEL_TYPES)")
+    p.add_argument("--out", required=True, help="model folder to write (models/NAME)")
+    p.add_argument("--config", default=None, help="training config (.toml or .json)")
+    p.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the trajectory split")
+    p.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/last.pt")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.training import TrainConfig, build_model, fit, load_train_config
+
+    cfg, hparams = load_train_config(args.config) if args.config else (TrainConfig(), {})
+    over = {k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None}
+    cfg = dataclasses.replace(cfg, **over)
+    train, val, _ = split(load_dataset(args.data), seed=args.split_seed)
+    command = f"icndm-mpc train {args.data} --model {args.model} --out {args.out}"
+    for flag, value in (("--config", args.config), ("--epochs", args.epochs),
+                        ("--seed", args.seed), ("--split-seed", args.split_seed or None)):
+        if value is not None:
+            command += f" {flag} {value}"
+    model = build_model(args.model, train, seed=cfg.seed, **hparams)
+    res = fit(model, train, val, cfg, args.out, resume=args.resume, command=command,
+              progress=not args.quiet)
+    print(f"wrote {args.out}: best epoch {res.best_epoch}, validation rollout MSE "
+          f"{res.best_val_mse:.4g} (initial {res.initial_val_mse:.4g}), {res.seconds:.0f} s")
+    if res.certificate is not None:
+        print(res.certificate.summary())
+    return 0
+
+
+def _add_certify(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("certify", help="contraction certificate of a model (exit 1 if it fails)")
+    p.add_argument("model_dir", help="model folder")
+    p.add_argument("--beta", type=float, default=None, help="rate in 1/s (default: training's)")
+    p.add_argument("--samples", type=int, default=20000, help="domain samples of the barrier")
+    p.add_argument("--pairs", type=int, default=32, help="trajectory pairs (Theorems 1, 2)")
+    p.add_argument("--horizon", type=int, default=None, help="steps per pair")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--json", action="store_true", help="print the certificate as JSON")
+
+
+def _run_certify(args: argparse.Namespace) -> int:
+    import json
+
+    from icndm_mpc.training import certify_checkpoint
+
+    cert = certify_checkpoint(args.model_dir, beta=args.beta, n_samples=args.samples,
+                              n_pairs=args.pairs, horizon=args.horizon, seed=args.seed)
+    print(json.dumps(cert.to_json(), indent=2) if args.json else cert.summary())
+    return 0 if cert.passed else 1
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="1-step and H-step rollout MSE on normalised states")
+    p.add_argument("model_dir", help="model folder")
+    p.add_argument("data", help="dataset (.npz)")
+    p.add_argument("--horizon", type=int, required=True, help="open-loop horizon H (samples)")
+    p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
+                   help="evaluate one part of the training split (same seed) instead of all")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.training import evaluate, load_checkpoint
+
+    model, info = load_checkpoint(args.model_dir)
+    ds = load_dataset(args.data)
+    if args.split != "all":
+        seed = int(info.get("dataset_meta", {}).get("split_seed", 0))
+        ds = dict(zip(("train", "val", "test"), split(ds, seed=seed), strict=True))[args.split]
+    res = evaluate(model, ds, args.horizon)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"{ds.n_trajectories} trajectories ({args.split}), H = {res['horizon']}: "
+              f"1-step MSE {res['mse_1step']:.4g}, {res['horizon']}-step MSE {res['mse_h']:.4g} "
+              f"(normalised); RMSE {[f'{r:.4g}' for r in res['rmse_h']]} = "
+              f"{[f'{100 * r:.3g} %' for r in res['rmse_h_rel_range']]} of the range")
+    return 0
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -90,6 +206,10 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "simulate": (_add_simulate, _run_simulate),
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
+    "export": (_add_export, _run_export),
+    "train": (_add_train, _run_train),
+    "certify": (_add_certify, _run_certify),
+    "evaluate": (_add_evaluate, _run_evaluate),
 }
 
 

@@ -262,14 +262,28 @@ def psi(
     return ma.transpose(-1, -2) + ma + mdot, m, b
 
 
-def spectral_barrier(p: torch.Tensor, m: torch.Tensor, beta_tau: float) -> torch.Tensor:
-    """``lambda_max(Psi + beta M)`` per sample (B,), symmetrised first; ``beta`` per ``tau``."""
+def spectral_barrier(
+    p: torch.Tensor, m: torch.Tensor, beta_tau: float, normalized: bool = False
+) -> torch.Tensor:
+    """``lambda_max(Psi + beta M)`` per sample (B,), symmetrised first; ``beta`` per ``tau``.
+
+    With ``normalized``, ``lambda_max(C^-1 Psi C^-T) + beta`` where ``M = C C^T`` (Cholesky):
+    the same sign, hence the same feasible set ``Psi <= -beta M``, but invariant to the scale
+    of ``M``. (``lambda_max(Psi + beta M)`` is linear in ``M``: its square can always be made
+    smaller by shrinking ``L`` towards the ``eps I`` floor, which pulls the learned metric
+    towards the identity.)
+    """
+    if normalized:
+        chol = torch.linalg.cholesky(m)
+        w = torch.linalg.solve_triangular(chol, p, upper=False)
+        w = torch.linalg.solve_triangular(chol, w.transpose(-1, -2), upper=False)
+        return torch.linalg.eigvalsh(0.5 * (w + w.transpose(-1, -2)))[:, -1] + beta_tau
     q = p + beta_tau * m
     return torch.linalg.eigvalsh(0.5 * (q + q.transpose(-1, -2)))[:, -1]
 
 
 def contraction_loss(
-    model: DynamicsModel, x: torch.Tensor, u: torch.Tensor, beta: float
+    model: DynamicsModel, x: torch.Tensor, u: torch.Tensor, beta: float, normalized: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Soft spectral barrier ``mean(relu(lambda_max(Psi + beta M))^2)`` and ``L_u``.
 
@@ -281,6 +295,8 @@ def contraction_loss(
         Physical sample states (B, n) and inputs (B, m).
     beta
         Contraction rate in 1/s (converted to ``tau`` units inside).
+    normalized
+        Use the scale-invariant barrier (see :func:`spectral_barrier`).
 
     Returns
     -------
@@ -289,7 +305,7 @@ def contraction_loss(
     """
     beta = positive(beta, "beta", allow_zero=True)
     p, m, b = psi(model, x, u)
-    lam = spectral_barrier(p, m, beta * time_unit(model))
+    lam = spectral_barrier(p, m, beta * time_unit(model), normalized)
     return torch.relu(lam).square().mean(), b.square().sum((-1, -2)).mean()
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "to_casadi",
     "mlp_to_casadi",
     "load_prediction_model",
+    "export_checkpoint",
     "register_exporter",
     "register_metric_exporter",
     "register_system_exporter",
@@ -50,7 +51,7 @@ __all__ = [
 #: Symbolic type of neural exports unless told otherwise. MX (dense products with constant
 #: matrices, ~100 VM instructions for the RK4 step Jacobian of the PMSM-size 2x32 tanh network)
 #: was measured 1.5-3x faster than SX (~40k scalar instructions) for eval and Jacobian, single and
-#: ``Function.map``; see ``benchmarks/export_speed.py``. Generated C always uses the SX expansion.
+#: ``Function.map``; see ``benchmarks/export_speed.py``.
 DEFAULT_SYMBOLIC = "MX"
 
 #: Integration methods of :meth:`PredictionModel.discrete`.
@@ -562,14 +563,29 @@ class PredictionModel:
         substeps: int = 1,
         method: str = "rk4",
         *,
+        expand: bool = False,
         compiler: str = "gcc",
         flags: Sequence[str] = ("-O3", "-shared", "-fPIC"),
     ) -> GeneratedCode:
         """Generate C for ``F`` and ``FJ``, compile it and load it with ``casadi.external``.
 
-        The library is named by a hash of the model, ``ts``, ``method``, ``substeps``, the flags
-        and the CasADi version; a library already in ``directory`` (or built earlier in this
-        process) is reused without recompiling.
+        The library is named by a hash of the model, ``ts``, ``method``, ``substeps``,
+        ``expand``, the flags and the CasADi version; a library already in ``directory`` (or
+        built earlier in this process) is reused without recompiling.
+
+        Parameters
+        ----------
+        directory
+            Where the ``.c`` and ``.so`` files go (created if missing).
+        ts, substeps, method
+            As in :meth:`discrete`.
+        expand
+            Generate from the SX expansion of an MX model: straight-line code, measured about
+            1.3-2x faster at run time for the 2x32 tanh PMSM network but ~40x slower to compile
+            (16 s instead of 0.4 s at one substep, growing with ``substeps``). SX models
+            (plants) always give straight-line code.
+        compiler, flags
+            The C compiler and its flags.
 
         Raises
         ------
@@ -578,7 +594,10 @@ class PredictionModel:
         """
         ts, method, substeps = self._key(ts, method, substeps)
         directory = Path(directory)
-        settings = json.dumps([self.hash, repr(ts), method, substeps, list(flags), ca.__version__])
+        sx = bool(expand) or self.symbolic == "SX"
+        settings = json.dumps(
+            [self.hash, repr(ts), method, substeps, sx, list(flags), ca.__version__]
+        )
         name = "icndm_" + hashlib.sha256(settings.encode()).hexdigest()[:16]
         key = (str(directory.resolve()), name)
         if key in self._c_cache and self._c_cache[key].library.exists():
@@ -592,9 +611,8 @@ class PredictionModel:
                 raise ExportError(f"generate_c: expected the C compiler {compiler!r}, not found")
             with tempfile.TemporaryDirectory(dir=directory) as tmp:
                 gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-                # SX (MX expanded) gives straight-line C that gcc optimises well
-                gen.add(self._build("F", ts, method, substeps, sx=True))
-                gen.add(self._build("FJ", ts, method, substeps, sx=True))
+                gen.add(self._build("F", ts, method, substeps, sx=sx))
+                gen.add(self._build("FJ", ts, method, substeps, sx=sx))
                 gen.generate(tmp + os.sep)
                 tmp_lib = Path(tmp) / f"{name}.so"
                 proc = subprocess.run(
@@ -793,6 +811,54 @@ def to_casadi(
         f"to_casadi: expected a DynamicsModel (torch) or a System (plant), got "
         f"{type(obj).__name__}"
     )
+
+
+def export_checkpoint(
+    model_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    ts: float,
+    substeps: int = 1,
+    *,
+    method: str = "rk4",
+    c_code: str | os.PathLike | None = None,
+) -> tuple[PredictionModel, Path, GeneratedCode | None]:
+    """Export a trained checkpoint folder: the discrete step ``F`` to ``out`` plus its card.
+
+    Names, units and exogenous inputs come from the checkpoint's dataset metadata. This is what
+    ``icndm-mpc export`` runs; ``casadi.Function.load(out)`` alone gives ``F(x, u)``.
+
+    Parameters
+    ----------
+    model_dir
+        A folder written by :func:`icndm_mpc.training.save_checkpoint`.
+    out
+        The ``.casadi`` file (the card goes to the ``.json`` beside it).
+    ts, substeps, method
+        As in :meth:`PredictionModel.discrete`.
+    c_code
+        Folder for generated and compiled C of ``F`` and ``FJ`` (none when ``None``).
+
+    Returns
+    -------
+    tuple
+        The :class:`PredictionModel`, the file written and the :class:`GeneratedCode` or None.
+    """
+    from icndm_mpc.training import load_checkpoint
+
+    model, info = load_checkpoint(model_dir)
+    meta = info.get("dataset_meta") or {}
+    pm = to_casadi(
+        model.double(),
+        state_names=meta.get("state_names"),
+        input_names=meta.get("input_names"),
+        state_units=meta.get("state_units"),
+        input_units=meta.get("input_units"),
+        n_exogenous=_exogenous(meta),
+    )
+    pm._extra.update(checkpoint=str(Path(model_dir)), system=meta.get("system"))
+    path = pm.save(out, ts=ts, substeps=substeps, method=method)
+    code = None if c_code is None else pm.generate_c(c_code, ts, substeps, method)
+    return pm, path, code
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,6 +10,8 @@ Checkpoint folder (:func:`save_checkpoint`, :func:`load_model`)::
                     normalisation, domain, sample time, train config, dataset metadata
       weights.pt    the state dict (``torch.save``; loaded with ``weights_only=True``)
       card.json     training metrics, certificate, the command that regenerates the folder
+      cert_inputs.npy  recorded input sequences (validation split) that drive the certificate's
+                    trajectory pairs, so that ``icndm-mpc certify`` stays in the operating range
       last.pt       (while/after training) optimiser, scheduler, RNG and history, for resume
 """
 
@@ -40,6 +42,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "build_model",
+    "certify_checkpoint",
     "evaluate",
     "fit",
     "load_checkpoint",
@@ -77,11 +80,20 @@ class TrainConfig:
         The barrier is trained at ``train_beta_factor * beta`` (>= 1): ``relu(.)^2`` has no
         gradient once a sample reaches the boundary, so training at the certified rate leaves
         samples hovering at ``lambda_max = 0``; the margin pushes them strictly inside.
+    barrier
+        ``"paper"``: ``relu(lambda_max(Psi + beta M))^2``; ``"normalized"``: the same with the
+        scale-invariant ``lambda_max(M^-1/2 Psi M^-1/2) + beta`` (see
+        :func:`~icndm_mpc.contraction.spectral_barrier`).
     n_contraction
         Contraction samples per step: half data states jittered by ``margin``, half uniform in
         the domain (data box widened by ``margin``); inputs uniform in the input box.
     margin, input_margin
-        Widening of the state and input boxes, as a fraction of the data range.
+        Widening of the state and input boxes (the certified domain), as a fraction of the
+        data range.
+    sample_widening
+        The uniform half of the contraction samples (states and inputs) comes from the domain
+        widened by this further fraction of the data range, so that the domain's faces are
+        interior points of the trained region (violations concentrate at unvisited faces).
     substeps, method
         Solver steps per sample and the torchdiffeq fixed-grid method of the rollouts.
     grad_clip
@@ -112,9 +124,11 @@ class TrainConfig:
     lambda_u: float = 1e-3
     beta: float = 0.1
     train_beta_factor: float = 2.0
+    barrier: str = "normalized"
     n_contraction: int = 256
     margin: float = 0.1
     input_margin: float = 0.0
+    sample_widening: float = 0.1
     substeps: int = 1
     method: str = "rk4"
     grad_clip: float = 10.0
@@ -142,7 +156,7 @@ class TrainConfig:
         for name in ("lr", "beta"):
             object.__setattr__(self, name, positive(getattr(self, name), f"TrainConfig.{name}"))
         for name in ("lr_min", "weight_decay", "lambda_c", "lambda_u", "margin",
-                     "input_margin", "grad_clip"):
+                     "input_margin", "sample_widening", "grad_clip"):
             v = positive(getattr(self, name), f"TrainConfig.{name}", allow_zero=True)
             object.__setattr__(self, name, v)
         factor = positive(self.train_beta_factor, "TrainConfig.train_beta_factor")
@@ -151,6 +165,10 @@ class TrainConfig:
         object.__setattr__(self, "train_beta_factor", factor)
         if self.lr_min > self.lr:
             raise ConfigError(f"TrainConfig.lr_min: expected <= lr = {self.lr}, got {self.lr_min}")
+        if self.barrier not in ("paper", "normalized"):
+            raise ConfigError(
+                f"TrainConfig.barrier: expected 'paper' or 'normalized', got {self.barrier!r}"
+            )
         if self.method not in _METHODS:
             raise ConfigError(
                 f"TrainConfig.method: expected one of {_METHODS}, got {self.method!r}"
@@ -169,7 +187,9 @@ class TrainResult:
         One dict per epoch: ``epoch``, ``loss``, ``l_pred``, ``l_c``, ``l_u``, ``val_mse``,
         ``violation_fraction``, ``seconds``.
     best_epoch, best_val_mse
-        The kept checkpoint.
+        The kept checkpoint (epoch -1: the initial weights).
+    initial_val_mse
+        Validation error of the model before training (of the resumed run's start, for resume).
     certificate
         Certificate of the best model (``None`` when skipped or for models without a metric
         when ``cert_samples`` is 0).
@@ -183,6 +203,7 @@ class TrainResult:
     history: tuple[dict[str, float], ...]
     best_epoch: int
     best_val_mse: float
+    initial_val_mse: float
     certificate: Certificate | None
     out_dir: Path | None
     seconds: float
@@ -350,6 +371,7 @@ def save_checkpoint(
     ts: float | None = None,
     domain: Domain | None = None,
     card: dict[str, Any] | None = None,
+    cert_inputs: np.ndarray | None = None,
 ) -> Path:
     """Write ``model`` into the checkpoint folder ``path`` (created; files replaced atomically).
 
@@ -370,6 +392,8 @@ def save_checkpoint(
     card
         Model card (training metrics, certificate, command); ``card.json`` is left as it is
         when omitted.
+    cert_inputs
+        Input sequences (N, T, m) for the certificate's trajectory pairs (``cert_inputs.npy``).
 
     Returns
     -------
@@ -399,6 +423,10 @@ def save_checkpoint(
     _write_json(path / "model.json", info)
     if card is not None:
         _write_json(path / "card.json", card)
+    if cert_inputs is not None:
+        with open(path / "cert_inputs.npy.tmp", "wb") as fh:
+            np.save(fh, np.asarray(cert_inputs, dtype=np.float64))
+        (path / "cert_inputs.npy.tmp").replace(path / "cert_inputs.npy")
     return path
 
 
@@ -465,6 +493,44 @@ def load_checkpoint(path: str | Path) -> tuple[DynamicsModel, dict[str, Any]]:
     return model.eval(), info
 
 
+def certify_checkpoint(
+    path: str | Path,
+    beta: float | None = None,
+    n_samples: int = 20000,
+    n_pairs: int = 32,
+    horizon: int | None = None,
+    seed: int = 0,
+) -> Certificate:
+    """Certificate of a checkpoint on its stored domain (training data box plus margin).
+
+    ``beta`` defaults to the training config's; the pairs are driven by ``cert_inputs.npy``
+    when present (random inputs in the box otherwise); ``horizon`` defaults to the config's
+    ``cert_horizon``, capped by the stored input length.
+    """
+    model, info = load_checkpoint(path)
+    cfg = info.get("train_config") or {}
+    if info.get("domain") is None or info.get("ts") is None:
+        raise ModelFileError(f"{path}: expected a domain and ts in model.json, found none")
+    if beta is None:
+        if "beta" not in cfg:
+            raise ConfigError(f"{path}: no training beta recorded; pass beta explicitly")
+        beta = float(cfg["beta"])
+    inputs = None
+    bank = Path(path) / "cert_inputs.npy"
+    if bank.is_file():
+        try:
+            inputs = np.load(bank, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ModelFileError(f"{bank}: corrupt: {exc}") from exc
+    if horizon is None:
+        horizon = int(cfg.get("cert_horizon", 200))
+        if inputs is not None:
+            horizon = min(horizon, inputs.shape[1])
+    return certify(model, Domain.from_json(info["domain"]), beta, float(info["ts"]),
+                   n_samples=n_samples, n_pairs=n_pairs, horizon=horizon, inputs=inputs,
+                   substeps=int(cfg.get("substeps", 1)), seed=seed)
+
+
 def load_model(path: str | Path) -> DynamicsModel:
     """The torch model of checkpoint folder ``path`` (float32, eval mode; ``.double()`` it).
 
@@ -482,6 +548,10 @@ class _Sampler:
     def __init__(self, train: Dataset, cfg: TrainConfig, domain: Domain) -> None:
         self.train, self.cfg, self.domain = train, cfg, domain
         self.states = train.x.reshape(-1, train.n_states)
+        wide = Domain.from_data(train.x, train.u, cfg.margin + cfg.sample_widening,
+                                cfg.input_margin + cfg.sample_widening)
+        self.x_lo, self.x_hi = np.array(wide.x_low), np.array(wide.x_high)
+        self.u_lo, self.u_hi = np.array(wide.u_low), np.array(wide.u_high)
         xr = np.array(domain.x_high) - np.array(domain.x_low)
         self.jitter = cfg.margin * xr / (1.0 + 2.0 * cfg.margin)  # margin * data range
 
@@ -502,9 +572,11 @@ class _Sampler:
         lo, hi = np.array(self.domain.x_low), np.array(self.domain.x_high)
         xd = self.states[rng.integers(0, self.states.shape[0], half)]
         xd = np.clip(xd + rng.uniform(-1.0, 1.0, xd.shape) * self.jitter, lo, hi)
-        xb = rng.uniform(lo, hi, (n - half, lo.size))
-        u = rng.uniform(np.array(self.domain.u_low), np.array(self.domain.u_high),
-                        (n, self.domain.n_inputs))
+        xb = rng.uniform(self.x_lo, self.x_hi, (n - half, lo.size))
+        ud = rng.uniform(np.array(self.domain.u_low), np.array(self.domain.u_high),
+                         (half, self.domain.n_inputs))
+        ub = rng.uniform(self.u_lo, self.u_hi, (n - half, self.domain.n_inputs))
+        u = np.concatenate([ud, ub])
         return (torch.as_tensor(np.concatenate([xd, xb]), dtype=torch.float32),
                 torch.as_tensor(u, dtype=torch.float32))
 
@@ -602,6 +674,7 @@ def fit(
         )
         history: list[dict[str, float]] = []
         start_epoch = 0
+        v_init = math.nan
         best = {"key": (math.inf, math.inf), "epoch": -1, "val": math.inf,
                 "state": copy.deepcopy(model.state_dict())}
 
@@ -634,11 +707,12 @@ def fit(
             torch.set_rng_state(st["torch_rng"])
             history = list(st["history"])
             start_epoch = int(st["epoch"]) + 1
+            v_init = float(st.get("initial_val", math.nan))
             best.update(key=tuple(st["best_key"]), epoch=st["best_epoch"], val=st["best_val"],
                         state=st["best_state"])
         else:
             # Epoch -1: the initial model is the first "last good checkpoint".
-            v0 = _val_mse(model, xv, uv, train.ts, cfg)
+            v0 = v_init = _val_mse(model, xv, uv, train.ts, cfg)
             viol0 = _violation(model, xm, um, cfg.beta) if contracting else 0.0
             best.update(key=(float(viol0 > 0), v0), epoch=-1, val=v0)
             save_best({"epoch": -1, "val_mse": v0, "violation_fraction": viol0})
@@ -656,11 +730,12 @@ def fit(
                 l_pred = ((pred[:, 1:] - xt[:, 1:]) / model.x_std).square().mean()
                 if contracting and (cfg.lambda_c > 0 or cfg.lambda_u > 0):
                     xc, uc = sampler.contraction(rng)
-                    l_c, l_u = contraction_loss(model, xc, uc, cfg.beta * cfg.train_beta_factor)
+                    l_c, l_u = contraction_loss(model, xc, uc, cfg.beta * cfg.train_beta_factor,
+                                               cfg.barrier == "normalized")
                 else:
                     l_c = l_u = torch.zeros((), dtype=l_pred.dtype)
                 loss = l_pred + cfg.lambda_c * l_c + cfg.lambda_u * l_u
-                terms = [t.item() for t in (loss.detach(), l_pred.detach(), l_c.detach(), l_u.detach())]
+                terms = [t.detach().item() for t in (loss, l_pred, l_c, l_u)]
                 if not all(math.isfinite(v) for v in terms):
                     model.load_state_dict(best["state"])
                     where = (f"the last good checkpoint (epoch {best['epoch']}) is in {out}"
@@ -698,7 +773,8 @@ def fit(
                             "torch_rng": torch.get_rng_state(), "history": history,
                             "epoch": epoch, "config": asdict(cfg), "best_key": list(best["key"]),
                             "best_epoch": best["epoch"], "best_val": best["val"],
-                            "best_state": best["state"]}, out / "last.pt.tmp")
+                            "best_state": best["state"], "initial_val": v_init},
+                           out / "last.pt.tmp")
                 (out / "last.pt.tmp").replace(out / "last.pt")
             if progress:
                 bar.write(f"epoch {epoch}: L_pred {mean[1]:.4g}  L_c {mean[2]:.3g}  "
@@ -726,9 +802,10 @@ def fit(
                 "history": history,
             }
             save_checkpoint(model, out, config=cfg, dataset_meta=train.meta, ts=train.ts,
-                            domain=domain, card=card)
+                            domain=domain, card=card, cert_inputs=val.u)
         return TrainResult(model=model, history=tuple(history), best_epoch=int(best["epoch"]),
-                           best_val_mse=float(best["val"]), certificate=cert, out_dir=out,
+                           best_val_mse=float(best["val"]),
+                           initial_val_mse=float(v_init), certificate=cert, out_dir=out,
                            seconds=seconds)
     finally:
         torch.set_num_threads(old_threads)

@@ -180,8 +180,12 @@ def _linear_data(n_traj: int, n_steps: int, seed: int) -> Dataset:
     x0 = rng.uniform(-1, 1, size=(n_traj, 2))
     plant = _Linear()
     x = plant.simulate(x0, u)
-    meta = {"system": plant.name, "state_names": list(plant.state_names),
-            "input_names": list(plant.input_names), "exogenous_inputs": []}
+    meta = {
+        "system": plant.name,
+        "state_names": list(plant.state_names),
+        "input_names": list(plant.input_names),
+        "exogenous_inputs": [],
+    }
     return Dataset(x, u, plant.default_ts, meta)
 
 
@@ -196,24 +200,44 @@ def fitted() -> dict:
     for kind in ALL:
         torch.manual_seed(0)
         model = MODEL_TYPES[kind](2, 1, norm=norm.as_dict(), **SMALL[kind])
-        before = evaluate(model, test, 20)
-        result = fit(model, train, val, TrainConfig(**LINEAR_BUDGET))
-        model = getattr(result, "model", None) or model
-        out[kind] = {"model": model, "result": result, "before": before,
-                     "after": evaluate(model, test, 20), "test": test}
+        before = evaluate(model, test, HORIZON)["mse_h"]
+        result = fit(model, train, val, TrainConfig(**LINEAR_BUDGET), progress=False)
+        model = result.model
+        out[kind] = {
+            "model": model,
+            "result": result,
+            "before": before,
+            "after": evaluate(model, test, HORIZON)["mse_h"],
+            "test": test,
+            "l_pred": [h["l_pred"] for h in result.history],
+        }
     return out
 
 
-LINEAR_BUDGET = {"epochs": 40, "window": 10, "batch_size": 32, "lr": 1e-2, "seed": 0}
+# One budget for every model; windows as long as the evaluated horizon.
+HORIZON = 10
+LINEAR_BUDGET = {
+    "epochs": 20,
+    "steps_per_epoch": 10,
+    "window": HORIZON,
+    "batch_size": 128,
+    "lr": 2e-2,
+    "val_horizon": HORIZON,
+    "val_windows": 16,
+    "cert_samples": 0,
+    "seed": 0,
+}
 
 
 @pytest.mark.parametrize("kind", ALL)
 def test_baseline_fits_linear_plant(fitted: dict, kind: str) -> None:
     rec = fitted[kind]
-    # 20-step rollout error on unseen trajectories: far below the untrained model, and small
+    # 10-step (1 s) rollout error on unseen trajectories: far below the untrained model, and small
     # against the unit variance of the normalised states
-    assert rec["after"] < 0.02 * rec["before"]
-    assert rec["after"] < 5e-3
+    msg = f"{kind}: before {rec['before']:.3g}, after {rec['after']:.3g}, L_pred {rec['l_pred']}"
+    assert rec["l_pred"][-1] < 0.05 * rec["l_pred"][0], msg  # the training loss drops a lot
+    assert rec["after"] < 0.01 * rec["before"], msg
+    assert rec["after"] < 5e-3, msg
 
 
 @pytest.mark.parametrize("kind", ALL)
@@ -222,8 +246,7 @@ def test_checkpoint_round_trip(fitted: dict, kind: str, tmp_path) -> None:
 
     model = fitted[kind]["model"]
     test = fitted[kind]["test"]
-    path = save_checkpoint(model, tmp_path / kind)
-    loaded = load_model(path if path is not None else tmp_path / kind)
+    loaded = load_model(save_checkpoint(model, tmp_path / kind))
     assert type(loaded) is type(model)
     assert loaded.hparams() == model.hparams()
     x0 = torch.as_tensor(test.x[:, 0], dtype=torch.float32)

@@ -12,6 +12,7 @@ from icndm_mpc.bench import (
     BenchConfig,
     DataSpec,
     cells_of,
+    make_executor,
     paper_config,
     run_grid,
     write_report,
@@ -50,8 +51,15 @@ def _tiny(**over) -> BenchConfig:
 
 def _numbers(records: list[dict]) -> list[tuple]:
     return [
-        (r["system"], r["model"], r["seed"], r["status"], r.get("mse_1step"), r.get("mse_20"),
-         tuple(sorted(r.get("noise", {}).items())))
+        (
+            r["system"],
+            r["model"],
+            r["seed"],
+            r["status"],
+            r.get("mse_1step"),
+            r.get("mse_20"),
+            tuple(sorted(r.get("noise", {}).items())),
+        )
         for r in records
     ]
 
@@ -79,7 +87,10 @@ def local_run(tmp_path_factory) -> tuple[list[dict], Path]:
 def test_grid_records_every_cell(local_run) -> None:
     records, _ = local_run
     assert [(r["model"], r["seed"]) for r in records] == [
-        ("node", 0), ("node", 1), ("dnn", 0), ("dnn", 1)
+        ("node", 0),
+        ("node", 1),
+        ("dnn", 0),
+        ("dnn", 1),
     ]
     for r in records:
         assert r["status"] == "ok", r.get("error")
@@ -152,20 +163,35 @@ def test_report_states_table_and_budget(local_run, tmp_path) -> None:
     path = write_report(records, _tiny(), tmp_path)
     text = path.read_text()
     assert "mse_1step" in text and "mse_20" in text and "+-" in text
-    assert json.dumps(TINY_TRAIN, sort_keys=True) in text
+    assert "2 epochs x 3 AdamW steps = 6 steps of 8 windows x 5 samples" in text
     assert (tmp_path / "noise_sweep.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "results.json").read_text())
+    # the stated budget is the one the cells ran (defaults filled in, seed per cell)
+    assert TINY_TRAIN.items() <= saved["train_config"].items()
+    assert "seed" not in saved["train_config"]
+    for cell in saved["cells"]:
+        assert cell["spec"]["train"] == TINY_TRAIN
     for cell in saved["cells"]:
         assert {"system", "model", "seed", "status", "mse_1step", "mse_20"} <= set(cell)
+
+
+def test_default_process_pool_matches_in_process_run(local_run, tmp_path) -> None:
+    records, _ = local_run
+    # executor=None: the default local pool of spawned processes
+    pooled = run_grid(_tiny(seeds=(1,)), tmp_path, None, n_workers=2, log=None)
+    assert _numbers(pooled) == [n for n in _numbers(records) if n[2] == 1]
 
 
 def test_dask_local_cluster_matches_local_run(local_run, tmp_path) -> None:
     distributed = pytest.importorskip("distributed")
     records, _ = local_run
-    with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
-    ) as cluster, distributed.Client(cluster) as client:
-        dask_records = run_grid(_tiny(), tmp_path, client.get_executor(), log=None)
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
+        make_executor(cluster.scheduler_address) as ex,  # what --scheduler ADDR does
+    ):
+        dask_records = run_grid(_tiny(), tmp_path, ex, log=None)
     assert all(r["status"] == "ok" for r in dask_records)
     assert _numbers(dask_records) == _numbers(records)
 
@@ -192,3 +218,20 @@ def test_paper_configs_cover_the_paper_grid() -> None:
         assert all(500 in c.horizons and 200 in c.horizons for c in pmsm)
         # one budget for every model of a grid
         assert len({json.dumps(c.train, sort_keys=True) for c in cells}) == 1
+
+
+def test_cli_bench_arguments() -> None:
+    from icndm_mpc.cli import build_parser, main
+
+    args = build_parser().parse_args(
+        ["bench", "paper", "--quick", "--scheduler", "tcp://h:8786", "--out", "d"]
+    )
+    assert (args.suite, args.quick, args.scheduler, args.out) == (
+        "paper",
+        True,
+        "tcp://h:8786",
+        "d",
+    )
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "paper"])  # --out is required
+    assert exc.value.code == 2

@@ -398,20 +398,155 @@ def test_foreign_and_corrupt_files_raise_model_file_error(tmp_path):
 # ------------------------------------------------------------------ C code
 
 
+def _assert_c_matches(pm, code, x, u, substeps):
+    F, FJ = pm.discrete(TS, substeps=substeps), pm.jacobians(TS, substeps)
+    for xi, ui in zip(x, u, strict=True):
+        assert rel(code.F(xi, ui), F(xi, ui)) <= TOL
+        for got, want in zip(code.FJ(xi, ui), FJ(xi, ui), strict=True):
+            assert rel(got, want) <= TOL
+
+
 def test_generated_c_matches_and_is_cached(tmp_path, pmsm_data):
     x, u, x_all, u_all = pmsm_data
     model = random_model("icndm", 2, 3, pmsm_norm(x_all, u_all), seed=1)
     pm = to_casadi(model)
     code = pm.generate_c(tmp_path, TS, 2)
     assert code.compiled and code.library.exists() and code.source.suffix == ".c"
-    FJ = pm.jacobians(TS, 2)
-    for xi, ui in zip(x[:4], u[:4], strict=True):
-        assert rel(code.F(xi, ui), pm.discrete(TS, substeps=2)(xi, ui)) <= TOL
-        for got, want in zip(code.FJ(xi, ui), FJ(xi, ui), strict=True):
-            assert rel(got, want) <= TOL
+    _assert_c_matches(pm, code, x[:4], u[:4], 2)
     again = pm.generate_c(tmp_path, TS, 2)
     assert not again.compiled and again.library == code.library
     # a fresh PredictionModel of the same network finds the library on disk
     other = to_casadi(model).generate_c(tmp_path, TS, 2)
     assert not other.compiled and other.library == code.library
     assert pm.generate_c(tmp_path, TS, 3).library != code.library
+
+
+def test_generated_c_expanded_and_physics(tmp_path, pmsm_data):
+    x, u, x_all, u_all = pmsm_data
+    small = to_casadi(random_model("icndm-silu", 2, 3, pmsm_norm(x_all, u_all), seed=3))
+    code = small.generate_c(tmp_path, TS, 1, expand=True)
+    assert code.library != small.generate_c(tmp_path, TS, 1).library
+    _assert_c_matches(small, code, x[:3], u[:3], 1)
+    truth = to_casadi(PMSMTruth())
+    _assert_c_matches(truth, truth.generate_c(tmp_path, TS, 4), x[:3], u[:3], 4)
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def test_cli_export_checkpoint(tmp_path, capsys):
+    from icndm_mpc.cli import main
+    from icndm_mpc.training import save_checkpoint
+
+    torch.manual_seed(0)
+    model = random_model("icndm", 2, 3, seed=9)
+    meta = {
+        "system": "pmsm",
+        "state_names": ["i_d", "i_q"],
+        "input_names": ["v_d", "v_q", "omega_e"],
+        "state_units": ["A", "A"],
+        "input_units": ["V", "V", "rad/s"],
+        "exogenous_inputs": ["omega_e"],
+    }
+    save_checkpoint(model.float(), tmp_path / "model", dataset_meta=meta, ts=TS)
+    out = tmp_path / "out" / "icndm.casadi"
+    rc = main(["export", str(tmp_path / "model"), "--ts", "1e-4", "--substeps", "2",
+               "--out", str(out), "--c-code", str(tmp_path / "c")])
+    assert rc == 0 and "wrote" in capsys.readouterr().out
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["input_names"] == meta["input_names"] and card["n_exogenous"] == 1
+    assert list((tmp_path / "c").glob("*.so"))
+    # the reference: the checkpoint's float32 weights, evaluated in float64 by torch
+    ref_model = model.double()
+    x, u = np.array([30.0, -60.0]), np.array([4.0, -9.0, 700.0])
+    with torch.no_grad():
+        ref = torch_rk4(ref_model, torch.tensor(x)[None], torch.tensor(u)[None], TS, 2)[0]
+    script = (
+        "import sys, json, casadi\n"
+        f"F = casadi.Function.load({str(out)!r})\n"
+        f"y = F({x.tolist()!r}, {u.tolist()!r}).full().ravel().tolist()\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'icndm_mpc'))\n"
+        "print(json.dumps({'y': y, 'bad': bad}))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True
+    )
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["bad"] == []
+    assert rel(got["y"], ref.numpy()) <= TOL
+    assert main(["export", str(tmp_path / "nope"), "--ts", "1e-4", "--out", str(out)]) == 2
+    assert main(["export", str(tmp_path / "model"), "--ts", "-1", "--out", str(out)]) == 2
+
+
+# ------------------------------------------------------------------ examples
+
+
+def _example(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"example_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def exported_icndm(pmsm_data):
+    _, _, x_all, u_all = pmsm_data
+    model = random_model("icndm", 2, 3, pmsm_norm(x_all, u_all), seed=11)
+    return model, to_casadi(model, n_exogenous=1)
+
+
+def _torch_rollout(model, x0, v, omega_e, substeps):
+    x = torch.tensor(x0, dtype=torch.float64)[None]
+    out = [x[0].numpy()]
+    with torch.no_grad():
+        for vk in v:
+            u = torch.tensor([[vk[0], vk[1], omega_e]], dtype=torch.float64)
+            x = torch_rk4(model, x, u, TS, substeps)
+            out.append(x[0].numpy())
+    return np.array(out)
+
+
+def test_example_opti_with_physics_and_icndm(exported_icndm):
+    ex = _example("opti_tracking")
+    u_max = 300.0 / np.sqrt(3.0)
+    plant = PMSMNominal()
+    F = to_casadi(plant).discrete(TS, substeps=2)
+    ref = np.array([-50.0, 150.0])
+    res = ex.solve_tracking(F, np.zeros(2), ref, 600.0, n_horizon=8)
+    assert res["status"] == "Solve_Succeeded"
+    assert np.all(np.hypot(*res["u"]) <= u_max * (1 + 1e-6))
+    # the prediction is the plant's own rollout under the optimal voltages
+    u_full = np.c_[res["u"].T, np.full(8, 600.0)]
+    sim = rk4_zoh(plant.f, np.zeros((1, 2)), u_full[None], TS, 2)[0]
+    assert rel(res["x"].T, sim) <= 1e-8
+    assert np.linalg.norm(sim[-1] - ref) < 0.7 * np.linalg.norm(ref)
+
+    model, pm = exported_icndm
+    res = ex.solve_tracking(pm.discrete(TS), np.array([20.0, -30.0]), ref, 600.0, n_horizon=5)
+    assert res["status"] == "Solve_Succeeded"
+    assert np.all(np.hypot(*res["u"]) <= u_max * (1 + 1e-6))
+    rollout = _torch_rollout(model, [20.0, -30.0], res["u"].T, 600.0, 1)
+    assert rel(res["x"].T, rollout) <= 1e-8  # equality constraints solved to IPOPT's tolerance
+
+
+def test_example_do_mpc_with_exported_icndm(exported_icndm):
+    pytest.importorskip("do_mpc")
+    ex = _example("do_mpc_tracking")
+    u_max = 300.0 / np.sqrt(3.0)
+    model, pm = exported_icndm
+    x0, ref = np.array([20.0, -30.0]), np.array([-50.0, 150.0])
+    res = ex.closed_loop(pm.discrete(TS), TS, x0, ref, 600.0, steps=3, n_horizon=5)
+    assert np.all(np.hypot(*res["u"].T) <= u_max * (1 + 1e-6))
+    # do-mpc's simulator steps the exported model: exactly the torch ICNDM's RK4 step
+    assert rel(res["x"], _torch_rollout(model, x0, res["u"], 600.0, 1)) <= TOL
+
+    plant = PMSMNominal()
+    res = ex.closed_loop(to_casadi(plant).discrete(TS, substeps=2), TS, np.zeros(2), ref, 600.0,
+                         steps=6, n_horizon=8)
+    u_full = np.c_[res["u"], np.full(6, 600.0)]
+    assert rel(res["x"], rk4_zoh(plant.f, np.zeros((1, 2)), u_full[None], TS, 2)[0]) <= TOL
+    assert np.linalg.norm(res["x"][-1] - ref) < 0.8 * np.linalg.norm(ref)

@@ -8,7 +8,7 @@ import scipy.linalg
 import torch
 
 from icndm_mpc.errors import ConfigError, ShapeError
-from icndm_mpc.nn import MODEL_TYPES, ICNDM
+from icndm_mpc.nn import ICNDM, MODEL_TYPES
 
 torch.set_num_threads(1)
 

@@ -205,3 +205,26 @@ def test_closed_loop_is_deterministic_per_seed(nominal_model):
     np.testing.assert_array_equal(a.i_meas, b.i_meas)
     assert not np.array_equal(a.v_cmd, c.v_cmd)
     assert set(a.status) == {"ok"}
+
+
+def test_solver_error_ends_a_closed_loop_run(nominal_model):
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=5, max_failures=3), U_MAX, I_MAX)
+    T = 10
+    refs, speed = np.tile([-20.0, 60.0], (T, 1)), np.full(T, W_NOM)
+    ctrl.fail_next(10)
+    res = closed_loop(PMSMNominal(), ctrl, refs, speed,
+                      SimSettings(progress=False, stop_on_error=False))
+    assert res.n_steps == 2 and list(res.status) == ["fallback", "fallback"]
+    assert "SolverError" not in res.error and "3" in res.error
+    np.testing.assert_array_equal(res.v_cmd, np.zeros((2, 2)))  # no plan: hold zero volts
+
+
+def test_offset_free_without_delay(nominal_model):
+    """No computation delay, no compensation: the estimator uses the command just applied."""
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, solver="sqpmethod",
+                                            delay_compensation=False), U_MAX, I_MAX)
+    plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=0)
+    ref = np.array([-60.0, 90.0])
+    ys, _, acts = run(ctrl, plant, ref, W_NOM, 200)
+    assert np.max(np.abs(ys[-20:] - ref)) < 1e-3
+    np.testing.assert_array_equal(acts[5].info["x0"], ys[4])  # x0 is the measurement itself

@@ -51,7 +51,8 @@ def rti(model, codegen_dir, **kw):
 def test_toml_file_loads_and_bad_values_are_rejected():
     assert load_settings(RTISettings, ROOT / "controllers" / "rti.toml") == RTISettings()
     for kw in ({"polygon_sides": 3}, {"sqp_iterations": -1}, {"linearization": "jax"},
-               {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"}):
+               {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"},
+               {"polygon_sides": 15}):
         with pytest.raises(ConfigError):
             RTISettings(**kw)
 
@@ -108,7 +109,8 @@ def test_rti_tracks_without_offset_and_stays_in_the_polygon(nominal_model, codeg
     assert np.max(np.abs(ys[100:150] - ref)) < 1e-3
     assert norms.max() <= U_MAX + 1e-9
     h = np.cos(np.pi / ctrl.settings.polygon_sides) * U_MAX
-    assert np.all(norms[170:] > h - 1e-2)  # saturated on the polygon
+    # saturated on the polygon, to the QP tolerance (scaled by u_max)
+    assert np.all(norms[170:] > h - 2 * ctrl.settings.osqp_eps_abs * U_MAX)
 
 
 def test_nan_measurement_raises(nominal_model, codegen_dir):
@@ -126,7 +128,10 @@ def test_injected_failure_fallbacks_then_solver_error(nominal_model, codegen_dir
     for k in (1, 2):
         a = ctrl.step(y, ref, w)
         assert a.status == "fallback"
-        np.testing.assert_array_equal(a.u, plan[k])
+        # the shifted plan, through the controller's guard onto the circle (the QP meets the
+        # polygon only to its tolerance)
+        want = plan[k] * min(1.0, U_MAX / np.linalg.norm(plan[k]))
+        np.testing.assert_allclose(a.u, want, rtol=1e-15, atol=0)
     with pytest.raises(SolverError):
         ctrl.step(y, ref, w)
 
@@ -145,3 +150,26 @@ def test_closed_loop_is_deterministic_per_seed(truth_model, codegen_dir):
     np.testing.assert_array_equal(a.v_cmd, b.v_cmd)
     np.testing.assert_array_equal(a.iterations, b.iterations)
     assert not np.array_equal(a.v_cmd, c.v_cmd)
+
+
+def test_fewer_linearisation_points(nominal_model, truth_model, codegen_dir):
+    """The nominal model is affine in (x, u) at a fixed speed: one point gives the same QP."""
+    kw = {"horizon": 8, "osqp_eps_abs": 1e-10, "osqp_eps_rel": 1e-10, "osqp_max_iter": 100000,
+          "move_weights": (1e-2, 1e-2)}
+    # inside the polygon (as in the convergence test), where the model shapes the plan
+    y, ref, w = np.array([-40.0, 150.0]), np.array([-45.0, 160.0]), np.array([400.0])
+
+    def third(model, **extra):
+        ctrl = rti(model, codegen_dir, **kw, **extra)
+        for _ in range(3):  # the first step linearises at a constant (cold) trajectory
+            a = ctrl.step(y, ref, w)
+        return a.u
+
+    np.testing.assert_allclose(third(nominal_model, linearization_points=1),
+                               third(nominal_model), rtol=0, atol=1e-6)
+    # the saturating model is not affine: one point changes the plan, a little
+    u_all = third(truth_model)
+    diff = np.linalg.norm(third(truth_model, linearization_points=1) - u_all)
+    assert 1e-4 < diff < 0.1 * np.linalg.norm(u_all)
+    with pytest.raises(ConfigError, match="linearization_points"):
+        rti(nominal_model, codegen_dir, horizon=4, linearization_points=5)

@@ -11,6 +11,8 @@ the *measured* current to the reference: no offset, whatever the (constant) mode
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from icndm_mpc._validate import as_array, positive
@@ -25,7 +27,7 @@ def _ok(v: object, n: int) -> bool:
         type(v) is np.ndarray
         and v.shape == (n,)
         and v.dtype == np.float64
-        and bool(np.isfinite(v).all())
+        and all(map(math.isfinite, v.tolist()))
     )
 
 
@@ -86,5 +88,5 @@ class DisturbanceEstimator:
         n = self.n_states
         y = measured if _ok(measured, n) else as_array(measured, "measured", (n,))
         p = predicted if _ok(predicted, n) else as_array(predicted, "predicted", (n,))
-        self._d = (1.0 - self.gain) * self._d + self.gain * (y - p)
+        self._d += self.gain * (y - p - self._d)  # = (1 - a) d + a (y - p)
         return self._d.copy()

@@ -30,7 +30,7 @@ from icndm_mpc.control.base import Action, Controller
 from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
-__all__ = ["NMPCSettings", "NMPC", "NMPC_SOLVERS"]
+__all__ = ["NMPCSettings", "NMPC", "NMPC_SOLVERS", "MPCBase"]
 
 #: Solvers the NMPC accepts: interior point (ipopt) or CasADi's SQP with the qrqp QP solver.
 NMPC_SOLVERS = ("ipopt", "sqpmethod")
@@ -56,13 +56,10 @@ def _check_weights(value: Any, name: str) -> tuple[float, ...]:
 
 def _vec(value: Any, name: str, n: int) -> np.ndarray:
     """``as_array(value, name, (n,))`` with a fast path for float64 vectors (hot loop)."""
-    if (
-        type(value) is np.ndarray
-        and value.shape == (n,)
-        and value.dtype == np.float64
-        and np.isfinite(value).all()
-    ):
-        return value.copy()  # callers may reuse their buffer
+    if type(value) is np.ndarray and value.shape == (n,) and value.dtype == np.float64:
+        items = value.tolist()  # per-element math.isfinite beats numpy for n = 1..3
+        if all(map(math.isfinite, items)):
+            return np.array(items)  # a copy: callers may reuse their buffer
     return as_array(value, name, (n,))
 
 
@@ -133,7 +130,7 @@ class MPCBase(Controller):
     """Bookkeeping shared by the NMPC and the RTI: checks, delay, disturbance, fallback.
 
     Subclasses implement :meth:`_solve` (one optimisation from a given initial state) and may
-    override :meth:`_predict_pair` (two one-step predictions of the model without disturbance).
+    override :meth:`_predict` (the model's one-step prediction, without the disturbance).
 
     Fallback: when :meth:`_solve` fails or returns non-finite values, the controller applies the
     next input of the previous plan (shifted once per failed step; the last command once the plan
@@ -174,7 +171,6 @@ class MPCBase(Controller):
             )
         self.N = settings.horizon
         self.F = model.discrete(settings.ts, substeps=settings.substeps)
-        self._F2 = self.F.map(2)
         self.estimator = DisturbanceEstimator(
             self.nx, settings.disturbance_gain, settings.disturbance_estimator
         )
@@ -188,6 +184,7 @@ class MPCBase(Controller):
         self._u_last = np.zeros(self.nu)  # command issued at the previous sample
         self._u_applied = np.zeros(self.nu)  # input the plant applies on [t_k, t_k+1)
         self._y_prev: np.ndarray | None = None
+        self._pred_next = np.zeros(self.nx)  # F(y_k, [u applied on [t_k, t_k+1), w_k])
         self._w_prev: np.ndarray | None = None
         self._plan: np.ndarray | None = None  # (N, nu) physical inputs of the last solve
         self._plan_pos = 0  # index of the plan entry applied last
@@ -195,7 +192,10 @@ class MPCBase(Controller):
         self._reset_solver()
 
     def fail_next(self, n: int = 1) -> None:
-        """Test hook: treat the next ``n`` solves as failed (the solver is not called)."""
+        """Test hook: treat the next ``n`` solves as failed (the solver is not called).
+
+        The count survives :meth:`reset`, so it can be armed before a ``closed_loop`` run.
+        """
         self._inject = _check_int(n, "n", 0)
 
     # ----------------------------------------------------------- subclasses
@@ -208,12 +208,9 @@ class MPCBase(Controller):
         """Return ``(plan (N, nu) physical or None on failure, iterations, info)``."""
         raise NotImplementedError
 
-    def _predict_pair(
-        self, xa: np.ndarray, ua: np.ndarray, xb: np.ndarray, ub: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Two one-step predictions ``F(xa, ua)``, ``F(xb, ub)`` (full inputs) in one call."""
-        out = np.asarray(self._F2(np.column_stack([xa, xb]), np.column_stack([ua, ub])))
-        return out[:, 0], out[:, 1]
+    def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """One step of the model without disturbance, ``F(x, [u, w])``."""
+        return np.asarray(self.F(x, np.concatenate([u, w]))).ravel()
 
     # ------------------------------------------------------------------ step
     def step(
@@ -247,20 +244,22 @@ class MPCBase(Controller):
         ref = _vec(reference, "reference", self.nx)
         w = _vec(exogenous, "exogenous", self.ne)
         s = self.settings
-        need_dist = self.estimator.enabled and self._y_prev is not None
-        if need_dist or s.delay_compensation:
-            # Both one-step predictions in one model call (what the overhead is made of).
-            xa = self._y_prev if self._y_prev is not None else y
-            wa = self._w_prev if self._w_prev is not None else w
-            pred_prev, pred_now = self._predict_pair(
-                xa, np.concatenate([self._u_applied, wa]), y, np.concatenate([self._u_last, w])
-            )
+        est = self.estimator
+        need_dist = est.enabled and self._y_prev is not None
+        if s.delay_compensation:
+            # With a one-step computation delay the command computed now acts from t_{k+1}:
+            # start the horizon at the prediction of x_{k+1}; the plant applies u_last on
+            # [t_k, t_{k+1}). The same prediction is the estimator's at the next sample.
             if need_dist:
-                self.estimator.update(y, pred_prev)
-        d = self.estimator.value
-        # With a one-step computation delay, the command computed now acts from t_{k+1}:
-        # start the horizon at the predicted x_{k+1} (the plant applies u_last meanwhile).
-        x0 = pred_now + d if s.delay_compensation else y
+                est.update(y, self._pred_next)
+            pred_now = self._predict(y, self._u_last, w)
+            d = est.value
+            x0 = pred_now + d
+        else:
+            if need_dist:
+                est.update(y, self._predict(self._y_prev, self._u_applied, self._w_prev))
+            d = est.value
+            x0 = y
         if self._inject > 0:
             self._inject -= 1
             plan, iters, info = None, 0, {"message": "injected failure (fail_next)"}
@@ -290,6 +289,8 @@ class MPCBase(Controller):
         norm = math.sqrt(float(u @ u))
         if norm > self.u_max:
             u *= self.u_max / norm
+        if s.delay_compensation:
+            self._pred_next = pred_now
         self._u_applied = self._u_last if s.delay_compensation else u
         self._u_last = u
         self._y_prev, self._w_prev = y, w

@@ -3,16 +3,23 @@
 Same problem as :mod:`icndm_mpc.control.mpc` (read its module docstring), with three changes:
 
 * the dynamics are linearised along the shifted previous solution with ONE batched call of
-  ``FJ.map(N)`` (compiled C through ``ctypes`` by default, or the CasADi Function);
+  ``FJ.map(K)``: at every step (``K = N``, the default) or, to save Jacobians of an expensive
+  model, at ``K = linearization_points`` steps, each step using the last point at or before
+  it (then the SQP fixed point is that of the piecewise-linearised model);
 * the voltage circle becomes the inscribed regular polygon with ``polygon_sides`` sides
-  (vertices on the circle), so every plan is feasible for the inverter;
+  (vertices on the circle; opposite facets share one two-sided row);
 * the soft current limit ``|x|^2 <= i_max^2 (1 + s)`` is linearised at the same trajectory.
 
-The QP (Gauss-Newton Hessian = the exact cost Hessian, which is constant) is set up in ``osqp``
-once at construction with every structurally non-zero entry present, so that each step only calls
-``update(q=, l=, u=, Ax=)``, ``warm_start`` and ``solve``. With ``sqp_iterations > 0`` the model
-is relinearised around the new solution and the QP solved again (full SQP steps); the fixed point
-is a KKT point of the NMPC problem with the polygon in place of the circle.
+The sparse QP over ``z = [U, X, S]`` (Gauss-Newton Hessian = the exact cost Hessian, constant)
+is set up in ``osqp`` once at construction with every structurally non-zero entry present and a
+static Ruiz scaling (OSQP's own scaling would be recomputed at every matrix update). Per sample,
+one CasADi Function -- generated C called through ``ctypes`` by default -- returns the warm start
+(the previous solution shifted by one step) and, linearised along it, the QP values ``Ax``,
+``l``, ``u``, ``q`` in OSQP's order; Python only passes them to ``update``, ``warm_start`` and
+``solve``. With ``sqp_iterations > 0`` the model is relinearised around the new solution and the
+QP solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
+polygon in place of the circle. ADMM meets the polygon only to its tolerance, so the applied
+command is projected onto the circle (the same guard as the NMPC's).
 """
 
 from __future__ import annotations
@@ -69,18 +76,23 @@ class RTISettings:
     max_failures: int = 5
     sqp_iterations: int = 0
     polygon_sides: int = 16
-    osqp_eps_abs: float = 1e-4
-    osqp_eps_rel: float = 1e-4
+    osqp_eps_abs: float = 1e-3
+    osqp_eps_rel: float = 1e-3
     osqp_max_iter: int = 200
     osqp_polishing: bool = False
     osqp_check_termination: int = 5
+    osqp_check_dualgap: bool = False
     linearization: str = "c"
+    linearization_points: int = 0
     codegen_dir: str = ""
 
     def __post_init__(self) -> None:
         _validate_common(self)
         _check_int(self.sqp_iterations, "sqp_iterations", 0)
         _check_int(self.polygon_sides, "polygon_sides", 4)
+        if self.polygon_sides % 2:
+            # even: opposite facets share one two-sided row (half the rows of the QP)
+            raise ConfigError(f"polygon_sides: expected an even number, got {self.polygon_sides}")
         positive(self.osqp_eps_abs, "osqp_eps_abs", allow_zero=True)
         positive(self.osqp_eps_rel, "osqp_eps_rel", allow_zero=True)
         if self.osqp_eps_abs == 0 and self.osqp_eps_rel == 0:
@@ -88,6 +100,8 @@ class RTISettings:
         _check_int(self.osqp_max_iter, "osqp_max_iter", 1)
         _check_bool(self.osqp_polishing, "osqp_polishing")
         _check_int(self.osqp_check_termination, "osqp_check_termination", 1)
+        _check_bool(self.osqp_check_dualgap, "osqp_check_dualgap")
+        _check_int(self.linearization_points, "linearization_points", 0)
         if self.linearization not in LINEARIZATIONS:
             raise ConfigError(
                 f"linearization: expected one of {LINEARIZATIONS}, got {self.linearization!r}"
@@ -207,8 +221,10 @@ class RTIController(MPCBase):
 
     Notes
     -----
-    ``timings`` (dict of lists, seconds) records per step the linearisation, the QP (update,
-    warm start, solve) and the total, for the step-time benchmark.
+    ``timings`` (dict of lists, seconds) records per step the QP data (linearisation and
+    assembly), the QP (update, warm start, solve) and the total of the solve; ``qp_status`` the
+    OSQP status per step (1 solved, 7 iteration limit: its iterate is still used). Both are
+    cleared by :meth:`reset`.
     """
 
     name = "rti"
@@ -229,6 +245,12 @@ class RTIController(MPCBase):
     def _build(self) -> None:
         s, N, nx, nu, ne = self.settings, self.N, self.nx, self.nu, self.ne
         m_in = int(self.model.n_inputs)
+        if s.linearization_points > N:
+            raise ConfigError(
+                f"linearization_points: expected at most horizon = {N}, "
+                f"got {s.linearization_points}"
+            )
+        self.n_lin = s.linearization_points or N
         im, um = self.i_max, self.u_max
         nU, nX = nu * N, nx * N
         self.nz = nz = nU + nX + N
@@ -292,8 +314,10 @@ class RTIController(MPCBase):
                 for j in range(nu):
                     dyn_b.append((add(r + i, iU(k, j), 0.0), k, i, j))
             r += nx
-        M = s.polygon_sides
-        ang = 2 * np.pi * np.arange(M) / M
+        # Regular polygon with vertices on the unit circle: facet normals at 2 pi j / sides,
+        # facet distance cos(pi / sides); opposite facets form one row -h <= n_j.u <= h.
+        M = s.polygon_sides // 2
+        ang = 2 * np.pi * np.arange(M) / s.polygon_sides
         normals = np.column_stack([np.cos(ang), np.sin(ang)])
         for k in range(N):
             for j in range(M):
@@ -332,15 +356,19 @@ class RTIController(MPCBase):
         da = np.array(dyn_a, dtype=np.int64)
         db = np.array(dyn_b, dtype=np.int64)
         dc = np.array(cur, dtype=np.int64)
-        # Sources in column-major buffers: A (nx, nx N), B (nx, m N), xtraj (nx, N).
-        Sa = selector(dyn_a, (da[:, 1] * nx + da[:, 3]) * nx + da[:, 2], nx * nx * N, -1.0)
-        Sb = selector(dyn_b, (db[:, 1] * m_in + db[:, 3]) * nx + db[:, 2], nx * m_in * N,
+        # Linearisation points: K of the N steps; step k uses the last point at or before it.
+        K = self.n_lin
+        idx = [(p * N) // K for p in range(K)]
+        pt = np.array([max(p for p in range(K) if idx[p] <= k) for k in range(N)])
+        # Sources in column-major buffers: A (nx, nx K), B (nx, m K), xtraj (nx, N).
+        Sa = selector(dyn_a, (pt[da[:, 1]] * nx + da[:, 3]) * nx + da[:, 2], nx * nx * K, -1.0)
+        Sb = selector(dyn_b, (pt[db[:, 1]] * m_in + db[:, 3]) * nx + db[:, 2], nx * m_in * K,
                       -um / im)
         Sc = selector(cur, (dc[:, 1] - 1) * nx + dc[:, 2], nx * N, 2.0 / im)
         base_csc = np.asarray(base)[order]
 
-        # --- symbolic QP data: one Function = one batched FJ.map(N) call plus the assembly.
-        FJm = self.model.jacobians(s.ts, substeps=s.substeps).map(N)
+        # --- symbolic QP data: one Function = one batched FJ.map(K) call plus the assembly.
+        FJm = self.model.jacobians(s.ts, substeps=s.substeps).map(K)
         x0 = ca.MX.sym("x0", nx)
         xt = ca.MX.sym("xtraj", nx, N)
         ub = ca.MX.sym("ubar", nu, N)
@@ -349,20 +377,26 @@ class RTIController(MPCBase):
         ref = ca.MX.sym("ref", nx)
         up = ca.MX.sym("u_prev", nu)
         xbar = ca.horzcat(x0, xt[:, : N - 1])
-        Fb, Ab, Bb = FJm(xbar, ca.vertcat(ub, ca.repmat(w, 1, N)))
+        xl, ul = xbar[:, idx], ub[:, idx]
+        Fb, Ab, Bb = FJm(xl, ca.vertcat(ul, ca.repmat(w, 1, K)))
         ax = ca.DM(base_csc) + ca.mtimes(Sa, ca.vec(Ab)) + ca.mtimes(Sb, ca.vec(Bb)) \
             + ca.mtimes(Sc, ca.vec(xt))
         cs = []
         for k in range(N):
-            ck = Fb[:, k] + d - ca.mtimes(Bb[:, k * m_in : k * m_in + nu], ub[:, k])
-            if k > 0:
-                ck = ck - ca.mtimes(Ab[:, k * nx : (k + 1) * nx], xbar[:, k])
+            # x_{k+1} = Fb_p + A_p (x_k - xl_p) + B_p (u_k - ul_p) + d, p = pt[k]; the
+            # x_0 = x0 term is a constant, x_k (k >= 1) a variable.
+            p = int(pt[k])
+            Ap = Ab[:, p * nx : (p + 1) * nx]
+            Bp = Bb[:, p * m_in : p * m_in + nu]
+            ck = Fb[:, p] + d - ca.mtimes(Ap, xl[:, p]) - ca.mtimes(Bp, ul[:, p])
+            if k == 0:
+                ck = ck + ca.mtimes(Ap, x0)
             cs.append(ck / im)
         c_dyn = ca.vertcat(*cs)
         cur_up = 1.0 + ca.sum1((xt / im) ** 2).T
         big = 1e30  # OSQP's infinity
-        h = float(np.cos(np.pi / M))  # inscribed polygon: facets at cos(pi/M) u_max
-        l_const_poly = np.full(N * M, -big)
+        h = float(np.cos(np.pi / s.polygon_sides))  # facets at cos(pi / sides) u_max
+        l_const_poly = np.full(N * M, -h)
         u_const_poly = np.full(N * M, h)
         q_expr = ca.DM(q0) + ca.mtimes(ca.DM(Qr), ref) + ca.mtimes(ca.DM(Qu), up)
         raw = ca.Function(
@@ -380,24 +414,58 @@ class RTIController(MPCBase):
         # (tocoo of a sorted CSC keeps the CSC order)
         Ed, Ep = Ec[: nx * N], Ec[nx * N : nx * N + N * M]
         Ei, Es = Ec[nx * N + N * M : nx * N + N * M + N], Ec[nx * N + N * M + N :]
-        l_expr = ca.vertcat(ca.DM(Ed) * c_dyn, ca.DM(l_const_poly), ca.DM(np.full(N, -big)),
+        l_expr = ca.vertcat(ca.DM(Ed) * c_dyn, ca.DM(l_const_poly * Ep),
+                            ca.DM(np.full(N, -big)),
                             ca.DM(np.zeros(N)))
         u_expr = ca.vertcat(ca.DM(Ed) * c_dyn, ca.DM(u_const_poly * Ep),
                             ca.DM(Ei) * cur_up, ca.DM(np.full(N, big)))
         del Es
-        qpd = ca.Function(
-            "qpdata", [x0, xt, ub, w, d, ref, up],
+        phys = ca.Function(
+            "qp_phys", [x0, xt, ub, w, d, ref, up],
             [ca.DM(sA) * ax, l_expr, u_expr, ca.DM(cost * Dz) * q_expr],
-            ["x0", "xtraj", "ubar", "w", "d", "ref", "u_prev"], ["Ax", "l", "u", "q"],
+        )
+
+        # --- the per-sample entry point: the warm start (shifted previous solution, in the
+        # solver's scaled variables) and the linearisation along it, in one call.
+        def shift(blocks: list[tuple[int, int]], scale: np.ndarray) -> ca.DM:
+            idx, off = [], 0
+            for n, size in blocks:
+                b = np.arange(off, off + n * size).reshape(n, size)
+                idx.append(np.vstack([b[1:], b[-1:]]).ravel())
+                off += n * size
+            src = np.concatenate(idx)
+            k = src.size
+            return ca.DM(sp.csc_matrix((scale[src] / scale, (np.arange(k), src)), shape=(k, k)))
+
+        Tz = shift([(N, nu), (N, nx), (N, 1)], Dz)
+        Ty = shift([(N, nx), (N, M), (N, 1), (N, 1)], Ec)
+        zp = ca.MX.sym("z_prev", nz)
+        yp = ca.MX.sym("y_prev", m)
+        mode = ca.MX.sym("mode")  # 0: cold, 1: new sample (shift), 2: SQP iteration (as is)
+        z_cold = ca.vertcat(ca.repmat(up / um, N, 1), ca.repmat(x0 / im, N, 1),
+                            ca.DM.zeros(N)) / ca.DM(Dz)
+        z_lin = ca.if_else(mode == 0, z_cold, ca.if_else(mode == 1, ca.mtimes(Tz, zp), zp))
+        y_ws = ca.if_else(mode == 1, ca.mtimes(Ty, yp),
+                          ca.if_else(mode == 0, ca.DM.zeros(m), yp))
+        zph = ca.DM(Dz) * z_lin
+        ub_lin = ca.reshape(zph[:nU], nu, N) * um
+        xt_lin = ca.reshape(zph[nU : nU + nX], nx, N) * im
+        qp_out = phys(x0, xt_lin, ub_lin, w, d, ref, up)
+        qpd = ca.Function(
+            "qpdata", [x0, zp, yp, w, d, ref, up, mode], [*qp_out, z_lin, y_ws],
+            ["x0", "z_prev", "y_prev", "w", "d", "ref", "u_prev", "mode"],
+            ["Ax", "l", "u", "q", "z_ws", "y_ws"],
         )
         if s.linearization == "c":
             cdir = Path(s.codegen_dir) if s.codegen_dir else _default_codegen_dir()
             self._cqp = CompiledFunction(qpd, cdir)
-            self._cf2 = CompiledFunction(self.F.map(2), cdir)
+            self._cf = CompiledFunction(self.F, cdir)
         else:
             self._qpd = qpd.expand() if _expandable(qpd) else qpd
         Ps = sp.csc_matrix(np.triu(cost * (Dz[:, None] * P * Dz[None, :])))
-        Ax0, l0, u0, qs0 = (np.asarray(v).ravel() for v in qpd(*zero))
+        zero = [np.zeros(nx), np.zeros(nz), np.zeros(m), np.zeros(ne), np.zeros(nx),
+                np.zeros(nx), np.zeros(nu), 0.0]
+        Ax0, l0, u0, qs0 = (np.asarray(v).ravel() for v in qpd(*zero)[:4])
         self._setup_args = (
             Ps, qs0, sp.csc_matrix((Ax0, A.indices, A.indptr), shape=(m, nz)), l0, u0,
             {
@@ -408,6 +476,7 @@ class RTIController(MPCBase):
                 "polishing": s.osqp_polishing,
                 "warm_starting": True,
                 "check_termination": s.osqp_check_termination,
+                "check_dualgap": s.osqp_check_dualgap,
                 "scaling": 0,  # scaled once above
                 # A fixed interval: the default (0) adapts rho on wall-clock time, which would
                 # make closed-loop runs depend on machine load.
@@ -415,19 +484,6 @@ class RTIController(MPCBase):
             },
         )
         self._new_qp()
-
-        def shift(blocks: list[tuple[int, int]]) -> np.ndarray:
-            idx, off = [], 0
-            for n, size in blocks:
-                b = np.arange(off, off + n * size).reshape(n, size)
-                idx.append(np.vstack([b[1:], b[-1:]]).ravel())
-                off += n * size
-            return np.concatenate(idx)
-
-        self._zshift = shift([(N, nu), (N, nx), (N, 1)])
-        self._yshift = shift([(N, nx), (N, M), (N, 1), (N, 1)])
-        self._zratio = Dz[self._zshift] / Dz
-        self._yratio = Ec[self._yshift] / Ec
 
     def _new_qp(self) -> None:
         """(Re)create the OSQP workspace: a reset run must not inherit an adapted rho."""
@@ -444,36 +500,45 @@ class RTIController(MPCBase):
         self._zs: np.ndarray | None = None  # scaled primal of the last QP
         self._ys: np.ndarray | None = None  # scaled dual of the last QP
         self.timings: dict[str, list[float]] = {"linearize": [], "qp": [], "total": []}
+        self.qp_status: list[int] = []  # OSQP status per sample (1 solved, 7 max-iter, ...)
 
     # ------------------------------------------------------------------ pieces
-    def _predict_pair(
-        self, xa: np.ndarray, ua: np.ndarray, xb: np.ndarray, ub: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         if self.settings.linearization != "c":
-            return super()._predict_pair(xa, ua, xb, ub)
-        xin, uin = self._cf2.inputs
-        xin[:, 0], xin[:, 1], uin[:, 0], uin[:, 1] = xa, xb, ua, ub
-        self._cf2()
-        out = self._cf2.outputs[0]
-        return out[:, 0].copy(), out[:, 1].copy()
+            return super()._predict(x, u, w)
+        xin, uin = self._cf.inputs
+        xin[:, 0] = x
+        uin[: self.nu, 0] = u
+        uin[self.nu :, 0] = w
+        self._cf()
+        return self._cf.outputs[0][:, 0].copy()
 
     def _qp_data(
-        self, x0: np.ndarray, xtraj: np.ndarray, ubar: np.ndarray, w: np.ndarray,
-        d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray,
+        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
+        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
     ) -> tuple[np.ndarray, ...]:
-        """Linearise at ``x_k = [x0, xtraj[:, :-1]]``, ``u_k = ubar``: scaled (Ax, l, u, q)."""
+        """Warm start and QP data in one call: scaled ``(Ax, l, u, q, z_ws, y_ws)``.
+
+        ``mode`` 0: cold start from ``x0`` and ``u_prev``; 1: a new sample, shift the previous
+        solution ``z_prev``, ``y_prev`` one step; 2: an extra SQP iteration, linearise at
+        ``z_prev`` as it is.
+        """
         if self.settings.linearization == "c":
             ins = self._cqp.inputs
             ins[0][:, 0] = x0
-            ins[1][:] = xtraj
-            ins[2][:] = ubar
+            if z_prev is not None:
+                ins[1][:, 0] = z_prev
+                ins[2][:, 0] = y_prev
             ins[3][:, 0] = w
             ins[4][:, 0] = d
             ins[5][:, 0] = ref
             ins[6][:, 0] = u_prev
+            ins[7][0, 0] = mode
             self._cqp()
-            return tuple(o.ravel(order="F") for o in self._cqp.outputs)
-        out = self._qpd(x0, xtraj, ubar, w, d, ref, u_prev)
+            return tuple(o[:, 0] for o in self._cqp.outputs)
+        zp = np.zeros(self.nz) if z_prev is None else z_prev
+        yp = np.zeros(self.n_con) if y_prev is None else y_prev
+        out = self._qpd(x0, zp, yp, w, d, ref, u_prev, float(mode))
         return tuple(np.asarray(o).ravel() for o in out)
 
     def _qp_solve(
@@ -503,52 +568,44 @@ class RTIController(MPCBase):
     def _solve(
         self, x0: np.ndarray, u_prev: np.ndarray, w: np.ndarray, ref: np.ndarray, d: np.ndarray
     ) -> tuple[np.ndarray | None, int, dict[str, Any]]:
-        t0 = time.perf_counter()
-        N, nx, nu = self.N, self.nx, self.nu
-        nU, nX = nu * N, nx * N
-        im, um, Dz = self.i_max, self.u_max, self._Dz
-        if self._zs is None:
-            z = np.concatenate([np.tile(u_prev / um, N), np.tile(x0 / im, N), np.zeros(N)])
-            zs0: np.ndarray | None = z / Dz
-            ys0: np.ndarray | None = np.zeros(self.n_con)
-        else:
-            zs0 = self._zs[self._zshift] * self._zratio
-            ys0 = self._ys[self._yshift] * self._yratio
-            z = zs0 * Dz
-        ubar = z[:nU].reshape(N, nu).T * um
-        xtraj = z[nU : nU + nX].reshape(N, nx).T * im
+        pc = time.perf_counter
+        t0 = pc()
+        zs, ys = self._zs, self._ys
+        mode = 0 if zs is None else 1
         t_lin = t_qp = 0.0
         iters = status = 0
-        zs = ys = None
         for it in range(self.settings.sqp_iterations + 1):
-            t1 = time.perf_counter()
-            ax, lo, up, q = self._qp_data(x0, xtraj, ubar, w, d, ref, u_prev)
-            t2 = time.perf_counter()
-            # Later SQP iterations: same q, OSQP's own warm start (the last iterate).
+            t1 = pc()
+            ax, lo, up, q, z_ws, y_ws = self._qp_data(x0, zs, ys, w, d, ref, u_prev, mode)
+            t2 = pc()
+            # Later SQP iterations: q is unchanged and OSQP continues from its last iterate.
             status, n_it, zs, ys = self._qp_solve(
-                ax, lo, up, q if it == 0 else None, zs0 if it == 0 else None,
-                ys0 if it == 0 else None,
+                ax, lo, up, q if it == 0 else None, z_ws if it == 0 else None,
+                y_ws if it == 0 else None,
             )
-            t3 = time.perf_counter()
             t_lin += t2 - t1
-            t_qp += t3 - t2
+            t_qp += pc() - t2
             iters += n_it
-            if status not in _OSQP_USABLE or not np.all(np.isfinite(zs)):
+            mode = 2
+            if status not in _OSQP_USABLE:
                 break
-            z = zs * Dz
-            ubar = z[:nU].reshape(N, nu).T * um
-            xtraj = z[nU : nU + nX].reshape(N, nx).T * im
+        timings = self.timings
+        timings["linearize"].append(t_lin)
+        timings["qp"].append(t_qp)
+        self.qp_status.append(status)
         info: dict[str, Any] = {"qp_status": status}
-        self.timings["linearize"].append(t_lin)
-        self.timings["qp"].append(t_qp)
-        self.timings["total"].append(time.perf_counter() - t0)
-        if status not in _OSQP_USABLE or zs is None or not np.all(np.isfinite(zs)):
+        if status not in _OSQP_USABLE or not np.isfinite(zs).all():
             info["message"] = f"osqp status {status}"
+            timings["total"].append(pc() - t0)
             return None, iters, info
         self._zs, self._ys = zs, ys
+        z = zs * self._Dz
+        nU = self.nu * self.N
+        plan = (z[:nU] * self.u_max).reshape(self.N, self.nu)
         info["message"] = "ok" if status == 1 else f"osqp status {status}"
-        info["x_pred"] = xtraj.T.copy()
-        return ubar.T.copy(), iters, info
+        info["x_pred"] = (z[nU : nU + self.nx * self.N] * self.i_max).reshape(self.N, self.nx)
+        timings["total"].append(pc() - t0)
+        return plan, iters, info
 
 
 def _expandable(f: ca.Function) -> bool:
