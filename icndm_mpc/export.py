@@ -523,6 +523,21 @@ class PredictionModel:
                 )
             f = des.unpack() if card["main"] == "F" else main
             metric = des.unpack() if card.get("has_metric") else None
+            skip = {
+                "state_names", "input_names", "state_units", "input_units", "n_states",
+                "n_inputs", "n_exogenous", "has_metric", "symbolic", "model_hash",
+                "casadi_version", "format", "format_version", "main", "ts", "method", "substeps",
+            }
+            model = cls(
+                f,
+                state_names=card["state_names"],
+                input_names=card["input_names"],
+                state_units=card["state_units"],
+                input_units=card["input_units"],
+                n_exogenous=card["n_exogenous"],
+                metric=metric,
+                card={k: v for k, v in card.items() if k not in skip},
+            )
         except ModelFileError:
             raise
         except (RuntimeError, ValueError, KeyError, TypeError, MemoryError) as exc:
@@ -530,27 +545,7 @@ class PredictionModel:
                 f"{path}: expected a file written by PredictionModel.save, could not read it: "
                 f"{str(exc).splitlines()[-1] if str(exc) else type(exc).__name__}"
             ) from exc
-        extra = {
-            k: v
-            for k, v in card.items()
-            if k
-            not in {
-                "state_names", "input_names", "state_units", "input_units", "n_states",
-                "n_inputs", "n_exogenous", "has_metric", "symbolic", "model_hash",
-                "casadi_version", "format", "format_version", "main",
-            }
-        }
-        model = cls(
-            f,
-            state_names=card["state_names"],
-            input_names=card["input_names"],
-            state_units=card["state_units"],
-            input_units=card["input_units"],
-            n_exogenous=card["n_exogenous"],
-            metric=metric,
-            card=extra,
-        )
-        if card["main"] == "F":
+        if card["main"] == "F" and all(k in card for k in ("ts", "method", "substeps")):
             key = ("F", float(card["ts"]), card["method"], int(card["substeps"]), False)
             model._cache[key] = main
         return model
