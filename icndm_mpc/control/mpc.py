@@ -114,7 +114,7 @@ class NMPCSettings:
     disturbance_estimator: bool = True
     disturbance_gain: float = 0.2
     max_failures: int = 5
-    solver: str = "ipopt"
+    solver: str = "sqpmethod"
     max_iter: int = 100
     tol: float = 1e-8
 
