@@ -172,7 +172,9 @@ def test_injected_failures_fall_back_to_the_shifted_plan_then_raise(nominal_mode
     for k in (1, 2, 3):
         a = ctrl.step(y, ref, w)
         assert a.status == "fallback"
-        np.testing.assert_array_equal(a.u, plan[k])  # the shifted previous solution
+        # the shifted previous solution, guarded onto the circle like every command
+        want = plan[k] * min(1.0, U_MAX / float(np.linalg.norm(plan[k])))
+        np.testing.assert_array_equal(a.u, want)
     assert ctrl.step(y, ref, w).status == "ok"  # the count resets on success
     ctrl.fail_next(4)
     for _ in range(3):
