@@ -962,7 +962,16 @@ def run_paper(
         "reused": sum(bool(r.get("cached")) for r in records),
         "where": f"{where}, {os.cpu_count()} CPU cores visible",
     }
-    return write_report(records, config, out_dir, runs=[*_previous_runs(out_dir, config), run])
+    notes = (
+        "**Quick configuration**: one seed, 200 optimiser steps per cell and a test split of two "
+        "trajectories. It checks the pipeline end to end; its numbers are not converged models "
+        "and carry no seed spread, so they must not be quoted as the benchmark result (that is "
+        "the full configuration, `icndm-mpc bench paper --out DIR`)."
+        if quick
+        else ""
+    )
+    runs = [*_previous_runs(out_dir, config), run]
+    return write_report(records, config, out_dir, runs=runs, notes=notes)
 
 
 def _previous_runs(out_dir: str | os.PathLike, config: BenchConfig) -> list[dict[str, Any]]:

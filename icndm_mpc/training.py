@@ -191,8 +191,8 @@ class TrainResult:
     initial_val_mse
         Validation error of the model before training (of the resumed run's start, for resume).
     certificate
-        Certificate of the best model (``None`` when skipped or for models without a metric
-        when ``cert_samples`` is 0).
+        Certificate of the best model; ``None`` when ``cert_samples`` is 0 or the model has no
+        metric (call :func:`~icndm_mpc.contraction.certify` on a baseline explicitly).
     out_dir
         Checkpoint folder, or ``None``.
     seconds
@@ -783,7 +783,7 @@ def fit(
         model.load_state_dict(best["state"])
         model.eval()
         cert = None
-        if cfg.cert_samples > 0:
+        if cfg.cert_samples > 0 and contracting:
             horizon = min(cfg.cert_horizon, val.n_steps)
             cert = certify(model, domain, cfg.beta, train.ts, n_samples=cfg.cert_samples,
                            n_pairs=cfg.cert_pairs, horizon=horizon, inputs=val.u,
