@@ -63,6 +63,14 @@ PAPER_TABLE1: dict[str, dict[str, float]] = {
     "vanderpol": {"icndm": 1.89e-3, "node": 3.45e-1},
 }
 
+#: Plants whose vector field depends on something that is not in ``(x, u)``: no ``f(x, u)``
+#: model sees it, so long rollouts of every model lose track of it.
+HIDDEN_TIME_DEPENDENCE: dict[str, str] = {
+    "duffing_chaotic": "the forcing gamma cos(omega t) is a function of absolute time, not an "
+    "input",
+    "lorenz": "the parameter regime switches on a random schedule that is not an input",
+}
+
 #: Systems whose behaviour at constant input is not a single attracting trajectory.
 NON_CONTRACTING_SYSTEMS: dict[str, str] = {
     "vanderpol": "a stable limit cycle",
@@ -255,8 +263,12 @@ class CellSpec:
 
     @property
     def key(self) -> str:
-        """Hash of the configuration (and :data:`CODE_VERSION`): the cache key."""
-        blob = json.dumps({"spec": self.to_json(), "code": CODE_VERSION}, sort_keys=True)
+        """Hash of the configuration, the resolved ``TrainConfig`` (so that a change of its
+        defaults invalidates the cache) and :data:`CODE_VERSION`: the cache key."""
+        blob = json.dumps(
+            {"spec": self.to_json(), "train": _budget(self.train), "code": CODE_VERSION},
+            sort_keys=True,
+        )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     @property
@@ -407,8 +419,10 @@ def _compute_cell(spec: CellSpec) -> dict[str, Any]:
             raise ConfigError(f"trace state: expected one of {names}, got {state!r}")
         j = names.index(state)
         pred = rollout(model, test.x[:1, 0], test.u[:1, :steps], test.ts)
+        units = list(test.meta.get("state_units") or [""] * len(names))
         out["trace"] = {
             "state": state,
+            "unit": units[j],
             "t": (np.arange(steps + 1) * test.ts).tolist(),
             "true": test.x[0, : steps + 1, j].tolist(),
             "pred": [_finite(v) for v in pred[0, :, j]],
@@ -621,7 +635,8 @@ def summarize(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 def _fmt(stat: Mapping[str, Any] | None) -> str:
     if not stat or stat["mean"] is None:
         return "diverged" if stat and stat["n_diverged"] else "-"
-    s = f"{stat['mean']:.3g} +- {stat['std']:.2g}"
+    n = stat["n"]
+    s = f"{stat['mean']:.3g}" + (f" +- {stat['std']:.2g}" if n > 1 else " (1 seed)")
     if stat["n_diverged"]:
         s += f" ({stat['n_diverged']}/{stat['n'] + stat['n_diverged']} diverged)"
     return s
@@ -785,8 +800,14 @@ def write_report(
             lines.append(
                 f"  Note: at constant input this system has {NON_CONTRACTING_SYSTEMS[s]}. A "
                 "model that is contracting for every constant input has one globally attracting "
-                "trajectory per input, so it *cannot* represent this behaviour; the ICNDM's "
-                "error here is the price of its prior, not a training failure."
+                "trajectory per input, so it *cannot* represent this behaviour: part of the "
+                "ICNDM's error here is the price of its prior (compare it with the unconstrained "
+                "baselines)."
+            )
+        if s in HIDDEN_TIME_DEPENDENCE:
+            lines.append(
+                f"  Note: {HIDDEN_TIME_DEPENDENCE[s]}; every model here is `f(x, u)`, so none can "
+                "follow it over a long rollout."
             )
         if s in PAPER_TABLE1:
             ref = ", ".join(f"{m} {v:.3g}" for m, v in PAPER_TABLE1[s].items())
@@ -873,7 +894,7 @@ def _figures(
         span = true.max() - true.min()
         ax.set_ylim(true.min() - 0.5 * span, true.max() + 0.5 * span)  # a divergent model
         ax.set_xlabel("t [ms]")  # must not hide truth
-        ax.set_ylabel(tr0["state"])
+        ax.set_ylabel(f"{tr0['state']} [{tr0['unit']}]" if tr0.get("unit") else tr0["state"])
         ax.set_title(
             f"{s}: {len(t_ms) - 1}-step open-loop rollout, test trajectory 0, "
             f"seed {config.seeds[0]}"
@@ -980,7 +1001,7 @@ def _previous_runs(out_dir: str | os.PathLike, config: BenchConfig) -> list[dict
         old = json.loads((Path(out_dir) / "results.json").read_text())
     except (OSError, ValueError):
         return []
-    if old.get("config") != config.to_json():
+    if old.get("config") != json.loads(json.dumps(config.to_json())):  # tuples -> lists
         return []
     if "runs" in old:
         return list(old["runs"])

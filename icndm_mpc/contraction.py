@@ -348,7 +348,8 @@ class Certificate:
         Worst observed / bound over the trajectory pairs (<= 1 when the bound holds);
         NaN when no pair stayed in the domain.
     n_pairs, pairs_used, horizon
-        Pairs simulated, pairs that stayed in the state box (the ones checked), steps per pair.
+        Pairs simulated, pairs checked (each up to its first exit from the state box: the
+        bounds are claimed on the domain only), steps per pair.
     passed
         No violating sample, ``beta > 0``, at least one pair checked, both ratios <= 1.
     domain
@@ -434,8 +435,10 @@ def _pair_ratios(
     horizon: int,
     n_pairs: int,
     u_seq: np.ndarray | None,
+    x_start: np.ndarray | None,
     rng: np.random.Generator,
     input_perturbation: float,
+    state_perturbation: float,
     substeps: int,
 ) -> tuple[float, float, int]:
     n, m = domain.n_states, domain.n_inputs
@@ -450,8 +453,12 @@ def _pair_ratios(
                 hold = int(rng.integers(10, 51))
                 u_seq[i, k : k + hold] = rng.uniform(ul, uh)
                 k += hold
-    x1 = rng.uniform(xl, xh, (n_pairs, n))
-    x2 = rng.uniform(xl, xh, (n_pairs, n))
+    if x_start is None:
+        x1 = rng.uniform(xl, xh, (n_pairs, n))
+        x2 = rng.uniform(xl, xh, (n_pairs, n))
+    else:
+        x1 = x_start
+        x2 = np.clip(x1 + state_perturbation * (xh - xl) * rng.uniform(-1, 1, x1.shape), xl, xh)
     du = input_perturbation * (uh - ul) * rng.uniform(-1.0, 1.0, (n_pairs, 1, m))
     u2 = np.clip(u_seq + du, ul, uh)
     x0 = torch.as_tensor(np.concatenate([x1, x2, x2]), dtype=torch.float64)
@@ -459,8 +466,11 @@ def _pair_ratios(
     with torch.no_grad():
         traj = model.rollout(x0, uu, ts, substeps=substeps).numpy()
     ta, tb, tc = traj[:n_pairs], traj[n_pairs : 2 * n_pairs], traj[2 * n_pairs :]
-    inside = domain.contains(ta).all(1) & domain.contains(tb).all(1) & domain.contains(tc).all(1)
-    if not inside.any():
+    # The bounds hold while the pair is in the domain: check each pair up to its first exit.
+    inside = domain.contains(ta) & domain.contains(tb) & domain.contains(tc)
+    inside = np.cumprod(inside, axis=1).astype(bool)
+    inside[:, 0] = inside[:, 0] & inside[:, 1]
+    if not inside[:, 1:].any():
         return math.nan, math.nan, 0
     std = model.x_std.detach().double().numpy()
     ustd = model.u_std.detach().double().numpy()
@@ -474,7 +484,7 @@ def _pair_ratios(
     bound2 = bound1 + (2.0 * a2 * lu / (a1 * beta)) * dv[:, None]
     r1 = float(np.max((d1 / np.maximum(bound1, 1e-300))[inside]))
     r2 = float(np.max((d2 / np.maximum(bound2, 1e-300))[inside]))
-    return r1, r2, int(inside.sum())
+    return r1, r2, int(inside[:, 1].sum())
 
 
 def certify(
@@ -487,7 +497,9 @@ def certify(
     n_pairs: int = 32,
     horizon: int = 200,
     inputs: np.ndarray | None = None,
+    states: np.ndarray | None = None,
     input_perturbation: float = 0.05,
+    state_perturbation: float = 0.05,
     substeps: int = 1,
     seed: int = 0,
     chunk: int = 4096,
@@ -512,9 +524,15 @@ def certify(
         Input sequences (>= n_pairs, >= horizon, m) to drive the pairs (e.g. recorded data, so
         that the pairs stay in the operating range); random piecewise-constant inputs in the
         box when omitted.
+    states
+        Recorded states (same N, T + 1) belonging to ``inputs``: the first member of each pair
+        starts at the recorded state of its window, the second within ``state_perturbation``
+        of it. Without them both start uniformly in the box.
     input_perturbation
         Theorem 2: a constant offset up to this fraction of the input range is added to the
         second pair member's inputs (clipped to the box).
+    state_perturbation
+        With ``states``: offset of the second initial state, fraction of the state range.
     substeps
         Solver steps per sample.
     seed
@@ -540,7 +558,9 @@ def certify(
     rng = np.random.default_rng(seed)
     xs, us = domain.sample(n_samples, seed)
     lam, rate, a1, a2, lu = _barrier_stats(m64, xs, us, beta, chunk)
-    u_seq = None
+    u_seq = x_start = None
+    if states is not None and inputs is None:
+        raise ConfigError("states: expected together with inputs, got states alone")
     if inputs is not None:
         inputs = as_array(inputs, "inputs", (None, None, model.n_inputs))
         if inputs.shape[1] < horizon:
@@ -548,9 +568,13 @@ def certify(
         idx = rng.integers(0, inputs.shape[0], n_pairs)
         starts = rng.integers(0, inputs.shape[1] - horizon + 1, n_pairs)
         u_seq = np.stack([inputs[i, s : s + horizon] for i, s in zip(idx, starts, strict=True)])
+        if states is not None:
+            states = as_array(states, "states", (inputs.shape[0], inputs.shape[1] + 1,
+                                                 model.n_states))
+            x_start = states[idx, starts]
     r1, r2, used = _pair_ratios(
-        m64, domain, beta, a1, a2, lu, ts, int(horizon), int(n_pairs), u_seq, rng,
-        float(input_perturbation), int(substeps),
+        m64, domain, beta, a1, a2, lu, ts, int(horizon), int(n_pairs), u_seq, x_start, rng,
+        float(input_perturbation), float(state_perturbation), int(substeps),
     )
     viol = float(np.mean(lam > 0.0))
     passed = bool(viol == 0.0 and used > 0 and r1 <= 1.0 and r2 <= 1.0)

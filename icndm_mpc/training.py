@@ -10,8 +10,9 @@ Checkpoint folder (:func:`save_checkpoint`, :func:`load_model`)::
                     normalisation, domain, sample time, train config, dataset metadata
       weights.pt    the state dict (``torch.save``; loaded with ``weights_only=True``)
       card.json     training metrics, certificate, the command that regenerates the folder
-      cert_inputs.npy  recorded input sequences (validation split) that drive the certificate's
-                    trajectory pairs, so that ``icndm-mpc certify`` stays in the operating range
+      cert_data.npz recorded states and inputs (validation split) that start and drive the
+                    certificate's trajectory pairs, so that ``icndm-mpc certify`` stays in the
+                    operating range
       last.pt       (while/after training) optimiser, scheduler, RNG and history, for resume
 """
 
@@ -74,6 +75,9 @@ class TrainConfig:
         AdamW learning rate, cosine-annealed to ``lr_min`` over all steps; weight decay.
     lambda_c, lambda_u
         Weights of ``L_c`` (spectral barrier) and ``L_u`` (input Jacobian).
+    contraction_warmup
+        Epochs at the start with ``L_pred`` only (the contraction terms off), so that the
+        field is fitted before the metric has to agree with it.
     beta
         Contraction rate of the final certificate and of the per-epoch monitor, 1/s.
     train_beta_factor
@@ -122,6 +126,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     lambda_c: float = 1.0
     lambda_u: float = 1e-3
+    contraction_warmup: int = 0
     beta: float = 0.1
     train_beta_factor: float = 2.0
     barrier: str = "normalized"
@@ -144,6 +149,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         ints = {
             "epochs": 1, "steps_per_epoch": 1, "batch_size": 1, "window": 1,
+            "contraction_warmup": 0,
             "n_contraction": 2, "substeps": 1, "val_horizon": 1, "val_windows": 1,
             "monitor_samples": 1, "cert_samples": 0, "cert_pairs": 1, "cert_horizon": 1,
             "seed": 0, "threads": 0,
@@ -371,7 +377,7 @@ def save_checkpoint(
     ts: float | None = None,
     domain: Domain | None = None,
     card: dict[str, Any] | None = None,
-    cert_inputs: np.ndarray | None = None,
+    cert_data: Dataset | None = None,
 ) -> Path:
     """Write ``model`` into the checkpoint folder ``path`` (created; files replaced atomically).
 
@@ -392,8 +398,9 @@ def save_checkpoint(
     card
         Model card (training metrics, certificate, command); ``card.json`` is left as it is
         when omitted.
-    cert_inputs
-        Input sequences (N, T, m) for the certificate's trajectory pairs (``cert_inputs.npy``).
+    cert_data
+        Trajectories whose states and inputs start and drive the certificate's trajectory
+        pairs (``cert_data.npz``).
 
     Returns
     -------
@@ -423,10 +430,10 @@ def save_checkpoint(
     _write_json(path / "model.json", info)
     if card is not None:
         _write_json(path / "card.json", card)
-    if cert_inputs is not None:
-        with open(path / "cert_inputs.npy.tmp", "wb") as fh:
-            np.save(fh, np.asarray(cert_inputs, dtype=np.float64))
-        (path / "cert_inputs.npy.tmp").replace(path / "cert_inputs.npy")
+    if cert_data is not None:
+        with open(path / "cert_data.npz.tmp", "wb") as fh:
+            np.savez(fh, x=cert_data.x, u=cert_data.u)
+        (path / "cert_data.npz.tmp").replace(path / "cert_data.npz")
     return path
 
 
@@ -503,9 +510,9 @@ def certify_checkpoint(
 ) -> Certificate:
     """Certificate of a checkpoint on its stored domain (training data box plus margin).
 
-    ``beta`` defaults to the training config's; the pairs are driven by ``cert_inputs.npy``
-    when present (random inputs in the box otherwise); ``horizon`` defaults to the config's
-    ``cert_horizon``, capped by the stored input length.
+    ``beta`` defaults to the training config's; the pairs are started and driven by
+    ``cert_data.npz`` when present (random states and inputs in the box otherwise);
+    ``horizon`` defaults to the config's ``cert_horizon``, capped by the stored length.
     """
     model, info = load_checkpoint(path)
     cfg = info.get("train_config") or {}
@@ -515,12 +522,13 @@ def certify_checkpoint(
         if "beta" not in cfg:
             raise ConfigError(f"{path}: no training beta recorded; pass beta explicitly")
         beta = float(cfg["beta"])
-    inputs = None
-    bank = Path(path) / "cert_inputs.npy"
+    inputs = states = None
+    bank = Path(path) / "cert_data.npz"
     if bank.is_file():
         try:
-            inputs = np.load(bank, allow_pickle=False)
-        except (OSError, ValueError) as exc:
+            with np.load(bank, allow_pickle=False) as z:
+                inputs, states = z["u"], z["x"]
+        except (OSError, ValueError, KeyError) as exc:
             raise ModelFileError(f"{bank}: corrupt: {exc}") from exc
     if horizon is None:
         horizon = int(cfg.get("cert_horizon", 200))
@@ -528,7 +536,7 @@ def certify_checkpoint(
             horizon = min(horizon, inputs.shape[1])
     return certify(model, Domain.from_json(info["domain"]), beta, float(info["ts"]),
                    n_samples=n_samples, n_pairs=n_pairs, horizon=horizon, inputs=inputs,
-                   substeps=int(cfg.get("substeps", 1)), seed=seed)
+                   states=states, substeps=int(cfg.get("substeps", 1)), seed=seed)
 
 
 def load_model(path: str | Path) -> DynamicsModel:
@@ -728,7 +736,8 @@ def fit(
                 x0, u, xt = sampler.windows(rng)
                 pred = model.rollout(x0, u, train.ts, cfg.substeps, cfg.method)
                 l_pred = ((pred[:, 1:] - xt[:, 1:]) / model.x_std).square().mean()
-                if contracting and (cfg.lambda_c > 0 or cfg.lambda_u > 0):
+                warm = epoch < cfg.contraction_warmup
+                if contracting and not warm and (cfg.lambda_c > 0 or cfg.lambda_u > 0):
                     xc, uc = sampler.contraction(rng)
                     l_c, l_u = contraction_loss(model, xc, uc, cfg.beta * cfg.train_beta_factor,
                                                cfg.barrier == "normalized")
@@ -786,7 +795,7 @@ def fit(
         if cfg.cert_samples > 0 and contracting:
             horizon = min(cfg.cert_horizon, val.n_steps)
             cert = certify(model, domain, cfg.beta, train.ts, n_samples=cfg.cert_samples,
-                           n_pairs=cfg.cert_pairs, horizon=horizon, inputs=val.u,
+                           n_pairs=cfg.cert_pairs, horizon=horizon, inputs=val.u, states=val.x,
                            substeps=cfg.substeps, seed=cfg.seed)
         seconds = time.perf_counter() - t_start
         if out is not None:
@@ -802,7 +811,7 @@ def fit(
                 "history": history,
             }
             save_checkpoint(model, out, config=cfg, dataset_meta=train.meta, ts=train.ts,
-                            domain=domain, card=card, cert_inputs=val.u)
+                            domain=domain, card=card, cert_data=val)
         return TrainResult(model=model, history=tuple(history), best_epoch=int(best["epoch"]),
                            best_val_mse=float(best["val"]),
                            initial_val_mse=float(v_init), certificate=cert, out_dir=out,

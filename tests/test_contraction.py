@@ -202,3 +202,52 @@ def test_domain_validation_and_sampling():
         certify(_linear(A_STABLE), Domain((0.0,), (1.0,), (0.0,), (1.0,)), 1.0, 0.01)
     with pytest.raises(ConfigError, match="beta"):
         certify(_linear(A_STABLE), DOMAIN, 0.0, 0.01)
+
+
+class _NominalPMSM(DynamicsModel):
+    """Constant-inductance PMSM with the metric L^2 (the identity in flux coordinates)."""
+
+    model_type = "test-pmsm"
+    LD, LQ, R, PSI = 0.37e-3, 1.2e-3, 18e-3, 66e-3
+
+    def f_normalized(self, xn, un):
+        x = xn * self.x_std + self.x_mean
+        u = un * self.u_std + self.u_mean
+        i_d, i_q, v_d, v_q, w = x[:, 0], x[:, 1], u[:, 0], u[:, 1], u[:, 2]
+        did = (v_d - self.R * i_d + w * self.LQ * i_q) / self.LD
+        diq = (v_q - self.R * i_q - w * self.LD * i_d - w * self.PSI) / self.LQ
+        return torch.stack([did, diq], -1) / self.dx_scale
+
+    def metric_normalized(self, z):
+        # dx = S dz with S = diag(x_std): M_z = S L^2 S (constant).
+        d = (self.x_std * torch.stack([torch.tensor(self.LD), torch.tensor(self.LQ)])) ** 2
+        return torch.diag_embed((d / d.max()).to(z.dtype).expand(z.shape[0], 2))
+
+
+def test_nominal_pmsm_contracts_at_2r_over_lq_in_the_inductance_metric():
+    p = _NominalPMSM
+    norm = {"x_mean": np.array([-100.0, 0.0]), "x_std": np.array([150.0, 120.0]),
+            "u_mean": np.array([0.0, 0.0, 300.0]), "u_std": np.array([80.0, 50.0, 750.0]),
+            "dx_scale": np.array([4e4, 3e4])}
+    m = p(2, 3, norm).double()
+    dom = Domain((-450.0, -450.0), (450.0, 450.0), (-173.0, -173.0, -1250.0),
+                 (173.0, 173.0, 1250.0))
+    # Pairs: steady states (v = R i + w J psi) at random currents and speeds, held for 300 steps.
+    rng = np.random.default_rng(0)
+    i0 = rng.uniform(-250, 250, (6, 2))
+    w = rng.uniform(-1250, 1250, 6)
+    v = np.stack([p.R * i0[:, 0] - w * p.LQ * i0[:, 1],
+                  p.R * i0[:, 1] + w * (p.LD * i0[:, 0] + p.PSI)], -1)
+    u = np.repeat(np.concatenate([v, w[:, None]], -1)[:, None], 300, axis=1)
+    x = np.repeat(i0[:, None], 301, axis=1)
+    rate = 2 * p.R / p.LQ  # 30 1/s: the slower (q) axis of -R L^-1 in the metric L^2
+    ok = certify(m, dom, 0.9 * rate, 1e-4, n_samples=2000, n_pairs=6, horizon=300, inputs=u,
+                 states=x, state_perturbation=0.1)
+    assert ok.max_rate == pytest.approx(rate, rel=1e-9)
+    assert ok.passed and ok.pairs_used == 6 and 0.5 < ok.theorem1_ratio <= 1.0
+    assert not certify(m, dom, 1.05 * rate, 1e-4, n_samples=500, n_pairs=6, horizon=300,
+                       inputs=u, states=x).passed
+    # In the identity metric the rotation at high speed breaks contraction.
+    m.metric_normalized = None
+    bad = certify(m, dom, 1.0, 1e-4, n_samples=2000, n_pairs=6, horizon=300, inputs=u, states=x)
+    assert bad.metric == "identity" and bad.violation_fraction > 0.2 and not bad.passed
