@@ -210,7 +210,10 @@ class BenchConfig:
                     f"per-system setting for {name!r}: expected one of {list(self.systems)}"
                 )
         for s in self.systems:
-            need = max(self.horizons + self.extra_horizons.get(s, ()) + (self.noise_horizon,))
+            trace_steps = (self.trace[s][1],) if s in self.trace else ()
+            need = max(
+                self.horizons + self.extra_horizons.get(s, ()) + (self.noise_horizon,) + trace_steps
+            )
             have = self.data_for(s).n_steps
             if have < need:
                 raise ConfigError(

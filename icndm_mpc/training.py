@@ -799,6 +799,9 @@ def fit(
                            substeps=cfg.substeps, seed=cfg.seed)
         seconds = time.perf_counter() - t_start
         if out is not None:
+            # A small bank (<= 8 trajectories, 2 pair horizons) keeps the folder light.
+            keep = min(val.n_steps, 2 * cfg.cert_horizon)
+            cert_bank = Dataset(val.x[:8, : keep + 1], val.u[:8, :keep], val.ts)
             best_rec = next((h for h in history if h["epoch"] == best["epoch"]), {})
             card = {
                 "model_type": model.model_type,
@@ -811,7 +814,7 @@ def fit(
                 "history": history,
             }
             save_checkpoint(model, out, config=cfg, dataset_meta=train.meta, ts=train.ts,
-                            domain=domain, card=card, cert_data=val)
+                            domain=domain, card=card, cert_data=cert_bank)
         return TrainResult(model=model, history=tuple(history), best_epoch=int(best["epoch"]),
                            best_val_mse=float(best["val"]),
                            initial_val_mse=float(v_init), certificate=cert, out_dir=out,
