@@ -542,7 +542,8 @@ def simulate_dataset(
     -----
     Inputs: :data:`EXCITATIONS` (multi-sine + APRBS, initial states uniform in a box; the
     multi-sine's ``f_max`` is capped at 0.4 / ts). ``"pmsm"`` / ``"pmsm_nominal"`` are excited in
-    closed loop by :func:`icndm_mpc.systems.pmsm.excite` (``truth=False`` for the nominal).
+    closed loop by :func:`icndm_mpc.systems.pmsm.excite` (``truth=False`` for the nominal),
+    ``"gem"`` (gym-electric-motor, optional extra) by :func:`icndm_mpc.systems.gem.gem_excite`.
     Every trajectory starts at ``t = 0``: all of them see the same Duffing forcing phase and the
     same Lorenz switching schedule (both recorded in ``meta``).
 
@@ -576,6 +577,16 @@ def simulate_dataset(
         generator: dict[str, Any] = {
             "kind": "closed-loop PI excitation (icndm_mpc.systems.pmsm.excite)",
             "truth": system == "pmsm",
+        }
+        exogenous = ["omega_e"]
+    elif system == "gem":
+        from icndm_mpc.systems import gem
+
+        x, u = gem.gem_excite(n_traj, n_steps, seed, ts=ts, params=plant.motor_params)
+        generator = {
+            "kind": f"closed-loop PI excitation on gym-electric-motor {gem.GEM_ENV_ID} "
+                    "(icndm_mpc.systems.gem.gem_excite)",
+            "gym_electric_motor": gem.gem_version(),
         }
         exogenous = ["omega_e"]
     else:

@@ -78,6 +78,9 @@ class TrainConfig:
     contraction_warmup
         Epochs at the start with ``L_pred`` only (the contraction terms off), so that the
         field is fitted before the metric has to agree with it.
+    metric_warmup
+        Epochs after ``contraction_warmup`` in which only the metric network is trained
+        (the barrier's gradient would otherwise first deform the fitted field).
     beta
         Contraction rate of the final certificate and of the per-epoch monitor, 1/s.
     train_beta_factor
@@ -127,6 +130,7 @@ class TrainConfig:
     lambda_c: float = 1.0
     lambda_u: float = 1e-3
     contraction_warmup: int = 0
+    metric_warmup: int = 0
     beta: float = 0.1
     train_beta_factor: float = 2.0
     barrier: str = "normalized"
@@ -149,7 +153,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         ints = {
             "epochs": 1, "steps_per_epoch": 1, "batch_size": 1, "window": 1,
-            "contraction_warmup": 0,
+            "contraction_warmup": 0, "metric_warmup": 0,
             "n_contraction": 2, "substeps": 1, "val_horizon": 1, "val_windows": 1,
             "monitor_samples": 1, "cert_samples": 0, "cert_pairs": 1, "cert_horizon": 1,
             "seed": 0, "threads": 0,
@@ -756,6 +760,11 @@ def fit(
                     )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                if contracting and not warm and epoch < cfg.contraction_warmup + cfg.metric_warmup:
+                    metric_ids = {id(q) for q in model.metric_net.parameters()}
+                    for q in model.parameters():
+                        if id(q) not in metric_ids:
+                            q.grad = None  # AdamW skips parameters without a gradient
                 if cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 opt.step()

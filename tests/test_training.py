@@ -270,3 +270,17 @@ def test_cli_train_certify_evaluate(tmp_path, capsys):
     assert ev["horizon"] == 20 and ev["n_windows"] == 3  # 1 test trajectory x 60 // 20
     assert main(["evaluate", str(tmp_path), str(data), "--horizon", "5"]) == 2
     assert "expected model.json" in capsys.readouterr().err
+
+
+def test_metric_warmup_trains_only_the_metric(data, tmp_path):
+    train, val = data
+    model = build_model("icndm", train, seed=4, **HP)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = TrainConfig(**{**SMALL, "metric_warmup": 2, "cert_samples": 0, "lambda_c": 10.0})
+    fit(model, train, val, cfg, out_dir=tmp_path / "w", progress=False)
+    last = torch.load(tmp_path / "w" / "last.pt", weights_only=False)["model"]
+    for k, v in before.items():
+        if k.startswith("metric_net"):
+            continue
+        assert torch.equal(last[k], v), k
+    assert any(not torch.equal(last[k], v) for k, v in before.items() if k.startswith("metric_net"))

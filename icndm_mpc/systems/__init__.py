@@ -1,4 +1,5 @@
-"""True plants: Duffing, Van der Pol, switching Lorenz, PMSM; the registry :func:`get_system`."""
+"""True plants: Duffing, Van der Pol, switching Lorenz, PMSM, gym-electric-motor's PMSM; the
+registry :func:`get_system`."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ _REGISTRY: dict[str, tuple[str, str, dict[str, Any]]] = {
     "lorenz": ("icndm_mpc.systems.lorenz", "SwitchingLorenz", {}),
     "pmsm": ("icndm_mpc.systems.pmsm", "PMSMTruth", {}),
     "pmsm_nominal": ("icndm_mpc.systems.pmsm", "PMSMNominal", {}),
+    # gym-electric-motor's Cont-CC-PMSM-v0 (optional extra "gem"; imported when stepped)
+    "gem": ("icndm_mpc.systems.gem", "GEMSystem", {}),
 }
 
 #: Names accepted by :func:`get_system` (and ``icndm-mpc simulate``).
