@@ -68,6 +68,11 @@ class Dataset:
     def __post_init__(self) -> None:
         x = as_array(self.x, "dataset x", (None, None, None))
         u = as_array(self.u, "dataset u", (None, None, None))
+        if x.shape[0] == 0 or x.shape[1] < 2 or x.shape[2] == 0:
+            raise ShapeError(
+                f"dataset x: expected at least 1 trajectory of at least 1 step with at least 1 "
+                f"state, i.e. shape (N >= 1, T + 1 >= 2, n >= 1), got {x.shape}"
+            )
         if u.shape[0] != x.shape[0] or u.shape[1] != x.shape[1] - 1:
             raise ShapeError(
                 f"dataset u: expected shape ({x.shape[0]}, {x.shape[1] - 1}, m) to match "
@@ -126,6 +131,10 @@ class Normalization:
     @classmethod
     def from_dataset(cls, train: Dataset, floor: float = 1e-8) -> Normalization:
         """Statistics of ``train``; standard deviations are floored to avoid division by zero."""
+        if not isinstance(train, Dataset):
+            raise ConfigError(
+                f"Normalization.from_dataset: expected a Dataset, got {type(train).__name__}"
+            )
         x = train.x.reshape(-1, train.n_states)
         u = train.u.reshape(-1, train.n_inputs)
         rate = (np.diff(train.x, axis=1) / train.ts).reshape(-1, train.n_states)

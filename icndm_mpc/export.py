@@ -474,16 +474,24 @@ class PredictionModel:
             card.update(main="f")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        ser = ca.FileSerializer(str(tmp))
-        ser.pack(main)
-        ser.pack(json.dumps(card))
-        if ts is not None:
-            ser.pack(self.f)
-        if self.metric is not None:
-            ser.pack(self.metric)
-        del ser  # flushes and closes the file
-        os.replace(tmp, path)
-        path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+        try:
+            ser = ca.FileSerializer(str(tmp))
+            ser.pack(main)
+            ser.pack(json.dumps(card))
+            if ts is not None:
+                ser.pack(self.f)
+            if self.metric is not None:
+                ser.pack(self.metric)
+            del ser  # flushes and closes the file
+            os.replace(tmp, path)
+            # the card beside it, also through a temporary file (never half-written)
+            side = path.with_suffix(".json")
+            tmp = side.with_name(side.name + ".tmp")
+            tmp.write_text(json.dumps(card, indent=2) + "\n")
+            os.replace(tmp, side)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return path
 
     @classmethod
@@ -907,7 +915,20 @@ def _row_major(vec: Sym, rows: int, cols: int) -> Sym:
 @register_exporter("icndm")
 def _icndm(model: Any, xn: Sym, un: Sym) -> Sym:
     e = mlp_to_casadi(model.encoder, un, "encoder")
-    return mlp_to_casadi(model.field, ca.vertcat(xn, e), "field")
+    if not getattr(model, "bilinear", False):
+        return mlp_to_casadi(model.field, ca.vertcat(xn, e), "field")
+    # as ICNDM.f_normalized: e = [skip(un), encoder(un)], phi = [xn, tanh(features(xn))],
+    # + A0 phi + sum_j e_j W_j phi
+    e = ca.vertcat(mlp_to_casadi(model.skip, un, "skip"), e)
+    out = mlp_to_casadi(model.field, ca.vertcat(xn, e), "field")
+    phi = xn
+    if getattr(model, "bilinear_features", 0):
+        phi = ca.vertcat(xn, ca.tanh(mlp_to_casadi(model.features, xn, "features")))
+    out = out + ca.mtimes(ca.DM(_np64(model.lin)), phi)
+    bil = _np64(model.bil)
+    for j in range(bil.shape[0]):
+        out = out + e[j] * ca.mtimes(ca.DM(bil[j]), phi)
+    return out
 
 
 @register_metric_exporter("icndm")

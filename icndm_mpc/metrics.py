@@ -49,6 +49,8 @@ def normalized_mse(
     n = true.shape[-1]
     x_mean = as_array(x_mean, "x_mean", (n,))
     x_std = as_array(x_std, "x_std", (n,))
+    if np.any(x_std <= 0):
+        raise ConfigError(f"x_std: expected standard deviations > 0, got {x_std.tolist()}")
     err = ((pred - x_mean) - (true - x_mean)) / x_std
     return float(np.mean(err**2))
 
@@ -157,6 +159,8 @@ def tracking_rmse(
         RMSE per axis (n,), in the units of the signals.
     """
     ref, y, t = _tracking_arrays(data, output, ts, use)
+    if ref.shape[0] == 0:
+        raise ShapeError(f"reference: expected at least one sample, got shape {ref.shape}")
     mask = _window_mask(t, ref.shape[0], window)
     err = (y - ref)[mask]
     return np.sqrt(np.mean(err**2, axis=0))
@@ -326,6 +330,13 @@ def summarize(
         ``failed_steps``, ``iterations_mean``, ``n_steps``, ``duration_s``, ``error``.
         Undefined values (no steps, none settled) are ``None``, so the dict is valid JSON.
     """
+    missing = [a for a in ("u_max", "i_max", "n_steps", "settings", "i_ref", "i_true", "v_cmd",
+                           "status", "compute_time_s") if not hasattr(result, a)]
+    if missing:
+        raise ConfigError(
+            f"summarize: expected a ClosedLoopResult, got {type(result).__name__} "
+            f"(missing {missing})"
+        )
     u_max = float(result.u_max if u_max is None else u_max)
     i_max = float(result.i_max if i_max is None else i_max)
     n = int(result.n_steps)

@@ -123,8 +123,12 @@ def load_results(result_dir: str | Path) -> tuple[dict[str, ClosedLoopResult], d
 
 def _segment_metrics(res: ClosedLoopResult, segments: Sequence[Mapping[str, Any]]) -> dict:
     out = {}
+    t_end = res.n_steps * float(res.settings.ts)
     for seg in segments:
-        window = (float(seg["t0"]), float(seg["t1"]))
+        window = (float(seg["t0"]), min(float(seg["t1"]), t_end))
+        if window[1] <= window[0]:  # the run ended (SolverError) before this segment
+            out[str(seg["name"])] = dict.fromkeys(SEGMENT_KEYS)
+            continue
         s = summarize(res, window=window)
         out[str(seg["name"])] = {k: s[k] for k in SEGMENT_KEYS}
     return out

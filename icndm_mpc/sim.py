@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -398,9 +399,12 @@ def closed_loop(
     Raises
     ------
     ShapeError, NonFiniteError
-        On badly shaped or non-finite references or speeds.
+        On badly shaped (or empty) or non-finite references or speeds.
     ConfigError
-        If a ready-made plant disagrees with ``settings``.
+        If a ready-made plant disagrees with ``settings``, or if a reference lies beyond the
+        plant's current limit (``|i_ref| > i_max``): such a profile is infeasible by
+        definition and is rejected before the first step (the MPCs treat the limit softly and
+        the PI not at all, so running it would drive the motor past ``i_max``).
     SolverError
         From the controller, when ``settings.stop_on_error`` (with ``exc.partial_result``).
     """
@@ -411,12 +415,22 @@ def closed_loop(
         raise ConfigError(f"closed_loop controller: expected a Controller, got {type(controller)}")
     ref = as_array(references, "closed_loop references", (None, 2))
     n = ref.shape[0]
+    if n == 0:
+        raise ShapeError("closed_loop references: expected at least one sample, got shape (0, 2)")
     omega = as_array(speed_profile, "closed_loop speed_profile", (None,))
     if omega.shape[0] != n:
         raise ShapeError(f"closed_loop speed_profile: expected shape ({n},), got {omega.shape}")
     if not (hasattr(plant, "step") and hasattr(plant, "reset")):
         plant = build_plant(plant, settings)
     _check_plant(plant, settings)
+    i_max = float(getattr(plant, "i_max", math.inf))
+    ref_norm = np.hypot(ref[:, 0], ref[:, 1])
+    k_bad = int(np.argmax(ref_norm))
+    if ref_norm[k_bad] > i_max * (1.0 + 1e-12):
+        raise ConfigError(
+            f"closed_loop references: expected |i_ref| <= the plant's current limit {i_max:g} A, "
+            f"got {ref_norm[k_bad]:.6g} A at sample {k_bad}"
+        )
 
     i_meas = np.full((n + 1, 2), np.nan)
     i_true = np.full((n + 1, 2), np.nan)

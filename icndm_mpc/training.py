@@ -367,9 +367,19 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
+    text = json.dumps(_jsonable(data), indent=2) + "\n"
+    _replace_via_tmp(path, lambda tmp: tmp.write_text(text))
+
+
+def _replace_via_tmp(path: Path, write: Any) -> None:
+    """``write(tmp)`` then rename ``tmp`` over ``path``; a failed write leaves no ``tmp``."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
-    tmp.replace(path)
+    try:
+        write(tmp)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def save_checkpoint(
@@ -428,16 +438,16 @@ def save_checkpoint(
         "dataset_meta": dataset_meta or {},
     }
     state = {k: v.detach().cpu().float() for k, v in model.state_dict().items()}
-    tmp = path / "weights.pt.tmp"
-    torch.save(state, tmp)
-    tmp.replace(path / "weights.pt")
+    _replace_via_tmp(path / "weights.pt", lambda tmp: torch.save(state, tmp))
     _write_json(path / "model.json", info)
     if card is not None:
         _write_json(path / "card.json", card)
     if cert_data is not None:
-        with open(path / "cert_data.npz.tmp", "wb") as fh:
-            np.savez(fh, x=cert_data.x, u=cert_data.u)
-        (path / "cert_data.npz.tmp").replace(path / "cert_data.npz")
+        def write_cert(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, x=cert_data.x, u=cert_data.u)
+
+        _replace_via_tmp(path / "cert_data.npz", write_cert)
     return path
 
 
@@ -547,8 +557,12 @@ def load_model(path: str | Path) -> DynamicsModel:
     """The torch model of checkpoint folder ``path`` (float32, eval mode; ``.double()`` it).
 
     ``model(x, u)`` returns ``xdot`` in physical units for ``x`` (B, n) and ``u`` (B, m).
+    The dataset metadata (state/input names, units, exogenous inputs) is attached as
+    ``model.meta`` so that :func:`icndm_mpc.export.to_casadi` carries it into the export.
     """
-    return load_checkpoint(path)[0]
+    model, info = load_checkpoint(path)
+    model.meta = dict(info.get("dataset_meta") or {})
+    return model
 
 
 # -- fit ---------------------------------------------------------------------------------------

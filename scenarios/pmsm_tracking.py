@@ -17,7 +17,7 @@ without it, so that model quality is not hidden by the estimator. Writes ``repor
 figures and ``metrics.json`` to ``reports/pmsm_tracking/`` (or ``--out``) and prints the table.
 
 Usage: ``python scenarios/pmsm_tracking.py [--controllers a,b] [--duration S] [--out DIR]
-[--noise STD] [--seed S] [--retrain] [--no-noest]``.
+[--noise STD] [--seed S] [--retrain] [--noest fast|all|none]``.
 """
 
 from __future__ import annotations
@@ -48,7 +48,10 @@ from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth, flux_link
 CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
 MODELS = {"icndm": ROOT / "models" / "pmsm_icndm", "node": ROOT / "models" / "pmsm_node"}
 CONTROLLER_FILES = ROOT / "controllers"
-DEFAULT_DURATION = 0.2
+DEFAULT_DURATION = 0.1
+#: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
+#: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
+FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
 
 # Reference profile: (segment, share of the duration, speed at start and end in rpm,
 # current references (i_d*, i_q*) in A held for equal parts of the segment).
@@ -154,8 +157,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p.add_argument("--retrain", action="store_true", help="retrain the shipped models first")
-    p.add_argument("--no-noest", action="store_true",
-                   help="skip the MPC runs without the disturbance estimator")
+    p.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
+                   help="which MPCs also run without the disturbance estimator "
+                        f"(fast: {','.join(FAST_NOEST)})")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -176,8 +180,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           progress=not args.quiet)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         runs = [(n, True) for n in names]
-        if not args.no_noest:
-            runs += [(n, False) for n in names if n != "pi"]
+        if args.noest != "none":
+            runs += [(n, False) for n in names
+                     if n != "pi" and (args.noest == "all" or n in FAST_NOEST)]
         results = {}
         for name, estimator in runs:
             label = name if estimator else f"{name}-noest"

@@ -113,6 +113,10 @@ MODELS = {
     "icndm-silu": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="silu"),
     "icndm-relu": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="relu"),
     "icndm-sigmoid": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), activation="sigmoid"),
+    "icndm-bilinear": lambda n, m, norm: ICNDM(n, m, norm, hidden=(8,), bilinear=True),
+    "icndm-bilinear-features": lambda n, m, norm: ICNDM(
+        n, m, norm, hidden=(8,), bilinear=True, bilinear_features=4
+    ),
     "node": lambda n, m, norm: NeuralODE(n, m, norm, hidden=(16, 16)),
     "icode": lambda n, m, norm: ICODE(n, m, norm, hidden=(16,)),
     "csode": lambda n, m, norm: ControlSynthNODE(n, m, norm, width=8),
@@ -198,7 +202,9 @@ def test_neural_parity_random_states(name):
     assert_parity(pm, model, rng.normal(size=(3, n)), rng.normal(size=(3, m)), 0.05, 3)
 
 
-@pytest.mark.parametrize("name", ["icndm", "node", "icode", "csode", "dnn"])
+@pytest.mark.parametrize(
+    "name", ["icndm", "icndm-bilinear", "icndm-bilinear-features", "node", "icode", "csode", "dnn"]
+)
 @pytest.mark.parametrize("symbolic", ["SX", "MX"])
 def test_neural_parity_pmsm_data(name, symbolic, pmsm_data):
     x, u, x_all, u_all = pmsm_data

@@ -136,3 +136,43 @@ def test_rollout_holds_inputs_and_matches_exact_zoh():
     assert err[4] < 2e-8
     with pytest.raises(ShapeError, match="u: expected shape"):
         model.rollout(torch.zeros(3, 2), torch.zeros(2, 5, 1), ts)
+
+
+def test_bilinear_field_represents_input_modulated_rotation_exactly():
+    # xdot = -r x + w J x (the PMSM's speed-driven rotation): with bilinear = true the
+    # field is exact with affine nets; A0 and W start at zero (the plain model).
+    r = 0.7
+    rot = np.array([[0.0, 3.0], [-1.5, 0.0]])
+    m = ICNDM(2, 2, latent=1, hidden=(1,), encoder_hidden=(), metric_hidden=(), bilinear=True)
+    assert m.hparams()["bilinear"] is True
+    assert not m.lin.detach().any() and not m.bil.detach().any()
+    m = m.double()
+    with torch.no_grad():
+        for p in m.field.parameters():
+            p.zero_()
+        m.skip.weight.copy_(torch.eye(2))
+        m.skip.bias.zero_()
+        m.lin.copy_(torch.as_tensor(-r * np.eye(2)))
+        m.bil.zero_()
+        m.bil[1].copy_(torch.as_tensor(rot))  # e_1 = speed
+    torch.manual_seed(3)
+    x = torch.randn(6, 2, dtype=torch.float64)
+    u = torch.randn(6, 2, dtype=torch.float64)
+    want = -r * x + u[:, 1:2] * (x @ torch.as_tensor(rot).T)
+    torch.testing.assert_close(m(x, u), want, rtol=1e-12, atol=1e-12)
+    # the encoding is [skip(u), encoder(u)]: width m + latent
+    assert m.encode(u).shape == (6, 3)
+    with pytest.raises(ConfigError, match="bilinear"):
+        ICNDM(2, 1, bilinear="yes")
+
+
+def test_bilinear_checkpoint_hparams_round_trip():
+    torch.manual_seed(1)
+    m = ICNDM(2, 3, bilinear=True)
+    with torch.no_grad():
+        m.bil.normal_()
+    m2 = ICNDM(2, 3, **m.hparams())
+    m2.load_state_dict(m.state_dict())
+    x, u = torch.randn(4, 2), torch.randn(4, 3)
+    torch.testing.assert_close(m2(x, u), m(x, u), rtol=0, atol=0)
+    assert ICNDM(2, 3).hparams()["bilinear"] is False

@@ -37,6 +37,7 @@ def test_registry_names_and_unknown():
         "lorenz",
         "pmsm",
         "pmsm_nominal",
+        "gem",
     )
     with pytest.raises(ConfigError, match="expected one of .*duffing.*lorenz"):
         get_system("dufing")

@@ -99,6 +99,8 @@ def load_settings(cls: type[S], path: str | Path, section: str | None = None) ->
         data = tomllib.loads(path.read_text())
     except FileNotFoundError as exc:
         raise ConfigError(f"{path}: expected a TOML settings file, found nothing") from exc
+    except (IsADirectoryError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: expected a UTF-8 TOML settings file, got {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: expected valid TOML, got a parse error: {exc}") from exc
     where = str(path)

@@ -34,6 +34,9 @@ __all__ = ["NMPCSettings", "NMPC", "NMPC_SOLVERS", "MPCBase"]
 
 #: Solvers the NMPC accepts: interior point (ipopt) or CasADi's SQP with the qrqp QP solver.
 NMPC_SOLVERS = ("ipopt", "sqpmethod")
+#: Hessian of the Lagrangian: exact (second derivatives of the model) or a quasi-Newton
+#: ("limited-memory") approximation that needs only first derivatives of the model.
+NMPC_HESSIANS = ("exact", "limited-memory")
 
 
 def _check_int(value: Any, name: str, low: int) -> int:
@@ -114,7 +117,8 @@ class NMPCSettings:
     disturbance_estimator: bool = True
     disturbance_gain: float = 0.2
     max_failures: int = 5
-    solver: str = "sqpmethod"
+    solver: str = "ipopt"
+    hessian: str = "exact"
     max_iter: int = 100
     tol: float = 1e-8
 
@@ -122,6 +126,8 @@ class NMPCSettings:
         _validate_common(self)
         if self.solver not in NMPC_SOLVERS:
             raise ConfigError(f"solver: expected one of {NMPC_SOLVERS}, got {self.solver!r}")
+        if self.hessian not in NMPC_HESSIANS:
+            raise ConfigError(f"hessian: expected one of {NMPC_HESSIANS}, got {self.hessian!r}")
         _check_int(self.max_iter, "max_iter", 1)
         positive(self.tol, "tol")
 
@@ -376,6 +382,7 @@ class NMPC(MPCBase):
                     "warm_start_bound_push": 1e-9,
                     "warm_start_mult_bound_push": 1e-9,
                     "mu_init": 1e-4,
+                    "hessian_approximation": s.hessian,
                 },
                 "print_time": False,
             }
@@ -392,6 +399,7 @@ class NMPC(MPCBase):
                 "tol_pr": s.tol,
                 "tol_du": s.tol,
                 "convexify_strategy": "regularize",
+                "hessian_approximation": s.hessian,
                 "error_on_fail": False,
             }
         try:

@@ -243,6 +243,11 @@ def design_pi(
     d = delay_steps
     a = math.exp(-R * ts / L)  # ZOH plant pole, cancelled by the PI zero
     p = math.exp(-wb * ts)  # wanted dominant closed-loop pole
+    if not 0.0 < p < 1.0:  # exp under/overflowed to 0 or 1: no loop to design
+        raise ConfigError(
+            f"PI design: expected the placed pole exp(-bandwidth ts) strictly inside (0, 1), got "
+            f"{p:g} (bandwidth {wb:g} rad/s, ts {ts:g} s)"
+        )
     k = p**d * (1.0 - p)  # loop gain of k / (z^d (z - 1)) with a root at z = p
     kc = k * R / (1.0 - a)  # (kp + ki ts), since the ZOH plant gain is (1 - a) / R
     kp, ki = kc * a, kc * (1.0 - a) / ts

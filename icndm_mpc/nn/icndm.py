@@ -7,8 +7,18 @@ output is scaled back by ``dx_scale`` (see :class:`~icndm_mpc.nn.base.DynamicsMo
 
 ``xdot = dx_scale * field(cat[xn, encoder(un)])``
 
+With ``bilinear=True`` the encoding gains a linear skip and the field an exact bilinear term
+(see :class:`ICNDM`), still of the form ``f_theta(x, E_phi(u))``::
+
+    e = cat[skip(un), encoder(un)]
+    phi = cat[xn, tanh(features(xn))]              (features: nn.Linear, may be absent)
+    xdot = dx_scale * (field(cat[xn, e]) + A0 phi + sum_j e_j W_j phi)
+
+so that input-modulated maps (the PMSM's ``omega_e J psi(i)`` rotation, whose size dwarfs the
+plant's contraction margin) are represented as products instead of approximated by tanh units.
+
 ``encoder``, ``field`` and ``metric_net`` are plain :func:`~icndm_mpc.nn.mlp.mlp` Sequentials
-so that the CasADi exporter can re-express them layer by layer.
+(``skip`` an ``nn.Linear``) so that the CasADi exporter can re-express them layer by layer.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from torch import nn
 
 from icndm_mpc._validate import positive
 from icndm_mpc.errors import ConfigError, ShapeError
@@ -57,6 +68,17 @@ class ICNDM(DynamicsModel):
         Activation of all three networks (a key of :data:`~icndm_mpc.nn.mlp.ACTIVATIONS`).
     metric_eps
         ``eps`` in ``M = L L^T + eps I``: the floor of the metric's smallest eigenvalue.
+    bilinear
+        Add an input-modulated linear term. The encoding becomes
+        ``e = cat[skip(un), encoder(un)]`` (``skip``: an affine map with ``m`` outputs, so that
+        e.g. a speed input reaches the field linearly), of width ``k = m + latent``, and the
+        field ``field(cat[xn, e]) + A0 xn + sum_j e_j W_j xn`` with learned ``A0`` (n, n) and
+        ``W`` (k, n, n), both initialised to zero (the model starts as the plain one).
+        Default ``False``: the paper's plain field.
+    bilinear_features
+        With ``bilinear``: ``p`` extra tanh state features, ``phi = cat[xn, tanh(P xn + q)]``,
+        so that the input-modulated term ``sum_j e_j W_j phi`` (``W``: (k, n, n + p)) can be
+        nonlinear in the state (e.g. a saturating flux linkage times the speed). 0: ``phi = xn``.
 
     Notes
     -----
@@ -78,6 +100,8 @@ class ICNDM(DynamicsModel):
         metric_hidden: Sequence[int] = (16,),
         activation: str = "tanh",
         metric_eps: float = 0.1,
+        bilinear: bool = False,
+        bilinear_features: int = 0,
     ) -> None:
         super().__init__(n_states, n_inputs, norm)
         if int(latent) < 1:
@@ -88,9 +112,28 @@ class ICNDM(DynamicsModel):
         self.metric_hidden = _widths(metric_hidden, "metric_hidden")
         self.activation = str(activation)
         self.metric_eps = positive(metric_eps, "metric_eps")
+        if not isinstance(bilinear, bool):
+            raise ConfigError(f"bilinear: expected true or false, got {bilinear!r}")
+        self.bilinear = bilinear
+        if isinstance(bilinear_features, bool) or int(bilinear_features) < 0 or (
+            int(bilinear_features) > 0 and not bilinear
+        ):
+            raise ConfigError(
+                "bilinear_features: expected an integer >= 0 (> 0 only with bilinear = true), "
+                f"got {bilinear_features!r} with bilinear = {bilinear}"
+            )
+        self.bilinear_features = int(bilinear_features)
         n = self.n_states
         self.encoder = mlp(self.n_inputs, self.latent, self.encoder_hidden, self.activation)
-        self.field = mlp(n + self.latent, n, self.hidden, self.activation)
+        k = self.latent + (self.n_inputs if bilinear else 0)
+        self.field = mlp(n + k, n, self.hidden, self.activation)
+        if bilinear:
+            self.skip = nn.Linear(self.n_inputs, self.n_inputs)
+            n_phi = n + self.bilinear_features
+            if self.bilinear_features:
+                self.features = nn.Linear(n, self.bilinear_features)
+            self.lin = nn.Parameter(torch.zeros(n, n_phi))
+            self.bil = nn.Parameter(torch.zeros(k, n, n_phi))
         self.metric_net = mlp(n, n * (n + 1) // 2, self.metric_hidden, self.activation)
         rows, cols = torch.tril_indices(n, n)
         self.register_buffer("_tril_rows", rows, persistent=False)
@@ -109,11 +152,26 @@ class ICNDM(DynamicsModel):
             "metric_hidden": list(self.metric_hidden),
             "activation": self.activation,
             "metric_eps": self.metric_eps,
+            "bilinear": self.bilinear,
+            "bilinear_features": self.bilinear_features,
         }
 
+    def encode(self, un: torch.Tensor) -> torch.Tensor:
+        """``E_phi(un)``: ``encoder(un)``, or ``cat[skip(un), encoder(un)]`` when bilinear."""
+        if not self.bilinear:
+            return self.encoder(un)
+        return torch.cat([self.skip(un), self.encoder(un)], dim=-1)
+
     def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
-        """``field(cat[xn, encoder(un)])``: the vector field on normalised coordinates."""
-        return self.field(torch.cat([xn, self.encoder(un)], dim=-1))
+        """The vector field on normalised coordinates (see the module docstring)."""
+        e = self.encode(un)
+        out = self.field(torch.cat([xn, e], dim=-1))
+        if self.bilinear:
+            phi = xn
+            if self.bilinear_features:
+                phi = torch.cat([xn, torch.tanh(self.features(xn))], dim=-1)
+            out = out + phi @ self.lin.T + torch.einsum("bk,kij,bj->bi", e, self.bil, phi)
+        return out
 
     def metric_normalized(self, z: torch.Tensor) -> torch.Tensor:
         """The metric on normalised states, ``M(z) = L(z) L(z)^T + eps I``.

@@ -198,6 +198,9 @@ class GEMPlant:
             tau=self.ts,
             constraints=(),
             visualization=(),
+            # gymnasium's passive checker warns once when an observation leaves [-1, 1]
+            # (the torque at currents above the nominal 240 A): not an error for a plant
+            disable_env_checker=True,
         )
         return env, solver
 

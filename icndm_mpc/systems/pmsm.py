@@ -478,12 +478,15 @@ class PMSMTruth(_PMSMBase):
         ``u`` (B, T, 3) or (T, 3); result (B, T + 1, 2) or (T + 1, 2).
         """
         ts = positive(self.default_ts if ts is None else ts, "ts")
-        substeps = int(self.default_substeps if substeps is None else substeps)
-        if substeps < 1:
-            raise ShapeError(f"substeps: expected an integer >= 1, got {substeps}")
+        substeps = self.default_substeps if substeps is None else substeps
+        if isinstance(substeps, bool) or not isinstance(substeps, int | np.integer) \
+                or substeps < 1:
+            raise ShapeError(f"substeps: expected an integer >= 1, got {substeps!r}")
+        substeps = int(substeps)
         single = np.ndim(x0) == 1
         x0 = as_array(np.atleast_2d(x0), "x0", (None, 2))
-        u = as_array(u[None] if single and np.ndim(u) == 2 else u, "u", (None, None, 3))
+        u = as_array(u, "u")
+        u = as_array(u[None] if single and u.ndim == 2 else u, "u", (None, None, 3))
         if u.shape[0] != x0.shape[0]:
             raise ShapeError(f"u: expected batch {x0.shape[0]} (as x0), got {u.shape[0]}")
         out = np.empty((x0.shape[0], u.shape[1] + 1, 2))
@@ -586,6 +589,8 @@ class PMSMPlant:
         self.delay_steps = int(delay_steps)
         self.noise_std = positive(noise_std, "noise_std", allow_zero=True)
         self.offset = as_array(offset, "offset", (2,))
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+            raise ConfigError(f"seed: expected an integer, got {seed!r}")
         self.seed = int(seed)
         self.reset()
 

@@ -1,0 +1,299 @@
+"""PMSM current tracking on gym-electric-motor (an independent plant): ICNDM-NMPC against the PI.
+
+The plant is gym-electric-motor's ``Cont-CC-PMSM-v0`` (:class:`icndm_mpc.systems.gem.GEMPlant`:
+GEM's constant-inductance PMSM with our default parameters, its B6 bridge and ODE solver,
+speed held per sample, one-step computation delay added by the adapter). With ``--retrain``
+the scenario first
+
+1. simulates training data on GEM (``icndm_mpc.systems.gem.gem_excite``, 16 trajectories of
+   3000 samples, written to ``out/gem.npz``),
+2. trains an ICNDM with ``models/gem_icndm/train.toml`` (the PMSM settings scaled down),
+3. certifies it (in training, recorded in ``card.json``), evaluates 500-step rollouts on the
+   test split and exports it to ``models/gem_icndm/export.casadi``,
+
+and then runs, on GEM, the reference profile of ``scenarios/pmsm_tracking.py`` (low speed,
+nominal speed with field weakening, a speed ramp, torque steps, a reference the voltage limit
+makes unreachable) with
+
+- ``icndm-nmpc``: NMPC on the exported ICNDM (``models/gem_icndm/export.casadi``),
+- ``nominal-nmpc``: NMPC on the constant-inductance model, which is GEM's own motor model (an
+  exact-model reference here, not a baseline with model error),
+- ``pi``: PI with decoupling and anti-windup,
+
+each MPC also as ``NAME-noest`` (without the offset-free disturbance estimator). Controller
+settings come from ``controllers/*.toml``. Writes ``report.md``, figures and ``metrics.json``
+(the schema of ``reports/pmsm_tracking/``) to ``reports/gem_tracking/`` (or ``--out``).
+
+Usage: ``python scenarios/gem_tracking.py [--retrain] [--duration S] [--out DIR]
+[--controllers a,b] [--noise STD] [--seed S] [--no-noest] [--quiet]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from icndm_mpc.control.base import Controller, load_settings  # noqa: E402
+from icndm_mpc.control.mpc import NMPC, NMPCSettings  # noqa: E402
+from icndm_mpc.control.pi import PIController, PISettings  # noqa: E402
+from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
+from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
+from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
+
+__all__ = ["CONTROLLERS", "PROFILE", "reference_profile", "build_controller", "retrain", "main"]
+
+CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi")
+MODEL_DIR = ROOT / "models" / "gem_icndm"
+TRAIN_CONFIG = MODEL_DIR / "train.toml"
+EXPORTED = MODEL_DIR / "export.casadi"  # card beside it: export.json
+DATA = ROOT / "out" / "gem.npz"
+CONTROLLER_FILES = ROOT / "controllers"
+DEFAULT_DURATION = 0.2
+#: Training data: trajectories, samples each, seed; evaluation horizon (samples).
+DATA_SPEC = {"trajectories": 16, "steps": 3000, "seed": 0}
+EVAL_HORIZON = 500
+
+# The profile of scenarios/pmsm_tracking.py: (segment, share of the duration, speed at start
+# and end in rpm, current references (i_d*, i_q*) in A held for equal parts of the segment).
+PROFILE = (
+    ("low speed", 0.2, 500, 500, ((0, 120), (-40, 250), (0, 60))),
+    ("nominal speed, field weakening", 0.2, 3000, 3000, ((-100, 100), (-120, 150), (-60, 80))),
+    ("speed ramp", 0.2, 1000, 3000, ((-60, 120),)),
+    ("torque steps", 0.2, 2000, 2000, ((-40, 150), (-40, -150), (-40, 180))),
+    ("unreachable (voltage limit)", 0.2, 3000, 3000, ((-80, 110), (0, 250))),
+)
+
+
+def reference_profile(
+    duration: float, ts: float, params: PMSMParams
+) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
+
+    Reachability is judged with GEM's model, the constant-inductance flux
+    ``psi = (L_d i_d + psi_p, L_q i_q)``: ``|R i + omega J psi(i)| <= U_dc / sqrt(3)``.
+    """
+    n_total = int(round(duration / ts))
+    n_refs = sum(len(seg[4]) for seg in PROFILE)
+    if n_total < 10 * n_refs:
+        raise ConfigError(f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per "
+                          f"reference), got {duration:g} s")
+    refs, speed, segments = [], [], []
+    k0 = 0
+    for i, (name, share, n0, n1, currents) in enumerate(PROFILE):
+        n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
+        w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
+        r = np.empty((n, 2))
+        for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
+            r[idx] = ref
+        psi_d, psi_q = nominal_flux_linkage(r[:, 0], r[:, 1], params)
+        v_ss = np.hypot(params.r_s * r[:, 0] - w * psi_q, params.r_s * r[:, 1] + w * psi_d)
+        segments.append({
+            "name": name,
+            "t0": k0 * ts,
+            "t1": (k0 + n) * ts,
+            "speed_rpm": [n0, n1],
+            "references_A": [list(c) for c in currents],
+            "max_steady_state_voltage_V": float(v_ss.max()),
+            "reachable": bool(v_ss.max() <= params.u_max),
+        })
+        refs.append(r)
+        speed.append(w)
+        k0 += n
+    return np.concatenate(refs), np.concatenate(speed), segments
+
+
+def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
+    """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``."""
+    if name == "pi":
+        return PIController(params, load_settings(PISettings, CONTROLLER_FILES / "pi.toml"))
+    if name == "icndm-nmpc":
+        if not EXPORTED.is_file():
+            raise ConfigError(f"{EXPORTED}: expected the exported GEM ICNDM, found none; run "
+                              "python scenarios/gem_tracking.py --retrain")
+        model = load_prediction_model(EXPORTED)
+    elif name == "nominal-nmpc":
+        model = to_casadi(PMSMNominal(params))
+    else:
+        raise ConfigError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
+    settings = load_settings(NMPCSettings, CONTROLLER_FILES / "nmpc.toml")
+    settings = dataclasses.replace(settings, disturbance_estimator=estimator)
+    return NMPC(model, settings, params.u_max, params.i_max)
+
+
+def retrain(progress: bool = True) -> dict:
+    """Simulate GEM data, train, certify, evaluate and export the ICNDM into ``models/gem_icndm``.
+
+    Returns
+    -------
+    dict
+        The model card (also written to ``models/gem_icndm/card.json``).
+    """
+    import torch
+
+    from icndm_mpc.data import load_dataset, save_dataset, simulate_dataset, split
+    from icndm_mpc.export import export_checkpoint
+    from icndm_mpc.systems.gem import GEM_ENV_ID, gem_version
+    from icndm_mpc.training import build_model, evaluate, fit, load_train_config
+
+    torch.set_num_threads(1)
+    spec = DATA_SPEC
+    t0 = time.perf_counter()
+    ds = simulate_dataset("gem", spec["trajectories"], spec["steps"], seed=spec["seed"])
+    save_dataset(ds, DATA)
+    t_data = time.perf_counter() - t0
+    print(f"[data] {DATA}: {ds.n_trajectories} x {ds.n_steps} samples in {t_data:.0f} s",
+          flush=True)
+    ds = load_dataset(DATA)
+    cfg, hparams = load_train_config(TRAIN_CONFIG)
+    train, val, test = split(ds, seed=0)
+    rel = lambda p: p.relative_to(ROOT).as_posix()  # noqa: E731
+    command = (f"icndm-mpc train {rel(DATA)} --model icndm --out {rel(MODEL_DIR)} "
+               f"--config {rel(TRAIN_CONFIG)}")
+    model = build_model("icndm", train, seed=cfg.seed, **hparams)
+    res = fit(model, train, val, cfg, MODEL_DIR, command=command, progress=progress)
+    print(f"[train] best epoch {res.best_epoch}, validation MSE {res.best_val_mse:.4g} "
+          f"(initial {res.initial_val_mse:.4g}), {res.seconds:.0f} s", flush=True)
+    if res.certificate is not None:
+        print(res.certificate.summary(), flush=True)
+    ev = evaluate(res.model.double(), test, min(EVAL_HORIZON, test.n_steps))
+    print(f"[evaluate] test {ev['horizon']}-step RMSE {ev['rmse_h']} A "
+          f"({[f'{100 * r:.3g} %' for r in ev['rmse_h_rel_range']]} of the range)", flush=True)
+    _, path, _ = export_checkpoint(MODEL_DIR, EXPORTED, ts=ds.ts)
+    print(f"[export] {path}", flush=True)
+    (MODEL_DIR / "last.pt").unlink(missing_ok=True)  # resume state: not shipped
+    card_path = MODEL_DIR / "card.json"
+    card = json.loads(card_path.read_text())
+    card.update(
+        plant=f"gym-electric-motor {gem_version()} {GEM_ENV_ID} (icndm_mpc.systems.gem)",
+        data={**spec, "file": rel(DATA), "ts": ds.ts, "seconds": t_data,
+              "generator": ds.meta.get("generator")},
+        evaluation_test=ev,
+        exported=rel(EXPORTED),
+        regenerate=[
+            f"icndm-mpc simulate gem --trajectories {spec['trajectories']} --steps "
+            f"{spec['steps']} --seed {spec['seed']} --out {rel(DATA)}",
+            command,
+            f"icndm-mpc evaluate {rel(MODEL_DIR)} {rel(DATA)} --horizon {EVAL_HORIZON} "
+            "--split test",
+            f"icndm-mpc certify {rel(MODEL_DIR)} --samples {cfg.cert_samples} --pairs "
+            f"{cfg.cert_pairs} --horizon {cfg.cert_horizon}",
+            f"icndm-mpc export {rel(MODEL_DIR)} --out {rel(EXPORTED)}",
+        ],
+        regenerate_all="python scenarios/gem_tracking.py --retrain",
+    )
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--controllers", default=",".join(CONTROLLERS),
+                   help=f"comma-separated subset of {','.join(CONTROLLERS)}")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION,
+                   help="seconds of motor time; the reference profile is scaled to it")
+    p.add_argument("--out", default=str(ROOT / "reports" / "gem_tracking"), help="report folder")
+    p.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p.add_argument("--retrain", action="store_true",
+                   help="simulate GEM data, train, certify and export the ICNDM first")
+    p.add_argument("--no-noest", action="store_true",
+                   help="skip the MPC runs without the disturbance estimator")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    unknown = sorted(set(names) - set(CONTROLLERS))
+    if unknown or not names:
+        print(f"error: --controllers: expected a subset of {','.join(CONTROLLERS)}, got {unknown}",
+              file=sys.stderr)
+        return 2
+    try:
+        from icndm_mpc.systems.gem import GEM_ENV_ID, GEMPlant, gem_version
+
+        if args.retrain:
+            retrain(progress=not args.quiet)
+        params = PMSMParams()
+        sim = SimSettings(ts=1e-4, delay_steps=1, noise_std=args.noise, seed=args.seed,
+                          progress=not args.quiet, stop_on_error=False)
+        refs, speed, segments = reference_profile(args.duration, sim.ts, params)
+        runs = [(n, True) for n in names]
+        if not args.no_noest:
+            runs += [(n, False) for n in names if n != "pi"]
+        results = {}
+        for name, estimator in runs:
+            label = name if estimator else f"{name}-noest"
+            t0 = time.perf_counter()
+            ctrl = build_controller(name, params, estimator)
+            plant = GEMPlant(params, ts=sim.ts, delay_steps=sim.delay_steps,
+                             noise_std=sim.noise_std, offset=sim.offset, seed=sim.seed)
+            print(f"[{label}] running {len(refs)} steps on GEM", flush=True)
+            results[label] = closed_loop(plant, ctrl, refs, speed, sim)
+            plant.env.close()
+            print(f"[{label}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+        card = json.loads((MODEL_DIR / "card.json").read_text()) if any(
+            n == "icndm-nmpc" for n in names) else {}
+        cert = card.get("certificate") or {}
+        config = {
+            "title": "PMSM current tracking on gym-electric-motor (independent plant)",
+            "description": (
+                f"Plant: gym-electric-motor {gem_version()} `{GEM_ENV_ID}` through "
+                "`icndm_mpc.systems.gem.GEMPlant` (GEM's constant-inductance PMSM with the "
+                "default parameters, B6 bridge with zero-sequence injection, dopri5; speed held "
+                f"per sample). {args.duration:g} s of motor time at Ts = {sim.ts:g} s "
+                f"({len(refs)} steps), one-step computation delay, sensor noise std "
+                f"{args.noise:g} A, seed {args.seed}. `NAME-noest`: the same MPC without the "
+                "offset-free disturbance estimator. `nominal-nmpc` predicts with GEM's own "
+                "motor model (exact-model reference)."
+            ),
+            "duration_s": args.duration,
+            "sim": sim.to_dict(),
+            "motor": params.to_dict(),
+            "plant": {"package": "gym-electric-motor", "version": gem_version(),
+                      "env_id": GEM_ENV_ID, "adapter": "icndm_mpc.systems.gem.GEMPlant"},
+            "model": {"dir": "models/gem_icndm", "best_epoch": card.get("best_epoch"),
+                      "certificate_passed": cert.get("passed"),
+                      "violation_fraction": cert.get("violation_fraction"),
+                      "evaluation_test": card.get("evaluation_test")} if card else None,
+            "segments": segments,
+            "notes": [
+                f"segment '{s['name']}': max steady-state |v| of its references "
+                f"{s['max_steady_state_voltage_V']:.0f} V vs limit {params.u_max:.0f} V "
+                f"({'reachable' if s['reachable'] else 'unreachable'})"
+                for s in segments
+            ],
+        }
+        if card:
+            ev = card.get("evaluation_test") or {}
+            config["notes"].append(
+                f"ICNDM (models/gem_icndm): contraction certificate "
+                f"{'PASSED' if cert.get('passed') else 'FAILED'} at beta = {cert.get('beta')} "
+                f"1/s (violation fraction {cert.get('violation_fraction')}); test "
+                f"{ev.get('horizon')}-step rollout RMSE {ev.get('rmse_h')} A")
+        out = write_results(args.out, results, config)
+        report = render_report(out)
+    except IcndmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(main_table(metrics))
+    print(f"report: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
