@@ -168,11 +168,15 @@ def test_bilinear_field_represents_input_modulated_rotation_exactly():
 
 def test_bilinear_checkpoint_hparams_round_trip():
     torch.manual_seed(1)
-    m = ICNDM(2, 3, bilinear=True)
+    m = ICNDM(2, 3, bilinear=True, bilinear_features=3)
+    assert m.bil.shape == (3 + 8, 2, 2 + 3)  # (m + latent, n, n + features)
     with torch.no_grad():
         m.bil.normal_()
+        m.lin.normal_()
     m2 = ICNDM(2, 3, **m.hparams())
     m2.load_state_dict(m.state_dict())
     x, u = torch.randn(4, 2), torch.randn(4, 3)
     torch.testing.assert_close(m2(x, u), m(x, u), rtol=0, atol=0)
     assert ICNDM(2, 3).hparams()["bilinear"] is False
+    with pytest.raises(ConfigError, match="bilinear_features"):
+        ICNDM(2, 3, bilinear_features=4)  # features only with bilinear = true
