@@ -20,12 +20,13 @@ makes unreachable) with
   exact-model reference here, not a baseline with model error),
 - ``pi``: PI with decoupling and anti-windup,
 
-each MPC also as ``NAME-noest`` (without the offset-free disturbance estimator). Controller
+the fast MPCs also as ``NAME-noest`` (without the offset-free disturbance estimator; ``--noest
+all`` adds the ICNDM NMPC), as in ``scenarios/pmsm_tracking.py``. Controller
 settings come from ``controllers/*.toml``. Writes ``report.md``, figures and ``metrics.json``
 (the schema of ``reports/pmsm_tracking/``) to ``reports/gem_tracking/`` (or ``--out``).
 
 Usage: ``python scenarios/gem_tracking.py [--retrain] [--duration S] [--out DIR]
-[--controllers a,b] [--noise STD] [--seed S] [--no-noest] [--quiet]``.
+[--controllers a,b] [--noise STD] [--seed S] [--noest fast|all|none] [--quiet]``.
 """
 
 from __future__ import annotations
@@ -60,7 +61,10 @@ TRAIN_CONFIG = MODEL_DIR / "train.toml"
 EXPORTED = MODEL_DIR / "export.casadi"  # card beside it: export.json
 DATA = ROOT / "out" / "gem.npz"
 CONTROLLER_FILES = ROOT / "controllers"
-DEFAULT_DURATION = 0.2
+DEFAULT_DURATION = 0.1
+#: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on the
+#: neural model costs far more per step); ``--noest all`` adds the ICNDM NMPC.
+FAST_NOEST = ("nominal-nmpc",)
 #: Training data: trajectories, samples each, seed; evaluation horizon (samples).
 DATA_SPEC = {"trajectories": 16, "steps": 3000, "seed": 0}
 EVAL_HORIZON = 500
@@ -208,8 +212,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p.add_argument("--retrain", action="store_true",
                    help="simulate GEM data, train, certify and export the ICNDM first")
-    p.add_argument("--no-noest", action="store_true",
-                   help="skip the MPC runs without the disturbance estimator")
+    p.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
+                   help="which MPCs also run without the disturbance estimator "
+                        f"(fast: {','.join(FAST_NOEST)})")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -232,8 +237,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           progress=not args.quiet, stop_on_error=False)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         runs = [(n, True) for n in names]
-        if not args.no_noest:
-            runs += [(n, False) for n in names if n != "pi"]
+        if args.noest != "none":
+            runs += [(n, False) for n in names
+                     if n != "pi" and (args.noest == "all" or n in FAST_NOEST)]
         results = {}
         for name, estimator in runs:
             label = name if estimator else f"{name}-noest"
@@ -279,11 +285,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         }
         if card:
             ev = card.get("evaluation_test") or {}
+            rmse = " / ".join(f"{r:.0f} A ({100 * q:.0f} % of the range)" for r, q in
+                              zip(ev.get("rmse_h", []), ev.get("rmse_h_rel_range", []),
+                                  strict=True))
             config["notes"].append(
-                f"ICNDM (models/gem_icndm): contraction certificate "
-                f"{'PASSED' if cert.get('passed') else 'FAILED'} at beta = {cert.get('beta')} "
-                f"1/s (violation fraction {cert.get('violation_fraction')}); test "
-                f"{ev.get('horizon')}-step rollout RMSE {ev.get('rmse_h')} A")
+                f"ICNDM (models/gem_icndm, epoch {card.get('best_epoch')}): contraction "
+                f"certificate {'PASSED' if cert.get('passed') else 'FAILED'} at beta = "
+                f"{cert.get('beta')} 1/s (violation fraction {cert.get('violation_fraction')}); "
+                f"test {ev.get('horizon')}-step rollout RMSE i_d / i_q {rmse}")
+        for label, res in results.items():
+            over = np.hypot(*res.i_true.T) > params.i_max + 1e-6
+            if over.any():
+                config["notes"].append(
+                    f"{label}: true current above i_max = {params.i_max:.0f} A at {int(over.sum())}"
+                    f" of {res.n_steps + 1} samples (max {np.hypot(*res.i_true.T).max():.0f} A, "
+                    f"first at t = {1e3 * res.t[int(np.argmax(over))]:.1f} ms)")
         out = write_results(args.out, results, config)
         report = render_report(out)
     except IcndmError as exc:

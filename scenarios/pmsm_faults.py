@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import importlib.util
 import json
 import math
@@ -66,7 +67,7 @@ sys.path.insert(0, str(ROOT))
 
 from icndm_mpc.control.base import Action, Controller, load_settings  # noqa: E402
 from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc.errors import ConfigError, DataFileError, IcndmError  # noqa: E402
 from icndm_mpc.export import to_casadi  # noqa: E402
 from icndm_mpc.metrics import limit_violations, summarize  # noqa: E402
 from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop  # noqa: E402
@@ -270,6 +271,18 @@ def available_controllers() -> list[str]:
     return out
 
 
+def model_identity(name: str) -> dict[str, Any] | None:
+    """Which trained model a controller uses: folder and sha256 of its weights (``None`` for
+    the physics-model and PI controllers)."""
+    kind = name.split("-")[0]
+    if kind not in TRACKING.MODELS:
+        return None
+    folder = TRACKING.MODELS[kind]
+    weights = folder / "weights.pt"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest() if weights.exists() else None
+    return {"model_dir": str(folder.relative_to(ROOT)), "weights_sha256": digest}
+
+
 def make_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
     """``build_controller`` of the main scenario, plus ``nominal-rti``."""
     if name == "nominal-rti":
@@ -388,7 +401,7 @@ def _reasons(out: dict[str, Any], fault: Fault, i_max: float) -> list[str]:
         for j, s in enumerate(out["segments"]):
             if s["reachable"] and not s["recovered"]:
                 cause = ("the voltage limit binds" if (s["saturated_share"] or 0) > 0.5 else
-                         "steady-state error / oscillation (not voltage-limited)")
+                         "still settling, offset or oscillating (voltage not at the limit)")
                 why.append(f"segment {j + 1}: final error {s['final_error_A']:.1f} A > "
                            f"{RECOVERY_BAND_A:g} A band; {cause}")
     return why
@@ -424,10 +437,11 @@ def run_campaign(
     base = PMSMParams()
     sim0 = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False,
                        progress=progress)
-    built, skipped = {}, {}
+    built, skipped, models = {}, {}, {}
     for name in controllers:
         t0 = time.perf_counter()
         try:
+            models[name] = model_identity(name)
             built[name] = make_controller(name, base)
         except IcndmError as exc:
             if not skip_unbuildable:
@@ -439,7 +453,8 @@ def run_campaign(
     if not built:
         raise ConfigError(f"controllers: none of {list(controllers)} could be built: {skipped}")
     controllers = list(built)
-    out: dict[str, Any] = {"faults": {}, "fault_info": {}, "wall_time_s": {}, "skipped": skipped}
+    out: dict[str, Any] = {"faults": {}, "fault_info": {}, "wall_time_s": {}, "skipped": skipped,
+                           "models": {k: v for k, v in models.items() if k in built and v}}
     total = len(faults) * len(controllers)
     done = 0
     for fname in faults:
@@ -471,7 +486,6 @@ def run_campaign(
             res = closed_loop(plant, c, refs, speed, sim)
             res_out = evaluate_run(res, segments, base.u_max)
             res_out["applicable"] = not (fault.bursts and not hasattr(ctrl, "fail_next"))
-            res_out["reasons"] = _reasons(res_out, fault, base.i_max)
             out["faults"][fname][cname] = res_out
             wall = time.perf_counter() - t0
             out["wall_time_s"][f"{fname}/{cname}"] = wall
@@ -544,8 +558,12 @@ def render_markdown(metrics: dict[str, Any]) -> str:
                 f"{m['voltage_violations']} | {m['voltage_violations_own_limit']} | "
                 f"{_fmt(m['rmse_iq'], '.2f')} | {_fmt(m['rmse_id'], '.2f')} | {rec} | "
                 f"{m['segments_recovered']} | {m['fallbacks']} |")
-            if m["reasons"]:
-                findings.append(f"- **{cname}** under `{fname}`: " + "; ".join(m["reasons"]))
+            why = _reasons(m, FAULTS[fname], cfg["controller_params"]["i_max"])
+            if why:
+                findings.append(f"- **{cname}** under `{fname}`: " + "; ".join(why))
+    for cname, ident in metrics.get("models", {}).items():
+        sha = (ident.get("weights_sha256") or "-")[:12]
+        lines.append(f"\n`{cname}` used `{ident['model_dir']}` (weights sha256 {sha}...).")
     lines += ["", "## Faults", ""]
     for fname, info in metrics["fault_info"].items():
         unreach = [j + 1 for j, s in enumerate(info["segments"]) if not s["reachable"]]
@@ -555,7 +573,22 @@ def render_markdown(metrics: dict[str, Any]) -> str:
     lines += findings or ["- none"]
     for cname, why in metrics.get("skipped", {}).items():
         lines.append(f"- **{cname}** not run: {why}")
-    lines += ["", "Generated by `scenarios/pmsm_faults.py`; numbers from `metrics.json`.", ""]
+    seg_ms = cfg["duration_s"] / len(cfg["references_A"]) * 1e3
+    lines += [
+        "",
+        "## Notes",
+        "",
+        f"- Recovery is judged at the end of each {seg_ms:g} ms reference segment: a controller "
+        "that settles more slowly than that fails it even if it would settle later (rerun with "
+        "a longer `--duration` to tell slow settling from lost tracking).",
+        "- Under `offset` the controllers track the offset measurement: the true current is off "
+        "by the offset, which no controller can see.",
+        "- Under `udc-20` commands beyond the plant's circle are clipped by the inverter; the "
+        "violation count is against the plant's limit.",
+        "",
+        "Generated by `scenarios/pmsm_faults.py`; numbers from `metrics.json`.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -574,6 +607,28 @@ def _write_text_atomic(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``old`` with ``new``'s controllers replaced or added (same faults and duration)."""
+    try:
+        same = (old["config"]["duration_s"] == new["config"]["duration_s"]
+                and old["config"]["seed"] == new["config"]["seed"]
+                and set(new["faults"]) <= set(old["faults"]))
+    except (KeyError, TypeError) as exc:
+        raise DataFileError(f"--merge: expected a fault-campaign metrics.json, got: {exc}") \
+            from exc
+    if not same:
+        raise ConfigError("--merge: expected the same duration, seed and faults as the existing "
+                          f"metrics.json (duration {old['config'].get('duration_s')} s, seed "
+                          f"{old['config'].get('seed')}, faults {list(old['faults'])})")
+    for fname, per in new["faults"].items():
+        old["faults"][fname].update(per)
+    old["wall_time_s"].update(new["wall_time_s"])
+    old.setdefault("models", {}).update(new.get("models", {}))
+    old["config"]["controllers"] = list(dict.fromkeys(
+        [*old["config"]["controllers"], *new["config"]["controllers"]]))
+    return old
 
 
 def _names(arg: str | None, default: Sequence[str], what: str, allowed: Sequence[str]) -> list:
@@ -598,11 +653,28 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--out", default=str(ROOT / "reports" / "pmsm_faults"), help="report folder")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the other controllers' results of an existing OUT/metrics.json "
+                        "(same faults and duration)")
+    p.add_argument("--render-only", action="store_true",
+                   help="only rewrite OUT/report.md from an existing OUT/metrics.json")
     return p.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.render_only:
+        out = Path(args.out)
+        try:
+            metrics = json.loads((out / "metrics.json").read_text())
+            report = render_markdown(metrics)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"error: {out / 'metrics.json'}: expected a fault-campaign metrics file, got "
+                  f"{type(exc).__name__}: {exc}", file=sys.stderr)
+            return 2
+        _write_text_atomic(out / "report.md", report)
+        print(report)
+        return 0
     try:
         default = [c for c in available_controllers() if c in TRACKING.CONTROLLERS]
         controllers = _names(args.controllers, default, "controllers", CONTROLLERS)
@@ -619,6 +691,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                skip_unbuildable=args.controllers is None)
         metrics["config"]["campaign_wall_time_s"] = time.perf_counter() - t0
         out = Path(args.out)
+        if args.merge and (out / "metrics.json").exists():
+            metrics = _merge(json.loads((out / "metrics.json").read_text()), metrics)
         write_json_atomic(out / "metrics.json", metrics)
         report = render_markdown(metrics)
         _write_text_atomic(out / "report.md", report)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import gc
 import importlib.util
+import json
 import math
 import resource
 import sys
@@ -35,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from icndm_mpc.control.base import Action, Controller  # noqa: E402
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc.errors import ConfigError, DataFileError, IcndmError  # noqa: E402
 from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
 from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth  # noqa: E402
 
@@ -126,6 +127,7 @@ def run_long(name: str, steps: int, window: int, period: float,
     reps = math.ceil(steps / len(refs))
     refs, speed = np.tile(refs, (reps, 1))[:steps], np.tile(speed, reps)[:steps]
     t0 = time.perf_counter()
+    model = FAULTS_MOD.model_identity(name)
     ctrl = FAULTS_MOD.make_controller(name, params)
     build_s = time.perf_counter() - t0
     probe = WindowProbe(ctrl, window, steps, name)
@@ -135,6 +137,11 @@ def run_long(name: str, steps: int, window: int, period: float,
     res = closed_loop(PMSMTruth(params), probe, refs, speed, sim)
     wall = time.perf_counter() - t0
     n = res.n_steps
+    # Per-step diagnostics the controller keeps by design (RTI: timings, qp_status), reset by
+    # reset(): they grow with the run; estimated at 32 B per entry (float object + pointer).
+    diag = 0
+    if hasattr(ctrl, "timings"):
+        diag = sum(len(v) for v in ctrl.timings.values()) + len(getattr(ctrl, "qp_status", []))
     windows = []
     ct = res.compute_time_s
     for j, s in enumerate(probe.samples):
@@ -151,7 +158,14 @@ def run_long(name: str, steps: int, window: int, period: float,
         })
     full = len(windows) >= 2
     return {
-        "n_steps": n, "completed": res.completed, "error": res.error,
+        "model": model, "n_steps": n, "steps_requested": steps, "window": window,
+        "period_s": period,
+        "completed": res.completed, "error": res.error,
+        "controller_diagnostic_entries": diag,
+        "controller_diagnostic_mib_estimate": diag * 32 / 2**20,
+        # closed_loop's own record touches 24 B per step as it runs (status list pointer,
+        # compute time and iteration count written into np.zeros pages)
+        "runner_record_mib_estimate": n * 24 / 2**20,
         "build_s": build_s, "wall_s": wall, "rss_before_run_mib": rss0,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "step_median_us": float(np.median(ct) * 1e6) if n else None,
@@ -176,18 +190,20 @@ def render_markdown(metrics: dict[str, Any]) -> str:
     lines = [
         "# PMSM long run",
         "",
-        f"{cfg['steps']} closed-loop steps ({cfg['steps'] * cfg['ts']:g} s of motor time) per "
-        f"controller; the main scenario's reference profile scaled to {cfg['period_s']:g} s and "
-        f"repeated; windows of {cfg['window']} steps. RSS: `VmRSS` of the process at the end "
-        "of each window (all controllers run in one process, one after the other); step time: "
+        "Closed-loop runs of the steps listed per controller (10^5 steps = 10 s of motor time "
+        f"at Ts = {cfg['ts']:g} s); the main scenario's reference profile scaled to "
+        f"{cfg['period_s']:g} s and repeated; windows as listed (10^4 steps for 10^5). Each "
+        "controller ran in its own process unless noted. RSS: `VmRSS` of the process at the end "
+        "of each window; step time: "
         "the controller's compute time; loop: wall time per step of the whole loop (controller, "
         "plant, runner). Ratios are last window / first window; slopes are least-squares per "
-        f"window ({cfg['window']} steps). Machine: shared 2-core host, other jobs running.",
+        "window. Machine: shared 2-core host, other jobs running (absolute times are inflated "
+        "and noisy; the p99 especially).",
         "",
-        "| controller | steps | done | RSS first→last [MiB] | RSS slope [MiB/window] | "
+        "| controller | steps | window | done | RSS first→last [MiB] | RSS slope [MiB/window] | "
         "median first→last [us] | median ratio | p99 first→last [us] | p99 ratio | "
         "loop ratio | wall [s] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     notes = []
     for name, m in metrics["controllers"].items():
@@ -196,13 +212,15 @@ def render_markdown(metrics: dict[str, Any]) -> str:
             continue
         w = m["windows"]
         if len(w) < 2:
-            lines.append(f"| {name} | {m['n_steps']} | {'yes' if m['completed'] else 'no'} | "
+            lines.append(f"| {name} | {m['n_steps']} | {m['window']} | "
+                         f"{'yes' if m['completed'] else 'no'} | "
                          "- | - | - | - | - | - | - | " f"{m['wall_s']:.0f} |")
         else:
             rg, mg, pg, lg = (m["rss_growth_mib"], m["step_median_growth_us"],
                               m["step_p99_growth_us"], m["loop_growth_us"])
             lines.append(
-                f"| {name} | {m['n_steps']} | {'yes' if m['completed'] else '**no**'} | "
+                f"| {name} | {m['n_steps']} | {m['window']} | "
+                f"{'yes' if m['completed'] else '**no**'} | "
                 f"{w[0]['rss_mib']:.1f}→{w[-1]['rss_mib']:.1f} | "
                 f"{_f(rg['slope_per_window'], '+.3f')} | "
                 f"{w[0]['step_median_us']:.0f}→{w[-1]['step_median_us']:.0f} | "
@@ -210,6 +228,11 @@ def render_markdown(metrics: dict[str, Any]) -> str:
                 f"{w[0]['step_p99_us']:.0f}→{w[-1]['step_p99_us']:.0f} | "
                 f"{_f(pg['ratio_last_first'], '.3f')} | {_f(lg['ratio_last_first'], '.3f')} | "
                 f"{m['wall_s']:.0f} |")
+        if m.get("controller_diagnostic_entries"):
+            notes.append(f"- **{name}** keeps {m['controller_diagnostic_entries']} per-step "
+                         f"diagnostic entries (RTI `timings`, `qp_status`; ~"
+                         f"{m['controller_diagnostic_mib_estimate']:.1f} MiB) that grow with the "
+                         "run by design until `reset()`")
         if not m["completed"]:
             notes.append(f"- **{name}** ended early at step {m['n_steps']}: {m['error']}")
     lines += ["", "## Windows", ""]
@@ -223,7 +246,10 @@ def render_markdown(metrics: dict[str, Any]) -> str:
             "  p99 step [us] " + ", ".join(f"{w['step_p99_us']:.0f}" for w in ws),
         ]
     lines.append("")
-    lines += ["## Notes", ""] + (notes or ["- every run completed"]) + [
+    notes.append("- the runner's own record (`closed_loop` status list, compute times and "
+                 "iteration counts written into lazily mapped pages) touches 24 B per step, "
+                 "0.23 MiB per 10^4 steps, by design")
+    lines += ["## Notes", ""] + notes + [
         "", "Generated by `scenarios/pmsm_longrun.py`; numbers from `metrics.json`.", ""]
     return "\n".join(lines)
 
@@ -239,6 +265,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="seconds of the repeated reference profile")
     p.add_argument("--out", default=str(ROOT / "reports" / "pmsm_longrun"), help="report folder")
     p.add_argument("--progress", action="store_true", help="tqdm bars")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the other controllers' entries of an existing OUT/metrics.json")
     return p.parse_args(argv)
 
 
@@ -259,8 +287,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(f"--period: expected a finite number > 0, got {args.period}")
         out = Path(args.out)
         metrics: dict[str, Any] = {"config": {
-            "steps": args.steps, "window": args.window, "period_s": args.period, "ts": 1e-4,
-            "controllers": names}, "controllers": {}}
+            "steps": args.steps, "window": args.window, "period_s": args.period, "ts": 1e-4},
+            "controllers": {}}
+        old = out / "metrics.json"
+        if args.merge and old.exists():
+            try:
+                metrics["controllers"] = json.loads(old.read_text())["controllers"]
+            except (ValueError, KeyError, TypeError) as exc:
+                raise DataFileError(f"{old}: expected a long-run metrics.json to merge into, "
+                                    f"got: {exc}") from exc
         for name in names:
             print(f"[{name}] {args.steps} steps", flush=True)
             try:
