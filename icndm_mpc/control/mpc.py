@@ -402,8 +402,12 @@ class NMPC(MPCBase):
                 "hessian_approximation": s.hessian,
                 "error_on_fail": False,
             }
+        # Scalar (SX) models are expanded into one SX NLP (fastest for the physics models); MX
+        # models with dense weight matrices stay MX: measured ~2x faster per step than
+        # expanded for the 2x32 ICNDM, identical solutions.
+        expand = getattr(self.model, "symbolic", "SX") == "SX"
         try:
-            self._solver = ca.nlpsol("nmpc", s.solver, nlp, {**opts, "expand": True})
+            self._solver = ca.nlpsol("nmpc", s.solver, nlp, {**opts, "expand": expand})
         except RuntimeError:
             # Models with operations SX cannot represent stay MX (slower, same result).
             self._solver = ca.nlpsol("nmpc", s.solver, nlp, opts)
