@@ -135,16 +135,23 @@ def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> C
     return cls(model, settings, params.u_max, params.i_max)
 
 
+#: The commands that regenerate the shipped models (also recorded in their cards/configs).
+RETRAIN_COMMANDS = (
+    "simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz",
+    "train out/pmsm.npz --model icndm --out models/pmsm_icndm --config models/pmsm_icndm.toml",
+    "train out/pmsm.npz --model node --out models/pmsm_node --config models/pmsm_node.toml",
+)
+
+
 def retrain() -> None:
-    """Regenerate the shipped models with the commands their cards record."""
+    """Regenerate ``models/pmsm_icndm`` and ``models/pmsm_node`` (``icndm-mpc`` commands)."""
     import shlex
     import subprocess
 
-    for path in MODELS.values():
-        card = json.loads((path / "card.json").read_text())
-        for cmd in card["regenerate"]:
-            print("+", cmd, flush=True)
-            subprocess.run(shlex.split(cmd), cwd=ROOT, check=True)
+    for cmd in RETRAIN_COMMANDS:
+        print("+ icndm-mpc", cmd, flush=True)
+        subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *shlex.split(cmd)], cwd=ROOT,
+                       check=True)
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
