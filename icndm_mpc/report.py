@@ -146,11 +146,15 @@ def _figures(out: Path, results: Mapping[str, ClosedLoopResult]) -> list[str]:
     fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
     axes[0].plot(t_ms, first.i_ref[:, 0], "k--", lw=1.2, label="reference")
     axes[1].plot(t_ms, first.i_ref[:, 1], "k--", lw=1.2, label="reference")
-    for name, res in results.items():
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (name, res) in enumerate(results.items()):
         tm = res.t[: res.n_steps] * 1e3
-        axes[0].plot(tm, res.i_true[: res.n_steps, 0], lw=0.9, label=name)
-        axes[1].plot(tm, res.i_true[: res.n_steps, 1], lw=0.9, label=name)
-        axes[2].plot(tm, np.linalg.norm(res.v_cmd, axis=1), lw=0.9, label=name)
+        # More runs than colours: later ones are dashed so that no two lines look alike.
+        style = {"lw": 0.9, "label": name, "color": colors[k % len(colors)],
+                 "ls": "-" if k < len(colors) else "--"}
+        axes[0].plot(tm, res.i_true[: res.n_steps, 0], **style)
+        axes[1].plot(tm, res.i_true[: res.n_steps, 1], **style)
+        axes[2].plot(tm, np.linalg.norm(res.v_cmd, axis=1), **style)
     axes[2].axhline(first.u_max, color="k", ls=":", label="U_dc/sqrt(3)")
     axes[0].set_ylabel("i_d [A]")
     axes[1].set_ylabel("i_q [A]")
