@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from icndm_mpc import cli
@@ -224,6 +224,9 @@ def test_controller_and_settings_construction(nmpc: NMPC) -> None:
 @FAST
 @given(refs=st.one_of(wrong_shapes((20, 2)), with_nonfinite((20, 2))))
 def test_closed_loop_rejects_bad_references(refs: np.ndarray, pi: PIController) -> None:
+    # any (T >= 1, 2) array of finite numbers is a valid profile
+    assume(not (refs.ndim == 2 and refs.shape[0] >= 1 and refs.shape[1] == 2
+                and np.isfinite(refs).all()))
     w = np.zeros(refs.shape[0] if refs.ndim >= 1 else 1)
     with pytest.raises((ShapeError, NonFiniteError), match="references"):
         closed_loop(PMSMTruth(P), pi, refs, w, QUIET)
