@@ -84,10 +84,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ts", type=float, default=1e-4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="short loops (smoke run)")
+    parser.add_argument("--model", default=None,
+                        help="a trained checkpoint folder (e.g. models/pmsm_icndm) instead of "
+                             "the random-weight ICNDM")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     budget = 0.01 if args.quick else 0.05
-    model = _model(args.seed)
+    if args.model:
+        from icndm_mpc.training import load_model
+
+        model = load_model(args.model).double().eval()
+        print(f"model: {args.model} ({type(model).__name__}, {model.hparams()})")
+    else:
+        model = _model(args.seed)
     ts, k = args.ts, args.substeps
     step = _torch_step(model, ts, k)
 
