@@ -11,7 +11,7 @@ $(PY):
 
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev,distributed,mpc-tools]"
+	$(PY) -m pip install --quiet -e ".[dev,distributed,mpc-tools,gem]"
 	touch $(STAMP)
 
 demo: $(STAMP)
