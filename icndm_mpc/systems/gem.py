@@ -58,10 +58,8 @@ from icndm_mpc.systems.base import System
 from icndm_mpc.systems.pmsm import (
     PMSMNominal,
     PMSMParams,
-    _holds,
     _limit_priority,
-    _reference,
-    _speed_profile,
+    excitation_draws,
     project_to_circle,
 )
 
@@ -458,25 +456,7 @@ def gem_excite(
     rng = np.random.default_rng(seed)
     n, t_len = int(n_trajectories), int(n_steps)
     # the same draws, in the same order, as pmsm.excite
-    omega = np.empty((n, t_len))
-    ref = np.empty((n, t_len, 2))
-    dither = np.empty((n, t_len, 2))
-    wc = np.empty(n)
-    for j in range(n):
-        omega[j] = _speed_profile(rng, t_len, p)
-        starts = _holds(rng, t_len, 30, 300)
-        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
-            if rng.random() < 0.05:
-                ref[j, lo:hi] = 0.0
-            else:
-                window = omega[j, lo:min(hi + 300, t_len)]
-                w_top = float(window[np.argmax(np.abs(window))])
-                ref[j, lo:hi] = _reference(rng, motor, w_top)
-        amp = rng.uniform(0.0, 8.0)
-        starts = _holds(rng, t_len, 1, 10)
-        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
-            dither[j, lo:hi] = rng.uniform(-amp, amp, 2)
-        wc[j] = 2 * np.pi * rng.uniform(100.0, 500.0)
+    omega, ref, dither, wc = excitation_draws(rng, motor, n, t_len)
     wi = wc / 10.0
 
     plants = [GEMPlant(p, ts=ts, seed=int(seed) + j) for j in range(n)]

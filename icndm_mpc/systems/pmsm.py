@@ -759,6 +759,40 @@ def _limit_priority(
     return project_to_circle(ff + a[:, None] * v_pi, u_max), a
 
 
+def excitation_draws(
+    rng: np.random.Generator, motor: _PMSMBase, n: int, t_len: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The random parts of :func:`excite`, drawn in a fixed order from ``rng``.
+
+    Returns speed profiles (n, T) in rad/s, current references (n, T, 2) in A (each feasible
+    until the next one has been reached), voltage dither (n, T, 2) in V and the PI bandwidths
+    (n,) in rad/s. Shared with other data sources (gym-electric-motor) so that the same seed
+    gives the same excitation.
+    """
+    p = motor.motor_params
+    omega = np.empty((n, t_len))
+    ref = np.empty((n, t_len, 2))
+    dither = np.empty((n, t_len, 2))
+    wc = np.empty(n)
+    for j in range(n):
+        omega[j] = _speed_profile(rng, t_len, p)
+        starts = _holds(rng, t_len, 30, 300)
+        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
+            if rng.random() < 0.05:
+                ref[j, lo:hi] = 0.0
+            else:
+                # feasible until the next reference has been reached (speed steps)
+                window = omega[j, lo:min(hi + 300, t_len)]
+                w_top = float(window[np.argmax(np.abs(window))])
+                ref[j, lo:hi] = _reference(rng, motor, w_top)
+        amp = rng.uniform(0.0, 8.0)
+        starts = _holds(rng, t_len, 1, 10)
+        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
+            dither[j, lo:hi] = rng.uniform(-amp, amp, 2)
+        wc[j] = 2 * np.pi * rng.uniform(100.0, 500.0)
+    return omega, ref, dither, wc
+
+
 def excite(
     n_trajectories: int,
     n_steps: int,
@@ -826,26 +860,7 @@ def excite(
     rng = np.random.default_rng(seed)
     n, t_len = int(n_trajectories), int(n_steps)
 
-    omega = np.empty((n, t_len))
-    ref = np.empty((n, t_len, 2))
-    dither = np.empty((n, t_len, 2))
-    wc = np.empty(n)
-    for j in range(n):
-        omega[j] = _speed_profile(rng, t_len, p)
-        starts = _holds(rng, t_len, 30, 300)
-        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
-            if rng.random() < 0.05:
-                ref[j, lo:hi] = 0.0
-            else:
-                # feasible until the next reference has been reached (speed steps)
-                window = omega[j, lo:min(hi + 300, t_len)]
-                w_top = float(window[np.argmax(np.abs(window))])
-                ref[j, lo:hi] = _reference(rng, motor, w_top)
-        amp = rng.uniform(0.0, 8.0)
-        starts = _holds(rng, t_len, 1, 10)
-        for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
-            dither[j, lo:hi] = rng.uniform(-amp, amp, 2)
-        wc[j] = 2 * np.pi * rng.uniform(100.0, 500.0)
+    omega, ref, dither, wc = excitation_draws(rng, motor, n, t_len)
     wi = wc / 10.0  # integral corner a decade below the bandwidth
 
     x = np.empty((n, t_len + 1, 2))
