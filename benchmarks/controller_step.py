@@ -146,14 +146,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ctrl = RTIController(model, s, u_max, i_max)
             res, wall = _run(ctrl, args.steps)
             m = res.n_steps
-            lin = np.array(ctrl.timings["linearize"][:m])
-            qp = np.array(ctrl.timings["qp"][:m])
+            lin = np.array(list(ctrl.timings["linearize"])[:m])
+            qp = np.array(list(ctrl.timings["qp"])[:m])
             rest = res.compute_time_s - lin - qp
             record("rti" if k == 0 else f"rti-K{k}", n, res, wall, {
                 "qp_data_median_us": float(np.median(lin) * 1e6),
                 "osqp_median_us": float(np.median(qp) * 1e6),
                 "python_rest_median_us": float(np.median(rest) * 1e6),
-                "qp_max_iter": int(np.sum(np.array(ctrl.qp_status[:m]) == 7)),
+                "qp_max_iter": int(np.sum(np.array(list(ctrl.qp_status)[:m]) == 7)),
             })
     try:
         from icndm_mpc.control.pi import PIController, PISettings

@@ -31,6 +31,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,10 @@ LINEARIZATIONS = ("c", "casadi")
 # OSQP statuses whose iterate is used (max-iter: the ADMM iterate of a warm-started RTI step
 # is still the best plan available; ``info["qp_status"]`` says so).
 _OSQP_USABLE = (1, 2, 7)
+
+
+#: Per-step diagnostics (``timings``, ``qp_status``) kept: the most recent samples only.
+DIAGNOSTICS_KEPT = 10_000
 
 
 @dataclass(frozen=True)
@@ -221,7 +226,8 @@ class RTIController(MPCBase):
 
     Notes
     -----
-    ``timings`` (dict of lists, seconds) records per step the QP data (linearisation and
+    ``timings`` (dict of deques of the last :data:`DIAGNOSTICS_KEPT` steps, seconds) records
+    per step the QP data (linearisation and
     assembly), the QP (update, warm start, solve) and the total of the solve; ``qp_status`` the
     OSQP status per step (1 solved, 7 iteration limit: its iterate is still used). Both are
     cleared by :meth:`reset`.
@@ -499,8 +505,12 @@ class RTIController(MPCBase):
             self._new_qp()
         self._zs: np.ndarray | None = None  # scaled primal of the last QP
         self._ys: np.ndarray | None = None  # scaled dual of the last QP
-        self.timings: dict[str, list[float]] = {"linearize": [], "qp": [], "total": []}
-        self.qp_status: list[int] = []  # OSQP status per sample (1 solved, 7 max-iter, ...)
+        # Bounded, so that a long closed loop does not grow memory with the diagnostics.
+        keep = DIAGNOSTICS_KEPT
+        self.timings: dict[str, deque[float]] = {
+            k: deque(maxlen=keep) for k in ("linearize", "qp", "total")
+        }
+        self.qp_status: deque[int] = deque(maxlen=keep)  # OSQP status (1 solved, 7 max-iter)
 
     # ------------------------------------------------------------------ pieces
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
