@@ -204,12 +204,12 @@ class _UsageError(IcndmError, ValueError):
 #: name -> (add parser, run). Order is the order in ``--help``.
 COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "simulate": (_add_simulate, _run_simulate),
-    "bench": (_add_bench, _run_bench),
-    "report": (_add_report, _run_report),
-    "export": (_add_export, _run_export),
     "train": (_add_train, _run_train),
     "certify": (_add_certify, _run_certify),
     "evaluate": (_add_evaluate, _run_evaluate),
+    "export": (_add_export, _run_export),
+    "bench": (_add_bench, _run_bench),
+    "report": (_add_report, _run_report),
 }
 
 
