@@ -46,19 +46,19 @@ The mapping done here (:class:`GEMPlant`):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
 import numpy as np
 
-from icndm_mpc._validate import as_array, from_mapping, positive
+from icndm_mpc._validate import as_array, positive
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
-from icndm_mpc.systems.base import System
 from icndm_mpc.systems.pmsm import (
     PMSMNominal,
     PMSMParams,
     _limit_priority,
+    _params_from,
+    _PMSMBase,
     excitation_draws,
     project_to_circle,
 )
@@ -108,15 +108,6 @@ def _require_gem() -> Any:
             f"(pip install 'icndm-mpc[gem]'), got ImportError: {exc}"
         ) from exc
     return gym_electric_motor
-
-
-def _params_from(params: PMSMParams | None, overrides: dict[str, Any]) -> PMSMParams:
-    if params is not None and not isinstance(params, PMSMParams):
-        raise ConfigError(f"params: expected PMSMParams or None, got {type(params).__name__}")
-    base = params if params is not None else PMSMParams()
-    if not overrides:
-        return base
-    return from_mapping(PMSMParams, {**dataclasses.asdict(base), **overrides}, "GEM parameters")
 
 
 class GEMPlant:
@@ -332,7 +323,7 @@ class GEMPlant:
         return self._measure()
 
 
-class GEMSystem(System):
+class GEMSystem(_PMSMBase):
     """The GEM PMSM as a registered plant (``get_system("gem")``, ``icndm-mpc simulate gem``).
 
     States ``(i_d, i_q)`` in A, inputs ``(v_d, v_q, omega_e)`` in (V, V, rad/s), as the PMSM.
@@ -346,28 +337,10 @@ class GEMSystem(System):
         accepted too.
     """
 
+    # Names, units, parameters and limits as the PMSM plants (_PMSMBase).
     name = "gem"
-    state_names = ("i_d", "i_q")
-    state_units = ("A", "A")
-    input_names = ("v_d", "v_q", "omega_e")
-    input_units = ("V", "V", "rad/s")
-    default_ts = 1e-4
     #: GEM integrates adaptively (dopri5); there are no fixed substeps.
     default_substeps = 1
-
-    def __init__(self, params: PMSMParams | None = None, **overrides: Any) -> None:
-        self.motor_params = _params_from(params, overrides)
-
-    @property
-    def u_max(self) -> float:
-        return self.motor_params.u_max
-
-    @property
-    def i_max(self) -> float:
-        return self.motor_params.i_max
-
-    def params(self) -> dict:
-        return self.motor_params.to_dict()
 
     def f(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Current derivative (B, 2) in A/s from GEM's ``electrical_ode``."""
