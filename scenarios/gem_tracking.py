@@ -50,10 +50,18 @@ from icndm_mpc.control.pi import PIController, PISettings  # noqa: E402
 from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
 from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
 from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
-from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
+from icndm_mpc.scenario import (  # noqa: E402
+    add_tracking_arguments,
+    planned_runs,
+    run_controllers,
+    segment_notes,
+    select_controllers,
+)
+from icndm_mpc.scenario import reference_profile as tracking_profile  # noqa: E402
+from icndm_mpc.sim import SimSettings  # noqa: E402
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
 
-__all__ = ["CONTROLLERS", "PROFILE", "reference_profile", "build_controller", "retrain", "main"]
+__all__ = ["CONTROLLERS", "reference_profile", "build_controller", "retrain", "main"]
 
 CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi")
 MODEL_DIR = ROOT / "models" / "gem_icndm"
@@ -69,53 +77,12 @@ FAST_NOEST = ("nominal-nmpc",)
 DATA_SPEC = {"trajectories": 16, "steps": 3000, "seed": 0}
 EVAL_HORIZON = 500
 
-# The profile of scenarios/pmsm_tracking.py: (segment, share of the duration, speed at start
-# and end in rpm, current references (i_d*, i_q*) in A held for equal parts of the segment).
-PROFILE = (
-    ("low speed", 0.2, 500, 500, ((0, 120), (-40, 250), (0, 60))),
-    ("nominal speed, field weakening", 0.2, 3000, 3000, ((-100, 100), (-120, 150), (-60, 80))),
-    ("speed ramp", 0.2, 1000, 3000, ((-60, 120),)),
-    ("torque steps", 0.2, 2000, 2000, ((-40, 150), (-40, -150), (-40, 180))),
-    ("unreachable (voltage limit)", 0.2, 3000, 3000, ((-80, 110), (0, 250))),
-)
-
-
 def reference_profile(
     duration: float, ts: float, params: PMSMParams
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
-
-    Reachability is judged with GEM's model, the constant-inductance flux
-    ``psi = (L_d i_d + psi_p, L_q i_q)``: ``|R i + omega J psi(i)| <= U_dc / sqrt(3)``.
-    """
-    n_total = int(round(duration / ts))
-    n_refs = sum(len(seg[4]) for seg in PROFILE)
-    if n_total < 10 * n_refs:
-        raise ConfigError(f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per "
-                          f"reference), got {duration:g} s")
-    refs, speed, segments = [], [], []
-    k0 = 0
-    for i, (name, share, n0, n1, currents) in enumerate(PROFILE):
-        n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
-        w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
-        r = np.empty((n, 2))
-        for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
-            r[idx] = ref
-        psi_d, psi_q = nominal_flux_linkage(r[:, 0], r[:, 1], params)
-        v_ss = np.hypot(params.r_s * r[:, 0] - w * psi_q, params.r_s * r[:, 1] + w * psi_d)
-        segments.append({
-            "name": name,
-            "t0": k0 * ts,
-            "t1": (k0 + n) * ts,
-            "speed_rpm": [n0, n1],
-            "references_A": [list(c) for c in currents],
-            "max_steady_state_voltage_V": float(v_ss.max()),
-            "reachable": bool(v_ss.max() <= params.u_max),
-        })
-        refs.append(r)
-        speed.append(w)
-        k0 += n
-    return np.concatenate(refs), np.concatenate(speed), segments
+    """The profile of ``scenarios/pmsm_tracking.py``, its reachability judged with GEM's model
+    (the constant-inductance flux ``psi = (L_d i_d + psi_p, L_q i_q)``)."""
+    return tracking_profile(duration, ts, params, flux=nominal_flux_linkage)
 
 
 def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
@@ -203,32 +170,18 @@ def retrain(progress: bool = True) -> dict:
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--controllers", default=",".join(CONTROLLERS),
-                   help=f"comma-separated subset of {','.join(CONTROLLERS)}")
-    p.add_argument("--duration", type=float, default=DEFAULT_DURATION,
-                   help="seconds of motor time; the reference profile is scaled to it")
-    p.add_argument("--out", default=str(ROOT / "reports" / "gem_tracking"), help="report folder")
-    p.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    p.add_argument("--retrain", action="store_true",
-                   help="simulate GEM data, train, certify and export the ICNDM first")
-    p.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
-                   help="which MPCs also run without the disturbance estimator "
-                        f"(fast: {','.join(FAST_NOEST)})")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_tracking_arguments(p, CONTROLLERS, FAST_NOEST, DEFAULT_DURATION,
+                           ROOT / "reports" / "gem_tracking",
+                           "simulate GEM data, train, certify and export the ICNDM first")
     return p.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = sorted(set(names) - set(CONTROLLERS))
-    if unknown or not names:
-        print(f"error: --controllers: expected a subset of {','.join(CONTROLLERS)}, got {unknown}",
-              file=sys.stderr)
-        return 2
     try:
         from icndm_mpc.systems.gem import GEM_ENV_ID, GEMPlant, gem_version
+
+        names = select_controllers(args.controllers, CONTROLLERS)
 
         if args.retrain:
             retrain(progress=not args.quiet)
@@ -236,21 +189,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim = SimSettings(ts=1e-4, delay_steps=1, noise_std=args.noise, seed=args.seed,
                           progress=not args.quiet, stop_on_error=False)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
-        runs = [(n, True) for n in names]
-        if args.noest != "none":
-            runs += [(n, False) for n in names
-                     if n != "pi" and (args.noest == "all" or n in FAST_NOEST)]
-        results = {}
-        for name, estimator in runs:
-            label = name if estimator else f"{name}-noest"
-            t0 = time.perf_counter()
-            ctrl = build_controller(name, params, estimator)
-            plant = GEMPlant(params, ts=sim.ts, delay_steps=sim.delay_steps,
-                             noise_std=sim.noise_std, offset=sim.offset, seed=sim.seed)
-            print(f"[{label}] running {len(refs)} steps on GEM", flush=True)
-            results[label] = closed_loop(plant, ctrl, refs, speed, sim)
-            plant.env.close()
-            print(f"[{label}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+        results = run_controllers(
+            planned_runs(names, args.noest, FAST_NOEST),
+            lambda name, estimator: build_controller(name, params, estimator),
+            lambda: GEMPlant(params, ts=sim.ts, delay_steps=sim.delay_steps,
+                             noise_std=sim.noise_std, offset=sim.offset, seed=sim.seed),
+            refs, speed, sim,
+        )
         card = json.loads((MODEL_DIR / "card.json").read_text()) if any(
             n == "icndm-nmpc" for n in names) else {}
         cert = card.get("certificate") or {}
@@ -276,12 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       "violation_fraction": cert.get("violation_fraction"),
                       "evaluation_test": card.get("evaluation_test")} if card else None,
             "segments": segments,
-            "notes": [
-                f"segment '{s['name']}': max steady-state |v| of its references "
-                f"{s['max_steady_state_voltage_V']:.0f} V vs limit {params.u_max:.0f} V "
-                f"({'reachable' if s['reachable'] else 'unreachable'})"
-                for s in segments
-            ],
+            "notes": segment_notes(segments, params.u_max),
         }
         if card:
             ev = card.get("evaluation_test") or {}
