@@ -30,7 +30,7 @@ from icndm_mpc.control.base import Action, Controller
 from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
-__all__ = ["NMPCSettings", "NMPC", "NMPC_SOLVERS", "MPCBase"]
+__all__ = ["MPCSettings", "NMPCSettings", "NMPC", "NMPC_SOLVERS", "MPCBase"]
 
 #: Solvers the NMPC accepts: interior point (ipopt) or CasADi's SQP with the qrqp QP solver.
 NMPC_SOLVERS = ("ipopt", "sqpmethod")
@@ -67,7 +67,7 @@ def _vec(value: Any, name: str, n: int) -> np.ndarray:
 
 
 def _validate_common(s: Any) -> None:
-    """Checks shared by :class:`NMPCSettings` and ``RTISettings`` (run in ``__post_init__``)."""
+    """Checks of :class:`MPCSettings` (run in its ``__post_init__``)."""
     _check_int(s.horizon, "horizon", 1)
     positive(s.ts, "ts")
     _check_int(s.substeps, "substeps", 1)
@@ -98,8 +98,8 @@ def _validate_common(s: Any) -> None:
 
 
 @dataclass(frozen=True)
-class NMPCSettings:
-    """Settings of :class:`NMPC` (``controllers/nmpc.toml`` documents every key).
+class MPCSettings:
+    """Settings shared by every MPC variant (:class:`NMPCSettings`, ``RTISettings``).
 
     Weights act on quantities scaled by the limits: current error ``(i - i*) / i_max`` per axis,
     input moves ``(v_k - v_{k-1}) / u_max`` per axis, slack ``s = |i|^2 / i_max^2 - 1``.
@@ -117,13 +117,22 @@ class NMPCSettings:
     disturbance_estimator: bool = True
     disturbance_gain: float = 0.2
     max_failures: int = 5
+
+    def __post_init__(self) -> None:
+        _validate_common(self)
+
+
+@dataclass(frozen=True)
+class NMPCSettings(MPCSettings):
+    """Settings of :class:`NMPC` (``controllers/nmpc.toml`` documents every key)."""
+
     solver: str = "ipopt"
     hessian: str = "exact"
     max_iter: int = 100
     tol: float = 1e-8
 
     def __post_init__(self) -> None:
-        _validate_common(self)
+        super().__post_init__()
         if self.solver not in NMPC_SOLVERS:
             raise ConfigError(f"solver: expected one of {NMPC_SOLVERS}, got {self.solver!r}")
         if self.hessian not in NMPC_HESSIANS:

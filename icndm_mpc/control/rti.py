@@ -42,7 +42,7 @@ import osqp
 import scipy.sparse as sp
 
 from icndm_mpc._validate import positive
-from icndm_mpc.control.mpc import MPCBase, _check_bool, _check_int, _validate_common
+from icndm_mpc.control.mpc import MPCBase, MPCSettings, _check_bool, _check_int
 from icndm_mpc.errors import ConfigError, ExportError, ShapeError
 
 __all__ = ["RTISettings", "RTIController", "CompiledFunction", "LINEARIZATIONS"]
@@ -60,25 +60,13 @@ DIAGNOSTICS_KEPT = 10_000
 
 
 @dataclass(frozen=True)
-class RTISettings:
+class RTISettings(MPCSettings):
     """Settings of :class:`RTIController` (``controllers/rti.toml`` documents every key).
 
-    The horizon, weights, slack, delay and disturbance keys mean what they mean in
-    :class:`~icndm_mpc.control.mpc.NMPCSettings`.
+    The horizon, weights, slack, delay and disturbance keys are those of
+    :class:`~icndm_mpc.control.mpc.MPCSettings`.
     """
 
-    horizon: int = 10
-    ts: float = 1e-4
-    substeps: int = 1
-    current_weights: tuple[float, ...] = (1.0, 1.0)
-    move_weights: tuple[float, ...] = (1e-3, 1e-3)
-    terminal_weights: tuple[float, ...] = (0.0, 0.0)
-    slack_weight_linear: float = 100.0
-    slack_weight_quadratic: float = 1000.0
-    delay_compensation: bool = True
-    disturbance_estimator: bool = True
-    disturbance_gain: float = 0.2
-    max_failures: int = 5
     sqp_iterations: int = 0
     polygon_sides: int = 16
     osqp_eps_abs: float = 1e-3
@@ -92,7 +80,7 @@ class RTISettings:
     codegen_dir: str = ""
 
     def __post_init__(self) -> None:
-        _validate_common(self)
+        super().__post_init__()
         _check_int(self.sqp_iterations, "sqp_iterations", 0)
         _check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:
