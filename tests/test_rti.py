@@ -92,6 +92,32 @@ def test_compiled_and_casadi_linearisations_agree(truth_model, codegen_dir):
         np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
 
 
+def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir):
+    # An MX (neural) model: the compiled path expands its Jacobian Function to scalar code.
+    import torch
+
+    from icndm_mpc.nn.icndm import ICNDM
+
+    torch.manual_seed(0)
+    norm = {"x_mean": [0.0, 0.0], "x_std": [100.0, 100.0], "u_mean": [0.0, 0.0, 0.0],
+            "u_std": [100.0, 100.0, 700.0], "dx_scale": [1e5, 1e5]}
+    net = ICNDM(2, 3, norm, hidden=(8,), bilinear=True, bilinear_features=2).double().eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    model = to_casadi(net, n_exogenous=1)
+    assert model.symbolic == "MX"
+    kw = {"horizon": 5, "osqp_eps_abs": 1e-9, "osqp_eps_rel": 1e-9, "osqp_max_iter": 100000}
+    c1 = rti(model, codegen_dir, linearization="c", **kw)
+    c2 = rti(model, codegen_dir, linearization="casadi", **kw)
+    y, w = np.array([-10.0, 30.0]), np.array([W_NOM])
+    for ref in ([-40.0, 120.0], [-40.0, 120.0], [0.0, 50.0]):
+        a1, a2 = c1.step(y, np.array(ref), w), c2.step(y, np.array(ref), w)
+        assert a1.status == a2.status == "ok"
+        np.testing.assert_allclose(a1.u, a2.u, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
+
+
 def test_rti_tracks_without_offset_and_stays_in_the_polygon(nominal_model, codegen_dir):
     ctrl = rti(nominal_model, codegen_dir, horizon=8)
     plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)

@@ -362,7 +362,14 @@ class RTIController(MPCBase):
         base_csc = np.asarray(base)[order]
 
         # --- symbolic QP data: one Function = one batched FJ.map(K) call plus the assembly.
-        FJm = self.model.jacobians(s.ts, substeps=s.substeps).map(K)
+        fj = self.model.jacobians(s.ts, substeps=s.substeps)
+        expanded = s.linearization == "c" and not fj.is_a("SXFunction") and _expandable(fj)
+        if expanded:
+            # Scalar code for one point, called K times by the map's loop: ~1.6x faster than
+            # the C of the MX graph for the 2x32 ICNDM (dense matrix products become scalar
+            # operations; benchmarks/export_speed.py, "C-SX").
+            fj = fj.expand()
+        FJm = fj.map(K)
         x0 = ca.MX.sym("x0", nx)
         xt = ca.MX.sym("xtraj", nx, N)
         ub = ca.MX.sym("ubar", nu, N)
@@ -452,7 +459,10 @@ class RTIController(MPCBase):
         )
         if s.linearization == "c":
             cdir = Path(s.codegen_dir) if s.codegen_dir else _default_codegen_dir()
-            self._cqp = CompiledFunction(qpd, cdir)
+            # -O1: for an expanded neural model (~10^5 scalar operations) it halves gcc's time
+            # against -O3 at the same run time (measured on the shipped PMSM ICNDM).
+            flags = ("-O1", "-fPIC", "-shared") if expanded else ("-O3", "-fPIC", "-shared")
+            self._cqp = CompiledFunction(qpd, cdir, flags=flags)
             self._cf = CompiledFunction(self.F, cdir)
         else:
             self._qpd = qpd.expand() if _expandable(qpd) else qpd
