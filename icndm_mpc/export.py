@@ -912,8 +912,47 @@ def _row_major(vec: Sym, rows: int, cols: int) -> Sym:
     return ca.reshape(vec, cols, rows).T
 
 
+def _icndm_flux_jacobian(model: Any, xn: Sym) -> tuple[Sym, Sym, Sym]:
+    # as ICNDM.flux_jacobian: q, lam = h(q), J = dh/dq
+    norm = model.normalization()
+    s = float(norm["x_std"].mean())
+    q = (ca.DM(norm["x_mean"]) + ca.DM(norm["x_std"]) * xn) / s
+    c = _np64(model.flux_c)
+    w = _np64(model.flux_w)
+    big_q = c @ c.T + float(model.metric_eps) * np.eye(model.n_states)
+    th = ca.tanh(ca.mtimes(ca.DM(w), q) + ca.DM(_np64(model.flux_b)))
+    lam = ca.mtimes(ca.DM(big_q), q) + ca.mtimes(ca.DM(w.T), th)
+    jac = ca.DM(big_q) + ca.mtimes(ca.DM(w.T), ca.mtimes(ca.diag(1 - th**2), ca.DM(w)))
+    return q, lam, jac
+
+
+def _icndm_flux(model: Any, xn: Sym, un: Sym) -> Sym:
+    # as ICNDM._flux_field
+    q, lam, jac = _icndm_flux_jacobian(model, xn)
+    rot = _np64(model.flux_rot)
+    skew = rot - np.transpose(rot, (0, 2, 1))
+    k = ca.DM(skew[0])
+    for j in range(skew.shape[0] - 1):
+        k = k + un[j] * ca.DM(skew[j + 1])
+    e = ca.vertcat(un, mlp_to_casadi(model.encoder, un, "encoder"))
+    rhs = (-float(_softplus(model.flux_rho)) * q + ca.mtimes(k, lam)
+           + mlp_to_casadi(model.flux_gain, e, "flux_gain"))
+    # symbolicqr: expandable to SX (the default linear solver of MX is not)
+    dq = ca.solve(jac, rhs, "symbolicqr") if isinstance(jac, ca.MX) else ca.solve(jac, rhs)
+    norm = model.normalization()
+    rate = float(np.max(norm["dx_scale"] / norm["x_std"]))
+    return float(norm["x_std"].mean()) * rate * dq / ca.DM(norm["dx_scale"])
+
+
+def _softplus(p: Any) -> float:
+    """``softplus`` of a scalar torch parameter, in float64."""
+    return float(np.logaddexp(0.0, float(p.detach().double())))
+
+
 @register_exporter("icndm")
 def _icndm(model: Any, xn: Sym, un: Sym) -> Sym:
+    if getattr(model, "flux_units", 0):
+        return _icndm_flux(model, xn, un)
     e = mlp_to_casadi(model.encoder, un, "encoder")
     if not getattr(model, "bilinear", False):
         return mlp_to_casadi(model.field, ca.vertcat(xn, e), "field")
@@ -937,6 +976,10 @@ def _icndm_metric(model: Any, x: Sym) -> Sym:
     n = model.n_states
     norm = model.normalization()
     z = (x - ca.DM(norm["x_mean"])) / ca.DM(norm["x_std"])
+    if getattr(model, "flux_units", 0):  # the induced metric (J D)^T (J D)
+        jd = ca.mtimes(_icndm_flux_jacobian(model, z)[2],
+                       ca.diag(ca.DM(norm["x_std"] / norm["x_std"].mean())))
+        return ca.mtimes(jd.T, jd)
     vec = mlp_to_casadi(model.metric_net, z, "metric_net")
     rows = model._tril_rows.tolist()
     cols = model._tril_cols.tolist()

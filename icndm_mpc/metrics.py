@@ -320,7 +320,8 @@ def summarize(
     Returns
     -------
     dict
-        ``rmse_id``, ``rmse_iq`` (A, true currents against references), ``overshoot_id_pct``,
+        ``rmse_id``, ``rmse_iq`` (A, true currents against references), ``rmse_i`` (A, the RMS
+        of the current-error magnitude ``sqrt(mean(|i - i_ref|^2))``), ``overshoot_id_pct``,
         ``overshoot_iq_pct`` (largest over the detected steps), ``settling_time_id_s``,
         ``settling_time_iq_s`` (longest over the steps that settle, 2 % band), ``steps_id``,
         ``steps_iq``, ``unsettled_id``, ``unsettled_iq`` (counts), ``voltage_violations``
@@ -345,8 +346,10 @@ def summarize(
     if n:
         rmse = tracking_rmse(result, window=window)
         out["rmse_id"], out["rmse_iq"] = float(rmse[0]), float(rmse[1])
+        # RMS of the error vector's magnitude, sqrt(mean |i - i*|^2): one number per run.
+        out["rmse_i"] = float(math.hypot(rmse[0], rmse[1]))
     else:
-        out["rmse_id"] = out["rmse_iq"] = None
+        out["rmse_id"] = out["rmse_iq"] = out["rmse_i"] = None
     for axis, name in enumerate(("id", "iq")):
         steps = step_metrics(result.i_ref[:, axis], result.i_true[:n, axis], ts, band=band,
                              initial=float(result.i_true[0, axis])) if n else []

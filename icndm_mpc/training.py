@@ -686,6 +686,11 @@ def fit(
     try:
         domain = Domain.from_data(train.x, train.u, cfg.margin, cfg.input_margin)
         contracting = getattr(model, "metric_normalized", None) is not None
+        if contracting and cfg.metric_warmup and not hasattr(model, "metric_net"):
+            raise ConfigError(
+                "metric_warmup: expected 0 for a model whose metric has no network of its own "
+                f"(e.g. the ICNDM's flux form), got {cfg.metric_warmup}"
+            )
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
         sampler = _Sampler(train, cfg, domain)

@@ -117,6 +117,7 @@ MODELS = {
     "icndm-bilinear-features": lambda n, m, norm: ICNDM(
         n, m, norm, hidden=(8,), bilinear=True, bilinear_features=4
     ),
+    "icndm-flux": lambda n, m, norm: ICNDM(n, m, norm, flux_units=4),
     "node": lambda n, m, norm: NeuralODE(n, m, norm, hidden=(16, 16)),
     "icode": lambda n, m, norm: ICODE(n, m, norm, hidden=(16,)),
     "csode": lambda n, m, norm: ControlSynthNODE(n, m, norm, width=8),
@@ -203,7 +204,9 @@ def test_neural_parity_random_states(name):
 
 
 @pytest.mark.parametrize(
-    "name", ["icndm", "icndm-bilinear", "icndm-bilinear-features", "node", "icode", "csode", "dnn"]
+    "name",
+    ["icndm", "icndm-bilinear", "icndm-bilinear-features", "icndm-flux", "node", "icode", "csode",
+     "dnn"],
 )
 @pytest.mark.parametrize("symbolic", ["SX", "MX"])
 def test_neural_parity_pmsm_data(name, symbolic, pmsm_data):
@@ -223,6 +226,19 @@ def test_icndm_metric_matches_torch():
         got = np.array(pm.metric(xi))
         assert rel(got, mi) <= TOL
         assert np.all(np.linalg.eigvalsh(got) >= model.metric_eps * (1 - 1e-12))
+
+
+def test_icndm_flux_metric_matches_torch():
+    model = random_model("icndm-flux", 2, 3, seed=4)
+    pm = to_casadi(model, symbolic="MX")
+    x = np.random.default_rng(2).normal(size=(5, 2))
+    ref = model.metric(torch.tensor(x)).detach().numpy()
+    for xi, mi in zip(x, ref, strict=True):
+        assert rel(np.array(pm.metric(xi)), mi) <= TOL
+    # the MX graph (symbolicqr solve) expands to SX with the same values
+    f = pm.discrete(TS)
+    xi, ui = x[0], np.array([0.1, -0.2, 0.3])
+    assert rel(np.array(f.expand()(xi, ui)), np.array(f(xi, ui))) <= TOL
 
 
 def test_models_without_metric_have_none():

@@ -180,3 +180,93 @@ def test_bilinear_checkpoint_hparams_round_trip():
     assert ICNDM(2, 3).hparams()["bilinear"] is False
     with pytest.raises(ConfigError, match="bilinear_features"):
         ICNDM(2, 3, bilinear_features=4)  # features only with bilinear = true
+
+
+# ------------------------------------------------------------------ flux form
+
+FLUX_NORM = {"x_mean": [10.0, -5.0], "x_std": [100.0, 150.0], "u_mean": [0.0, 0.0, 0.0],
+             "u_std": [100.0, 100.0, 700.0], "dx_scale": [1e5, 1.2e5]}
+
+
+def _flux_model(seed: int, scale: float = 0.5) -> ICNDM:
+    torch.manual_seed(seed)
+    m = ICNDM(2, 3, FLUX_NORM, flux_units=6).double()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(scale * torch.randn_like(p))
+        m.flux_rot.mul_(20.0)  # a rotation far faster than the dissipation, as in a PMSM
+    return m
+
+
+def _pmsm_like_samples(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1) * 400
+    u = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 2 - 1) \
+        * torch.tensor([173.0, 173.0, 1200.0], dtype=torch.float64)
+    return x, u
+
+
+def test_flux_form_jacobians_match_finite_differences():
+    # guards the Cholesky solve: torch 2.13's vmap(jacfwd(linalg.solve)) is wrong
+    from icndm_mpc.contraction import jacobians, time_unit
+
+    m = _flux_model(3)
+    x, u = _pmsm_like_samples(5)
+    z, v = (x - m.x_mean) / m.x_std, (u - m.u_mean) / m.u_std
+
+    def g(z, v):
+        return time_unit(m) * m(m.x_mean + m.x_std * z, m.u_mean + m.u_std * v) / m.x_std
+
+    h = 1e-6
+    with torch.no_grad():
+        a_fd = torch.stack([(g(z + h * e, v) - g(z - h * e, v)) / (2 * h)
+                            for e in torch.eye(2, dtype=torch.float64)], -1)
+        _, a, _ = jacobians(m, x, u)
+    torch.testing.assert_close(a, a_fd, rtol=1e-6, atol=1e-7)
+
+
+def test_flux_form_contracts_for_random_weights_at_its_structural_rate():
+    from icndm_mpc.contraction import psi, time_unit
+
+    for seed in range(3):
+        m = _flux_model(seed)
+        x, u = _pmsm_like_samples(2000, seed)
+        with torch.no_grad():
+            p, mm, _ = psi(m, x, u)
+            jac = m.flux_jacobian((x - m.x_mean) / m.x_std)[2]
+            rho = torch.nn.functional.softplus(m.flux_rho)
+        # generalised eigenvalues of (Psi, M): <= -2 rho / lambda_max(J) (time unit t_unit)
+        low = torch.linalg.cholesky(mm)
+        w = torch.linalg.solve_triangular(low, p, upper=False)
+        w = torch.linalg.solve_triangular(low, w.transpose(-1, -2), upper=False)
+        worst = torch.linalg.eigvalsh(0.5 * (w + w.transpose(-1, -2)))[:, -1]
+        bound = -2 * rho / torch.linalg.eigvalsh(jac)[:, -1]
+        assert torch.all(worst <= bound * (1 - 1e-9)), float((worst - bound).max())
+        assert float(p.abs().max()) > 1.0 and time_unit(m) > 0
+
+
+def test_flux_form_certificate_passes_and_fails_with_the_rate():
+    from icndm_mpc.contraction import Domain, certify
+
+    m = _flux_model(0)
+    d = Domain((-300.0, -300.0), (300.0, 300.0), (-173.0, -173.0, -1200.0),
+               (173.0, 173.0, 1200.0))
+    ok = certify(m, d, beta=1.0, ts=1e-4, n_samples=2000, n_pairs=4, horizon=50)
+    assert ok.passed and ok.violation_fraction == 0.0
+    # the same model asked for a rate above its structural one fails
+    bad = certify(m, d, beta=10 * ok.max_rate, ts=1e-4, n_samples=2000, n_pairs=4,
+                  horizon=50)
+    assert not bad.passed and bad.violation_fraction > 0
+
+
+def test_flux_form_settings_and_round_trip():
+    with pytest.raises(ConfigError, match="flux_units"):
+        ICNDM(2, 3, bilinear=True, flux_units=4)
+    with pytest.raises(ConfigError, match="flux_units"):
+        ICNDM(2, 3, flux_units=-1)
+    m = _flux_model(1)
+    m2 = ICNDM(2, 3, FLUX_NORM, **m.hparams()).double()
+    m2.load_state_dict(m.state_dict())
+    x, u = _pmsm_like_samples(4)
+    torch.testing.assert_close(m2(x, u), m(x, u), rtol=0, atol=0)
+    assert m.hparams()["flux_units"] == 6 and not hasattr(m, "metric_net")

@@ -145,6 +145,8 @@ def test_summarize_hand_built_result() -> None:
     err_q = y_q[:n] - ref_q[:n]
     assert m["rmse_iq"] == pytest.approx(math.sqrt(np.mean(err_q**2)))
     assert m["rmse_id"] == pytest.approx(500.0 / math.sqrt(n))
+    err = res.i_true[:n] - res.i_ref[:n]
+    assert m["rmse_i"] == pytest.approx(math.sqrt(np.mean(np.sum(err**2, axis=1))))
     assert m["overshoot_iq_pct"] == 0.0 and m["steps_iq"] == 1
     assert m["settling_time_iq_s"] == pytest.approx(40 * TS)
     assert m["voltage_violations"] == 1 and m["current_violations"] == 1

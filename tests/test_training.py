@@ -284,3 +284,16 @@ def test_metric_warmup_trains_only_the_metric(data, tmp_path):
             continue
         assert torch.equal(last[k], v), k
     assert any(not torch.equal(last[k], v) for k, v in before.items() if k.startswith("metric_net"))
+
+
+def test_flux_form_trains_round_trips_and_rejects_a_metric_warmup(data, tmp_path):
+    train, val = data
+    model = build_model("icndm", train, seed=2, flux_units=4, latent=2, encoder_hidden=())
+    with pytest.raises(ConfigError, match="metric_warmup"):
+        fit(model, train, val, TrainConfig(**{**SMALL, "metric_warmup": 1}), progress=False)
+    res = fit(model, train, val, TrainConfig(**SMALL), out_dir=tmp_path / "f", progress=False)
+    assert res.best_val_mse < res.initial_val_mse
+    loaded, info = load_checkpoint(tmp_path / "f")
+    assert info["hparams"]["flux_units"] == 4
+    x, u = torch.randn(5, 2, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64)
+    assert torch.equal(res.model.double()(x, u), loaded.double()(x, u))

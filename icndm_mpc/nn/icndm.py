@@ -17,6 +17,23 @@ With ``bilinear=True`` the encoding gains a linear skip and the field an exact b
 so that input-modulated maps (the PMSM's ``omega_e J psi(i)`` rotation, whose size dwarfs the
 plant's contraction margin) are represented as products instead of approximated by tanh units.
 
+With ``flux_units = p > 0`` (not in the paper; for plants with a conserved-flux structure such as
+the PMSM) the field is written in learned flux coordinates ``lam = h(q)`` of the scaled state
+``q = x / s`` (``s = mean(x_std)``), with ``h = grad Phi`` of a strongly convex potential
+``Phi(q) = q^T Q q / 2 + sum_k log cosh(w_k . q + b_k)``::
+
+    J(q) = dh/dq = Q + W^T diag(1 - tanh^2(W q + b)) W          (symmetric, >= Q > 0)
+    dlam/dtau = -rho q + K(un) lam + G cat[un, encoder(un)]     (tau = t / t_unit)
+    K(un) = S_0 + sum_j un_j S_j                                 (S_j skew-symmetric)
+    xdot = s / t_unit * J(q)^-1 dlam/dtau
+
+and the metric is the one this structure induces, ``M = (J D)^T (J D)`` with
+``D = diag(x_std) / s`` (the identity in flux coordinates), not a separate network. In flux
+coordinates the symmetric part of the Jacobian is ``-rho J^-1``: the input-modulated rotation
+``K`` (the PMSM's ``omega_e J psi``) cancels exactly, so the model contracts at
+``2 rho / (t_unit lambda_max(J))`` for *any* weights. The barrier then only has to keep that rate
+above ``beta``; the certificate checks it numerically like any other.
+
 ``encoder``, ``field`` and ``metric_net`` are plain :func:`~icndm_mpc.nn.mlp.mlp` Sequentials
 (``skip`` an ``nn.Linear``) so that the CasADi exporter can re-express them layer by layer.
 """
@@ -79,6 +96,10 @@ class ICNDM(DynamicsModel):
         With ``bilinear``: ``p`` extra tanh state features, ``phi = cat[xn, tanh(P xn + q)]``,
         so that the input-modulated term ``sum_j e_j W_j phi`` (``W``: (k, n, n + p)) can be
         nonlinear in the state (e.g. a saturating flux linkage times the speed). 0: ``phi = xn``.
+    flux_units
+        ``p > 0``: the flux-form field and induced metric of the module docstring with ``p``
+        log-cosh units in the potential (``hidden``, ``metric_hidden`` and ``bilinear`` are
+        then unused; ``bilinear`` must be false). Default 0: the paper's field.
 
     Notes
     -----
@@ -102,6 +123,7 @@ class ICNDM(DynamicsModel):
         metric_eps: float = 0.1,
         bilinear: bool = False,
         bilinear_features: int = 0,
+        flux_units: int = 0,
     ) -> None:
         super().__init__(n_states, n_inputs, norm)
         if int(latent) < 1:
@@ -123,8 +145,17 @@ class ICNDM(DynamicsModel):
                 f"got {bilinear_features!r} with bilinear = {bilinear}"
             )
         self.bilinear_features = int(bilinear_features)
+        if isinstance(flux_units, bool) or int(flux_units) < 0 or (int(flux_units) and bilinear):
+            raise ConfigError(
+                "flux_units: expected an integer >= 0 (> 0 only with bilinear = false), "
+                f"got {flux_units!r} with bilinear = {bilinear}"
+            )
+        self.flux_units = int(flux_units)
         n = self.n_states
         self.encoder = mlp(self.n_inputs, self.latent, self.encoder_hidden, self.activation)
+        if self.flux_units:
+            self._init_flux()
+            return
         k = self.latent + (self.n_inputs if bilinear else 0)
         self.field = mlp(n + k, n, self.hidden, self.activation)
         if bilinear:
@@ -144,6 +175,42 @@ class ICNDM(DynamicsModel):
             last.bias.zero_()
             last.bias[rows == cols] = 1.0
 
+    def _init_flux(self) -> None:
+        """Parameters of the flux form (module docstring); the rotation starts at zero."""
+        n, m, p = self.n_states, self.n_inputs, self.flux_units
+        self.flux_c = nn.Parameter(torch.eye(n))
+        self.flux_w = nn.Parameter(torch.randn(p, n) / n**0.5)
+        self.flux_b = nn.Parameter(torch.linspace(-1.0, 1.0, p))
+        self.flux_rho = nn.Parameter(torch.tensor(-2.0))  # softplus: 0.13 in q per t_unit
+        self.flux_rot = nn.Parameter(torch.zeros(m + 1, n, n))
+        self.flux_gain = nn.Linear(m + self.latent, n)
+
+    def flux_jacobian(self, xn: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Flux form: ``(q, lam, J)`` at normalised states ``xn`` (B, n); see the module doc."""
+        n = self.n_states
+        s = self.x_std.mean()
+        q = (self.x_mean + self.x_std * xn) / s
+        th = torch.tanh(q @ self.flux_w.T + self.flux_b)
+        eye = torch.eye(n, dtype=xn.dtype, device=xn.device)
+        big_q = self.flux_c @ self.flux_c.T + self.metric_eps * eye
+        lam = q @ big_q + th @ self.flux_w
+        jac = big_q + torch.einsum("kn,bk,km->bnm", self.flux_w, 1.0 - th * th, self.flux_w)
+        return q, lam, jac
+
+    def _flux_field(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
+        q, lam, jac = self.flux_jacobian(xn)
+        skew = self.flux_rot - self.flux_rot.transpose(-1, -2)
+        rot = skew[0] + torch.einsum("bj,jnm->bnm", un, skew[1:])
+        e = torch.cat([un, self.encoder(un)], dim=-1)
+        rhs = (-torch.nn.functional.softplus(self.flux_rho) * q
+               + torch.einsum("bnm,bm->bn", rot, lam) + self.flux_gain(e))
+        # Cholesky (J is SPD): torch 2.13's vmap(jacfwd(linalg.solve)) returns wrong
+        # Jacobians, cholesky_solve's are right (checked against finite differences in tests).
+        dq = torch.cholesky_solve(rhs.unsqueeze(-1), torch.linalg.cholesky(jac)).squeeze(-1)
+        # xdot = s dq / t_unit, t_unit = 1 / max(dx_scale / x_std); returned / dx_scale
+        rate = (self.dx_scale / self.x_std).max()
+        return self.x_std.mean() * rate * dq / self.dx_scale
+
     def hparams(self) -> dict[str, Any]:
         return {
             "latent": self.latent,
@@ -154,6 +221,7 @@ class ICNDM(DynamicsModel):
             "metric_eps": self.metric_eps,
             "bilinear": self.bilinear,
             "bilinear_features": self.bilinear_features,
+            "flux_units": self.flux_units,
         }
 
     def encode(self, un: torch.Tensor) -> torch.Tensor:
@@ -164,6 +232,8 @@ class ICNDM(DynamicsModel):
 
     def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
         """The vector field on normalised coordinates (see the module docstring)."""
+        if self.flux_units:
+            return self._flux_field(xn, un)
         e = self.encode(un)
         out = self.field(torch.cat([xn, e], dim=-1))
         if self.bilinear:
@@ -187,11 +257,15 @@ class ICNDM(DynamicsModel):
         Returns
         -------
         torch.Tensor
-            Symmetric positive definite matrices, shape (B, n, n), with ``M >= eps I``.
+            Symmetric positive definite matrices, shape (B, n, n), with ``M >= eps I`` (flux
+            form: the induced metric, ``M >= eps^2 min(x_std / s)^2 I``).
         """
         n = self.n_states
         if z.ndim != 2 or z.shape[1] != n:
             raise ShapeError(f"z: expected shape (B, {n}), got {tuple(z.shape)}")
+        if self.flux_units:  # the induced metric (J D)^T (J D), D = diag(x_std) / s
+            jac = self.flux_jacobian(z)[2] * (self.x_std / self.x_std.mean())
+            return jac.transpose(-1, -2) @ jac
         vec = self.metric_net(z)
         low = _fill_tril(vec, self._tril_rows, self._tril_cols, n)
         eye = torch.eye(n, dtype=z.dtype, device=z.device)
