@@ -937,11 +937,31 @@ def _icndm_flux(model: Any, xn: Sym, un: Sym) -> Sym:
     e = ca.vertcat(un, mlp_to_casadi(model.encoder, un, "encoder"))
     rhs = (-float(_softplus(model.flux_rho)) * q + ca.mtimes(k, lam)
            + mlp_to_casadi(model.flux_gain, e, "flux_gain"))
-    # symbolicqr: expandable to SX (the default linear solver of MX is not)
-    dq = ca.solve(jac, rhs, "symbolicqr") if isinstance(jac, ca.MX) else ca.solve(jac, rhs)
+    dq = _spd_solve(jac, rhs)
     norm = model.normalization()
     rate = float(np.max(norm["dx_scale"] / norm["x_std"]))
     return float(norm["x_std"].mean()) * rate * dq / ca.DM(norm["dx_scale"])
+
+
+def _spd_solve(a: Sym, b: Sym) -> Sym:
+    """``a^-1 b`` for a symmetric positive definite ``a`` by an unrolled Cholesky factorisation.
+
+    Plain arithmetic, so the graph expands to SX and generates C (CasADi's linear-solver nodes
+    allow one or the other); no pivoting is needed for an SPD matrix.
+    """
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = a[i, j] - sum((low[i][k] * low[j][k] for k in range(j)), 0)
+            low[i][j] = ca.sqrt(acc) if i == j else acc / low[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum((low[i][k] * y[k] for k in range(i)), 0)) / low[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), 0)) / low[i][i]
+    return ca.vertcat(*x)
 
 
 def _softplus(p: Any) -> float:

@@ -92,8 +92,11 @@ def test_compiled_and_casadi_linearisations_agree(truth_model, codegen_dir):
         np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
 
 
-def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir):
-    # An MX (neural) model: the compiled path expands its Jacobian Function to scalar code.
+@pytest.mark.parametrize("form", [{"bilinear": True, "bilinear_features": 2},
+                                  {"flux_units": 3}])
+def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir, form):
+    # An MX (neural) model: the compiled path expands its Jacobian Function to scalar code
+    # (the flux form's SPD solve must both expand and generate C).
     import torch
 
     from icndm_mpc.nn.icndm import ICNDM
@@ -101,7 +104,7 @@ def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir):
     torch.manual_seed(0)
     norm = {"x_mean": [0.0, 0.0], "x_std": [100.0, 100.0], "u_mean": [0.0, 0.0, 0.0],
             "u_std": [100.0, 100.0, 700.0], "dx_scale": [1e5, 1e5]}
-    net = ICNDM(2, 3, norm, hidden=(8,), bilinear=True, bilinear_features=2).double().eval()
+    net = ICNDM(2, 3, norm, hidden=(8,), **form).double().eval()
     with torch.no_grad():
         for p in net.parameters():
             p.add_(0.1 * torch.randn_like(p))
