@@ -34,13 +34,14 @@ __all__ = [
 
 #: Per-segment numbers shown in the segment table.
 SEGMENT_KEYS = ("rmse_id", "rmse_iq", "rmse_i")
-_SEGMENT_LABELS = {"rmse_id": "id", "rmse_iq": "iq", "rmse_i": "|e|"}
+# (no "|" in labels: it would split a Markdown table cell)
+_SEGMENT_LABELS = {"rmse_id": "id", "rmse_iq": "iq", "rmse_i": "‖e‖"}
 
 #: Column name, metrics key, unit scale, format of the main table.
 _MAIN_COLUMNS = (
     ("RMSE i_d [A]", "rmse_id", 1.0, ".3f"),
     ("RMSE i_q [A]", "rmse_iq", 1.0, ".3f"),
-    ("RMSE |e| [A]", "rmse_i", 1.0, ".3f"),
+    ("RMSE ‖e‖ [A]", "rmse_i", 1.0, ".3f"),
     ("overshoot i_d [%]", "overshoot_id_pct", 1.0, ".1f"),
     ("overshoot i_q [%]", "overshoot_iq_pct", 1.0, ".1f"),
     ("settling i_d [ms]", "settling_time_id_s", 1e3, ".2f"),

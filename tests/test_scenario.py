@@ -57,8 +57,15 @@ def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
             assert key in m
         assert m["voltage_violations"] == 0
         assert m["n_steps"] == 300
-    rows = _table_rows((report_dir / "report.md").read_text())
+    text = (report_dir / "report.md").read_text()
+    rows = _table_rows(text)
     assert set(rows) == set(ctrl)
+    # every table's header has as many cells as its rows (a "|" in a label would split one)
+    for table in text.split("\n\n"):
+        lines = [ln for ln in table.strip().splitlines() if ln.startswith("|")]
+        if len(lines) >= 3:
+            widths = {ln.strip().strip("|").count("|") for ln in lines}
+            assert len(widths) == 1, lines[0]
     for name, cells in rows.items():
         want = [format_value(ctrl[name].get(key), scale, fmt) for _, key, scale, fmt in
                 _MAIN_COLUMNS]
