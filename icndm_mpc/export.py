@@ -935,7 +935,7 @@ def _icndm_flux(model: Any, xn: Sym, un: Sym) -> Sym:
     for j in range(skew.shape[0] - 1):
         k = k + un[j] * ca.DM(skew[j + 1])
     e = ca.vertcat(un, mlp_to_casadi(model.encoder, un, "encoder"))
-    rhs = (-float(_softplus(model.flux_rho)) * q + ca.mtimes(k, lam)
+    rhs = (-_softplus(model.flux_rho) * q + ca.mtimes(k, lam)
            + mlp_to_casadi(model.flux_gain, e, "flux_gain"))
     dq = _spd_solve(jac, rhs)
     norm = model.normalization()

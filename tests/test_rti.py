@@ -81,15 +81,23 @@ def test_sqp_iterations_converge_to_the_nmpc_solution(truth_model, codegen_dir):
     assert err[0] > 10 * err[15]  # the extra iterations are what closes the gap
 
 
-def test_compiled_and_casadi_linearisations_agree(truth_model, codegen_dir):
-    kw = {"horizon": 6, "osqp_eps_abs": 1e-9, "osqp_eps_rel": 1e-9, "osqp_max_iter": 100000}
-    c1 = rti(truth_model, codegen_dir, linearization="c", **kw)
-    c2 = rti(truth_model, codegen_dir, linearization="casadi", **kw)
+def _assert_compiled_matches_casadi(model, codegen_dir, horizon, check_status=False):
+    """The compiled ("c") and CasADi linearisations give the same steps on one sequence."""
+    kw = {"horizon": horizon, "osqp_eps_abs": 1e-9, "osqp_eps_rel": 1e-9,
+          "osqp_max_iter": 100000}
+    c1 = rti(model, codegen_dir, linearization="c", **kw)
+    c2 = rti(model, codegen_dir, linearization="casadi", **kw)
     y, w = np.array([-10.0, 30.0]), np.array([W_NOM])
     for ref in ([-40.0, 120.0], [-40.0, 120.0], [0.0, 50.0]):
         a1, a2 = c1.step(y, np.array(ref), w), c2.step(y, np.array(ref), w)
+        if check_status:
+            assert a1.status == a2.status == "ok"
         np.testing.assert_allclose(a1.u, a2.u, rtol=0, atol=1e-6)
         np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
+
+
+def test_compiled_and_casadi_linearisations_agree(truth_model, codegen_dir):
+    _assert_compiled_matches_casadi(truth_model, codegen_dir, horizon=6)
 
 
 @pytest.mark.parametrize("form", [{"bilinear": True, "bilinear_features": 2},
@@ -110,15 +118,7 @@ def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir, form):
             p.add_(0.1 * torch.randn_like(p))
     model = to_casadi(net, n_exogenous=1)
     assert model.symbolic == "MX"
-    kw = {"horizon": 5, "osqp_eps_abs": 1e-9, "osqp_eps_rel": 1e-9, "osqp_max_iter": 100000}
-    c1 = rti(model, codegen_dir, linearization="c", **kw)
-    c2 = rti(model, codegen_dir, linearization="casadi", **kw)
-    y, w = np.array([-10.0, 30.0]), np.array([W_NOM])
-    for ref in ([-40.0, 120.0], [-40.0, 120.0], [0.0, 50.0]):
-        a1, a2 = c1.step(y, np.array(ref), w), c2.step(y, np.array(ref), w)
-        assert a1.status == a2.status == "ok"
-        np.testing.assert_allclose(a1.u, a2.u, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(a1.info["x0"], a2.info["x0"], rtol=0, atol=1e-10)
+    _assert_compiled_matches_casadi(model, codegen_dir, horizon=5, check_status=True)
 
 
 def test_rti_tracks_without_offset_and_stays_in_the_polygon(nominal_model, codegen_dir):
