@@ -730,22 +730,18 @@ def _export_torch(
 
 def _export_system(system: Any, symbolic: str | None, names: dict[str, Any]) -> PredictionModel:
     cls = type(system).__name__
-    if cls not in SYSTEM_EXPORTERS:
-        raise ExportError(
-            f"plant {cls}: expected one of {sorted(SYSTEM_EXPORTERS)} (plants with a CasADi form)"
-        )
     # physics is scalar algebra: SX unless told otherwise (MX shines only for dense products)
     sym = _sym_type("SX" if symbolic is None else symbolic)
     x = sym.sym("x", system.n_states)
     u = sym.sym("u", system.n_inputs)
-    xdot, info = SYSTEM_EXPORTERS[cls](system, x, u)
+    xdot, info = system.casadi_f(x, u)
     f = ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
     try:
         params = json.loads(json.dumps(system.params()))
     except (TypeError, ValueError):
         params = None
     card = {"source": f"plant:{cls}", "system": system.name, "params": params}
-    card.update({k: v for k, v in info.items() if k != "n_exogenous"})
+    card.update(info)
     exo = names.get("n_exogenous")
     return PredictionModel(
         f,
@@ -753,7 +749,7 @@ def _export_system(system: Any, symbolic: str | None, names: dict[str, Any]) -> 
         input_names=names.get("input_names") or system.input_names,
         state_units=names.get("state_units") or system.state_units,
         input_units=names.get("input_units") or system.input_units,
-        n_exogenous=info.get("n_exogenous", 0) if exo is None else exo,
+        n_exogenous=system.n_exogenous if exo is None else exo,
         card=card,
     )
 
@@ -862,44 +858,6 @@ def export_checkpoint(
     path = pm.save(out, ts=ts, substeps=substeps, method=method)
     code = None if c_code is None else pm.generate_c(c_code, ts, substeps, method)
     return pm, path, code
-
-
-# --------------------------------------------------------------------------------------------
-# Handlers: plants
-# --------------------------------------------------------------------------------------------
-
-
-def _pmsm_module() -> Any:
-    from icndm_mpc.systems import pmsm
-
-    return pmsm
-
-
-def _pmsm_params(system: Any) -> Any:
-    params = getattr(system, "motor_params", None)
-    if not isinstance(params, _pmsm_module().PMSMParams):
-        raise ExportError(
-            f"{type(system).__name__}: expected a PMSMParams in .motor_params, got "
-            f"{type(params).__name__}"
-        )
-    return params
-
-
-@register_system_exporter("PMSMTruth")
-def _pmsm_truth(system: Any, x: Sym, u: Sym) -> tuple[Sym, dict[str, Any]]:
-    # current coordinates: di/dt = L_diff(i)^-1 dpsi/dt, the same expression the plant's f uses
-    did, diq = _pmsm_module().current_derivative(
-        x[0], x[1], u[0], u[1], u[2], _pmsm_params(system), xp=ca
-    )
-    return ca.vertcat(did, diq), {"n_exogenous": 1, "coordinates": "currents"}
-
-
-@register_system_exporter("PMSMNominal")
-def _pmsm_nominal(system: Any, x: Sym, u: Sym) -> tuple[Sym, dict[str, Any]]:
-    did, diq = _pmsm_module().nominal_current_derivative(
-        x[0], x[1], u[0], u[1], u[2], _pmsm_params(system)
-    )
-    return ca.vertcat(did, diq), {"n_exogenous": 1, "coordinates": "currents"}
 
 
 # --------------------------------------------------------------------------------------------

@@ -33,6 +33,9 @@ class DynamicsModel(nn.Module):
 
     #: Registry key written into checkpoints (``--model`` name on the CLI).
     model_type: ClassVar[str] = ""
+    #: Whether the model carries a learned Riemannian metric (``metric_normalized``); only
+    #: such models get the contraction losses and a learned-metric certificate.
+    has_metric: ClassVar[bool] = False
 
     def __init__(self, n_states: int, n_inputs: int, norm: dict[str, Any] | None = None) -> None:
         super().__init__()

@@ -41,7 +41,7 @@ above ``beta``; the certificate checks it numerically like any other.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -107,6 +107,7 @@ class ICNDM(DynamicsModel):
     :meth:`metric_normalized` for the exact formula that the exporter mirrors.
     """
 
+    has_metric: ClassVar[bool] = True
     model_type = "icndm"
 
     def __init__(

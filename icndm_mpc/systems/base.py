@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -90,9 +91,34 @@ class System(ABC):
     def f(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Batched vector field in physical units."""
 
+    #: How many trailing inputs are measured, not decided (the PMSM's speed).
+    n_exogenous: int = 0
+
     def params(self) -> dict:
         """Parameters as a JSON-serialisable dict (stored in dataset metadata)."""
         return {}
+
+    def casadi_f(self, x: Any, u: Any) -> tuple[Any, dict[str, Any]]:
+        """The vector field as a CasADi expression, for export as a prediction model.
+
+        Parameters
+        ----------
+        x, u
+            CasADi column symbols of sizes ``n_states`` and ``n_inputs`` (``SX`` or ``MX``).
+
+        Returns
+        -------
+        tuple
+            ``(xdot, info)``: the expression in physical units and extra model-card entries.
+
+        Raises
+        ------
+        ExportError
+            For a plant without a CasADi form (the default).
+        """
+        from icndm_mpc.errors import ExportError
+
+        raise ExportError(f"plant {type(self).__name__}: has no CasADi form (casadi_f)")
 
     def simulate(
         self,

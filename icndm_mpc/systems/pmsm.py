@@ -354,9 +354,20 @@ class _PMSMBase(System):
     default_ts = 1e-4
     # 10 RK4 substeps keep the local error ~(omega_e ts / 10)^5 / 120 < 3e-12 up to 4000 rpm.
     default_substeps = 10
+    n_exogenous = 1
 
     def __init__(self, params: PMSMParams | None = None, **overrides: Any) -> None:
         self.motor_params = _params_from(params, overrides)
+
+    def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def casadi_f(self, x: Any, u: Any) -> tuple[Any, dict[str, Any]]:
+        """di/dt as a CasADi expression (current coordinates), the same algebra as :meth:`f`."""
+        import casadi as ca
+
+        did, diq = self._casadi_currents(x, u)
+        return ca.vertcat(did, diq), {"coordinates": "currents"}
 
     @property
     def u_max(self) -> float:
@@ -396,6 +407,12 @@ class PMSMTruth(_PMSMBase):
     """
 
     name = "pmsm"
+
+    def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
+        import casadi as ca
+
+        # di/dt = L_diff(i)^-1 dpsi/dt, the same expression f uses
+        return current_derivative(x[0], x[1], u[0], u[1], u[2], self.motor_params, xp=ca)
 
     def f(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> np.ndarray:
         x, u = self._check(x, u)
@@ -507,6 +524,9 @@ class PMSMNominal(_PMSMBase):
     """
 
     name = "pmsm_nominal"
+
+    def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
+        return nominal_current_derivative(x[0], x[1], u[0], u[1], u[2], self.motor_params)
 
     def f(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> np.ndarray:
         x, u = self._check(x, u)
