@@ -53,15 +53,14 @@ import numpy as np
 
 from icndm_mpc._validate import as_array, positive
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
-from icndm_mpc.systems.pmsm import (
+from icndm_mpc.systems.pmsm.models import (
     PMSMNominal,
-    PMSMParams,
     _limit_priority,
-    _params_from,
     _PMSMBase,
     excitation_draws,
     project_to_circle,
 )
+from icndm_mpc.systems.pmsm.params import PMSMParams, resolve_params
 
 __all__ = [
     "GEM_ENV_ID",
@@ -145,7 +144,7 @@ class GEMPlant:
         offset: tuple[float, float] = (0.0, 0.0),
         seed: int = 0,
     ) -> None:
-        self.params = _params_from(params, {})
+        self.params = resolve_params(params, {})
         self.ts = positive(ts, "ts")
         if delay_steps not in (0, 1) or isinstance(delay_steps, bool):
             raise ConfigError(f"delay_steps: expected 0 or 1, got {delay_steps!r}")

@@ -25,16 +25,23 @@ speed rad/s, mechanical speed rpm.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from icndm_mpc._validate import as_array, from_mapping, positive
+from icndm_mpc._validate import as_array, positive
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc.systems.base import System
+from icndm_mpc.systems.pmsm.flux import (
+    current_derivative,
+    differential_inductance,
+    flux_and_inductance,
+    flux_linkage,
+    nominal_current_derivative,
+    nominal_flux_linkage,
+)
+from icndm_mpc.systems.pmsm.params import PMSMParams, resolve_params
 
 __all__ = [
     "PMSMParams",
@@ -49,194 +56,6 @@ __all__ = [
     "project_to_circle",
     "excite",
 ]
-
-
-@dataclass(frozen=True)
-class PMSMParams:
-    """Motor, inverter and saturation parameters (gym-electric-motor default PMSM).
-
-    Attributes
-    ----------
-    p
-        Pole pairs.
-    l_d, l_q
-        Small-signal (nominal) d/q inductances in H.
-    r_s
-        Stator resistance in Ohm.
-    psi_p
-        Permanent-magnet flux linkage in Wb.
-    i_max
-        Current limit (amplitude of the dq current vector) in A.
-    u_dc
-        DC-link voltage in V; the linear-modulation limit is ``u_dc / sqrt(3)``.
-    n_max
-        Speed limit in rpm (mechanical).
-    i_nom, n_nom
-        Nominal current (A) and speed (rpm).
-    l_d_inf, i_sat_d
-        d-axis saturated (large-current) differential inductance in H and knee current in A.
-    l_q_inf, i_sat_q
-        q-axis saturated differential inductance in H and knee current in A. The defaults
-        put the incremental ``L_q`` at ``i_q = 240 A`` about 51 % below ``l_q``.
-    l_cross, i_cross
-        Cross-saturation: peak ``|L_dq|`` in H (reached for ``|i_q| >> i_cross``) and its knee
-        current in A. The magnet flux drops by ``l_cross i_cross log cosh(i_q / i_cross)``.
-    """
-
-    p: int = 3
-    l_d: float = 0.37e-3
-    l_q: float = 1.2e-3
-    r_s: float = 18e-3
-    psi_p: float = 66e-3
-    i_max: float = 400.0
-    u_dc: float = 300.0
-    n_max: float = 4000.0
-    i_nom: float = 240.0
-    n_nom: float = 3000.0
-    l_d_inf: float = 0.30e-3
-    i_sat_d: float = 300.0
-    l_q_inf: float = 0.36e-3
-    i_sat_q: float = 190.0
-    l_cross: float = 0.05e-3
-    i_cross: float = 200.0
-
-    def __post_init__(self) -> None:
-        if isinstance(self.p, bool) or not isinstance(self.p, int | np.integer) or self.p < 1:
-            raise ConfigError(f"PMSMParams.p: expected an integer >= 1, got {self.p!r}")
-        for name in ("l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom",
-                     "l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "i_cross"):
-            object.__setattr__(self, name, positive(getattr(self, name), f"PMSMParams.{name}"))
-        object.__setattr__(self, "l_cross",
-                           positive(self.l_cross, "PMSMParams.l_cross", allow_zero=True))
-        if self.l_d_inf > self.l_d:
-            raise ConfigError(f"PMSMParams.l_d_inf: expected <= l_d = {self.l_d}, "
-                              f"got {self.l_d_inf}")
-        if self.l_q_inf > self.l_q:
-            raise ConfigError(f"PMSMParams.l_q_inf: expected <= l_q = {self.l_q}, "
-                              f"got {self.l_q_inf}")
-        # Sufficient condition for L_diff > 0 on |i| <= 1.5 i_max: L_dd >= l_d_inf,
-        # L_qq >= l_q_inf - l_cross i_d / i_cross, |L_dq| <= l_cross.
-        lqq_min = self.l_q_inf - self.l_cross * 1.5 * self.i_max / self.i_cross
-        if lqq_min <= 0 or self.l_d_inf * lqq_min <= self.l_cross**2:
-            raise ConfigError(
-                "PMSMParams: cross-saturation too strong: expected l_d_inf * (l_q_inf - "
-                f"1.5 l_cross i_max / i_cross) > l_cross^2, got l_d_inf = {self.l_d_inf}, "
-                f"l_q_inf - ... = {lqq_min}, l_cross = {self.l_cross}"
-            )
-
-    @property
-    def u_max(self) -> float:
-        """Linear-modulation voltage limit ``u_dc / sqrt(3)`` in V (amplitude of ``v_dq``)."""
-        return self.u_dc / np.sqrt(3.0)
-
-    @property
-    def omega_e_max(self) -> float:
-        """Electrical speed at ``n_max`` in rad/s."""
-        return self.rpm_to_omega_e(self.n_max)
-
-    @property
-    def omega_e_nom(self) -> float:
-        """Electrical speed at ``n_nom`` in rad/s."""
-        return self.rpm_to_omega_e(self.n_nom)
-
-    def rpm_to_omega_e(self, n: Any) -> Any:
-        """Mechanical speed in rpm -> electrical speed ``p 2 pi n / 60`` in rad/s."""
-        n = np.asarray(n, dtype=float) if np.ndim(n) else float(n)
-        return n * (2.0 * np.pi * self.p / 60.0)
-
-    def omega_e_to_rpm(self, omega_e: Any) -> Any:
-        """Electrical speed in rad/s -> mechanical speed in rpm."""
-        w = np.asarray(omega_e, dtype=float) if np.ndim(omega_e) else float(omega_e)
-        return w * 60.0 / (2.0 * np.pi * self.p)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
-        d = dataclasses.asdict(self)
-        d["p"] = int(d["p"])
-        return {k: (v if isinstance(v, int) else float(v)) for k, v in d.items()}
-
-
-# --- flux map, generic in the array module (numpy, casadi, torch) --------------------------------
-# Only tanh, log, cosh and arithmetic are used so that xp=casadi works on SX/MX symbols.
-
-
-def flux_linkage(i_d: Any, i_q: Any, params: PMSMParams, xp: Any = np) -> tuple[Any, Any]:
-    """True flux linkages ``psi = grad W'(i_d, i_q)`` in Wb.
-
-    Parameters
-    ----------
-    i_d, i_q
-        Currents in A (arrays of one shape, or CasADi symbols).
-    params
-        Motor parameters.
-    xp
-        Array module providing ``tanh``, ``log``, ``cosh`` (``numpy``, ``casadi``, ``torch``).
-
-    Returns
-    -------
-    tuple
-        ``(psi_d, psi_q)``.
-    """
-    p = params
-    xc = i_q / p.i_cross
-    psi_d = (p.psi_p + p.l_d_inf * i_d + (p.l_d - p.l_d_inf) * p.i_sat_d * xp.tanh(i_d / p.i_sat_d)
-             - p.l_cross * p.i_cross * xp.log(xp.cosh(xc)))
-    psi_q = (p.l_q_inf * i_q + (p.l_q - p.l_q_inf) * p.i_sat_q * xp.tanh(i_q / p.i_sat_q)
-             - p.l_cross * i_d * xp.tanh(xc))
-    return psi_d, psi_q
-
-
-def differential_inductance(
-    i_d: Any, i_q: Any, params: PMSMParams, xp: Any = np
-) -> tuple[Any, Any, Any]:
-    """Analytic differential inductances ``Hessian W'`` = ``d psi / d i`` in H.
-
-    Returns
-    -------
-    tuple
-        ``(L_dd, L_dq, L_qq)``; ``L_qd = L_dq`` by construction.
-    """
-    p = params
-    xc = i_q / p.i_cross
-    sech2_c = 1.0 / xp.cosh(xc) ** 2
-    l_dd = p.l_d_inf + (p.l_d - p.l_d_inf) / xp.cosh(i_d / p.i_sat_d) ** 2
-    l_dq = -p.l_cross * xp.tanh(xc)
-    l_qq = (p.l_q_inf + (p.l_q - p.l_q_inf) / xp.cosh(i_q / p.i_sat_q) ** 2
-            - p.l_cross / p.i_cross * i_d * sech2_c)
-    return l_dd, l_dq, l_qq
-
-
-def current_derivative(
-    i_d: Any, i_q: Any, v_d: Any, v_q: Any, omega_e: Any, params: PMSMParams, xp: Any = np
-) -> tuple[Any, Any]:
-    """Current derivative ``di/dt = L_diff^{-1} dpsi/dt`` of the saturating truth in A/s.
-
-    The 2x2 system is solved in closed form (no linear-algebra calls), so that ``xp=casadi``
-    gives a plain expression graph.
-    """
-    psi_d, psi_q = flux_linkage(i_d, i_q, params, xp)
-    l_dd, l_dq, l_qq = differential_inductance(i_d, i_q, params, xp)
-    a = v_d - params.r_s * i_d + omega_e * psi_q
-    b = v_q - params.r_s * i_q - omega_e * psi_d
-    det = l_dd * l_qq - l_dq * l_dq
-    return (l_qq * a - l_dq * b) / det, (l_dd * b - l_dq * a) / det
-
-
-def _flux_and_inductance(i_d: Any, i_q: Any, p: PMSMParams, xp: Any = np) -> tuple[Any, ...]:
-    """:func:`flux_linkage` and :func:`differential_inductance` sharing the transcendental
-    evaluations (the inner loop of the flux-coordinate simulation; ``xp=math`` for scalars)."""
-    t_d = xp.tanh(i_d / p.i_sat_d)
-    t_q = xp.tanh(i_q / p.i_sat_q)
-    xc = i_q / p.i_cross
-    t_c = xp.tanh(xc)
-    psi_d = (p.psi_p + p.l_d_inf * i_d + (p.l_d - p.l_d_inf) * p.i_sat_d * t_d
-             - p.l_cross * p.i_cross * xp.log(xp.cosh(xc)))
-    psi_q = p.l_q_inf * i_q + (p.l_q - p.l_q_inf) * p.i_sat_q * t_q - p.l_cross * i_d * t_c
-    l_dd = p.l_d_inf + (p.l_d - p.l_d_inf) * (1.0 - t_d * t_d)
-    l_dq = -p.l_cross * t_c
-    l_qq = (p.l_q_inf + (p.l_q - p.l_q_inf) * (1.0 - t_q * t_q)
-            - p.l_cross / p.i_cross * i_d * (1.0 - t_c * t_c))
-    return psi_d, psi_q, l_dd, l_dq, l_qq
 
 
 def _all(cond: Any) -> bool:
@@ -256,7 +75,7 @@ def _newton_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, p: PMSMParams, xp: An
     if last is not None:
         i_d, i_q, f_d, f_q, l_dd, l_dq, l_qq = last
     else:
-        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
+        f_d, f_q, l_dd, l_dq, l_qq = flux_and_inductance(i_d, i_q, p, xp)
     s_d = s_q = 0.0
     for _ in range(max_iter):
         r_d, r_q = f_d - psi_d, f_q - psi_q
@@ -268,7 +87,7 @@ def _newton_dq(psi_d: Any, psi_q: Any, i_d: Any, i_q: Any, p: PMSMParams, xp: An
         i_q = i_q - s_q
         if _all(s_d * s_d + s_q * s_q <= tol * tol * (i_d * i_d + i_q * i_q + 1.0)):
             return i_d, i_q, last
-        f_d, f_q, l_dd, l_dq, l_qq = _flux_and_inductance(i_d, i_q, p, xp)
+        f_d, f_q, l_dd, l_dq, l_qq = flux_and_inductance(i_d, i_q, p, xp)
     raise SolverError(
         f"current_from_flux: Newton did not converge in {max_iter} iterations "
         f"(largest step {float(np.max(np.hypot(s_d, s_q))):.3g} A)"
@@ -315,35 +134,10 @@ def _rk4_nominal_dq(i_d: Any, i_q: Any, v_d: Any, v_q: Any, w: Any, ts: float, s
     return i_d, i_q
 
 
-def nominal_flux_linkage(i_d: Any, i_q: Any, params: PMSMParams) -> tuple[Any, Any]:
-    """Flux linkages of the nominal model: ``(L_d i_d + psi_p, L_q i_q)`` in Wb."""
-    return params.l_d * i_d + params.psi_p, params.l_q * i_q
-
-
-def nominal_current_derivative(
-    i_d: Any, i_q: Any, v_d: Any, v_q: Any, omega_e: Any, params: PMSMParams
-) -> tuple[Any, Any]:
-    """Nominal (constant-inductance) current derivative in A/s (works on any array type)."""
-    p = params
-    di_d = (v_d - p.r_s * i_d + omega_e * p.l_q * i_q) / p.l_d
-    di_q = (v_q - p.r_s * i_q - omega_e * p.l_d * i_d - omega_e * p.psi_p) / p.l_q
-    return di_d, di_q
-
-
 def project_to_circle(v: np.ndarray, u_max: float) -> np.ndarray:
     """Scale voltages ``v (..., 2)`` onto the circle ``|v| <= u_max``, preserving their angle."""
     norm = np.hypot(v[..., 0], v[..., 1])
     return v * (u_max / np.maximum(norm, u_max))[..., None]
-
-
-def _params_from(params: PMSMParams | None, overrides: dict[str, Any]) -> PMSMParams:
-    if params is not None and not isinstance(params, PMSMParams):
-        raise ConfigError(f"params: expected PMSMParams or None, got {type(params).__name__}")
-    base = params if params is not None else PMSMParams()
-    if not overrides:
-        return base
-    merged = {**dataclasses.asdict(base), **overrides}
-    return from_mapping(PMSMParams, merged, "PMSM parameters")
 
 
 class _PMSMBase(System):
@@ -357,7 +151,7 @@ class _PMSMBase(System):
     n_exogenous = 1
 
     def __init__(self, params: PMSMParams | None = None, **overrides: Any) -> None:
-        self.motor_params = _params_from(params, overrides)
+        self.motor_params = resolve_params(params, overrides)
 
     def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
         raise NotImplementedError
