@@ -114,3 +114,29 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str) -> T:
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from exc
+
+
+def check_int(value: Any, name: str, low: int) -> int:
+    """Check that ``value`` is an ``int`` (not a ``bool``) and ``>= low``; return it.
+
+    Raises
+    ------
+    ConfigError
+        If it is not an int or below ``low``.
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError(f"{name}: expected an int >= {low}, got {value!r}")
+    return value
+
+
+def check_bool(value: Any, name: str) -> bool:
+    """Check that ``value`` is a ``bool`` (TOML ``true``/``false``); return it.
+
+    Raises
+    ------
+    ConfigError
+        If it is anything else (``0``, ``"yes"``, ...).
+    """
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    return value

@@ -32,6 +32,7 @@ from hypothesis import strategies as st
 from icndm_mpc import cli
 from icndm_mpc.contraction import Domain, certify
 from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.inject import fail_next_solves
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.pi import PIController, PISettings, design_pi
 from icndm_mpc.control.rti import RTISettings
@@ -214,7 +215,7 @@ def test_controller_and_settings_construction(nmpc: NMPC) -> None:
     with pytest.raises(ConfigError, match="bandwidth"):
         PISettings(bandwidth_rad_s=NAN)
     with pytest.raises(ConfigError, match="n"):
-        nmpc.fail_next(-1)
+        fail_next_solves(nmpc, -1)
     with pytest.raises(ConfigError, match="placed pole"):  # exp(-wb ts) underflows to 0
         design_pi(1e-3, 0.01, 1e9, 1e-4)
     with pytest.raises(ConfigError, match="L"):

@@ -10,6 +10,7 @@ import pytest
 
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.disturbance import DisturbanceEstimator
+from icndm_mpc.control.inject import can_inject, fail_next_solves
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
 from icndm_mpc.export import to_casadi
@@ -168,7 +169,7 @@ def test_injected_failures_fall_back_to_the_shifted_plan_then_raise(nominal_mode
     a = ctrl.step(y, ref, w)
     assert a.status == "ok"
     plan = ctrl._plan.copy()
-    ctrl.fail_next(3)
+    fail_next_solves(ctrl, 3)
     for k in (1, 2, 3):
         a = ctrl.step(y, ref, w)
         assert a.status == "fallback"
@@ -176,7 +177,7 @@ def test_injected_failures_fall_back_to_the_shifted_plan_then_raise(nominal_mode
         want = plan[k] * min(1.0, U_MAX / float(np.linalg.norm(plan[k])))
         np.testing.assert_array_equal(a.u, want)
     assert ctrl.step(y, ref, w).status == "ok"  # the count resets on success
-    ctrl.fail_next(4)
+    fail_next_solves(ctrl, 4)
     for _ in range(3):
         assert ctrl.step(y, ref, w).status == "fallback"
     with pytest.raises(SolverError, match="4"):
@@ -213,7 +214,7 @@ def test_solver_error_ends_a_closed_loop_run(nominal_model):
     ctrl = NMPC(nominal_model, NMPCSettings(horizon=5, max_failures=3), U_MAX, I_MAX)
     T = 10
     refs, speed = np.tile([-20.0, 60.0], (T, 1)), np.full(T, W_NOM)
-    ctrl.fail_next(10)
+    fail_next_solves(ctrl, 10)
     res = closed_loop(PMSMNominal(), ctrl, refs, speed,
                       SimSettings(progress=False, stop_on_error=False))
     assert res.n_steps == 2 and list(res.status) == ["fallback", "fallback"]
@@ -230,3 +231,51 @@ def test_offset_free_without_delay(nominal_model):
     ys, _, acts = run(ctrl, plant, ref, W_NOM, 200)
     assert np.max(np.abs(ys[-20:] - ref)) < 1e-3
     np.testing.assert_array_equal(acts[5].info["x0"], ys[4])  # x0 is the measurement itself
+
+
+# --------------------------------------------------------------------------- hooks, options
+def test_failure_injection_lives_outside_the_controller(nominal_model):
+    from icndm_mpc.control.pi import PIController
+
+    ctrl = NMPC(nominal_model, NMPCSettings(horizon=5, max_failures=3), U_MAX, I_MAX)
+    assert can_inject(ctrl) and not hasattr(NMPC, "fail_next")
+    pi = PIController(NOMINAL.motor_params)
+    assert not can_inject(pi)
+    with pytest.raises(ConfigError, match="controller"):
+        fail_next_solves(pi, 1)
+    with pytest.raises(ConfigError, match="n"):
+        fail_next_solves(ctrl, True)
+    y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
+    fail_next_solves(ctrl, 2)
+    ctrl.reset()  # the count survives a reset (armed before a closed_loop run)
+    acts = [ctrl.step(y, ref, w) for _ in range(3)]
+    assert [a.status for a in acts] == ["fallback", "fallback", "ok"]
+    assert "injected" in acts[0].info["message"]
+    fail_next_solves(ctrl, 2)
+    fail_next_solves(ctrl, 0)  # a new call replaces the count: disarmed
+    assert ctrl.step(y, ref, w).status == "ok"
+
+
+def test_nlpsol_options_merge_over_the_defaults(nominal_model, tmp_path):
+    from icndm_mpc.control.mpc import nlpsol_options
+
+    s = NMPCSettings(horizon=6, nlpsol_options={"ipopt": {"max_iter": 1}})
+    opts = nlpsol_options(s)
+    assert opts["ipopt"]["max_iter"] == 1 and opts["ipopt"]["tol"] == s.tol  # merged, not replaced
+    assert nlpsol_options(NMPCSettings())["ipopt"]["max_iter"] == 100
+    ctrl = NMPC(nominal_model, s, U_MAX, I_MAX)  # as max_iter = 1: not converged -> fallback
+    a = ctrl.step(np.zeros(2), np.array([-100.0, 200.0]), np.array([W_NOM]))
+    assert a.status == "fallback" and "Maximum" in a.info["message"]
+    with pytest.raises(ConfigError, match="nlpsol_options"):
+        NMPC(nominal_model, NMPCSettings(horizon=4, nlpsol_options={"no_such_option": 1}),
+             U_MAX, I_MAX)
+    with pytest.raises(ConfigError, match="nlpsol_options"):
+        NMPCSettings(nlpsol_options=[1, 2])
+    f = tmp_path / "opts.toml"
+    f.write_text("solver = \"sqpmethod\"\nhorizn = 4\n[nlpsol_options]\nmax_iter = 3\n")
+    with pytest.raises(ConfigError, match="horizn"):  # unknown top-level keys still rejected
+        load_settings(NMPCSettings, f)
+    f.write_text("solver = \"sqpmethod\"\n[nlpsol_options]\nmax_iter = 3\n")
+    loaded = load_settings(NMPCSettings, f)
+    assert nlpsol_options(loaded)["max_iter"] == 3
+    assert loaded == NMPCSettings(solver="sqpmethod", nlpsol_options={"max_iter": 3})

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.inject import fail_next_solves
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.rti import RTIController, RTISettings
 from icndm_mpc.errors import ConfigError, NonFiniteError, SolverError
@@ -153,7 +154,7 @@ def test_injected_failure_fallbacks_then_solver_error(nominal_model, codegen_dir
     y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
     assert ctrl.step(y, ref, w).status == "ok"
     plan = ctrl._plan.copy()
-    ctrl.fail_next(3)
+    fail_next_solves(ctrl, 3)
     for k in (1, 2):
         a = ctrl.step(y, ref, w)
         assert a.status == "fallback"

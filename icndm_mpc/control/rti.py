@@ -41,8 +41,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from icndm_mpc._validate import positive
-from icndm_mpc.control.mpc import MPCBase, MPCSettings, _check_bool, _check_int
+from icndm_mpc._validate import check_bool, check_int, positive
+from icndm_mpc.control.mpc_base import MPCBase, MPCSettings
 from icndm_mpc.errors import ConfigError, ExportError, ShapeError
 
 __all__ = ["RTISettings", "RTIController", "CompiledFunction", "LINEARIZATIONS"]
@@ -81,8 +81,8 @@ class RTISettings(MPCSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check_int(self.sqp_iterations, "sqp_iterations", 0)
-        _check_int(self.polygon_sides, "polygon_sides", 4)
+        check_int(self.sqp_iterations, "sqp_iterations", 0)
+        check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:
             # even: opposite facets share one two-sided row (half the rows of the QP)
             raise ConfigError(f"polygon_sides: expected an even number, got {self.polygon_sides}")
@@ -90,11 +90,11 @@ class RTISettings(MPCSettings):
         positive(self.osqp_eps_rel, "osqp_eps_rel", allow_zero=True)
         if self.osqp_eps_abs == 0 and self.osqp_eps_rel == 0:
             raise ConfigError("osqp_eps_abs, osqp_eps_rel: expected at least one > 0, got both 0")
-        _check_int(self.osqp_max_iter, "osqp_max_iter", 1)
-        _check_bool(self.osqp_polishing, "osqp_polishing")
-        _check_int(self.osqp_check_termination, "osqp_check_termination", 1)
-        _check_bool(self.osqp_check_dualgap, "osqp_check_dualgap")
-        _check_int(self.linearization_points, "linearization_points", 0)
+        check_int(self.osqp_max_iter, "osqp_max_iter", 1)
+        check_bool(self.osqp_polishing, "osqp_polishing")
+        check_int(self.osqp_check_termination, "osqp_check_termination", 1)
+        check_bool(self.osqp_check_dualgap, "osqp_check_dualgap")
+        check_int(self.linearization_points, "linearization_points", 0)
         if self.linearization not in LINEARIZATIONS:
             raise ConfigError(
                 f"linearization: expected one of {LINEARIZATIONS}, got {self.linearization!r}"

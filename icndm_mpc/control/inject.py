@@ -1,0 +1,71 @@
+"""Failure injection for tests and the fault campaign, kept out of the production controllers.
+
+:func:`fail_next_solves` makes the next ``n`` optimisations of an NMPC or RTI controller fail
+without calling the solver, so the controller's real fallback path runs (shifted previous
+plan, ``"fallback"`` status, :class:`~icndm_mpc.errors.SolverError` on the
+``max_failures``-th failure in a row). It wraps that one instance's ``_solve``; the class
+and every other instance are untouched.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._validate import check_int
+from icndm_mpc.control.mpc_base import MPCBase
+from icndm_mpc.errors import ConfigError
+
+__all__ = ["fail_next_solves", "can_inject"]
+
+MESSAGE = "injected failure (fail_next_solves)"
+
+
+class _FailingSolve:
+    """Stands in for a controller's ``_solve``: fails ``remaining`` times, then delegates."""
+
+    def __init__(self, solve: Any) -> None:
+        self.solve = solve
+        self.remaining = 0
+
+    def __call__(self, *args: np.ndarray) -> tuple[np.ndarray | None, int, dict[str, Any]]:
+        if self.remaining > 0:
+            self.remaining -= 1
+            return None, 0, {"message": MESSAGE}
+        return self.solve(*args)
+
+
+def can_inject(controller: Any) -> bool:
+    """Whether :func:`fail_next_solves` applies to ``controller`` (NMPC, RTI: yes; PI: no)."""
+    return isinstance(controller, MPCBase)
+
+
+def fail_next_solves(controller: Any, n: int) -> None:
+    """Treat the next ``n`` solves of ``controller`` as failed (the solver is not called).
+
+    The count survives ``controller.reset()``, so it can be armed before a ``closed_loop``
+    run. A new call replaces the remaining count (``n = 0`` disarms).
+
+    Parameters
+    ----------
+    controller
+        An NMPC or RTI controller (:func:`can_inject` is true).
+    n
+        Number of solves to fail, an int ``>= 0``.
+
+    Raises
+    ------
+    ConfigError
+        If ``n`` is not an int ``>= 0`` or the controller has no solver to fail.
+    """
+    n = check_int(n, "n", 0)
+    if not can_inject(controller):
+        raise ConfigError(
+            f"controller: expected an NMPC or RTI controller, got {type(controller).__name__}"
+        )
+    hook = controller.__dict__.get("_solve")
+    if not isinstance(hook, _FailingSolve):
+        hook = _FailingSolve(controller._solve)
+        controller._solve = hook  # instance attribute: shadows the class's method
+    hook.remaining = n
