@@ -2,41 +2,75 @@
 
 The public API, stage by stage (plant -> dataset -> train -> certify -> export -> controller ->
 closed loop -> report). Everything else is reached through its module.
+
+The names are imported lazily (PEP 562): ``import icndm_mpc`` or ``import icndm_mpc.export``
+loads no torch, osqp or matplotlib until a name that needs them is used.
 """
 
-from icndm_mpc.contraction import Certificate, Domain, certify
-from icndm_mpc.control.base import Action, Controller, load_settings
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.control.pi import PIController, PISettings, design_pi
-from icndm_mpc.control.rti import RTIController, RTISettings
-from icndm_mpc.data import (
-    Dataset,
-    Normalization,
-    load_dataset,
-    save_dataset,
-    simulate_dataset,
-    split,
-)
-from icndm_mpc.errors import (
-    ConfigError,
-    DataFileError,
-    ExportError,
-    IcndmError,
-    ModelFileError,
-    NonFiniteError,
-    ShapeError,
-    SolverError,
-    TrainingError,
-)
-from icndm_mpc.export import PredictionModel, load_prediction_model, to_casadi
-from icndm_mpc.nn import ICNDM, MODEL_TYPES, DynamicsModel
-from icndm_mpc.report import render_report
-from icndm_mpc.sim import ClosedLoopResult, SimSettings, closed_loop
-from icndm_mpc.systems import SYSTEM_NAMES, System, get_system
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
-from icndm_mpc.training import TrainConfig, TrainResult, evaluate, fit, load_model
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
+    from icndm_mpc.contraction import Certificate, Domain, certify
+    from icndm_mpc.control.base import Action, Controller, load_settings
+    from icndm_mpc.control.mpc import NMPC, NMPCSettings
+    from icndm_mpc.control.pi import PIController, PISettings, design_pi
+    from icndm_mpc.control.rti import RTIController, RTISettings
+    from icndm_mpc.data import (
+        Dataset,
+        Normalization,
+        load_dataset,
+        save_dataset,
+        simulate_dataset,
+        split,
+    )
+    from icndm_mpc.errors import (
+        ConfigError,
+        DataFileError,
+        ExportError,
+        IcndmError,
+        ModelFileError,
+        NonFiniteError,
+        ShapeError,
+        SolverError,
+        TrainingError,
+    )
+    from icndm_mpc.export import PredictionModel, load_prediction_model, to_casadi
+    from icndm_mpc.nn import ICNDM, MODEL_TYPES, DynamicsModel
+    from icndm_mpc.report import render_report
+    from icndm_mpc.sim import ClosedLoopResult, SimSettings, closed_loop
+    from icndm_mpc.systems import SYSTEM_NAMES, System, get_system
+    from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
+    from icndm_mpc.training import TrainConfig, TrainResult, evaluate, fit, load_model
 
 __version__ = "0.1.0"
+
+#: public name -> the module that defines it
+_SOURCES: dict[str, str] = {
+    **dict.fromkeys(("Certificate", "Domain", "certify"), "contraction"),
+    **dict.fromkeys(("Action", "Controller", "load_settings"), "control.base"),
+    **dict.fromkeys(("NMPC", "NMPCSettings"), "control.mpc"),
+    **dict.fromkeys(("PIController", "PISettings", "design_pi"), "control.pi"),
+    **dict.fromkeys(("RTIController", "RTISettings"), "control.rti"),
+    **dict.fromkeys(
+        ("Dataset", "Normalization", "load_dataset", "save_dataset", "simulate_dataset", "split"),
+        "data",
+    ),
+    **dict.fromkeys(
+        ("ConfigError", "DataFileError", "ExportError", "IcndmError", "ModelFileError",
+         "NonFiniteError", "ShapeError", "SolverError", "TrainingError"),
+        "errors",
+    ),
+    **dict.fromkeys(("PredictionModel", "load_prediction_model", "to_casadi"), "export"),
+    **dict.fromkeys(("ICNDM", "MODEL_TYPES", "DynamicsModel"), "nn"),
+    "render_report": "report",
+    **dict.fromkeys(("ClosedLoopResult", "SimSettings", "closed_loop"), "sim"),
+    **dict.fromkeys(("SYSTEM_NAMES", "System", "get_system"), "systems"),
+    **dict.fromkeys(("PMSMNominal", "PMSMParams", "PMSMPlant", "PMSMTruth"), "systems.pmsm"),
+    **dict.fromkeys(("TrainConfig", "TrainResult", "evaluate", "fit", "load_model"), "training"),
+}
 
 __all__ = [
     "Action",
@@ -90,3 +124,17 @@ __all__ = [
     "split",
     "to_casadi",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """Import the module of a public name on first use (PEP 562)."""
+    source = _SOURCES.get(name)
+    if source is None:
+        raise AttributeError(f"module 'icndm_mpc' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"icndm_mpc.{source}"), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

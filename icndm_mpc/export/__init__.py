@@ -1,22 +1,36 @@
-"""Export of dynamics models to CasADi: the prediction-model provider of every controller."""
+"""Export of dynamics models to CasADi: the prediction-model provider of every controller.
 
-from icndm_mpc.export.prediction import (
+:func:`to_casadi` turns a torch :class:`~icndm_mpc.nn.base.DynamicsModel` (MLP weights become
+float64 constant matrices) or a physics plant (:class:`~icndm_mpc.systems.base.System`) into a
+:class:`PredictionModel`: the continuous ``f(x, u)``, the discrete RK4 step ``F(x, u)``, its
+Jacobians, the ICNDM metric, all in physical units with the normalisation folded in. No torch is
+needed at run time: :meth:`PredictionModel.save` writes a file that ``casadi.Function.load`` reads,
+and importing this package imports no torch.
+
+Modules: :mod:`~icndm_mpc.export.prediction` (the model), :mod:`~icndm_mpc.export.files` (its
+file), :mod:`~icndm_mpc.export.codegen` (C code, compiled and cached),
+:mod:`~icndm_mpc.export.torch_casadi` (torch layers to CasADi), :mod:`~icndm_mpc.export.convert`
+(``to_casadi``, ``export_checkpoint``).
+"""
+
+from icndm_mpc.export.codegen import CompiledFunction, CompiledLibrary, compile_library
+from icndm_mpc.export.convert import (
     DEFAULT_SYMBOLIC,
     EXPORTERS,
-    FORMAT_VERSION,
-    METHODS,
     METRIC_EXPORTERS,
-    SYSTEM_EXPORTERS,
-    GeneratedCode,
-    PredictionModel,
     export_checkpoint,
-    load_prediction_model,
-    mlp_to_casadi,
     register_exporter,
     register_metric_exporter,
-    register_system_exporter,
     to_casadi,
 )
+from icndm_mpc.export.files import FORMAT_VERSION
+from icndm_mpc.export.prediction import (
+    METHODS,
+    GeneratedCode,
+    PredictionModel,
+    load_prediction_model,
+)
+from icndm_mpc.export.torch_casadi import mlp_to_casadi
 
 __all__ = [
     "PredictionModel",
@@ -27,11 +41,12 @@ __all__ = [
     "export_checkpoint",
     "register_exporter",
     "register_metric_exporter",
-    "register_system_exporter",
     "EXPORTERS",
     "METRIC_EXPORTERS",
-    "SYSTEM_EXPORTERS",
     "DEFAULT_SYMBOLIC",
     "METHODS",
     "FORMAT_VERSION",
+    "CompiledFunction",
+    "CompiledLibrary",
+    "compile_library",
 ]

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from icndm_mpc.errors import ShapeError
+from icndm_mpc.errors import ExportError, ShapeError
+from icndm_mpc.integrate import METHODS, integrate
 
 __all__ = ["DynamicsModel"]
 
@@ -68,6 +69,24 @@ class DynamicsModel(nn.Module):
         keys = ("x_mean", "x_std", "u_mean", "u_std", "dx_scale")
         return {k: getattr(self, k).detach().cpu().double().numpy() for k in keys}
 
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1).
+
+        Subclasses that can be exported override it next to :meth:`f_normalized` (so the two
+        forms cannot drift); :func:`icndm_mpc.export.to_casadi` folds in the normalisation.
+        Models without one can still be exported through
+        :func:`icndm_mpc.export.register_exporter`.
+
+        Raises
+        ------
+        ExportError
+            Here, in the base class: the model has no CasADi form.
+        """
+        raise ExportError(
+            f"model type {self.model_type!r} ({type(self).__name__}): expected a "
+            "casadi_normalized method or a registered CasADi exporter, found neither"
+        )
+
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``xdot`` in physical units for batched ``x`` (B, n) and ``u`` (B, m)."""
         if x.ndim != 2 or x.shape[1] != self.n_states:
@@ -83,11 +102,13 @@ class DynamicsModel(nn.Module):
     def rollout(
         self, x0: torch.Tensor, u: torch.Tensor, ts: float, substeps: int = 1, method: str = "rk4"
     ) -> torch.Tensor:
-        """Open-loop simulation with zero-order-hold inputs (torchdiffeq, fixed grid).
+        """Open-loop simulation with zero-order-hold inputs on a fixed grid.
 
-        Each sample period is integrated on its own with the input held, on the grid
-        ``linspace(0, ts, substeps + 1)``, so that no solver stage ever sees the next input.
-        torchdiffeq's ``rk4`` is the 3/8-rule variant of fourth-order Runge-Kutta.
+        Each sample period is integrated on its own with the input held, in ``substeps`` equal
+        steps, so that no solver stage ever sees the next input. ``rk4`` and ``euler`` step
+        with :mod:`icndm_mpc.integrate` (the classical tableau the CasADi export uses, so the
+        exported step is the map trained on); other methods go to torchdiffeq's fixed grid
+        ``linspace(0, ts, substeps + 1)`` (its own ``rk4`` is the 3/8 rule, not used here).
 
         Parameters
         ----------
@@ -100,14 +121,14 @@ class DynamicsModel(nn.Module):
         substeps
             Solver steps per sample period.
         method
-            A fixed-grid torchdiffeq method (``rk4``, ``midpoint``, ``euler``, ...).
+            ``rk4`` (classical), ``euler`` or another fixed-grid torchdiffeq method
+            (``midpoint``, ...).
 
         Returns
         -------
         torch.Tensor
             States at the sample instants, shape (B, T + 1, n).
         """
-        from torchdiffeq import odeint
 
         if x0.ndim != 2 or x0.shape[1] != self.n_states:
             raise ShapeError(f"x0: expected shape (B, {self.n_states}), got {tuple(x0.shape)}")
@@ -117,9 +138,18 @@ class DynamicsModel(nn.Module):
             )
         if int(substeps) < 1:
             raise ShapeError(f"substeps: expected an integer >= 1, got {substeps}")
-        grid = torch.linspace(0.0, float(ts), int(substeps) + 1, dtype=x0.dtype, device=x0.device)
         states = [x0]
         x = x0
+        if method in METHODS:
+            for k in range(u.shape[1]):
+                uk = u[:, k]
+                x = integrate(lambda y, _t, uk=uk: self(y, uk), x, float(ts), int(substeps),
+                              method=method)
+                states.append(x)
+            return torch.stack(states, dim=1)
+        from torchdiffeq import odeint
+
+        grid = torch.linspace(0.0, float(ts), int(substeps) + 1, dtype=x0.dtype, device=x0.device)
         for k in range(u.shape[1]):
             uk = u[:, k]
             x = odeint(lambda _t, y, uk=uk: self(y, uk), x, grid, method=method)[-1]

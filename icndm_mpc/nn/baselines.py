@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from icndm_mpc._validate import positive
-from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc.errors import ConfigError, ExportError, ShapeError
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.nn.mlp import ACTIVATIONS, mlp
 
@@ -87,6 +87,14 @@ class NeuralODE(DynamicsModel):
     def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
         return self.field(torch.cat([xn, un], dim=-1))
 
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1)."""
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+
+        return mlp_to_casadi(self.field, ca.vertcat(xn, un), "field")
+
     def hparams(self) -> dict[str, Any]:
         return {"hidden": list(self._hidden), "activation": self._activation}
 
@@ -133,6 +141,16 @@ class ICODE(DynamicsModel):
 
     def f_normalized(self, xn: torch.Tensor, un: torch.Tensor) -> torch.Tensor:
         return self.drift(xn) + torch.einsum("bij,bj->bi", self.gain_matrix(xn), un)
+
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` (``G`` row-major, as in :meth:`gain_matrix`)."""
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import mlp_to_casadi, row_major
+
+        n, m = self.n_states, self.n_inputs
+        gain = row_major(mlp_to_casadi(self.input_gain, xn, "input_gain"), n, m)
+        return mlp_to_casadi(self.drift, xn, "drift") + ca.mtimes(gain, un)
 
     def hparams(self) -> dict[str, Any]:
         return {"hidden": list(self._hidden), "activation": self._activation}
@@ -192,6 +210,15 @@ class ControlSynthNODE(DynamicsModel):
         out = self.linear(xn) + self.input_net(un)
         for branch in self.branches:
             out = out + branch(xn)
+        return out
+
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1)."""
+        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+
+        out = mlp_to_casadi(self.linear, xn, "linear") + mlp_to_casadi(self.input_net, un, "input")
+        for j, branch in enumerate(self.branches):
+            out = out + mlp_to_casadi(branch, xn, f"branches.{j}")
         return out
 
     def hparams(self) -> dict[str, Any]:
@@ -272,6 +299,25 @@ class DNN(DynamicsModel):
         state = self.w1(self.act(self.v1(xn)))
         gated = torch.einsum("bkj,bj->bk", self.input_matrix(xn), un)
         return linear + state + self.w2(gated)
+
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` (``phi`` row-major, as :meth:`input_matrix`)."""
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import (
+            as_numpy64,
+            layer_to_casadi,
+            mlp_to_casadi,
+            row_major,
+        )
+
+        with torch.no_grad():
+            a = as_numpy64(self.hurwitz_matrix())
+        hidden = layer_to_casadi(self.act, mlp_to_casadi(self.v1, xn, "v1"), "act")
+        state = mlp_to_casadi(self.w1, hidden, "w1")
+        phi = layer_to_casadi(self.act, mlp_to_casadi(self.v2, xn, "v2"), "act")
+        gated = ca.mtimes(row_major(phi, self._input_width, self.n_inputs), un)
+        return ca.mtimes(ca.DM(a), xn) + state + mlp_to_casadi(self.w2, gated, "w2")
 
     def hparams(self) -> dict[str, Any]:
         return {
@@ -355,6 +401,15 @@ class NeuralCDE(DynamicsModel):
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         raise self._not_an_ode()
+
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """No CasADi form: raises :class:`~icndm_mpc.errors.ExportError` (see the class doc)."""
+        raise ExportError(
+            "NeuralCDE (model type 'ncde'): expected an ODE xdot = f(x, u), got a controlled "
+            "differential equation dz = g(z) dX in a latent state z; with held inputs its step "
+            "depends on the latent z, not on x (z is lifted from [x0, u0] only at the start of a "
+            "rollout), so no F(x, u) exists to export; use NeuralCDE.rollout instead"
+        )
 
     def rollout(
         self, x0: torch.Tensor, u: torch.Tensor, ts: float, substeps: int = 1, method: str = "rk4"

@@ -43,6 +43,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -271,6 +272,89 @@ class ICNDM(DynamicsModel):
         low = _fill_tril(vec, self._tril_rows, self._tril_cols, n)
         eye = torch.eye(n, dtype=z.dtype, device=z.device)
         return low @ low.transpose(-1, -2) + self.metric_eps * eye
+
+    # -- CasADi forms: each mirrors the torch method above it, line for line ------------------
+    def casadi_flux_jacobian(self, xn: Any) -> tuple[Any, Any, Any]:
+        """CasADi form of :meth:`flux_jacobian` on a column ``xn`` (n, 1): ``(q, lam, J)``."""
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import as_numpy64
+
+        norm = self.normalization()
+        s = float(norm["x_std"].mean())
+        q = (ca.DM(norm["x_mean"]) + ca.DM(norm["x_std"]) * xn) / s
+        c = as_numpy64(self.flux_c)
+        w = as_numpy64(self.flux_w)
+        big_q = c @ c.T + float(self.metric_eps) * np.eye(self.n_states)
+        th = ca.tanh(ca.mtimes(ca.DM(w), q) + ca.DM(as_numpy64(self.flux_b)))
+        lam = ca.mtimes(ca.DM(big_q), q) + ca.mtimes(ca.DM(w.T), th)
+        jac = ca.DM(big_q) + ca.mtimes(ca.DM(w.T), ca.mtimes(ca.diag(1 - th**2), ca.DM(w)))
+        return q, lam, jac
+
+    def _casadi_flux_field(self, xn: Any, un: Any) -> Any:
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import as_numpy64, mlp_to_casadi, softplus, spd_solve
+
+        q, lam, jac = self.casadi_flux_jacobian(xn)
+        rot = as_numpy64(self.flux_rot)
+        skew = rot - np.transpose(rot, (0, 2, 1))
+        k = ca.DM(skew[0])
+        for j in range(skew.shape[0] - 1):
+            k = k + un[j] * ca.DM(skew[j + 1])
+        e = ca.vertcat(un, mlp_to_casadi(self.encoder, un, "encoder"))
+        rhs = (-softplus(self.flux_rho) * q + ca.mtimes(k, lam)
+               + mlp_to_casadi(self.flux_gain, e, "flux_gain"))
+        dq = spd_solve(jac, rhs)  # unrolled Cholesky: expandable to SX, generates C
+        norm = self.normalization()
+        rate = float(np.max(norm["dx_scale"] / norm["x_std"]))
+        return float(norm["x_std"].mean()) * rate * dq / ca.DM(norm["dx_scale"])
+
+    def casadi_normalized(self, xn: Any, un: Any) -> Any:
+        """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1).
+
+        Weights become float64 constants; the result has the symbolic type of ``xn``.
+        """
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import as_numpy64, mlp_to_casadi
+
+        if self.flux_units:
+            return self._casadi_flux_field(xn, un)
+        e = mlp_to_casadi(self.encoder, un, "encoder")
+        if not self.bilinear:
+            return mlp_to_casadi(self.field, ca.vertcat(xn, e), "field")
+        e = ca.vertcat(mlp_to_casadi(self.skip, un, "skip"), e)
+        out = mlp_to_casadi(self.field, ca.vertcat(xn, e), "field")
+        phi = xn
+        if self.bilinear_features:
+            phi = ca.vertcat(xn, ca.tanh(mlp_to_casadi(self.features, xn, "features")))
+        out = out + ca.mtimes(ca.DM(as_numpy64(self.lin)), phi)
+        bil = as_numpy64(self.bil)
+        for j in range(bil.shape[0]):
+            out = out + e[j] * ca.mtimes(ca.DM(bil[j]), phi)
+        return out
+
+    def casadi_metric_normalized(self, z: Any) -> Any:
+        """CasADi form of :meth:`metric_normalized` on a column ``z`` (n, 1): ``M`` (n, n)."""
+        import casadi as ca
+
+        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+
+        n = self.n_states
+        if self.flux_units:  # the induced metric (J D)^T (J D)
+            norm = self.normalization()
+            jd = ca.mtimes(self.casadi_flux_jacobian(z)[2],
+                           ca.diag(ca.DM(norm["x_std"] / norm["x_std"].mean())))
+            return ca.mtimes(jd.T, jd)
+        vec = mlp_to_casadi(self.metric_net, z, "metric_net")
+        rows = self._tril_rows.tolist()
+        cols = self._tril_cols.tolist()
+        entries = {(r, c): vec[k] for k, (r, c) in enumerate(zip(rows, cols, strict=True))}
+        low = ca.vertcat(
+            *[ca.horzcat(*[entries.get((r, c), 0) for c in range(n)]) for r in range(n)]
+        )
+        return ca.mtimes(low, low.T) + float(self.metric_eps) * ca.DM.eye(n)
 
     def metric(self, x: torch.Tensor) -> torch.Tensor:
         """The metric at physical states ``x`` (B, n), on normalised state coordinates."""

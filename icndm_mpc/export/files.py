@@ -1,0 +1,139 @@
+"""The file of a :class:`~icndm_mpc.export.prediction.PredictionModel`: CasADi serialisation + card.
+
+Format (version :data:`FORMAT_VERSION`), one ``casadi.FileSerializer`` stream:
+
+1. the main Function: the discrete step ``F(x, u)`` when saved with ``ts``, else ``f(x, u)``,
+   so that ``casadi.Function.load(path)`` alone returns it;
+2. the card as JSON text (names, units, dimensions, ``format``, ``format_version``, ``main``,
+   ``ts``/``method``/``substeps``, origin);
+3. ``f`` (only when the main Function is ``F``);
+4. the metric ``M(x)`` (only when the card says ``has_metric``).
+
+The card is also written beside the file as ``<path without suffix>.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import casadi as ca
+
+from icndm_mpc.errors import ModelFileError
+from icndm_mpc.io import dumps_json, write_json
+
+if TYPE_CHECKING:
+    from icndm_mpc.export.prediction import PredictionModel
+
+__all__ = ["FORMAT_VERSION", "MAGIC", "save_prediction_model", "read_prediction_model"]
+
+#: Version of the file written by :func:`save_prediction_model`.
+FORMAT_VERSION = 1
+#: The card's ``format`` entry.
+MAGIC = "icndm-mpc/prediction-model"
+
+# card entries that describe the file or are recomputed by PredictionModel, not stored in it
+_DERIVED = {
+    "state_names", "input_names", "state_units", "input_units", "n_states", "n_inputs",
+    "n_exogenous", "has_metric", "symbolic", "model_hash", "casadi_version", "format",
+    "format_version", "main", "ts", "method", "substeps",
+}
+
+
+def save_prediction_model(
+    pm: PredictionModel, path: str | os.PathLike, ts: float | None, substeps: int, method: str
+) -> Path:
+    """Write ``pm`` to ``path`` (see :meth:`PredictionModel.save`); returns the path."""
+    path = Path(path)
+    card = pm.card
+    card.update(format=MAGIC, format_version=FORMAT_VERSION)
+    if ts is not None:
+        main = pm.discrete(ts, method, substeps)
+        card.update(main="F", ts=ts, method=method, substeps=substeps)
+    else:
+        main = pm.f
+        card.update(main="f")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # FileSerializer needs a path: write a temporary file and rename it (never half-written)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        ser = ca.FileSerializer(str(tmp))
+        ser.pack(main)
+        ser.pack(dumps_json(card, indent=None))
+        if ts is not None:
+            ser.pack(pm.f)
+        if pm.metric is not None:
+            ser.pack(pm.metric)
+        del ser  # flushes and closes the file
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    write_json(path.with_suffix(".json"), card)
+    return path
+
+
+def _unpack(path: Path) -> tuple[ca.Function, dict[str, Any], ca.Function, ca.Function | None]:
+    """``(main, card, f, metric)`` of a file, with the card's format checked."""
+    des = ca.FileDeserializer(str(path))
+    main = des.unpack()
+    text = des.unpack()
+    if not isinstance(main, ca.Function) or not isinstance(text, str):
+        raise ModelFileError(
+            f"{path}: expected a Function and a card, got {type(main).__name__}, "
+            f"{type(text).__name__}"
+        )
+    card = json.loads(text)
+    if not isinstance(card, dict) or card.get("format") != MAGIC:
+        raise ModelFileError(
+            f"{path}: expected format {MAGIC!r}, got "
+            f"{card.get('format') if isinstance(card, dict) else type(card).__name__!r}"
+        )
+    if card.get("format_version") != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{path}: expected format version {FORMAT_VERSION}, got "
+            f"{card.get('format_version')!r}"
+        )
+    f = des.unpack() if card["main"] == "F" else main
+    metric = des.unpack() if card.get("has_metric") else None
+    return main, card, f, metric
+
+
+def read_prediction_model(cls: type[PredictionModel], path: str | os.PathLike) -> PredictionModel:
+    """Read a file written by :func:`save_prediction_model` as an instance of ``cls``.
+
+    Raises
+    ------
+    ModelFileError
+        If the file is missing, truncated, corrupt or not written by :meth:`save`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: expected an exported model file, found none")
+    head = path.read_bytes()[:64]
+    if not head.strip():
+        raise ModelFileError(f"{path}: expected a CasADi serialised model, got an empty file")
+    try:
+        main, card, f, metric = _unpack(path)
+        model = cls(
+            f,
+            state_names=card["state_names"],
+            input_names=card["input_names"],
+            state_units=card["state_units"],
+            input_units=card["input_units"],
+            n_exogenous=card["n_exogenous"],
+            metric=metric,
+            card={k: v for k, v in card.items() if k not in _DERIVED},
+        )
+    except ModelFileError:
+        raise
+    except (RuntimeError, ValueError, KeyError, TypeError, MemoryError) as exc:
+        raise ModelFileError(
+            f"{path}: expected a file written by PredictionModel.save, could not read it: "
+            f"{str(exc).splitlines()[-1] if str(exc) else type(exc).__name__}"
+        ) from exc
+    if card["main"] == "F" and all(k in card for k in ("ts", "method", "substeps")):
+        model.cache_discrete(main, float(card["ts"]), card["method"], int(card["substeps"]))
+    return model
