@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from icndm_mpc import training
 from icndm_mpc.data import Dataset
 from icndm_mpc.errors import ConfigError, ModelFileError, ShapeError, TrainingError
 from icndm_mpc.nn import MODEL_TYPES
@@ -23,6 +22,7 @@ from icndm_mpc.training import (
     load_checkpoint,
     load_model,
     load_train_config,
+    loop,
     save_checkpoint,
 )
 
@@ -196,7 +196,7 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path, monkeypatch):
     cfg = TrainConfig(**{**SMALL, "epochs": 3, "cert_samples": 0})
     ref = fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out_dir=tmp_path / "a",
               progress=False)
-    real = training._val_mse
+    real = loop.val_mse
     calls = {"n": 0}
 
     def crash(*args, **kwargs):
@@ -205,11 +205,11 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(training, "_val_mse", crash)
+    monkeypatch.setattr(loop, "val_mse", crash)
     with pytest.raises(KeyboardInterrupt):
         fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out_dir=tmp_path / "b",
             progress=False)
-    monkeypatch.setattr(training, "_val_mse", real)
+    monkeypatch.setattr(loop, "val_mse", real)
     res = fit(build_model("icndm", train, seed=99, **HP), train, val, cfg,
               out_dir=tmp_path / "b", resume=True, progress=False)
     assert len(res.history) == 3

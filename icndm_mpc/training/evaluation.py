@@ -1,0 +1,222 @@
+"""Evaluation of trained models: open-loop :func:`rollout`, :func:`evaluate` (1-step and
+H-step errors, DESIGN.md section 6) and :func:`certify_checkpoint`."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from icndm_mpc.contraction import Certificate, Domain, certify
+from icndm_mpc.data import Dataset
+from icndm_mpc.errors import ConfigError, ModelFileError, ShapeError
+from icndm_mpc.metrics import normalized_mse
+from icndm_mpc.nn.base import DynamicsModel
+from icndm_mpc.training.checkpoint import load_checkpoint
+
+__all__ = ["certify_checkpoint", "check_dataset", "evaluate", "rollout", "rollout_windows"]
+
+
+def rollout(
+    model: DynamicsModel, x0: np.ndarray, u: np.ndarray, ts: float, substeps: int = 1
+) -> np.ndarray:
+    """Open-loop float64 rollout in numpy: ``x0`` (B, n), ``u`` (B, T, m) -> (B, T + 1, n).
+
+    Parameters
+    ----------
+    model
+        The model (a float64 copy is rolled out; ``model`` is left as it is).
+    x0
+        Initial states (B, n), physical units.
+    u
+        Zero-order-held inputs (B, T, m).
+    ts
+        Sample time, s.
+    substeps
+        Solver steps per sample.
+
+    Returns
+    -------
+    numpy.ndarray
+        States at the sample instants, (B, T + 1, n).
+    """
+    m64 = copy.deepcopy(model).double().eval()
+    with torch.no_grad():
+        out = m64.rollout(
+            torch.as_tensor(np.asarray(x0, dtype=np.float64)),
+            torch.as_tensor(np.asarray(u, dtype=np.float64)),
+            float(ts), substeps=substeps,
+        )
+    return out.numpy()
+
+
+def check_dataset(model: DynamicsModel, ds: Dataset, name: str) -> None:
+    """Raise :class:`~icndm_mpc.errors.ShapeError` unless ``ds`` has the model's dimensions.
+
+    Parameters
+    ----------
+    model, ds
+        The model and the dataset.
+    name
+        The dataset's name in the message.
+    """
+    if ds.n_states != model.n_states or ds.n_inputs != model.n_inputs:
+        raise ShapeError(
+            f"{name}: expected {model.n_states} states and {model.n_inputs} inputs (the model's), "
+            f"got {ds.n_states} and {ds.n_inputs}"
+        )
+
+
+def rollout_windows(
+    ds: Dataset, horizon: int, count: int | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive non-overlapping windows of ``horizon`` steps of every trajectory.
+
+    Parameters
+    ----------
+    ds
+        Trajectories.
+    horizon
+        Samples per window.
+    count
+        Keep this many windows, evenly spread over all of them (deterministic); ``None``: all.
+
+    Returns
+    -------
+    x, u
+        States (W, horizon + 1, n), the first of each the window's start, and inputs
+        (W, horizon, m).
+
+    Raises
+    ------
+    ShapeError
+        When the trajectories are shorter than ``horizon``.
+    """
+    if ds.n_steps < horizon:
+        raise ShapeError(f"dataset: expected >= {horizon} steps per trajectory, got {ds.n_steps}")
+    starts = np.arange(0, ds.n_steps - horizon + 1, horizon)
+    pairs = [(i, s) for i in range(ds.n_trajectories) for s in starts]
+    if count is not None and count < len(pairs):
+        pick = np.linspace(0, len(pairs) - 1, count).round().astype(int)
+        pairs = [pairs[p] for p in pick]
+    u = np.stack([ds.u[i, s : s + horizon] for i, s in pairs])
+    x = np.stack([ds.x[i, s : s + horizon + 1] for i, s in pairs])
+    return x, u
+
+
+def evaluate(
+    model: DynamicsModel, dataset: Dataset, horizon: int, substeps: int = 1
+) -> dict[str, Any]:
+    """1-step and H-step open-loop rollout errors (DESIGN.md section 6).
+
+    States are normalised by the model's folded-in (training) statistics. The H-step error
+    averages over consecutive non-overlapping windows of ``horizon`` samples started from the
+    measured state, over every predicted sample 1..H.
+
+    Parameters
+    ----------
+    model
+        The model (evaluated in float64).
+    dataset
+        Trajectories with the model's dimensions, at least ``horizon`` samples long.
+    horizon
+        Rollout horizon H in samples.
+    substeps
+        Solver steps per sample.
+
+    Returns
+    -------
+    dict
+        ``mse_1step``, ``mse_h``, ``horizon``, ``n_windows``, ``rmse_h`` (per state, physical
+        units), ``range`` (per state, max - min of the dataset) and ``rmse_h_rel_range``.
+    """
+    check_dataset(model, dataset, "dataset")
+    if int(horizon) < 1:
+        raise ConfigError(f"horizon: expected an integer >= 1, got {horizon!r}")
+    horizon = int(horizon)
+    norm = model.normalization()
+    n, m = dataset.n_states, dataset.n_inputs
+    x1 = dataset.x[:, :-1].reshape(-1, n)
+    u1 = dataset.u.reshape(-1, 1, m)
+    pred1 = rollout(model, x1, u1, dataset.ts, substeps)[:, 1]
+    mse1 = normalized_mse(pred1, dataset.x[:, 1:].reshape(-1, n), norm["x_mean"], norm["x_std"])
+    xw, uw = rollout_windows(dataset, horizon, None)
+    pred = rollout(model, xw[:, 0], uw, dataset.ts, substeps)
+    mse_h = normalized_mse(pred[:, 1:], xw[:, 1:], norm["x_mean"], norm["x_std"])
+    rmse = np.sqrt(np.mean((pred[:, 1:] - xw[:, 1:]) ** 2, axis=(0, 1)))
+    rng = dataset.x.reshape(-1, n).max(0) - dataset.x.reshape(-1, n).min(0)
+    return {
+        "mse_1step": mse1,
+        "mse_h": mse_h,
+        "horizon": horizon,
+        "n_windows": int(xw.shape[0]),
+        "rmse_h": rmse.tolist(),
+        "range": rng.tolist(),
+        "rmse_h_rel_range": (rmse / np.maximum(rng, 1e-300)).tolist(),
+    }
+
+
+def certify_checkpoint(
+    path: str | Path,
+    beta: float | None = None,
+    n_samples: int = 20000,
+    n_pairs: int = 32,
+    horizon: int | None = None,
+    seed: int = 0,
+) -> Certificate:
+    """Certificate of a checkpoint on its stored domain (training data box plus margin).
+
+    Parameters
+    ----------
+    path
+        A checkpoint folder (:func:`~icndm_mpc.training.save_checkpoint`).
+    beta
+        Contraction rate, 1/s; the training config's ``beta`` when omitted.
+    n_samples, n_pairs
+        Domain samples of the spectral check and trajectory pairs of the rollout check.
+    horizon
+        Pair horizon in samples; the config's ``cert_horizon`` (capped by the length of
+        ``cert_data.npz``) when omitted.
+    seed
+        Seed of the samples.
+
+    Returns
+    -------
+    Certificate
+        The pairs are started and driven by ``cert_data.npz`` when present (random states
+        and inputs in the box otherwise).
+
+    Raises
+    ------
+    ModelFileError
+        When the folder is not a checkpoint or lacks a domain, ``ts`` or a readable bank.
+    ConfigError
+        When ``beta`` is omitted and no training ``beta`` is recorded.
+    """
+    model, info = load_checkpoint(path)
+    cfg = info.get("train_config") or {}
+    if info.get("domain") is None or info.get("ts") is None:
+        raise ModelFileError(f"{path}: expected a domain and ts in model.json, found none")
+    if beta is None:
+        if "beta" not in cfg:
+            raise ConfigError(f"{path}: no training beta recorded; pass beta explicitly")
+        beta = float(cfg["beta"])
+    inputs = states = None
+    bank = Path(path) / "cert_data.npz"
+    if bank.is_file():
+        try:
+            with np.load(bank, allow_pickle=False) as z:
+                inputs, states = z["u"], z["x"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise ModelFileError(f"{bank}: corrupt: {exc}") from exc
+    if horizon is None:
+        horizon = int(cfg.get("cert_horizon", 200))
+        if inputs is not None:
+            horizon = min(horizon, inputs.shape[1])
+    return certify(model, Domain.from_json(info["domain"]), beta, float(info["ts"]),
+                   n_samples=n_samples, n_pairs=n_pairs, horizon=horizon, inputs=inputs,
+                   states=states, substeps=int(cfg.get("substeps", 1)), seed=seed)
+
