@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -19,10 +17,12 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc.errors import DataFileError
+from icndm_mpc.io import atomic_write_text, markdown_table, write_json
 from icndm_mpc.metrics import summarize
 from icndm_mpc.sim import ClosedLoopResult
 
 __all__ = [
+    "MAIN_COLUMNS",
     "SEGMENT_KEYS",
     "format_value",
     "load_results",
@@ -38,7 +38,7 @@ SEGMENT_KEYS = ("rmse_id", "rmse_iq", "rmse_i")
 _SEGMENT_LABELS = {"rmse_id": "id", "rmse_iq": "iq", "rmse_i": "‖e‖"}
 
 #: Column name, metrics key, unit scale, format of the main table.
-_MAIN_COLUMNS = (
+MAIN_COLUMNS = (
     ("RMSE i_d [A]", "rmse_id", 1.0, ".3f"),
     ("RMSE i_q [A]", "rmse_iq", 1.0, ".3f"),
     ("RMSE ‖e‖ [A]", "rmse_i", 1.0, ".3f"),
@@ -61,17 +61,6 @@ def format_value(value: Any, scale: float = 1.0, fmt: str = ".3g") -> str:
     if fmt == "d":
         return str(int(value))
     return format(float(value) * scale, fmt)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_results(
@@ -97,7 +86,7 @@ def write_results(
     for name, res in results.items():
         res.save(out / "results" / name)
     order = {"controllers": list(results)}
-    _atomic_text(out / "config.json", json.dumps({**config, **order}, indent=2, default=str))
+    write_json(out / "config.json", {**config, **order})
     return out
 
 
@@ -211,19 +200,13 @@ def _figures(out: Path, results: Mapping[str, ClosedLoopResult]) -> list[str]:
     return names
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def main_table(metrics: Mapping[str, Any]) -> str:
     """The per-controller Markdown table, formatted from ``metrics['controllers']``."""
     rows = [
-        [name] + [format_value(m.get(key), scale, fmt) for _, key, scale, fmt in _MAIN_COLUMNS]
+        [name] + [format_value(m.get(key), scale, fmt) for _, key, scale, fmt in MAIN_COLUMNS]
         for name, m in metrics["controllers"].items()
     ]
-    return _table(["controller", *[c[0] for c in _MAIN_COLUMNS]], rows)
+    return markdown_table(["controller", *[c[0] for c in MAIN_COLUMNS]], rows)
 
 
 def segment_table(metrics: Mapping[str, Any]) -> str | None:
@@ -244,7 +227,7 @@ def segment_table(metrics: Mapping[str, Any]) -> str | None:
         ]
         for name, m in ctrl.items()
     ]
-    return _table(header, rows)
+    return markdown_table(header, rows)
 
 
 def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
@@ -271,7 +254,7 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         m["segments"] = _segment_metrics(res, segments)
         controllers[name] = m
     metrics = {"controllers": controllers, "config": config}
-    _atomic_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    write_json(out / "metrics.json", metrics)
     figures = _figures(out, results)
 
     lines = [f"# {title or config.get('title', 'Closed-loop report')}", ""]
@@ -299,5 +282,5 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     path = out / "report.md"
-    _atomic_text(path, "\n".join(lines))
+    atomic_write_text(path, "\n".join(lines))
     return path

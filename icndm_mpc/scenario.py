@@ -19,7 +19,7 @@ import numpy as np
 from icndm_mpc.control.base import Controller
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.sim import ClosedLoopResult, SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMParams, flux_linkage
+from icndm_mpc.systems.pmsm import PMSMParams, flux_linkage, steady_state_voltage
 
 __all__ = [
     "PROFILE",
@@ -29,6 +29,7 @@ __all__ = [
     "run_controllers",
     "segment_notes",
     "select_controllers",
+    "select_names",
 ]
 
 #: (segment, share of the duration, speed at start and end in rpm, current references
@@ -74,8 +75,7 @@ def reference_profile(
         r = np.empty((n, 2))
         for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
             r[idx] = ref
-        psi_d, psi_q = flux(r[:, 0], r[:, 1], params)
-        v_ss = np.hypot(params.r_s * r[:, 0] - w * psi_q, params.r_s * r[:, 1] + w * psi_d)
+        v_ss = np.hypot(*steady_state_voltage(r[:, 0], r[:, 1], w, params, flux=flux))
         segments.append(
             {
                 "name": name,
@@ -141,6 +141,25 @@ def select_controllers(text: str, known: Sequence[str]) -> list[str]:
         raise ConfigError(
             f"--controllers: expected a non-empty subset of {','.join(known)}, got {unknown}"
         )
+    return names
+
+
+def select_names(arg: str | None, default: Sequence[str], what: str,
+                 allowed: Sequence[str]) -> list[str]:
+    """The comma-separated names of option ``--what`` (``default`` when it was not given).
+
+    Raises
+    ------
+    ConfigError
+        On an empty selection or a name outside ``allowed``.
+    """
+    if arg is None:
+        return list(default)
+    names = [c.strip() for c in arg.split(",") if c.strip()]
+    unknown = sorted(set(names) - set(allowed))
+    if unknown or not names:
+        raise ConfigError(f"--{what}: expected a comma-separated subset of {','.join(allowed)}, "
+                          f"got {unknown or arg!r}")
     return names
 
 

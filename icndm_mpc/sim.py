@@ -17,7 +17,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ from tqdm.auto import tqdm
 from icndm_mpc._validate import as_array, from_mapping, positive
 from icndm_mpc.control.base import STATUSES, Controller
 from icndm_mpc.errors import ConfigError, DataFileError, ShapeError, SolverError
+from icndm_mpc.io import atomic_write, dumps_json, jsonable
 
 __all__ = ["SimSettings", "ClosedLoopResult", "closed_loop", "build_plant"]
 
@@ -234,6 +234,12 @@ class ClosedLoopResult:
         -------
         tuple of Path
             The ``.npz`` and ``.json`` paths.
+
+        Raises
+        ------
+        TypeError
+            If ``meta`` holds a value outside the package's JSON policy (:mod:`icndm_mpc.io`);
+            nothing is written then.
         """
         npz, js = _paths(path)
         npz.parent.mkdir(parents=True, exist_ok=True)
@@ -247,10 +253,11 @@ class ClosedLoopResult:
             "u_max": float(self.u_max),
             "i_max": float(self.i_max),
             "error": self.error,
-            "meta": _jsonable(self.meta),
+            "meta": self.meta,
         }
-        _atomic_write(npz, lambda f: np.savez(f, **arrays))
-        _atomic_write(js, lambda f: f.write(json.dumps(meta, indent=2).encode()))
+        text = dumps_json(meta)  # before any file is touched: a bad meta leaves nothing behind
+        atomic_write(npz, lambda f: np.savez(f, **arrays))
+        atomic_write(js, lambda f: f.write(text.encode()))
         return npz, js
 
     @classmethod
@@ -312,36 +319,6 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
     elif p.suffix in (".npz", ".json"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
-
-
-def _atomic_write(path: Path, write: Any) -> None:
-    """Write through a temporary file in the same folder, then rename it over ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _jsonable(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return _jsonable(dataclasses.asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.integer | np.floating | np.bool_):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None  # JSON has no NaN/inf
-    if obj is None or isinstance(obj, str | int | float | bool):
-        return obj
-    return repr(obj)
 
 
 def _check_plant(plant: Any, settings: SimSettings) -> None:
@@ -469,12 +446,12 @@ def closed_loop(
     meta: dict[str, Any] = {}
     ctrl_settings = getattr(controller, "settings", None)
     if dataclasses.is_dataclass(ctrl_settings) and not isinstance(ctrl_settings, type):
-        meta["controller_settings"] = _jsonable(ctrl_settings)
+        meta["controller_settings"] = jsonable(ctrl_settings)
     motor = getattr(plant, "motor", None)
     if motor is not None:
         meta["plant"] = type(motor).__name__
         if hasattr(motor, "params") and callable(motor.params):
-            meta["motor_params"] = _jsonable(motor.params())
+            meta["motor_params"] = jsonable(motor.params())
     result = ClosedLoopResult(
         t=np.arange(m + 1) * ts,
         i_meas=i_meas[: m + 1],

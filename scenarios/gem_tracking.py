@@ -32,23 +32,23 @@ Usage: ``python scenarios/gem_tracking.py [--retrain] [--duration S] [--out DIR]
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Controller, load_settings  # noqa: E402
-from icndm_mpc.control.mpc import NMPC, NMPCSettings  # noqa: E402
-from icndm_mpc.control.pi import PIController, PISettings  # noqa: E402
+from icndm_mpc.control.base import Controller  # noqa: E402
+from icndm_mpc.controllers import build_controller as registry_build  # noqa: E402
 from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
 from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
+from icndm_mpc.io import write_json  # noqa: E402
 from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
 from icndm_mpc.scenario import (  # noqa: E402
     add_tracking_arguments,
@@ -85,22 +85,23 @@ def reference_profile(
     return tracking_profile(duration, ts, params, flux=nominal_flux_linkage)
 
 
+def _exported_icndm(params: PMSMParams) -> Any:
+    """The exported GEM ICNDM (model source of ``icndm-nmpc``)."""
+    if not EXPORTED.is_file():
+        raise ConfigError(f"{EXPORTED}: expected the exported GEM ICNDM, found none; run "
+                          "python scenarios/gem_tracking.py --retrain")
+    return load_prediction_model(EXPORTED)
+
+
+#: Model sources by prefix: the GEM ICNDM and GEM's own constant-inductance model.
+MODEL_SOURCES = {"icndm": _exported_icndm,
+                 "nominal": lambda params: to_casadi(PMSMNominal(params))}
+
+
 def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
     """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``."""
-    if name == "pi":
-        return PIController(params, load_settings(PISettings, CONTROLLER_FILES / "pi.toml"))
-    if name == "icndm-nmpc":
-        if not EXPORTED.is_file():
-            raise ConfigError(f"{EXPORTED}: expected the exported GEM ICNDM, found none; run "
-                              "python scenarios/gem_tracking.py --retrain")
-        model = load_prediction_model(EXPORTED)
-    elif name == "nominal-nmpc":
-        model = to_casadi(PMSMNominal(params))
-    else:
-        raise ConfigError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
-    settings = load_settings(NMPCSettings, CONTROLLER_FILES / "nmpc.toml")
-    settings = dataclasses.replace(settings, disturbance_estimator=estimator)
-    return NMPC(model, settings, params.u_max, params.i_max)
+    return registry_build(name, params, estimator, known=CONTROLLERS, models=MODEL_SOURCES,
+                          settings_dir=CONTROLLER_FILES)
 
 
 def retrain(progress: bool = True) -> dict:
@@ -164,7 +165,7 @@ def retrain(progress: bool = True) -> dict:
         ],
         regenerate_all="python scenarios/gem_tracking.py --retrain",
     )
-    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    write_json(card_path, card)
     return card
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib.util
 import json
 import math
 import resource
@@ -36,26 +35,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from icndm_mpc.control.base import Action, Controller  # noqa: E402
+from icndm_mpc.controllers import (  # noqa: E402
+    CONTROLLERS,
+    MAIN_CONTROLLERS,
+    available_controllers,
+    build_controller,
+    model_identity,
+)
 from icndm_mpc.errors import ConfigError, DataFileError, IcndmError  # noqa: E402
+from icndm_mpc.io import atomic_write_text, write_json  # noqa: E402
+from icndm_mpc.scenario import reference_profile, select_names  # noqa: E402
 from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
 from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth  # noqa: E402
 
 __all__ = ["rss_mib", "WindowProbe", "growth", "run_long", "render_markdown", "main"]
 
-
-def _load(name: str, file: str) -> Any:
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scenarios" / file)
-    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
-
-
-FAULTS_MOD = _load("_pmsm_faults_scenario", "pmsm_faults.py")
-TRACKING = FAULTS_MOD.TRACKING
-CONTROLLERS = FAULTS_MOD.CONTROLLERS
 DEFAULT_STEPS = 100_000
 DEFAULT_WINDOW = 10_000
 DEFAULT_PERIOD = 0.1
@@ -123,12 +117,12 @@ def run_long(name: str, steps: int, window: int, period: float,
     """One long run of controller ``name``; returns its windows and growth figures."""
     params = PMSMParams()
     sim = SimSettings(ts=1e-4, delay_steps=1, stop_on_error=False, progress=progress)
-    refs, speed, _ = TRACKING.reference_profile(period, sim.ts, params)
+    refs, speed, _ = reference_profile(period, sim.ts, params)
     reps = math.ceil(steps / len(refs))
     refs, speed = np.tile(refs, (reps, 1))[:steps], np.tile(speed, reps)[:steps]
     t0 = time.perf_counter()
-    model = FAULTS_MOD.model_identity(name)
-    ctrl = FAULTS_MOD.make_controller(name, params)
+    model = model_identity(name)
+    ctrl = build_controller(name, params)
     build_s = time.perf_counter() - t0
     probe = WindowProbe(ctrl, window, steps, name)
     gc.collect()
@@ -276,8 +270,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(1)
-        default = [c for c in FAULTS_MOD.available_controllers() if c in TRACKING.CONTROLLERS]
-        names = FAULTS_MOD._names(args.controllers, default, "controllers", CONTROLLERS)
+        default = [c for c in available_controllers() if c in MAIN_CONTROLLERS]
+        names = select_names(args.controllers, default, "controllers", CONTROLLERS)
         for key in ("steps", "window"):
             if getattr(args, key) < 1:
                 raise ConfigError(f"--{key}: expected an integer >= 1, got {getattr(args, key)}")
@@ -306,8 +300,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     raise
                 metrics["controllers"][name] = {"build_error": str(exc)}
             # Written after every controller, so a partial campaign leaves a valid file.
-            FAULTS_MOD.write_json_atomic(out / "metrics.json", metrics)
-            FAULTS_MOD._write_text_atomic(out / "report.md", render_markdown(metrics))
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / "metrics.json", metrics)
+            atomic_write_text(out / "report.md", render_markdown(metrics))
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -23,7 +23,6 @@ Usage: ``python scenarios/pmsm_tracking.py [--controllers a,b] [--duration S] [-
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -32,12 +31,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Controller, load_settings  # noqa: E402
-from icndm_mpc.control.mpc import NMPC, NMPCSettings  # noqa: E402
-from icndm_mpc.control.pi import PIController, PISettings  # noqa: E402
-from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
-from icndm_mpc.export import to_casadi  # noqa: E402
+from icndm_mpc.controllers import MAIN_CONTROLLERS, build_controller  # noqa: E402
+from icndm_mpc.errors import IcndmError  # noqa: E402
 from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
 from icndm_mpc.scenario import (  # noqa: E402
     add_tracking_arguments,
@@ -48,44 +43,15 @@ from icndm_mpc.scenario import (  # noqa: E402
     select_controllers,
 )
 from icndm_mpc.sim import SimSettings  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth  # noqa: E402
+from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth  # noqa: E402
 
-CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
-MODELS = {"icndm": ROOT / "models" / "pmsm_icndm", "node": ROOT / "models" / "pmsm_node"}
-CONTROLLER_FILES = ROOT / "controllers"
+#: The controllers of this scenario (built by :func:`icndm_mpc.controllers.build_controller`
+#: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``).
+CONTROLLERS = MAIN_CONTROLLERS
 DEFAULT_DURATION = 0.1
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
-
-def _model(kind: str):
-    from icndm_mpc.training import load_model
-
-    return to_casadi(load_model(MODELS[kind]).double())
-
-
-def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
-    """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``."""
-    if name == "pi":
-        return PIController(params, load_settings(PISettings, CONTROLLER_FILES / "pi.toml"))
-    if name not in CONTROLLERS:
-        raise ConfigError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
-    prefix, kind = name.split("-")
-    model = {
-        "icndm": lambda: _model("icndm"),
-        "node": lambda: _model("node"),
-        "nominal": lambda: to_casadi(PMSMNominal(params)),
-        "oracle": lambda: to_casadi(PMSMTruth(params)),
-    }[prefix]()
-    if kind == "rti":
-        settings = load_settings(RTISettings, CONTROLLER_FILES / "rti.toml")
-        cls = RTIController
-    else:
-        settings = load_settings(NMPCSettings, CONTROLLER_FILES / "nmpc.toml")
-        cls = NMPC
-    settings = dataclasses.replace(settings, disturbance_estimator=estimator)
-    return cls(model, settings, params.u_max, params.i_max)
-
 
 #: The commands that regenerate the shipped models (also recorded in their cards/configs).
 RETRAIN_COMMANDS = (
@@ -125,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
-            lambda name, estimator: build_controller(name, params, estimator),
+            lambda name, estimator: build_controller(name, params, estimator, known=CONTROLLERS),
             lambda: PMSMTruth(params),
             refs, speed, sim,
         )

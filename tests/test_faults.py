@@ -1,16 +1,18 @@
-"""The fault campaign (``scenarios/pmsm_faults.py``): its pieces against exact expectations and a
-small end-to-end campaign (2 faults x 2 controllers, short) for the schema and the numbers."""
+"""The fault campaign (:mod:`icndm_mpc.faults`, command line ``scenarios/pmsm_faults.py``): its
+pieces against exact expectations and a small end-to-end campaign (2 faults x 2 controllers,
+short) for the schema and the numbers."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from icndm_mpc import faults as F
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.pi import PIController
 from icndm_mpc.errors import ConfigError
@@ -19,21 +21,9 @@ from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loo
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scenarios" / "pmsm_faults.py"
 P = PMSMParams()
 KEYS = ("max_current_A", "voltage_violations", "rmse_iq", "recovered", "fallbacks")
-
-
-def _load():
-    name = "_pmsm_faults_scenario"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scenarios" / "pmsm_faults.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-F = _load()
 
 
 def test_fault_table_and_plant_parameters() -> None:
@@ -150,9 +140,11 @@ def test_failure_burst_forces_fallbacks_at_the_given_samples() -> None:
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("faults")
-    code = F.main(["--controllers", "pi,nominal-nmpc", "--faults", "rs+20,solver-burst",
-                   "--duration", "0.02", "--out", str(out), "--quiet"])
-    assert code == 0
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--controllers", "pi,nominal-nmpc", "--faults",
+         "rs+20,solver-burst", "--duration", "0.02", "--out", str(out), "--quiet"],
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
     return out
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from icndm_mpc.report import _MAIN_COLUMNS, format_value, render_report
+from icndm_mpc.report import MAIN_COLUMNS, format_value, render_report
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scenarios" / "pmsm_tracking.py"
@@ -68,7 +68,7 @@ def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
             assert len(widths) == 1, lines[0]
     for name, cells in rows.items():
         want = [format_value(ctrl[name].get(key), scale, fmt) for _, key, scale, fmt in
-                _MAIN_COLUMNS]
+                MAIN_COLUMNS]
         assert cells == want, name
 
 

@@ -1,0 +1,174 @@
+"""The controller registry of the closed-loop scenarios: a name -> a ready controller.
+
+A controller name is ``MODEL-ALGORITHM`` (``icndm-nmpc``, ``icndm-rti``, ``nominal-nmpc``,
+``nominal-rti``, ``node-nmpc``, ``oracle-nmpc``) or ``pi``; the label ``NAME-noest`` is the same
+MPC without the offset-free disturbance estimator. Settings come from ``controllers/*.toml``
+(``nmpc.toml``, ``rti.toml``, ``pi.toml``); the prediction model comes from a *model source*
+(a callable ``PMSMParams -> PredictionModel``) by its ``MODEL`` prefix:
+
+- ``icndm``, ``node``: the shipped trained models ``models/pmsm_icndm`` and ``models/pmsm_node``
+  (loaded with :func:`~icndm_mpc.training.load_model` and exported with
+  :func:`~icndm_mpc.export.to_casadi`),
+- ``nominal``: the constant-inductance physics model (:class:`PMSMNominal`),
+- ``oracle``: the truth plant's own model (:class:`PMSMTruth`, what a perfect model gives).
+
+A scenario with other models (the GEM scenario's exported ICNDM) passes its own sources.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from icndm_mpc.control.base import Controller, load_settings
+from icndm_mpc.control.mpc import NMPC, NMPCSettings
+from icndm_mpc.control.pi import PIController, PISettings
+from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.errors import ConfigError
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
+
+__all__ = [
+    "CONTROLLERS",
+    "CONTROLLER_FILES",
+    "MAIN_CONTROLLERS",
+    "MODEL_DIRS",
+    "NOEST_SUFFIX",
+    "REPO_ROOT",
+    "ModelSource",
+    "available_controllers",
+    "build_controller",
+    "controller_label",
+    "model_identity",
+    "parse_label",
+    "shipped_model",
+    "standard_model_sources",
+]
+
+#: The repository the package runs from (``models/`` and ``controllers/`` live there).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+#: Settings files of the controllers.
+CONTROLLER_FILES = REPO_ROOT / "controllers"
+#: Folders of the shipped trained models by model prefix.
+MODEL_DIRS: dict[str, Path] = {"icndm": REPO_ROOT / "models" / "pmsm_icndm",
+                               "node": REPO_ROOT / "models" / "pmsm_node"}
+#: The controllers of the main scenario (``scenarios/pmsm_tracking.py``), in report order.
+MAIN_CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
+#: Every controller the registry builds with the standard model sources: the main ones plus
+#: ``nominal-rti`` (the RTI on the physics model, useful while no trained model is shipped).
+CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti")
+#: Label suffix of a run without the disturbance estimator.
+NOEST_SUFFIX = "-noest"
+_ALGORITHMS = ("nmpc", "rti")
+
+#: A prediction model for the controllers, built from the nominal motor parameters.
+ModelSource = Callable[[PMSMParams], Any]
+
+
+def shipped_model(folder: str | Path) -> Any:
+    """The trained model in ``folder`` exported to CasADi in float64."""
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.training import load_model  # torch: only when a neural model is asked for
+
+    return to_casadi(load_model(folder).double())
+
+
+def standard_model_sources() -> dict[str, ModelSource]:
+    """Model sources of the PMSM scenarios by model prefix (module docstring)."""
+    from icndm_mpc.export import to_casadi
+
+    return {
+        "icndm": lambda params: shipped_model(MODEL_DIRS["icndm"]),
+        "node": lambda params: shipped_model(MODEL_DIRS["node"]),
+        "nominal": lambda params: to_casadi(PMSMNominal(params)),
+        "oracle": lambda params: to_casadi(PMSMTruth(params)),
+    }
+
+
+def controller_label(name: str, estimator: bool = True) -> str:
+    """The run label: ``name``, or ``NAME-noest`` without the estimator."""
+    return name if estimator else f"{name}{NOEST_SUFFIX}"
+
+
+def parse_label(label: str) -> tuple[str, bool]:
+    """``(name, estimator on)`` of a run label (inverse of :func:`controller_label`)."""
+    if label.endswith(NOEST_SUFFIX):
+        return label[: -len(NOEST_SUFFIX)], False
+    return label, True
+
+
+def build_controller(
+    name: str,
+    params: PMSMParams,
+    estimator: bool = True,
+    *,
+    known: Sequence[str] = CONTROLLERS,
+    models: Mapping[str, ModelSource] | None = None,
+    settings_dir: str | Path = CONTROLLER_FILES,
+) -> Controller:
+    """A controller by name with the settings in ``settings_dir/*.toml``.
+
+    Parameters
+    ----------
+    name
+        One of ``known`` (``pi`` or ``MODEL-ALGORITHM``, module docstring).
+    params
+        Nominal motor parameters: the limits ``u_max``, ``i_max``, the PI design and the
+        physics models.
+    estimator
+        MPCs only: with the offset-free disturbance estimator (the PI has none).
+    known
+        The names this scenario offers (default: :data:`CONTROLLERS`).
+    models
+        Model sources by prefix (default: :func:`standard_model_sources`).
+    settings_dir
+        Folder of ``nmpc.toml``, ``rti.toml`` and ``pi.toml``.
+
+    Raises
+    ------
+    ConfigError
+        On a name outside ``known`` or without a model source.
+    """
+    if name not in known:
+        raise ConfigError(f"controller: expected one of {tuple(known)}, got {name!r}")
+    settings_dir = Path(settings_dir)
+    if name == "pi":
+        return PIController(params, load_settings(PISettings, settings_dir / "pi.toml"))
+    prefix, _, algorithm = name.partition("-")
+    sources = standard_model_sources() if models is None else models
+    if algorithm not in _ALGORITHMS or prefix not in sources:
+        raise ConfigError(f"controller {name!r}: expected MODEL-ALGORITHM with MODEL in "
+                          f"{sorted(sources)} and ALGORITHM in {_ALGORITHMS}")
+    model = sources[prefix](params)
+    if algorithm == "rti":
+        cls, settings = RTIController, load_settings(RTISettings, settings_dir / "rti.toml")
+    else:
+        cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
+    settings = dataclasses.replace(settings, disturbance_estimator=estimator)
+    return cls(model, settings, params.u_max, params.i_max)
+
+
+def available_controllers(names: Sequence[str] = CONTROLLERS) -> list[str]:
+    """The ``names`` whose model files exist (``icndm-*`` and ``node-*`` need a shipped
+    model with its ``card.json``)."""
+    out = []
+    for name in names:
+        kind = name.split("-")[0]
+        if kind in MODEL_DIRS and not (MODEL_DIRS[kind] / "card.json").exists():
+            continue
+        out.append(name)
+    return out
+
+
+def model_identity(name: str) -> dict[str, Any] | None:
+    """Which trained model a controller uses: folder (relative to the repository) and sha256
+    of its weights (``None`` for the physics-model and PI controllers)."""
+    kind = name.split("-")[0]
+    if kind not in MODEL_DIRS:
+        return None
+    folder = MODEL_DIRS[kind]
+    weights = folder / "weights.pt"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest() if weights.exists() else None
+    return {"model_dir": str(folder.relative_to(REPO_ROOT)), "weights_sha256": digest}

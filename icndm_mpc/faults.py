@@ -1,0 +1,521 @@
+"""The PMSM fault campaign: fault definitions, the faulted runs and their outcome.
+
+Each fault is a separate closed-loop run on the saturating truth plant. The fault acts on the
+PLANT only: the controllers are built once from the nominal motor parameters
+(:class:`~icndm_mpc.systems.pmsm.PMSMParams`) and keep their models, limits and settings. The
+faults are listed in :data:`FAULTS` (``scenarios/pmsm_faults.py`` is the command line and the
+report).
+
+``voltage_violations`` counts commanded voltages outside the PLANT's actual circle
+(``U_dc,plant / sqrt(3)``, tolerance 1e-6 V); under ``udc-20`` the controllers' own circle is
+larger, so their commands are counted against the limit the inverter really has (the count
+against the controllers' own limit is ``voltage_violations_own_limit``).
+
+``recovered``: for every reference segment whose references are reachable in steady state on
+the faulted plant, the mean of ``|i_true - i_ref|`` (A, vector norm, true currents) over the last
+20 % of the segment (at least 10 samples) is at most :data:`RECOVERY_BAND_A`; and the run was not
+ended by a solver error. Fault events (bursts, speed changes) happen mid-segment, so the segment
+end is "after the fault".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc.control.base import Action, Controller
+from icndm_mpc.control.inject import can_inject, fail_next_solves
+from icndm_mpc.controllers import CONTROLLERS, build_controller, model_identity
+from icndm_mpc.errors import ConfigError, DataFileError, IcndmError
+from icndm_mpc.metrics import limit_violations, summarize
+from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
+from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth, steady_state_voltage
+
+__all__ = [
+    "CURRENTS",
+    "DEFAULT_DURATION",
+    "FAULTS",
+    "RECOVERY_BAND_A",
+    "SPEED_RPM",
+    "ExtraDelayPlant",
+    "FailureBurst",
+    "Fault",
+    "evaluate_run",
+    "failure_reasons",
+    "fault_profile",
+    "merge_campaigns",
+    "run_campaign",
+]
+
+#: Tracking band of the recovery check in A (2.5 % of the 400 A current limit).
+RECOVERY_BAND_A = 10.0
+DEFAULT_DURATION = 0.05
+SPEED_RPM = 1500.0
+#: Reference segments (i_d*, i_q*) in A, equal length; all reachable at 1500 rpm even with
+#: U_dc -20 % (checked per run on the faulted plant and recorded).
+CURRENTS = ((0.0, 100.0), (-40.0, 200.0), (-40.0, -120.0), (0.0, 150.0))
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of the campaign (acts on the plant only).
+
+    Attributes
+    ----------
+    name
+        Identifier (``metrics.json`` key).
+    description
+        One line for the report.
+    scale
+        Multiplicative changes of :class:`PMSMParams` fields of the plant.
+    noise_std
+        Sensor noise std in A.
+    offset
+        Sensor offset ``(d, q)`` in A.
+    extra_delay
+        Extra samples of transport delay on top of the plant's one-step computation delay.
+    speed_events
+        Use the speed profile with steps and a reversal.
+    bursts
+        Number of forced-failure bursts for the MPCs (spread over the run).
+    burst_length
+        Consecutive forced failures per burst.
+    """
+
+    name: str
+    description: str
+    scale: dict[str, float] = field(default_factory=dict)
+    noise_std: float = 0.0
+    offset: tuple[float, float] = (0.0, 0.0)
+    extra_delay: int = 0
+    speed_events: bool = False
+    bursts: int = 0
+    burst_length: int = 3
+
+    def __post_init__(self) -> None:
+        names = {f.name for f in dataclasses.fields(PMSMParams)}
+        unknown = sorted(set(self.scale) - names)
+        if unknown:
+            raise ConfigError(f"Fault {self.name}: unknown PMSMParams field(s) {unknown}; "
+                              f"expected a subset of {sorted(names)}")
+        for key, value in self.scale.items():
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"Fault {self.name}: scale of {key}: expected a finite "
+                                  f"number > 0, got {value!r}")
+        for key in ("extra_delay", "bursts", "burst_length"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"Fault {self.name}: {key}: expected an integer >= 0, got {v!r}")
+
+    def plant_params(self, base: PMSMParams) -> PMSMParams:
+        """The faulted plant's parameters."""
+        return dataclasses.replace(
+            base, **{k: getattr(base, k) * v for k, v in self.scale.items()})
+
+
+_INDUCTANCES = ("l_d", "l_q", "l_d_inf", "l_q_inf", "l_cross")
+#: The faults of the campaign by name.
+FAULTS: dict[str, Fault] = {f.name: f for f in (
+    Fault("none", "no fault (reference run)"),
+    Fault("rs+20", "stator resistance R_s +20 %", scale={"r_s": 1.2}),
+    Fault("rs-20", "stator resistance R_s -20 %", scale={"r_s": 0.8}),
+    Fault("psi+20", "magnet flux psi_p +20 %", scale={"psi_p": 1.2}),
+    Fault("psi-20", "magnet flux psi_p -20 %", scale={"psi_p": 0.8}),
+    Fault("l-15", "all inductances -15 % (L_d, L_q, saturated L_d/L_q, cross-saturation)",
+          scale={k: 0.85 for k in _INDUCTANCES}),
+    Fault("noise", "current-sensor noise, 2 A std per axis", noise_std=2.0),
+    Fault("offset", "current-sensor offset (5, 5) A", offset=(5.0, 5.0)),
+    Fault("delay+1", "one extra sample of delay (2 in all; controllers assume 1)", extra_delay=1),
+    Fault("speed", "speed steps 1500 -> 3000 rpm, reversal 3000 -> -1500 rpm in 2 ms, "
+          "step -1500 -> -500 rpm", speed_events=True),
+    Fault("udc-20", "DC-link voltage -20 % (plant circle 138.6 V; controllers assume 173.2 V)",
+          scale={"u_dc": 0.8}),
+    Fault("solver-burst", "MPC solver forced to fail 3 steps in a row, 3 times (PI: no solver)",
+          bursts=3, burst_length=3),
+)}
+
+
+class FailureBurst(Controller):
+    """Wraps an MPC and forces ``length`` consecutive solver failures from each sample of
+    ``starts`` (counted from the last :meth:`reset`) with
+    :func:`~icndm_mpc.control.inject.fail_next_solves`.
+
+    Controllers without a solver (the PI, :func:`~icndm_mpc.control.inject.can_inject` false)
+    run unchanged.
+    """
+
+    def __init__(self, inner: Controller, starts: Sequence[int], length: int) -> None:
+        self.inner = inner
+        self.name = getattr(inner, "name", type(inner).__name__)
+        self.settings = getattr(inner, "settings", None)
+        self.starts = frozenset(int(k) for k in starts)
+        self.length = int(length)
+        self._k = 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self._k = 0
+
+    def step(self, measurement: np.ndarray, reference: np.ndarray,
+             exogenous: np.ndarray) -> Action:
+        if self._k in self.starts and can_inject(self.inner):
+            fail_next_solves(self.inner, self.length)
+        self._k += 1
+        return self.inner.step(measurement, reference, exogenous)
+
+
+class ExtraDelayPlant:
+    """A :class:`~icndm_mpc.systems.pmsm.PMSMPlant` behind ``extra`` more samples of transport
+    delay on the command path (the plant itself models 0 or 1).
+
+    ``delay_steps`` stays the inner plant's (what ``SimSettings`` records and the controllers
+    assume); ``total_delay_steps`` is the real delay. The attributes the closed-loop runner
+    reads are forwarded by name.
+    """
+
+    def __init__(self, plant: Any, extra: int) -> None:
+        self.inner = plant
+        self.extra = int(extra)
+        self._queue: deque[np.ndarray] = deque()
+        for name in ("ts", "substeps", "delay_steps", "noise_std", "offset", "motor"):
+            setattr(self, name, getattr(plant, name))
+
+    @property
+    def total_delay_steps(self) -> int:
+        """Samples from a command to the sample it acts in."""
+        return int(self.inner.delay_steps) + self.extra
+
+    @property
+    def u_max(self) -> float:
+        """The inner plant's voltage limit in V."""
+        return self.inner.u_max
+
+    @property
+    def i_max(self) -> float:
+        """The inner plant's current limit in A."""
+        return self.inner.i_max
+
+    @property
+    def i_true(self) -> np.ndarray:
+        """True currents (2,) in A."""
+        return self.inner.i_true
+
+    @property
+    def last_applied_voltage(self) -> np.ndarray:
+        """Voltage (2,) in V that acted during the last sample."""
+        return self.inner.last_applied_voltage
+
+    def reset(self, i0: Any = (0.0, 0.0), v0: Any = (0.0, 0.0),
+              seed: int | None = None) -> np.ndarray:
+        """Reset the inner plant; the extra delay line starts at zero volts."""
+        self._queue = deque(np.zeros(2) for _ in range(self.extra))
+        return self.inner.reset(i0, v0, seed=seed)
+
+    def step(self, v_cmd: Any, omega_e: float) -> np.ndarray:
+        """Queue ``v_cmd`` and step the inner plant with the command ``extra`` samples old."""
+        self._queue.append(np.array(v_cmd, dtype=np.float64))
+        return self.inner.step(self._queue.popleft(), omega_e)
+
+
+def _faulted_plant(fault: Fault, params: PMSMParams, sim: SimSettings) -> Any:
+    plant = build_plant(PMSMTruth(params), sim)
+    return ExtraDelayPlant(plant, fault.extra_delay) if fault.extra_delay else plant
+
+
+# --- profile -----------------------------------------------------------------------------------
+
+
+def fault_profile(duration: float, ts: float, speed_events: bool,
+                  params: PMSMParams) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """References (T, 2) in A, electrical speed (T,) in rad/s and the segment table.
+
+    Segments hold the references of :data:`CURRENTS` for equal parts of ``duration``; with
+    ``speed_events`` the speed steps/reverses in the middle of segments 2, 3 and 4. Each segment
+    records its largest steady-state voltage on ``params`` (the plant's) and whether it fits the
+    plant's circle.
+
+    Raises
+    ------
+    ConfigError
+        If the duration gives fewer than 40 samples per segment.
+    """
+    n = int(round(duration / ts))
+    if n < 40 * len(CURRENTS):
+        raise ConfigError(f"duration: expected at least {40 * len(CURRENTS) * ts:g} s "
+                          f"(40 samples per segment), got {duration:g} s")
+    parts = np.array_split(np.arange(n), len(CURRENTS))
+    refs = np.empty((n, 2))
+    rpm = np.full(n, SPEED_RPM)
+    for idx, ref in zip(parts, CURRENTS, strict=True):
+        refs[idx] = ref
+    if speed_events:
+        mid = [int(p[len(p) // 2]) for p in parts]
+        rpm[mid[1]:] = 3000.0
+        ramp = max(2, int(round(2e-3 / ts)))  # reversal in 2 ms
+        rpm[mid[2]:mid[2] + ramp] = np.linspace(3000.0, -1500.0, ramp)
+        rpm[mid[2] + ramp:] = -1500.0
+        rpm[mid[3]:] = -500.0
+    w = params.rpm_to_omega_e(rpm)
+    v_ss = np.hypot(*steady_state_voltage(refs[:, 0], refs[:, 1], w, params))
+    segments = []
+    for idx, ref in zip(parts, CURRENTS, strict=True):
+        segments.append({
+            "k0": int(idx[0]), "k1": int(idx[-1]) + 1, "t0": idx[0] * ts,
+            "t1": (idx[-1] + 1) * ts, "references_A": list(ref),
+            "max_steady_state_voltage_V": float(v_ss[idx].max()),
+            "reachable": bool(v_ss[idx].max() <= params.u_max),
+        })
+    return refs, w, segments
+
+
+# --- outcome -----------------------------------------------------------------------------------
+
+
+def _segment_outcomes(result: ClosedLoopResult, segments: Sequence[dict],
+                      band: float) -> list[dict[str, Any]]:
+    """Final error, recovery and share of saturated commands at the end of each segment."""
+    n = result.n_steps
+    err = np.linalg.norm(result.i_true[:n] - result.i_ref, axis=1)
+    v_norm = np.linalg.norm(result.v_applied, axis=1)
+    out = []
+    for s in segments:
+        k0, k1 = s["k0"], min(s["k1"], n)
+        if k1 - k0 < 10:  # run ended before this segment settled
+            out.append({"final_error_A": None, "recovered": False, "saturated_share": None,
+                        "reachable": s["reachable"]})
+            continue
+        w = max(10, int(round(0.2 * (k1 - k0))))
+        final = float(np.mean(err[k1 - w:k1]))
+        sat = float(np.mean(v_norm[k1 - w:k1] >= result.u_max * (1 - 1e-9)))
+        out.append({"final_error_A": final, "recovered": final <= band,
+                    "saturated_share": sat, "reachable": s["reachable"]})
+    return out
+
+
+def evaluate_run(result: ClosedLoopResult, segments: Sequence[dict], controller_u_max: float,
+                 band: float = RECOVERY_BAND_A) -> dict[str, Any]:
+    """The outcome of one faulted run (see the module docstring for ``recovered``).
+
+    Parameters
+    ----------
+    result
+        The run; its limits are the (faulted) plant's.
+    segments
+        Segment table of :func:`fault_profile` (``k0``, ``k1``, ``reachable``).
+    controller_u_max
+        The controllers' own voltage limit in V (for ``voltage_violations_own_limit``).
+    band
+        Recovery band in A.
+    """
+    m = summarize(result)  # limits: the result's own, i.e. the (faulted) plant's
+    n = result.n_steps
+    seg_out = _segment_outcomes(result, segments, band)
+    checked = [s for s in seg_out if s["reachable"]]
+    recovered = result.error is None and all(s["recovered"] for s in checked)
+    return {
+        "max_current_A": m["max_current_a"],
+        "voltage_violations": m["voltage_violations"],
+        "rmse_iq": m["rmse_iq"],
+        "recovered": bool(recovered),
+        "fallbacks": m["fallbacks"],
+        "rmse_id": m["rmse_id"],
+        "current_violations": m["current_violations"],
+        "voltage_violations_own_limit": (limit_violations(result.v_cmd, controller_u_max)
+                                         if n else 0),
+        "max_voltage_V": m["max_voltage_v"],
+        "plant_u_max_V": float(result.u_max),
+        "segments": seg_out,
+        "segments_recovered": f"{sum(s['recovered'] for s in checked)}/{len(checked)}",
+        "step_time_median_s": m["step_time_median_s"],
+        "step_time_p99_s": m["step_time_p99_s"],
+        "n_steps": n,
+        "error": result.error,
+    }
+
+
+def failure_reasons(out: dict[str, Any], fault: Fault, i_max: float) -> list[str]:
+    """Why a controller lost tracking or violated a limit, from the numbers of
+    :func:`evaluate_run` (empty when it did neither)."""
+    why = []
+    if out["error"]:
+        why.append(f"run ended by a solver error ({out['error']})")
+    if out["voltage_violations"]:
+        own = out["voltage_violations_own_limit"]
+        why.append(
+            f"{out['voltage_violations']} commands outside the plant's {out['plant_u_max_V']:.1f}"
+            f" V circle (the inverter clipped them); {own} outside the controller's own circle"
+            + (": it was not told of the sag" if fault.scale.get("u_dc") else ""))
+    if out["current_violations"]:
+        why.append(f"current above {i_max:g} A in {out['current_violations']} samples "
+                   f"(max {out['max_current_A']:.0f} A)")
+    if not out["recovered"] and not out["error"]:
+        for j, s in enumerate(out["segments"]):
+            if s["reachable"] and not s["recovered"]:
+                cause = ("the voltage limit binds" if (s["saturated_share"] or 0) > 0.5 else
+                         "still settling, offset or oscillating (voltage not at the limit)")
+                why.append(f"segment {j + 1}: final error {s['final_error_A']:.1f} A > "
+                           f"{RECOVERY_BAND_A:g} A band; {cause}")
+    return why
+
+
+# --- campaign ----------------------------------------------------------------------------------
+
+
+def _check_names(controllers: Sequence[str], faults: Sequence[str]) -> None:
+    bad_c = sorted(set(controllers) - set(CONTROLLERS))
+    bad_f = sorted(set(faults) - set(FAULTS))
+    if bad_c or not controllers:
+        raise ConfigError(f"controllers: expected a non-empty subset of {CONTROLLERS}, "
+                          f"got unknown {bad_c}")
+    if bad_f or not faults:
+        raise ConfigError(f"faults: expected a non-empty subset of {list(FAULTS)}, "
+                          f"got unknown {bad_f}")
+
+
+def _build_all(controllers: Sequence[str], params: PMSMParams, skip_unbuildable: bool,
+               ) -> tuple[dict[str, Controller], dict[str, str], dict[str, Any]]:
+    """The controllers that could be built, the skipped ones with their error, model ids."""
+    built, skipped, models = {}, {}, {}
+    for name in controllers:
+        t0 = time.perf_counter()
+        try:
+            models[name] = model_identity(name)
+            built[name] = build_controller(name, params)
+        except IcndmError as exc:
+            if not skip_unbuildable:
+                raise
+            skipped[name] = str(exc)
+            print(f"[build] {name} skipped: {exc}", flush=True)
+            continue
+        print(f"[build] {name} in {time.perf_counter() - t0:.1f} s", flush=True)
+    if not built:
+        raise ConfigError(f"controllers: none of {list(controllers)} could be built: {skipped}")
+    return built, skipped, {k: v for k, v in models.items() if k in built and v}
+
+
+def _fault_info(fault: Fault, params: PMSMParams, starts: list[int],
+                segments: list[dict]) -> dict[str, Any]:
+    return {
+        "description": fault.description,
+        "plant_params": params.to_dict(),
+        "noise_std_A": fault.noise_std,
+        "offset_A": list(fault.offset),
+        "total_delay_steps": 1 + fault.extra_delay,
+        "burst_starts": starts,
+        "burst_length": fault.burst_length if fault.bursts else 0,
+        "segments": segments,
+    }
+
+
+def _campaign_config(duration: float, ts: float, seed: int, controllers: Sequence[str],
+                     base: PMSMParams) -> dict[str, Any]:
+    return {
+        "duration_s": duration, "ts": ts, "n_steps": int(round(duration / ts)),
+        "seed": seed, "speed_rpm": SPEED_RPM, "references_A": [list(c) for c in CURRENTS],
+        "recovery_band_A": RECOVERY_BAND_A, "controllers": list(controllers),
+        "controller_params": base.to_dict(), "controller_u_max_V": base.u_max,
+        "definitions": {
+            "max_current_A": "max |i_true| over the run (A)",
+            "voltage_violations": "commanded voltages with |v| > the PLANT's u_max + 1e-6 V",
+            "voltage_violations_own_limit": "the same against the controllers' (nominal) u_max",
+            "rmse_iq": "RMSE of i_q,true - i_q* over the run (A)",
+            "recovered": (f"at the end of every reachable reference segment (last 20 %, >= 10 "
+                          f"samples) mean |i_true - i_ref| <= {RECOVERY_BAND_A:g} A, and no "
+                          f"solver error ended the run"),
+            "fallbacks": "steps flagged 'fallback' (shifted previous plan applied)",
+        },
+    }
+
+
+def run_campaign(
+    controllers: Sequence[str],
+    faults: Sequence[str],
+    duration: float = DEFAULT_DURATION,
+    seed: int = 0,
+    progress: bool = True,
+    skip_unbuildable: bool = False,
+) -> dict[str, Any]:
+    """Run every fault with every controller; returns the ``metrics.json`` dict.
+
+    With ``skip_unbuildable``, a controller whose construction raises an
+    :class:`~icndm_mpc.errors.IcndmError` (e.g. a model file of another format) is left out and
+    listed under ``"skipped"``; otherwise the error propagates.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown controller or fault name, or a too-short duration.
+    """
+    _check_names(controllers, faults)
+    base = PMSMParams()
+    sim0 = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False,
+                       progress=progress)
+    built, skipped, models = _build_all(controllers, base, skip_unbuildable)
+    out: dict[str, Any] = {"faults": {}, "fault_info": {}, "wall_time_s": {}, "skipped": skipped,
+                           "models": models}
+    total = len(faults) * len(built)
+    done = 0
+    for fname in faults:
+        fault = FAULTS[fname]
+        params = fault.plant_params(base)
+        refs, speed, segments = fault_profile(duration, sim0.ts, fault.speed_events, params)
+        sim = dataclasses.replace(sim0, noise_std=fault.noise_std, offset=fault.offset)
+        # Bursts 2 samples after the reference steps into segments 2, 3, ...: the fallback then
+        # replays a plan made for the previous reference (harder than in steady state).
+        starts = [segments[1 + j % (len(segments) - 1)]["k0"] + 2 for j in range(fault.bursts)]
+        out["fault_info"][fname] = _fault_info(fault, params, starts, segments)
+        out["faults"][fname] = {}
+        for cname, ctrl in built.items():
+            done += 1
+            t0 = time.perf_counter()
+            c = FailureBurst(ctrl, starts, fault.burst_length) if fault.bursts else ctrl
+            res = closed_loop(_faulted_plant(fault, params, sim), c, refs, speed, sim)
+            res_out = evaluate_run(res, segments, base.u_max)
+            res_out["applicable"] = not (fault.bursts and not can_inject(ctrl))
+            out["faults"][fname][cname] = res_out
+            wall = time.perf_counter() - t0
+            out["wall_time_s"][f"{fname}/{cname}"] = wall
+            print(f"[{done}/{total}] {fname:12s} {cname:14s} rmse_iq "
+                  f"{res_out['rmse_iq'] or float('nan'):7.2f} A  max|i| "
+                  f"{res_out['max_current_A']:6.1f} A  Vviol {res_out['voltage_violations']:4d}"
+                  f"  fallbacks {res_out['fallbacks']:3d}  recovered {res_out['recovered']}"
+                  f"  ({wall:.1f} s)", flush=True)
+    out["config"] = _campaign_config(duration, sim0.ts, seed, list(built), base)
+    return out
+
+
+def merge_campaigns(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``old`` with ``new``'s controllers replaced or added (same faults and duration).
+
+    Raises
+    ------
+    DataFileError
+        If ``old`` is not a fault-campaign metrics dict.
+    ConfigError
+        If the duration, seed or faults differ.
+    """
+    try:
+        same = (old["config"]["duration_s"] == new["config"]["duration_s"]
+                and old["config"]["seed"] == new["config"]["seed"]
+                and set(new["faults"]) <= set(old["faults"]))
+    except (KeyError, TypeError) as exc:
+        raise DataFileError(f"--merge: expected a fault-campaign metrics.json, got: {exc}") \
+            from exc
+    if not same:
+        raise ConfigError("--merge: expected the same duration, seed and faults as the existing "
+                          f"metrics.json (duration {old['config'].get('duration_s')} s, seed "
+                          f"{old['config'].get('seed')}, faults {list(old['faults'])})")
+    for fname, per in new["faults"].items():
+        old["faults"][fname].update(per)
+    old["wall_time_s"].update(new["wall_time_s"])
+    old.setdefault("models", {}).update(new.get("models", {}))
+    old["config"]["controllers"] = list(dict.fromkeys(
+        [*old["config"]["controllers"], *new["config"]["controllers"]]))
+    return old
