@@ -572,3 +572,86 @@ def test_example_do_mpc_with_exported_icndm(exported_icndm):
     u_full = np.c_[res["u"], np.full(6, 600.0)]
     assert rel(res["x"], rk4_zoh(plant.f, np.zeros((1, 2)), u_full[None], TS, 2)[0]) <= TOL
     assert np.linalg.norm(res["x"][-1] - ref) < 0.8 * np.linalg.norm(ref)
+
+
+# ------------------------------------------------------- one RK4, shipped models, lazy import
+
+
+@pytest.mark.parametrize("name", ["icndm", "icndm-flux", "node", "dnn"])
+def test_exported_step_is_the_torch_rollout(name, pmsm_data):
+    """The exported discrete step (CasADi) is the map the torch rollout trains on (float64)."""
+    _, _, x_all, u_all = pmsm_data
+    model = random_model(name, 2, 3, pmsm_norm(x_all, u_all), seed=5)
+    F = to_casadi(model).discrete(TS, substeps=3)
+    x0, u = x_all[0, 0], u_all[0, :6]
+    with torch.no_grad():
+        ref = model.rollout(torch.tensor(x0[None]), torch.tensor(u[None]), TS, substeps=3)[0]
+    x = [x0]
+    for uk in u:
+        x.append(np.array(F(x[-1], uk)).ravel())
+    assert rel(np.array(x), ref.numpy()) <= TOL
+
+
+@pytest.mark.parametrize("shipped", ["pmsm_icndm", "pmsm_node", "gem_icndm"])
+def test_shipped_checkpoints_export_and_reload(shipped, tmp_path):
+    from pathlib import Path
+
+    from icndm_mpc.export import export_checkpoint
+
+    src = Path(__file__).resolve().parents[1] / "models" / shipped
+    pm, path, _ = export_checkpoint(src, tmp_path / "m.casadi", TS, 2)
+    back = load_prediction_model(path)
+    x, u = np.array([-20.0, 40.0]), np.array([10.0, 30.0, 800.0])
+    assert np.array_equal(np.array(back.discrete(TS, substeps=2)(x, u)),
+                          np.array(pm.discrete(TS, substeps=2)(x, u)))
+    assert (back.metric is not None) == shipped.endswith("icndm")
+
+
+def test_shipped_gem_export_file_matches_a_fresh_export():
+    """models/gem_icndm/export.casadi (an older file) loads and equals a fresh export."""
+    from pathlib import Path
+
+    from icndm_mpc.training import load_checkpoint
+
+    src = Path(__file__).resolve().parents[1] / "models" / "gem_icndm"
+    shipped = load_prediction_model(src / "export.casadi")
+    card = json.loads((src / "export.json").read_text())
+    ts, substeps = card["ts"], card["substeps"]
+    model, _ = load_checkpoint(src)
+    fresh = to_casadi(model.double(), n_exogenous=1)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x, u = rng.normal(0, 3, 2), np.r_[rng.normal(0, 20, 2), 300.0]
+        assert rel(shipped.discrete(ts, substeps=substeps)(x, u),
+                   fresh.discrete(ts, substeps=substeps)(x, u)) <= TOL
+        assert rel(shipped.metric(x), fresh.metric(x)) <= TOL
+
+
+def test_export_imports_no_torch(tmp_path):
+    """Loading and evaluating an exported model needs CasADi only: no torch, osqp, matplotlib."""
+    from pathlib import Path
+
+    from icndm_mpc.export import export_checkpoint
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    path = export_checkpoint(models / "pmsm_icndm", tmp_path / "pmsm.casadi", TS, 2)[1]
+    script = (
+        "import sys, json\n"
+        "import icndm_mpc.export as ex\n"
+        f"pm = ex.PredictionModel.load({str(path)!r})\n"
+        f"gem = ex.load_prediction_model({str(models / 'gem_icndm' / 'export.casadi')!r})\n"
+        "x, u = [-20.0, 40.0], [10.0, 30.0, 800.0]\n"
+        "y = pm.discrete(1e-4, substeps=2)(x, u).full().ravel().tolist()\n"
+        "a = pm.jacobians(1e-4, 2)(x, u)[1].full().ravel().tolist()\n"
+        "g = gem.f(x, u).full().ravel().tolist()\n"
+        "heavy = sorted({'torch', 'osqp', 'matplotlib', 'control'} & set(sys.modules))\n"
+        "print(json.dumps({'y': y, 'a': a, 'g': g, 'heavy': heavy}))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True
+    )
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["heavy"] == []
+    assert np.all(np.isfinite(out["y"] + out["a"] + out["g"]))
+    ref = load_prediction_model(path).discrete(TS, substeps=2)([-20.0, 40.0], [10.0, 30.0, 800.0])
+    assert out["y"] == np.array(ref).ravel().tolist()
