@@ -18,7 +18,6 @@ Documented decisions tested here:
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import sys
@@ -554,11 +553,12 @@ def test_failed_prediction_model_save_leaves_no_partial_file(
 
 def test_failed_scenario_json_write_leaves_no_partial_file(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    mod = _scenario("pmsm_faults.py")
+    from icndm_mpc.io import write_json  # what the scenarios write metrics.json with
+
     target = tmp_path / "metrics.json"
-    mod.write_json_atomic(target, {"ok": 1})
-    with pytest.raises(ValueError):  # NaN is not JSON: refused before anything is written
-        mod.write_json_atomic(target, {"bad": NAN})
+    write_json(target, {"ok": 1})
+    with pytest.raises(TypeError):  # not JSON: refused before anything is written
+        write_json(target, {"bad": object()})
     real_replace = os.replace
 
     def failing_replace(src, dst):
@@ -566,7 +566,7 @@ def test_failed_scenario_json_write_leaves_no_partial_file(
 
     monkeypatch.setattr(os, "replace", failing_replace)
     with pytest.raises(_DiskFull):
-        mod.write_json_atomic(target, {"new": 2})
+        write_json(target, {"new": 2})
     monkeypatch.setattr(os, "replace", real_replace)
     assert _files(tmp_path) == {"metrics.json"}
     assert json.loads(target.read_text()) == {"ok": 1}
@@ -620,15 +620,13 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path: Path, capsys, duffing_ds:
     assert not (tmp_path / "x.npz").exists() and not Path(out).exists()
 
 
-def _scenario(file: str):
-    """A scenario script as a module (registered under the name the scripts use)."""
-    name = "_" + file.replace(".py", "") + "_scenario"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scenarios" / file)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+def _run_scenario(file: str, args: list[str]) -> tuple[int, str]:
+    """Exit code and stderr of a scenario script run as its command line."""
+    import subprocess
+
+    proc = subprocess.run([sys.executable, str(ROOT / "scenarios" / file), *args],
+                          capture_output=True, text=True, timeout=600)
+    return proc.returncode, proc.stderr
 
 
 @pytest.mark.parametrize("script, args", [
@@ -642,10 +640,8 @@ def _scenario(file: str):
     ("pmsm_tracking.py", ["--controllers", "nope"]),
     ("pmsm_tracking.py", ["--controllers", "pi", "--duration", "0.0001"]),
 ])
-def test_scenario_scripts_bad_arguments(tmp_path: Path, capsys, script: str,
-                                        args: list[str]) -> None:
-    code = _scenario(script).main([*args, "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err
+def test_scenario_scripts_bad_arguments(tmp_path: Path, script: str, args: list[str]) -> None:
+    code, err = _run_scenario(script, [*args, "--out", str(tmp_path / "o")])
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert not (tmp_path / "o").exists()
