@@ -336,9 +336,11 @@ class PredictionModel:
             As in :meth:`discrete`.
         expand
             Generate from the SX expansion of an MX model: straight-line code, measured about
-            1.3-2x faster at run time for the 2x32 tanh PMSM network but ~40x slower to compile
-            (16 s instead of 0.4 s at one substep, growing with ``substeps``). SX models
-            (plants) always give straight-line code.
+            1.3-2x faster at run time for the 2x32 tanh PMSM network, but slower to build: for
+            the shipped flux-form PMSM ICNDM (``models/pmsm_icndm``) ``generate_c`` took 2.3 s
+            instead of 0.6 s at one substep and 4.5 s at two (expanding itself: 0.01 s; the
+            rest is gcc on the longer C; 2-core machine under load). SX models (plants) always
+            give straight-line code.
         compiler, flags
             The C compiler and its flags.
 
