@@ -203,3 +203,42 @@ def test_fewer_linearisation_points(nominal_model, truth_model, codegen_dir):
     assert 1e-4 < diff < 0.1 * np.linalg.norm(u_all)
     with pytest.raises(ConfigError, match="linearization_points"):
         rti(nominal_model, codegen_dir, horizon=4, linearization_points=5)
+
+
+def test_one_ocp_description_symbolic_cost_equals_the_quadratic_form():
+    """The NMPC's symbolic cost and the RTI's 0.5 z'Pz + q'z are the same function of z."""
+    import casadi as ca
+
+    from icndm_mpc.control.ocp import TrackingOCP
+
+    s = RTISettings(horizon=4, terminal_weights=(0.5, 2.0), current_weights=(1.0, 3.0))
+    ocp = TrackingOCP.from_settings(s, 2, 2, 1, U_MAX, I_MAX)
+    P, q0, Qr, Qu = ocp.quadratic_cost()
+    rng = np.random.default_rng(0)
+    N = ocp.horizon
+    values = []
+    for _ in range(3):
+        z = rng.normal(size=ocp.n_z)
+        ref, up = rng.normal(size=2) * 100, rng.normal(size=2) * 50
+        U = ca.DM(z[: ocp.n_u].reshape(N, 2).T)
+        X = ca.DM(z[ocp.n_u : ocp.n_u + ocp.n_x].reshape(N, 2).T)
+        S = ca.DM(z[ocp.n_u + ocp.n_x :].reshape(1, N))
+        sym = float(ocp.cost(U, X, S, ca.DM(ref), ca.DM(up)))
+        quad = 0.5 * z @ P @ z + (q0 + Qr @ ref + Qu @ up) @ z
+        # equal up to the constant r'Q r + u_prev' R u_prev terms, which z does not change
+        const = (np.sum((np.array(s.current_weights) * N + s.terminal_weights) * (ref / I_MAX)
+                        ** 2) + np.sum(np.array(s.move_weights) * (up / U_MAX) ** 2))
+        values.append((sym, quad + const))
+    np.testing.assert_allclose(*np.array(values).T, rtol=1e-12)
+
+
+def test_linearisation_strategies():
+    from icndm_mpc.control.linearization import (
+        CasadiLinearization,
+        CompiledLinearization,
+        make_linearization,
+    )
+
+    assert isinstance(make_linearization("casadi", ""), CasadiLinearization)
+    c = make_linearization("c", "")
+    assert isinstance(c, CompiledLinearization) and c.directory.name == "icndm_mpc_codegen"

@@ -74,13 +74,16 @@ class CasadiLinearization(Linearization):
         self._n_z = qpdata.size1_in(1)
         self._n_con = qpdata.size1_in(2)
 
-    def qp_data(self, x0, z_prev, y_prev, w, d, ref, u_prev, mode):
+    def qp_data(
+        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
+        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
+    ) -> tuple[np.ndarray, ...]:
         zp = np.zeros(self._n_z) if z_prev is None else z_prev
         yp = np.zeros(self._n_con) if y_prev is None else y_prev
         out = self._qpd(x0, zp, yp, w, d, ref, u_prev, float(mode))
         return tuple(np.asarray(o).ravel() for o in out)
 
-    def predict(self, x, u, w):
+    def predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         return np.asarray(self._F(x, np.concatenate([u, w]))).ravel()
 
 
@@ -112,7 +115,10 @@ class CompiledLinearization(Linearization):
         self._cqp = CompiledFunction(qpdata, self.directory, flags=flags)
         self._cf = CompiledFunction(F, self.directory)
 
-    def qp_data(self, x0, z_prev, y_prev, w, d, ref, u_prev, mode):
+    def qp_data(
+        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
+        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
+    ) -> tuple[np.ndarray, ...]:
         ins = self._cqp.inputs
         ins[0][:, 0] = x0
         if z_prev is not None:  # mode 0 ignores z_prev and y_prev (if_else)
@@ -126,7 +132,7 @@ class CompiledLinearization(Linearization):
         self._cqp()
         return tuple(o[:, 0] for o in self._cqp.outputs)
 
-    def predict(self, x, u, w):
+    def predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         xin, uin = self._cf.inputs
         nu = u.shape[0]
         xin[:, 0] = x

@@ -18,8 +18,9 @@ one CasADi Function -- generated C called through ``ctypes`` by default -- retur
 (the previous solution shifted by one step) and, linearised along it, the QP values ``Ax``,
 ``l``, ``u``, ``q`` in OSQP's order; Python only passes them to OSQP's public ``update``,
 ``warm_start`` and ``solve``. The QP construction is :mod:`icndm_mpc.control.rti_qp`; how it is
-evaluated (C or CasADi) is a strategy of :mod:`icndm_mpc.control.linearization`. With ``sqp_iterations > 0`` the model is relinearised around the new solution and the
-QP solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
+evaluated (C or CasADi) is a strategy of :mod:`icndm_mpc.control.linearization`.
+With ``sqp_iterations > 0`` the model is relinearised around the new solution and the QP is
+solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
 polygon in place of the circle. ADMM meets the polygon only to its tolerance, so the applied
 command is projected onto the circle (the same guard as the NMPC's).
 """
