@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,12 +43,12 @@ __all__ = [
     "FAULTS",
     "RECOVERY_BAND_A",
     "SPEED_RPM",
-    "ExtraDelayPlant",
     "FailureBurst",
     "Fault",
     "evaluate_run",
     "failure_reasons",
     "fault_profile",
+    "faulted_plant",
     "merge_campaigns",
     "run_campaign",
 ]
@@ -171,62 +170,15 @@ class FailureBurst(Controller):
         return self.inner.step(measurement, reference, exogenous)
 
 
-class ExtraDelayPlant:
-    """A :class:`~icndm_mpc.systems.pmsm.PMSMPlant` behind ``extra`` more samples of transport
-    delay on the command path (the plant itself models 0 or 1).
+def faulted_plant(fault: Fault, params: PMSMParams, sim: SimSettings) -> tuple[Any, SimSettings]:
+    """The faulted plant (``params``: :meth:`Fault.plant_params`) and the settings of its run.
 
-    ``delay_steps`` stays the inner plant's (what ``SimSettings`` records and the controllers
-    assume); ``total_delay_steps`` is the real delay. The attributes the closed-loop runner
-    reads are forwarded by name.
+    An extra delay lengthens the plant's delay line (``delay_steps = sim.delay_steps +
+    extra_delay``); the controllers keep compensating ``sim.delay_steps``.
     """
-
-    def __init__(self, plant: Any, extra: int) -> None:
-        self.inner = plant
-        self.extra = int(extra)
-        self._queue: deque[np.ndarray] = deque()
-        for name in ("ts", "substeps", "delay_steps", "noise_std", "offset", "motor"):
-            setattr(self, name, getattr(plant, name))
-
-    @property
-    def total_delay_steps(self) -> int:
-        """Samples from a command to the sample it acts in."""
-        return int(self.inner.delay_steps) + self.extra
-
-    @property
-    def u_max(self) -> float:
-        """The inner plant's voltage limit in V."""
-        return self.inner.u_max
-
-    @property
-    def i_max(self) -> float:
-        """The inner plant's current limit in A."""
-        return self.inner.i_max
-
-    @property
-    def i_true(self) -> np.ndarray:
-        """True currents (2,) in A."""
-        return self.inner.i_true
-
-    @property
-    def last_applied_voltage(self) -> np.ndarray:
-        """Voltage (2,) in V that acted during the last sample."""
-        return self.inner.last_applied_voltage
-
-    def reset(self, i0: Any = (0.0, 0.0), v0: Any = (0.0, 0.0),
-              seed: int | None = None) -> np.ndarray:
-        """Reset the inner plant; the extra delay line starts at zero volts."""
-        self._queue = deque(np.zeros(2) for _ in range(self.extra))
-        return self.inner.reset(i0, v0, seed=seed)
-
-    def step(self, v_cmd: Any, omega_e: float) -> np.ndarray:
-        """Queue ``v_cmd`` and step the inner plant with the command ``extra`` samples old."""
-        self._queue.append(np.array(v_cmd, dtype=np.float64))
-        return self.inner.step(self._queue.popleft(), omega_e)
-
-
-def _faulted_plant(fault: Fault, params: PMSMParams, sim: SimSettings) -> Any:
-    plant = build_plant(PMSMTruth(params), sim)
-    return ExtraDelayPlant(plant, fault.extra_delay) if fault.extra_delay else plant
+    sim = dataclasses.replace(sim, noise_std=fault.noise_std, offset=fault.offset,
+                              delay_steps=sim.delay_steps + fault.extra_delay)
+    return build_plant(PMSMTruth(params), sim), sim
 
 
 # --- profile -----------------------------------------------------------------------------------
@@ -466,7 +418,6 @@ def run_campaign(
         fault = FAULTS[fname]
         params = fault.plant_params(base)
         refs, speed, segments = fault_profile(duration, sim0.ts, fault.speed_events, params)
-        sim = dataclasses.replace(sim0, noise_std=fault.noise_std, offset=fault.offset)
         # Bursts 2 samples after the reference steps into segments 2, 3, ...: the fallback then
         # replays a plan made for the previous reference (harder than in steady state).
         starts = [segments[1 + j % (len(segments) - 1)]["k0"] + 2 for j in range(fault.bursts)]
@@ -476,7 +427,8 @@ def run_campaign(
             done += 1
             t0 = time.perf_counter()
             c = FailureBurst(ctrl, starts, fault.burst_length) if fault.bursts else ctrl
-            res = closed_loop(_faulted_plant(fault, params, sim), c, refs, speed, sim)
+            plant, sim = faulted_plant(fault, params, sim0)
+            res = closed_loop(plant, c, refs, speed, sim)
             res_out = evaluate_run(res, segments, base.u_max)
             res_out["applicable"] = not (fault.bursts and not can_inject(ctrl))
             out["faults"][fname][cname] = res_out

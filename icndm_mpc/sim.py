@@ -6,9 +6,9 @@ The runner is the same for every controller. At each sample ``k``::
     i_meas[k + 1] = plant.step(action.u, omega_e[k])
 
 The plant (:class:`icndm_mpc.systems.pmsm.PMSMPlant`) applies the inverter's voltage circle, the
-optional one-step computation delay and the current-sensor noise and offset; its noise generator
-is re-seeded from :attr:`SimSettings.seed` at the start of every run, so a run is deterministic
-per seed.
+delay (``delay_steps`` samples; one for the computation delay) and the current-sensor noise and
+offset; its noise generator is re-seeded from :attr:`SimSettings.seed` at the start of every
+run, so a run is deterministic per seed.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class SimSettings:
     ts
         Sample time in s.
     delay_steps
-        Computation delay of the plant in samples (0 or 1).
+        Delay of the plant in samples, an integer >= 0 (1: the one-step computation delay the
+        controllers compensate; the fault campaign runs 2).
     noise_std
         Current-sensor noise (std, A, per axis).
     offset
@@ -88,8 +89,11 @@ class SimSettings:
 
     def __post_init__(self) -> None:
         positive(self.ts, "SimSettings.ts")
-        if self.delay_steps not in (0, 1) or isinstance(self.delay_steps, bool):
-            raise ConfigError(f"SimSettings.delay_steps: expected 0 or 1, got {self.delay_steps!r}")
+        delay = self.delay_steps
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or delay < 0:
+            raise ConfigError(
+                f"SimSettings.delay_steps: expected an integer >= 0, got {delay!r}")
+        object.__setattr__(self, "delay_steps", int(delay))
         positive(self.noise_std, "SimSettings.noise_std", allow_zero=True)
         for name in ("offset", "i0"):
             arr = as_array(getattr(self, name), f"SimSettings.{name}", (2,))

@@ -105,8 +105,9 @@ def test_evaluate_run_exact_numbers() -> None:
 def test_extra_delay_plant_shifts_the_command_by_one_sample() -> None:
     sim = SimSettings(ts=1e-4, delay_steps=1)
     plain = build_plant(PMSMTruth(P), sim)
-    late = F.ExtraDelayPlant(build_plant(PMSMTruth(P), sim), 1)
-    assert late.delay_steps == 1 and late.total_delay_steps == 2
+    late, late_sim = F.faulted_plant(F.FAULTS["delay+1"], P, sim)
+    assert late.delay_steps == 2 and late_sim.delay_steps == 2 and sim.delay_steps == 1
+    assert F.faulted_plant(F.FAULTS["none"], P, sim)[0].delay_steps == 1
     cmds = [np.array([float(k), 2.0 * k]) for k in range(1, 6)]
     plain.reset()
     late.reset()

@@ -113,8 +113,10 @@ def test_bad_inputs_raise() -> None:
     bad[5, 1] = np.nan
     with pytest.raises(NonFiniteError):
         closed_loop(PMSMNominal(P), _Scripted(), bad, w, s)
-    with pytest.raises(ConfigError):
-        SimSettings(delay_steps=2)
+    for delay in (-1, 1.5, True):  # any integer >= 0 is a delay line (the plant's deque)
+        with pytest.raises(ConfigError, match="delay_steps"):
+            SimSettings(delay_steps=delay)
+    assert SimSettings(delay_steps=np.int64(2)).delay_steps == 2
     with pytest.raises(ConfigError):
         SimSettings(noise_std=-1.0)
 
