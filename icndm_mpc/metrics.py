@@ -293,6 +293,20 @@ def _none_if_nan(x: float) -> float | None:
     return None if not math.isfinite(x) else float(x)
 
 
+def _step_summary(result: Any, n: int, ts: float, band: float) -> dict[str, Any]:
+    """Overshoot, settling time and step counts per axis of the first ``n`` steps."""
+    out: dict[str, Any] = {}
+    for axis, name in enumerate(("id", "iq")):
+        steps = step_metrics(result.i_ref[:, axis], result.i_true[:n, axis], ts, band=band,
+                             initial=float(result.i_true[0, axis])) if n else []
+        settled = [s.settling_time_s for s in steps if math.isfinite(s.settling_time_s)]
+        out[f"overshoot_{name}_pct"] = max((s.overshoot_pct for s in steps), default=None)
+        out[f"settling_time_{name}_s"] = max(settled, default=None)
+        out[f"steps_{name}"] = len(steps)
+        out[f"unsettled_{name}"] = len(steps) - len(settled)
+    return out
+
+
 def summarize(
     result: Any,
     u_max: float | None = None,
@@ -350,14 +364,7 @@ def summarize(
         out["rmse_i"] = float(math.hypot(rmse[0], rmse[1]))
     else:
         out["rmse_id"] = out["rmse_iq"] = out["rmse_i"] = None
-    for axis, name in enumerate(("id", "iq")):
-        steps = step_metrics(result.i_ref[:, axis], result.i_true[:n, axis], ts, band=band,
-                             initial=float(result.i_true[0, axis])) if n else []
-        settled = [s.settling_time_s for s in steps if math.isfinite(s.settling_time_s)]
-        out[f"overshoot_{name}_pct"] = max((s.overshoot_pct for s in steps), default=None)
-        out[f"settling_time_{name}_s"] = max(settled, default=None)
-        out[f"steps_{name}"] = len(steps)
-        out[f"unsettled_{name}"] = len(steps) - len(settled)
+    out.update(_step_summary(result, n, ts, band))
     out["voltage_violations"] = limit_violations(result.v_cmd, u_max, tol) if n else 0
     out["current_violations"] = current_violations(result.i_true, i_max, tol)
     out["max_voltage_v"] = float(np.max(np.linalg.norm(result.v_cmd, axis=1))) if n else None

@@ -346,6 +346,51 @@ def _check_plant(plant: Any, settings: SimSettings) -> None:
         )
 
 
+def _checked_inputs(
+    plant: Any, controller: Controller, references: np.ndarray, speed_profile: np.ndarray,
+    settings: SimSettings | None,
+) -> tuple[Any, np.ndarray, np.ndarray, SimSettings]:
+    """The validated inputs of :func:`closed_loop` (its Raises section, except SolverError)."""
+    settings = SimSettings() if settings is None else settings
+    if not isinstance(settings, SimSettings):
+        raise ConfigError(f"closed_loop settings: expected SimSettings, got {type(settings)}")
+    if not isinstance(controller, Controller):
+        raise ConfigError(f"closed_loop controller: expected a Controller, got {type(controller)}")
+    ref = as_array(references, "closed_loop references", (None, 2))
+    n = ref.shape[0]
+    if n == 0:
+        raise ShapeError("closed_loop references: expected at least one sample, got shape (0, 2)")
+    omega = as_array(speed_profile, "closed_loop speed_profile", (None,))
+    if omega.shape[0] != n:
+        raise ShapeError(f"closed_loop speed_profile: expected shape ({n},), got {omega.shape}")
+    if not (hasattr(plant, "step") and hasattr(plant, "reset")):
+        plant = build_plant(plant, settings)
+    _check_plant(plant, settings)
+    i_max = float(getattr(plant, "i_max", math.inf))
+    ref_norm = np.hypot(ref[:, 0], ref[:, 1])
+    k_bad = int(np.argmax(ref_norm))
+    if ref_norm[k_bad] > i_max * (1.0 + 1e-12):
+        raise ConfigError(
+            f"closed_loop references: expected |i_ref| <= the plant's current limit {i_max:g} A, "
+            f"got {ref_norm[k_bad]:.6g} A at sample {k_bad}"
+        )
+    return plant, ref, omega, settings
+
+
+def _run_meta(controller: Controller, plant: Any) -> dict[str, Any]:
+    """The result's ``meta``: controller settings, plant class and motor parameters."""
+    meta: dict[str, Any] = {}
+    ctrl_settings = getattr(controller, "settings", None)
+    if dataclasses.is_dataclass(ctrl_settings) and not isinstance(ctrl_settings, type):
+        meta["controller_settings"] = jsonable(ctrl_settings)
+    motor = getattr(plant, "motor", None)
+    if motor is not None:
+        meta["plant"] = type(motor).__name__
+        if hasattr(motor, "params") and callable(motor.params):
+            meta["motor_params"] = jsonable(motor.params())
+    return meta
+
+
 def closed_loop(
     plant: Any,
     controller: Controller,
@@ -389,30 +434,9 @@ def closed_loop(
     SolverError
         From the controller, when ``settings.stop_on_error`` (with ``exc.partial_result``).
     """
-    settings = SimSettings() if settings is None else settings
-    if not isinstance(settings, SimSettings):
-        raise ConfigError(f"closed_loop settings: expected SimSettings, got {type(settings)}")
-    if not isinstance(controller, Controller):
-        raise ConfigError(f"closed_loop controller: expected a Controller, got {type(controller)}")
-    ref = as_array(references, "closed_loop references", (None, 2))
+    plant, ref, omega, settings = _checked_inputs(plant, controller, references, speed_profile,
+                                                  settings)
     n = ref.shape[0]
-    if n == 0:
-        raise ShapeError("closed_loop references: expected at least one sample, got shape (0, 2)")
-    omega = as_array(speed_profile, "closed_loop speed_profile", (None,))
-    if omega.shape[0] != n:
-        raise ShapeError(f"closed_loop speed_profile: expected shape ({n},), got {omega.shape}")
-    if not (hasattr(plant, "step") and hasattr(plant, "reset")):
-        plant = build_plant(plant, settings)
-    _check_plant(plant, settings)
-    i_max = float(getattr(plant, "i_max", math.inf))
-    ref_norm = np.hypot(ref[:, 0], ref[:, 1])
-    k_bad = int(np.argmax(ref_norm))
-    if ref_norm[k_bad] > i_max * (1.0 + 1e-12):
-        raise ConfigError(
-            f"closed_loop references: expected |i_ref| <= the plant's current limit {i_max:g} A, "
-            f"got {ref_norm[k_bad]:.6g} A at sample {k_bad}"
-        )
-
     i_meas = np.full((n + 1, 2), np.nan)
     i_true = np.full((n + 1, 2), np.nan)
     v_cmd = np.full((n, 2), np.nan)
@@ -447,15 +471,7 @@ def closed_loop(
 
     m = len(status)
     ts = settings.ts
-    meta: dict[str, Any] = {}
-    ctrl_settings = getattr(controller, "settings", None)
-    if dataclasses.is_dataclass(ctrl_settings) and not isinstance(ctrl_settings, type):
-        meta["controller_settings"] = jsonable(ctrl_settings)
-    motor = getattr(plant, "motor", None)
-    if motor is not None:
-        meta["plant"] = type(motor).__name__
-        if hasattr(motor, "params") and callable(motor.params):
-            meta["motor_params"] = jsonable(motor.params())
+    meta = _run_meta(controller, plant)
     result = ClosedLoopResult(
         t=np.arange(m + 1) * ts,
         i_meas=i_meas[: m + 1],
