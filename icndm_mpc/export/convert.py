@@ -131,7 +131,7 @@ def _field_and_metric(model: Any, sym: type) -> tuple[ca.Function, ca.Function |
     xm = sym.sym("x", n)
     if mtype in METRIC_EXPORTERS:
         mexpr = METRIC_EXPORTERS[mtype](model, xm)
-    elif type(model).has_metric:
+    elif type(model).has_metric and hasattr(model, "casadi_metric_normalized"):
         # M(x) on z = (x - x_mean) / x_std, as the torch model's metric(x)
         mexpr = model.casadi_metric_normalized((xm - ca.DM(norm["x_mean"])) / ca.DM(norm["x_std"]))
     else:
