@@ -242,3 +242,18 @@ def test_linearisation_strategies():
     assert isinstance(make_linearization("casadi", ""), CasadiLinearization)
     c = make_linearization("c", "")
     assert isinstance(c, CompiledLinearization) and c.directory.name == "icndm_mpc_codegen"
+
+
+def test_osqp_public_api_and_fast_path_agree(truth_model, codegen_dir):
+    class PublicOnly(RTIController):
+        osqp_fast_path = False
+
+    s = RTISettings(horizon=6, codegen_dir=codegen_dir, sqp_iterations=1)
+    fast = RTIController(truth_model, s, U_MAX, I_MAX)
+    public = PublicOnly(truth_model, s, U_MAX, I_MAX)
+    assert fast._raw is not None and public._raw is None
+    y, w = np.array([-10.0, 30.0]), np.array([W_NOM])
+    for ref in ([-40.0, 120.0], [-40.0, 120.0], [0.0, 50.0]):
+        a1, a2 = fast.step(y, np.array(ref), w), public.step(y, np.array(ref), w)
+        np.testing.assert_array_equal(a1.u, a2.u)
+        assert a1.iterations == a2.iterations

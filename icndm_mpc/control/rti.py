@@ -16,9 +16,10 @@ is set up in ``osqp`` once at construction with every structurally non-zero entr
 static Ruiz scaling (OSQP's own scaling would be recomputed at every matrix update). Per sample,
 one CasADi Function -- generated C called through ``ctypes`` by default -- returns the warm start
 (the previous solution shifted by one step) and, linearised along it, the QP values ``Ax``,
-``l``, ``u``, ``q`` in OSQP's order; Python only passes them to OSQP's public ``update``,
-``warm_start`` and ``solve``. The QP construction is :mod:`icndm_mpc.control.rti_qp`; how it is
-evaluated (C or CasADi) is a strategy of :mod:`icndm_mpc.control.linearization`.
+``l``, ``u``, ``q`` in OSQP's order; Python only passes them to OSQP's ``update``, ``warm_start``
+and ``solve`` (the extension object's, or the public API's: ``_new_qp`` says why). The QP
+construction is :mod:`icndm_mpc.control.rti_qp`; how it is evaluated (C or CasADi) is a
+strategy of :mod:`icndm_mpc.control.linearization`.
 With ``sqp_iterations > 0`` the model is relinearised around the new solution and the QP is
 solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
 polygon in place of the circle. ADMM meets the polygon only to its tolerance, so the applied
@@ -122,6 +123,8 @@ class RTIController(MPCBase):
     """
 
     name = "rti"
+    #: Use OSQP's extension object directly when it has the expected methods (see _new_qp).
+    osqp_fast_path: bool = True
 
     def __init__(
         self, model: Any, settings: RTISettings, u_max: float, i_max: float
@@ -215,6 +218,16 @@ class RTIController(MPCBase):
         P, q, A, lo, up, opts = self._setup_args
         self._qp = osqp.OSQP()
         self._qp.setup(P, q, A, lo, up, **opts)
+        # The public API costs ~20 us more per step than the extension object behind it
+        # (osqp 1.1: constant() lookups in update(), an info namespace in solve()); measured
+        # with benchmarks/controller_step.py (shipped ICNDM, N = 10): median step 98-106 us
+        # on the extension, 124 us on the public API, same numbers. So the extension is used
+        # when it has the expected methods, the public API otherwise (tests run both).
+        raw = getattr(self._qp, "_solver", None) if self.osqp_fast_path else None
+        ok = raw is not None and all(
+            hasattr(raw, a) for a in ("update_data_vec", "update_data_mat", "warm_start",
+                                      "solve", "info", "solution"))
+        self._raw = raw if ok else None
 
     def _reset_solver(self) -> None:
         if hasattr(self, "_setup_args"):
@@ -249,6 +262,15 @@ class RTIController(MPCBase):
         z0: np.ndarray | None, y0: np.ndarray | None,
     ) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Load the values, warm start, solve: (status, iterations, scaled x, scaled y)."""
+        raw = self._raw
+        if raw is not None:
+            raw.update_data_vec(q=q, l=lo, u=up)
+            raw.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+            if z0 is not None:
+                raw.warm_start(z0, y0)
+            raw.solve()
+            info, sol = raw.info, raw.solution
+            return int(info.status_val), int(info.iter), np.array(sol.x), np.array(sol.y)
         qp = self._qp
         if q is None:
             qp.update(Ax=ax, l=lo, u=up)
