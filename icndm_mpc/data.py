@@ -2,17 +2,16 @@
 
 On disk a dataset is two files side by side: ``NAME.npz`` (arrays ``x`` and ``u``, float64) and
 ``NAME.json`` (format tag, version, sample time, array shapes and SHA-256, and the metadata).
-Both are written atomically (temporary file + rename); :func:`load_dataset` checks all of it.
+Both are written atomically (:func:`icndm_mpc.io.atomic_write`); :func:`load_dataset` checks all
+of it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
 import os
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,6 +22,8 @@ import numpy as np
 
 from icndm_mpc._validate import as_array, positive
 from icndm_mpc.errors import ConfigError, DataFileError, IcndmError, ShapeError, SolverError
+from icndm_mpc.io import atomic_write, atomic_write_text, dumps_json, jsonable
+from icndm_mpc.systems.excitation import Excitation
 
 __all__ = [
     "Dataset",
@@ -30,7 +31,6 @@ __all__ = [
     "FORMAT_VERSION",
     "FORMAT_TAG",
     "Excitation",
-    "EXCITATIONS",
     "save_dataset",
     "load_dataset",
     "split",
@@ -179,25 +179,23 @@ def _digest(x: np.ndarray, u: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _jsonable(value: Any) -> Any:
-    """Metadata made JSON-serialisable (numpy scalars/arrays, tuples); else ConfigError."""
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    if value is None or isinstance(value, bool | int | str):
-        return value
-    if isinstance(value, float):
-        if not math.isfinite(value):
+def _jsonable(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """Metadata under the package's JSON policy (:func:`icndm_mpc.io.jsonable`), except that
+    non-finite numbers are an error (the policy's ``null`` would lose them); else ConfigError."""
+    def check(value: Any) -> None:
+        if isinstance(value, Mapping):
+            value = list(value.values())
+        if isinstance(value, list | tuple | np.ndarray):
+            for v in value:
+                check(v)
+        elif isinstance(value, float | np.floating) and not math.isfinite(value):
             raise ConfigError(f"dataset meta: expected finite numbers, got {value!r}")
-        return value
-    raise ConfigError(
-        f"dataset meta: expected JSON-serialisable values, got {type(value).__name__}"
-    )
+
+    check(meta)
+    try:
+        return jsonable(dict(meta))
+    except TypeError as exc:
+        raise ConfigError(f"dataset meta: expected JSON-serialisable values ({exc})") from None
 
 
 def _check_meta(meta: Mapping[str, Any], x_shape: tuple, u_shape: tuple, where: str) -> None:
@@ -229,20 +227,6 @@ def _check_meta(meta: Mapping[str, Any], x_shape: tuple, u_shape: tuple, where: 
         raise DataFileError(
             f"{where}: expected exogenous_inputs to be trailing input names of {names}, got {exo!r}"
         )
-
-
-def _write_atomic(target: Path, write: Any) -> None:
-    """Call ``write(file)`` on a temporary file beside ``target``, then rename it over."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _write_npz(fh: Any, arrays: Mapping[str, np.ndarray]) -> None:
@@ -303,10 +287,10 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
         },
         **meta,
     }
-    text = json.dumps(header, indent=2, allow_nan=False) + "\n"
+    text = dumps_json(header, indent=2)  # before any write: a bad header writes nothing
     npz.parent.mkdir(parents=True, exist_ok=True)
-    _write_atomic(npz, lambda fh: _write_npz(fh, {"x": ds.x, "u": ds.u}))
-    _write_atomic(js, lambda fh: fh.write(text.encode()))
+    atomic_write(npz, lambda fh: _write_npz(fh, {"x": ds.x, "u": ds.u}))
+    atomic_write_text(js, text)
     return npz
 
 
@@ -446,63 +430,6 @@ def split(
 # --------------------------------------------------------------------------- simulation
 
 
-@dataclass(frozen=True)
-class Excitation:
-    """Initial-state box and input family of a simulated dataset.
-
-    Each trajectory starts at ``x0 ~ U[x0_low, x0_high]`` (per state) and is driven by the
-    sum of a multi-sine (peak ``ms_amplitude``, ``n_freq`` sines evenly spaced in
-    ``[f_min, f_max]`` Hz, random phases) and an APRBS (levels ``U[-aprbs_level, aprbs_level]``,
-    held ``min_hold .. max_hold`` samples), drawn independently per trajectory and channel; so
-    ``|u| <= ms_amplitude + aprbs_level``.
-    """
-
-    x0_low: tuple[float, ...]
-    x0_high: tuple[float, ...]
-    ms_amplitude: float
-    f_min: float
-    f_max: float
-    aprbs_level: float
-    min_hold: int
-    max_hold: int
-    n_freq: int = 8
-
-    def __post_init__(self) -> None:
-        lo = as_array(self.x0_low, "x0_low", (None,))
-        hi = as_array(self.x0_high, "x0_high", (lo.shape[0],))
-        if np.any(lo > hi):
-            raise ConfigError(f"x0_low: expected <= x0_high {hi.tolist()}, got {lo.tolist()}")
-        object.__setattr__(self, "x0_low", tuple(lo.tolist()))
-        object.__setattr__(self, "x0_high", tuple(hi.tolist()))
-        for name in ("ms_amplitude", "aprbs_level"):
-            object.__setattr__(self, name, positive(getattr(self, name), name, allow_zero=True))
-        object.__setattr__(self, "f_min", positive(self.f_min, "f_min"))
-        object.__setattr__(self, "f_max", positive(self.f_max, "f_max"))
-        if self.f_max < self.f_min:
-            raise ConfigError(f"f_max: expected >= f_min = {self.f_min:g}, got {self.f_max:g}")
-        if not 1 <= int(self.min_hold) <= int(self.max_hold) or int(self.n_freq) < 1:
-            raise ConfigError(
-                f"min_hold, max_hold, n_freq: expected 1 <= min_hold <= max_hold and "
-                f"n_freq >= 1, got {self.min_hold}, {self.max_hold}, {self.n_freq}"
-            )
-
-
-#: Documented excitation per plant (the PMSM is excited in closed loop by ``pmsm.excite``).
-#: Boxes cover the region the free plant visits; frequencies span the plant's bandwidth.
-EXCITATIONS: dict[str, Excitation] = {
-    # Hardening spring: natural frequency 1 rad/s (0.16 Hz), stiffer at large |x|.
-    "duffing": Excitation((-2.0, -2.0), (2.0, 2.0), 1.0, 0.01, 1.0, 1.0, 10, 60),
-    # Double well: small input next to the 0.5 cos(1.2 t) forcing, so chaos is retained.
-    "duffing_chaotic": Excitation((-1.5, -1.5), (1.5, 1.5), 0.3, 0.01, 1.0, 0.3, 10, 60),
-    # Limit cycle of amplitude 2 at mu = 1, period ~6.7 s.
-    "vanderpol": Excitation((-3.0, -3.0), (3.0, 3.0), 1.0, 0.01, 1.0, 1.0, 10, 60),
-    # Attractor |x|, |y| < 25, 0 < z < 55; inputs small against rates of ~100 /s.
-    "lorenz": Excitation((-15.0, -15.0, 5.0), (15.0, 15.0, 40.0), 5.0, 0.05, 2.0, 5.0, 10, 100),
-}
-
-_PMSM = ("pmsm", "pmsm_nominal")
-
-
 def _count(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
         raise ConfigError(f"{name}: expected an integer >= 1, got {value!r}")
@@ -549,10 +476,13 @@ def simulate_dataset(
 
     Notes
     -----
-    Inputs: :data:`EXCITATIONS` (multi-sine + APRBS, initial states uniform in a box; the
-    multi-sine's ``f_max`` is capped at 0.4 / ts). ``"pmsm"`` / ``"pmsm_nominal"`` are excited in
-    closed loop by :func:`icndm_mpc.systems.pmsm.excite` (``truth=False`` for the nominal),
-    ``"gem"`` (gym-electric-motor, optional extra) by :func:`icndm_mpc.systems.gem.gem_excite`.
+    Inputs: the plant's :meth:`~icndm_mpc.systems.base.System.excite`: by default its
+    ``excitation`` (:func:`~icndm_mpc.systems.excitation.multisine_aprbs`: multi-sine + APRBS,
+    initial states uniform in a box; the multi-sine's ``f_max`` is capped at 0.4 / ts);
+    ``"pmsm"`` / ``"pmsm_nominal"`` are excited in closed loop by
+    :func:`icndm_mpc.systems.pmsm.excite` (``truth=False`` for the nominal), ``"gem"``
+    (gym-electric-motor, optional extra) by :func:`icndm_mpc.systems.gem.gem_excite`.
+    Constructor parameters in the plant's ``dataset_seed_params`` default to ``seed``.
     Every trajectory starts at ``t = 0``: all of them see the same Duffing forcing phase and the
     same Lorenz switching schedule (both recorded in ``meta``).
 
@@ -563,71 +493,18 @@ def simulate_dataset(
     SolverError
         If the simulation diverges (non-finite states), e.g. for a too large ``ts``.
     """
-    from icndm_mpc.systems import SYSTEM_NAMES, get_system
-    from icndm_mpc.systems import signals as sig
+    from icndm_mpc.systems import SYSTEM_NAMES, get_system, system_class
 
     if not isinstance(system, str) or system not in SYSTEM_NAMES:
         raise ConfigError(f"unknown system {system!r}; expected one of {list(SYSTEM_NAMES)}")
     n_traj = _count(n_trajectories, "n_trajectories")
     n_steps = _count(n_steps, "n_steps")
     seed = _seed(seed, "seed")
-    if system == "lorenz" and "schedule_seed" not in params:
-        params = {**params, "schedule_seed": seed}
-    plant = get_system(system, **params)
+    seeded = {k: seed for k in system_class(system).dataset_seed_params if k not in params}
+    plant = get_system(system, **params, **seeded)
     ts = positive(plant.default_ts if ts is None else ts, "ts")
     meta: dict[str, Any] = {"system": system, "params": plant.params(), "seed": seed}
-
-    if system in _PMSM:
-        from icndm_mpc.systems import pmsm
-
-        x, u = pmsm.excite(
-            n_traj, n_steps, seed, ts=ts, params=plant.motor_params, truth=system == "pmsm"
-        )
-        generator: dict[str, Any] = {
-            "kind": "closed-loop PI excitation (icndm_mpc.systems.pmsm.excite)",
-            "truth": system == "pmsm",
-        }
-        exogenous = ["omega_e"]
-    elif system == "gem":
-        from icndm_mpc.systems import gem
-
-        x, u = gem.gem_excite(n_traj, n_steps, seed, ts=ts, params=plant.motor_params)
-        generator = {
-            "kind": f"closed-loop PI excitation on gym-electric-motor {gem.GEM_ENV_ID} "
-                    "(icndm_mpc.systems.gem.gem_excite)",
-            "gym_electric_motor": gem.gem_version(),
-        }
-        exogenous = ["omega_e"]
-    else:
-        exc = EXCITATIONS[system]
-        f_max = min(exc.f_max, 0.4 / ts)
-        f_min = min(exc.f_min, f_max)
-        rng = np.random.default_rng(seed)
-        x0 = rng.uniform(exc.x0_low, exc.x0_high, size=(n_traj, plant.n_states))
-        u = np.empty((n_traj, n_steps, plant.n_inputs))
-        for i in range(n_traj):
-            u[i] = sig.multisine(
-                n_steps, ts, plant.n_inputs, rng, exc.ms_amplitude, f_min, f_max, exc.n_freq
-            )
-            u[i] += sig.aprbs(
-                n_steps,
-                plant.n_inputs,
-                rng,
-                -exc.aprbs_level,
-                exc.aprbs_level,
-                exc.min_hold,
-                exc.max_hold,
-            )
-        with np.errstate(over="ignore", invalid="ignore"):
-            x = plant.simulate(x0, u, ts)
-        generator = {
-            "kind": "multisine+aprbs",
-            **dataclasses.asdict(exc),
-            "f_min": f_min,
-            "f_max": f_max,
-        }
-        generator["x0_low"], generator["x0_high"] = list(exc.x0_low), list(exc.x0_high)
-        exogenous = []
+    x, u, generator = plant.excite(n_traj, n_steps, seed, ts)
     if not np.all(np.isfinite(x)):
         raise SolverError(
             f"simulate {system}: expected finite states, got a diverging simulation at "
@@ -638,18 +515,9 @@ def simulate_dataset(
         state_units=list(plant.state_units),
         input_names=list(plant.input_names),
         input_units=list(plant.input_units),
-        exogenous_inputs=exogenous,
+        exogenous_inputs=list(plant.input_names[plant.n_inputs - plant.n_exogenous:]),
         substeps=int(plant.default_substeps),
         generator=generator,
+        **plant.dataset_meta(n_steps, ts),
     )
-    if system.startswith("duffing") and plant.p.gamma != 0.0:
-        meta["forcing"] = {
-            "expression": "gamma * cos(omega * t)",
-            "gamma": plant.p.gamma,
-            "omega": plant.p.omega,
-            "t0": 0.0,
-            "note": "time-varying forcing added to the input; not part of u",
-        }
-    if system == "lorenz":
-        meta["schedule"] = plant.schedule(n_steps * ts)
     return Dataset(x, u, ts, meta)

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from icndm_mpc.data import (
-    EXCITATIONS,
     FORMAT_TAG,
     FORMAT_VERSION,
     Dataset,
@@ -45,7 +44,7 @@ def test_simulate_dataset_deterministic_and_documented(name):
     np.testing.assert_array_equal(a.u, b.u)
     assert not np.array_equal(a.u, c.u) and not np.array_equal(a.x[:, 0], c.x[:, 0])
     plant = get_system(name, **a.meta["params"])
-    exc = EXCITATIONS[name]
+    exc = plant.excitation
     assert a.ts == plant.default_ts
     assert a.x.shape == (3, 41, plant.n_states) and a.u.shape == (3, 40, plant.n_inputs)
     assert a.meta["system"] == name and a.meta["seed"] == 5

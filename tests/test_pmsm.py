@@ -253,6 +253,31 @@ def test_one_step_delay_shifts_the_voltage_by_one_sample():
     assert not np.allclose([again.step(vk, w) for vk in v][-1], y2)
 
 
+@pytest.mark.parametrize("motor", [PMSMTruth(), PMSMNominal()], ids=["truth", "nominal"])
+@pytest.mark.parametrize("n", [2, 3])
+def test_n_step_delay_shifts_the_voltage_by_n_samples(motor, n):
+    rng = np.random.default_rng(n)
+    v = rng.uniform(-30, 30, (40, 2))
+    v0 = np.array([4.0, -3.0])  # fills the delay line: acts during the first n samples
+    w = P.rpm_to_omega_e(1500.0)
+    x0 = np.array([-10.0, 25.0])
+    direct = PMSMPlant(motor, delay_steps=0)
+    delayed = PMSMPlant(motor, delay_steps=n)
+    assert delayed.delay_steps == n
+    direct.reset(x0)
+    delayed.reset(x0, v0=v0)
+    shifted = np.vstack([np.tile(v0, (n, 1)), v[:-n]])
+    for k in range(40):
+        y1 = direct.step(shifted[k], w)
+        y2 = delayed.step(v[k], w)
+        np.testing.assert_array_equal(y1, y2)
+        np.testing.assert_array_equal(delayed.last_applied_voltage, shifted[k])
+    # reset refills the line with v0
+    delayed.reset(x0, v0=v0)
+    delayed.step(v[0], w)
+    np.testing.assert_array_equal(delayed.last_applied_voltage, v0)
+
+
 def test_sensor_noise_and_offset_are_deterministic_per_seed():
     def run(seed, noise=0.5, offset=(1.0, -2.0)):
         plant = PMSMPlant(PMSMTruth(), noise_std=noise, offset=offset, seed=seed)
@@ -344,8 +369,9 @@ def test_bad_input_raises():
         PMSMParams(l_cross=1e-3)
     with pytest.raises(ConfigError, match="unknown key"):
         PMSMTruth(l_dd=1.0)
-    with pytest.raises(ConfigError, match="delay_steps"):
-        PMSMPlant(delay_steps=2)
+    for bad in (-1, 1.5, True, "1"):
+        with pytest.raises(ConfigError, match="delay_steps"):
+            PMSMPlant(delay_steps=bad)
     with pytest.raises(ConfigError, match="noise_std"):
         PMSMPlant(noise_std=-1.0)
     plant = PMSMPlant()
@@ -367,3 +393,19 @@ def test_bad_input_raises():
         excite(2, 0, seed=0)
     with pytest.raises(ConfigError, match="ts"):
         excite(2, 10, seed=0, ts=-1e-4)
+
+
+@pytest.mark.parametrize("truth", [True, False], ids=["truth", "nominal"])
+def test_steady_state_voltage_holds_the_currents(truth):
+    from icndm_mpc.systems.pmsm import steady_state_voltage
+
+    motor = PMSMTruth() if truth else PMSMNominal()
+    flux = flux_linkage if truth else nominal_flux_linkage
+    i = np.array([[-120.0, 150.0], [30.0, -200.0], [0.0, 0.0]])
+    w = np.array([P.rpm_to_omega_e(2500.0), -P.rpm_to_omega_e(800.0), 100.0])
+    v_d, v_q = steady_state_voltage(i[:, 0], i[:, 1], w, P, flux)
+    # the currents' derivative vanishes at that voltage
+    di = motor.f(i, np.stack([v_d, v_q, w], axis=1))
+    np.testing.assert_allclose(di, 0.0, atol=1e-9)
+    # scalars work as well (no array calls)
+    assert steady_state_voltage(0.0, 0.0, 10.0, P, flux) == (0.0, 10.0 * P.psi_p)

@@ -256,3 +256,25 @@ def test_simulate_input_validation():
     # unbatched in, unbatched out
     assert plant.simulate(np.zeros(2), np.zeros((5, 1))).shape == (6, 2)
     assert lorenz.simulate(np.ones(3), np.zeros((5, 3))).shape == (6, 3)
+
+
+def test_excite_is_the_one_place_a_plant_names_its_dataset_excitation():
+    from icndm_mpc.data import simulate_dataset
+
+    for name in ("duffing", "vanderpol", "lorenz", "pmsm_nominal"):
+        ds = simulate_dataset(name, 2, 30, seed=4)
+        plant = get_system(name, **ds.meta["params"])
+        x, u, generator = plant.excite(2, 30, 4, ds.ts)
+        np.testing.assert_array_equal(x, ds.x)
+        np.testing.assert_array_equal(u, ds.u)
+        assert generator == ds.meta["generator"]
+
+    class Bare(System):
+        state_names = ("x",)
+        input_names = ("u",)
+
+        def f(self, x, u, t=0.0):
+            return -x + u
+
+    with pytest.raises(ConfigError, match="no dataset excitation"):
+        Bare().excite(1, 5, 0, 0.1)

@@ -9,7 +9,7 @@ from typing import Any
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.systems.base import System, rk4_zoh
 
-__all__ = ["SYSTEM_NAMES", "get_system", "System", "rk4_zoh"]
+__all__ = ["SYSTEM_NAMES", "get_system", "system_class", "System", "rk4_zoh"]
 
 #: Registry name -> (module, class, fixed constructor keywords). Modules are imported on first
 #: use, so that a plant whose module is missing or broken does not break the others.
@@ -26,6 +26,25 @@ _REGISTRY: dict[str, tuple[str, str, dict[str, Any]]] = {
 
 #: Names accepted by :func:`get_system` (and ``icndm-mpc simulate``).
 SYSTEM_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def system_class(name: str) -> type[System]:
+    """The class registered as ``name`` (imported on first use), without building a plant.
+
+    Raises
+    ------
+    ConfigError
+        If ``name`` is unknown or the plant's module cannot be imported.
+    """
+    if name not in _REGISTRY:
+        raise ConfigError(f"unknown system {name!r}; expected one of {list(SYSTEM_NAMES)}")
+    module_name, class_name, _ = _REGISTRY[name]
+    try:
+        return getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(
+            f"system {name!r}: expected {module_name}.{class_name}, which cannot be loaded ({exc})"
+        ) from exc
 
 
 def get_system(name: str, **params: Any) -> System:
@@ -50,15 +69,8 @@ def get_system(name: str, **params: Any) -> System:
         If ``name`` is unknown, a parameter is unknown or invalid, or the plant's module cannot
         be imported.
     """
-    if name not in _REGISTRY:
-        raise ConfigError(f"unknown system {name!r}; expected one of {list(SYSTEM_NAMES)}")
-    module_name, class_name, fixed = _REGISTRY[name]
-    try:
-        cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(
-            f"system {name!r}: expected {module_name}.{class_name}, which cannot be loaded ({exc})"
-        ) from exc
+    cls = system_class(name)
+    fixed = _REGISTRY[name][2]
     clash = sorted(set(params) & set(fixed))
     if clash:
         raise ConfigError(f"system {name!r}: {clash} are fixed by the name; got {params}")

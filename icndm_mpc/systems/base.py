@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from icndm_mpc._validate import as_array, positive
-from icndm_mpc.errors import ShapeError
+from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc.integrate import rk4_step
+
+if TYPE_CHECKING:
+    from icndm_mpc.systems.excitation import Excitation
 
 __all__ = ["System", "rk4_zoh"]
 
@@ -50,14 +54,13 @@ def rk4_zoh(
     out[:, 0] = x = x0
     for k in range(steps):
         uk = u[:, k]
+
+        def field(x: np.ndarray, t: float, uk: np.ndarray = uk) -> np.ndarray:
+            return f(x, uk, t)
+
         t = t0 + k * ts
         for j in range(substeps):
-            tj = t + j * h
-            k1 = f(x, uk, tj)
-            k2 = f(x + 0.5 * h * k1, uk, tj + 0.5 * h)
-            k3 = f(x + 0.5 * h * k2, uk, tj + 0.5 * h)
-            k4 = f(x + h * k3, uk, tj + h)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            x = rk4_step(field, x, h, t + j * h)
         out[:, k + 1] = x
     return out
 
@@ -78,6 +81,12 @@ class System(ABC):
     input_units: tuple[str, ...] = ()
     default_ts: float = 0.01
     default_substeps: int = 10
+    #: The default dataset excitation of :meth:`excite` (multi-sine + APRBS from a box of
+    #: initial states); ``None`` for a plant that overrides :meth:`excite` or has none.
+    excitation: Excitation | None = None
+    #: Constructor parameters that :func:`~icndm_mpc.data.simulate_dataset` sets to the dataset
+    #: seed unless given (the Lorenz switching schedule).
+    dataset_seed_params: tuple[str, ...] = ()
 
     @property
     def n_states(self) -> int:
@@ -119,6 +128,45 @@ class System(ABC):
         from icndm_mpc.errors import ExportError
 
         raise ExportError(f"plant {type(self).__name__}: has no CasADi form (casadi_f)")
+
+    def excite(self, n_trajectories: int, n_steps: int, seed: int,
+               ts: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """The excitation a dataset of this plant is simulated with.
+
+        Default: :func:`~icndm_mpc.systems.excitation.multisine_aprbs` with
+        :attr:`excitation`. Plants excited otherwise (the PMSM in closed loop) override it.
+
+        Parameters
+        ----------
+        n_trajectories, n_steps
+            N trajectories of T samples (validated integers >= 1).
+        seed
+            Seed of every random draw (validated integer >= 0).
+        ts
+            Sample time in s.
+
+        Returns
+        -------
+        tuple
+            ``x`` (N, T + 1, n), ``u`` (N, T, m) and ``generator``, the JSON description of
+            the excitation recorded in the dataset's ``meta``.
+
+        Raises
+        ------
+        ConfigError
+            For a plant without an excitation.
+        """
+        if self.excitation is None:
+            raise ConfigError(f"plant {type(self).__name__}: has no dataset excitation")
+        from icndm_mpc.systems.excitation import multisine_aprbs
+
+        return multisine_aprbs(self, self.excitation, n_trajectories, n_steps, seed, ts)
+
+    def dataset_meta(self, n_steps: int, ts: float) -> dict[str, Any]:
+        """Extra dataset metadata for ``n_steps`` samples of ``ts`` from ``t = 0``: what the
+        plant depends on besides ``(x, u)`` (Duffing's forcing, Lorenz's schedule). Default
+        none."""
+        return {}
 
     def simulate(
         self,

@@ -11,6 +11,7 @@ import numpy as np
 from icndm_mpc._validate import from_mapping, positive
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.systems.base import System
+from icndm_mpc.systems.excitation import Excitation
 
 __all__ = ["DuffingParams", "Duffing", "DUFFING_REGIMES"]
 
@@ -63,6 +64,16 @@ DUFFING_REGIMES: dict[str, DuffingParams] = {
 }
 
 
+#: Dataset excitation per regime: the box covers the region the free plant visits, the
+#: frequencies span its bandwidth.
+DUFFING_EXCITATIONS: dict[str, Excitation] = {
+    # Hardening spring: natural frequency 1 rad/s (0.16 Hz), stiffer at large |x|.
+    "hardening": Excitation((-2.0, -2.0), (2.0, 2.0), 1.0, 0.01, 1.0, 1.0, 10, 60),
+    # Double well: small input next to the 0.5 cos(1.2 t) forcing, so chaos is retained.
+    "chaotic": Excitation((-1.5, -1.5), (1.5, 1.5), 0.3, 0.01, 1.0, 0.3, 10, 60),
+}
+
+
 class Duffing(System):
     """Driven Duffing oscillator, states ``(x, v)``, input the force ``u``.
 
@@ -104,6 +115,7 @@ class Duffing(System):
         if not isinstance(base, DuffingParams):
             raise ConfigError(f"Duffing params: expected DuffingParams, got {type(base).__name__}")
         self.regime = regime
+        self.excitation = DUFFING_EXCITATIONS[regime]
         self.p = from_mapping(
             DuffingParams, {**dataclasses.asdict(base), **overrides}, f"{self.name} parameters"
         )
@@ -126,3 +138,15 @@ class Duffing(System):
     def params(self) -> dict:
         """The coefficients (``DuffingParams`` fields) as a dict."""
         return dataclasses.asdict(self.p)
+
+    def dataset_meta(self, n_steps: int, ts: float) -> dict[str, Any]:
+        """The internal forcing, where there is one (``meta["forcing"]``)."""
+        if self.p.gamma == 0.0:
+            return {}
+        return {"forcing": {
+            "expression": "gamma * cos(omega * t)",
+            "gamma": self.p.gamma,
+            "omega": self.p.omega,
+            "t0": 0.0,
+            "note": "time-varying forcing added to the input; not part of u",
+        }}

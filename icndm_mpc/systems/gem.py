@@ -53,14 +53,10 @@ import numpy as np
 
 from icndm_mpc._validate import as_array, positive
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
-from icndm_mpc.systems.pmsm.models import (
-    PMSMNominal,
-    _limit_priority,
-    _PMSMBase,
-    excitation_draws,
-    project_to_circle,
-)
+from icndm_mpc.systems.pmsm.excitation import check_counts, excitation_draws, pi_excitation
+from icndm_mpc.systems.pmsm.models import PMSMBase, PMSMNominal
 from icndm_mpc.systems.pmsm.params import PMSMParams, resolve_params
+from icndm_mpc.systems.pmsm.plant import project_to_circle
 
 __all__ = [
     "GEM_ENV_ID",
@@ -322,7 +318,7 @@ class GEMPlant:
         return self._measure()
 
 
-class GEMSystem(_PMSMBase):
+class GEMSystem(PMSMBase):
     """The GEM PMSM as a registered plant (``get_system("gem")``, ``icndm-mpc simulate gem``).
 
     States ``(i_d, i_q)`` in A, inputs ``(v_d, v_q, omega_e)`` in (V, V, rad/s), as the PMSM.
@@ -336,10 +332,20 @@ class GEMSystem(_PMSMBase):
         accepted too.
     """
 
-    # Names, units, parameters and limits as the PMSM plants (_PMSMBase).
+    # Names, units, parameters and limits as the PMSM plants (PMSMBase).
     name = "gem"
     #: GEM integrates adaptively (dopri5); there are no fixed substeps.
     default_substeps = 1
+
+    def excite(self, n_trajectories: int, n_steps: int, seed: int,
+               ts: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """The closed-loop PI excitation on GEM, :func:`gem_excite` (see :meth:`System.excite`)."""
+        x, u = gem_excite(n_trajectories, n_steps, seed, ts=ts, params=self.motor_params)
+        return x, u, {
+            "kind": f"closed-loop PI excitation on gym-electric-motor {GEM_ENV_ID} "
+                    "(icndm_mpc.systems.gem.gem_excite)",
+            "gym_electric_motor": gem_version(),
+        }
 
     def f(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Current derivative (B, 2) in A/s from GEM's ``electrical_ode``."""
@@ -419,38 +425,21 @@ def gem_excite(
         ``x`` (N, T + 1, 2) currents in A (GEM's, measured noise-free) and ``u`` (N, T, 3) the
         dq voltages GEM applied (V) and the electrical speed (rad/s).
     """
-    for name, v in (("n_trajectories", n_trajectories), ("n_steps", n_steps)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-            raise ConfigError(f"{name}: expected an integer >= 1, got {v!r}")
+    n, t_len = check_counts(n_trajectories, n_steps)
     ts = positive(ts, "ts")
     motor = PMSMNominal(params)
-    p = motor.motor_params
     rng = np.random.default_rng(seed)
-    n, t_len = int(n_trajectories), int(n_steps)
     # the same draws, in the same order, as pmsm.excite
-    omega, ref, dither, wc = excitation_draws(rng, motor, n, t_len)
-    wi = wc / 10.0
+    draws = excitation_draws(rng, motor, n, t_len)
+    plants = [GEMPlant(motor.motor_params, ts=ts, seed=int(seed) + j) for j in range(n)]
 
-    plants = [GEMPlant(p, ts=ts, seed=int(seed) + j) for j in range(n)]
-    x = np.empty((n, t_len + 1, 2))
-    u = np.empty((n, t_len, 3))
-    i = np.stack([pl.reset(ref[j, 0]) for j, pl in enumerate(plants)])
-    z = np.zeros((n, 2))
-    psi_ref = motor.flux(ref.reshape(-1, 2)).reshape(n, t_len, 2)
-    x[:, 0] = i
-    for k in range(t_len):
-        w = omega[:, k]
-        psi = motor.flux(i)
-        e = psi_ref[:, k] - psi
-        ff = np.stack([p.r_s * i[:, 0] - w * psi[:, 1], p.r_s * i[:, 1] + w * psi[:, 0]], axis=1)
-        v, a = _limit_priority(ff, wc[:, None] * e + z + dither[:, k], p.u_max)
-        z = z + np.where(a[:, None] >= 1.0, ts * wi[:, None] * wc[:, None] * e, 0.0)
-        for j, pl in enumerate(plants):
-            i[j] = pl.step(v[j], w[j])
-            u[j, k, :2] = pl.last_applied_voltage
-        u[:, k, 2] = w
-        x[:, k + 1] = i
-    for pl in plants:
-        pl.env.close()
-    return x, u
+    def step(i: np.ndarray, state: None, v: np.ndarray, w: np.ndarray) -> tuple[Any, ...]:
+        i_next = np.stack([pl.step(v[j], w[j]) for j, pl in enumerate(plants)])
+        return i_next, None, np.stack([pl.last_applied_voltage for pl in plants])
 
+    try:
+        i0 = np.stack([pl.reset(draws[1][j, 0]) for j, pl in enumerate(plants)])
+        return pi_excitation(draws, motor, ts, i0, None, step)
+    finally:
+        for pl in plants:
+            pl.env.close()

@@ -11,6 +11,7 @@ import numpy as np
 from icndm_mpc._validate import as_array, from_mapping, positive
 from icndm_mpc.errors import ConfigError, ShapeError
 from icndm_mpc.systems.base import System, rk4_zoh
+from icndm_mpc.systems.excitation import Excitation
 
 __all__ = ["LorenzParams", "SwitchingLorenz", "LORENZ_REGIMES"]
 
@@ -116,6 +117,10 @@ class SwitchingLorenz(System):
     # h = 0.5 ms: ~6e-9 absolute error after 2 s on the attractor (|x| ~ 40), against ~9e-8
     # with 10 substeps (checked against solve_ivp in the tests).
     default_substeps = 20
+    # Attractor |x|, |y| < 25, 0 < z < 55; inputs small against rates of ~100 /s.
+    excitation = Excitation((-15.0, -15.0, 5.0), (15.0, 15.0, 40.0), 5.0, 0.05, 2.0, 5.0, 10, 100)
+    #: A dataset's schedule is drawn from its seed unless ``schedule_seed`` is given.
+    dataset_seed_params = ("schedule_seed",)
 
     def __init__(self, params: LorenzParams | None = None, **overrides: Any) -> None:
         base = LorenzParams() if params is None else params
@@ -157,6 +162,10 @@ class SwitchingLorenz(System):
             "switch_times": self.switch_times[keep].tolist(),
             "regimes": self.regime_sequence[keep].tolist(),
         }
+
+    def dataset_meta(self, n_steps: int, ts: float) -> dict[str, Any]:
+        """The switching schedule over the dataset's span (``meta["schedule"]``)."""
+        return {"schedule": self.schedule(n_steps * ts)}
 
     def _field(self, x: np.ndarray, u: np.ndarray, sigma: Any, rho: Any, beta: Any) -> np.ndarray:
         a, b, c = x[..., 0], x[..., 1], x[..., 2]

@@ -11,6 +11,7 @@ import numpy as np
 from icndm_mpc._validate import from_mapping
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.systems.base import System
+from icndm_mpc.systems.excitation import Excitation
 
 __all__ = ["VanDerPolParams", "VanDerPol"]
 
@@ -59,6 +60,8 @@ class VanDerPol(System):
     input_units = ("1/s^2",)
     default_ts = 0.05
     default_substeps = 10
+    # Limit cycle of amplitude 2 at mu = 1, period ~6.7 s.
+    excitation = Excitation((-3.0, -3.0), (3.0, 3.0), 1.0, 0.01, 1.0, 1.0, 10, 60)
 
     def __init__(self, params: VanDerPolParams | None = None, **overrides: Any) -> None:
         base = VanDerPolParams() if params is None else params

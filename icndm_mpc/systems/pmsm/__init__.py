@@ -8,6 +8,7 @@ Split as gym-electric-motor splits its physical systems: :mod:`.params` (motor p
 :mod:`.excitation` (the closed-loop data collection).
 """
 
+from icndm_mpc.systems.pmsm.excitation import excitation_draws, excite
 from icndm_mpc.systems.pmsm.flux import (
     current_derivative,
     differential_inductance,
@@ -16,14 +17,9 @@ from icndm_mpc.systems.pmsm.flux import (
     nominal_flux_linkage,
     steady_state_voltage,
 )
-from icndm_mpc.systems.pmsm.models import (
-    PMSMNominal,
-    PMSMPlant,
-    PMSMTruth,
-    excite,
-    project_to_circle,
-)
+from icndm_mpc.systems.pmsm.models import PMSMNominal, PMSMTruth
 from icndm_mpc.systems.pmsm.params import PMSMParams
+from icndm_mpc.systems.pmsm.plant import PMSMPlant, project_to_circle
 
 __all__ = [
     "PMSMParams",
@@ -38,4 +34,5 @@ __all__ = [
     "project_to_circle",
     "steady_state_voltage",
     "excite",
+    "excitation_draws",
 ]
