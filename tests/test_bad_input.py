@@ -156,8 +156,9 @@ def test_plant_step_rejects_bad_commands(v: np.ndarray) -> None:
 def test_plant_bad_construction_and_speeds() -> None:
     with pytest.raises(ConfigError, match="seed"):
         PMSMPlant(PMSMTruth(P), seed="a")
-    with pytest.raises(ConfigError, match="delay_steps"):
-        PMSMPlant(PMSMTruth(P), delay_steps=2)
+    for bad in (-1, 1.5, True):  # any integer N >= 0 is a delay of N samples
+        with pytest.raises(ConfigError, match="delay_steps"):
+            PMSMPlant(PMSMTruth(P), delay_steps=bad)
     with pytest.raises(ConfigError, match="noise_std"):
         PMSMPlant(PMSMTruth(P), noise_std=-1.0)
     with pytest.raises(ConfigError, match="motor"):
