@@ -10,9 +10,12 @@ from icndm_mpc.contraction import (
     Domain,
     certify,
     contraction_loss,
+    domain_from_data,
     jacobians,
     metric_derivative,
     psi,
+    rated_domain,
+    rated_input_box,
     spectral_barrier,
     time_unit,
 )
@@ -150,21 +153,43 @@ def test_linear_model_certificate_gives_the_known_rate(dx_scale):
     assert ok.max_eig == pytest.approx(1.1 * (0.75 * rate - rate), rel=1e-9)
     assert ok.alpha1 == pytest.approx(1.1) and ok.alpha2 == pytest.approx(1.1)
     assert ok.input_lipschitz == pytest.approx(np.sqrt(2.0) * dx_scale, rel=1e-9)
-    assert ok.violation_fraction == 0.0 and ok.pairs_used > 0
-    assert 0.0 < ok.theorem1_ratio <= 1.0 and 0.0 < ok.theorem2_ratio <= 1.0
+    assert ok.violation_fraction == 0.0 and ok.eigenvalue_passed
+    assert ok.pair_test.passed and 0.0 < ok.pair_test.ratio <= 1.0
+    assert ok.pair_test.rate_checked == ok.max_rate  # checked at the certified rate, not beta
+    assert ok.pair_test.ratio_at_beta <= ok.pair_test.ratio
+    assert ok.iss.passed and 0.0 < ok.iss.groups[0].ratio <= 1.0
     assert ok.passed
     bad = certify(m, DOMAIN, beta=1.25 * rate, ts=0.01 / dx_scale, n_samples=512, n_pairs=8,
                   horizon=100, seed=0)
     assert bad.max_eig == pytest.approx(1.1 * 0.25 * rate, rel=1e-9)
-    assert bad.violation_fraction == 1.0 and not bad.passed
+    assert bad.violation_fraction == 1.0 and not bad.passed and not bad.eigenvalue_passed
+    assert bad.pair_test.rate_checked == bad.beta
 
 
-def test_unstable_model_fails_the_certificate():
+def test_linear_model_iss_gain_is_the_metric_bound_and_not_below_simulation():
+    """xdot = a x + b u, b = (1, 1), in M = 1.1 I: G = 2 ||M^1/2 b|| / (rate sqrt(a1)) =
+    2 sqrt(2) / 2."""
+    m = _linear(A_STABLE)
+    cert = certify(m, DOMAIN, beta=1.0, ts=0.01, n_samples=256, n_pairs=8, duration=5.0)
+    (grp,) = cert.iss.groups
+    assert grp.gain == pytest.approx(np.sqrt(2.0), rel=1e-9)
+    # the steady-state gain |a^-1 b| is the worst a simulation can find
+    steady = np.linalg.norm(np.linalg.solve(A_STABLE, np.ones(2)))
+    assert grp.observed_gain <= grp.gain and grp.observed_gain == pytest.approx(steady, rel=0.05)
+    assert cert.iss.passed and cert.iss.condition == pytest.approx(1.0)
+
+
+def test_unstable_model_fails_the_certificate_and_the_pair_test_itself():
     m = _linear(np.array([[0.5, 1.0], [0.0, -1.0]]))
-    cert = certify(m, DOMAIN, beta=0.1, ts=0.01, n_samples=512, n_pairs=16, horizon=50)
+    cert = certify(m, DOMAIN, beta=0.1, ts=0.01, n_samples=512, n_pairs=16, duration=5.0)
     assert not cert.passed
     assert cert.max_eig > 0 and cert.violation_fraction > 0.99 and cert.max_rate < 0
+    pt = cert.pair_test
+    assert not pt.passed and pt.ratio > 1.0 and pt.max_growth > 1.0 and pt.pairs_apart > 0
+    assert not cert.iss.passed  # no positive rate: no gain
     assert "FAILED" in cert.summary()
+    js = cert.to_json()
+    assert js["pair_test"]["passed"] is False and js["eigenvalue_test"]["passed"] is False
 
 
 class _Linear(DynamicsModel):
@@ -183,6 +208,7 @@ class _Linear(DynamicsModel):
 def test_model_without_metric_uses_identity_metric():
     cert = certify(_Linear(A_STABLE).double(), DOMAIN, beta=1.0, ts=0.01, n_samples=256,
                    n_pairs=4, horizon=50)
+    assert cert.pair_test.condition == 1.0 and cert.pair_test.steps >= 50
     assert cert.metric == "identity"
     assert cert.alpha1 == pytest.approx(1.0) and cert.alpha2 == pytest.approx(1.0)
     assert cert.max_rate == pytest.approx(2.0) and cert.passed
@@ -198,56 +224,59 @@ def test_domain_validation_and_sampling():
     x, u = d.sample(1000, seed=3)
     assert d.contains(x).all() and x.shape == (1000, 2) and u.shape == (1000, 1)
     assert Domain.from_json(d.to_json()) == d
+    # corners, faces and interior: every corner of the joint box is a sample
+    x, u = d.sample(256, seed=0)
+    pts = np.concatenate([x, u], -1)
+    lo, hi = np.array(d.x_low + d.u_low), np.array(d.x_high + d.u_high)
+    corners = np.all((pts == lo) | (pts == hi), axis=-1)
+    assert corners.sum() == 8
+    on_face = np.any((pts == lo) | (pts == hi), axis=-1) & ~corners
+    assert on_face.sum() >= 2 * 3 * ((256 // 10) // 6) and (~on_face & ~corners).sum() > 150
+    x, u = d.sample(256, seed=0, faces=False)
+    assert not np.any((np.concatenate([x, u], -1) == lo) | (np.concatenate([x, u], -1) == hi))
     with pytest.raises(ShapeError, match="expected 2 states"):
         certify(_linear(A_STABLE), Domain((0.0,), (1.0,), (0.0,), (1.0,)), 1.0, 0.01)
     with pytest.raises(ConfigError, match="beta"):
         certify(_linear(A_STABLE), DOMAIN, 0.0, 0.01)
 
 
-class _NominalPMSM(DynamicsModel):
-    """Constant-inductance PMSM with the metric L^2 (the identity in flux coordinates)."""
-
-    model_type = "test-pmsm"
-    LD, LQ, R, PSI = 0.37e-3, 1.2e-3, 18e-3, 66e-3
-
-    def f_normalized(self, xn, un):
-        x = xn * self.x_std + self.x_mean
-        u = un * self.u_std + self.u_mean
-        i_d, i_q, v_d, v_q, w = x[:, 0], x[:, 1], u[:, 0], u[:, 1], u[:, 2]
-        did = (v_d - self.R * i_d + w * self.LQ * i_q) / self.LD
-        diq = (v_q - self.R * i_q - w * self.LD * i_d - w * self.PSI) / self.LQ
-        return torch.stack([did, diq], -1) / self.dx_scale
-
-    def metric_normalized(self, z):
-        # dx = S dz with S = diag(x_std): M_z = S L^2 S (constant).
-        d = (self.x_std * torch.stack([torch.tensor(self.LD), torch.tensor(self.LQ)])) ** 2
-        return torch.diag_embed((d / d.max()).to(z.dtype).expand(z.shape[0], 2))
+PMSM_META = {"system": "pmsm", "params": {"p": 3, "n_max": 4000.0, "u_dc": 300.0},
+             "input_names": ["v_d", "v_q", "omega_e"], "exogenous_inputs": ["omega_e"],
+             "state_units": ["A", "A"], "input_units": ["V", "V", "rad/s"]}
 
 
-def test_nominal_pmsm_contracts_at_2r_over_lq_in_the_inductance_metric():
-    p = _NominalPMSM
-    norm = {"x_mean": np.array([-100.0, 0.0]), "x_std": np.array([150.0, 120.0]),
-            "u_mean": np.array([0.0, 0.0, 300.0]), "u_std": np.array([80.0, 50.0, 750.0]),
-            "dx_scale": np.array([4e4, 3e4])}
-    m = p(2, 3, norm).double()
-    dom = Domain((-450.0, -450.0), (450.0, 450.0), (-173.0, -173.0, -1250.0),
-                 (173.0, 173.0, 1250.0))
-    # Pairs: steady states (v = R i + w J psi) at random currents and speeds, held for 300 steps.
-    rng = np.random.default_rng(0)
-    i0 = rng.uniform(-250, 250, (6, 2))
-    w = rng.uniform(-1250, 1250, 6)
-    v = np.stack([p.R * i0[:, 0] - w * p.LQ * i0[:, 1],
-                  p.R * i0[:, 1] + w * (p.LD * i0[:, 0] + p.PSI)], -1)
-    u = np.repeat(np.concatenate([v, w[:, None]], -1)[:, None], 300, axis=1)
-    x = np.repeat(i0[:, None], 301, axis=1)
-    rate = 2 * p.R / p.LQ  # 30 1/s: the slower (q) axis of -R L^-1 in the metric L^2
-    ok = certify(m, dom, 0.9 * rate, 1e-4, n_samples=2000, n_pairs=6, horizon=300, inputs=u,
-                 states=x, state_perturbation=0.1)
-    assert ok.max_rate == pytest.approx(rate, rel=1e-9)
-    assert ok.passed and ok.pairs_used == 6 and 0.5 < ok.theorem1_ratio <= 1.0
-    assert not certify(m, dom, 1.05 * rate, 1e-4, n_samples=500, n_pairs=6, horizon=300,
-                       inputs=u, states=x).passed
-    # In the identity metric the rotation at high speed breaks contraction.
-    m.metric_normalized = None
-    bad = certify(m, dom, 1.0, 1e-4, n_samples=2000, n_pairs=6, horizon=300, inputs=u, states=x)
-    assert bad.metric == "identity" and bad.violation_fraction > 0.2 and not bad.passed
+def test_rated_domain_covers_the_motor_speed_range_and_voltage_limit():
+    data = Domain((-400.0, -400.0), (400.0, 400.0), (-150.0, -173.3, -1204.0),
+                  (160.0, 170.0, 1015.0))
+    w_max = 4000.0 * 2 * np.pi / 60 * 3  # electrical rad/s at n_max
+    d = rated_domain(data, PMSM_META)
+    assert d.u_low[2] == pytest.approx(-w_max) and d.u_high[2] == pytest.approx(w_max)
+    assert d.u_high[0] == pytest.approx(300 / np.sqrt(3)) and d.u_low[1] == -173.3  # union
+    assert d.x_low == data.x_low and d.x_high == data.x_high
+    wide = rated_domain(data, PMSM_META, margin=0.1)
+    assert wide.u_high[2] == pytest.approx(1.1 * w_max) and wide.u_low[2] == pytest.approx(
+        -1.1 * w_max)
+    assert rated_domain(data, {"system": "duffing"}) == data
+    x = np.stack([np.zeros(15), np.linspace(0.0, 1.0, 15)], -1).reshape(3, 5, 2)
+    u = np.zeros((3, 4, 3))
+    dd = domain_from_data(x, u, PMSM_META, margin=0.1, input_margin=0.0)
+    assert dd.u_high[2] == pytest.approx(w_max) and dd.x_high[1] == pytest.approx(1.1)
+    with pytest.raises(ConfigError, match="PMSMParams"):
+        rated_input_box({"system": "pmsm", "params": {"no_such": 1.0}})
+
+
+def test_certificate_json_says_which_check_passed():
+    m = _linear(A_STABLE)
+    meta = {"exogenous_inputs": [], "input_names": ["v"], "state_units": ["A", "A"],
+            "input_units": ["V"]}
+    cert = certify(m, DOMAIN, beta=1.0, ts=0.01, n_samples=256, n_pairs=4, duration=2.0,
+                   meta=meta)
+    js = cert.to_json()
+    assert js["eigenvalue_test"]["passed"] is True and js["pair_test"]["passed"] is True
+    assert js["iss"]["passed"] is True and "box-local" in js["iss"]["holds_on"]
+    assert js["iss_gain_A_per_V"] == pytest.approx(cert.iss.groups[0].gain)
+    assert len(js["pair_test"]["exit_steps"]) == 4 and js["passed"] is True
+    assert "pair test passed" in cert.summary() and "A/V" in cert.summary()
+    with pytest.warns(DeprecationWarning, match="ignored"):
+        certify(m, DOMAIN, 1.0, 0.01, n_samples=64, n_pairs=2, duration=0.1,
+                inputs=np.zeros((1, 10, 1)))
