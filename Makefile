@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint clean
+.PHONY: demo test test-fast lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -20,6 +20,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks
 	OMP_NUM_THREADS=2 $(PY) -m pytest
+
+# The inner loop: everything but the tests marked slow.
+test-fast: $(STAMP)
+	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks
+	OMP_NUM_THREADS=2 $(PY) -m pytest -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks

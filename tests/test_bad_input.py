@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -53,7 +54,6 @@ from icndm_mpc.systems import get_system
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
 from icndm_mpc.training import TrainConfig, build_model, evaluate, load_model, save_checkpoint
 
-ROOT = Path(__file__).resolve().parents[1]
 P = PMSMParams()
 NAN, INF = float("nan"), float("inf")
 FAST = settings(max_examples=15, deadline=None,

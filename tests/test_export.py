@@ -10,6 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT
 from torch import nn
 
 from icndm_mpc.errors import ConfigError, ExportError, ModelFileError, ShapeError
@@ -505,9 +506,8 @@ def test_cli_export_checkpoint(tmp_path, capsys):
 
 def _example(name: str):
     import importlib.util
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    path = ROOT / "examples" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"example_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -594,11 +594,10 @@ def test_exported_step_is_the_torch_rollout(name, pmsm_data):
 
 @pytest.mark.parametrize("shipped", ["pmsm_icndm", "pmsm_node", "gem_icndm"])
 def test_shipped_checkpoints_export_and_reload(shipped, tmp_path):
-    from pathlib import Path
 
     from icndm_mpc.export import export_checkpoint
 
-    src = Path(__file__).resolve().parents[1] / "models" / shipped
+    src = ROOT / "models" / shipped
     pm, path, _ = export_checkpoint(src, tmp_path / "m.casadi", TS, 2)
     back = load_prediction_model(path)
     x, u = np.array([-20.0, 40.0]), np.array([10.0, 30.0, 800.0])
@@ -609,11 +608,10 @@ def test_shipped_checkpoints_export_and_reload(shipped, tmp_path):
 
 def test_shipped_gem_export_file_matches_a_fresh_export():
     """models/gem_icndm/export.casadi (an older file) loads and equals a fresh export."""
-    from pathlib import Path
 
     from icndm_mpc.training import load_checkpoint
 
-    src = Path(__file__).resolve().parents[1] / "models" / "gem_icndm"
+    src = ROOT / "models" / "gem_icndm"
     shipped = load_prediction_model(src / "export.casadi")
     card = json.loads((src / "export.json").read_text())
     ts, substeps = card["ts"], card["substeps"]
@@ -629,11 +627,10 @@ def test_shipped_gem_export_file_matches_a_fresh_export():
 
 def test_export_imports_no_torch(tmp_path):
     """Loading and evaluating an exported model needs CasADi only: no torch, osqp, matplotlib."""
-    from pathlib import Path
 
     from icndm_mpc.export import export_checkpoint
 
-    models = Path(__file__).resolve().parents[1] / "models"
+    models = ROOT / "models"
     path = export_checkpoint(models / "pmsm_icndm", tmp_path / "pmsm.casadi", TS, 2)[1]
     script = (
         "import sys, json\n"

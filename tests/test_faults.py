@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from icndm_mpc import faults as F
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
@@ -20,7 +21,6 @@ from icndm_mpc.export import to_casadi
 from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scenarios" / "pmsm_faults.py"
 P = PMSMParams()
 KEYS = ("max_current_A", "voltage_violations", "rmse_iq", "recovered", "fallbacks")

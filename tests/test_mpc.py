@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.disturbance import DisturbanceEstimator
@@ -17,7 +17,6 @@ from icndm_mpc.export import to_casadi
 from icndm_mpc.sim import SimSettings, closed_loop
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
-ROOT = Path(__file__).resolve().parents[1]
 NOMINAL = PMSMNominal()
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_NOM = NOMINAL.motor_params.omega_e_nom  # 3000 rpm, electrical rad/s

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT
 
 from icndm_mpc.report import MAIN_COLUMNS, format_value, render_report
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scenarios" / "pmsm_tracking.py"
 MODELS_SHIPPED = (ROOT / "models" / "pmsm_icndm" / "card.json").exists() and (
     ROOT / "models" / "pmsm_node" / "card.json"

@@ -1,0 +1,30 @@
+"""Shared test fixtures and paths.
+
+Tests marked ``slow`` (end-to-end runs over a few seconds) run in ``make test`` and CI;
+``make test-fast`` skips them for the inner loop.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+#: The repository root (models/, controllers/, motors/, reports/ live there).
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "models"
+CONTROLLERS = ROOT / "controllers"
+
+
+@pytest.fixture(scope="session")
+def root() -> Path:
+    """The repository root."""
+    return ROOT
+
+
+@pytest.fixture(scope="session")
+def pmsm_params():
+    """The shipped default motor's parameters."""
+    from icndm_mpc.systems.pmsm import PMSMParams
+
+    return PMSMParams()
