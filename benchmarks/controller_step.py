@@ -1,4 +1,4 @@
-"""Per-step compute time of the PMSM current controllers on one closed-loop run (DESIGN.md 10).
+"""Per-step compute time of the PMSM current controllers on one closed-loop run (design.md 10).
 
 Every controller runs the same closed loop: the saturating truth plant (``PMSMTruth``) at
 nominal speed (3000 rpm) with the one-step computation delay and 0.5 A sensor noise, tracking

@@ -1,4 +1,4 @@
-"""Per-call speed of the CasADi export against the torch model (DESIGN.md section 10).
+"""Per-call speed of the CasADi export against the torch model (docs/design.md section 10).
 
 Model: a random-weight ICNDM of the PMSM size (2 states, 3 inputs, 2x32 tanh vector field, the
 default encoder and metric) with PMSM-like normalisation; the discrete step is RK4 at

@@ -31,7 +31,7 @@ torch.set_num_threads(1)
 
 def _duffing(x, u, t=0.0):
     # Driven Duffing x'' + 1.0 x' + x + 0.3 x^3 = u (a well-damped hardening spring: contracting
-    # on the data range, so the prior fits; the chaotic regime cannot, see DESIGN.md 4).
+    # on the data range, so the prior fits; the chaotic regime cannot: docs/design.md section 4).
     return np.stack([x[:, 1], -1.0 * x[:, 1] - x[:, 0] - 0.3 * x[:, 0] ** 3 + u[:, 0]], -1)
 
 

@@ -249,7 +249,7 @@ class PredictionModel:
         """
         return self._build("F", *self._key(ts, method, substeps), sx=False)
 
-    step = discrete  # DESIGN.md name of the same thing
+    step = discrete  # the name docs/design.md uses
 
     def jacobians(self, ts: float, substeps: int = 1, method: str = "rk4") -> ca.Function:
         """The discrete step and its Jacobians in one Function.

@@ -1,4 +1,4 @@
-"""The Input-Contraction Neural Differential Model (ICNDM), DESIGN.md section 4.
+"""The Input-Contraction Neural Differential Model (ICNDM), docs/design.md section 4.
 
 The model is ``xdot = f_theta(x, E_phi(u))`` with a Riemannian metric ``M_omega(x)`` trained with
 it so that the learned system contracts for every admissible input. Everything is computed on

@@ -1,4 +1,4 @@
-"""Training of dynamics models (the ICNDM loss of DESIGN.md section 4), checkpoints, evaluation.
+"""Training of dynamics models (the ICNDM loss, docs/design.md 4), checkpoints, evaluation.
 
 One concept per module:
 

@@ -1,5 +1,5 @@
 """Evaluation of trained models: open-loop :func:`rollout`, :func:`evaluate` (1-step and
-H-step errors, DESIGN.md section 6) and :func:`certify_checkpoint`."""
+H-step errors, docs/design.md section 6) and :func:`certify_checkpoint`."""
 
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ def rollout_windows(
 def evaluate(
     model: DynamicsModel, dataset: Dataset, horizon: int, substeps: int = 1
 ) -> dict[str, Any]:
-    """1-step and H-step open-loop rollout errors (DESIGN.md section 6).
+    """1-step and H-step open-loop rollout errors (docs/design.md section 6).
 
     States are normalised by the model's folded-in (training) statistics. The H-step error
     averages over consecutive non-overlapping windows of ``horizon`` samples started from the

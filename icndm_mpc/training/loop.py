@@ -1,4 +1,4 @@
-"""The training loop :func:`fit`: ``L_pred + lambda_c L_c + lambda_u L_u`` (DESIGN.md section 4).
+"""The training loop :func:`fit`: ``L_pred + lambda_c L_c + lambda_u L_u`` (docs/design.md 4).
 
 ``fit`` is generic over :class:`~icndm_mpc.nn.base.DynamicsModel`: the contraction terms
 ``L_c`` and ``L_u`` are added only for models with a learned metric (``model.has_metric``).

@@ -215,7 +215,7 @@ def excite(
     """Training data: the PMSM in closed loop with a PI tracking random current references.
 
     An open-loop voltage step of a few volts would drive hundreds of amperes (R_s = 18 mOhm),
-    so the motor is excited in closed loop (DESIGN.md section 7):
+    so the motor is excited in closed loop (docs/design.md section 7):
 
     - speed (exogenous, held by a load machine), one profile per trajectory: constant, a ramp,
       steps, or nominal speed with a slow 5 % ripple; speeds up to ``n_max``, 40 % of the draws
