@@ -1,0 +1,236 @@
+"""The compiled RTI as a Python controller: one ``ctypes`` call per sample.
+
+:class:`CompiledRTIController` has the interface of
+:class:`~icndm_mpc.control.rti.RTIController` (same settings dataclass, same limits, ``reset()``,
+``step(measurement, reference, exogenous) -> Action``) and the same per-sample maths, but the
+whole sample -- delay prediction, disturbance estimate, warm start, linearisation, QP assembly
+and solve (OSQP's generated C), fallback, projection onto the voltage circle -- is the C
+function ``icndm_rti_step`` (:mod:`icndm_mpc.ccontrol.build`). Python only copies the three
+arguments into buffers, makes the call and wraps the result in an :class:`Action`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._validate import as_array, positive
+from icndm_mpc.ccontrol.build import ControllerSpec, build_library
+from icndm_mpc.ccontrol.qp import QP_FORMS
+from icndm_mpc.control.base import Action, Controller
+from icndm_mpc.errors import ConfigError, ShapeError, SolverError
+
+__all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
+
+#: The QP form of the compiled RTI unless told otherwise (benchmarks/rti_c.py compares them).
+DEFAULT_FORM = "sparse"
+#: The message of a failure injected with :meth:`CompiledRTIController.fail_next` (the same as
+#: :func:`icndm_mpc.control.inject.fail_next_solves`).
+INJECTED = "injected failure (fail_next_solves)"
+_ARGS = ("measurement", "reference", "exogenous")
+
+
+class CSettings(ctypes.Structure):
+    """``icndm_rti_settings`` of ``icndm_rti.h``."""
+
+    _fields_ = [
+        ("delay_compensation", ctypes.c_int),
+        ("disturbance_estimator", ctypes.c_int),
+        ("disturbance_gain", ctypes.c_double),
+        ("max_failures", ctypes.c_int),
+        ("sqp_iterations", ctypes.c_int),
+        ("osqp_eps_abs", ctypes.c_double),
+        ("osqp_eps_rel", ctypes.c_double),
+        ("osqp_max_iter", ctypes.c_int),
+    ]
+
+
+def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
+    """``icndm_rti_info`` of ``icndm_rti.h`` for these sizes."""
+
+    class CInfo(ctypes.Structure):
+        _fields_ = [
+            ("status", ctypes.c_int),
+            ("qp_status", ctypes.c_int),
+            ("iterations", ctypes.c_int),
+            ("message", ctypes.c_int),
+            ("failures", ctypes.c_int),
+            ("disturbance", ctypes.c_double * nx),
+            ("x0", ctypes.c_double * nx),
+            ("x_pred", ctypes.c_double * (nx * horizon)),
+            ("t_qp_data", ctypes.c_double),
+            ("t_qp", ctypes.c_double),
+        ]
+
+    return CInfo
+
+
+def _default_cache() -> Path:
+    return Path(tempfile.gettempdir()) / "icndm_mpc_codegen"
+
+
+class CompiledRTIController(Controller):
+    """Real-time-iteration MPC whose whole sample is one generated C function.
+
+    Parameters
+    ----------
+    model
+        :class:`~icndm_mpc.export.PredictionModel` (2 manipulated inputs).
+    settings
+        :class:`~icndm_mpc.control.rti.RTISettings` (``linearization`` is ignored: the
+        linearisation is always compiled; ``osqp_polishing`` must be false).
+    u_max
+        Radius of the voltage circle (V).
+    i_max
+        Current limit (A), soft.
+    form
+        QP form, ``"sparse"`` (as the Python RTI) or ``"condensed"`` (states eliminated).
+
+    Notes
+    -----
+    The controller's state lives in its shared library, which each instance loads from a
+    private copy. ``Action.info`` holds ``qp_status``, ``message``, ``x_pred`` (on a solved
+    QP), ``disturbance`` and ``x0``, as the Python RTI's.
+    """
+
+    name = "rti-c"
+
+    def __init__(self, model: Any, settings: Any, u_max: float, i_max: float,
+                 form: str = DEFAULT_FORM) -> None:
+        from icndm_mpc.control.rti import RTISettings
+
+        if not isinstance(settings, RTISettings):
+            raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
+        if form not in QP_FORMS:
+            raise ConfigError(f"form: expected one of {QP_FORMS}, got {form!r}")
+        for attr in ("n_states", "n_inputs", "n_exogenous", "jacobians", "discrete"):
+            if not hasattr(model, attr):
+                raise ConfigError(
+                    f"model: expected a PredictionModel with {attr!r}, got {type(model).__name__}"
+                )
+        self.model, self.settings, self.form = model, settings, form
+        self.u_max = positive(u_max, "u_max")
+        self.i_max = positive(i_max, "i_max")
+        self.nx, self.ne = int(model.n_states), int(model.n_exogenous)
+        self.nu = int(model.n_inputs) - self.ne
+        self.N = settings.horizon
+        if self.nu != 2:
+            raise ShapeError(
+                f"model: the voltage polygon needs 2 manipulated inputs, got {self.nu}"
+            )
+        for name, n in (("current_weights", self.nx), ("move_weights", self.nu)):
+            if len(getattr(settings, name)) != n:
+                raise ConfigError(f"{name}: expected {n} entries, got "
+                                  f"{len(getattr(settings, name))}")
+        cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
+        self.library = build_library(
+            ControllerSpec(model, settings, self.u_max, self.i_max, form), cache)
+        self._lib = _load_private(self.library)
+        lib = self._lib
+        self._bufs = [np.zeros(n) for n in (self.nx, self.nx, self.ne, self.nu)]
+        self._info = _info_type(self.nx, self.N)()
+        step = lib.icndm_rti_step
+        step.argtypes = [ctypes.c_void_p] * 5
+        step.restype = ctypes.c_int
+        addrs = [b.ctypes.data for b in self._bufs] + [ctypes.addressof(self._info)]
+        self._call = lambda: step(*addrs)
+        self._d = np.ctypeslib.as_array(self._info.disturbance)
+        self._x0 = np.ctypeslib.as_array(self._info.x0)
+        self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
+        lib.icndm_rti_fail_next.argtypes = [ctypes.c_int]
+        cs = CSettings(int(settings.delay_compensation), int(settings.disturbance_estimator),
+                       float(settings.disturbance_gain), int(settings.max_failures),
+                       int(settings.sqp_iterations), float(settings.osqp_eps_abs),
+                       float(settings.osqp_eps_rel), int(settings.osqp_max_iter))
+        lib.icndm_rti_init.argtypes = [ctypes.POINTER(CSettings)]
+        if lib.icndm_rti_init(ctypes.byref(cs)) != 0:
+            raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
+        self._shapes = ((self.nx,), (self.nx,), (self.ne,))
+
+    def reset(self) -> None:
+        """Forget warm starts, the disturbance estimate, past commands and failure counts."""
+        self._lib.icndm_rti_reset()
+
+    def fail_next(self, n: int = 1) -> None:
+        """Test hook: treat the next ``n`` QPs as failed (the solver is not called).
+
+        The count survives :meth:`reset`; a new call replaces it (``0`` disarms).
+        """
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ConfigError(f"n: expected an int >= 0, got {n!r}")
+        self._lib.icndm_rti_fail_next(n)
+
+    def step(self, measurement: Any, reference: Any, exogenous: Any) -> Action:
+        """One sample (as :meth:`~icndm_mpc.control.rti.RTIController.step`).
+
+        Raises
+        ------
+        ShapeError, NonFiniteError
+            On a wrongly shaped or non-finite argument (nothing changes).
+        SolverError
+            On the ``max_failures``-th failed QP in a row.
+        """
+        t0 = time.perf_counter()
+        args = (measurement, reference, exogenous)
+        bufs = self._bufs
+        f8 = np.float64
+        for a, shape in zip(args, self._shapes, strict=False):
+            if type(a) is not np.ndarray or a.shape != shape or a.dtype != f8:
+                for b, v, nm, sh in zip(bufs, args, _ARGS, self._shapes, strict=False):
+                    b[:] = as_array(v, nm, sh)  # raises the Python RTI's errors
+                break
+        else:
+            bufs[0][:] = measurement
+            bufs[1][:] = reference
+            bufs[2][:] = exogenous
+        rc = self._call()
+        info = self._info
+        if rc < 0:
+            self._raise(rc, args)
+        msg = info.message
+        out: dict[str, Any] = {}
+        if msg == 2:
+            out["message"] = INJECTED
+        else:
+            qs = info.qp_status
+            out["qp_status"] = qs
+            out["message"] = "ok" if msg == 0 else f"osqp status {qs}"
+            if rc == 0:
+                out["x_pred"] = self._xp.copy()
+        out["disturbance"] = self._d.copy()
+        out["x0"] = self._x0.copy()
+        return Action(bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
+                      time.perf_counter() - t0, out)
+
+    def _raise(self, rc: int, args: tuple[Any, ...]) -> None:
+        if -3 <= rc <= -1:
+            i = -rc - 1
+            as_array(args[i], _ARGS[i], self._shapes[i])  # raises NonFiniteError
+            raise ShapeError(f"{_ARGS[i]}: expected finite values")  # not reached
+        if rc == -4:
+            info = self._info
+            last = INJECTED if info.message == 2 else f"osqp status {info.qp_status}"
+            raise SolverError(
+                f"{self.name}: expected at most {self.settings.max_failures - 1} failed solves "
+                f"in a row, got {info.failures} (last: {last})"
+            )
+        raise SolverError(f"{self.name}: the compiled step returned {rc}")
+
+
+def _load_private(library: Path) -> ctypes.CDLL:
+    """Load a private copy of ``library`` (its controller state is global to the copy)."""
+    fd, tmp = tempfile.mkstemp(suffix=".so", prefix="rtic_", dir=library.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(library, tmp)
+        return ctypes.CDLL(tmp)
+    finally:
+        os.unlink(tmp)  # the mapping stays valid; nothing is left on disk
+

@@ -1,0 +1,267 @@
+/*
+ * icndm_rti.c -- the compiled RTI step (template of icndm_mpc.ccontrol; read icndm_rti.h).
+ *
+ * The same sample as icndm_mpc.control.rti.RTIController.step: delay prediction with the last
+ * command, disturbance estimate, warm start (the previous solution shifted), linearisation and
+ * QP assembly (icr_qp: CasADi-generated C), OSQP's generated solver, the flagged fallback on a
+ * failed QP, the projection onto the voltage circle.
+ */
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L
+#endif
+#include <math.h>
+#include <string.h>
+#include <time.h>
+
+#include "icndm_rti.h"
+#include "osqp.h"
+#include "icr_workspace.h"
+
+typedef long long int icr_int; /* CasADi's casadi_int in the generated code */
+
+int icr_qp(const double **arg, double **res, icr_int *iw, double *w, int mem);
+int icr_F(const double **arg, double **res, icr_int *iw, double *w, int mem);
+
+extern const double icr_Dz[ICR_NZ]; /* Ruiz scaling of the variables: z / limits = Dz z' */
+
+#define NX ICNDM_RTI_NX
+#define NU ICNDM_RTI_NU
+#define NE ICNDM_RTI_NE
+#define N ICNDM_RTI_N
+#define NUH (NU * N)
+#define NXH (NX * N)
+
+static icndm_rti_settings S;
+static int initialised = 0;
+static double rho0;
+
+static double u_last[NU], u_applied[NU], y_prev[NX], w_prev[NE], pred_next[NX], dist[NX];
+static int have_prev, have_plan, plan_pos, failures, inject;
+static double plan[NUH], plan_used[NUH]; /* scratch; that of the last solved QP */
+static double zs[ICR_NZ], ys[ICR_NCON], xtp[NXH];
+static int have_z;
+
+/* icr_qp's buffers */
+static double o_px[ICR_NNZ_P > 0 ? ICR_NNZ_P : 1], o_ax[ICR_NNZ_A], o_l[ICR_NCON],
+    o_u[ICR_NCON], o_q[ICR_NZ], o_zws[ICR_NZ], o_yws[ICR_NCON];
+static double o_G[ICNDM_RTI_CONDENSED ? NXH * NUH : 1], o_g[ICNDM_RTI_CONDENSED ? NXH : 1];
+static icr_int qp_iw[ICR_QP_SZ_IW > 0 ? ICR_QP_SZ_IW : 1];
+static double qp_w[ICR_QP_SZ_W > 0 ? ICR_QP_SZ_W : 1];
+static icr_int f_iw[ICR_F_SZ_IW > 0 ? ICR_F_SZ_IW : 1];
+static double f_w[ICR_F_SZ_W > 0 ? ICR_F_SZ_W : 1];
+
+/* F(x, [u, w]) of the prediction model, without the disturbance. */
+static int model_step(const double *x, const double *u, const double *w, double *out) {
+    double uw[NU + NE];
+    const double *arg[ICR_F_SZ_ARG > 2 ? ICR_F_SZ_ARG : 2];
+    double *res[ICR_F_SZ_RES > 1 ? ICR_F_SZ_RES : 1];
+    memcpy(uw, u, sizeof(double) * NU);
+    memcpy(uw + NU, w, sizeof(double) * NE);
+    arg[0] = x;
+    arg[1] = uw;
+    res[0] = out;
+    return icr_F(arg, res, f_iw, f_w, 0);
+}
+
+/* Monotonic seconds (0 with -DICNDM_RTI_NO_TIMING, e.g. where there is no clock_gettime). */
+static double now(void) {
+#ifdef ICNDM_RTI_NO_TIMING
+    return 0.0;
+#else
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+#endif
+}
+
+static int all_finite(const double *v, int n) {
+    for (int i = 0; i < n; ++i)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+void icndm_rti_fail_next(int n) { inject = n > 0 ? n : 0; }
+
+void icndm_rti_reset(void) {
+    memset(u_last, 0, sizeof u_last);
+    memset(u_applied, 0, sizeof u_applied);
+    memset(y_prev, 0, sizeof y_prev);
+    memset(w_prev, 0, sizeof w_prev);
+    memset(pred_next, 0, sizeof pred_next);
+    memset(dist, 0, sizeof dist);
+    memset(plan, 0, sizeof plan);
+    memset(plan_used, 0, sizeof plan_used);
+    memset(zs, 0, sizeof zs);
+    memset(ys, 0, sizeof ys);
+    memset(xtp, 0, sizeof xtp);
+    have_prev = have_plan = plan_pos = failures = have_z = 0;
+    /* a reset run must not inherit an adapted rho (the Python RTI sets OSQP up anew) */
+    if (icr_solver.settings->rho != rho0) osqp_update_rho(&icr_solver, rho0);
+}
+
+int icndm_rti_init(const icndm_rti_settings *s) {
+    OSQPSettings os;
+    if (!s || s->disturbance_gain <= 0.0 || s->disturbance_gain > 1.0 ||
+        !(s->disturbance_gain == s->disturbance_gain) || s->max_failures < 1 ||
+        s->sqp_iterations < 0 || s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
+        (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1)
+        return ICNDM_RTI_BAD_SETTINGS;
+    if (!initialised) rho0 = icr_solver.settings->rho;
+    os = *icr_solver.settings;
+    os.eps_abs = s->osqp_eps_abs;
+    os.eps_rel = s->osqp_eps_rel;
+    os.max_iter = s->osqp_max_iter;
+    if (osqp_update_settings(&icr_solver, &os) != 0) return ICNDM_RTI_BAD_SETTINGS;
+    S = *s;
+    initialised = 1;
+    icndm_rti_reset();
+    return ICNDM_RTI_OK;
+}
+
+static int usable(OSQPInt status) {
+    /* solved, solved inaccurate, iteration limit: the iterate is used */
+    return status == OSQP_SOLVED || status == OSQP_SOLVED_INACCURATE ||
+           status == OSQP_MAX_ITER_REACHED;
+}
+
+/* One RTI solve from x0: 1 and the new plan on success, 0 on failure. */
+static int solve(const double *x0, const double *w, const double *ref, icndm_rti_info *info) {
+    const double *arg[ICR_QP_SZ_ARG > 9 ? ICR_QP_SZ_ARG : 9];
+    double *res[ICR_QP_SZ_RES > 9 ? ICR_QP_SZ_RES : 9];
+    double mode = have_z ? 1.0 : 0.0;
+    double zc[ICR_NZ], yc[ICR_NCON], xc[NXH];
+    OSQPInt status = 0;
+    int iters = 0;
+    double t0, t1;
+    memcpy(zc, zs, sizeof zc);
+    memcpy(yc, ys, sizeof yc);
+    memcpy(xc, xtp, sizeof xc);
+    arg[0] = x0; arg[1] = zc; arg[2] = yc; arg[3] = xc; arg[4] = w; arg[5] = dist;
+    arg[6] = ref; arg[7] = u_last; arg[8] = &mode;
+    res[0] = o_px; res[1] = o_ax; res[2] = o_l; res[3] = o_u; res[4] = o_q;
+    res[5] = o_zws; res[6] = o_yws; res[7] = o_G; res[8] = o_g;
+    for (int it = 0; it <= S.sqp_iterations; ++it) {
+        t0 = now();
+        if (icr_qp(arg, res, qp_iw, qp_w, 0) != 0) { status = 0; break; }
+        t1 = now();
+        info->t_qp_data += t1 - t0;
+        /* later SQP iterations of the sparse form: q is unchanged, OSQP goes on from its
+         * last iterate (as the Python RTI); the condensed q moves with the linearisation */
+        osqp_update_data_vec(&icr_solver, (it == 0 || ICNDM_RTI_CONDENSED) ? o_q : OSQP_NULL,
+                             o_l, o_u);
+        osqp_update_data_mat(&icr_solver, ICNDM_RTI_CONDENSED ? o_px : OSQP_NULL, OSQP_NULL,
+                             ICNDM_RTI_CONDENSED ? ICR_NNZ_P : 0, o_ax, OSQP_NULL, ICR_NNZ_A);
+        if (it == 0) osqp_warm_start(&icr_solver, o_zws, o_yws);
+        osqp_solve(&icr_solver);
+        info->t_qp += now() - t1;
+        status = icr_solver.info->status_val;
+        iters += (int)icr_solver.info->iter;
+        memcpy(zc, icr_solver.solution->x, sizeof zc);
+        memcpy(yc, icr_solver.solution->y, sizeof yc);
+#if ICNDM_RTI_CONDENSED
+        /* the predicted states of the solution, scaled: the next linearisation trajectory */
+        for (int r = 0; r < NXH; ++r) {
+            double acc = o_g[r];
+            for (int c = 0; c < NUH; ++c) acc += o_G[r + c * NXH] * zc[c];
+            xc[r] = acc;
+        }
+#endif
+        mode = 2.0;
+        if (!usable(status)) break;
+    }
+    info->qp_status = (int)status;
+    info->iterations = iters;
+    if (!usable(status) || !all_finite(zc, ICR_NZ)) {
+        info->message = ICNDM_RTI_MSG_OSQP;
+        return 0;
+    }
+    memcpy(zs, zc, sizeof zs);
+    memcpy(ys, yc, sizeof ys);
+    memcpy(xtp, xc, sizeof xtp);
+    have_z = 1;
+    for (int i = 0; i < NUH; ++i) plan[i] = (zc[i] * icr_Dz[i]) * ICNDM_RTI_U_MAX;
+#if ICNDM_RTI_CONDENSED
+    for (int i = 0; i < NXH; ++i) info->x_pred[i] = xc[i] * ICNDM_RTI_I_MAX;
+#else
+    for (int i = 0; i < NXH; ++i)
+        info->x_pred[i] = (zc[NUH + i] * icr_Dz[NUH + i]) * ICNDM_RTI_I_MAX;
+#endif
+    info->message = status == OSQP_SOLVED ? ICNDM_RTI_MSG_OK : ICNDM_RTI_MSG_OSQP;
+    return all_finite(plan, NUH);
+}
+
+int icndm_rti_step(const double *y, const double *ref, const double *w, double *u,
+                   icndm_rti_info *info) {
+    icndm_rti_info scratch;
+    double pred_now[NX], x0[NX], un[NU], norm;
+    int ok, i;
+    if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
+    if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
+    if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
+    if (!initialised && icndm_rti_init(&icndm_rti_defaults) != 0) return ICNDM_RTI_BAD_SETTINGS;
+    if (!info) info = &scratch;
+    if (S.delay_compensation) {
+        /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
+         * x_{k+1} with the command the plant applies on [t_k, t_{k+1}) */
+        if (S.disturbance_estimator && have_prev)
+            for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - pred_next[i] - dist[i]);
+        model_step(y, u_last, w, pred_now);
+        for (i = 0; i < NX; ++i) x0[i] = pred_now[i] + dist[i];
+    } else {
+        if (S.disturbance_estimator && have_prev) {
+            double p[NX];
+            model_step(y_prev, u_applied, w_prev, p);
+            for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - p[i] - dist[i]);
+        }
+        for (i = 0; i < NX; ++i) x0[i] = y[i];
+    }
+    memcpy(info->disturbance, dist, sizeof dist);
+    memcpy(info->x0, x0, sizeof x0);
+    info->qp_status = 0;
+    info->iterations = 0;
+    info->t_qp_data = info->t_qp = 0.0;
+    if (inject > 0) {
+        --inject;
+        info->message = ICNDM_RTI_MSG_INJECTED;
+        ok = 0;
+    } else {
+        ok = solve(x0, w, ref, info);
+    }
+    if (!ok) {
+        info->failures = ++failures;
+        if (failures >= S.max_failures) {
+            info->status = ICNDM_RTI_SOLVER_ERROR;
+            return ICNDM_RTI_SOLVER_ERROR;
+        }
+        if (have_plan && plan_pos + 1 < N) {
+            ++plan_pos;
+            memcpy(un, plan_used + plan_pos * NU, sizeof un);
+        } else {
+            memcpy(un, u_last, sizeof un); /* plan used up: zero voltage change */
+        }
+        info->status = ICNDM_RTI_FALLBACK;
+    } else {
+        failures = 0;
+        info->failures = 0;
+        memcpy(plan_used, plan, sizeof plan);
+        have_plan = 1;
+        plan_pos = 0;
+        memcpy(un, plan, sizeof un);
+        info->status = ICNDM_RTI_OK;
+    }
+    /* never command outside the circle (the QP meets the polygon only to its tolerance) */
+    norm = sqrt(un[0] * un[0] + un[1] * un[1]);
+    if (norm > ICNDM_RTI_U_MAX) {
+        double f = ICNDM_RTI_U_MAX / norm;
+        for (i = 0; i < NU; ++i) un[i] *= f;
+    }
+    if (S.delay_compensation) memcpy(pred_next, pred_now, sizeof pred_next);
+    if (S.delay_compensation) memcpy(u_applied, u_last, sizeof u_applied);
+    else memcpy(u_applied, un, sizeof u_applied);
+    memcpy(u_last, un, sizeof u_last);
+    memcpy(y_prev, y, sizeof y_prev);
+    memcpy(w_prev, w, sizeof w_prev);
+    have_prev = 1;
+    memcpy(u, un, sizeof un);
+    return info->status;
+}
