@@ -1,0 +1,173 @@
+"""Compiled RTI (icndm_mpc.ccontrol): the same closed loop as the Python RTI, errors, fallbacks,
+and the standalone C library's closed-loop harness."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icndm_mpc.ccontrol import CompiledRTIController
+from icndm_mpc.ccontrol.standalone import motor_params, write_library
+from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.errors import ConfigError, IcndmError, SolverError
+from icndm_mpc.export import to_casadi
+from icndm_mpc.sim import SimSettings, closed_loop
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMTruth
+
+ROOT = Path(__file__).resolve().parents[1]
+NOMINAL = PMSMNominal()
+U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
+W_NOM = NOMINAL.motor_params.omega_e_nom
+STEPS = [(-50.0, 100.0), (-100.0, 200.0), (0.0, -150.0), (-150.0, 100.0), (-30.0, 50.0)]
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+
+try:  # the failure hook of the restructured control package (issue #12)
+    from icndm_mpc.control.inject import fail_next_solves
+except ImportError:  # pragma: no cover - the layout before the split
+    def fail_next_solves(controller, n):
+        controller.fail_next(n)
+
+
+@pytest.fixture(autouse=True)
+def _quiet():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+@pytest.fixture(scope="module")
+def icndm():
+    from icndm_mpc.training import load_model
+
+    return to_casadi(load_model(ROOT / "models" / "pmsm_icndm").double())
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return to_casadi(NOMINAL)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("ccontrol"))
+
+
+def _profile(steps: int) -> tuple[np.ndarray, np.ndarray]:
+    refs = np.array(STEPS)[(np.arange(steps) // 200) % len(STEPS)]
+    return refs, np.full(steps, W_NOM)
+
+
+def _run(ctrl, steps: int) -> np.ndarray:
+    refs, speed = _profile(steps)
+    sim = SimSettings(noise_std=0.5, seed=3, progress=False)
+    return closed_loop(PMSMTruth(), ctrl, refs, speed, sim).i_true
+
+
+def test_sparse_closed_loop_equals_the_python_rti(icndm, cache):
+    # shipped ICNDM, saturating plant, delay, noise: 1000 steps at tight QP tolerances
+    s = RTISettings(codegen_dir=cache, osqp_eps_abs=1e-7, osqp_eps_rel=1e-7,
+                    osqp_max_iter=4000)
+    py = _run(RTIController(icndm, s, U_MAX, I_MAX), 1000)
+    c = _run(CompiledRTIController(icndm, s, U_MAX, I_MAX, form="sparse"), 1000)
+    assert np.abs(c - py).max() < 1e-6
+    assert np.abs(py[-100:] - np.array(STEPS[4])).max() < 5.0  # it tracks (not a vacuous run)
+
+
+def test_condensed_closed_loop_solves_the_same_qp(nominal, cache):
+    # the condensed QP has the same solution; ADMM meets it to its tolerance (1e-9 here)
+    s = RTISettings(codegen_dir=cache, osqp_eps_abs=1e-9, osqp_eps_rel=1e-9,
+                    osqp_max_iter=20000)
+    py = _run(RTIController(nominal, s, U_MAX, I_MAX), 300)
+    c = _run(CompiledRTIController(nominal, s, U_MAX, I_MAX, form="condensed"), 300)
+    assert np.abs(c - py).max() < 1e-3
+
+
+def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
+    s = RTISettings(codegen_dir=cache, horizon=5)
+    py = RTIController(nominal, s, U_MAX, I_MAX)
+    c = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    good = (np.array([1.0, 2.0]), np.array([-20.0, 50.0]), np.array([W_NOM]))
+    bad = [np.zeros(3), [0.0, np.nan], np.array([np.inf, 0.0]), np.array([[1.0, 2.0]]), "x"]
+    for pos in range(3):
+        for b in bad:
+            args = list(good)
+            args[pos] = b if pos < 2 else (np.array([np.nan]) if b is bad[1] else b)
+            with pytest.raises(IcndmError) as e_py:
+                py.step(*args)
+            with pytest.raises(IcndmError) as e_c:
+                c.step(*args)
+            assert type(e_c.value) is type(e_py.value)
+            assert str(e_c.value) == str(e_py.value)
+    # nothing changed: the next good step is that of a fresh controller (and the Python RTI's)
+    fresh = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    u_c = c.step([1.0, 2.0], [-20, 50], [W_NOM]).u  # lists are converted, as in Python
+    np.testing.assert_array_equal(u_c, fresh.step(*good).u)
+    np.testing.assert_allclose(u_c, py.step(*good).u, rtol=0, atol=1e-9)
+    with pytest.raises(ConfigError):
+        CompiledRTIController(nominal, RTISettings(codegen_dir=cache, osqp_polishing=True),
+                              U_MAX, I_MAX)
+
+
+def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
+    s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3)
+    py = RTIController(nominal, s, U_MAX, I_MAX)
+    c = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
+    for ctrl in (py, c):
+        assert ctrl.step(y, ref, w).status == "ok"
+    # injected failures: the shifted plan, flagged, then SolverError on the 3rd in a row
+    fail_next_solves(py, 3)
+    c.fail_next(3)
+    for _ in range(2):
+        a_py, a_c = py.step(y, ref, w), c.step(y, ref, w)
+        assert a_c.status == a_py.status == "fallback"
+        np.testing.assert_allclose(a_c.u, a_py.u, rtol=0, atol=1e-9)
+        assert a_c.info["message"] == a_py.info["message"]
+    for ctrl in (py, c):
+        with pytest.raises(SolverError, match="got 3"):
+            ctrl.step(y, ref, w)
+    # a real QP failure (overflowing data: OSQP rejects it): the same flagged fallbacks
+    py.reset()
+    c.reset()
+    for meas in ([0.0, 0.0], [1e200, 0.0], [1e200, 0.0]):
+        a_py, a_c = py.step(np.array(meas), ref, w), c.step(np.array(meas), ref, w)
+        assert a_c.status == a_py.status
+        assert a_c.info["message"] == a_py.info["message"]
+        np.testing.assert_allclose(a_c.u, a_py.u, rtol=0, atol=1e-9)
+    assert a_c.status == "fallback"
+
+
+def test_instances_are_independent(nominal, cache):
+    s = RTISettings(codegen_dir=cache, horizon=5)
+    a, b = (CompiledRTIController(nominal, s, U_MAX, I_MAX) for _ in range(2))
+    y, ref, w = np.array([3.0, -4.0]), np.array([-20.0, 50.0]), np.array([W_NOM])
+    for _ in range(5):
+        a.step(y, ref, w)
+    first_b = b.step(y, ref, w).u
+    a.reset()
+    np.testing.assert_array_equal(a.step(y, ref, w).u, first_b)
+
+
+def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path):
+    out = write_library(icndm, RTISettings(), tmp_path / "lib",
+                        params=motor_params(ROOT / "models" / "pmsm_icndm"))
+    names = {p.name for p in out.iterdir()}
+    assert {"icndm_rti.h", "main.c", "build.sh", "icndm_rti_model.c", "osqp"} <= names
+    assert len([n for n in names if n.endswith(".h")]) == 1  # one header
+    subprocess.run(["sh", str(out / "build.sh")], check=True, capture_output=True, timeout=300)
+    proc = subprocess.run([str(out / "closed_loop"), "3000"], check=True, capture_output=True,
+                          text=True, timeout=120)
+    last = proc.stdout.strip().splitlines()[-1]
+    m = re.fullmatch(r"median_us=(\S+) p99_us=(\S+) max_us=(\S+) rmse_A=(\S+)", last)
+    assert m, last
+    med, p99, mx, rmse = map(float, m.groups())
+    assert 0 < med <= p99 <= mx
+    assert "fallbacks=0" in proc.stdout
+    assert 1.0 < rmse < 80.0  # steps and field-weakening points: transients, no divergence
