@@ -641,6 +641,7 @@ def _run_scenario(file: str, args: list[str]) -> tuple[int, str]:
     ("pmsm_tracking.py", ["--controllers", "nope"]),
     ("pmsm_tracking.py", ["--controllers", "pi", "--duration", "0.0001"]),
 ])
+@pytest.mark.slow
 def test_scenario_scripts_bad_arguments(tmp_path: Path, script: str, args: list[str]) -> None:
     code, err = _run_scenario(script, [*args, "--out", str(tmp_path / "o")])
     assert code == 2, err

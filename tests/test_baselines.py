@@ -229,6 +229,7 @@ LINEAR_BUDGET = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ALL)
 def test_baseline_fits_linear_plant(fitted: dict, kind: str) -> None:
     rec = fitted[kind]

@@ -175,6 +175,7 @@ def test_report_states_table_and_budget(local_run, tmp_path) -> None:
         assert {"system", "model", "seed", "status", "mse_1step", "mse_20"} <= set(cell)
 
 
+@pytest.mark.slow
 def test_default_process_pool_matches_in_process_run(local_run, tmp_path) -> None:
     records, _ = local_run
     # executor=None: the default local pool of spawned processes
@@ -182,6 +183,7 @@ def test_default_process_pool_matches_in_process_run(local_run, tmp_path) -> Non
     assert _numbers(pooled) == [n for n in _numbers(records) if n[2] == 1]
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_matches_local_run(local_run, tmp_path) -> None:
     distributed = pytest.importorskip("distributed")
     records, _ = local_run

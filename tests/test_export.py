@@ -444,6 +444,7 @@ def test_generated_c_matches_and_is_cached(tmp_path, pmsm_data):
     assert pm.generate_c(tmp_path, TS, 3).library != code.library
 
 
+@pytest.mark.slow
 def test_generated_c_expanded_and_physics(tmp_path, pmsm_data):
     x, u, x_all, u_all = pmsm_data
     small = to_casadi(random_model("icndm-silu", 2, 3, pmsm_norm(x_all, u_all), seed=3))
@@ -555,6 +556,7 @@ def test_example_opti_with_physics_and_icndm(exported_icndm):
     assert rel(res["x"].T, rollout) <= 1e-8  # equality constraints solved to IPOPT's tolerance
 
 
+@pytest.mark.slow
 def test_example_do_mpc_with_exported_icndm(exported_icndm):
     pytest.importorskip("do_mpc")
     ex = _example("do_mpc_tracking")

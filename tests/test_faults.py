@@ -149,6 +149,7 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_campaign_schema_and_numbers(campaign: Path) -> None:
     m = json.loads((campaign / "metrics.json").read_text())
     assert set(m["faults"]) == {"rs+20", "solver-burst"}

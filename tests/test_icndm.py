@@ -245,6 +245,7 @@ def test_flux_form_contracts_for_random_weights_at_its_structural_rate():
         assert float(p.abs().max()) > 1.0 and time_unit(m) > 0
 
 
+@pytest.mark.slow
 def test_flux_form_certificate_passes_and_fails_with_the_rate():
     from icndm_mpc.contraction import Domain, certify
 

@@ -170,6 +170,7 @@ def test_flux_functions_accept_casadi_symbols():
 # --- simulation ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_flux_coordinate_simulation_matches_current_coordinates():
     x, u = excite(3, 200, seed=5)  # realistic, heavily saturated operation
     truth = PMSMTruth()
@@ -308,6 +309,7 @@ def test_sensor_noise_and_offset_are_deterministic_per_seed():
 # --- training data -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_excite_is_deterministic_and_within_limits():
     x1, u1 = excite(4, 600, seed=11)
     x2, u2 = excite(4, 600, seed=11)
@@ -325,6 +327,7 @@ def test_excite_is_deterministic_and_within_limits():
     np.testing.assert_allclose(PMSMNominal().simulate(xn[:, 0], un), xn, rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_excite_covers_the_operating_range():
     x, u = excite(12, 2000, seed=0)
     i_d, i_q = x[:, :-1, 0], x[:, :-1, 1]

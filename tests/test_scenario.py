@@ -44,6 +44,7 @@ def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
     for name in ("report.md", "metrics.json", "config.json", "currents_all.png",
                  "compute_time.png"):
@@ -72,6 +73,7 @@ def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
         assert cells == want, name
 
 
+@pytest.mark.slow
 def test_report_renders_again_identically(report_dir: Path) -> None:
     before = json.loads((report_dir / "metrics.json").read_text())
     render_report(report_dir)

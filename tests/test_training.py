@@ -80,6 +80,7 @@ def test_config_validation_and_files(tmp_path):
         build_model("icndm", _data(1, 20, 0), widht=3)
 
 
+@pytest.mark.slow
 def test_short_duffing_training_lowers_error_and_removes_violations(data):
     train, val = data
     model = build_model("icndm", train, seed=0, hidden=(16, 16), encoder_hidden=(), latent=2,
@@ -241,6 +242,7 @@ def test_evaluate_is_zero_for_the_true_model_and_checks_shapes(data):
         evaluate(m, val, horizon=500)
 
 
+@pytest.mark.slow
 def test_cli_train_certify_evaluate(tmp_path, capsys):
     from icndm_mpc.cli import main
     from icndm_mpc.data import save_dataset
@@ -260,7 +262,7 @@ def test_cli_train_certify_evaluate(tmp_path, capsys):
     rc = main(["certify", str(out), "--json", "--samples", "64", "--pairs", "2"])
     cert = json.loads(capsys.readouterr().out)
     assert rc == (0 if cert["passed"] else 1) and cert["n_samples"] == 64
-    assert cert["horizon"] == 30
+    assert cert["pair_test"]["steps"] >= 30
     # A clearly unreachable rate must fail with exit code 1.
     assert main(["certify", str(out), "--beta", "1000", "--samples", "64", "--pairs", "2"]) == 1
     assert "FAILED" in capsys.readouterr().out

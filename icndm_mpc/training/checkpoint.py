@@ -7,9 +7,6 @@ Layout (format ``icndm-mpc-model``, version 1)::
                     normalisation, domain, sample time, train config, dataset metadata
       weights.pt    the state dict (``torch.save``; loaded with ``weights_only=True``)
       card.json     training metrics, certificate, the command that regenerates the folder
-      cert_data.npz recorded states and inputs (validation split) that start and drive the
-                    certificate's trajectory pairs, so that ``icndm-mpc certify`` stays in the
-                    operating range
       last.pt       (while/after training) optimiser, scheduler, RNG and history, for resume
 
 Every file is replaced atomically (:mod:`icndm_mpc.io`), so an interrupted write leaves the
@@ -23,11 +20,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from icndm_mpc.contraction import Domain
-from icndm_mpc.data import Dataset
 from icndm_mpc.errors import ModelFileError
 from icndm_mpc.io import atomic_write, write_json
 from icndm_mpc.nn.base import DynamicsModel
@@ -51,7 +46,6 @@ def save_checkpoint(
     ts: float | None = None,
     domain: Domain | None = None,
     card: dict[str, Any] | None = None,
-    cert_data: Dataset | None = None,
 ) -> Path:
     """Write ``model`` into the checkpoint folder ``path`` (created; files replaced atomically).
 
@@ -72,9 +66,6 @@ def save_checkpoint(
     card
         Model card (training metrics, certificate, command); ``card.json`` is left as it is
         when omitted.
-    cert_data
-        Trajectories whose states and inputs start and drive the certificate's trajectory
-        pairs (``cert_data.npz``).
 
     Returns
     -------
@@ -102,9 +93,6 @@ def save_checkpoint(
     write_json(path / "model.json", info)
     if card is not None:
         write_json(path / "card.json", card)
-    if cert_data is not None:
-        atomic_write(path / "cert_data.npz",
-                     lambda fh: np.savez(fh, x=cert_data.x, u=cert_data.u))
     return path
 
 

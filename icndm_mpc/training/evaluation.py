@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from icndm_mpc.contraction import Certificate, Domain, certify
+from icndm_mpc.contraction import Certificate, Domain, certify, rated_domain
 from icndm_mpc.data import Dataset
 from icndm_mpc.errors import ConfigError, ModelFileError, ShapeError
 from icndm_mpc.metrics import normalized_mse
@@ -178,16 +178,16 @@ def certify_checkpoint(
     n_samples, n_pairs
         Domain samples of the spectral check and trajectory pairs of the rollout check.
     horizon
-        Pair horizon in samples; the config's ``cert_horizon`` (capped by the length of
-        ``cert_data.npz``) when omitted.
+        Least pair horizon in samples (the config's ``cert_horizon`` when omitted); pairs run
+        at least 50 model time units, see :func:`~icndm_mpc.contraction.certify`.
     seed
         Seed of the samples.
 
     Returns
     -------
     Certificate
-        The pairs are started and driven by ``cert_data.npz`` when present (random states
-        and inputs in the box otherwise).
+        On the stored domain with the inputs widened to the motor's rated range (from the
+        dataset's metadata), pairs drawn over that whole domain.
 
     Raises
     ------
@@ -204,19 +204,12 @@ def certify_checkpoint(
         if "beta" not in cfg:
             raise ConfigError(f"{path}: no training beta recorded; pass beta explicitly")
         beta = float(cfg["beta"])
-    inputs = states = None
-    bank = Path(path) / "cert_data.npz"
-    if bank.is_file():
-        try:
-            with np.load(bank, allow_pickle=False) as z:
-                inputs, states = z["u"], z["x"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise ModelFileError(f"{bank}: corrupt: {exc}") from exc
+    meta = info.get("dataset_meta") or {}
+    # the stored domain is the training data's box; inputs are certified over the rated range
+    domain = rated_domain(Domain.from_json(info["domain"]), meta,
+                          float(cfg.get("input_margin", 0.0)))
     if horizon is None:
         horizon = int(cfg.get("cert_horizon", 200))
-        if inputs is not None:
-            horizon = min(horizon, inputs.shape[1])
-    return certify(model, Domain.from_json(info["domain"]), beta, float(info["ts"]),
-                   n_samples=n_samples, n_pairs=n_pairs, horizon=horizon, inputs=inputs,
-                   states=states, substeps=int(cfg.get("substeps", 1)), seed=seed)
+    return certify(model, domain, beta, float(info["ts"]), n_samples=n_samples, n_pairs=n_pairs,
+                   horizon=horizon, meta=meta, substeps=int(cfg.get("substeps", 1)), seed=seed)
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from icndm_mpc.contraction import Certificate, Domain, certify, contraction_loss
+from icndm_mpc.contraction import Certificate, Domain, certify, contraction_loss, rated_domain
 from icndm_mpc.data import Dataset
 from icndm_mpc.errors import ConfigError, ShapeError, TrainingError
 from icndm_mpc.io import atomic_write
@@ -165,7 +165,8 @@ def _setup(model: DynamicsModel, train: Dataset, val: Dataset, cfg: TrainConfig,
     rng = np.random.default_rng(cfg.seed)
     sampler = Sampler(train, cfg, domain)
     xv, uv = rollout_windows(val, min(cfg.val_horizon, val.n_steps), cfg.val_windows)
-    xm, um = domain.sample(cfg.monitor_samples, cfg.seed + 1)
+    # the monitor keeps the interior Sobol sample it always had (training stays reproducible)
+    xm, um = domain.sample(cfg.monitor_samples, cfg.seed + 1, faces=False)
     model.float().train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(
@@ -323,20 +324,18 @@ def _end_epoch(run: _Run, epoch: int, mean: np.ndarray, seconds_start: float,
 def _finish(run: _Run, best: _Best, history: list[dict[str, float]], initial_val: float,
             t_start: float) -> TrainResult:
     """Load the kept weights, certify them, write the final checkpoint."""
-    model, cfg, val = run.model, run.cfg, run.val
+    model, cfg = run.model, run.cfg
     model.load_state_dict(best.state)
     model.eval()
     cert = None
     if cfg.cert_samples > 0 and run.contracting:
-        horizon = min(cfg.cert_horizon, val.n_steps)
-        cert = certify(model, run.domain, cfg.beta, run.train.ts, n_samples=cfg.cert_samples,
-                       n_pairs=cfg.cert_pairs, horizon=horizon, inputs=val.u, states=val.x,
+        # certified where the model is used: the data box, inputs over the rated range
+        domain = rated_domain(run.domain, run.train.meta, cfg.input_margin)
+        cert = certify(model, domain, cfg.beta, run.train.ts, n_samples=cfg.cert_samples,
+                       n_pairs=cfg.cert_pairs, horizon=cfg.cert_horizon, meta=run.train.meta,
                        substeps=cfg.substeps, seed=cfg.seed)
     seconds = time.perf_counter() - t_start
     if run.out is not None:
-        # A small bank (<= 8 trajectories, 2 pair horizons) keeps the folder light.
-        keep = min(val.n_steps, 2 * cfg.cert_horizon)
-        cert_bank = Dataset(val.x[:8, : keep + 1], val.u[:8, :keep], val.ts)
         card = {
             "model_type": model.model_type,
             "best_epoch": best.epoch,
@@ -348,7 +347,7 @@ def _finish(run: _Run, best: _Best, history: list[dict[str, float]], initial_val
             "history": history,
         }
         save_checkpoint(model, run.out, config=cfg, dataset_meta=run.train.meta,
-                        ts=run.train.ts, domain=run.domain, card=card, cert_data=cert_bank)
+                        ts=run.train.ts, domain=run.domain, card=card)
     return TrainResult(model=model, history=tuple(history), best_epoch=int(best.epoch),
                        best_val_mse=float(best.val), initial_val_mse=float(initial_val),
                        certificate=cert, out_dir=run.out, seconds=seconds)
