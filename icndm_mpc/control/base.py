@@ -13,7 +13,7 @@ import numpy as np
 from icndm_mpc._validate import from_mapping
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["Action", "Controller", "STATUSES", "load_settings"]
+__all__ = ["Action", "Controller", "STATUSES", "SampleContext", "load_settings"]
 
 #: Per-step solver status: ``ok`` solved, ``fallback`` a flagged substitute was applied,
 #: ``failed`` nothing usable (only reported just before :class:`SolverError` is raised).
@@ -51,10 +51,36 @@ class Action:
             raise ConfigError(f"Action.status: expected one of {STATUSES}, got {self.status!r}")
 
 
+@dataclass(frozen=True)
+class SampleContext:
+    """What the drive knows this sample besides the measured state (all optional).
+
+    Attributes
+    ----------
+    u_max
+        Voltage-circle radius available this sample in V, from the measured DC-link voltage
+        (``u_dc / sqrt(3)``); ``None``: the nominal limit the controller was built with.
+    applied
+        The voltage (m,) that acted on the plant during the last sample, as the plant reports
+        it (after its inverter's clipping and delay); ``None``: assume the commands acted as
+        issued.
+    """
+
+    u_max: float | None = None
+    applied: np.ndarray | None = None
+
+
 class Controller(ABC):
-    """``reset()`` then ``step(measurement, reference, exogenous) -> Action`` every sample."""
+    """``reset()`` then ``step(measurement, reference, exogenous, context) -> Action`` every sample.
+
+    Every controller states the sample time ``ts`` (s) and the computation delay
+    ``delay_steps`` (samples) that it assumes, so that the closed loop can compare them with
+    the plant's.
+    """
 
     name: str = "controller"
+    ts: float
+    delay_steps: int
 
     @abstractmethod
     def reset(self) -> None:
@@ -62,7 +88,8 @@ class Controller(ABC):
 
     @abstractmethod
     def step(
-        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray
+        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
+        context: SampleContext | None = None,
     ) -> Action:
         """Compute the input for this sample.
 
@@ -74,6 +101,9 @@ class Controller(ABC):
             Reference for the state (PMSM: ``[i_d*, i_q*]`` in A).
         exogenous
             Measured exogenous inputs (PMSM: ``[omega_e]`` in rad/s).
+        context
+            The measured DC-link limit and the applied voltage of the last sample, when the
+            plant reports them (:class:`SampleContext`).
         """
 
 
