@@ -92,7 +92,7 @@ def test_condensed_closed_loop_solves_the_same_qp(nominal, cache):
 def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
     s = RTISettings(codegen_dir=cache, horizon=5)
     py = RTIController(nominal, s, U_MAX, I_MAX)
-    c = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    c = CompiledRTIController(nominal, s, U_MAX, I_MAX, form="sparse")
     good = (np.array([1.0, 2.0]), np.array([-20.0, 50.0]), np.array([W_NOM]))
     bad = [np.zeros(3), [0.0, np.nan], np.array([np.inf, 0.0]), np.array([[1.0, 2.0]]), "x"]
     for pos in range(3):
@@ -106,7 +106,7 @@ def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
             assert type(e_c.value) is type(e_py.value)
             assert str(e_c.value) == str(e_py.value)
     # nothing changed: the next good step is that of a fresh controller (and the Python RTI's)
-    fresh = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    fresh = CompiledRTIController(nominal, s, U_MAX, I_MAX, form="sparse")
     u_c = c.step([1.0, 2.0], [-20, 50], [W_NOM]).u  # lists are converted, as in Python
     np.testing.assert_array_equal(u_c, fresh.step(*good).u)
     np.testing.assert_allclose(u_c, py.step(*good).u, rtol=0, atol=1e-9)
@@ -118,7 +118,7 @@ def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
 def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
     s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3)
     py = RTIController(nominal, s, U_MAX, I_MAX)
-    c = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    c = CompiledRTIController(nominal, s, U_MAX, I_MAX, form="sparse")  # the same QP iterates
     y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
     for ctrl in (py, c):
         assert ctrl.step(y, ref, w).status == "ok"

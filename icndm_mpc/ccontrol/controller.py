@@ -29,8 +29,9 @@ from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
 
-#: The QP form of the compiled RTI unless told otherwise (benchmarks/rti_c.py compares them).
-DEFAULT_FORM = "sparse"
+#: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
+#: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
+DEFAULT_FORM = "condensed"
 #: The message of a failure injected with :meth:`CompiledRTIController.fail_next` (the same as
 #: :func:`icndm_mpc.control.inject.fail_next_solves`).
 INJECTED = "injected failure (fail_next_solves)"
@@ -91,7 +92,8 @@ class CompiledRTIController(Controller):
     i_max
         Current limit (A), soft.
     form
-        QP form, ``"sparse"`` (as the Python RTI) or ``"condensed"`` (states eliminated).
+        QP form, ``"condensed"`` (states eliminated; :data:`DEFAULT_FORM`) or ``"sparse"``
+        (the Python RTI's QP, value for value: the same iterates).
 
     Notes
     -----

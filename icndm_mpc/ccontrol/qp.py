@@ -13,14 +13,16 @@ computed once at a cold linearisation (``x = u = w = 0``).
   slacks, which the soft limit needs), 100 rows (polygon, current, slack). The Hessian
   ``P_UU + G' P_XX G`` is dense in ``U`` and changes per sample with ``A``.
 
-:func:`build_qp` returns a :class:`QPForm`: the per-sample Function ``qp(x0, z_prev, y_prev,
-xt_prev, w, d, ref, u_prev, mode) -> (Px, Ax, l, u, q, z_ws, y_ws, xp)`` (``mode`` 0: cold
-start, 1: shift the previous solution one step, 2: an SQP iteration at it as it is;
-``xt_prev`` the previous predicted states, scaled, which the condensed form linearises along;
-``xp = Gx z + gx`` gives the predicted states of a solution), plus the OSQP set-up data. The
-linearisation is ``PredictionModel.jacobians`` expanded to SX with common subexpressions
-eliminated and the unused speed column of ``B`` pruned (about 0.6x the operations of the plain
-expansion for the shipped ICNDM).
+:func:`build_qp` returns a :class:`QPForm`: the per-sample Function ``icr_qp(x0, z_prev,
+y_prev, xt_prev, w, d, ref, u_prev, mode) -> (Px, Ax, l, u, q, z_ws, y_ws, G, g)`` (``mode`` 0:
+cold start, 1: shift the previous solution one step, 2: an SQP iteration at it as it is;
+``xt_prev`` the previous predicted states over ``i_max``, along which the condensed form
+linearises; ``Px``, ``G``, ``g`` are empty for the sparse form, else the Hessian's values and
+the prediction ``X / i_max = G z[:nU] + g`` of a scaled solution ``z``), plus OSQP's set-up
+data. Scalar (SX) code around one call of the linearisation's ``map``. The linearisation is
+``PredictionModel.jacobians`` expanded to SX with common subexpressions eliminated and the
+unused speed column of ``B`` pruned (about 0.6x the operations of the plain expansion for the
+shipped ICNDM).
 """
 
 from __future__ import annotations
