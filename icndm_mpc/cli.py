@@ -197,6 +197,27 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_codegen(sub: argparse._SubParsersAction) -> None:
+    # the parser is written here so that `icndm-mpc --help` does not import CasADi and OSQP
+    p = sub.add_parser("codegen", help="write the compiled RTI as a standalone C library with a "
+                       "closed-loop harness (main.c, build.sh)")
+    p.add_argument("model_dir", help="trained model folder (checkpoint)")
+    p.add_argument("--controller", default="controllers/rti.toml",
+                   help="RTI settings (TOML, RTISettings)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--form", choices=("sparse", "condensed"), default=None,
+                   help="QP form (default: the compiled controller's default)")
+
+
+def _run_codegen(args: argparse.Namespace) -> int:
+    from icndm_mpc.ccontrol.controller import DEFAULT_FORM
+    from icndm_mpc.ccontrol.standalone import run
+
+    if args.form is None:
+        args.form = DEFAULT_FORM
+    return run(args)
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -208,6 +229,7 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "certify": (_add_certify, _run_certify),
     "evaluate": (_add_evaluate, _run_evaluate),
     "export": (_add_export, _run_export),
+    "codegen": (_add_codegen, _run_codegen),
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
 }
