@@ -14,7 +14,7 @@ import contextlib
 import json
 import multiprocessing
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,20 @@ def _cached(path: Path, spec: CellSpec, retry_failed: bool) -> dict[str, Any] | 
     return None
 
 
+def _reused(
+    spec: CellSpec, cache: Path, reuse_from: Sequence[str | os.PathLike]
+) -> dict[str, Any] | None:
+    """The ``ok`` record of ``spec`` in another grid's cache, copied into ``cache``."""
+    for other in reuse_from:
+        rec = _cached(cache_path(Path(other) / "cells", spec), spec, retry_failed=True)
+        if rec is not None:
+            rec = {**rec, "reused_from": str(other)}
+            rec.pop("cached", None)
+            write_json(cache_path(cache, spec), rec, indent=1, sort_keys=True)
+            return {**rec, "cached": True}
+    return None
+
+
 def _crashed(spec: CellSpec, exc: Exception) -> dict[str, Any]:
     """The record of a cell whose worker raised (a crashed process, a lost Dask worker)."""
     return {
@@ -120,6 +134,7 @@ def run_grid(
     retry_failed: bool = True,
     cell_fn: Callable[[CellSpec], dict[str, Any]] = run_cell,
     log: Callable[[str], None] | None = print,
+    reuse_from: Sequence[str | os.PathLike] = (),
 ) -> list[dict[str, Any]]:
     """Run (or resume) every cell of ``config``; return the records in grid order.
 
@@ -139,6 +154,10 @@ def run_grid(
         The function run per cell (a module-level function, so that it pickles).
     log
         Progress messages (``None``: silent).
+    reuse_from
+        Other grids' folders whose cached ``ok`` cells are reused where a cell is identical
+        (same key); a reused record is copied into ``out_dir/cells`` (with ``reused_from``), so
+        that ``out_dir`` stands alone.
 
     Returns
     -------
@@ -152,6 +171,8 @@ def run_grid(
     todo = []
     for spec in specs:
         rec = _cached(cache_path(cache, spec), spec, retry_failed)
+        if rec is None:
+            rec = _reused(spec, cache, reuse_from)
         if rec is None:
             todo.append(spec)
         else:
