@@ -21,6 +21,9 @@ __all__ = [
     "current_violations",
     "timing_stats",
     "summarize",
+    "reference_holds",
+    "steady_state",
+    "excess_over",
 ]
 
 
@@ -384,3 +387,96 @@ def summarize(
     out["duration_s"] = n * ts
     out["error"] = result.error
     return {k: (_none_if_nan(v) if isinstance(v, float) else v) for k, v in out.items()}
+
+
+# --- steady state and comparison with a reference controller (issue #13) --------------------
+
+
+def reference_holds(reference: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` sample ranges over which a reference (T, n) is constant.
+
+    A hold ends where any axis changes (exact comparison: the references of the scenarios are
+    piecewise constant; a ramp gives holds of one sample).
+    """
+    r = as_array(reference, "reference", (None, None))
+    if r.shape[0] == 0:
+        return []
+    change = np.nonzero(np.any(r[1:] != r[:-1], axis=1))[0] + 1
+    bounds = [0, *change.tolist(), r.shape[0]]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def steady_state(
+    result: Any,
+    *,
+    window: tuple[float, float] | None = None,
+    tail: float = 0.5,
+    min_samples: int = 5,
+) -> dict[str, Any]:
+    """Error after settling: peak-to-peak and mean of ``i_true - i_ref`` at the end of each hold.
+
+    For every hold of constant reference inside ``window`` (:func:`reference_holds`), the last
+    ``tail`` share of its samples (at least ``min_samples`` of them, else the hold is skipped)
+    is its steady state. A limit cycle shows as a large peak-to-peak, an offset as a large
+    mean error; the RMSE mixes both with the step transients.
+
+    Parameters
+    ----------
+    result
+        A :class:`~icndm_mpc.sim.ClosedLoopResult` (true currents against references).
+    window
+        ``(start, stop)`` in s: only samples with ``start <= t < stop`` (default: the run).
+    tail
+        Share of each hold counted as settled, in (0, 1].
+    min_samples
+        Least samples of a hold's steady state.
+
+    Returns
+    -------
+    dict
+        ``ss_p2p_a``: the largest peak-to-peak over the holds and both axes (A);
+        ``ss_offset_a``: the largest ``|mean(i_true - i_ref)|`` (vector norm, A) over the holds;
+        ``ss_holds``: holds counted. Both values are ``None`` when no hold counts.
+    """
+    tail = positive(tail, "tail")
+    if tail > 1.0:
+        raise ConfigError(f"tail: expected a share in (0, 1], got {tail!r}")
+    ref, y, t = _tracking_arrays(result, None, None, "true")
+    mask = _window_mask(t, ref.shape[0], window)
+    idx = np.nonzero(mask)[0]
+    p2p: list[float] = []
+    offset: list[float] = []
+    if idx.size:  # a time window is one contiguous run of samples
+        err = y[mask] - ref[mask]
+        for a, b in reference_holds(ref[mask]):
+            start = b - int(math.floor(tail * (b - a)))
+            if b - start < max(1, int(min_samples)):
+                continue
+            e = err[start:b]
+            p2p.append(float(np.max(np.ptp(e, axis=0))))
+            offset.append(float(np.linalg.norm(np.mean(e, axis=0))))
+    return {"ss_p2p_a": max(p2p, default=None), "ss_offset_a": max(offset, default=None),
+            "ss_holds": len(p2p)}
+
+
+def excess_over(
+    values: dict[str, Any], reference: str, key: str
+) -> dict[str, float | None]:
+    """``values[name][key] - values[reference][key]`` for every name (``None`` where either is
+    missing or ``None``), e.g. the RMSE excess of each controller over the oracle's.
+
+    Parameters
+    ----------
+    values
+        Per-name metrics dicts.
+    reference
+        The name to subtract (``None`` for all when it is absent).
+    key
+        The metric.
+    """
+    ref = values.get(reference, {}).get(key)
+    out: dict[str, float | None] = {}
+    for name, m in values.items():
+        v = m.get(key)
+        out[name] = None if v is None or ref is None else float(v) - float(ref)
+    return out

@@ -11,8 +11,11 @@ from icndm_mpc.errors import ConfigError, ShapeError
 from icndm_mpc.metrics import (
     current_violations,
     detect_steps,
+    excess_over,
     limit_violations,
     normalized_mse,
+    reference_holds,
+    steady_state,
     step_metrics,
     summarize,
     timing_stats,
@@ -159,3 +162,55 @@ def test_summarize_hand_built_result() -> None:
         assert key in m
     # A stricter limit passed explicitly counts more violations.
     assert summarize(res, u_max=99.0)["voltage_violations"] == n
+
+
+def _result(ref: np.ndarray, y: np.ndarray) -> ClosedLoopResult:
+    n = ref.shape[0]
+    y_full = np.vstack([y, y[-1:]])
+    return ClosedLoopResult(
+        t=np.arange(n + 1) * TS, i_meas=y_full, i_true=y_full, i_ref=ref,
+        v_cmd=np.zeros((n, 2)), v_applied=np.zeros((n, 2)), omega_e=np.zeros(n),
+        status=np.array(["ok"] * n, dtype="<U8"), iterations=np.zeros(n, dtype=int),
+        compute_time_s=np.full(n, 1e-6), controller="hand", settings=SimSettings(progress=False),
+        u_max=100.0, i_max=400.0,
+    )
+
+
+def test_reference_holds_split_where_any_axis_changes() -> None:
+    ref = np.zeros((10, 2))
+    ref[4:, 0] = 1.0
+    ref[7:, 1] = 2.0
+    assert reference_holds(ref) == [(0, 4), (4, 7), (7, 10)]
+    assert reference_holds(np.zeros((0, 2))) == []
+
+
+def test_steady_state_limit_cycle_and_offset_known_values() -> None:
+    # Two holds of 100 samples: the first settles on a +-30 A square wave on i_q (a limit
+    # cycle, peak-to-peak 60 A, zero mean), the second on an offset of (3, 4) A (|mean| 5 A).
+    ref = np.zeros((200, 2))
+    ref[100:] = (-40.0, 250.0)
+    y = ref.copy()
+    y[:50, 1] = 80.0  # transient in the first half of the hold: not counted
+    y[50:100, 1] = np.where(np.arange(50) % 2 == 0, 30.0, -30.0)
+    y[100:150] = 0.0  # transient
+    y[150:] = ref[150:] + (3.0, 4.0)
+    ss = steady_state(_result(ref, y))
+    assert ss["ss_holds"] == 2
+    assert ss["ss_p2p_a"] == pytest.approx(60.0)
+    assert ss["ss_offset_a"] == pytest.approx(5.0)
+    # Only the first hold in the window; with tail 1 its transient counts as well.
+    first = steady_state(_result(ref, y), window=(0.0, 100 * TS))
+    assert (first["ss_p2p_a"], first["ss_offset_a"]) == (pytest.approx(60.0), 0.0)
+    assert steady_state(_result(ref, y), window=(0.0, 100 * TS), tail=1.0)["ss_p2p_a"] == \
+        pytest.approx(110.0)
+    # Holds too short for min_samples count as none.
+    none = steady_state(_result(ref, y), min_samples=60)
+    assert none == {"ss_p2p_a": None, "ss_offset_a": None, "ss_holds": 0}
+    with pytest.raises(ConfigError, match="tail"):
+        steady_state(_result(ref, y), tail=1.5)
+
+
+def test_excess_over_reference() -> None:
+    vals = {"a": {"r": 5.0}, "oracle": {"r": 3.5}, "b": {"r": None}}
+    assert excess_over(vals, "oracle", "r") == {"a": 1.5, "oracle": 0.0, "b": None}
+    assert excess_over(vals, "missing", "r") == {"a": None, "oracle": None, "b": None}
