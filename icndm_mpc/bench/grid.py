@@ -23,7 +23,7 @@ from icndm_mpc.bench.spec import BenchConfig, CellSpec, cells_of
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.io import write_json
 
-__all__ = ["cache_path", "make_executor", "run_grid"]
+__all__ = ["cache_path", "make_executor", "run_cells", "run_grid"]
 
 
 @contextlib.contextmanager
@@ -164,9 +164,28 @@ def run_grid(
     list of dict
         One record per cell (see :func:`run_cell`), with ``cached`` true where it was reused.
     """
+    return run_cells(cells_of(config), out_dir, executor, name=config.name,
+                     n_workers=n_workers, retry_failed=retry_failed, cell_fn=cell_fn, log=log,
+                     reuse_from=reuse_from)
+
+
+def run_cells(
+    specs: Sequence[CellSpec],
+    out_dir: str | os.PathLike,
+    executor: cf.Executor | None = None,
+    *,
+    name: str = "grid",
+    n_workers: int = 2,
+    retry_failed: bool = True,
+    cell_fn: Callable[[CellSpec], dict[str, Any]] = run_cell,
+    log: Callable[[str], None] | None = print,
+    reuse_from: Sequence[str | os.PathLike] = (),
+) -> list[dict[str, Any]]:
+    """Run (or resume) a list of cells that is not a :class:`BenchConfig` product (the model
+    choice); :func:`run_grid` is this on ``cells_of(config)``. Parameters as there, and
+    ``name`` labels the progress messages."""
     cache = Path(out_dir) / "cells"
     cache.mkdir(parents=True, exist_ok=True)
-    specs = cells_of(config)
     records: dict[str, dict[str, Any]] = {}
     todo = []
     for spec in specs:
@@ -178,7 +197,7 @@ def run_grid(
         else:
             records[spec.key] = rec
     say = log or (lambda _msg: None)
-    say(f"{config.name}: {len(specs)} cells, {len(specs) - len(todo)} cached, {len(todo)} to run")
+    say(f"{name}: {len(specs)} cells, {len(specs) - len(todo)} cached, {len(todo)} to run")
 
     def finish(spec: CellSpec, rec: dict[str, Any]) -> None:
         rec["cached"] = False
