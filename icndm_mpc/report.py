@@ -18,17 +18,20 @@ import numpy as np
 
 from icndm_mpc.errors import DataFileError
 from icndm_mpc.io import atomic_write_text, markdown_table, write_json
-from icndm_mpc.metrics import summarize
+from icndm_mpc.metrics import excess_over, steady_state, summarize
 from icndm_mpc.sim import ClosedLoopResult
 
 __all__ = [
     "MAIN_COLUMNS",
+    "ORACLE",
     "SEGMENT_KEYS",
+    "STEADY_KEYS",
     "format_value",
     "load_results",
     "main_table",
     "render_report",
     "segment_table",
+    "steady_state_table",
     "write_results",
 ]
 
@@ -37,11 +40,24 @@ SEGMENT_KEYS = ("rmse_id", "rmse_iq", "rmse_i")
 # (no "|" in labels: it would split a Markdown table cell)
 _SEGMENT_LABELS = {"rmse_id": "id", "rmse_iq": "iq", "rmse_i": "‖e‖"}
 
-#: Column name, metrics key, unit scale, format of the main table.
+#: Per-segment steady-state numbers (:func:`~icndm_mpc.metrics.steady_state`).
+STEADY_KEYS = ("ss_p2p_a", "ss_offset_a")
+_STEADY_LABELS = {"ss_p2p_a": "p-p", "ss_offset_a": "offset"}
+#: The controller every other one is compared with (``NAME-noest`` runs with
+#: ``oracle-nmpc-noest`` when there is one).
+ORACLE = "oracle-nmpc"
+
+#: Column name, metrics key, unit scale, format of the main table. The first columns separate
+#: the controllers where they differ: the RMSE is dominated by the voltage-limited step
+#: transients that every MPC shares, the steady state (worst reachable segment) shows limit
+#: cycles and offsets.
 MAIN_COLUMNS = (
+    ("RMSE ‖e‖ [A]", "rmse_i", 1.0, ".3f"),
+    ("excess over oracle [A]", "rmse_excess_over_oracle_a", 1.0, ".3f"),
+    ("steady p-p [A]", "ss_p2p_a", 1.0, ".1f"),
+    ("steady offset [A]", "ss_offset_a", 1.0, ".1f"),
     ("RMSE i_d [A]", "rmse_id", 1.0, ".3f"),
     ("RMSE i_q [A]", "rmse_iq", 1.0, ".3f"),
-    ("RMSE ‖e‖ [A]", "rmse_i", 1.0, ".3f"),
     ("overshoot i_d [%]", "overshoot_id_pct", 1.0, ".1f"),
     ("overshoot i_q [%]", "overshoot_iq_pct", 1.0, ".1f"),
     ("settling i_d [ms]", "settling_time_id_s", 1e3, ".2f"),
@@ -119,11 +135,39 @@ def _segment_metrics(res: ClosedLoopResult, segments: Sequence[Mapping[str, Any]
     for seg in segments:
         window = (float(seg["t0"]), min(float(seg["t1"]), t_end))
         if window[1] <= window[0]:  # the run ended (SolverError) before this segment
-            out[str(seg["name"])] = dict.fromkeys(SEGMENT_KEYS)
+            out[str(seg["name"])] = dict.fromkeys((*SEGMENT_KEYS, *STEADY_KEYS))
             continue
         s = summarize(res, window=window)
-        out[str(seg["name"])] = {k: s[k] for k in SEGMENT_KEYS}
+        ss = steady_state(res, window=window)
+        out[str(seg["name"])] = {**{k: s[k] for k in SEGMENT_KEYS},
+                                 **{k: ss[k] for k in STEADY_KEYS}}
     return out
+
+
+def _worst_steady_state(res: ClosedLoopResult, m: Mapping[str, Any],
+                        segments: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The largest steady-state numbers over the reachable segments (the whole run without a
+    segment table); an unreachable reference leaves an offset that no controller can remove."""
+    if not segments:
+        ss = steady_state(res) if res.n_steps else dict.fromkeys(STEADY_KEYS)
+        return {k: ss[k] for k in STEADY_KEYS}
+    out: dict[str, Any] = {}
+    for k in STEADY_KEYS:
+        vals = [m["segments"][str(s["name"])][k] for s in segments if s.get("reachable", True)]
+        vals = [v for v in vals if v is not None]
+        out[k] = max(vals, default=None)
+    return out
+
+
+def _add_excess_over_oracle(controllers: dict[str, dict[str, Any]]) -> None:
+    """``rmse_excess_over_oracle_a`` of every run: its ``rmse_i`` minus the oracle's (the
+    oracle without the estimator for ``NAME-noest`` runs, when it ran)."""
+    with_est = excess_over(controllers, ORACLE, "rmse_i")
+    noest_label = f"{ORACLE}-noest"
+    without = excess_over(controllers, noest_label, "rmse_i")
+    for name, m in controllers.items():
+        use_noest = name.endswith("-noest") and noest_label in controllers
+        m["rmse_excess_over_oracle_a"] = without[name] if use_noest else with_est[name]
 
 
 def _figures(out: Path, results: Mapping[str, ClosedLoopResult]) -> list[str]:
@@ -230,6 +274,24 @@ def segment_table(metrics: Mapping[str, Any]) -> str | None:
     return markdown_table(header, rows)
 
 
+def steady_state_table(metrics: Mapping[str, Any]) -> str | None:
+    """Peak-to-peak and mean error after settling per reference segment, or ``None`` without
+    segments."""
+    ctrl = metrics["controllers"]
+    segs = metrics["config"].get("segments") or []
+    if not segs:
+        return None
+    header = ["controller"] + [
+        f"{s['name']} {_STEADY_LABELS[k]} [A]" for s in segs for k in STEADY_KEYS
+    ]
+    rows = [
+        [name] + [format_value(m["segments"][s["name"]].get(k), 1.0, ".1f")
+                  for s in segs for k in STEADY_KEYS]
+        for name, m in ctrl.items()
+    ]
+    return markdown_table(header, rows)
+
+
 def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     """Compute ``metrics.json`` from the saved results and write ``report.md`` and the figures.
 
@@ -252,7 +314,9 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     for name, res in results.items():
         m = summarize(res)
         m["segments"] = _segment_metrics(res, segments)
+        m.update(_worst_steady_state(res, m, segments))
         controllers[name] = m
+    _add_excess_over_oracle(controllers)
     metrics = {"controllers": controllers, "config": config}
     write_json(out / "metrics.json", metrics)
     figures = _figures(out, results)
@@ -263,7 +327,12 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     lines += [
         "All figures below are read from `metrics.json` (true currents against references; "
         "limit violations count commanded voltages outside the circle and true currents above "
-        "the current limit).",
+        "the current limit). `excess over oracle`: RMSE of the current error minus that of "
+        f"`{ORACLE}` (the truth plant's own model in the same MPC). `steady p-p` and `steady "
+        "offset`: peak-to-peak and |mean| of the current error over the second half of each "
+        "constant reference, the largest over the segments whose references are reachable "
+        "(a limit cycle shows in p-p, an offset in offset; the RMSE is dominated by the "
+        "voltage-limited step transients that all MPCs share).",
         "",
         "## Per controller",
         "",
@@ -271,6 +340,9 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         "",
     ]
     seg = segment_table(metrics)
+    steady = steady_state_table(metrics)
+    if steady:
+        lines += ["## Steady state per reference segment", "", steady, ""]
     if seg:
         lines += ["## RMSE per reference segment", "", seg, ""]
     errors = {n: m["error"] for n, m in controllers.items() if m.get("error")}

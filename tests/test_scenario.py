@@ -7,10 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import ROOT
 
-from icndm_mpc.report import MAIN_COLUMNS, format_value, render_report
+from icndm_mpc.report import MAIN_COLUMNS, ORACLE, STEADY_KEYS, format_value, render_report
+from icndm_mpc.sim import ClosedLoopResult
 
 SCRIPT = ROOT / "scenarios" / "pmsm_tracking.py"
 MODELS_SHIPPED = (ROOT / "models" / "pmsm_icndm" / "card.json").exists() and (
@@ -71,6 +73,37 @@ def test_report_files_and_table_come_from_metrics(report_dir: Path) -> None:
         want = [format_value(ctrl[name].get(key), scale, fmt) for _, key, scale, fmt in
                 MAIN_COLUMNS]
         assert cells == want, name
+
+
+@pytest.mark.slow
+def test_excess_and_steady_state_columns_come_from_metrics(report_dir: Path) -> None:
+    metrics = json.loads((report_dir / "metrics.json").read_text())
+    ctrl = metrics["controllers"]
+    segs = metrics["config"]["segments"]
+    assert ORACLE in ctrl and f"{ORACLE}-noest" in ctrl
+    rows = _table_rows((report_dir / "report.md").read_text())
+    header = [c[0] for c in MAIN_COLUMNS]
+    for name, m in ctrl.items():
+        oracle = ctrl[f"{ORACLE}-noest" if name.endswith("-noest") else ORACLE]
+        assert m["rmse_excess_over_oracle_a"] == pytest.approx(m["rmse_i"] - oracle["rmse_i"],
+                                                               abs=1e-12)
+        for key in STEADY_KEYS:  # worst over the segments whose references are reachable
+            want = max(m["segments"][s["name"]][key] for s in segs if s["reachable"])
+            assert m[key] == want, (name, key)
+        for col, key, fmt in (("excess over oracle [A]", "rmse_excess_over_oracle_a", ".3f"),
+                              ("steady p-p [A]", "ss_p2p_a", ".1f"),
+                              ("steady offset [A]", "ss_offset_a", ".1f")):
+            assert rows[name][header.index(col)] == format_value(m[key], 1.0, fmt)
+    assert ctrl[ORACLE]["rmse_excess_over_oracle_a"] == 0.0
+    # The low-speed steady state, recomputed from the saved arrays: second half of each hold.
+    res = ClosedLoopResult.load(report_dir / "results" / "pi")
+    low = segs[0]
+    k0, k1 = (int(round(low[t] / res.settings.ts)) for t in ("t0", "t1"))
+    p2p = []
+    for idx in np.array_split(np.arange(k0, k1), len(low["references_A"])):
+        tail = idx[len(idx) - len(idx) // 2:]
+        p2p.append(np.ptp(res.i_true[tail] - res.i_ref[tail], axis=0).max())
+    assert ctrl["pi"]["segments"][low["name"]]["ss_p2p_a"] == pytest.approx(max(p2p))
 
 
 @pytest.mark.slow
