@@ -145,21 +145,29 @@ class NMPC(MPCBase):
         Radius of the voltage circle (V), ``U_dc / sqrt(3)``.
     i_max
         Current limit (A), enforced softly.
+    card
+        The model card with ``certificate`` and ``model_error_bound``, needed by
+        ``current_tightening`` (default: ``model.card``; :func:`icndm_mpc.tube.attach_card`).
 
     Notes
     -----
     The NLP and its solver are built once here; each step only passes parameters
-    ``p = [x0, u_prev, w, ref, d]`` and the shifted previous primal/dual solution.
+    ``p = [x0, u_prev, w, ref, d]``, the bounds and the shifted previous primal/dual solution.
+    This sample's voltage-circle radius (``SampleContext.u_max``) and the tightened current
+    limits (``current_tightening``) are bounds of the circle and current rows (scaled
+    ``|u_k|^2 <= (u_now / u_max)^2``, ``|x_k|^2 - s_k <= ((i_max - c_k) / i_max)^2``): NLP
+    arguments, not a rebuild.
     """
 
     name = "nmpc"
 
     def __init__(
-        self, model: Any, settings: NMPCSettings, u_max: float, i_max: float
+        self, model: Any, settings: NMPCSettings, u_max: float, i_max: float,
+        card: Mapping[str, Any] | None = None,
     ) -> None:
         if not isinstance(settings, NMPCSettings):
             raise ConfigError(f"settings: expected NMPCSettings, got {type(settings).__name__}")
-        super().__init__(model, settings, u_max, i_max)
+        super().__init__(model, settings, u_max, i_max, card)
         self.ocp = TrackingOCP.from_settings(settings, self.nx, self.nu, self.ne,
                                              self.u_max, self.i_max)
         self._build()
@@ -178,6 +186,9 @@ class NMPC(MPCBase):
                        ca.vec(ocp.current_limit(X, S)))
         nlp = {"x": wv, "p": p, "f": cost, "g": g}
         self._lbx, self._ubx, self._lbg, self._ubg = ocp.nlp_bounds()
+        if self.tube is not None:
+            self._ubg = self._ubg.copy()
+            self._ubg[nx * N + N :] = self.tube.scaled_sq
         s = self.settings
         opts = nlpsol_options(s)
         try:
@@ -218,6 +229,17 @@ class NMPC(MPCBase):
             return np.concatenate([U, X, np.zeros(N)])
         return self._shift_blocks(self._w0, self.ocp.variable_blocks())
 
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(lbx, ubx, ubg)`` of this sample: the circle of radius ``_u_now``."""
+        scale = self._u_now / self.u_max
+        if scale == 1.0:
+            return self._lbx, self._ubx, self._ubg
+        nU, N, nx = self.ocp.n_u, self.N, self.nx
+        lbx, ubx, ubg = self._lbx.copy(), self._ubx.copy(), self._ubg.copy()
+        lbx[:nU], ubx[:nU] = -scale, scale
+        ubg[nx * N : nx * N + N] = scale**2
+        return lbx, ubx, ubg
+
     @staticmethod
     def _shift_blocks(v: np.ndarray, sizes: list[tuple[int, int]]) -> np.ndarray:
         """Shift each (N, k) block of ``v`` one step forward (repeat the last entry)."""
@@ -233,13 +255,14 @@ class NMPC(MPCBase):
     ) -> tuple[np.ndarray | None, int, dict[str, Any]]:
         N, nx = self.N, self.nx
         p = np.concatenate([x0, u_prev, w, ref, d])
+        lbx, ubx, ubg = self._bounds()
         args: dict[str, Any] = {
             "x0": self._initial_guess(x0, u_prev),
             "p": p,
-            "lbx": self._lbx,
-            "ubx": self._ubx,
+            "lbx": lbx,
+            "ubx": ubx,
             "lbg": self._lbg,
-            "ubg": self._ubg,
+            "ubg": ubg,
         }
         if self._lam_x0 is not None:
             args["lam_x0"] = self._shift_blocks(self._lam_x0, self.ocp.variable_blocks())

@@ -2,22 +2,26 @@
 
 :class:`MPCSettings` holds the keys of the tracking problem (read by
 :class:`~icndm_mpc.control.ocp.TrackingOCP`) and of the controller around it (disturbance
-estimator, fallback). :class:`MPCBase` runs one sample: checks, delay compensation,
-disturbance estimate, the subclass's optimisation, and the fallback when it fails.
+estimator, fallback, implausible measurements, current tightening). :class:`MPCBase` runs one
+sample: checks, the sample's context (measured voltage limit, applied voltage), the
+plausibility screen of the measurement (:mod:`icndm_mpc.control.plausibility`), delay
+compensation, disturbance estimate, the subclass's optimisation, and the fallback when it fails.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from icndm_mpc._validate import as_array, check_bool, check_int, positive
-from icndm_mpc.control.base import Action, Controller
+from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
+from icndm_mpc.control.plausibility import PlausibilityCheck, per_volt_reach
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
 __all__ = ["MPCSettings", "MPCBase", "check_weights"]
@@ -70,6 +74,15 @@ def _validate_common(s: Any) -> None:
     if a > 1.0:
         raise ConfigError(f"disturbance_gain: expected a value in (0, 1], got {a!r}")
     check_int(s.max_failures, "max_failures", 1)
+    check_bool(s.plausibility_check, "plausibility_check")
+    if positive(s.plausibility_factor, "plausibility_factor") < 1.0:
+        raise ConfigError(
+            f"plausibility_factor: expected a value >= 1, got {s.plausibility_factor!r}"
+        )
+    positive(s.plausibility_margin, "plausibility_margin", allow_zero=True)
+    positive(s.sensor_range, "sensor_range", allow_zero=True)
+    check_int(s.max_implausible, "max_implausible", 1)
+    check_bool(s.current_tightening, "current_tightening")
     # Store tuples (from_mapping already converts lists; direct construction may pass lists).
     object.__setattr__(s, "current_weights", q)
     object.__setattr__(s, "move_weights", r)
@@ -82,6 +95,10 @@ class MPCSettings:
 
     Weights act on quantities scaled by the limits: current error ``(i - i*) / i_max`` per axis,
     input moves ``(v_k - v_{k-1}) / u_max`` per axis, slack ``s = |i|^2 / i_max^2 - 1``.
+    ``plausibility_*``, ``sensor_range`` and ``max_implausible``: the screen of implausible
+    measurements (:mod:`icndm_mpc.control.plausibility`; margin and range per unit of
+    ``i_max``, range 0: none); ``current_tightening``: the certified tube
+    (:mod:`icndm_mpc.tube`).
     """
 
     horizon: int = 10
@@ -96,6 +113,12 @@ class MPCSettings:
     disturbance_estimator: bool = True
     disturbance_gain: float = 0.2
     max_failures: int = 5
+    plausibility_check: bool = True
+    plausibility_factor: float = 2.0
+    plausibility_margin: float = 0.1
+    sensor_range: float = 0.0
+    max_implausible: int = 5
+    current_tightening: bool = False
 
     def __post_init__(self) -> None:
         _validate_common(self)
@@ -106,17 +129,32 @@ class MPCBase(Controller):
 
     Subclasses implement :meth:`_solve` (one optimisation from a given initial state) and may
     override :meth:`_predict` (the model's one-step prediction, without the disturbance).
+    During :meth:`_solve` the attribute ``_u_now`` holds this sample's voltage-circle radius
+    and ``tube`` (``None`` unless ``current_tightening``) the tightened current limits.
 
     Fallback: when :meth:`_solve` fails or returns non-finite values, the controller applies the
     next input of the previous plan (shifted once per failed step; the last command once the plan
     is used up, i.e. zero voltage change) and flags the step ``"fallback"``. The
     ``max_failures``-th failure in a row raises :class:`SolverError`. Tests and the fault
     campaign inject failures with :func:`icndm_mpc.control.inject.fail_next_solves`.
+
+    Implausible measurements (``plausibility_check``, :mod:`icndm_mpc.control.plausibility`)
+    are replaced by the controller's own one-step prediction and do not reach the disturbance
+    estimator; ``Action.info["implausible"]`` flags them, ``info["implausible_total"]`` counts
+    them since :meth:`reset`, the ``max_implausible``-th in a row raises :class:`SolverError`.
+
+    Attributes
+    ----------
+    ts
+        Sample time the controller assumes (s).
+    delay_steps
+        Computation delay it compensates: 1 with ``delay_compensation``, else 0.
     """
 
     name = "mpc"
 
-    def __init__(self, model: Any, settings: Any, u_max: float, i_max: float) -> None:
+    def __init__(self, model: Any, settings: Any, u_max: float, i_max: float,
+                 card: Mapping[str, Any] | None = None) -> None:
         for attr in ("n_states", "n_inputs", "n_exogenous", "discrete"):
             if not hasattr(model, attr):
                 raise ConfigError(
@@ -126,6 +164,8 @@ class MPCBase(Controller):
         self.settings = settings
         self.u_max = positive(u_max, "u_max")
         self.i_max = positive(i_max, "i_max")
+        self.ts = float(settings.ts)
+        self.delay_steps = 1 if settings.delay_compensation else 0
         self.nx = int(model.n_states)
         self.ne = int(model.n_exogenous)
         self.nu = int(model.n_inputs) - self.ne
@@ -149,7 +189,25 @@ class MPCBase(Controller):
         self.estimator = DisturbanceEstimator(
             self.nx, settings.disturbance_gain, settings.disturbance_estimator
         )
+        self.plausibility = self._plausibility_check(settings)
+        self.tube = None
+        if settings.current_tightening:
+            from icndm_mpc.tube import current_tube
+
+            card = getattr(model, "card", None) if card is None else card
+            self.tube = current_tube(card, self.N, self.ts, self.i_max,
+                                     settings.delay_compensation)
+        self._u_now = self.u_max
         self.reset()
+
+    def _plausibility_check(self, s: Any) -> PlausibilityCheck | None:
+        """The implausibility test of the settings (``None`` when off)."""
+        if not s.plausibility_check:
+            return None
+        reach = per_volt_reach(self.F, self.nx, self.nu, self.ne, self.u_max, self.i_max)
+        rng = s.sensor_range * self.i_max if s.sensor_range > 0 else math.inf
+        return PlausibilityCheck(reach, float(s.plausibility_factor),
+                                 float(s.plausibility_margin) * self.i_max, rng)
 
     # ----------------------------------------------------------------- state
     def reset(self) -> None:
@@ -157,12 +215,14 @@ class MPCBase(Controller):
         self.estimator.reset()
         self._u_last = np.zeros(self.nu)  # command issued at the previous sample
         self._u_applied = np.zeros(self.nu)  # input the plant applies on [t_k, t_k+1)
-        self._y_prev: np.ndarray | None = None
+        self._y_prev: np.ndarray | None = None  # state accepted at the last sample
         self._pred_next = np.zeros(self.nx)  # F(y_k, [u applied on [t_k, t_k+1), w_k])
         self._w_prev: np.ndarray | None = None
         self._plan: np.ndarray | None = None  # (N, nu) physical inputs of the last solve
         self._plan_pos = 0  # index of the plan entry applied last
         self._failures = 0
+        self._implausible_run = 0  # implausible measurements in a row
+        self._implausible_total = 0
         self._reset_solver()
 
     # ----------------------------------------------------------- subclasses
@@ -181,9 +241,10 @@ class MPCBase(Controller):
 
     # ------------------------------------------------------------------ step
     def step(
-        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray
+        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
+        context: SampleContext | None = None,
     ) -> Action:
-        """One sample: estimate, predict the delay, optimise, fall back if needed.
+        """One sample: screen, estimate, predict the delay, optimise, fall back if needed.
 
         Parameters
         ----------
@@ -193,39 +254,45 @@ class MPCBase(Controller):
             Current reference (A), shape (n_states,), finite.
         exogenous
             Measured speed ``[omega_e]`` (rad/s), shape (n_exogenous,), finite.
+        context
+            This sample's voltage-circle radius ``u_max`` (the constraint and the final
+            projection use it; ``None``: the nominal one) and the voltage ``applied`` on the
+            last sample (the estimator and the screen use it; ``None``: the commands as issued).
 
         Returns
         -------
         Action
-            ``u`` the voltage command (V), inside the circle ``|u| <= u_max``.
+            ``u`` the voltage command (V), inside this sample's circle.
 
         Raises
         ------
-        ShapeError, NonFiniteError
-            On a wrongly shaped or non-finite argument.
+        ShapeError, NonFiniteError, ConfigError
+            On a wrongly shaped or non-finite argument or context.
         SolverError
-            On the ``max_failures``-th failed solve in a row.
+            On the ``max_failures``-th failed solve or the ``max_implausible``-th implausible
+            measurement in a row.
         """
         t0 = time.perf_counter()
         y = _vec(measurement, "measurement", self.nx)
         ref = _vec(reference, "reference", self.nx)
         w = _vec(exogenous, "exogenous", self.ne)
+        applied = self._read_context(context)
         s = self.settings
         est = self.estimator
-        need_dist = est.enabled and self._y_prev is not None
+        # The model's prediction of this measurement (no disturbance): F(x_{k-1}, u_a, w_{k-1}).
+        p_y = self._prediction_of_measurement(applied)
+        y, flagged = self._screen(y, p_y, applied)
+        if est.enabled and p_y is not None and not flagged:
+            est.update(y, p_y)
+        d = est.value
         if s.delay_compensation:
             # With a one-step computation delay the command computed now acts from t_{k+1}:
             # start the horizon at the prediction of x_{k+1}; the plant applies u_last on
-            # [t_k, t_{k+1}). The same prediction is the estimator's at the next sample.
-            if need_dist:
-                est.update(y, self._pred_next)
-            pred_now = self._predict(y, self._u_last, w)
-            d = est.value
+            # [t_k, t_{k+1}) (within this sample's circle).
+            u_act = self._in_circle(self._u_last.copy())
+            pred_now = self._predict(y, u_act, w)
             x0 = pred_now + d
         else:
-            if need_dist:
-                est.update(y, self._predict(self._y_prev, self._u_applied, self._w_prev))
-            d = est.value
             x0 = y
         plan, iters, info = self._solve(x0, self._u_last, w, ref, d)
         if plan is not None and not np.isfinite(plan).all():
@@ -233,11 +300,72 @@ class MPCBase(Controller):
         u, status = self._apply(plan, info)
         if s.delay_compensation:
             self._pred_next = pred_now
-        self._u_applied = self._u_last if s.delay_compensation else u
+            self._u_applied = u_act
+        else:
+            self._u_applied = u
         self._u_last = u
         self._y_prev, self._w_prev = y, w
-        info = {**info, "disturbance": d, "x0": x0}
+        info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
+                "implausible_total": self._implausible_total}
         return Action(u.copy(), status, int(iters), time.perf_counter() - t0, info)
+
+    def _read_context(self, context: SampleContext | None) -> np.ndarray | None:
+        """Set this sample's circle radius ``_u_now``; return the applied voltage or ``None``."""
+        if context is None:
+            self._u_now = self.u_max
+            return None
+        if not isinstance(context, SampleContext):
+            raise ConfigError(
+                f"context: expected a SampleContext or None, got {type(context).__name__}"
+            )
+        self._u_now = (self.u_max if context.u_max is None
+                       else positive(context.u_max, "context.u_max"))
+        if context.applied is None:
+            return None
+        return _vec(context.applied, "context.applied", self.nu)
+
+    def _prediction_of_measurement(self, applied: np.ndarray | None) -> np.ndarray | None:
+        """``F(x_{k-1}, u_a, w_{k-1})`` with ``u_a`` the applied voltage (reported or assumed)."""
+        if self._y_prev is None:
+            return None
+        if applied is not None:
+            return self._predict(self._y_prev, applied, self._w_prev)
+        if self.settings.delay_compensation:
+            return self._pred_next  # computed at the last sample with the same inputs
+        if not (self.estimator.enabled or self.plausibility is not None):
+            return None
+        return self._predict(self._y_prev, self._u_applied, self._w_prev)
+
+    def _screen(self, y: np.ndarray, p_y: np.ndarray | None,
+                applied: np.ndarray | None) -> tuple[np.ndarray, bool]:
+        """The state to use for this sample and whether ``y`` was implausible."""
+        chk = self.plausibility
+        if chk is None:
+            return y, False
+        predicted = None if p_y is None else p_y + self.estimator.value
+        u_a = self._u_applied if applied is None else applied
+        if not chk.implausible(y, predicted, self._u_now, u_a):
+            self._implausible_run = 0
+            return y, False
+        self._implausible_run += 1
+        self._implausible_total += 1
+        limit = self.settings.max_implausible
+        if self._implausible_run >= limit:
+            raise SolverError(
+                f"{self.name}: expected at most {limit - 1} implausible measurements in a "
+                f"row, got {self._implausible_run} (last: {y.tolist()} A, "
+                f"{'no prediction' if predicted is None else f'predicted {predicted.tolist()} A'})"
+            )
+        if predicted is None:  # first sample out of the sensor range: nothing to predict from
+            return np.zeros(self.nx), True
+        return predicted, True
+
+    def _in_circle(self, u: np.ndarray) -> np.ndarray:
+        """``u`` scaled onto this sample's circle if outside it (in place)."""
+        norm = math.sqrt(float(u @ u))
+        if norm > self._u_now:
+            u *= self._u_now / norm
+        return u
 
     def _apply(self, plan: np.ndarray | None, info: dict[str, Any]) -> tuple[np.ndarray, str]:
         """The command of this sample: the new plan's first input, or the fallback."""
@@ -260,8 +388,5 @@ class MPCBase(Controller):
             self._plan, self._plan_pos = plan, 0
             u = plan[0].copy()
             status = "ok"
-        # Guard against solver tolerance: never command outside the circle.
-        norm = math.sqrt(float(u @ u))
-        if norm > self.u_max:
-            u *= self.u_max / norm
-        return u, status
+        # Guard against solver tolerance: never command outside this sample's circle.
+        return self._in_circle(u), status

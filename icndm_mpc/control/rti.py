@@ -24,12 +24,18 @@ With ``sqp_iterations > 0`` the model is relinearised around the new solution an
 solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
 polygon in place of the circle. ADMM meets the polygon only to its tolerance, so the applied
 command is projected onto the circle (the same guard as the NMPC's).
+
+This sample's circle radius (``SampleContext.u_max``) scales the polygon rows' bounds by
+``u_now / u_max`` and ``current_tightening`` lowers the current rows' upper bounds to
+``((i_max - c_k) / i_max)^2 + |xbar_k|^2`` (scaled): values of ``l`` and ``u`` only, the QP
+pattern, the generated C and the Ruiz scaling stay as built.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -112,6 +118,8 @@ class RTIController(MPCBase):
         Radius of the voltage circle (V); the polygon is inscribed in it.
     i_max
         Current limit (A), soft.
+    card
+        The model card for ``current_tightening`` (default: ``model.card``).
 
     Notes
     -----
@@ -127,11 +135,12 @@ class RTIController(MPCBase):
     osqp_fast_path: bool = True
 
     def __init__(
-        self, model: Any, settings: RTISettings, u_max: float, i_max: float
+        self, model: Any, settings: RTISettings, u_max: float, i_max: float,
+        card: Mapping[str, Any] | None = None,
     ) -> None:
         if not isinstance(settings, RTISettings):
             raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
-        super().__init__(model, settings, u_max, i_max)
+        super().__init__(model, settings, u_max, i_max, card)
         if self.nu != 2:
             raise ShapeError(
                 f"model: the voltage polygon needs 2 manipulated inputs, got {self.nu}"
@@ -155,6 +164,7 @@ class RTIController(MPCBase):
         P, q0, Qr, Qu = ocp.quadratic_cost()  # OSQP: 0.5 z'Pz + q'z on scaled z = [U, X, S]
         pat = rti_qp.constraint_pattern(ocp, s.polygon_sides)
         self._row_cur = ocp.n_x + pat.n_facets * N
+        self._rows_poly = slice(ocp.n_x, self._row_cur)
         self.n_con = pat.n_rows
         lay = rti_qp.csc_layout(pat, ocp.n_z)
         self.lin = make_linearization(s.linearization, s.codegen_dir)
@@ -162,6 +172,10 @@ class RTIController(MPCBase):
         raw = rti_qp.assembly_function(ocp, pat, lay, fj, K, int(self.model.n_inputs),
                                        (q0, Qr, Qu))
         Dz, Ec, cost, sA = self._scaling(P, raw, lay)
+        # current_tightening: the scaled upper bounds of the current rows drop by E (1 - t_k^2)
+        rows_cur = slice(self._row_cur, self._row_cur + N)
+        self._cur_shift = (None if self.tube is None else
+                           (rows_cur, Ec[rows_cur] * (1.0 - self.tube.scaled_sq)))
         phys = rti_qp.scaled_qp_function(ocp, pat, raw, (Dz, Ec, cost), sA)
         qpd = rti_qp.qpdata_function(ocp, pat, phys, Dz, Ec)
         self.lin.setup(qpd, self.F)
@@ -255,7 +269,19 @@ class RTIController(MPCBase):
         solution ``z_prev``, ``y_prev`` one step; 2: an extra SQP iteration, linearise at
         ``z_prev`` as it is.
         """
-        return self.lin.qp_data(x0, z_prev, y_prev, w, d, ref, u_prev, mode)
+        out = self.lin.qp_data(x0, z_prev, y_prev, w, d, ref, u_prev, mode)
+        scale = self._u_now / self.u_max
+        if scale != 1.0 or self._cur_shift is not None:
+            ax, lo, up, *rest = out
+            lo, up = lo.copy(), up.copy()
+            if scale != 1.0:
+                lo[self._rows_poly] *= scale
+                up[self._rows_poly] *= scale
+            if self._cur_shift is not None:
+                rows, shift = self._cur_shift
+                up[rows] -= shift
+            out = (ax, lo, up, *rest)
+        return out
 
     def _qp_solve(
         self, ax: np.ndarray, lo: np.ndarray, up: np.ndarray, q: np.ndarray | None,
