@@ -342,7 +342,10 @@ def summarize(
         ``overshoot_iq_pct`` (largest over the detected steps), ``settling_time_id_s``,
         ``settling_time_iq_s`` (longest over the steps that settle, 2 % band), ``steps_id``,
         ``steps_iq``, ``unsettled_id``, ``unsettled_iq`` (counts), ``voltage_violations``
-        (commanded voltages outside the circle), ``current_violations`` (true currents above
+        (commanded voltages outside the circle: ``u_max`` when given, else the circle the plant
+        had at each sample, ``result.u_limit``), ``clipped_samples`` (samples in which the
+        plant's inverter clipped the voltage that acted), ``current_violations`` (true currents
+        above
         ``i_max``), ``max_voltage_v``, ``max_current_a``, ``step_time_median_s``,
         ``step_time_p90_s``, ``step_time_p99_s``, ``step_time_max_s``, ``fallbacks``,
         ``failed_steps``, ``iterations_mean``, ``n_steps``, ``duration_s``, ``error``.
@@ -355,6 +358,9 @@ def summarize(
             f"summarize: expected a ClosedLoopResult, got {type(result).__name__} "
             f"(missing {missing})"
         )
+    # the circle the plant had at each sample (its measured DC link), unless u_max is given
+    u_limit = getattr(result, "u_limit", None)
+    per_sample = u_max is None and u_limit is not None
     u_max = float(result.u_max if u_max is None else u_max)
     i_max = float(result.i_max if i_max is None else i_max)
     n = int(result.n_steps)
@@ -368,7 +374,13 @@ def summarize(
     else:
         out["rmse_id"] = out["rmse_iq"] = out["rmse_i"] = None
     out.update(_step_summary(result, n, ts, band))
-    out["voltage_violations"] = limit_violations(result.v_cmd, u_max, tol) if n else 0
+    if per_sample and n:
+        out["voltage_violations"] = int(np.count_nonzero(
+            np.linalg.norm(result.v_cmd, axis=1) > np.asarray(u_limit)[:n] + tol))
+    else:
+        out["voltage_violations"] = limit_violations(result.v_cmd, u_max, tol) if n else 0
+    clipped = getattr(result, "clipped", None)
+    out["clipped_samples"] = int(np.count_nonzero(clipped)) if clipped is not None else None
     out["current_violations"] = current_violations(result.i_true, i_max, tol)
     out["max_voltage_v"] = float(np.max(np.linalg.norm(result.v_cmd, axis=1))) if n else None
     out["max_current_a"] = float(np.max(np.linalg.norm(result.i_true, axis=1)))

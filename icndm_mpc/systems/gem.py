@@ -106,7 +106,8 @@ def _require_gem() -> Any:
 
 
 class GEMPlant:
-    """GEM's ``Cont-CC-PMSM-v0`` behind the :func:`~icndm_mpc.sim.closed_loop` plant interface.
+    """GEM's ``Cont-CC-PMSM-v0`` as a :class:`icndm_mpc.plant.Plant` of
+    :func:`~icndm_mpc.sim.closed_loop` (constant supply: ``u_dc_measured`` is ``u_dc``).
 
     Parameters
     ----------
@@ -233,6 +234,16 @@ class GEMPlant:
         return self._v_applied.copy()
 
     @property
+    def u_dc_measured(self) -> float:
+        """DC-link voltage in V at the current sample instant (GEM's constant supply)."""
+        return self._u_dc
+
+    @property
+    def clipped(self) -> bool:
+        """Whether the voltage circle cut the voltage that acted during the last sample."""
+        return self._clipped
+
+    @property
     def observation(self) -> np.ndarray:
         """GEM's last (normalised) state observation, all 14 states."""
         return self._obs.copy()
@@ -254,8 +265,11 @@ class GEMPlant:
         y[self._ode["epsilon"]] = 0.0
         self._solver.set_initial_value(y, self._solver.t)
         self._i = i0.copy()
-        self._pending = project_to_circle(as_array(v0, "v0", (2,)), self.u_max)
+        v0 = as_array(v0, "v0", (2,))
+        self._pending = project_to_circle(v0, self.u_max)
+        self._pending_clipped = bool(np.hypot(*v0) > self.u_max)
         self._v_applied = np.zeros(2)
+        self._clipped = False
         self._rng = np.random.default_rng(seed)
         self.k = 0
         return self._measure()
@@ -287,13 +301,16 @@ class GEMPlant:
         SolverError
             If GEM's ODE solver stops short of the sample's end or returns non-finite currents.
         """
-        v = project_to_circle(as_array(v_cmd, "v_cmd", (2,)), self.u_max)
+        v_in = as_array(v_cmd, "v_cmd", (2,))
+        clipped = bool(np.hypot(*v_in) > self.u_max)
+        v = project_to_circle(v_in, self.u_max)
         w = float(as_array(omega_e, "omega_e", ()))
         if abs(w) > self.params.omega_e_max * (1 + 1e-9):
             raise ConfigError(f"omega_e: expected |omega_e| <= {self.params.omega_e_max:.6g} "
                               f"rad/s (GEM's speed limit), got {w:.6g}")
         if self.delay_steps:
             v, self._pending = self._pending, v
+            clipped, self._pending_clipped = self._pending_clipped, clipped
         y = np.array(self._solver.y, dtype=float)
         t_start = float(self._solver.t)
         w_mech = w / self._pole_pairs
@@ -314,6 +331,7 @@ class GEMPlant:
         self._obs = np.asarray(obs, dtype=float)
         self._i = i
         self._v_applied = state[[self._idx["u_sd"], self._idx["u_sq"]]]
+        self._clipped = clipped
         self.k += 1
         return self._measure()
 
