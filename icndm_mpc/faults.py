@@ -6,10 +6,12 @@ PLANT only: the controllers are built once from the nominal motor parameters
 faults are listed in :data:`FAULTS` (``scenarios/pmsm_faults.py`` is the command line and the
 report).
 
-``voltage_violations`` counts commanded voltages outside the PLANT's actual circle
-(``U_dc,plant / sqrt(3)``, tolerance 1e-6 V); under ``udc-20`` the controllers' own circle is
-larger, so their commands are counted against the limit the inverter really has (the count
-against the controllers' own limit is ``voltage_violations_own_limit``).
+The plant reports its DC-link voltage every sample and the closed loop hands the circle
+``U_dc(k) / sqrt(3)`` to the controllers (``SampleContext.u_max``). ``voltage_violations`` counts
+commanded voltages outside the circle the PLANT had at that sample (tolerance 1e-6 V);
+``clipped_samples`` the samples in which the inverter cut the voltage that acted (under
+``udc-20`` a command given just before the sag acts after it); ``voltage_violations_own_limit``
+counts the commands outside the controllers' nominal circle.
 
 ``recovered``: for every reference segment whose references are reachable in steady state on
 the faulted plant, the mean of ``|i_true - i_ref|`` (A, vector norm, true currents) over the last
@@ -29,12 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc.control.base import Action, Controller
+from icndm_mpc._validate import positive
+from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.inject import can_inject, fail_next_solves
 from icndm_mpc.controllers import CONTROLLERS, build_controller, model_identity
 from icndm_mpc.errors import ConfigError, DataFileError, IcndmError
-from icndm_mpc.metrics import limit_violations, summarize
-from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
+from icndm_mpc.fault_outcome import RECOVERY_BAND_A, evaluate_run, failure_reasons
+from icndm_mpc.plant import default_drive
+from icndm_mpc.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth, steady_state_voltage
 
 __all__ = [
@@ -43,6 +47,7 @@ __all__ = [
     "FAULTS",
     "RECOVERY_BAND_A",
     "SPEED_RPM",
+    "SPIKE_CURRENT",
     "FailureBurst",
     "Fault",
     "evaluate_run",
@@ -53,13 +58,13 @@ __all__ = [
     "run_campaign",
 ]
 
-#: Tracking band of the recovery check in A (2.5 % of the 400 A current limit).
-RECOVERY_BAND_A = 10.0
 DEFAULT_DURATION = 0.05
 SPEED_RPM = 1500.0
 #: Reference segments (i_d*, i_q*) in A, equal length; all reachable at 1500 rpm even with
 #: U_dc -20 % (checked per run on the faulted plant and recorded).
 CURRENTS = ((0.0, 100.0), (-40.0, 200.0), (-40.0, -120.0), (0.0, 150.0))
+#: The reference of the spike fault (A), held for the whole run.
+SPIKE_CURRENT = (-40.0, 150.0)
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,19 @@ class Fault:
         Number of forced-failure bursts for the MPCs (spread over the run).
     burst_length
         Consecutive forced failures per burst.
+    u_dc_sag
+        DC-link voltage after the sag as a fraction of the nominal ``u_dc`` (1: no sag); the
+        plant's DC-link schedule (:meth:`PMSMPlant.set_u_dc`) steps to it at ``sag_at_s``.
+    sag_at_s
+        Time of the sag in s.
+    spike_A
+        Amplitude (A) of single-sample spikes added to the measured current (0: none), one
+        every ``spike_period_s`` (the first at ``spike_period_s``), turning by 90 degrees from
+        spike to spike (+d, +q, -d, -q, ...).
+    spike_period_s
+        Time between spikes in s.
+    currents
+        Reference segments (A) of this fault (``None``: :data:`CURRENTS`).
     """
 
     name: str
@@ -97,6 +115,11 @@ class Fault:
     speed_events: bool = False
     bursts: int = 0
     burst_length: int = 3
+    u_dc_sag: float = 1.0
+    sag_at_s: float = 0.0
+    spike_A: float = 0.0
+    spike_period_s: float = 5e-3
+    currents: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         names = {f.name for f in dataclasses.fields(PMSMParams)}
@@ -112,11 +135,35 @@ class Fault:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"Fault {self.name}: {key}: expected an integer >= 0, got {v!r}")
+        for key, zero_ok in (("u_dc_sag", False), ("sag_at_s", True), ("spike_A", True),
+                             ("spike_period_s", False)):
+            positive(getattr(self, key), f"Fault {self.name}: {key}", allow_zero=zero_ok)
 
     def plant_params(self, base: PMSMParams) -> PMSMParams:
         """The faulted plant's parameters."""
         return dataclasses.replace(
             base, **{k: getattr(base, k) * v for k, v in self.scale.items()})
+
+    def u_dc_schedule(self, params: PMSMParams, ts: float) -> Any:
+        """The plant's DC-link voltage ``k -> V`` (``None`` without a sag)."""
+        if self.u_dc_sag == 1.0:
+            return None
+        k_sag, low, nominal = int(round(self.sag_at_s / ts)), self.u_dc_sag * params.u_dc, \
+            params.u_dc
+        return lambda k: nominal if k < k_sag else low
+
+    def spike_fault(self, ts: float) -> Any:
+        """The sensor fault ``(k, y) -> y`` of the spikes (``None`` without spikes)."""
+        if not self.spike_A:
+            return None
+        period, amp = max(1, int(round(self.spike_period_s / ts))), float(self.spike_A)
+        turns = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
+
+        def spike(k: int, y: np.ndarray) -> np.ndarray:
+            if k == 0 or k % period:
+                return y
+            return y + amp * np.asarray(turns[(k // period - 1) % 4])
+        return spike
 
 
 _INDUCTANCES = ("l_d", "l_q", "l_d_inf", "l_q_inf", "l_cross")
@@ -134,10 +181,12 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
     Fault("delay+1", "one extra sample of delay (2 in all; controllers assume 1)", extra_delay=1),
     Fault("speed", "speed steps 1500 -> 3000 rpm, reversal 3000 -> -1500 rpm in 2 ms, "
           "step -1500 -> -500 rpm", speed_events=True),
-    Fault("udc-20", "DC-link voltage -20 % (plant circle 138.6 V; controllers assume 173.2 V)",
-          scale={"u_dc": 0.8}),
+    Fault("udc-20", "DC-link voltage sags -20 % at 5 ms (plant circle 173.2 -> 138.6 V; the "
+          "drive measures it every sample)", u_dc_sag=0.8, sag_at_s=5e-3),
     Fault("solver-burst", "MPC solver forced to fail 3 steps in a row, 3 times (PI: no solver)",
           bursts=3, burst_length=3),
+    Fault("spike", "1500 A single-sample spikes on the measured current every 5 ms (+d, +q, -d, "
+          "-q, ...), reference (-40, 150) A held", spike_A=1500.0, currents=(SPIKE_CURRENT,)),
 )}
 
 
@@ -158,54 +207,80 @@ class FailureBurst(Controller):
         self.length = int(length)
         self._k = 0
 
+    @property
+    def ts(self) -> float:
+        """The wrapped controller's sample time."""
+        return self.inner.ts
+
+    @property
+    def delay_steps(self) -> int:
+        """The wrapped controller's delay."""
+        return self.inner.delay_steps
+
     def reset(self) -> None:
         self.inner.reset()
         self._k = 0
 
-    def step(self, measurement: np.ndarray, reference: np.ndarray,
-             exogenous: np.ndarray) -> Action:
+    def step(self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
+             context: SampleContext | None = None) -> Action:
         if self._k in self.starts and can_inject(self.inner):
             fail_next_solves(self.inner, self.length)
         self._k += 1
-        return self.inner.step(measurement, reference, exogenous)
+        if context is None:
+            return self.inner.step(measurement, reference, exogenous)
+        return self.inner.step(measurement, reference, exogenous, context)
 
 
 def faulted_plant(fault: Fault, params: PMSMParams, sim: SimSettings) -> tuple[Any, SimSettings]:
     """The faulted plant (``params``: :meth:`Fault.plant_params`) and the settings of its run.
 
-    An extra delay lengthens the plant's delay line (``delay_steps = sim.delay_steps +
-    extra_delay``); the controllers keep compensating ``sim.delay_steps``.
+    An extra delay lengthens the plant's delay line (``delay_steps`` = the drive's
+    (``sim.delay_steps``, else the motor file's) + ``extra_delay``) and allows the timing
+    mismatch: the controllers keep compensating the drive's delay. A sag sets the plant's
+    DC-link schedule, spikes its sensor fault.
     """
-    sim = dataclasses.replace(sim, noise_std=fault.noise_std, offset=fault.offset,
-                              delay_steps=sim.delay_steps + fault.extra_delay)
-    return build_plant(PMSMTruth(params), sim), sim
+    ts, delay = default_drive()
+    ts = ts if sim.ts is None else sim.ts
+    delay = delay if sim.delay_steps is None else sim.delay_steps
+    sim = dataclasses.replace(sim, ts=ts, noise_std=fault.noise_std, offset=fault.offset,
+                              delay_steps=delay + fault.extra_delay,
+                              allow_timing_mismatch=fault.extra_delay > 0)
+    plant = build_plant(PMSMTruth(params), sim)
+    plant.set_u_dc(fault.u_dc_schedule(params, ts))
+    plant.sensor_fault = fault.spike_fault(ts)
+    return plant, sim
 
 
 # --- profile -----------------------------------------------------------------------------------
 
 
-def fault_profile(duration: float, ts: float, speed_events: bool,
-                  params: PMSMParams) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+def fault_profile(duration: float, ts: float, speed_events: bool, params: PMSMParams,
+                  currents: Sequence[tuple[float, float]] = CURRENTS,
+                  u_dc: Any = None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """References (T, 2) in A, electrical speed (T,) in rad/s and the segment table.
 
-    Segments hold the references of :data:`CURRENTS` for equal parts of ``duration``; with
-    ``speed_events`` the speed steps/reverses in the middle of segments 2, 3 and 4. Each segment
-    records its largest steady-state voltage on ``params`` (the plant's) and whether it fits the
-    plant's circle.
+    Segments hold the references of ``currents`` (default :data:`CURRENTS`) for equal parts of
+    ``duration``; with ``speed_events`` (four segments) the speed steps/reverses in the middle
+    of segments 2, 3 and 4. Each segment records its largest steady-state voltage on ``params``
+    (the plant's) and whether it fits the plant's circle in every sample (``u_dc``: the plant's
+    DC-link schedule ``k -> V``, default ``params.u_dc``).
 
     Raises
     ------
     ConfigError
-        If the duration gives fewer than 40 samples per segment.
+        If the duration gives fewer than 40 samples per segment, or speed events are asked for
+        with other than four segments.
     """
     n = int(round(duration / ts))
-    if n < 40 * len(CURRENTS):
-        raise ConfigError(f"duration: expected at least {40 * len(CURRENTS) * ts:g} s "
+    if n < 40 * len(currents):
+        raise ConfigError(f"duration: expected at least {40 * len(currents) * ts:g} s "
                           f"(40 samples per segment), got {duration:g} s")
-    parts = np.array_split(np.arange(n), len(CURRENTS))
+    if speed_events and len(currents) != 4:
+        raise ConfigError(f"speed_events: expected 4 reference segments, got {len(currents)}")
+    parts = np.array_split(np.arange(n), len(currents))
     refs = np.empty((n, 2))
     rpm = np.full(n, SPEED_RPM)
-    for idx, ref in zip(parts, CURRENTS, strict=True):
+    for idx, ref in zip(parts, currents, strict=True):
         refs[idx] = ref
     if speed_events:
         mid = [int(p[len(p) // 2]) for p in parts]
@@ -216,105 +291,16 @@ def fault_profile(duration: float, ts: float, speed_events: bool,
         rpm[mid[3]:] = -500.0
     w = params.rpm_to_omega_e(rpm)
     v_ss = np.hypot(*steady_state_voltage(refs[:, 0], refs[:, 1], w, params))
+    u_lim = np.array([params.u_dc if u_dc is None else u_dc(k) for k in range(n)]) / np.sqrt(3.0)
     segments = []
-    for idx, ref in zip(parts, CURRENTS, strict=True):
+    for idx, ref in zip(parts, currents, strict=True):
         segments.append({
             "k0": int(idx[0]), "k1": int(idx[-1]) + 1, "t0": idx[0] * ts,
             "t1": (idx[-1] + 1) * ts, "references_A": list(ref),
             "max_steady_state_voltage_V": float(v_ss[idx].max()),
-            "reachable": bool(v_ss[idx].max() <= params.u_max),
+            "reachable": bool(np.all(v_ss[idx] <= u_lim[idx])),
         })
     return refs, w, segments
-
-
-# --- outcome -----------------------------------------------------------------------------------
-
-
-def _segment_outcomes(result: ClosedLoopResult, segments: Sequence[dict],
-                      band: float) -> list[dict[str, Any]]:
-    """Final error, recovery and share of saturated commands at the end of each segment."""
-    n = result.n_steps
-    err = np.linalg.norm(result.i_true[:n] - result.i_ref, axis=1)
-    v_norm = np.linalg.norm(result.v_applied, axis=1)
-    out = []
-    for s in segments:
-        k0, k1 = s["k0"], min(s["k1"], n)
-        if k1 - k0 < 10:  # run ended before this segment settled
-            out.append({"final_error_A": None, "recovered": False, "saturated_share": None,
-                        "reachable": s["reachable"]})
-            continue
-        w = max(10, int(round(0.2 * (k1 - k0))))
-        final = float(np.mean(err[k1 - w:k1]))
-        sat = float(np.mean(v_norm[k1 - w:k1] >= result.u_max * (1 - 1e-9)))
-        out.append({"final_error_A": final, "recovered": final <= band,
-                    "saturated_share": sat, "reachable": s["reachable"]})
-    return out
-
-
-def evaluate_run(result: ClosedLoopResult, segments: Sequence[dict], controller_u_max: float,
-                 band: float = RECOVERY_BAND_A) -> dict[str, Any]:
-    """The outcome of one faulted run (see the module docstring for ``recovered``).
-
-    Parameters
-    ----------
-    result
-        The run; its limits are the (faulted) plant's.
-    segments
-        Segment table of :func:`fault_profile` (``k0``, ``k1``, ``reachable``).
-    controller_u_max
-        The controllers' own voltage limit in V (for ``voltage_violations_own_limit``).
-    band
-        Recovery band in A.
-    """
-    m = summarize(result)  # limits: the result's own, i.e. the (faulted) plant's
-    n = result.n_steps
-    seg_out = _segment_outcomes(result, segments, band)
-    checked = [s for s in seg_out if s["reachable"]]
-    recovered = result.error is None and all(s["recovered"] for s in checked)
-    return {
-        "max_current_A": m["max_current_a"],
-        "voltage_violations": m["voltage_violations"],
-        "rmse_iq": m["rmse_iq"],
-        "recovered": bool(recovered),
-        "fallbacks": m["fallbacks"],
-        "rmse_id": m["rmse_id"],
-        "current_violations": m["current_violations"],
-        "voltage_violations_own_limit": (limit_violations(result.v_cmd, controller_u_max)
-                                         if n else 0),
-        "max_voltage_V": m["max_voltage_v"],
-        "plant_u_max_V": float(result.u_max),
-        "segments": seg_out,
-        "segments_recovered": f"{sum(s['recovered'] for s in checked)}/{len(checked)}",
-        "step_time_median_s": m["step_time_median_s"],
-        "step_time_p99_s": m["step_time_p99_s"],
-        "n_steps": n,
-        "error": result.error,
-    }
-
-
-def failure_reasons(out: dict[str, Any], fault: Fault, i_max: float) -> list[str]:
-    """Why a controller lost tracking or violated a limit, from the numbers of
-    :func:`evaluate_run` (empty when it did neither)."""
-    why = []
-    if out["error"]:
-        why.append(f"run ended by a solver error ({out['error']})")
-    if out["voltage_violations"]:
-        own = out["voltage_violations_own_limit"]
-        why.append(
-            f"{out['voltage_violations']} commands outside the plant's {out['plant_u_max_V']:.1f}"
-            f" V circle (the inverter clipped them); {own} outside the controller's own circle"
-            + (": it was not told of the sag" if fault.scale.get("u_dc") else ""))
-    if out["current_violations"]:
-        why.append(f"current above {i_max:g} A in {out['current_violations']} samples "
-                   f"(max {out['max_current_A']:.0f} A)")
-    if not out["recovered"] and not out["error"]:
-        for j, s in enumerate(out["segments"]):
-            if s["reachable"] and not s["recovered"]:
-                cause = ("the voltage limit binds" if (s["saturated_share"] or 0) > 0.5 else
-                         "still settling, offset or oscillating (voltage not at the limit)")
-                why.append(f"segment {j + 1}: final error {s['final_error_A']:.1f} A > "
-                           f"{RECOVERY_BAND_A:g} A band; {cause}")
-    return why
 
 
 # --- campaign ----------------------------------------------------------------------------------
@@ -353,15 +339,19 @@ def _build_all(controllers: Sequence[str], params: PMSMParams, skip_unbuildable:
 
 
 def _fault_info(fault: Fault, params: PMSMParams, starts: list[int],
-                segments: list[dict]) -> dict[str, Any]:
+                segments: list[dict], delay: int) -> dict[str, Any]:
     return {
         "description": fault.description,
         "plant_params": params.to_dict(),
         "noise_std_A": fault.noise_std,
         "offset_A": list(fault.offset),
-        "total_delay_steps": 1 + fault.extra_delay,
+        "total_delay_steps": delay + fault.extra_delay,
         "burst_starts": starts,
         "burst_length": fault.burst_length if fault.bursts else 0,
+        "u_dc_V": [params.u_dc, fault.u_dc_sag * params.u_dc],
+        "sag_at_s": fault.sag_at_s if fault.u_dc_sag != 1.0 else None,
+        "spike_A": fault.spike_A,
+        "spike_period_s": fault.spike_period_s if fault.spike_A else None,
         "segments": segments,
     }
 
@@ -375,7 +365,10 @@ def _campaign_config(duration: float, ts: float, seed: int, controllers: Sequenc
         "controller_params": base.to_dict(), "controller_u_max_V": base.u_max,
         "definitions": {
             "max_current_A": "max |i_true| over the run (A)",
-            "voltage_violations": "commanded voltages with |v| > the PLANT's u_max + 1e-6 V",
+            "voltage_violations": ("commanded voltages with |v| > the circle the PLANT had at "
+                                   "that sample (measured U_dc / sqrt(3)) + 1e-6 V"),
+            "clipped_samples": "samples in which the plant's inverter clipped the voltage that "
+                               "acted",
             "voltage_violations_own_limit": "the same against the controllers' (nominal) u_max",
             "rmse_iq": "RMSE of i_q,true - i_q* over the run (A)",
             "recovered": (f"at the end of every reachable reference segment (last 20 %, >= 10 "
@@ -407,7 +400,8 @@ def run_campaign(
     """
     _check_names(controllers, faults)
     base = PMSMParams()
-    sim0 = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False,
+    ts, delay = default_drive()  # the drive's (shipped motor file's) sample time and delay
+    sim0 = SimSettings(ts=ts, delay_steps=delay, seed=seed, stop_on_error=False,
                        progress=progress)
     built, skipped, models = _build_all(controllers, base, skip_unbuildable)
     out: dict[str, Any] = {"faults": {}, "fault_info": {}, "wall_time_s": {}, "skipped": skipped,
@@ -417,11 +411,13 @@ def run_campaign(
     for fname in faults:
         fault = FAULTS[fname]
         params = fault.plant_params(base)
-        refs, speed, segments = fault_profile(duration, sim0.ts, fault.speed_events, params)
+        refs, speed, segments = fault_profile(duration, ts, fault.speed_events, params,
+                                              fault.currents or CURRENTS,
+                                              fault.u_dc_schedule(params, ts))
         # Bursts 2 samples after the reference steps into segments 2, 3, ...: the fallback then
         # replays a plan made for the previous reference (harder than in steady state).
         starts = [segments[1 + j % (len(segments) - 1)]["k0"] + 2 for j in range(fault.bursts)]
-        out["fault_info"][fname] = _fault_info(fault, params, starts, segments)
+        out["fault_info"][fname] = _fault_info(fault, params, starts, segments, delay)
         out["faults"][fname] = {}
         for cname, ctrl in built.items():
             done += 1
@@ -437,14 +433,16 @@ def run_campaign(
             print(f"[{done}/{total}] {fname:12s} {cname:14s} rmse_iq "
                   f"{res_out['rmse_iq'] or float('nan'):7.2f} A  max|i| "
                   f"{res_out['max_current_A']:6.1f} A  Vviol {res_out['voltage_violations']:4d}"
+                  f"  clipped {res_out['clipped_samples']:4d}"
                   f"  fallbacks {res_out['fallbacks']:3d}  recovered {res_out['recovered']}"
                   f"  ({wall:.1f} s)", flush=True)
-    out["config"] = _campaign_config(duration, sim0.ts, seed, list(built), base)
+    out["config"] = _campaign_config(duration, ts, seed, list(built), base)
     return out
 
 
 def merge_campaigns(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
-    """``old`` with ``new``'s controllers replaced or added (same faults and duration).
+    """``old`` with ``new``'s controllers replaced or added (same duration and seed; faults
+    that ``old`` lacks are added with their ``fault_info``).
 
     Raises
     ------
@@ -455,18 +453,20 @@ def merge_campaigns(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
     """
     try:
         same = (old["config"]["duration_s"] == new["config"]["duration_s"]
-                and old["config"]["seed"] == new["config"]["seed"]
-                and set(new["faults"]) <= set(old["faults"]))
+                and old["config"]["seed"] == new["config"]["seed"])
+        old_faults = old["faults"]
     except (KeyError, TypeError) as exc:
         raise DataFileError(f"--merge: expected a fault-campaign metrics.json, got: {exc}") \
             from exc
     if not same:
-        raise ConfigError("--merge: expected the same duration, seed and faults as the existing "
+        raise ConfigError("--merge: expected the same duration and seed as the existing "
                           f"metrics.json (duration {old['config'].get('duration_s')} s, seed "
-                          f"{old['config'].get('seed')}, faults {list(old['faults'])})")
+                          f"{old['config'].get('seed')})")
     for fname, per in new["faults"].items():
-        old["faults"][fname].update(per)
+        old_faults.setdefault(fname, {}).update(per)
+        old["fault_info"][fname] = new["fault_info"][fname]
     old["wall_time_s"].update(new["wall_time_s"])
+    old["config"]["definitions"] = new["config"]["definitions"]
     old.setdefault("models", {}).update(new.get("models", {}))
     old["config"]["controllers"] = list(dict.fromkeys(
         [*old["config"]["controllers"], *new["config"]["controllers"]]))

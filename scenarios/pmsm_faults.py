@@ -16,23 +16,28 @@ Faults (``--faults``, default all):
 - ``offset``: current-sensor offset (5, 5) A;
 - ``delay+1``: one extra sample of transport delay (two in all, the controllers assume one);
 - ``speed``: speed steps and a reversal in the middle of the reference segments;
-- ``udc-20``: DC-link voltage -20 % (the plant's voltage circle shrinks to 138.6 V; the
-  controllers are not told and keep 173.2 V);
+- ``udc-20``: the DC-link voltage sags by 20 % at 5 ms (the plant's voltage circle shrinks from
+  173.2 V to 138.6 V); the drive measures it every sample and the closed loop hands the
+  circle to the controllers (``SampleContext.u_max``);
 - ``solver-burst``: every MPC is forced to fail 3 solves in a row (``fail_next_solves``), three
   times, 2 samples after the reference steps into segments 2, 3 and 4 (below ``max_failures``
-  = 5); the PI has no solver, its run equals ``none``.
+  = 5); the PI has no solver, its run equals ``none``;
+- ``spike``: single-sample spikes of 1500 A on the measured current every 5 ms (turning by
+  90 degrees from spike to spike), reference (-40, 150) A held at 1500 rpm.
 
 Outcome per controller (``reports/pmsm_faults/metrics.json``)::
 
     {"faults": {FAULT: {CONTROLLER: {"max_current_A", "voltage_violations", "rmse_iq",
                                      "recovered", "fallbacks", ...}}}}
 
-``voltage_violations`` and ``recovered`` are defined in :mod:`icndm_mpc.faults` (the fault
+``voltage_violations``, ``clipped_samples`` and ``recovered`` are defined in
+:mod:`icndm_mpc.faults` (the fault
 definitions, the runs and their outcome live there; this script is the command line and the
 report table).
 
 Usage: ``python scenarios/pmsm_faults.py [--controllers a,b] [--faults f,g] [--duration S]
-[--out DIR] [--seed S] [--quiet]``.
+[--out DIR] [--seed S] [--quiet] [--merge] [--render-only]``; ``--merge`` replaces the rows
+of the faults and controllers run in an existing ``OUT/metrics.json`` and keeps the others.
 """
 
 from __future__ import annotations
@@ -88,16 +93,18 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         f"{cfg['seed']}.",
         "",
         "Columns: **max |i|** the largest true current (limit "
-        f"{cfg['controller_params']['i_max']:g} A); **V viol.** commands outside the PLANT's "
-        "actual voltage circle (under `udc-20` that circle is 138.6 V while the controllers "
-        f"assume {cfg['controller_u_max_V']:.1f} V; the inverter clips such commands); **own** "
-        "the same against the controllers' circle; **RMSE i_q** over the run (A, true current); "
+        f"{cfg['controller_params']['i_max']:g} A); **V viol.** commands outside the voltage "
+        "circle the PLANT had at that sample (its measured DC link / sqrt(3); under `udc-20` "
+        f"138.6 V after the sag, {cfg['controller_u_max_V']:.1f} V nominal); **clipped** samples "
+        "in which the inverter clipped the voltage that acted (`-`: not recorded in that run); "
+        "**own** commands outside the controllers' nominal circle; **RMSE i_q** over the run "
+        "(A, true current); "
         f"**recovered**: {cfg['definitions']['recovered']}; **seg.** reachable segments "
         "recovered; **fallbacks** steps on the shifted previous plan.",
         "",
-        "| fault | controller | max \\|i\\| [A] | V viol. | own | RMSE i_q [A] | RMSE i_d [A] "
-        "| recovered | seg. | fallbacks |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| fault | controller | max \\|i\\| [A] | V viol. | clipped | own | RMSE i_q [A] "
+        "| RMSE i_d [A] | recovered | seg. | fallbacks |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     findings = []
     for fname, per in metrics["faults"].items():
@@ -107,7 +114,8 @@ def render_markdown(metrics: dict[str, Any]) -> str:
                 rec += " (n/a)"
             lines.append(
                 f"| {fname} | {cname} | {_fmt(m['max_current_A'], '.1f')} | "
-                f"{m['voltage_violations']} | {m['voltage_violations_own_limit']} | "
+                f"{m['voltage_violations']} | {_fmt(m.get('clipped_samples'), 'd')} | "
+                f"{m['voltage_violations_own_limit']} | "
                 f"{_fmt(m['rmse_iq'], '.2f')} | {_fmt(m['rmse_id'], '.2f')} | {rec} | "
                 f"{m['segments_recovered']} | {m['fallbacks']} |")
             why = failure_reasons(m, FAULTS[fname], cfg["controller_params"]["i_max"])
@@ -135,8 +143,11 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         "a longer `--duration` to tell slow settling from lost tracking).",
         "- Under `offset` the controllers track the offset measurement: the true current is off "
         "by the offset, which no controller can see.",
-        "- Under `udc-20` commands beyond the plant's circle are clipped by the inverter; the "
-        "violation count is against the plant's limit.",
+        "- Under `udc-20` the controllers get the measured circle each sample; a command given "
+        "just before the sag acts after it and is clipped (counted under **clipped**, not as a "
+        "violation); the violation count is against the circle the plant had.",
+        "- Under `spike` the reference is (-40, 150) A for the whole run (one segment); a "
+        "controller that takes a 1500 A spike for a measurement drives the true current away.",
         "",
         "Generated by `scenarios/pmsm_faults.py`; numbers from `metrics.json`.",
         "",

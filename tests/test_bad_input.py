@@ -163,6 +163,20 @@ def test_plant_bad_construction_and_speeds() -> None:
         PMSMPlant(PMSMTruth(P), noise_std=-1.0)
     with pytest.raises(ConfigError, match="motor"):
         PMSMPlant("pmsm")
+    for bad in (0.0, -300.0, NAN, "300"):  # a DC link is a voltage > 0 or a schedule
+        with pytest.raises(ConfigError, match="u_dc"):
+            PMSMPlant(PMSMTruth(P), u_dc=bad)
+    for bad_value in (0.0, NAN, None, True):
+        sag = PMSMPlant(PMSMTruth(P), u_dc=lambda k, v=bad_value: 300.0 if k < 2 else v)
+        sag.step(np.zeros(2), 0.0)
+        sag.step(np.zeros(2), 0.0)
+        with pytest.raises(ConfigError, match="u_dc schedule: expected a finite voltage > 0 "
+                                              "at sample 2"):
+            sag.step(np.zeros(2), 0.0)
+    with pytest.raises(ConfigError, match="sensor_fault"):
+        PMSMPlant(PMSMTruth(P), sensor_fault=3)
+    with pytest.raises(ShapeError, match="sensor_fault at sample 0"):
+        PMSMPlant(PMSMTruth(P), sensor_fault=lambda k, y: y[:1])
     plant = PMSMPlant(PMSMTruth(P))
     with pytest.raises(NonFiniteError, match="omega_e"):
         plant.step(np.zeros(2), INF)

@@ -28,17 +28,65 @@ KEYS = ("max_current_A", "voltage_violations", "rmse_iq", "recovered", "fallback
 
 def test_fault_table_and_plant_parameters() -> None:
     assert set(F.FAULTS) >= {"rs+20", "rs-20", "psi+20", "psi-20", "l-15", "noise", "offset",
-                             "delay+1", "speed", "udc-20", "solver-burst"}
+                             "delay+1", "speed", "udc-20", "solver-burst", "spike"}
     p = F.FAULTS["l-15"].plant_params(P)
     for k in ("l_d", "l_q", "l_d_inf", "l_q_inf", "l_cross"):
         assert getattr(p, k) == pytest.approx(0.85 * getattr(P, k), rel=1e-15)
     assert p.r_s == P.r_s and p.psi_p == P.psi_p
-    assert F.FAULTS["udc-20"].plant_params(P).u_max == pytest.approx(0.8 * P.u_max, rel=1e-15)
+    # the sag acts through the plant's DC-link schedule, not the motor parameters
+    sag = F.FAULTS["udc-20"]
+    assert sag.plant_params(P) == P
+    schedule = sag.u_dc_schedule(P, 1e-4)
+    assert [schedule(k) for k in (0, 49, 50, 400)] == [P.u_dc, P.u_dc, 0.8 * P.u_dc, 0.8 * P.u_dc]
+    assert F.FAULTS["none"].u_dc_schedule(P, 1e-4) is None
     assert F.FAULTS["rs-20"].plant_params(P).r_s == pytest.approx(0.8 * P.r_s, rel=1e-15)
     with pytest.raises(ConfigError, match="unknown PMSMParams"):
         F.Fault("x", "y", scale={"r_z": 1.1})
     with pytest.raises(ConfigError, match="scale"):
         F.Fault("x", "y", scale={"r_s": -1.0})
+
+
+def test_sag_reaches_the_plant_and_the_controllers() -> None:
+    plant, sim = F.faulted_plant(F.FAULTS["udc-20"], P, SimSettings(progress=False))
+    n = 80
+    res = closed_loop(plant, PIController(P), np.tile([-40.0, 200.0], (n, 1)),
+                      np.full(n, P.rpm_to_omega_e(1500.0)), sim)
+    np.testing.assert_allclose(res.u_limit[:50], P.u_max, rtol=1e-15)
+    np.testing.assert_allclose(res.u_limit[50:], 0.8 * P.u_max, rtol=1e-15)
+    assert F.evaluate_run(res, [{"k0": 0, "k1": n, "reachable": True}],
+                          P.u_max)["voltage_violations"] == 0
+    # reachability is judged against the circle after the sag (a lower sag: not reachable)
+    low = F.Fault("x", "y", u_dc_sag=0.3, sag_at_s=1e-3)
+    segs = F.fault_profile(0.02, 1e-4, False, P, u_dc=low.u_dc_schedule(P, 1e-4))[2]
+    assert [s["reachable"] for s in segs] == [
+        s["max_steady_state_voltage_V"] <= 0.3 * P.u_max for s in segs]
+    assert not all(s["reachable"] for s in segs)
+
+
+def test_spike_fault_adds_single_sample_spikes() -> None:
+    spike = F.FAULTS["spike"]
+    assert spike.currents == (F.SPIKE_CURRENT,) and spike.spike_A == 1500.0
+    fn = spike.spike_fault(1e-4)
+    y = np.array([1.0, 2.0])
+    got = {k: fn(k, y) - y for k in range(0, 251)}
+    hits = [k for k, d in got.items() if np.any(d != 0.0)]
+    assert hits == [50, 100, 150, 200, 250]
+    np.testing.assert_array_equal(np.array([got[k] for k in hits]),
+                                  1500.0 * np.array([[1, 0], [0, 1], [-1, 0], [0, -1], [1, 0]]))
+    assert F.FAULTS["none"].spike_fault(1e-4) is None
+    # on the plant: the measurement carries the spike, the true current does not
+    plant, sim = F.faulted_plant(spike, P, SimSettings(progress=False))
+    n = 120
+    refs, w, segs = F.fault_profile(n * 1e-4, 1e-4, False, P, spike.currents)
+    assert len(segs) == 1 and np.all(refs == F.SPIKE_CURRENT)
+    res = closed_loop(plant, PIController(P), refs, w, sim)
+    jump = np.linalg.norm(res.i_meas - res.i_true, axis=1)
+    assert np.flatnonzero(jump > 1.0).tolist() == [50, 100]
+    np.testing.assert_allclose(jump[[50, 100]], 1500.0, rtol=1e-12)
+    with pytest.raises(ConfigError, match="spike_A"):
+        F.Fault("x", "y", spike_A=-1.0)
+    with pytest.raises(ConfigError, match="speed_events"):
+        F.fault_profile(0.02, 1e-4, True, P, spike.currents)
 
 
 def test_profile_segments_and_reachability() -> None:
@@ -86,6 +134,9 @@ def test_evaluate_run_exact_numbers() -> None:
     out = F.evaluate_run(_result(i_true, ref, v, status, 100.0), segs, controller_u_max=173.0)
     assert out["max_current_A"] == pytest.approx(500.0)
     assert out["voltage_violations"] == 1 and out["voltage_violations_own_limit"] == 0
+    # rebuilt (no delay recorded: each command acted at once): v[10], and v[11], which the
+    # inverter cuts although it lies within the violation tolerance
+    assert out["clipped_samples"] == 2
     assert out["fallbacks"] == 2 and out["current_violations"] == 1
     err_q = np.concatenate([np.full(50, 100.0), np.zeros(50)])
     err_q[60] = 300.0
@@ -107,6 +158,8 @@ def test_extra_delay_plant_shifts_the_command_by_one_sample() -> None:
     plain = build_plant(PMSMTruth(P), sim)
     late, late_sim = F.faulted_plant(F.FAULTS["delay+1"], P, sim)
     assert late.delay_steps == 2 and late_sim.delay_steps == 2 and sim.delay_steps == 1
+    assert late_sim.allow_timing_mismatch  # the controllers keep compensating one sample
+    assert not F.faulted_plant(F.FAULTS["none"], P, sim)[1].allow_timing_mismatch
     assert F.faulted_plant(F.FAULTS["none"], P, sim)[0].delay_steps == 1
     cmds = [np.array([float(k), 2.0 * k]) for k in range(1, 6)]
     plain.reset()

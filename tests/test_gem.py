@@ -137,6 +137,31 @@ def test_pi_closed_loop_on_gem():
         closed_loop(GEMPlant(P, delay_steps=0), pi, ref, speed, settings)
 
 
+def test_gem_plant_is_a_plant_with_clipping_and_dc_link():
+    from icndm_mpc.plant import Plant
+
+    pl = GEMPlant(P, delay_steps=1)
+    assert isinstance(pl, Plant) and pl.u_dc_measured == P.u_dc
+    pl.reset()
+    assert not pl.clipped
+    pl.step([0.0, 2.0 * P.u_max], 0.0)  # clipped, but it acts one sample later
+    assert not pl.clipped
+    pl.step([0.0, 10.0], 0.0)
+    assert pl.clipped
+    np.testing.assert_allclose(np.hypot(*pl.last_applied_voltage), P.u_max, rtol=1e-9)
+    pl.step([0.0, 0.0], 0.0)
+    assert not pl.clipped
+    # through the closed loop: the PI gets GEM's DC link, a delay-free PI is refused
+    n = 20
+    res = closed_loop(pl, PIController(P), np.tile([0.0, 50.0], (n, 1)), np.zeros(n),
+                      SimSettings(progress=False))
+    np.testing.assert_allclose(res.u_limit, P.u_max, rtol=1e-15)
+    assert res.meta["timing"]["mismatch"] == []
+    with pytest.raises(ConfigError, match="delay_steps = 0.*delay_steps = 1"):
+        closed_loop(pl, PIController(P, PISettings(delay_steps=0)), np.zeros((n, 2)),
+                    np.zeros(n), SimSettings(progress=False))
+
+
 def test_simulate_gem_writes_a_replayable_dataset(tmp_path):
     out = tmp_path / "gem.npz"
     assert cli_main(["simulate", "gem", "--trajectories", "2", "--steps", "120",

@@ -29,8 +29,10 @@ class _Scripted(Controller):
 
     name = "scripted"
 
-    def __init__(self, v=(5.0, 20.0), fallback_at=(), fail_at=None) -> None:
+    def __init__(self, v=(5.0, 20.0), fallback_at=(), fail_at=None, ts=1e-4,
+                 delay_steps=1) -> None:
         self.v, self.fallback_at, self.fail_at = np.asarray(v, float), set(fallback_at), fail_at
+        self.ts, self.delay_steps = ts, delay_steps
         self.k = 0
 
     def reset(self) -> None:
@@ -49,7 +51,8 @@ def test_records_are_consistent_with_the_plant() -> None:
     s = SimSettings(progress=False, delay_steps=1, offset=(0.5, -0.25), i0=(1.0, 2.0))
     res = closed_loop(PMSMNominal(P), _Scripted(), ref, w, s)
     assert res.n_steps == N and res.completed
-    assert res.t.shape == (N + 1,) and res.t[-1] == pytest.approx(N * s.ts)
+    assert (res.settings.ts, res.settings.delay_steps) == (1e-4, 1)  # the plant's, recorded
+    assert res.t.shape == (N + 1,) and res.t[-1] == pytest.approx(N * res.settings.ts)
     assert np.array_equal(res.i_true[0], [1.0, 2.0])
     # No noise: measurement = truth + offset, at every sample.
     assert np.allclose(res.i_meas - res.i_true, [0.5, -0.25], atol=1e-12)
@@ -59,7 +62,7 @@ def test_records_are_consistent_with_the_plant() -> None:
     assert np.array_equal(res.omega_e, w) and np.array_equal(res.i_ref, ref)
     assert np.array_equal(res.iterations, np.arange(N) % 3)
     # The same voltages replayed open loop through an identical plant give the same currents.
-    plant = PMSMPlant(PMSMNominal(P), ts=s.ts, delay_steps=1)
+    plant = PMSMPlant(PMSMNominal(P), ts=res.settings.ts, delay_steps=1)
     plant.reset((1.0, 2.0))
     for k in range(N):
         plant.step(res.v_cmd[k], w[k])
@@ -68,7 +71,7 @@ def test_records_are_consistent_with_the_plant() -> None:
 
 def test_no_delay_applies_the_command_at_once() -> None:
     ref, w = _profile()
-    res = closed_loop(PMSMNominal(P), _Scripted(), ref, w,
+    res = closed_loop(PMSMNominal(P), _Scripted(delay_steps=0), ref, w,
                       SimSettings(progress=False, delay_steps=0))
     assert np.array_equal(res.v_applied, res.v_cmd)
 
@@ -99,7 +102,8 @@ def test_plant_disagreeing_with_settings_is_rejected() -> None:
     with pytest.raises(ConfigError, match="delay_steps"):
         closed_loop(plant, _Scripted(), ref, w, SimSettings(progress=False, noise_std=1.0))
     with pytest.raises(ConfigError, match="noise_std"):
-        closed_loop(plant, _Scripted(), ref, w, SimSettings(progress=False, delay_steps=0))
+        closed_loop(plant, _Scripted(delay_steps=0), ref, w,
+                    SimSettings(progress=False, delay_steps=0))
 
 
 def test_bad_inputs_raise() -> None:

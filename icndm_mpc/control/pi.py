@@ -21,7 +21,9 @@ which the measured bandwidth ``ln(9) / t_rise`` is reported.
 Controller (:class:`PIController`): the d and q PIs act on ``[i_d* - i_d, i_q* - i_q]``, the
 decoupling feed-forward ``v_d += -omega L_q i_q``, ``v_q += omega (L_d i_d + psi_p)`` uses the
 measured currents and speed, the voltage is limited to the inverter circle ``|v| <= u_max`` and
-the integrators are protected against wind-up.
+the integrators are protected against wind-up. ``u_max`` is the circle the drive measures this
+sample (``SampleContext.u_max``, from the DC link) when the closed loop passes one, else the
+nominal limit of the motor parameters.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ import control
 import numpy as np
 
 from icndm_mpc._validate import as_array, positive
-from icndm_mpc.control.base import Action, Controller, load_settings
+from icndm_mpc.control.base import Action, Controller, SampleContext, load_settings
 from icndm_mpc.errors import ConfigError
 
 __all__ = ["PISettings", "PIDesign", "PIController", "design_pi", "limit_voltage"]
@@ -58,7 +60,7 @@ class PISettings:
         Sample time in s.
     delay_steps
         Computation delay of the loop in samples (0 or more) that the design accounts for;
-        should match the plant's.
+        :func:`~icndm_mpc.sim.closed_loop` refuses a plant with another delay (or sample time).
     min_phase_margin_deg
         Designs whose phase margin (from ``control.stability_margins``) is below this are
         rejected with :class:`~icndm_mpc.errors.ConfigError`.
@@ -377,6 +379,16 @@ class PIController(Controller):
         self.reset()
 
     @property
+    def ts(self) -> float:
+        """Sample time in s that the design assumes (``settings.ts``)."""
+        return float(self.settings.ts)
+
+    @property
+    def delay_steps(self) -> int:
+        """Computation delay in samples that the design assumes (``settings.delay_steps``)."""
+        return int(self.settings.delay_steps)
+
+    @property
     def integral(self) -> np.ndarray:
         """Integrator states ``[d, q]`` in V (a copy)."""
         return self._integral.copy()
@@ -386,32 +398,42 @@ class PIController(Controller):
         self._integral = np.zeros(2)
 
     def step(
-        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray
+        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
+        context: SampleContext | None = None,
     ) -> Action:
         """One sample: measured ``[i_d, i_q]`` (A), reference (A), ``[omega_e]`` (rad/s).
+
+        ``context.u_max`` (V), when given, is the voltage circle of this sample (from the
+        measured DC link); the limiter and the anti-windup use it instead of the nominal
+        ``u_max``. ``context.applied`` is not used (the PI has no model to feed).
 
         Returns
         -------
         Action
             ``u = [v_d, v_q]`` inside the voltage circle, status ``"ok"``, 0 iterations; ``info``
-            holds ``saturated`` (bool).
+            holds ``saturated`` (bool) and ``u_max`` (the limit used, V).
 
         Raises
         ------
         ShapeError, NonFiniteError
             On a wrongly shaped or non-finite measurement, reference or speed.
+        ConfigError
+            On a ``context.u_max`` that is not a number > 0.
         """
         t0 = time.perf_counter()
         i = as_array(measurement, "PIController measurement", (2,))
         r = as_array(reference, "PIController reference", (2,))
         w = float(as_array(exogenous, "PIController exogenous (omega_e)", (1,))[0])
+        u_max = self.u_max
+        if context is not None and context.u_max is not None:
+            u_max = positive(context.u_max, "PIController context.u_max")
         s = self.settings
         e = r - i
         integral = self._integral + self.ki_ts * e
         v = self.kp * e + integral
         if s.decoupling:
             v = v + np.array([-w * self.L_q * i[1], w * (self.L_d * i[0] + self.psi_p)])
-        v_lim = limit_voltage(v, self.u_max, s.voltage_limit)
+        v_lim = limit_voltage(v, u_max, s.voltage_limit)
         excess = v_lim - v
         saturated = bool(np.any(excess != 0.0))
         if saturated and s.anti_windup == "back_calculation":
@@ -426,5 +448,5 @@ class PIController(Controller):
             status="ok",
             iterations=0,
             compute_time_s=time.perf_counter() - t0,
-            info={"saturated": saturated},
+            info={"saturated": saturated, "u_max": u_max},
         )

@@ -1,9 +1,15 @@
-"""The PMSM behind its inverter (voltage circle), computation delay and current sensors."""
+"""The PMSM behind its inverter (voltage circle), computation delay and current sensors.
+
+:class:`PMSMPlant` implements :class:`icndm_mpc.plant.Plant`: besides the currents it reports the
+measured DC-link voltage of each sample (the motor's ``u_dc``, or a schedule such as the fault
+campaign's supply sag) and whether the inverter clipped the voltage that acted.
+"""
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -15,6 +21,11 @@ from icndm_mpc.systems.pmsm.integration import rk4_flux_dq, rk4_nominal_dq
 from icndm_mpc.systems.pmsm.models import PMSMNominal, PMSMTruth
 
 __all__ = ["PMSMPlant", "project_to_circle"]
+
+#: A DC-link schedule: sample index ``k`` -> DC-link voltage in V during ``[t_k, t_{k+1})``.
+UdcSchedule = Callable[[int], float]
+#: A sensor fault: ``(k, measurement (2,))`` -> the faulted measurement (2,) reported at ``t_k``.
+SensorFault = Callable[[int, np.ndarray], np.ndarray]
 
 
 def project_to_circle(v: np.ndarray, u_max: float) -> np.ndarray:
@@ -44,11 +55,19 @@ class PMSMPlant:
         Current-sensor offset ``(d, q)`` in A.
     seed
         Seed of the noise generator (re-seeded by every :meth:`reset`).
+    u_dc
+        DC-link voltage: ``None`` (the motor's ``u_dc``, constant), a number in V, or a
+        schedule ``k -> V`` (the voltage during sample ``k``; see :meth:`set_u_dc`).
+    sensor_fault
+        Optional ``(k, measurement) -> measurement`` applied to every measured current (the
+        fault campaign's spikes), after the noise and offset.
 
     Notes
     -----
-    The inverter projects each command onto the linear-modulation circle ``|v| <= u_max``
-    (scaled onto the circle, angle preserved) before the delay.
+    The inverter projects the voltage that acts during sample ``k`` onto the linear-modulation
+    circle ``|v| <= u_dc(k) / sqrt(3)`` (scaled onto the circle, angle preserved), after the
+    delay: a command is clipped against the DC link of the sample in which it acts. The drive
+    measures the DC link without error: :attr:`u_dc_measured` is ``u_dc(k)`` at sample ``k``.
     """
 
     def __init__(
@@ -60,6 +79,8 @@ class PMSMPlant:
         noise_std: float = 0.0,
         offset: tuple[float, float] = (0.0, 0.0),
         seed: int = 0,
+        u_dc: float | UdcSchedule | None = None,
+        sensor_fault: SensorFault | None = None,
     ) -> None:
         motor = PMSMTruth() if motor is None else motor
         if not isinstance(motor, PMSMTruth | PMSMNominal):
@@ -81,12 +102,65 @@ class PMSMPlant:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
             raise ConfigError(f"seed: expected an integer, got {seed!r}")
         self.seed = int(seed)
+        self.set_u_dc(u_dc)
+        if sensor_fault is not None and not callable(sensor_fault):
+            raise ConfigError(f"sensor_fault: expected None or a callable (k, y) -> y, got "
+                              f"{type(sensor_fault).__name__}")
+        self.sensor_fault = sensor_fault
         self.reset()
+
+    def set_u_dc(self, u_dc: float | UdcSchedule | None) -> None:
+        """Set the DC-link voltage: ``None`` (the motor's), a constant in V or a schedule
+        ``k -> V`` (called once per sample; it must return a finite voltage > 0).
+
+        Raises
+        ------
+        ConfigError
+            On a non-positive constant or something that is neither a number nor callable.
+        """
+        if u_dc is None:
+            u_dc = float(self.motor.motor_params.u_dc)
+        if callable(u_dc):
+            self._u_dc_schedule: UdcSchedule | None = u_dc
+            self._u_dc_const = math.nan
+        elif isinstance(u_dc, bool) or not isinstance(u_dc, int | float | np.floating):
+            raise ConfigError(f"u_dc: expected None, a voltage in V or a schedule k -> V, got "
+                              f"{u_dc!r}")
+        else:
+            self._u_dc_schedule = None
+            self._u_dc_const = positive(u_dc, "u_dc")
+
+    def u_dc_at(self, k: int) -> float:
+        """DC-link voltage in V during sample ``k``.
+
+        Raises
+        ------
+        ConfigError
+            If the schedule returns something that is not a finite voltage > 0.
+        """
+        if self._u_dc_schedule is None:
+            return self._u_dc_const
+        value = self._u_dc_schedule(int(k))
+        if isinstance(value, bool) or not isinstance(value, int | float | np.floating) \
+                or not math.isfinite(value) or value <= 0:
+            raise ConfigError(f"PMSMPlant u_dc schedule: expected a finite voltage > 0 at sample "
+                              f"{k}, got {value!r}")
+        return float(value)
 
     @property
     def u_max(self) -> float:
-        """Voltage limit in V (``u_dc / sqrt(3)``)."""
+        """Nominal voltage limit in V (the motor's ``u_dc / sqrt(3)``)."""
         return self.motor.u_max
+
+    @property
+    def u_dc_measured(self) -> float:
+        """DC-link voltage in V measured at the current sample instant (for the next command)."""
+        return self.u_dc_at(self.k)
+
+    @property
+    def clipped(self) -> bool:
+        """Whether the inverter clipped the voltage that acted during the last sample."""
+        return self._clipped
 
     @property
     def i_max(self) -> float:
@@ -119,10 +193,11 @@ class PMSMPlant:
             self._state: tuple[float, ...] = (psi_d, psi_q, i_d, i_q)
         else:
             self._state = (i_d, i_q)
-        v0 = project_to_circle(as_array(v0, "v0", (2,)), self.u_max)
-        # the commands issued but not yet applied, oldest first
+        v0 = as_array(v0, "v0", (2,))
+        # the commands issued but not yet applied, oldest first (clipped when they act)
         self._pending: deque[np.ndarray] = deque(v0.copy() for _ in range(self.delay_steps))
         self._v_applied = np.zeros(2)
+        self._clipped = False
         self._rng = np.random.default_rng(self.seed if seed is None else seed)
         self.k = 0
         return self._measure()
@@ -131,6 +206,8 @@ class PMSMPlant:
         y = np.array(self._state[-2:]) + self.offset
         if self.noise_std > 0:
             y = y + self.noise_std * self._rng.standard_normal(2)
+        if self.sensor_fault is not None:
+            y = as_array(self.sensor_fault(self.k, y), f"sensor_fault at sample {self.k}", (2,))
         return y
 
     def step(self, v_cmd: Any, omega_e: float) -> np.ndarray:
@@ -144,11 +221,15 @@ class PMSMPlant:
         SolverError
             If the motor state diverges (non-finite currents).
         """
-        v = project_to_circle(as_array(v_cmd, "v_cmd", (2,)), self.u_max)
+        v = as_array(v_cmd, "v_cmd", (2,))
         w = float(as_array(omega_e, "omega_e", ()))
         if self.delay_steps:
             self._pending.append(v)
             v = self._pending.popleft()
+        u_now = self.u_dc_at(self.k) / math.sqrt(3.0)
+        clipped = math.hypot(float(v[0]), float(v[1])) > u_now
+        if clipped:
+            v = project_to_circle(v, u_now)
         v_d, v_q = float(v[0]), float(v[1])
         p = self.motor.motor_params
         try:
@@ -164,5 +245,6 @@ class PMSMPlant:
                               f"sample {self.k}")
         self._state = state
         self._v_applied = v.copy()
+        self._clipped = clipped
         self.k += 1
         return self._measure()
