@@ -24,7 +24,11 @@ from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.control.plausibility import PlausibilityCheck, per_volt_reach
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
-__all__ = ["MPCSettings", "MPCBase", "check_weights"]
+__all__ = ["MPCSettings", "MPCBase", "check_weights", "ESTIMATOR_VOLTAGES"]
+
+#: The voltage the estimator's one-step prediction uses: the command as issued, or the
+#: voltage the plant reports it applied (``SampleContext.applied``, when given).
+ESTIMATOR_VOLTAGES = ("issued", "applied")
 
 
 def check_weights(value: Any, name: str) -> tuple[float, ...]:
@@ -83,6 +87,9 @@ def _validate_common(s: Any) -> None:
     positive(s.sensor_range, "sensor_range", allow_zero=True)
     check_int(s.max_implausible, "max_implausible", 1)
     check_bool(s.current_tightening, "current_tightening")
+    if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
+        raise ConfigError(f"estimator_voltage: expected one of {ESTIMATOR_VOLTAGES}, got "
+                          f"{s.estimator_voltage!r}")
     # Store tuples (from_mapping already converts lists; direct construction may pass lists).
     object.__setattr__(s, "current_weights", q)
     object.__setattr__(s, "move_weights", r)
@@ -95,7 +102,10 @@ class MPCSettings:
 
     Weights act on quantities scaled by the limits: current error ``(i - i*) / i_max`` per axis,
     input moves ``(v_k - v_{k-1}) / u_max`` per axis, slack ``s = |i|^2 / i_max^2 - 1``.
-    ``plausibility_*``, ``sensor_range`` and ``max_implausible``: the screen of implausible
+    ``estimator_voltage``: the voltage of the estimator's (and the screen's) one-step
+    prediction, ``"issued"`` (the commands; the estimate then also absorbs a systematic
+    inverter error) or ``"applied"`` (``SampleContext.applied`` when given: the model error
+    alone). ``plausibility_*``, ``sensor_range`` and ``max_implausible``: the screen of implausible
     measurements (:mod:`icndm_mpc.control.plausibility`; margin and range per unit of
     ``i_max``, range 0: none); ``current_tightening``: the certified tube
     (:mod:`icndm_mpc.tube`).
@@ -112,6 +122,7 @@ class MPCSettings:
     delay_compensation: bool = True
     disturbance_estimator: bool = True
     disturbance_gain: float = 0.2
+    estimator_voltage: str = "issued"
     max_failures: int = 5
     plausibility_check: bool = True
     plausibility_factor: float = 2.0
@@ -257,7 +268,8 @@ class MPCBase(Controller):
         context
             This sample's voltage-circle radius ``u_max`` (the constraint and the final
             projection use it; ``None``: the nominal one) and the voltage ``applied`` on the
-            last sample (the estimator and the screen use it; ``None``: the commands as issued).
+            last sample (with ``estimator_voltage = "applied"`` the estimator and the screen
+            use it; ``None``: the commands as issued).
 
         Returns
         -------
@@ -328,7 +340,7 @@ class MPCBase(Controller):
         """``F(x_{k-1}, u_a, w_{k-1})`` with ``u_a`` the applied voltage (reported or assumed)."""
         if self._y_prev is None:
             return None
-        if applied is not None:
+        if applied is not None and self.settings.estimator_voltage == "applied":
             return self._predict(self._y_prev, applied, self._w_prev)
         if self.settings.delay_compensation:
             return self._pred_next  # computed at the last sample with the same inputs
@@ -343,7 +355,8 @@ class MPCBase(Controller):
         if chk is None:
             return y, False
         predicted = None if p_y is None else p_y + self.estimator.value
-        u_a = self._u_applied if applied is None else applied
+        use = applied is not None and self.settings.estimator_voltage == "applied"
+        u_a = applied if use else self._u_applied
         if not chk.implausible(y, predicted, self._u_now, u_a):
             self._implausible_run = 0
             return y, False
