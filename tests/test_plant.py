@@ -214,3 +214,18 @@ def test_pi_rejects_a_bad_context_limit() -> None:
             pi.step(np.zeros(2), np.zeros(2), np.zeros(1), SampleContext(u_max=bad))
     a = pi.step(np.zeros(2), np.array([0.0, 400.0]), np.zeros(1), SampleContext(u_max=10.0))
     assert np.linalg.norm(a.u) == pytest.approx(10.0) and a.info["u_max"] == 10.0
+
+
+def test_shipped_mpc_settings_on_a_plant_without_the_delay_are_refused() -> None:
+    from icndm_mpc.control.base import load_settings
+    from icndm_mpc.control.mpc import NMPC, NMPCSettings
+    from icndm_mpc.export import to_casadi
+
+    s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    assert s.delay_compensation  # the shipped file compensates one sample
+    ctrl = NMPC(to_casadi(PMSMNominal(P)), s, P.u_max, P.i_max)
+    assert (ctrl.ts, ctrl.delay_steps) == (1e-4, 1)
+    with pytest.raises(ConfigError, match=r"nmpc assumes delay_steps = 1, the plant delays by "
+                                          r"delay_steps = 0"):
+        closed_loop(PMSMPlant(PMSMNominal(P), delay_steps=0), ctrl, np.zeros((5, 2)),
+                    np.zeros(5), QUIET)
