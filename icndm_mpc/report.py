@@ -26,6 +26,7 @@ __all__ = [
     "ORACLE",
     "SEGMENT_KEYS",
     "STEADY_KEYS",
+    "currents_figure",
     "format_value",
     "load_results",
     "main_table",
@@ -242,6 +243,47 @@ def _figures(out: Path, results: Mapping[str, ClosedLoopResult]) -> list[str]:
     plt.close(fig)
     names.append("compute_time.png")
     return names
+
+
+def currents_figure(path: str | Path, results: Mapping[str, ClosedLoopResult], title: str,
+                    marks: Sequence[int] = ()) -> Path:
+    """True ``i_d``, ``i_q`` and ``|i|`` of several runs of one profile against the reference
+    and the current limit, one PNG (``marks``: samples drawn as thin vertical lines)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    first = next(iter(results.values()))
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    t_ref = first.t[:-1] * 1e3
+    axes[0].plot(t_ref, first.i_ref[:, 0], "k--", lw=1.2, label="reference")
+    axes[1].plot(t_ref, first.i_ref[:, 1], "k--", lw=1.2, label="reference")
+    axes[2].axhline(first.i_max, color="k", ls=":", label="i_max")
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (name, res) in enumerate(results.items()):
+        n = res.n_steps
+        tm = res.t[: n + 1] * 1e3
+        style = {"lw": 0.9, "label": name, "color": colors[k % len(colors)],
+                 "ls": "-" if k < len(colors) else "--"}
+        axes[0].plot(tm, res.i_true[: n + 1, 0], **style)
+        axes[1].plot(tm, res.i_true[: n + 1, 1], **style)
+        axes[2].plot(tm, np.linalg.norm(res.i_true[: n + 1], axis=1), **style)
+    ts_ms = float(first.settings.ts) * 1e3
+    for ax in axes:
+        for k in marks:
+            ax.axvline(k * ts_ms, color="0.6", lw=0.5)
+        ax.grid(alpha=0.3)
+    for ax, label in zip(axes, ("i_d [A]", "i_q [A]", "|i| [A]"), strict=True):
+        ax.set_ylabel(label)
+    axes[0].set_title(title)
+    axes[2].set_xlabel("t [ms]")
+    axes[0].legend(ncol=4, fontsize=7, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def main_table(metrics: Mapping[str, Any]) -> str:

@@ -1,0 +1,62 @@
+"""PMSM stress cases: where a model's behaviour outside its data reaches the controller.
+
+Runs the cases of :mod:`icndm_mpc.stress` (sensor glitches, a stuck sensor, speed beyond the
+training data, models trained on scarce data, a long horizon, references on the current limit)
+for ``icndm-nmpc``, ``icndm-rti``, ``node-nmpc``, ``nominal-nmpc``, ``oracle-nmpc`` (and ``pi``
+where it applies), and writes ``report.md``, one figure per case and ``metrics.json``
+(``{"cases": {CASE: {CONTROLLER: {...}}}}``) to ``reports/pmsm_stress/`` (or ``--out``).
+
+Usage: ``python scenarios/pmsm_stress.py [--quick] [--cases a,b] [--duration S] [--out DIR]
+[--seed S] [--quiet]``. ``--quick``: 0.016 s per case (the test's variant, under 3 minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from icndm_mpc.errors import IcndmError  # noqa: E402
+from icndm_mpc.scenario import select_names  # noqa: E402
+from icndm_mpc.stress import CASES, render, run_stress  # noqa: E402
+
+DEFAULT_DURATION = 0.04
+QUICK_DURATION = 0.016
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cases", default=None, help=f"comma-separated subset of {','.join(CASES)}")
+    p.add_argument("--duration", type=float, default=None,
+                   help=f"seconds of motor time per case (default {DEFAULT_DURATION:g}, "
+                        f"--quick {QUICK_DURATION:g})")
+    p.add_argument("--quick", action="store_true", help="short cases (the test's variant)")
+    p.add_argument("--out", default=str(ROOT / "reports" / "pmsm_stress"), help="report folder")
+    p.add_argument("--seed", type=int, default=0, help="seed (rotor angle of the glitches)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    duration = args.duration or (QUICK_DURATION if args.quick else DEFAULT_DURATION)
+    command = "python scenarios/pmsm_stress.py " + " ".join(sys.argv[1:] if argv is None
+                                                            else argv)
+    try:
+        cases = select_names(args.cases, list(CASES), "cases", list(CASES))
+        run_stress(cases, duration, args.out, seed=args.seed, progress=not args.quiet,
+                   command=command.strip())
+        report = render(args.out)
+    except IcndmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
