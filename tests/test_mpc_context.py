@@ -1,0 +1,316 @@
+"""MPC per-sample context: the measured voltage circle, the applied voltage, implausible
+measurements (sensor spikes) and the certified current tube."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from conftest import MODELS
+
+from icndm_mpc.control.base import SampleContext
+from icndm_mpc.control.mpc import NMPC, NMPCSettings
+from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
+from icndm_mpc.export import to_casadi
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+from icndm_mpc.tube import CARD_KEY, current_tube, write_model_error_bound
+
+NOMINAL = PMSMNominal()
+U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
+W_1500 = 1500 / 60 * 2 * np.pi * NOMINAL.motor_params.p  # electrical rad/s
+
+
+@pytest.fixture(autouse=True)
+def _quiet():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+@pytest.fixture(scope="module")
+def nominal_model():
+    return to_casadi(NOMINAL)
+
+
+def card(name):
+    return json.loads((MODELS / name / "card.json").read_text())
+
+
+def nmpc(model, **kw):
+    return NMPC(model, NMPCSettings(horizon=6, **kw), U_MAX, I_MAX)
+
+
+def rti(model, **kw):
+    return RTIController(model, RTISettings(linearization="casadi", **kw), U_MAX, I_MAX)
+
+
+class Inverter:
+    """A plant whose inverter multiplies every command by ``gain`` (2x2) before it acts and
+    whose sensor adds ``spike(k)`` to the measurement of sample ``k``."""
+
+    def __init__(self, plant, gain=None, spike=None):
+        self.plant, self.gain, self.spike, self.k = plant, gain, spike, 0
+
+    def reset(self):
+        self.k = 0
+        return self.plant.reset()
+
+    def step(self, u, w):
+        y = self.plant.step(u if self.gain is None else self.gain @ u, w)
+        self.k += 1
+        return y if self.spike is None else y + self.spike(self.k)
+
+
+def run(ctrl, plant, refs, w, context=None):
+    """Closed loop by hand; ``context(plant, k)`` gives each sample's SampleContext."""
+    y = plant.reset()
+    ctrl.reset()
+    us, acts, true = [], [], []
+    inner = getattr(plant, "plant", plant)
+    for k, ref in enumerate(refs):
+        a = ctrl.step(y, ref, np.array([w]), None if context is None else context(inner, k))
+        y = plant.step(a.u, w)
+        us.append(a.u)
+        acts.append(a)
+        true.append(inner.i_true)
+    return np.array(us), acts, np.array(true)
+
+
+# --------------------------------------------------------------------------- context
+def test_controllers_state_their_sample_time_and_delay(nominal_model):
+    assert (nmpc(nominal_model).ts, nmpc(nominal_model).delay_steps) == (1e-4, 1)
+    c = nmpc(nominal_model, ts=2e-4, delay_compensation=False)
+    assert (c.ts, c.delay_steps) == (2e-4, 0)
+    assert rti(nominal_model).delay_steps == 1
+
+
+@pytest.mark.parametrize("build", [nmpc, rti])
+def test_a_context_that_says_what_was_assumed_changes_nothing(nominal_model, build):
+    """Nominal limit and the applied voltage equal to the commands: the steps of context=None."""
+    refs = np.tile([-50.0, 120.0], (40, 1))
+    out = {}
+    for name, ctx in (("none", None),
+                      ("same", lambda p, k: SampleContext(U_MAX, p.last_applied_voltage))):
+        ctrl = build(nominal_model, estimator_voltage="applied")
+        out[name], _, _ = run(ctrl, PMSMPlant(NOMINAL, substeps=1, delay_steps=1), refs, W_1500,
+                              ctx)
+    np.testing.assert_allclose(out["same"], out["none"], rtol=0, atol=1e-9)
+    assert np.abs(out["none"]).max() > 10.0  # the commands did something
+
+
+@pytest.mark.parametrize("build", [nmpc, rti])
+@pytest.mark.parametrize("ratio", [0.8, 1.1])
+def test_the_measured_circle_bounds_the_commands(nominal_model, build, ratio):
+    """Unreachable reference: commands saturate on the measured circle, smaller or larger."""
+    refs = np.tile([0.0, 350.0], (40, 1))
+    um = ratio * U_MAX
+    us, acts, _ = run(build(nominal_model), PMSMPlant(NOMINAL, substeps=1, delay_steps=1), refs,
+                      2 * W_1500, lambda p, k: SampleContext(u_max=um))
+    norms = np.linalg.norm(us, axis=1)
+    assert norms.max() <= um + 1e-9
+    floor = um * (np.cos(np.pi / 16) if build is rti else 1.0) * (1 - 1e-3)
+    assert np.all(norms[10:] > floor)  # saturated on that circle, not on the nominal one
+    assert all(a.status == "ok" for a in acts)
+
+
+def test_bad_contexts_are_refused(nominal_model):
+    ctrl = nmpc(nominal_model)
+    y, ref, w = np.zeros(2), np.zeros(2), np.array([100.0])
+    with pytest.raises(ConfigError, match="context"):
+        ctrl.step(y, ref, w, {"u_max": 100.0})
+    with pytest.raises(ConfigError, match="context.u_max"):
+        ctrl.step(y, ref, w, SampleContext(u_max=0.0))
+    with pytest.raises(ShapeError, match="context.applied"):
+        ctrl.step(y, ref, w, SampleContext(applied=np.zeros(3)))
+    with pytest.raises(NonFiniteError, match="context.applied"):
+        ctrl.step(y, ref, w, SampleContext(applied=np.array([np.nan, 0.0])))
+    with pytest.raises(ConfigError, match="estimator_voltage"):
+        NMPCSettings(estimator_voltage="measured")
+
+
+@pytest.mark.parametrize("gain", [0.9 * np.eye(2), np.array([[np.cos(0.1), -np.sin(0.1)],
+                                                             [np.sin(0.1), np.cos(0.1)]])])
+def test_estimator_voltage_with_a_scaling_or_rotating_inverter(nominal_model, gain):
+    """The plant's own model, an inverter that scales or rotates every command.
+
+    With the issued commands the estimate absorbs the inverter's error: no offset. With the
+    applied voltage the estimate is the model error alone (zero here), so nothing corrects
+    the commands: an offset remains. This is why "issued" is the default.
+    """
+    ref = np.array([-40.0, 150.0])
+    refs = np.tile(ref, (250, 1))
+    off = {}
+    for mode in ("issued", "applied"):
+        plant = Inverter(PMSMPlant(NOMINAL, substeps=1, delay_steps=1), gain=gain)
+        _, _, true = run(rti(nominal_model, estimator_voltage=mode), plant, refs, W_1500,
+                         lambda p, k: SampleContext(applied=p.last_applied_voltage))
+        off[mode] = np.abs(true[-30:] - ref).max()
+    assert off["issued"] < 0.05
+    assert off["applied"] > 0.5
+
+
+# --------------------------------------------------------------------------- spikes
+def spikes(period=50, amp=1500.0):
+    """+d, +q, -d, -q single-sample spikes every ``period`` samples."""
+    dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    return lambda k: amp * dirs[(k // period - 1) % 4] if k % period == 0 else np.zeros(2)
+
+
+@pytest.mark.parametrize("build", [nmpc, rti])
+def test_single_sample_spikes_are_predicted_through(nominal_model, build):
+    """Nominal model on the saturating truth, 1500 A spikes every 5 ms, reference held."""
+    ref = np.array([-40.0, 150.0])
+    T = 200 if build is nmpc else 300
+    refs = np.tile(ref, (T, 1))
+    peak, flags, dev = {}, {}, {}
+    for check in (False, True):
+        plant = Inverter(PMSMPlant(PMSMTruth(), delay_steps=1), spike=spikes())
+        _, acts, true = run(build(nominal_model, plausibility_check=check), plant, refs, W_1500)
+        peak[check] = np.linalg.norm(true, axis=1).max()
+        dev[check] = np.linalg.norm(true[30:] - ref, axis=1).max()  # after the first step
+        flags[check] = sum(a.info["implausible"] for a in acts)
+        total = acts[-1].info["implausible_total"]
+    n_spikes = (T - 1) // 50
+    assert flags[False] == 0 and flags[True] == n_spikes == total
+    assert peak[True] < 200.0  # the reference is 155 A
+    assert peak[False] > 190.0  # the unscreened controller is thrown off (measured 205-2221 A)
+    assert dev[True] < 5.0 and dev[False] > 50.0
+
+
+def test_a_stuck_sensor_raises_after_max_implausible(nominal_model):
+    ctrl = rti(nominal_model, max_implausible=3)
+    plant = Inverter(PMSMPlant(PMSMTruth(), delay_steps=1),
+                     spike=lambda k: np.array([0.0, 2000.0]) if k >= 20 else np.zeros(2))
+    with pytest.raises(SolverError, match="implausible measurements in a row, got 3"):
+        run(ctrl, plant, np.tile([-40.0, 150.0], (40, 1)), W_1500)
+
+
+def test_sensor_range_flags_the_first_sample(nominal_model):
+    ctrl = rti(nominal_model, sensor_range=1.5)
+    a = ctrl.step(np.array([0.0, 1.6 * I_MAX]), np.zeros(2), np.array([W_1500]))
+    assert a.info["implausible"] and np.allclose(a.info["x0"], ctrl._predict(
+        np.zeros(2), np.zeros(2), np.array([W_1500])))
+
+
+def test_no_false_flags_in_fast_transients_with_noise(nominal_model):
+    """Large steps, reversals, 2 A noise, nominal model on the saturating truth: no flag."""
+    refs = np.repeat([[-100.0, 300.0], [-50.0, -300.0], [-300.0, 100.0], [0.0, 0.0]], 40, axis=0)
+    plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=2.0, seed=3)
+    _, acts, _ = run(rti(nominal_model), plant, refs, 2 * W_1500)
+    assert sum(a.info["implausible"] for a in acts) == 0
+
+
+# --------------------------------------------------------------------------- tube
+def test_the_tube_follows_the_certificate():
+    c = card("pmsm_icndm")
+    tube = current_tube(c, 10, 1e-4, I_MAX, delay_compensation=True)
+    w = c[CARD_KEY]["value"]
+    kappa = c["certificate"]["iss"]["condition"]
+    rho = np.exp(-0.5 * c["certificate"]["pair_test"]["rate_checked"] * 1e-4)
+    assert tube.w == w and tube.condition == kappa
+    np.testing.assert_allclose(tube.margins[0], kappa * w * (1 + rho), rtol=1e-12)
+    assert np.all(np.diff(tube.margins) > 0) and tube.margins[-1] < 11 * kappa * w
+    no_delay = current_tube(c, 10, 1e-4, I_MAX, delay_compensation=False)
+    np.testing.assert_allclose(no_delay.margins[0], kappa * w, rtol=1e-12)
+    np.testing.assert_allclose(tube.scaled_sq, ((I_MAX - tube.margins) / I_MAX) ** 2)
+    with pytest.raises(ConfigError, match="inside the limit"):
+        current_tube(c, 10, 1e-4, 5.0, True)
+
+
+def test_tightening_needs_a_passing_certificate_and_a_bound(nominal_model):
+    with pytest.raises(ConfigError, match="certificate passes"):
+        NMPC(nominal_model, NMPCSettings(horizon=6, current_tightening=True), U_MAX, I_MAX,
+             card=card("pmsm_node"))
+    with pytest.raises(ConfigError, match="certificate"):  # a physics model has none
+        rti(nominal_model, current_tightening=True)
+    no_bound = {k: v for k, v in card("pmsm_icndm").items() if k != CARD_KEY}
+    with pytest.raises(ConfigError, match=CARD_KEY):
+        RTIController(nominal_model, RTISettings(linearization="casadi", current_tightening=True),
+                      U_MAX, I_MAX, card=no_bound)
+
+
+@pytest.mark.parametrize("build", [NMPC, RTIController])
+def test_tightened_bounds_are_the_tube(nominal_model, build):
+    """The current rows' bounds: (i_max - c_k)^2 / i_max^2 (NMPC) and that minus 1 on the
+    linearised rows (RTI); nothing else moves."""
+    c = card("pmsm_icndm")
+    S = NMPCSettings if build is NMPC else RTISettings
+    extra = {} if build is NMPC else {"linearization": "casadi"}
+    on = build(nominal_model, S(horizon=6, current_tightening=True, **extra), U_MAX, I_MAX,
+               card=c)
+    off = build(nominal_model, S(horizon=6, **extra), U_MAX, I_MAX)
+    tube = current_tube(c, 6, 1e-4, I_MAX, True)
+    N, nx = 6, 2
+    if build is NMPC:
+        np.testing.assert_array_equal(on._ubg[nx * N + N :], tube.scaled_sq)
+        np.testing.assert_array_equal(on._ubg[: nx * N + N], off._ubg[: nx * N + N])
+        return
+    args = (np.array([10.0, 20.0]), None, None, np.array([W_1500]), np.zeros(2),
+            np.array([0.0, 100.0]), np.zeros(2), 0)
+    lo_on, up_on = on._qp_data(*args)[1:3]
+    lo_off, up_off = off._qp_data(*args)[1:3]
+    rows = slice(on._row_cur, on._row_cur + N)
+    np.testing.assert_array_equal(lo_on, lo_off)
+    np.testing.assert_allclose(up_off[rows] - up_on[rows],
+                               on._Ec[rows] * (1 - tube.scaled_sq), rtol=1e-12)
+    keep = np.ones(up_on.size, bool)
+    keep[rows] = False
+    np.testing.assert_array_equal(up_on[keep], up_off[keep])
+
+
+def test_the_bound_is_one_added_key(tmp_path):
+    src = (MODELS / "pmsm_icndm" / "card.json").read_text()
+    stored = json.loads(src)[CARD_KEY]
+    for key in ("value", "statistic", "data", "data_command", "split", "split_seed", "command"):
+        assert key in stored
+    assert stored["statistic"] == "max" and stored["split"] == "test"
+    before = {k: v for k, v in json.loads(src).items() if k != CARD_KEY}
+    (tmp_path / "card.json").write_text(json.dumps(before))
+    write_model_error_bound(tmp_path, {"value": 1.0})
+    after = json.loads((tmp_path / "card.json").read_text())
+    assert after == {**before, CARD_KEY: {"value": 1.0}}
+
+
+# --------------------------------------------------------------------------- shipped ICNDM
+def limit_profile(seg):
+    """References on the current limit: steps and reversals around the circle |i| = i_max."""
+    ang = np.deg2rad([90, 30, 150, 0, 180, 60, 120, 90, 10, 170])
+    return np.repeat(np.column_stack([-I_MAX * np.sin(ang), I_MAX * np.cos(ang)]), seg, axis=0)
+
+
+@pytest.mark.slow
+def test_tightening_keeps_the_true_current_inside_the_limit():
+    """Shipped ICNDM in the RTI on the truth plant, 0.05 s of references at the limit."""
+    from icndm_mpc.controllers import shipped_model
+    from icndm_mpc.tube import attach_card
+
+    model = attach_card(shipped_model(MODELS / "pmsm_icndm"), MODELS / "pmsm_icndm")
+    seg = 50
+    refs = limit_profile(seg)
+    last = np.concatenate([np.arange(j * seg + 40, (j + 1) * seg) for j in range(10)])
+    out = {}
+    for tight in (False, True):
+        ctrl = rti(model, current_tightening=tight)
+        _, acts, true = run(ctrl, PMSMPlant(PMSMTruth(), delay_steps=1), refs, W_1500,
+                            lambda p, k: SampleContext(p.u_max, p.last_applied_voltage))
+        over = np.linalg.norm(true, axis=1) - I_MAX
+        ss = np.sqrt(np.mean(np.sum((true[last] - refs[last]) ** 2, axis=1)))
+        out[tight] = (int((over > 0).sum()), over.max(), ss)
+        assert all(a.status == "ok" for a in acts)
+    print(f"untightened: {out[False]}, tightened: {out[True]} (samples over, max over A, "
+          "steady RMSE A)")
+    assert out[True][0] == 0  # never above i_max with the tube
+    assert out[False][0] > 0  # without it the limit is crossed (the test can fail)
+
+
+@pytest.mark.slow
+def test_the_shipped_node_cannot_tighten():
+    from icndm_mpc.controllers import shipped_model
+    from icndm_mpc.tube import attach_card
+
+    model = attach_card(shipped_model(MODELS / "pmsm_node"), MODELS / "pmsm_node")
+    with pytest.raises(ConfigError, match="pair_test.passed=False"):
+        rti(model, current_tightening=True)
