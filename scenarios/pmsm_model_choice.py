@@ -33,8 +33,8 @@ from icndm_mpc.bench.choice import (  # noqa: E402
     dataset_digest,
     run_choice_cell,  # noqa: E402
 )
-from icndm_mpc.bench.choice_report import cached_records, write_choice_report  # noqa: E402
-from icndm_mpc.bench.grid import run_cells  # noqa: E402
+from icndm_mpc.bench.choice_report import write_choice_report  # noqa: E402
+from icndm_mpc.bench.grid import cached_records, run_cells  # noqa: E402
 from icndm_mpc.errors import IcndmError  # noqa: E402
 from icndm_mpc.scenario import select_names  # noqa: E402
 

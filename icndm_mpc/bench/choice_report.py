@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -11,29 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc.bench.grid import cache_path
-from icndm_mpc.bench.spec import CellSpec
 from icndm_mpc.io import atomic_write_text, markdown_table, write_json
 
-__all__ = ["cached_records", "choice_summary", "write_choice_report"]
+__all__ = ["choice_summary", "write_choice_report"]
 
 _LOOPS = ("nmpc", "rti", "nmpc-noest", "rti-noest")
-
-
-def cached_records(specs: Sequence[CellSpec], out_dir: str | os.PathLike) -> list[dict]:
-    """The cached records of ``specs`` in ``out_dir/cells``; a missing cell is
-    ``status: "missing"`` (not run)."""
-    out = []
-    for spec in specs:
-        path = cache_path(Path(out_dir) / "cells", spec)
-        try:
-            rec = json.loads(path.read_text())
-        except (OSError, ValueError):
-            rec = {"system": spec.system, "model": spec.model, "seed": spec.seed,
-                   "candidate": getattr(spec, "candidate", spec.model), "key": spec.key,
-                   "status": "missing"}
-        out.append(rec)
-    return out
 
 
 def _mean_std(vals: Sequence[float | None]) -> tuple[float | None, float | None, int]:
@@ -89,6 +70,8 @@ def _by_cand(records: Sequence[Mapping[str, Any]], cand: str) -> list[Mapping[st
 
 def _prediction_table(records: Sequence[Mapping[str, Any]], cands: Sequence[str],
                       h: str) -> str:
+    short = min((k for r in records if r.get("status") == "ok" for k in r["rollout"]),
+                key=int, default=h)
     rows = []
     for c in cands:
         ok = _by_cand(records, c)
@@ -106,13 +89,13 @@ def _prediction_table(records: Sequence[Mapping[str, Any]], cands: Sequence[str]
             f"{_fmt([r['rollout'][h]['rmse_A'][1] for r in ok])} "
             f"({_fmt([r['rollout'][h]['rmse_pct_range'][1] for r in ok], '.2f')} %)",
             _fmt([r["rollout"][h]["mse"] for r in ok]),
-            _fmt([r["rollout"][k]["mse"] for r in ok for k in r["rollout"] if k != h]),
+            _fmt([r["rollout"][short]["mse"] for r in ok if short in r["rollout"]]),
             _fmt([r.get("train_s") for r in ok], ".0f"),
             verdict,
             _fmt([r["export"]["F_us"] for r in ok], ".0f"),
             _fmt([r["export"]["FJ_us"] for r in ok], ".0f"),
         ])
-    other = "other-horizon MSE"
+    other = f"{short}-step MSE (norm.)"
     return markdown_table(
         ["model", "seeds", f"{h}-step RMSE i_d A (% range)", f"{h}-step RMSE i_q A (% range)",
          f"{h}-step MSE (norm.)", other, "train s", "certificate", "F us", "FJ us"], rows)

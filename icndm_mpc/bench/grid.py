@@ -23,7 +23,7 @@ from icndm_mpc.bench.spec import BenchConfig, CellSpec, cells_of
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.io import write_json
 
-__all__ = ["cache_path", "make_executor", "run_cells", "run_grid"]
+__all__ = ["cache_path", "cached_records", "make_executor", "run_cells", "run_grid"]
 
 
 @contextlib.contextmanager
@@ -74,6 +74,24 @@ def cache_path(cache_dir: Path, spec: CellSpec) -> Path:
     pathlib.Path
     """
     return cache_dir / f"{spec.label}-{spec.key}.json"
+
+
+def cached_records(
+    specs: Sequence[CellSpec], out_dir: str | os.PathLike
+) -> list[dict[str, Any]]:
+    """The cached records of ``specs`` in ``out_dir/cells``; a missing cell is
+    ``status: "missing"`` (not run)."""
+    out: list[dict[str, Any]] = []
+    for spec in specs:
+        path = cache_path(Path(out_dir) / "cells", spec)
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, ValueError):
+            rec = {"system": spec.system, "model": spec.model, "seed": spec.seed,
+                   "candidate": getattr(spec, "candidate", spec.model), "key": spec.key,
+                   "status": "missing"}
+        out.append(rec)
+    return out
 
 
 def _cached(path: Path, spec: CellSpec, retry_failed: bool) -> dict[str, Any] | None:
