@@ -77,16 +77,24 @@ def cache_path(cache_dir: Path, spec: CellSpec) -> Path:
 
 
 def cached_records(
-    specs: Sequence[CellSpec], out_dir: str | os.PathLike
+    specs: Sequence[CellSpec], out_dir: str | os.PathLike,
+    reuse_from: Sequence[str | os.PathLike] = (),
 ) -> list[dict[str, Any]]:
-    """The cached records of ``specs`` in ``out_dir/cells``; a missing cell is
+    """The cached records of ``specs`` in ``out_dir/cells`` (else in a ``reuse_from``
+    folder's, as :func:`run_grid` would reuse them, without copying); a cell in none is
     ``status: "missing"`` (not run)."""
     out: list[dict[str, Any]] = []
     for spec in specs:
-        path = cache_path(Path(out_dir) / "cells", spec)
-        try:
-            rec = json.loads(path.read_text())
-        except (OSError, ValueError):
+        rec = None
+        for folder in (out_dir, *reuse_from):
+            try:
+                rec = json.loads(cache_path(Path(folder) / "cells", spec).read_text())
+            except (OSError, ValueError):
+                continue
+            if folder != out_dir:
+                rec["reused_from"] = str(folder)
+            break
+        if rec is None:
             rec = {"system": spec.system, "model": spec.model, "seed": spec.seed,
                    "candidate": getattr(spec, "candidate", spec.model), "key": spec.key,
                    "status": "missing"}
