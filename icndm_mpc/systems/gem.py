@@ -56,7 +56,7 @@ from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc.systems.pmsm.excitation import check_counts, excitation_draws, pi_excitation
 from icndm_mpc.systems.pmsm.models import PMSMBase, PMSMNominal
 from icndm_mpc.systems.pmsm.params import PMSMParams, resolve_params
-from icndm_mpc.systems.pmsm.plant import project_to_circle
+from icndm_mpc.systems.pmsm.plant import CLIP_RTOL, project_to_circle
 
 __all__ = [
     "GEM_ENV_ID",
@@ -267,7 +267,7 @@ class GEMPlant:
         self._i = i0.copy()
         v0 = as_array(v0, "v0", (2,))
         self._pending = project_to_circle(v0, self.u_max)
-        self._pending_clipped = bool(np.hypot(*v0) > self.u_max)
+        self._pending_clipped = bool(np.hypot(*v0) > self.u_max * (1.0 + CLIP_RTOL))
         self._v_applied = np.zeros(2)
         self._clipped = False
         self._rng = np.random.default_rng(seed)
@@ -302,7 +302,7 @@ class GEMPlant:
             If GEM's ODE solver stops short of the sample's end or returns non-finite currents.
         """
         v_in = as_array(v_cmd, "v_cmd", (2,))
-        clipped = bool(np.hypot(*v_in) > self.u_max)
+        clipped = bool(np.hypot(*v_in) > self.u_max * (1.0 + CLIP_RTOL))
         v = project_to_circle(v_in, self.u_max)
         w = float(as_array(omega_e, "omega_e", ()))
         if abs(w) > self.params.omega_e_max * (1 + 1e-9):
