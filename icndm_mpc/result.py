@@ -22,6 +22,7 @@ from icndm_mpc._validate import as_array, from_mapping
 from icndm_mpc.control.base import STATUSES
 from icndm_mpc.errors import ConfigError, DataFileError, ShapeError
 from icndm_mpc.io import atomic_write, dumps_json
+from icndm_mpc.systems.pmsm.plant import CLIP_RTOL
 
 if TYPE_CHECKING:
     from icndm_mpc.sim import SimSettings
@@ -149,7 +150,7 @@ class ClosedLoopResult:
             d = int(self.settings.delay_steps or 0)
             acted = np.zeros((n, 2))
             acted[d:] = self.v_cmd[: max(n - d, 0)]
-            rebuilt = np.linalg.norm(acted, axis=1) > self.u_limit
+            rebuilt = np.linalg.norm(acted, axis=1) > self.u_limit * (1.0 + CLIP_RTOL)
             object.__setattr__(self, "clipped", rebuilt)
         clipped = np.asarray(self.clipped)
         if clipped.shape != (n,) or clipped.dtype != np.bool_:

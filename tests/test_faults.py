@@ -134,9 +134,9 @@ def test_evaluate_run_exact_numbers() -> None:
     out = F.evaluate_run(_result(i_true, ref, v, status, 100.0), segs, controller_u_max=173.0)
     assert out["max_current_A"] == pytest.approx(500.0)
     assert out["voltage_violations"] == 1 and out["voltage_violations_own_limit"] == 0
-    # rebuilt (no delay recorded: each command acted at once): v[10], and v[11], which the
-    # inverter cuts although it lies within the violation tolerance
-    assert out["clipped_samples"] == 2
+    # rebuilt (no delay recorded: each command acted at once): v[10]; v[11] is on the circle
+    # but for 1e-11 of its radius (within CLIP_RTOL)
+    assert out["clipped_samples"] == 1
     assert out["fallbacks"] == 2 and out["current_violations"] == 1
     err_q = np.concatenate([np.full(50, 100.0), np.zeros(50)])
     err_q[60] = 300.0

@@ -20,7 +20,11 @@ from icndm_mpc.systems.pmsm.flux import flux_linkage
 from icndm_mpc.systems.pmsm.integration import rk4_flux_dq, rk4_nominal_dq
 from icndm_mpc.systems.pmsm.models import PMSMNominal, PMSMTruth
 
-__all__ = ["PMSMPlant", "project_to_circle"]
+__all__ = ["PMSMPlant", "project_to_circle", "CLIP_RTOL"]
+
+#: A voltage counts as clipped when the inverter cuts more than this fraction of the circle's
+#: radius (commands the controllers put on the circle differ from it by rounding only).
+CLIP_RTOL = 1e-9
 
 #: A DC-link schedule: sample index ``k`` -> DC-link voltage in V during ``[t_k, t_{k+1})``.
 UdcSchedule = Callable[[int], float]
@@ -159,7 +163,8 @@ class PMSMPlant:
 
     @property
     def clipped(self) -> bool:
-        """Whether the inverter clipped the voltage that acted during the last sample."""
+        """Whether the inverter clipped the voltage that acted during the last sample (cut it
+        by more than :data:`CLIP_RTOL` of the radius)."""
         return self._clipped
 
     @property
@@ -227,8 +232,9 @@ class PMSMPlant:
             self._pending.append(v)
             v = self._pending.popleft()
         u_now = self.u_dc_at(self.k) / math.sqrt(3.0)
-        clipped = math.hypot(float(v[0]), float(v[1])) > u_now
-        if clipped:
+        norm = math.hypot(float(v[0]), float(v[1]))
+        clipped = norm > u_now * (1.0 + CLIP_RTOL)
+        if norm > u_now:
             v = project_to_circle(v, u_now)
         v_d, v_q = float(v[0]), float(v[1])
         p = self.motor.motor_params
