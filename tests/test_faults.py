@@ -230,3 +230,59 @@ def test_campaign_schema_and_numbers(campaign: Path) -> None:
     row = next(line for line in report.splitlines()
                if line.startswith("| solver-burst | nominal-nmpc |"))
     assert row.rstrip(" |").endswith(str(burst["nominal-nmpc"]["fallbacks"]))
+
+
+def _render(metrics: dict, out: Path) -> str:
+    """``report.md`` of ``metrics`` through the script's own ``--render-only``."""
+    from icndm_mpc.io import write_json
+
+    write_json(out / "metrics.json", metrics)
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--render-only", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return (out / "report.md").read_text()
+
+
+def _spike_campaign() -> dict:
+    """A PI-only campaign of spike and sag merged into one of ``none``, checked on the way."""
+    new = F.run_campaign(["pi"], ["spike", "udc-20"], duration=0.02, progress=False)
+    for fname in ("spike", "udc-20"):
+        row = new["faults"][fname]["pi"]
+        for k in (*KEYS, "clipped_samples", "voltage_violations_own_limit", "plant_u_max_V",
+                  "segments", "n_steps", "error"):
+            assert k in row, (fname, k)
+        assert row["n_steps"] == 200 and row["error"] is None
+        assert row["voltage_violations"] == 0  # the PI limits to the measured circle
+    spike = new["faults"]["spike"]["pi"]
+    assert len(spike["segments"]) == 1 and spike["max_current_A"] < 200.0
+    assert new["fault_info"]["spike"]["spike_A"] == 1500.0
+    assert new["fault_info"]["spike"]["segments"][0]["references_A"] == list(F.SPIKE_CURRENT)
+    assert new["fault_info"]["udc-20"]["u_dc_V"] == [P.u_dc, 0.8 * P.u_dc]
+    assert new["faults"]["udc-20"]["pi"]["plant_u_max_V"] == pytest.approx(0.8 * P.u_max)
+    assert "clipped_samples" in new["config"]["definitions"]
+    # merging into a campaign without the spike adds it, keeps the rest
+    old = F.run_campaign(["pi"], ["none"], duration=0.02, progress=False)
+    old["faults"]["none"]["pi"].pop("clipped_samples")  # a row written before the column
+    merged = F.merge_campaigns(old, new)
+    assert set(merged["faults"]) == {"none", "spike", "udc-20"}
+    assert set(merged["fault_info"]) == {"none", "spike", "udc-20"}
+    with pytest.raises(ConfigError, match="same duration and seed"):
+        F.merge_campaigns(F.run_campaign(["pi"], ["none"], duration=0.03, progress=False), new)
+    return merged
+
+
+def test_spike_and_sag_rows_schema_and_merge() -> None:
+    _spike_campaign()
+
+
+@pytest.mark.slow
+def test_spike_row_in_the_report(tmp_path: Path) -> None:
+    merged = _spike_campaign()
+    spike = merged["faults"]["spike"]["pi"]
+    report = _render(merged, tmp_path)
+    row = next(r for r in report.splitlines() if r.startswith("| spike | pi |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cells) == 11 and cells[4] == str(spike["clipped_samples"])
+    assert cells[2] == f"{spike['max_current_A']:.1f}"
+    none_row = next(r for r in report.splitlines() if r.startswith("| none | pi |"))
+    assert [c.strip() for c in none_row.strip("|").split("|")][4] == "-"
