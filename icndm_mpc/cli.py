@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from icndm_mpc.errors import IcndmError
 
@@ -27,26 +28,110 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trajectories", type=int, default=8, help="number of trajectories")
     p.add_argument("--steps", type=int, default=1000, help="samples per trajectory")
     p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--ts", type=float, default=None, help="sample time in s (plant default)")
+    p.add_argument("--ts", type=float, default=None,
+                   help="sample time in s (default: the motor file's, else the plant's)")
+    p.add_argument("--motor", default=None, help="motor file (motors/*.toml) of a PMSM plant "
+                   f"({', '.join(_MOTOR_SYSTEMS)}); default: the plant's own parameters")
     p.add_argument("--out", help="output file (.npz; metadata goes to the .json beside it)")
+    p.add_argument("--csv", default=None, help="also (or only) write the trajectories as one "
+                   "measurement CSV (columns traj, t, states, inputs), as a test bench would")
     p.add_argument("--list", action="store_true", help="list the plants and exit")
 
 
+#: The plants a motor file describes.
+_MOTOR_SYSTEMS = ("pmsm", "pmsm_nominal", "gem")
+
+
 def _run_simulate(args: argparse.Namespace) -> int:
-    from icndm_mpc.data import save_dataset, simulate_dataset
+    from icndm_mpc.data import Dataset, save_dataset, simulate_dataset
     from icndm_mpc.systems import SYSTEM_NAMES
 
     if args.list:
         print("\n".join(SYSTEM_NAMES))
         return 0
-    if args.system is None or args.out is None:
-        raise _UsageError("simulate needs SYSTEM and --out FILE.npz")
-    ds = simulate_dataset(args.system, args.trajectories, args.steps, seed=args.seed, ts=args.ts)
+    if args.system is None or (args.out is None and args.csv is None):
+        raise _UsageError("simulate needs SYSTEM and --out FILE.npz (or --csv FILE.csv)")
+    ts, params, extra = args.ts, {}, {}
+    if args.motor is not None:
+        from icndm_mpc.motor import load_motor
+
+        if args.system not in _MOTOR_SYSTEMS:
+            raise _UsageError(f"--motor: expected a PMSM plant {list(_MOTOR_SYSTEMS)}, got "
+                              f"{args.system!r}")
+        motor = load_motor(args.motor)
+        ts = motor.ts if ts is None else ts
+        params, extra = {"params": motor.params}, {"motor": motor.to_dict()}
+    ds = simulate_dataset(args.system, args.trajectories, args.steps, seed=args.seed, ts=ts,
+                          **params)
+    if extra:
+        ds = Dataset(ds.x, ds.u, ds.ts, {**ds.meta, **extra})
+    what = (f"{ds.n_trajectories} trajectories x {ds.n_steps} steps, states "
+            f"{ds.meta['state_names']}, inputs {ds.meta['input_names']}, ts={ds.ts:g} s")
+    if args.out is not None:
+        print(f"wrote {save_dataset(ds, args.out)}: {what}")
+    if args.csv is not None:
+        from icndm_mpc.measurements import write_csv
+
+        print(f"wrote {write_csv(ds, args.csv)}: {what} (measurement CSV: one row per sample, "
+              "trajectory column 'traj', time column 't')")
+    return 0
+
+
+def _names(text: str, what: str, allow_none: bool = False) -> tuple[str, ...]:
+    """Comma-separated column names (``none``: an empty tuple where ``allow_none``)."""
+    if allow_none and text.strip().lower() == "none":
+        return ()
+    names = tuple(c.strip() for c in text.split(","))
+    if not all(names):
+        raise _UsageError(f"--{what}: expected comma-separated column names"
+                          f"{' or none' if allow_none else ''}, got {text!r}")
+    return names
+
+
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import", help="measured CSV / column .npz files into a dataset, checked "
+                       "(jitter, gaps, NaN, clipping, unit ranges, length)")
+    p.add_argument("files", nargs="+", help="measurement files (.csv or column .npz)")
+    p.add_argument("--ts", type=float, default=None,
+                   help="sample time in s (default: the motor file's; one of them is needed)")
+    p.add_argument("--states", required=True, help="state columns, comma-separated (i_d,i_q)")
+    p.add_argument("--inputs", required=True,
+                   help="input columns in model order, comma-separated (v_d,v_q,omega_e)")
+    p.add_argument("--exogenous", required=True, help="the trailing inputs that are measured, "
+                   "not decided (omega_e), or `none`; no default: a wrong guess fails only later "
+                   "in the controller")
+    p.add_argument("--trajectory-column", default=None,
+                   help="column numbering the trajectories in a file (default: one per file)")
+    p.add_argument("--time-column", default="t", help="time column in s, checked when present")
+    p.add_argument("--min-steps", type=int, default=10, help="fewest samples per trajectory")
+    p.add_argument("--motor", default=None, help="motor file: unit-range checks of the PMSM "
+                   "columns, and the motor in the metadata (rated domain, controllers)")
+    p.add_argument("--out", required=True, help="dataset to write (.npz + .json)")
+
+
+def _run_import(args: argparse.Namespace) -> int:
+    from icndm_mpc.data import save_dataset
+    from icndm_mpc.measurements import ImportSettings, import_for_motor
+
+    motor = None
+    if args.motor is not None:
+        from icndm_mpc.motor import load_motor
+
+        motor = load_motor(args.motor)
+    ts = args.ts if args.ts is not None else (motor.ts if motor is not None else None)
+    if ts is None:
+        raise _UsageError("import needs --ts SECONDS (or --motor FILE, whose ts is used)")
+    settings = ImportSettings(
+        ts=ts, states=_names(args.states, "states"), inputs=_names(args.inputs, "inputs"),
+        exogenous=_names(args.exogenous, "exogenous", allow_none=True),
+        trajectory_column=args.trajectory_column, time_column=args.time_column,
+        min_steps=args.min_steps)
+    ds, report = import_for_motor(args.files, settings, motor)
     path = save_dataset(ds, args.out)
-    print(
-        f"wrote {path}: {ds.n_trajectories} trajectories x {ds.n_steps} steps, "
-        f"states {ds.meta['state_names']}, inputs {ds.meta['input_names']}, ts={ds.ts:g} s"
-    )
+    print(f"wrote {path}: {report.summary()}")
+    print(f"{len(report.warnings)} warning(s); states {list(settings.states)}, inputs "
+          f"{list(settings.inputs)}, exogenous {list(settings.exogenous)}, ts={ds.ts:g} s"
+          + (f", motor {motor.name}" if motor is not None else ""))
     return 0
 
 
@@ -107,40 +192,104 @@ def _run_export(args: argparse.Namespace) -> int:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a dynamics model on a dataset (writes a model folder)")
-    p.add_argument("data", help="dataset (.npz), split by trajectory into train/val/test")
+    p.add_argument("data", help="dataset (.npz), split by trajectory into train/val(/test)")
     p.add_argument("--model", default="icndm", help="model type (see icndm_mpc.nn.MODEL_TYPES)")
     p.add_argument("--out", required=True, help="model folder to write (models/NAME)")
     p.add_argument("--config", default=None, help="training config (.toml or .json)")
     p.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
     p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--split", default=None, help="trajectory fractions train,val,test (default "
+                   "0.7,0.15,0.15), or train,val with --test (default 0.85,0.15)")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the trajectory split")
+    p.add_argument("--test", default=None, help="a separate test dataset (.npz): DATA is split "
+                   "into train,val only; the test set is evaluated after training, recorded in "
+                   "the card and used by `evaluate MODEL --split test`")
     p.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/last.pt")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _fractions(text: str | None, n: int) -> tuple[float, ...]:
+    """``--split`` as ``n`` numbers (default: 0.7,0.15,0.15 or 0.85,0.15)."""
+    if text is None:
+        return (0.7, 0.15, 0.15) if n == 3 else (0.85, 0.15)
+    try:
+        fr = tuple(float(f) for f in text.split(","))
+    except ValueError:
+        raise _UsageError(f"--split: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(fr) != n:
+        what = "train,val (the test set is --test)" if n == 2 else "train,val,test"
+        raise _UsageError(f"--split: expected {n} numbers {what}, got {len(fr)}: {text!r}")
+    return fr
+
+
+def _check_compatible(test: Any, train: Any, where: str) -> None:
+    """The test set has the names and sample time of the training data; else ConfigError."""
+    from icndm_mpc.errors import ConfigError
+
+    for key in ("state_names", "input_names", "exogenous_inputs"):
+        if list(test.meta.get(key, [])) != list(train.meta.get(key, [])):
+            raise ConfigError(f"{where}: expected {key} {train.meta.get(key)} (as the training "
+                              f"data), got {test.meta.get(key)}")
+    if test.ts != train.ts:
+        raise ConfigError(f"{where}: expected ts = {train.ts:g} s (as the training data), got "
+                          f"{test.ts:g} s")
+
+
+def _train_command(args: argparse.Namespace) -> str:
+    """The command line recorded in the card."""
+    command = f"icndm-mpc train {args.data} --model {args.model} --out {args.out}"
+    for flag, value in (("--config", args.config), ("--epochs", args.epochs),
+                        ("--seed", args.seed), ("--split", args.split),
+                        ("--split-seed", args.split_seed or None), ("--test", args.test)):
+        if value is not None:
+            command += f" {flag} {value}"
+    return command
+
+
 def _run_train(args: argparse.Namespace) -> int:
     import dataclasses
+    import json
+    from pathlib import Path
 
-    from icndm_mpc.data import load_dataset, split
-    from icndm_mpc.training import TrainConfig, build_model, fit, load_train_config
+    from icndm_mpc.data import Dataset, load_dataset, split
+    from icndm_mpc.io import write_json
+    from icndm_mpc.training import TrainConfig, build_model, evaluate, fit, load_train_config
 
     cfg, hparams = load_train_config(args.config) if args.config else (TrainConfig(), {})
     over = {k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None}
     cfg = dataclasses.replace(cfg, **over)
-    train, val, _ = split(load_dataset(args.data), seed=args.split_seed)
-    command = f"icndm-mpc train {args.data} --model {args.model} --out {args.out}"
-    for flag, value in (("--config", args.config), ("--epochs", args.epochs),
-                        ("--seed", args.seed), ("--split-seed", args.split_seed or None)):
-        if value is not None:
-            command += f" {flag} {value}"
+    ds = load_dataset(args.data)
+    test = None
+    if args.test is not None:
+        test = load_dataset(args.test)
+        _check_compatible(test, ds, f"--test {args.test}")
+        train, val = split(ds, _fractions(args.split, 2), seed=args.split_seed)
+        train = Dataset(train.x, train.u, train.ts,
+                        {**train.meta, "test_data": str(Path(args.test))})
+    else:
+        train, val, _ = split(ds, _fractions(args.split, 3), seed=args.split_seed)
     model = build_model(args.model, train, seed=cfg.seed, **hparams)
-    res = fit(model, train, val, cfg, args.out, resume=args.resume, command=command,
+    res = fit(model, train, val, cfg, args.out, resume=args.resume, command=_train_command(args),
               progress=not args.quiet)
     print(f"wrote {args.out}: best epoch {res.best_epoch}, validation rollout MSE "
           f"{res.best_val_mse:.4g} (initial {res.initial_val_mse:.4g}), {res.seconds:.0f} s")
     if res.certificate is not None:
         print(res.certificate.summary())
+    if test is not None:
+        ev = evaluate(res.model.double(), test, min(cfg.val_horizon, test.n_steps))
+        card_path = Path(args.out) / "card.json"
+        card = json.loads(card_path.read_text())
+        write_json(card_path, {**card, "test_data": str(Path(args.test)),
+                               "evaluation_test": ev})
+        print(f"test set {args.test}: {test.n_trajectories} trajectories, "
+              f"{_evaluation_line(ev)}")
     return 0
+
+
+def _evaluation_line(res: dict) -> str:
+    return (f"H = {res['horizon']}: 1-step MSE {res['mse_1step']:.4g}, {res['horizon']}-step MSE "
+            f"{res['mse_h']:.4g} (normalised); RMSE {[f'{r:.4g}' for r in res['rmse_h']]} = "
+            f"{[f'{100 * r:.3g} %' for r in res['rmse_h_rel_range']]} of the range")
 
 
 def _add_certify(sub: argparse._SubParsersAction) -> None:
@@ -168,32 +317,52 @@ def _run_certify(args: argparse.Namespace) -> int:
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="1-step and H-step rollout MSE on normalised states")
     p.add_argument("model_dir", help="model folder")
-    p.add_argument("data", help="dataset (.npz)")
+    p.add_argument("data", nargs="?", default=None, help="dataset (.npz); may be left out with "
+                   "--split test for a model trained with `train --test` (its test set)")
     p.add_argument("--horizon", type=int, required=True, help="open-loop horizon H (samples)")
     p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
-                   help="evaluate one part of the training split (same seed) instead of all")
+                   help="evaluate one part of the training split (same seed and fractions) "
+                        "instead of all; `test` of a model trained with --test: its test set")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+
+
+def _evaluation_data(args: argparse.Namespace, meta: dict) -> tuple[Any, str]:
+    """The dataset ``evaluate`` runs on and what it is."""
+    from pathlib import Path
+
+    from icndm_mpc.data import load_dataset, split, split_fractions
+
+    test_file = meta.get("test_data")
+    if args.split == "test" and test_file is not None:
+        if args.data is not None and Path(args.data).resolve() != Path(test_file).resolve():
+            raise _UsageError(f"evaluate: the model was trained with the separate test set "
+                              f"{test_file}: leave DATA out, or evaluate {args.data} with "
+                              f"--split all")
+        return load_dataset(test_file), f"test set {test_file}"
+    if args.data is None:
+        raise _UsageError("evaluate needs DATA (or --split test for a model trained with --test)")
+    ds = load_dataset(args.data)
+    if args.split == "all":
+        return ds, "all"
+    fractions = split_fractions(meta)
+    if args.split == "test" and len(fractions) == 2:
+        raise _UsageError("evaluate --split test: the model's split has no test part")
+    parts = split(ds, fractions, seed=int(meta.get("split_seed", 0)))
+    return dict(zip(("train", "val", "test"), parts, strict=False))[args.split], args.split
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from icndm_mpc.data import load_dataset, split
     from icndm_mpc.training import evaluate, load_checkpoint
 
     model, info = load_checkpoint(args.model_dir)
-    ds = load_dataset(args.data)
-    if args.split != "all":
-        seed = int(info.get("dataset_meta", {}).get("split_seed", 0))
-        ds = dict(zip(("train", "val", "test"), split(ds, seed=seed), strict=True))[args.split]
+    ds, what = _evaluation_data(args, dict(info.get("dataset_meta") or {}))
     res = evaluate(model, ds, args.horizon)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{ds.n_trajectories} trajectories ({args.split}), H = {res['horizon']}: "
-              f"1-step MSE {res['mse_1step']:.4g}, {res['horizon']}-step MSE {res['mse_h']:.4g} "
-              f"(normalised); RMSE {[f'{r:.4g}' for r in res['rmse_h']]} = "
-              f"{[f'{100 * r:.3g} %' for r in res['rmse_h_rel_range']]} of the range")
+        print(f"{ds.n_trajectories} trajectories ({what}), {_evaluation_line(res)}")
     return 0
 
 
@@ -225,6 +394,7 @@ class _UsageError(IcndmError, ValueError):
 #: name -> (add parser, run). Order is the order in ``--help``.
 COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "simulate": (_add_simulate, _run_simulate),
+    "import": (_add_import, _run_import),
     "train": (_add_train, _run_train),
     "certify": (_add_certify, _run_certify),
     "evaluate": (_add_evaluate, _run_evaluate),

@@ -28,6 +28,7 @@ from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.pi import PIController, PISettings
 from icndm_mpc.control.rti import RTIController, RTISettings
 from icndm_mpc.errors import ConfigError
+from icndm_mpc.motor import Motor
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     "parse_label",
     "shipped_model",
     "standard_model_sources",
+    "user_model",
 ]
 
 #: The repository the package runs from (``models/`` and ``controllers/`` live there).
@@ -75,12 +77,28 @@ def shipped_model(folder: str | Path) -> Any:
     return to_casadi(load_model(folder).double())
 
 
-def standard_model_sources() -> dict[str, ModelSource]:
-    """Model sources of the PMSM scenarios by model prefix (module docstring)."""
+def user_model(path: str | Path) -> Any:
+    """A user's model: an exported CasADi file (``icndm-mpc export``, loaded with CasADi only)
+    or a checkpoint folder (exported here in float64)."""
+    path = Path(path)
+    if path.is_dir():
+        return shipped_model(path)
+    if not path.is_file():
+        raise ConfigError(f"--model: expected an exported model file (.casadi) or a checkpoint "
+                          f"folder, got no such path {path}")
+    from icndm_mpc.export import load_prediction_model
+
+    return load_prediction_model(path)
+
+
+def standard_model_sources(model: str | Path | None = None) -> dict[str, ModelSource]:
+    """Model sources of the PMSM scenarios by model prefix (module docstring); ``model`` (a
+    path, see :func:`user_model`) replaces the shipped ICNDM of ``icndm-*``."""
     from icndm_mpc.export import to_casadi
 
+    icndm = MODEL_DIRS["icndm"] if model is None else model
     return {
-        "icndm": lambda params: shipped_model(MODEL_DIRS["icndm"]),
+        "icndm": lambda params: user_model(icndm),
         "node": lambda params: shipped_model(MODEL_DIRS["node"]),
         "nominal": lambda params: to_casadi(PMSMNominal(params)),
         "oracle": lambda params: to_casadi(PMSMTruth(params)),
@@ -99,9 +117,21 @@ def parse_label(label: str) -> tuple[str, bool]:
     return label, True
 
 
+def _for_drive(settings: Any, motor: Any, name: str) -> Any:
+    """``settings`` with the sample time and delay of ``motor`` (a Motor, or ``None``: as is)."""
+    if motor is None:
+        return settings
+    if isinstance(settings, PISettings):
+        return dataclasses.replace(settings, ts=motor.ts, delay_steps=motor.delay_steps)
+    if motor.delay_steps > 1:
+        raise ConfigError(f"controller {name!r}: expected a motor delay_steps of 0 or 1 (the MPC "
+                          f"compensates at most one sample), got {motor.delay_steps}")
+    return dataclasses.replace(settings, ts=motor.ts, delay_compensation=motor.delay_steps == 1)
+
+
 def build_controller(
     name: str,
-    params: PMSMParams,
+    params: Any,
     estimator: bool = True,
     *,
     known: Sequence[str] = CONTROLLERS,
@@ -115,8 +145,10 @@ def build_controller(
     name
         One of ``known`` (``pi`` or ``MODEL-ALGORITHM``, module docstring).
     params
-        Nominal motor parameters: the limits ``u_max``, ``i_max``, the PI design and the
-        physics models.
+        Nominal motor parameters (``PMSMParams``): the limits ``u_max``, ``i_max``, the PI
+        design and the physics models; or a :class:`~icndm_mpc.motor.Motor` (a motor file),
+        whose ``ts`` and ``delay_steps`` also replace those of the settings files (PI: its
+        design sample time and delay; MPC: ``ts`` and ``delay_compensation``).
     estimator
         MPCs only: with the offset-free disturbance estimator (the PI has none).
     known
@@ -134,8 +166,14 @@ def build_controller(
     if name not in known:
         raise ConfigError(f"controller: expected one of {tuple(known)}, got {name!r}")
     settings_dir = Path(settings_dir)
+    motor = params if isinstance(params, Motor) else None
+    params = motor.params if motor is not None else params
+    if not isinstance(params, PMSMParams):
+        raise ConfigError(f"controller {name!r}: expected PMSMParams or a Motor, got "
+                          f"{type(params).__name__}")
     if name == "pi":
-        return PIController(params, load_settings(PISettings, settings_dir / "pi.toml"))
+        pi = load_settings(PISettings, settings_dir / "pi.toml")
+        return PIController(params, _for_drive(pi, motor, name))
     prefix, _, algorithm = name.partition("-")
     sources = standard_model_sources() if models is None else models
     if algorithm not in _ALGORITHMS or prefix not in sources:
@@ -146,7 +184,8 @@ def build_controller(
         cls, settings = RTIController, load_settings(RTISettings, settings_dir / "rti.toml")
     else:
         cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
-    settings = dataclasses.replace(settings, disturbance_estimator=estimator)
+    settings = dataclasses.replace(_for_drive(settings, motor, name),
+                                   disturbance_estimator=estimator)
     return cls(model, settings, params.u_max, params.i_max)
 
 

@@ -34,6 +34,7 @@ __all__ = [
     "save_dataset",
     "load_dataset",
     "split",
+    "split_fractions",
     "simulate_dataset",
 ]
 
@@ -247,7 +248,8 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
     ----------
     ds
         The dataset. ``ds.meta`` must hold ``state_names`` and ``input_names`` matching the
-        arrays; ``exogenous_inputs`` is written as ``[]`` when absent. Metadata must be
+        arrays and ``exogenous_inputs`` (the trailing input names that are measured, not
+        decided; ``[]`` when every input is decided: there is no default). Metadata must be
         JSON-serialisable (numpy values are converted) and must not use the keys
         ``format``, ``version``, ``ts``, ``arrays``.
     path
@@ -267,7 +269,16 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
     if not isinstance(ds, Dataset):
         raise ConfigError(f"save_dataset: expected a Dataset, got {type(ds).__name__}")
     npz, js = _paths(path)
-    meta = {"exogenous_inputs": [], **_jsonable(ds.meta)}
+    if [k for k in _REQUIRED_META if k not in ds.meta] == ["exogenous_inputs"]:
+        names = ds.meta.get("input_names")
+        raise ConfigError(
+            "dataset meta: expected key 'exogenous_inputs' (the trailing entries of input_names "
+            f"{names} that are measured, not decided, e.g. ['omega_e'] for the PMSM; [] if "
+            "none), got no such key"
+        )
+    meta = _jsonable(ds.meta)
+    if "exogenous_inputs" in meta:  # the first key, as it always was (same bytes)
+        meta = {"exogenous_inputs": meta.pop("exogenous_inputs"), **meta}
     clash = [k for k in _RESERVED if k in meta]
     if clash:
         raise ConfigError(f"dataset meta: keys {clash} are reserved by the file format")
@@ -375,41 +386,46 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
 
 def split(
     ds: Dataset, fractions: Sequence[float] = (0.7, 0.15, 0.15), seed: int = 0
-) -> tuple[Dataset, Dataset, Dataset]:
-    """Split by trajectory into disjoint, non-empty training, validation and test sets.
+) -> tuple[Dataset, ...]:
+    """Split by trajectory into disjoint, non-empty training, validation (and test) sets.
 
     Trajectories are shuffled with ``seed``; the counts are ``fractions * N`` rounded by
     largest remainder, each at least 1. Each part's ``meta`` records ``split`` (its name),
-    ``split_seed`` and ``trajectories`` (indices into ``ds``, sorted).
+    ``split_seed``, ``split_fractions`` and ``trajectories`` (indices into ``ds``, sorted).
 
     Parameters
     ----------
     ds
-        The dataset, at least 3 trajectories.
+        The dataset, at least one trajectory per part.
     fractions
-        Three positive numbers summing to 1: train, validation, test.
+        Three positive numbers summing to 1 (train, validation, test), or two (train,
+        validation: the test set is a separate file).
     seed
         Seed of the shuffle.
 
     Returns
     -------
     tuple of Dataset
-        ``(train, val, test)``.
+        ``(train, val, test)``, or ``(train, val)`` for two fractions.
 
     Raises
     ------
     ConfigError
         On bad fractions, or fewer trajectories than parts.
     """
-    fr = np.asarray(as_array(fractions, "split fractions", (3,)))
-    if np.any(fr <= 0) or abs(fr.sum() - 1.0) > 1e-9:
+    try:
+        fr = np.asarray(as_array(fractions, "split fractions", (None,)))
+    except ShapeError as exc:
+        raise ConfigError(str(exc)) from None
+    if fr.size not in (2, 3) or np.any(fr <= 0) or abs(fr.sum() - 1.0) > 1e-9:
         raise ConfigError(
-            f"split fractions: expected 3 numbers > 0 summing to 1, got {fr.tolist()}"
+            f"split fractions: expected 3 (train, val, test) or 2 (train, val) numbers > 0 "
+            f"summing to 1, got {fr.tolist()}"
         )
     seed = _seed(seed, "split seed")
-    n = ds.n_trajectories
-    if n < 3:
-        raise ConfigError(f"split: expected at least 3 trajectories (one per part), got {n}")
+    n, k = ds.n_trajectories, fr.size
+    if n < k:
+        raise ConfigError(f"split: expected at least {k} trajectories (one per part), got {n}")
     raw = fr * n
     counts = np.floor(raw).astype(int)
     for i in np.argsort(-(raw - counts), kind="stable")[: n - counts.sum()]:
@@ -420,11 +436,24 @@ def split(
     perm = np.random.default_rng(seed).permutation(n)
     parts = []
     start = 0
-    for name, c in zip(("train", "val", "test"), counts, strict=True):
+    extra = {} if k == 3 and np.array_equal(fr, _DEFAULT_SPLIT) else \
+        {"split_fractions": fr.tolist()}
+    for name, c in zip(("train", "val", "test")[:k], counts, strict=True):
         sub = ds.subset(np.sort(perm[start : start + c]))
-        parts.append(Dataset(sub.x, sub.u, sub.ts, {**sub.meta, "split": name, "split_seed": seed}))
+        parts.append(Dataset(sub.x, sub.u, sub.ts,
+                             {**sub.meta, "split": name, "split_seed": seed, **extra}))
         start += c
-    return parts[0], parts[1], parts[2]
+    return tuple(parts)
+
+
+#: The default split fractions (not recorded in the parts' metadata, so that models trained
+#: with them keep the metadata they had).
+_DEFAULT_SPLIT = np.array([0.7, 0.15, 0.15])
+
+
+def split_fractions(meta: Mapping[str, Any]) -> tuple[float, ...]:
+    """The fractions a part's ``meta`` was split with (default ``(0.7, 0.15, 0.15)``)."""
+    return tuple(float(f) for f in meta.get("split_fractions", _DEFAULT_SPLIT.tolist()))
 
 
 # --------------------------------------------------------------------------- simulation

@@ -30,8 +30,8 @@ from icndm_mpc.data import Dataset
 from icndm_mpc.errors import ConfigError, DataFileError
 from icndm_mpc.io import atomic_write_text
 
-__all__ = ["ImportSettings", "ImportReport", "import_measurements", "motor_ranges",
-           "read_columns", "write_csv"]
+__all__ = ["ImportSettings", "ImportReport", "import_measurements", "import_for_motor",
+           "motor_ranges", "read_columns", "write_csv"]
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,8 @@ class ImportSettings:
     jitter_tol
         Largest accepted ``|t_{k+1} - t_k - ts| / ts``; a step above ``1.5 ts`` is a gap.
     clip_run
-        A run of at least this many equal samples at a channel's extreme counts as clipped.
+        A run of at least this many equal samples at a channel's extreme counts as clipped
+        (states and decided inputs; exogenous inputs are held on plateaus by design).
     units
         Optional ``{column: (low, high)}`` plausibility ranges (for example from a motor file);
         a sample outside is an error that points to a unit mix-up.
@@ -232,7 +233,9 @@ def _trajectory(cols: dict[str, np.ndarray], s: ImportSettings, where: str,
                     f"{where}: column {name!r}: expected values in [{lo:g}, {hi:g}] (from the "
                     f"motor's limits), got {out.size} samples outside, up to "
                     f"{arr[out].min():g} .. {arr[out].max():g}: wrong units or wrong motor file?")
-        clipped = _clipped(arr, s.clip_run) if np.ptp(arr) > 0 else 0
+        # exogenous inputs (a speed held by a load machine) sit on plateaus by design
+        clipped = _clipped(arr, s.clip_run) if np.ptp(arr) > 0 and name not in s.exogenous \
+            else 0
         if clipped:
             report.warnings.append(f"{where}: column {name!r}: {clipped} samples look clipped "
                                    f"(runs of >= {s.clip_run} equal values at the extreme)")
@@ -328,3 +331,41 @@ def motor_ranges(params: Any, factor: float = 2.0) -> dict[str, tuple[float, flo
     return {"i_d": (-i, i), "i_q": (-i, i), "v_d": (-v, v), "v_q": (-v, v),
             "omega_e": (-w, w)}
 
+
+
+#: Units of the PMSM's columns by name.
+_PMSM_UNITS = {"i_d": "A", "i_q": "A", "v_d": "V", "v_q": "V", "omega_e": "rad/s"}
+
+
+def import_for_motor(
+    paths: Sequence[str | os.PathLike], settings: ImportSettings, motor: Any = None,
+) -> tuple[Dataset, ImportReport]:
+    """:func:`import_measurements` of a PMSM: with ``motor`` (a :class:`~icndm_mpc.motor.Motor`)
+    the columns named as the PMSM's (``i_d``, ``i_q``, ``v_d``, ``v_q``, ``omega_e``) are
+    checked against :func:`motor_ranges` (unless ``settings.units`` names them already) and the
+    dataset's metadata carries the motor (:func:`icndm_mpc.motor.motor_meta`: ``system`` ``pmsm``,
+    ``params``, ``motor``), so that the certificate's rated domain and the controllers use its
+    limits. A sample time that disagrees with the motor's ``ts`` is an error."""
+    if motor is None:
+        return import_measurements(paths, settings)
+    from dataclasses import replace
+
+    from icndm_mpc.motor import motor_meta
+
+    if not math.isclose(settings.ts, motor.ts, rel_tol=1e-9):
+        raise ConfigError(f"ts: expected the motor file's ts = {motor.ts:g} s, got "
+                          f"{settings.ts:g} s")
+    columns = set(settings.states + settings.inputs)
+    ranges = {k: v for k, v in motor_ranges(motor.params).items() if k in columns}
+    settings = replace(settings, units={**ranges, **dict(settings.units)})
+    units = [_PMSM_UNITS.get(c) for c in settings.states + settings.inputs]
+    meta = motor_meta(motor)
+    if all(units):  # the PMSM's own columns: their units are known
+        k = len(settings.states)
+        meta.update(state_units=units[:k], input_units=units[k:])
+    ds, report = import_measurements(paths, settings, meta=meta)
+    if not ranges:
+        names = sorted(motor_ranges(motor.params))
+        report.warnings.append(f"no column named as the PMSM's ({names}): the motor's unit "
+                               f"ranges were not checked")
+    return ds, report

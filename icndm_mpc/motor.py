@@ -25,7 +25,8 @@ from typing import Any
 from icndm_mpc._validate import positive
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["Motor", "load_motor", "DEFAULT_MOTOR", "MOTOR_KEYS", "SATURATION_KEYS"]
+__all__ = ["Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
+           "SATURATION_KEYS"]
 
 #: The shipped motor file (in the repository, beside the package).
 DEFAULT_MOTOR = Path(__file__).resolve().parents[1] / "motors" / "default.toml"
@@ -94,7 +95,7 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
         On a missing file, a TOML syntax error, unknown tables or keys, missing keys or values
         the motor model rejects.
     """
-    from icndm_mpc.systems.pmsm import PMSMParams
+    from icndm_mpc.systems.pmsm.params import PMSMParams, no_saturation
 
     path = Path(DEFAULT_MOTOR if path is None else path)
     where = f"motor file {path}"
@@ -120,8 +121,7 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
             raise ConfigError(f"{where}: [saturation]: missing keys {missing} (give all six, "
                               f"or leave the table out for a motor without saturation)")
     else:  # constant inductances: the log-cosh and cross terms vanish
-        sat = {"l_d_inf": motor["l_d"], "l_q_inf": motor["l_q"], "l_cross": 0.0,
-               "i_sat_d": motor["i_max"], "i_sat_q": motor["i_max"], "i_cross": motor["i_max"]}
+        sat = no_saturation(motor["l_d"], motor["l_q"], motor["i_max"])
     drive = _table(doc, "drive", _DRIVE_KEYS, where, required=True)
     missing = [k for k in _DRIVE_KEYS if k not in drive]
     if missing:
@@ -133,3 +133,9 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
         raise ConfigError(f"{where}: {exc}") from None
     except TypeError as exc:
         raise ConfigError(f"{where}: {exc}") from None
+
+
+def motor_meta(motor: Motor) -> dict[str, Any]:
+    """Dataset metadata that makes a dataset a PMSM of ``motor``: ``system`` (``"pmsm"``, so
+    that the certificate's rated domain uses the motor's limits), ``params`` and ``motor``."""
+    return {"system": "pmsm", "params": motor.params.to_dict(), "motor": motor.to_dict()}

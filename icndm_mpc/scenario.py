@@ -24,6 +24,9 @@ from icndm_mpc.systems.pmsm import PMSMParams, flux_linkage, steady_state_voltag
 __all__ = [
     "PROFILE",
     "add_tracking_arguments",
+    "motor_sim_settings",
+    "scenario_motor",
+    "truth_plant",
     "planned_runs",
     "reference_profile",
     "run_controllers",
@@ -33,7 +36,9 @@ __all__ = [
 ]
 
 #: (segment, share of the duration, speed at start and end in rpm, current references
-#: (i_d*, i_q*) in A held for equal parts of the segment).
+#: (i_d*, i_q*) in A held for equal parts of the segment), for the shipped motor; another motor
+#: gets the speeds scaled by its ``n_nom / 3000 rpm`` and the currents by its ``i_max / 400 A``
+#: (:func:`reference_profile`; the factors are exactly 1 for the shipped motor).
 PROFILE = (
     ("low speed", 0.2, 500, 500, ((0, 120), (-40, 250), (0, 60))),
     ("nominal speed, field weakening", 0.2, 3000, 3000, ((-100, 100), (-120, 150), (-60, 80))),
@@ -53,7 +58,8 @@ def reference_profile(
 
     Each segment records whether its references are reachable in steady state on the plant
     whose flux map is ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with
-    ``v_ss = R i + omega J psi(i)``; default: the saturating truth).
+    ``v_ss = R i + omega J psi(i)``; default: the saturating truth). The speeds and currents of
+    :data:`PROFILE` are scaled to the motor (``n_nom / 3000``, ``i_max / 400``).
 
     Raises
     ------
@@ -69,7 +75,10 @@ def reference_profile(
         )
     refs, speed, segments = [], [], []
     k0 = 0
+    k_n, k_i = params.n_nom / _PROFILE_N_NOM, params.i_max / _PROFILE_I_MAX
     for i, (name, share, n0, n1, currents) in enumerate(PROFILE):
+        n0, n1 = _scaled(n0, k_n), _scaled(n1, k_n)
+        currents = tuple((_scaled(a, k_i), _scaled(b, k_i)) for a, b in currents)
         n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
         w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
         r = np.empty((n, 2))
@@ -91,6 +100,15 @@ def reference_profile(
         speed.append(w)
         k0 += n
     return np.concatenate(refs), np.concatenate(speed), segments
+
+
+#: Nominal speed (rpm) and current limit (A) of the motor :data:`PROFILE` is written for.
+_PROFILE_N_NOM, _PROFILE_I_MAX = 3000.0, 400.0
+
+
+def _scaled(value: int, factor: float) -> int | float:
+    """``value * factor``; the value itself (its type kept) when the factor is 1."""
+    return value if factor == 1.0 else float(value * factor)
 
 
 def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:
@@ -124,7 +142,53 @@ def add_tracking_arguments(
                         help="which MPCs also run without the disturbance estimator "
                              f"(fast: {','.join(fast_noest)})")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--motor", default=None, help="motor file (motors/*.toml; default: "
+                        "motors/default.toml): the plant, the nominal model, the PI, the "
+                        "limits, the sample time and the delay")
+    parser.add_argument("--model", default=None, help="the ICNDM of icndm-*: an exported "
+                        "model (.casadi) or a checkpoint folder (default: the shipped one, "
+                        "trained on the shipped motor)")
     return parser
+
+
+def scenario_motor(args: argparse.Namespace, shipped_models: Sequence[str],
+                   names: Sequence[str]) -> Any:
+    """The :class:`~icndm_mpc.motor.Motor` of ``--motor`` (default: the shipped motor).
+
+    Raises
+    ------
+    ConfigError
+        When another motor than the shipped one is asked for with a controller in
+        ``shipped_models`` (a model trained on the shipped motor) and no ``--model``.
+    """
+    from icndm_mpc.motor import DEFAULT_MOTOR, load_motor
+
+    motor = load_motor(args.motor)
+    if load_motor(DEFAULT_MOTOR).params != motor.params:
+        stale = [n for n in names if n in shipped_models and
+                 (getattr(args, "model", None) is None or not n.startswith("icndm-"))]
+        if stale:
+            raise ConfigError(f"--motor {args.motor}: the models of {stale} were trained on the "
+                              f"shipped motor; expected --model PATH (for icndm-*) or "
+                              f"--controllers without them")
+    return motor
+
+
+def motor_sim_settings(motor: Any, args: argparse.Namespace, **extra: Any) -> SimSettings:
+    """Closed-loop settings with the motor's ``ts`` and ``delay_steps`` and the options'
+    noise, seed and progress."""
+    return SimSettings(ts=motor.ts, delay_steps=motor.delay_steps, noise_std=args.noise,
+                       seed=args.seed, progress=not args.quiet, **extra)
+
+
+def truth_plant(motor: Any, sim: SimSettings) -> Any:
+    """The saturating truth plant of ``motor`` behind its inverter, delay and sensors (its
+    ``ts`` and ``delay_steps`` from the motor file)."""
+    from icndm_mpc.systems.pmsm import PMSMPlant, PMSMTruth
+
+    return PMSMPlant(PMSMTruth(motor.params), ts=motor.ts, delay_steps=motor.delay_steps,
+                     noise_std=sim.noise_std, offset=sim.offset, seed=int(sim.seed),
+                     substeps=sim.substeps)
 
 
 def select_controllers(text: str, known: Sequence[str]) -> list[str]:

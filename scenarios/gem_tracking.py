@@ -26,7 +26,10 @@ settings come from ``controllers/*.toml``. Writes ``report.md``, figures and ``m
 (the schema of ``reports/pmsm_tracking/``) to ``reports/gem_tracking/`` (or ``--out``).
 
 Usage: ``python scenarios/gem_tracking.py [--retrain] [--duration S] [--out DIR]
-[--controllers a,b] [--noise STD] [--seed S] [--noest fast|all|none] [--quiet]``.
+[--controllers a,b] [--noise STD] [--seed S] [--noest fast|all|none] [--quiet] [--motor FILE]
+[--model PATH]``. ``--motor`` runs GEM, the nominal model and the PI for another motor (limits,
+sample time, delay, reference profile scaled to it); ``--model`` is that motor's ICNDM (an
+exported ``.casadi`` file or a checkpoint folder), see ``docs/your_motor.md``.
 """
 
 from __future__ import annotations
@@ -46,19 +49,21 @@ sys.path.insert(0, str(ROOT))
 
 from icndm_mpc.control.base import Controller  # noqa: E402
 from icndm_mpc.controllers import build_controller as registry_build  # noqa: E402
+from icndm_mpc.controllers import user_model  # noqa: E402
 from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
 from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
 from icndm_mpc.io import write_json  # noqa: E402
 from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
 from icndm_mpc.scenario import (  # noqa: E402
     add_tracking_arguments,
+    motor_sim_settings,
     planned_runs,
     run_controllers,
+    scenario_motor,
     segment_notes,
     select_controllers,
 )
 from icndm_mpc.scenario import reference_profile as tracking_profile  # noqa: E402
-from icndm_mpc.sim import SimSettings  # noqa: E402
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
 
 __all__ = ["CONTROLLERS", "reference_profile", "build_controller", "retrain", "main"]
@@ -98,10 +103,21 @@ MODEL_SOURCES = {"icndm": _exported_icndm,
                  "nominal": lambda params: to_casadi(PMSMNominal(params))}
 
 
-def build_controller(name: str, params: PMSMParams, estimator: bool = True) -> Controller:
-    """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``."""
-    return registry_build(name, params, estimator, known=CONTROLLERS, models=MODEL_SOURCES,
-                          settings_dir=CONTROLLER_FILES)
+def model_sources(model: str | Path | None = None) -> dict[str, Any]:
+    """:data:`MODEL_SOURCES`, with ``model`` (``--model``: an exported file or a checkpoint
+    folder) as the ICNDM of ``icndm-nmpc`` when given."""
+    if model is None:
+        return MODEL_SOURCES
+    return {**MODEL_SOURCES, "icndm": lambda params: user_model(model)}
+
+
+def build_controller(name: str, params: Any, estimator: bool = True,
+                     model: str | Path | None = None) -> Controller:
+    """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``;
+    ``params`` is a ``PMSMParams`` or a :class:`~icndm_mpc.motor.Motor` (its ``ts`` and
+    ``delay_steps`` then replace the settings files')."""
+    return registry_build(name, params, estimator, known=CONTROLLERS,
+                          models=model_sources(model), settings_dir=CONTROLLER_FILES)
 
 
 def retrain(progress: bool = True) -> dict:
@@ -161,12 +177,32 @@ def retrain(progress: bool = True) -> dict:
             "--split test",
             f"icndm-mpc certify {rel(MODEL_DIR)} --samples {cfg.cert_samples} --pairs "
             f"{cfg.cert_pairs} --horizon {cfg.cert_horizon}",
-            f"icndm-mpc export {rel(MODEL_DIR)} --out {rel(EXPORTED)}",
+            f"icndm-mpc export {rel(MODEL_DIR)} --ts {ds.ts:g} --out {rel(EXPORTED)}",
         ],
         regenerate_all="python scenarios/gem_tracking.py --retrain",
     )
     write_json(card_path, card)
     return card
+
+
+def _delay_words(n: int) -> str:
+    """``one-step computation delay`` for 1 (the report's wording), else the count."""
+    return "one-step computation delay" if n == 1 else f"{n}-step computation delay"
+
+
+def _model_card(model: str | None) -> dict:
+    """The card of the ICNDM in use: ``models/gem_icndm/card.json``, or for ``--model`` the
+    checkpoint folder's ``card.json`` (an exported file: the checkpoint its card names)."""
+    if model is None:
+        return json.loads((MODEL_DIR / "card.json").read_text())
+    path = Path(model)
+    if path.is_file():
+        export_card = json.loads(path.with_suffix(".json").read_text()) \
+            if path.with_suffix(".json").is_file() else {}
+        folder = (export_card.get("card") or export_card).get("checkpoint")
+        path = Path(folder) if folder else path.parent
+    card = path / "card.json"
+    return json.loads(card.read_text()) if card.is_file() else {}
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -183,31 +219,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         from icndm_mpc.systems.gem import GEM_ENV_ID, GEMPlant, gem_version
 
         names = select_controllers(args.controllers, CONTROLLERS)
-
+        motor = scenario_motor(args, ("icndm-nmpc",), names)
         if args.retrain:
+            if motor.name != "default" or args.model is not None:
+                raise ConfigError("--retrain: expected the shipped motor and no --model (it "
+                                  "regenerates models/gem_icndm); for your motor follow "
+                                  "docs/your_motor.md")
             retrain(progress=not args.quiet)
-        params = PMSMParams()
-        sim = SimSettings(ts=1e-4, delay_steps=1, noise_std=args.noise, seed=args.seed,
-                          progress=not args.quiet, stop_on_error=False)
+        params = motor.params
+        sim = motor_sim_settings(motor, args, stop_on_error=False)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
-            lambda name, estimator: build_controller(name, params, estimator),
-            lambda: GEMPlant(params, ts=sim.ts, delay_steps=sim.delay_steps,
+            lambda name, estimator: build_controller(name, motor, estimator, args.model),
+            lambda: GEMPlant(params, ts=motor.ts, delay_steps=motor.delay_steps,
                              noise_std=sim.noise_std, offset=sim.offset, seed=sim.seed),
             refs, speed, sim,
         )
-        card = json.loads((MODEL_DIR / "card.json").read_text()) if any(
-            n == "icndm-nmpc" for n in names) else {}
+        card = _model_card(args.model) if "icndm-nmpc" in names else {}
         cert = card.get("certificate") or {}
         config = {
             "title": "PMSM current tracking on gym-electric-motor (independent plant)",
             "description": (
                 f"Plant: gym-electric-motor {gem_version()} `{GEM_ENV_ID}` through "
                 "`icndm_mpc.systems.gem.GEMPlant` (GEM's constant-inductance PMSM with the "
-                "default parameters, B6 bridge with zero-sequence injection, dopri5; speed held "
+                f"{'default parameters' if motor.name == 'default' else 'motor ' + motor.name}, "
+                "B6 bridge with zero-sequence injection, dopri5; speed held "
                 f"per sample). {args.duration:g} s of motor time at Ts = {sim.ts:g} s "
-                f"({len(refs)} steps), one-step computation delay, sensor noise std "
+                f"({len(refs)} steps), {_delay_words(sim.delay_steps)}, sensor noise std "
                 f"{args.noise:g} A, seed {args.seed}. `NAME-noest`: the same MPC without the "
                 "offset-free disturbance estimator. `nominal-nmpc` predicts with GEM's own "
                 "motor model (exact-model reference)."
@@ -215,9 +254,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "duration_s": args.duration,
             "sim": sim.to_dict(),
             "motor": params.to_dict(),
+            **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
             "plant": {"package": "gym-electric-motor", "version": gem_version(),
                       "env_id": GEM_ENV_ID, "adapter": "icndm_mpc.systems.gem.GEMPlant"},
-            "model": {"dir": "models/gem_icndm", "best_epoch": card.get("best_epoch"),
+            "model": {"dir": str(args.model or "models/gem_icndm"),
+                      "best_epoch": card.get("best_epoch"),
                       "certificate_passed": cert.get("passed"),
                       "violation_fraction": cert.get("violation_fraction"),
                       "evaluation_test": card.get("evaluation_test")} if card else None,
@@ -230,7 +271,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                               zip(ev.get("rmse_h", []), ev.get("rmse_h_rel_range", []),
                                   strict=True))
             config["notes"].append(
-                f"ICNDM (models/gem_icndm, epoch {card.get('best_epoch')}): contraction "
+                f"ICNDM ({args.model or 'models/gem_icndm'}, epoch {card.get('best_epoch')}): "
+                "contraction "
                 f"certificate {'PASSED' if cert.get('passed') else 'FAILED'} at beta = "
                 f"{cert.get('beta')} 1/s (violation fraction {cert.get('violation_fraction')}); "
                 f"test {ev.get('horizon')}-step rollout RMSE i_d / i_q {rmse}")

@@ -17,7 +17,10 @@ without it, so that model quality is not hidden by the estimator. Writes ``repor
 figures and ``metrics.json`` to ``reports/pmsm_tracking/`` (or ``--out``) and prints the table.
 
 Usage: ``python scenarios/pmsm_tracking.py [--controllers a,b] [--duration S] [--out DIR]
-[--noise STD] [--seed S] [--retrain] [--noest fast|all|none]``.
+[--noise STD] [--seed S] [--retrain] [--noest fast|all|none] [--motor FILE] [--model PATH]``.
+``--motor`` (a motor file, ``motors/*.toml``) gives the truth plant, the limits, the nominal
+model, the PI, the sample time and the delay, and scales the reference profile to the motor;
+``--model`` replaces the shipped ICNDM (trained on the shipped motor) of ``icndm-*``.
 """
 
 from __future__ import annotations
@@ -31,19 +34,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.controllers import MAIN_CONTROLLERS, build_controller  # noqa: E402
+from icndm_mpc.controllers import (  # noqa: E402
+    MAIN_CONTROLLERS,
+    build_controller,
+    standard_model_sources,
+)
 from icndm_mpc.errors import IcndmError  # noqa: E402
 from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
 from icndm_mpc.scenario import (  # noqa: E402
     add_tracking_arguments,
+    motor_sim_settings,
     planned_runs,
     reference_profile,
     run_controllers,
+    scenario_motor,
     segment_notes,
     select_controllers,
+    truth_plant,
 )
-from icndm_mpc.sim import SimSettings  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth  # noqa: E402
 
 #: The controllers of this scenario (built by :func:`icndm_mpc.controllers.build_controller`
 #: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``).
@@ -52,6 +60,9 @@ DEFAULT_DURATION = 0.1
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
+#: Controllers whose model was trained on the shipped motor (another motor needs ``--model``
+#: for ``icndm-*``; ``node-nmpc`` has no replacement).
+SHIPPED_MODELS = ("icndm-nmpc", "icndm-rti", "node-nmpc")
 
 #: The commands that regenerate the shipped models (also recorded in their cards/configs).
 RETRAIN_COMMANDS = (
@@ -72,6 +83,11 @@ def retrain() -> None:
                        check=True)
 
 
+def _delay_words(n: int) -> str:
+    """``one-step computation delay`` for 1 (the report's wording), else the count."""
+    return "one-step computation delay" if n == 1 else f"{n}-step computation delay"
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_tracking_arguments(p, CONTROLLERS, FAST_NOEST, DEFAULT_DURATION,
@@ -83,29 +99,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         names = select_controllers(args.controllers, CONTROLLERS)
+        motor = scenario_motor(args, SHIPPED_MODELS, names)
         if args.retrain:
             retrain()
-        params = PMSMParams()
-        sim = SimSettings(ts=1e-4, delay_steps=1, noise_std=args.noise, seed=args.seed,
-                          progress=not args.quiet)
+        params = motor.params
+        sim = motor_sim_settings(motor, args)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
+        models = standard_model_sources(args.model)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
-            lambda name, estimator: build_controller(name, params, estimator, known=CONTROLLERS),
-            lambda: PMSMTruth(params),
+            lambda name, estimator: build_controller(name, motor, estimator, known=CONTROLLERS,
+                                                     models=models),
+            lambda: truth_plant(motor, sim),
             refs, speed, sim,
         )
         config = {
             "title": "PMSM current tracking on the saturating truth plant",
             "description": (
                 f"{args.duration:g} s of motor time at Ts = {sim.ts:g} s "
-                f"({len(refs)} steps), one-step computation delay, sensor noise std "
+                f"({len(refs)} steps), {_delay_words(sim.delay_steps)}, sensor noise std "
                 f"{args.noise:g} A, seed {args.seed}. `NAME-noest`: the same MPC without the "
                 "offset-free disturbance estimator."
             ),
             "duration_s": args.duration,
             "sim": sim.to_dict(),
             "motor": params.to_dict(),
+            **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
+            **({} if args.model is None else {"icndm_model": str(args.model)}),
             "segments": segments,
             "notes": segment_notes(segments, params.u_max),
         }

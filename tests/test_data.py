@@ -152,20 +152,27 @@ def test_save_rejects_bad_metadata(tmp_path):
     x, u = np.zeros((1, 3, 2)), np.zeros((1, 2, 1))
     with pytest.raises(ConfigError, match="state_names"):
         save_dataset(Dataset(x, u, 0.1, {"input_names": ["u"]}), tmp_path / "a.npz")
-    meta = {"state_names": ["a"], "input_names": ["u"]}
+    meta = {"state_names": ["a"], "input_names": ["u"], "exogenous_inputs": []}
     with pytest.raises(ConfigError, match="expected 2 state_names"):
         save_dataset(Dataset(x, u, 0.1, meta), tmp_path / "a.npz")
-    meta = {"state_names": ["a", "b"], "input_names": ["u"], "version": 3}
+    meta = {"state_names": ["a", "b"], "input_names": ["u"], "version": 3, "exogenous_inputs": []}
     with pytest.raises(ConfigError, match="reserved"):
         save_dataset(Dataset(x, u, 0.1, meta), tmp_path / "a.npz")
-    meta = {"state_names": ["a", "b"], "input_names": ["u"], "obj": object()}
+    meta = {"state_names": ["a", "b"], "input_names": ["u"], "obj": object(),
+            "exogenous_inputs": []}
     with pytest.raises(ConfigError, match="JSON"):
         save_dataset(Dataset(x, u, 0.1, meta), tmp_path / "a.npz")
     assert list(tmp_path.iterdir()) == []
-    # a minimal dataset saves, with no exogenous inputs
+    # exogenous_inputs has no default: left out, nothing is written and the message names
+    # the key and the input names
     meta = {"state_names": ["a", "b"], "input_names": ["u"], "n": np.int64(3)}
+    with pytest.raises(ConfigError, match=r"'exogenous_inputs'.*\['u'\]"):
+        save_dataset(Dataset(x, u, 0.1, meta), tmp_path / "a.npz")
+    assert list(tmp_path.iterdir()) == []
+    # a minimal dataset saves, with no exogenous inputs said explicitly
+    meta = {**meta, "exogenous_inputs": []}
     back = load_dataset(save_dataset(Dataset(x, u, 0.1, meta), tmp_path / "a"))
-    assert back.meta == {**meta, "n": 3, "exogenous_inputs": []}
+    assert back.meta == {**meta, "n": 3}
 
 
 def test_missing_files(duffing_ds, tmp_path):

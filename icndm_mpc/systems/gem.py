@@ -423,8 +423,9 @@ def gem_excite(
     arguments: speed profiles up to ``n_max``, piecewise-constant feasible references in
     ``|i| <= 0.95 i_max``, a discrete PI with bandwidth drawn in 2 pi [100, 500] rad/s,
     decoupling feed-forward, feed-forward-priority voltage limit, conditional integration,
-    voltage dither up to 8 V), with the constant-inductance flux map (GEM's motor model) in the
-    PI and the reference feasibility check, and GEM stepping the motor (no delay, no noise).
+    voltage dither up to 4.6 % of ``u_max``), with the constant-inductance flux map (GEM's
+    motor model) in the PI and the reference feasibility check, and GEM stepping the motor
+    (no delay, no noise).
 
     Parameters
     ----------

@@ -14,11 +14,24 @@ from icndm_mpc._validate import positive
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.systems.pmsm.flux import steady_state_voltage
 from icndm_mpc.systems.pmsm.models import PMSMBase, PMSMNominal, PMSMTruth, motor_state
-from icndm_mpc.systems.pmsm.params import PMSMParams
+from icndm_mpc.systems.pmsm.params import SHIPPED, PMSMParams, scaled_default
 from icndm_mpc.systems.pmsm.plant import project_to_circle
 
-__all__ = ["MotorStep", "check_counts", "excitation_draws", "excite", "limit_priority",
-           "pi_excitation"]
+__all__ = ["DITHER_FRACTION", "MotorStep", "check_counts", "dither_amplitude",
+           "excitation_draws", "excite", "limit_priority", "pi_excitation"]
+
+#: Largest voltage-dither amplitude in V on the shipped motor (300 V DC link); another motor
+#: gets it scaled by its voltage circle (:func:`dither_amplitude`), the same fraction of
+#: ``u_max`` (:data:`DITHER_FRACTION`, 4.6 %).
+DITHER_V_SHIPPED = 8.0
+_U_MAX_SHIPPED = SHIPPED["u_dc"] / np.sqrt(3.0)
+DITHER_FRACTION = DITHER_V_SHIPPED / _U_MAX_SHIPPED
+
+
+def dither_amplitude(p: PMSMParams) -> float:
+    """Largest dither amplitude in V of motor ``p``: :data:`DITHER_FRACTION` of its ``u_max``,
+    computed so that the shipped motor gets exactly 8 V (its datasets stay the same bytes)."""
+    return scaled_default(DITHER_V_SHIPPED, p.u_max, _U_MAX_SHIPPED)
 
 
 def _holds(rng: np.random.Generator, n_steps: int, min_hold: int, max_hold: int) -> list[int]:
@@ -112,8 +125,11 @@ def excitation_draws(
     """The random parts of :func:`excite`, drawn in a fixed order from ``rng``.
 
     Returns speed profiles (n, T) in rad/s, current references (n, T, 2) in A (each feasible
-    until the next one has been reached), voltage dither (n, T, 2) in V and the PI bandwidths
-    (n,) in rad/s. Shared with other data sources (gym-electric-motor) so that the same seed
+    until the next one has been reached), voltage dither (n, T, 2) in V (amplitude up to
+    :func:`dither_amplitude`, :data:`DITHER_FRACTION` of ``u_max``) and the PI bandwidths
+    (n,) in rad/s. Every amplitude scales with the motor: speeds with ``n_max``/``n_nom``,
+    references with ``i_max``, dither with ``u_max``; hold times are in samples and the PI
+    bandwidths in rad/s. Shared with other data sources (gym-electric-motor) so that the same seed
     gives the same excitation.
     """
     p = motor.motor_params
@@ -132,7 +148,7 @@ def excitation_draws(
                 window = omega[j, lo:min(hi + 300, t_len)]
                 w_top = float(window[np.argmax(np.abs(window))])
                 ref[j, lo:hi] = _reference(rng, motor, w_top)
-        amp = rng.uniform(0.0, 8.0)
+        amp = rng.uniform(0.0, dither_amplitude(p))
         starts = _holds(rng, t_len, 1, 10)
         for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
             dither[j, lo:hi] = rng.uniform(-amp, amp, 2)
@@ -232,7 +248,8 @@ def excite(
       in the inverter's circle, so that saturated transients keep the direction of the
       correction (an angle-preserving clip of the sum loses the flux at high speed);
     - voltage dither: piecewise constant, held 1-10 samples, amplitude drawn per trajectory in
-      [0, 8] V, added to the PI output.
+      [0, DITHER_FRACTION u_max] (4.6 % of the circle: 8 V on the shipped 300 V motor), added
+      to the PI output.
 
     The *applied* voltages (inside the circle) and the speed are recorded as ``u``; the
     currents stay within about 1.03 ``i_max`` (the dither's excursions).

@@ -2,6 +2,13 @@
 
 Units: currents A, voltages V, flux linkage Wb (V s), inductance H, resistance Ohm, electrical
 speed rad/s, mechanical speed rpm.
+
+Saturation is *relative* to the motor by default: a saturation field left out (``None``) is the
+shipped motor's ratio applied to this motor's own ``l_d``, ``l_q`` and ``i_max``
+(:data:`SATURATION_RATIOS`), so that any motor's data are accepted. For the shipped motor this
+reproduces its absolute values bit for bit. A motor without saturation data is
+``PMSMParams(..., **no_saturation(l_d, l_q, i_max))`` (what a motor file without a
+``[saturation]`` table gives).
 """
 
 from __future__ import annotations
@@ -15,12 +22,79 @@ import numpy as np
 from icndm_mpc._validate import from_mapping, positive
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["PMSMParams", "resolve_params"]
+__all__ = ["PMSMParams", "resolve_params", "no_saturation", "scaled_default",
+           "SATURATION_FIELDS", "SATURATION_RATIOS", "SHIPPED"]
+
+#: The shipped motor (``motors/default.toml``): motor fields and absolute saturation values.
+SHIPPED: dict[str, float] = {
+    "p": 3, "l_d": 0.37e-3, "l_q": 1.2e-3, "r_s": 18e-3, "psi_p": 66e-3, "i_max": 400.0,
+    "u_dc": 300.0, "n_max": 4000.0, "i_nom": 240.0, "n_nom": 3000.0,
+    "l_d_inf": 0.30e-3, "i_sat_d": 300.0, "l_q_inf": 0.36e-3, "i_sat_q": 190.0,
+    "l_cross": 0.05e-3, "i_cross": 200.0,
+}
+#: Saturation field -> the motor field it is relative to.
+SATURATION_FIELDS: dict[str, str] = {
+    "l_d_inf": "l_d", "i_sat_d": "i_max", "l_q_inf": "l_q", "i_sat_q": "i_max",
+    "l_cross": "l_q", "i_cross": "i_max",
+}
+
+
+def scaled_default(value: float, reference: float, shipped_reference: float) -> float:
+    """``value * (reference / shipped_reference)``: a shipped absolute ``value`` scaled to a
+    motor whose ``reference`` (``l_d``, ``u_max``, ...) is ``shipped_reference`` on the shipped
+    motor.
+
+    Written in this order (not ``reference * ratio``), the shipped motor gets ``value`` bit for
+    bit: ``reference / shipped_reference`` is exactly 1.0 there, while a float64 ratio
+    ``r`` with ``shipped_reference * r == value`` need not exist.
+    """
+    return value * (reference / shipped_reference)
+
+
+#: Saturation field -> its ratio to :data:`SATURATION_FIELDS`' motor field on the shipped
+#: motor (for reading; the defaults are computed by :func:`scaled_default`).
+SATURATION_RATIOS: dict[str, float] = {
+    k: SHIPPED[k] / SHIPPED[base] for k, base in SATURATION_FIELDS.items()
+}
+
+
+def _default(name: str, base_value: float) -> float:
+    """The relative default of saturation field ``name`` for a motor field value."""
+    return scaled_default(SHIPPED[name], base_value, SHIPPED[SATURATION_FIELDS[name]])
+
+
+def no_saturation(l_d: float, l_q: float, i_max: float) -> dict[str, float]:
+    """Saturation fields of a motor with constant inductances (no saturation).
+
+    ``l_d_inf = l_d``, ``l_q_inf = l_q`` and ``l_cross = 0`` make the log-cosh and cross terms
+    of the co-energy vanish; the knee currents are then irrelevant and set to ``i_max``.
+    """
+    return {"l_d_inf": l_d, "l_q_inf": l_q, "l_cross": 0.0,
+            "i_sat_d": i_max, "i_sat_q": i_max, "i_cross": i_max}
+
+
+def _problems(p: PMSMParams, bad: set[str]) -> list[str]:
+    """The relations between the fields of ``p`` that fail, among the fields not in ``bad``."""
+    out = []
+    pairs = (("l_d_inf", "l_d"), ("l_q_inf", "l_q"), ("i_nom", "i_max"), ("n_nom", "n_max"))
+    for name, limit in pairs:
+        v, b = getattr(p, name), getattr(p, limit)
+        if not {name, limit} & bad and v > b:
+            out.append(f"{name}: expected <= {limit} = {b:g}, got {v:g}")
+    if not out and not bad & {*SATURATION_FIELDS, "i_max"}:
+        # Sufficient condition for L_diff > 0 on |i| <= 1.5 i_max: L_dd >= l_d_inf,
+        # L_qq >= l_q_inf - l_cross i_d / i_cross, |L_dq| <= l_cross.
+        lqq_min = p.l_q_inf - p.l_cross * 1.5 * p.i_max / p.i_cross
+        if lqq_min <= 0 or p.l_d_inf * lqq_min <= p.l_cross**2:
+            out.append("cross-saturation too strong: expected l_d_inf * (l_q_inf - "
+                       f"1.5 l_cross i_max / i_cross) > l_cross^2, got l_d_inf = {p.l_d_inf:g}, "
+                       f"l_q_inf - ... = {lqq_min:g}, l_cross = {p.l_cross:g}")
+    return out
 
 
 @dataclass(frozen=True)
 class PMSMParams:
-    """Motor, inverter and saturation parameters (gym-electric-motor default PMSM).
+    """Motor, inverter and saturation parameters (default: gym-electric-motor's default PMSM).
 
     Attributes
     ----------
@@ -39,15 +113,23 @@ class PMSMParams:
     n_max
         Speed limit in rpm (mechanical).
     i_nom, n_nom
-        Nominal current (A) and speed (rpm).
+        Nominal current (A, ``<= i_max``) and speed (rpm, ``<= n_max``).
     l_d_inf, i_sat_d
-        d-axis saturated (large-current) differential inductance in H and knee current in A.
+        d-axis saturated (large-current) differential inductance in H (``<= l_d``) and knee
+        current in A.
     l_q_inf, i_sat_q
-        q-axis saturated differential inductance in H and knee current in A. The defaults
-        put the incremental ``L_q`` at ``i_q = 240 A`` about 51 % below ``l_q``.
+        q-axis saturated differential inductance in H (``<= l_q``) and knee current in A. The
+        shipped values put the incremental ``L_q`` at ``i_q = 240 A`` about 51 % below ``l_q``.
     l_cross, i_cross
         Cross-saturation: peak ``|L_dq|`` in H (reached for ``|i_q| >> i_cross``) and its knee
         current in A. The magnet flux drops by ``l_cross i_cross log cosh(i_q / i_cross)``.
+
+    Notes
+    -----
+    A saturation field left at ``None`` becomes the shipped motor's value scaled by this motor's
+    ``l_d``, ``l_q`` or ``i_max`` (:data:`SATURATION_FIELDS`, :func:`scaled_default`): the
+    shipped ratio ``SATURATION_RATIOS[name]`` applied to this motor. Every problem of the fields is
+    reported in one :class:`~icndm_mpc.errors.ConfigError`.
     """
 
     p: int = 3
@@ -60,41 +142,47 @@ class PMSMParams:
     n_max: float = 4000.0
     i_nom: float = 240.0
     n_nom: float = 3000.0
-    l_d_inf: float = 0.30e-3
-    i_sat_d: float = 300.0
-    l_q_inf: float = 0.36e-3
-    i_sat_q: float = 190.0
-    l_cross: float = 0.05e-3
-    i_cross: float = 200.0
+    l_d_inf: float | None = None
+    i_sat_d: float | None = None
+    l_q_inf: float | None = None
+    i_sat_q: float | None = None
+    l_cross: float | None = None
+    i_cross: float | None = None
 
     def __post_init__(self) -> None:
+        errors: dict[str, str] = {}  # field -> its problem
         if isinstance(self.p, bool) or not isinstance(self.p, int | np.integer) or self.p < 1:
-            raise ConfigError(f"PMSMParams.p: expected an integer >= 1, got {self.p!r}")
-        for name in ("l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom",
-                     "l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "i_cross"):
-            object.__setattr__(self, name, positive(getattr(self, name), f"PMSMParams.{name}"))
-        object.__setattr__(self, "l_cross",
-                           positive(self.l_cross, "PMSMParams.l_cross", allow_zero=True))
-        if self.l_d_inf > self.l_d:
-            raise ConfigError(f"PMSMParams.l_d_inf: expected <= l_d = {self.l_d}, "
-                              f"got {self.l_d_inf}")
-        if self.l_q_inf > self.l_q:
-            raise ConfigError(f"PMSMParams.l_q_inf: expected <= l_q = {self.l_q}, "
-                              f"got {self.l_q_inf}")
-        # Sufficient condition for L_diff > 0 on |i| <= 1.5 i_max: L_dd >= l_d_inf,
-        # L_qq >= l_q_inf - l_cross i_d / i_cross, |L_dq| <= l_cross.
-        lqq_min = self.l_q_inf - self.l_cross * 1.5 * self.i_max / self.i_cross
-        if lqq_min <= 0 or self.l_d_inf * lqq_min <= self.l_cross**2:
-            raise ConfigError(
-                "PMSMParams: cross-saturation too strong: expected l_d_inf * (l_q_inf - "
-                f"1.5 l_cross i_max / i_cross) > l_cross^2, got l_d_inf = {self.l_d_inf}, "
-                f"l_q_inf - ... = {lqq_min}, l_cross = {self.l_cross}"
-            )
+            errors["p"] = f"p: expected an integer >= 1, got {self.p!r}"
+        for name in ("l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom"):
+            self._set_positive(name, errors)
+        for name, base in SATURATION_FIELDS.items():
+            if getattr(self, name) is not None:
+                self._set_positive(name, errors, allow_zero=name == "l_cross")
+            elif base not in errors:  # the shipped ratio applied to this motor's value
+                object.__setattr__(self, name, _default(name, getattr(self, base)))
+            else:  # no default from an invalid base (its own message says why)
+                errors[name] = ""
+        errors = [e for e in errors.values() if e] + _problems(self, set(errors))
+        if errors:
+            raise ConfigError(f"PMSMParams: {len(errors)} problem(s): " + "; ".join(errors))
+
+    def _set_positive(self, name: str, errors: dict[str, str], allow_zero: bool = False) -> None:
+        """Convert field ``name`` with :func:`positive`; its message into ``errors`` if bad."""
+        try:
+            object.__setattr__(self, name, positive(getattr(self, name), name,
+                                                    allow_zero=allow_zero))
+        except ConfigError as exc:
+            errors[name] = str(exc)
 
     @property
     def u_max(self) -> float:
         """Linear-modulation voltage limit ``u_dc / sqrt(3)`` in V (amplitude of ``v_dq``)."""
         return self.u_dc / np.sqrt(3.0)
+
+    @property
+    def saturated(self) -> bool:
+        """Whether the flux map saturates (``l_cross > 0`` or an inductance falls with current)."""
+        return bool(self.l_cross > 0 or self.l_d_inf < self.l_d or self.l_q_inf < self.l_q)
 
     @property
     def omega_e_max(self) -> float:
@@ -117,7 +205,7 @@ class PMSMParams:
         return w * 60.0 / (2.0 * np.pi * self.p)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict of the fields."""
+        """JSON-serialisable dict of the fields (saturation resolved to absolute values)."""
         d = dataclasses.asdict(self)
         d["p"] = int(d["p"])
         return {k: (v if isinstance(v, int) else float(v)) for k, v in d.items()}
@@ -125,6 +213,10 @@ class PMSMParams:
 
 def resolve_params(params: PMSMParams | None, overrides: dict[str, Any]) -> PMSMParams:
     """``params`` (default :class:`PMSMParams`) with the fields in ``overrides`` replaced.
+
+    A saturation field that ``params`` holds at its relative default stays relative: when an
+    override changes ``l_d``, ``l_q`` or ``i_max``, it is derived again from the new value
+    (``resolve_params(None, {"l_d": 107e-6})`` is a valid motor).
 
     Raises
     ------
@@ -137,4 +229,8 @@ def resolve_params(params: PMSMParams | None, overrides: dict[str, Any]) -> PMSM
     if not overrides:
         return base
     merged = {**dataclasses.asdict(base), **overrides}
+    for name, ref in SATURATION_FIELDS.items():
+        relative = getattr(base, name) == _default(name, getattr(base, ref))
+        if name not in overrides and ref in overrides and relative:
+            merged[name] = None
     return from_mapping(PMSMParams, merged, "PMSM parameters")
