@@ -2,8 +2,14 @@
 
 The estimate is the low-pass filtered one-step prediction error,
 ``d_k = (1 - a) d_{k-1} + a (y_k - F(y_{k-1}, u_{k-1}))``, where ``F`` is the prediction model's
-discrete step (without the disturbance) and ``u_{k-1}`` the input the plant really applied on
-``[t_{k-1}, t_k)``. The controllers hold ``d_k`` constant over the horizon and add it to every
+discrete step (without the disturbance) and ``u_{k-1}`` the input that acted on
+``[t_{k-1}, t_k)``: by default the command as the controller issued it (so ``d`` also absorbs a
+steady inverter error, e.g. a scaled or rotated voltage, which the controller's predictions of
+its own commands then include), or, with ``estimator_voltage = "applied"``, the voltage the plant
+reports (``SampleContext.applied``: ``d`` is then the model error alone, and a steady inverter
+error leaves an offset; measured in ``tests/test_mpc_context.py``). Measurements that the
+plausibility screen rejects (:mod:`icndm_mpc.control.plausibility`) are not folded in.
+The controllers hold ``d_k`` constant over the horizon and add it to every
 predicted step, ``x_{j+1} = F(x_j, u_j) + d_k``. At a steady state ``y = F(y, u) + d``, so the
 model with the estimate has its equilibrium at the measured current and the optimiser drives
 the *measured* current to the reference: no offset, whatever the (constant) model error.
