@@ -237,3 +237,26 @@ def test_cli_bench_arguments() -> None:
     with pytest.raises(SystemExit) as exc:
         main(["bench", "paper"])  # --out is required
     assert exc.value.code == 2
+
+
+def test_identical_cells_are_reused_from_another_grid(local_run, tmp_path) -> None:
+    from icndm_mpc.bench.grid import cached_records, run_cells
+
+    records, out = local_run
+    with _Counting() as ex:
+        again = run_grid(_tiny(), tmp_path, ex, log=None, reuse_from=[out])
+    assert ex.submitted == 0
+    assert _numbers(again) == _numbers(records)
+    copied = sorted((tmp_path / "cells").glob("*.json"))
+    assert len(copied) == 4
+    assert all(json.loads(p.read_text())["reused_from"] == str(out) for p in copied)
+    # a different budget is not identical: nothing is reused
+    other = _tiny(train={**TINY_TRAIN, "epochs": 1}, models=("node",), seeds=(0,))
+    with _Counting() as ex:
+        run_cells(cells_of(other), tmp_path / "b", ex, log=None, reuse_from=[out])
+    assert ex.submitted == 1
+    # a report from the cache only: what is not cached anywhere is "missing"
+    missing = cached_records(cells_of(_tiny(seeds=(5,))), out)
+    assert [r["status"] for r in missing] == ["missing", "missing"]
+    found = cached_records(cells_of(_tiny()), tmp_path / "nowhere", [out])
+    assert _numbers(found) == _numbers(records)

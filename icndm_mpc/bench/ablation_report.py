@@ -174,9 +174,10 @@ def _reading(groups: Mapping[tuple[str, int], Sequence[Mapping]],
             best = max(shares, key=lambda k: shares[k][0])
             s, m, k = shares[best]
             text += (f"; the variant that closes most of the gap is **{best}** ({m:.3g}, "
-                     f"{s:+.2f} of the gap on {k} paired seeds); "
-                     + ", ".join(f"{name} {v[0]:+.2f}" for name, v in shares.items()
-                                 if name != best))
+                     f"{s:+.2f} of the gap on {k} paired seeds)")
+            others = [f"{name} {v[0]:+.2f}" for name, v in shares.items() if name != best]
+            if others:
+                text += "; the others: " + ", ".join(others)
         for b in budgets:
             if b == 1:
                 continue

@@ -282,12 +282,23 @@ def _closed_loop(spec: ChoiceSpec, model: Any) -> dict[str, Any]:
                                            models={"model": lambda p: pm}),
         lambda: PMSMTruth(params), refs, speed, sim)
     keep = ("rmse_i", "rmse_id", "rmse_iq", "voltage_violations", "current_violations",
-            "step_time_median_s", "step_time_p99_s", "fallbacks", "failed_steps", "error")
+            "step_time_median_s", "step_time_p99_s", "fallbacks", "failed_steps", "n_steps",
+            "error")
     out = {}
     for label, res in results.items():
         s = summarize(res)
         row = {k: s.get(k) for k in keep}
-        row["segments_rmse_i"] = {seg["name"]: summarize(res, window=(seg["t0"], seg["t1"]))
-                                  .get("rmse_i") for seg in segments}
+        row["segments_rmse_i"] = {seg["name"]: _segment_rmse(res, seg) for seg in segments}
         out[label.replace("model-", "")] = row
     return out
+
+
+def _segment_rmse(res: Any, seg: Mapping[str, Any]) -> float | None:
+    """RMSE of |i - i*| over one segment; ``None`` where a run that ended early (a solver
+    error) has no sample in it."""
+    from icndm_mpc.metrics import summarize
+
+    try:
+        return summarize(res, window=(seg["t0"], seg["t1"])).get("rmse_i")
+    except ConfigError:
+        return None
