@@ -253,7 +253,14 @@ def _run_train(args: argparse.Namespace) -> int:
 
     from icndm_mpc.data import Dataset, load_dataset, split
     from icndm_mpc.io import write_json
-    from icndm_mpc.training import TrainConfig, build_model, evaluate, fit, load_train_config
+    from icndm_mpc.training import (
+        TrainConfig,
+        build_model,
+        evaluate,
+        fit,
+        load_checkpoint,
+        load_train_config,
+    )
 
     cfg, hparams = load_train_config(args.config) if args.config else (TrainConfig(), {})
     over = {k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None}
@@ -275,8 +282,8 @@ def _run_train(args: argparse.Namespace) -> int:
           f"{res.best_val_mse:.4g} (initial {res.initial_val_mse:.4g}), {res.seconds:.0f} s")
     if res.certificate is not None:
         print(res.certificate.summary())
-    if test is not None:
-        ev = evaluate(res.model.double(), test, min(cfg.val_horizon, test.n_steps))
+    if test is not None:  # the saved model, as `icndm-mpc evaluate` loads it
+        ev = evaluate(load_checkpoint(args.out)[0], test, min(cfg.val_horizon, test.n_steps))
         card_path = Path(args.out) / "card.json"
         card = json.loads(card_path.read_text())
         write_json(card_path, {**card, "test_data": str(Path(args.test)),
