@@ -20,6 +20,25 @@ __all__ = ["PAPER_MODELS", "PAPER_SYSTEMS", "paper_config", "run_paper"]
 PAPER_SYSTEMS = ("duffing", "duffing_chaotic", "vanderpol", "lorenz", "pmsm")
 PAPER_MODELS = ("icndm", "node", "ncde", "icode", "csode", "dnn")
 
+#: The closing section of the full grid's report: what the grid shows and where the questions
+#: it raises are answered (issue #16). No numbers here: they are in the tables above and in the
+#: two reports it points to.
+FULL_GRID_NOTES = """## What this grid shows
+
+Every model gets one budget, sized for this machine rather than the paper's: the ranking is a
+statement about this budget and these data. It raises two questions, answered elsewhere:
+
+- On the PMSM, ICODE is the most accurate model of this grid, but the shipped PMSM model is the
+  flux-form ICNDM, trained on another data set with another budget.
+  [`reports/pmsm_model_choice/`](../pmsm_model_choice/report.md) compares the shipped
+  architecture with ICODE, the NODE and the paper-form ICNDM on the shipped data set and budget:
+  rollout error in amperes, training time, certificate, cost of the exported step and the closed
+  loop of the main scenario (NMPC and RTI on each model).
+- On Duffing and Van der Pol the ICNDM loses to the plain NODE here, the opposite of the seed
+  paper's Table 1. [`reports/paper_ablation/`](../paper_ablation/report.md) removes one ingredient
+  at a time (contraction barrier, input-Jacobian penalty, encoder, contraction rate) on the
+  same cells and trains both models longer, to say where the loss comes from."""
+
 
 def paper_config(quick: bool = False) -> BenchConfig:
     """The seed paper's benchmark: 5 systems x 6 models, quick (10 min) or full (90 min).
@@ -95,7 +114,7 @@ def run_paper(
         "and carry no seed spread, so they must not be quoted as the benchmark result (that is "
         "the full configuration, `icndm-mpc bench paper --out DIR`)."
         if quick
-        else ""
+        else FULL_GRID_NOTES
     )
     runs = [*_previous_runs(out_dir, config), run]
     return write_report(records, config, out_dir, runs=runs, notes=notes)
