@@ -225,6 +225,7 @@ class MPCBase(Controller):
         """Forget warm starts, the disturbance estimate, past commands and failure counts."""
         self.estimator.reset()
         self._u_last = np.zeros(self.nu)  # command issued at the previous sample
+        self._u_issued_radius = self.u_max  # the circle it was issued within
         self._u_applied = np.zeros(self.nu)  # input the plant applies on [t_k, t_k+1)
         self._y_prev: np.ndarray | None = None  # state accepted at the last sample
         self._pred_next = np.zeros(self.nx)  # F(y_k, [u applied on [t_k, t_k+1), w_k])
@@ -301,7 +302,9 @@ class MPCBase(Controller):
             # With a one-step computation delay the command computed now acts from t_{k+1}:
             # start the horizon at the prediction of x_{k+1}; the plant applies u_last on
             # [t_k, t_{k+1}) (within this sample's circle).
-            u_act = self._in_circle(self._u_last.copy())
+            u_act = self._u_last
+            if self._u_now < self._u_issued_radius:  # the circle shrank since it was issued
+                u_act = self._in_circle(u_act.copy())
             pred_now = self._predict(y, u_act, w)
             x0 = pred_now + d
         else:
@@ -315,7 +318,7 @@ class MPCBase(Controller):
             self._u_applied = u_act
         else:
             self._u_applied = u
-        self._u_last = u
+        self._u_last, self._u_issued_radius = u, self._u_now
         self._y_prev, self._w_prev = y, w
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
                 "implausible_total": self._implausible_total}
