@@ -333,8 +333,10 @@ class MPCBase(Controller):
             raise ConfigError(
                 f"context: expected a SampleContext or None, got {type(context).__name__}"
             )
-        self._u_now = (self.u_max if context.u_max is None
-                       else positive(context.u_max, "context.u_max"))
+        u_now = self.u_max if context.u_max is None else positive(context.u_max, "context.u_max")
+        # A measured limit equal to the nominal one up to rounding is the nominal one (so that
+        # a drive reporting the nominal DC link runs exactly as without a context).
+        self._u_now = self.u_max if abs(u_now - self.u_max) <= 1e-12 * self.u_max else u_now
         if context.applied is None:
             return None
         return _vec(context.applied, "context.applied", self.nu)
