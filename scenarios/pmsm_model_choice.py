@@ -31,7 +31,8 @@ from icndm_mpc.bench.choice import (  # noqa: E402
     CHOICE_MODELS,
     choice_cells,
     dataset_digest,
-    run_choice_cell,  # noqa: E402
+    run_choice_cell,
+    shipped_reference,
 )
 from icndm_mpc.bench.choice_report import write_choice_report  # noqa: E402
 from icndm_mpc.bench.grid import cached_records, run_cells  # noqa: E402
@@ -96,9 +97,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             records = run_cells(specs, args.out, name="pmsm model choice", n_workers=1,
                                 cell_fn=run_choice_cell)
+        reference = {} if args.quick else shipped_reference(
+            data, {"models/pmsm_icndm": ROOT / "models" / "pmsm_icndm",
+                   "models/pmsm_node": ROOT / "models" / "pmsm_node"}, horizons)
         report = write_choice_report(records, args.out, data={"file": data, "sha256": digest,
                                                               "size": list(size)},
-                                     budget=str(BUDGET.relative_to(ROOT)), quick=args.quick)
+                                     budget=str(BUDGET.relative_to(ROOT)), quick=args.quick,
+                                     reference=reference)
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -29,7 +29,8 @@ from icndm_mpc.bench.cell import finite
 from icndm_mpc.bench.spec import CellSpec
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["CHOICE_MODELS", "ChoiceSpec", "choice_cells", "dataset_digest", "run_choice_cell"]
+__all__ = ["CHOICE_MODELS", "ChoiceSpec", "choice_cells", "dataset_digest", "run_choice_cell",
+           "shipped_reference"]
 
 #: Candidate name -> (model type, constructor arguments). ``icndm-flux`` and ``node`` are the
 #: shipped models' architectures (``models/pmsm_icndm.toml``, ``models/pmsm_node.toml``);
@@ -302,3 +303,41 @@ def _segment_rmse(res: Any, seg: Mapping[str, Any]) -> float | None:
         return summarize(res, window=(seg["t0"], seg["t1"])).get("rmse_i")
     except ConfigError:
         return None
+
+
+def shipped_reference(data_file: str, folders: Mapping[str, str | Path],
+                      horizons: Sequence[int] = (200, 500), split_seed: int = 0) -> dict:
+    """The shipped checkpoints' rollout errors on the same test split (no training): the
+    reference that the candidate trained with the same budget and seed 0 should reproduce.
+
+    Parameters
+    ----------
+    data_file
+        The data set.
+    folders
+        ``name -> checkpoint folder``.
+    horizons
+        Rollout horizons.
+    split_seed
+        Seed of the trajectory split.
+
+    Returns
+    -------
+    dict
+        ``name -> {horizon -> errors}`` (as a cell's ``rollout``), or ``{"error": ...}``.
+    """
+    from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.errors import IcndmError
+    from icndm_mpc.training import load_model
+
+    test = split(load_dataset(data_file), seed=split_seed)[2]
+    spec = ChoiceSpec(system="pmsm", model="-", seed=0, data={}, train={}, hparams={},
+                      horizons=tuple(horizons), noise_sigmas=(), noise_horizon=max(horizons))
+    out: dict[str, Any] = {}
+    for name, folder in folders.items():
+        try:
+            model = load_model(folder).double().eval()
+            out[name] = _rollout_errors(spec, model, test)
+        except (IcndmError, OSError) as exc:
+            out[name] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out

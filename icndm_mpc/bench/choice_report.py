@@ -168,6 +168,28 @@ def _figure(records: Sequence[Mapping[str, Any]], cands: Sequence[str], out: Pat
     return path
 
 
+def _reference_lines(reference: Mapping[str, Any], h: str) -> list[str]:
+    """The shipped checkpoints on the same test split (evaluated, not trained here)."""
+    rows = []
+    for name, rec in reference.items():
+        e = rec.get(h) if isinstance(rec, Mapping) else None
+        if not e:
+            rows.append([name, str(rec.get("error", "-")), "-", "-"])
+            continue
+        rows.append([name, *[f"{a:.3g} ({p:.2f} %)" for a, p in zip(e["rmse_A"],
+                                                                     e["rmse_pct_range"],
+                                                                     strict=True)],
+                     f"{e['mse']:.3g}"])
+    if not rows:
+        return []
+    return ["The shipped checkpoints (`models/`, trained with their own configs on this data "
+            "set) on the same test split, for reference (the `icndm-flux` seed-0 cell repeats "
+            "the shipped ICNDM's training):", "",
+            markdown_table(["shipped model", f"{h}-step RMSE i_d A (% range)",
+                            f"{h}-step RMSE i_q A (% range)", f"{h}-step MSE (norm.)"], rows),
+            ""]
+
+
 def _reading(summary: Mapping[str, Mapping[str, Any]], h: str) -> list[str]:
     """What the numbers say, computed from them (no figure is written by hand)."""
     have = {c: s[f"mse_{h}"][0] for c, s in summary.items() if s.get(f"mse_{h}", (None,))[0]
@@ -189,6 +211,7 @@ def _reading(summary: Mapping[str, Mapping[str, Any]], h: str) -> list[str]:
 def write_choice_report(
     records: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike, *,
     data: Mapping[str, Any], budget: str, quick: bool = False,
+    reference: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write ``report.md``, ``results.json`` and ``rollout.png`` of a model choice.
 
@@ -204,6 +227,8 @@ def write_choice_report(
         The training-budget file (relative to the repository).
     quick
         A smoke run: the report says its numbers are not results.
+    reference
+        :func:`~icndm_mpc.bench.choice.shipped_reference` of the shipped checkpoints.
 
     Returns
     -------
@@ -246,6 +271,7 @@ def write_choice_report(
         "step with its Jacobians (CasADi virtual machine, float64, one thread, this loaded "
         "machine).", "",
         _prediction_table(records, cands, h), "",
+        *_reference_lines(reference or {}, h),
         *( [f"![rollouts]({fig.name})", ""] if fig else []),
         "## Closed loop", "",
         f"The main scenario's reference profile (`scenarios/pmsm_tracking.py`) for "
@@ -268,7 +294,7 @@ def write_choice_report(
               "`cells/`, a rerun resumes; `--render` writes the report from the cache).", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))
     write_json(out / "results.json", {"data": dict(data), "budget": budget, "quick": quick,
-                                      "summary": summary,
+                                      "summary": summary, "shipped": dict(reference or {}),
                                       "cells": [{k: v for k, v in r.items() if k != "trace"}
                                                 for r in records]})
     return out / "report.md"
