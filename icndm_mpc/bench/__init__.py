@@ -21,6 +21,14 @@ One concept per module:
 - :mod:`~icndm_mpc.bench.report`: :func:`write_report` (with
   :mod:`~icndm_mpc.bench.figures`)
 - :mod:`~icndm_mpc.bench.paper`: :func:`paper_config`, :func:`run_paper` (the paper's grid)
+- :mod:`~icndm_mpc.bench.ablation`, :mod:`~icndm_mpc.bench.ablation_report`: the ICNDM ablation
+  on Duffing and Van der Pol (variants of the paper grid, budget study; issue #16)
+- :mod:`~icndm_mpc.bench.choice`, :mod:`~icndm_mpc.bench.choice_report`: the PMSM model choice
+  (one data set, the shipped ICNDM's budget, rollout, certificate, export cost, closed loop)
+
+:func:`~icndm_mpc.bench.grid.run_cells` runs any list of cells (the model choice's
+:class:`~icndm_mpc.bench.choice.ChoiceSpec`) with the same cache; ``reuse_from`` reuses another
+grid's identical cells (same key).
 """
 
 from __future__ import annotations
