@@ -144,8 +144,9 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         "- Under `offset` the controllers track the offset measurement: the true current is off "
         "by the offset, which no controller can see.",
         "- Under `udc-20` the controllers get the measured circle each sample; a command given "
-        "just before the sag acts after it and is clipped (counted under **clipped**, not as a "
-        "violation); the violation count is against the circle the plant had.",
+        "just before the sag outside the sagged circle would act after it and be clipped "
+        "(counted under **clipped**, not as a violation); the violation count is against the "
+        "circle the plant had at each sample.",
         "- Under `spike` the reference is (-40, 150) A for the whole run (one segment); a "
         "controller that takes a 1500 A spike for a measurement drives the true current away.",
         "",
