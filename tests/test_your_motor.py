@@ -186,3 +186,17 @@ def test_train_split_and_separate_test_set(tmp_path, capsys):
                  "--out", str(other)]) == 0
     assert main([*base, "--test", str(other)]) == 2
     assert "as the training data" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("model", ["gem_icndm", "pmsm_icndm", "pmsm_node"])
+def test_recorded_regenerate_commands_parse(model):
+    """Every ``icndm-mpc`` command a shipped card records is a valid command line (issue #15
+    item 7: the GEM card's export command lacked the required --ts)."""
+    from icndm_mpc.cli import build_parser
+
+    card = json.loads((ROOT / "models" / model / "card.json").read_text())
+    commands = [c for c in [*(card.get("regenerate") or []), card.get("command") or ""]
+                if c.startswith("icndm-mpc ")]
+    assert commands, f"{model}: expected recorded commands"
+    for c in commands:
+        build_parser().parse_args(shlex.split(c)[1:])  # SystemExit(2) on a missing option
