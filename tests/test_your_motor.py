@@ -200,3 +200,15 @@ def test_recorded_regenerate_commands_parse(model):
     assert commands, f"{model}: expected recorded commands"
     for c in commands:
         build_parser().parse_args(shlex.split(c)[1:])  # SystemExit(2) on a missing option
+
+
+def test_a_bad_motor_file_is_one_line_exit_2(tmp_path, capsys):
+    bad = tmp_path / "m.toml"
+    bad.write_text((ROOT / EXAMPLE).read_text().replace("i_nom = 100.0", "i_nom = 180.0"))
+    for argv in (["simulate", "gem", "--motor", str(bad), "--out", str(tmp_path / "d.npz")],
+                 ["import", "x.csv", "--motor", str(bad), *IMPORT, "--exogenous", "omega_e",
+                  "--out", str(tmp_path / "d.npz")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "i_nom: expected <= i_max = 155, got 180" in err
+    assert not list(tmp_path.glob("d.*"))
