@@ -12,14 +12,15 @@ any motor:
 * a measurement ``y_k`` is *implausible* when it lies farther than
   ``R = factor * rho * (u_max + |u_a|) + margin * i_max`` from the one-step prediction
   ``p = F(x_{k-1}, u_a) + d`` (``u_a`` the voltage assumed to have acted on ``[t_{k-1}, t_k)``,
-  ``d`` the disturbance estimate): every voltage ``v`` of the circle gives
+  ``d`` the disturbance estimate of the last sample): every voltage ``v`` of the circle gives
   ``|F(x, v) - F(x, u_a)| <= rho |v - u_a| <= rho (u_max + |u_a|)``. ``factor >= 1`` covers a
   plant whose inductance is below the model's (2: down to half of it), ``margin`` (per unit of
   ``i_max``) the sensor noise and the model error;
 * or when ``|y_k|`` exceeds ``sensor_range * i_max`` (``sensor_range > 0``).
 
-:class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p`` (it predicts
-through it), leaves the disturbance estimate alone, counts it (``Action.info``) and raises a
+:class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p + d`` (it
+predicts through it; at the first sample, with nothing to predict from, by zero current),
+leaves the disturbance estimate alone, counts it (``Action.info``) and raises a
 :class:`~icndm_mpc.errors.SolverError` on the ``max_implausible``-th in a row.
 """
 
