@@ -18,7 +18,7 @@ any motor:
   ``i_max``) the sensor noise and the model error;
 * or when ``|y_k|`` exceeds ``sensor_range * i_max`` (``sensor_range > 0``).
 
-:class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p + d`` (it
+:class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p`` (it
 predicts through it; at the first sample, with nothing to predict from, by zero current),
 leaves the disturbance estimate alone, counts it (``Action.info``) and raises a
 :class:`~icndm_mpc.errors.SolverError` on the ``max_implausible``-th in a row.
