@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Action, Controller  # noqa: E402
+from icndm_mpc.control.base import Action, Controller, SampleContext  # noqa: E402
 from icndm_mpc.controllers import (  # noqa: E402
     CONTROLLERS,
     MAIN_CONTROLLERS,
@@ -90,9 +90,17 @@ class WindowProbe(Controller):
         self.samples.append({"step": self._k, "rss_mib": rss_mib(), "wall_s": now - self._t0})
         self._t0 = now
 
+    @property
+    def ts(self) -> float:
+        return self.inner.ts
+
+    @property
+    def delay_steps(self) -> int:
+        return self.inner.delay_steps
+
     def step(self, measurement: np.ndarray, reference: np.ndarray,
-             exogenous: np.ndarray) -> Action:
-        action = self.inner.step(measurement, reference, exogenous)
+             exogenous: np.ndarray, context: SampleContext | None = None) -> Action:
+        action = self.inner.step(measurement, reference, exogenous, context)
         self._k += 1
         if self._k % self.window == 0:  # sample inside the loop, after the window's last step
             self._sample()
