@@ -169,3 +169,21 @@ def test_scenario_refuses_shipped_models_for_another_motor():
     assert scenario_motor(args, ("icndm-nmpc",), ["icndm-nmpc"]).params.i_max == 155.0
     with pytest.raises(ConfigError, match="node-nmpc"):
         scenario_motor(args, ("icndm-nmpc", "node-nmpc"), ["node-nmpc"])
+
+
+def test_gem_takes_the_unseen_motor():
+    pytest.importorskip("gym_electric_motor")
+    from icndm_mpc.systems.gem import GEMPlant
+
+    p = PMSMParams(**M48)
+    plant = GEMPlant(p, ts=1e-4, delay_steps=1)
+    try:
+        plant.reset((0.0, 0.0))
+        w = p.omega_e_nom
+        # one sample of delay: zero volts act first, and the back-EMF drives
+        # di_q/dt = -omega psi_p / L_q of this motor: -15.7 A in 100 us
+        i = plant.step(np.array([0.0, w * p.psi_p]), w)
+        assert i[1] == pytest.approx(-w * p.psi_p * 1e-4 / p.l_q, rel=0.05)
+        assert plant.u_max == pytest.approx(48.0 / math.sqrt(3.0), rel=1e-15)
+    finally:
+        plant.env.close()
