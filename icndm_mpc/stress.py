@@ -7,6 +7,7 @@ plant's own model (the oracle), and the PI where it applies:
 
 - ``sensor-glitch``: single-sample spikes of several hundred amperes on the phase-a current
   sensor, seen in dq as ``2/3 delta (cos theta, -sin theta)``; the true current is untouched.
+- ``sensor-glitch-unscreened``: the same with the MPCs' implausible-measurement screen off.
 - ``sensor-stuck``: the measurement frozen for a few samples right after each reference step.
 - ``speed-beyond``: electrical speeds 1.2 and 1.4 times the highest training speed
   (``max |omega_e|`` of the shipped ICNDM's domain), references the voltage limit permits.
@@ -122,11 +123,17 @@ class StressCase:
 _STEPS = ((1500.0, (0.0, 100.0)), (1500.0, (-40.0, 250.0)), (1500.0, (-40.0, -120.0)),
           (3000.0, (-80.0, 120.0)))
 _N40 = {"nmpc.toml": {"horizon": 40}, "rti.toml": {"horizon": 40}}
+_UNSCREENED = {"nmpc.toml": {"plausibility_check": False},
+               "rti.toml": {"plausibility_check": False}}
 #: The cases by name.
 CASES: dict[str, StressCase] = {c.name: c for c in (
     StressCase("sensor-glitch", "single-sample spikes of 400-600 A on the phase-a current "
                "sensor (two per segment, in dq through the rotor angle)", _STEPS,
                glitches_A=(500.0, -600.0, 400.0, -500.0), pi=True),
+    StressCase("sensor-glitch-unscreened", "the same spikes with the MPCs' implausible-"
+               "measurement screen off (plausibility_check = false): the spike reaches the "
+               "model as an initial state outside its data", _STEPS,
+               glitches_A=(500.0, -600.0, 400.0, -500.0), overrides=_UNSCREENED),
     StressCase("sensor-stuck", "current measurement frozen for 5 samples right after each "
                "reference step", _STEPS, stuck_samples=5, pi=True),
     StressCase("speed-beyond", "speed 1.2 and 1.4 times the highest training speed, "
@@ -304,8 +311,9 @@ def _outcome(res: ClosedLoopResult, segments: Sequence[dict], u_max: float) -> d
     return {"max_current_A": ev["max_current_A"],
             "current_limit_violations": ev["current_violations"],
             "rmse_A": m["rmse_i"], "recovered": ev["recovered"], "fallbacks": ev["fallbacks"],
-            "solver_errors": int(res.error is not None), "segments_recovered":
-            ev["segments_recovered"], "step_time_median_s": m["step_time_median_s"],
+            "solver_errors": int(res.error is not None), "final_error_A":
+            [s["final_error_A"] for s in ev["segments"]], "step_time_median_s":
+            m["step_time_median_s"],
             "n_steps": res.n_steps, "error": res.error}
 
 
@@ -408,13 +416,16 @@ def verdicts(outcomes: Mapping[str, Mapping[str, Any]]) -> list[dict[str, str]]:
 _COLUMNS = (("max |i| [A]", "max_current_A", ".1f"), ("I viol.", "current_limit_violations", "d"),
             ("RMSE [A]", "rmse_A", ".2f"), ("excess over oracle [A]",
                                             "rmse_excess_over_oracle_A", ".2f"),
-            ("recovered", "recovered", "s"), ("fallbacks", "fallbacks", "d"),
-            ("solver errors", "solver_errors", "d"))
+            ("recovered", "recovered", "s"), ("final error per segment [A]", "final_error_A",
+                                                "list"),
+            ("fallbacks", "fallbacks", "d"), ("solver errors", "solver_errors", "d"))
 
 
 def _cell(value: Any, fmt: str) -> str:
     from icndm_mpc.report import format_value
 
+    if fmt == "list":
+        return " / ".join(format_value(v, 1.0, ".1f") for v in value or ())
     if fmt == "s" or isinstance(value, bool):
         return "-" if value is None else ("yes" if value is True else "no" if value is False
                                           else str(value))
@@ -436,6 +447,13 @@ def case_section(name: str, metrics: Mapping[str, Any]) -> list[str]:
     if info.get("pending"):
         lines += [f"Pending: {', '.join(info['pending'])} (the controllers have no "
                   "`current_tightening` setting yet).", ""]
+    main = next((v for v in metrics["verdicts"][name] if v["run"] == "icndm-nmpc"
+                 and v["against"] == "node-nmpc"), None)
+    if main is not None:
+        lines += ["What the contracting model buys over the unconstrained one in the same "
+                  "NMPC (icndm-nmpc vs node-nmpc): " + {"win": "a win", "tie": "nothing "
+                  "measurable (a tie)", "loss": "a loss"}[main["verdict"]] + ", "
+                  + main["reason"] + ".", ""]
     for v in metrics["verdicts"][name]:
         lines.append(f"- `{v['run']}` vs `{v['against']}` ({v['isolates']}): **{v['verdict']}**"
                      f", {v['reason']}")
