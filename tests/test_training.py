@@ -40,7 +40,7 @@ def _data(n: int, steps: int, seed: int, ts: float = 0.05) -> Dataset:
     u = np.repeat(rng.uniform(-1.5, 1.5, (n, steps // 20, 1)), 20, axis=1)
     x0 = rng.uniform(-1, 1, (n, 2))
     meta = {"system": "duffing-test", "seed": seed, "state_names": ["x", "v"],
-            "input_names": ["u"]}
+            "input_names": ["u"], "exogenous_inputs": []}
     return Dataset(rk4_zoh(_duffing, x0, u, ts, 10), u, ts, meta)
 
 

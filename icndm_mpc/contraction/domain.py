@@ -170,7 +170,8 @@ def rated_input_box(meta: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
     Returns
     -------
     dict
-        For ``system == "pmsm"``: ``v_d`` and ``v_q`` in ``+-u_dc / sqrt(3)`` V and
+        For a PMSM dataset (``system`` in :data:`RATED_SYSTEMS`: motor params in the meta):
+        ``v_d`` and ``v_q`` in ``+-u_dc / sqrt(3)`` V and
         ``omega_e`` in ``+-n_max`` converted to electrical rad/s (``2 pi p n_max / 60``);
         empty for other systems (their data box stands).
 
@@ -179,7 +180,7 @@ def rated_input_box(meta: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
     ConfigError
         When the PMSM parameters are not valid :class:`~icndm_mpc.systems.pmsm.PMSMParams`.
     """
-    if meta.get("system") != "pmsm":
+    if meta.get("system") not in RATED_SYSTEMS:
         return {}
     from icndm_mpc.systems.pmsm import PMSMParams
 
@@ -189,6 +190,10 @@ def rated_input_box(meta: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
         raise ConfigError(f"meta['params']: expected PMSMParams fields, got {exc}") from exc
     u_max, w_max = float(p.u_max), float(p.omega_e_max)
     return {"v_d": (-u_max, u_max), "v_q": (-u_max, u_max), "omega_e": (-w_max, w_max)}
+
+
+#: Dataset ``system`` tags whose ``params`` are PMSMParams fields (the rated box applies).
+RATED_SYSTEMS = ("pmsm", "pmsm_nominal", "gem")
 
 
 def rated_domain(domain: Domain, meta: Mapping[str, Any], margin: float = 0.0) -> Domain:
