@@ -70,11 +70,14 @@ ModelSource = Callable[[PMSMParams], Any]
 
 
 def shipped_model(folder: str | Path) -> Any:
-    """The trained model in ``folder`` exported to CasADi in float64."""
+    """The trained model in ``folder`` exported to CasADi in float64, with the certificate and
+    model-error bound of its card (what ``current_tightening`` needs)."""
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model  # torch: only when a neural model is asked for
+    from icndm_mpc.tube import attach_card
 
-    return to_casadi(load_model(folder).double())
+    model = to_casadi(load_model(folder).double())
+    return attach_card(model, folder) if (Path(folder) / "card.json").is_file() else model
 
 
 def user_model(path: str | Path) -> Any:
