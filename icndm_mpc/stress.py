@@ -20,9 +20,10 @@ plant's own model (the oracle), and the PI where it applies:
 Outcome per run (``metrics.json``): ``max_current_A``, ``current_limit_violations`` (samples of
 ``|i_true| > i_max``), ``rmse_A`` (RMS of ``|i_true - i_ref|``), ``rmse_excess_over_oracle_A``
 (``rmse_A`` minus that of the case's ``oracle-nmpc``, with its estimator, for every run),
-``recovered`` (:func:`icndm_mpc.faults.evaluate_run`: at the end of every reachable segment the
-mean error is within :data:`~icndm_mpc.faults.RECOVERY_BAND_A`, no solver error), ``fallbacks``
-and ``solver_errors`` (1 when a :class:`~icndm_mpc.errors.SolverError` ended the run).
+``recovered`` (:func:`icndm_mpc.fault_outcome.evaluate_run`: at the end of every reachable
+segment the mean error is within :data:`~icndm_mpc.fault_outcome.RECOVERY_BAND_A`, no solver
+error), ``fallbacks`` and ``solver_errors`` (1 when a :class:`~icndm_mpc.errors.SolverError`
+ended the run).
 """
 
 from __future__ import annotations
