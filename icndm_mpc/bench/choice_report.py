@@ -205,6 +205,13 @@ def _reading(summary: Mapping[str, Mapping[str, Any]], h: str) -> list[str]:
         if s["cert_passed"]:
             lines.append(f"- {c}: certificate passed in {sum(s['cert_passed'])} of "
                          f"{len(s['cert_passed'])} seeds.")
+    for loop in _LOOPS:
+        vals = {c: s[f"cl_{loop}_rmse_i"][0] for c, s in summary.items()
+                if s.get(f"cl_{loop}_rmse_i", (None,))[0] is not None}
+        if len(vals) > 1:
+            lo, hi = min(vals.values()), max(vals.values())
+            lines.append(f"- closed loop, {loop}: RMSE of |i - i*| from {lo:.2f} A to {hi:.2f} A "
+                         f"over the candidates ({100 * (hi - lo) / lo:.1f} % apart).")
     return lines
 
 
