@@ -116,7 +116,8 @@ def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
 
 
 def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
-    s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3)
+    # the compiled step has no plausibility screen: compare with the Python RTI's without it
+    s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3, plausibility_check=False)
     py = RTIController(nominal, s, U_MAX, I_MAX)
     c = CompiledRTIController(nominal, s, U_MAX, I_MAX, form="sparse")  # the same QP iterates
     y, ref, w = np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM])
@@ -171,3 +172,116 @@ def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path):
     assert 0 < med <= p99 <= mx
     assert "fallbacks=0" in proc.stdout
     assert 1.0 < rmse < 80.0  # steps and field-weakening points: transients, no divergence
+
+
+def _ipopt_record(model, refs, speed, horizon=10):
+    """An ipopt NMPC closed loop: per sample (x0, d, u) and the previous command."""
+    from icndm_mpc.control.mpc import NMPC, NMPCSettings
+
+    n = NMPC(model, NMPCSettings(horizon=horizon, plausibility_check=False), U_MAX, I_MAX)
+    x0, d, u = [], [], []
+    inner = n.step
+
+    def step(*args, **kw):
+        a = inner(*args, **kw)
+        x0.append(a.info["x0"])
+        d.append(a.info["disturbance"])
+        u.append(a.u)
+        return a
+
+    n.step = step
+    closed_loop(PMSMTruth(), n, refs, speed, SimSettings(noise_std=0.5, seed=1, progress=False))
+    u = np.array(u)
+    return np.array(x0), np.array(d), u, np.vstack([np.zeros((1, 2)), u[:-1]])
+
+
+def _replay(ctrl, rec, refs, speed):
+    x0, d, u_ip, u_prev = rec
+    dv = []
+    for k in range(len(u_ip)):
+        plan = ctrl.solve_from(x0[k], u_prev[k], speed[k : k + 1], refs[k], d[k])
+        u = plan[0] * min(1.0, U_MAX / float(np.hypot(*plan[0])))
+        dv.append(np.abs(u - u_ip[k]).max())
+    return np.array(dv)
+
+
+def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache):
+    from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings
+
+    # nominal speed: a field-weakening point, then a torque reversal into the voltage limit
+    refs = np.array([(-100.0, 150.0)] * 120 + [(-100.0, -150.0)] * 120)
+    speed = np.full(len(refs), W_NOM)
+    rec = _ipopt_record(nominal, refs, speed)
+    # the defaults (at most 5 QPs of 100 ADMM iterations: the real-time budget) ...
+    sqp = CompiledSQPController(nominal, SQPSettings(codegen_dir=cache), U_MAX, I_MAX)
+    rti = CompiledRTIController(nominal, RTISettings(codegen_dir=cache), U_MAX, I_MAX)
+    dv_sqp, dv_rti = _replay(sqp, rec, refs, speed), _replay(rti, rec, refs, speed)
+    assert np.abs(rec[2][-1]).max() > 10.0  # a real solve, not zeros
+    assert np.percentile(dv_sqp, 99) < 0.005 * U_MAX  # measured 0.73 V
+    assert dv_sqp.max() < 0.03 * U_MAX  # the reversal's first sample: measured 4.1 V
+    assert dv_rti.max() > 3 * dv_sqp.max()  # what the iterations buy (polygon, one QP)
+    # ... and given more iterations the same machinery converges onto ipopt's solution
+    more = SQPSettings(codegen_dir=cache, sqp_iterations=8, osqp_max_iter=400)
+    dv_more = _replay(CompiledSQPController(nominal, more, U_MAX, I_MAX), rec, refs, speed)
+    assert dv_more.max() < 0.005 * U_MAX  # measured 0.57 V
+    a = sqp.step(np.zeros(2), refs[0], speed[:1])
+    assert a.info["qps"] >= 2 and isinstance(a.info["converged"], bool)
+
+
+def test_sqp_settings_and_form_are_checked(nominal, cache):
+    from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings
+
+    with pytest.raises(ConfigError, match="sqp_iterations"):
+        SQPSettings(sqp_iterations=0)
+    with pytest.raises(ConfigError, match="sqp_tol"):
+        SQPSettings(sqp_tol=0.0)
+    with pytest.raises(ConfigError, match="condensed"):
+        CompiledSQPController(nominal, SQPSettings(codegen_dir=cache, horizon=5), U_MAX, I_MAX,
+                              form="sparse")
+    with pytest.raises(ConfigError, match="SQPSettings"):
+        CompiledSQPController(nominal, RTISettings(codegen_dir=cache), U_MAX, I_MAX)
+    with pytest.raises(ConfigError, match="current_tightening"):
+        CompiledRTIController(nominal, RTISettings(codegen_dir=cache, current_tightening=True),
+                              U_MAX, I_MAX)
+
+
+def test_sample_context_limit_and_applied_voltage(nominal, cache):
+    from icndm_mpc.control.base import SampleContext
+    from icndm_mpc.errors import NonFiniteError
+
+    s = RTISettings(codegen_dir=cache, horizon=5, plausibility_check=False)
+    a, b = (CompiledRTIController(nominal, s, U_MAX, I_MAX) for _ in range(2))
+    y, ref, w = np.array([0.0, 0.0]), np.array([-100.0, 250.0]), np.array([W_NOM])
+    for _ in range(5):  # an empty context is no context, bit for bit
+        np.testing.assert_array_equal(a.step(y, ref, w).u,
+                                      b.step(y, ref, w, context=SampleContext()).u)
+    u = b.step(y, ref, w, context=SampleContext(u_max=100.0)).u
+    assert abs(np.hypot(*u) - 100.0) < 1e-9  # saturated on this sample's smaller circle
+    for bad in (-1.0, np.nan):
+        with pytest.raises(ConfigError, match="context.u_max"):
+            b.step(y, ref, w, context=SampleContext(u_max=bad))
+    # the applied voltage: ignored with estimator_voltage = "issued" (as in Python) ...
+    ctx = SampleContext(applied=np.array([5.0, -5.0]))
+    b.reset()
+    a.reset()
+    for _ in range(3):
+        np.testing.assert_array_equal(a.step(y, ref, w).u, b.step(y, ref, w, context=ctx).u)
+    # ... and with "applied" it is the estimator's voltage, as in the Python RTI
+    sa = RTISettings(codegen_dir=cache, horizon=5, plausibility_check=False,
+                     estimator_voltage="applied")
+    c = CompiledRTIController(nominal, sa, U_MAX, I_MAX, form="sparse")
+    py = RTIController(nominal, sa, U_MAX, I_MAX)
+    refs, speed = _profile(60)
+    meas = np.zeros(2)
+    applied = np.zeros(2)
+    for k in range(60):
+        ctx = SampleContext(applied=applied)
+        a_c = c.step(meas, refs[k], speed[k : k + 1], context=ctx)
+        a_py = py.step(meas, refs[k], speed[k : k + 1], context=ctx)
+        np.testing.assert_allclose(a_c.u, a_py.u, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(a_c.info["disturbance"], a_py.info["disturbance"], atol=1e-8)
+        applied = 0.9 * a_c.u  # an inverter that delivers 90 %
+        meas = meas + 0.05 * (refs[k] - meas)
+    assert np.abs(a_c.info["disturbance"]).max() > 1e-3  # the estimator saw something
+    with pytest.raises(NonFiniteError):
+        c.step(meas, refs[0], speed[:1], context=SampleContext(applied=np.array([np.nan, 0.0])))

@@ -5,12 +5,16 @@
 * :mod:`~icndm_mpc.ccontrol.build`: the C sources (the step template, CasADi's C of the QP
   data and the model, OSQP's generated solver) and their cached build;
 * :mod:`~icndm_mpc.ccontrol.controller`: :class:`CompiledRTIController`, the Python controller
-  (one ``ctypes`` call per sample);
+  (one ``ctypes`` call per sample; ``rti-c``);
+* :mod:`~icndm_mpc.ccontrol.sqp`: :class:`CompiledSQPController` (``sqp-c``), the same
+  machinery iterated to a tolerance: a converged SQP whose fixed point is the NMPC's;
 * :mod:`~icndm_mpc.ccontrol.standalone`: a standalone C library with a closed-loop harness
   (``main.c``, ``build.sh``), and the ``codegen`` command's ``add_parser`` / ``run``.
 """
 
 from icndm_mpc.ccontrol.controller import DEFAULT_FORM, CompiledRTIController
-from icndm_mpc.ccontrol.qp import QP_FORMS
+from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS
+from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings, sqp_settings
 
-__all__ = ["CompiledRTIController", "DEFAULT_FORM", "QP_FORMS"]
+__all__ = ["CIRCLES", "CompiledRTIController", "CompiledSQPController", "DEFAULT_FORM",
+           "QP_FORMS", "SQPSettings", "sqp_settings"]

@@ -30,11 +30,13 @@ import casadi as ca
 import numpy as np
 import osqp
 
+from icndm_mpc.ccontrol import qp as qp_module
 from icndm_mpc.ccontrol.qp import QPForm, build_qp
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.export.codegen import compile_library
 
-__all__ = ["SOURCES", "ControllerSpec", "write_sources", "build_library", "cache_key"]
+__all__ = ["SOURCES", "ControllerSpec", "write_sources", "build_library", "cache_key",
+           "c_settings"]
 
 #: The hand-written C of this package (``templates/``).
 SOURCES = ("icndm_rti.h", "icndm_rti.c")
@@ -57,6 +59,8 @@ class ControllerSpec:
         Voltage circle radius (V) and current limit (A).
     form
         QP form (:data:`~icndm_mpc.ccontrol.qp.QP_FORMS`).
+    circle
+        How the voltage circle enters the QP (:data:`~icndm_mpc.ccontrol.qp.CIRCLES`).
     """
 
     model: Any
@@ -64,6 +68,7 @@ class ControllerSpec:
     u_max: float
     i_max: float
     form: str
+    circle: str = "polygon"
 
 
 def _template(name: str) -> str:
@@ -71,14 +76,19 @@ def _template(name: str) -> str:
 
 
 def cache_key(spec: ControllerSpec) -> str:
-    """Identity of the generated code: model, settings, limits, form, templates, versions."""
+    """Identity of the generated code: model, settings, limits, form, templates, versions.
+
+    The sources of this module and of :mod:`~icndm_mpc.ccontrol.qp` are part of it: a change of
+    the QP's construction must not load a library built before it.
+    """
     s = spec.settings
     fj = spec.model.jacobians(s.ts, substeps=s.substeps)
     F = spec.model.discrete(s.ts, substeps=s.substeps)
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(sorted(asdict(s).items())),
-                 repr((float(spec.u_max), float(spec.i_max), spec.form)),
-                 osqp.__version__, ca.__version__, *(_template(n) for n in SOURCES)):
+                 repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
+                 osqp.__version__, ca.__version__, *(_template(n) for n in SOURCES),
+                 *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
 
@@ -96,7 +106,10 @@ def _model_step(spec: ControllerSpec) -> ca.Function:
 
 
 def _osqp_options(s: Any) -> dict[str, Any]:
-    """OSQP's settings of the Python RTI (``scaling = 0``: the QP comes scaled)."""
+    """OSQP's settings of the Python RTI (``scaling = 0``: the QP comes scaled).
+
+    ``adaptive_rho_interval`` is 25 as in the Python RTI, or the SQP's ``osqp_rho_interval``.
+    """
     if s.osqp_polishing:
         raise ConfigError("osqp_polishing: expected false for the compiled RTI "
                           "(OSQP's generated code does not polish)")
@@ -104,8 +117,19 @@ def _osqp_options(s: Any) -> dict[str, Any]:
         "verbose": False, "eps_abs": s.osqp_eps_abs, "eps_rel": s.osqp_eps_rel,
         "max_iter": s.osqp_max_iter, "polishing": False, "warm_starting": True,
         "check_termination": s.osqp_check_termination, "check_dualgap": s.osqp_check_dualgap,
-        "scaling": 0, "adaptive_rho_interval": 25,
+        "scaling": 0, "adaptive_rho_interval": int(getattr(s, "osqp_rho_interval", 25)),
     }
+
+
+def c_settings(s: Any) -> tuple[Any, ...]:
+    """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, in order.
+
+    RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
+    """
+    return (int(s.delay_compensation), int(s.disturbance_estimator),
+            float(s.disturbance_gain), int(s.max_failures), int(s.sqp_iterations),
+            float(getattr(s, "sqp_tol", 0.0)), float(getattr(s, "sqp_step_limit", 0.0)),
+            float(s.osqp_eps_abs), float(s.osqp_eps_rel), int(s.osqp_max_iter))
 
 
 def _c_array(values: np.ndarray) -> str:
@@ -125,7 +149,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     s, model = spec.settings, spec.model
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    qp = qp or build_qp(model, s, spec.u_max, spec.i_max, spec.form)
+    qp = qp or build_qp(model, s, spec.u_max, spec.i_max, spec.form, spec.circle)
     F = _model_step(spec)
     solver = osqp.OSQP()
     solver.setup(qp.P, qp.q, qp.A, qp.lower, qp.upper, **_osqp_options(s))
@@ -149,9 +173,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         header = header.replace(f"@{k}@", str(v))
     (d / "icndm_rti.h").write_text(header)
     (d / "icndm_rti.c").write_text(_template("icndm_rti.c"))
-    defaults = (int(s.delay_compensation), int(s.disturbance_estimator),
-                f"{s.disturbance_gain:.17g}", s.max_failures, s.sqp_iterations,
-                f"{s.osqp_eps_abs:.17g}", f"{s.osqp_eps_rel:.17g}", s.osqp_max_iter)
+    defaults = [f"{v:.17g}" if isinstance(v, float) else str(v) for v in c_settings(s)]
     (d / "icndm_rti_data.c").write_text(
         "/* icndm_rti_data.c -- generated by icndm_mpc.ccontrol: default settings, scaling */\n"
         '#include "icndm_rti.h"\n\n'

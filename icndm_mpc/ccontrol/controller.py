@@ -7,6 +7,17 @@ whole sample -- delay prediction, disturbance estimate, warm start, linearisatio
 and solve (OSQP's generated C), fallback, projection onto the voltage circle -- is the C
 function ``icndm_rti_step`` (:mod:`icndm_mpc.ccontrol.build`). Python only copies the three
 arguments into buffers, makes the call and wraps the result in an :class:`Action`.
+
+A :class:`~icndm_mpc.control.base.SampleContext` is mirrored in C: ``context.u_max`` is this
+sample's circle (the polygon's facets, the linearised circle and the projection scale with it),
+``context.applied`` (with ``estimator_voltage = "applied"``; ignored with ``"issued"``, as in
+Python) the voltage that acted during the last sample, with which the disturbance estimator
+predicts this measurement instead of with the command it assumed.
+
+Not mirrored: the Python MPCs' plausibility screen of the measurement (``plausibility_check``):
+the compiled step folds every finite measurement in (a glitch of finite size is tracked, not
+screened), and the re-projection of the last command when the circle shrank between samples.
+``current_tightening = True`` is refused (:class:`ConfigError`).
 """
 
 from __future__ import annotations
@@ -22,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._validate import as_array, positive
-from icndm_mpc.ccontrol.build import ControllerSpec, build_library
-from icndm_mpc.ccontrol.qp import QP_FORMS
-from icndm_mpc.control.base import Action, Controller
+from icndm_mpc.ccontrol.build import ControllerSpec, build_library, c_settings
+from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS
+from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
@@ -47,6 +58,8 @@ class CSettings(ctypes.Structure):
         ("disturbance_gain", ctypes.c_double),
         ("max_failures", ctypes.c_int),
         ("sqp_iterations", ctypes.c_int),
+        ("sqp_tol", ctypes.c_double),
+        ("sqp_step_limit", ctypes.c_double),
         ("osqp_eps_abs", ctypes.c_double),
         ("osqp_eps_rel", ctypes.c_double),
         ("osqp_max_iter", ctypes.c_int),
@@ -63,6 +76,9 @@ def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("iterations", ctypes.c_int),
             ("message", ctypes.c_int),
             ("failures", ctypes.c_int),
+            ("qps", ctypes.c_int),
+            ("converged", ctypes.c_int),
+            ("step", ctypes.c_double),
             ("disturbance", ctypes.c_double * nx),
             ("x0", ctypes.c_double * nx),
             ("x_pred", ctypes.c_double * (nx * horizon)),
@@ -94,6 +110,9 @@ class CompiledRTIController(Controller):
     form
         QP form, ``"condensed"`` (states eliminated; :data:`DEFAULT_FORM`) or ``"sparse"``
         (the Python RTI's QP, value for value: the same iterates).
+    circle
+        ``"polygon"`` (the RTI's inscribed polygon) or ``"linearized"`` (the circle
+        linearised at the iterate, :data:`~icndm_mpc.ccontrol.qp.CIRCLES`).
 
     Notes
     -----
@@ -105,13 +124,20 @@ class CompiledRTIController(Controller):
     name = "rti-c"
 
     def __init__(self, model: Any, settings: Any, u_max: float, i_max: float,
-                 form: str = DEFAULT_FORM) -> None:
+                 form: str = DEFAULT_FORM, circle: str = "polygon") -> None:
         from icndm_mpc.control.rti import RTISettings
 
         if not isinstance(settings, RTISettings):
             raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
         if form not in QP_FORMS:
             raise ConfigError(f"form: expected one of {QP_FORMS}, got {form!r}")
+        if circle not in CIRCLES:
+            raise ConfigError(f"circle: expected one of {CIRCLES}, got {circle!r}")
+        self.circle = circle
+        if getattr(settings, "current_tightening", False):
+            raise ConfigError("current_tightening: expected false for the compiled controller "
+                              "(the certified tube is not compiled), got True")
+        self._use_applied = getattr(settings, "estimator_voltage", "issued") == "applied"
         for attr in ("n_states", "n_inputs", "n_exogenous", "jacobians", "discrete"):
             if not hasattr(model, attr):
                 raise ConfigError(
@@ -132,25 +158,32 @@ class CompiledRTIController(Controller):
                 raise ConfigError(f"{name}: expected {n} entries, got "
                                   f"{len(getattr(settings, name))}")
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
+        self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.library = build_library(
-            ControllerSpec(model, settings, self.u_max, self.i_max, form), cache)
+            ControllerSpec(model, settings, self.u_max, self.i_max, form, circle), cache)
         self._lib = _load_private(self.library)
         lib = self._lib
-        self._bufs = [np.zeros(n) for n in (self.nx, self.nx, self.ne, self.nu)]
+        # measurement, reference, exogenous, u, applied; plan of solve_from
+        self._bufs = [np.zeros(n) for n in (self.nx, self.nx, self.ne, self.nu, self.nu)]
+        self._plan = np.zeros((self.N, self.nu))
         self._info = _info_type(self.nx, self.N)()
-        step = lib.icndm_rti_step
-        step.argtypes = [ctypes.c_void_p] * 5
+        step = lib.icndm_rti_step_ctx
+        vp = ctypes.c_void_p
+        step.argtypes = [vp, vp, vp, ctypes.c_double, vp, vp, vp]
         step.restype = ctypes.c_int
-        addrs = [b.ctypes.data for b in self._bufs] + [ctypes.addressof(self._info)]
-        self._call = lambda: step(*addrs)
+        b0, b1, b2, b3, b4 = (b.ctypes.data for b in self._bufs)
+        ia = ctypes.addressof(self._info)
+        um = self.u_max
+        self._call = lambda: step(b0, b1, b2, um, None, b3, ia)
+        self._call_ctx = lambda u_max, applied: step(b0, b1, b2, u_max, applied, b3, ia)
+        self._applied_addr = b4
+        lib.icndm_rti_solve_from.argtypes = [vp] * 5 + [ctypes.c_double, vp, vp]
+        lib.icndm_rti_solve_from.restype = ctypes.c_int
         self._d = np.ctypeslib.as_array(self._info.disturbance)
         self._x0 = np.ctypeslib.as_array(self._info.x0)
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
         lib.icndm_rti_fail_next.argtypes = [ctypes.c_int]
-        cs = CSettings(int(settings.delay_compensation), int(settings.disturbance_estimator),
-                       float(settings.disturbance_gain), int(settings.max_failures),
-                       int(settings.sqp_iterations), float(settings.osqp_eps_abs),
-                       float(settings.osqp_eps_rel), int(settings.osqp_max_iter))
+        cs = CSettings(*c_settings(settings))
         lib.icndm_rti_init.argtypes = [ctypes.POINTER(CSettings)]
         if lib.icndm_rti_init(ctypes.byref(cs)) != 0:
             raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
@@ -169,13 +202,24 @@ class CompiledRTIController(Controller):
             raise ConfigError(f"n: expected an int >= 0, got {n!r}")
         self._lib.icndm_rti_fail_next(n)
 
-    def step(self, measurement: Any, reference: Any, exogenous: Any) -> Action:
+    def step(self, measurement: Any, reference: Any, exogenous: Any,
+             context: SampleContext | None = None) -> Action:
         """One sample (as :meth:`~icndm_mpc.control.rti.RTIController.step`).
+
+        Parameters
+        ----------
+        measurement, reference, exogenous
+            As the Python RTI's.
+        context
+            This sample's voltage limit and the last applied voltage (module docstring);
+            ``None``: the nominal limit, commands acted as issued.
 
         Raises
         ------
         ShapeError, NonFiniteError
             On a wrongly shaped or non-finite argument (nothing changes).
+        ConfigError
+            On a context limit that is not a finite number > 0 (nothing changes).
         SolverError
             On the ``max_failures``-th failed QP in a row.
         """
@@ -192,7 +236,25 @@ class CompiledRTIController(Controller):
             bufs[0][:] = measurement
             bufs[1][:] = reference
             bufs[2][:] = exogenous
-        rc = self._call()
+        if context is None:
+            rc = self._call()
+        else:
+            rc = self._call_ctx(*self._context(context))
+        return self._action(rc, args, t0)
+
+    def _context(self, context: SampleContext) -> tuple[float, int | None]:
+        """``(u_max, address of the applied voltage or None)`` of a sample context."""
+        u_max = self.u_max
+        if context.u_max is not None:
+            u_max = positive(context.u_max, "context.u_max")
+        applied = None
+        if context.applied is not None and self._use_applied:
+            self._bufs[4][:] = as_array(context.applied, "context.applied", (self.nu,))
+            applied = self._applied_addr
+        return u_max, applied
+
+    def _action(self, rc: int, args: tuple[Any, ...], t0: float) -> Action:
+        """The :class:`Action` of the step that returned ``rc``."""
         info = self._info
         if rc < 0:
             self._raise(rc, args)
@@ -206,10 +268,30 @@ class CompiledRTIController(Controller):
             out["message"] = "ok" if msg == 0 else f"osqp status {qs}"
             if rc == 0:
                 out["x_pred"] = self._xp.copy()
+            out["qps"] = info.qps
+            out["sqp_step"] = info.step
+            out["converged"] = bool(info.converged)
         out["disturbance"] = self._d.copy()
         out["x0"] = self._x0.copy()
-        return Action(bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
+        return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
                       time.perf_counter() - t0, out)
+
+    def solve_from(self, x0: Any, u_prev: Any, exogenous: Any, reference: Any,
+                   disturbance: Any, u_max: float | None = None) -> np.ndarray | None:
+        """One open-loop solve from given data: the plan (N, nu) in V, or None if it failed.
+
+        Warm-started from the last solution (which it replaces), as the closed loop's solves
+        are; the estimator, the commands and the fallback state are left alone. For comparing
+        with another solver on recorded ``(x0, u_prev, w, ref, d)`` of its closed loop.
+        """
+        vals = [as_array(v, nm, (n,)) for v, nm, n in (
+            (x0, "x0", self.nx), (u_prev, "u_prev", self.nu), (exogenous, "exogenous", self.ne),
+            (reference, "reference", self.nx), (disturbance, "disturbance", self.nx))]
+        um = self.u_max if u_max is None else positive(u_max, "u_max")
+        rc = self._lib.icndm_rti_solve_from(*(v.ctypes.data for v in vals), um,
+                                            self._plan.ctypes.data,
+                                            ctypes.addressof(self._info))
+        return self._plan.copy() if rc == 0 else None
 
     def _raise(self, rc: int, args: tuple[Any, ...]) -> None:
         if -3 <= rc <= -1:

@@ -3,7 +3,13 @@
 Both forms are the QP of :mod:`icndm_mpc.control.rti` (read its module docstring): the tracking
 problem linearised along the shifted previous solution, the voltage circle as the inscribed
 polygon, the soft current limit linearised at the same trajectory, a static Ruiz scaling
-computed once at a cold linearisation (``x = u = w = 0``).
+computed once at a cold linearisation (``x = u = w = 0``). The polygon's facets scale with
+``rho``, this sample's limit over the nominal ``u_max``. For the SQP of
+:mod:`~icndm_mpc.ccontrol.sqp` (``circle = "linearized"``, condensed form only) the circle is
+instead linearised at the iterate, ``2 ub.u <= rho^2 + |ub|^2`` (one row per step, after the
+slack rows), the polygon is circumscribed (a bound on the step, not the constraint), and the
+circle's curvature ``mu_k I`` (``mu_k`` its multiplier at the linearisation point) is added to
+the Hessian's ``U_k`` block: the Hessian of the Lagrangian but for the model's curvature.
 
 * ``"sparse"``: variables ``z = [U, X, S]`` (50 at ``N = 10``), the dynamics as equality rows
   (120 rows); the same values, in the same order, as the Python RTI hands to OSQP. The cost
@@ -14,8 +20,9 @@ computed once at a cold linearisation (``x = u = w = 0``).
   ``P_UU + G' P_XX G`` is dense in ``U`` and changes per sample with ``A``.
 
 :func:`build_qp` returns a :class:`QPForm`: the per-sample Function ``icr_qp(x0, z_prev,
-y_prev, xt_prev, w, d, ref, u_prev, mode) -> (Px, Ax, l, u, q, z_ws, y_ws, G, g)`` (``mode`` 0:
-cold start, 1: shift the previous solution one step, 2: an SQP iteration at it as it is;
+y_prev, xt_prev, w, d, ref, u_prev, mode, rho) -> (Px, Ax, l, u, q, z_ws, y_ws, G, g,
+xt_lin)`` (``mode`` 0: cold start, 1: shift the previous solution one step, 2: an SQP
+iteration at it as it is; ``z_ws``, ``y_ws``, ``xt_lin`` the linearisation point;
 ``xt_prev`` the previous predicted states over ``i_max``, along which the condensed form
 linearises; ``Px``, ``G``, ``g`` are empty for the sparse form, else the Hessian's values and
 the prediction ``X / i_max = G z[:nU] + g`` of a scaled solution ``z``), plus OSQP's set-up
@@ -36,10 +43,15 @@ import scipy.sparse as sp
 
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["QP_FORMS", "QPForm", "build_qp", "linearization", "ruiz"]
+__all__ = ["CIRCLES", "QP_FORMS", "QPForm", "build_qp", "linearization", "ruiz"]
 
 #: QP forms of the compiled RTI.
 QP_FORMS = ("sparse", "condensed")
+#: How the voltage circle enters the QP: ``"polygon"`` the inscribed polygon (the RTI's; the
+#: SQP's fixed point loses ``1 - cos(pi / sides)`` of the radius), ``"linearized"`` the circle
+#: ``|u|^2 <= rho^2`` linearised at the iterate plus the circumscribed polygon as a bound on
+#: the step (a converged SQP meets the exact circle: the NMPC's problem).
+CIRCLES = ("polygon", "linearized")
 _BIG = 1e30  # OSQP's infinity
 
 
@@ -67,6 +79,8 @@ class QPForm:
         Entries of ``U`` at the start of ``z``.
     p_varies
         True when ``P`` changes per sample (condensed).
+    circle
+        :data:`CIRCLES` entry.
     """
 
     form: str
@@ -80,6 +94,7 @@ class QPForm:
     Dz: np.ndarray
     n_u: int
     p_varies: bool
+    circle: str = "polygon"
 
     @property
     def n_z(self) -> int:
@@ -149,7 +164,8 @@ def _shift(blocks: list[tuple[int, int]]) -> np.ndarray:
     return np.concatenate(idx)
 
 
-def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -> QPForm:
+def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str,
+             circle: str = "polygon") -> QPForm:
     """The RTI's QP of ``model`` in ``form`` (:data:`QP_FORMS`).
 
     Parameters
@@ -162,6 +178,8 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
         Voltage circle radius (V) and current limit (A).
     form
         ``"sparse"`` or ``"condensed"``.
+    circle
+        ``"polygon"`` or ``"linearized"`` (:data:`CIRCLES`).
 
     Returns
     -------
@@ -170,10 +188,17 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
     Raises
     ------
     ConfigError
-        On an unknown form or more linearisation points than steps.
+        On an unknown form or circle, or more linearisation points than steps.
     """
     if form not in QP_FORMS:
         raise ConfigError(f"qp_form: expected one of {QP_FORMS}, got {form!r}")
+    if circle not in CIRCLES:
+        raise ConfigError(f"circle: expected one of {CIRCLES}, got {circle!r}")
+    if circle == "linearized" and form != "condensed":
+        raise ConfigError("circle: expected the condensed form with a linearised circle (its "
+                          "curvature enters the Hessian, constant in the sparse form), got "
+                          f"{form!r}")
+    lin_circle = circle == "linearized"
     s, N = settings, settings.horizon
     nx, ne = int(model.n_states), int(model.n_exogenous)
     nu = int(model.n_inputs) - ne
@@ -187,7 +212,8 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
     M = s.polygon_sides // 2
     ang = 2 * np.pi * np.arange(M) / s.polygon_sides
     normals = np.column_stack([np.cos(ang), np.sin(ang)])
-    h = float(np.cos(np.pi / s.polygon_sides))
+    # inscribed polygon (facets at cos(pi/sides)), or circumscribed around the circle
+    h = 1.0 if lin_circle else float(np.cos(np.pi / s.polygon_sides))
     P, q0, Qr, Qu = _cost(s, N, nx, nu, im, um)
     lin = linearization(model, s.ts, s.substeps, nu).map(K)
     # The warm start and the assembly are scalar (SX) code around one call of the
@@ -196,16 +222,19 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
     nU, nX = nu * N, nx * N
     sparse = form == "sparse"
     nz = nU + nX + N if sparse else nU + N
-    m = (nX if sparse else 0) + N * M + 2 * N
+    nc = N if lin_circle else 0  # rows of the linearised circle
+    m = (nX if sparse else 0) + N * M + 2 * N + nc
     x0, w, d = sym.sym("x0", nx), sym.sym("w", ne), sym.sym("d", nx)
     ref, up, mode = sym.sym("ref", nx), sym.sym("u_prev", nu), sym.sym("mode")
+    rho = sym.sym("rho")  # this sample's voltage limit / u_max (1: the nominal circle)
     zp, yp, xtp = sym.sym("z_prev", nz), sym.sym("y_prev", m), sym.sym("xt_prev", nX)
-    ins = [x0, zp, yp, xtp, w, d, ref, up, mode]
+    ins = [x0, zp, yp, xtp, w, d, ref, up, mode, rho]
     zsh = _shift([(N, nu), (N, nx), (N, 1)] if sparse else [(N, nu), (N, 1)])
-    ysh = _shift([(N, nx), (N, M), (N, 1), (N, 1)] if sparse else [(N, M), (N, 1), (N, 1)])
+    yblocks = [(N, M), (N, 1), (N, 1)] + ([(N, 1)] if lin_circle else [])
+    ysh = _shift([(N, nx), *yblocks] if sparse else yblocks)
     xsh = _shift([(N, nx)])
 
-    def problem(Dz: np.ndarray, Ec: np.ndarray) -> dict[str, Any]:
+    def problem(Dz: np.ndarray, Ec: np.ndarray, cost: float) -> dict[str, Any]:
         """Unscaled entries of the QP linearised at the warm start of scaling ``Dz``, ``Ec``."""
         z_cold = ca.vertcat(ca.repmat(up / um, N, 1),
                             ca.repmat(x0 / im, N, 1) if sparse else sym(0, 1),
@@ -246,7 +275,8 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
                 for cc in range(nu):
                     poly[(k, j, cc)] = float(normals[j, cc])
         out: dict[str, Any] = {"q": q, "z_lin": z_lin, "y_ws": y_ws, "lin": [Fb, Ab, Bb],
-                               "points": [xl, ca.vertcat(ul, ca.repmat(w, 1, K))]}
+                               "points": [xl, ca.vertcat(ul, ca.repmat(w, 1, K))],
+                               "xt_lin": sym(0, 1) if sparse else ca.vec(xt) / im}
         Pe: dict[tuple[int, int], Any] = {}
         Ae: dict[tuple[int, int], Any] = {}
         if sparse:
@@ -280,6 +310,12 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
             Gall, gall = ca.vertcat(*G), ca.vertcat(*g)
             px = ca.DM(np.diag(P)[nU : nU + nX])  # the states' block of P is diagonal
             H = ca.DM(P[:nU, :nU]) + ca.mtimes(Gall.T, px * Gall)
+            if lin_circle:
+                # the circle's curvature in the Hessian of the Lagrangian: mu_k I on U_k, mu_k
+                # the (unscaled, y = E y' / c) multiplier of its row at the linearisation point
+                r0 = N * M + 2 * N
+                mu = ca.fmax(0, y_ws[r0 : r0 + N] * ca.DM(Ec[r0 : r0 + N] / cost))
+                H = H + ca.diag(ca.vec(ca.repmat(mu.T, nu, 1)))
             qU = q[:nU] + ca.mtimes(Gall.T, px * gall + q[nU : nU + nX])
             for j in range(nU):
                 for i in range(j + 1):
@@ -306,15 +342,23 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
             col_s = (nU + nX if sparse else nU) + k
             Ae[(off + N * M + k, col_s)] = -1.0
             Ae[(off + N * M + N + k, col_s)] = 1.0
-        lo += [(sym(ca.DM(np.full(N * M, -h))), True), (sym(ca.DM(np.full(N, -_BIG))), False),
+        lo += [(-h * rho * sym.ones(N * M), True), (sym(ca.DM(np.full(N, -_BIG))), False),
                (sym.zeros(N), True)]
-        hi += [(sym(ca.DM(np.full(N * M, h))), True), (cur_up, True),
+        hi += [(h * rho * sym.ones(N * M), True), (cur_up, True),
                (sym(ca.DM(np.full(N, _BIG))), False)]
+        if lin_circle:
+            # |u_k|^2 <= rho^2 linearised at the iterate: 2 ub.u <= rho^2 + |ub|^2 (scaled)
+            us = ub / um
+            for k in range(N):
+                for cc in range(nu):
+                    Ae[(off + N * M + 2 * N + k, k * nu + cc)] = us[cc, k]
+            lo.append((sym(ca.DM(np.full(N, -_BIG))), False))
+            hi.append((0.5 * (rho**2 + ca.sum1(us**2).T), True))
         out.update(P=Pe, A=Ae, l=lo, u=hi)
         return out
 
     def outputs(Dz: np.ndarray, Ec: np.ndarray, cost: float) -> list[Any]:
-        pr = problem(Dz, Ec)
+        pr = problem(Dz, Ec, cost)
         pk, ak = _csc_keys(pr["P"]), _csc_keys(pr["A"])
         pxs = [pr["P"][key] * (cost * Dz[key[0]] * Dz[key[1]]) for key in pk]
         axs = [pr["A"][key] * (Ec[key[0]] * Dz[key[1]]) for key in ak]
@@ -332,7 +376,7 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
             ca.vertcat(*pxs) if not sparse else empty, ca.vertcat(*axs), bounds(pr["l"]),
             bounds(pr["u"]), ca.DM(cost * Dz) * pr["q"], pr["z_lin"], pr["y_ws"],
             ca.vec(ca.mtimes(pr["G"], ca.diag(ca.DM(Dz[:nU])))) if not sparse else empty,
-            pr["g"] if not sparse else empty, ca.vertcat(*pxs),
+            pr["g"] if not sparse else empty, pr["xt_lin"], ca.vertcat(*pxs),
         ]
         points = ca.Function("icr_points", ins, pr["points"], {"cse": True})
         assemble = ca.Function("icr_assemble", [*ins, *pr["lin"]], res, {"cse": True})
@@ -340,21 +384,22 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str) -
         lo = lin(*points(*mx))
         return ca.Function("icr_qp", mx, assemble(*mx, *lo), names, onames), pk, ak
 
-    names = ["x0", "z_prev", "y_prev", "xt_prev", "w", "d", "ref", "u_prev", "mode"]
-    onames = ["Px", "Ax", "l", "u", "q", "z_ws", "y_ws", "G", "g", "P_all"]
+    names = ["x0", "z_prev", "y_prev", "xt_prev", "w", "d", "ref", "u_prev", "mode", "rho"]
+    onames = ["Px", "Ax", "l", "u", "q", "z_ws", "y_ws", "G", "g", "xt_lin", "P_all"]
     zero = [np.zeros(a.shape) for a in ins]
+    zero[-1] = np.ones(1)  # the nominal circle
     raw, pk, ak = outputs(np.ones(nz), np.ones(m), 1.0)
     res = [np.asarray(v).ravel() for v in raw(*zero)]
-    P0, A0 = _csc(pk, res[9], (nz, nz)), _csc(ak, res[1], (m, nz))
+    P0, A0 = _csc(pk, res[10], (nz, nz)), _csc(ak, res[1], (m, nz))
     Dz, Ec, cost = ruiz(P0 + sp.triu(P0, 1).T, res[4], A0)
     full, _, _ = outputs(Dz, Ec, cost)
     res = [np.asarray(v).ravel() for v in full(*zero)]
     # The per-sample Function without the set-up-only output ``P_all``.
     mx = full.mx_in()
-    fun = ca.Function("icr_qp", mx, full(*mx)[:9], names, onames[:9])
+    fun = ca.Function("icr_qp", mx, full(*mx)[:10], names, onames[:10])
     scale = np.concatenate([np.full(nU, um), np.full(nX if sparse else 0, im), np.ones(N)])
-    return QPForm(form, fun, _csc(pk, res[9], (nz, nz)), _csc(ak, res[1], (m, nz)), res[4],
-                  res[2], res[3], Dz * scale, Dz, nU, not sparse)
+    return QPForm(form, fun, _csc(pk, res[10], (nz, nz)), _csc(ak, res[1], (m, nz)), res[4],
+                  res[2], res[3], Dz * scale, Dz, nU, not sparse, circle)
 
 
 def _csc_keys(entries: dict[tuple[int, int], Any]) -> list[tuple[int, int]]:

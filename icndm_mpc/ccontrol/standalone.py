@@ -10,7 +10,10 @@ parameters of the model's data set, or the default motor), ``main.c`` (a closed 
 
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
-    icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F]
+    icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
+
+``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.ccontrol.sqp`: its defaults for the SQP
+and OSQP keys over the file's, the linearised circle, the condensed form).
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
-                  form: str = DEFAULT_FORM) -> Path:
+                  form: str = DEFAULT_FORM, circle: str = "polygon") -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -89,6 +92,9 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         (default: the default motor).
     form
         QP form (:data:`~icndm_mpc.ccontrol.qp.QP_FORMS`).
+    circle
+        ``"polygon"`` (the RTI) or ``"linearized"`` (the SQP of
+        :mod:`~icndm_mpc.ccontrol.sqp`, with its settings).
 
     Returns
     -------
@@ -101,7 +107,7 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     params = params if params is not None else PMSMParams()
     motor = PMSMNominal(params=params)
     out = Path(out)
-    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form)
+    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle)
     _, funs = write_sources(spec, out)
     _generate(funs, "icndm_rti_model.c", out)
     plant = to_casadi(motor).discrete(settings.ts).expand()
@@ -132,6 +138,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="RTI settings (TOML, RTISettings)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--form", choices=QP_FORMS, default=DEFAULT_FORM, help="QP form")
+    p.add_argument("--sqp", action="store_true",
+                   help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
     p.set_defaults(func=run)
     return p
 
@@ -146,8 +154,13 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.model_dir).is_dir():
         raise ConfigError(f"{args.model_dir}: expected a model folder, found none")
     settings = load_settings(RTISettings, args.controller)
+    circle = "polygon"
+    if getattr(args, "sqp", False):
+        from icndm_mpc.ccontrol.sqp import sqp_settings
+
+        settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
     out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
-                        form=args.form)
+                        form=args.form, circle=circle)
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
     return 0

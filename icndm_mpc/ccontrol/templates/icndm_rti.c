@@ -32,6 +32,9 @@ extern const double icr_Dz[ICR_NZ]; /* Ruiz scaling of the variables: z / limits
 #define NXH (NX * N)
 
 static icndm_rti_settings S;
+#ifndef ICR_CYCLE
+#define ICR_CYCLE 0.9 /* a full step above this fraction of the last one: halve the limit */
+#endif
 static int initialised = 0;
 static double rho0;
 
@@ -43,7 +46,8 @@ static int have_z;
 
 /* icr_qp's buffers */
 static double o_px[ICR_NNZ_P > 0 ? ICR_NNZ_P : 1], o_ax[ICR_NNZ_A], o_l[ICR_NCON],
-    o_u[ICR_NCON], o_q[ICR_NZ], o_zws[ICR_NZ], o_yws[ICR_NCON];
+    o_u[ICR_NCON], o_q[ICR_NZ], o_zws[ICR_NZ], o_yws[ICR_NCON],
+    o_xl[ICNDM_RTI_CONDENSED ? NXH : 1];
 static double o_G[ICNDM_RTI_CONDENSED ? NXH * NUH : 1], o_g[ICNDM_RTI_CONDENSED ? NXH : 1];
 static icr_int qp_iw[ICR_QP_SZ_IW > 0 ? ICR_QP_SZ_IW : 1];
 static double qp_w[ICR_QP_SZ_W > 0 ? ICR_QP_SZ_W : 1];
@@ -103,7 +107,8 @@ int icndm_rti_init(const icndm_rti_settings *s) {
     OSQPSettings os;
     if (!s || s->disturbance_gain <= 0.0 || s->disturbance_gain > 1.0 ||
         !(s->disturbance_gain == s->disturbance_gain) || s->max_failures < 1 ||
-        s->sqp_iterations < 0 || s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
+        s->sqp_iterations < 0 || !(s->sqp_tol >= 0.0) || !(s->sqp_step_limit >= 0.0) ||
+        s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
         (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1)
         return ICNDM_RTI_BAD_SETTINGS;
     if (!initialised) rho0 = icr_solver.settings->rho;
@@ -124,27 +129,58 @@ static int usable(OSQPInt status) {
            status == OSQP_MAX_ITER_REACHED;
 }
 
-/* One RTI solve from x0: 1 and the new plan on success, 0 on failure. */
-static int solve(const double *x0, const double *w, const double *ref, icndm_rti_info *info) {
-    const double *arg[ICR_QP_SZ_ARG > 9 ? ICR_QP_SZ_ARG : 9];
-    double *res[ICR_QP_SZ_RES > 9 ? ICR_QP_SZ_RES : 9];
-    double mode = have_z ? 1.0 : 0.0;
+/* Largest change of a scaled input (fraction of u_max) between z_new and z_old. */
+static double input_step(const double *z_new, const double *z_old) {
+    double m = 0.0;
+    for (int i = 0; i < NUH; ++i) {
+        double v = fabs((z_new[i] - z_old[i]) * icr_Dz[i]);
+        if (v > m) m = v;
+    }
+    return m;
+}
+
+/* z_new <- z_old + a (z_new - z_old), entry by entry. */
+static void damp(double *z_new, const double *z_old, int n, double a) {
+    for (int i = 0; i < n; ++i) z_new[i] = z_old[i] + a * (z_new[i] - z_old[i]);
+}
+
+/* The linearisation point of the current QP (scaled z, y; predicted states / i_max). */
+typedef struct {
+    double z[ICR_NZ], y[ICR_NCON], x[NXH];
+} icr_point;
+
+/* One solve from x0 (an RTI step, or SQP iterations to sqp_tol): 1 and the plan on success.
+ * Each QP is linearised at the last iterate; with sqp_step_limit > 0 the step from one
+ * iterate to the next is scaled back so that no input moves by more than that fraction of
+ * u_max (a step limit: the globalisation of the SQP). */
+static int solve(const double *x0, const double *u_prev, const double *d, const double *w,
+                 const double *ref, double rho, icndm_rti_info *info) {
+    const double *arg[ICR_QP_SZ_ARG > 10 ? ICR_QP_SZ_ARG : 10];
+    double *res[ICR_QP_SZ_RES > 10 ? ICR_QP_SZ_RES : 10];
+    double mode = have_z ? 1.0 : 0.0, step = 0.0, last_step = 0.0, limit = S.sqp_step_limit;
     double zc[ICR_NZ], yc[ICR_NCON], xc[NXH];
+    icr_point lin;
     OSQPInt status = 0;
-    int iters = 0;
+    int iters = 0, qps = 0, converged = 0;
     double t0, t1;
     memcpy(zc, zs, sizeof zc);
     memcpy(yc, ys, sizeof yc);
     memcpy(xc, xtp, sizeof xc);
-    arg[0] = x0; arg[1] = zc; arg[2] = yc; arg[3] = xc; arg[4] = w; arg[5] = dist;
-    arg[6] = ref; arg[7] = u_last; arg[8] = &mode;
+    arg[0] = x0; arg[1] = zc; arg[2] = yc; arg[3] = xc; arg[4] = w; arg[5] = d;
+    arg[6] = ref; arg[7] = u_prev; arg[8] = &mode; arg[9] = &rho;
     res[0] = o_px; res[1] = o_ax; res[2] = o_l; res[3] = o_u; res[4] = o_q;
-    res[5] = o_zws; res[6] = o_yws; res[7] = o_G; res[8] = o_g;
+    res[5] = o_zws; res[6] = o_yws; res[7] = o_G; res[8] = o_g; res[9] = o_xl;
     for (int it = 0; it <= S.sqp_iterations; ++it) {
         t0 = now();
         if (icr_qp(arg, res, qp_iw, qp_w, 0) != 0) { status = 0; break; }
         t1 = now();
         info->t_qp_data += t1 - t0;
+        /* the point this QP is linearised at (the shifted warm start, then the iterate) */
+        memcpy(lin.z, o_zws, sizeof lin.z);
+        memcpy(lin.y, o_yws, sizeof lin.y);
+#if ICNDM_RTI_CONDENSED
+        memcpy(lin.x, o_xl, sizeof lin.x);
+#endif
         /* later SQP iterations of the sparse form: q is unchanged, OSQP goes on from its
          * last iterate (as the Python RTI); the condensed q moves with the linearisation */
         osqp_update_data_vec(&icr_solver, (it == 0 || ICNDM_RTI_CONDENSED) ? o_q : OSQP_NULL,
@@ -156,6 +192,7 @@ static int solve(const double *x0, const double *w, const double *ref, icndm_rti
         info->t_qp += now() - t1;
         status = icr_solver.info->status_val;
         iters += (int)icr_solver.info->iter;
+        ++qps;
         memcpy(zc, icr_solver.solution->x, sizeof zc);
         memcpy(yc, icr_solver.solution->y, sizeof yc);
 #if ICNDM_RTI_CONDENSED
@@ -168,9 +205,30 @@ static int solve(const double *x0, const double *w, const double *ref, icndm_rti
 #endif
         mode = 2.0;
         if (!usable(status)) break;
+        step = input_step(zc, lin.z);
+        /* the step limit halves when a full step is not at most half the last one (the
+         * Gauss-Newton iteration cycles there); converged is judged on the full step */
+        if (it > 1 && step > ICR_CYCLE * last_step) limit = 0.5 * (limit < step ? limit : step);
+        last_step = step;
+        if (limit > 0.0 && it > 0 && step > limit) {
+            /* the first QP's step from the shifted plan is the RTI's and stays whole */
+            double a = limit / step;
+            damp(zc, lin.z, ICR_NZ, a);
+            damp(yc, lin.y, ICR_NCON, a);
+#if ICNDM_RTI_CONDENSED
+            damp(xc, lin.x, NXH, a);
+#endif
+        }
+        if (S.sqp_tol > 0.0 && it > 0 && step <= S.sqp_tol) {
+            converged = 1;
+            break;
+        }
     }
     info->qp_status = (int)status;
     info->iterations = iters;
+    info->qps = qps;
+    info->step = step;
+    info->converged = converged;
     if (!usable(status) || !all_finite(zc, ICR_NZ)) {
         info->message = ICNDM_RTI_MSG_OSQP;
         return 0;
@@ -190,42 +248,75 @@ static int solve(const double *x0, const double *w, const double *ref, icndm_rti
     return all_finite(plan, NUH);
 }
 
-int icndm_rti_step(const double *y, const double *ref, const double *w, double *u,
-                   icndm_rti_info *info) {
+int icndm_rti_solve_from(const double *x0, const double *u_prev, const double *w,
+                         const double *ref, const double *d, double u_max, double *plan_out,
+                         icndm_rti_info *info) {
+    icndm_rti_info scratch;
+    if (!initialised && icndm_rti_init(&icndm_rti_defaults) != 0) return ICNDM_RTI_BAD_SETTINGS;
+    if (!info) info = &scratch;
+    if (!all_finite(x0, NX) || !all_finite(u_prev, NU) || !all_finite(d, NX))
+        return ICNDM_RTI_BAD_MEASUREMENT;
+    if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
+    if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
+    if (!(u_max > 0.0) || !isfinite(u_max)) return ICNDM_RTI_BAD_LIMIT;
+    info->t_qp_data = info->t_qp = 0.0;
+    if (!solve(x0, u_prev, d, w, ref, u_max / ICNDM_RTI_U_MAX, info)) {
+        info->status = ICNDM_RTI_FALLBACK;
+        return ICNDM_RTI_FALLBACK;
+    }
+    memcpy(plan_out, plan, sizeof plan);
+    info->status = ICNDM_RTI_OK;
+    return ICNDM_RTI_OK;
+}
+
+/* Disturbance estimate and the start of the horizon x0 (pred_now: the delay prediction).
+ * applied (may be NULL): the voltage that acted on [t_{k-1}, t_k) as the plant reports it;
+ * the estimator then predicts y_k with it instead of with the command it assumed. */
+static void estimate(const double *y, const double *w, const double *applied, double *x0,
+                     double *pred_now) {
+    int i;
+    int update = S.disturbance_estimator && have_prev;
+    double p[NX];
+    if (update) {
+        if (applied) model_step(y_prev, applied, w_prev, p);
+        else if (S.delay_compensation) memcpy(p, pred_next, sizeof p);
+        else model_step(y_prev, u_applied, w_prev, p);
+        for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - p[i] - dist[i]);
+    }
+    if (S.delay_compensation) {
+        /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
+         * x_{k+1} with the command the plant applies on [t_k, t_{k+1}) */
+        model_step(y, u_last, w, pred_now);
+        for (i = 0; i < NX; ++i) x0[i] = pred_now[i] + dist[i];
+    } else {
+        for (i = 0; i < NX; ++i) x0[i] = y[i];
+    }
+}
+
+int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, double u_max,
+                       const double *applied, double *u, icndm_rti_info *info) {
     icndm_rti_info scratch;
     double pred_now[NX], x0[NX], un[NU], norm;
     int ok, i;
     if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
     if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
     if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
+    if (!(u_max > 0.0) || !isfinite(u_max)) return ICNDM_RTI_BAD_LIMIT;
+    if (applied && !all_finite(applied, NU)) return ICNDM_RTI_BAD_APPLIED;
     if (!initialised && icndm_rti_init(&icndm_rti_defaults) != 0) return ICNDM_RTI_BAD_SETTINGS;
     if (!info) info = &scratch;
-    if (S.delay_compensation) {
-        /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
-         * x_{k+1} with the command the plant applies on [t_k, t_{k+1}) */
-        if (S.disturbance_estimator && have_prev)
-            for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - pred_next[i] - dist[i]);
-        model_step(y, u_last, w, pred_now);
-        for (i = 0; i < NX; ++i) x0[i] = pred_now[i] + dist[i];
-    } else {
-        if (S.disturbance_estimator && have_prev) {
-            double p[NX];
-            model_step(y_prev, u_applied, w_prev, p);
-            for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - p[i] - dist[i]);
-        }
-        for (i = 0; i < NX; ++i) x0[i] = y[i];
-    }
+    estimate(y, w, applied, x0, pred_now);
     memcpy(info->disturbance, dist, sizeof dist);
     memcpy(info->x0, x0, sizeof x0);
-    info->qp_status = 0;
-    info->iterations = 0;
+    info->qp_status = info->iterations = info->qps = info->converged = 0;
+    info->step = 0.0;
     info->t_qp_data = info->t_qp = 0.0;
     if (inject > 0) {
         --inject;
         info->message = ICNDM_RTI_MSG_INJECTED;
         ok = 0;
     } else {
-        ok = solve(x0, w, ref, info);
+        ok = solve(x0, u_last, dist, w, ref, u_max / ICNDM_RTI_U_MAX, info);
     }
     if (!ok) {
         info->failures = ++failures;
@@ -251,8 +342,8 @@ int icndm_rti_step(const double *y, const double *ref, const double *w, double *
     }
     /* never command outside the circle (the QP meets the polygon only to its tolerance) */
     norm = sqrt(un[0] * un[0] + un[1] * un[1]);
-    if (norm > ICNDM_RTI_U_MAX) {
-        double f = ICNDM_RTI_U_MAX / norm;
+    if (norm > u_max) {
+        double f = u_max / norm;
         for (i = 0; i < NU; ++i) un[i] *= f;
     }
     if (S.delay_compensation) memcpy(pred_next, pred_now, sizeof pred_next);
@@ -264,4 +355,9 @@ int icndm_rti_step(const double *y, const double *ref, const double *w, double *
     have_prev = 1;
     memcpy(u, un, sizeof un);
     return info->status;
+}
+
+int icndm_rti_step(const double *y, const double *ref, const double *w, double *u,
+                   icndm_rti_info *info) {
+    return icndm_rti_step_ctx(y, ref, w, ICNDM_RTI_U_MAX, (const double *)0, u, info);
 }

@@ -40,6 +40,8 @@ extern "C" {
 #define ICNDM_RTI_BAD_EXOGENOUS (-3)   /* non-finite w; nothing changed */
 #define ICNDM_RTI_SOLVER_ERROR (-4)    /* the max_failures-th failed QP in a row; u unchanged */
 #define ICNDM_RTI_BAD_SETTINGS (-5)    /* icndm_rti_init: a setting out of range */
+#define ICNDM_RTI_BAD_LIMIT (-6)       /* u_max not finite and > 0; nothing changed */
+#define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
 
 /* Messages in icndm_rti_info.message. */
 #define ICNDM_RTI_MSG_OK 0             /* solved */
@@ -52,7 +54,12 @@ typedef struct {
     int disturbance_estimator; /* 1: offset-free estimate of an additive disturbance */
     double disturbance_gain;   /* its filter constant in (0, 1] */
     int max_failures;          /* the max_failures-th failed QP in a row is an error (>= 1) */
-    int sqp_iterations;        /* extra SQP iterations per sample (>= 0) */
+    int sqp_iterations;        /* extra SQP iterations per sample (>= 0; with sqp_tol > 0
+                                  the most: it stops when converged) */
+    double sqp_tol;            /* stop when no input moves by more than this fraction of
+                                  u_max between two iterates (0: always sqp_iterations) */
+    double sqp_step_limit;     /* scale an SQP step back so that no input moves by more
+                                  than this fraction of u_max (0: full steps) */
     double osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
     double osqp_eps_rel;
     int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
@@ -65,6 +72,9 @@ typedef struct {
     int iterations;   /* ADMM iterations of this sample */
     int message;      /* ICNDM_RTI_MSG_* */
     int failures;     /* failed QPs in a row */
+    int qps;          /* QPs solved this sample (1 + SQP iterations) */
+    int converged;    /* 1: the SQP met sqp_tol */
+    double step;      /* the last SQP step: largest input change / u_max */
     double disturbance[ICNDM_RTI_NX];             /* estimate used in this step (A) */
     double x0[ICNDM_RTI_NX];                      /* start of the horizon (A) */
     double x_pred[ICNDM_RTI_N * ICNDM_RTI_NX];    /* predicted currents, step-major (A) */
@@ -84,6 +94,18 @@ void icndm_rti_reset(void);
 /* One sample (see above); info may be NULL. */
 int icndm_rti_step(const double *y, const double *ref, const double *w, double *u,
                    icndm_rti_info *info);
+
+/* One sample with this sample's voltage limit u_max (V; the circle and the polygon scale
+ * with it) and the voltage applied on the plant during the last sample (NULL: as issued). */
+int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, double u_max,
+                       const double *applied, double *u, icndm_rti_info *info);
+
+/* An open-loop solve from given x0, last command u_prev, disturbance d and limit u_max:
+ * the plan (N x NU, step-major, V) into plan_out; warm-started from, and then replacing, the
+ * last solution. Leaves the closed-loop bookkeeping (estimate, commands) alone. */
+int icndm_rti_solve_from(const double *x0, const double *u_prev, const double *w,
+                         const double *ref, const double *d, double u_max, double *plan_out,
+                         icndm_rti_info *info);
 
 /* Test hook: treat the next n QPs as failed (the solver is not called); survives reset. */
 void icndm_rti_fail_next(int n);

@@ -7,7 +7,9 @@
  * Reference: current steps held for 200 samples each at the nominal speed.
  * Usage: ./closed_loop [STEPS] (default 100000). Last line:
  *     median_us=M p99_us=P max_us=X rmse_A=R
- * (step times of icndm_rti_step; rmse_A: RMS of |i - i_ref| over the run).
+ * (step times of icndm_rti_step, wall clock; rmse_A: RMS of |i - i_ref| over the run); the
+ * line before it: cpu_median_us=M cpu_p99_us=P cpu_max_us=X (the thread's CPU time per step,
+ * which leaves out the preemption by other processes that the wall clock includes).
  */
 #define _POSIX_C_SOURCE 199309L
 #include <math.h>
@@ -26,11 +28,13 @@ int plant_F(const double **arg, double **res, plant_int *iw, double *w, int mem)
 #define N_REF @N_REF@
 static const double REFS[N_REF][2] = {@REFS@};
 
-static double seconds(void) {
+static double clock_s(clockid_t id) {
     struct timespec t;
-    clock_gettime(CLOCK_MONOTONIC, &t);
+    clock_gettime(id, &t);
     return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
 }
+
+static double seconds(void) { return clock_s(CLOCK_MONOTONIC); }
 
 static int cmp(const void *a, const void *b) {
     double x = *(const double *)a, y = *(const double *)b;
@@ -40,7 +44,7 @@ static int cmp(const void *a, const void *b) {
 int main(int argc, char **argv) {
     long steps = argc > 1 ? atol(argv[1]) : 100000L;
     double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], w[1] = {OMEGA_E};
-    double uin[3], xn[2], se = 0.0, *times;
+    double uin[3], xn[2], se = 0.0, *times, *cpu;
     plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
     double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     const double *parg[8];
@@ -52,13 +56,15 @@ int main(int argc, char **argv) {
         return 2;
     }
     times = malloc(sizeof(double) * (size_t)steps);
-    if (!times || icndm_rti_init(&icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
+    cpu = malloc(sizeof(double) * (size_t)steps);
+    if (!times || !cpu || icndm_rti_init(&icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
     for (k = 0; k < steps; ++k) {
         const double *ref = REFS[(k / 200) % N_REF];
         se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
-        double t0 = seconds();
+        double c0 = clock_s(CLOCK_THREAD_CPUTIME_ID), t0 = seconds();
         int rc = icndm_rti_step(x, ref, w, u, &info);
         times[k] = seconds() - t0;
+        cpu[k] = clock_s(CLOCK_THREAD_CPUTIME_ID) - c0;
         if (rc < 0) {
             fprintf(stderr, "icndm_rti_step returned %d at step %ld\n", rc, k);
             return 1;
@@ -83,11 +89,15 @@ int main(int argc, char **argv) {
         x[1] = xn[1];
     }
     qsort(times, (size_t)steps, sizeof(double), cmp);
+    qsort(cpu, (size_t)steps, sizeof(double), cmp);
     printf("steps=%ld fallbacks=%ld horizon=%d condensed=%d\n", steps, fallbacks, ICNDM_RTI_N,
            ICNDM_RTI_CONDENSED);
+    printf("cpu_median_us=%.2f cpu_p99_us=%.2f cpu_max_us=%.2f\n", 1e6 * cpu[steps / 2],
+           1e6 * cpu[(long)(0.99 * (double)(steps - 1))], 1e6 * cpu[steps - 1]);
     printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.4f\n",
            1e6 * times[steps / 2], 1e6 * times[(long)(0.99 * (double)(steps - 1))],
            1e6 * times[steps - 1], sqrt(se / (double)steps));
     free(times);
+    free(cpu);
     return 0;
 }
