@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 from collections.abc import Sequence
@@ -100,8 +101,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         reference = {} if args.quick else shipped_reference(
             data, {"models/pmsm_icndm": ROOT / "models" / "pmsm_icndm",
                    "models/pmsm_node": ROOT / "models" / "pmsm_node"}, horizons)
-        report = write_choice_report(records, args.out, data={"file": data, "sha256": digest,
-                                                              "size": list(size)},
+        meta = json.loads(Path(data).with_suffix(".json").read_text())
+        info = {"file": data, "sha256": digest, "size": list(size),
+                "file_sha256": meta.get("arrays", {}).get("sha256")}
+        report = write_choice_report(records, args.out, data=info,
                                      budget=str(BUDGET.relative_to(ROOT)), quick=args.quick,
                                      reference=reference)
     except IcndmError as exc:

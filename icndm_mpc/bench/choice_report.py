@@ -79,9 +79,11 @@ def _prediction_table(records: Sequence[Mapping[str, Any]], cands: Sequence[str]
             rows.append([c, "0", *["-"] * 8])
             continue
         certs = [r["certificate"] for r in ok if r.get("certificate")]
-        verdict = (f"{sum(bool(x['passed']) for x in certs)}/{len(certs)} pass"
-                   + (f" (viol. {_fmt([x.get('violation_fraction') for x in certs], '.2f')})"
-                      if certs else "")) if certs else "-"
+        verdict = (f"{sum(bool(x['passed']) for x in certs)}/{len(certs)} pass (eigenvalue "
+                   f"test {sum(bool(x.get('eigenvalue_passed')) for x in certs)}/{len(certs)}, "
+                   f"violating {_fmt([x.get('violation_fraction') for x in certs], '.2g')}; "
+                   f"pair test {sum(bool(x.get('pair_passed')) for x in certs)}/{len(certs)})"
+                   if certs else "-")
         rows.append([
             c, str(len(ok)),
             f"{_fmt([r['rollout'][h]['rmse_A'][0] for r in ok])} "
@@ -190,7 +192,9 @@ def _reference_lines(reference: Mapping[str, Any], h: str) -> list[str]:
             ""]
 
 
-def _reading(summary: Mapping[str, Mapping[str, Any]], h: str) -> list[str]:
+def _reading(summary: Mapping[str, Mapping[str, Any]], h: str,
+             records: Sequence[Mapping[str, Any]] = (),
+             reference: Mapping[str, Any] | None = None) -> list[str]:
     """What the numbers say, computed from them (no figure is written by hand)."""
     have = {c: s[f"mse_{h}"][0] for c, s in summary.items() if s.get(f"mse_{h}", (None,))[0]
             is not None}
@@ -201,6 +205,13 @@ def _reading(summary: Mapping[str, Mapping[str, Any]], h: str) -> list[str]:
              f"**{best}** (normalised MSE {have[best]:.3g}); "
              + ", ".join(f"{c} {v:.3g} ({v / have[best]:.1f}x)" for c, v in have.items()
                          if c != best) + "."]
+    shipped = (reference or {}).get("models/pmsm_icndm", {}).get(h)
+    again = next((r for r in records if r.get("candidate") == "icndm-flux"
+                  and r.get("seed") == 0 and r.get("status") == "ok"), None)
+    if shipped and again:
+        lines.append(f"- The `icndm-flux` seed-0 cell repeats the shipped ICNDM's training: its "
+                     f"{h}-step MSE {again['rollout'][h]['mse']:.5g} against the shipped "
+                     f"checkpoint's {shipped['mse']:.5g}.")
     for c, s in summary.items():
         if s["cert_passed"]:
             lines.append(f"- {c}: certificate passed in {sum(s['cert_passed'])} of "
@@ -258,7 +269,8 @@ def write_choice_report(
         *(["**Quick configuration**: tiny data and budget; it checks the pipeline and its "
            "numbers are not results.", ""] if quick else []),
         f"Data: `icndm-mpc simulate pmsm --trajectories {n} --steps {steps} --seed {seed}` "
-        f"(`{data['file']}`, arrays sha256 `{data['sha256']}`), split by trajectory with split "
+        f"(`{data['file']}`, file checksum `{data.get('file_sha256', '-')}`), split by "
+        "trajectory with split "
         "seed 0 as `icndm-mpc train` splits it (70/15/15 %); every number below is on the "
         "**test** split. Budget: the shipped ICNDM's training settings "
         f"(`{budget}`: epochs, steps per epoch, batch, window, learning-rate schedule) for "
@@ -292,7 +304,7 @@ def write_choice_report(
     if seg:
         lines += ["Per segment (RMSE of |i - i*| in A, NMPC without the estimator, where model "
                   "error is not hidden):", "", seg, ""]
-    lines += ["## Reading", "", *_reading(summary, h), ""]
+    lines += ["## Reading", "", *_reading(summary, h, records, reference), ""]
     missing = [f"{r['candidate']} s{r['seed']}" for r in records if r.get("status") != "ok"]
     if missing:
         lines += ["Cells not in this report (not run in the time available, or failed): "
