@@ -524,9 +524,9 @@ def test_failed_result_save_leaves_no_partial_file(tmp_path: Path, pi: PIControl
 
 def test_failed_dataset_save_leaves_no_partial_file(tmp_path: Path, duffing_ds: Dataset,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    import icndm_mpc.data as data_mod
+    import icndm_mpc.dataset_file as dataset_file_mod
 
-    monkeypatch.setattr(data_mod, "_write_npz", _fail_after_partial_write(0))
+    monkeypatch.setattr(dataset_file_mod, "_write_npz", _fail_after_partial_write(0))
     with pytest.raises(_DiskFull):
         save_dataset(duffing_ds, tmp_path / "ds.npz")
     assert _files(tmp_path) == set()
