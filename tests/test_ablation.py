@@ -71,8 +71,8 @@ def test_report_gap_share_is_computed_from_paired_seeds(tmp_path) -> None:
     path = write_ablation_report(recs, tmp_path, budgets=[1, 3],
                                  train_1x=paper_config(False).train, notes="N.")
     text = path.read_text()
-    # (0.3 - 0.2) / (0.3 - 0.1) = 0.5 and (0.5 - 0.1) / (0.5 - 0.1) = 1: mean 0.75
-    assert "+0.75 (2 seeds)" in text
+    # ((0.3 - 0.2) + (0.5 - 0.1)) / ((0.3 - 0.1) + (0.5 - 0.1)) = 0.5 / 0.6
+    assert "+0.83 (2 seeds)" in text
     assert "**no-Lc**" in text and "## Where the loss comes from" in text
     assert "node 3x duffing s0" in text  # the cell that did not run is named
     assert (tmp_path / "results.json").exists() and (tmp_path / "budget.png").exists()

@@ -48,14 +48,25 @@ def _seeds_cell(per: Mapping[int, float | None]) -> str:
                       for s, v in sorted(per.items())) or "not run"
 
 
+def _gap_share(var: Mapping[int, float | None], full: Mapping[int, float | None],
+               node: Mapping[int, float | None]) -> tuple[float, int] | None:
+    """Share of the ICNDM-NODE gap a variant closes over the seeds all three ran (paired):
+    ``sum(full - variant) / sum(full - node)``: 1 as the NODE, 0 as the ICNDM, < 0 worse.
+    A ratio of sums, not a mean of per-seed ratios, which a seed with a tiny gap would
+    dominate. ``None`` without a paired seed or a gap."""
+    seeds = [s for s in var if s in full and s in node
+             and None not in (var[s], full[s], node[s])]
+    gap = sum(full[s] - node[s] for s in seeds)
+    if not seeds or abs(gap) < 1e-12:
+        return None
+    return sum(full[s] - var[s] for s in seeds) / gap, len(seeds)
+
+
 def _gap_closed(var: Mapping[int, float | None], full: Mapping[int, float | None],
                 node: Mapping[int, float | None]) -> str:
-    """Mean over paired seeds of (full - variant) / (full - node): the share of the
-    ICNDM-NODE gap a variant closes (1: as the NODE, 0: as the ICNDM, < 0: worse)."""
-    shares = [(full[s] - var[s]) / (full[s] - node[s]) for s in var
-              if s in full and s in node and None not in (var[s], full[s], node[s])
-              and abs(full[s] - node[s]) > 1e-12]
-    return f"{np.mean(shares):+.2f} ({len(shares)} seeds)" if shares else "-"
+    """:func:`_gap_share` as a table cell."""
+    share = _gap_share(var, full, node)
+    return "-" if share is None else f"{share[0]:+.2f} ({share[1]} seeds)"
 
 
 def _ablation_table(groups: Mapping[tuple[str, int], Sequence[Mapping]], system: str) -> str:
@@ -164,11 +175,9 @@ def _reading(groups: Mapping[tuple[str, int], Sequence[Mapping]],
             if v.name in ("full", "node"):
                 continue
             per = _per_seed(groups.get((v.name, 1), []), system)
-            paired = [(full[s] - per[s]) / (full[s] - node[s]) for s in per
-                      if s in full and s in node and None not in (per[s], full[s], node[s])
-                      and abs(full[s] - node[s]) > 1e-12]
-            if paired:
-                shares[v.name] = (float(np.mean(paired)), _mean(per), len(paired))
+            share = _gap_share(per, full, node)
+            if share is not None:
+                shares[v.name] = (share[0], _mean(per), share[1])
         text = f"- {system}: ICNDM {f:.3g} against NODE {n:.3g} at 1x (mean 200-step MSE)"
         if shares:
             best = max(shares, key=lambda k: shares[k][0])
@@ -232,8 +241,11 @@ run_ablation`, or ``missing`` ones from :func:`~icndm_mpc.bench.grid.cached_reco
         "rollout MSE on the **test** split, states normalised by the training split; mean +- "
         "sample std over seeds and each seed's value (the seed drives data, split and "
         "initialisation, so the same seed is a paired comparison). `share of the gap closed`: "
-        "mean over paired seeds of (ICNDM - variant) / (ICNDM - NODE): 1 is as good as the "
-        "NODE, 0 no change, negative worse. Nothing was tuned on the test split.", "",
+        "over the seeds that the variant, the ICNDM and the NODE all ran, sum(ICNDM - variant) "
+        "/ sum(ICNDM - NODE): 1 is as good as the NODE, 0 no change, negative worse. With three "
+        "seeds and a seed spread as large as the differences, only shares near 1 or far below "
+        "0 are clear. `train s`: wall-clock on a shared machine whose load varied, not a cost "
+        "comparison. Nothing was tuned on the test split.", "",
         *_coverage(records), "",
     ]
     for system in ABLATION_SYSTEMS:
