@@ -1,28 +1,43 @@
-"""Per-step compute time of the PMSM current controllers on one closed-loop run (design.md 10).
+"""Per-step compute time of the PMSM current controllers, and how it grows (issue #14, 4/5).
 
-Every controller runs the same closed loop: the saturating truth plant (``PMSMTruth``) at
-nominal speed (3000 rpm) with the one-step computation delay and 0.5 A sensor noise, tracking
-five current steps of 200 samples each (field-weakening points included). For each controller
-(NMPC with ipopt, NMPC with sqpmethod, the SQP/OSQP RTI, and the PI) and each horizon N, the
-script prints the wall-clock time per ``step`` (``Action.compute_time_s``): median, p90, p99,
-max, and the median's ratio to the 100 us sample period; for the RTI also where the time goes:
-the QP data (one batched ``FJ.map(N)`` + QP assembly, generated C), OSQP (update + solve) and
-the rest (Python: checks, delay prediction, disturbance estimate, warm-start shift).
+One run measures, on this machine and at its load (printed and saved with every table):
 
-The prediction model defaults to the nominal physics model; ``--model PATH`` takes a trained
-ICNDM (checkpoint folder, or a file written by ``PredictionModel.save``), ``--random-icndm`` a
-random-weight ICNDM of the PMSM size (2x32 tanh field) to time an MLP-sized model.
+1. **Controllers** (shipped ICNDM, ``N = 10``; the PI without a model): one closed loop each on
+   the saturating truth plant with the one-step delay and 0.5 A sensor noise, over the main
+   scenario's reference profile (:func:`icndm_mpc.scenario.reference_profile`, ``--duration``
+   seconds: low speed, field weakening, speed ramp, torque reversals, the unreachable
+   reference). Rows ``rti`` (the Python RTI), ``rti-c`` (the compiled RTI,
+   :class:`~icndm_mpc.ccontrol.CompiledRTIController`), ``sqp-c`` (the compiled SQP iterated to
+   a tolerance, :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`), ``nmpc-ipopt`` (the
+   reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
+   clock, what a drive would see) and of the thread's CPU time per step (what the step costs
+   without the preemption that the machine's other jobs cause). Rounds alternate the fast
+   controllers, so that load bursts spread over all; ipopt runs once.
+2. **Agreement of sqp-c with ipopt** on the same measurements: the ipopt closed loop's
+   ``(x0, u_prev, w, ref, d)`` of every sample are replayed into ``sqp-c``'s open-loop solve
+   (:meth:`~icndm_mpc.ccontrol.CompiledRTIController.solve_from`, warm-started from its previous
+   solve as in closed loop); the first input (projected on the circle) is compared with the
+   voltage ipopt applied. Also for ``rti-c`` (one QP per sample: what the iterations buy).
+3. **C harness**: the standalone libraries of ``rti-c`` and ``sqp-c`` (``icndm-mpc codegen``)
+   built with ``build.sh`` and run for ``--harness-steps`` steps; their own last lines.
+4. **Scaling**: ``rti-c`` and ``sqp-c`` for ``N`` in ``--horizons`` and the ICNDM, the NODE
+   (``models/pmsm_node``) and the nominal model (``to_casadi(PMSMNominal())``), median and p99,
+   with the QP data and OSQP medians apart (C timers).
 
-Usage: ``python benchmarks/controller_step.py [--horizons 5 10 20] [--steps 1000]
-[--model PATH | --random-icndm] [--linearization-points 0 1 2] [--no-nmpc] [--json FILE]``.
-Times depend on the machine and on its load: the script prints the load average with the table.
+``--no-nmpc`` skips the ipopt rows and the agreement (sqp-c stays). ``--out DIR`` writes
+``report.md`` and ``results.json`` (with the load averages).
+
+Usage: ``python benchmarks/controller_step.py [--duration 0.15] [--rounds 2]
+[--horizons 5 10 20 40] [--long-horizon-models icndm node nominal] [--scaling-steps 600]
+[--harness-steps 100000] [--no-nmpc] [--cache DIR] [--out reports/controller_step]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
+import subprocess
 import tempfile
 import time
 import warnings
@@ -31,172 +46,424 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc.control.base import load_settings
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.control.rti import RTIController, RTISettings
-from icndm_mpc.export import to_casadi
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
-
-__all__ = ["main", "reference_profile"]
-
 ROOT = Path(__file__).resolve().parents[1]
+
+from icndm_mpc.ccontrol import CompiledRTIController  # noqa: E402
+from icndm_mpc.ccontrol.sqp import (  # noqa: E402
+    SQP_KEYS,
+    CompiledSQPController,
+    SQPSettings,
+    sqp_settings,
+)
+from icndm_mpc.control.base import Controller, load_settings  # noqa: E402
+from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
+from icndm_mpc.io import atomic_write_text, markdown_table, write_json  # noqa: E402
+from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
+from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth  # noqa: E402
+
+__all__ = ["main", "stats"]
+
 TS = 1e-4
-#: current steps (A): feasible points and field-weakening points at 3000 rpm
-STEPS = [(-50.0, 100.0), (-100.0, 200.0), (0.0, -150.0), (-150.0, 100.0), (-30.0, 50.0)]
+MODELS = ("icndm", "node", "nominal")
 
 
-def reference_profile(steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """References (T, 2) cycling through :data:`STEPS` every 200 samples; speed (T,)."""
-    k = (np.arange(steps) // 200) % len(STEPS)
-    refs = np.array(STEPS)[k]
-    return refs, np.full(steps, PMSMParams().omega_e_nom)
+def stats(times_s: Any) -> dict[str, float]:
+    """Median, p90, p99 and max in microseconds."""
+    t = np.asarray(times_s, dtype=float) * 1e6
+    return {"median_us": float(np.median(t)), "p90_us": float(np.percentile(t, 90)),
+            "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
 
 
-def _model(args: argparse.Namespace) -> tuple[Any, str]:
-    if args.model:
-        path = Path(args.model)
-        if path.is_file():
-            from icndm_mpc.export import load_prediction_model
-
-            return load_prediction_model(path), f"exported model {path}"
-        from icndm_mpc.training import load_model
-
-        return to_casadi(load_model(path).double()), f"ICNDM checkpoint {path}"
-    if args.random_icndm:
-        import torch
-
-        from icndm_mpc.nn import ICNDM
-
-        torch.manual_seed(0)
-        norm = {"x_mean": np.zeros(2), "x_std": np.array([120.0, 150.0]),
-                "u_mean": np.zeros(3), "u_std": np.array([60.0, 60.0, 600.0]),
-                "dx_scale": np.array([2.0e5, 1.0e5])}
-        net = ICNDM(2, 3, norm, hidden=(32, 32)).double().eval()
-        return to_casadi(net, n_exogenous=1), "random-weight ICNDM (2x32 tanh field)"
-    return to_casadi(PMSMNominal()), "nominal physics model (PMSMNominal)"
+def load() -> list[float]:
+    """The 1, 5 and 15 minute load averages."""
+    return [round(v, 2) for v in os.getloadavg()]
 
 
-def _stats(times_s: np.ndarray) -> dict[str, float]:
-    us = np.asarray(times_s) * 1e6
+def _load_model(name: str) -> Any:
+    from icndm_mpc.controllers import MODEL_DIRS, shipped_model
+    from icndm_mpc.export import to_casadi
+
+    return to_casadi(PMSMNominal()) if name == "nominal" else shipped_model(MODEL_DIRS[name])
+
+
+class Timed(Controller):
+    """A controller whose steps also record the thread's CPU time and the C timers."""
+
+    def __init__(self, ctrl: Any) -> None:
+        self.ctrl, self.name = ctrl, ctrl.name
+        self.ts, self.delay_steps = ctrl.ts, ctrl.delay_steps
+        self.cpu: list[float] = []
+        self.qp_data: list[float] = []
+        self.osqp: list[float] = []
+        self.qps: list[int] = []
+
+    def reset(self) -> None:
+        self.ctrl.reset()
+
+    def step(self, *args: Any, **kw: Any) -> Any:
+        t = time.thread_time()
+        a = self.ctrl.step(*args, **kw)
+        self.cpu.append(time.thread_time() - t)
+        info = getattr(self.ctrl, "_info", None)
+        if info is not None:
+            self.qp_data.append(info.t_qp_data)
+            self.osqp.append(info.t_qp)
+            self.qps.append(info.qps)
+        return a
+
+
+def _profile(duration: float) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    from icndm_mpc.scenario import reference_profile
+
+    return reference_profile(duration, TS, PMSMParams())
+
+
+def _loop(ctrl: Any, refs: np.ndarray, speed: np.ndarray, record: bool = False) -> Any:
+    sim = SimSettings(ts=TS, delay_steps=1, noise_std=0.5, seed=0, progress=False,
+                      stop_on_error=False)
+    if record:
+        return _recorded_loop(ctrl, refs, speed, sim)
+    return closed_loop(PMSMTruth(), ctrl, refs, speed, sim), None
+
+
+def _recorded_loop(ctrl: Any, refs: np.ndarray, speed: np.ndarray, sim: Any) -> Any:
+    """A closed loop that also keeps each sample's ``(x0, u_prev, d, u)`` of an MPC."""
+    rec: dict[str, list] = {"x0": [], "d": [], "u": []}
+    inner = ctrl.step
+
+    def step(*args: Any, **kw: Any) -> Any:
+        a = inner(*args, **kw)
+        rec["x0"].append(a.info["x0"])
+        rec["d"].append(a.info["disturbance"])
+        rec["u"].append(a.u)
+        return a
+
+    ctrl.step = step
+    try:
+        res = closed_loop(PMSMTruth(), ctrl, refs, speed, sim)
+    finally:
+        del ctrl.step
+    return res, {k: np.array(v) for k, v in rec.items()}
+
+
+def _row(name: str, n: int | None, res: Any, timed: Timed | None, wall: float,
+         times: Any = None) -> dict:
+    err = res.i_true[1:] - res.i_ref
+    t = res.compute_time_s if times is None else times
+    row = {"controller": name, "N": n, **stats(t),
+           "iterations_mean": float(np.mean(res.iterations)),
+           "fallbacks": int(np.sum(res.status == "fallback")),
+           "rmse_A": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), "steps": int(res.n_steps),
+           "error": res.error, "run_s": wall}
+    if timed is not None:
+        row["cpu"] = stats(timed.cpu)
+        if timed.qp_data:
+            row["qp_data_median_us"] = float(np.median(timed.qp_data) * 1e6)
+            row["osqp_median_us"] = float(np.median(timed.osqp) * 1e6)
+            row["qps_mean"] = float(np.mean(timed.qps))
+            row["qps_max"] = int(np.max(timed.qps))
+    return row
+
+
+def _builders(model: Any, n: int, cache: str, rti_base: Any) -> dict[str, Any]:
+    motor = PMSMTruth()
+    rs = dataclasses.replace(rti_base, horizon=n, codegen_dir=cache)
+    ss = sqp_settings(rs)
     return {
-        "median_us": float(np.median(us)),
-        "p90_us": float(np.percentile(us, 90)),
-        "p99_us": float(np.percentile(us, 99)),
-        "max_us": float(np.max(us)),
-        "ratio_to_ts": float(np.median(us) * 1e-6 / TS),
+        "rti": lambda: RTIController(model, rs, motor.u_max, motor.i_max),
+        "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max),
+        "sqp-c": lambda: CompiledSQPController(model, ss, motor.u_max, motor.i_max),
     }
 
 
-def _run(ctrl: Any, steps: int) -> tuple[Any, float]:
-    refs, speed = reference_profile(steps)
-    sim = SimSettings(ts=TS, delay_steps=1, noise_std=0.5, seed=0, substeps=2, progress=False,
-                      stop_on_error=False)
-    t0 = time.perf_counter()
-    res = closed_loop(PMSMTruth(), ctrl, refs, speed, sim)
-    return res, time.perf_counter() - t0
+def _sqp_keys() -> dict[str, Any]:
+    """The SQP's own defaults (SQPSettings) that replace the RTI file's keys."""
+    d = SQPSettings()
+    return {k: getattr(d, k) for k in SQP_KEYS}
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the benchmark, print the tables, return the figures."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--horizons", type=int, nargs="+", default=[5, 10, 20])
-    ap.add_argument("--steps", type=int, default=1000)
-    ap.add_argument("--model", default="", help="ICNDM checkpoint folder or exported file")
-    ap.add_argument("--random-icndm", action="store_true")
-    ap.add_argument("--no-nmpc", action="store_true", help="skip the (slow) NMPC rows")
-    ap.add_argument("--linearization-points", type=int, nargs="+", default=[0],
-                    help="RTI rows for these linearization_points (0 = all N)")
-    ap.add_argument("--json", default="", help="also write the figures to this file")
-    args = ap.parse_args(argv)
-    warnings.simplefilter("ignore", RuntimeWarning)  # plant: |v| = 0 on the first sample
+def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, Any]:
+    """Part 1: the controller rows at N = 10 on the reference profile (and the ipopt record)."""
+    refs, speed, _ = _profile(args.duration)
+    model = _load_model("icndm")
+    build = _builders(model, 10, cache, rti_base)
+    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "sqp-c")}
+    from icndm_mpc.control.pi import PIController, PISettings
 
-    model, what = _model(args)
-    motor = PMSMTruth()
-    u_max, i_max = motor.u_max, motor.i_max
-    nmpc_base = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
-    rti_base = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
-    codegen = tempfile.mkdtemp(prefix="icndm_rti_")
-    rows: list[dict[str, Any]] = []
+    fast["pi"] = Timed(PIController(PMSMParams(), load_settings(
+        PISettings, ROOT / "controllers" / "pi.toml")))
+    times: dict[str, list] = {k: [] for k in fast}
+    first: dict[str, Any] = {}
+    print(f"part 1: {len(refs)} samples x {args.rounds} rounds; load {load()}", flush=True)
+    for _ in range(args.rounds):
+        for name, t in fast.items():
+            t0 = time.perf_counter()
+            res, _ = _loop(t, refs, speed)
+            first.setdefault(name, (res, time.perf_counter() - t0))
+            times[name].append(res.compute_time_s)
+    rows = []
+    for name, t in fast.items():
+        res, wall = first[name]
+        rows.append(_row(name, None if name == "pi" else 10, res, t, wall,
+                         np.concatenate(times[name])))
+    record = None
+    if not args.no_nmpc:
+        from icndm_mpc.control.mpc import NMPC, NMPCSettings
 
-    def record(name: str, n: int | None, res: Any, wall: float, extra: dict | None = None):
-        err = res.i_true[1:] - res.i_ref
-        row = {"controller": name, "N": n, **_stats(res.compute_time_s),
-               "iterations_mean": float(np.mean(res.iterations)),
-               "fallbacks": int(np.sum(res.status == "fallback")),
-               "rmse_A": float(np.sqrt(np.mean(err**2))), "steps": int(res.n_steps),
-               "error": res.error, "run_s": wall, **(extra or {})}
-        rows.append(row)
-        print(f"  done {name:16s} N={'-' if n is None else n:<4} "
-              f"median {row['median_us']:9.1f} us", flush=True)
-
-    print(f"model: {what}; {args.steps} samples; load average {os.getloadavg()}")
-    for n in args.horizons:
-        if not args.no_nmpc:
-            for solver in ("ipopt", "sqpmethod"):
-                s = NMPCSettings(**{**_fields(nmpc_base), "horizon": n, "solver": solver})
-                ctrl = NMPC(model, s, u_max, i_max)
-                res, wall = _run(ctrl, args.steps)
-                record(f"nmpc-{solver}", n, res, wall)
-        for k in args.linearization_points:
-            if k > n:
-                continue
-            s = RTISettings(**{**_fields(rti_base), "horizon": n, "codegen_dir": codegen,
-                               "linearization_points": k})
-            ctrl = RTIController(model, s, u_max, i_max)
-            res, wall = _run(ctrl, args.steps)
-            m = res.n_steps
-            lin = np.array(list(ctrl.timings["linearize"])[:m])
-            qp = np.array(list(ctrl.timings["qp"])[:m])
-            rest = res.compute_time_s - lin - qp
-            record("rti" if k == 0 else f"rti-K{k}", n, res, wall, {
-                "qp_data_median_us": float(np.median(lin) * 1e6),
-                "osqp_median_us": float(np.median(qp) * 1e6),
-                "python_rest_median_us": float(np.median(rest) * 1e6),
-                "qp_max_iter": int(np.sum(np.array(list(ctrl.qp_status)[:m]) == 7)),
-            })
-    try:
-        from icndm_mpc.control.pi import PIController, PISettings
-
-        pi = PIController(PMSMParams(), PISettings.from_toml(ROOT / "controllers" / "pi.toml"))
-        res, wall = _run(pi, args.steps)
-        record("pi", None, res, wall)
-    except ImportError as exc:  # pragma: no cover - the PI ships with the package
-        print(f"PI skipped: {exc}")
-
-    print(f"\nper-step compute time, {what}; sample period {TS * 1e6:.0f} us; "
-          f"load average {tuple(round(v, 2) for v in os.getloadavg())}")
-    head = (f"{'controller':16s} {'N':>3s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}"
-            f" {'med/Ts':>7s} {'iters':>7s} {'fallb':>6s} {'RMSE A':>7s}")
-    print(head)
-    print("-" * len(head))
+        s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+        ctrl = Timed(NMPC(model, s, PMSMTruth().u_max, PMSMTruth().i_max))
+        t0 = time.perf_counter()
+        res, record = _loop(ctrl, refs, speed, record=True)
+        rows.append(_row("nmpc-ipopt", 10, res, ctrl, time.perf_counter() - t0))
     for r in rows:
-        n = "-" if r["N"] is None else str(r["N"])
-        print(f"{r['controller']:16s} {n:>3s} {r['median_us']:9.1f} {r['p90_us']:9.1f} "
-              f"{r['p99_us']:9.1f} {r['max_us']:9.1f} {r['ratio_to_ts']:7.2f} "
-              f"{r['iterations_mean']:7.1f} {r['fallbacks']:6d} {r['rmse_A']:7.2f}"
-              + ("" if r["error"] is None else f"  stopped: {r['error']}"))
-    print("\nRTI: where the median step goes (us)")
-    print(f"{'controller':10s} {'N':>3s} {'QP data (C: FJ.map + assembly)':>31s} "
-          f"{'OSQP update+solve':>18s} "
-          f"{'Python rest':>12s} {'step':>8s} {'QPs at max_iter':>16s}")
-    for r in rows:
-        if r["controller"].startswith("rti"):
-            print(f"{r['controller']:10s} {r['N']:3d} {r['qp_data_median_us']:31.1f} "
-                  f"{r['osqp_median_us']:18.1f} "
-                  f"{r['python_rest_median_us']:12.1f} {r['median_us']:8.1f} "
-                  f"{r['qp_max_iter']:16d}")
-    out = {"model": what, "steps": args.steps, "ts": TS, "rows": rows,
-           "load_average": os.getloadavg()}
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"  {r['controller']:11s} median {r['median_us']:9.1f} p99 {r['p99_us']:9.1f} us",
+              flush=True)
+    return {"rows": rows, "record": record, "refs": refs, "speed": speed, "model": model,
+            "build": build}
+
+
+def agreement(part1: dict[str, Any]) -> dict[str, Any]:
+    """Part 2: sqp-c (and rti-c) open-loop solves from ipopt's recorded samples."""
+    rec, refs, speed = part1["record"], part1["refs"], part1["speed"]
+    u_max = PMSMTruth().u_max
+    u_ip = rec["u"]
+    u_prev = np.vstack([np.zeros((1, u_ip.shape[1])), u_ip[:-1]])
+    out: dict[str, Any] = {"samples": len(u_ip), "u_max_V": u_max}
+    for name in ("sqp-c", "rti-c"):
+        ctrl = part1["build"][name]()
+        dv, conv = np.zeros(len(u_ip)), []
+        for k in range(len(u_ip)):
+            plan = ctrl.solve_from(rec["x0"][k], u_prev[k], speed[k : k + 1], refs[k],
+                                   rec["d"][k])
+            u = plan[0] if plan is not None else np.full(2, np.nan)
+            u = u * min(1.0, u_max / float(np.hypot(*u)))
+            dv[k] = float(np.abs(u - u_ip[k]).max())
+            conv.append(bool(ctrl._info.converged))
+        p99 = float(np.percentile(dv, 99))
+        out[name] = {"max_V": float(dv.max()), "p99_V": p99, "median_V": float(np.median(dv)),
+                     "max_pct_u_max": 100 * float(dv.max()) / u_max,
+                     "p99_pct_u_max": 100 * p99 / u_max,
+                     "worst_sample": int(np.argmax(dv)), "converged_share": float(np.mean(conv))}
+        print(f"  {name} vs ipopt: max {dv.max():.3f} V, p99 {np.percentile(dv, 99):.3f} V",
+              flush=True)
     return out
 
 
-def _fields(settings: Any) -> dict[str, Any]:
-    import dataclasses
+def harness(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, Any]:
+    """Part 3: the standalone C libraries' own closed loops."""
+    from icndm_mpc.ccontrol.standalone import motor_params, write_library
 
-    return {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)}
+    model, out = _load_model("icndm"), {}
+    params = motor_params(ROOT / "models" / "pmsm_icndm")
+    ss = sqp_settings(rti_base)
+    for name, settings, circle in (("rti-c", rti_base, "polygon"), ("sqp-c", ss, "linearized")):
+        lib = write_library(model, settings, Path(cache) / f"standalone_{name}", params=params,
+                            circle=circle)
+        t0 = time.perf_counter()
+        subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True)
+        build_s = time.perf_counter() - t0
+        proc = subprocess.run([str(lib / "closed_loop"), str(args.harness_steps)], check=True,
+                              capture_output=True, text=True)
+        lines = proc.stdout.strip().splitlines()
+        vals = dict(kv.split("=") for kv in (*lines[-2].split(), *lines[-1].split()))
+        out[name] = {"line": lines[-1], "first": lines[0], "build_s": build_s,
+                     "steps": args.harness_steps, **{k: float(v) for k, v in vals.items()},
+                     "load": load()}
+        print(f"  harness {name}: {lines[-1]}", flush=True)
+    return out
+
+
+def scaling(args: argparse.Namespace, cache: str, rti_base: Any) -> list[dict[str, Any]]:
+    """Part 4: rti-c and sqp-c over horizons and models (side by side per cell)."""
+    refs, speed, _ = _profile(args.duration)
+    refs, speed = refs[: args.scaling_steps], speed[: args.scaling_steps]
+    rows = []
+    for mname in args.models:
+        model = _load_model(mname)
+        for n in args.horizons:
+            if n >= 40 and mname not in args.long_horizon_models:
+                continue
+            build = _builders(model, n, cache, rti_base)
+            for name in ("rti-c", "sqp-c"):
+                t0 = time.perf_counter()
+                ctrl = Timed(build[name]())
+                built = time.perf_counter() - t0
+                res, _ = _loop(ctrl, refs, speed)
+                row = _row(name, n, res, ctrl, time.perf_counter() - t0)
+                row.update(model=mname, build_s=built)
+                rows.append(row)
+                print(f"  {mname:8s} N={n:<3d} {name:6s} median {row['median_us']:8.1f} "
+                      f"p99 {row['p99_us']:8.1f} us (build {built:.0f} s)", flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark, print the tables, write the report; return the figures."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=0.15, help="reference profile (s)")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--horizons", type=int, nargs="+", default=[5, 10, 20, 40])
+    ap.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
+    ap.add_argument("--long-horizon-models", nargs="*", choices=MODELS, default=list(MODELS),
+                    help="models timed at N >= 40 (a condensed build there takes minutes)")
+    ap.add_argument("--scaling-steps", type=int, default=600)
+    ap.add_argument("--harness-steps", type=int, default=100_000)
+    ap.add_argument("--no-nmpc", action="store_true", help="skip the ipopt rows (not sqp-c)")
+    ap.add_argument("--cache", default="", help="compiled-code cache (default: a temp dir)")
+    ap.add_argument("--out", default="", help="write report.md and results.json here")
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore", RuntimeWarning)  # plant: |v| = 0 on the first sample
+    cache = args.cache or tempfile.mkdtemp(prefix="controller_step_")
+    rti_base = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {"load_before": load(), "cpus": os.cpu_count(), "ts": TS,
+                           "duration_s": args.duration, "rounds": args.rounds,
+                           "sqp_settings": _sqp_keys()}
+    p1 = controllers(args, cache, rti_base)
+    out["controllers"] = p1["rows"]
+    out["load_after_controllers"] = load()
+    if p1["record"] is not None:
+        out["agreement"] = agreement(p1)
+    out["harness"] = harness(args, cache, rti_base)
+    out["scaling"] = scaling(args, cache, rti_base)
+    out["load_after"] = load()
+    out["run_s"] = time.perf_counter() - t0
+    print(f"done in {out['run_s']:.0f} s; load {out['load_after']}")
+    if args.out:
+        write_report(out, args.out)
+    return out
+
+
+def _f(v: Any, nd: int = 1) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def _controller_table(rows: list[dict]) -> str:
+    head = ["controller", "N", "median us", "p90 us", "p99 us", "max us", "CPU median us",
+            "CPU p99 us", "QPs/step", "fallbacks", "RMSE A"]
+    body = [[r["controller"], r["N"] or "-", _f(r["median_us"]), _f(r["p90_us"]),
+             _f(r["p99_us"]), _f(r["max_us"]), _f(r["cpu"]["median_us"]),
+             _f(r["cpu"]["p99_us"]), _f(r.get("qps_mean"), 2), r["fallbacks"],
+             _f(r["rmse_A"], 2)] for r in rows]
+    return markdown_table(head, body)
+
+
+def _scaling_table(rows: list[dict]) -> str:
+    head = ["model", "N", "controller", "median us", "p99 us", "CPU p99 us", "QP data us",
+            "OSQP us", "QPs/step", "build s"]
+    body = [[r["model"], r["N"], r["controller"], _f(r["median_us"]), _f(r["p99_us"]),
+             _f(r["cpu"]["p99_us"]), _f(r.get("qp_data_median_us")),
+             _f(r.get("osqp_median_us")), _f(r.get("qps_mean"), 2), _f(r["build_s"], 0)]
+            for r in rows]
+    return markdown_table(head, body)
+
+
+def _growth(rows: list[dict]) -> str:
+    """Per model and controller: the medians over N and the fitted exponent of N."""
+    lines = []
+    for key in sorted({(r["model"], r["controller"]) for r in rows}):
+        cells = sorted((r["N"], r["median_us"], r.get("qp_data_median_us"),
+                        r.get("osqp_median_us")) for r in rows
+                       if (r["model"], r["controller"]) == key)
+        if len(cells) < 2:
+            continue
+        n, t = np.array([c[0] for c in cells], float), np.array([c[1] for c in cells])
+        k = float(np.polyfit(np.log(n), np.log(t), 1)[0])
+        parts = ", ".join(f"N={c[0]}: {c[1]:.0f} us (QP data {_f(c[2], 0)}, OSQP "
+                          f"{_f(c[3], 0)})" for c in cells)
+        lines.append(f"- {key[0]} {key[1]}: {parts}; median ~ N^{k:.2f}")
+    # the nominal model's Jacobian is a few dozen operations: its QP data is the condensed
+    # assembly alone, so the difference per linearisation is the neural model's own cost
+    base = {r["N"]: r.get("qp_data_median_us") for r in rows
+            if r["model"] == "nominal" and r["controller"] == "rti-c"}
+    for m in sorted({r["model"] for r in rows} - {"nominal"}):
+        per = [f"N={r['N']}: {(r['qp_data_median_us'] - base[r['N']]) / r['N']:.1f}"
+               for r in sorted(rows, key=lambda r: r["N"]) if r["model"] == m
+               and r["controller"] == "rti-c" and base.get(r["N"]) is not None]
+        if per:
+            lines.append(f"- {m}: (QP data - nominal's QP data) / N, us per linearisation: "
+                         + ", ".join(per))
+    return "\n".join(lines)
+
+
+def _targets(out: dict[str, Any]) -> list[list[Any]]:
+    """Each target of issue #14 with the measured figure and met / not met."""
+    rows = {r["controller"]: r for r in out["controllers"]}
+    rti, rc, sq = rows["rti"], rows["rti-c"], rows["sqp-c"]
+    h = out["harness"]["rti-c"]
+    t = [("rti-c median <= 30 us (Python)", rc["median_us"], rc["median_us"] <= 30),
+         ("rti-c p99 <= 60 us (Python)", rc["p99_us"], rc["p99_us"] <= 60),
+         ("  the same, CPU time", rc["cpu"]["p99_us"], rc["cpu"]["p99_us"] <= 60),
+         ("rti-c >= 3x faster than rti (median)", rti["median_us"] / rc["median_us"],
+          rti["median_us"] / rc["median_us"] >= 3),
+         ("C harness (rti-c) p99 <= 50 us", h["p99_us"], h["p99_us"] <= 50),
+         ("  the same, CPU time", h["cpu_p99_us"], h["cpu_p99_us"] <= 50),
+         ("sqp-c p99 <= 300 us", sq["p99_us"], sq["p99_us"] <= 300),
+         ("  the same, CPU time", sq["cpu"]["p99_us"], sq["cpu"]["p99_us"] <= 300)]
+    if "nmpc-ipopt" in rows:
+        ratio = rows["nmpc-ipopt"]["median_us"] / sq["median_us"]
+        t.append(("sqp-c >= 50x faster than nmpc-ipopt (median)", ratio, ratio >= 50))
+    return [[name, _f(v, 2), "met" if ok else "not met"] for name, v, ok in t]
+
+
+def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
+    """``report.md`` and ``results.json`` of a run into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "results.json", out)
+    parts = [
+        "# Controller step time (benchmarks/controller_step.py)\n",
+        f"Machine: {out['cpus']} CPUs shared with other jobs; load average (1, 5, 15 min) "
+        f"{out['load_before']} before, {out['load_after_controllers']} after the controller "
+        f"rows, {out['load_after']} at the end. Run: {out['run_s']:.0f} s. Wall-clock "
+        "percentiles include preemption by the other jobs; the CPU columns are the thread's "
+        "CPU time per step.\n",
+        "## Targets (issue #14)\n", markdown_table(["target", "measured", "verdict"],
+                                                    _targets(out)),
+        f"\n## Controllers (shipped ICNDM, main scenario profile, {out['duration_s']} s, "
+        f"{out['rounds']} rounds of the fast ones)\n", _controller_table(out["controllers"]),
+    ]
+    ag = out.get("agreement")
+    if ag:
+        rows = [[k, _f(ag[k]["median_V"], 3), _f(ag[k]["p99_V"], 3), _f(ag[k]["max_V"], 3),
+                 _f(ag[k]["max_pct_u_max"], 2), ag[k]["worst_sample"],
+                 _f(ag[k]["converged_share"], 3)] for k in ("sqp-c", "rti-c")]
+        parts += ["\n## Agreement with ipopt (open-loop solves from ipopt's recorded samples, "
+                  f"{ag['samples']} samples, u_max = {ag['u_max_V']:.1f} V)\n",
+                  markdown_table(["controller", "median V", "p99 V", "max V", "max % u_max",
+                                  "worst sample", "converged share"], rows)]
+    hs = out["harness"]
+    parts += ["\n## C harness (standalone library, nominal-motor plant in C)\n",
+              markdown_table(["library", "steps", "median us", "p99 us", "max us",
+                              "CPU median us", "CPU p99 us", "RMSE A", "load"],
+                             [[k, v["steps"], _f(v["median_us"], 2), _f(v["p99_us"], 2),
+                               _f(v["max_us"], 2), _f(v["cpu_median_us"], 2),
+                               _f(v["cpu_p99_us"], 2), _f(v["rmse_A"], 2), v["load"]]
+                              for k, v in hs.items()]),
+              "\n## Scaling with the horizon and the model\n", _scaling_table(out["scaling"]),
+              "\n``build s`` 0: the library came from the compiled-code cache (``--cache``). Cold "
+              "builds of the condensed QP, measured while warming the cache for the committed "
+              "run (load 2-5): 4-110 s at N <= 20, 90-380 s at N = 40 per controller.\n",
+              "\nMedians over N (C timers for the parts; exponent: least squares of "
+              "log median on log N):\n", _growth(out["scaling"]), "\n" + SCALING_NOTE]
+    atomic_write_text(folder / "report.md", "\n".join(parts) + "\n")
+
+
+#: Why the step grows as it does (the measured table above is the evidence).
+SCALING_NOTE = """How it grows, and why. The QP data (``icr_qp``, C timer) has two parts: the ``N``
+linearisations of the model (one ``FJ`` each, linear in ``N`` with the model's cost per
+evaluation as the factor: the nominal model's Jacobian is a few dozen operations, a 2x32 MLP's
+a few thousand) and the condensed assembly, ``G = dX/dU`` and the dense Hessian
+``P_UU + G' P_XX G`` (``O(N^2)`` entries of ``O(N)`` terms: ``O(N^3)``). The nominal model's
+column is the assembly alone; the per-linearisation differences above are the neural models'
+own cost, about constant in ``N`` (the linear part), and the assembly's cubic part is what
+makes N = 40 several times the doubling of N = 20. OSQP solves the same QP for every model at a
+given ``N`` (its column is nearly model-independent); its work per ADMM iteration is a solve
+with the factorised KKT matrix, whose Hessian block is dense in ``U`` (``(2N)^2 / 2``
+entries) and refactorised at every new ``P`` (each QP) and ``rho`` update: ``O(N^3)`` once
+``N`` is large, with more ADMM iterations as ``N`` grows. sqp-c pays the whole per-QP cost
+once per QP (1 + SQP iterations per step; the tail: up to 5 QPs of up to 100 ADMM iterations
+at reference steps and torque reversals, which is why its p99 is several times its median)."""
 
 
 if __name__ == "__main__":
