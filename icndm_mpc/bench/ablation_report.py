@@ -158,6 +158,20 @@ def _mean(per: Mapping[int, float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
+def _budget_phrase(groups: Mapping[tuple[str, int], Sequence[Mapping]], system: str, b: int,
+                   at_1x: Mapping[str, Mapping[int, float | None]]) -> str:
+    """``; at 3x: ICNDM a (1x on the same seeds: b), ...``: each model against its own 1x
+    cells on the seeds that ran at ``b`` (partial budgets compare like with like)."""
+    parts = []
+    for name, label in (("full", "ICNDM"), ("node", "NODE")):
+        per = {k: v for k, v in _per_seed(groups.get((name, b), []), system).items()
+               if v is not None and at_1x[name].get(k) is not None}
+        if per:
+            parts.append(f"{label} {_mean(per):.3g} (1x on the same seeds "
+                         f"{sorted(per)}: {_mean({k: at_1x[name][k] for k in per}):.3g})")
+    return f"; at {b}x: " + ", ".join(parts) if parts else ""
+
+
 def _reading(groups: Mapping[tuple[str, int], Sequence[Mapping]],
              budgets: Sequence[int]) -> list[str]:
     """Per system, computed from the cells: the gap, the variant that closes most of it (paired
@@ -188,13 +202,8 @@ def _reading(groups: Mapping[tuple[str, int], Sequence[Mapping]],
             if others:
                 text += "; the others: " + ", ".join(others)
         for b in budgets:
-            if b == 1:
-                continue
-            fb = _mean(_per_seed(groups.get(("full", b), []), system))
-            nb = _mean(_per_seed(groups.get(("node", b), []), system))
-            if fb is not None or nb is not None:
-                text += (f"; at {b}x: ICNDM " + ("-" if fb is None else f"{fb:.3g}")
-                         + ", NODE " + ("-" if nb is None else f"{nb:.3g}"))
+            if b != 1:
+                text += _budget_phrase(groups, system, b, {"full": full, "node": node})
         lines.append(text + ".")
     return lines
 
