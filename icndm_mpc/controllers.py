@@ -60,10 +60,12 @@ MODEL_DIRS: dict[str, Path] = {"icndm": REPO_ROOT / "models" / "pmsm_icndm",
 MAIN_CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
 #: Every controller the registry builds with the standard model sources: the main ones plus
 #: ``nominal-rti`` (the RTI on the physics model, useful while no trained model is shipped).
-CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti")
+CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti", "icndm-rti-c", "icndm-sqp", "nominal-sqp")
 #: Label suffix of a run without the disturbance estimator.
 NOEST_SUFFIX = "-noest"
-_ALGORITHMS = ("nmpc", "rti")
+#: ``rti``: the Python RTI; ``rti-c``: the same sample as generated C (icndm_mpc.ccontrol, no
+#: plausibility screen, no tightening); ``sqp``: the compiled RTI iterated to a tolerance.
+_ALGORITHMS = ("nmpc", "rti", "rti-c", "sqp")
 
 #: A prediction model for the controllers, built from the nominal motor parameters.
 ModelSource = Callable[[PMSMParams], Any]
@@ -185,6 +187,15 @@ def build_controller(
     model = sources[prefix](params)
     if algorithm == "rti":
         cls, settings = RTIController, load_settings(RTISettings, settings_dir / "rti.toml")
+    elif algorithm == "rti-c":
+        from icndm_mpc.ccontrol import CompiledRTIController
+
+        cls = CompiledRTIController
+        settings = load_settings(RTISettings, settings_dir / "rti.toml")
+    elif algorithm == "sqp":
+        from icndm_mpc.ccontrol import CompiledSQPController, SQPSettings
+
+        cls, settings = CompiledSQPController, load_settings(SQPSettings, settings_dir / "sqp.toml")
     else:
         cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
     settings = dataclasses.replace(_for_drive(settings, motor, name),

@@ -35,6 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from icndm_mpc.controllers import (  # noqa: E402
+    CONTROLLERS as KNOWN_CONTROLLERS,
+)
+from icndm_mpc.controllers import (  # noqa: E402
     MAIN_CONTROLLERS,
     build_controller,
     standard_model_sources,
@@ -53,9 +56,11 @@ from icndm_mpc.scenario import (  # noqa: E402
     truth_plant,
 )
 
-#: The controllers of this scenario (built by :func:`icndm_mpc.controllers.build_controller`
-#: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``).
-CONTROLLERS = MAIN_CONTROLLERS
+#: The controllers this scenario can run (built by :func:`icndm_mpc.controllers.build_controller`
+#: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``); the default
+#: run is :data:`~icndm_mpc.controllers.MAIN_CONTROLLERS`; the compiled ``icndm-rti-c`` and
+#: ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
+CONTROLLERS = KNOWN_CONTROLLERS
 DEFAULT_DURATION = 0.1
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
@@ -92,6 +97,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_tracking_arguments(p, CONTROLLERS, FAST_NOEST, DEFAULT_DURATION,
                            ROOT / "reports" / "pmsm_tracking", "retrain the shipped models first")
+    p.set_defaults(controllers=",".join(MAIN_CONTROLLERS))
     return p.parse_args(argv)
 
 
