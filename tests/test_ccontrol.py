@@ -285,3 +285,22 @@ def test_sample_context_limit_and_applied_voltage(nominal, cache):
     assert np.abs(a_c.info["disturbance"]).max() > 1e-3  # the estimator saw something
     with pytest.raises(NonFiniteError):
         c.step(meas, refs[0], speed[:1], context=SampleContext(applied=np.array([np.nan, 0.0])))
+
+
+def test_registry_builds_the_compiled_controllers(cache, tmp_path):
+    # MODEL-rti-c and MODEL-sqp through the scenarios' registry, with the shipped TOMLs
+    from icndm_mpc.ccontrol.sqp import CompiledSQPController
+    from icndm_mpc.controllers import CONTROLLER_FILES, build_controller
+    from icndm_mpc.systems.pmsm import PMSMParams
+
+    settings = tmp_path / "controllers"
+    shutil.copytree(CONTROLLER_FILES, settings)
+    for name in ("rti.toml", "sqp.toml"):  # the test's compile cache, not the system's
+        f = settings / name
+        f.write_text(f.read_text().replace('codegen_dir = ""', f'codegen_dir = "{cache}"'))
+    known = ("nominal-rti-c", "nominal-sqp")
+    for name, cls in zip(known, (CompiledRTIController, CompiledSQPController), strict=True):
+        ctrl = build_controller(name, PMSMParams(), known=known, settings_dir=settings)
+        assert type(ctrl) is cls
+        a = ctrl.step(np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM]))
+        assert a.status == "ok" and np.hypot(*a.u) <= U_MAX * (1 + 1e-9)
