@@ -9,7 +9,8 @@ seed (:mod:`icndm_mpc.bench.choice`): rollout errors on the test split, training
 certificate, the exported step's cost and the main scenario's closed loop (NMPC and RTI on the
 model). Cells are cached in ``OUT/cells`` and a rerun resumes; ``--render`` writes the report
 from the cache without computing. Writes ``report.md``, ``results.json`` and
-``rollout.png`` to ``reports/pmsm_model_choice/`` (or ``--out``).
+``rollout.png`` to ``reports/pmsm_model_choice/`` (or ``--out``); ``OUT/notes.md``, where
+present, is the report's closing interpretation.
 
 Usage: ``python scenarios/pmsm_model_choice.py [--seeds 0,1,2] [--models a,b]
 [--duration S] [--out DIR] [--render] [--quick]``.
@@ -104,7 +105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         meta = json.loads(Path(data).with_suffix(".json").read_text())
         info = {"file": data, "sha256": digest, "size": list(size),
                 "file_sha256": meta.get("arrays", {}).get("sha256")}
-        report = write_choice_report(records, args.out, data=info,
+        notes_file = Path(args.out) / "notes.md"
+        notes = notes_file.read_text().strip() if notes_file.exists() else ""
+        report = write_choice_report(records, args.out, data=info, notes=notes,
                                      budget=str(BUDGET.relative_to(ROOT)), quick=args.quick,
                                      reference=reference)
     except IcndmError as exc:

@@ -226,10 +226,34 @@ def _reading(summary: Mapping[str, Mapping[str, Any]], h: str,
     return lines
 
 
+def _intro(data: Mapping[str, Any], budget: str, ran: Mapping[str, list],
+           quick: bool) -> list[str]:
+    """The report's title and its paragraphs on data, split, budget and models."""
+    n, steps, seed = data["size"]
+    return [
+        "# PMSM model choice: one data set, one budget", "",
+        *(["**Quick configuration**: tiny data and budget; it checks the pipeline and its "
+           "numbers are not results.", ""] if quick else []),
+        f"Data: `icndm-mpc simulate pmsm --trajectories {n} --steps {steps} --seed {seed}` "
+        f"(`{data['file']}`, file checksum `{data.get('file_sha256', '-')}`), split by "
+        "trajectory with split "
+        "seed 0 as `icndm-mpc train` splits it (70/15/15 %); every number below is on the "
+        "**test** split. Budget: the shipped ICNDM's training settings "
+        f"(`{budget}`: epochs, steps per epoch, batch, window, learning-rate schedule) for "
+        "every model; the training seed drives the initialisation and the windows. The kept "
+        "checkpoint is the epoch with the lowest validation rollout error. Seeds that ran: "
+        + "; ".join(f"{c} {v or 'none'}" for c, v in ran.items()) + ".", "",
+        "Models: `icndm-flux` (the shipped architecture, flux form), `icode` "
+        "(`xdot = f0(x) + G(x) u`, the baseline's defaults), `node` (the shipped NODE's "
+        "architecture), `icndm-paper` (the ICNDM without the flux form, the paper's MLP "
+        "field).", "",
+    ]
+
+
 def write_choice_report(
     records: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike, *,
     data: Mapping[str, Any], budget: str, quick: bool = False,
-    reference: Mapping[str, Any] | None = None,
+    reference: Mapping[str, Any] | None = None, notes: str = "",
 ) -> Path:
     """Write ``report.md``, ``results.json`` and ``rollout.png`` of a model choice.
 
@@ -247,6 +271,8 @@ def write_choice_report(
         A smoke run: the report says its numbers are not results.
     reference
         :func:`~icndm_mpc.bench.choice.shipped_reference` of the shipped checkpoints.
+    notes
+        A closing paragraph (the interpretation), after the computed reading.
 
     Returns
     -------
@@ -262,25 +288,9 @@ def write_choice_report(
     summary = choice_summary(records)
     fig = _figure(records, cands, out)
     loop = next((r["spec"]["loop"] for r in ok), {})
-    n, steps, seed = data["size"]
     ran = {c: summary[c]["seeds_ok"] for c in cands}
     lines = [
-        "# PMSM model choice: one data set, one budget", "",
-        *(["**Quick configuration**: tiny data and budget; it checks the pipeline and its "
-           "numbers are not results.", ""] if quick else []),
-        f"Data: `icndm-mpc simulate pmsm --trajectories {n} --steps {steps} --seed {seed}` "
-        f"(`{data['file']}`, file checksum `{data.get('file_sha256', '-')}`), split by "
-        "trajectory with split "
-        "seed 0 as `icndm-mpc train` splits it (70/15/15 %); every number below is on the "
-        "**test** split. Budget: the shipped ICNDM's training settings "
-        f"(`{budget}`: epochs, steps per epoch, batch, window, learning-rate schedule) for "
-        "every model; the training seed drives the initialisation and the windows. The kept "
-        "checkpoint is the epoch with the lowest validation rollout error. Seeds that ran: "
-        + "; ".join(f"{c} {v or 'none'}" for c, v in ran.items()) + ".", "",
-        "Models: `icndm-flux` (the shipped architecture, flux form), `icode` "
-        "(`xdot = f0(x) + G(x) u`, the baseline's defaults), `node` (the shipped NODE's "
-        "architecture), `icndm-paper` (the ICNDM without the flux form, the paper's MLP "
-        "field).", "",
+        *_intro(data, budget, ran, quick),
         "## Prediction", "",
         f"RMSE in amperes over every predicted sample of consecutive non-overlapping {h}-step "
         "rollouts from the measured state (and in % of the test split's range); normalised "
@@ -305,6 +315,8 @@ def write_choice_report(
         lines += ["Per segment (RMSE of |i - i*| in A, NMPC without the estimator, where model "
                   "error is not hidden):", "", seg, ""]
     lines += ["## Reading", "", *_reading(summary, h, records, reference), ""]
+    if notes:
+        lines += ["## Which model", "", notes, ""]
     missing = [f"{r['candidate']} s{r['seed']}" for r in records if r.get("status") != "ok"]
     if missing:
         lines += ["Cells not in this report (not run in the time available, or failed): "
