@@ -168,6 +168,11 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str,
              circle: str = "polygon") -> QPForm:
     """The RTI's QP of ``model`` in ``form`` (:data:`QP_FORMS`).
 
+    Longer than the package's ~80-line rule, by exception: it builds one CasADi graph whose
+    pieces (warm start, dynamics rows, condensing, current and voltage rows, scaling) share a
+    dozen symbols and index sets; it is written once for both forms, and its C is cached by a
+    hash of this file. Splitting it into per-block builders is a known follow-up.
+
     Parameters
     ----------
     model
