@@ -251,8 +251,8 @@ def test_identical_cells_are_reused_from_another_grid(local_run, tmp_path) -> No
     assert len(copied) == 4
     assert all(json.loads(p.read_text())["reused_from"] == str(out) for p in copied)
     # a different budget is not identical: nothing is reused
-    other = _tiny(train={**TINY_TRAIN, "epochs": 1}, models=("node",), seeds=(0,),
-                  model_hparams={"node": {"hidden": [8]}})
+    other = _tiny(train={**TINY_TRAIN, "epochs": 1, "window": 4}, models=("node",),
+                  seeds=(0,), model_hparams={"node": {"hidden": [8]}})
     with _Counting() as ex:
         run_cells(cells_of(other), tmp_path / "b", ex, log=None, reuse_from=[out])
     assert ex.submitted == 1
