@@ -55,7 +55,7 @@ from icndm_mpc.ccontrol.sqp import (  # noqa: E402
     SQPSettings,
     sqp_settings,
 )
-from icndm_mpc.control.base import Controller, load_settings  # noqa: E402
+from icndm_mpc.control.base import ControllerWrapper, load_settings  # noqa: E402
 from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
 from icndm_mpc.io import atomic_write_text, markdown_table, write_json  # noqa: E402
 from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
@@ -86,25 +86,21 @@ def _load_model(name: str) -> Any:
     return to_casadi(PMSMNominal()) if name == "nominal" else shipped_model(MODEL_DIRS[name])
 
 
-class Timed(Controller):
+class Timed(ControllerWrapper):
     """A controller whose steps also record the thread's CPU time and the C timers."""
 
     def __init__(self, ctrl: Any) -> None:
-        self.ctrl, self.name = ctrl, ctrl.name
-        self.ts, self.delay_steps = ctrl.ts, ctrl.delay_steps
+        super().__init__(ctrl)
         self.cpu: list[float] = []
         self.qp_data: list[float] = []
         self.osqp: list[float] = []
         self.qps: list[int] = []
 
-    def reset(self) -> None:
-        self.ctrl.reset()
-
     def step(self, *args: Any, **kw: Any) -> Any:
         t = time.thread_time()
-        a = self.ctrl.step(*args, **kw)
+        a = self.inner.step(*args, **kw)
         self.cpu.append(time.thread_time() - t)
-        info = getattr(self.ctrl, "_info", None)
+        info = getattr(self.inner, "_info", None)
         if info is not None:
             self.qp_data.append(info.t_qp_data)
             self.osqp.append(info.t_qp)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._validate import positive
-from icndm_mpc.control.base import Action, Controller, SampleContext
+from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext
 from icndm_mpc.control.inject import can_inject, fail_next_solves
 from icndm_mpc.controllers import CONTROLLERS, build_controller, model_identity
 from icndm_mpc.errors import ConfigError, DataFileError, IcndmError
@@ -190,7 +190,7 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
 )}
 
 
-class FailureBurst(Controller):
+class FailureBurst(ControllerWrapper):
     """Wraps an MPC and forces ``length`` consecutive solver failures from each sample of
     ``starts`` (counted from the last :meth:`reset`) with
     :func:`~icndm_mpc.control.inject.fail_next_solves`.
@@ -200,25 +200,13 @@ class FailureBurst(Controller):
     """
 
     def __init__(self, inner: Controller, starts: Sequence[int], length: int) -> None:
-        self.inner = inner
-        self.name = getattr(inner, "name", type(inner).__name__)
-        self.settings = getattr(inner, "settings", None)
+        super().__init__(inner)
         self.starts = frozenset(int(k) for k in starts)
         self.length = int(length)
         self._k = 0
 
-    @property
-    def ts(self) -> float:
-        """The wrapped controller's sample time."""
-        return self.inner.ts
-
-    @property
-    def delay_steps(self) -> int:
-        """The wrapped controller's delay."""
-        return self.inner.delay_steps
-
     def reset(self) -> None:
-        self.inner.reset()
+        super().reset()
         self._k = 0
 
     def step(self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
@@ -226,9 +214,7 @@ class FailureBurst(Controller):
         if self._k in self.starts and can_inject(self.inner):
             fail_next_solves(self.inner, self.length)
         self._k += 1
-        if context is None:
-            return self.inner.step(measurement, reference, exogenous)
-        return self.inner.step(measurement, reference, exogenous, context)
+        return super().step(measurement, reference, exogenous, context)
 
 
 def faulted_plant(fault: Fault, params: PMSMParams, sim: SimSettings) -> tuple[Any, SimSettings]:

@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Action, Controller, SampleContext  # noqa: E402
+from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext  # noqa: E402
 from icndm_mpc.controllers import (  # noqa: E402
     CONTROLLERS,
     MAIN_CONTROLLERS,
@@ -67,20 +67,18 @@ def rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-class WindowProbe(Controller):
+class WindowProbe(ControllerWrapper):
     """Wraps a controller and samples RSS and wall time every ``window`` steps."""
 
     def __init__(self, inner: Controller, window: int, total: int, label: str) -> None:
-        self.inner = inner
-        self.name = getattr(inner, "name", type(inner).__name__)
-        self.settings = getattr(inner, "settings", None)
+        super().__init__(inner)
         self.window, self.total, self.label = int(window), int(total), label
         self.samples: list[dict[str, float]] = []
         self._k = 0
         self._t0 = 0.0
 
     def reset(self) -> None:
-        self.inner.reset()
+        super().reset()
         self._k = 0
         self.samples = []
         self._t0 = time.perf_counter()
@@ -90,17 +88,9 @@ class WindowProbe(Controller):
         self.samples.append({"step": self._k, "rss_mib": rss_mib(), "wall_s": now - self._t0})
         self._t0 = now
 
-    @property
-    def ts(self) -> float:
-        return self.inner.ts
-
-    @property
-    def delay_steps(self) -> int:
-        return self.inner.delay_steps
-
     def step(self, measurement: np.ndarray, reference: np.ndarray,
              exogenous: np.ndarray, context: SampleContext | None = None) -> Action:
-        action = self.inner.step(measurement, reference, exogenous, context)
+        action = super().step(measurement, reference, exogenous, context)
         self._k += 1
         if self._k % self.window == 0:  # sample inside the loop, after the window's last step
             self._sample()

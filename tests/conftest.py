@@ -6,6 +6,7 @@ Tests marked ``slow`` (end-to-end runs over a few seconds) run in ``make test`` 
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -28,3 +29,21 @@ def pmsm_params():
     from icndm_mpc.systems.pmsm import PMSMParams
 
     return PMSMParams()
+
+
+@pytest.fixture
+def quiet_runtime():
+    """Silence RuntimeWarnings: the plant's circle projection divides by |v| = 0 on the first
+    zero command, and diverging bad-input runs overflow (both harmless, both expected)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+@pytest.fixture(scope="module")
+def nominal_model():
+    """The nominal PMSM (shipped motor) exported to CasADi."""
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.systems.pmsm import PMSMNominal
+
+    return to_casadi(PMSMNominal())

@@ -6,7 +6,6 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,20 +25,14 @@ U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_NOM = NOMINAL.motor_params.omega_e_nom
 STEPS = [(-50.0, 100.0), (-100.0, 200.0), (0.0, -150.0), (-150.0, 100.0), (-30.0, 50.0)]
 
-pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler"),
+              pytest.mark.usefixtures("quiet_runtime")]
 
 try:  # the failure hook of the restructured control package (issue #12)
     from icndm_mpc.control.inject import fail_next_solves
 except ImportError:  # pragma: no cover - the layout before the split
     def fail_next_solves(controller, n):
         controller.fail_next(n)
-
-
-@pytest.fixture(autouse=True)
-def _quiet():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        yield
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +43,8 @@ def icndm():
 
 
 @pytest.fixture(scope="module")
-def nominal():
-    return to_casadi(NOMINAL)
+def nominal(nominal_model):
+    return nominal_model
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 from conftest import ROOT
@@ -13,7 +11,6 @@ from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.control.inject import can_inject, fail_next_solves
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
-from icndm_mpc.export import to_casadi
 from icndm_mpc.sim import SimSettings, closed_loop
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
@@ -22,17 +19,7 @@ U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_NOM = NOMINAL.motor_params.omega_e_nom  # 3000 rpm, electrical rad/s
 
 
-@pytest.fixture(autouse=True)
-def _quiet():
-    # The plant's circle projection divides by |v| = 0 on the first zero command (harmless).
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        yield
-
-
-@pytest.fixture(scope="module")
-def nominal_model():
-    return to_casadi(NOMINAL)
+pytestmark = pytest.mark.usefixtures("quiet_runtime")
 
 
 def run(ctrl, plant, ref, w, steps):

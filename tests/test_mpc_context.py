@@ -4,7 +4,6 @@ measurements (sensor spikes) and the certified current tube."""
 from __future__ import annotations
 
 import json
-import warnings
 
 import numpy as np
 import pytest
@@ -14,7 +13,6 @@ from icndm_mpc.control.base import SampleContext
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.rti import RTIController, RTISettings
 from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
-from icndm_mpc.export import to_casadi
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 from icndm_mpc.tube import CARD_KEY, current_tube, write_model_error_bound
 
@@ -23,16 +21,7 @@ U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_1500 = 1500 / 60 * 2 * np.pi * NOMINAL.motor_params.p  # electrical rad/s
 
 
-@pytest.fixture(autouse=True)
-def _quiet():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        yield
-
-
-@pytest.fixture(scope="module")
-def nominal_model():
-    return to_casadi(NOMINAL)
+pytestmark = pytest.mark.usefixtures("quiet_runtime")
 
 
 def card(name):

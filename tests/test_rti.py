@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 from conftest import ROOT
@@ -22,16 +20,7 @@ U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_NOM = NOMINAL.motor_params.omega_e_nom
 
 
-@pytest.fixture(autouse=True)
-def _quiet():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        yield
-
-
-@pytest.fixture(scope="module")
-def nominal_model():
-    return to_casadi(NOMINAL)
+pytestmark = pytest.mark.usefixtures("quiet_runtime")
 
 
 @pytest.fixture(scope="module")

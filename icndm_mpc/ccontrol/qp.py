@@ -41,9 +41,11 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from icndm_mpc.control.ocp import TrackingOCP
+from icndm_mpc.control.rti_qp import ruiz
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["CIRCLES", "QP_FORMS", "QPForm", "build_qp", "linearization", "ruiz"]
+__all__ = ["CIRCLES", "QP_FORMS", "QPForm", "build_qp", "linearization"]
 
 #: QP forms of the compiled RTI.
 QP_FORMS = ("sparse", "condensed")
@@ -126,34 +128,6 @@ def linearization(model: Any, ts: float, substeps: int, n_manip: int) -> ca.Func
     return ca.Function("lin", [x, u], [xn, A, B[:, :n_manip]], {"cse": True})
 
 
-def _cost(s: Any, N: int, nx: int, nu: int, im: float, um: float):
-    """``0.5 z'Pz + (q0 + Qr ref + Qu u_prev)'z`` of the tracking cost on ``z = [U, X, S]``."""
-    nU, nX = nu * N, nx * N
-    nz = nU + nX + N
-    qw, rw, tw = (np.asarray(v, dtype=float) for v in (
-        s.current_weights, s.move_weights, s.terminal_weights))
-    P, q0 = np.zeros((nz, nz)), np.zeros(nz)
-    Qr, Qu = np.zeros((nz, nx)), np.zeros((nz, nu))
-    for k in range(1, N + 1):
-        for i in range(nx):
-            w = 2 * qw[i] + (2 * tw[i] if k == N else 0.0)
-            P[nU + (k - 1) * nx + i, nU + (k - 1) * nx + i] += w
-            Qr[nU + (k - 1) * nx + i, i] = -w / im
-        P[nU + nX + k - 1, nU + nX + k - 1] = 2 * s.slack_weight_quadratic
-    for k in range(N):
-        for j in range(nu):
-            P[k * nu + j, k * nu + j] += 2 * rw[j]
-            if k > 0:
-                a, b = (k - 1) * nu + j, k * nu + j
-                P[a, a] += 2 * rw[j]
-                P[a, b] -= 2 * rw[j]
-                P[b, a] -= 2 * rw[j]
-    q0[nU + nX :] = s.slack_weight_linear
-    for j in range(nu):
-        Qu[j, j] = -2 * rw[j] / um
-    return P, q0, Qr, Qu
-
-
 def _shift(blocks: list[tuple[int, int]]) -> np.ndarray:
     """Index map of the one-step shift of stacked ``(steps, size)`` blocks (last repeated)."""
     idx, off = [], 0
@@ -219,7 +193,7 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str,
     normals = np.column_stack([np.cos(ang), np.sin(ang)])
     # inscribed polygon (facets at cos(pi/sides)), or circumscribed around the circle
     h = 1.0 if lin_circle else float(np.cos(np.pi / s.polygon_sides))
-    P, q0, Qr, Qu = _cost(s, N, nx, nu, im, um)
+    P, q0, Qr, Qu = TrackingOCP.from_settings(s, nx, nu, ne, um, im).quadratic_cost()
     lin = linearization(model, s.ts, s.substeps, nu).map(K)
     # The warm start and the assembly are scalar (SX) code around one call of the
     # linearisation's map, so the map is not unrolled into the C.
@@ -419,33 +393,3 @@ def _csc(keys: list[tuple[int, int]], values: np.ndarray, shape: tuple[int, int]
     cols = np.array([k[1] for k in keys])
     indptr = np.searchsorted(cols, np.arange(shape[1] + 1))
     return sp.csc_matrix((np.asarray(values, dtype=float), rows, indptr), shape=shape)
-
-def ruiz(
-    P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, iters: int = 15
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Ruiz equilibration of the KKT matrix ``[P A'; A 0]`` and cost scaling (as OSQP does).
-
-    The same procedure as the Python RTI's static scaling. ``P`` is the full symmetric
-    matrix. Returns ``(D, E, c)``: the scaled problem has ``c D P D``, ``c D q``, ``E A D``,
-    ``E l``, ``E u``; its solution maps back as ``x = D x'``, ``y = E y' / c``.
-    """
-    D, E, c = np.ones(P.shape[0]), np.ones(A.shape[0]), 1.0
-    Pa, Aa = abs(P).tocsc(), abs(A).tocsc()
-
-    def clip(v: np.ndarray) -> np.ndarray:
-        v = np.where(v < 1e-4, 1.0, v)  # empty rows/columns stay unscaled
-        return np.minimum(v, 1e4)
-
-    for _ in range(iters):
-        Ps = sp.diags(D) @ Pa @ sp.diags(D)
-        As = sp.diags(E) @ Aa @ sp.diags(D)
-        col = np.maximum(np.asarray(Ps.max(axis=0).todense()).ravel(),
-                         np.asarray(As.max(axis=0).todense()).ravel())
-        row = np.asarray(As.max(axis=1).todense()).ravel()
-        D = D / np.sqrt(clip(col))
-        E = E / np.sqrt(clip(row))
-        Ps = sp.diags(D) @ Pa @ sp.diags(D)
-        mean_col = float(np.mean(np.asarray(Ps.max(axis=0).todense()).ravel())) * c
-        qn = float(np.max(np.abs(D * q))) * c
-        c *= 1.0 / max(min(max(mean_col, qn), 1e4), 1e-4)
-    return D, E, c

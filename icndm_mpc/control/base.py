@@ -13,7 +13,8 @@ import numpy as np
 from icndm_mpc._validate import from_mapping
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["Action", "Controller", "STATUSES", "SampleContext", "load_settings"]
+__all__ = ["Action", "Controller", "ControllerWrapper", "STATUSES", "SampleContext",
+           "load_settings"]
 
 #: Per-step solver status: ``ok`` solved, ``fallback`` a flagged substitute was applied,
 #: ``failed`` nothing usable (only reported just before :class:`SolverError` is raised).
@@ -105,6 +106,36 @@ class Controller(ABC):
             The measured DC-link limit and the applied voltage of the last sample, when the
             plant reports them (:class:`SampleContext`).
         """
+
+
+class ControllerWrapper(Controller):
+    """A controller around another (fault injection, probes, timers): name, settings, ``ts``,
+    ``delay_steps``, :meth:`reset` and :meth:`step` are the inner controller's; a subclass
+    overrides what it observes or injects and calls ``super()``."""
+
+    def __init__(self, inner: Controller) -> None:
+        self.inner = inner
+        self.name = getattr(inner, "name", type(inner).__name__)
+        self.settings = getattr(inner, "settings", None)
+
+    @property
+    def ts(self) -> float:
+        """The wrapped controller's sample time."""
+        return self.inner.ts
+
+    @property
+    def delay_steps(self) -> int:
+        """The wrapped controller's computation delay."""
+        return self.inner.delay_steps
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(
+        self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
+        context: SampleContext | None = None,
+    ) -> Action:
+        return self.inner.step(measurement, reference, exogenous, context)
 
 
 def load_settings(cls: type[S], path: str | Path, section: str | None = None) -> S:
