@@ -3,14 +3,15 @@
 
 At the paper grid's budget (``reports/paper_benchmarks/``), three seeds: the full ICNDM, without
 the contraction barrier (``lambda_c = 0``), without the input-Jacobian penalty (``lambda_u =
-0``), without the encoder (an affine map), ``beta`` in {0.01, 0.1, 1}, and the NODE; then the
-budget study (the ICNDM and the NODE at 3x and 10x the steps). Cells run through the grid runner
-(:func:`icndm_mpc.bench.grid.run_grid`: cached in ``OUT/cells``, resumed, on a local pool or a
-Dask cluster) and reuse the paper grid's cells where a cell is identical (same key). Stages run
-in the order given (``--stages``, default the issue's priority: 1x all variants, then 3x, then
-10x seed 0); ``--render`` writes the report from the cache without computing. Writes
-``report.md``, ``results.json`` and ``budget.png`` to ``reports/paper_ablation/`` (or ``--out``);
-``OUT/notes.md``, where present, is the report's closing interpretation.
+0``), without the encoder (the identity, and an affine map), ``beta`` in {0.01, 0.1, 1}, and the
+NODE; then the budget study (the ICNDM and the NODE at 3x and 10x the steps). Cells run through
+the grid runner (:func:`icndm_mpc.bench.grid.run_grid`: cached in ``OUT/cells``, resumed, on a
+local pool or a Dask cluster) and reuse the paper grid's cells where a cell is identical (same
+key). Stages run in the order given (``--stages``, default the issue's priority: 1x all
+variants, then 3x, then 10x seed 0); ``--render`` writes the report from the cache without
+computing. Writes ``report.md``, ``results.json`` and ``budget.png`` to
+``reports/paper_ablation/`` (or ``--out``); ``OUT/notes.md``, where present, is the report's
+closing interpretation.
 
 Usage: ``python scenarios/paper_ablation.py [--stages "1:0,1,2;3:0,1,2;10:0"] [--render]
 [--scheduler tcp://HOST:PORT] [--workers N] [--out DIR]``.

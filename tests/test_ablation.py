@@ -25,7 +25,7 @@ def test_full_and_node_at_1x_are_the_paper_grid_cells() -> None:
     by_name = {v.name: v for v in VARIANTS}
     assert _keys(variant_config(by_name["full"])) <= paper
     assert _keys(variant_config(by_name["node"])) <= paper
-    for name in ("no-Lc", "no-Lu", "affine-enc", "beta=0.01", "beta=1"):
+    for name in ("no-Lc", "no-Lu", "no-enc", "affine-enc", "beta=0.01", "beta=1"):
         assert not _keys(variant_config(by_name[name])) & paper, name
     assert not _keys(variant_config(by_name["full"], budget=3)) & paper
 

@@ -271,3 +271,31 @@ def test_flux_form_settings_and_round_trip():
     x, u = _pmsm_like_samples(4)
     torch.testing.assert_close(m2(x, u), m(x, u), rtol=0, atol=0)
     assert m.hparams()["flux_units"] == 6 and not hasattr(m, "metric_net")
+
+
+def test_identity_encoder_is_no_encoder_in_torch_and_in_the_export():
+    # the ablation's model without an encoder (issue #16): E_phi(un) = un, exported alike
+    import casadi as ca
+
+    from icndm_mpc.nn.icndm import ENCODERS
+
+    assert ENCODERS == ("mlp", "identity")
+    torch.manual_seed(0)
+    m = ICNDM(2, 1, latent=8, hidden=(8,), encoder="identity").double()
+    assert m.latent == 1 and m.hparams()["encoder"] == "identity"
+    assert not list(m.encoder.parameters())
+    un = torch.randn(5, 1, dtype=torch.float64)
+    assert torch.equal(m.encode(un), un)
+    # the field's first layer sees [xn, un]: 2 + 1 inputs
+    assert m.field[0].in_features == 3
+    xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    f = ca.Function("f", [xs, us], [m.casadi_normalized(xs, us)])
+    xn = torch.randn(5, 2, dtype=torch.float64)
+    want = m.f_normalized(xn, un).detach().numpy()
+    got = np.hstack([np.asarray(f(xn[i].numpy(), un[i].numpy())) for i in range(5)]).T
+    assert np.abs(got - want).max() < 1e-12
+    # rebuilt from its hyper-parameters (as a checkpoint is): the same structure
+    m2 = ICNDM(2, 1, **m.hparams())
+    assert m2.encoder_kind == "identity" and m2.latent == 1
+    with pytest.raises(ConfigError, match="encoder: expected one of"):
+        ICNDM(2, 1, encoder="none")

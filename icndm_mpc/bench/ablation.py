@@ -10,10 +10,11 @@ reused from ``reports/paper_benchmarks``):
   ``beta = 0.1``, an MLP encoder);
 - ``no-Lc``: ``lambda_c = 0`` (no contraction barrier; the metric is then untrained);
 - ``no-Lu``: ``lambda_u = 0`` (no input-Jacobian penalty);
+- ``no-enc``: no encoder, ``E_phi(u) = u`` (``encoder = "identity"``: the field sees the
+  normalised input itself);
 - ``affine-enc``: the encoder an affine map to ``m`` features (``encoder_hidden = []``,
-  ``latent = m``). The ICNDM has no identity-encoder option; an affine map in front of the
-  field's first (affine) layer adds no function the field could not represent, so this is the
-  model without an encoder up to a reparametrisation of the first layer;
+  ``latent = m``): the model without an encoder up to a reparametrisation of the field's first
+  (affine) layer, so it should match ``no-enc`` (a check of the two runs against each other);
 - ``beta=0.01``, ``beta=1``: the contraction rate (``beta = 0.1`` is ``full``);
 - ``node``: the Neural ODE.
 
@@ -75,6 +76,8 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("full", "icndm", what="the paper grid's ICNDM (lambda_c 1, lambda_u 1e-3, beta 0.1)"),
     Variant("no-Lc", "icndm", {"lambda_c": 0.0}, what="no contraction barrier (lambda_c = 0)"),
     Variant("no-Lu", "icndm", {"lambda_u": 0.0}, what="no input-Jacobian penalty (lambda_u = 0)"),
+    Variant("no-enc", "icndm", {}, {"encoder": "identity"},
+            what="no encoder: E_phi(u) = u (encoder = identity)"),
     Variant("affine-enc", "icndm", {}, {"encoder_hidden": [], "latent": 1},
             what="no encoder: an affine map to m = 1 feature"),
     Variant("beta=0.01", "icndm", {"beta": 0.01}, what="contraction rate beta = 0.01"),

@@ -35,7 +35,9 @@ coordinates the symmetric part of the Jacobian is ``-rho J^-1``: the input-modul
 above ``beta``; the certificate checks it numerically like any other.
 
 ``encoder``, ``field`` and ``metric_net`` are plain :func:`~icndm_mpc.nn.mlp.mlp` Sequentials
-(``skip`` an ``nn.Linear``) so that the CasADi exporter can re-express them layer by layer.
+(``skip`` an ``nn.Linear``) so that the CasADi exporter can re-express them layer by layer. With
+``encoder = "identity"`` (the ablation's model without an encoder) ``encoder`` is the empty
+Sequential: ``E_phi(un) = un``.
 """
 
 from __future__ import annotations
@@ -52,7 +54,10 @@ from icndm_mpc.errors import ConfigError, ShapeError
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.nn.mlp import mlp
 
-__all__ = ["ICNDM"]
+#: Kinds of input encoder: ``"mlp"`` the learned ``E_phi`` (the paper's), ``"identity"`` none.
+ENCODERS = ("mlp", "identity")
+
+__all__ = ["ENCODERS", "ICNDM"]
 
 
 def _widths(value: Sequence[int], name: str) -> tuple[int, ...]:
@@ -80,6 +85,10 @@ class ICNDM(DynamicsModel):
         Hidden widths of the vector field ``f_theta`` (a 2x32 tanh MLP suits the RTI's budget).
     encoder_hidden
         Hidden widths of the encoder (empty: an affine encoder).
+    encoder
+        ``"mlp"`` (default: the learned encoder) or ``"identity"`` (no encoder:
+        ``E_phi(un) = un``; ``latent`` and ``encoder_hidden`` are then unused, the encoding's
+        width is ``n_inputs``). :data:`ENCODERS`.
     metric_hidden
         Hidden widths of the metric network.
     activation
@@ -120,6 +129,7 @@ class ICNDM(DynamicsModel):
         latent: int = 8,
         hidden: Sequence[int] = (32, 32),
         encoder_hidden: Sequence[int] = (16,),
+        encoder: str = "mlp",
         metric_hidden: Sequence[int] = (16,),
         activation: str = "tanh",
         metric_eps: float = 0.1,
@@ -154,7 +164,14 @@ class ICNDM(DynamicsModel):
             )
         self.flux_units = int(flux_units)
         n = self.n_states
-        self.encoder = mlp(self.n_inputs, self.latent, self.encoder_hidden, self.activation)
+        if encoder not in ENCODERS:
+            raise ConfigError(f"encoder: expected one of {ENCODERS}, got {encoder!r}")
+        self.encoder_kind = encoder
+        if encoder == "identity":
+            self.latent = self.n_inputs
+            self.encoder = nn.Sequential()  # E_phi(un) = un (exports as the identity too)
+        else:
+            self.encoder = mlp(self.n_inputs, self.latent, self.encoder_hidden, self.activation)
         if self.flux_units:
             self._init_flux()
             return
@@ -218,6 +235,7 @@ class ICNDM(DynamicsModel):
             "latent": self.latent,
             "hidden": list(self.hidden),
             "encoder_hidden": list(self.encoder_hidden),
+            "encoder": self.encoder_kind,
             "metric_hidden": list(self.metric_hidden),
             "activation": self.activation,
             "metric_eps": self.metric_eps,
