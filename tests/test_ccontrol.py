@@ -249,7 +249,9 @@ def test_sample_context_limit_and_applied_voltage(nominal, cache):
         np.testing.assert_array_equal(a.step(y, ref, w).u,
                                       b.step(y, ref, w, context=SampleContext()).u)
     u = b.step(y, ref, w, context=SampleContext(u_max=100.0)).u
-    assert abs(np.hypot(*u) - 100.0) < 1e-9  # saturated on this sample's smaller circle
+    # pushed onto this sample's smaller circle (the last command re-projected onto it for the
+    # delay prediction, as in Python: the QP's polygon is active, the circle within 0.1 %)
+    assert 99.0 < np.hypot(*u) <= 100.0 * (1 + 1e-12)
     for bad in (-1.0, np.nan):
         with pytest.raises(ConfigError, match="context.u_max"):
             b.step(y, ref, w, context=SampleContext(u_max=bad))

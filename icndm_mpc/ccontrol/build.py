@@ -4,7 +4,9 @@
 
 * ``icndm_rti.h`` (the one public header: sizes, settings struct, step function) and
   ``icndm_rti.c`` (the step; templates of this package), ``icndm_rti_data.c`` (the default
-  settings and the QP's variable scaling);
+  settings -- with the model's per-volt reach of the plausibility screen and, with
+  ``current_tightening``, the certified tube of the model's card, both computed here -- and
+  the QP's variable scaling and current-row scaling);
 * ``icndm_rti_model.c``: CasADi's C of the per-sample QP data (:mod:`icndm_mpc.ccontrol.qp`:
   warm start, linearisation, assembly) and of the model's step ``F`` (delay prediction and
   disturbance estimate);
@@ -36,12 +38,12 @@ from icndm_mpc.errors import ConfigError
 from icndm_mpc.export.codegen import compile_library
 
 __all__ = ["SOURCES", "ControllerSpec", "write_sources", "build_library", "cache_key",
-           "c_settings"]
+           "c_settings", "plausibility_reach", "tightening"]
 
 #: The hand-written C of this package (``templates/``).
 SOURCES = ("icndm_rti.h", "icndm_rti.c")
 #: Compiler flags of the library (-O2: the expanded neural model compiles in ~2 s).
-FLAGS = ("-O2", "-fPIC", "-shared")
+FLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
 _PREFIX = "icr_"  # OSQP's generated names (icr_solver, icr_workspace.h)
 
 
@@ -61,6 +63,9 @@ class ControllerSpec:
         QP form (:data:`~icndm_mpc.ccontrol.qp.QP_FORMS`).
     circle
         How the voltage circle enters the QP (:data:`~icndm_mpc.ccontrol.qp.CIRCLES`).
+    card
+        The model card of the default settings' tube with ``current_tightening`` (``None``:
+        ``model.card``).
     """
 
     model: Any
@@ -69,6 +74,11 @@ class ControllerSpec:
     i_max: float
     form: str
     circle: str = "polygon"
+    card: Any = None
+
+    def model_card(self) -> Any:
+        """The card of the tube: ``card``, else the model's (``None`` when it has none)."""
+        return getattr(self.model, "card", None) if self.card is None else self.card
 
 
 def _template(name: str) -> str:
@@ -87,6 +97,7 @@ def cache_key(spec: ControllerSpec) -> str:
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(sorted(asdict(s).items())),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
+                 repr(spec.model_card()),  # the tube of the default settings
                  osqp.__version__, ca.__version__, *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
         h.update(part.encode())
@@ -121,15 +132,56 @@ def _osqp_options(s: Any) -> dict[str, Any]:
     }
 
 
-def c_settings(s: Any) -> tuple[Any, ...]:
+def plausibility_reach(model: Any, s: Any, u_max: float, i_max: float) -> float:
+    """The per-volt reach of the plausibility screen (A/V), as the Python MPCs compute it
+    (:func:`~icndm_mpc.control.plausibility.per_volt_reach` of ``model.discrete``); 0 with
+    ``plausibility_check`` off."""
+    if not s.plausibility_check:
+        return 0.0
+    from icndm_mpc.control.plausibility import per_volt_reach
+
+    ne = int(model.n_exogenous)
+    F = model.discrete(s.ts, substeps=s.substeps)
+    return per_volt_reach(F, int(model.n_states), int(model.n_inputs) - ne, ne, float(u_max),
+                          float(i_max))
+
+
+def tightening(card: Any, s: Any, i_max: float) -> tuple[Any, np.ndarray]:
+    """``(tube, t)``: the certified tube of ``card`` (:func:`icndm_mpc.tube.current_tube`) and
+    ``t = 1 - tube.scaled_sq`` per step (the ``current_tightening`` field of
+    ``icndm_rti_settings``); ``(None, zeros)`` with ``current_tightening`` off.
+
+    Raises
+    ------
+    ConfigError
+        With ``current_tightening`` on and a card without a passing certificate.
+    """
+    if not getattr(s, "current_tightening", False):
+        return None, np.zeros(s.horizon)
+    from icndm_mpc.tube import current_tube
+
+    tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation)
+    return tube, 1.0 - np.asarray(tube.scaled_sq, dtype=float)
+
+
+def c_settings(s: Any, reach: float = 0.0, tight: Any = None) -> tuple[Any, ...]:
     """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, in order.
 
     RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
+    ``reach``: the screen's per-volt reach (:func:`plausibility_reach`); ``tight``: the
+    tightening per step (:func:`tightening`; ``None``: none). The last field is a tuple of
+    ``horizon`` floats.
     """
+    t = np.zeros(s.horizon) if tight is None else np.asarray(tight, dtype=float)
+    if t.shape != (s.horizon,):
+        raise ConfigError(f"current_tightening: expected {s.horizon} values, got {t.shape}")
     return (int(s.delay_compensation), int(s.disturbance_estimator),
             float(s.disturbance_gain), int(s.max_failures), int(s.sqp_iterations),
             float(getattr(s, "sqp_tol", 0.0)), float(getattr(s, "sqp_step_limit", 0.0)),
-            float(s.osqp_eps_abs), float(s.osqp_eps_rel), int(s.osqp_max_iter))
+            float(s.osqp_eps_abs), float(s.osqp_eps_rel), int(s.osqp_max_iter),
+            int(s.plausibility_check), float(s.plausibility_factor),
+            float(s.plausibility_margin), float(s.sensor_range), int(s.max_implausible),
+            float(reach), tuple(float(v) for v in t))
 
 
 def _c_array(values: np.ndarray) -> str:
@@ -164,6 +216,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "U_MAX": f"{float(spec.u_max):.17g}", "I_MAX": f"{float(spec.i_max):.17g}",
         "TS": f"{float(s.ts):.17g}", "CONDENSED": int(qp.p_varies), "NZ": qp.n_z,
         "NCON": qp.n_con, "NNZ_A": qp.A.nnz, "NNZ_P": qp.P.nnz if qp.p_varies else 0,
+        "ROW_CUR": qp.row_cur,
     }
     for tag, fun in (("QP", qp.fun), ("F", F)):
         sizes.update({f"{tag}_SZ_ARG": fun.sz_arg(), f"{tag}_SZ_RES": fun.sz_res(),
@@ -173,12 +226,18 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         header = header.replace(f"@{k}@", str(v))
     (d / "icndm_rti.h").write_text(header)
     (d / "icndm_rti.c").write_text(_template("icndm_rti.c"))
-    defaults = [f"{v:.17g}" if isinstance(v, float) else str(v) for v in c_settings(s)]
+    reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
+    _, tight = tightening(spec.model_card(), s, spec.i_max)
+    defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
+                f"{v:.17g}" if isinstance(v, float) else str(v)
+                for v in c_settings(s, reach, tight)]
+    ec_cur = qp.Ec[qp.row_cur : qp.row_cur + s.horizon]
     (d / "icndm_rti_data.c").write_text(
         "/* icndm_rti_data.c -- generated by icndm_mpc.ccontrol: default settings, scaling */\n"
         '#include "icndm_rti.h"\n\n'
         f"const icndm_rti_settings icndm_rti_defaults = {{{', '.join(map(str, defaults))}}};\n\n"
-        f"const double icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n"
+        f"const double icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n\n"
+        f"const double icr_Ec_cur[ICNDM_RTI_N] = {{\n    {_c_array(ec_cur)}\n}};\n"
     )
     return qp, [qp.fun, F]
 

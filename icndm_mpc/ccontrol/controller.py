@@ -14,10 +14,27 @@ sample's circle (the polygon's facets, the linearised circle and the projection 
 Python) the voltage that acted during the last sample, with which the disturbance estimator
 predicts this measurement instead of with the command it assumed.
 
-Not mirrored: the Python MPCs' plausibility screen of the measurement (``plausibility_check``):
-the compiled step folds every finite measurement in (a glitch of finite size is tracked, not
-screened), and the re-projection of the last command when the circle shrank between samples.
-``current_tightening = True`` is refused (:class:`ConfigError`).
+A context limit within ``1e-12`` relative of the nominal one is the nominal one, and the last
+command is re-projected onto this sample's circle for the delay prediction when the circle
+shrank since it was issued (as :meth:`~icndm_mpc.control.mpc_base.MPCBase.step`).
+
+Also mirrored in C, with the Python MPCs' semantics:
+
+* the plausibility screen of the measurement (``plausibility_check``, ``plausibility_factor``,
+  ``plausibility_margin``, ``sensor_range``, ``max_implausible``;
+  :mod:`icndm_mpc.control.plausibility`): the model's per-volt reach is computed here at
+  construction, as the Python MPCs do, and passed to C; an implausible measurement is replaced
+  by the one-step prediction (zeros at the first sample), is not folded into the disturbance
+  estimate, is flagged in ``Action.info["implausible"]`` and counted in
+  ``info["implausible_total"]``; the ``max_implausible``-th in a row raises
+  :class:`SolverError`;
+* ``current_tightening``: the certified tube of the model card
+  (:func:`icndm_mpc.tube.current_tube`; :class:`ConfigError` without a passing certificate)
+  lowers the current rows' upper bounds of every QP of the sample, by the same scaled amounts
+  as the Python RTI (``tube``: the tube, ``None`` when off).
+
+Not mirrored: ``linearization`` / ``linearization_points`` (the linearisation at every step is
+compiled) and ``osqp_polishing`` (refused).
 """
 
 from __future__ import annotations
@@ -33,13 +50,21 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._validate import as_array, positive
-from icndm_mpc.ccontrol.build import ControllerSpec, build_library, c_settings
+from icndm_mpc.ccontrol.build import (
+    ControllerSpec,
+    build_library,
+    c_settings,
+    plausibility_reach,
+    tightening,
+)
 from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
 
+#: Return code of the max_implausible-th implausible measurement in a row (``icndm_rti.h``).
+IMPLAUSIBLE = -8
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -49,21 +74,35 @@ INJECTED = "injected failure (fail_next_solves)"
 _ARGS = ("measurement", "reference", "exogenous")
 
 
-class CSettings(ctypes.Structure):
-    """``icndm_rti_settings`` of ``icndm_rti.h``."""
+#: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
+#: ``current_tightening``, an array of ``horizon`` doubles (:func:`CSettings`).
+SETTINGS_FIELDS = [
+    ("delay_compensation", ctypes.c_int),
+    ("disturbance_estimator", ctypes.c_int),
+    ("disturbance_gain", ctypes.c_double),
+    ("max_failures", ctypes.c_int),
+    ("sqp_iterations", ctypes.c_int),
+    ("sqp_tol", ctypes.c_double),
+    ("sqp_step_limit", ctypes.c_double),
+    ("osqp_eps_abs", ctypes.c_double),
+    ("osqp_eps_rel", ctypes.c_double),
+    ("osqp_max_iter", ctypes.c_int),
+    ("plausibility_check", ctypes.c_int),
+    ("plausibility_factor", ctypes.c_double),
+    ("plausibility_margin", ctypes.c_double),
+    ("sensor_range", ctypes.c_double),
+    ("max_implausible", ctypes.c_int),
+    ("plausibility_reach", ctypes.c_double),
+]
 
-    _fields_ = [
-        ("delay_compensation", ctypes.c_int),
-        ("disturbance_estimator", ctypes.c_int),
-        ("disturbance_gain", ctypes.c_double),
-        ("max_failures", ctypes.c_int),
-        ("sqp_iterations", ctypes.c_int),
-        ("sqp_tol", ctypes.c_double),
-        ("sqp_step_limit", ctypes.c_double),
-        ("osqp_eps_abs", ctypes.c_double),
-        ("osqp_eps_rel", ctypes.c_double),
-        ("osqp_max_iter", ctypes.c_int),
-    ]
+
+def CSettings(horizon: int) -> type[ctypes.Structure]:  # noqa: N802 - a ctypes type
+    """``icndm_rti_settings`` of ``icndm_rti.h`` for this horizon."""
+
+    class _CSettings(ctypes.Structure):
+        _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon)]
+
+    return _CSettings
 
 
 def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
@@ -84,6 +123,11 @@ def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("x_pred", ctypes.c_double * (nx * horizon)),
             ("t_qp_data", ctypes.c_double),
             ("t_qp", ctypes.c_double),
+            ("implausible", ctypes.c_int),
+            ("implausible_run", ctypes.c_int),
+            ("implausible_total", ctypes.c_int),
+            ("have_prediction", ctypes.c_int),
+            ("predicted", ctypes.c_double * nx),
         ]
 
     return CInfo
@@ -108,35 +152,39 @@ class CompiledRTIController(Controller):
     i_max
         Current limit (A), soft.
     form
-        QP form, ``"condensed"`` (states eliminated; :data:`DEFAULT_FORM`) or ``"sparse"``
-        (the Python RTI's QP, value for value: the same iterates).
+        QP form, ``"condensed"`` (states eliminated) or ``"sparse"`` (the Python RTI's QP,
+        value for value: the same iterates); ``None``: ``settings.qp_form`` where the settings
+        have it, else :data:`DEFAULT_FORM`.
     circle
         ``"polygon"`` (the RTI's inscribed polygon) or ``"linearized"`` (the circle
         linearised at the iterate, :data:`~icndm_mpc.ccontrol.qp.CIRCLES`).
+    card
+        The model card for ``current_tightening`` (default: ``model.card``).
 
     Notes
     -----
     The controller's state lives in its shared library, which each instance loads from a
     private copy. ``Action.info`` holds ``qp_status``, ``message``, ``x_pred`` (on a solved
-    QP), ``disturbance`` and ``x0``, as the Python RTI's.
+    QP), ``disturbance``, ``x0``, ``implausible`` and ``implausible_total``, as the Python
+    RTI's. ``tube``: the certified current tube (``None`` unless ``current_tightening``).
     """
 
     name = "rti-c"
 
     def __init__(self, model: Any, settings: Any, u_max: float, i_max: float,
-                 form: str = DEFAULT_FORM, circle: str = "polygon") -> None:
+                 form: str | None = None, circle: str = "polygon",
+                 card: Any = None) -> None:
         from icndm_mpc.control.rti import RTISettings
 
         if not isinstance(settings, RTISettings):
             raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
+        if form is None:
+            form = getattr(settings, "qp_form", DEFAULT_FORM)
         if form not in QP_FORMS:
             raise ConfigError(f"form: expected one of {QP_FORMS}, got {form!r}")
         if circle not in CIRCLES:
             raise ConfigError(f"circle: expected one of {CIRCLES}, got {circle!r}")
         self.circle = circle
-        if getattr(settings, "current_tightening", False):
-            raise ConfigError("current_tightening: expected false for the compiled controller "
-                              "(the certified tube is not compiled), got True")
         self._use_applied = getattr(settings, "estimator_voltage", "issued") == "applied"
         for attr in ("n_states", "n_inputs", "n_exogenous", "jacobians", "discrete"):
             if not hasattr(model, attr):
@@ -157,10 +205,13 @@ class CompiledRTIController(Controller):
             if len(getattr(settings, name)) != n:
                 raise ConfigError(f"{name}: expected {n} entries, got "
                                   f"{len(getattr(settings, name))}")
+        card = getattr(model, "card", None) if card is None else card
+        self.tube, tight = tightening(card, settings, self.i_max)  # ConfigError: no certificate
+        reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.library = build_library(
-            ControllerSpec(model, settings, self.u_max, self.i_max, form, circle), cache)
+            ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card), cache)
         self._lib = _load_private(self.library)
         lib = self._lib
         # measurement, reference, exogenous, u, applied; plan of solve_from
@@ -183,8 +234,10 @@ class CompiledRTIController(Controller):
         self._x0 = np.ctypeslib.as_array(self._info.x0)
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
         lib.icndm_rti_fail_next.argtypes = [ctypes.c_int]
-        cs = CSettings(*c_settings(settings))
-        lib.icndm_rti_init.argtypes = [ctypes.POINTER(CSettings)]
+        vals = c_settings(settings, reach, tight)
+        cst = CSettings(self.N)
+        cs = cst(*vals[:-1], (ctypes.c_double * self.N)(*vals[-1]))
+        lib.icndm_rti_init.argtypes = [ctypes.POINTER(cst)]
         if lib.icndm_rti_init(ctypes.byref(cs)) != 0:
             raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
         self._shapes = ((self.nx,), (self.nx,), (self.ne,))
@@ -221,7 +274,8 @@ class CompiledRTIController(Controller):
         ConfigError
             On a context limit that is not a finite number > 0 (nothing changes).
         SolverError
-            On the ``max_failures``-th failed QP in a row.
+            On the ``max_failures``-th failed QP or the ``max_implausible``-th implausible
+            measurement in a row.
         """
         t0 = time.perf_counter()
         args = (measurement, reference, exogenous)
@@ -273,6 +327,8 @@ class CompiledRTIController(Controller):
             out["converged"] = bool(info.converged)
         out["disturbance"] = self._d.copy()
         out["x0"] = self._x0.copy()
+        out["implausible"] = bool(info.implausible)
+        out["implausible_total"] = int(info.implausible_total)
         return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
                       time.perf_counter() - t0, out)
 
@@ -304,6 +360,15 @@ class CompiledRTIController(Controller):
             raise SolverError(
                 f"{self.name}: expected at most {self.settings.max_failures - 1} failed solves "
                 f"in a row, got {info.failures} (last: {last})"
+            )
+        if rc == IMPLAUSIBLE:
+            info = self._info
+            pred = (f"predicted {np.ctypeslib.as_array(info.predicted).tolist()} A"
+                    if info.have_prediction else "no prediction")
+            raise SolverError(
+                f"{self.name}: expected at most {self.settings.max_implausible - 1} implausible "
+                f"measurements in a row, got {info.implausible_run} (last: "
+                f"{self._bufs[0].tolist()} A, {pred})"
             )
         raise SolverError(f"{self.name}: the compiled step returned {rc}")
 

@@ -83,6 +83,11 @@ class QPForm:
         True when ``P`` changes per sample (condensed).
     circle
         :data:`CIRCLES` entry.
+    Ec
+        The Ruiz row scaling of the constraints (scaled row = ``Ec`` times the row).
+    row_cur
+        The first of the ``N`` current-limit rows (``nX + N M`` sparse, ``N M`` condensed,
+        ``M = polygon_sides / 2``): ``current_tightening`` lowers their upper bounds.
     """
 
     form: str
@@ -97,6 +102,8 @@ class QPForm:
     n_u: int
     p_varies: bool
     circle: str = "polygon"
+    Ec: np.ndarray | None = None
+    row_cur: int = 0
 
     @property
     def n_z(self) -> int:
@@ -378,7 +385,8 @@ def build_qp(model: Any, settings: Any, u_max: float, i_max: float, form: str,
     fun = ca.Function("icr_qp", mx, full(*mx)[:10], names, onames[:10])
     scale = np.concatenate([np.full(nU, um), np.full(nX if sparse else 0, im), np.ones(N)])
     return QPForm(form, fun, _csc(pk, res[10], (nz, nz)), _csc(ak, res[1], (m, nz)), res[4],
-                  res[2], res[3], Dz * scale, Dz, nU, not sparse, circle)
+                  res[2], res[3], Dz * scale, Dz, nU, not sparse, circle, Ec=Ec,
+                  row_cur=(nX if sparse else 0) + N * M)
 
 
 def _csc_keys(entries: dict[tuple[int, int], Any]) -> list[tuple[int, int]]:

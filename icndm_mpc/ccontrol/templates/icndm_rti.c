@@ -1,10 +1,12 @@
 /*
  * icndm_rti.c -- the compiled RTI step (template of icndm_mpc.ccontrol; read icndm_rti.h).
  *
- * The same sample as icndm_mpc.control.rti.RTIController.step: delay prediction with the last
- * command, disturbance estimate, warm start (the previous solution shifted), linearisation and
- * QP assembly (icr_qp: CasADi-generated C), OSQP's generated solver, the flagged fallback on a
- * failed QP, the projection onto the voltage circle.
+ * The same sample as icndm_mpc.control.rti.RTIController.step (MPCBase.step): the prediction
+ * of the measurement and the plausibility screen, the disturbance estimate, the delay
+ * prediction with the last command (re-projected when the circle shrank), warm start (the
+ * previous solution shifted), linearisation and QP assembly (icr_qp: CasADi-generated C), the
+ * certified current tightening, OSQP's generated solver, the flagged fallback on a failed QP,
+ * the projection onto the voltage circle.
  */
 #ifndef _POSIX_C_SOURCE
 #define _POSIX_C_SOURCE 199309L
@@ -23,6 +25,7 @@ int icr_qp(const double **arg, double **res, icr_int *iw, double *w, int mem);
 int icr_F(const double **arg, double **res, icr_int *iw, double *w, int mem);
 
 extern const double icr_Dz[ICR_NZ]; /* Ruiz scaling of the variables: z / limits = Dz z' */
+extern const double icr_Ec_cur[ICNDM_RTI_N]; /* Ruiz scaling of the current-limit rows */
 
 #define NX ICNDM_RTI_NX
 #define NU ICNDM_RTI_NU
@@ -40,6 +43,10 @@ static double rho0;
 
 static double u_last[NU], u_applied[NU], y_prev[NX], w_prev[NE], pred_next[NX], dist[NX];
 static int have_prev, have_plan, plan_pos, failures, inject;
+static double u_issued_radius = ICNDM_RTI_U_MAX; /* the circle u_last was issued within */
+static int implausible_run, implausible_total;
+static double cur_shift[N]; /* scaled shift of the current rows' upper bounds (tightening) */
+static int tighten;
 static double plan[NUH], plan_used[NUH]; /* scratch; that of the last solved QP */
 static double zs[ICR_NZ], ys[ICR_NCON], xtp[NXH];
 static int have_z;
@@ -99,6 +106,8 @@ void icndm_rti_reset(void) {
     memset(ys, 0, sizeof ys);
     memset(xtp, 0, sizeof xtp);
     have_prev = have_plan = plan_pos = failures = have_z = 0;
+    implausible_run = implausible_total = 0;
+    u_issued_radius = ICNDM_RTI_U_MAX;
     /* a reset run must not inherit an adapted rho (the Python RTI sets OSQP up anew) */
     if (icr_solver.settings->rho != rho0) osqp_update_rho(&icr_solver, rho0);
 }
@@ -109,8 +118,15 @@ int icndm_rti_init(const icndm_rti_settings *s) {
         !(s->disturbance_gain == s->disturbance_gain) || s->max_failures < 1 ||
         s->sqp_iterations < 0 || !(s->sqp_tol >= 0.0) || !(s->sqp_step_limit >= 0.0) ||
         s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
-        (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1)
+        (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1 ||
+        !(s->plausibility_factor >= 1.0) || !isfinite(s->plausibility_factor) ||
+        !(s->plausibility_margin >= 0.0) || !isfinite(s->plausibility_margin) ||
+        !(s->sensor_range >= 0.0) || !isfinite(s->sensor_range) || s->max_implausible < 1 ||
+        !(s->plausibility_reach >= 0.0) || !isfinite(s->plausibility_reach))
         return ICNDM_RTI_BAD_SETTINGS;
+    for (int k = 0; k < N; ++k)
+        if (!(s->current_tightening[k] >= 0.0 && s->current_tightening[k] < 1.0))
+            return ICNDM_RTI_BAD_SETTINGS;
     if (!initialised) rho0 = icr_solver.settings->rho;
     os = *icr_solver.settings;
     os.eps_abs = s->osqp_eps_abs;
@@ -118,6 +134,12 @@ int icndm_rti_init(const icndm_rti_settings *s) {
     os.max_iter = s->osqp_max_iter;
     if (osqp_update_settings(&icr_solver, &os) != 0) return ICNDM_RTI_BAD_SETTINGS;
     S = *s;
+    tighten = 0;
+    for (int k = 0; k < N; ++k) {
+        /* as the Python RTI: E_k (1 - t_k^2), subtracted from the scaled upper bound */
+        cur_shift[k] = icr_Ec_cur[k] * S.current_tightening[k];
+        if (S.current_tightening[k] != 0.0) tighten = 1;
+    }
     initialised = 1;
     icndm_rti_reset();
     return ICNDM_RTI_OK;
@@ -173,6 +195,8 @@ static int solve(const double *x0, const double *u_prev, const double *d, const 
     for (int it = 0; it <= S.sqp_iterations; ++it) {
         t0 = now();
         if (icr_qp(arg, res, qp_iw, qp_w, 0) != 0) { status = 0; break; }
+        if (tighten) /* the certified tube: the current rows' upper bounds, every QP */
+            for (int k = 0; k < N; ++k) o_u[ICR_ROW_CUR + k] -= cur_shift[k];
         t1 = now();
         info->t_qp_data += t1 - t0;
         /* the point this QP is linearised at (the shifted warm start, then the iterate) */
@@ -269,35 +293,51 @@ int icndm_rti_solve_from(const double *x0, const double *u_prev, const double *w
     return ICNDM_RTI_OK;
 }
 
-/* Disturbance estimate and the start of the horizon x0 (pred_now: the delay prediction).
- * applied (may be NULL): the voltage that acted on [t_{k-1}, t_k) as the plant reports it;
- * the estimator then predicts y_k with it instead of with the command it assumed. */
-static void estimate(const double *y, const double *w, const double *applied, double *x0,
-                     double *pred_now) {
+/* u scaled onto the circle of radius r if outside it (in place; MPCBase._in_circle). */
+static void in_circle(double *u, double r) {
+    double norm = sqrt(u[0] * u[0] + u[1] * u[1]);
+    if (norm > r) {
+        double f = r / norm;
+        for (int i = 0; i < NU; ++i) u[i] *= f;
+    }
+}
+
+/* The model's prediction of this measurement, F(y_prev, u_a, w_prev) without the disturbance
+ * (MPCBase._prediction_of_measurement); 0 where there is none (first sample, or not needed).
+ * applied (may be NULL): the voltage that acted on [t_{k-1}, t_k) as the plant reports it. */
+static int predict_measurement(const double *applied, double *p) {
+    if (!have_prev) return 0;
+    if (applied) model_step(y_prev, applied, w_prev, p);
+    else if (S.delay_compensation) memcpy(p, pred_next, sizeof(double) * NX);
+    else if (S.disturbance_estimator || S.plausibility_check)
+        model_step(y_prev, u_applied, w_prev, p);
+    else return 0;
+    return 1;
+}
+
+/* Whether y is implausible (PlausibilityCheck.implausible): out of the sensor range, or
+ * farther from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin. */
+static int implausible(const double *y, const double *pred, double u_max, const double *ua) {
+    double yy = 0.0, ee = 0.0, r;
     int i;
-    int update = S.disturbance_estimator && have_prev;
-    double p[NX];
-    if (update) {
-        if (applied) model_step(y_prev, applied, w_prev, p);
-        else if (S.delay_compensation) memcpy(p, pred_next, sizeof p);
-        else model_step(y_prev, u_applied, w_prev, p);
-        for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (y[i] - p[i] - dist[i]);
+    for (i = 0; i < NX; ++i) yy += y[i] * y[i];
+    if (S.sensor_range > 0.0) {
+        double rng = S.sensor_range * ICNDM_RTI_I_MAX;
+        if (yy > rng * rng) return 1;
     }
-    if (S.delay_compensation) {
-        /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
-         * x_{k+1} with the command the plant applies on [t_k, t_{k+1}) */
-        model_step(y, u_last, w, pred_now);
-        for (i = 0; i < NX; ++i) x0[i] = pred_now[i] + dist[i];
-    } else {
-        for (i = 0; i < NX; ++i) x0[i] = y[i];
-    }
+    if (!pred) return 0;
+    for (i = 0; i < NX; ++i) ee += (y[i] - pred[i]) * (y[i] - pred[i]);
+    r = S.plausibility_factor * S.plausibility_reach *
+            (u_max + sqrt(ua[0] * ua[0] + ua[1] * ua[1])) +
+        S.plausibility_margin * ICNDM_RTI_I_MAX;
+    return ee > r * r;
 }
 
 int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, double u_max,
                        const double *applied, double *u, icndm_rti_info *info) {
     icndm_rti_info scratch;
-    double pred_now[NX], x0[NX], un[NU], norm;
-    int ok, i;
+    double pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX];
+    int ok, i, have_p, flagged = 0;
     if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
     if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
     if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
@@ -305,7 +345,51 @@ int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, doub
     if (applied && !all_finite(applied, NU)) return ICNDM_RTI_BAD_APPLIED;
     if (!initialised && icndm_rti_init(&icndm_rti_defaults) != 0) return ICNDM_RTI_BAD_SETTINGS;
     if (!info) info = &scratch;
-    estimate(y, w, applied, x0, pred_now);
+    /* a limit equal to the nominal one up to rounding is the nominal one */
+    if (fabs(u_max - ICNDM_RTI_U_MAX) <= 1e-12 * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
+    memcpy(yv, y, sizeof yv);
+    have_p = predict_measurement(applied, p);
+    info->have_prediction = 0;
+    if (S.plausibility_check) {
+        /* the screen: the prediction with this sample's disturbance estimate */
+        if (have_p)
+            for (i = 0; i < NX; ++i) pd[i] = p[i] + dist[i];
+        memcpy(ua, applied ? applied : u_applied, sizeof ua);
+        flagged = implausible(y, have_p ? pd : (const double *)0, u_max, ua);
+        if (have_p) memcpy(info->predicted, pd, sizeof pd);
+        info->have_prediction = have_p;
+        if (!flagged) {
+            implausible_run = 0;
+        } else {
+            ++implausible_run;
+            ++implausible_total;
+            if (implausible_run >= S.max_implausible) {
+                info->implausible = 1;
+                info->implausible_run = implausible_run;
+                info->implausible_total = implausible_total;
+                info->status = ICNDM_RTI_IMPLAUSIBLE;
+                return ICNDM_RTI_IMPLAUSIBLE;
+            }
+            if (have_p) memcpy(yv, pd, sizeof yv);
+            else memset(yv, 0, sizeof yv); /* first sample: nothing to predict from */
+        }
+    }
+    info->implausible = flagged;
+    info->implausible_run = implausible_run;
+    info->implausible_total = implausible_total;
+    if (S.disturbance_estimator && have_p && !flagged)
+        for (i = 0; i < NX; ++i) dist[i] += S.disturbance_gain * (yv[i] - p[i] - dist[i]);
+    memcpy(ua, u_last, sizeof ua); /* what the plant applies on [t_k, t_{k+1}) */
+    if (S.delay_compensation) {
+        /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
+         * x_{k+1} with the command the plant applies on [t_k, t_{k+1}), within this sample's
+         * circle */
+        if (u_max < u_issued_radius) in_circle(ua, u_max);
+        model_step(yv, ua, w, pred_now);
+        for (i = 0; i < NX; ++i) x0[i] = pred_now[i] + dist[i];
+    } else {
+        for (i = 0; i < NX; ++i) x0[i] = yv[i];
+    }
     memcpy(info->disturbance, dist, sizeof dist);
     memcpy(info->x0, x0, sizeof x0);
     info->qp_status = info->iterations = info->qps = info->converged = 0;
@@ -341,16 +425,16 @@ int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, doub
         info->status = ICNDM_RTI_OK;
     }
     /* never command outside the circle (the QP meets the polygon only to its tolerance) */
-    norm = sqrt(un[0] * un[0] + un[1] * un[1]);
-    if (norm > u_max) {
-        double f = u_max / norm;
-        for (i = 0; i < NU; ++i) un[i] *= f;
+    in_circle(un, u_max);
+    if (S.delay_compensation) {
+        memcpy(pred_next, pred_now, sizeof pred_next);
+        memcpy(u_applied, ua, sizeof u_applied);
+    } else {
+        memcpy(u_applied, un, sizeof u_applied);
     }
-    if (S.delay_compensation) memcpy(pred_next, pred_now, sizeof pred_next);
-    if (S.delay_compensation) memcpy(u_applied, u_last, sizeof u_applied);
-    else memcpy(u_applied, un, sizeof u_applied);
     memcpy(u_last, un, sizeof u_last);
-    memcpy(y_prev, y, sizeof y_prev);
+    u_issued_radius = u_max;
+    memcpy(y_prev, yv, sizeof y_prev);
     memcpy(w_prev, w, sizeof w_prev);
     have_prev = 1;
     memcpy(u, un, sizeof un);

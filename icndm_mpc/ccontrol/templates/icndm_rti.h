@@ -9,11 +9,18 @@
  *
  * y: measured currents [i_d, i_q] (A), ref: their reference (A), w: measured speed [omega_e]
  * (rad/s electrical), u: the voltage command [v_d, v_q] (V), inside the circle |u| <= U_MAX.
- * The step predicts the computation delay with the last command, updates the disturbance
- * estimate, linearises the model along the shifted previous solution, assembles and solves the
- * QP (OSQP's generated code), falls back to the previous plan on a failed QP, and projects the
- * command onto the voltage circle. State lives in this library (one controller per library).
- * Horizon, weights, limits and the model are compiled in (see the generating controller file).
+ * The step screens the measurement (plausibility_check: a y out of the sensor range, or
+ * farther from the one-step prediction p = F(y_prev, u_a) + d than any voltage of the circle
+ * could move it, R = factor * reach * (u_max + |u_a|) + margin * I_MAX, is replaced by p, or
+ * by zeros at the first sample, and not folded into the estimate; the max_implausible-th in a
+ * row is ICNDM_RTI_IMPLAUSIBLE), updates the disturbance estimate, predicts the computation
+ * delay with the last command (re-projected onto this sample's circle when it shrank since
+ * the command was issued), linearises the model along the shifted previous solution,
+ * assembles the QP, lowers the current rows' upper bounds by the certified tube
+ * (current_tightening), solves it (OSQP's generated code), falls back to the previous plan on a
+ * failed QP, and projects the command onto the voltage circle. State lives in this library
+ * (one controller per library). Horizon, weights, limits and the model are compiled in (see
+ * the generating controller file). The same sample as icndm_mpc's Python RTIController.
  */
 #ifndef ICNDM_RTI_H
 #define ICNDM_RTI_H
@@ -42,6 +49,8 @@ extern "C" {
 #define ICNDM_RTI_BAD_SETTINGS (-5)    /* icndm_rti_init: a setting out of range */
 #define ICNDM_RTI_BAD_LIMIT (-6)       /* u_max not finite and > 0; nothing changed */
 #define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
+#define ICNDM_RTI_IMPLAUSIBLE (-8)     /* the max_implausible-th implausible y in a row; u
+                                          unchanged, only the implausible counts moved */
 
 /* Messages in icndm_rti_info.message. */
 #define ICNDM_RTI_MSG_OK 0             /* solved */
@@ -63,6 +72,17 @@ typedef struct {
     double osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
     double osqp_eps_rel;
     int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
+    int plausibility_check;    /* 1: screen the measurement (see above) */
+    double plausibility_factor; /* inflation of the reachable set (>= 1) */
+    double plausibility_margin; /* noise and model-error margin, per unit of I_MAX (>= 0) */
+    double sensor_range;       /* largest plausible |y|, per unit of I_MAX (0: no range check) */
+    int max_implausible;       /* the max_implausible-th implausible y in a row is an error */
+    double plausibility_reach; /* the model's per-volt reach rho (A/V, >= 0; icndm_mpc's
+                                  per_volt_reach, computed when the code was generated) */
+    double current_tightening[ICNDM_RTI_N]; /* per step k = 1..N: 1 - ((I_MAX - c_k)/I_MAX)^2
+                                  of the certified tube, in [0, 1) (0: not tightened); the
+                                  current rows' scaled upper bounds drop by their row scale
+                                  times this */
 } icndm_rti_settings;
 
 /* Diagnostics of one step. */
@@ -80,6 +100,11 @@ typedef struct {
     double x_pred[ICNDM_RTI_N * ICNDM_RTI_NX];    /* predicted currents, step-major (A) */
     double t_qp_data; /* s spent in the QP data (linearisation, assembly), this sample */
     double t_qp;      /* s spent in OSQP (update, factorisation, solve), this sample */
+    int implausible;       /* 1: y was implausible (replaced by predicted, or zeros) */
+    int implausible_run;   /* implausible measurements in a row */
+    int implausible_total; /* implausible measurements since the last reset */
+    int have_prediction;   /* 1: predicted holds the screen's prediction of y */
+    double predicted[ICNDM_RTI_NX]; /* the screen's prediction of y: F(y_prev, u_a) + d (A) */
 } icndm_rti_info;
 
 /* The settings of the controller file the code was generated from. */
@@ -88,7 +113,8 @@ extern const icndm_rti_settings icndm_rti_defaults;
 /* Apply settings and reset; 0 or ICNDM_RTI_BAD_SETTINGS (then nothing changes). */
 int icndm_rti_init(const icndm_rti_settings *settings);
 
-/* Forget warm starts, the disturbance estimate, past commands, failures, adapted rho. */
+/* Forget warm starts, the disturbance estimate, past commands, failures, implausible counts,
+ * adapted rho. */
 void icndm_rti_reset(void);
 
 /* One sample (see above); info may be NULL. */
@@ -96,7 +122,9 @@ int icndm_rti_step(const double *y, const double *ref, const double *w, double *
                    icndm_rti_info *info);
 
 /* One sample with this sample's voltage limit u_max (V; the circle and the polygon scale
- * with it) and the voltage applied on the plant during the last sample (NULL: as issued). */
+ * with it; within 1e-12 relative of U_MAX it is U_MAX) and the voltage applied on the plant
+ * during the last sample (NULL: as issued; given, the estimator and the screen predict y with
+ * it: icndm_mpc's estimator_voltage = "applied"). */
 int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, double u_max,
                        const double *applied, double *u, icndm_rti_info *info);
 
@@ -115,6 +143,7 @@ void icndm_rti_fail_next(int n);
 #define ICR_NCON @NCON@
 #define ICR_NNZ_A @NNZ_A@
 #define ICR_NNZ_P @NNZ_P@
+#define ICR_ROW_CUR @ROW_CUR@ /* first current-limit row of the constraints */
 #define ICR_QP_SZ_ARG @QP_SZ_ARG@
 #define ICR_QP_SZ_RES @QP_SZ_RES@
 #define ICR_QP_SZ_IW @QP_SZ_IW@
