@@ -6,8 +6,11 @@ One run measures, on this machine and at its load (printed and saved with every 
    the saturating truth plant with the one-step delay and 0.5 A sensor noise, over the main
    scenario's reference profile (:func:`icndm_mpc.scenario.reference_profile`, ``--duration``
    seconds: low speed, field weakening, speed ramp, torque reversals, the unreachable
-   reference). Rows ``rti`` (the Python RTI), ``rti-c`` (the compiled RTI,
-   :class:`~icndm_mpc.ccontrol.CompiledRTIController`), ``sqp-c`` (the compiled SQP iterated to
+   reference). Rows ``rti`` (the Python RTI, ``backend = "python"``), ``rti-c`` (the compiled
+   RTI, :class:`~icndm_mpc.ccontrol.CompiledRTIController`: ``controllers/rti.toml`` as
+   shipped, the RTI's default backend), ``rti-c-lin1`` (the same with
+   ``linearization_points = 1``: one Jacobian per sample instead of N, what that setting buys
+   in time and costs in tracking), ``sqp-c`` (the compiled SQP iterated to
    a tolerance, :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`), ``nmpc-ipopt`` (the
    reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
    clock, what a drive would see) and of the thread's CPU time per step (what the step costs
@@ -65,6 +68,10 @@ __all__ = ["main", "stats"]
 
 TS = 1e-4
 MODELS = ("icndm", "node", "nominal")
+#: The C harness is built with the optimisation flags of the Python path's library
+#: (icndm_mpc.ccontrol.build.FLAGS), so that the two time the same code; build.sh's own
+#: default is the portable ``-O2``.
+HARNESS_CFLAGS = "-O3 -march=native"
 
 
 def stats(times_s: Any) -> dict[str, float]:
@@ -165,9 +172,12 @@ def _builders(model: Any, n: int, cache: str, rti_base: Any) -> dict[str, Any]:
     motor = PMSMTruth()
     rs = dataclasses.replace(rti_base, horizon=n, codegen_dir=cache)
     ss = sqp_settings(rs)
+    lin1 = dataclasses.replace(rs, linearization_points=1)
     return {
         "rti": lambda: RTIController(model, rs, motor.u_max, motor.i_max),
-        "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max),
+        "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max, rs.qp_form),
+        "rti-c-lin1": lambda: CompiledRTIController(model, lin1, motor.u_max, motor.i_max,
+                                                    rs.qp_form),
         "sqp-c": lambda: CompiledSQPController(model, ss, motor.u_max, motor.i_max),
     }
 
@@ -183,7 +193,7 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
     refs, speed, _ = _profile(args.duration)
     model = _load_model("icndm")
     build = _builders(model, 10, cache, rti_base)
-    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "sqp-c")}
+    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-lin1", "sqp-c")}
     from icndm_mpc.control.pi import PIController, PISettings
 
     fast["pi"] = Timed(PIController(PMSMParams(), load_settings(
@@ -256,7 +266,8 @@ def harness(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, An
         lib = write_library(model, settings, Path(cache) / f"standalone_{name}", params=params,
                             circle=circle)
         t0 = time.perf_counter()
-        subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True)
+        subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True,
+                       env={**os.environ, "CFLAGS": HARNESS_CFLAGS})
         build_s = time.perf_counter() - t0
         proc = subprocess.run([str(lib / "closed_loop"), str(args.harness_steps)], check=True,
                               capture_output=True, text=True)

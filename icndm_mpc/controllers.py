@@ -1,10 +1,11 @@
 """The controller registry of the closed-loop scenarios: a name -> a ready controller.
 
 A controller name is ``MODEL-ALGORITHM`` (``icndm-nmpc``, ``icndm-rti``, ``nominal-nmpc``,
-``nominal-rti``, ``node-nmpc``, ``oracle-nmpc``) or ``pi``; the label ``NAME-noest`` is the same
-MPC without the offset-free disturbance estimator. Settings come from ``controllers/*.toml``
-(``nmpc.toml``, ``rti.toml``, ``pi.toml``); the prediction model comes from a *model source*
-(a callable ``PMSMParams -> PredictionModel``) by its ``MODEL`` prefix:
+``nominal-rti``, ``node-nmpc``, ``oracle-nmpc``, ``icndm-rti-py``, ``icndm-sqp``) or ``pi``; the
+label ``NAME-noest`` is the same MPC without the offset-free disturbance estimator. Settings
+come from ``controllers/*.toml`` (``nmpc.toml``, ``rti.toml``, ``pi.toml``); the prediction
+model comes from a *model source* (a callable ``PMSMParams -> PredictionModel``) by its
+``MODEL`` prefix:
 
 - ``icndm``, ``node``: the shipped trained models ``models/pmsm_icndm`` and ``models/pmsm_node``
   (loaded with :func:`~icndm_mpc.training.load_model` and exported with
@@ -26,7 +27,7 @@ from typing import Any
 from icndm_mpc.control.base import Controller, load_settings
 from icndm_mpc.control.mpc import NMPC, NMPCSettings
 from icndm_mpc.control.pi import PIController, PISettings
-from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.control.rti import RTISettings, make_rti
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.motor import Motor
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
@@ -60,12 +61,13 @@ MODEL_DIRS: dict[str, Path] = {"icndm": REPO_ROOT / "models" / "pmsm_icndm",
 MAIN_CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
 #: Every controller the registry builds with the standard model sources: the main ones plus
 #: ``nominal-rti`` (the RTI on the physics model, useful while no trained model is shipped).
-CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti", "icndm-rti-c", "icndm-sqp", "nominal-sqp")
+CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti", "icndm-rti-py", "icndm-sqp", "nominal-sqp")
 #: Label suffix of a run without the disturbance estimator.
 NOEST_SUFFIX = "-noest"
-#: ``rti``: the Python RTI; ``rti-c``: the same sample as generated C (icndm_mpc.ccontrol, no
-#: plausibility screen, no tightening); ``sqp``: the compiled RTI iterated to a tolerance.
-_ALGORITHMS = ("nmpc", "rti", "rti-c", "sqp")
+#: ``rti``: the RTI of ``rti.toml`` (its ``backend``: the compiled sample of icndm_mpc.ccontrol
+#: by default); ``rti-py``: the same settings on the Python reference (``backend = "python"``);
+#: ``sqp``: the compiled RTI iterated to a tolerance.
+_ALGORITHMS = ("nmpc", "rti", "rti-py", "sqp")
 
 #: A prediction model for the controllers, built from the nominal motor parameters.
 ModelSource = Callable[[PMSMParams], Any]
@@ -185,13 +187,10 @@ def build_controller(
         raise ConfigError(f"controller {name!r}: expected MODEL-ALGORITHM with MODEL in "
                           f"{sorted(sources)} and ALGORITHM in {_ALGORITHMS}")
     model = sources[prefix](params)
-    if algorithm == "rti":
-        cls, settings = RTIController, load_settings(RTISettings, settings_dir / "rti.toml")
-    elif algorithm == "rti-c":
-        from icndm_mpc.ccontrol import CompiledRTIController
-
-        cls = CompiledRTIController
-        settings = load_settings(RTISettings, settings_dir / "rti.toml")
+    if algorithm in ("rti", "rti-py"):
+        cls, settings = make_rti, load_settings(RTISettings, settings_dir / "rti.toml")
+        if algorithm == "rti-py":
+            settings = dataclasses.replace(settings, backend="python")
     elif algorithm == "sqp":
         from icndm_mpc.ccontrol import CompiledSQPController, SQPSettings
 

@@ -283,7 +283,7 @@ def test_sample_context_limit_and_applied_voltage(nominal, cache):
 
 
 def test_registry_builds_the_compiled_controllers(cache, tmp_path):
-    # MODEL-rti-c and MODEL-sqp through the scenarios' registry, with the shipped TOMLs
+    # MODEL-rti (compiled by default) and MODEL-sqp through the scenarios' registry
     from icndm_mpc.ccontrol.sqp import CompiledSQPController
     from icndm_mpc.controllers import CONTROLLER_FILES, build_controller
     from icndm_mpc.systems.pmsm import PMSMParams
@@ -293,7 +293,7 @@ def test_registry_builds_the_compiled_controllers(cache, tmp_path):
     for name in ("rti.toml", "sqp.toml"):  # the test's compile cache, not the system's
         f = settings / name
         f.write_text(f.read_text().replace('codegen_dir = ""', f'codegen_dir = "{cache}"'))
-    known = ("nominal-rti-c", "nominal-sqp")
+    known = ("nominal-rti", "nominal-sqp")
     for name, cls in zip(known, (CompiledRTIController, CompiledSQPController), strict=True):
         ctrl = build_controller(name, PMSMParams(), known=known, settings_dir=settings)
         assert type(ctrl) is cls

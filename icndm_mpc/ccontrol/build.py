@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shutil
 from dataclasses import asdict, dataclass
 from importlib import resources
@@ -42,8 +43,10 @@ __all__ = ["SOURCES", "ControllerSpec", "write_sources", "build_library", "cache
 
 #: The hand-written C of this package (``templates/``).
 SOURCES = ("icndm_rti.h", "icndm_rti.c")
-#: Compiler flags of the library (-O2: the expanded neural model compiles in ~2 s).
-FLAGS = ("-O3", "-march=native", "-fPIC", "-shared")
+#: Compiler flags of the library (the expanded neural model compiles in seconds).
+# -O3 -march=native: about 10 % off the step (measured with benchmarks/rti_c.py); no FMA
+# contraction, so that the compiled sample computes what the Python RTI's pieces compute.
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 _PREFIX = "icr_"  # OSQP's generated names (icr_solver, icr_workspace.h)
 
 
@@ -98,10 +101,22 @@ def cache_key(spec: ControllerSpec) -> str:
     for part in (fj.serialize(), F.serialize(), repr(sorted(asdict(s).items())),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
                  repr(spec.model_card()),  # the tube of the default settings
-                 osqp.__version__, ca.__version__, *(_template(n) for n in SOURCES),
+                 osqp.__version__, ca.__version__, _cpu_tag(), *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
+
+
+def _cpu_tag() -> str:
+    """The processor the library is compiled for (``-march=native``): a cache shared between
+    machines must not hand one CPU's instructions to another. ``/proc/cpuinfo``'s model name
+    and flags where it exists, else the platform's machine name."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine()
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags"))][:2]
+    return "\n".join(keep) or platform.machine()
 
 
 def _model_step(spec: ControllerSpec) -> ca.Function:

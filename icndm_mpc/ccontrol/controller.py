@@ -33,8 +33,9 @@ Also mirrored in C, with the Python MPCs' semantics:
   lowers the current rows' upper bounds of every QP of the sample, by the same scaled amounts
   as the Python RTI (``tube``: the tube, ``None`` when off).
 
-Not mirrored: ``linearization`` / ``linearization_points`` (the linearisation at every step is
-compiled) and ``osqp_polishing`` (refused).
+Not mirrored: ``linearization`` (how the Python RTI evaluates its linearisation; here it is
+always compiled, at the ``linearization_points`` of the settings as there) and
+``osqp_polishing`` (refused).
 """
 
 from __future__ import annotations

@@ -4,7 +4,9 @@
 without calling the solver, so the controller's real fallback path runs (shifted previous
 plan, ``"fallback"`` status, :class:`~icndm_mpc.errors.SolverError` on the
 ``max_failures``-th failure in a row). It wraps that one instance's ``_solve``; the class
-and every other instance are untouched.
+and every other instance are untouched. A compiled controller
+(:class:`~icndm_mpc.ccontrol.CompiledRTIController`) has the same failure path in C, armed
+through its own ``fail_next``.
 """
 
 from __future__ import annotations
@@ -37,8 +39,9 @@ class _FailingSolve:
 
 
 def can_inject(controller: Any) -> bool:
-    """Whether :func:`fail_next_solves` applies to ``controller`` (NMPC, RTI: yes; PI: no)."""
-    return isinstance(controller, MPCBase)
+    """Whether :func:`fail_next_solves` applies to ``controller`` (NMPC, RTI, compiled RTI:
+    yes; PI: no)."""
+    return isinstance(controller, MPCBase) or callable(getattr(controller, "fail_next", None))
 
 
 def fail_next_solves(controller: Any, n: int) -> None:
@@ -64,6 +67,9 @@ def fail_next_solves(controller: Any, n: int) -> None:
         raise ConfigError(
             f"controller: expected an NMPC or RTI controller, got {type(controller).__name__}"
         )
+    if not isinstance(controller, MPCBase):
+        controller.fail_next(n)  # the compiled step's own hook (same semantics, in C)
+        return
     hook = controller.__dict__.get("_solve")
     if not isinstance(hook, _FailingSolve):
         hook = _FailingSolve(controller._solve)

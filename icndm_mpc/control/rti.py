@@ -50,7 +50,13 @@ from icndm_mpc.control.mpc_base import MPCBase, MPCSettings
 from icndm_mpc.control.ocp import TrackingOCP
 from icndm_mpc.errors import ConfigError, ShapeError
 
-__all__ = ["RTISettings", "RTIController", "LINEARIZATIONS", "DIAGNOSTICS_KEPT"]
+__all__ = ["BACKENDS", "RTISettings", "RTIController", "LINEARIZATIONS", "DIAGNOSTICS_KEPT",
+           "make_rti"]
+
+#: Where the RTI's sample runs: ``"c"`` the whole sample as one generated C function
+#: (:class:`~icndm_mpc.ccontrol.CompiledRTIController`, the default), ``"python"`` this
+#: module's :class:`RTIController` (the readable reference; the tests compare the two).
+BACKENDS = ("c", "python")
 
 # OSQP statuses whose iterate is used (max-iter: the ADMM iterate of a warm-started RTI step
 # is still the best plan available; ``info["qp_status"]`` says so).
@@ -80,9 +86,18 @@ class RTISettings(MPCSettings):
     linearization: str = "c"
     linearization_points: int = 0
     codegen_dir: str = ""
+    backend: str = "c"
+    qp_form: str = "condensed"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
+        # imported here: the compiled controller's package imports this module
+        from icndm_mpc.ccontrol.qp import QP_FORMS
+
+        if self.qp_form not in QP_FORMS:
+            raise ConfigError(f"qp_form: expected one of {QP_FORMS}, got {self.qp_form!r}")
         check_int(self.sqp_iterations, "sqp_iterations", 0)
         check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:
@@ -350,3 +365,25 @@ class RTIController(MPCBase):
         timings["total"].append(pc() - t0)
         return plan, iters, info
 
+
+def make_rti(model: Any, settings: RTISettings, u_max: float, i_max: float,
+             card: Mapping[str, Any] | None = None) -> Any:
+    """The RTI controller of ``settings.backend`` (:data:`BACKENDS`).
+
+    ``"c"``: :class:`~icndm_mpc.ccontrol.CompiledRTIController` in ``settings.qp_form``
+    (generated, compiled and cached on first use); ``"python"``: :class:`RTIController`.
+    Same settings, limits and model card (``current_tightening``) for both.
+
+    Raises
+    ------
+    ConfigError
+        If ``settings`` is not :class:`RTISettings` (or as the controllers raise).
+    """
+    if not isinstance(settings, RTISettings):
+        raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
+    if settings.backend == "python":
+        return RTIController(model, settings, u_max, i_max, card)
+    from icndm_mpc.ccontrol import CompiledRTIController
+
+    return CompiledRTIController(model, settings, u_max, i_max, form=settings.qp_form,
+                                 card=card)
