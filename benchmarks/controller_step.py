@@ -23,8 +23,9 @@ One run measures, on this machine and at its load (printed and saved with every 
    voltage ipopt applied. Also for ``rti-c`` (one QP per sample: what the iterations buy).
 3. **C harness**: the standalone libraries of ``rti-c`` and ``sqp-c`` (``icndm-mpc codegen``)
    built with ``build.sh`` and run for ``--harness-steps`` steps; their own last lines.
-4. **Scaling**: ``rti-c`` and ``sqp-c`` for ``N`` in ``--horizons`` and the ICNDM, the NODE
-   (``models/pmsm_node``) and the nominal model (``to_casadi(PMSMNominal())``), median and p99,
+4. **Scaling**: ``rti-c`` (condensed), ``rti-c-sparse`` and ``sqp-c`` for ``N`` in
+   ``--horizons`` and the ICNDM, the NODE (``models/pmsm_node``) and the nominal model
+   (``to_casadi(PMSMNominal())``), median and p99,
    with the QP data and OSQP medians apart (C timers).
 
 ``--no-nmpc`` skips the ipopt rows and the agreement (sqp-c stays). ``--out DIR`` writes
@@ -178,6 +179,8 @@ def _builders(model: Any, n: int, cache: str, rti_base: Any) -> dict[str, Any]:
         "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max, rs.qp_form),
         "rti-c-lin1": lambda: CompiledRTIController(model, lin1, motor.u_max, motor.i_max,
                                                     rs.qp_form),
+        "rti-c-sparse": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max,
+                                                      "sparse"),
         "sqp-c": lambda: CompiledSQPController(model, ss, motor.u_max, motor.i_max),
     }
 
@@ -291,7 +294,7 @@ def scaling(args: argparse.Namespace, cache: str, rti_base: Any) -> list[dict[st
             if n >= 40 and mname not in args.long_horizon_models:
                 continue
             build = _builders(model, n, cache, rti_base)
-            for name in ("rti-c", "sqp-c"):
+            for name in ("rti-c", "rti-c-sparse", "sqp-c"):
                 t0 = time.perf_counter()
                 ctrl = Timed(build[name]())
                 built = time.perf_counter() - t0

@@ -17,7 +17,7 @@ if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
     from icndm_mpc.control.base import Action, Controller, load_settings
     from icndm_mpc.control.mpc import NMPC, NMPCSettings
     from icndm_mpc.control.pi import PIController, PISettings, design_pi
-    from icndm_mpc.control.rti import RTIController, RTISettings
+    from icndm_mpc.control.rti import RTIController, RTISettings, make_rti
     from icndm_mpc.data import (
         Dataset,
         Normalization,
@@ -53,7 +53,7 @@ _SOURCES: dict[str, str] = {
     **dict.fromkeys(("Action", "Controller", "load_settings"), "control.base"),
     **dict.fromkeys(("NMPC", "NMPCSettings"), "control.mpc"),
     **dict.fromkeys(("PIController", "PISettings", "design_pi"), "control.pi"),
-    **dict.fromkeys(("RTIController", "RTISettings"), "control.rti"),
+    **dict.fromkeys(("RTIController", "RTISettings", "make_rti"), "control.rti"),
     **dict.fromkeys(
         ("Dataset", "Normalization", "load_dataset", "save_dataset", "simulate_dataset", "split"),
         "data",
@@ -118,6 +118,7 @@ __all__ = [
     "load_model",
     "load_prediction_model",
     "load_settings",
+    "make_rti",
     "render_report",
     "save_dataset",
     "simulate_dataset",

@@ -6,7 +6,8 @@ speed with field weakening, a speed ramp, torque steps and a reference that the 
 makes unreachable, for the controllers
 
 - ``icndm-nmpc``: NMPC on the exported ICNDM (``models/pmsm_icndm``),
-- ``icndm-rti``: SQP/OSQP real-time iteration on the same model,
+- ``icndm-rti``: SQP/OSQP real-time iteration on the same model (the whole sample as compiled
+  C, ``controllers/rti.toml``'s ``backend``; ``icndm-rti-py`` is the Python reference),
 - ``nominal-nmpc``: NMPC on the constant-inductance physics model,
 - ``node-nmpc``: NMPC on the unconstrained Neural ODE (``models/pmsm_node``),
 - ``pi``: PI with decoupling and anti-windup, tuned with python-control,
@@ -58,8 +59,8 @@ from icndm_mpc.scenario import (  # noqa: E402
 
 #: The controllers this scenario can run (built by :func:`icndm_mpc.controllers.build_controller`
 #: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``); the default
-#: run is :data:`~icndm_mpc.controllers.MAIN_CONTROLLERS`; the compiled ``icndm-rti-c`` and
-#: ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
+#: run is :data:`~icndm_mpc.controllers.MAIN_CONTROLLERS`; the Python reference ``icndm-rti-py``,
+#: the converged ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
 CONTROLLERS = KNOWN_CONTROLLERS
 DEFAULT_DURATION = 0.1
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a

@@ -14,7 +14,7 @@ from icndm_mpc.ccontrol import CompiledRTIController
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.inject import can_inject, fail_next_solves
 from icndm_mpc.control.rti import BACKENDS, RTIController, RTISettings, make_rti
-from icndm_mpc.errors import ConfigError
+from icndm_mpc.errors import ConfigError, SolverError
 from icndm_mpc.sim import SimSettings, closed_loop
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
@@ -116,3 +116,29 @@ def test_failures_are_injected_into_the_compiled_sample(nominal_model, cache):
         a = ctrl.step(*args)
         assert (ok.status, a.status) == ("ok", "fallback"), backend
         assert ctrl.step(*args).status == "ok", backend
+
+
+def test_runtime_settings_share_one_library_and_code_settings_do_not(nominal_model, cache):
+    # settings passed at icndm_rti_init do not regenerate the code; the horizon does
+    from icndm_mpc.ccontrol.build import RUNTIME_SETTINGS, ControllerSpec, cache_key
+
+    s = RTISettings(codegen_dir=cache, horizon=5)
+    runtime = dataclasses.replace(s, plausibility_check=False, disturbance_gain=0.5,
+                                  osqp_max_iter=50, max_failures=2, backend="python")
+    key = [cache_key(ControllerSpec(nominal_model, v, U_MAX, I_MAX, "condensed"))
+           for v in (s, runtime, dataclasses.replace(s, horizon=6),
+                     dataclasses.replace(s, polygon_sides=8))]
+    assert key[0] == key[1] and len(set(key)) == 3
+    assert {"plausibility_check", "current_tightening", "osqp_eps_abs"} <= RUNTIME_SETTINGS
+    assert not {"horizon", "polygon_sides", "linearization_points"} & RUNTIME_SETTINGS
+    # and a library built for one runs the other's settings (they are passed at init)
+    a = CompiledRTIController(nominal_model, s, U_MAX, I_MAX)
+    b = CompiledRTIController(nominal_model, runtime, U_MAX, I_MAX)
+    assert a.library == b.library
+    args = (np.zeros(2), np.array([-20.0, 60.0]), np.array([W_NOM]))
+    for ctrl in (a, b):
+        fail_next_solves(ctrl, 2)
+        assert ctrl.step(*args).status == "fallback"
+    assert a.step(*args).status == "fallback"  # max_failures 5: a second failure is allowed
+    with pytest.raises(SolverError, match="at most 1 failed solves"):
+        b.step(*args)  # max_failures 2, passed at init to the same library

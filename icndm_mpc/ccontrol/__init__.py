@@ -5,7 +5,7 @@
 * :mod:`~icndm_mpc.ccontrol.build`: the C sources (the step template, CasADi's C of the QP
   data and the model, OSQP's generated solver) and their cached build;
 * :mod:`~icndm_mpc.ccontrol.controller`: :class:`CompiledRTIController`, the Python controller
-  (one ``ctypes`` call per sample; ``rti-c``);
+  (one ``ctypes`` call per sample; the RTI's default backend, ``MODEL-rti``);
 * :mod:`~icndm_mpc.ccontrol.sqp`: :class:`CompiledSQPController` (``sqp-c``), the same
   machinery iterated to a tolerance: a converged SQP whose fixed point is the NMPC's;
 * :mod:`~icndm_mpc.ccontrol.standalone`: a standalone C library with a closed-loop harness

@@ -38,8 +38,8 @@ from icndm_mpc.ccontrol.qp import QPForm, build_qp
 from icndm_mpc.errors import ConfigError
 from icndm_mpc.export.codegen import compile_library
 
-__all__ = ["SOURCES", "ControllerSpec", "write_sources", "build_library", "cache_key",
-           "c_settings", "plausibility_reach", "tightening"]
+__all__ = ["RUNTIME_SETTINGS", "SOURCES", "ControllerSpec", "write_sources", "build_library",
+           "cache_key", "c_settings", "plausibility_reach", "tightening"]
 
 #: The hand-written C of this package (``templates/``).
 SOURCES = ("icndm_rti.h", "icndm_rti.c")
@@ -48,6 +48,14 @@ SOURCES = ("icndm_rti.h", "icndm_rti.c")
 # contraction, so that the compiled sample computes what the Python RTI's pieces compute.
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 _PREFIX = "icr_"  # OSQP's generated names (icr_solver, icr_workspace.h)
+#: Settings that reach the C at ``icndm_rti_init`` (the settings struct) or only the Python
+#: side, not the generated code: not part of :func:`cache_key`.
+RUNTIME_SETTINGS = frozenset({
+    "delay_compensation", "disturbance_estimator", "disturbance_gain", "estimator_voltage",
+    "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
+    "osqp_eps_rel", "osqp_max_iter", "plausibility_check", "plausibility_factor",
+    "plausibility_margin", "sensor_range", "max_implausible", "current_tightening",
+    "codegen_dir", "backend", "linearization"})
 
 
 @dataclass(frozen=True)
@@ -91,14 +99,20 @@ def _template(name: str) -> str:
 def cache_key(spec: ControllerSpec) -> str:
     """Identity of the generated code: model, settings, limits, form, templates, versions.
 
+    Settings in :data:`RUNTIME_SETTINGS` are left out: the controller passes them to
+    ``icndm_rti_init`` (one library serves, e.g., the screened and the unscreened controller).
+    A cached library's compiled-in ``icndm_rti_defaults`` are then those of the settings it was
+    first built for; the Python controller always calls ``icndm_rti_init``.
+
     The sources of this module and of :mod:`~icndm_mpc.ccontrol.qp` are part of it: a change of
     the QP's construction must not load a library built before it.
     """
     s = spec.settings
     fj = spec.model.jacobians(s.ts, substeps=s.substeps)
     F = spec.model.discrete(s.ts, substeps=s.substeps)
+    code = sorted((k, v) for k, v in asdict(s).items() if k not in RUNTIME_SETTINGS)
     h = hashlib.sha256()
-    for part in (fj.serialize(), F.serialize(), repr(sorted(asdict(s).items())),
+    for part in (fj.serialize(), F.serialize(), repr(code),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
                  repr(spec.model_card()),  # the tube of the default settings
                  osqp.__version__, ca.__version__, _cpu_tag(), *(_template(n) for n in SOURCES),
