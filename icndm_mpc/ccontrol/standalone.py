@@ -76,7 +76,7 @@ def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
-                  form: str = DEFAULT_FORM, circle: str = "polygon") -> Path:
+                  form: str | None = None, circle: str = "polygon") -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -91,7 +91,7 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         :class:`~icndm_mpc.systems.pmsm.PMSMParams` of the harness's motor and of the limits
         (default: the default motor).
     form
-        QP form (:data:`~icndm_mpc.ccontrol.qp.QP_FORMS`).
+        QP form (:data:`~icndm_mpc.ccontrol.qp.QP_FORMS`; ``None``: the settings' ``qp_form``).
     circle
         ``"polygon"`` (the RTI) or ``"linearized"`` (the SQP of
         :mod:`~icndm_mpc.ccontrol.sqp`, with its settings).
@@ -107,6 +107,7 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     params = params if params is not None else PMSMParams()
     motor = PMSMNominal(params=params)
     out = Path(out)
+    form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
     spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle)
     _, funs = write_sources(spec, out)
     _generate(funs, "icndm_rti_model.c", out)
@@ -137,7 +138,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--controller", default="controllers/rti.toml",
                    help="RTI settings (TOML, RTISettings)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--form", choices=QP_FORMS, default=DEFAULT_FORM, help="QP form")
+    p.add_argument("--form", choices=QP_FORMS, default=None,
+                   help="QP form (default: the settings file's qp_form)")
     p.add_argument("--sqp", action="store_true",
                    help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
     p.set_defaults(func=run)
