@@ -8,12 +8,12 @@ NODE; then the budget study (the ICNDM and the NODE at 3x and 10x the steps). Ce
 the grid runner (:func:`icndm_mpc.bench.grid.run_grid`: cached in ``OUT/cells``, resumed, on a
 local pool or a Dask cluster) and reuse the paper grid's cells where a cell is identical (same
 key). Stages run in the order given (``--stages``, default the issue's priority: 1x all
-variants, then 3x, then 10x seed 0); ``--render`` writes the report from the cache without
+variants, then 3x, then 10x); ``--render`` writes the report from the cache without
 computing. Writes ``report.md``, ``results.json`` and ``budget.png`` to
 ``reports/paper_ablation/`` (or ``--out``); ``OUT/notes.md``, where present, is the report's
 closing interpretation.
 
-Usage: ``python scenarios/paper_ablation.py [--stages "1:0,1,2;3:0,1,2;10:0"] [--render]
+Usage: ``python scenarios/paper_ablation.py [--stages "1:0,1,2;3:0,1,2;10:0,1,2"] [--render]
 [--scheduler tcp://HOST:PORT] [--workers N] [--out DIR]``.
 """
 
@@ -34,7 +34,7 @@ from icndm_mpc.bench.paper import paper_config  # noqa: E402
 from icndm_mpc.bench.spec import cells_of  # noqa: E402
 from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
 
-DEFAULT_STAGES = "1:0,1,2;3:0,1,2;10:0"
+DEFAULT_STAGES = "1:0,1,2;3:0,1,2;10:0,1,2"
 PAPER_DIR = ROOT / "reports" / "paper_benchmarks"
 
 
