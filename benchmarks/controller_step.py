@@ -451,9 +451,8 @@ def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
                                _f(v["cpu_p99_us"], 2), _f(v["rmse_A"], 2), v["load"]]
                               for k, v in hs.items()]),
               "\n## Scaling with the horizon and the model\n", _scaling_table(out["scaling"]),
-              "\n``build s`` 0: the library came from the compiled-code cache (``--cache``). Cold "
-              "builds of the condensed QP, measured while warming the cache for the committed "
-              "run (load 2-5): 4-110 s at N <= 20, 90-380 s at N = 40 per controller.\n",
+              "\n``build s``: generating and compiling the library in this run (0: it came "
+              "from the compiled-code cache, ``--cache``).\n",
               "\nMedians over N (C timers for the parts; exponent: least squares of "
               "log median on log N):\n", _growth(out["scaling"]), "\n" + SCALING_NOTE]
     atomic_write_text(folder / "report.md", "\n".join(parts) + "\n")
@@ -473,7 +472,12 @@ with the factorised KKT matrix, whose Hessian block is dense in ``U`` (``(2N)^2 
 entries) and refactorised at every new ``P`` (each QP) and ``rho`` update: ``O(N^3)`` once
 ``N`` is large, with more ADMM iterations as ``N`` grows. sqp-c pays the whole per-QP cost
 once per QP (1 + SQP iterations per step; the tail: up to 5 QPs of up to 100 ADMM iterations
-at reference steps and torque reversals, which is why its p99 is several times its median)."""
+at reference steps and torque reversals, which is why its p99 is several times its median).
+``rti-c-sparse`` keeps the states as variables (the Python RTI's QP): no condensing, a sparse
+KKT matrix whose factorisation grows about linearly in ``N``, so it is the slower form at small
+``N`` and the faster one once the condensed assembly's cubic part dominates (compare the two
+rows at each ``N``); its generated C also compiles in seconds where the condensed form's takes
+minutes at N = 40."""
 
 
 if __name__ == "__main__":
