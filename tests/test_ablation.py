@@ -88,3 +88,32 @@ def test_cli_renders_from_an_empty_cache_and_rejects_bad_stages(tmp_path, root) 
     bad = subprocess.run([sys.executable, script, "--render", "--stages", "x:0",
                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert bad.returncode == 2 and "--stages" in bad.stderr
+
+
+@pytest.mark.slow
+def test_tiny_ablation_runs_end_to_end(tmp_path) -> None:
+    # the tiny version: one seed, a few steps, the full ICNDM, no encoder and the NODE
+    # through the grid runner into a report
+    import dataclasses
+    import math
+
+    from icndm_mpc.bench.ablation import run_ablation
+    from icndm_mpc.bench.spec import DataSpec
+
+    plan = []
+    for name, budget, cfg in ablation_plan(((1, (0,)),), variants=("full", "no-enc", "node")):
+        tiny = dataclasses.replace(
+            cfg, systems=("duffing",), data={"duffing": DataSpec(n_trajectories=4, n_steps=60)},
+            train={**cfg.train, "epochs": 1, "steps_per_epoch": 2, "window": 10,
+                   "val_horizon": 10, "val_windows": 2, "monitor_samples": 16,
+                   "n_contraction": 8},
+            horizons=(10,), noise_sigmas=(), noise_horizon=10)
+        plan.append((name, budget, tiny))
+    recs = run_ablation(tmp_path, plan, log=None)
+    assert sorted(r["variant"] for r in recs) == ["full", "no-enc", "node"]
+    assert all(r["status"] == "ok" and math.isfinite(r["mse_1step"]) for r in recs), recs
+    again = run_ablation(tmp_path, plan, log=None)  # resumed from the cache, not retrained
+    assert [r["mse_1step"] for r in again] == [r["mse_1step"] for r in recs]
+    path = write_ablation_report(recs, tmp_path, budgets=[1],
+                                 train_1x=paper_config(False).train, notes="")
+    assert "no-enc" in path.read_text()
