@@ -5,8 +5,9 @@ Three measurements, each printed with the load average before and after:
 1. **Closed loop** (``Action.compute_time_s``): the saturating truth plant at nominal speed with
    the one-step delay and 0.5 A sensor noise, tracking the current steps of
    ``benchmarks/controller_step.py``; rows ``rti`` (the Python RTI: QP data through ctypes,
-   OSQP through its Python binding), ``rti-c`` (the compiled step, sparse QP: the default) and
-   ``rti-c-condensed``. Rounds alternate the controllers so that load bursts spread over all.
+   OSQP through its Python binding), ``rti-c`` (the compiled step, sparse QP: the Python
+   RTI's iterates) and ``rti-c-condensed`` (the compiled default, ``qp_form = "condensed"``).
+   Rounds alternate the controllers so that load bursts spread over all.
 2. **Recorded QPs**: the measurements, references and speeds of one Python-RTI closed loop are
    replayed into both compiled forms (the same sequence for each); per step the C timers give
    the QP data (linearisation, assembly) and OSQP (update, factorisation, solve) apart.
