@@ -114,7 +114,6 @@ def cache_key(spec: ControllerSpec) -> str:
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(code),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
-                 repr(spec.model_card()),  # the tube of the default settings
                  osqp.__version__, ca.__version__, _cpu_tag(), *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
         h.update(part.encode())
