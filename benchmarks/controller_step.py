@@ -8,9 +8,10 @@ One run measures, on this machine and at its load (printed and saved with every 
    seconds: low speed, field weakening, speed ramp, torque reversals, the unreachable
    reference). Rows ``rti`` (the Python RTI, ``backend = "python"``), ``rti-c`` (the compiled
    RTI, :class:`~icndm_mpc.ccontrol.CompiledRTIController`: ``controllers/rti.toml`` as
-   shipped, the RTI's default backend), ``rti-c-lin1`` (the same with
-   ``linearization_points = 1``: one Jacobian per sample instead of N, what that setting buys
-   in time and costs in tracking), ``sqp-c`` (the compiled SQP iterated to
+   shipped, the RTI's default backend: the model linearised at 2 points of the horizon),
+   ``rti-c-all`` (the same with ``linearization_points = 0``: a Jacobian at every one of the N
+   steps) and ``rti-c-lin1`` (1 point), what that setting buys in time and costs in tracking,
+   ``sqp-c`` (the compiled SQP iterated to
    a tolerance, :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`), ``nmpc-ipopt`` (the
    reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
    clock, what a drive would see) and of the thread's CPU time per step (what the step costs
@@ -175,11 +176,14 @@ def _builders(model: Any, n: int, cache: str, rti_base: Any) -> dict[str, Any]:
     rs = dataclasses.replace(rti_base, horizon=n, codegen_dir=cache)
     ss = sqp_settings(rs)
     lin1 = dataclasses.replace(rs, linearization_points=1)
+    every = dataclasses.replace(rs, linearization_points=0)
     return {
         "rti": lambda: RTIController(model, rs, motor.u_max, motor.i_max),
         "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max, rs.qp_form),
         "rti-c-lin1": lambda: CompiledRTIController(model, lin1, motor.u_max, motor.i_max,
                                                     rs.qp_form),
+        "rti-c-all": lambda: CompiledRTIController(model, every, motor.u_max, motor.i_max,
+                                                   rs.qp_form),
         "rti-c-sparse": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max,
                                                       "sparse"),
         "sqp-c": lambda: CompiledSQPController(model, ss, motor.u_max, motor.i_max),
@@ -197,7 +201,8 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
     refs, speed, _ = _profile(args.duration)
     model = _load_model("icndm")
     build = _builders(model, 10, cache, rti_base)
-    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-lin1", "sqp-c")}
+    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-all", "rti-c-lin1",
+                                                    "sqp-c")}
     from icndm_mpc.control.pi import PIController, PISettings
 
     fast["pi"] = Timed(PIController(PMSMParams(), load_settings(
@@ -301,7 +306,8 @@ def scaling(args: argparse.Namespace, cache: str, rti_base: Any) -> list[dict[st
                 built = time.perf_counter() - t0
                 res, _ = _loop(ctrl, refs, speed)
                 row = _row(name, n, res, ctrl, time.perf_counter() - t0)
-                row.update(model=mname, build_s=built)
+                row.update(model=mname, build_s=built,
+                           points=ctrl.inner.settings.linearization_points or n)
                 rows.append(row)
                 print(f"  {mname:8s} N={n:<3d} {name:6s} median {row['median_us']:8.1f} "
                       f"p99 {row['p99_us']:8.1f} us (build {built:.0f} s)", flush=True)
@@ -388,7 +394,8 @@ def _growth(rows: list[dict]) -> str:
     base = {r["N"]: r.get("qp_data_median_us") for r in rows
             if r["model"] == "nominal" and r["controller"] == "rti-c"}
     for m in sorted({r["model"] for r in rows} - {"nominal"}):
-        per = [f"N={r['N']}: {(r['qp_data_median_us'] - base[r['N']]) / r['N']:.1f}"
+        per = [f"N={r['N']} ({r['points']} points): "
+               f"{(r['qp_data_median_us'] - base[r['N']]) / r['points']:.1f}"
                for r in sorted(rows, key=lambda r: r["N"]) if r["model"] == m
                and r["controller"] == "rti-c" and base.get(r["N"]) is not None]
         if per:
@@ -460,13 +467,14 @@ def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
 
 
 #: Why the step grows as it does (the measured table above is the evidence).
-SCALING_NOTE = """How it grows, and why. The QP data (``icr_qp``, C timer) has two parts: the ``N``
-linearisations of the model (one ``FJ`` each, linear in ``N`` with the model's cost per
-evaluation as the factor: the nominal model's Jacobian is a few dozen operations, a 2x32 MLP's
-a few thousand) and the condensed assembly, ``G = dX/dU`` and the dense Hessian
+SCALING_NOTE = """How it grows, and why. The QP data (``icr_qp``, C timer) has two parts: the ``K``
+linearisations of the model (one ``FJ`` each; ``K = linearization_points``, 2 in the shipped
+``rti.toml`` whatever ``N``, ``N`` for the SQP, which needs every step; the model's cost per
+evaluation is the factor: the nominal model's Jacobian is a few dozen operations, the ICNDM's
+about 7500) and the condensed assembly, ``G = dX/dU`` and the dense Hessian
 ``P_UU + G' P_XX G`` (``O(N^2)`` entries of ``O(N)`` terms: ``O(N^3)``). The nominal model's
 column is the assembly alone; the per-linearisation differences above are the neural models'
-own cost, about constant in ``N`` (the linear part), and the assembly's cubic part is what
+own cost, about constant in ``N``, and the assembly's cubic part is what
 makes N = 40 several times the doubling of N = 20. OSQP solves the same QP for every model at a
 given ``N`` (its column is nearly model-independent); its work per ADMM iteration is a solve
 with the factorised KKT matrix, whose Hessian block is dense in ``U`` (``(2N)^2 / 2``

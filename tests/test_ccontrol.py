@@ -225,6 +225,15 @@ def test_sqp_settings_and_form_are_checked(nominal, cache):
         SQPSettings(sqp_iterations=0)
     with pytest.raises(ConfigError, match="sqp_tol"):
         SQPSettings(sqp_tol=0.0)
+    # an SQP linearises at every step (its fixed point is the model's), whatever the RTI's
+    with pytest.raises(ConfigError, match="linearization_points: expected 0"):
+        SQPSettings(linearization_points=2)
+    from icndm_mpc.ccontrol.sqp import sqp_settings
+
+    rti_file = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    assert rti_file.linearization_points == 2
+    assert sqp_settings(rti_file).linearization_points == 0
+    assert SQPSettings(linearization_points=10).linearization_points == 10  # = horizon
     with pytest.raises(ConfigError, match="condensed"):
         CompiledSQPController(nominal, SQPSettings(codegen_dir=cache, horizon=5), U_MAX, I_MAX,
                               form="sparse")
@@ -305,6 +314,9 @@ def test_the_shipped_rti_file_runs_the_compiled_condensed_sample():
     assert (s.backend, s.qp_form) == ("c", "condensed")
     d = RTISettings()  # the dataclass defaults are the file's
     assert (d.backend, d.qp_form) == (s.backend, s.qp_form)
+    # but for the linearisation points: the file's 2 need a horizon of 2 or more, the
+    # dataclass's 0 (every step) fits any
+    assert (s.linearization_points, d.linearization_points) == (2, 0)
     assert BACKENDS == ("c", "python")
 
 
@@ -357,8 +369,10 @@ def test_default_compiled_closed_loop_equals_the_python_rti(cache):
     from icndm_mpc.controllers import MODEL_DIRS, shipped_model
 
     model = shipped_model(MODEL_DIRS["icndm"])
-    s = RTISettings(codegen_dir=cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11,
-                    osqp_max_iter=200_000)
+    s = dataclasses.replace(load_settings(RTISettings, ROOT / "controllers" / "rti.toml"),
+                            codegen_dir=cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11,
+                            osqp_max_iter=200_000)
+    assert s.linearization_points == 2  # the shipped file's, as the compiled default runs
     py = _run(make_rti(model, dataclasses.replace(s, backend="python"), U_MAX, I_MAX), 1000)
     c = _run(make_rti(model, s, U_MAX, I_MAX), 1000)
     assert np.abs(c - py).max() < 1e-6

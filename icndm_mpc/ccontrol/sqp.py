@@ -58,6 +58,10 @@ class SQPSettings(RTISettings):
     osqp_rho_interval
         OSQP's ``adaptive_rho_interval`` (ADMM iterations between step-size updates, each a
         refactorisation); the RTI's is 25.
+    linearization_points
+        ``0`` (or ``horizon``): the model is linearised at every step. Fewer points change the
+        problem whose fixed point the SQP finds (the model between points is the linearisation
+        of the last point), so they are refused.
     """
 
     sqp_iterations: int = 4
@@ -76,11 +80,15 @@ class SQPSettings(RTISettings):
         positive(self.sqp_tol, "sqp_tol")
         positive(self.sqp_step_limit, "sqp_step_limit", allow_zero=True)
         check_int(self.osqp_rho_interval, "osqp_rho_interval", 1)
+        if self.linearization_points not in (0, self.horizon):
+            raise ConfigError(
+                "linearization_points: expected 0 (every step) for an SQP, whose fixed point "
+                f"must be that of the model's own dynamics, got {self.linearization_points}")
 
 
 #: The keys whose SQP defaults differ in meaning or value from the RTI's (``rti.toml``).
 SQP_KEYS = ("sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs", "osqp_eps_rel",
-            "osqp_max_iter", "osqp_rho_interval")
+            "osqp_max_iter", "osqp_rho_interval", "linearization_points")
 
 
 def sqp_settings(rti: RTISettings, **overrides: Any) -> SQPSettings:
