@@ -10,7 +10,9 @@ Three measurements, each printed with the load average before and after:
    Rounds alternate the controllers so that load bursts spread over all.
 2. **Recorded QPs**: the measurements, references and speeds of one Python-RTI closed loop are
    replayed into both compiled forms (the same sequence for each); per step the C timers give
-   the QP data (linearisation, assembly) and OSQP (update, factorisation, solve) apart.
+   the QP data (linearisation, assembly) and OSQP (update, factorisation, solve) apart; the
+   OSQP times grouped by ADMM iterations, with a least-squares line (fixed part and cost per
+   iteration).
 3. **C harness**: the standalone library (``icndm_mpc.ccontrol.standalone``) built with
    ``build.sh`` and run for ``--harness-steps`` steps; its own last line is printed.
 
@@ -42,6 +44,10 @@ from icndm_mpc.systems.pmsm import PMSMNominal, PMSMTruth
 __all__ = ["main", "stats"]
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+#: ADMM-iteration groups of the recorded samples (``check_termination = 5``: multiples of 5).
+ITERATION_BINS = ((0, 5), (6, 10), (11, 20), (21, 35), (36, 10**6))
 
 
 def stats(times_s: Any) -> dict[str, float]:
@@ -141,6 +147,30 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             s = stats(p[part])
             out["recorded"][name][part] = s
             print(_row(f"{name} | {part}", s, f" {np.mean(p['iters']):.1f} |"))
+    # What OSQP's time is made of: the same recorded samples grouped by ADMM iterations (the
+    # fixed part, update and refactorisation, is the intercept; the slope, one iteration).
+    print("OSQP time by ADMM iterations (recorded QPs)\n"
+          "| form | iterations | samples | median OSQP us | p99 OSQP us |\n"
+          "| --- | --- | --- | --- | --- |")
+    out["osqp_by_iterations"] = {}
+    for name, p in parts.items():
+        it, t = np.asarray(p["iters"]), np.asarray(p["osqp"]) * 1e6
+        bins, fit = [], []
+        for lo, hi in ITERATION_BINS:
+            m = (it >= lo) & (it <= hi)
+            if m.any():
+                bins.append({"iterations": [lo, hi], "samples": int(m.sum()),
+                             "median_us": float(np.median(t[m])),
+                             "p99_us": float(np.percentile(t[m], 99))})
+                print(f"| {name} | {lo}-{hi} | {m.sum()} | {bins[-1]['median_us']:.1f} | "
+                      f"{bins[-1]['p99_us']:.1f} |")
+        slope, icept = np.polyfit(it, t, 1) if len(set(it.tolist())) > 1 else (np.nan, np.nan)
+        fit = {"us_per_iteration": float(slope), "fixed_us": float(icept)}
+        out["osqp_by_iterations"][name] = {"bins": bins, **fit,
+                                           "iterations_p99": float(np.percentile(it, 99))}
+        print(f"{name}: OSQP ~ {icept:.1f} us + {slope:.2f} us per ADMM iteration (least "
+              f"squares); iterations median {np.median(it):.0f}, p99 "
+              f"{np.percentile(it, 99):.0f}")
     print(_load() + "\n")
 
     # The standalone C harness.
