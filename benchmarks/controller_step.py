@@ -54,13 +54,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 from icndm_mpc.ccontrol import CompiledRTIController  # noqa: E402
-from icndm_mpc.ccontrol.build import FLAGS  # noqa: E402
 from icndm_mpc.ccontrol.sqp import (  # noqa: E402
     SQP_KEYS,
     CompiledSQPController,
     SQPSettings,
     sqp_settings,
 )
+from icndm_mpc.ccontrol.standalone import NATIVE_CFLAGS  # noqa: E402
 from icndm_mpc.control.base import ControllerWrapper, load_settings  # noqa: E402
 from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
 from icndm_mpc.io import atomic_write_text, markdown_table, write_json  # noqa: E402
@@ -71,10 +71,9 @@ __all__ = ["main", "stats"]
 
 TS = 1e-4
 MODELS = ("icndm", "node", "nominal")
-#: The C harness is built with the optimisation flags of the Python path's library
-#: (icndm_mpc.ccontrol.build.FLAGS, less the shared-library ones), so that the two time the
-#: same code; build.sh's own default is the portable ``-O2``.
-HARNESS_CFLAGS = " ".join(f for f in FLAGS if f not in ("-fPIC", "-shared"))
+#: The C harness is built with the optimisation flags of the Python path's library, so that the
+#: two time the same code; build.sh's own default is the portable ``-O2``.
+HARNESS_CFLAGS = NATIVE_CFLAGS
 
 
 def stats(times_s: Any) -> dict[str, float]:

@@ -14,7 +14,8 @@ Three measurements, each printed with the load average before and after:
    OSQP times grouped by ADMM iterations, with a least-squares line (fixed part and cost per
    iteration).
 3. **C harness**: the standalone library (``icndm_mpc.ccontrol.standalone``) built with
-   ``build.sh`` and run for ``--harness-steps`` steps; its own last line is printed.
+   ``build.sh`` (``CFLAGS`` = ``NATIVE_CFLAGS``, the Python path's optimisation) and run for
+   ``--harness-steps`` steps; its own last line is printed.
 
 Usage: ``python benchmarks/rti_c.py [--model models/pmsm_icndm] [--steps 3000] [--rounds 3]
 [--harness-steps 100000] [--json FILE]``. Timings depend on the machine and its load.
@@ -34,7 +35,12 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc.ccontrol import CompiledRTIController
-from icndm_mpc.ccontrol.standalone import REFERENCE_STEPS, motor_params, write_library
+from icndm_mpc.ccontrol.standalone import (
+    NATIVE_CFLAGS,
+    REFERENCE_STEPS,
+    motor_params,
+    write_library,
+)
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.rti import RTIController, RTISettings
 from icndm_mpc.export import to_casadi
@@ -176,7 +182,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # The standalone C harness.
     lib = write_library(model, settings, Path(cache) / "standalone", params=params)
     t0 = time.perf_counter()
-    subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True)
+    subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True,
+                   env={**os.environ, "CFLAGS": NATIVE_CFLAGS})  # as the Python path's
     build_s = time.perf_counter() - t0
     proc = subprocess.run([str(lib / "closed_loop"), str(args.harness_steps)], check=True,
                           capture_output=True, text=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -71,7 +72,7 @@ def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
         v = float(value)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{name}: expected a number, got {value!r}") from exc
-    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):  # math: ~10x np's cost
         want = "a finite number >= 0" if allow_zero else "a finite number > 0"
         raise ConfigError(f"{name}: expected {want}, got {value!r}")
     return v

@@ -28,17 +28,23 @@ from typing import Any
 
 import casadi as ca
 
-from icndm_mpc.ccontrol.build import ControllerSpec, write_sources
+from icndm_mpc.ccontrol.build import FLAGS, ControllerSpec, write_sources
 from icndm_mpc.ccontrol.controller import DEFAULT_FORM
 from icndm_mpc.ccontrol.qp import QP_FORMS
 from icndm_mpc.errors import ConfigError, ModelFileError
 
-__all__ = ["REFERENCE_STEPS", "write_library", "motor_params", "add_parser", "run"]
+__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
+           "run"]
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
 REFERENCE_STEPS = ((-50.0, 100.0), (-100.0, 200.0), (0.0, -150.0), (-150.0, 100.0),
                    (-30.0, 50.0))
+
+#: ``CFLAGS`` for build.sh that compile the harness as the Python path's library is compiled
+#: (:data:`icndm_mpc.ccontrol.build.FLAGS` less the shared-library ones), for this machine's CPU.
+#: build.sh's own default is the portable ``-O2``; the benchmarks time both paths with these.
+NATIVE_CFLAGS = " ".join(f for f in FLAGS if f not in ("-fPIC", "-shared"))
 
 BUILD_SH = """#!/bin/sh
 # Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
