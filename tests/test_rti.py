@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import ROOT
@@ -38,7 +40,10 @@ def rti(model, codegen_dir, **kw):
 
 
 def test_toml_file_loads_and_bad_values_are_rejected():
-    assert load_settings(RTISettings, ROOT / "controllers" / "rti.toml") == RTISettings()
+    shipped = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    # the file is the defaults but for its 2 linearisation points (the dataclass's 0, every
+    # step, fits any horizon; 2 points need a horizon of 2 or more)
+    assert shipped == dataclasses.replace(RTISettings(), linearization_points=2)
     for kw in ({"polygon_sides": 3}, {"sqp_iterations": -1}, {"linearization": "jax"},
                {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"},
                {"polygon_sides": 15}):
