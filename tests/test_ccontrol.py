@@ -379,6 +379,32 @@ def test_default_compiled_closed_loop_equals_the_python_rti(cache):
     assert np.abs(py[-100:] - np.array(STEPS[4])).max() < 5.0  # it tracks (not a vacuous run)
 
 
+
+@pytest.mark.slow
+def test_two_linearisation_points_track_as_every_step(cache):
+    # rti.toml's 2 points (steps 0 and N/2) against a Jacobian at every step, compiled, on the
+    # main scenario's profile (field weakening, torque reversals, the unreachable reference):
+    # the same tracking within 1 % (measured here: 51.05 vs 51.20 A)
+    from icndm_mpc.controllers import MODEL_DIRS, shipped_model
+    from icndm_mpc.scenario import reference_profile
+
+    model = shipped_model(MODEL_DIRS["icndm"])
+    refs, speed, _ = reference_profile(0.1, 1e-4, PMSMParams())
+    shipped = dataclasses.replace(load_settings(RTISettings, ROOT / "controllers" / "rti.toml"),
+                                  codegen_dir=cache)
+    sim = SimSettings(noise_std=0.0, seed=0, progress=False)
+    rmse = {}
+    for k in (shipped.linearization_points, 0):
+        ctrl = make_rti(model, dataclasses.replace(shipped, linearization_points=k), U_MAX,
+                        I_MAX)
+        res = closed_loop(PMSMTruth(), ctrl, refs, speed, sim)
+        e = res.i_true[1:] - res.i_ref
+        assert not np.any(res.status == "fallback")
+        rmse[k] = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    assert shipped.linearization_points == 2
+    assert abs(rmse[2] / rmse[0] - 1.0) < 0.01, rmse
+    assert rmse[0] < 60.0  # it tracks (the voltage-limited transients dominate the RMSE)
+
 def test_failures_are_injected_into_the_compiled_sample(nominal_model, cache):
     # the fault campaign arms failures through one function for both backends
     s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3)
