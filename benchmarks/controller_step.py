@@ -71,9 +71,6 @@ __all__ = ["main", "stats"]
 
 TS = 1e-4
 MODELS = ("icndm", "node", "nominal")
-#: The C harness is built with the optimisation flags of the Python path's library, so that the
-#: two time the same code; build.sh's own default is the portable ``-O2``.
-HARNESS_CFLAGS = NATIVE_CFLAGS
 
 
 def stats(times_s: Any) -> dict[str, float]:
@@ -275,7 +272,7 @@ def harness(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, An
                             circle=circle)
         t0 = time.perf_counter()
         subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True,
-                       env={**os.environ, "CFLAGS": HARNESS_CFLAGS})
+                       env={**os.environ, "CFLAGS": NATIVE_CFLAGS})
         build_s = time.perf_counter() - t0
         proc = subprocess.run([str(lib / "closed_loop"), str(args.harness_steps)], check=True,
                               capture_output=True, text=True)

@@ -60,6 +60,7 @@ from icndm_mpc.ccontrol.build import (
 )
 from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS
 from icndm_mpc.control.base import Action, Controller, SampleContext
+from icndm_mpc.control.inject import MESSAGE as INJECTED_MESSAGE
 from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
@@ -69,9 +70,9 @@ IMPLAUSIBLE = -8
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
-#: The message of a failure injected with :meth:`CompiledRTIController.fail_next` (the same as
-#: :func:`icndm_mpc.control.inject.fail_next_solves`).
-INJECTED = "injected failure (fail_next_solves)"
+#: The message of a failure injected with :meth:`CompiledRTIController.fail_next`: that of
+#: :func:`icndm_mpc.control.inject.fail_next_solves`.
+INJECTED = INJECTED_MESSAGE
 _ARGS = ("measurement", "reference", "exogenous")
 
 
@@ -154,8 +155,7 @@ class CompiledRTIController(Controller):
         Current limit (A), soft.
     form
         QP form, ``"condensed"`` (states eliminated) or ``"sparse"`` (the Python RTI's QP,
-        value for value: the same iterates); ``None``: ``settings.qp_form`` where the settings
-        have it, else :data:`DEFAULT_FORM`.
+        value for value: the same iterates); ``None``: ``settings.qp_form``.
     circle
         ``"polygon"`` (the RTI's inscribed polygon) or ``"linearized"`` (the circle
         linearised at the iterate, :data:`~icndm_mpc.ccontrol.qp.CIRCLES`).
@@ -180,7 +180,7 @@ class CompiledRTIController(Controller):
         if not isinstance(settings, RTISettings):
             raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
         if form is None:
-            form = getattr(settings, "qp_form", DEFAULT_FORM)
+            form = settings.qp_form
         if form not in QP_FORMS:
             raise ConfigError(f"form: expected one of {QP_FORMS}, got {form!r}")
         if circle not in CIRCLES:
@@ -206,13 +206,13 @@ class CompiledRTIController(Controller):
             if len(getattr(settings, name)) != n:
                 raise ConfigError(f"{name}: expected {n} entries, got "
                                   f"{len(getattr(settings, name))}")
-        card = getattr(model, "card", None) if card is None else card
-        self.tube, tight = tightening(card, settings, self.i_max)  # ConfigError: no certificate
+        spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
+        # ConfigError: current_tightening without a passing certificate
+        self.tube, tight = tightening(spec.model_card(), settings, self.i_max)
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
-        self.library = build_library(
-            ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card), cache)
+        self.library = build_library(spec, cache)
         self._lib = _load_private(self.library)
         lib = self._lib
         # measurement, reference, exogenous, u, applied; plan of solve_from
