@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out["osqp_by_iterations"] = {}
     for name, p in parts.items():
         it, t = np.asarray(p["iters"]), np.asarray(p["osqp"]) * 1e6
-        bins, fit = [], []
+        bins = []
         for lo, hi in ITERATION_BINS:
             m = (it >= lo) & (it <= hi)
             if m.any():
