@@ -8,11 +8,13 @@ One run measures, on this machine and at its load (printed and saved with every 
    seconds: low speed, field weakening, speed ramp, torque reversals, the unreachable
    reference). Rows ``rti`` (the Python RTI, ``backend = "python"``), ``rti-c`` (the compiled
    RTI, :class:`~icndm_mpc.ccontrol.CompiledRTIController`: ``controllers/rti.toml`` as
-   shipped, the RTI's default backend: the model linearised at 2 points of the horizon),
-   ``rti-c-all`` (the same with ``linearization_points = 0``: a Jacobian at every one of the N
-   steps) and ``rti-c-lin1`` (1 point), what that setting buys in time and costs in tracking,
-   ``sqp-c`` (the compiled SQP iterated to
-   a tolerance, :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`), ``nmpc-ipopt`` (the
+   shipped, the RTI's default backend: the condensed QP solved by DAQP, the model linearised
+   at 2 points of the horizon), ``rti-c-osqp`` (the same QP solved by OSQP's generated C),
+   ``rti-c-all`` (the file's with ``linearization_points = 0``: a Jacobian at every one of the
+   N steps) and ``rti-c-lin1`` (1 point), what that setting buys in time and costs in
+   tracking, ``sqp-c`` (the compiled SQP iterated to a tolerance,
+   :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`, DAQP) and ``sqp-c-osqp`` (OSQP),
+   ``nmpc-ipopt`` (the
    reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
    clock, what a drive would see) and of the thread's CPU time per step (what the step costs
    without the preemption that the machine's other jobs cause). Rounds alternate the fast
@@ -21,13 +23,15 @@ One run measures, on this machine and at its load (printed and saved with every 
    ``(x0, u_prev, w, ref, d)`` of every sample are replayed into ``sqp-c``'s open-loop solve
    (:meth:`~icndm_mpc.ccontrol.CompiledRTIController.solve_from`, warm-started from its previous
    solve as in closed loop); the first input (projected on the circle) is compared with the
-   voltage ipopt applied. Also for ``rti-c`` (one QP per sample: what the iterations buy).
-3. **C harness**: the standalone libraries of ``rti-c`` and ``sqp-c`` (``icndm-mpc codegen``)
-   built with ``build.sh`` and run for ``--harness-steps`` steps; their own last lines.
-4. **Scaling**: ``rti-c`` (condensed), ``rti-c-sparse`` and ``sqp-c`` for ``N`` in
-   ``--horizons`` and the ICNDM, the NODE (``models/pmsm_node``) and the nominal model
-   (``to_casadi(PMSMNominal())``), median and p99,
-   with the QP data and OSQP medians apart (C timers).
+   voltage ipopt applied. Also for ``sqp-c-osqp`` and ``rti-c`` (one QP per sample: what the
+   iterations buy).
+3. **C harness**: the standalone libraries of ``rti-c``, ``rti-c-osqp`` and ``sqp-c``
+   (``icndm-mpc codegen``) built with ``build.sh`` and run for ``--harness-steps`` steps;
+   their own last lines.
+4. **Scaling**: ``rti-c`` (condensed, DAQP), ``rti-c-osqp`` (condensed, OSQP),
+   ``rti-c-sparse`` (OSQP) and ``sqp-c`` for ``N`` in ``--horizons`` and the ICNDM, the NODE
+   (``models/pmsm_node``) and the nominal model (``to_casadi(PMSMNominal())``), median and
+   p99, with the QP data and QP solver medians apart (C timers).
 
 ``--no-nmpc`` skips the ipopt rows and the agreement (sqp-c stays). ``--out DIR`` writes
 ``report.md`` and ``results.json`` (with the load averages).
@@ -71,6 +75,8 @@ __all__ = ["main", "stats"]
 
 TS = 1e-4
 MODELS = ("icndm", "node", "nominal")
+#: The controllers whose open-loop solves part 2 compares with ipopt's.
+AGREEMENT = ("sqp-c", "sqp-c-osqp", "rti-c")
 
 
 def stats(times_s: Any) -> dict[str, float]:
@@ -99,7 +105,7 @@ class Timed(ControllerWrapper):
         super().__init__(ctrl)
         self.cpu: list[float] = []
         self.qp_data: list[float] = []
-        self.osqp: list[float] = []
+        self.solver: list[float] = []
         self.qps: list[int] = []
 
     def step(self, *args: Any, **kw: Any) -> Any:
@@ -109,7 +115,7 @@ class Timed(ControllerWrapper):
         info = getattr(self.inner, "_info", None)
         if info is not None:
             self.qp_data.append(info.t_qp_data)
-            self.osqp.append(info.t_qp)
+            self.solver.append(info.t_qp)
             self.qps.append(info.qps)
         return a
 
@@ -161,7 +167,7 @@ def _row(name: str, n: int | None, res: Any, timed: Timed | None, wall: float,
         row["cpu"] = stats(timed.cpu)
         if timed.qp_data:
             row["qp_data_median_us"] = float(np.median(timed.qp_data) * 1e6)
-            row["osqp_median_us"] = float(np.median(timed.osqp) * 1e6)
+            row["solver_median_us"] = float(np.median(timed.solver) * 1e6)
             row["qps_mean"] = float(np.mean(timed.qps))
             row["qps_max"] = int(np.max(timed.qps))
     return row
@@ -173,16 +179,23 @@ def _builders(model: Any, n: int, cache: str, rti_base: Any) -> dict[str, Any]:
     ss = sqp_settings(rs)
     lin1 = dataclasses.replace(rs, linearization_points=1)
     every = dataclasses.replace(rs, linearization_points=0)
+    # the file's QP solver (DAQP) against OSQP, the other compiled solver, on the same form;
+    # the sparse form is OSQP's alone
+    osqp_rs = dataclasses.replace(rs, qp_solver="osqp")
     return {
         "rti": lambda: RTIController(model, rs, motor.u_max, motor.i_max),
         "rti-c": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max, rs.qp_form),
+        "rti-c-osqp": lambda: CompiledRTIController(model, osqp_rs, motor.u_max, motor.i_max,
+                                                    rs.qp_form),
         "rti-c-lin1": lambda: CompiledRTIController(model, lin1, motor.u_max, motor.i_max,
                                                     rs.qp_form),
         "rti-c-all": lambda: CompiledRTIController(model, every, motor.u_max, motor.i_max,
                                                    rs.qp_form),
-        "rti-c-sparse": lambda: CompiledRTIController(model, rs, motor.u_max, motor.i_max,
+        "rti-c-sparse": lambda: CompiledRTIController(model, osqp_rs, motor.u_max, motor.i_max,
                                                       "sparse"),
         "sqp-c": lambda: CompiledSQPController(model, ss, motor.u_max, motor.i_max),
+        "sqp-c-osqp": lambda: CompiledSQPController(model, sqp_settings(osqp_rs), motor.u_max,
+                                                    motor.i_max),
     }
 
 
@@ -197,8 +210,8 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
     refs, speed, _ = _profile(args.duration)
     model = _load_model("icndm")
     build = _builders(model, 10, cache, rti_base)
-    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-all", "rti-c-lin1",
-                                                    "sqp-c")}
+    fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-osqp", "rti-c-all",
+                                                    "rti-c-lin1", "sqp-c", "sqp-c-osqp")}
     from icndm_mpc.control.pi import PIController, PISettings
 
     fast["pi"] = Timed(PIController(PMSMParams(), load_settings(
@@ -234,13 +247,13 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
 
 
 def agreement(part1: dict[str, Any]) -> dict[str, Any]:
-    """Part 2: sqp-c (and rti-c) open-loop solves from ipopt's recorded samples."""
+    """Part 2: sqp-c, sqp-c-osqp and rti-c open-loop solves from ipopt's recorded samples."""
     rec, refs, speed = part1["record"], part1["refs"], part1["speed"]
     u_max = PMSMTruth().u_max
     u_ip = rec["u"]
     u_prev = np.vstack([np.zeros((1, u_ip.shape[1])), u_ip[:-1]])
     out: dict[str, Any] = {"samples": len(u_ip), "u_max_V": u_max}
-    for name in ("sqp-c", "rti-c"):
+    for name in AGREEMENT:
         ctrl = part1["build"][name]()
         dv, conv = np.zeros(len(u_ip)), []
         for k in range(len(u_ip)):
@@ -267,7 +280,10 @@ def harness(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, An
     model, out = _load_model("icndm"), {}
     params = motor_params(ROOT / "models" / "pmsm_icndm")
     ss = sqp_settings(rti_base)
-    for name, settings, circle in (("rti-c", rti_base, "polygon"), ("sqp-c", ss, "linearized")):
+    osqp_rs = dataclasses.replace(rti_base, qp_solver="osqp")
+    for name, settings, circle in (("rti-c", rti_base, "polygon"),
+                                   ("rti-c-osqp", osqp_rs, "polygon"),
+                                   ("sqp-c", ss, "linearized")):
         lib = write_library(model, settings, Path(cache) / f"standalone_{name}", params=params,
                             circle=circle)
         t0 = time.perf_counter()
@@ -296,7 +312,7 @@ def scaling(args: argparse.Namespace, cache: str, rti_base: Any) -> list[dict[st
             if n >= 40 and mname not in args.long_horizon_models:
                 continue
             build = _builders(model, n, cache, rti_base)
-            for name in ("rti-c", "rti-c-sparse", "sqp-c"):
+            for name in ("rti-c", "rti-c-osqp", "rti-c-sparse", "sqp-c"):
                 t0 = time.perf_counter()
                 ctrl = Timed(build[name]())
                 built = time.perf_counter() - t0
@@ -363,10 +379,10 @@ def _controller_table(rows: list[dict]) -> str:
 
 def _scaling_table(rows: list[dict]) -> str:
     head = ["model", "N", "controller", "median us", "p99 us", "CPU p99 us", "QP data us",
-            "OSQP us", "QPs/step", "build s"]
+            "solver us", "QPs/step", "build s"]
     body = [[r["model"], r["N"], r["controller"], _f(r["median_us"]), _f(r["p99_us"]),
              _f(r["cpu"]["p99_us"]), _f(r.get("qp_data_median_us")),
-             _f(r.get("osqp_median_us")), _f(r.get("qps_mean"), 2), _f(r["build_s"], 0)]
+             _f(r.get("solver_median_us")), _f(r.get("qps_mean"), 2), _f(r["build_s"], 0)]
             for r in rows]
     return markdown_table(head, body)
 
@@ -376,13 +392,13 @@ def _growth(rows: list[dict]) -> str:
     lines = []
     for key in sorted({(r["model"], r["controller"]) for r in rows}):
         cells = sorted((r["N"], r["median_us"], r.get("qp_data_median_us"),
-                        r.get("osqp_median_us")) for r in rows
+                        r.get("solver_median_us")) for r in rows
                        if (r["model"], r["controller"]) == key)
         if len(cells) < 2:
             continue
         n, t = np.array([c[0] for c in cells], float), np.array([c[1] for c in cells])
         k = float(np.polyfit(np.log(n), np.log(t), 1)[0])
-        parts = ", ".join(f"N={c[0]}: {c[1]:.0f} us (QP data {_f(c[2], 0)}, OSQP "
+        parts = ", ".join(f"N={c[0]}: {c[1]:.0f} us (QP data {_f(c[2], 0)}, solver "
                           f"{_f(c[3], 0)})" for c in cells)
         lines.append(f"- {key[0]} {key[1]}: {parts}; median ~ N^{k:.2f}")
     # the nominal model's Jacobian is a few dozen operations: its QP data is the condensed
@@ -441,7 +457,7 @@ def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
     if ag:
         rows = [[k, _f(ag[k]["median_V"], 3), _f(ag[k]["p99_V"], 3), _f(ag[k]["max_V"], 3),
                  _f(ag[k]["max_pct_u_max"], 2), ag[k]["worst_sample"],
-                 _f(ag[k]["converged_share"], 3)] for k in ("sqp-c", "rti-c")]
+                 _f(ag[k]["converged_share"], 3)] for k in AGREEMENT]
         parts += ["\n## Agreement with ipopt (open-loop solves from ipopt's recorded samples, "
                   f"{ag['samples']} samples, u_max = {ag['u_max_V']:.1f} V)\n",
                   markdown_table(["controller", "median V", "p99 V", "max V", "max % u_max",
@@ -466,23 +482,27 @@ def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
 SCALING_NOTE = """How it grows, and why. The QP data (``icr_qp``, C timer) has two parts: the ``K``
 linearisations of the model (one ``FJ`` each; ``K = linearization_points``, 2 in the shipped
 ``rti.toml`` whatever ``N``, ``N`` for the SQP, which needs every step; the model's cost per
-evaluation is the factor: the nominal model's Jacobian is a few dozen operations, the ICNDM's
-about 7500) and the condensed assembly, ``G = dX/dU`` and the dense Hessian
-``P_UU + G' P_XX G`` (``O(N^2)`` entries of ``O(N)`` terms: ``O(N^3)``). The nominal model's
-column is the assembly alone; the per-linearisation differences above are the neural models'
-own cost, about constant in ``N``, and the assembly's cubic part is what
-makes N = 40 several times the doubling of N = 20. OSQP solves the same QP for every model at a
-given ``N`` (its column is nearly model-independent); its work per ADMM iteration is a solve
-with the factorised KKT matrix, whose Hessian block is dense in ``U`` (``(2N)^2 / 2``
-entries) and refactorised at every new ``P`` (each QP) and ``rho`` update: ``O(N^3)`` once
-``N`` is large, with more ADMM iterations as ``N`` grows. sqp-c pays the whole per-QP cost
-once per QP (1 + SQP iterations per step; the tail: up to 5 QPs of up to 100 ADMM iterations
-at reference steps and torque reversals, which is why its p99 is several times its median).
-``rti-c-sparse`` keeps the states as variables (the Python RTI's QP): no condensing, a sparse
-KKT matrix whose factorisation grows about linearly in ``N``, so it is the slower form at small
-``N`` and the faster one once the condensed assembly's cubic part dominates (compare the two
-rows at each ``N``); its generated C also compiles in seconds where the condensed form's takes
-minutes at N = 40."""
+evaluation is the factor: the nominal model's Jacobian is a few dozen operations, the ICNDM's about
+7500) and the condensed assembly, ``G = dX/dU`` and the dense Hessian ``P_UU + G' P_XX G``
+(``O(N^2)`` entries of ``O(N)`` terms: ``O(N^3)``). The nominal model's column is the assembly
+alone; the per-linearisation differences above are the neural models' own cost, about constant in
+``N``, and the assembly's cubic part is what makes N = 40 several times the doubling of N = 20. Both
+QP solvers see the same QP for every model at a given ``N`` (their columns are nearly
+model-independent). OSQP (``rti-c-osqp``, ``rti-c-sparse``, ``sqp-c-osqp``): per ADMM iteration a
+solve with the factorised KKT matrix, whose Hessian block is dense in ``U`` (``(2N)^2 / 2`` entries)
+and refactorised at every new ``P`` (each QP) and ``rho`` update: ``O(N^3)`` once ``N`` is large,
+with more ADMM iterations as ``N`` grows; its tail is the tail of the iteration count. DAQP
+(``rti-c``, ``sqp-c``): a dense Cholesky factor of the condensed Hessian (``3N`` variables,
+``O(N^3)``), the general constraint rows transformed by it (``O(N)`` rows of ``O(N^2)``), then
+active-set changes, each an ``O(N^2)`` update of the working set's factor; warm-started from the
+last sample's working set, most QPs need few changes (``benchmarks/rti_c.py`` prints their
+distribution), so its time is mostly the fixed part and its p99 stays near its median. sqp-c pays
+the whole per-QP cost once per QP (1 + SQP iterations per step: up to 5 QPs at reference steps and
+torque reversals, which is why its p99 is several times its median). ``rti-c-sparse`` keeps the
+states as variables (the Python RTI's QP): no condensing, a sparse KKT matrix whose factorisation
+grows about linearly in ``N``, so it is the slower form at small ``N`` and the faster one once the
+condensed assembly's cubic part dominates (compare the two rows at each ``N``); its generated C also
+compiles in seconds where the condensed form's takes minutes at N = 40."""
 
 
 if __name__ == "__main__":

@@ -5,14 +5,17 @@ Three measurements, each printed with the load average before and after:
 1. **Closed loop** (``Action.compute_time_s``): the saturating truth plant at nominal speed with
    the one-step delay and 0.5 A sensor noise, tracking the current steps of
    ``benchmarks/controller_step.py``; rows ``rti`` (the Python RTI: QP data through ctypes,
-   OSQP through its Python binding), ``rti-c`` (the compiled step, sparse QP: the Python
-   RTI's iterates) and ``rti-c-condensed`` (the compiled default, ``qp_form = "condensed"``).
-   Rounds alternate the controllers so that load bursts spread over all.
+   OSQP through its Python binding), ``rti-c`` (the compiled step, sparse QP, OSQP: the
+   Python RTI's iterates), ``rti-c-condensed`` (``qp_form = "condensed"``, OSQP) and
+   ``rti-c-daqp`` (condensed, ``qp_solver = "daqp"``: the compiled default of
+   ``controllers/rti.toml``). Rounds alternate the controllers so that load bursts spread
+   over all.
 2. **Recorded QPs**: the measurements, references and speeds of one Python-RTI closed loop are
-   replayed into both compiled forms (the same sequence for each); per step the C timers give
-   the QP data (linearisation, assembly) and OSQP (update, factorisation, solve) apart; the
-   OSQP times grouped by ADMM iterations, with a least-squares line (fixed part and cost per
-   iteration).
+   replayed into the three compiled variants (the same sequence for each); per step the C
+   timers give the QP data (linearisation, assembly) and the QP solver (OSQP: update,
+   factorisation, solve; DAQP: factorisation, transformation, solve) apart; the solver times
+   grouped by its iterations (ADMM, or DAQP's active-set changes), with a least-squares line
+   (fixed part and cost per iteration).
 3. **C harness**: the standalone library (``icndm_mpc.ccontrol.standalone``) built with
    ``build.sh`` (``CFLAGS`` = ``NATIVE_CFLAGS``, the Python path's optimisation) and run for
    ``--harness-steps`` steps; its own last line is printed.
@@ -52,8 +55,9 @@ __all__ = ["main", "stats"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
-#: ADMM-iteration groups of the recorded samples (``check_termination = 5``: multiples of 5).
-ITERATION_BINS = ((0, 5), (6, 10), (11, 20), (21, 35), (36, 10**6))
+#: Solver-iteration groups of the recorded samples (ADMM's are multiples of
+#: ``check_termination = 5``; DAQP's active-set changes are mostly a few).
+ITERATION_BINS = ((0, 2), (3, 5), (6, 10), (11, 20), (21, 35), (36, 10**6))
 
 
 def stats(times_s: Any) -> dict[str, float]:
@@ -96,11 +100,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cache = tempfile.mkdtemp(prefix="rti_c_bench_")
     base = load_settings(RTISettings, args.controller)
     settings = RTISettings(**{**base.__dict__, "codegen_dir": cache})
+    osqp_s = RTISettings(**{**settings.__dict__, "qp_solver": "osqp"})
+    daqp_s = RTISettings(**{**settings.__dict__, "qp_solver": "daqp", "qp_form": "condensed"})
     ctrls = {
         "rti": RTIController(model, settings, motor.u_max, motor.i_max),
-        "rti-c": CompiledRTIController(model, settings, motor.u_max, motor.i_max, "sparse"),
-        "rti-c-condensed": CompiledRTIController(model, settings, motor.u_max, motor.i_max,
+        "rti-c": CompiledRTIController(model, osqp_s, motor.u_max, motor.i_max, "sparse"),
+        "rti-c-condensed": CompiledRTIController(model, osqp_s, motor.u_max, motor.i_max,
                                                  "condensed"),
+        "rti-c-daqp": CompiledRTIController(model, daqp_s, motor.u_max, motor.i_max),
     }
     refs, speed = _profile(args.steps, params.omega_e_nom)
     sim = SimSettings(noise_std=0.5, seed=0, progress=False)
@@ -128,39 +135,40 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out["speedup_median"] = ratio
     print(f"rti / rti-c at the median: {ratio:.2f}x; {_load()}\n")
 
-    # Recorded QPs: one measured sequence replayed into both compiled forms.
+    # Recorded QPs: one measured sequence replayed into each compiled variant.
     y, r, w = record.i_meas[:-1], record.i_ref, record.omega_e
     parts: dict[str, dict[str, list[float]]] = {}
     for _ in range(args.rounds):
-        for name in ("rti-c", "rti-c-condensed"):
+        for name in ("rti-c", "rti-c-condensed", "rti-c-daqp"):
             ctrl = ctrls[name]
             ctrl.reset()
-            p = parts.setdefault(name, {"qp_data": [], "osqp": [], "qp": [], "iters": []})
+            p = parts.setdefault(name, {"qp_data": [], "solver": [], "qp": [], "iters": []})
             info = ctrl._info
             for k in range(len(r)):
                 a = ctrl.step(y[k], r[k], np.array([w[k]]))
                 p["qp_data"].append(info.t_qp_data)
-                p["osqp"].append(info.t_qp)
+                p["solver"].append(info.t_qp)
                 p["qp"].append(info.t_qp_data + info.t_qp)
                 p["iters"].append(a.iterations)
     print(f"recorded QPs ({len(r)} samples of the rti closed loop x {args.rounds}); {_load()}")
-    print("| form | part | median us | p90 us | p99 us | max us | mean iterations |\n"
+    print("| variant | part | median us | p90 us | p99 us | max us | mean iterations |\n"
           "| --- | --- | --- | --- | --- | --- | --- |")
     out["recorded"] = {}
     for name, p in parts.items():
         out["recorded"][name] = {}
-        for part in ("qp_data", "osqp", "qp"):
+        for part in ("qp_data", "solver", "qp"):
             s = stats(p[part])
             out["recorded"][name][part] = s
             print(_row(f"{name} | {part}", s, f" {np.mean(p['iters']):.1f} |"))
-    # What OSQP's time is made of: the same recorded samples grouped by ADMM iterations (the
-    # fixed part, update and refactorisation, is the intercept; the slope, one iteration).
-    print("OSQP time by ADMM iterations (recorded QPs)\n"
-          "| form | iterations | samples | median OSQP us | p99 OSQP us |\n"
+    # What the solver's time is made of: the same recorded samples grouped by its iterations
+    # (the fixed part, update and (re)factorisation, is the intercept; the slope, one
+    # iteration: ADMM's, or one active-set change of DAQP's)
+    print("QP solver time by its iterations (recorded QPs)\n"
+          "| variant | iterations | samples | median solver us | p99 solver us |\n"
           "| --- | --- | --- | --- | --- |")
-    out["osqp_by_iterations"] = {}
+    out["solver_by_iterations"] = {}
     for name, p in parts.items():
-        it, t = np.asarray(p["iters"]), np.asarray(p["osqp"]) * 1e6
+        it, t = np.asarray(p["iters"]), np.asarray(p["solver"]) * 1e6
         bins = []
         for lo, hi in ITERATION_BINS:
             m = (it >= lo) & (it <= hi)
@@ -172,14 +180,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                       f"{bins[-1]['p99_us']:.1f} |")
         slope, icept = np.polyfit(it, t, 1) if len(set(it.tolist())) > 1 else (np.nan, np.nan)
         fit = {"us_per_iteration": float(slope), "fixed_us": float(icept)}
-        out["osqp_by_iterations"][name] = {"bins": bins, **fit,
+        out["solver_by_iterations"][name] = {"bins": bins, **fit,
                                            "iterations_p99": float(np.percentile(it, 99))}
-        print(f"{name}: OSQP ~ {icept:.1f} us + {slope:.2f} us per ADMM iteration (least "
+        print(f"{name}: solver ~ {icept:.1f} us + {slope:.2f} us per iteration (least "
               f"squares); iterations median {np.median(it):.0f}, p99 "
               f"{np.percentile(it, 99):.0f}")
     print(_load() + "\n")
 
-    # The standalone C harness.
+    # The standalone C harness (the file's settings).
     lib = write_library(model, settings, Path(cache) / "standalone", params=params)
     t0 = time.perf_counter()
     subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True,

@@ -124,9 +124,11 @@ class StressCase:
 
 _STEPS = ((1500.0, (0.0, 100.0)), (1500.0, (-40.0, 250.0)), (1500.0, (-40.0, -120.0)),
           (3000.0, (-80.0, 120.0)))
-# The RTI at N = 40 in the sparse form: the condensed QP's O(N^3) assembly is the slower form
-# there (reports/controller_step, scaling) and its generated C compiles for minutes.
-_N40 = {"nmpc.toml": {"horizon": 40}, "rti.toml": {"horizon": 40, "qp_form": "sparse"}}
+# The RTI at N = 40 in the sparse form (OSQP's; DAQP is for the condensed one): the condensed
+# QP's O(N^3) assembly is the slower form there (reports/controller_step, scaling) and its
+# generated C compiles for minutes.
+_N40 = {"nmpc.toml": {"horizon": 40},
+        "rti.toml": {"horizon": 40, "qp_form": "sparse", "qp_solver": "osqp"}}
 _UNSCREENED = {"nmpc.toml": {"plausibility_check": False},
                "rti.toml": {"plausibility_check": False}}
 #: The cases by name.

@@ -135,6 +135,52 @@ def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
     assert a_c.status == "fallback"
 
 
+def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
+    # the condensed QP's s >= 0 rows (one entry, on a variable H does not couple) become
+    # DAQP's simple bounds, their variables first; every other row stays a general row
+    from icndm_mpc.ccontrol.build import daqp_layout
+    from icndm_mpc.ccontrol.qp import build_qp
+
+    s = RTISettings(horizon=5)
+    qp = build_qp(nominal, s, U_MAX, I_MAX, "condensed")
+    perm, rows, ms = daqp_layout(qp)
+    n_u = qp.n_u
+    assert ms == s.horizon == qp.n_z - n_u  # one slack per stage
+    assert sorted(perm.tolist()) == list(range(qp.n_z))
+    assert set(perm[:ms].tolist()) == set(range(n_u, qp.n_z))  # the slacks lead
+    assert sorted(rows.tolist()) == list(range(qp.n_con))  # each row once
+    A = qp.A.tocsr()
+    for r in np.flatnonzero(rows < ms):
+        assert A.indices[A.indptr[r] : A.indptr[r + 1]].tolist() == [perm[rows[r]]]
+    with pytest.raises(ConfigError, match="condensed"):
+        daqp_layout(build_qp(nominal, s, U_MAX, I_MAX, "sparse"))
+    with pytest.raises(ConfigError, match="form: qp_solver = 'daqp' expects 'condensed', got "
+                                          "'sparse'"):
+        CompiledRTIController(nominal, dataclasses.replace(s, qp_solver="daqp"), U_MAX, I_MAX,
+                              form="sparse")
+
+
+def test_daqp_falls_back_and_names_its_exit_flag(nominal, cache):
+    # an overflowing measurement: DAQP reports the QP infeasible, the step falls back (flagged)
+    # to the shifted plan as OSQP's does, the message names DAQP's exit flag; a reset recovers
+    s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3, plausibility_check=False,
+                    qp_solver="daqp")
+    c = CompiledRTIController(nominal, s, U_MAX, I_MAX)
+    ref, w = np.array([-20.0, 50.0]), np.array([W_NOM])
+    assert c.step(np.zeros(2), ref, w).status == "ok"
+    for _ in range(2):
+        a = c.step(np.array([1e200, 0.0]), ref, w)
+        assert a.status == "fallback" and np.all(np.isfinite(a.u))
+        assert a.info["message"] == "daqp exit flag -1 (infeasible)"
+    c.reset()  # (the unscreened estimator took the overflow in: a reset clears it)
+    assert c.step(np.zeros(2), ref, w).status == "ok"
+    c.fail_next(3)
+    for _ in range(2):
+        assert c.step(np.zeros(2), ref, w).status == "fallback"
+    with pytest.raises(SolverError, match="got 3"):
+        c.step(np.zeros(2), ref, w)
+
+
 def test_instances_are_independent(nominal, cache):
     s = RTISettings(codegen_dir=cache, horizon=5)
     a, b = (CompiledRTIController(nominal, s, U_MAX, I_MAX) for _ in range(2))
@@ -146,11 +192,21 @@ def test_instances_are_independent(nominal, cache):
     np.testing.assert_array_equal(a.step(y, ref, w).u, first_b)
 
 
-def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path):
-    out = write_library(icndm, RTISettings(), tmp_path / "lib",
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, solver):
+    # the dataclass's settings (OSQP) and the shipped file's (DAQP: its static library and
+    # headers travel in the folder, build.sh links them)
+    s = RTISettings() if solver == "osqp" else load_settings(RTISettings,
+                                                              ROOT / "controllers" / "rti.toml")
+    assert s.qp_solver == solver
+    out = write_library(icndm, s, tmp_path / "lib",
                         params=motor_params(ROOT / "models" / "pmsm_icndm"))
     names = {p.name for p in out.iterdir()}
     assert {"icndm_rti.h", "main.c", "build.sh", "icndm_rti_model.c", "osqp"} <= names
+    assert ("daqp" in names) == (solver == "daqp")
+    if solver == "daqp":  # MIT: its notice travels with the copy
+        assert "MIT License" in (out / "daqp" / "LICENSE").read_text()
+    assert ("daqp/" in (out / "build.sh").read_text()) == (solver == "daqp")
     assert len([n for n in names if n.endswith(".h")]) == 1  # one header
     subprocess.run(["sh", str(out / "build.sh")], check=True, capture_output=True, timeout=300)
     proc = subprocess.run([str(out / "closed_loop"), "3000"], check=True, capture_output=True,
@@ -195,7 +251,10 @@ def _replay(ctrl, rec, refs, speed):
     return np.array(dv)
 
 
-def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache):
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache, solver):
+    # with either QP solver: the SQP's Hessian takes the circle's curvature from the QP's
+    # multipliers, so wrong multipliers (sign or scale) lose this agreement
     from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings
 
     # nominal speed: a field-weakening point, then a torque reversal into the voltage limit
@@ -203,17 +262,21 @@ def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache):
     speed = np.full(len(refs), W_NOM)
     rec = _ipopt_record(nominal, refs, speed)
     # the defaults (at most 5 QPs of 100 ADMM iterations: the real-time budget) ...
-    sqp = CompiledSQPController(nominal, SQPSettings(codegen_dir=cache), U_MAX, I_MAX)
-    rti = CompiledRTIController(nominal, RTISettings(codegen_dir=cache), U_MAX, I_MAX)
+    sqp = CompiledSQPController(nominal, SQPSettings(codegen_dir=cache, qp_solver=solver),
+                                U_MAX, I_MAX)
+    rti = CompiledRTIController(nominal, RTISettings(codegen_dir=cache, qp_solver=solver),
+                                U_MAX, I_MAX)
     dv_sqp, dv_rti = _replay(sqp, rec, refs, speed), _replay(rti, rec, refs, speed)
     assert np.abs(rec[2][-1]).max() > 10.0  # a real solve, not zeros
-    assert np.percentile(dv_sqp, 99) < 0.005 * U_MAX  # measured 0.73 V
-    assert dv_sqp.max() < 0.03 * U_MAX  # the reversal's first sample: measured 4.1 V
+    # measured 0.73 V (OSQP), 0.56 (DAQP; with its multipliers wrongly scaled this failed)
+    assert np.percentile(dv_sqp, 99) < 0.005 * U_MAX
+    assert dv_sqp.max() < 0.03 * U_MAX  # the reversal's first sample: 4.1 V (OSQP), 0.95
     assert dv_rti.max() > 3 * dv_sqp.max()  # what the iterations buy (polygon, one QP)
     # ... and given more iterations the same machinery converges onto ipopt's solution
-    more = SQPSettings(codegen_dir=cache, sqp_iterations=8, osqp_max_iter=400)
+    more = SQPSettings(codegen_dir=cache, sqp_iterations=8, osqp_max_iter=400,
+                       qp_solver=solver)
     dv_more = _replay(CompiledSQPController(nominal, more, U_MAX, I_MAX), rec, refs, speed)
-    assert dv_more.max() < 0.005 * U_MAX  # measured 0.57 V
+    assert dv_more.max() < 0.005 * U_MAX  # measured 0.57 V (OSQP), 0.24 (DAQP)
     a = sqp.step(np.zeros(2), refs[0], speed[:1])
     assert a.info["qps"] >= 2 and isinstance(a.info["converged"], bool)
 
@@ -315,8 +378,13 @@ def test_the_shipped_rti_file_runs_the_compiled_condensed_sample():
     d = RTISettings()  # the dataclass defaults are the file's
     assert (d.backend, d.qp_form) == (s.backend, s.qp_form)
     # but for the linearisation points: the file's 2 need a horizon of 2 or more, the
-    # dataclass's 0 (every step) fits any
+    # dataclass's 0 (every step) fits any; and the QP solver: the file's DAQP needs the
+    # condensed form, the dataclass's OSQP fits either
     assert (s.linearization_points, d.linearization_points) == (2, 0)
+    assert (s.qp_solver, d.qp_solver) == ("daqp", "osqp")
+    from icndm_mpc.ccontrol.sqp import SQPSettings
+
+    assert load_settings(SQPSettings, ROOT / "controllers" / "sqp.toml").qp_solver == "daqp"
     assert BACKENDS == ("c", "python")
 
 
@@ -328,6 +396,12 @@ def test_unknown_backend_or_form_is_named():
         RTISettings(qp_form="dense")
     with pytest.raises(ConfigError, match="settings: expected RTISettings"):
         make_rti(None, object(), U_MAX, I_MAX)
+    with pytest.raises(ConfigError, match=r"qp_solver: expected one of \('osqp', 'daqp'\), "
+                                          r"got 'qpoases'"):
+        RTISettings(qp_solver="qpoases")
+    with pytest.raises(ConfigError, match="qp_solver = 'daqp': expected qp_form = 'condensed', "
+                                          "got 'sparse'"):
+        RTISettings(qp_solver="daqp", qp_form="sparse")
 
 
 def test_make_rti_builds_the_backend_of_the_settings(nominal_model, cache):
@@ -361,17 +435,19 @@ def test_registry_rti_is_compiled_and_rti_py_the_reference(cache, tmp_path):
 
 
 @pytest.mark.slow
-def test_default_compiled_closed_loop_equals_the_python_rti(cache):
-    # The parity check on the default form: shipped ICNDM, saturating plant, delay,
-    # noise, 1000 steps, the same (tight) QP tolerances for both. The condensed QP is the
-    # sparse one with the states eliminated, so ADMM's answers agree to its tolerance:
-    # measured 3.5e-6 A at 1e-10, 2.5e-7 A at 1e-11, 2.6e-8 A at 1e-12.
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_default_compiled_closed_loop_equals_the_python_rti(cache, solver):
+    # The parity check on the default form, with either QP solver: shipped ICNDM,
+    # saturating plant, delay, noise, 1000 steps, the Python RTI's OSQP at tight tolerances.
+    # The condensed QP is the sparse one with the states eliminated, so ADMM's answers agree
+    # to its tolerance: measured 3.5e-6 A at 1e-10, 2.5e-7 A at 1e-11, 2.6e-8 A at 1e-12.
+    # DAQP's active set solves the QP to its own (default) tolerances: measured 4.4e-7 A.
     from icndm_mpc.controllers import MODEL_DIRS, shipped_model
 
     model = shipped_model(MODEL_DIRS["icndm"])
     s = dataclasses.replace(load_settings(RTISettings, ROOT / "controllers" / "rti.toml"),
                             codegen_dir=cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11,
-                            osqp_max_iter=200_000)
+                            osqp_max_iter=200_000, qp_solver=solver)
     assert s.linearization_points == 2  # the shipped file's, as the compiled default runs
     py = _run(make_rti(model, dataclasses.replace(s, backend="python"), U_MAX, I_MAX), 1000)
     c = _run(make_rti(model, s, U_MAX, I_MAX), 1000)
@@ -431,7 +507,8 @@ def test_runtime_settings_share_one_library_and_code_settings_do_not(nominal_mod
                      dataclasses.replace(s, polygon_sides=8))]
     assert key[0] == key[1] and len(set(key)) == 3
     assert {"plausibility_check", "current_tightening", "osqp_eps_abs"} <= RUNTIME_SETTINGS
-    assert not {"horizon", "polygon_sides", "linearization_points"} & RUNTIME_SETTINGS
+    assert not {"horizon", "polygon_sides", "linearization_points", "qp_solver"} & \
+        RUNTIME_SETTINGS
     # and a library built for one runs the other's settings (they are passed at init)
     a = CompiledRTIController(nominal_model, s, U_MAX, I_MAX)
     b = CompiledRTIController(nominal_model, runtime, U_MAX, I_MAX)

@@ -42,11 +42,14 @@ def rti(model, codegen_dir, **kw):
 def test_toml_file_loads_and_bad_values_are_rejected():
     shipped = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
     # the file is the defaults but for its 2 linearisation points (the dataclass's 0, every
-    # step, fits any horizon; 2 points need a horizon of 2 or more)
-    assert shipped == dataclasses.replace(RTISettings(), linearization_points=2)
+    # step, fits any horizon; 2 points need a horizon of 2 or more) and its QP solver (the
+    # file's DAQP needs the condensed form, the dataclass's OSQP fits either)
+    assert shipped == dataclasses.replace(RTISettings(), linearization_points=2,
+                                          qp_solver="daqp")
     for kw in ({"polygon_sides": 3}, {"sqp_iterations": -1}, {"linearization": "jax"},
                {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"},
-               {"polygon_sides": 15}):
+               {"polygon_sides": 15}, {"qp_solver": "gurobi"},
+               {"qp_solver": "daqp", "qp_form": "sparse"}):
         with pytest.raises(ConfigError):
             RTISettings(**kw)
 

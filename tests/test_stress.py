@@ -109,9 +109,10 @@ def test_planned_runs() -> None:
     scarce = {r[0]: r[3] for r in planned(CASES["scarce-data"])}
     assert "pi" not in scarce and scarce["node-nmpc"] and not scarce["node-nmpc-noest"]
     (_, _, overrides, _), *_ = planned(CASES["long-horizon"])
-    # the RTI at N = 40 in the sparse form (faster there, and its C compiles in seconds)
+    # the RTI at N = 40 in the sparse form (faster there, and its C compiles in seconds),
+    # with OSQP (the file's DAQP solves the condensed form only)
     assert overrides == {"nmpc.toml": {"horizon": 40},
-                         "rti.toml": {"horizon": 40, "qp_form": "sparse"}}
+                         "rti.toml": {"horizon": 40, "qp_form": "sparse", "qp_solver": "osqp"}}
 
 
 def test_compare_order_of_criteria() -> None:

@@ -3,7 +3,8 @@
 * :mod:`~icndm_mpc.ccontrol.qp`: the RTI's QP per sample as one CasADi Function, sparse (as
   the Python RTI) or condensed (states eliminated);
 * :mod:`~icndm_mpc.ccontrol.build`: the C sources (the step template, CasADi's C of the QP
-  data and the model, OSQP's generated solver) and their cached build;
+  data and the model, the QP solver: OSQP's generated C, or DAQP's static library from the
+  casadi package for the condensed form, ``qp_solver``) and their cached build;
 * :mod:`~icndm_mpc.ccontrol.controller`: :class:`CompiledRTIController`, the Python controller
   (one ``ctypes`` call per sample; the RTI's default backend, ``MODEL-rti``);
 * :mod:`~icndm_mpc.ccontrol.sqp`: :class:`CompiledSQPController` (``sqp-c``), the same
@@ -13,8 +14,8 @@
 """
 
 from icndm_mpc.ccontrol.controller import DEFAULT_FORM, CompiledRTIController
-from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS
+from icndm_mpc.ccontrol.qp import CIRCLES, QP_FORMS, QP_SOLVERS
 from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings, sqp_settings
 
 __all__ = ["CIRCLES", "CompiledRTIController", "CompiledSQPController", "DEFAULT_FORM",
-           "QP_FORMS", "SQPSettings", "sqp_settings"]
+           "QP_FORMS", "QP_SOLVERS", "SQPSettings", "sqp_settings"]

@@ -74,6 +74,9 @@ DEFAULT_FORM = "condensed"
 #: :func:`icndm_mpc.control.inject.fail_next_solves`.
 INJECTED = INJECTED_MESSAGE
 _ARGS = ("measurement", "reference", "exogenous")
+#: DAQP's failure exit flags (its ``constants.h``).
+DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+                   -5: "nonconvex", -6: "overdetermined initial working set"}
 
 
 #: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
@@ -193,6 +196,7 @@ class CompiledRTIController(Controller):
                     f"model: expected a PredictionModel with {attr!r}, got {type(model).__name__}"
                 )
         self.model, self.settings, self.form = model, settings, form
+        self.qp_solver = settings.qp_solver
         self.u_max = positive(u_max, "u_max")
         self.i_max = positive(i_max, "i_max")
         self.nx, self.ne = int(model.n_states), int(model.n_exogenous)
@@ -320,7 +324,7 @@ class CompiledRTIController(Controller):
         else:
             qs = info.qp_status
             out["qp_status"] = qs
-            out["message"] = "ok" if msg == 0 else f"osqp status {qs}"
+            out["message"] = "ok" if msg == 0 else self._status(qs)
             if rc == 0:
                 out["x_pred"] = self._xp.copy()
             out["qps"] = info.qps
@@ -350,6 +354,14 @@ class CompiledRTIController(Controller):
                                             ctypes.addressof(self._info))
         return self._plan.copy() if rc == 0 else None
 
+    def _status(self, qp_status: int) -> str:
+        """The message of a failed QP: the solver and its status (OSQP's, as the Python RTI
+        words it; DAQP's exit flag and its name)."""
+        if self.qp_solver == "daqp":
+            name = DAQP_EXIT_FLAGS.get(qp_status, "unknown")
+            return f"daqp exit flag {qp_status} ({name})"
+        return f"osqp status {qp_status}"
+
     def _raise(self, rc: int, args: tuple[Any, ...]) -> None:
         if -3 <= rc <= -1:
             i = -rc - 1
@@ -357,7 +369,7 @@ class CompiledRTIController(Controller):
             raise ShapeError(f"{_ARGS[i]}: expected finite values")  # not reached
         if rc == -4:
             info = self._info
-            last = INJECTED if info.message == 2 else f"osqp status {info.qp_status}"
+            last = INJECTED if info.message == 2 else self._status(info.qp_status)
             raise SolverError(
                 f"{self.name}: expected at most {self.settings.max_failures - 1} failed solves "
                 f"in a row, got {info.failures} (last: {last})"

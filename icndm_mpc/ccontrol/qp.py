@@ -45,10 +45,14 @@ from icndm_mpc.control.ocp import TrackingOCP
 from icndm_mpc.control.rti_qp import ruiz
 from icndm_mpc.errors import ConfigError
 
-__all__ = ["CIRCLES", "QP_FORMS", "QPForm", "build_qp", "linearization"]
+__all__ = ["CIRCLES", "QP_FORMS", "QP_SOLVERS", "QPForm", "build_qp", "linearization"]
 
 #: QP forms of the compiled RTI.
 QP_FORMS = ("sparse", "condensed")
+#: QP solvers of the compiled RTI: OSQP's generated code (ADMM) or DAQP (a dual active-set
+#: method for small dense QPs; the static library and headers the casadi package ships),
+#: condensed form only.
+QP_SOLVERS = ("osqp", "daqp")
 #: How the voltage circle enters the QP: ``"polygon"`` the inscribed polygon (the RTI's; the
 #: SQP's fixed point loses ``1 - cos(pi / sides)`` of the radius), ``"linearized"`` the circle
 #: ``|u|^2 <= rho^2`` linearised at the iterate plus the circumscribed polygon as a bound on

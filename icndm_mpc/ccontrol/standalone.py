@@ -2,11 +2,12 @@
 
 :func:`write_library` writes into one folder the compiled RTI's C (:mod:`icndm_mpc.ccontrol
 .build`: ``icndm_rti.h``, ``icndm_rti.c``, ``icndm_rti_data.c``, ``icndm_rti_model.c``,
-``osqp/``), ``plant_model.c`` (CasADi's C of the nominal motor's RK4 step with the PMSM
-parameters of the model's data set, or the default motor), ``main.c`` (a closed loop of
-``icndm_rti_step`` against that plant over a reference profile, printing as its last line
-``median_us=M p99_us=P max_us=X rmse_A=R``) and ``build.sh`` (plain ``cc``, builds
-``./closed_loop``). Nothing in the folder needs Python or CasADi at run time.
+``osqp/``, with ``qp_solver = "daqp"`` also ``daqp/``), ``plant_model.c`` (CasADi's C of the
+nominal motor's RK4 step with the PMSM parameters of the model's data set, or the default
+motor), ``main.c`` (a closed loop of ``icndm_rti_step`` against that plant over a reference
+profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``) and
+``build.sh`` (plain ``cc``, builds ``./closed_loop``). Nothing in the folder needs Python or
+CasADi at run time.
 
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
@@ -28,7 +29,13 @@ from typing import Any
 
 import casadi as ca
 
-from icndm_mpc.ccontrol.build import FLAGS, ControllerSpec, write_sources
+from icndm_mpc.ccontrol.build import (
+    FLAGS,
+    ControllerSpec,
+    daqp_files,
+    uses_daqp,
+    write_sources,
+)
 from icndm_mpc.ccontrol.controller import DEFAULT_FORM
 from icndm_mpc.ccontrol.qp import QP_FORMS
 from icndm_mpc.errors import ConfigError, ModelFileError
@@ -50,9 +57,9 @@ BUILD_SH = """#!/bin/sh
 # Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
 set -e
 cd "$(dirname "$0")"
-${CC:-cc} ${CFLAGS:--O2} -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private \\
+${CC:-cc} ${CFLAGS:--O2} -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private@DAQP_INC@ \\
     main.c plant_model.c icndm_rti.c icndm_rti_data.c icndm_rti_model.c \\
-    osqp/icr_workspace.c osqp/src/*.c -o closed_loop -lm
+    osqp/icr_workspace.c osqp/src/*.c@DAQP_LIB@ -o closed_loop -lm
 """
 
 
@@ -129,7 +136,9 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         main = main.replace(f"@{k}@", str(v))
     (out / "main.c").write_text(main)
     sh = out / "build.sh"
-    sh.write_text(BUILD_SH)
+    daqp = uses_daqp(settings)  # its static library, copied from casadi by write_sources
+    sh.write_text(BUILD_SH.replace("@DAQP_INC@", " -Idaqp" if daqp else "").replace(
+        "@DAQP_LIB@", f" daqp/{daqp_files()[1].name}" if daqp else ""))
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
 

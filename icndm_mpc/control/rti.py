@@ -88,16 +88,23 @@ class RTISettings(MPCSettings):
     codegen_dir: str = ""
     backend: str = "c"
     qp_form: str = "condensed"
+    qp_solver: str = "osqp"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.backend not in BACKENDS:
             raise ConfigError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         # imported here: the compiled controller's package imports this module
-        from icndm_mpc.ccontrol.qp import QP_FORMS
+        from icndm_mpc.ccontrol.qp import QP_FORMS, QP_SOLVERS
 
         if self.qp_form not in QP_FORMS:
             raise ConfigError(f"qp_form: expected one of {QP_FORMS}, got {self.qp_form!r}")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ConfigError(f"qp_solver: expected one of {QP_SOLVERS}, got {self.qp_solver!r}")
+        if self.qp_solver == "daqp" and self.qp_form != "condensed":
+            # a dense active-set method: the sparse form's 50 x 120 would be solved densely
+            raise ConfigError(f"qp_solver = 'daqp': expected qp_form = 'condensed', got "
+                              f"{self.qp_form!r} (the sparse form needs qp_solver = 'osqp')")
         check_int(self.sqp_iterations, "sqp_iterations", 0)
         check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:

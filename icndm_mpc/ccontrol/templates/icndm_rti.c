@@ -18,6 +18,14 @@
 #include "icndm_rti.h"
 #include "osqp.h"
 #include "icr_workspace.h"
+#if ICNDM_RTI_DAQP
+#include "api.h" /* DAQP, as the installed casadi package ships it (headers, static library) */
+#include "utils.h"
+/* DAQP's constants.h names its workspace fields NX, N_CONSTR, N_SIMPLE: not ours */
+#undef NX
+#undef N_CONSTR
+#undef N_SIMPLE
+#endif
 
 typedef long long int icr_int; /* CasADi's casadi_int in the generated code */
 
@@ -60,6 +68,198 @@ static icr_int qp_iw[ICR_QP_SZ_IW > 0 ? ICR_QP_SZ_IW : 1];
 static double qp_w[ICR_QP_SZ_W > 0 ? ICR_QP_SZ_W : 1];
 static icr_int f_iw[ICR_F_SZ_IW > 0 ? ICR_F_SZ_IW : 1];
 static double f_w[ICR_F_SZ_W > 0 ? ICR_F_SZ_W : 1];
+
+#if ICNDM_RTI_DAQP
+/* The QP's CSC patterns and its layout for DAQP (icndm_rti_data.c; icndm_mpc.ccontrol.build
+ * .daqp_layout): DAQP's variable j is the QP's perm[j] (iperm the inverse); QP row r is DAQP's
+ * simple bound of variable row[r] if row[r] < ms, else its general row row[r]. */
+extern const int icr_P_colptr[ICR_NZ + 1], icr_P_rowind[ICR_NNZ_P > 0 ? ICR_NNZ_P : 1];
+extern const int icr_A_colptr[ICR_NZ + 1], icr_A_rowind[ICR_NNZ_A];
+extern const int icr_dq_ms, icr_dq_perm[ICR_NZ], icr_dq_iperm[ICR_NZ], icr_dq_row[ICR_NCON];
+#define NZ ICR_NZ
+#define NC ICR_NCON
+/* The QP z'Hz / 2 + q'z, l <= A z <= u goes to DAQP in t = R z (H = R'R, R upper, in DAQP's
+ * variable order): t't / 2 + (R^-T q)'t, l <= (A R^-1) t <= u, DAQP's "LDP" with an identity
+ * Hessian; the active-set iterations are DAQP's own. A bound row on a variable that H does not
+ * couple stays a bound on one t (t_j = R_jj z_j): a simple bound, at no cost in DAQP's updates.
+ * The transformation (Cholesky factor, M = A R^-1, DAQP's row normalisation and shifted
+ * bounds) is done here column by column, so that the compiler vectorises over the rows:
+ * DAQP's own loops are latency-bound dot products (4x slower measured on this QP). Only the
+ * workspace fields that DAQP's types.h lays out before its optional SOFT_WEIGHTS block are
+ * touched. */
+static double dq_R[NZ * NZ], dq_W[NZ * NZ], dq_rk[NZ];
+static double dq_Ac[NZ * NC], dq_Mc[NZ * NC], dq_s[NC], dq_Mv[NC], dq_q[NZ], dq_coef[NZ];
+static double dq_f[NZ], dq_M[NC * NZ], dq_t[NZ], dq_bu[NC], dq_bl[NC], dq_lam[NC];
+static int dq_sense[NC], dq_ng;
+static DAQPProblem dq_qp = {NZ, NC, 0, (double *)0, dq_f, dq_M, dq_bu, dq_bl, dq_sense};
+static DAQPWorkspace dq_work;
+static int dq_ready, dq_cold = 1;
+
+/* R (column-major upper, H = R'R) of icr_qp's upper triangle of H, in DAQP's order: 0 if H
+ * is not positive definite. Right-looking: the trailing update runs down contiguous columns. */
+static int dq_factor(void) {
+    for (int c = 0; c < NZ; ++c)
+        for (int k = icr_P_colptr[c]; k < icr_P_colptr[c + 1]; ++k) {
+            int i = icr_dq_iperm[icr_P_rowind[k]], j = icr_dq_iperm[c];
+            dq_W[i < j ? j * NZ + i : i * NZ + j] = o_px[k]; /* upper, column-major */
+        }
+    for (int k = 0; k < NZ; ++k) {
+        double d = dq_W[k * NZ + k], inv;
+        if (!(d > 0.0)) return 0;
+        d = sqrt(d);
+        inv = 1.0 / d;
+        dq_R[k * NZ + k] = d;
+        for (int j = k + 1; j < NZ; ++j) dq_R[j * NZ + k] = dq_rk[j] = dq_W[j * NZ + k] * inv;
+        for (int j = k + 1; j < NZ; ++j) {
+            double *wj = dq_W + j * NZ, rkj = dq_rk[j];
+            for (int i = k + 1; i <= j; ++i) wj[i] -= dq_rk[i] * rkj;
+        }
+    }
+    return 1;
+}
+
+/* This QP as DAQP's LDP: into dq_qp for setup_daqp (setup), else into DAQP's workspace. */
+static void dq_load(int setup) {
+    const int ms = icr_dq_ms, ng = dq_ng;
+    double *M = setup ? dq_M : dq_work.M, *v = setup ? dq_f : dq_work.v;
+    /* A's general rows column-major (the pattern is fixed, so its zeros stay zero), the bound
+     * rows' coefficients */
+    for (int c = 0; c < NZ; ++c) {
+        int j = icr_dq_iperm[c];
+        for (int k = icr_A_colptr[c]; k < icr_A_colptr[c + 1]; ++k) {
+            int d = icr_dq_row[icr_A_rowind[k]];
+            if (d < ms) dq_coef[d] = o_ax[k];
+            else dq_Ac[j * NC + (d - ms)] = o_ax[k];
+        }
+        dq_q[j] = o_q[c];
+    }
+    /* M = A R^-1, column j: (A_j - sum_{i<j} M_i R_ij) / R_jj */
+    for (int j = 0; j < NZ; ++j) {
+        double *mj = dq_Mc + j * NC, inv = 1.0 / dq_R[j * NZ + j];
+        memcpy(mj, dq_Ac + j * NC, sizeof(double) * ng);
+        for (int i = 0; i < j; ++i) {
+            const double *mi = dq_Mc + i * NC;
+            double rij = dq_R[j * NZ + i];
+            if (rij != 0.0)
+                for (int r = 0; r < ng; ++r) mj[r] -= mi[r] * rij;
+        }
+        for (int r = 0; r < ng; ++r) mj[r] *= inv;
+    }
+    /* v = R^-T q (forward) */
+    for (int j = 0; j < NZ; ++j) {
+        const double *rj = dq_R + j * NZ;
+        double s = dq_q[j];
+        for (int i = 0; i < j; ++i) s -= rj[i] * v[i];
+        v[j] = s / rj[j];
+    }
+    /* bounds in DAQP's order; a bound row a z_j in [l, u] is t_j in R_jj [l, u] / a */
+    for (int r = 0; r < NC; ++r) {
+        int d = icr_dq_row[r];
+        if (d < ms) {
+            double f = dq_R[d * NZ + d] / dq_coef[d];
+            double lo = o_l[r] <= -1e30 ? -1e30 : o_l[r] * f, hi = o_u[r] >= 1e30 ? 1e30 : o_u[r] * f;
+            dq_bl[d] = f > 0.0 ? lo : -hi;
+            dq_bu[d] = f > 0.0 ? hi : -lo;
+        } else {
+            dq_bl[d] = o_l[r];
+            dq_bu[d] = o_u[r];
+        }
+    }
+    if (setup) { /* setup_daqp normalises and shifts itself */
+        for (int r = 0; r < ng; ++r)
+            for (int j = 0; j < NZ; ++j) M[r * NZ + j] = dq_Mc[j * NC + r];
+        return;
+    }
+    /* DAQP's update_d for the simple bounds (Rinv = I: d = b + v) */
+    for (int j = 0; j < ms; ++j) {
+        dq_work.dupper[j] = dq_bu[j] + v[j];
+        dq_work.dlower[j] = dq_bl[j] + v[j];
+    }
+    /* its normalize_M and update_d for the general rows: unit norm, d = (b + M v) scaling */
+    memset(dq_s, 0, sizeof dq_s);
+    memset(dq_Mv, 0, sizeof dq_Mv);
+    for (int j = 0; j < NZ; ++j) {
+        const double *mj = dq_Mc + j * NC;
+        double vj = v[j];
+        for (int r = 0; r < ng; ++r) {
+            dq_s[r] += mj[r] * mj[r];
+            dq_Mv[r] += mj[r] * vj;
+        }
+    }
+    for (int r = 0; r < ng; ++r) {
+        int d = ms + r;
+        double sc;
+        if (dq_s[r] < DEFAULT_ZERO_TOL) { /* a zero row: ignored, as DAQP does */
+            dq_work.sense[d] = IMMUTABLE;
+            sc = 1.0;
+        } else {
+            if (dq_work.sense[d] & IMMUTABLE) dq_work.sense[d] = 0; /* non-zero again */
+            sc = 1.0 / sqrt(dq_s[r]);
+        }
+        dq_work.scaling[d] = sc;
+        for (int j = 0; j < NZ; ++j) M[r * NZ + j] = dq_Mc[j * NC + r] * sc;
+        dq_work.dupper[d] = (dq_bu[d] + dq_Mv[r]) * sc;
+        dq_work.dlower[d] = (dq_bl[d] + dq_Mv[r]) * sc;
+    }
+}
+
+/* Solve this QP with DAQP from the last working set (dq_cold: from none): its exit flag
+ * (> 0 solved; EXIT_NONCONVEX if H is not positive definite), the solution into z and the
+ * multipliers, in OSQP's convention, into y. */
+static int dq_solve(double *z, double *y, int *iters) {
+    DAQPResult r;
+    int flag;
+    *iters = 0;
+    if (!dq_factor()) return EXIT_NONCONVEX;
+    if (!dq_ready) {
+        dq_ng = NC - icr_dq_ms;
+        dq_qp.ms = icr_dq_ms;
+        dq_qp.m = NC;
+    }
+    dq_load(!dq_ready);
+    if (!dq_ready) {
+        /* first QP: DAQP allocates its workspace and default settings (once) */
+        memset(dq_sense, 0, sizeof dq_sense);
+        flag = setup_daqp(&dq_qp, &dq_work, (double *)0);
+        if (flag < 0) return flag;
+        dq_ready = 1;
+    } else {
+        if (dq_cold)
+            for (int i = 0; i < NC; ++i) dq_work.sense[i] &= IMMUTABLE;
+        reset_daqp_workspace(&dq_work);
+        if (activate_constraints(&dq_work) < 0) {
+            /* the old working set is degenerate for this QP: start from none */
+            for (int i = 0; i < NC; ++i) dq_work.sense[i] &= IMMUTABLE;
+            reset_daqp_workspace(&dq_work);
+        }
+    }
+    dq_cold = 0;
+    r.x = dq_t;
+    r.lam = dq_lam;
+    daqp_solve(&r, &dq_work);
+    *iters = r.iter;
+    if (r.exitflag < 0) {
+        dq_cold = 1;
+        return r.exitflag;
+    }
+    /* z = R^-1 t (backward, column by column), back into the QP's order */
+    for (int j = NZ - 1; j >= 0; --j) {
+        const double *rj = dq_R + j * NZ;
+        dq_t[j] /= rj[j];
+        for (int i = 0; i < j; ++i) dq_t[i] -= rj[i] * dq_t[j];
+    }
+    for (int j = 0; j < NZ; ++j) z[icr_dq_perm[j]] = dq_t[j];
+    /* the multipliers of the QP's rows (OSQP's sign: > 0 at an upper bound): DAQP returns
+     * those of its rows before their normalisation; a bound row a z_j is t_j = R_jj z_j */
+    for (int i = 0; i < NC; ++i) {
+        int d = icr_dq_row[i];
+        y[i] = d < icr_dq_ms ? dq_lam[d] * dq_R[d * NZ + d] / dq_coef[d] : dq_lam[d];
+    }
+    return r.exitflag;
+}
+#undef NZ
+#undef NC
+#endif
 
 /* F(x, [u, w]) of the prediction model, without the disturbance. */
 static int model_step(const double *x, const double *u, const double *w, double *out) {
@@ -110,6 +310,9 @@ void icndm_rti_reset(void) {
     u_issued_radius = ICNDM_RTI_U_MAX;
     /* a reset run must not inherit an adapted rho (the Python RTI sets OSQP up anew) */
     if (icr_solver.settings->rho != rho0) osqp_update_rho(&icr_solver, rho0);
+#if ICNDM_RTI_DAQP
+    dq_cold = 1; /* nor a working set */
+#endif
 }
 
 int icndm_rti_init(const icndm_rti_settings *s) {
@@ -207,6 +410,18 @@ static int solve(const double *x0, const double *u_prev, const double *d, const 
 #endif
         /* later SQP iterations of the sparse form: q is unchanged, OSQP goes on from its
          * last iterate (as the Python RTI); the condensed q moves with the linearisation */
+#if ICNDM_RTI_DAQP
+        {
+            int dq_iters = 0;
+            int flag = dq_solve(zc, yc, &dq_iters);
+            info->t_qp += now() - t1;
+            /* DAQP's optimal (1) and soft optimal (2) are OSQP's solved; failures stay < 0 */
+            status = flag > 0 ? OSQP_SOLVED : (OSQPInt)flag;
+            iters += dq_iters;
+            ++qps;
+            if (flag < 0) break;
+        }
+#else
         osqp_update_data_vec(&icr_solver, (it == 0 || ICNDM_RTI_CONDENSED) ? o_q : OSQP_NULL,
                              o_l, o_u);
         osqp_update_data_mat(&icr_solver, ICNDM_RTI_CONDENSED ? o_px : OSQP_NULL, OSQP_NULL,
@@ -219,6 +434,7 @@ static int solve(const double *x0, const double *u_prev, const double *d, const 
         ++qps;
         memcpy(zc, icr_solver.solution->x, sizeof zc);
         memcpy(yc, icr_solver.solution->y, sizeof yc);
+#endif
 #if ICNDM_RTI_CONDENSED
         /* the predicted states of the solution, scaled: the next linearisation trajectory */
         for (int r = 0; r < NXH; ++r) {

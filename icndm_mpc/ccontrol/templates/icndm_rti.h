@@ -38,6 +38,7 @@ extern "C" {
 #define ICNDM_RTI_I_MAX @I_MAX@      /* current limit (A), soft */
 #define ICNDM_RTI_TS @TS@            /* sample time (s) */
 #define ICNDM_RTI_CONDENSED @CONDENSED@ /* 1: condensed QP (states eliminated), 0: sparse */
+#define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 
 /* Return codes of icndm_rti_step and icndm_rti_init. */
 #define ICNDM_RTI_OK 0                 /* the QP solved; u is its first input */
@@ -54,7 +55,8 @@ extern "C" {
 
 /* Messages in icndm_rti_info.message. */
 #define ICNDM_RTI_MSG_OK 0             /* solved */
-#define ICNDM_RTI_MSG_OSQP 1           /* osqp status qp_status (7: iteration limit, used) */
+#define ICNDM_RTI_MSG_OSQP 1           /* the QP solver's status qp_status (OSQP: 7 iteration
+                                          limit, used; DAQP: its exit flag, < 0 failed) */
 #define ICNDM_RTI_MSG_INJECTED 2       /* failure injected by icndm_rti_fail_next */
 
 /* Settings that can change without regenerating the code. */
@@ -88,8 +90,9 @@ typedef struct {
 /* Diagnostics of one step. */
 typedef struct {
     int status;       /* ICNDM_RTI_OK or ICNDM_RTI_FALLBACK (or the error code) */
-    int qp_status;    /* OSQP status of the last QP (1 solved, 7 iteration limit), 0: none */
-    int iterations;   /* ADMM iterations of this sample */
+    int qp_status;    /* solver status of the last QP (OSQP: 1 solved, 7 iteration limit;
+                         DAQP: 1 solved, < 0 its failing exit flag), 0: none */
+    int iterations;   /* solver iterations of this sample (ADMM, or DAQP's active-set) */
     int message;      /* ICNDM_RTI_MSG_* */
     int failures;     /* failed QPs in a row */
     int qps;          /* QPs solved this sample (1 + SQP iterations) */
@@ -99,7 +102,7 @@ typedef struct {
     double x0[ICNDM_RTI_NX];                      /* start of the horizon (A) */
     double x_pred[ICNDM_RTI_N * ICNDM_RTI_NX];    /* predicted currents, step-major (A) */
     double t_qp_data; /* s spent in the QP data (linearisation, assembly), this sample */
-    double t_qp;      /* s spent in OSQP (update, factorisation, solve), this sample */
+    double t_qp;      /* s spent in the QP solver (update, factorisation, solve) */
     int implausible;       /* 1: y was implausible (replaced by predicted, or zeros) */
     int implausible_run;   /* implausible measurements in a row */
     int implausible_total; /* implausible measurements since the last reset */
