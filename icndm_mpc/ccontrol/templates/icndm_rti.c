@@ -118,8 +118,9 @@ static int dq_factor(void) {
     return 1;
 }
 
-/* This QP as DAQP's LDP: into dq_qp for setup_daqp (setup), else into DAQP's workspace. */
-static void dq_load(int setup) {
+/* This QP as DAQP's LDP: into dq_qp for setup_daqp (setup), else into DAQP's workspace;
+ * EXIT_INFEASIBLE if a row's bounds cross (as DAQP's own update checks), else 0. */
+static int dq_load(int setup) {
     const int ms = icr_dq_ms, ng = dq_ng;
     double *M = setup ? dq_M : dq_work.M, *v = setup ? dq_f : dq_work.v;
     /* A's general rows column-major (the pattern is fixed, so its zeros stay zero), the bound
@@ -168,7 +169,7 @@ static void dq_load(int setup) {
     if (setup) { /* setup_daqp normalises and shifts itself */
         for (int r = 0; r < ng; ++r)
             for (int j = 0; j < NZ; ++j) M[r * NZ + j] = dq_Mc[j * NC + r];
-        return;
+        return 0;
     }
     /* DAQP's update_d for the simple bounds (Rinv = I: d = b + v) */
     for (int j = 0; j < ms; ++j) {
@@ -193,7 +194,6 @@ static void dq_load(int setup) {
             dq_work.sense[d] = IMMUTABLE;
             sc = 1.0;
         } else {
-            if (dq_work.sense[d] & IMMUTABLE) dq_work.sense[d] = 0; /* non-zero again */
             sc = 1.0 / sqrt(dq_s[r]);
         }
         dq_work.scaling[d] = sc;
@@ -201,6 +201,22 @@ static void dq_load(int setup) {
         dq_work.dupper[d] = (dq_bu[d] + dq_Mv[r]) * sc;
         dq_work.dlower[d] = (dq_bl[d] + dq_Mv[r]) * sc;
     }
+    /* as DAQP's update: crossed bounds are infeasible, equal ones an equality (kept active);
+     * a row immutable last time (zero or equal) that is neither now is a free row again */
+    for (int i = 0; i < NC; ++i) {
+        double diff = dq_bu[i] - dq_bl[i];
+        if (i >= ms && dq_s[i - ms] < DEFAULT_ZERO_TOL) continue;
+        if (dq_work.sense[i] & IMMUTABLE) dq_work.sense[i] = 0;
+        if (diff < -dq_work.settings->primal_tol) return EXIT_INFEASIBLE;
+        if (diff < dq_work.settings->zero_tol) dq_work.sense[i] |= ACTIVE + IMMUTABLE;
+    }
+    return 0;
+}
+
+/* No inequality in the working set (immutable rows, zero or equality, keep their sense). */
+static void dq_clear_working_set(void) {
+    for (int i = 0; i < NC; ++i)
+        if (!(dq_work.sense[i] & IMMUTABLE)) dq_work.sense[i] = 0;
 }
 
 /* Solve this QP with DAQP from the last working set (dq_cold: from none): its exit flag
@@ -216,7 +232,11 @@ static int dq_solve(double *z, double *y, int *iters) {
         dq_qp.ms = icr_dq_ms;
         dq_qp.m = NC;
     }
-    dq_load(!dq_ready);
+    flag = dq_load(!dq_ready);
+    if (flag < 0) {
+        dq_cold = 1;
+        return flag;
+    }
     if (!dq_ready) {
         /* first QP: DAQP allocates its workspace and default settings (once) */
         memset(dq_sense, 0, sizeof dq_sense);
@@ -224,12 +244,11 @@ static int dq_solve(double *z, double *y, int *iters) {
         if (flag < 0) return flag;
         dq_ready = 1;
     } else {
-        if (dq_cold)
-            for (int i = 0; i < NC; ++i) dq_work.sense[i] &= IMMUTABLE;
+        if (dq_cold) dq_clear_working_set();
         reset_daqp_workspace(&dq_work);
         if (activate_constraints(&dq_work) < 0) {
             /* the old working set is degenerate for this QP: start from none */
-            for (int i = 0; i < NC; ++i) dq_work.sense[i] &= IMMUTABLE;
+            dq_clear_working_set();
             reset_daqp_workspace(&dq_work);
         }
     }
