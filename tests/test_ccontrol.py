@@ -179,6 +179,15 @@ def test_daqp_falls_back_and_names_its_exit_flag(nominal, cache):
         assert c.step(np.zeros(2), ref, w).status == "fallback"
     with pytest.raises(SolverError, match="got 3"):
         c.step(np.zeros(2), ref, w)
+    # daqp_max_iter bounds the active-set iterations (a runtime setting: the same library);
+    # from no working set the first QP needs several, so with 1 it fails, flagged
+    one = CompiledRTIController(nominal, dataclasses.replace(s, daqp_max_iter=1), U_MAX, I_MAX)
+    assert one.library == c.library
+    a = one.step(np.zeros(2), ref, w)
+    assert a.status == "fallback"
+    assert a.info["message"] == "daqp exit flag -4 (iteration limit)"
+    with pytest.raises(ConfigError, match="daqp_max_iter: expected an int >= 1, got 0"):
+        dataclasses.replace(s, daqp_max_iter=0)
 
 
 def test_instances_are_independent(nominal, cache):

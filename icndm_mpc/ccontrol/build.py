@@ -57,9 +57,9 @@ _PREFIX = "icr_"  # OSQP's generated names (icr_solver, icr_workspace.h)
 RUNTIME_SETTINGS = frozenset({
     "delay_compensation", "disturbance_estimator", "disturbance_gain", "estimator_voltage",
     "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
-    "osqp_eps_rel", "osqp_max_iter", "plausibility_check", "plausibility_factor",
-    "plausibility_margin", "sensor_range", "max_implausible", "current_tightening",
-    "codegen_dir", "backend", "linearization"})
+    "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
+    "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
+    "current_tightening", "codegen_dir", "backend", "linearization"})
 
 
 @dataclass(frozen=True)
@@ -239,6 +239,7 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None) -> tuple[Any, ...]
             float(s.disturbance_gain), int(s.max_failures), int(s.sqp_iterations),
             float(getattr(s, "sqp_tol", 0.0)), float(getattr(s, "sqp_step_limit", 0.0)),
             float(s.osqp_eps_abs), float(s.osqp_eps_rel), int(s.osqp_max_iter),
+            int(s.daqp_max_iter),
             int(s.plausibility_check), float(s.plausibility_factor),
             float(s.plausibility_margin), float(s.sensor_range), int(s.max_implausible),
             float(reach), tuple(float(v) for v in t))

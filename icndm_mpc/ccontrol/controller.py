@@ -92,6 +92,7 @@ SETTINGS_FIELDS = [
     ("osqp_eps_abs", ctypes.c_double),
     ("osqp_eps_rel", ctypes.c_double),
     ("osqp_max_iter", ctypes.c_int),
+    ("daqp_max_iter", ctypes.c_int),
     ("plausibility_check", ctypes.c_int),
     ("plausibility_factor", ctypes.c_double),
     ("plausibility_margin", ctypes.c_double),

@@ -89,6 +89,7 @@ class RTISettings(MPCSettings):
     backend: str = "c"
     qp_form: str = "condensed"
     qp_solver: str = "osqp"
+    daqp_max_iter: int = 1000
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -105,6 +106,7 @@ class RTISettings(MPCSettings):
             # a dense active-set method: the sparse form's 50 x 120 would be solved densely
             raise ConfigError(f"qp_solver = 'daqp': expected qp_form = 'condensed', got "
                               f"{self.qp_form!r} (the sparse form needs qp_solver = 'osqp')")
+        check_int(self.daqp_max_iter, "daqp_max_iter", 1)
         check_int(self.sqp_iterations, "sqp_iterations", 0)
         check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:

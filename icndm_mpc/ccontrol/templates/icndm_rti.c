@@ -253,6 +253,7 @@ static int dq_solve(double *z, double *y, int *iters) {
         }
     }
     dq_cold = 0;
+    dq_work.settings->iter_limit = S.daqp_max_iter;
     r.x = dq_t;
     r.lam = dq_lam;
     daqp_solve(&r, &dq_work);
@@ -341,6 +342,7 @@ int icndm_rti_init(const icndm_rti_settings *s) {
         s->sqp_iterations < 0 || !(s->sqp_tol >= 0.0) || !(s->sqp_step_limit >= 0.0) ||
         s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
         (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1 ||
+        s->daqp_max_iter < 1 ||
         !(s->plausibility_factor >= 1.0) || !isfinite(s->plausibility_factor) ||
         !(s->plausibility_margin >= 0.0) || !isfinite(s->plausibility_margin) ||
         !(s->sensor_range >= 0.0) || !isfinite(s->sensor_range) || s->max_implausible < 1 ||

@@ -74,6 +74,8 @@ typedef struct {
     double osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
     double osqp_eps_rel;
     int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
+    int daqp_max_iter;         /* DAQP iterations per QP (>= 1); a QP that needs more
+                                  fails (the fallback), which bounds the step */
     int plausibility_check;    /* 1: screen the measurement (see above) */
     double plausibility_factor; /* inflation of the reachable set (>= 1) */
     double plausibility_margin; /* noise and model-error margin, per unit of I_MAX (>= 0) */
