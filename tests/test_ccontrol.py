@@ -160,6 +160,18 @@ def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
                               form="sparse")
 
 
+def test_daqp_missing_from_casadi_is_named(monkeypatch, tmp_path):
+    # DAQP comes with the casadi package: a casadi without it is a clear ConfigError
+    from icndm_mpc.ccontrol import build
+
+    inc, lib = build.daqp_files()
+    assert (inc / "api.h").is_file() and lib.suffix == ".a"
+    monkeypatch.setattr(build.ca, "__file__", str(tmp_path / "casadi" / "__init__.py"))
+    with pytest.raises(ConfigError, match="qp_solver = 'daqp': expected DAQP's headers and "
+                                          "static library in the casadi package"):
+        build.daqp_files()
+
+
 def test_daqp_falls_back_and_names_its_exit_flag(nominal, cache):
     # an overflowing measurement: DAQP reports the QP infeasible, the step falls back (flagged)
     # to the shifted plan as OSQP's does, the message names DAQP's exit flag; a reset recovers
