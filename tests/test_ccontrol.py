@@ -143,7 +143,7 @@ def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
 
     s = RTISettings(horizon=5)
     qp = build_qp(nominal, s, U_MAX, I_MAX, "condensed")
-    perm, rows, ms = daqp_layout(qp)
+    perm, rows, ms, reach = daqp_layout(qp)
     n_u = qp.n_u
     assert ms == s.horizon == qp.n_z - n_u  # one slack per stage
     assert sorted(perm.tolist()) == list(range(qp.n_z))
@@ -152,6 +152,23 @@ def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
     A = qp.A.tocsr()
     for r in np.flatnonzero(rows < ms):
         assert A.indices[A.indptr[r] : A.indptr[r + 1]].tolist() == [perm[rows[r]]]
+    # the general rows in the order of their first column in DAQP's variables, and reach[j]
+    # the rows that start at or before column j: A R^-1 is zero outside that prefix
+    iperm = np.argsort(perm)
+    start = np.empty(qp.n_con - ms, dtype=int)
+    for r in np.flatnonzero(rows >= ms):
+        start[rows[r] - ms] = iperm[A.indices[A.indptr[r] : A.indptr[r + 1]]].min()
+    assert np.all(np.diff(start) >= 0)
+    np.testing.assert_array_equal(reach, [(start <= j).sum() for j in range(qp.n_z)])
+    assert reach[ms] < reach[-1] == qp.n_con - ms  # late stages' polygon rows start late
+    R = np.linalg.cholesky(qp.P.toarray()[np.ix_(perm, perm)]
+                           + np.triu(qp.P.toarray(), 1).T[np.ix_(perm, perm)]).T
+    M = np.zeros((qp.n_con - ms, qp.n_z))
+    for r in np.flatnonzero(rows >= ms):
+        M[rows[r] - ms] = qp.A.toarray()[r, perm]
+    M = M @ np.linalg.inv(R)
+    for j in range(qp.n_z):
+        assert np.abs(M[reach[j]:, j]).max(initial=0.0) < 1e-12 * np.abs(M).max()
     with pytest.raises(ConfigError, match="condensed"):
         daqp_layout(build_qp(nominal, s, U_MAX, I_MAX, "sparse"))
     with pytest.raises(ConfigError, match="form: qp_solver = 'daqp' expects 'condensed', got "

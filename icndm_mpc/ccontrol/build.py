@@ -313,13 +313,18 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     return qp, [qp.fun, F]
 
 
-def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int]:
-    """How the QP goes to DAQP: ``(perm, rows, ms)``.
+def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """How the QP goes to DAQP: ``(perm, rows, ms, reach)``.
 
     A row with one structurally non-zero entry, on a variable whose Hessian column has only
     its diagonal (the slacks' ``s >= 0`` of the condensed form), becomes one of DAQP's simple
     bounds: in DAQP's variables ``t = R z`` (``H = R'R``) it stays a bound on one ``t``, which
     DAQP's active-set updates treat at no cost. Those variables come first.
+
+    The general rows are ordered by their first non-zero column in DAQP's variables: ``R^-1``
+    is upper triangular, so row ``r`` of ``A R^-1`` is zero left of that column, and column
+    ``j`` of ``A R^-1`` touches only the rows that start at or before ``j``, a prefix (the
+    polygon rows of late stages start late: about half of ``A R^-1`` is structurally zero).
 
     Returns
     -------
@@ -327,9 +332,12 @@ def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int]:
         ``perm[j]``: the QP variable that is DAQP's ``j`` (bound variables first).
     rows
         ``rows[r]``: DAQP's index of QP row ``r`` (``< ms``: the simple bound of DAQP's
-        variable ``rows[r]``, else a general row).
+        variable ``rows[r]``, else the general row ``rows[r] - ms``).
     ms
         The number of simple bounds.
+    reach
+        ``reach[j]``: the general rows that start at or before DAQP's column ``j`` (the
+        first ``reach[j]`` of them).
     """
     if not qp.p_varies:
         raise ConfigError("qp_solver = 'daqp': expected the condensed form")
@@ -347,22 +355,28 @@ def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int]:
         bound_row[c] = r
         bound_cols.append(c)
     perm = np.array(bound_cols + [c for c in range(qp.n_z) if c not in bound_row], dtype=int)
+    iperm = np.empty_like(perm)
+    iperm[perm] = np.arange(qp.n_z)
     rows = np.empty(qp.n_con, dtype=int)
-    pos = {c: j for j, c in enumerate(bound_cols)}
-    general = len(bound_cols)
+    general: list[tuple[int, int]] = []  # (first DAQP column, QP row)
     for r in range(qp.n_con):
         cols = A.indices[A.indptr[r] : A.indptr[r + 1]]
         if len(cols) == 1 and bound_row.get(int(cols[0])) == r:
-            rows[r] = pos[int(cols[0])]
+            rows[r] = bound_cols.index(int(cols[0]))
         else:
-            rows[r] = general
-            general += 1
-    return perm, rows, len(bound_cols)
+            general.append((int(iperm[cols].min()) if len(cols) else qp.n_z, r))
+    general.sort()  # stable in the QP's row order within one start
+    ms = len(bound_cols)
+    for g, (_, r) in enumerate(general):
+        rows[r] = ms + g
+    starts = np.array([s for s, _ in general], dtype=int)
+    reach = np.searchsorted(starts, np.arange(qp.n_z), side="right")
+    return perm, rows, ms, reach
 
 
 def _patterns(qp: QPForm) -> str:
     """The CSC patterns of ``P`` and ``A`` and :func:`daqp_layout` as C arrays."""
-    perm, rows, ms = daqp_layout(qp)
+    perm, rows, ms, reach = daqp_layout(qp)
     iperm = np.empty_like(perm)
     iperm[perm] = np.arange(len(perm))
 
@@ -376,7 +390,8 @@ def _patterns(qp: QPForm) -> str:
     return out + (f"\nconst int icr_dq_ms = {ms};\n"
                   f"const int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
                   f"const int icr_dq_iperm[ICR_NZ] = {{\n    {ints(iperm)}\n}};\n"
-                  f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n")
+                  f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
+                  f"const int icr_dq_reach[ICR_NZ] = {{\n    {ints(reach)}\n}};\n")
 
 
 def source_files(directory: str | os.PathLike) -> list[Path]:

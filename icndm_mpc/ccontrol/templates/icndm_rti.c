@@ -76,6 +76,9 @@ static double f_w[ICR_F_SZ_W > 0 ? ICR_F_SZ_W : 1];
 extern const int icr_P_colptr[ICR_NZ + 1], icr_P_rowind[ICR_NNZ_P > 0 ? ICR_NNZ_P : 1];
 extern const int icr_A_colptr[ICR_NZ + 1], icr_A_rowind[ICR_NNZ_A];
 extern const int icr_dq_ms, icr_dq_perm[ICR_NZ], icr_dq_iperm[ICR_NZ], icr_dq_row[ICR_NCON];
+/* icr_dq_reach[j]: the general rows (sorted by their first column) that column j of A R^-1
+ * can touch are the first icr_dq_reach[j]; the others are zero there */
+extern const int icr_dq_reach[ICR_NZ];
 #define NZ ICR_NZ
 #define NC ICR_NCON
 /* The QP z'Hz / 2 + q'z, l <= A z <= u goes to DAQP in t = R z (H = R'R, R upper, in DAQP's
@@ -84,12 +87,12 @@ extern const int icr_dq_ms, icr_dq_perm[ICR_NZ], icr_dq_iperm[ICR_NZ], icr_dq_ro
  * couple stays a bound on one t (t_j = R_jj z_j): a simple bound, at no cost in DAQP's updates.
  * The transformation (Cholesky factor, M = A R^-1, DAQP's row normalisation and shifted
  * bounds) is done here column by column, so that the compiler vectorises over the rows:
- * DAQP's own loops are latency-bound dot products (4x slower measured on this QP). Only the
- * workspace fields that DAQP's types.h lays out before its optional SOFT_WEIGHTS block are
- * touched. */
+ * DAQP's own loops are latency-bound dot products (4x slower measured on this QP). The
+ * workspace is written directly, so DAQP's types.h must describe the library as it was built
+ * (casadi's: double precision, no SOFT_WEIGHTS); both come from the same casadi package. */
 static double dq_R[NZ * NZ], dq_W[NZ * NZ], dq_rk[NZ];
 static double dq_Ac[NZ * NC], dq_Mc[NZ * NC], dq_s[NC], dq_Mv[NC], dq_q[NZ], dq_coef[NZ];
-static double dq_f[NZ], dq_M[NC * NZ], dq_t[NZ], dq_bu[NC], dq_bl[NC], dq_lam[NC];
+static double dq_f[NZ], dq_M[NC * NZ], dq_t[NZ], dq_bu[NC], dq_bl[NC], dq_lam[NC], dq_sc[NC];
 static int dq_sense[NC], dq_ng;
 static DAQPProblem dq_qp = {NZ, NC, 0, (double *)0, dq_f, dq_M, dq_bu, dq_bl, dq_sense};
 static DAQPWorkspace dq_work;
@@ -98,6 +101,8 @@ static int dq_ready, dq_cold = 1;
 /* R (column-major upper, H = R'R) of icr_qp's upper triangle of H, in DAQP's order: 0 if H
  * is not positive definite. Right-looking: the trailing update runs down contiguous columns. */
 static int dq_factor(void) {
+    /* zeros first: the last factor's fill-in must not survive where P has no entry */
+    memset(dq_W, 0, sizeof dq_W);
     for (int c = 0; c < NZ; ++c)
         for (int k = icr_P_colptr[c]; k < icr_P_colptr[c + 1]; ++k) {
             int i = icr_dq_iperm[icr_P_rowind[k]], j = icr_dq_iperm[c];
@@ -112,6 +117,7 @@ static int dq_factor(void) {
         for (int j = k + 1; j < NZ; ++j) dq_R[j * NZ + k] = dq_rk[j] = dq_W[j * NZ + k] * inv;
         for (int j = k + 1; j < NZ; ++j) {
             double *wj = dq_W + j * NZ, rkj = dq_rk[j];
+            if (rkj == 0.0) continue; /* nothing to update (e.g. below an uncoupled slack) */
             for (int i = k + 1; i <= j; ++i) wj[i] -= dq_rk[i] * rkj;
         }
     }
@@ -134,17 +140,20 @@ static int dq_load(int setup) {
         }
         dq_q[j] = o_q[c];
     }
-    /* M = A R^-1, column j: (A_j - sum_{i<j} M_i R_ij) / R_jj */
+    /* M = A R^-1, column j: (A_j - sum_{i<j} M_i R_ij) / R_jj, over the rows it can touch
+     * (the rest of dq_Mc is never written: zero) */
     for (int j = 0; j < NZ; ++j) {
         double *mj = dq_Mc + j * NC, inv = 1.0 / dq_R[j * NZ + j];
-        memcpy(mj, dq_Ac + j * NC, sizeof(double) * ng);
+        const int nj = icr_dq_reach[j];
+        memcpy(mj, dq_Ac + j * NC, sizeof(double) * nj);
         for (int i = 0; i < j; ++i) {
             const double *mi = dq_Mc + i * NC;
             double rij = dq_R[j * NZ + i];
+            const int ni = icr_dq_reach[i];
             if (rij != 0.0)
-                for (int r = 0; r < ng; ++r) mj[r] -= mi[r] * rij;
+                for (int r = 0; r < ni; ++r) mj[r] -= mi[r] * rij;
         }
-        for (int r = 0; r < ng; ++r) mj[r] *= inv;
+        for (int r = 0; r < nj; ++r) mj[r] *= inv;
     }
     /* v = R^-T q (forward) */
     for (int j = 0; j < NZ; ++j) {
@@ -153,14 +162,16 @@ static int dq_load(int setup) {
         for (int i = 0; i < j; ++i) s -= rj[i] * v[i];
         v[j] = s / rj[j];
     }
-    /* bounds in DAQP's order; a bound row a z_j in [l, u] is t_j in R_jj [l, u] / a */
+    /* bounds in DAQP's order; a bound row a z_j in [l, u] is t_j = f a z_j, f = R_jj / a:
+     * t_j in [f l, f u], the ends swapped when f < 0 (a < 0); infinities stay infinite */
     for (int r = 0; r < NC; ++r) {
         int d = icr_dq_row[r];
         if (d < ms) {
             double f = dq_R[d * NZ + d] / dq_coef[d];
-            double lo = o_l[r] <= -1e30 ? -1e30 : o_l[r] * f, hi = o_u[r] >= 1e30 ? 1e30 : o_u[r] * f;
-            dq_bl[d] = f > 0.0 ? lo : -hi;
-            dq_bu[d] = f > 0.0 ? hi : -lo;
+            double lf = o_l[r] <= -1e30 ? (f > 0.0 ? -1e30 : 1e30) : o_l[r] * f;
+            double uf = o_u[r] >= 1e30 ? (f > 0.0 ? 1e30 : -1e30) : o_u[r] * f;
+            dq_bl[d] = f > 0.0 ? lf : uf;
+            dq_bu[d] = f > 0.0 ? uf : lf;
         } else {
             dq_bl[d] = o_l[r];
             dq_bu[d] = o_u[r];
@@ -181,8 +192,9 @@ static int dq_load(int setup) {
     memset(dq_Mv, 0, sizeof dq_Mv);
     for (int j = 0; j < NZ; ++j) {
         const double *mj = dq_Mc + j * NC;
+        const int nj = icr_dq_reach[j];
         double vj = v[j];
-        for (int r = 0; r < ng; ++r) {
+        for (int r = 0; r < nj; ++r) {
             dq_s[r] += mj[r] * mj[r];
             dq_Mv[r] += mj[r] * vj;
         }
@@ -190,22 +202,29 @@ static int dq_load(int setup) {
     for (int r = 0; r < ng; ++r) {
         int d = ms + r;
         double sc;
-        if (dq_s[r] < DEFAULT_ZERO_TOL) { /* a zero row: ignored, as DAQP does */
+        if (dq_s[r] < dq_work.settings->zero_tol) { /* a zero row: ignored, as DAQP does */
             dq_work.sense[d] = IMMUTABLE;
             sc = 1.0;
         } else {
             sc = 1.0 / sqrt(dq_s[r]);
         }
         dq_work.scaling[d] = sc;
-        for (int j = 0; j < NZ; ++j) M[r * NZ + j] = dq_Mc[j * NC + r] * sc;
+        dq_sc[r] = sc;
         dq_work.dupper[d] = (dq_bu[d] + dq_Mv[r]) * sc;
         dq_work.dlower[d] = (dq_bl[d] + dq_Mv[r]) * sc;
+    }
+    /* DAQP's M (row-major), normalised: the entries left of a row's first column stay the
+     * zeros the first QP wrote */
+    for (int j = 0; j < NZ; ++j) {
+        const double *mj = dq_Mc + j * NC;
+        const int nj = icr_dq_reach[j];
+        for (int r = 0; r < nj; ++r) M[r * NZ + j] = mj[r] * dq_sc[r];
     }
     /* as DAQP's update: crossed bounds are infeasible, equal ones an equality (kept active);
      * a row immutable last time (zero or equal) that is neither now is a free row again */
     for (int i = 0; i < NC; ++i) {
         double diff = dq_bu[i] - dq_bl[i];
-        if (i >= ms && dq_s[i - ms] < DEFAULT_ZERO_TOL) continue;
+        if (i >= ms && dq_s[i - ms] < dq_work.settings->zero_tol) continue;
         if (dq_work.sense[i] & IMMUTABLE) dq_work.sense[i] = 0;
         if (diff < -dq_work.settings->primal_tol) return EXIT_INFEASIBLE;
         if (diff < dq_work.settings->zero_tol) dq_work.sense[i] |= ACTIVE + IMMUTABLE;
@@ -247,13 +266,20 @@ static int dq_solve(double *z, double *y, int *iters) {
         if (dq_cold) dq_clear_working_set();
         reset_daqp_workspace(&dq_work);
         if (activate_constraints(&dq_work) < 0) {
-            /* the old working set is degenerate for this QP: start from none */
+            /* the old working set is degenerate for this QP: start from none but the
+             * equalities (they must be in it); if they alone are degenerate, fail */
             dq_clear_working_set();
             reset_daqp_workspace(&dq_work);
+            flag = activate_constraints(&dq_work);
+            if (flag < 0) {
+                dq_cold = 1;
+                return flag;
+            }
         }
     }
     dq_cold = 0;
-    dq_work.settings->iter_limit = S.daqp_max_iter;
+    /* DAQP's loop runs iter_limit - 1 iterations: at most daqp_max_iter */
+    dq_work.settings->iter_limit = S.daqp_max_iter + 1;
     r.x = dq_t;
     r.lam = dq_lam;
     daqp_solve(&r, &dq_work);
