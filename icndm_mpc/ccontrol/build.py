@@ -121,7 +121,7 @@ def daqp_files() -> tuple[Path, Path]:
 
 def uses_daqp(settings: Any) -> bool:
     """Whether the settings' QP solver is DAQP."""
-    return getattr(settings, "qp_solver", "osqp") == "daqp"
+    return settings.qp_solver == "daqp"
 
 
 def _template(name: str) -> str:
@@ -377,8 +377,7 @@ def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
 def _patterns(qp: QPForm) -> str:
     """The CSC patterns of ``P`` and ``A`` and :func:`daqp_layout` as C arrays."""
     perm, rows, ms, reach = daqp_layout(qp)
-    iperm = np.empty_like(perm)
-    iperm[perm] = np.arange(len(perm))
+    iperm = np.argsort(perm)
 
     def ints(values: Any) -> str:
         return _c_array([int(v) for v in values])

@@ -197,7 +197,6 @@ class CompiledRTIController(Controller):
                     f"model: expected a PredictionModel with {attr!r}, got {type(model).__name__}"
                 )
         self.model, self.settings, self.form = model, settings, form
-        self.qp_solver = settings.qp_solver
         self.u_max = positive(u_max, "u_max")
         self.i_max = positive(i_max, "i_max")
         self.nx, self.ne = int(model.n_states), int(model.n_exogenous)
@@ -358,7 +357,7 @@ class CompiledRTIController(Controller):
     def _status(self, qp_status: int) -> str:
         """The message of a failed QP: the solver and its status (OSQP's, as the Python RTI
         words it; DAQP's exit flag and its name)."""
-        if self.qp_solver == "daqp":
+        if self.settings.qp_solver == "daqp":
             name = DAQP_EXIT_FLAGS.get(qp_status, "unknown")
             return f"daqp exit flag {qp_status} ({name})"
         return f"osqp status {qp_status}"

@@ -93,7 +93,7 @@ extern const int icr_dq_reach[ICR_NZ];
 static double dq_R[NZ * NZ], dq_W[NZ * NZ], dq_rk[NZ];
 static double dq_Ac[NZ * NC], dq_Mc[NZ * NC], dq_s[NC], dq_Mv[NC], dq_q[NZ], dq_coef[NZ];
 static double dq_f[NZ], dq_M[NC * NZ], dq_t[NZ], dq_bu[NC], dq_bl[NC], dq_lam[NC], dq_sc[NC];
-static int dq_sense[NC], dq_ng;
+static int dq_sense[NC];
 static DAQPProblem dq_qp = {NZ, NC, 0, (double *)0, dq_f, dq_M, dq_bu, dq_bl, dq_sense};
 static DAQPWorkspace dq_work;
 static int dq_ready, dq_cold = 1;
@@ -127,7 +127,7 @@ static int dq_factor(void) {
 /* This QP as DAQP's LDP: into dq_qp for setup_daqp (setup), else into DAQP's workspace;
  * EXIT_INFEASIBLE if a row's bounds cross (as DAQP's own update checks), else 0. */
 static int dq_load(int setup) {
-    const int ms = icr_dq_ms, ng = dq_ng;
+    const int ms = icr_dq_ms, ng = NC - icr_dq_ms;
     double *M = setup ? dq_M : dq_work.M, *v = setup ? dq_f : dq_work.v;
     /* A's general rows column-major (the pattern is fixed, so its zeros stay zero), the bound
      * rows' coefficients */
@@ -246,11 +246,6 @@ static int dq_solve(double *z, double *y, int *iters) {
     int flag;
     *iters = 0;
     if (!dq_factor()) return EXIT_NONCONVEX;
-    if (!dq_ready) {
-        dq_ng = NC - icr_dq_ms;
-        dq_qp.ms = icr_dq_ms;
-        dq_qp.m = NC;
-    }
     flag = dq_load(!dq_ready);
     if (flag < 0) {
         dq_cold = 1;
@@ -259,6 +254,7 @@ static int dq_solve(double *z, double *y, int *iters) {
     if (!dq_ready) {
         /* first QP: DAQP allocates its workspace and default settings (once) */
         memset(dq_sense, 0, sizeof dq_sense);
+        dq_qp.ms = icr_dq_ms; /* (not a constant expression for the initialiser) */
         flag = setup_daqp(&dq_qp, &dq_work, (double *)0);
         if (flag < 0) return flag;
         dq_ready = 1;
