@@ -18,7 +18,10 @@ One run measures, on this machine and at its load (printed and saved with every 
    reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
    clock, what a drive would see) and of the thread's CPU time per step (what the step costs
    without the preemption that the machine's other jobs cause). Rounds alternate the fast
-   controllers, so that load bursts spread over all; ipopt runs once.
+   controllers, so that load bursts spread over all; ipopt runs once. Before each round and
+   after the last, ``--jitter-s`` seconds of the machine's own interruptions are recorded
+   (:mod:`icndm_mpc.jitter`); each row's ``floor p99`` is the p99 that constant work of the
+   row's median would have had in them: the part of a tail that is the machine's.
 2. **Agreement of sqp-c with ipopt** on the same measurements: the ipopt closed loop's
    ``(x0, u_prev, w, ref, d)`` of every sample are replayed into ``sqp-c``'s open-loop solve
    (:meth:`~icndm_mpc.ccontrol.CompiledRTIController.solve_from`, warm-started from its previous
@@ -38,7 +41,8 @@ One run measures, on this machine and at its load (printed and saved with every 
 
 Usage: ``python benchmarks/controller_step.py [--duration 0.15] [--rounds 2]
 [--horizons 5 10 20 40] [--long-horizon-models icndm node nominal] [--scaling-steps 600]
-[--harness-steps 100000] [--no-nmpc] [--cache DIR] [--out reports/controller_step]``.
+[--harness-steps 100000] [--jitter-s 0.5] [--no-nmpc] [--cache DIR]
+[--out reports/controller_step]``.
 """
 
 from __future__ import annotations
@@ -68,6 +72,11 @@ from icndm_mpc.ccontrol.standalone import NATIVE_CFLAGS  # noqa: E402
 from icndm_mpc.control.base import ControllerWrapper, load_settings  # noqa: E402
 from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
 from icndm_mpc.io import atomic_write_text, markdown_table, write_json  # noqa: E402
+from icndm_mpc.jitter import (  # noqa: E402
+    constant_work_times,
+    merge_traces,
+    record_gaps,
+)
 from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
 from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth  # noqa: E402
 
@@ -218,18 +227,23 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
         PISettings, ROOT / "controllers" / "pi.toml")))
     times: dict[str, list] = {k: [] for k in fast}
     first: dict[str, Any] = {}
+    traces = []
     print(f"part 1: {len(refs)} samples x {args.rounds} rounds; load {load()}", flush=True)
     for _ in range(args.rounds):
+        traces.append(record_gaps(args.jitter_s))
         for name, t in fast.items():
             t0 = time.perf_counter()
             res, _ = _loop(t, refs, speed)
             first.setdefault(name, (res, time.perf_counter() - t0))
             times[name].append(res.compute_time_s)
+    traces.append(record_gaps(args.jitter_s))
+    gaps = merge_traces(traces)
     rows = []
     for name, t in fast.items():
         res, wall = first[name]
         rows.append(_row(name, None if name == "pi" else 10, res, t, wall,
                          np.concatenate(times[name])))
+        rows[-1]["floor_p99_us"] = floor_p99(gaps, rows[-1]["median_us"])
     record = None
     if not args.no_nmpc:
         from icndm_mpc.control.mpc import NMPC, NMPCSettings
@@ -240,10 +254,22 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
         res, record = _loop(ctrl, refs, speed, record=True)
         rows.append(_row("nmpc-ipopt", 10, res, ctrl, time.perf_counter() - t0))
     for r in rows:
-        print(f"  {r['controller']:11s} median {r['median_us']:9.1f} p99 {r['p99_us']:9.1f} us",
-              flush=True)
+        floor = r.get("floor_p99_us")
+        print(f"  {r['controller']:11s} median {r['median_us']:9.1f} p99 {r['p99_us']:9.1f} us"
+              + ("" if floor is None else f" (floor p99 {floor:.1f} us)"), flush=True)
+    jit = {"recorded_s": gaps.span_s, "threshold_us": gaps.threshold_s * 1e6,
+           "per_second": gaps.per_second, "lost_share": gaps.lost_share,
+           **({f"gap_{k}": v for k, v in stats(gaps.lengths_s).items()}
+              if len(gaps.lengths_s) else {})}
+    print(f"  machine: {jit['per_second']:.0f} interruptions > {jit['threshold_us']:.0f} us "
+          f"per s, {100 * jit['lost_share']:.2f} % of the time", flush=True)
     return {"rows": rows, "record": record, "refs": refs, "speed": speed, "model": model,
-            "build": build}
+            "build": build, "jitter": jit}
+
+
+def floor_p99(gaps: Any, median_us: float) -> float:
+    """p99 (us) of constant work of ``median_us`` in the recorded interruptions."""
+    return float(np.percentile(constant_work_times(gaps, median_us * 1e-6, 100_000), 99) * 1e6)
 
 
 def agreement(part1: dict[str, Any]) -> dict[str, Any]:
@@ -337,6 +363,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="models timed at N >= 40 (a condensed build there takes minutes)")
     ap.add_argument("--scaling-steps", type=int, default=600)
     ap.add_argument("--harness-steps", type=int, default=100_000)
+    ap.add_argument("--jitter-s", type=float, default=0.5,
+                    help="interruption recording before each round and after the last (s)")
     ap.add_argument("--no-nmpc", action="store_true", help="skip the ipopt rows (not sqp-c)")
     ap.add_argument("--cache", default="", help="compiled-code cache (default: a temp dir)")
     ap.add_argument("--out", default="", help="write report.md and results.json here")
@@ -350,6 +378,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                            "sqp_settings": _sqp_keys()}
     p1 = controllers(args, cache, rti_base)
     out["controllers"] = p1["rows"]
+    out["jitter"] = p1["jitter"]
     out["load_after_controllers"] = load()
     if p1["record"] is not None:
         out["agreement"] = agreement(p1)
@@ -368,10 +397,11 @@ def _f(v: Any, nd: int = 1) -> str:
 
 
 def _controller_table(rows: list[dict]) -> str:
-    head = ["controller", "N", "median us", "p90 us", "p99 us", "max us", "CPU median us",
-            "CPU p99 us", "QPs/step", "fallbacks", "RMSE A"]
+    head = ["controller", "N", "median us", "p90 us", "p99 us", "floor p99 us", "max us",
+            "CPU median us", "CPU p99 us", "QPs/step", "fallbacks", "RMSE A"]
     body = [[r["controller"], r["N"] or "-", _f(r["median_us"]), _f(r["p90_us"]),
-             _f(r["p99_us"]), _f(r["max_us"]), _f(r["cpu"]["median_us"]),
+             _f(r["p99_us"]), _f(r.get("floor_p99_us")), _f(r["max_us"]),
+             _f(r["cpu"]["median_us"]),
              _f(r["cpu"]["p99_us"]), _f(r.get("qps_mean"), 2), r["fallbacks"],
              _f(r["rmse_A"], 2)] for r in rows]
     return markdown_table(head, body)
@@ -424,16 +454,33 @@ def _targets(out: dict[str, Any]) -> list[list[Any]]:
     t = [("rti-c median <= 30 us (Python)", rc["median_us"], rc["median_us"] <= 30),
          ("rti-c p99 <= 60 us (Python)", rc["p99_us"], rc["p99_us"] <= 60),
          ("  the same, CPU time", rc["cpu"]["p99_us"], rc["cpu"]["p99_us"] <= 60),
+         ("  floor p99: constant work of its median", rc.get("floor_p99_us"), None),
          ("rti-c >= 3x faster than rti (median)", rti["median_us"] / rc["median_us"],
           rti["median_us"] / rc["median_us"] >= 3),
          ("C harness (rti-c) p99 <= 50 us", h["p99_us"], h["p99_us"] <= 50),
          ("  the same, CPU time", h["cpu_p99_us"], h["cpu_p99_us"] <= 50),
          ("sqp-c p99 <= 300 us", sq["p99_us"], sq["p99_us"] <= 300),
-         ("  the same, CPU time", sq["cpu"]["p99_us"], sq["cpu"]["p99_us"] <= 300)]
+         ("  the same, CPU time", sq["cpu"]["p99_us"], sq["cpu"]["p99_us"] <= 300),
+         ("  floor p99: constant work of its median", sq.get("floor_p99_us"), None)]
     if "nmpc-ipopt" in rows:
         ratio = rows["nmpc-ipopt"]["median_us"] / sq["median_us"]
         t.append(("sqp-c >= 50x faster than nmpc-ipopt (median)", ratio, ratio >= 50))
-    return [[name, _f(v, 2), "met" if ok else "not met"] for name, v, ok in t]
+    return [[name, _f(v, 2), "-" if ok is None else "met" if ok else "not met"]
+            for name, v, ok in t]
+
+
+def _jitter_text(j: dict[str, Any] | None) -> str:
+    if not j:
+        return ""
+    gaps = (f"; their lengths median {j['gap_median_us']:.1f} us, p99 {j['gap_p99_us']:.1f} "
+            f"us, max {j['gap_max_us']:.1f} us" if "gap_median_us" in j else "")
+    return (f"\n``floor p99``: the machine's own share of the tail. A clock loop before each "
+            f"round and after the last ({j['recorded_s']:.1f} s in all) saw "
+            f"{j['per_second']:.0f} interruptions longer than {j['threshold_us']:.0f} us per "
+            f"second, {100 * j['lost_share']:.2f} % of the time{gaps}. The floor is the p99 "
+            "that constant work of the row's median would have had in them "
+            "(``icndm_mpc.jitter``); a p99 above it is the step's own variation, or "
+            "interruptions that came while the clock loop was not recording.\n")
 
 
 def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
@@ -452,6 +499,7 @@ def write_report(out: dict[str, Any], folder: str | os.PathLike) -> None:
                                                     _targets(out)),
         f"\n## Controllers (shipped ICNDM, main scenario profile, {out['duration_s']} s, "
         f"{out['rounds']} rounds of the fast ones)\n", _controller_table(out["controllers"]),
+        _jitter_text(out.get("jitter")),
     ]
     ag = out.get("agreement")
     if ag:
