@@ -18,12 +18,12 @@ switches to other threads are missing from it).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from ._validate import check_int, positive
 from .errors import ConfigError
 
 __all__ = ["GapTrace", "constant_work_times", "merge_traces", "record_gaps"]
@@ -61,13 +61,6 @@ class GapTrace:
         return float(np.sum(self.lengths_s)) / self.span_s
 
 
-def _positive(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-            math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(value)
-
-
 def record_gaps(seconds: float = 0.5, threshold_s: float = 2e-6) -> GapTrace:
     """Record this thread's interruptions for ``seconds`` (a busy loop: it uses one CPU).
 
@@ -82,7 +75,7 @@ def record_gaps(seconds: float = 0.5, threshold_s: float = 2e-6) -> GapTrace:
     -------
     GapTrace
     """
-    seconds, threshold_s = _positive(seconds, "seconds"), _positive(threshold_s, "threshold_s")
+    seconds, threshold_s = positive(seconds, "seconds"), positive(threshold_s, "threshold_s")
     clock = time.perf_counter_ns
     thr = int(threshold_s * 1e9)
     starts: list[int] = []
@@ -136,9 +129,8 @@ def constant_work_times(trace: GapTrace, work_s: float, n: int = 20_000,
     numpy.ndarray
         Shape ``(n,)``.
     """
-    work_s = _positive(work_s, "work_s")
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ConfigError(f"n: expected an int >= 1, got {n!r}")
+    work_s = positive(work_s, "work_s")
+    check_int(n, "n", 1)
     lost = np.concatenate([[0.0], np.cumsum(trace.lengths_s)])
     at = trace.starts_s - lost[:-1]  # running time at each gap
     running = trace.span_s - lost[-1]

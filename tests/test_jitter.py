@@ -57,11 +57,18 @@ def test_recording_is_a_consistent_trace() -> None:
     assert ends.size == 0 or ends[-1] <= tr.span_s + 1e-12
 
 
-@pytest.mark.parametrize("kw", [{"work_s": 0.0}, {"work_s": float("nan")}, {"work_s": 2.0},
-                                {"work_s": 1e-5, "n": 0}])
-def test_bad_arguments_name_what_was_expected(kw: dict) -> None:
-    with pytest.raises(ConfigError, match=next(iter(kw)) if "n" not in kw else "n:"):
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"work_s": 0.0}, "work_s: expected a finite number > 0"),
+    ({"work_s": float("nan")}, "work_s: expected a finite number > 0"),
+    ({"work_s": 2.0}, "work_s: expected less than the trace's running time"),
+    ({"n": 0}, "n: expected an int >= 1"),
+])
+def test_bad_arguments_name_what_was_expected(kw: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
         constant_work_times(_periodic(), **{"work_s": 1e-5, **kw})
+
+
+def test_bad_recording_arguments_are_named() -> None:
     with pytest.raises(ConfigError, match="seconds"):
         record_gaps(-1.0)
     with pytest.raises(ConfigError, match="traces"):
