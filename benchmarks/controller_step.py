@@ -4,27 +4,30 @@ One run measures, on this machine and at its load (printed and saved with every 
 
 1. **Controllers** (shipped ICNDM, ``N = 10``; the PI without a model): one closed loop each on
    the saturating truth plant with the one-step delay and 0.5 A sensor noise, over the main
-   scenario's reference profile (:func:`icndm_mpc.scenario.reference_profile`, ``--duration``
+   scenario's reference profile (:func:`icndm_mpc.campaigns.scenario.reference_profile`,
+   ``--duration``
    seconds: low speed, field weakening, speed ramp, torque reversals, the unreachable
    reference). Rows ``rti`` (the Python RTI, ``backend = "python"``), ``rti-c`` (the compiled
-   RTI, :class:`~icndm_mpc.ccontrol.CompiledRTIController`: ``controllers/rti.toml`` as
+   RTI, :class:`~icndm_mpc.control.compiled.CompiledRTIController`: ``controllers/rti.toml`` as
    shipped, the RTI's default backend: the condensed QP solved by DAQP, the model linearised
    at 2 points of the horizon), ``rti-c-osqp`` (the same QP solved by OSQP's generated C),
    ``rti-c-all`` (the file's with ``linearization_points = 0``: a Jacobian at every one of the
    N steps) and ``rti-c-lin1`` (1 point), what that setting buys in time and costs in
    tracking, ``sqp-c`` (the compiled SQP iterated to a tolerance,
-   :class:`~icndm_mpc.ccontrol.sqp.CompiledSQPController`, DAQP) and ``sqp-c-osqp`` (OSQP),
+   :class:`~icndm_mpc.control.compiled.sqp.CompiledSQPController`, DAQP) and ``sqp-c-osqp`` (OSQP),
    ``nmpc-ipopt`` (the
    reference solution) and ``pi``: median, p90, p99 and max of ``Action.compute_time_s`` (wall
    clock, what a drive would see) and of the thread's CPU time per step (what the step costs
    without the preemption that the machine's other jobs cause). Rounds alternate the fast
    controllers, so that load bursts spread over all; ipopt runs once. Before each round and
    after the last, ``--jitter-s`` seconds of the machine's own interruptions are recorded
-   (:mod:`icndm_mpc.jitter`); each row's ``floor p99`` is the p99 that constant work of the
+   (:mod:`icndm_mpc.campaigns.jitter`); each row's ``floor p99`` is the p99 that constant work of
+   the
    row's median would have had in them: the part of a tail that is the machine's.
 2. **Agreement of sqp-c with ipopt** on the same measurements: the ipopt closed loop's
    ``(x0, u_prev, w, ref, d)`` of every sample are replayed into ``sqp-c``'s open-loop solve
-   (:meth:`~icndm_mpc.ccontrol.CompiledRTIController.solve_from`, warm-started from its previous
+   (:meth:`~icndm_mpc.control.compiled.CompiledRTIController.solve_from`, warm-started from its
+   previous
    solve as in closed loop); the first input (projected on the circle) is compared with the
    voltage ipopt applied. Also for ``sqp-c-osqp`` and ``rti-c`` (one QP per sample: what the
    iterations buy).
@@ -59,26 +62,28 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from icndm_mpc.ccontrol import CompiledRTIController  # noqa: E402
-from icndm_mpc.ccontrol.sqp import (  # noqa: E402
-    SQP_KEYS,
-    CompiledSQPController,
-    SQPSettings,
-    sqp_settings,
-)
-from icndm_mpc.ccontrol.standalone import NATIVE_CFLAGS  # noqa: E402
-from icndm_mpc.control.base import ControllerWrapper, load_settings  # noqa: E402
-from icndm_mpc.control.rti import RTIController, RTISettings  # noqa: E402
-from icndm_mpc.io import atomic_write_text, markdown_table, write_json  # noqa: E402
-from icndm_mpc.jitter import (  # noqa: E402
+from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.campaigns.jitter import (
     constant_work_times,
     merge_traces,
     record_gaps,
 )
-from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth  # noqa: E402
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
+from icndm_mpc.control.base import ControllerWrapper, load_settings
+from icndm_mpc.control.compiled import CompiledRTIController
+from icndm_mpc.control.compiled.sqp import CompiledSQPController
+from icndm_mpc.control.compiled.standalone import NATIVE_CFLAGS
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import (
+    SQP_KEYS,
+    RTISettings,
+    SQPSettings,
+    sqp_settings,
+)
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
+
+ROOT = Path(__file__).resolve().parents[1]
 
 __all__ = ["main", "stats"]
 
@@ -101,7 +106,7 @@ def load() -> list[float]:
 
 
 def _load_model(name: str) -> Any:
-    from icndm_mpc.controllers import MODEL_DIRS, shipped_model
+    from icndm_mpc.campaigns.registry import MODEL_DIRS, shipped_model
     from icndm_mpc.export import to_casadi
 
     return to_casadi(PMSMNominal()) if name == "nominal" else shipped_model(MODEL_DIRS[name])
@@ -130,7 +135,7 @@ class Timed(ControllerWrapper):
 
 
 def _profile(duration: float) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    from icndm_mpc.scenario import reference_profile
+    from icndm_mpc.campaigns.scenario import reference_profile
 
     return reference_profile(duration, TS, PMSMParams())
 
@@ -221,10 +226,11 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
     build = _builders(model, 10, cache, rti_base)
     fast = {name: Timed(build[name]()) for name in ("rti", "rti-c", "rti-c-osqp", "rti-c-all",
                                                     "rti-c-lin1", "sqp-c", "sqp-c-osqp")}
-    from icndm_mpc.control.pi import PIController, PISettings
+    from icndm_mpc.control.pi import PIController
+    from icndm_mpc.control.settings import PISettings
 
     fast["pi"] = Timed(PIController(PMSMParams(), load_settings(
-        PISettings, ROOT / "controllers" / "pi.toml")))
+        PISettings, RESOURCES / "controllers" / "pi.toml")))
     times: dict[str, list] = {k: [] for k in fast}
     first: dict[str, Any] = {}
     traces = []
@@ -246,9 +252,10 @@ def controllers(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str
         rows[-1]["floor_p99_us"] = floor_p99(gaps, rows[-1]["median_us"])
     record = None
     if not args.no_nmpc:
-        from icndm_mpc.control.mpc import NMPC, NMPCSettings
+        from icndm_mpc.control.mpc import NMPC
+        from icndm_mpc.control.settings import NMPCSettings
 
-        s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+        s = load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml")
         ctrl = Timed(NMPC(model, s, PMSMTruth().u_max, PMSMTruth().i_max))
         t0 = time.perf_counter()
         res, record = _loop(ctrl, refs, speed, record=True)
@@ -301,10 +308,10 @@ def agreement(part1: dict[str, Any]) -> dict[str, Any]:
 
 def harness(args: argparse.Namespace, cache: str, rti_base: Any) -> dict[str, Any]:
     """Part 3: the standalone C libraries' own closed loops."""
-    from icndm_mpc.ccontrol.standalone import motor_params, write_library
+    from icndm_mpc.control.compiled.standalone import motor_params, write_library
 
     model, out = _load_model("icndm"), {}
-    params = motor_params(ROOT / "models" / "pmsm_icndm")
+    params = motor_params(RESOURCES / "models" / "pmsm_icndm")
     ss = sqp_settings(rti_base)
     osqp_rs = dataclasses.replace(rti_base, qp_solver="osqp")
     for name, settings, circle in (("rti-c", rti_base, "polygon"),
@@ -371,7 +378,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)  # plant: |v| = 0 on the first sample
     cache = args.cache or tempfile.mkdtemp(prefix="controller_step_")
-    rti_base = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    rti_base = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     t0 = time.perf_counter()
     out: dict[str, Any] = {"load_before": load(), "cpus": os.cpu_count(), "ts": TS,
                            "duration_s": args.duration, "rounds": args.rounds,
@@ -479,7 +486,7 @@ def _jitter_text(j: dict[str, Any] | None) -> str:
             f"{j['per_second']:.0f} interruptions longer than {j['threshold_us']:.0f} us per "
             f"second, {100 * j['lost_share']:.2f} % of the time{gaps}. The floor is the p99 "
             "that constant work of the row's median would have had in them "
-            "(``icndm_mpc.jitter``); a p99 above it is the step's own variation, or "
+            "(``icndm_mpc.campaigns.jitter``); a p99 above it is the step's own variation, or "
             "interruptions that came while the clock loop was not recording.\n")
 
 

@@ -1,4 +1,4 @@
-"""Step time of the compiled RTI (icndm_mpc.ccontrol) against the Python RTI (issue #14).
+"""Step time of the compiled RTI (icndm_mpc.control.compiled) against the Python RTI (issue #14).
 
 Three measurements, each printed with the load average before and after:
 
@@ -16,7 +16,7 @@ Three measurements, each printed with the load average before and after:
    factorisation, solve; DAQP: factorisation, transformation, solve) apart; the solver times
    grouped by its iterations (ADMM, or DAQP's active-set changes), with a least-squares line
    (fixed part and cost per iteration).
-3. **C harness**: the standalone library (``icndm_mpc.ccontrol.standalone``) built with
+3. **C harness**: the standalone library (``icndm_mpc.control.compiled.standalone``) built with
    ``build.sh`` (``CFLAGS`` = ``NATIVE_CFLAGS``, the Python path's optimisation) and run for
    ``--harness-steps`` steps; its own last line is printed.
 
@@ -37,18 +37,20 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc.ccontrol import CompiledRTIController
-from icndm_mpc.ccontrol.standalone import (
+from icndm_mpc._core.resources import RESOURCES  # noqa: E402
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
+from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.compiled import CompiledRTIController
+from icndm_mpc.control.compiled.standalone import (
     NATIVE_CFLAGS,
     REFERENCE_STEPS,
     motor_params,
     write_library,
 )
-from icndm_mpc.control.base import load_settings
-from icndm_mpc.control.rti import RTIController, RTISettings
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import RTISettings
 from icndm_mpc.export import to_casadi
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMTruth
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMTruth
 
 __all__ = ["main", "stats"]
 
@@ -85,8 +87,8 @@ def _profile(steps: int, omega: float) -> tuple[np.ndarray, np.ndarray]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark, print its tables, return the numbers."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", default=str(ROOT / "models" / "pmsm_icndm"))
-    ap.add_argument("--controller", default=str(ROOT / "controllers" / "rti.toml"))
+    ap.add_argument("--model", default=str(RESOURCES / "models" / "pmsm_icndm"))
+    ap.add_argument("--controller", default=str(RESOURCES / "controllers" / "rti.toml"))
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--harness-steps", type=int, default=100_000)

@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         F = ca.Function.load(args.model)
     else:
         from icndm_mpc.export import to_casadi
-        from icndm_mpc.systems.pmsm import PMSMNominal
+        from icndm_mpc.plants.pmsm import PMSMNominal
 
         F = to_casadi(PMSMNominal()).discrete(args.ts, substeps=2)
     res = closed_loop(F, args.ts, np.zeros(2), np.array([-50.0, 150.0]), 600.0, args.steps)

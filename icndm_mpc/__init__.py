@@ -13,20 +13,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
-    from icndm_mpc.contraction import Certificate, Domain, certify
-    from icndm_mpc.control.base import Action, Controller, load_settings
-    from icndm_mpc.control.mpc import NMPC, NMPCSettings
-    from icndm_mpc.control.pi import PIController, PISettings, design_pi
-    from icndm_mpc.control.rti import RTIController, RTISettings, make_rti
-    from icndm_mpc.data import (
-        Dataset,
-        Normalization,
-        load_dataset,
-        save_dataset,
-        simulate_dataset,
-        split,
-    )
-    from icndm_mpc.errors import (
+    from icndm_mpc._core.errors import (
         ConfigError,
         DataFileError,
         ExportError,
@@ -37,12 +24,27 @@ if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
         SolverError,
         TrainingError,
     )
+    from icndm_mpc.closedloop.report import render_report
+    from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
+    from icndm_mpc.contraction import Certificate, Domain, certify
+    from icndm_mpc.control.base import Action, Controller, load_settings
+    from icndm_mpc.control.compiled.backends import make_rti
+    from icndm_mpc.control.mpc import NMPC
+    from icndm_mpc.control.pi import PIController, design_pi
+    from icndm_mpc.control.rti import RTIController
+    from icndm_mpc.control.settings import NMPCSettings, PISettings, RTISettings
+    from icndm_mpc.data import (
+        Dataset,
+        Normalization,
+        load_dataset,
+        save_dataset,
+        simulate_dataset,
+        split,
+    )
     from icndm_mpc.export import PredictionModel, load_prediction_model, to_casadi
     from icndm_mpc.nn import ICNDM, MODEL_TYPES, DynamicsModel
-    from icndm_mpc.report import render_report
-    from icndm_mpc.sim import ClosedLoopResult, SimSettings, closed_loop
-    from icndm_mpc.systems import SYSTEM_NAMES, System, get_system
-    from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
+    from icndm_mpc.plants import SYSTEM_NAMES, System, get_system
+    from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
     from icndm_mpc.training import TrainConfig, TrainResult, evaluate, fit, load_model
 
 __version__ = "0.1.0"
@@ -51,9 +53,11 @@ __version__ = "0.1.0"
 _SOURCES: dict[str, str] = {
     **dict.fromkeys(("Certificate", "Domain", "certify"), "contraction"),
     **dict.fromkeys(("Action", "Controller", "load_settings"), "control.base"),
-    **dict.fromkeys(("NMPC", "NMPCSettings"), "control.mpc"),
-    **dict.fromkeys(("PIController", "PISettings", "design_pi"), "control.pi"),
-    **dict.fromkeys(("RTIController", "RTISettings", "make_rti"), "control.rti"),
+    **dict.fromkeys(("NMPC",), "control.mpc"),
+    **dict.fromkeys(("PIController", "design_pi"), "control.pi"),
+    **dict.fromkeys(("RTIController",), "control.rti"),
+    **dict.fromkeys(("RTISettings", "NMPCSettings", "PISettings"), "control.settings"),
+    "make_rti": "control.compiled.backends",
     **dict.fromkeys(
         ("Dataset", "Normalization", "load_dataset", "save_dataset", "simulate_dataset", "split"),
         "data",
@@ -61,14 +65,14 @@ _SOURCES: dict[str, str] = {
     **dict.fromkeys(
         ("ConfigError", "DataFileError", "ExportError", "IcndmError", "ModelFileError",
          "NonFiniteError", "ShapeError", "SolverError", "TrainingError"),
-        "errors",
+        "_core.errors",
     ),
     **dict.fromkeys(("PredictionModel", "load_prediction_model", "to_casadi"), "export"),
     **dict.fromkeys(("ICNDM", "MODEL_TYPES", "DynamicsModel"), "nn"),
-    "render_report": "report",
-    **dict.fromkeys(("ClosedLoopResult", "SimSettings", "closed_loop"), "sim"),
-    **dict.fromkeys(("SYSTEM_NAMES", "System", "get_system"), "systems"),
-    **dict.fromkeys(("PMSMNominal", "PMSMParams", "PMSMPlant", "PMSMTruth"), "systems.pmsm"),
+    "render_report": "closedloop.report",
+    **dict.fromkeys(("ClosedLoopResult", "SimSettings", "closed_loop"), "closedloop.sim"),
+    **dict.fromkeys(("SYSTEM_NAMES", "System", "get_system"), "plants"),
+    **dict.fromkeys(("PMSMNominal", "PMSMParams", "PMSMPlant", "PMSMTruth"), "plants.pmsm"),
     **dict.fromkeys(("TrainConfig", "TrainResult", "evaluate", "fit", "load_model"), "training"),
 }
 

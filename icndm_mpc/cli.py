@@ -1,7 +1,8 @@
 """The ``icndm-mpc`` command line.
 
 Each sub-command is a pair ``_add_NAME(subparsers)`` / ``_run_NAME(args) -> int`` registered in
-:data:`COMMANDS`. Errors of the toolkit (:class:`~icndm_mpc.errors.IcndmError`) and bad arguments
+:data:`COMMANDS`. Errors of the toolkit (:class:`~icndm_mpc._core.errors.IcndmError`) and bad
+arguments
 end with exit code 2 and a one-line message, never a traceback.
 """
 
@@ -12,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from icndm_mpc.errors import IcndmError
+from icndm_mpc._core.errors import IcndmError
 
 __all__ = ["main", "build_parser"]
 
@@ -44,7 +45,7 @@ _MOTOR_SYSTEMS = ("pmsm", "pmsm_nominal", "gem")
 
 def _run_simulate(args: argparse.Namespace) -> int:
     from icndm_mpc.data import Dataset, save_dataset, simulate_dataset
-    from icndm_mpc.systems import SYSTEM_NAMES
+    from icndm_mpc.plants import SYSTEM_NAMES
 
     if args.list:
         print("\n".join(SYSTEM_NAMES))
@@ -53,7 +54,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
         raise _UsageError("simulate needs SYSTEM and --out FILE.npz (or --csv FILE.csv)")
     ts, params, extra = args.ts, {}, {}
     if args.motor is not None:
-        from icndm_mpc.motor import load_motor
+        from icndm_mpc.plants.motor import load_motor
 
         if args.system not in _MOTOR_SYSTEMS:
             raise _UsageError(f"--motor: expected a PMSM plant {list(_MOTOR_SYSTEMS)}, got "
@@ -70,7 +71,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     if args.out is not None:
         print(f"wrote {save_dataset(ds, args.out)}: {what}")
     if args.csv is not None:
-        from icndm_mpc.measurements import write_csv
+        from icndm_mpc.data.measurements import write_csv
 
         print(f"wrote {write_csv(ds, args.csv)}: {what} (measurement CSV: one row per sample, "
               "trajectory column 'traj', time column 't')")
@@ -111,11 +112,11 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 
 def _run_import(args: argparse.Namespace) -> int:
     from icndm_mpc.data import save_dataset
-    from icndm_mpc.measurements import ImportSettings, import_for_motor
+    from icndm_mpc.data.measurements import ImportSettings, import_for_motor
 
     motor = None
     if args.motor is not None:
-        from icndm_mpc.motor import load_motor
+        from icndm_mpc.plants.motor import load_motor
 
         motor = load_motor(args.motor)
     ts = args.ts if args.ts is not None else (motor.ts if motor is not None else None)
@@ -146,7 +147,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from icndm_mpc.bench import run_paper
+    from icndm_mpc.campaigns.bench import run_paper
 
     path = run_paper(args.out, quick=args.quick, scheduler=args.scheduler, n_workers=args.workers)
     print(f"wrote {path}")
@@ -159,7 +160,7 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from icndm_mpc.report import render_report
+    from icndm_mpc.closedloop.report import render_report
 
     path = render_report(args.result_dir)
     print(f"wrote {path}")
@@ -224,7 +225,7 @@ def _fractions(text: str | None, n: int) -> tuple[float, ...]:
 
 def _check_compatible(test: Any, train: Any, where: str) -> None:
     """The test set has the names and sample time of the training data; else ConfigError."""
-    from icndm_mpc.errors import ConfigError
+    from icndm_mpc._core.errors import ConfigError
 
     for key in ("state_names", "input_names", "exogenous_inputs"):
         if list(test.meta.get(key, [])) != list(train.meta.get(key, [])):
@@ -251,8 +252,8 @@ def _run_train(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from icndm_mpc._core.io import write_json
     from icndm_mpc.data import Dataset, load_dataset, split
-    from icndm_mpc.io import write_json
     from icndm_mpc.training import (
         TrainConfig,
         build_model,
@@ -386,8 +387,8 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_codegen(args: argparse.Namespace) -> int:
-    from icndm_mpc.ccontrol.controller import DEFAULT_FORM
-    from icndm_mpc.ccontrol.standalone import run
+    from icndm_mpc.control.compiled.controller import DEFAULT_FORM
+    from icndm_mpc.control.compiled.standalone import run
 
     if args.form is None:
         args.form = DEFAULT_FORM

@@ -1,11 +1,11 @@
 """PMSM current tracking on gym-electric-motor (an independent plant): ICNDM-NMPC against the PI.
 
-The plant is gym-electric-motor's ``Cont-CC-PMSM-v0`` (:class:`icndm_mpc.systems.gem.GEMPlant`:
+The plant is gym-electric-motor's ``Cont-CC-PMSM-v0`` (:class:`icndm_mpc.plants.gem.GEMPlant`:
 GEM's constant-inductance PMSM with our default parameters, its B6 bridge and ODE solver,
 speed held per sample, one-step computation delay added by the adapter). With ``--retrain``
 the scenario first
 
-1. simulates training data on GEM (``icndm_mpc.systems.gem.gem_excite``, 16 trajectories of
+1. simulates training data on GEM (``icndm_mpc.plants.gem.gem_excite``, 16 trajectories of
    3000 samples, written to ``out/gem.npz``),
 2. trains an ICNDM with ``models/gem_icndm/train.toml`` (the PMSM settings scaled down),
 3. certifies it (in training, recorded in ``card.json``), evaluates 500-step rollouts on the
@@ -45,16 +45,13 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Controller  # noqa: E402
-from icndm_mpc.controllers import build_controller as registry_build  # noqa: E402
-from icndm_mpc.controllers import user_model  # noqa: E402
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
-from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
-from icndm_mpc.io import write_json  # noqa: E402
-from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
-from icndm_mpc.scenario import (  # noqa: E402
+from icndm_mpc._core.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc._core.io import write_json  # noqa: E402
+from icndm_mpc._core.resources import RESOURCES  # noqa: E402
+from icndm_mpc.campaigns.registry import build_controller as registry_build  # noqa: E402
+from icndm_mpc.campaigns.registry import user_model  # noqa: E402
+from icndm_mpc.campaigns.scenario import (  # noqa: E402
     add_tracking_arguments,
     motor_sim_settings,
     planned_runs,
@@ -63,17 +60,20 @@ from icndm_mpc.scenario import (  # noqa: E402
     segment_notes,
     select_controllers,
 )
-from icndm_mpc.scenario import reference_profile as tracking_profile  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
+from icndm_mpc.campaigns.scenario import reference_profile as tracking_profile  # noqa: E402
+from icndm_mpc.closedloop.report import main_table, render_report, write_results  # noqa: E402
+from icndm_mpc.control.base import Controller  # noqa: E402
+from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
 
 __all__ = ["CONTROLLERS", "reference_profile", "build_controller", "retrain", "main"]
 
 CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi")
-MODEL_DIR = ROOT / "models" / "gem_icndm"
+MODEL_DIR = RESOURCES / "models" / "gem_icndm"
 TRAIN_CONFIG = MODEL_DIR / "train.toml"
 EXPORTED = MODEL_DIR / "export.casadi"  # card beside it: export.json
 DATA = ROOT / "out" / "gem.npz"
-CONTROLLER_FILES = ROOT / "controllers"
+CONTROLLER_FILES = RESOURCES / "controllers"
 DEFAULT_DURATION = 0.1
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on the
 #: neural model costs far more per step); ``--noest all`` adds the ICNDM NMPC.
@@ -114,7 +114,7 @@ def model_sources(model: str | Path | None = None) -> dict[str, Any]:
 def build_controller(name: str, params: Any, estimator: bool = True,
                      model: str | Path | None = None) -> Controller:
     """A controller of :data:`CONTROLLERS` with the settings in ``controllers/*.toml``;
-    ``params`` is a ``PMSMParams`` or a :class:`~icndm_mpc.motor.Motor` (its ``ts`` and
+    ``params`` is a ``PMSMParams`` or a :class:`~icndm_mpc.plants.motor.Motor` (its ``ts`` and
     ``delay_steps`` then replace the settings files')."""
     return registry_build(name, params, estimator, known=CONTROLLERS,
                           models=model_sources(model), settings_dir=CONTROLLER_FILES)
@@ -132,7 +132,7 @@ def retrain(progress: bool = True) -> dict:
 
     from icndm_mpc.data import load_dataset, save_dataset, simulate_dataset, split
     from icndm_mpc.export import export_checkpoint
-    from icndm_mpc.systems.gem import GEM_ENV_ID, gem_version
+    from icndm_mpc.plants.gem import GEM_ENV_ID, gem_version
     from icndm_mpc.training import build_model, evaluate, fit, load_train_config
 
     torch.set_num_threads(1)
@@ -164,7 +164,7 @@ def retrain(progress: bool = True) -> dict:
     card_path = MODEL_DIR / "card.json"
     card = json.loads(card_path.read_text())
     card.update(
-        plant=f"gym-electric-motor {gem_version()} {GEM_ENV_ID} (icndm_mpc.systems.gem)",
+        plant=f"gym-electric-motor {gem_version()} {GEM_ENV_ID} (icndm_mpc.plants.gem)",
         data={**spec, "file": rel(DATA), "ts": ds.ts, "seconds": t_data,
               "generator": ds.meta.get("generator")},
         evaluation_test=ev,
@@ -216,7 +216,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        from icndm_mpc.systems.gem import GEM_ENV_ID, GEMPlant, gem_version
+        from icndm_mpc.plants.gem import GEM_ENV_ID, GEMPlant, gem_version
 
         names = select_controllers(args.controllers, CONTROLLERS)
         motor = scenario_motor(args, ("icndm-nmpc",), names)
@@ -242,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "title": "PMSM current tracking on gym-electric-motor (independent plant)",
             "description": (
                 f"Plant: gym-electric-motor {gem_version()} `{GEM_ENV_ID}` through "
-                "`icndm_mpc.systems.gem.GEMPlant` (GEM's constant-inductance PMSM with the "
+                "`icndm_mpc.plants.gem.GEMPlant` (GEM's constant-inductance PMSM with the "
                 f"{'default parameters' if motor.name == 'default' else 'motor ' + motor.name}, "
                 "B6 bridge with zero-sequence injection, dopri5; speed held "
                 f"per sample). {args.duration:g} s of motor time at Ts = {sim.ts:g} s "
@@ -256,7 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "motor": params.to_dict(),
             **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
             "plant": {"package": "gym-electric-motor", "version": gem_version(),
-                      "env_id": GEM_ENV_ID, "adapter": "icndm_mpc.systems.gem.GEMPlant"},
+                      "env_id": GEM_ENV_ID, "adapter": "icndm_mpc.plants.gem.GEMPlant"},
             "model": {"dir": str(args.model or "models/gem_icndm"),
                       "best_epoch": card.get("best_epoch"),
                       "certificate_passed": cert.get("passed"),

@@ -5,7 +5,8 @@ At the paper grid's budget (``reports/paper_benchmarks/``), three seeds: the ful
 the contraction barrier (``lambda_c = 0``), without the input-Jacobian penalty (``lambda_u =
 0``), without the encoder (the identity, and an affine map), ``beta`` in {0.01, 0.1, 1}, and the
 NODE; then the budget study (the ICNDM and the NODE at 3x and 10x the steps). Cells run through
-the grid runner (:func:`icndm_mpc.bench.grid.run_grid`: cached in ``OUT/cells``, resumed, on a
+the grid runner (:func:`icndm_mpc.campaigns.bench.grid.run_grid`: cached in ``OUT/cells``, resumed,
+on a
 local pool or a Dask cluster) and reuse the paper grid's cells where a cell is identical (same
 key). Stages run in the order given (``--stages``, default the issue's priority: 1x all
 variants, then 3x, then 10x); ``--render`` writes the report from the cache without
@@ -25,14 +26,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.bench.ablation import ablation_plan, run_ablation  # noqa: E402
-from icndm_mpc.bench.ablation_report import write_ablation_report  # noqa: E402
-from icndm_mpc.bench.grid import cached_records  # noqa: E402
-from icndm_mpc.bench.paper import paper_config  # noqa: E402
-from icndm_mpc.bench.spec import cells_of  # noqa: E402
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc._core.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc.campaigns.bench.ablation import ablation_plan, run_ablation  # noqa: E402
+from icndm_mpc.campaigns.bench.ablation_report import write_ablation_report  # noqa: E402
+from icndm_mpc.campaigns.bench.grid import cached_records  # noqa: E402
+from icndm_mpc.campaigns.bench.paper import paper_config  # noqa: E402
+from icndm_mpc.campaigns.bench.spec import cells_of  # noqa: E402
 
 DEFAULT_STAGES = "1:0,1,2;3:0,1,2;10:0,1,2"
 PAPER_DIR = ROOT / "reports" / "paper_benchmarks"

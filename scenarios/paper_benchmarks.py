@@ -21,7 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from icndm_mpc.bench import run_paper
+from icndm_mpc.campaigns.bench import run_paper
 
 __all__ = ["main"]
 

@@ -3,7 +3,7 @@ transients, supply sag and solver failures.
 
 Each fault is a separate closed-loop run on the saturating truth plant. The fault acts on the
 PLANT only: the controllers are built once from the nominal motor parameters
-(:class:`~icndm_mpc.systems.pmsm.PMSMParams`) and keep their models, limits and settings.
+(:class:`~icndm_mpc.plants.pmsm.PMSMParams`) and keep their models, limits and settings.
 
 Faults (``--faults``, default all):
 
@@ -31,7 +31,7 @@ Outcome per controller (``reports/pmsm_faults/metrics.json``)::
                                      "recovered", "fallbacks", ...}}}}
 
 ``voltage_violations``, ``clipped_samples`` and ``recovered`` are defined in
-:mod:`icndm_mpc.faults` (the fault
+:mod:`icndm_mpc.campaigns.faults` (the fault
 definitions, the runs and their outcome live there; this script is the command line and the
 report table).
 
@@ -52,23 +52,22 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.controllers import (  # noqa: E402
-    CONTROLLERS,
-    MAIN_CONTROLLERS,
-    available_controllers,
-)
-from icndm_mpc.errors import ConfigError, IcndmError  # noqa: E402
-from icndm_mpc.faults import (  # noqa: E402
+from icndm_mpc._core.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc._core.io import atomic_write_text, write_json  # noqa: E402
+from icndm_mpc.campaigns.faults import (  # noqa: E402
     DEFAULT_DURATION,
     FAULTS,
     failure_reasons,
     merge_campaigns,
     run_campaign,
 )
-from icndm_mpc.io import atomic_write_text, write_json  # noqa: E402
-from icndm_mpc.scenario import select_names  # noqa: E402
+from icndm_mpc.campaigns.registry import (  # noqa: E402
+    CONTROLLERS,
+    MAIN_CONTROLLERS,
+    available_controllers,
+)
+from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
 
 __all__ = ["render_markdown", "parse_args", "main"]
 

@@ -32,21 +32,20 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext  # noqa: E402
-from icndm_mpc.controllers import (  # noqa: E402
+from icndm_mpc._core.errors import ConfigError, DataFileError, IcndmError  # noqa: E402
+from icndm_mpc._core.io import atomic_write_text, write_json  # noqa: E402
+from icndm_mpc.campaigns.registry import (  # noqa: E402
     CONTROLLERS,
     MAIN_CONTROLLERS,
     available_controllers,
     build_controller,
     model_identity,
 )
-from icndm_mpc.errors import ConfigError, DataFileError, IcndmError  # noqa: E402
-from icndm_mpc.io import atomic_write_text, write_json  # noqa: E402
-from icndm_mpc.scenario import reference_profile, select_names  # noqa: E402
-from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth  # noqa: E402
+from icndm_mpc.campaigns.scenario import reference_profile, select_names  # noqa: E402
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop  # noqa: E402
+from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext  # noqa: E402
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth  # noqa: E402
 
 __all__ = ["rss_mib", "WindowProbe", "growth", "run_long", "render_markdown", "main"]
 

@@ -5,7 +5,7 @@ The data set is the shipped one (``icndm-mpc simulate pmsm --trajectories 24 --s
 --seed 0``, written to ``out/model_choice/pmsm.npz`` when missing), split as ``icndm-mpc
 train`` splits it (split seed 0); the budget is the shipped ICNDM's (``models/pmsm_icndm.toml``:
 epochs, steps, batch, window, learning-rate schedule, certificate settings). Per candidate and
-seed (:mod:`icndm_mpc.bench.choice`): rollout errors on the test split, training time, the
+seed (:mod:`icndm_mpc.campaigns.bench.choice`): rollout errors on the test split, training time, the
 certificate, the exported step's cost and the main scenario's closed loop (NMPC and RTI on the
 model). Cells are cached in ``OUT/cells`` and a rerun resumes; ``--render`` writes the report
 from the cache without computing. Writes ``report.md``, ``results.json`` and
@@ -27,21 +27,21 @@ from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.bench.choice import (  # noqa: E402
+from icndm_mpc._core.errors import IcndmError  # noqa: E402
+from icndm_mpc._core.resources import RESOURCES  # noqa: E402
+from icndm_mpc.campaigns.bench.choice import (  # noqa: E402
     CHOICE_MODELS,
     choice_cells,
     dataset_digest,
     run_choice_cell,
     shipped_reference,
 )
-from icndm_mpc.bench.choice_report import write_choice_report  # noqa: E402
-from icndm_mpc.bench.grid import cached_records, run_cells  # noqa: E402
-from icndm_mpc.errors import IcndmError  # noqa: E402
-from icndm_mpc.scenario import select_names  # noqa: E402
+from icndm_mpc.campaigns.bench.choice_report import write_choice_report  # noqa: E402
+from icndm_mpc.campaigns.bench.grid import cached_records, run_cells  # noqa: E402
+from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
 
-BUDGET = ROOT / "models" / "pmsm_icndm.toml"
+BUDGET = RESOURCES / "models" / "pmsm_icndm.toml"
 DATA = "out/model_choice/pmsm.npz"
 #: The data set: (trajectories, steps, seed) of the shipped models' regenerating command.
 SHIPPED_DATA = (24, 4000, 0)
@@ -100,8 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             records = run_cells(specs, args.out, name="pmsm model choice", n_workers=1,
                                 cell_fn=run_choice_cell)
         reference = {} if args.quick else shipped_reference(
-            data, {"models/pmsm_icndm": ROOT / "models" / "pmsm_icndm",
-                   "models/pmsm_node": ROOT / "models" / "pmsm_node"}, horizons)
+            data, {"models/pmsm_icndm": RESOURCES / "models" / "pmsm_icndm",
+                   "models/pmsm_node": RESOURCES / "models" / "pmsm_node"}, horizons)
         meta = json.loads(Path(data).with_suffix(".json").read_text())
         info = {"file": data, "sha256": digest, "size": list(size),
                 "file_sha256": meta.get("arrays", {}).get("sha256")}

@@ -1,6 +1,7 @@
 """PMSM stress cases: where a model's behaviour outside its data reaches the controller.
 
-Runs the cases of :mod:`icndm_mpc.stress` (sensor glitches, a stuck sensor, speed beyond the
+Runs the cases of :mod:`icndm_mpc.campaigns.stress` (sensor glitches, a stuck sensor, speed beyond
+the
 training data, models trained on scarce data, a long horizon, references on the current limit)
 for ``icndm-nmpc``, ``icndm-rti``, ``node-nmpc``, ``nominal-nmpc``, ``oracle-nmpc`` (and ``pi``
 where it applies), and writes ``report.md``, one figure per case and ``metrics.json``
@@ -18,11 +19,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.errors import IcndmError  # noqa: E402
-from icndm_mpc.scenario import select_names  # noqa: E402
-from icndm_mpc.stress import CASES, render, run_stress  # noqa: E402
+from icndm_mpc._core.errors import IcndmError  # noqa: E402
+from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
+from icndm_mpc.campaigns.stress import CASES, render, run_stress  # noqa: E402
 
 DEFAULT_DURATION = 0.04
 QUICK_DURATION = 0.016

@@ -33,19 +33,17 @@ from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from icndm_mpc.controllers import (  # noqa: E402
+from icndm_mpc._core.errors import IcndmError  # noqa: E402
+from icndm_mpc.campaigns.registry import (  # noqa: E402
     CONTROLLERS as KNOWN_CONTROLLERS,
 )
-from icndm_mpc.controllers import (  # noqa: E402
+from icndm_mpc.campaigns.registry import (  # noqa: E402
     MAIN_CONTROLLERS,
     build_controller,
     standard_model_sources,
 )
-from icndm_mpc.errors import IcndmError  # noqa: E402
-from icndm_mpc.report import main_table, render_report, write_results  # noqa: E402
-from icndm_mpc.scenario import (  # noqa: E402
+from icndm_mpc.campaigns.scenario import (  # noqa: E402
     add_tracking_arguments,
     motor_sim_settings,
     planned_runs,
@@ -56,10 +54,13 @@ from icndm_mpc.scenario import (  # noqa: E402
     select_controllers,
     truth_plant,
 )
+from icndm_mpc.closedloop.report import main_table, render_report, write_results  # noqa: E402
 
-#: The controllers this scenario can run (built by :func:`icndm_mpc.controllers.build_controller`
+#: The controllers this scenario can run (built by
+#: :func:`icndm_mpc.campaigns.registry.build_controller`
 #: with the settings in ``controllers/*.toml`` and the shipped models in ``models/``); the default
-#: run is :data:`~icndm_mpc.controllers.MAIN_CONTROLLERS`; the Python reference ``icndm-rti-py``,
+#: run is :data:`~icndm_mpc.campaigns.registry.MAIN_CONTROLLERS`; the Python reference
+#: ``icndm-rti-py``,
 #: the converged ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
 CONTROLLERS = KNOWN_CONTROLLERS
 DEFAULT_DURATION = 0.1

@@ -11,10 +11,13 @@ from pathlib import Path
 
 import pytest
 
-#: The repository root (models/, controllers/, motors/, reports/ live there).
+from icndm_mpc._core.resources import RESOURCES
+
+#: The repository root (reports/, docs/, scenarios/ live there; the shipped files are package
+#: data, icndm_mpc.resources).
 ROOT = Path(__file__).resolve().parents[1]
-MODELS = ROOT / "models"
-CONTROLLERS = ROOT / "controllers"
+MODELS = RESOURCES / "models"
+CONTROLLERS = RESOURCES / "controllers"
 
 
 @pytest.fixture(scope="session")
@@ -26,7 +29,7 @@ def root() -> Path:
 @pytest.fixture(scope="session")
 def pmsm_params():
     """The shipped default motor's parameters."""
-    from icndm_mpc.systems.pmsm import PMSMParams
+    from icndm_mpc.plants.pmsm import PMSMParams
 
     return PMSMParams()
 
@@ -44,6 +47,6 @@ def quiet_runtime():
 def nominal_model():
     """The nominal PMSM (shipped motor) exported to CasADi."""
     from icndm_mpc.export import to_casadi
-    from icndm_mpc.systems.pmsm import PMSMNominal
+    from icndm_mpc.plants.pmsm import PMSMNominal
 
     return to_casadi(PMSMNominal())

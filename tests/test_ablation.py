@@ -8,11 +8,11 @@ import sys
 
 import pytest
 
-from icndm_mpc.bench import cells_of, paper_config
-from icndm_mpc.bench.ablation import VARIANTS, ablation_plan, variant_config
-from icndm_mpc.bench.ablation_report import write_ablation_report
-from icndm_mpc.bench.spec import train_budget
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns.bench import cells_of, paper_config
+from icndm_mpc.campaigns.bench.ablation import VARIANTS, ablation_plan, variant_config
+from icndm_mpc.campaigns.bench.ablation_report import write_ablation_report
+from icndm_mpc.campaigns.bench.spec import train_budget
 
 
 def _keys(config) -> set[str]:
@@ -97,8 +97,8 @@ def test_tiny_ablation_runs_end_to_end(tmp_path) -> None:
     import dataclasses
     import math
 
-    from icndm_mpc.bench.ablation import run_ablation
-    from icndm_mpc.bench.spec import DataSpec
+    from icndm_mpc.campaigns.bench.ablation import run_ablation
+    from icndm_mpc.campaigns.bench.spec import DataSpec
 
     plan = []
     for name, budget, cfg in ablation_plan(((1, (0,)),), variants=("full", "no-enc", "node")):

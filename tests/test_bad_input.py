@@ -2,12 +2,14 @@
 foreign files, references beyond the current limit, failed saves, CLI misuse.
 
 Every public entry point must answer bad input with a subclass of
-:class:`icndm_mpc.errors.IcndmError` naming what it expected (or, on the command line, exit code
+:class:`icndm_mpc._core.errors.IcndmError` naming what it expected (or, on the command line, exit
+code
 2 with a one-line message and no traceback), and a failed save must leave no partial file.
 
 Documented decisions tested here:
 
-- references beyond the current limit: :func:`icndm_mpc.sim.closed_loop` rejects a profile with
+- references beyond the current limit: :func:`icndm_mpc.closedloop.sim.closed_loop` rejects a
+profile with
   ``|i_ref| > i_max`` (``ConfigError``) before the first step; the controllers' ``step`` accepts
   any finite reference (the MPCs treat the current limit softly, the PI has none), which is why
   the runner guards the profile;
@@ -30,14 +32,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from icndm_mpc import cli
-from icndm_mpc.contraction import Domain, certify
-from icndm_mpc.control.base import load_settings
-from icndm_mpc.control.inject import fail_next_solves
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.control.pi import PIController, PISettings, design_pi
-from icndm_mpc.control.rti import RTISettings
-from icndm_mpc.data import Dataset, Normalization, load_dataset, save_dataset, simulate_dataset
-from icndm_mpc.errors import (
+from icndm_mpc._core.errors import (
     ConfigError,
     DataFileError,
     ExportError,
@@ -46,13 +41,28 @@ from icndm_mpc.errors import (
     ShapeError,
     SolverError,
 )
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.metrics import summarize, timing_stats, tracking_rmse
+from icndm_mpc.closedloop.report import render_report
+from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
+from icndm_mpc.contraction import Domain, certify
+from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.inject import fail_next_solves
+from icndm_mpc.control.mpc import NMPC
+from icndm_mpc.control.pi import PIController, design_pi
+from icndm_mpc.control.settings import NMPCSettings, PISettings, RTISettings
+from icndm_mpc.data import (
+    Dataset,
+    Normalization,
+    load_dataset,
+    save_dataset,
+    simulate_dataset,
+)
 from icndm_mpc.export import load_prediction_model, to_casadi
-from icndm_mpc.metrics import normalized_mse, summarize, timing_stats, tracking_rmse
-from icndm_mpc.report import render_report
-from icndm_mpc.sim import ClosedLoopResult, SimSettings, closed_loop
-from icndm_mpc.systems import get_system
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
+from icndm_mpc.plants import get_system
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
 from icndm_mpc.training import TrainConfig, build_model, evaluate, load_model, save_checkpoint
+from icndm_mpc.training.evaluation import normalized_mse
 
 P = PMSMParams()
 NAN, INF = float("nan"), float("inf")
@@ -63,13 +73,13 @@ QUIET = SimSettings(progress=False)
 
 @pytest.fixture(scope="module")
 def nmpc() -> NMPC:
-    s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    s = load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml")
     return NMPC(to_casadi(PMSMNominal(P)), s, P.u_max, P.i_max)
 
 
 @pytest.fixture(scope="module")
 def pi() -> PIController:
-    return PIController(P, load_settings(PISettings, ROOT / "controllers" / "pi.toml"))
+    return PIController(P, load_settings(PISettings, RESOURCES / "controllers" / "pi.toml"))
 
 
 @pytest.fixture(scope="module")
@@ -318,7 +328,7 @@ def test_load_settings_missing_folder_and_section(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="UTF-8 TOML"):
         load_settings(NMPCSettings, tmp_path)
     with pytest.raises(ConfigError, match=r"\[x\] table"):
-        load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml", "x")
+        load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml", "x")
 
 
 # --- data files --------------------------------------------------------------------------------
@@ -524,7 +534,7 @@ def test_failed_result_save_leaves_no_partial_file(tmp_path: Path, pi: PIControl
 
 def test_failed_dataset_save_leaves_no_partial_file(tmp_path: Path, duffing_ds: Dataset,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    import icndm_mpc.dataset_file as dataset_file_mod
+    import icndm_mpc.data.files as dataset_file_mod
 
     monkeypatch.setattr(dataset_file_mod, "_write_npz", _fail_after_partial_write(0))
     with pytest.raises(_DiskFull):
@@ -568,7 +578,7 @@ def test_failed_prediction_model_save_leaves_no_partial_file(
 
 def test_failed_scenario_json_write_leaves_no_partial_file(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from icndm_mpc.io import write_json  # what the scenarios write metrics.json with
+    from icndm_mpc._core.io import write_json  # what the scenarios write metrics.json with
 
     target = tmp_path / "metrics.json"
     write_json(target, {"ok": 1})

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc.data import Dataset, Normalization
-from icndm_mpc.errors import ConfigError, ExportError
 from icndm_mpc.nn import MODEL_TYPES
 from icndm_mpc.nn.baselines import BASELINES, DNN, ControlSynthNODE, NeuralCDE
-from icndm_mpc.systems.base import System
+from icndm_mpc.plants.base import System
 
 torch.set_num_threads(1)
 

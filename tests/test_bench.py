@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from icndm_mpc.bench import (
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns.bench import (
     BenchConfig,
     DataSpec,
     cells_of,
@@ -17,7 +18,6 @@ from icndm_mpc.bench import (
     run_grid,
     write_report,
 )
-from icndm_mpc.errors import ConfigError
 
 TINY_TRAIN = {
     "epochs": 2,
@@ -240,7 +240,7 @@ def test_cli_bench_arguments() -> None:
 
 
 def test_identical_cells_are_reused_from_another_grid(local_run, tmp_path) -> None:
-    from icndm_mpc.bench.grid import cached_records, run_cells
+    from icndm_mpc.campaigns.bench.grid import cached_records, run_cells
 
     records, out = local_run
     with _Counting() as ex:

@@ -1,4 +1,5 @@
-"""Compiled RTI (icndm_mpc.ccontrol): the same closed loop as the Python RTI, errors, fallbacks,
+"""Compiled RTI (icndm_mpc.control.compiled): the same closed loop as the Python RTI, errors,
+fallbacks,
 the standalone C library's closed-loop harness, and the RTI's backends (the compiled sample is
 the default of ``rti.toml``, the Python RTI the reference)."""
 
@@ -13,15 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from icndm_mpc.ccontrol import CompiledRTIController
-from icndm_mpc.ccontrol.standalone import motor_params, write_library
+from icndm_mpc._core.errors import ConfigError, IcndmError, SolverError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.compiled import CompiledRTIController
+from icndm_mpc.control.compiled.backends import make_rti
+from icndm_mpc.control.compiled.standalone import motor_params, write_library
 from icndm_mpc.control.inject import can_inject, fail_next_solves
-from icndm_mpc.control.rti import BACKENDS, RTIController, RTISettings, make_rti
-from icndm_mpc.errors import ConfigError, IcndmError, SolverError
+from icndm_mpc.control.qp import QP_OUTPUTS
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import BACKENDS, RTISettings
 from icndm_mpc.export import to_casadi
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
+from icndm_mpc.export.codegen import CompiledFunction
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
 ROOT = Path(__file__).resolve().parents[1]
 NOMINAL = PMSMNominal()
@@ -36,7 +42,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 def icndm():
     from icndm_mpc.training import load_model
 
-    return to_casadi(load_model(ROOT / "models" / "pmsm_icndm").double())
+    return to_casadi(load_model(RESOURCES / "models" / "pmsm_icndm").double())
 
 
 @pytest.fixture(scope="module")
@@ -60,13 +66,47 @@ def _run(ctrl, steps: int) -> np.ndarray:
     return closed_loop(PMSMTruth(), ctrl, refs, speed, sim).i_true
 
 
+def test_sparse_compiled_qp_data_is_the_python_rtis(icndm, cache):
+    """One QP builder: the compiled library's ``icr_qp`` and the Python RTI's QP Function are
+    the same Function (control.qp.build_qp), the same numbers at any input."""
+    s = RTISettings(codegen_dir=cache, current_tightening=False)
+    py = RTIController(icndm, s, U_MAX, I_MAX)
+    c = CompiledRTIController(icndm, s, U_MAX, I_MAX, form="sparse")
+    compiled = CompiledFunction.from_library(c._lib, py.qp_form.fun)
+    rng = np.random.default_rng(0)
+    n = 0
+    for mode in (0.0, 1.0, 2.0):
+        for _ in range(5):
+            x0 = rng.uniform(-200, 200, 2)
+            ins = [x0, rng.normal(size=py.nz), rng.normal(size=py.n_con), np.zeros(2 * py.N),
+                   rng.uniform(-3000, 3000, 1), rng.normal(0, 5, 2), rng.uniform(-300, 300, 2),
+                   rng.uniform(-100, 100, 2), mode, rng.uniform(0.8, 1.0)]
+            want = py.lin.qp_data(ins)
+            for buf, v in zip(compiled.inputs, ins, strict=True):
+                buf[:, 0] = v
+            compiled()
+            for name, a, b in zip(QP_OUTPUTS, want, compiled.outputs, strict=True):
+                np.testing.assert_allclose(b[:, 0], a, rtol=1e-12, atol=1e-12, err_msg=name)
+                n += a.size
+    assert n > 3 * 5 * (py.n_con + py.nz)
+
+
 def test_sparse_closed_loop_equals_the_python_rti(icndm, cache):
-    # shipped ICNDM, saturating plant, delay, noise: 1000 steps at tight QP tolerances
+    """The sparse form's closed loop (OSQP's generated C) equals the Python RTI's (the osqp
+    package) far within the QP solver's own accuracy.
+
+    ADMM stops at a residual tolerance: at 1e-7 its iterates here are 5.6 mA from those at
+    1e-9 (this loop, measured), and two implementations of it on equal data part by a few uA
+    where a termination check falls differently. So the bound is the solver's accuracy,
+    measured in the same run, divided by 100.
+    """
     s = RTISettings(codegen_dir=cache, osqp_eps_abs=1e-7, osqp_eps_rel=1e-7,
                     osqp_max_iter=4000)
     py = _run(RTIController(icndm, s, U_MAX, I_MAX), 1000)
     c = _run(CompiledRTIController(icndm, s, U_MAX, I_MAX, form="sparse"), 1000)
-    assert np.abs(c - py).max() < 1e-6
+    tight = dataclasses.replace(s, osqp_eps_abs=1e-9, osqp_eps_rel=1e-9, osqp_max_iter=40000)
+    accuracy = np.abs(_run(RTIController(icndm, tight, U_MAX, I_MAX), 1000) - py).max()
+    assert np.abs(c - py).max() < 0.01 * accuracy
     assert np.abs(py[-100:] - np.array(STEPS[4])).max() < 5.0  # it tracks (not a vacuous run)
 
 
@@ -138,8 +178,8 @@ def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
 def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
     # the condensed QP's s >= 0 rows (one entry, on a variable H does not couple) become
     # DAQP's simple bounds, their variables first; every other row stays a general row
-    from icndm_mpc.ccontrol.build import daqp_layout
-    from icndm_mpc.ccontrol.qp import build_qp
+    from icndm_mpc.control.compiled.build import daqp_layout
+    from icndm_mpc.control.qp import build_qp
 
     s = RTISettings(horizon=5)
     qp = build_qp(nominal, s, U_MAX, I_MAX, "condensed")
@@ -179,7 +219,7 @@ def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
 
 def test_daqp_missing_from_casadi_is_named(monkeypatch, tmp_path):
     # DAQP comes with the casadi package: a casadi without it is a clear ConfigError
-    from icndm_mpc.ccontrol import build
+    from icndm_mpc.control.compiled import build
 
     inc, lib = build.daqp_files()
     assert (inc / "api.h").is_file() and lib.suffix == ".a"
@@ -234,11 +274,11 @@ def test_instances_are_independent(nominal, cache):
 def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, solver):
     # the dataclass's settings (OSQP) and the shipped file's (DAQP: its static library and
     # headers travel in the folder, build.sh links them)
-    s = RTISettings() if solver == "osqp" else load_settings(RTISettings,
-                                                              ROOT / "controllers" / "rti.toml")
+    s = RTISettings() if solver == "osqp" else load_settings(
+        RTISettings, RESOURCES / "controllers" / "rti.toml")
     assert s.qp_solver == solver
     out = write_library(icndm, s, tmp_path / "lib",
-                        params=motor_params(ROOT / "models" / "pmsm_icndm"))
+                        params=motor_params(RESOURCES / "models" / "pmsm_icndm"))
     names = {p.name for p in out.iterdir()}
     assert {"icndm_rti.h", "main.c", "build.sh", "icndm_rti_model.c", "osqp"} <= names
     assert ("daqp" in names) == (solver == "daqp")
@@ -260,7 +300,8 @@ def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, sol
 
 def _ipopt_record(model, refs, speed, horizon=10):
     """An ipopt NMPC closed loop: per sample (x0, d, u) and the previous command."""
-    from icndm_mpc.control.mpc import NMPC, NMPCSettings
+    from icndm_mpc.control.mpc import NMPC
+    from icndm_mpc.control.settings import NMPCSettings
 
     n = NMPC(model, NMPCSettings(horizon=horizon, plausibility_check=False), U_MAX, I_MAX)
     x0, d, u = [], [], []
@@ -293,7 +334,8 @@ def _replay(ctrl, rec, refs, speed):
 def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache, solver):
     # with either QP solver: the SQP's Hessian takes the circle's curvature from the QP's
     # multipliers, so wrong multipliers (sign or scale) lose this agreement
-    from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings
+    from icndm_mpc.control.compiled.sqp import CompiledSQPController
+    from icndm_mpc.control.settings import SQPSettings
 
     # nominal speed: a field-weakening point, then a torque reversal into the voltage limit
     refs = np.array([(-100.0, 150.0)] * 120 + [(-100.0, -150.0)] * 120)
@@ -320,7 +362,8 @@ def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache, solver):
 
 
 def test_sqp_settings_and_form_are_checked(nominal, cache):
-    from icndm_mpc.ccontrol.sqp import CompiledSQPController, SQPSettings
+    from icndm_mpc.control.compiled.sqp import CompiledSQPController
+    from icndm_mpc.control.settings import SQPSettings
 
     with pytest.raises(ConfigError, match="sqp_iterations"):
         SQPSettings(sqp_iterations=0)
@@ -329,9 +372,9 @@ def test_sqp_settings_and_form_are_checked(nominal, cache):
     # an SQP linearises at every step (its fixed point is the model's), whatever the RTI's
     with pytest.raises(ConfigError, match="linearization_points: expected 0"):
         SQPSettings(linearization_points=2)
-    from icndm_mpc.ccontrol.sqp import sqp_settings
+    from icndm_mpc.control.settings import sqp_settings
 
-    rti_file = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    rti_file = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     assert rti_file.linearization_points == 2
     assert sqp_settings(rti_file).linearization_points == 0
     assert SQPSettings(linearization_points=10).linearization_points == 10  # = horizon
@@ -346,8 +389,8 @@ def test_sqp_settings_and_form_are_checked(nominal, cache):
 
 
 def test_sample_context_limit_and_applied_voltage(nominal, cache):
+    from icndm_mpc._core.errors import NonFiniteError
     from icndm_mpc.control.base import SampleContext
-    from icndm_mpc.errors import NonFiniteError
 
     s = RTISettings(codegen_dir=cache, horizon=5, plausibility_check=False)
     a, b = (CompiledRTIController(nominal, s, U_MAX, I_MAX) for _ in range(2))
@@ -391,9 +434,9 @@ def test_sample_context_limit_and_applied_voltage(nominal, cache):
 
 def test_registry_builds_the_compiled_controllers(cache, tmp_path):
     # MODEL-rti (compiled by default) and MODEL-sqp through the scenarios' registry
-    from icndm_mpc.ccontrol.sqp import CompiledSQPController
-    from icndm_mpc.controllers import CONTROLLER_FILES, build_controller
-    from icndm_mpc.systems.pmsm import PMSMParams
+    from icndm_mpc.campaigns.registry import CONTROLLER_FILES, build_controller
+    from icndm_mpc.control.compiled.sqp import CompiledSQPController
+    from icndm_mpc.plants.pmsm import PMSMParams
 
     settings = tmp_path / "controllers"
     shutil.copytree(CONTROLLER_FILES, settings)
@@ -411,7 +454,7 @@ def test_registry_builds_the_compiled_controllers(cache, tmp_path):
 # --- the RTI's backends: the compiled sample is the default, the Python RTI the reference
 
 def test_the_shipped_rti_file_runs_the_compiled_condensed_sample():
-    s = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     assert (s.backend, s.qp_form) == ("c", "condensed")
     d = RTISettings()  # the dataclass defaults are the file's
     assert (d.backend, d.qp_form) == (s.backend, s.qp_form)
@@ -420,9 +463,9 @@ def test_the_shipped_rti_file_runs_the_compiled_condensed_sample():
     # condensed form, the dataclass's OSQP fits either
     assert (s.linearization_points, d.linearization_points) == (2, 0)
     assert (s.qp_solver, d.qp_solver) == ("daqp", "osqp")
-    from icndm_mpc.ccontrol.sqp import SQPSettings
+    from icndm_mpc.control.settings import SQPSettings
 
-    assert load_settings(SQPSettings, ROOT / "controllers" / "sqp.toml").qp_solver == "daqp"
+    assert load_settings(SQPSettings, RESOURCES / "controllers" / "sqp.toml").qp_solver == "daqp"
     assert BACKENDS == ("c", "python")
 
 
@@ -458,7 +501,7 @@ def test_make_rti_builds_the_backend_of_the_settings(nominal_model, cache):
 
 
 def test_registry_rti_is_compiled_and_rti_py_the_reference(cache, tmp_path):
-    from icndm_mpc.controllers import CONTROLLER_FILES, CONTROLLERS, build_controller
+    from icndm_mpc.campaigns.registry import CONTROLLER_FILES, CONTROLLERS, build_controller
 
     assert "icndm-rti-py" in CONTROLLERS
     settings = tmp_path / "controllers"
@@ -480,10 +523,10 @@ def test_default_compiled_closed_loop_equals_the_python_rti(cache, solver):
     # The condensed QP is the sparse one with the states eliminated, so ADMM's answers agree
     # to its tolerance: measured 3.5e-6 A at 1e-10, 2.5e-7 A at 1e-11, 2.6e-8 A at 1e-12.
     # DAQP's active set solves the QP to its own (default) tolerances: measured 4.4e-7 A.
-    from icndm_mpc.controllers import MODEL_DIRS, shipped_model
+    from icndm_mpc.campaigns.registry import MODEL_DIRS, shipped_model
 
     model = shipped_model(MODEL_DIRS["icndm"])
-    s = dataclasses.replace(load_settings(RTISettings, ROOT / "controllers" / "rti.toml"),
+    s = dataclasses.replace(load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml"),
                             codegen_dir=cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11,
                             osqp_max_iter=200_000, qp_solver=solver)
     assert s.linearization_points == 2  # the shipped file's, as the compiled default runs
@@ -499,13 +542,13 @@ def test_two_linearisation_points_track_as_every_step(cache):
     # rti.toml's 2 points (steps 0 and N/2) against a Jacobian at every step, compiled, on the
     # main scenario's profile (field weakening, torque reversals, the unreachable reference):
     # the same tracking within 1 % (measured here: 51.05 vs 51.20 A)
-    from icndm_mpc.controllers import MODEL_DIRS, shipped_model
-    from icndm_mpc.scenario import reference_profile
+    from icndm_mpc.campaigns.registry import MODEL_DIRS, shipped_model
+    from icndm_mpc.campaigns.scenario import reference_profile
 
     model = shipped_model(MODEL_DIRS["icndm"])
     refs, speed, _ = reference_profile(0.1, 1e-4, PMSMParams())
-    shipped = dataclasses.replace(load_settings(RTISettings, ROOT / "controllers" / "rti.toml"),
-                                  codegen_dir=cache)
+    shipped = dataclasses.replace(
+        load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml"), codegen_dir=cache)
     sim = SimSettings(noise_std=0.0, seed=0, progress=False)
     rmse = {}
     for k in (shipped.linearization_points, 0):
@@ -535,7 +578,7 @@ def test_failures_are_injected_into_the_compiled_sample(nominal_model, cache):
 
 def test_runtime_settings_share_one_library_and_code_settings_do_not(nominal_model, cache):
     # settings passed at icndm_rti_init do not regenerate the code; the horizon does
-    from icndm_mpc.ccontrol.build import RUNTIME_SETTINGS, ControllerSpec, cache_key
+    from icndm_mpc.control.compiled.build import RUNTIME_SETTINGS, ControllerSpec, cache_key
 
     s = RTISettings(codegen_dir=cache, horizon=5)
     runtime = dataclasses.replace(s, plausibility_check=False, disturbance_gain=0.5,

@@ -1,4 +1,4 @@
-"""Compiled RTI (icndm_mpc.ccontrol) against the Python RTI: the plausibility screen, the
+"""Compiled RTI (icndm_mpc.control.compiled) against the Python RTI: the plausibility screen, the
 re-projection when the voltage circle shrank, and the certified current tightening."""
 
 from __future__ import annotations
@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from conftest import MODELS
 
-from icndm_mpc.ccontrol import CompiledRTIController
+from icndm_mpc._core.errors import ConfigError, SolverError
 from icndm_mpc.control.base import SampleContext
-from icndm_mpc.control.rti import RTIController, RTISettings
-from icndm_mpc.errors import ConfigError, SolverError
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+from icndm_mpc.control.compiled import CompiledRTIController
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
 NOMINAL = PMSMNominal()
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
@@ -33,7 +34,7 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def icndm():
     """The shipped ICNDM with its card (certificate, model-error bound), as the registry."""
-    from icndm_mpc.controllers import shipped_model
+    from icndm_mpc.campaigns.registry import shipped_model
 
     return shipped_model(MODELS / "pmsm_icndm")
 

@@ -8,7 +8,7 @@ import torch
 
 from icndm_mpc.contraction import Domain, certify, rated_domain
 from icndm_mpc.nn.base import DynamicsModel
-from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth, current_derivative, flux_linkage
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth, current_derivative, flux_linkage
 
 torch.set_num_threads(1)
 

@@ -81,7 +81,7 @@ def test_console_script_help_lists_simulate():
 
 
 def test_simulate_pmsm(tmp_path):
-    pytest.importorskip("icndm_mpc.systems.pmsm")
+    pytest.importorskip("icndm_mpc.plants.pmsm")
     argv = ["simulate", "pmsm", "--trajectories", "2", "--steps", "500", "--seed", "0",
             "--out", str(tmp_path / "p.npz")]  # fmt: skip
     assert main(argv) == 0

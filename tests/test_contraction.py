@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from icndm_mpc._core.errors import ConfigError, ShapeError
 from icndm_mpc.contraction import (
     Domain,
     certify,
@@ -19,7 +20,6 @@ from icndm_mpc.contraction import (
     spectral_barrier,
     time_unit,
 )
-from icndm_mpc.errors import ConfigError, ShapeError
 from icndm_mpc.nn import ICNDM
 from icndm_mpc.nn.base import DynamicsModel
 

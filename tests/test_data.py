@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from icndm_mpc._core.errors import ConfigError, DataFileError, SolverError
 from icndm_mpc.data import (
     FORMAT_TAG,
     FORMAT_VERSION,
@@ -18,8 +19,7 @@ from icndm_mpc.data import (
     simulate_dataset,
     split,
 )
-from icndm_mpc.errors import ConfigError, DataFileError, SolverError
-from icndm_mpc.systems import get_system
+from icndm_mpc.plants import get_system
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_simulate_dataset_rejects_bad_arguments(kwargs, match):
 
 
 def test_simulate_dataset_pmsm_uses_closed_loop_excitation():
-    pmsm = pytest.importorskip("icndm_mpc.systems.pmsm")
+    pmsm = pytest.importorskip("icndm_mpc.plants.pmsm")
     for name, truth in (("pmsm", True), ("pmsm_nominal", False)):
         ds = simulate_dataset(name, 2, 40, seed=3)
         x, u = pmsm.excite(2, 40, 3, ts=1e-4, truth=truth)

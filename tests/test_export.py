@@ -13,7 +13,8 @@ import torch
 from conftest import ROOT
 from torch import nn
 
-from icndm_mpc.errors import ConfigError, ExportError, ModelFileError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ExportError, ModelFileError, ShapeError
+from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.export import (
     EXPORTERS,
     PredictionModel,
@@ -25,8 +26,8 @@ from icndm_mpc.export import (
 from icndm_mpc.nn import DNN, ICNDM, ICODE, ControlSynthNODE, NeuralCDE, NeuralODE
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.nn.mlp import mlp
-from icndm_mpc.systems.base import rk4_zoh
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMTruth, current_derivative, excite
+from icndm_mpc.plants.base import rk4_zoh
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMTruth, current_derivative, excite
 
 TOL = 1e-12
 TS = 1e-4
@@ -599,7 +600,7 @@ def test_shipped_checkpoints_export_and_reload(shipped, tmp_path):
 
     from icndm_mpc.export import export_checkpoint
 
-    src = ROOT / "models" / shipped
+    src = RESOURCES / "models" / shipped
     pm, path, _ = export_checkpoint(src, tmp_path / "m.casadi", TS, 2)
     back = load_prediction_model(path)
     x, u = np.array([-20.0, 40.0]), np.array([10.0, 30.0, 800.0])
@@ -613,7 +614,7 @@ def test_shipped_gem_export_file_matches_a_fresh_export():
 
     from icndm_mpc.training import load_checkpoint
 
-    src = ROOT / "models" / "gem_icndm"
+    src = RESOURCES / "models" / "gem_icndm"
     shipped = load_prediction_model(src / "export.casadi")
     card = json.loads((src / "export.json").read_text())
     ts, substeps = card["ts"], card["substeps"]
@@ -632,7 +633,7 @@ def test_export_imports_no_torch(tmp_path):
 
     from icndm_mpc.export import export_checkpoint
 
-    models = ROOT / "models"
+    models = RESOURCES / "models"
     path = export_checkpoint(models / "pmsm_icndm", tmp_path / "pmsm.casadi", TS, 2)[1]
     script = (
         "import sys, json\n"

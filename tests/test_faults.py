@@ -1,4 +1,4 @@
-"""The fault campaign (:mod:`icndm_mpc.faults`, command line ``scenarios/pmsm_faults.py``): its
+"""The fault campaign (:mod:`icndm_mpc.campaigns.faults`, ``scenarios/pmsm_faults.py``): its
 pieces against exact expectations and a small end-to-end campaign (2 faults x 2 controllers,
 short) for the schema and the numbers."""
 
@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from icndm_mpc import faults as F
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns import faults as F
+from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
+from icndm_mpc.control.mpc import NMPC
 from icndm_mpc.control.pi import PIController
-from icndm_mpc.errors import ConfigError
+from icndm_mpc.control.settings import NMPCSettings
 from icndm_mpc.export import to_casadi
-from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
 
 SCRIPT = ROOT / "scenarios" / "pmsm_faults.py"
 P = PMSMParams()
@@ -234,7 +235,7 @@ def test_campaign_schema_and_numbers(campaign: Path) -> None:
 
 def _render(metrics: dict, out: Path) -> str:
     """``report.md`` of ``metrics`` through the script's own ``--render-only``."""
-    from icndm_mpc.io import write_json
+    from icndm_mpc._core.io import write_json
 
     write_json(out / "metrics.json", metrics)
     proc = subprocess.run([sys.executable, str(SCRIPT), "--render-only", "--out", str(out)],

@@ -1,4 +1,4 @@
-"""gym-electric-motor's PMSM as a plant (icndm_mpc.systems.gem): units, mapping, closed loop, data.
+"""gym-electric-motor's PMSM as a plant (icndm_mpc.plants.gem): units, mapping, closed loop, data.
 
 Skipped when the optional extra ``gem`` (gym-electric-motor) is not installed.
 """
@@ -12,14 +12,15 @@ import pytest
 
 pytest.importorskip("gym_electric_motor")
 
+from icndm_mpc._core.errors import ConfigError, ShapeError  # noqa: E402
 from icndm_mpc.cli import main as cli_main  # noqa: E402
-from icndm_mpc.control.pi import PIController, PISettings  # noqa: E402
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop  # noqa: E402
+from icndm_mpc.control.pi import PIController  # noqa: E402
+from icndm_mpc.control.settings import PISettings  # noqa: E402
 from icndm_mpc.data import load_dataset  # noqa: E402
-from icndm_mpc.errors import ConfigError, ShapeError  # noqa: E402
-from icndm_mpc.sim import SimSettings, closed_loop  # noqa: E402
-from icndm_mpc.systems import get_system  # noqa: E402
-from icndm_mpc.systems.gem import GEMPlant, GEMSystem, gem_excite  # noqa: E402
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant  # noqa: E402
+from icndm_mpc.plants import get_system  # noqa: E402
+from icndm_mpc.plants.gem import GEMPlant, GEMSystem, gem_excite  # noqa: E402
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant  # noqa: E402
 
 P = PMSMParams()
 
@@ -138,7 +139,7 @@ def test_pi_closed_loop_on_gem():
 
 
 def test_gem_plant_is_a_plant_with_clipping_and_dc_link():
-    from icndm_mpc.plant import Plant
+    from icndm_mpc.plants.protocol import Plant
 
     pl = GEMPlant(P, delay_steps=1)
     assert isinstance(pl, Plant) and pl.u_dc_measured == P.u_dc

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 import torch
 
-from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ShapeError
 from icndm_mpc.nn import ICNDM, MODEL_TYPES
 
 torch.set_num_threads(1)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from icndm_mpc.errors import ConfigError
-from icndm_mpc.jitter import GapTrace, constant_work_times, merge_traces, record_gaps
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns.jitter import GapTrace, constant_work_times, merge_traces, record_gaps
 
 
 def _periodic(span: float = 1.0, every: float = 1e-3, length: float = 50e-6) -> GapTrace:

@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from icndm_mpc._core.errors import ConfigError, DataFileError
 from icndm_mpc.data import load_dataset, save_dataset, simulate_dataset
-from icndm_mpc.errors import ConfigError, DataFileError
-from icndm_mpc.measurements import (
+from icndm_mpc.data.measurements import (
     ImportSettings,
     import_measurements,
     motor_ranges,
     read_columns,
     write_csv,
 )
-from icndm_mpc.systems.pmsm import PMSMParams
+from icndm_mpc.plants.pmsm import PMSMParams
 
 PMSM = dict(ts=1e-4, states=("i_d", "i_q"), inputs=("v_d", "v_q", "omega_e"),
             exogenous=("omega_e",))

@@ -7,13 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from icndm_mpc.errors import ConfigError, ShapeError
-from icndm_mpc.metrics import (
+from icndm_mpc._core.errors import ConfigError, ShapeError
+from icndm_mpc.closedloop.metrics import (
     current_violations,
     detect_steps,
     excess_over,
     limit_violations,
-    normalized_mse,
     reference_holds,
     steady_state,
     step_metrics,
@@ -21,7 +20,8 @@ from icndm_mpc.metrics import (
     timing_stats,
     tracking_rmse,
 )
-from icndm_mpc.sim import ClosedLoopResult, SimSettings
+from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings
+from icndm_mpc.training.evaluation import normalized_mse
 
 TS = 1e-4
 

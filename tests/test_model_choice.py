@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from icndm_mpc.bench.choice import (
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns.bench.choice import (
     CHOICE_MODELS,
     ChoiceSpec,
     choice_cells,
     dataset_digest,
     run_choice_cell,
 )
-from icndm_mpc.bench.choice_report import choice_summary, write_choice_report
-from icndm_mpc.errors import ConfigError
+from icndm_mpc.campaigns.bench.choice_report import choice_summary, write_choice_report
 
 TINY = {"epochs": 1, "steps_per_epoch": 2, "batch_size": 8, "window": 5, "val_horizon": 20,
         "val_windows": 2, "monitor_samples": 16, "n_contraction": 8, "cert_samples": 0}

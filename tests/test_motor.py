@@ -10,18 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from icndm_mpc.controllers import build_controller
-from icndm_mpc.errors import ConfigError
-from icndm_mpc.motor import DEFAULT_MOTOR, load_motor
-from icndm_mpc.scenario import PROFILE, reference_profile, scenario_motor
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMTruth
-from icndm_mpc.systems.pmsm.excitation import (
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.campaigns.registry import build_controller
+from icndm_mpc.campaigns.scenario import PROFILE, reference_profile, scenario_motor
+from icndm_mpc.plants.motor import DEFAULT_MOTOR, load_motor
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
+from icndm_mpc.plants.pmsm.excitation import (
     DITHER_FRACTION,
     dither_amplitude,
     excitation_draws,
 )
-from icndm_mpc.systems.pmsm.flux import flux_linkage, nominal_flux_linkage
-from icndm_mpc.systems.pmsm.params import (
+from icndm_mpc.plants.pmsm.flux import flux_linkage, nominal_flux_linkage
+from icndm_mpc.plants.pmsm.params import (
     SATURATION_FIELDS,
     SATURATION_RATIOS,
     SHIPPED,
@@ -30,7 +31,7 @@ from icndm_mpc.systems.pmsm.params import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT / "motors" / "example_48v.toml"
+EXAMPLE = RESOURCES / "motors" / "example_48v.toml"
 #: The unseen motor of issue #15 (only the given numbers; r_s, psi_p as in the example file).
 M48 = dict(p=5, l_d=107e-6, l_q=150e-6, r_s=10e-3, psi_p=15e-3, i_max=155.0, u_dc=48.0,
            n_max=6000.0, i_nom=100.0, n_nom=3000.0)
@@ -173,7 +174,7 @@ def test_scenario_refuses_shipped_models_for_another_motor():
 
 def test_gem_takes_the_unseen_motor():
     pytest.importorskip("gym_electric_motor")
-    from icndm_mpc.systems.gem import GEMPlant
+    from icndm_mpc.plants.gem import GEMPlant
 
     p = PMSMParams(**M48)
     plant = GEMPlant(p, ts=1e-4, delay_steps=1)

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import ROOT
 
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, ShapeError, SolverError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.control.inject import can_inject, fail_next_solves
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+from icndm_mpc.control.mpc import NMPC
+from icndm_mpc.control.settings import NMPCSettings
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
 NOMINAL = PMSMNominal()
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
@@ -38,10 +39,10 @@ def run(ctrl, plant, ref, w, steps):
 
 # --------------------------------------------------------------------------- settings
 def test_toml_files_load_and_unknown_keys_are_rejected(tmp_path):
-    s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    s = load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml")
     assert s == NMPCSettings()  # the file documents the defaults
     bad = tmp_path / "bad.toml"
-    bad.write_text((ROOT / "controllers" / "nmpc.toml").read_text() + "\nhorizn = 4\n")
+    bad.write_text((RESOURCES / "controllers" / "nmpc.toml").read_text() + "\nhorizn = 4\n")
     with pytest.raises(ConfigError, match="horizn"):
         load_settings(NMPCSettings, bad)
 

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 from conftest import MODELS
 
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, ShapeError, SolverError
 from icndm_mpc.control.base import SampleContext
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.control.rti import RTIController, RTISettings
-from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError, SolverError
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
-from icndm_mpc.tube import CARD_KEY, current_tube, write_model_error_bound
+from icndm_mpc.control.mpc import NMPC
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import NMPCSettings, RTISettings
+from icndm_mpc.control.tube import CARD_KEY, current_tube, write_model_error_bound
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
 NOMINAL = PMSMNominal()
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
@@ -273,8 +274,8 @@ def limit_profile(seg):
 @pytest.mark.slow
 def test_tightening_keeps_the_true_current_inside_the_limit():
     """Shipped ICNDM in the RTI on the truth plant, 0.05 s of references at the limit."""
-    from icndm_mpc.controllers import shipped_model
-    from icndm_mpc.tube import attach_card
+    from icndm_mpc.campaigns.registry import shipped_model
+    from icndm_mpc.control.tube import attach_card
 
     model = attach_card(shipped_model(MODELS / "pmsm_icndm"), MODELS / "pmsm_icndm")
     seg = 50
@@ -297,8 +298,8 @@ def test_tightening_keeps_the_true_current_inside_the_limit():
 
 @pytest.mark.slow
 def test_the_shipped_node_cannot_tighten():
-    from icndm_mpc.controllers import shipped_model
-    from icndm_mpc.tube import attach_card
+    from icndm_mpc.campaigns.registry import shipped_model
+    from icndm_mpc.control.tube import attach_card
 
     model = attach_card(shipped_model(MODELS / "pmsm_node"), MODELS / "pmsm_node")
     with pytest.raises(ConfigError, match="pair_test.passed=False"):

@@ -9,22 +9,18 @@ import control
 import numpy as np
 import pytest
 
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, ShapeError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.metrics import limit_violations, step_metrics
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import Controller
-from icndm_mpc.control.pi import (
-    PIController,
-    PIDesign,
-    PISettings,
-    design_pi,
-    limit_voltage,
-)
-from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError
-from icndm_mpc.metrics import limit_violations, step_metrics
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams
+from icndm_mpc.control.pi import PIController, PIDesign, design_pi, limit_voltage
+from icndm_mpc.control.settings import PISettings
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
 P = PMSMParams()
 TS = 1e-4
-REPO_TOML = "controllers/pi.toml"
+REPO_TOML = str(RESOURCES / "controllers" / "pi.toml")
 
 
 def _independent_step_bandwidth(d: PIDesign) -> tuple[float, float]:

@@ -10,15 +10,17 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.metrics import summarize
+from icndm_mpc.closedloop.result import ClosedLoopResult
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import Action, Controller
-from icndm_mpc.control.pi import PIController, PISettings
-from icndm_mpc.errors import ConfigError
-from icndm_mpc.metrics import summarize
-from icndm_mpc.motor import load_motor
-from icndm_mpc.plant import PLANT_MEMBERS, Plant, check_timing
-from icndm_mpc.result import ClosedLoopResult
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant
+from icndm_mpc.control.pi import PIController
+from icndm_mpc.control.settings import PISettings
+from icndm_mpc.plants.motor import load_motor
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant
+from icndm_mpc.plants.protocol import PLANT_MEMBERS, Plant, check_timing
 
 P = PMSMParams()
 QUIET = SimSettings(progress=False)
@@ -218,10 +220,11 @@ def test_pi_rejects_a_bad_context_limit() -> None:
 
 def test_shipped_mpc_settings_on_a_plant_without_the_delay_are_refused() -> None:
     from icndm_mpc.control.base import load_settings
-    from icndm_mpc.control.mpc import NMPC, NMPCSettings
+    from icndm_mpc.control.mpc import NMPC
+    from icndm_mpc.control.settings import NMPCSettings
     from icndm_mpc.export import to_casadi
 
-    s = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    s = load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml")
     assert s.delay_compensation  # the shipped file compensates one sample
     ctrl = NMPC(to_casadi(PMSMNominal(P)), s, P.u_max, P.i_max)
     assert (ctrl.ts, ctrl.delay_steps) == (1e-4, 1)

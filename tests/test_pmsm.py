@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError
-from icndm_mpc.systems import get_system, rk4_zoh
-from icndm_mpc.systems.pmsm import (
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, ShapeError
+from icndm_mpc.plants import get_system, rk4_zoh
+from icndm_mpc.plants.pmsm import (
     PMSMNominal,
     PMSMParams,
     PMSMPlant,
@@ -400,7 +400,7 @@ def test_bad_input_raises():
 
 @pytest.mark.parametrize("truth", [True, False], ids=["truth", "nominal"])
 def test_steady_state_voltage_holds_the_currents(truth):
-    from icndm_mpc.systems.pmsm import steady_state_voltage
+    from icndm_mpc.plants.pmsm import steady_state_voltage
 
     motor = PMSMTruth() if truth else PMSMNominal()
     flux = flux_linkage if truth else nominal_flux_linkage

@@ -6,16 +6,17 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import ROOT
 
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, SolverError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.inject import fail_next_solves
-from icndm_mpc.control.mpc import NMPC, NMPCSettings
-from icndm_mpc.control.rti import RTIController, RTISettings
-from icndm_mpc.errors import ConfigError, NonFiniteError, SolverError
+from icndm_mpc.control.mpc import NMPC
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import NMPCSettings, RTISettings
 from icndm_mpc.export import to_casadi
-from icndm_mpc.sim import SimSettings, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
 NOMINAL = PMSMNominal()
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
@@ -40,7 +41,7 @@ def rti(model, codegen_dir, **kw):
 
 
 def test_toml_file_loads_and_bad_values_are_rejected():
-    shipped = load_settings(RTISettings, ROOT / "controllers" / "rti.toml")
+    shipped = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     # the file is the defaults but for its 2 linearisation points (the dataclass's 0, every
     # step, fits any horizon; 2 points need a horizon of 2 or more) and its QP solver (the
     # file's DAQP needs the condensed form, the dataclass's OSQP fits either)

@@ -11,12 +11,19 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from icndm_mpc.report import MAIN_COLUMNS, ORACLE, STEADY_KEYS, format_value, render_report
-from icndm_mpc.sim import ClosedLoopResult
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.closedloop.report import (
+    MAIN_COLUMNS,
+    ORACLE,
+    STEADY_KEYS,
+    format_value,
+    render_report,
+)
+from icndm_mpc.closedloop.sim import ClosedLoopResult
 
 SCRIPT = ROOT / "scenarios" / "pmsm_tracking.py"
-MODELS_SHIPPED = (ROOT / "models" / "pmsm_icndm" / "card.json").exists() and (
-    ROOT / "models" / "pmsm_node" / "card.json"
+MODELS_SHIPPED = (RESOURCES / "models" / "pmsm_icndm" / "card.json").exists() and (
+    RESOURCES / "models" / "pmsm_node" / "card.json"
 ).exists()
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from icndm_mpc.errors import ConfigError
-from icndm_mpc.systems import signals as sig
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.plants import signals as sig
 
 
 def _rng(seed: int = 0) -> np.random.Generator:

@@ -7,12 +7,18 @@ import json
 import numpy as np
 import pytest
 
+from icndm_mpc._core.errors import (
+    ConfigError,
+    DataFileError,
+    NonFiniteError,
+    ShapeError,
+    SolverError,
+)
+from icndm_mpc.closedloop.metrics import summarize
+from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
 from icndm_mpc.control.base import Action, Controller
 from icndm_mpc.control.pi import PIController
-from icndm_mpc.errors import ConfigError, DataFileError, NonFiniteError, ShapeError, SolverError
-from icndm_mpc.metrics import summarize
-from icndm_mpc.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
-from icndm_mpc.systems.pmsm import PMSMNominal, PMSMParams, PMSMPlant
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant
 
 P = PMSMParams()
 N = 120

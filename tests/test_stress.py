@@ -1,4 +1,5 @@
-"""Stress cases (icndm_mpc.stress, scenarios/pmsm_stress.py): sensor faults, profiles, settings
+"""Stress cases (icndm_mpc.campaigns.stress, scenarios/pmsm_stress.py): sensor faults, profiles,
+settings
 overrides, verdicts, and the quick variant end to end."""
 
 from __future__ import annotations
@@ -13,11 +14,9 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from icndm_mpc.control.base import load_settings
-from icndm_mpc.control.mpc import NMPCSettings
-from icndm_mpc.errors import ConfigError
-from icndm_mpc.sim import SimSettings, build_plant
-from icndm_mpc.stress import (
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.campaigns.stress import (
     CASE_CONTROLLERS,
     CASES,
     SensorFault,
@@ -28,7 +27,10 @@ from icndm_mpc.stress import (
     stress_profile,
     training_speed,
 )
-from icndm_mpc.systems.pmsm import PMSMParams, PMSMTruth
+from icndm_mpc.closedloop.sim import SimSettings, build_plant
+from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.settings import NMPCSettings
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
 SCRIPT = ROOT / "scenarios" / "pmsm_stress.py"
 KEYS = ("max_current_A", "current_limit_violations", "rmse_A", "rmse_excess_over_oracle_A",
@@ -83,7 +85,7 @@ def test_plant_applies_the_fault_to_the_measurement_only(pmsm_params) -> None:
 def test_settings_dir_replaces_and_adds_keys(tmp_path: Path) -> None:
     folder = settings_dir({"nmpc.toml": {"horizon": 40, "max_iter": 7}}, tmp_path)
     s = load_settings(NMPCSettings, folder / "nmpc.toml")
-    shipped = load_settings(NMPCSettings, ROOT / "controllers" / "nmpc.toml")
+    shipped = load_settings(NMPCSettings, RESOURCES / "controllers" / "nmpc.toml")
     assert (s.horizon, s.max_iter) == (40, 7)
     assert s.move_weights == shipped.move_weights and s.tol == shipped.tol
     with pytest.raises(ConfigError, match="unknown"):  # an added key the settings lack

@@ -7,11 +7,11 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from icndm_mpc.errors import ConfigError, NonFiniteError, ShapeError
-from icndm_mpc.systems import SYSTEM_NAMES, System, get_system, rk4_zoh
-from icndm_mpc.systems.duffing import DUFFING_REGIMES, Duffing, DuffingParams
-from icndm_mpc.systems.lorenz import SwitchingLorenz
-from icndm_mpc.systems.vanderpol import VanDerPol
+from icndm_mpc._core.errors import ConfigError, NonFiniteError, ShapeError
+from icndm_mpc.plants import SYSTEM_NAMES, System, get_system, rk4_zoh
+from icndm_mpc.plants.duffing import DUFFING_REGIMES, Duffing, DuffingParams
+from icndm_mpc.plants.lorenz import SwitchingLorenz
+from icndm_mpc.plants.vanderpol import VanDerPol
 
 TOL = 1e-8
 

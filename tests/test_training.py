@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from icndm_mpc._core.errors import ConfigError, ModelFileError, ShapeError, TrainingError
 from icndm_mpc.data import Dataset
-from icndm_mpc.errors import ConfigError, ModelFileError, ShapeError, TrainingError
 from icndm_mpc.nn import MODEL_TYPES
 from icndm_mpc.nn.base import DynamicsModel
-from icndm_mpc.systems.base import rk4_zoh
+from icndm_mpc.plants.base import rk4_zoh
 from icndm_mpc.training import (
     TrainConfig,
     build_model,

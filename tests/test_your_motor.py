@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.cli import main
 from icndm_mpc.data import load_dataset
-from icndm_mpc.motor import load_motor
+from icndm_mpc.plants.motor import load_motor
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "your_motor.md"
-EXAMPLE = "motors/example_48v.toml"
+EXAMPLE = str(RESOURCES / "motors" / "example_48v.toml")
 IMPORT = ["--states", "i_d,i_q", "--inputs", "v_d,v_q,omega_e", "--trajectory-column", "traj"]
 #: A training config for seconds, not minutes (the doc uses models/gem_icndm/train.toml).
 TINY = """epochs = 2
@@ -194,7 +195,7 @@ def test_recorded_regenerate_commands_parse(model):
     item 7: the GEM card's export command lacked the required --ts)."""
     from icndm_mpc.cli import build_parser
 
-    card = json.loads((ROOT / "models" / model / "card.json").read_text())
+    card = json.loads((RESOURCES / "models" / model / "card.json").read_text())
     commands = [c for c in [*(card.get("regenerate") or []), card.get("command") or ""]
                 if c.startswith("icndm-mpc ")]
     assert commands, f"{model}: expected recorded commands"

@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 from torch.func import jacfwd, jvp, vmap
 
-from icndm_mpc._validate import positive
-from icndm_mpc.errors import ShapeError
+from icndm_mpc._core.errors import ShapeError
+from icndm_mpc._core.validate import positive
 from icndm_mpc.nn.base import DynamicsModel
 
 __all__ = [

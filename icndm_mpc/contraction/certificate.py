@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from icndm_mpc._validate import check_int, positive
+from icndm_mpc._core.errors import ConfigError, ShapeError
+from icndm_mpc._core.io import jsonable
+from icndm_mpc._core.validate import check_int, positive
 from icndm_mpc.contraction.barrier import psi, spectral_barrier, time_unit
 from icndm_mpc.contraction.checks import IssBound, PairTest, iss_check, pair_test
 from icndm_mpc.contraction.domain import Domain
 from icndm_mpc.contraction.pairs import draw_pairs, input_groups, simulate_in_box
-from icndm_mpc.errors import ConfigError, ShapeError
-from icndm_mpc.io import jsonable
 from icndm_mpc.nn.base import DynamicsModel
 
 __all__ = ["COORDINATES", "Certificate", "certify"]

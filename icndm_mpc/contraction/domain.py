@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from icndm_mpc._validate import as_array, positive
-from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ShapeError
+from icndm_mpc._core.validate import as_array, positive
 
 __all__ = ["Domain", "domain_from_data", "rated_domain", "rated_input_box"]
 
@@ -147,7 +147,7 @@ class Domain:
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Domain:
         """A domain from :meth:`to_json`'s dict (unknown keys are rejected)."""
-        from icndm_mpc._validate import from_mapping
+        from icndm_mpc._core.validate import from_mapping
 
         return from_mapping(cls, data, "domain")
 
@@ -178,11 +178,11 @@ def rated_input_box(meta: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
     Raises
     ------
     ConfigError
-        When the PMSM parameters are not valid :class:`~icndm_mpc.systems.pmsm.PMSMParams`.
+        When the PMSM parameters are not valid :class:`~icndm_mpc.plants.pmsm.PMSMParams`.
     """
     if meta.get("system") not in RATED_SYSTEMS:
         return {}
-    from icndm_mpc.systems.pmsm import PMSMParams
+    from icndm_mpc.plants.pmsm import PMSMParams
 
     try:
         p = PMSMParams(**dict(meta.get("params") or {}))

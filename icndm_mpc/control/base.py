@@ -10,8 +10,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from icndm_mpc._validate import from_mapping
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import resolve
+from icndm_mpc._core.validate import from_mapping
 
 __all__ = ["Action", "Controller", "ControllerWrapper", "STATUSES", "SampleContext",
            "load_settings"]
@@ -155,7 +156,7 @@ def load_settings(cls: type[S], path: str | Path, section: str | None = None) ->
     ConfigError
         On a missing file, invalid TOML, a missing section or unknown keys.
     """
-    path = Path(path)
+    path = resolve(path)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError as exc:

@@ -21,8 +21,8 @@ import math
 
 import numpy as np
 
-from icndm_mpc._validate import as_array, positive
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.validate import as_array, positive
 
 __all__ = ["DisturbanceEstimator"]
 

@@ -2,10 +2,10 @@
 
 :func:`fail_next_solves` makes the next ``n`` optimisations of an NMPC or RTI controller fail
 without calling the solver, so the controller's real fallback path runs (shifted previous
-plan, ``"fallback"`` status, :class:`~icndm_mpc.errors.SolverError` on the
+plan, ``"fallback"`` status, :class:`~icndm_mpc._core.errors.SolverError` on the
 ``max_failures``-th failure in a row). It wraps that one instance's ``_solve``; the class
 and every other instance are untouched. A compiled controller
-(:class:`~icndm_mpc.ccontrol.CompiledRTIController`) has the same failure path in C, armed
+(:class:`~icndm_mpc.control.compiled.CompiledRTIController`) has the same failure path in C, armed
 through its own ``fail_next``.
 """
 
@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._validate import check_int
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.validate import check_int
 from icndm_mpc.control.mpc_base import MPCBase
-from icndm_mpc.errors import ConfigError
 
 __all__ = ["fail_next_solves", "can_inject"]
 

@@ -1,11 +1,13 @@
-"""How the RTI evaluates its per-sample QP data: a strategy per ``linearization`` setting.
+"""How the Python RTI evaluates its per-sample QP data: a strategy per ``linearization`` setting.
 
-Both strategies evaluate the same CasADi Functions (``qpdata`` of
-:func:`icndm_mpc.control.rti_qp.qpdata_function` and the model step ``F``):
+Both strategies evaluate the same CasADi Functions: the QP Function of
+:func:`icndm_mpc.control.qp.build_qp` (inputs and outputs in the order of
+:data:`~icndm_mpc.control.qp.QP_INPUTS` and :data:`~icndm_mpc.control.qp.QP_OUTPUTS`) and the
+model step ``F``:
 
 * :class:`CompiledLinearization` (``"c"``): generated C, compiled once and cached by content
   (:class:`icndm_mpc.export.codegen.CompiledFunction`), called through ``ctypes`` on
-  preallocated buffers; a neural (MX) model's Jacobian is expanded to scalar code first;
+  preallocated buffers;
 * :class:`CasadiLinearization` (``"casadi"``): the CasADi Function itself, no compiler.
 """
 
@@ -13,18 +15,20 @@ from __future__ import annotations
 
 import tempfile
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from icndm_mpc.export.codegen import DEFAULT_FLAGS, CompiledFunction
+from icndm_mpc.export.codegen import CompiledFunction
 
-__all__ = ["Linearization", "CompiledLinearization", "CasadiLinearization", "LINEARIZATIONS",
-           "make_linearization", "expandable", "default_codegen_dir"]
+__all__ = ["Linearization", "CompiledLinearization", "CasadiLinearization", "make_linearization",
+           "expandable", "default_codegen_dir"]
 
-#: -O1: for an expanded neural model (~10^5 scalar operations) it halves gcc's time against
-#: -O3 at the same run time (measured on the shipped PMSM ICNDM).
+#: -O1: the QP Function holds the model's Jacobians expanded to scalar code (~10^5 operations
+#: for a neural model); -O1 halves gcc's time against -O3 at the same run time (measured on
+#: the shipped PMSM ICNDM).
 EXPANDED_FLAGS: tuple[str, ...] = ("-O1", "-shared", "-fPIC")
 
 
@@ -45,20 +49,13 @@ def default_codegen_dir() -> Path:
 class Linearization(ABC):
     """Evaluates the RTI's QP data and the model's one-step prediction."""
 
-    def prepare_jacobian(self, fj: ca.Function) -> ca.Function:
-        """The Jacobian Function to batch with ``map`` (default: as it is)."""
-        return fj
+    @abstractmethod
+    def setup(self, qp: ca.Function, F: ca.Function) -> None:
+        """Make the QP Function ``qp`` and the model step ``F`` callable (compile, expand)."""
 
     @abstractmethod
-    def setup(self, qpdata: ca.Function, F: ca.Function) -> None:
-        """Make ``qpdata`` and ``F`` callable (compile, expand)."""
-
-    @abstractmethod
-    def qp_data(
-        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
-        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
-    ) -> tuple[np.ndarray, ...]:
-        """``qpdata`` at these values: scaled ``(Ax, l, u, q, z_ws, y_ws)``, flat."""
+    def qp_data(self, inputs: Sequence[np.ndarray | float]) -> tuple[np.ndarray, ...]:
+        """The QP Function's outputs, flat, at ``inputs`` (in the Function's order)."""
 
     @abstractmethod
     def predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -68,20 +65,12 @@ class Linearization(ABC):
 class CasadiLinearization(Linearization):
     """The CasADi Functions themselves (``linearization = "casadi"``)."""
 
-    def setup(self, qpdata: ca.Function, F: ca.Function) -> None:
-        self._qpd = qpdata.expand() if expandable(qpdata) else qpdata
+    def setup(self, qp: ca.Function, F: ca.Function) -> None:
+        self._qp = qp.expand() if expandable(qp) else qp
         self._F = F
-        self._n_z = qpdata.size1_in(1)
-        self._n_con = qpdata.size1_in(2)
 
-    def qp_data(
-        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
-        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
-    ) -> tuple[np.ndarray, ...]:
-        zp = np.zeros(self._n_z) if z_prev is None else z_prev
-        yp = np.zeros(self._n_con) if y_prev is None else y_prev
-        out = self._qpd(x0, zp, yp, w, d, ref, u_prev, float(mode))
-        return tuple(np.asarray(o).ravel() for o in out)
+    def qp_data(self, inputs: Sequence[np.ndarray | float]) -> tuple[np.ndarray, ...]:
+        return tuple(np.asarray(o).ravel() for o in self._qp(*inputs))
 
     def predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         return np.asarray(self._F(x, np.concatenate([u, w]))).ravel()
@@ -98,37 +87,14 @@ class CompiledLinearization(Linearization):
 
     def __init__(self, directory: str | Path) -> None:
         self.directory = Path(directory)
-        self.expanded = False
 
-    def prepare_jacobian(self, fj: ca.Function) -> ca.Function:
-        """Expand an MX Jacobian to scalar code when possible.
-
-        Scalar code for one point, called K times by the map's loop: ~1.6x faster than the C
-        of the MX graph for the 2x32 ICNDM (dense matrix products become scalar operations;
-        benchmarks/export_speed.py, "C-SX").
-        """
-        self.expanded = not fj.is_a("SXFunction") and expandable(fj)
-        return fj.expand() if self.expanded else fj
-
-    def setup(self, qpdata: ca.Function, F: ca.Function) -> None:
-        flags = EXPANDED_FLAGS if self.expanded else DEFAULT_FLAGS
-        self._cqp = CompiledFunction(qpdata, self.directory, flags=flags)
+    def setup(self, qp: ca.Function, F: ca.Function) -> None:
+        self._cqp = CompiledFunction(qp, self.directory, flags=EXPANDED_FLAGS)
         self._cf = CompiledFunction(F, self.directory)
 
-    def qp_data(
-        self, x0: np.ndarray, z_prev: np.ndarray | None, y_prev: np.ndarray | None,
-        w: np.ndarray, d: np.ndarray, ref: np.ndarray, u_prev: np.ndarray, mode: int,
-    ) -> tuple[np.ndarray, ...]:
-        ins = self._cqp.inputs
-        ins[0][:, 0] = x0
-        if z_prev is not None:  # mode 0 ignores z_prev and y_prev (if_else)
-            ins[1][:, 0] = z_prev
-            ins[2][:, 0] = y_prev
-        ins[3][:, 0] = w
-        ins[4][:, 0] = d
-        ins[5][:, 0] = ref
-        ins[6][:, 0] = u_prev
-        ins[7][0, 0] = mode
+    def qp_data(self, inputs: Sequence[np.ndarray | float]) -> tuple[np.ndarray, ...]:
+        for buf, value in zip(self._cqp.inputs, inputs, strict=True):
+            buf[:, 0] = value
         self._cqp()
         return tuple(o[:, 0] for o in self._cqp.outputs)
 
@@ -140,10 +106,6 @@ class CompiledLinearization(Linearization):
         uin[nu:, 0] = w
         self._cf()
         return self._cf.outputs[0][:, 0].copy()
-
-
-#: ``linearization`` setting -> strategy.
-LINEARIZATIONS = ("c", "casadi")
 
 
 def make_linearization(name: str, codegen_dir: str) -> Linearization:

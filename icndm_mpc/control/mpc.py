@@ -8,37 +8,17 @@ at every sample from the shifted previous primal/dual solution.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from icndm_mpc._validate import check_int, positive
-from icndm_mpc.control.mpc_base import MPCBase, MPCSettings
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.control.mpc_base import MPCBase
 from icndm_mpc.control.ocp import TrackingOCP
-from icndm_mpc.errors import ConfigError
+from icndm_mpc.control.settings import NMPCSettings
 
-__all__ = ["MPCSettings", "NMPCSettings", "NMPC", "NMPC_SOLVERS", "MPCBase", "nlpsol_options"]
-
-#: Solvers the NMPC accepts: interior point (ipopt) or CasADi's SQP with the qrqp QP solver.
-NMPC_SOLVERS = ("ipopt", "sqpmethod")
-#: Hessian of the Lagrangian: exact (second derivatives of the model) or a quasi-Newton
-#: ("limited-memory") approximation that needs only first derivatives of the model.
-NMPC_HESSIANS = ("exact", "limited-memory")
-
-
-def _checked_options(value: Any, name: str) -> dict[str, Any]:
-    """A deep copy of a (nested) options table with string keys."""
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{name}: expected a table of options, got {type(value).__name__}")
-    out: dict[str, Any] = {}
-    for k, v in value.items():
-        if not isinstance(k, str):
-            raise ConfigError(f"{name}: expected string keys, got {k!r}")
-        out[k] = _checked_options(v, f"{name}.{k}") if isinstance(v, Mapping) else v
-    return out
-
+__all__ = ["NMPC", "MPCBase", "nlpsol_options"]
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` with ``extra`` merged over it; nested tables merge key by key."""
@@ -53,35 +33,6 @@ def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
 
 def _thaw(v: Any) -> Any:
     return {k: _thaw(x) for k, x in v.items()} if isinstance(v, Mapping) else v
-
-
-@dataclass(frozen=True)
-class NMPCSettings(MPCSettings):
-    """Settings of :class:`NMPC` (``controllers/nmpc.toml`` documents every key).
-
-    ``nlpsol_options`` is passed to ``casadi.nlpsol``, merged over the defaults of
-    :func:`nlpsol_options` (nested tables such as ``ipopt`` merge key by key); CasADi checks
-    its keys when the controller is built.
-    """
-
-    solver: str = "ipopt"
-    hessian: str = "exact"
-    max_iter: int = 100
-    tol: float = 1e-8
-    # A plain dict (copied here) so that settings pickle and deep-copy; not hashed.
-    nlpsol_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.solver not in NMPC_SOLVERS:
-            raise ConfigError(f"solver: expected one of {NMPC_SOLVERS}, got {self.solver!r}")
-        if self.hessian not in NMPC_HESSIANS:
-            raise ConfigError(f"hessian: expected one of {NMPC_HESSIANS}, got {self.hessian!r}")
-        check_int(self.max_iter, "max_iter", 1)
-        positive(self.tol, "tol")
-        object.__setattr__(
-            self, "nlpsol_options", _checked_options(self.nlpsol_options, "nlpsol_options")
-        )
 
 
 def nlpsol_options(s: NMPCSettings) -> dict[str, Any]:
@@ -147,7 +98,8 @@ class NMPC(MPCBase):
         Current limit (A), enforced softly.
     card
         The model card with ``certificate`` and ``model_error_bound``, needed by
-        ``current_tightening`` (default: ``model.card``; :func:`icndm_mpc.tube.attach_card`).
+        ``current_tightening`` (default: ``model.card``;
+        :func:`icndm_mpc.control.tube.attach_card`).
 
     Notes
     -----

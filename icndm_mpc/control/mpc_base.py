@@ -13,36 +13,17 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from icndm_mpc._validate import as_array, check_bool, check_int, positive
+from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
+from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
 from icndm_mpc.control.plausibility import PlausibilityCheck, per_volt_reach
-from icndm_mpc.errors import ConfigError, ShapeError, SolverError
 
-__all__ = ["MPCSettings", "MPCBase", "check_weights", "ESTIMATOR_VOLTAGES"]
-
-#: The voltage the estimator's one-step prediction uses: the command as issued, or the
-#: voltage the plant reports it applied (``SampleContext.applied``, when given).
-ESTIMATOR_VOLTAGES = ("issued", "applied")
-
-
-def check_weights(value: Any, name: str) -> tuple[float, ...]:
-    """A non-empty list of finite weights ``>= 0``, returned as a tuple of floats.
-
-    Raises
-    ------
-    ConfigError
-        If it is empty, not a list/tuple, or holds a negative or non-finite entry.
-    """
-    if not isinstance(value, tuple | list) or len(value) == 0:
-        raise ConfigError(f"{name}: expected a non-empty list of weights, got {value!r}")
-    return tuple(positive(v, f"{name}[{i}]", allow_zero=True) for i, v in enumerate(value))
-
+__all__ = ["MPCBase"]
 
 def _vec(value: Any, name: str, n: int) -> np.ndarray:
     """``as_array(value, name, (n,))`` with a fast path for float64 vectors (hot loop)."""
@@ -52,87 +33,6 @@ def _vec(value: Any, name: str, n: int) -> np.ndarray:
             return np.array(items)  # a copy: callers may reuse their buffer
     return as_array(value, name, (n,))
 
-
-def _validate_common(s: Any) -> None:
-    """Checks of :class:`MPCSettings` (run in its ``__post_init__``)."""
-    check_int(s.horizon, "horizon", 1)
-    positive(s.ts, "ts")
-    check_int(s.substeps, "substeps", 1)
-    q = check_weights(s.current_weights, "current_weights")
-    r = check_weights(s.move_weights, "move_weights")
-    t = check_weights(s.terminal_weights, "terminal_weights")
-    if len(t) != len(q):
-        raise ConfigError(
-            f"terminal_weights: expected {len(q)} entries (as current_weights), got {len(t)}"
-        )
-    if not any(v > 0 for v in q):
-        raise ConfigError(f"current_weights: expected at least one weight > 0, got {q}")
-    if not all(v > 0 for v in r):
-        # Strictly positive move weights keep the QP/NLP Hessian positive definite in u.
-        raise ConfigError(f"move_weights: expected every weight > 0, got {r}")
-    positive(s.slack_weight_linear, "slack_weight_linear", allow_zero=True)
-    positive(s.slack_weight_quadratic, "slack_weight_quadratic")
-    check_bool(s.delay_compensation, "delay_compensation")
-    check_bool(s.disturbance_estimator, "disturbance_estimator")
-    a = positive(s.disturbance_gain, "disturbance_gain")
-    if a > 1.0:
-        raise ConfigError(f"disturbance_gain: expected a value in (0, 1], got {a!r}")
-    check_int(s.max_failures, "max_failures", 1)
-    check_bool(s.plausibility_check, "plausibility_check")
-    if positive(s.plausibility_factor, "plausibility_factor") < 1.0:
-        raise ConfigError(
-            f"plausibility_factor: expected a value >= 1, got {s.plausibility_factor!r}"
-        )
-    positive(s.plausibility_margin, "plausibility_margin", allow_zero=True)
-    positive(s.sensor_range, "sensor_range", allow_zero=True)
-    check_int(s.max_implausible, "max_implausible", 1)
-    check_bool(s.current_tightening, "current_tightening")
-    if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
-        raise ConfigError(f"estimator_voltage: expected one of {ESTIMATOR_VOLTAGES}, got "
-                          f"{s.estimator_voltage!r}")
-    # Store tuples (from_mapping already converts lists; direct construction may pass lists).
-    object.__setattr__(s, "current_weights", q)
-    object.__setattr__(s, "move_weights", r)
-    object.__setattr__(s, "terminal_weights", t)
-
-
-@dataclass(frozen=True)
-class MPCSettings:
-    """Settings shared by every MPC variant (:class:`NMPCSettings`, ``RTISettings``).
-
-    Weights act on quantities scaled by the limits: current error ``(i - i*) / i_max`` per axis,
-    input moves ``(v_k - v_{k-1}) / u_max`` per axis, slack ``s = |i|^2 / i_max^2 - 1``.
-    ``estimator_voltage``: the voltage of the estimator's (and the screen's) one-step
-    prediction, ``"issued"`` (the commands; the estimate then also absorbs a systematic
-    inverter error) or ``"applied"`` (``SampleContext.applied`` when given: the model error
-    alone). ``plausibility_*``, ``sensor_range`` and ``max_implausible``: the screen of implausible
-    measurements (:mod:`icndm_mpc.control.plausibility`; margin and range per unit of
-    ``i_max``, range 0: none); ``current_tightening``: the certified tube
-    (:mod:`icndm_mpc.tube`).
-    """
-
-    horizon: int = 10
-    ts: float = 1e-4
-    substeps: int = 1
-    current_weights: tuple[float, ...] = (1.0, 1.0)
-    move_weights: tuple[float, ...] = (1e-3, 1e-3)
-    terminal_weights: tuple[float, ...] = (0.0, 0.0)
-    slack_weight_linear: float = 100.0
-    slack_weight_quadratic: float = 1000.0
-    delay_compensation: bool = True
-    disturbance_estimator: bool = True
-    disturbance_gain: float = 0.2
-    estimator_voltage: str = "issued"
-    max_failures: int = 5
-    plausibility_check: bool = True
-    plausibility_factor: float = 2.0
-    plausibility_margin: float = 0.1
-    sensor_range: float = 0.0
-    max_implausible: int = 5
-    current_tightening: bool = False
-
-    def __post_init__(self) -> None:
-        _validate_common(self)
 
 
 class MPCBase(Controller):
@@ -203,7 +103,7 @@ class MPCBase(Controller):
         self.plausibility = self._plausibility_check(settings)
         self.tube = None
         if settings.current_tightening:
-            from icndm_mpc.tube import current_tube
+            from icndm_mpc.control.tube import current_tube
 
             card = getattr(model, "card", None) if card is None else card
             self.tube = current_tube(card, self.N, self.ts, self.i_max,

@@ -32,99 +32,17 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import control
 import numpy as np
 
-from icndm_mpc._validate import as_array, positive
-from icndm_mpc.control.base import Action, Controller, SampleContext, load_settings
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.validate import as_array, positive
+from icndm_mpc.control.base import Action, Controller, SampleContext
+from icndm_mpc.control.settings import PISettings
 
-__all__ = ["PISettings", "PIDesign", "PIController", "design_pi", "limit_voltage"]
-
-ANTI_WINDUP = ("back_calculation", "clamping", "none")
-VOLTAGE_LIMITS = ("d_priority", "scale")
-
-
-@dataclass(frozen=True)
-class PISettings:
-    """Settings of the PI current controller (``controllers/pi.toml``).
-
-    Attributes
-    ----------
-    bandwidth_rad_s
-        Closed-loop current bandwidth ``w_b`` in **rad/s** (not Hz), the same for both axes.
-    ts
-        Sample time in s.
-    delay_steps
-        Computation delay of the loop in samples (0 or more) that the design accounts for;
-        :func:`~icndm_mpc.sim.closed_loop` refuses a plant with another delay (or sample time).
-    min_phase_margin_deg
-        Designs whose phase margin (from ``control.stability_margins``) is below this are
-        rejected with :class:`~icndm_mpc.errors.ConfigError`.
-    anti_windup
-        ``"clamping"`` (conditional integration: an axis stops integrating while it is limited
-        and the error pushes further into the limit), ``"back_calculation"`` (the integrator is
-        corrected by ``anti_windup_gain`` times the part of the voltage the limit removed) or
-        ``"none"`` (only for demonstrating wind-up). Clamping is the default: with the
-        pole-zero-cancelling gains an integrator pushed away by back-calculation returns only
-        with the cancelled plant pole ``L / R`` (20-70 ms here), i.e. slowly.
-    anti_windup_gain
-        Back-calculation gain in (0, 1]: fraction of the limited-away voltage removed from the
-        integrator per sample (1: the integrator tracks the limited output at once).
-    voltage_limit
-        ``"d_priority"``: ``v_d`` is kept (clipped to ``u_max``) and ``v_q`` gets what is left of
-        the circle, as usual in field weakening; ``"scale"``: the vector is scaled back onto the
-        circle, keeping its angle.
-    decoupling
-        Add the speed-dependent cross-coupling and back-EMF feed-forward.
-    """
-
-    bandwidth_rad_s: float = 2000.0
-    ts: float = 1e-4
-    delay_steps: int = 1
-    min_phase_margin_deg: float = 60.0
-    anti_windup: str = "clamping"
-    anti_windup_gain: float = 1.0
-    voltage_limit: str = "d_priority"
-    decoupling: bool = True
-
-    def __post_init__(self) -> None:
-        positive(self.bandwidth_rad_s, "PISettings.bandwidth_rad_s")
-        positive(self.ts, "PISettings.ts")
-        if isinstance(self.delay_steps, bool) or not isinstance(self.delay_steps, int):
-            raise ConfigError(
-                f"PISettings.delay_steps: expected an integer >= 0, got {self.delay_steps!r}"
-            )
-        if self.delay_steps < 0:
-            raise ConfigError(f"PISettings.delay_steps: expected >= 0, got {self.delay_steps}")
-        pm = positive(self.min_phase_margin_deg, "PISettings.min_phase_margin_deg", allow_zero=True)
-        if pm >= 90.0:
-            raise ConfigError(f"PISettings.min_phase_margin_deg: expected < 90, got {pm}")
-        if self.anti_windup not in ANTI_WINDUP:
-            raise ConfigError(
-                f"PISettings.anti_windup: expected one of {ANTI_WINDUP}, got {self.anti_windup!r}"
-            )
-        g = positive(self.anti_windup_gain, "PISettings.anti_windup_gain")
-        if g > 1.0:
-            raise ConfigError(f"PISettings.anti_windup_gain: expected in (0, 1], got {g}")
-        if self.voltage_limit not in VOLTAGE_LIMITS:
-            raise ConfigError(
-                f"PISettings.voltage_limit: expected one of {VOLTAGE_LIMITS}, "
-                f"got {self.voltage_limit!r}"
-            )
-        if not isinstance(self.decoupling, bool):
-            raise ConfigError(
-                f"PISettings.decoupling: expected true or false, got {self.decoupling!r}"
-            )
-
-    @classmethod
-    def from_toml(cls, path: str | Path, section: str | None = None) -> PISettings:
-        """Load from a TOML file (unknown keys rejected), e.g. ``controllers/pi.toml``."""
-        return load_settings(cls, path, section)
-
+__all__ = ["PIDesign", "PIController", "design_pi", "limit_voltage"]
 
 @dataclass(frozen=True)
 class PIDesign:
@@ -344,7 +262,7 @@ class PIController(Controller):
     ----------
     params
         Motor parameters (``l_d``, ``l_q``, ``r_s``, ``psi_p``, ``u_max``), e.g.
-        :class:`icndm_mpc.systems.pmsm.PMSMParams`; the gains use the nominal inductances.
+        :class:`icndm_mpc.plants.pmsm.PMSMParams`; the gains use the nominal inductances.
     settings
         :class:`PISettings`.
 

@@ -21,7 +21,7 @@ any motor:
 :class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p`` (it
 predicts through it; at the first sample, with nothing to predict from, by zero current),
 leaves the disturbance estimate alone, counts it (``Action.info``) and raises a
-:class:`~icndm_mpc.errors.SolverError` on the ``max_implausible``-th in a row.
+:class:`~icndm_mpc._core.errors.SolverError` on the ``max_implausible``-th in a row.
 """
 
 from __future__ import annotations

@@ -36,27 +36,19 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import osqp
-import scipy.sparse as sp
 
-from icndm_mpc._validate import check_bool, check_int, positive
-from icndm_mpc.control import rti_qp
-from icndm_mpc.control.linearization import LINEARIZATIONS, make_linearization
-from icndm_mpc.control.mpc_base import MPCBase, MPCSettings
+from icndm_mpc._core.errors import ConfigError, ShapeError
+from icndm_mpc.control.linearization import make_linearization
+from icndm_mpc.control.mpc_base import MPCBase
 from icndm_mpc.control.ocp import TrackingOCP
-from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc.control.qp import build_qp
+from icndm_mpc.control.settings import RTISettings
 
-__all__ = ["BACKENDS", "RTISettings", "RTIController", "LINEARIZATIONS", "DIAGNOSTICS_KEPT",
-           "make_rti"]
-
-#: Where the RTI's sample runs: ``"c"`` the whole sample as one generated C function
-#: (:class:`~icndm_mpc.ccontrol.CompiledRTIController`, the default), ``"python"`` this
-#: module's :class:`RTIController` (the readable reference; the tests compare the two).
-BACKENDS = ("c", "python")
+__all__ = ["RTIController", "DIAGNOSTICS_KEPT"]
 
 # OSQP statuses whose iterate is used (max-iter: the ADMM iterate of a warm-started RTI step
 # is still the best plan available; ``info["qp_status"]`` says so).
@@ -65,68 +57,6 @@ _OSQP_USABLE = (1, 2, 7)
 
 #: Per-step diagnostics (``timings``, ``qp_status``) kept: the most recent samples only.
 DIAGNOSTICS_KEPT = 10_000
-
-
-@dataclass(frozen=True)
-class RTISettings(MPCSettings):
-    """Settings of :class:`RTIController` (``controllers/rti.toml`` documents every key).
-
-    The horizon, weights, slack, delay and disturbance keys are those of
-    :class:`~icndm_mpc.control.mpc.MPCSettings`.
-    """
-
-    sqp_iterations: int = 0
-    polygon_sides: int = 16
-    osqp_eps_abs: float = 1e-3
-    osqp_eps_rel: float = 1e-3
-    osqp_max_iter: int = 200
-    osqp_polishing: bool = False
-    osqp_check_termination: int = 5
-    osqp_check_dualgap: bool = False
-    linearization: str = "c"
-    linearization_points: int = 0
-    codegen_dir: str = ""
-    backend: str = "c"
-    qp_form: str = "condensed"
-    qp_solver: str = "osqp"
-    daqp_max_iter: int = 1000
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
-        # imported here: the compiled controller's package imports this module
-        from icndm_mpc.ccontrol.qp import QP_FORMS, QP_SOLVERS
-
-        if self.qp_form not in QP_FORMS:
-            raise ConfigError(f"qp_form: expected one of {QP_FORMS}, got {self.qp_form!r}")
-        if self.qp_solver not in QP_SOLVERS:
-            raise ConfigError(f"qp_solver: expected one of {QP_SOLVERS}, got {self.qp_solver!r}")
-        if self.qp_solver == "daqp" and self.qp_form != "condensed":
-            # a dense active-set method: the sparse form's 50 x 120 would be solved densely
-            raise ConfigError(f"qp_solver = 'daqp': expected qp_form = 'condensed', got "
-                              f"{self.qp_form!r} (the sparse form needs qp_solver = 'osqp')")
-        check_int(self.daqp_max_iter, "daqp_max_iter", 1)
-        check_int(self.sqp_iterations, "sqp_iterations", 0)
-        check_int(self.polygon_sides, "polygon_sides", 4)
-        if self.polygon_sides % 2:
-            # even: opposite facets share one two-sided row (half the rows of the QP)
-            raise ConfigError(f"polygon_sides: expected an even number, got {self.polygon_sides}")
-        positive(self.osqp_eps_abs, "osqp_eps_abs", allow_zero=True)
-        positive(self.osqp_eps_rel, "osqp_eps_rel", allow_zero=True)
-        if self.osqp_eps_abs == 0 and self.osqp_eps_rel == 0:
-            raise ConfigError("osqp_eps_abs, osqp_eps_rel: expected at least one > 0, got both 0")
-        check_int(self.osqp_max_iter, "osqp_max_iter", 1)
-        check_bool(self.osqp_polishing, "osqp_polishing")
-        check_int(self.osqp_check_termination, "osqp_check_termination", 1)
-        check_bool(self.osqp_check_dualgap, "osqp_check_dualgap")
-        check_int(self.linearization_points, "linearization_points", 0)
-        if self.linearization not in LINEARIZATIONS:
-            raise ConfigError(
-                f"linearization: expected one of {LINEARIZATIONS}, got {self.linearization!r}"
-            )
-        if not isinstance(self.codegen_dir, str):
-            raise ConfigError(f"codegen_dir: expected a path string, got {self.codegen_dir!r}")
 
 
 class RTIController(MPCBase):
@@ -175,81 +105,42 @@ class RTIController(MPCBase):
 
     # ------------------------------------------------------------------ build
     def _build(self) -> None:
-        """Pattern, assembly, scaling, the per-sample Function, then the OSQP workspace."""
+        """The sparse QP of :func:`~icndm_mpc.control.qp.build_qp`, then the OSQP workspace.
+
+        The compiled controller builds its QP with the same function: this class only
+        evaluates it (generated C or CasADi, :mod:`~icndm_mpc.control.linearization`) and
+        hands the values to OSQP.
+        """
         s, N = self.settings, self.N
-        if s.linearization_points > N:
-            raise ConfigError(
-                f"linearization_points: expected at most horizon = {N}, "
-                f"got {s.linearization_points}"
-            )
-        self.n_lin = K = s.linearization_points or N
-        ocp = self.ocp
-        self.nz = ocp.n_z
-        P, q0, Qr, Qu = ocp.quadratic_cost()  # OSQP: 0.5 z'Pz + q'z on scaled z = [U, X, S]
-        pat = rti_qp.constraint_pattern(ocp, s.polygon_sides)
-        self._row_cur = ocp.n_x + pat.n_facets * N
-        self._rows_poly = slice(ocp.n_x, self._row_cur)
-        self.n_con = pat.n_rows
-        lay = rti_qp.csc_layout(pat, ocp.n_z)
-        self.lin = make_linearization(s.linearization, s.codegen_dir)
-        fj = self.lin.prepare_jacobian(self.model.jacobians(s.ts, substeps=s.substeps))
-        raw = rti_qp.assembly_function(ocp, pat, lay, fj, K, int(self.model.n_inputs),
-                                       (q0, Qr, Qu))
-        Dz, Ec, cost, sA = self._scaling(P, raw, lay)
+        qp = build_qp(self.model, s, self.u_max, self.i_max, "sparse")
+        self.qp_form = qp
+        self.n_lin = s.linearization_points or N
+        self.nz, self.n_con = qp.n_z, qp.n_con
+        self._Dz, self._Ec = qp.Dz, qp.Ec
+        self._row_cur = qp.row_cur
+        self._zero_z, self._zero_y = np.zeros(self.nz), np.zeros(self.n_con)
+        self._xt_prev = np.zeros(self.nx * N)  # the sparse form linearises along z, not this
         # current_tightening: the scaled upper bounds of the current rows drop by E (1 - t_k^2)
         rows_cur = slice(self._row_cur, self._row_cur + N)
         self._cur_shift = (None if self.tube is None else
-                           (rows_cur, Ec[rows_cur] * (1.0 - self.tube.scaled_sq)))
-        phys = rti_qp.scaled_qp_function(ocp, pat, raw, (Dz, Ec, cost), sA)
-        qpd = rti_qp.qpdata_function(ocp, pat, phys, Dz, Ec)
-        self.lin.setup(qpd, self.F)
-        self._setup_args = self._osqp_setup_args(P, qpd, lay, (Dz, cost))
+                           (rows_cur, qp.Ec[rows_cur] * (1.0 - self.tube.scaled_sq)))
+        self.lin = make_linearization(s.linearization, s.codegen_dir)
+        self.lin.setup(qp.fun, self.F)
+        self._setup_args = (qp.P, qp.q, qp.A, qp.lower, qp.upper, {
+            "verbose": False,
+            "eps_abs": s.osqp_eps_abs,
+            "eps_rel": s.osqp_eps_rel,
+            "max_iter": s.osqp_max_iter,
+            "polishing": s.osqp_polishing,
+            "warm_starting": True,
+            "check_termination": s.osqp_check_termination,
+            "check_dualgap": s.osqp_check_dualgap,
+            "scaling": 0,  # scaled once, in build_qp
+            # A fixed interval: the default (0) adapts rho on wall-clock time, which would
+            # make closed-loop runs depend on machine load.
+            "adaptive_rho_interval": 25,
+        })
         self._new_qp()
-
-    def _scaling(
-        self, P: np.ndarray, raw: rti_qp.QPExpressions, lay: rti_qp.CSCLayout
-    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """Static Ruiz equilibration, once, at a cold linearisation (x = u = w = 0).
-
-        The solver's own scaling would be recomputed at every matrix update (tens of us).
-        Returns ``(D, E, c, sA)`` with ``sA`` the scale ``E_row D_col`` per CSC entry of A.
-        """
-        zero = [np.zeros(a.shape) for a in raw.inputs]
-        ax0, _, _, q_0 = (np.asarray(v).ravel() for v in raw.function()(*zero))
-        A0 = lay.matrix(ax0)
-        Dz, Ec, cost = rti_qp.ruiz(sp.csc_matrix(P), q_0, A0)
-        self._Dz, self._Ec, self._cost = Dz, Ec, cost
-        coo = A0.tocoo()  # tocoo of a sorted CSC keeps the CSC order
-        return Dz, Ec, cost, Ec[coo.row] * Dz[coo.col]
-
-    def _osqp_setup_args(
-        self, P: np.ndarray, qpd: Any, lay: rti_qp.CSCLayout, scaling: tuple[np.ndarray, float]
-    ) -> tuple[Any, ...]:
-        """``osqp.setup`` arguments: scaled P (upper triangle), cold QP data, settings."""
-        s = self.settings
-        Dz, cost = scaling
-        nx, nu, ne = self.nx, self.nu, self.ne
-        Ps = sp.csc_matrix(np.triu(cost * (Dz[:, None] * P * Dz[None, :])))
-        zero = [np.zeros(nx), np.zeros(self.nz), np.zeros(self.n_con), np.zeros(ne),
-                np.zeros(nx), np.zeros(nx), np.zeros(nu), 0.0]
-        Ax0, l0, u0, qs0 = (np.asarray(v).ravel() for v in qpd(*zero)[:4])
-        return (
-            Ps, qs0, lay.matrix(Ax0), l0, u0,
-            {
-                "verbose": False,
-                "eps_abs": s.osqp_eps_abs,
-                "eps_rel": s.osqp_eps_rel,
-                "max_iter": s.osqp_max_iter,
-                "polishing": s.osqp_polishing,
-                "warm_starting": True,
-                "check_termination": s.osqp_check_termination,
-                "check_dualgap": s.osqp_check_dualgap,
-                "scaling": 0,  # scaled once above
-                # A fixed interval: the default (0) adapts rho on wall-clock time, which would
-                # make closed-loop runs depend on machine load.
-                "adaptive_rho_interval": 25,
-            },
-        )
 
     def _new_qp(self) -> None:
         """(Re)create the OSQP workspace: a reset run must not inherit an adapted rho."""
@@ -291,21 +182,19 @@ class RTIController(MPCBase):
 
         ``mode`` 0: cold start from ``x0`` and ``u_prev``; 1: a new sample, shift the previous
         solution ``z_prev``, ``y_prev`` one step; 2: an extra SQP iteration, linearise at
-        ``z_prev`` as it is.
+        ``z_prev`` as it is. The polygon's bounds scale with this sample's voltage limit
+        (``rho``, an input of the QP Function).
         """
-        out = self.lin.qp_data(x0, z_prev, y_prev, w, d, ref, u_prev, mode)
-        scale = self._u_now / self.u_max
-        if scale != 1.0 or self._cur_shift is not None:
-            ax, lo, up, *rest = out
-            lo, up = lo.copy(), up.copy()
-            if scale != 1.0:
-                lo[self._rows_poly] *= scale
-                up[self._rows_poly] *= scale
-            if self._cur_shift is not None:
-                rows, shift = self._cur_shift
-                up[rows] -= shift
-            out = (ax, lo, up, *rest)
-        return out
+        zp = self._zero_z if z_prev is None else z_prev
+        yp = self._zero_y if y_prev is None else y_prev
+        out = self.lin.qp_data((x0, zp, yp, self._xt_prev, w, d, ref, u_prev, float(mode),
+                                self._u_now / self.u_max))
+        ax, lo, up, q, z_ws, y_ws = out[1:7]
+        if self._cur_shift is not None:
+            rows, shift = self._cur_shift
+            up = up.copy()
+            up[rows] -= shift
+        return ax, lo, up, q, z_ws, y_ws
 
     def _qp_solve(
         self, ax: np.ndarray, lo: np.ndarray, up: np.ndarray, q: np.ndarray | None,
@@ -373,26 +262,3 @@ class RTIController(MPCBase):
         info["x_pred"] = (z[nU : nU + self.nx * self.N] * self.i_max).reshape(self.N, self.nx)
         timings["total"].append(pc() - t0)
         return plan, iters, info
-
-
-def make_rti(model: Any, settings: RTISettings, u_max: float, i_max: float,
-             card: Mapping[str, Any] | None = None) -> Any:
-    """The RTI controller of ``settings.backend`` (:data:`BACKENDS`).
-
-    ``"c"``: :class:`~icndm_mpc.ccontrol.CompiledRTIController` in ``settings.qp_form``
-    (generated, compiled and cached on first use); ``"python"``: :class:`RTIController`.
-    Same settings, limits and model card (``current_tightening``) for both.
-
-    Raises
-    ------
-    ConfigError
-        If ``settings`` is not :class:`RTISettings` (or as the controllers raise).
-    """
-    if not isinstance(settings, RTISettings):
-        raise ConfigError(f"settings: expected RTISettings, got {type(settings).__name__}")
-    if settings.backend == "python":
-        return RTIController(model, settings, u_max, i_max, card)
-    from icndm_mpc.ccontrol import CompiledRTIController
-
-    return CompiledRTIController(model, settings, u_max, i_max, form=settings.qp_form,
-                                 card=card)

@@ -1,7 +1,7 @@
 """Export of dynamics models to CasADi: the prediction-model provider of every controller.
 
 :func:`to_casadi` turns a torch :class:`~icndm_mpc.nn.base.DynamicsModel` (MLP weights become
-float64 constant matrices) or a physics plant (:class:`~icndm_mpc.systems.base.System`) into a
+float64 constant matrices) or a physics plant (:class:`~icndm_mpc.plants.base.System`) into a
 :class:`PredictionModel`: the continuous ``f(x, u)``, the discrete RK4 step ``F(x, u)``, its
 Jacobians, the ICNDM metric, all in physical units with the normalisation folded in. No torch is
 needed at run time: :meth:`PredictionModel.save` writes a file that ``casadi.Function.load`` reads,
@@ -9,7 +9,7 @@ and importing this package imports no torch.
 
 Modules: :mod:`~icndm_mpc.export.prediction` (the model), :mod:`~icndm_mpc.export.files` (its
 file), :mod:`~icndm_mpc.export.codegen` (C code, compiled and cached),
-:mod:`~icndm_mpc.export.torch_casadi` (torch layers to CasADi), :mod:`~icndm_mpc.export.convert`
+:mod:`~icndm_mpc.nn.casadi_layers` (torch layers to CasADi), :mod:`~icndm_mpc.export.convert`
 (``to_casadi``, ``export_checkpoint``).
 """
 
@@ -30,7 +30,7 @@ from icndm_mpc.export.prediction import (
     PredictionModel,
     load_prediction_model,
 )
-from icndm_mpc.export.torch_casadi import mlp_to_casadi
+from icndm_mpc.nn.casadi_layers import mlp_to_casadi
 
 __all__ = [
     "PredictionModel",

@@ -26,7 +26,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from icndm_mpc.errors import ExportError
+from icndm_mpc._core.errors import ExportError
 
 __all__ = ["DEFAULT_FLAGS", "CompiledLibrary", "CompiledFunction", "compile_library",
            "content_key"]
@@ -189,7 +189,20 @@ class CompiledFunction:
         built = compile_library([fun], directory, prefix=prefix, compiler=compiler, flags=flags)
         self.library = built.library
         self.compiled = built.compiled
-        self._lib = ctypes.CDLL(str(built.library))
+        self._bind(ctypes.CDLL(str(built.library)), fun)
+
+    @classmethod
+    def from_library(cls, lib: ctypes.CDLL, fun: ca.Function) -> CompiledFunction:
+        """The function ``fun.name()`` of an already loaded library whose C was generated from
+        ``fun`` (e.g. a compiled controller's ``icr_qp``), with this class's buffers."""
+        self = cls.__new__(cls)
+        self.library, self.compiled = None, False
+        self._bind(lib, fun)
+        return self
+
+    def _bind(self, lib: ctypes.CDLL, fun: ca.Function) -> None:
+        """Look up ``fun``'s entry point in ``lib`` and preallocate its buffers."""
+        self._lib = lib
         fname = fun.name()
         self._fn = getattr(self._lib, fname)
         self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]

@@ -4,7 +4,7 @@ Torch models export through their own CasADi form, ``casadi_normalized(xn, un)``
 models with a learned metric, ``casadi_metric_normalized(z)``), written next to
 ``f_normalized`` in :mod:`icndm_mpc.nn`; the normalisation and ``dx_scale`` are folded in here.
 A user model without such a method can register a handler (:func:`register_exporter`). Plants
-export through :meth:`~icndm_mpc.systems.base.System.casadi_f`.
+export through :meth:`~icndm_mpc.plants.base.System.casadi_f`.
 
 torch is imported only when a torch model is translated.
 """
@@ -19,10 +19,10 @@ from typing import Any
 
 import casadi as ca
 
-from icndm_mpc.errors import ConfigError, ExportError
+from icndm_mpc._core.errors import ConfigError, ExportError
+from icndm_mpc._core.io import jsonable
 from icndm_mpc.export.prediction import GeneratedCode, PredictionModel
-from icndm_mpc.export.torch_casadi import Sym
-from icndm_mpc.io import jsonable
+from icndm_mpc.nn.casadi_layers import Sym
 
 __all__ = [
     "DEFAULT_SYMBOLIC",
@@ -53,7 +53,7 @@ def register_exporter(model_type: str) -> Callable:
     The handler receives the (float64) torch module and the normalised CasADi columns
     ``xn`` (n, 1), ``un`` (m, 1) and returns ``f_normalized(xn, un)`` (n, 1); the
     normalisation and ``dx_scale`` are folded in by :func:`to_casadi`. Raise
-    :class:`~icndm_mpc.errors.ExportError` for configurations that cannot be exported. The
+    :class:`~icndm_mpc._core.errors.ExportError` for configurations that cannot be exported. The
     package's own models need none: they carry a ``casadi_normalized`` method.
 
     Examples
@@ -207,7 +207,7 @@ def to_casadi(
     obj
         A :class:`~icndm_mpc.nn.base.DynamicsModel` with a CasADi form (a
         ``casadi_normalized`` method, or a handler in :data:`EXPORTERS`), or a plant
-        (:class:`~icndm_mpc.systems.base.System`) with a :meth:`casadi_f` (``PMSMNominal``,
+        (:class:`~icndm_mpc.plants.base.System`) with a :meth:`casadi_f` (``PMSMNominal``,
         ``PMSMTruth`` in current coordinates, ...).
     symbolic
         ``"SX"`` or ``"MX"``; default :data:`DEFAULT_SYMBOLIC` for torch models, ``"SX"`` for
@@ -232,7 +232,7 @@ def to_casadi(
         "input_units": input_units,
         "n_exogenous": n_exogenous,
     }
-    from icndm_mpc.systems.base import System
+    from icndm_mpc.plants.base import System
 
     if isinstance(obj, System):
         return _export_system(obj, symbolic, names)

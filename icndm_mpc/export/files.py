@@ -21,8 +21,9 @@ from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 
-from icndm_mpc.errors import ModelFileError
-from icndm_mpc.io import dumps_json, write_json
+from icndm_mpc._core.errors import ModelFileError
+from icndm_mpc._core.io import dumps_json, write_json
+from icndm_mpc._core.resources import resolve
 
 if TYPE_CHECKING:
     from icndm_mpc.export.prediction import PredictionModel
@@ -109,7 +110,7 @@ def read_prediction_model(cls: type[PredictionModel], path: str | os.PathLike) -
     ModelFileError
         If the file is missing, truncated, corrupt or not written by :meth:`save`.
     """
-    path = Path(path)
+    path = resolve(path)
     if not path.is_file():
         raise ModelFileError(f"{path}: expected an exported model file, found none")
     head = path.read_bytes()[:64]

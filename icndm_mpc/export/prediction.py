@@ -2,7 +2,8 @@
 
 :class:`PredictionModel` holds the continuous ``f(x, u)`` (and the ICNDM metric) and builds
 from it, on demand and cached, the discrete step ``F(x, u)`` (classical RK4 or Euler from
-:mod:`icndm_mpc.integrate`, the same tableau the torch rollouts use), its Jacobians and compiled
+:mod:`icndm_mpc._core.integrate`, the same tableau the torch rollouts use), its Jacobians and
+compiled
 C code (through :mod:`icndm_mpc.export.codegen`). No torch here: a saved model is loaded and
 evaluated with CasADi alone.
 """
@@ -20,11 +21,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from icndm_mpc._validate import positive
-from icndm_mpc.errors import ConfigError, ExportError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError
+from icndm_mpc._core.integrate import integrate
+from icndm_mpc._core.validate import positive
 from icndm_mpc.export.codegen import DEFAULT_FLAGS, compile_library
 from icndm_mpc.export.files import read_prediction_model, save_prediction_model
-from icndm_mpc.integrate import integrate
 
 __all__ = ["PredictionModel", "GeneratedCode", "load_prediction_model", "METHODS"]
 

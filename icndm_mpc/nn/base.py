@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from icndm_mpc.errors import ExportError, ShapeError
-from icndm_mpc.integrate import METHODS, integrate
+from icndm_mpc._core.errors import ExportError, ShapeError
+from icndm_mpc._core.integrate import METHODS, integrate
 
 __all__ = ["DynamicsModel"]
 
@@ -106,7 +106,7 @@ class DynamicsModel(nn.Module):
 
         Each sample period is integrated on its own with the input held, in ``substeps`` equal
         steps, so that no solver stage ever sees the next input. ``rk4`` and ``euler`` step
-        with :mod:`icndm_mpc.integrate` (the classical tableau the CasADi export uses, so the
+        with :mod:`icndm_mpc._core.integrate` (the classical tableau the CasADi export uses, so the
         exported step is the map trained on); other methods go to torchdiffeq's fixed grid
         ``linspace(0, ts, substeps + 1)`` (its own ``rk4`` is the 3/8 rule, not used here).
 

@@ -18,8 +18,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from icndm_mpc._validate import positive
-from icndm_mpc.errors import ConfigError, ExportError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError
+from icndm_mpc._core.validate import positive
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.nn.mlp import ACTIVATIONS, mlp
 
@@ -91,7 +91,7 @@ class NeuralODE(DynamicsModel):
         """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1)."""
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+        from icndm_mpc.nn.casadi_layers import mlp_to_casadi
 
         return mlp_to_casadi(self.field, ca.vertcat(xn, un), "field")
 
@@ -146,7 +146,7 @@ class ICODE(DynamicsModel):
         """CasADi form of :meth:`f_normalized` (``G`` row-major, as in :meth:`gain_matrix`)."""
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import mlp_to_casadi, row_major
+        from icndm_mpc.nn.casadi_layers import mlp_to_casadi, row_major
 
         n, m = self.n_states, self.n_inputs
         gain = row_major(mlp_to_casadi(self.input_gain, xn, "input_gain"), n, m)
@@ -214,7 +214,7 @@ class ControlSynthNODE(DynamicsModel):
 
     def casadi_normalized(self, xn: Any, un: Any) -> Any:
         """CasADi form of :meth:`f_normalized` on columns ``xn`` (n, 1), ``un`` (m, 1)."""
-        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+        from icndm_mpc.nn.casadi_layers import mlp_to_casadi
 
         out = mlp_to_casadi(self.linear, xn, "linear") + mlp_to_casadi(self.input_net, un, "input")
         for j, branch in enumerate(self.branches):
@@ -304,7 +304,7 @@ class DNN(DynamicsModel):
         """CasADi form of :meth:`f_normalized` (``phi`` row-major, as :meth:`input_matrix`)."""
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import (
+        from icndm_mpc.nn.casadi_layers import (
             as_numpy64,
             layer_to_casadi,
             mlp_to_casadi,
@@ -403,7 +403,7 @@ class NeuralCDE(DynamicsModel):
         raise self._not_an_ode()
 
     def casadi_normalized(self, xn: Any, un: Any) -> Any:
-        """No CasADi form: raises :class:`~icndm_mpc.errors.ExportError` (see the class doc)."""
+        """No CasADi form: raises :class:`~icndm_mpc._core.errors.ExportError` (class doc)."""
         raise ExportError(
             "NeuralCDE (model type 'ncde'): expected an ODE xdot = f(x, u), got a controlled "
             "differential equation dz = g(z) dX in a latent state z; with held inputs its step "

@@ -49,8 +49,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from icndm_mpc._validate import positive
-from icndm_mpc.errors import ConfigError, ShapeError
+from icndm_mpc._core.errors import ConfigError, ShapeError
+from icndm_mpc._core.validate import positive
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.nn.mlp import mlp
 
@@ -296,7 +296,7 @@ class ICNDM(DynamicsModel):
         """CasADi form of :meth:`flux_jacobian` on a column ``xn`` (n, 1): ``(q, lam, J)``."""
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import as_numpy64
+        from icndm_mpc.nn.casadi_layers import as_numpy64
 
         norm = self.normalization()
         s = float(norm["x_std"].mean())
@@ -312,7 +312,7 @@ class ICNDM(DynamicsModel):
     def _casadi_flux_field(self, xn: Any, un: Any) -> Any:
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import as_numpy64, mlp_to_casadi, softplus, spd_solve
+        from icndm_mpc.nn.casadi_layers import as_numpy64, mlp_to_casadi, softplus, spd_solve
 
         q, lam, jac = self.casadi_flux_jacobian(xn)
         rot = as_numpy64(self.flux_rot)
@@ -335,7 +335,7 @@ class ICNDM(DynamicsModel):
         """
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import as_numpy64, mlp_to_casadi
+        from icndm_mpc.nn.casadi_layers import as_numpy64, mlp_to_casadi
 
         if self.flux_units:
             return self._casadi_flux_field(xn, un)
@@ -357,7 +357,7 @@ class ICNDM(DynamicsModel):
         """CasADi form of :meth:`metric_normalized` on a column ``z`` (n, 1): ``M`` (n, n)."""
         import casadi as ca
 
-        from icndm_mpc.export.torch_casadi import mlp_to_casadi
+        from icndm_mpc.nn.casadi_layers import mlp_to_casadi
 
         n = self.n_states
         if self.flux_units:  # the induced metric (J D)^T (J D)

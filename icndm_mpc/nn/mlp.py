@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["ACTIVATIONS", "mlp"]
 

@@ -6,8 +6,8 @@ from typing import Any
 
 import torch
 
+from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.data import Dataset, Normalization
-from icndm_mpc.errors import ConfigError
 from icndm_mpc.nn.base import DynamicsModel
 
 __all__ = ["build_model"]

@@ -9,7 +9,7 @@ Layout (format ``icndm-mpc-model``, version 1)::
       card.json     training metrics, certificate, the command that regenerates the folder
       last.pt       (while/after training) optimiser, scheduler, RNG and history, for resume
 
-Every file is replaced atomically (:mod:`icndm_mpc.io`), so an interrupted write leaves the
+Every file is replaced atomically (:mod:`icndm_mpc._core.io`), so an interrupted write leaves the
 previous checkpoint readable.
 """
 
@@ -22,9 +22,10 @@ from typing import Any
 
 import torch
 
+from icndm_mpc._core.errors import ModelFileError
+from icndm_mpc._core.io import atomic_write, write_json
+from icndm_mpc._core.resources import resolve
 from icndm_mpc.contraction import Domain
-from icndm_mpc.errors import ModelFileError
-from icndm_mpc.io import atomic_write, write_json
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.config import TrainConfig
 
@@ -172,7 +173,7 @@ def load_checkpoint(path: str | Path) -> tuple[DynamicsModel, dict[str, Any]]:
         When the folder is missing, not a checkpoint, of another format version, of an unknown
         or mismatched model class, or its weights are corrupt or do not fit the model.
     """
-    path = Path(path)
+    path = resolve(path)
     info, cls = _read_info(path)
     try:
         model = cls(

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._validate import from_mapping, positive
-from icndm_mpc.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.validate import from_mapping, positive
 
 __all__ = ["ROLLOUT_METHODS", "TrainConfig", "load_train_config"]
 

@@ -10,14 +10,46 @@ from typing import Any
 import numpy as np
 import torch
 
+from icndm_mpc._core.errors import ConfigError, ModelFileError, ShapeError
+from icndm_mpc._core.validate import as_array
 from icndm_mpc.contraction import Certificate, Domain, certify, rated_domain
 from icndm_mpc.data import Dataset
-from icndm_mpc.errors import ConfigError, ModelFileError, ShapeError
-from icndm_mpc.metrics import normalized_mse
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.checkpoint import load_checkpoint
 
-__all__ = ["certify_checkpoint", "check_dataset", "evaluate", "rollout", "rollout_windows"]
+__all__ = ["normalized_mse", "certify_checkpoint", "check_dataset", "evaluate", "rollout",
+           "rollout_windows"]
+
+
+def normalized_mse(
+    pred: np.ndarray, true: np.ndarray, x_mean: np.ndarray, x_std: np.ndarray
+) -> float:
+    """Mean squared error on states normalised by the training set's mean and std.
+
+    Parameters
+    ----------
+    pred, true
+        Arrays of the same shape ``(..., n)`` in physical units.
+    x_mean, x_std
+        Training-set statistics, shape (n,).
+
+    Returns
+    -------
+    float
+        ``mean(((pred - true) / x_std) ** 2)`` (the mean cancels; it is taken for symmetry
+        with the normalisation of the models and checked for shape).
+    """
+    pred = as_array(pred, "pred", finite=False)
+    true = as_array(true, "true")
+    if pred.shape != true.shape:
+        raise ShapeError(f"pred: expected shape {true.shape} (as true), got {pred.shape}")
+    n = true.shape[-1]
+    x_mean = as_array(x_mean, "x_mean", (n,))
+    x_std = as_array(x_std, "x_std", (n,))
+    if np.any(x_std <= 0):
+        raise ConfigError(f"x_std: expected standard deviations > 0, got {x_std.tolist()}")
+    err = ((pred - x_mean) - (true - x_mean)) / x_std
+    return float(np.mean(err**2))
 
 
 def rollout(
@@ -54,7 +86,7 @@ def rollout(
 
 
 def check_dataset(model: DynamicsModel, ds: Dataset, name: str) -> None:
-    """Raise :class:`~icndm_mpc.errors.ShapeError` unless ``ds`` has the model's dimensions.
+    """Raise :class:`~icndm_mpc._core.errors.ShapeError` unless ``ds`` has the model's dimensions.
 
     Parameters
     ----------

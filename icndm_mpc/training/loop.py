@@ -19,15 +19,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from icndm_mpc._core.errors import ConfigError, ShapeError, TrainingError
+from icndm_mpc._core.io import atomic_write
 from icndm_mpc.contraction import Certificate, Domain, certify, contraction_loss, rated_domain
 from icndm_mpc.data import Dataset
-from icndm_mpc.errors import ConfigError, ShapeError, TrainingError
-from icndm_mpc.io import atomic_write
-from icndm_mpc.metrics import normalized_mse
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.checkpoint import save_checkpoint
 from icndm_mpc.training.config import TrainConfig
-from icndm_mpc.training.evaluation import check_dataset, rollout_windows
+from icndm_mpc.training.evaluation import check_dataset, normalized_mse, rollout_windows
 from icndm_mpc.training.sampling import Sampler
 
 __all__ = ["TrainResult", "fit", "val_mse", "violation_fraction"]

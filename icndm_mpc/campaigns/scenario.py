@@ -1,0 +1,268 @@
+"""Pieces shared by the closed-loop tracking scenarios (``scenarios/*_tracking.py``).
+
+The reference profile (low speed, nominal speed with field weakening, a speed ramp, torque
+steps, a reference the voltage limit makes unreachable), the common command-line options and
+the loop that runs each controller on a fresh plant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
+from icndm_mpc.control.base import Controller
+from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, steady_state_voltage
+
+__all__ = [
+    "PROFILE",
+    "add_tracking_arguments",
+    "motor_sim_settings",
+    "scenario_motor",
+    "truth_plant",
+    "planned_runs",
+    "reference_profile",
+    "run_controllers",
+    "segment_notes",
+    "select_controllers",
+    "select_names",
+]
+
+#: (segment, share of the duration, speed at start and end in rpm, current references
+#: (i_d*, i_q*) in A held for equal parts of the segment), for the shipped motor; another motor
+#: gets the speeds scaled by its ``n_nom / 3000 rpm`` and the currents by its ``i_max / 400 A``
+#: (:func:`reference_profile`; the factors are exactly 1 for the shipped motor).
+PROFILE = (
+    ("low speed", 0.2, 500, 500, ((0, 120), (-40, 250), (0, 60))),
+    ("nominal speed, field weakening", 0.2, 3000, 3000, ((-100, 100), (-120, 150), (-60, 80))),
+    ("speed ramp", 0.2, 1000, 3000, ((-60, 120),)),
+    ("torque steps", 0.2, 2000, 2000, ((-40, 150), (-40, -150), (-40, 180))),
+    ("unreachable (voltage limit)", 0.2, 3000, 3000, ((-80, 110), (0, 250))),
+)
+
+
+def reference_profile(
+    duration: float,
+    ts: float,
+    params: PMSMParams,
+    flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
+) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
+
+    Each segment records whether its references are reachable in steady state on the plant
+    whose flux map is ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with
+    ``v_ss = R i + omega J psi(i)``; default: the saturating truth). The speeds and currents of
+    :data:`PROFILE` are scaled to the motor (``n_nom / 3000``, ``i_max / 400``).
+
+    Raises
+    ------
+    ConfigError
+        If the duration gives fewer than 10 samples per reference.
+    """
+    n_total = int(round(duration / ts))
+    n_refs = sum(len(seg[4]) for seg in PROFILE)
+    if n_total < 10 * n_refs:
+        raise ConfigError(
+            f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
+            f"got {duration:g} s"
+        )
+    refs, speed, segments = [], [], []
+    k0 = 0
+    k_n, k_i = params.n_nom / _PROFILE_N_NOM, params.i_max / _PROFILE_I_MAX
+    for i, (name, share, n0, n1, currents) in enumerate(PROFILE):
+        n0, n1 = _scaled(n0, k_n), _scaled(n1, k_n)
+        currents = tuple((_scaled(a, k_i), _scaled(b, k_i)) for a, b in currents)
+        n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
+        w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
+        r = np.empty((n, 2))
+        for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
+            r[idx] = ref
+        v_ss = np.hypot(*steady_state_voltage(r[:, 0], r[:, 1], w, params, flux=flux))
+        segments.append(
+            {
+                "name": name,
+                "t0": k0 * ts,
+                "t1": (k0 + n) * ts,
+                "speed_rpm": [n0, n1],
+                "references_A": [list(c) for c in currents],
+                "max_steady_state_voltage_V": float(v_ss.max()),
+                "reachable": bool(v_ss.max() <= params.u_max),
+            }
+        )
+        refs.append(r)
+        speed.append(w)
+        k0 += n
+    return np.concatenate(refs), np.concatenate(speed), segments
+
+
+#: Nominal speed (rpm) and current limit (A) of the motor :data:`PROFILE` is written for.
+_PROFILE_N_NOM, _PROFILE_I_MAX = 3000.0, 400.0
+
+
+def _scaled(value: int, factor: float) -> int | float:
+    """``value * factor``; the value itself (its type kept) when the factor is 1."""
+    return value if factor == 1.0 else float(value * factor)
+
+
+def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:
+    """One report note per segment: its steady-state voltage against the limit."""
+    return [
+        f"segment '{s['name']}': max steady-state |v| of its references "
+        f"{s['max_steady_state_voltage_V']:.0f} V vs limit {u_max:.0f} V "
+        f"({'reachable' if s['reachable'] else 'unreachable'})"
+        for s in segments
+    ]
+
+
+def add_tracking_arguments(
+    parser: argparse.ArgumentParser,
+    controllers: Sequence[str],
+    fast_noest: Sequence[str],
+    default_duration: float,
+    default_out: Path,
+    retrain_help: str,
+) -> argparse.ArgumentParser:
+    """The options every tracking scenario takes."""
+    parser.add_argument("--controllers", default=",".join(controllers),
+                        help=f"comma-separated subset of {','.join(controllers)}")
+    parser.add_argument("--duration", type=float, default=default_duration,
+                        help="seconds of motor time; the reference profile is scaled to it")
+    parser.add_argument("--out", default=str(default_out), help="report folder")
+    parser.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    parser.add_argument("--retrain", action="store_true", help=retrain_help)
+    parser.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
+                        help="which MPCs also run without the disturbance estimator "
+                             f"(fast: {','.join(fast_noest)})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--motor", default=None, help="motor file (motors/*.toml; default: "
+                        "motors/default.toml): the plant, the nominal model, the PI, the "
+                        "limits, the sample time and the delay")
+    parser.add_argument("--model", default=None, help="the ICNDM of icndm-*: an exported "
+                        "model (.casadi) or a checkpoint folder (default: the shipped one, "
+                        "trained on the shipped motor)")
+    return parser
+
+
+def scenario_motor(args: argparse.Namespace, shipped_models: Sequence[str],
+                   names: Sequence[str]) -> Any:
+    """The :class:`~icndm_mpc.plants.motor.Motor` of ``--motor`` (default: the shipped motor).
+
+    Raises
+    ------
+    ConfigError
+        When another motor than the shipped one is asked for with a controller in
+        ``shipped_models`` (a model trained on the shipped motor) and no ``--model``.
+    """
+    from icndm_mpc.plants.motor import DEFAULT_MOTOR, load_motor
+
+    motor = load_motor(args.motor)
+    if load_motor(DEFAULT_MOTOR).params != motor.params:
+        stale = [n for n in names if n in shipped_models and
+                 (getattr(args, "model", None) is None or not n.startswith("icndm-"))]
+        if stale:
+            raise ConfigError(f"--motor {args.motor}: the models of {stale} were trained on the "
+                              f"shipped motor; expected --model PATH (for icndm-*) or "
+                              f"--controllers without them")
+    return motor
+
+
+def motor_sim_settings(motor: Any, args: argparse.Namespace, **extra: Any) -> SimSettings:
+    """Closed-loop settings with the motor's ``ts`` and ``delay_steps`` and the options'
+    noise, seed and progress."""
+    return SimSettings(ts=motor.ts, delay_steps=motor.delay_steps, noise_std=args.noise,
+                       seed=args.seed, progress=not args.quiet, **extra)
+
+
+def truth_plant(motor: Any, sim: SimSettings) -> Any:
+    """The saturating truth plant of ``motor`` behind its inverter, delay and sensors (its
+    ``ts`` and ``delay_steps`` from the motor file)."""
+    from icndm_mpc.plants.pmsm import PMSMPlant, PMSMTruth
+
+    return PMSMPlant(PMSMTruth(motor.params), ts=motor.ts, delay_steps=motor.delay_steps,
+                     noise_std=sim.noise_std, offset=sim.offset, seed=int(sim.seed),
+                     substeps=sim.substeps)
+
+
+def select_controllers(text: str, known: Sequence[str]) -> list[str]:
+    """The comma-separated controller names of ``text``, each one of ``known``.
+
+    Raises
+    ------
+    ConfigError
+        On an empty selection or an unknown name.
+    """
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    unknown = sorted(set(names) - set(known))
+    if unknown or not names:
+        raise ConfigError(
+            f"--controllers: expected a non-empty subset of {','.join(known)}, got {unknown}"
+        )
+    return names
+
+
+def select_names(arg: str | None, default: Sequence[str], what: str,
+                 allowed: Sequence[str]) -> list[str]:
+    """The comma-separated names of option ``--what`` (``default`` when it was not given).
+
+    Raises
+    ------
+    ConfigError
+        On an empty selection or a name outside ``allowed``.
+    """
+    if arg is None:
+        return list(default)
+    names = [c.strip() for c in arg.split(",") if c.strip()]
+    unknown = sorted(set(names) - set(allowed))
+    if unknown or not names:
+        raise ConfigError(f"--{what}: expected a comma-separated subset of {','.join(allowed)}, "
+                          f"got {unknown or arg!r}")
+    return names
+
+
+def planned_runs(
+    names: Sequence[str], noest: str, fast_noest: Sequence[str]
+) -> list[tuple[str, bool]]:
+    """``(controller, estimator on)`` pairs: every name with the estimator, then the MPCs
+    without it (``noest``: ``fast`` only those in ``fast_noest``, ``all``, ``none``)."""
+    runs = [(n, True) for n in names]
+    if noest != "none":
+        runs += [(n, False) for n in names
+                 if n != "pi" and (noest == "all" or n in fast_noest)]
+    return runs
+
+
+def run_controllers(
+    runs: Sequence[tuple[str, bool]],
+    build: Callable[[str, bool], Controller],
+    make_plant: Callable[[], Any],
+    refs: np.ndarray,
+    speed: np.ndarray,
+    sim: SimSettings,
+) -> dict[str, ClosedLoopResult]:
+    """Run each planned controller on a fresh plant; ``NAME-noest`` labels the runs without
+    the estimator. A run that ends on a :class:`~icndm_mpc._core.errors.SolverError` is kept,
+    truncated, with its error (``stop_on_error`` is forced off)."""
+    sim = dataclasses.replace(sim, stop_on_error=False)
+    results = {}
+    for name, estimator in runs:
+        label = name if estimator else f"{name}-noest"
+        t0 = time.perf_counter()
+        ctrl = build(name, estimator)
+        plant = make_plant()
+        print(f"[{label}] running {len(refs)} steps", flush=True)
+        try:
+            results[label] = closed_loop(plant, ctrl, refs, speed, sim)
+        finally:
+            close = getattr(getattr(plant, "env", None), "close", None)
+            if close is not None:
+                close()
+        print(f"[{label}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+    return results

@@ -1,0 +1,185 @@
+"""A standalone C controller library with a closed-loop harness; the ``codegen`` command.
+
+:func:`write_library` writes into one folder the compiled RTI's C (:mod:`icndm_mpc.control.compiled
+.build`: ``icndm_rti.h``, ``icndm_rti.c``, ``icndm_rti_data.c``, ``icndm_rti_model.c``,
+``osqp/``, with ``qp_solver = "daqp"`` also ``daqp/``), ``plant_model.c`` (CasADi's C of the
+nominal motor's RK4 step with the PMSM parameters of the model's data set, or the default
+motor), ``main.c`` (a closed loop of ``icndm_rti_step`` against that plant over a reference
+profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``) and
+``build.sh`` (plain ``cc``, builds ``./closed_loop``). Nothing in the folder needs Python or
+CasADi at run time.
+
+Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
+
+    icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
+
+``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
+and OSQP keys over the file's, the linearised circle, the condensed form).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import stat
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+
+from icndm_mpc._core.errors import ConfigError, ModelFileError
+from icndm_mpc.control.compiled.build import (
+    FLAGS,
+    ControllerSpec,
+    daqp_files,
+    uses_daqp,
+    write_sources,
+)
+from icndm_mpc.control.compiled.controller import DEFAULT_FORM
+from icndm_mpc.control.settings import QP_FORMS
+
+__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
+           "run"]
+
+#: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
+#: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
+REFERENCE_STEPS = ((-50.0, 100.0), (-100.0, 200.0), (0.0, -150.0), (-150.0, 100.0),
+                   (-30.0, 50.0))
+
+#: ``CFLAGS`` for build.sh that compile the harness as the Python path's library is compiled
+#: (:data:`icndm_mpc.control.compiled.build.FLAGS` less the shared-library ones), for this machine's
+#: CPU.
+#: build.sh's own default is the portable ``-O2``; the benchmarks time both paths with these.
+NATIVE_CFLAGS = " ".join(f for f in FLAGS if f not in ("-fPIC", "-shared"))
+
+BUILD_SH = """#!/bin/sh
+# Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
+set -e
+cd "$(dirname "$0")"
+${CC:-cc} ${CFLAGS:--O2} -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private@DAQP_INC@ \\
+    main.c plant_model.c icndm_rti.c icndm_rti_data.c icndm_rti_model.c \\
+    osqp/icr_workspace.c osqp/src/*.c@DAQP_LIB@ -o closed_loop -lm
+"""
+
+
+def motor_params(model_dir: str | os.PathLike | None) -> Any:
+    """The PMSM parameters of a model folder's data set (``model.json``), else the default."""
+    from icndm_mpc.plants.pmsm import PMSMParams
+    from icndm_mpc.plants.pmsm.params import resolve_params
+
+    if model_dir is None:
+        return PMSMParams()
+    meta_file = Path(model_dir) / "model.json"
+    if not meta_file.is_file():
+        return PMSMParams()
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{meta_file}: expected JSON, got {exc}") from exc
+    params = (meta.get("dataset_meta") or {}).get("params") or {}
+    return resolve_params(None, params)
+
+
+def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
+    gen = ca.CodeGenerator(name, {"with_header": False})
+    for f in functions:
+        gen.add(f)
+    gen.generate(str(directory) + os.sep)
+
+
+def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
+                  form: str | None = None, circle: str = "polygon") -> Path:
+    """Write the standalone controller library and its closed-loop harness into ``out``.
+
+    Parameters
+    ----------
+    model
+        :class:`~icndm_mpc.export.PredictionModel` of the currents.
+    settings
+        :class:`~icndm_mpc.control.rti.RTISettings`.
+    out
+        Folder (created; files in it are replaced).
+    params
+        :class:`~icndm_mpc.plants.pmsm.PMSMParams` of the harness's motor and of the limits
+        (default: the default motor).
+    form
+        QP form (:data:`~icndm_mpc.control.qp.QP_FORMS`; ``None``: the settings'
+        ``qp_form``).
+    circle
+        ``"polygon"`` (the RTI) or ``"linearized"`` (the SQP of
+        :mod:`~icndm_mpc.control.compiled.sqp`, with its settings).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out``.
+    """
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
+
+    params = params if params is not None else PMSMParams()
+    motor = PMSMNominal(params=params)
+    out = Path(out)
+    form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
+    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle)
+    _, funs = write_sources(spec, out)
+    _generate(funs, "icndm_rti_model.c", out)
+    plant = to_casadi(motor).discrete(settings.ts).expand()
+    x, u = plant.sx_in()
+    pf = ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
+    _generate([pf], "plant_model.c", out)
+    refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in REFERENCE_STEPS)
+    main = resources.files("icndm_mpc.control.compiled").joinpath("templates", "main.c").read_text()
+    for k, v in {"PLANT_SZ_IW": pf.sz_iw(), "PLANT_SZ_W": pf.sz_w(),
+                 "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(REFERENCE_STEPS),
+                 "REFS": refs}.items():
+        main = main.replace(f"@{k}@", str(v))
+    (out / "main.c").write_text(main)
+    sh = out / "build.sh"
+    daqp = uses_daqp(settings)  # its static library, copied from casadi by write_sources
+    sh.write_text(BUILD_SH.replace("@DAQP_INC@", " -Idaqp" if daqp else "").replace(
+        "@DAQP_LIB@", f" daqp/{daqp_files()[1].name}" if daqp else ""))
+    sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
+    return out
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``codegen`` command to an ``argparse`` sub-parser collection."""
+    p = subparsers.add_parser(
+        "codegen", help="write the compiled RTI as a standalone C library with a closed loop",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("model_dir", help="trained model folder (checkpoint)")
+    p.add_argument("--controller", default="controllers/rti.toml",
+                   help="RTI settings (TOML, RTISettings)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--form", choices=QP_FORMS, default=None,
+                   help="QP form (default: the settings file's qp_form)")
+    p.add_argument("--sqp", action="store_true",
+                   help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the ``codegen`` command; returns the exit code (errors raise IcndmError)."""
+    from icndm_mpc.control.base import load_settings
+    from icndm_mpc.control.settings import RTISettings
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.training import load_model
+
+    if not Path(args.model_dir).is_dir():
+        raise ConfigError(f"{args.model_dir}: expected a model folder, found none")
+    settings = load_settings(RTISettings, args.controller)
+    circle = "polygon"
+    if getattr(args, "sqp", False):
+        from icndm_mpc.control.settings import sqp_settings
+
+        settings, circle = sqp_settings(settings), "linearized"
+    model = to_casadi(load_model(args.model_dir).double())
+    out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
+                        form=args.form, circle=circle)
+    print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
+    return 0

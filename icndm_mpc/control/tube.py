@@ -1,0 +1,245 @@
+"""Certified constraint tightening of the current limit (issue #13 item 3).
+
+The tube around a predicted current trajectory, from two measured numbers of the model:
+
+* ``w``, the model-error bound: the largest one-step prediction error ``|x_{k+1} - F(x_k,
+  u_k)|`` (Euclidean, A) of the exported discrete model on held-out data, the test split of
+  its training dataset (:func:`measure_model_error`; stored in the model's ``card.json`` as
+  ``model_error_bound`` by :func:`write_model_error_bound`);
+* the contraction certificate of the card (``certificate``): the certified rate ``r``
+  (``pair_test.rate_checked``, 1/s; the pair test checks ``|dx(t)| <= kappa e^(-r t / 2)
+  |dx(0)|``) and ``kappa = sqrt(a2 / a1)`` of the metric *in physical state units*
+  (``certificate.iss.condition``; ``alpha1``, ``alpha2`` themselves are in the normalised
+  coordinates of training, so their ratio is not the condition in A).
+
+With ``x_{j+1} = F(x_j, u_j) + e_j``, ``|e_j| <= w`` and ``F`` contracting in the metric at
+``rho = exp(-r ts / 2)`` per sample (the flow's rate over one sample; the RK4 step
+approximates the flow), the metric distance between the true and the predicted trajectory
+under the same inputs grows by at most ``sqrt(a2) w`` per step and shrinks by ``rho``, so
+after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. Stage ``k`` of the
+horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` steps after the measurement
+(``delay = 1`` with delay compensation: ``x0`` is itself a one-step prediction), and its
+current limit becomes ``i_max - c_m``. The bound assumes the measurement is exact and that
+the disturbance estimate does not add error (``w`` is the model's error without it); a
+model without a passing certificate gets no tube (:class:`~icndm_mpc._core.errors.ConfigError`).
+
+Command line (measure, and with ``--write`` store in the card)::
+
+    icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz
+    python -m icndm_mpc.control.tube models/pmsm_icndm out/pmsm.npz --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import ConfigError, ModelFileError
+from icndm_mpc._core.io import write_json
+
+__all__ = ["CurrentTube", "current_tube", "measure_model_error", "write_model_error_bound",
+           "attach_card", "CARD_KEY", "main"]
+
+#: The key of the model card that holds the model-error bound.
+CARD_KEY = "model_error_bound"
+
+
+@dataclass(frozen=True)
+class CurrentTube:
+    """Tightened current limits along the horizon.
+
+    Attributes
+    ----------
+    w
+        Model-error bound (A per sample).
+    condition
+        ``kappa = sqrt(a2 / a1)`` in physical units.
+    rate
+        Certified rate ``r`` (1/s); the distance decays as ``e^(-r t / 2)``.
+    margins
+        ``c`` per stage ``k = 1..N`` (A), shape (N,).
+    limits
+        ``i_max - c`` (A), shape (N,).
+    scaled_sq
+        ``(limits / i_max)^2``: the scaled bound of the current rows, shape (N,).
+    """
+
+    w: float
+    condition: float
+    rate: float
+    margins: np.ndarray
+    limits: np.ndarray
+    scaled_sq: np.ndarray
+
+
+def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, float]:
+    """``(w, kappa, r)`` of a card, or a ConfigError naming what is missing."""
+    if not isinstance(card, Mapping):
+        raise ConfigError(f"current_tightening: expected a model card (mapping), got "
+                          f"{type(card).__name__}")
+    cert = card.get("certificate")
+    if not isinstance(cert, Mapping):
+        raise ConfigError("current_tightening: expected a model card with a 'certificate', got "
+                          f"keys {sorted(card)} (attach it with "
+                          "icndm_mpc.control.tube.attach_card)")
+    pair = cert.get("pair_test") or {}
+    if not (cert.get("passed") and pair.get("passed")):
+        raise ConfigError(
+            "current_tightening: expected a model whose contraction certificate passes, got "
+            f"passed={cert.get('passed')!r}, pair_test.passed={pair.get('passed')!r} "
+            f"({pair.get('reason') or 'no reason recorded'}): no certified tube"
+        )
+    bound = card.get(CARD_KEY)
+    if not isinstance(bound, Mapping) or not isinstance(bound.get("value"), int | float):
+        raise ConfigError(f"current_tightening: expected the card's {CARD_KEY!r} with a numeric "
+                          "'value' (python -m icndm_mpc.control.tube MODEL DATA --write), "
+                          f"got {bound!r}")
+    kappa = (cert.get("iss") or {}).get("condition")
+    rate = pair.get("rate_checked", cert.get("max_rate"))
+    if not isinstance(kappa, int | float) or not isinstance(rate, int | float):
+        raise ConfigError("current_tightening: expected certificate.iss.condition and "
+                          f"pair_test.rate_checked, got {kappa!r}, {rate!r}")
+    w = float(bound["value"])
+    if not (math.isfinite(w) and w >= 0 and math.isfinite(kappa) and kappa >= 1
+            and math.isfinite(rate) and rate > 0):
+        raise ConfigError(f"current_tightening: expected w >= 0, condition >= 1, rate > 0, got "
+                          f"w={w!r}, condition={kappa!r}, rate={rate!r}")
+    return w, float(kappa), float(rate)
+
+
+def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
+                 delay_compensation: bool) -> CurrentTube:
+    """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
+
+    Raises
+    ------
+    ConfigError
+        When the card has no passing certificate or no model-error bound, or when the tube
+        reaches the limit within the horizon (nothing left to track in).
+    """
+    w, kappa, rate = _certificate_terms(card)
+    rho = math.exp(-0.5 * rate * ts)
+    steps = np.arange(1, horizon + 1) + (1 if delay_compensation else 0)
+    geometric = np.array([sum(rho**j for j in range(m)) for m in steps])
+    margins = kappa * w * geometric
+    limits = i_max - margins
+    if limits[-1] <= 0:
+        raise ConfigError(
+            f"current_tightening: expected a tube inside the limit i_max = {i_max} A over the "
+            f"horizon, got c_N = {margins[-1]:.4g} A (w = {w:.4g} A, condition = {kappa:.4g})"
+        )
+    return CurrentTube(w, kappa, rate, margins, limits, (limits / i_max) ** 2)
+
+
+def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str = "test",
+                        quantile: float = 0.999, data_command: str = "") -> dict[str, Any]:
+    """One-step prediction errors of the exported model on a part of its training split.
+
+    Parameters
+    ----------
+    model_dir
+        A checkpoint folder (its ``model.json`` records the split seed).
+    data
+        The training dataset (``.npz``), split as in training.
+    split_name
+        ``"train"``, ``"val"`` or ``"test"``.
+    quantile
+        A reported high quantile (the bound itself is the maximum).
+    data_command
+        The command that regenerates ``data`` (recorded as it is).
+
+    Returns
+    -------
+    dict
+        ``value`` (the maximum, A), ``statistic``, ``quantile``/``quantile_value``, ``rms``,
+        ``n_samples``, ``data`` (with its sha256 and ``data_command``), ``split``,
+        ``split_seed``, ``trajectories``, ``ts``, ``norm``,
+        ``command``: what :func:`write_model_error_bound` stores.
+    """
+    from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.training import load_model
+    from icndm_mpc.training.checkpoint import load_checkpoint
+
+    _, info = load_checkpoint(model_dir)
+    meta = info.get("dataset_meta") or {}
+    if isinstance(meta, str):  # older records hold the repr
+        raise ModelFileError(f"{model_dir}: expected dataset_meta as a mapping, got a string")
+    seed = int(meta.get("split_seed", 0))
+    parts = dict(zip(("train", "val", "test"), split(load_dataset(data), seed=seed), strict=True))
+    if split_name not in parts:
+        raise ConfigError(f"split: expected one of {sorted(parts)}, got {split_name!r}")
+    ds = parts[split_name]
+    pm = to_casadi(load_model(model_dir).double())
+    F = pm.discrete(ds.ts)
+    n, m = ds.n_states, ds.n_inputs
+    x = ds.x[:, :-1].reshape(-1, n)
+    u = ds.u.reshape(-1, m)
+    pred = np.asarray(F.map(x.shape[0])(x.T, u.T)).T
+    err = np.linalg.norm(ds.x[:, 1:].reshape(-1, n) - pred, axis=1)
+    return {
+        "value": float(err.max()),
+        "statistic": "max",
+        "quantile": quantile,
+        "quantile_value": float(np.quantile(err, quantile)),
+        "rms": float(np.sqrt(np.mean(err**2))),
+        "n_samples": int(err.size),
+        "norm": "Euclidean one-step error |x_{k+1} - F(x_k, u_k)| in A, exported model (float64)",
+        "data": str(data),
+        "data_sha256": hashlib.sha256(Path(data).read_bytes()).hexdigest(),
+        "data_command": data_command,
+        "split": split_name,
+        "split_seed": seed,
+        "trajectories": list(ds.meta.get("trajectories", [])),
+        "ts": float(ds.ts),
+        "command": (f"python -m icndm_mpc.control.tube {model_dir} {data} --split {split_name} "
+                    "--write"
+                    + (f" --data-command '{data_command}'" if data_command else "")),
+    }
+
+
+def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any]) -> Path:
+    """Add (or replace) ``model_error_bound`` in ``model_dir/card.json``; nothing else changes."""
+    path = Path(model_dir) / "card.json"
+    card = json.loads(path.read_text())
+    card[CARD_KEY] = dict(record)
+    write_json(path, card)
+    return path
+
+
+def attach_card(model: Any, model_dir: str | Path) -> Any:
+    """Copy ``certificate`` and ``model_error_bound`` of ``model_dir/card.json`` onto an
+    exported model's card (``PredictionModel.update_card``), for ``current_tightening``."""
+    card = json.loads((Path(model_dir) / "card.json").read_text())
+    model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
+    return model
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m icndm_mpc.control.tube MODEL_DIR DATA.npz [--split test] [--write]``."""
+    p = argparse.ArgumentParser(prog="python -m icndm_mpc.control.tube", description=__doc__.split(
+        "\n")[0])
+    p.add_argument("model_dir")
+    p.add_argument("data")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--data-command", default="", help="the command that regenerated DATA")
+    p.add_argument("--write", action="store_true", help="store the result in card.json")
+    args = p.parse_args(argv)
+    rec = measure_model_error(args.model_dir, args.data, args.split,
+                              data_command=args.data_command)
+    print(json.dumps({k: v for k, v in rec.items() if k != "trajectories"}, indent=2))
+    if args.write:
+        print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

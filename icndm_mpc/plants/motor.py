@@ -1,0 +1,142 @@
+"""Motor files: one TOML file describes a drive (motor, saturation, sample time, delay).
+
+``motors/default.toml`` is the shipped motor; a user's motor is a copy with its own numbers.
+Tables:
+
+- ``[motor]``: the :class:`~icndm_mpc.plants.pmsm.PMSMParams` fields by their names (``p``,
+  ``l_d``, ``l_q``, ``r_s``, ``psi_p``, ``i_max``, ``u_dc``, ``n_max``, ``i_nom``, ``n_nom``);
+- ``[saturation]`` (optional): ``l_d_inf``, ``i_sat_d``, ``l_q_inf``, ``i_sat_q``, ``l_cross``,
+  ``i_cross``. Left out, the truth model has no saturation (constant inductances): a motor file
+  never inherits another motor's saturation;
+- ``[drive]``: ``ts`` (s) and ``delay_steps`` (samples of computation delay).
+
+Unknown tables or keys are a :class:`~icndm_mpc._core.errors.ConfigError` naming them, and so is
+every
+value :class:`PMSMParams` rejects (non-positive inductances, nominal above the limits, ...).
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass
+from typing import Any
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import RESOURCES, resolve
+from icndm_mpc._core.validate import positive
+
+__all__ = ["Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
+           "SATURATION_KEYS"]
+
+#: The shipped motor file (package data: ``icndm_mpc/resources/motors/default.toml``).
+DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
+MOTOR_KEYS = ("p", "l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom")
+SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
+_DRIVE_KEYS = ("ts", "delay_steps")
+
+
+@dataclass(frozen=True)
+class Motor:
+    """A drive as a motor file describes it.
+
+    Attributes
+    ----------
+    params
+        The motor (``PMSMParams``).
+    ts
+        Sample period of the current loop in s.
+    delay_steps
+        Computation delay in samples (the plant applies a command this many samples late).
+    name
+        The file's stem (``default`` for ``motors/default.toml``).
+    saturated
+        Whether the file gave saturation data.
+    """
+
+    params: Any
+    ts: float
+    delay_steps: int
+    name: str = "motor"
+    saturated: bool = True
+
+    def __post_init__(self) -> None:
+        positive(self.ts, "motor ts")
+        d = self.delay_steps
+        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+            raise ConfigError(f"motor delay_steps: expected an integer >= 0, got {d!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable summary (stored in datasets, cards and reports)."""
+        return {"name": self.name, "params": self.params.to_dict(), "ts": self.ts,
+                "delay_steps": self.delay_steps, "saturated": self.saturated}
+
+
+def _table(doc: dict[str, Any], name: str, keys: tuple[str, ...], where: str,
+           required: bool) -> dict[str, Any]:
+    table = doc.get(name)
+    if table is None:
+        if required:
+            raise ConfigError(f"{where}: expected a [{name}] table with {list(keys)}, got none")
+        return {}
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{name}]: expected a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - set(keys))
+    if unknown:
+        raise ConfigError(f"{where}: [{name}]: unknown keys {unknown}; expected {list(keys)}")
+    return dict(table)
+
+
+def load_motor(path: str | os.PathLike | None = None) -> Motor:
+    """Read and validate a motor file (``None``: the shipped ``motors/default.toml``).
+
+    Raises
+    ------
+    ConfigError
+        On a missing file, a TOML syntax error, unknown tables or keys, missing keys or values
+        the motor model rejects.
+    """
+    from icndm_mpc.plants.pmsm.params import PMSMParams, no_saturation
+
+    path = resolve(DEFAULT_MOTOR if path is None else path)
+    where = f"motor file {path}"
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{where}: expected a TOML file, got no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: expected TOML, got a syntax error: {exc}") from None
+    unknown = sorted(set(doc) - {"motor", "saturation", "drive"})
+    if unknown:
+        raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "
+                          f"[drive]")
+    motor = _table(doc, "motor", MOTOR_KEYS, where, required=True)
+    missing = [k for k in MOTOR_KEYS if k not in motor]
+    if missing:
+        raise ConfigError(f"{where}: [motor]: missing keys {missing}")
+    sat = _table(doc, "saturation", SATURATION_KEYS, where, required=False)
+    saturated = bool(sat)
+    if saturated:
+        missing = [k for k in SATURATION_KEYS if k not in sat]
+        if missing:
+            raise ConfigError(f"{where}: [saturation]: missing keys {missing} (give all six, "
+                              f"or leave the table out for a motor without saturation)")
+    else:  # constant inductances: the log-cosh and cross terms vanish
+        sat = no_saturation(motor["l_d"], motor["l_q"], motor["i_max"])
+    drive = _table(doc, "drive", _DRIVE_KEYS, where, required=True)
+    missing = [k for k in _DRIVE_KEYS if k not in drive]
+    if missing:
+        raise ConfigError(f"{where}: [drive]: missing keys {missing}")
+    try:
+        params = PMSMParams(**motor, **sat)
+        return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def motor_meta(motor: Motor) -> dict[str, Any]:
+    """Dataset metadata that makes a dataset a PMSM of ``motor``: ``system`` (``"pmsm"``, so
+    that the certificate's rated domain uses the motor's limits), ``params`` and ``motor``."""
+    return {"system": "pmsm", "params": motor.params.to_dict(), "motor": motor.to_dict()}
