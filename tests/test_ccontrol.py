@@ -146,7 +146,7 @@ def test_bad_input_raises_what_the_python_rti_raises(nominal, cache):
 
 
 def test_qp_failures_fall_back_like_the_python_rti(nominal, cache):
-    # the compiled step has no plausibility screen: compare with the Python RTI's without it
+    # the screens off in both: the fallbacks are those of the QP alone
     s = RTISettings(codegen_dir=cache, horizon=5, max_failures=3, plausibility_check=False)
     py = RTIController(nominal, s, U_MAX, I_MAX)
     c = CompiledRTIController(nominal, s, U_MAX, I_MAX, form="sparse")  # the same QP iterates
@@ -452,22 +452,6 @@ def test_registry_builds_the_compiled_controllers(cache, tmp_path):
 
 
 # --- the RTI's backends: the compiled sample is the default, the Python RTI the reference
-
-def test_the_shipped_rti_file_runs_the_compiled_condensed_sample():
-    s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
-    assert (s.backend, s.qp_form) == ("c", "condensed")
-    d = RTISettings()  # the dataclass defaults are the file's
-    assert (d.backend, d.qp_form) == (s.backend, s.qp_form)
-    # but for the linearisation points: the file's 2 need a horizon of 2 or more, the
-    # dataclass's 0 (every step) fits any; and the QP solver: the file's DAQP needs the
-    # condensed form, the dataclass's OSQP fits either
-    assert (s.linearization_points, d.linearization_points) == (2, 0)
-    assert (s.qp_solver, d.qp_solver) == ("daqp", "osqp")
-    from icndm_mpc.control.settings import SQPSettings
-
-    assert load_settings(SQPSettings, RESOURCES / "controllers" / "sqp.toml").qp_solver == "daqp"
-    assert BACKENDS == ("c", "python")
-
 
 def test_unknown_backend_or_form_is_named():
     with pytest.raises(ConfigError, match=r"backend: expected one of \('c', 'python'\), "

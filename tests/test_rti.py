@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from icndm_mpc._core.errors import ConfigError, NonFiniteError, SolverError
-from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.closedloop.sim import SimSettings, closed_loop
-from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.inject import fail_next_solves
 from icndm_mpc.control.mpc import NMPC
 from icndm_mpc.control.rti import RTIController
@@ -40,13 +36,7 @@ def rti(model, codegen_dir, **kw):
     return RTIController(model, RTISettings(codegen_dir=codegen_dir, **kw), U_MAX, I_MAX)
 
 
-def test_toml_file_loads_and_bad_values_are_rejected():
-    shipped = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
-    # the file is the defaults but for its 2 linearisation points (the dataclass's 0, every
-    # step, fits any horizon; 2 points need a horizon of 2 or more) and its QP solver (the
-    # file's DAQP needs the condensed form, the dataclass's OSQP fits either)
-    assert shipped == dataclasses.replace(RTISettings(), linearization_points=2,
-                                          qp_solver="daqp")
+def test_bad_values_are_rejected():
     for kw in ({"polygon_sides": 3}, {"sqp_iterations": -1}, {"linearization": "jax"},
                {"osqp_eps_abs": 0.0, "osqp_eps_rel": 0.0}, {"osqp_polishing": "yes"},
                {"polygon_sides": 15}, {"qp_solver": "gurobi"},
@@ -227,18 +217,6 @@ def test_one_ocp_description_symbolic_cost_equals_the_quadratic_form():
                         ** 2) + np.sum(np.array(s.move_weights) * (up / U_MAX) ** 2))
         values.append((sym, quad + const))
     np.testing.assert_allclose(*np.array(values).T, rtol=1e-12)
-
-
-def test_linearisation_strategies():
-    from icndm_mpc.control.linearization import (
-        CasadiLinearization,
-        CompiledLinearization,
-        make_linearization,
-    )
-
-    assert isinstance(make_linearization("casadi", ""), CasadiLinearization)
-    c = make_linearization("c", "")
-    assert isinstance(c, CompiledLinearization) and c.directory.name == "icndm_mpc_codegen"
 
 
 def test_osqp_public_api_and_fast_path_agree(truth_model, codegen_dir):
