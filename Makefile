@@ -17,14 +17,18 @@ $(STAMP): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(PY) scenarios/pmsm_tracking.py
 
+# Two pytest workers (pytest-xdist), one per core; a test file stays on one worker, so that
+# its module fixtures (trained models, compiled controllers) are built once.
+PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile
+
 test: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks
-	OMP_NUM_THREADS=2 $(PY) -m pytest
+	$(PYTEST)
 
 # The inner loop: everything but the tests marked slow.
 test-fast: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks
-	OMP_NUM_THREADS=2 $(PY) -m pytest -m "not slow"
+	$(PYTEST) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks

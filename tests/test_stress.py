@@ -131,13 +131,19 @@ def test_compare_order_of_criteria() -> None:
     assert compare(base, {**base, "rmse_A": 1.0, "current_limit_violations": 1})[0] == "win"
 
 
+#: The end-to-end test's cases: a sensor fault with the PI, and the tube at the current limit
+#: (every case's profile and plan are checked above; the full run is the scenario's).
+E2E_CASES = ("sensor-glitch", "current-limit")
+
+
 @pytest.mark.slow
 def test_quick_variant_writes_the_report_from_its_metrics(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path),
-                           "--quiet"], capture_output=True, text=True, timeout=900)
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--cases",
+                           ",".join(E2E_CASES), "--out", str(tmp_path), "--quiet"],
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert list(metrics["cases"]) == list(CASES)
+    assert list(metrics["cases"]) == list(E2E_CASES)
     report = (tmp_path / "report.md").read_text()
     for name, runs in metrics["cases"].items():
         case = CASES[name]

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc._core.io import markdown_table
 from icndm_mpc.campaigns.bench.ablation import ABLATION_SYSTEMS, VARIANTS
-from icndm_mpc.campaigns.bench.summary import format_stat, summarize
+from icndm_mpc.campaigns.bench.summary import format_stat, summarize, write_report_files
 
 __all__ = ["write_ablation_report"]
 
@@ -271,7 +271,5 @@ run_ablation`, or ``missing`` ones from :func:`~icndm_mpc.campaigns.bench.grid.c
     lines += ["Regenerate: `python scenarios/paper_ablation.py` (cells cached in `cells/`, a "
               "rerun resumes; `--render` writes the report from the cache; `--scheduler "
               "tcp://HOST:PORT` runs the cells on a Dask cluster).", ""]
-    atomic_write_text(out / "report.md", "\n".join(lines))
-    write_json(out / "results.json", {"budgets": list(budgets), "train_1x": dict(train_1x),
-                                      "cells": [dict(r) for r in records]})
-    return out / "report.md"
+    return write_report_files(out, lines, {"budgets": list(budgets), "train_1x": dict(train_1x),
+                                           "cells": [dict(r) for r in records]})

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc._core.io import markdown_table
+from icndm_mpc.campaigns.bench.summary import write_report_files
 
 __all__ = ["choice_summary", "write_choice_report"]
 
@@ -323,9 +324,7 @@ def write_choice_report(
                   + ", ".join(missing) + ".", ""]
     lines += ["Regenerate: `python scenarios/pmsm_model_choice.py` (cells cached in "
               "`cells/`, a rerun resumes; `--render` writes the report from the cache).", ""]
-    atomic_write_text(out / "report.md", "\n".join(lines))
-    write_json(out / "results.json", {"data": dict(data), "budget": budget, "quick": quick,
-                                      "summary": summary, "shipped": dict(reference or {}),
-                                      "cells": [{k: v for k, v in r.items() if k != "trace"}
-                                                for r in records]})
-    return out / "report.md"
+    return write_report_files(out, lines, {
+        "data": dict(data), "budget": budget, "quick": quick, "summary": summary,
+        "shipped": dict(reference or {}),
+        "cells": [{k: v for k, v in r.items() if k != "trace"} for r in records]})

@@ -17,10 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc._core.io import markdown_table, write_json
 from icndm_mpc.campaigns.bench.figures import figures
 from icndm_mpc.campaigns.bench.spec import BenchConfig, train_budget
-from icndm_mpc.campaigns.bench.summary import format_stat, metric_names, summarize
+from icndm_mpc.campaigns.bench.summary import (
+    format_stat,
+    metric_names,
+    summarize,
+    write_report_files,
+)
 
 __all__ = ["HIDDEN_TIME_DEPENDENCE", "NON_CONTRACTING_SYSTEMS", "PAPER_TABLE1", "write_report"]
 
@@ -263,6 +268,4 @@ def write_report(
         rows = {r["model"]: r for r in summary if r["system"] == s}
         lines += _system_lines(s, rows, main)
     lines += _closing(records, figs, notes)
-    path = out / "report.md"
-    atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
+    return write_report_files(out, lines)

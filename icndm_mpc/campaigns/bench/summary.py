@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["format_stat", "metric_names", "summarize"]
+from icndm_mpc._core.io import atomic_write_text, write_json
+
+__all__ = ["format_stat", "metric_names", "summarize", "write_report_files"]
 
 
 def metric_names(records: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -73,3 +76,13 @@ def format_stat(stat: Mapping[str, Any] | None) -> str:
         s += f" ({stat['n_diverged']}/{stat['n'] + stat['n_diverged']} diverged)"
     return s
 
+
+def write_report_files(out: Path, lines: Sequence[str],
+                       results: Mapping[str, Any] | None = None) -> Path:
+    """The end of every grid report: ``report.md`` from ``lines`` and, when given, the data it
+    was written from as ``results.json``, both atomically, in ``out``; returns ``report.md``."""
+    path = Path(out) / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    if results is not None:
+        write_json(Path(out) / "results.json", results)
+    return path
