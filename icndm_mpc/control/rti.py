@@ -18,7 +18,8 @@ one CasADi Function -- generated C called through ``ctypes`` by default -- retur
 (the previous solution shifted by one step) and, linearised along it, the QP values ``Ax``,
 ``l``, ``u``, ``q`` in OSQP's order; Python only passes them to OSQP's ``update``, ``warm_start``
 and ``solve`` (the extension object's, or the public API's: ``_new_qp`` says why). The QP
-construction is :mod:`icndm_mpc.control.rti_qp`; how it is evaluated (C or CasADi) is a
+construction is :func:`icndm_mpc.control.qp.build_qp` (the compiled controller's too, in its sparse
+form); how it is evaluated (C or CasADi) is a
 strategy of :mod:`icndm_mpc.control.linearization`.
 With ``sqp_iterations > 0`` the model is relinearised around the new solution and the QP is
 solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
