@@ -50,9 +50,14 @@ def unit_of(module: str) -> str | None:
 
 def imports(path: Path) -> list[tuple[int, str]]:
     """``(line, module)`` of every ``icndm_mpc`` import in the file, wherever it stands."""
-    tree = ast.parse(path.read_text(), filename=str(path))
-    me = module_name(path).split(".")
-    package = me if path.name == "__init__.py" else me[:-1]
+    return imports_of(path.read_text(), module_name(path), path.name == "__init__.py")
+
+
+def imports_of(source: str, module: str, is_package: bool) -> list[tuple[int, str]]:
+    """``(line, module)`` of every ``icndm_mpc`` import in ``source`` (of ``module``)."""
+    tree = ast.parse(source)
+    me = module.split(".")
+    package = me if is_package else me[:-1]
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
@@ -108,16 +113,23 @@ def test_no_cycle_between_units():
 @pytest.mark.parametrize("source, unit", [
     ("from icndm_mpc.control.rti import RTIController\n", "control"),
     ("def f():\n    from icndm_mpc.campaigns.registry import build_controller\n", "campaigns"),
+    ("from ..closedloop import sim\n", "closedloop"),
+    ("import icndm_mpc.cli\n", "cli"),
 ])
-def test_the_check_sees_imports(tmp_path, source, unit):
-    """The walk finds module-level and function-local imports (the check can fail)."""
-    path = PACKAGE / "_core" / "probe.py"
-    found = [unit_of(t) for _, t in imports_of_source(source, path)]
+def test_the_check_sees_upward_imports(source, unit):
+    """Module-level, function-local and relative imports are found and point up from
+    ``_core`` (the check can fail)."""
+    found = [unit_of(t) for _, t in imports_of(source, "icndm_mpc._core.probe", False)]
     assert found == [unit]
     assert RANK[unit] > RANK["_core"]
 
 
-def imports_of_source(source: str, path: Path) -> list[tuple[int, str]]:
-    tree = ast.parse(source)
-    return [(n.lineno, n.module) for n in ast.walk(tree)
-            if isinstance(n, ast.ImportFrom) and n.module]
+if __name__ == "__main__":  # the same check by hand: `python tests/test_layers.py`
+    found = edges()
+    for unit in LAYERS:
+        below = sorted({o for _, _, _, u, o in found if u == unit}, key=RANK.get)
+        print(f"{unit:18s} -> {', '.join(below) or '-'}")
+    bad = [e for e in found if RANK[e[4]] > RANK[e[3]]]
+    for f, line, target, unit, other in bad:
+        print(f"UP: {f}:{line}: {unit} imports {target} ({other})")
+    raise SystemExit(1 if bad else 0)
