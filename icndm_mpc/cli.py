@@ -205,7 +205,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--test", default=None, help="a separate test dataset (.npz): DATA is split "
                    "into train,val only; the test set is evaluated after training, recorded in "
                    "the card and used by `evaluate MODEL --split test`")
-    p.add_argument("--resume", action="store_true", help="continue from MODEL_DIR/last.pt")
+    p.add_argument("--resume", action="store_true", help="continue the killed run of --out "
+                   "(OUT.unfinished; same config and dataset, checked)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -332,6 +333,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="evaluate one part of the training split (same seed and fractions) "
                         "instead of all; `test` of a model trained with --test: its test set")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--allow-other-data", action="store_true", help="evaluate on data of another "
+                   "sample time, motor or names than the model's training data (refused "
+                   "otherwise)")
 
 
 def _evaluation_data(args: argparse.Namespace, meta: dict) -> tuple[Any, str]:
@@ -363,9 +367,15 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     import json
 
     from icndm_mpc.training import evaluate, load_checkpoint
+    from icndm_mpc.training.evaluation import check_same_data
 
     model, info = load_checkpoint(args.model_dir)
     ds, what = _evaluation_data(args, dict(info.get("dataset_meta") or {}))
+    if not args.allow_other_data:
+        try:
+            check_same_data(info, ds, f"evaluate {args.data or what}")
+        except IcndmError as exc:
+            raise _UsageError(f"{exc}; pass --allow-other-data to evaluate anyway") from None
     res = evaluate(model, ds, args.horizon)
     if args.json:
         print(json.dumps(res, indent=2))

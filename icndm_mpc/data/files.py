@@ -1,5 +1,7 @@
 """The dataset file: ``NAME.npz`` (arrays ``x`` and ``u``, float64) beside ``NAME.json`` (format
-tag, version, sample time, array shapes and SHA-256, and the metadata).
+tag, version, sample time, array shapes and SHA-256, and the metadata; a second SHA-256 covers
+the sample time and the metadata that give the arrays their meaning: names, units, exogenous
+inputs, system, motor, plant parameters).
 
 Both are written atomically (:mod:`icndm_mpc._core.io`); :func:`load_dataset` checks all of it and
 rejects truncated, foreign or inconsistent files with a
@@ -51,6 +53,17 @@ def _digest(x: np.ndarray, u: np.ndarray) -> str:
         h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+#: Metadata that changes what the arrays mean: inside the ``meta_sha256`` checksum.
+_MEANING_KEYS = ("state_names", "state_units", "input_names", "input_units", "exogenous_inputs",
+                 "system", "motor", "params")
+
+
+def _meta_digest(ts: Any, meta: Mapping[str, Any]) -> str:
+    """SHA-256 of the sample time and the metadata that give the arrays their meaning."""
+    record = {"ts": ts, **{k: meta.get(k) for k in _MEANING_KEYS}}
+    return hashlib.sha256(json.dumps(jsonable(record), sort_keys=True).encode()).hexdigest()
 
 
 def _jsonable(meta: Mapping[str, Any]) -> dict[str, Any]:
@@ -168,6 +181,7 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
             "u": list(ds.u.shape),
             "dtype": "float64",
             "sha256": _digest(ds.x, ds.u),
+            "meta_sha256": _meta_digest(ds.ts, meta),
         },
         **meta,
     }
@@ -248,6 +262,13 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         )
     meta = {k: v for k, v in header.items() if k not in _RESERVED}
     _check_meta(meta, x.shape, u.shape, str(js))
+    # files written before the metadata checksum have none; every file written now has one
+    recorded = arrays.get("meta_sha256")
+    if recorded is not None and recorded != _meta_digest(header.get("ts"), meta):
+        raise DataFileError(
+            f"{js}: the sample time or metadata ({', '.join(('ts',) + _MEANING_KEYS)}) were "
+            f"edited after the file was written: expected meta_sha256 {recorded}, got "
+            f"{_meta_digest(header.get('ts'), meta)}")
     try:
         return Dataset(x, u, header.get("ts"), meta)
     except IcndmError as exc:

@@ -9,6 +9,7 @@ One concept per module:
   :func:`load_checkpoint`, :func:`load_model`; layout in that module's docstring)
 - :mod:`~icndm_mpc.training.sampling`: random training windows and contraction samples
 - :mod:`~icndm_mpc.training.loop`: :func:`fit` and :class:`TrainResult`
+- :mod:`~icndm_mpc.training.output`: where a run writes (``OUT.unfinished``, the lock, the swap)
 - :mod:`~icndm_mpc.training.evaluation`: :func:`rollout`, :func:`evaluate`,
   :func:`certify_checkpoint`
 """

@@ -7,10 +7,15 @@ Layout (format ``icndm-mpc-model``, version 1)::
                     normalisation, domain, sample time, train config, dataset metadata
       weights.pt    the state dict (``torch.save``; loaded with ``weights_only=True``)
       card.json     training metrics, certificate, the command that regenerates the folder
-      last.pt       (while/after training) optimiser, scheduler, RNG and history, for resume
+      last.pt       (while/after training) weights, optimiser, scheduler and torch RNG tensors for
+                    resume (loaded with ``weights_only=True``)
+      last.json     the rest of the resume state: epoch, history, config, numpy RNG, the data's
+                    hash and the sha256 of last.pt
 
 Every file is replaced atomically (:mod:`icndm_mpc._core.io`), so an interrupted write leaves the
-previous checkpoint readable.
+previous checkpoint readable. A training run writes into ``OUT.unfinished`` (marked by
+``UNFINISHED.json``, refused by every loader here) and replaces ``OUT`` when it has finished
+(:mod:`icndm_mpc.training.output`). Non-finite weights are refused naming the tensor.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from icndm_mpc._core.resources import resolve
 from icndm_mpc.contraction import Domain
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.config import TrainConfig
+from icndm_mpc.training.output import check_finished
 
 __all__ = ["CHECKPOINT_FORMAT", "FORMAT_VERSION", "load_checkpoint", "load_model",
            "save_checkpoint"]
@@ -105,6 +111,7 @@ def _read_info(path: Path) -> tuple[dict[str, Any], type[DynamicsModel]]:
 
     if not path.is_dir():
         raise ModelFileError(f"{path}: expected a model folder (with model.json), got no folder")
+    check_finished(path)
     info_path = path / "model.json"
     if not info_path.is_file():
         raise ModelFileError(f"{path}: not a model folder: expected model.json, found none")
@@ -145,6 +152,14 @@ def _load_weights(model: DynamicsModel, path: Path) -> None:
         raise ModelFileError(f"{weights}: corrupt: cannot be loaded ({exc})") from exc
     if not isinstance(state, dict):
         raise ModelFileError(f"{weights}: expected a state dict, got {type(state).__name__}")
+    for name, tensor in state.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise ModelFileError(f"{weights}: expected tensors, got {type(tensor).__name__} "
+                                 f"for {name!r}")
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise ModelFileError(f"{weights}: tensor {name!r} holds {bad} non-finite value(s) "
+                                 f"of {tensor.numel()} (NaN or inf); expected finite weights")
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:

@@ -17,8 +17,8 @@ from icndm_mpc.data import Dataset
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.checkpoint import load_checkpoint
 
-__all__ = ["normalized_mse", "certify_checkpoint", "check_dataset", "evaluate", "rollout",
-           "rollout_windows"]
+__all__ = ["normalized_mse", "certify_checkpoint", "check_dataset", "check_same_data", "evaluate",
+           "rollout", "rollout_windows"]
 
 
 def normalized_mse(
@@ -100,6 +100,45 @@ def check_dataset(model: DynamicsModel, ds: Dataset, name: str) -> None:
             f"{name}: expected {model.n_states} states and {model.n_inputs} inputs (the model's), "
             f"got {ds.n_states} and {ds.n_inputs}"
         )
+
+
+def _motor(meta: dict[str, Any]) -> tuple[Any, Any]:
+    """``(motor name, plant parameters)`` of dataset metadata (``None`` where not recorded)."""
+    motor = meta.get("motor") if isinstance(meta.get("motor"), dict) else {}
+    return motor.get("name"), motor.get("params", meta.get("params"))
+
+
+def check_same_data(info: dict[str, Any], ds: Dataset, where: str) -> None:
+    """Raise :class:`ConfigError` unless ``ds`` is data of the model's kind (``info``:
+    its ``model.json``): the same sample time, names, units and (where both record one) motor.
+
+    Parameters
+    ----------
+    info
+        The checkpoint's ``model.json`` record.
+    ds
+        The dataset.
+    where
+        The dataset's name in the message.
+    """
+    meta = dict(info.get("dataset_meta") or {})
+    ts = info.get("ts")
+    if ts is not None and not np.isclose(ds.ts, float(ts), rtol=1e-9, atol=0.0):
+        raise ConfigError(f"{where}: expected data sampled at ts = {float(ts):g} s (the model's), "
+                          f"got ts = {ds.ts:g} s")
+    for key in ("state_names", "state_units", "input_names", "input_units", "exogenous_inputs"):
+        if key in meta and key in ds.meta and list(meta[key]) != list(ds.meta[key]):
+            raise ConfigError(f"{where}: expected {key} {list(meta[key])} (the model's), got "
+                              f"{list(ds.meta[key])}")
+    (name_m, par_m), (name_d, par_d) = _motor(meta), _motor(ds.meta)
+    if name_m is not None and name_d is not None and name_m != name_d:
+        raise ConfigError(f"{where}: expected data of motor {name_m!r} (the model's), got motor "
+                          f"{name_d!r}")
+    if par_m is not None and par_d is not None and par_m != par_d:
+        diff = [k for k in sorted(set(par_m) | set(par_d)) if par_m.get(k) != par_d.get(k)]
+        shown = ", ".join(f"{k} = {par_d.get(k)!r} (model: {par_m.get(k)!r})" for k in diff[:4])
+        raise ConfigError(f"{where}: expected data of the model's motor, got other motor "
+                          f"parameters: {shown}")
 
 
 def rollout_windows(

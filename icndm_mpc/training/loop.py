@@ -9,7 +9,11 @@ beats it).
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import hashlib
+import io
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, replace
@@ -20,16 +24,17 @@ import numpy as np
 import torch
 
 from icndm_mpc._core.errors import ConfigError, ShapeError, TrainingError
-from icndm_mpc._core.io import atomic_write
+from icndm_mpc._core.io import atomic_write, jsonable, write_json
 from icndm_mpc.contraction import Certificate, Domain, certify, contraction_loss, rated_domain
 from icndm_mpc.data import Dataset
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.checkpoint import save_checkpoint
 from icndm_mpc.training.config import TrainConfig
 from icndm_mpc.training.evaluation import check_dataset, normalized_mse, rollout_windows
+from icndm_mpc.training.output import begin, output_lock, promote
 from icndm_mpc.training.sampling import Sampler
 
-__all__ = ["TrainResult", "fit", "val_mse", "violation_fraction"]
+__all__ = ["TrainResult", "data_hash", "fit", "val_mse", "violation_fraction"]
 
 
 @dataclass(frozen=True)
@@ -84,8 +89,9 @@ class _Run:
     train: Dataset
     val: Dataset
     cfg: TrainConfig
-    out: Path | None
+    out: Path | None  # the staging folder (training.output), not --out itself
     command: str | None
+    data_hash: str  # of the training and validation data, checked on resume
     domain: Domain
     contracting: bool
     sampler: Sampler
@@ -150,6 +156,18 @@ def violation_fraction(model: DynamicsModel, xm: torch.Tensor, um: torch.Tensor,
     return float((lam > 0).float().mean())
 
 
+def data_hash(train: Dataset, val: Dataset) -> str:
+    """SHA-256 over the arrays, sample time and metadata of ``train`` and ``val``."""
+    h = hashlib.sha256()
+    for ds in (train, val):
+        for a in (ds.x, ds.u):
+            a = np.ascontiguousarray(a, dtype="<f8")
+            h.update(f"{a.shape};".encode())
+            h.update(a.tobytes())
+        h.update(json.dumps(jsonable({"ts": ds.ts, "meta": ds.meta}), sort_keys=True).encode())
+    return h.hexdigest()
+
+
 def _setup(model: DynamicsModel, train: Dataset, val: Dataset, cfg: TrainConfig,
            out: Path | None, command: str | None) -> _Run:
     """Seed, draw the fixed samples, build the optimiser (this order fixes the RNG streams)."""
@@ -172,7 +190,8 @@ def _setup(model: DynamicsModel, train: Dataset, val: Dataset, cfg: TrainConfig,
         opt, T_max=cfg.epochs * cfg.steps_per_epoch, eta_min=cfg.lr_min
     )
     return _Run(model=model, train=train, val=val, cfg=cfg, out=out, command=command,
-                domain=domain, contracting=contracting, sampler=sampler, xv=xv, uv=uv,
+                data_hash=data_hash(train, val), domain=domain, contracting=contracting,
+                sampler=sampler, xv=xv, uv=uv,
                 xm=torch.as_tensor(xm, dtype=torch.float32),
                 um=torch.as_tensor(um, dtype=torch.float32), opt=opt, sched=sched, rng=rng)
 
@@ -209,35 +228,85 @@ def _start(run: _Run) -> _Best:
 
 
 def _resume(run: _Run) -> tuple[_Best, list[dict[str, float]], int, float]:
-    """Restore ``last.pt``: ``(best, history, first epoch to run, initial val_mse)``."""
+    """Restore ``last.pt`` and ``last.json``: ``(best, history, first epoch, initial val_mse)``.
+
+    The tensors (weights, optimiser, scheduler, torch RNG) are read with ``weights_only=True``
+    (no pickle of the output folder is executed); everything else is JSON.
+    """
     out, cfg = run.out, run.cfg
-    if out is None or not (out / "last.pt").is_file():
-        raise TrainingError(f"resume: expected {out}/last.pt from an earlier run, found none")
-    st = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
-    if st.get("config") != asdict(cfg):
-        raise TrainingError("resume: the config differs from the run in last.pt; "
-                            f"expected {st.get('config')}, got {asdict(cfg)}")
-    run.model.load_state_dict(st["model"])
-    run.opt.load_state_dict(st["optimizer"])
-    run.sched.load_state_dict(st["scheduler"])
-    run.rng.bit_generator.state = st["rng"]
-    torch.set_rng_state(st["torch_rng"])
-    best = _Best(key=tuple(st["best_key"]), epoch=st["best_epoch"], val=st["best_val"],
-                 state=st["best_state"])
-    return best, list(st["history"]), int(st["epoch"]) + 1, float(st.get("initial_val", math.nan))
+    meta = _read_last(out)
+    if meta.get("data_hash") != run.data_hash:
+        raise TrainingError(
+            f"resume: expected the dataset of the run in {out} (sha256 "
+            f"{str(meta.get('data_hash'))[:16]}...), got another one (sha256 "
+            f"{run.data_hash[:16]}...); train without --resume, or pass the run's dataset")
+    if meta.get("config") != jsonable(asdict(cfg)):
+        was = meta.get("config") or {}
+        now = jsonable(asdict(cfg))
+        diff = ", ".join(f"{k} (run: {was.get(k)!r}, now: {now.get(k)!r})"
+                         for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k))
+        raise TrainingError(f"resume: the settings differ from the run in {out}/last.json in "
+                            f"{diff}; resume with the run's settings, or train without --resume")
+    try:
+        st = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+        run.model.load_state_dict(st["model"])
+        run.opt.load_state_dict(st["optimizer"])
+        run.sched.load_state_dict(st["scheduler"])
+        torch.set_rng_state(st["torch_rng"])
+        best_state = st["best_state"]
+    except Exception as exc:  # torch raises many types on a damaged file
+        raise TrainingError(f"resume: {out}/last.pt is damaged ({type(exc).__name__}: "
+                            f"{str(exc).splitlines()[0] if str(exc) else ''}); train without "
+                            "--resume") from None
+    run.rng.bit_generator.state = meta["rng"]
+    best = _Best(key=tuple(_num(v) for v in meta["best_key"]), epoch=int(meta["best_epoch"]),
+                 val=_num(meta["best_val"]), state=best_state)
+    history = [{k: _num(v) for k, v in h.items()} for h in meta["history"]]
+    return best, history, int(meta["epoch"]) + 1, _num(meta.get("initial_val"))
+
+
+def _num(v: Any) -> float:
+    """A number of ``last.json`` (``null``: NaN, the JSON policy's non-finite)."""
+    return math.nan if v is None else float(v)
+
+
+def _read_last(out: Path) -> dict[str, Any]:
+    """``last.json``, checked against the sha256 of ``last.pt`` it records."""
+    pt, js = out / "last.pt", out / "last.json"
+    if not pt.is_file() or not js.is_file():
+        raise TrainingError(f"resume: expected {pt} and {js} from an earlier run, found "
+                            f"{'neither' if not pt.is_file() and not js.is_file() else 'one'}; "
+                            "train without --resume")
+    try:
+        meta = json.loads(js.read_text())
+        digest = hashlib.sha256(pt.read_bytes()).hexdigest()
+        ok = isinstance(meta, dict) and meta.get("last_pt_sha256") == digest
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        ok = False
+    if not ok:
+        raise TrainingError(f"resume: {js} is damaged or does not belong to {pt.name} (a run "
+                            "killed between the two writes, or an edited file); train without "
+                            "--resume")
+    return meta
 
 
 def _save_last(run: _Run, epoch: int, history: list[dict[str, float]], best: _Best,
                initial_val: float) -> None:
-    """Write ``last.pt``: everything :func:`_resume` needs to continue after ``epoch``."""
+    """Write ``last.pt`` (tensors) and ``last.json`` (the rest): what :func:`_resume` needs."""
     if run.out is None:
         return
     st = {"model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
-          "scheduler": run.sched.state_dict(), "rng": run.rng.bit_generator.state,
-          "torch_rng": torch.get_rng_state(), "history": history, "epoch": epoch,
-          "config": asdict(run.cfg), "best_key": list(best.key), "best_epoch": best.epoch,
-          "best_val": best.val, "best_state": best.state, "initial_val": initial_val}
-    atomic_write(run.out / "last.pt", lambda fh: torch.save(st, fh))
+          "scheduler": run.sched.state_dict(), "torch_rng": torch.get_rng_state(),
+          "best_state": best.state}
+    buf = io.BytesIO()
+    torch.save(st, buf)
+    data = buf.getvalue()
+    atomic_write(run.out / "last.pt", lambda fh: fh.write(data))
+    write_json(run.out / "last.json", {
+        "last_pt_sha256": hashlib.sha256(data).hexdigest(), "epoch": epoch,
+        "data_hash": run.data_hash, "config": asdict(run.cfg), "history": history,
+        "rng": run.rng.bit_generator.state, "best_key": list(best.key),
+        "best_epoch": best.epoch, "best_val": best.val, "initial_val": initial_val})
 
 
 def _losses(run: _Run, epoch: int) -> tuple[torch.Tensor, list[float]]:
@@ -263,13 +332,16 @@ def _stop_if_not_finite(run: _Run, terms: list[float], epoch: int, step: int,
     if all(math.isfinite(v) for v in terms):
         return
     run.model.load_state_dict(best.state)
-    where = (f"the last good checkpoint (epoch {best.epoch}) is in {run.out}"
+    where = (f"the last good checkpoint (epoch {best.epoch}) is in "
+             f"{run.out.with_name(run.out.name.removesuffix('.unfinished'))}"
              if run.out is not None else "the model holds the last good weights "
              f"(epoch {best.epoch})")
-    raise TrainingError(
-        f"non-finite loss at epoch {epoch} step {step}: L = {terms[0]}, "
-        f"L_pred = {terms[1]}, L_c = {terms[2]}, L_u = {terms[3]}; {where}"
-    )
+    msg = (f"non-finite loss at epoch {epoch} step {step}: L = {terms[0]}, "
+           f"L_pred = {terms[1]}, L_c = {terms[2]}, L_u = {terms[3]}")
+    if run.out is not None and (run.out / "card.json").is_file():
+        card = json.loads((run.out / "card.json").read_text())
+        write_json(run.out / "card.json", {**card, "stopped": msg})
+    raise TrainingError(f"{msg}; {where}")
 
 
 def _optimizer_step(run: _Run, loss: torch.Tensor, epoch: int) -> None:
@@ -397,9 +469,13 @@ def fit(
         Settings (defaults when omitted).
     out_dir
         Checkpoint folder: the best checkpoint (``weights.pt``, ``model.json``, ``card.json``) and
-        ``last.pt`` (for ``resume``). ``None`` trains in memory.
+        ``last.pt`` + ``last.json`` (for ``resume``). The run writes into the sibling
+        ``OUT.unfinished`` and replaces ``out_dir`` with it only when it has finished (or stopped
+        on a non-finite loss, with its last good checkpoint), under an exclusive lock
+        (:mod:`icndm_mpc.training.output`). ``None`` trains in memory.
     resume
-        Continue from ``out_dir/last.pt`` (same config) up to ``config.epochs``.
+        Continue from ``OUT.unfinished`` (or a finished ``out_dir``) with the same config and
+        data (checked by hash) up to ``config.epochs``.
     command
         The command line that regenerates the folder, recorded in ``card.json``.
     progress
@@ -412,8 +488,9 @@ def fit(
     Raises
     ------
     TrainingError
-        On a non-finite loss (the last good checkpoint stays on disk and in the model), or when
-        ``resume`` finds nothing to resume.
+        On a non-finite loss (the last good checkpoint stays on disk and in the model), when
+        ``resume`` finds nothing to resume or another dataset or config, or when another process
+        trains into ``out_dir``.
     ShapeError
         When the datasets do not match the model or are shorter than the windows.
     """
@@ -422,19 +499,33 @@ def fit(
     check_dataset(model, val, "val")
     if train.n_steps < cfg.window:
         raise ShapeError(f"train: expected >= {cfg.window} steps (window), got {train.n_steps}")
-    out = Path(out_dir) if out_dir is not None else None
+    out = Path(out_dir).resolve() if out_dir is not None else None
     old_threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
     try:
-        run = _setup(model, train, val, cfg, out, command)
-        if resume:
-            best, history, first, initial_val = _resume(run)
-        else:
-            best = _start(run)
-            history, first, initial_val = [], 0, best.val
-        best = _epochs(run, best, history, first, initial_val, progress)
-        return _finish(run, best, history, initial_val, t_start)
+        with output_lock(out) if out is not None else contextlib.nullcontext():
+            stage = None
+            if out is not None:
+                again = (f"{command} --resume" if command else
+                         f"fit(..., out_dir={str(out)!r}, resume=True)")
+                stage = begin(out, resume=resume, resume_command=again)
+            run = _setup(model, train, val, cfg, stage, command)
+            if resume:
+                best, history, first, initial_val = _resume(run)
+            else:
+                best = _start(run)
+                history, first, initial_val = [], 0, best.val
+            try:
+                best = _epochs(run, best, history, first, initial_val, progress)
+            except TrainingError:  # non-finite loss: the run ends with its last good checkpoint
+                if stage is not None:
+                    promote(stage, out)
+                raise
+            result = _finish(run, best, history, initial_val, t_start)
+            if stage is not None:
+                promote(stage, out)
+            return replace(result, out_dir=out)
     finally:
         torch.set_num_threads(old_threads)

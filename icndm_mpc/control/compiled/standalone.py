@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import stat
 from importlib import resources
 from pathlib import Path
@@ -179,7 +180,13 @@ def run(args: argparse.Namespace) -> int:
 
         settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
-    out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
-                        form=args.form, circle=circle)
+    existed = Path(args.out).exists()
+    try:
+        out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
+                            form=args.form, circle=circle)
+    except BaseException:
+        if not existed:  # a failed codegen leaves no folder it created
+            shutil.rmtree(args.out, ignore_errors=True)
+        raise
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
     return 0

@@ -1,0 +1,287 @@
+"""Issue #26: nothing lost, nothing foreign loaded.
+
+Training output (a fresh sibling folder swapped in when finished, the lock, resume checks),
+non-finite weights, the dataset's metadata checksum, evaluation on foreign data, the private
+compiled-code cache, one clear line for each bad input, the streaming import and the umask.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from icndm_mpc import cli
+from icndm_mpc._core.errors import DataFileError, ModelFileError, TrainingError
+from icndm_mpc.data import Dataset, save_dataset
+from icndm_mpc.plants.base import rk4_zoh
+from icndm_mpc.training import TrainConfig, build_model, fit, load_model, loop
+from icndm_mpc.training.output import output_lock, staging_dir
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(epochs=2, steps_per_epoch=3, batch_size=4, window=5, n_contraction=16,
+             val_horizon=20, val_windows=4, monitor_samples=64, cert_samples=0, cert_pairs=2,
+             cert_horizon=20, threads=1)
+HP = dict(hidden=(8,), encoder_hidden=(), latent=2, metric_hidden=(4,))
+
+
+def _duffing(x, u, t=0.0):
+    return np.stack([x[:, 1], -1.0 * x[:, 1] - x[:, 0] - 0.3 * x[:, 0] ** 3 + u[:, 0]], -1)
+
+
+def _data(n: int, steps: int, seed: int, ts: float = 0.05) -> Dataset:
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-1.5, 1.5, (n, steps // 20, 1)), 20, axis=1)
+    x0 = rng.uniform(-1, 1, (n, 2))
+    meta = {"system": "duffing-test", "seed": seed, "state_names": ["x", "v"],
+            "input_names": ["u"], "exogenous_inputs": []}
+    return Dataset(rk4_zoh(_duffing, x0, u, ts, 10), u, ts, meta)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return _data(6, 100, 0), _data(2, 100, 1)
+
+
+def _bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _interrupt_after(monkeypatch, calls: int) -> None:
+    """``val_mse`` raises KeyboardInterrupt on call ``calls`` (a kill in mid-run)."""
+    real, seen = loop.val_mse, {"n": 0}
+
+    def crash(*args, **kwargs):
+        seen["n"] += 1
+        if seen["n"] == calls:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "val_mse", crash)
+
+
+# --- 1. training output ------------------------------------------------------------------------
+
+
+def test_interrupted_train_leaves_the_trained_model_and_a_refused_unfinished_folder(
+        data, tmp_path, monkeypatch):
+    train, val = data
+    cfg = TrainConfig(**SMALL)
+    out = tmp_path / "m"
+    fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out, progress=False)
+    (out / "README.md").write_text("mine\n")
+    before = _bytes(out)
+    assert {"weights.pt", "model.json", "card.json", "last.pt", "last.json"} <= set(before)
+    _interrupt_after(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        fit(build_model("icndm", train, seed=2, **HP), train, val, cfg, out, progress=False,
+            command="icndm-mpc train d.npz --out m")
+    assert _bytes(out) == before  # byte-identical
+    stage = staging_dir(out)
+    assert (stage / "UNFINISHED.json").is_file()
+    with pytest.raises(ModelFileError, match=r"unfinished training run.*resume it with: "
+                       r"icndm-mpc train d.npz --out m --resume"):
+        load_model(stage)
+    assert cli.main(["export", str(stage), "--ts", "0.05", "--out", str(tmp_path / "e")]) == 2
+    assert not (tmp_path / "e.casadi").exists()
+    monkeypatch.undo()
+    res = fit(build_model("icndm", train, seed=2, **HP), train, val, cfg, out, resume=True,
+              progress=False)
+    assert res.out_dir == out.resolve() and not stage.exists()
+    assert (out / "README.md").read_text() == "mine\n"  # the user's file is carried over
+    assert _bytes(out)["weights.pt"] != before["weights.pt"]
+    load_model(out)
+
+
+def test_a_second_process_training_into_the_same_folder_exits_2(data, tmp_path, capsys):
+    train, _ = data
+    ds = save_dataset(train, tmp_path / "d.npz")
+    out = tmp_path / "m"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom icndm_mpc.training.output import "
+         "output_lock\nwith output_lock(sys.argv[1]):\n print('held', flush=True)\n"
+         " time.sleep(60)\n", str(out)],
+        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert cli.main(["train", str(ds), "--out", str(out), "--epochs", "1", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"in use by another training run (pid {holder.pid}" in err
+        assert err.count("\n") == 1
+        assert not out.exists() and not staging_dir(out).exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # the kernel dropped the killed holder's lock: the file stays but no longer blocks
+    with output_lock(out) as lock:
+        assert lock.read_text().strip() == str(os.getpid())
+
+
+def test_the_lock_also_refuses_fit_in_process(data, tmp_path):
+    train, val = data
+    with output_lock(tmp_path / "m"), pytest.raises(TrainingError, match=f"pid {os.getpid()}"):
+        fit(build_model("icndm", train, seed=1, **HP), train, val, TrainConfig(**SMALL),
+            tmp_path / "m", progress=False)
+
+
+def test_resume_refuses_another_dataset_other_settings_and_damaged_files(
+        data, tmp_path, monkeypatch):
+    train, val = data
+    cfg = TrainConfig(**{**SMALL, "epochs": 3})
+    out = tmp_path / "m"
+    _interrupt_after(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out, progress=False)
+    monkeypatch.undo()
+    other = _data(6, 100, 5)
+    with pytest.raises(TrainingError, match="expected the dataset of the run .* got another"):
+        fit(build_model("icndm", other, seed=1, **HP), other, val, cfg, out, resume=True,
+            progress=False)
+    with pytest.raises(TrainingError, match=r"differ .* in epochs \(run: 3, now: 4\); resume"):
+        fit(build_model("icndm", train, seed=1, **HP), train, val,
+            TrainConfig(**{**SMALL, "epochs": 4}), out, resume=True, progress=False)
+    last = staging_dir(out) / "last.pt"
+    good = last.read_bytes()
+    for damaged in (good[: len(good) // 2], b""):
+        last.write_bytes(damaged)
+        with pytest.raises(TrainingError, match="damaged or does not belong"):
+            fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out, resume=True,
+                progress=False)
+    (staging_dir(out) / "last.json").write_text("{")
+    last.write_bytes(good)
+    with pytest.raises(TrainingError, match="damaged or does not belong"):
+        fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out, resume=True,
+            progress=False)
+
+
+def test_cli_resume_on_another_dataset_exits_2(data, tmp_path, capsys, monkeypatch):
+    train, _ = data
+    a = save_dataset(_data(8, 100, 0), tmp_path / "a.npz")
+    b = save_dataset(_data(8, 100, 7), tmp_path / "b.npz")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("\n".join(f"{k} = {v}" for k, v in SMALL.items())
+                   + "\n[model]\nhidden = [8]\nmetric_hidden = [4]\n")
+    out = tmp_path / "m"
+    _interrupt_after(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["train", str(a), "--out", str(out), "--config", str(cfg), "--quiet"])
+    monkeypatch.undo()
+    assert cli.main(["train", str(b), "--out", str(out), "--config", str(cfg), "--quiet",
+                     "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "another one" in err and err.count("\n") == 1
+    assert cli.main(["train", str(a), "--out", str(out), "--config", str(cfg), "--quiet",
+                     "--resume"]) == 0
+    assert (out / "weights.pt").is_file() and not staging_dir(out).exists()
+
+
+@pytest.mark.slow
+def test_sigkilled_cli_train_leaves_the_model_byte_identical(data, tmp_path):
+    """The issue's "done when", shortened: SIGKILL once the run has written its first epoch."""
+    train, _ = data
+    ds = save_dataset(_data(8, 100, 0), tmp_path / "d.npz")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("\n".join(f"{k} = {v}" for k, v in {**SMALL, "epochs": 1}.items())
+                   + "\n[model]\nhidden = [8]\nmetric_hidden = [4]\n")
+    out = tmp_path / "m"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "icndm_mpc.cli", "train", str(ds), "--out", str(out),
+           "--config", str(cfg), "--quiet"]
+    subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=300)
+    before = _bytes(out)
+    long = tmp_path / "long.toml"
+    long.write_text(cfg.read_text().replace("epochs = 1", "epochs = 100000"))
+    proc = subprocess.Popen([*cmd[:-3], "--config", str(long), "--quiet"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (staging_dir(out) / "last.json").is_file():
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert _bytes(out) == before
+    with pytest.raises(ModelFileError, match="--resume"):
+        load_model(staging_dir(out))
+
+
+# --- 2. non-finite weights, the metadata checksum, foreign data -------------------------------
+
+
+@pytest.fixture
+def nan_model(data, tmp_path) -> tuple[Path, str]:
+    train, _ = data
+    from icndm_mpc.training import save_checkpoint
+
+    model = build_model("icndm", train, seed=0, **HP)
+    name = next(n for n, _ in model.named_parameters())
+    with torch.no_grad():
+        dict(model.named_parameters())[name].view(-1)[0] = float("nan")
+    return save_checkpoint(model, tmp_path / "nan", ts=train.ts, dataset_meta=train.meta), name
+
+
+def test_non_finite_weights_are_refused_naming_the_tensor(nan_model, tmp_path, capsys, data):
+    nan_model, name = nan_model
+    with pytest.raises(ModelFileError, match=f"tensor '{name}' holds 1 non-finite"):
+        load_model(nan_model)
+    ds = save_dataset(data[1], tmp_path / "v.npz")
+    for argv in (["export", str(nan_model), "--ts", "0.05", "--out", str(tmp_path / "e")],
+                 ["certify", str(nan_model)],
+                 ["evaluate", str(nan_model), str(ds), "--horizon", "5"],
+                 ["codegen", str(nan_model), "--out", str(tmp_path / "c")]):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert f"tensor '{name}'" in err and err.count("\n") == 1, argv
+    assert not (tmp_path / "e.casadi").exists() and not (tmp_path / "e.json").exists()
+    assert not (tmp_path / "c").exists()
+
+
+def test_edited_dataset_metadata_fails_the_checksum(data, tmp_path):
+    from icndm_mpc.data import load_dataset
+
+    path = save_dataset(data[0], tmp_path / "d.npz")
+    js = path.with_suffix(".json")
+    header = json.loads(js.read_text())
+    for key, value in (("ts", 0.1), ("state_names", ["v", "x"]),
+                       ("motor", {"name": "other"})):
+        js.write_text(json.dumps({**header, key: value}))
+        with pytest.raises(DataFileError, match="edited after the file was written"):
+            load_dataset(path)
+    js.write_text(json.dumps({**header, "note": "free text is not checked"}))
+    assert load_dataset(path).ts == data[0].ts
+
+
+def test_evaluate_refuses_data_of_another_sample_time_or_motor(data, tmp_path, capsys):
+    train, val = data
+    out = tmp_path / "m"
+    fit(build_model("icndm", train, seed=1, **HP), train, val, TrainConfig(**SMALL), out,
+        progress=False)
+    same = save_dataset(val, tmp_path / "same.npz")
+    slow = save_dataset(Dataset(val.x, val.u, 0.1, val.meta), tmp_path / "ts.npz")
+    motor = save_dataset(Dataset(val.x, val.u, val.ts, {**val.meta, "params": {"u_dc": 48.0}}),
+                         tmp_path / "motor.npz")
+    train_m = Dataset(train.x, train.u, train.ts, {**train.meta, "params": {"u_dc": 300.0}})
+    out_m = tmp_path / "mm"
+    fit(build_model("icndm", train_m, seed=1, **HP), train_m, val, TrainConfig(**SMALL), out_m,
+        progress=False)
+    assert cli.main(["evaluate", str(out), str(same), "--horizon", "5"]) == 0
+    capsys.readouterr()
+    for model, ds, what in ((out, slow, "ts = 0.05 s .* got ts = 0.1 s"),
+                            (out_m, motor, "u_dc = 48.0 \\(model: 300.0\\)")):
+        assert cli.main(["evaluate", str(model), str(ds), "--horizon", "5"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--allow-other-data" in err
+        import re
+        assert re.search(what, err), err
+        assert cli.main(["evaluate", str(model), str(ds), "--horizon", "5",
+                         "--allow-other-data"]) == 0
