@@ -238,7 +238,9 @@ def test_linearisation_strategies():
 
     assert isinstance(make_linearization("casadi", ""), CasadiLinearization)
     c = make_linearization("c", "")
-    assert isinstance(c, CompiledLinearization) and c.directory.name == "icndm_mpc_codegen"
+    from icndm_mpc.export.codegen import user_cache_dir
+
+    assert isinstance(c, CompiledLinearization) and c.directory == user_cache_dir()
 
 
 def test_osqp_public_api_and_fast_path_agree(truth_model, codegen_dir):

@@ -285,3 +285,108 @@ def test_evaluate_refuses_data_of_another_sample_time_or_motor(data, tmp_path, c
         assert re.search(what, err), err
         assert cli.main(["evaluate", str(model), str(ds), "--horizon", "5",
                          "--allow-other-data"]) == 0
+
+
+# --- 3. the private compiled-code cache, checkpoints without pickle ----------------------------
+
+
+def _tiny_function():
+    import casadi as ca
+
+    x = ca.SX.sym("x", 2)
+    return ca.Function("tiny", [x], [2 * x + 1])
+
+
+def test_codegen_folders_of_others_or_writable_by_others_are_refused(tmp_path):
+    from icndm_mpc._core.errors import ConfigError
+    from icndm_mpc.export.codegen import compile_library, private_dir
+
+    fresh = private_dir(tmp_path / "a" / "cache")
+    assert (fresh.stat().st_mode & 0o777) == 0o700
+    open_dir = tmp_path / "open"
+    open_dir.mkdir()
+    open_dir.chmod(0o777)
+    with pytest.raises(ConfigError, match=r"writable by group or others \(mode 0777\)"):
+        compile_library([_tiny_function()], open_dir)
+    assert list(open_dir.iterdir()) == []  # nothing written
+    if os.getuid() == 0:  # only root can give a folder to another user
+        theirs = tmp_path / "theirs"
+        theirs.mkdir(mode=0o755)
+        os.chown(theirs, 12345, 12345)
+        with pytest.raises(ConfigError, match="owned by uid 12345, not by you"):
+            compile_library([_tiny_function()], theirs)
+
+
+def test_a_tampered_or_unhashed_cached_library_is_rebuilt_not_loaded(tmp_path):
+    from icndm_mpc.control.compiled.controller import _load_private
+    from icndm_mpc.export.codegen import CompiledFunction, check_library, compile_library
+
+    first = compile_library([_tiny_function()], tmp_path)
+    assert first.compiled and check_library(first.library)
+    assert not compile_library([_tiny_function()], tmp_path).compiled  # a verified hit
+    good = first.library.read_bytes()
+    first.library.write_bytes(good + b"planted")
+    assert not check_library(first.library)
+    with pytest.raises(Exception, match="does not match the SHA-256"):
+        _load_private(first.library)  # the compiled controller's loader checks the copy too
+    again = compile_library([_tiny_function()], tmp_path)
+    assert again.compiled and again.library.read_bytes() == good
+    Path(str(again.library) + ".sha256").unlink()
+    assert compile_library([_tiny_function()], tmp_path).compiled
+    f = CompiledFunction(_tiny_function(), tmp_path)
+    f.inputs[0][:, 0] = [1.0, 2.0]
+    f()
+    assert f.outputs[0][:, 0].tolist() == [3.0, 5.0]
+
+
+def test_the_default_cache_is_per_user_and_ignores_a_planted_temp_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    from icndm_mpc.control.compiled.controller import _default_cache
+    from icndm_mpc.control.linearization import default_codegen_dir, make_linearization
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    planted = tmp_path / "tmp" / "icndm_mpc_codegen"
+    planted.mkdir(parents=True)
+    planted.chmod(0o777)
+    assert _default_cache() == default_codegen_dir() == tmp_path / "xdg" / "icndm_mpc" / "codegen"
+    lin = make_linearization("c", "")
+    lin.setup(_tiny_function(), _tiny_function())
+    assert list(planted.iterdir()) == []
+    assert (tmp_path / "xdg" / "icndm_mpc" / "codegen").stat().st_mode & 0o777 == 0o700
+    assert any(p.suffix == ".so" for p in (tmp_path / "xdg" / "icndm_mpc" / "codegen").iterdir())
+
+
+@pytest.mark.slow
+def test_icndm_rti_builds_in_the_user_cache_not_a_world_writable_temp_folder(
+        tmp_path, monkeypatch, nominal_model):
+    import tempfile
+
+    from icndm_mpc._core.resources import RESOURCES
+    from icndm_mpc.control.base import load_settings
+    from icndm_mpc.control.compiled import CompiledRTIController
+    from icndm_mpc.control.settings import RTISettings
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    planted = tmp_path / "tmp" / "icndm_mpc_codegen"
+    planted.mkdir(parents=True)
+    planted.chmod(0o777)
+    s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
+    import dataclasses
+    s = dataclasses.replace(s, codegen_dir="", current_tightening=False)
+    c = CompiledRTIController(nominal_model, s, 300.0 / 3**0.5, 400.0)
+    assert c.library.parent == tmp_path / "xdg" / "icndm_mpc" / "codegen"
+    assert list(planted.iterdir()) == []
+
+
+def test_checkpoints_and_resume_state_load_without_pickle(data, tmp_path):
+    train, val = data
+    out = tmp_path / "m"
+    fit(build_model("icndm", train, seed=1, **HP), train, val, TrainConfig(**SMALL), out,
+        progress=False)
+    for name in ("weights.pt", "last.pt"):
+        torch.load(out / name, weights_only=True)  # no pickle of the folder is executed
+    meta = json.loads((out / "last.json").read_text())
+    assert {"epoch", "history", "config", "rng", "data_hash", "last_pt_sha256"} <= set(meta)

@@ -13,7 +13,6 @@ model step ``F``:
 
 from __future__ import annotations
 
-import tempfile
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from icndm_mpc.export.codegen import CompiledFunction
+from icndm_mpc.export.codegen import CompiledFunction, user_cache_dir
 
 __all__ = ["Linearization", "CompiledLinearization", "CasadiLinearization", "make_linearization",
            "expandable", "default_codegen_dir"]
@@ -42,8 +41,9 @@ def expandable(f: ca.Function) -> bool:
 
 
 def default_codegen_dir() -> Path:
-    """Cache folder of the compiled code when ``codegen_dir`` is empty: the system temp dir."""
-    return Path(tempfile.gettempdir()) / "icndm_mpc_codegen"
+    """Cache folder of the compiled code when ``codegen_dir`` is empty: the per-user private
+    cache (:func:`icndm_mpc.export.codegen.user_cache_dir`), never a shared temp folder."""
+    return user_cache_dir()
 
 
 class Linearization(ABC):

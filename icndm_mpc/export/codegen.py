@@ -3,7 +3,14 @@
 :func:`compile_library` writes the C of one or more ``casadi.Function`` objects, compiles it
 with the system C compiler into a shared library named by a content hash, and reuses a library
 already on disk under that name (also across processes: the library is renamed into place
-atomically, so concurrent builders see all or nothing). The result is loaded either through
+atomically, so concurrent builders see all or nothing).
+
+The cache is private (:func:`private_dir`): by default a per-user folder
+(:func:`user_cache_dir`, created 0700), never a shared temp folder, and any folder (an explicit
+``codegen_dir`` too) is refused when it is owned by someone else or writable by group or others.
+Each library's SHA-256 is stored beside it (``NAME.so.sha256``) and checked before a cached
+library is used (:func:`check_library`): a library without it or with another hash is rebuilt,
+never loaded. The result is loaded either through
 ``casadi.external`` (:meth:`CompiledLibrary.external`) or called directly through ``ctypes``
 (:class:`CompiledFunction`, a few microseconds per call instead of the tens that CasADi's Python
 binding spends converting arguments).
@@ -17,7 +24,9 @@ import ctypes
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
+import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -26,10 +35,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from icndm_mpc._core.errors import ExportError
+from icndm_mpc._core.errors import ConfigError, ExportError
+from icndm_mpc._core.io import atomic_write_text
 
-__all__ = ["DEFAULT_FLAGS", "CompiledLibrary", "CompiledFunction", "compile_library",
-           "content_key"]
+__all__ = ["DEFAULT_FLAGS", "CompiledLibrary", "CompiledFunction", "check_library",
+           "compile_library", "content_key", "private_dir", "user_cache_dir"]
 
 #: Compiler flags of every library unless told otherwise.
 DEFAULT_FLAGS: tuple[str, ...] = ("-O3", "-shared", "-fPIC")
@@ -57,6 +67,64 @@ class CompiledLibrary:
     def external(self, name: str) -> ca.Function:
         """The Function ``name`` of the library through ``casadi.external``."""
         return ca.external(name, str(self.library))
+
+
+def user_cache_dir() -> Path:
+    """The per-user folder of compiled code: ``$XDG_CACHE_HOME/icndm_mpc/codegen`` (default
+    ``~/.cache``; ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%`` on Windows)."""
+    if sys.platform == "win32":
+        base = Path(os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local")
+    elif sys.platform == "darwin":
+        base = Path.home() / "Library" / "Caches"
+    else:
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "icndm_mpc" / "codegen"
+
+
+def private_dir(path: str | os.PathLike) -> Path:
+    """``path`` as a folder fit to load code from: created (mode 0700) when missing, refused when
+    it is owned by another user or writable by group or others.
+
+    Raises
+    ------
+    ConfigError
+        When the folder is someone else's or writable by others (the message says which).
+    """
+    path = Path(path)
+    if not path.is_dir():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir(mode=0o700, exist_ok=True)
+    if not hasattr(os, "getuid"):  # Windows: the user's profile folder is private already
+        return path
+    st = os.stat(path)
+    if st.st_uid != os.getuid():
+        raise ConfigError(f"codegen folder {path}: owned by uid {st.st_uid}, not by you (uid "
+                          f"{os.getuid()}); expected your own folder: compiled code is loaded "
+                          "from it")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise ConfigError(f"codegen folder {path}: writable by group or others (mode "
+                          f"{stat.S_IMODE(st.st_mode):04o}); expected a private folder "
+                          "(chmod go-w): compiled code is loaded from it")
+    return path
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_library(library: str | os.PathLike, copy: str | os.PathLike | None = None) -> bool:
+    """Whether ``library`` (or its ``copy``) has the SHA-256 stored beside it at build time."""
+    library = Path(library)
+    stored = library.with_name(library.name + ".sha256")
+    try:
+        expected = stored.read_text().strip()
+        return library.is_file() and _sha256(Path(copy or library)) == expected
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def content_key(functions: Sequence[ca.Function], *extra: object) -> str:
@@ -87,7 +155,8 @@ def compile_library(
         called when the library must be built, so an expensive build (e.g. ``expand()``) is
         skipped on a cache hit; it then needs ``key``.
     directory
-        Cache folder (created if missing).
+        Cache folder (created 0700 if missing; refused when it is another user's or writable by
+        group or others, :func:`private_dir`).
     key
         Identity of the library's content, chosen by the caller (e.g. a model hash and the
         step settings). Default: :func:`content_key` of the Functions and the flags.
@@ -104,6 +173,8 @@ def compile_library(
     ------
     ExportError
         If the compiler is missing or fails, or a callable ``functions`` comes without ``key``.
+    ConfigError
+        If ``directory`` is not private (:func:`private_dir`).
     """
     flags = tuple(flags)
     if key is None:
@@ -113,10 +184,9 @@ def compile_library(
     else:
         digest = hashlib.sha256(repr((key, compiler, flags, ca.__version__)).encode()).hexdigest()
     name = f"{prefix}_{digest[:16]}"
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = private_dir(directory)
     source, library = directory / f"{name}.c", directory / f"{name}.so"
-    if library.exists():
+    if check_library(library):
         return CompiledLibrary(source, library, False)
     if shutil.which(compiler) is None:
         raise ExportError(f"compile_library: expected the C compiler {compiler!r}, not found")
@@ -140,7 +210,9 @@ def compile_library(
                 f"code {proc.returncode}: {proc.stderr.strip()[-500:]}"
             )
         os.replace(Path(tmp) / f"{name}.c", source)
+        digest = _sha256(tmp_lib)
         os.replace(tmp_lib, library)  # atomic: concurrent callers see all or nothing
+        atomic_write_text(library.with_name(library.name + ".sha256"), digest + "\n")
     return CompiledLibrary(source, library, True)
 
 

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
+from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.compiled.build import (
@@ -62,6 +62,7 @@ from icndm_mpc.control.compiled.build import (
 )
 from icndm_mpc.control.inject import MESSAGE as INJECTED_MESSAGE
 from icndm_mpc.control.settings import CIRCLES, QP_FORMS
+from icndm_mpc.export.codegen import check_library, user_cache_dir
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
 
@@ -140,7 +141,8 @@ def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
 
 
 def _default_cache() -> Path:
-    return Path(tempfile.gettempdir()) / "icndm_mpc_codegen"
+    # the per-user private cache, never a shared temp folder another user could plant code in
+    return user_cache_dir()
 
 
 class CompiledRTIController(Controller):
@@ -392,6 +394,9 @@ def _load_private(library: Path) -> ctypes.CDLL:
     os.close(fd)
     try:
         shutil.copyfile(library, tmp)
+        if not check_library(library, tmp):  # the copy is what runs: it must be what was built
+            raise ExportError(f"{library}: does not match the SHA-256 stored at build time; "
+                              "not loaded (delete it to rebuild)")
         return ctypes.CDLL(tmp)
     finally:
         os.unlink(tmp)  # the mapping stays valid; nothing is left on disk
