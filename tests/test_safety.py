@@ -390,3 +390,192 @@ def test_checkpoints_and_resume_state_load_without_pickle(data, tmp_path):
         torch.load(out / name, weights_only=True)  # no pickle of the folder is executed
     meta = json.loads((out / "last.json").read_text())
     assert {"epoch", "history", "config", "rng", "data_hash", "last_pt_sha256"} <= set(meta)
+
+
+# --- 4. one clear line for each bad input ------------------------------------------------------
+
+_HEADER = "traj,t,i_d,i_q,v_d,v_q,omega_e\n"
+
+
+def _rows(n: int = 12, traj: str = "0", t0: float = 0.0) -> str:
+    rng = np.random.default_rng(0)
+    return "".join(f"{traj},{t0 + k * 1e-4!r},{rng.normal():.6g},{rng.normal():.6g},"
+                   f"{rng.normal():.6g},{rng.normal():.6g},300\n" for k in range(n))
+
+
+def _import(capsys, path: Path, *extra: str) -> tuple[int, str]:
+    rc = cli.main(["import", str(path), "--ts", "1e-4", "--states", "i_d,i_q", "--inputs",
+                   "v_d,v_q,omega_e", "--exogenous", "omega_e", "--trajectory-column", "traj",
+                   "--min-steps", "5", "--out", str(path.with_suffix(".npz")), *extra])
+    err = capsys.readouterr().err
+    assert rc == 0 or err.count("\n") == 1, err  # one line, no traceback
+    return rc, err
+
+
+def _csv(tmp_path: Path, name: str, content: str | bytes) -> Path:
+    path = tmp_path / name
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return path
+
+
+@pytest.mark.parametrize(("content", "expected"), [
+    (_HEADER, r"expected data rows below the header"),
+    (_HEADER.encode() + b"0,0,\xff\xfe,1,1,1,300\n", r"expected UTF-8 text, got the byte 0xff"),
+    (_HEADER.replace(",", ";") + _rows().replace(",", ";"),
+     r"the file looks semicolon-separated: header 'traj;t;"),
+    (_HEADER + _rows().replace("0,", "0.5,", 1), r"trajectory ids must be integers, got 0\.5 "
+     r"\(1 rows, first at row 2\)"),
+    (_HEADER + _rows(6) + _rows(6, t0=5e-4), r"duplicated time at t = 0\.0005 s \(row 8;"),
+    (_HEADER + _rows(6) + _rows(6, t0=1e-4), r"time decreases at row 8 \(t = 0\.0005 s, then "
+     r"0\.0001 s;"),
+])
+def test_import_names_the_actual_problem(tmp_path, capsys, content, expected):
+    import re
+
+    rc, err = _import(capsys, _csv(tmp_path, "m.csv", content))
+    assert rc == 2 and re.search(expected, err), err
+
+
+def test_import_accepts_a_byte_order_mark(tmp_path, capsys):
+    from icndm_mpc.data import load_dataset
+
+    plain = _csv(tmp_path, "plain.csv", _HEADER + _rows())
+    bom = _csv(tmp_path, "bom.csv", b"\xef\xbb\xbf" + (_HEADER + _rows()).encode())
+    assert _import(capsys, plain)[0] == 0 and _import(capsys, bom)[0] == 0
+    a, b = load_dataset(tmp_path / "plain.npz"), load_dataset(tmp_path / "bom.npz")
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+
+
+def test_streamed_csv_blocks_equal_a_plain_parse(tmp_path, monkeypatch):
+    import csv as csv_module
+
+    from icndm_mpc.data import measurements
+
+    text = _HEADER + _rows(50) + "1,0,1,2,3,4,300\n" + _rows(7, traj="2") + "\n"
+    text = text.replace("0,0.0004,", "0,0.0004,,", 1).replace(",300\n", ",300\n", 1)
+    path = _csv(tmp_path, "m.csv", text.replace("0,0.0004,,", "0,0.0004,", 1)
+                .replace("\n0,0.0005,", "\n0,0.0005, ", 1))
+    rows = list(csv_module.reader(path.read_text().splitlines()))
+    want = np.array([[float(c) for c in r] for r in rows[1:] if r])
+    for block in (1, 7, 8192):
+        monkeypatch.setattr(measurements, "_BLOCK", block)
+        cols = measurements.read_columns(path)
+        got = np.column_stack([cols[h] for h in rows[0]])
+        assert np.array_equal(got, want), block
+    empty = _csv(tmp_path, "e.csv", _HEADER + "0,0,,1,1,1,300\n0,1e-4,1,1,1,1,300\n")
+    monkeypatch.setattr(measurements, "_BLOCK", 1)
+    assert np.isnan(measurements.read_columns(empty)["i_d"][0])
+    bad = _csv(tmp_path, "b.csv", _HEADER + "0,0,1,1,1,1,300\n0,1e-4,1,x,1,1,300\n")
+    with pytest.raises(DataFileError, match=r"row 3, column 'i_q': expected a number, got 'x'"):
+        measurements.read_columns(bad)
+
+
+def test_settings_lines_name_the_actual_problem(tmp_path):
+    from icndm_mpc._core.errors import ConfigError
+    from icndm_mpc.control.base import load_settings
+    from icndm_mpc.control.settings import RTISettings
+
+    with pytest.raises(ConfigError, match=r"current_weights and terminal_weights: expected one "
+                       r"weight per current in each .* got 1 \(\[1\.0\]\) and 2"):
+        RTISettings(current_weights=(1.0,))
+    with pytest.raises(ConfigError, match=r"horizon: expected at most 1000 steps, got 1000000 "
+                       r"\(.* would need 29.1 TiB of memory\)"):
+        RTISettings(horizon=1000000)
+    empty = tmp_path / "rti.toml"
+    empty.write_text("# nothing\n")
+    with pytest.raises(ConfigError, match="expected settings, got an empty file"):
+        load_settings(RTISettings, empty)
+
+
+def test_motor_sample_time_beyond_the_electrical_time_constant(tmp_path, capsys):
+    from icndm_mpc._core.resources import RESOURCES
+
+    text = (RESOURCES / "motors" / "default.toml").read_text()
+    slow = tmp_path / "slow.toml"
+    slow.write_text(text.replace("ts = 1e-4", "ts = 1", 1))
+    assert cli.main(["simulate", "pmsm", "--motor", str(slow), "--out",
+                     str(tmp_path / "d.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "below the motor's electrical time constant min(L) / r_s = 16.7 ms" in err
+    assert "got 1 s" in err and err.count("\n") == 1
+
+
+def test_codegen_bad_settings_or_a_failure_midway_leave_no_folder(tmp_path, capsys, monkeypatch):
+    from icndm_mpc._core.errors import SolverError
+    from icndm_mpc._core.resources import RESOURCES
+    from icndm_mpc.control.compiled import standalone
+
+    model = str(RESOURCES / "models" / "pmsm_icndm_small")
+    huge = tmp_path / "huge.toml"
+    huge.write_text((RESOURCES / "controllers" / "rti.toml").read_text().replace(
+        "horizon = 10 ", "horizon = 1000000 ", 1))
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    for toml, what in ((huge, "would need"), (empty, "empty file")):
+        assert cli.main(["codegen", model, "--controller", str(toml), "--out",
+                         str(tmp_path / "c")]) == 2
+        err = capsys.readouterr().err
+        assert what in err and err.count("\n") == 1
+        assert not (tmp_path / "c").exists()
+
+    def fail(*args, **kwargs):
+        raise SolverError("injected: the generator failed")
+
+    monkeypatch.setattr(standalone, "_generate", fail)
+    assert cli.main(["codegen", model, "--out", str(tmp_path / "c")]) == 2
+    assert "injected" in capsys.readouterr().err and not (tmp_path / "c").exists()
+    (tmp_path / "keep").mkdir()
+    (tmp_path / "keep" / "mine.txt").write_text("x")
+    assert cli.main(["codegen", model, "--out", str(tmp_path / "keep")]) == 2
+    assert (tmp_path / "keep" / "mine.txt").read_text() == "x"  # a folder it did not create
+
+
+# --- 5. the streaming import, 6. the umask -----------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_million_row_import_peaks_below_3x_the_file_size(tmp_path):
+    """Peak resident memory of a fresh process, interpreter included: ``VmHWM`` of
+    ``/proc/self/status`` (``ru_maxrss`` would also count the pytest process it was forked
+    from: Linux carries the high-water mark over ``exec``)."""
+    if not Path("/proc/self/status").is_file():
+        pytest.skip("needs Linux's /proc/self/status")
+    path = tmp_path / "big.csv"
+    rng = np.random.default_rng(0)
+    with open(path, "w") as fh:
+        fh.write(_HEADER)
+        for j in range(10):
+            k = np.arange(100_000)
+            a = np.column_stack([np.full(k.size, j), k * 1e-4, rng.normal(0, 50, (k.size, 4)),
+                                 np.full(k.size, 300.0)])
+            np.savetxt(fh, a, fmt=["%d", "%.6g"] + ["%.7g"] * 4 + ["%.6g"], delimiter=",")
+    size = path.stat().st_size
+    code = ("import sys\nfrom icndm_mpc import cli\nrc = cli.main(sys.argv[1:])\n"
+            "hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM')]\n"
+            "print(rc, hwm[0].split()[1])\n")
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "import", str(path), "--ts", "1e-4", "--states", "i_d,i_q",
+         "--inputs", "v_d,v_q,omega_e", "--exogenous", "omega_e", "--trajectory-column", "traj",
+         "--out", str(tmp_path / "big.npz")],
+        capture_output=True, text=True, timeout=300, check=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
+    rc, peak_kib = map(int, proc.stdout.split()[-2:])
+    assert rc == 0
+    assert peak_kib * 1024 < 3 * size, (peak_kib * 1024 / size, size)
+
+
+def test_written_files_follow_the_umask(tmp_path, data):
+    from icndm_mpc._core.io import write_json
+
+    old = os.umask(0o027)
+    try:
+        write_json(tmp_path / "a.json", {"a": 1})
+        save_dataset(data[0], tmp_path / "d.npz")
+        os.umask(0o002)
+        write_json(tmp_path / "b.json", {"b": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "d.npz").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "d.json").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o664

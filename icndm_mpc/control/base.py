@@ -154,7 +154,7 @@ def load_settings(cls: type[S], path: str | Path, section: str | None = None) ->
     Raises
     ------
     ConfigError
-        On a missing file, invalid TOML, a missing section or unknown keys.
+        On a missing file, invalid TOML, an empty file, a missing section or unknown keys.
     """
     path = resolve(path)
     try:
@@ -166,6 +166,10 @@ def load_settings(cls: type[S], path: str | Path, section: str | None = None) ->
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: expected valid TOML, got a parse error: {exc}") from exc
     where = str(path)
+    if not data:
+        raise ConfigError(f"{path}: expected settings, got an empty file (every value would "
+                          "silently be the default; write the keys you mean, e.g. start from "
+                          "a copy of the shipped controllers/*.toml)")
     if section is not None:
         if section not in data:
             raise ConfigError(f"{path}: expected a [{section}] table, found {sorted(data)}")

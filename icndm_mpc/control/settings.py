@@ -28,7 +28,7 @@ from icndm_mpc.control.base import load_settings
 __all__ = ["MPCSettings", "NMPCSettings", "RTISettings", "SQPSettings", "PISettings",
            "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS", "BACKENDS", "LINEARIZATIONS",
            "QP_FORMS", "QP_SOLVERS", "CIRCLES", "SQP_KEYS", "ANTI_WINDUP", "VOLTAGE_LIMITS",
-           "check_weights", "sqp_settings"]
+           "MAX_HORIZON", "check_weights", "sqp_settings"]
 
 #: The voltage the estimator's one-step prediction uses: the command as issued, or the
 #: voltage the plant reports it applied (``SampleContext.applied``, when given).
@@ -48,9 +48,27 @@ def check_weights(value: Any, name: str) -> tuple[float, ...]:
     return tuple(positive(v, f"{name}[{i}]", allow_zero=True) for i, v in enumerate(value))
 
 
+#: The longest prediction horizon (steps) an MPC accepts: 0.1 s at the motors' 100 us.
+MAX_HORIZON = 1000
+
+
+def _bytes(n: float) -> str:
+    """``n`` bytes with a binary prefix (``182 TiB``)."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"
+
+
 def _validate_common(s: Any) -> None:
     """Checks of :class:`MPCSettings` (run in its ``__post_init__``)."""
     check_int(s.horizon, "horizon", 1)
+    if s.horizon > MAX_HORIZON:
+        # the dense 2N x 2N condensed Hessian (two voltages per stage) alone, in float64
+        need = 8.0 * (2 * s.horizon) ** 2
+        raise ConfigError(f"horizon: expected at most {MAX_HORIZON} steps, got {s.horizon} (its "
+                          f"condensed QP's Hessian alone would need {_bytes(need)} of memory)")
     positive(s.ts, "ts")
     check_int(s.substeps, "substeps", 1)
     q = check_weights(s.current_weights, "current_weights")
@@ -58,7 +76,8 @@ def _validate_common(s: Any) -> None:
     t = check_weights(s.terminal_weights, "terminal_weights")
     if len(t) != len(q):
         raise ConfigError(
-            f"terminal_weights: expected {len(q)} entries (as current_weights), got {len(t)}"
+            f"current_weights and terminal_weights: expected one weight per current in each "
+            f"(the same number), got {len(q)} ({list(q)}) and {len(t)} ({list(t)})"
         )
     if not any(v > 0 for v in q):
         raise ConfigError(f"current_weights: expected at least one weight > 0, got {q}")

@@ -51,7 +51,7 @@ def _digest(x: np.ndarray, u: np.ndarray) -> str:
     for name, a in (("x", x), ("u", u)):
         a = np.ascontiguousarray(a, dtype="<f8")
         h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
-        h.update(a.tobytes())
+        h.update(memoryview(a).cast("B"))  # no copy of the array
     return h.hexdigest()
 
 

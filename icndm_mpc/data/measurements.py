@@ -132,38 +132,111 @@ def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
         if len(lengths) > 1:
             raise DataFileError(f"{path}: expected columns of one length, got {sorted(lengths)}")
         return cols
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    if not rows:
+    return _read_csv(path)
+
+
+#: Rows parsed per block of the streaming CSV reader (bounds the Python objects alive at once).
+_BLOCK = 8192
+
+
+def _csv_rows(path: Path) -> int:
+    """Lines of ``path`` (a cheap first pass: the reader then fills one preallocated array)."""
+    with open(path, "rb") as fh:
+        return sum(block.count(b"\n") for block in iter(lambda: fh.read(1 << 20), b"")) + 1
+
+
+def _header(path: Path, first: list[str] | None) -> list[str]:
+    """The header row, checked for a separator other than the comma."""
+    if first is None:
         raise DataFileError(f"{path}: expected a header row, got an empty file")
-    header = [h.strip() for h in rows[0]]
-    data = np.full((len(rows) - 1, len(header)), np.nan)
-    for r, row in enumerate(rows[1:]):
+    header = [h.strip() for h in first]
+    for sep, name in ((";", "semicolon"), ("\t", "tab")):
+        if len(header) == 1 and sep in header[0]:
+            raise DataFileError(f"{path}: the file looks {name}-separated: header "
+                                f"{header[0][:60]!r}; expected comma-separated columns (export "
+                                "the CSV with ',' as the separator and '.' as the decimal mark)")
+    return header
+
+
+def _parse_block(path: Path, header: list[str], block: list[list[str]], row0: int,
+                 out: np.ndarray) -> None:
+    """Rows ``block`` (file rows from ``row0``) into ``out``; an empty cell is NaN."""
+    for r, row in enumerate(block):
         if len(row) != len(header):
-            raise DataFileError(f"{path}: row {r + 2}: expected {len(header)} cells, got "
+            raise DataFileError(f"{path}: row {row0 + r}: expected {len(header)} cells, got "
                                 f"{len(row)}")
+    try:  # numpy's own string-to-float conversion, a block at a time
+        out[:] = np.array(block, dtype=np.float64)
+        return
+    except ValueError:
+        pass  # an empty cell (NaN) or a bad one: cell by cell, naming the bad one
+    for r, row in enumerate(block):
         for c, cell in enumerate(row):
             cell = cell.strip()
-            if cell:
-                try:
-                    data[r, c] = float(cell)
-                except ValueError:
-                    raise DataFileError(f"{path}: row {r + 2}, column {header[c]!r}: expected a "
-                                        f"number, got {cell!r}") from None
+            if not cell:
+                out[r, c] = np.nan
+                continue
+            try:
+                out[r, c] = float(cell)
+            except ValueError:
+                raise DataFileError(f"{path}: row {row0 + r}, column {header[c]!r}: expected "
+                                    f"a number, got {cell!r}") from None
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a CSV file, streamed: blocks of rows into one preallocated float64 array.
+
+    A UTF-8 byte-order mark (as spreadsheet programs write) is dropped.
+    """
+    capacity = _csv_rows(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            header = _header(path, next(reader, None))
+            data = np.empty((capacity, len(header)))
+            n, block = 0, []
+            for row in reader:
+                if not row:  # a blank line (e.g. the last)
+                    continue
+                block.append(row)
+                if len(block) == _BLOCK:
+                    _parse_block(path, header, block, n + 2, data[n:n + len(block)])
+                    n, block = n + len(block), []
+            if block:
+                _parse_block(path, header, block, n + 2, data[n:n + len(block)])
+                n += len(block)
+    except UnicodeDecodeError as exc:
+        raise DataFileError(f"{path}: expected UTF-8 text, got the byte "
+                            f"0x{exc.object[exc.start]:02x}, which is not UTF-8 (save the file "
+                            "as UTF-8, or it is not a CSV file)") from None
+    except csv.Error as exc:
+        raise DataFileError(f"{path}: expected CSV, got {exc}") from None
+    if n == 0:
+        raise DataFileError(f"{path}: expected data rows below the header "
+                            f"{header}, got none")
+    data = data[:n]
     return {h: data[:, c] for c, h in enumerate(header)}
 
 
 def _split_trajectories(cols: dict[str, np.ndarray], s: ImportSettings,
-                        where: str) -> list[tuple[str, dict[str, np.ndarray]]]:
+                        where: str) -> list[tuple[str, dict[str, np.ndarray], int]]:
+    """``(where, columns, index of the first row)`` of each trajectory of one file."""
     if s.trajectory_column is None:
-        return [(where, cols)]
+        return [(where, cols, 0)]
     if s.trajectory_column not in cols:
         raise DataFileError(f"{where}: expected a trajectory column {s.trajectory_column!r}, got "
                             f"columns {sorted(cols)}")
     tid = cols[s.trajectory_column]
+    if tid.size == 0:
+        raise DataFileError(f"{where}: expected data rows, got none")
     if not np.all(np.isfinite(tid)):
         raise DataFileError(f"{where}: column {s.trajectory_column!r}: expected a number on "
                             f"every row, got {int(np.sum(~np.isfinite(tid)))} empty")
+    frac = np.flatnonzero(tid != np.round(tid))
+    if frac.size:
+        raise DataFileError(f"{where}: column {s.trajectory_column!r}: trajectory ids must be "
+                            f"integers, got {float(tid[frac[0]]):g} ({frac.size} rows, first at "
+                            f"{_row(where, frac[0])})")
     starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
     ids = tid[starts]
     if len(set(ids.tolist())) != len(ids):
@@ -171,15 +244,32 @@ def _split_trajectories(cols: dict[str, np.ndarray], s: ImportSettings,
                             f"trajectory to be contiguous, got ids that come back later")
     ends = np.r_[starts[1:], tid.size]
     return [(f"{where} [{s.trajectory_column}={ids[j]:g}]",
-             {k: v[a:b] for k, v in cols.items()}) for j, (a, b) in
+             {k: v[a:b] for k, v in cols.items()}, int(a)) for j, (a, b) in
             enumerate(zip(starts, ends, strict=True))]
 
 
-def _check_time(t: np.ndarray, s: ImportSettings, where: str) -> None:
+def _row(where: str, k: int) -> str:
+    """Sample ``k`` (from 0) of a file as the user sees it: CSV row (header = row 1)."""
+    return f"row {k + 2}" if ".csv" in where.lower() else f"sample {k}"
+
+
+def _check_time(t: np.ndarray, s: ImportSettings, where: str, first: int = 0) -> None:
     if not np.all(np.isfinite(t)):
         raise DataFileError(f"{where}: column {s.time_column!r}: expected finite times, got "
                             f"{int(np.sum(~np.isfinite(t)))} empty or non-finite")
     dt = np.diff(t)
+    back = np.flatnonzero(dt < 0)
+    if back.size:
+        k = int(back[0]) + 1
+        raise DataFileError(f"{where}: column {s.time_column!r}: time decreases at "
+                            f"{_row(where, first + k)} (t = {t[k - 1]:g} s, then {t[k]:g} s; "
+                            f"{back.size} times in all); expected increasing times")
+    same = np.flatnonzero(dt == 0)
+    if same.size:
+        k = int(same[0]) + 1
+        raise DataFileError(f"{where}: column {s.time_column!r}: duplicated time at t = "
+                            f"{t[k]:g} s ({_row(where, first + k)}; {same.size} in all); "
+                            "expected one row per sample")
     gaps = np.flatnonzero(dt > 1.5 * s.ts)
     if gaps.size:
         raise DataFileError(f"{where}: expected samples every ts = {s.ts:g} s, got {gaps.size} "
@@ -205,7 +295,7 @@ def _clipped(v: np.ndarray, run: int) -> int:
 
 
 def _trajectory(cols: dict[str, np.ndarray], s: ImportSettings, where: str,
-                report: ImportReport) -> tuple[np.ndarray, np.ndarray]:
+                report: ImportReport, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
     missing = [c for c in s.states + s.inputs if c not in cols]
     if missing:
         raise DataFileError(f"{where}: expected columns {list(s.states + s.inputs)}, missing "
@@ -215,7 +305,7 @@ def _trajectory(cols: dict[str, np.ndarray], s: ImportSettings, where: str,
         raise DataFileError(f"{where}: too short: expected at least {s.min_steps + 1} samples "
                             f"(min_steps = {s.min_steps}), got {n}")
     if s.time_column in cols:
-        _check_time(cols[s.time_column], s, where)
+        _check_time(cols[s.time_column], s, where, first)
     x = np.stack([cols[c] for c in s.states], axis=1)
     # the inputs of the last row act after the last state: not part of the trajectory
     u = np.stack([cols[c] for c in s.inputs], axis=1)[:-1]
@@ -270,12 +360,9 @@ def import_measurements(
     report = ImportReport()
     xs, us = [], []
     for path in paths:
-        for where, cols in _split_trajectories(read_columns(path), settings, str(path)):
-            x, u = _trajectory(cols, settings, where, report)
+        for x, u in _file_trajectories(path, settings, report):
             xs.append(x)
             us.append(u)
-            report.sources.append(where)
-            report.lengths.append(int(u.shape[0]))
     t = min(report.lengths)
     dropped = sum(report.lengths) - t * len(report.lengths)
     if dropped:
@@ -293,9 +380,30 @@ def import_measurements(
     }
     if units is not None:
         info["units"] = units
-    ds = Dataset(np.stack([x[: t + 1] for x in xs]), np.stack([u[:t] for u in us]),
-                 settings.ts, info)
+    ds = Dataset(*_stack(xs, us, t), settings.ts, info)
     return ds, report
+
+
+def _file_trajectories(path: str | os.PathLike, s: ImportSettings,
+                       report: ImportReport) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(x, u)`` of each trajectory of one file (its columns are freed on return)."""
+    out = []
+    for where, cols, first in _split_trajectories(read_columns(path), s, str(path)):
+        out.append(_trajectory(cols, s, where, report, first))
+        report.sources.append(where)
+        report.lengths.append(int(out[-1][1].shape[0]))
+    return out
+
+
+def _stack(xs: list[np.ndarray], us: list[np.ndarray], t: int) -> tuple[np.ndarray, np.ndarray]:
+    """The trajectories cut to ``t`` steps in two arrays, each freed once copied (the import's
+    peak memory stays near one copy of the data)."""
+    x = np.empty((len(xs), t + 1, xs[0].shape[1]))
+    u = np.empty((len(us), t, us[0].shape[1]))
+    for i in range(len(xs)):
+        x[i], u[i] = xs[i][: t + 1], us[i][:t]
+        xs[i] = us[i] = None
+    return x, u
 
 
 def write_csv(ds: Dataset, path: str | os.PathLike, trajectory_column: str = "traj",

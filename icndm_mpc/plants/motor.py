@@ -62,6 +62,18 @@ class Motor:
 
     def __post_init__(self) -> None:
         positive(self.ts, "motor ts")
+        # a current loop sampled slower than the currents settle is no current loop (and the
+        # plant's Newton step in flux coordinates stops converging far beyond it)
+        p = self.params
+        inductances = [getattr(p, k) for k in ("l_d", "l_q", "l_d_inf", "l_q_inf")
+                       if isinstance(getattr(p, k, None), float | int)]
+        if inductances and isinstance(getattr(p, "r_s", None), float | int) and p.r_s > 0:
+            tau = min(inductances) / p.r_s
+            if self.ts >= tau:
+                raise ConfigError(f"motor ts: expected a current-loop sample time below the "
+                                  f"motor's electrical time constant min(L) / r_s = "
+                                  f"{tau * 1e3:.3g} ms (typically 50-200 us), got "
+                                  f"{self.ts:g} s")
         d = self.delay_steps
         if isinstance(d, bool) or not isinstance(d, int) or d < 0:
             raise ConfigError(f"motor delay_steps: expected an integer >= 0, got {d!r}")
