@@ -160,7 +160,8 @@ def retrain(progress: bool = True) -> dict:
           f"({[f'{100 * r:.3g} %' for r in ev['rmse_h_rel_range']]} of the range)", flush=True)
     _, path, _ = export_checkpoint(MODEL_DIR, EXPORTED, ts=ds.ts)
     print(f"[export] {path}", flush=True)
-    (MODEL_DIR / "last.pt").unlink(missing_ok=True)  # resume state: not shipped
+    for name in ("last.pt", "last.json"):  # resume state: not shipped
+        (MODEL_DIR / name).unlink(missing_ok=True)
     card_path = MODEL_DIR / "card.json"
     card = json.loads(card_path.read_text())
     card.update(

@@ -97,6 +97,7 @@ def test_interrupted_train_leaves_the_trained_model_and_a_refused_unfinished_fol
     res = fit(build_model("icndm", train, seed=2, **HP), train, val, cfg, out, resume=True,
               progress=False)
     assert res.out_dir == out.resolve() and not stage.exists()
+    assert not (tmp_path / ".m.lock").exists()
     assert (out / "README.md").read_text() == "mine\n"  # the user's file is carried over
     assert _bytes(out)["weights.pt"] != before["weights.pt"]
     load_model(out)
@@ -121,9 +122,11 @@ def test_a_second_process_training_into_the_same_folder_exits_2(data, tmp_path, 
     finally:
         holder.kill()
         holder.wait()
-    # the kernel dropped the killed holder's lock: the file stays but no longer blocks
+    # the kernel dropped the killed holder's lock: its file stays but no longer blocks
+    assert (tmp_path / ".m.lock").is_file()
     with output_lock(out) as lock:
         assert lock.read_text().strip() == str(os.getpid())
+    assert not lock.exists()  # a run that ends removes it
 
 
 def test_the_lock_also_refuses_fit_in_process(data, tmp_path):
@@ -148,7 +151,10 @@ def test_resume_refuses_another_dataset_other_settings_and_damaged_files(
             progress=False)
     with pytest.raises(TrainingError, match=r"differ .* in epochs \(run: 3, now: 4\); resume"):
         fit(build_model("icndm", train, seed=1, **HP), train, val,
-            TrainConfig(**{**SMALL, "epochs": 4}), out, resume=True, progress=False)
+            TrainConfig(**{**SMALL, "epochs": 4}), out, resume=True, progress=False,
+            command="other")
+    with pytest.raises(ModelFileError, match="resume it with: fit"):  # still the run's command
+        load_model(staging_dir(out))
     last = staging_dir(out) / "last.pt"
     good = last.read_bytes()
     for damaged in (good[: len(good) // 2], b""):
@@ -479,7 +485,7 @@ def test_settings_lines_name_the_actual_problem(tmp_path):
                        r"weight per current in each .* got 1 \(\[1\.0\]\) and 2"):
         RTISettings(current_weights=(1.0,))
     with pytest.raises(ConfigError, match=r"horizon: expected at most 1000 steps, got 1000000 "
-                       r"\(.* would need 29.1 TiB of memory\)"):
+                       r"\(.* would alone need 29.1 TiB of memory\)"):
         RTISettings(horizon=1000000)
     empty = tmp_path / "rti.toml"
     empty.write_text("# nothing\n")

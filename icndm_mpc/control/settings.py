@@ -67,8 +67,9 @@ def _validate_common(s: Any) -> None:
     if s.horizon > MAX_HORIZON:
         # the dense 2N x 2N condensed Hessian (two voltages per stage) alone, in float64
         need = 8.0 * (2 * s.horizon) ** 2
-        raise ConfigError(f"horizon: expected at most {MAX_HORIZON} steps, got {s.horizon} (its "
-                          f"condensed QP's Hessian alone would need {_bytes(need)} of memory)")
+        raise ConfigError(f"horizon: expected at most {MAX_HORIZON} steps, got {s.horizon} (one "
+                          f"dense matrix over its {2 * s.horizon} voltages, as the condensed "
+                          f"QP's Hessian, would alone need {_bytes(need)} of memory)")
     positive(s.ts, "ts")
     check_int(s.substeps, "substeps", 1)
     q = check_weights(s.current_weights, "current_weights")

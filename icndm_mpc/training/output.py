@@ -6,9 +6,8 @@ when it has finished, swaps that folder with ``OUT`` in one step (weights, model
 ``last.pt`` together), so a killed run leaves the previous ``OUT`` byte-identical.
 :func:`output_lock` holds an exclusive ``flock`` on ``.OUT.lock`` (the owner's pid written
 inside) for the whole run: a second process writing to the same ``OUT`` is refused with a line
-naming the first. The kernel drops the lock when its process ends, even on SIGKILL, so a stale
-lock file never blocks; the file itself stays (removing it would let two processes lock two
-different files of one name).
+naming the first. The kernel drops the lock when its process ends, even on SIGKILL, so the file
+a killed run leaves behind never blocks; a run that ends removes it.
 """
 
 from __future__ import annotations
@@ -59,6 +58,10 @@ def check_finished(path: Path) -> None:
 def output_lock(out: str | os.PathLike) -> Iterator[Path]:
     """Hold the exclusive lock of training output ``out`` (``.OUT.lock`` beside it).
 
+    The lock is an ``flock`` on the file, which the kernel drops when its process ends (even on
+    SIGKILL). The owner removes the file while still holding it, so a process that locked the
+    removed file checks that its file is still the one at the path and otherwise tries again.
+
     Raises
     ------
     TrainingError
@@ -69,20 +72,30 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     path = out.with_name(f".{out.name}.lock")
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             owner = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
             raise TrainingError(
                 f"{out}: in use by another training run (pid {owner}, lock {path}); wait for it "
                 "to end or choose another --out"
             ) from None
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # locked a file its owner had just removed: take the new one
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield path
     finally:
+        path.unlink(missing_ok=True)
         os.close(fd)  # releases the flock
 
 
@@ -116,7 +129,9 @@ def begin(out: Path, *, resume: bool, resume_command: str) -> Path:
     else:
         shutil.rmtree(stage, ignore_errors=True)
         stage.mkdir(parents=True)
-    write_json(stage / MARKER, {"out": str(out), "resume": resume_command, "pid": os.getpid()})
+    if not (resume and (stage / MARKER).is_file()):  # a resume keeps the run's own command
+        write_json(stage / MARKER, {"out": str(out), "resume": resume_command,
+                                    "pid": os.getpid()})
     return stage
 
 
