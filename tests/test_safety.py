@@ -517,7 +517,7 @@ def test_codegen_bad_settings_or_a_failure_midway_leave_no_folder(tmp_path, caps
         "horizon = 10 ", "horizon = 1000000 ", 1))
     empty = tmp_path / "empty.toml"
     empty.write_text("")
-    for toml, what in ((huge, "would need"), (empty, "empty file")):
+    for toml, what in ((huge, "would alone need"), (empty, "empty file")):
         assert cli.main(["codegen", model, "--controller", str(toml), "--out",
                          str(tmp_path / "c")]) == 2
         err = capsys.readouterr().err
