@@ -585,3 +585,20 @@ def test_written_files_follow_the_umask(tmp_path, data):
     assert (tmp_path / "d.npz").stat().st_mode & 0o777 == 0o640
     assert (tmp_path / "d.json").stat().st_mode & 0o777 == 0o640
     assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o664
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "pmsm", "--motor", "{bad}.toml", "--out", "{tmp}/x.npz"],
+    ["train", "{data}", "--out", "{tmp}/m", "--config", "{bad}.toml"],
+    ["train", "{data}", "--out", "{tmp}/m", "--config", "{bad}.json"],
+    ["codegen", "models/pmsm_icndm_small", "--controller", "{bad}.toml", "--out", "{tmp}/c"],
+])
+def test_non_utf8_settings_files_give_one_line(tmp_path, capsys, data, argv):
+    for suffix in (".toml", ".json"):
+        (tmp_path / f"bad{suffix}").write_bytes(b'{"ts": 1}\xff\n')
+    ds = save_dataset(data[0], tmp_path / "d.npz")
+    argv = [a.format(bad=tmp_path / "bad", tmp=tmp_path, data=ds) for a in argv]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "0xff" in err and "UTF-8" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "m").exists() and not (tmp_path / "c").exists()

@@ -113,11 +113,16 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     path = resolve(DEFAULT_MOTOR if path is None else path)
     where = f"motor file {path}"
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{where}: expected a TOML file, got no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where}: expected TOML, got a syntax error: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: expected UTF-8 TOML, got the byte "
+                          f"0x{exc.object[exc.start]:02x}, which is not UTF-8") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{where}: expected a TOML file, got a folder") from None
     unknown = sorted(set(doc) - {"motor", "saturation", "drive"})
     if unknown:
         raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "

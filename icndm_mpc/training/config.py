@@ -156,9 +156,12 @@ def load_train_config(path: str | Path) -> tuple[TrainConfig, dict[str, Any]]:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the training config ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: expected a UTF-8 training config, got the byte "
+                          f"0x{exc.object[exc.start]:02x}, which is not UTF-8") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:

@@ -166,11 +166,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run the ``codegen`` command; returns the exit code (errors raise IcndmError)."""
+    from icndm_mpc._core.resources import resolve
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.settings import RTISettings
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model
 
+    args.model_dir = resolve(args.model_dir)  # a shipped name (models/NAME) from any folder
     if not Path(args.model_dir).is_dir():
         raise ConfigError(f"{args.model_dir}: expected a model folder, found none")
     settings = load_settings(RTISettings, args.controller)
