@@ -280,7 +280,7 @@ def test_metric_warmup_trains_only_the_metric(data, tmp_path):
     before = {k: v.clone() for k, v in model.state_dict().items()}
     cfg = TrainConfig(**{**SMALL, "metric_warmup": 2, "cert_samples": 0, "lambda_c": 10.0})
     fit(model, train, val, cfg, out_dir=tmp_path / "w", progress=False)
-    last = torch.load(tmp_path / "w" / "last.pt", weights_only=False)["model"]
+    last = torch.load(tmp_path / "w" / "last.pt", weights_only=True)["model"]
     for k, v in before.items():
         if k.startswith("metric_net"):
             continue
