@@ -214,6 +214,11 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path, monkeypatch):
     res = fit(build_model("icndm", train, seed=99, **HP), train, val, cfg,
               out_dir=tmp_path / "b", resume=True, progress=False)
     assert len(res.history) == 3
+    def timeless(history):
+        return [{k: v for k, v in h.items() if k != "seconds"} for h in history]
+
+    assert timeless(res.history) == timeless(ref.history)  # last.json keeps the record exact
+    assert all(isinstance(h["epoch"], int) for h in res.history)
     for k, v in ref.model.state_dict().items():
         assert torch.equal(v, res.model.state_dict()[k]), k
     with pytest.raises(TrainingError, match="resume"):

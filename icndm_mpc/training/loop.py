@@ -163,7 +163,7 @@ def data_hash(train: Dataset, val: Dataset) -> str:
         for a in (ds.x, ds.u):
             a = np.ascontiguousarray(a, dtype="<f8")
             h.update(f"{a.shape};".encode())
-            h.update(a.tobytes())
+            h.update(memoryview(a).cast("B"))  # no copy of the array
         h.update(json.dumps(jsonable({"ts": ds.ts, "meta": ds.meta}), sort_keys=True).encode())
     return h.hexdigest()
 
@@ -265,9 +265,11 @@ def _resume(run: _Run) -> tuple[_Best, list[dict[str, float]], int, float]:
     return best, history, int(meta["epoch"]) + 1, _num(meta.get("initial_val"))
 
 
-def _num(v: Any) -> float:
-    """A number of ``last.json`` (``null``: NaN, the JSON policy's non-finite)."""
-    return math.nan if v is None else float(v)
+def _num(v: Any) -> float | int:
+    """A number of ``last.json`` (``null``: NaN, the JSON policy's non-finite; ints stay)."""
+    if v is None:
+        return math.nan
+    return v if isinstance(v, int) and not isinstance(v, bool) else float(v)
 
 
 def _read_last(out: Path) -> dict[str, Any]:
