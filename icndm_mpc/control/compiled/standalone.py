@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import stat
 from importlib import resources
 from pathlib import Path
@@ -165,11 +166,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run the ``codegen`` command; returns the exit code (errors raise IcndmError)."""
+    from icndm_mpc._core.resources import resolve
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.settings import RTISettings
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model
 
+    args.model_dir = resolve(args.model_dir)  # a shipped name (models/NAME) from any folder
     if not Path(args.model_dir).is_dir():
         raise ConfigError(f"{args.model_dir}: expected a model folder, found none")
     settings = load_settings(RTISettings, args.controller)
@@ -179,7 +182,13 @@ def run(args: argparse.Namespace) -> int:
 
         settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
-    out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
-                        form=args.form, circle=circle)
+    existed = Path(args.out).exists()
+    try:
+        out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
+                            form=args.form, circle=circle)
+    except BaseException:
+        if not existed:  # a failed codegen leaves no folder it created
+            shutil.rmtree(args.out, ignore_errors=True)
+        raise
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
     return 0
