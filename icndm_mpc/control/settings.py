@@ -6,7 +6,9 @@ Each class is read from its TOML file by :func:`~icndm_mpc.control.base.load_set
 * :class:`MPCSettings`: the tracking problem and the bookkeeping every MPC shares;
 * :class:`NMPCSettings` (``nmpc.toml``), :class:`RTISettings` (``rti.toml``),
   :class:`SQPSettings` (``sqp.toml``): the three MPCs, each adding its solver's keys;
-* :class:`PISettings` (``pi.toml``): the PI current controller.
+* :class:`PISettings` (``pi.toml``): the PI current controller;
+* :class:`ReferenceSettings`: the current-reference generator (MTPA, field weakening, MTPV)
+  of :mod:`icndm_mpc.control.references`.
 
 The shipped files are in ``icndm_mpc/resources/controllers/`` and document every key. This
 module imports no solver: a setting is checked against the tuples of choices here, which the
@@ -26,7 +28,8 @@ from icndm_mpc._core.validate import check_bool, check_int, positive
 from icndm_mpc.control.base import load_settings
 
 __all__ = ["MPCSettings", "NMPCSettings", "RTISettings", "SQPSettings", "PISettings",
-           "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS", "BACKENDS", "LINEARIZATIONS",
+           "ReferenceSettings", "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS",
+           "BACKENDS", "LINEARIZATIONS",
            "QP_FORMS", "QP_SOLVERS", "CIRCLES", "SQP_KEYS", "ANTI_WINDUP", "VOLTAGE_LIMITS",
            "check_weights", "sqp_settings"]
 
@@ -411,3 +414,36 @@ class PISettings:
         return load_settings(cls, path, section)
 
 
+
+
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """Settings of the current-reference generator (:mod:`icndm_mpc.control.references`).
+
+    Attributes
+    ----------
+    voltage_margin
+        Share of the voltage circle ``u_max`` a steady-state reference may use, in ``(0, 1]``
+        (the rest is the current loop's headroom for transients and model error).
+    current_margin
+        Share of ``i_max`` a reference may use, in ``(0, 1]``.
+    angles
+        Current angles of the search (half plane); the torque is met exactly along each angle,
+        so this sets how close to the optimal angle a reference is (0.125 deg by default).
+    radii
+        Current magnitudes of the polar grid that brackets the torque and finds the largest
+        torque under the limits (MTPV and current limit).
+    """
+
+    voltage_margin: float = 0.9
+    current_margin: float = 1.0
+    angles: int = 1441
+    radii: int = 401
+
+    def __post_init__(self) -> None:
+        for name in ("voltage_margin", "current_margin"):
+            v = positive(getattr(self, name), f"ReferenceSettings.{name}")
+            if v > 1.0:
+                raise ConfigError(f"ReferenceSettings.{name}: expected in (0, 1], got {v}")
+        check_int(self.angles, "ReferenceSettings.angles", 16)
+        check_int(self.radii, "ReferenceSettings.radii", 16)

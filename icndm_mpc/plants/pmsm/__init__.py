@@ -12,6 +12,7 @@ from icndm_mpc.plants.pmsm.excitation import excitation_draws, excite
 from icndm_mpc.plants.pmsm.flux import (
     current_derivative,
     differential_inductance,
+    electromagnetic_torque,
     flux_linkage,
     nominal_current_derivative,
     nominal_flux_linkage,
@@ -33,6 +34,7 @@ __all__ = [
     "nominal_current_derivative",
     "project_to_circle",
     "steady_state_voltage",
+    "electromagnetic_torque",
     "excite",
     "excitation_draws",
 ]

@@ -43,6 +43,7 @@ __all__ = [
     "nominal_flux_linkage",
     "nominal_current_derivative",
     "steady_state_voltage",
+    "electromagnetic_torque",
     "FluxMap",
 ]
 
@@ -181,3 +182,16 @@ def steady_state_voltage(
     """
     psi_d, psi_q = flux(i_d, i_q, params)
     return params.r_s * i_d - omega_e * psi_q, params.r_s * i_q + omega_e * psi_d
+
+
+def electromagnetic_torque(
+    i_d: Any, i_q: Any, params: PMSMParams, flux: FluxMap = flux_linkage
+) -> Any:
+    """Electromagnetic torque ``3/2 p (psi_d i_q - psi_q i_d)`` in N m of the flux map ``flux``.
+
+    For the truth (:func:`flux_linkage`) this is the co-energy torque ``dW'/dtheta_m``: the
+    co-energy has no rotor-angle dependence in the rotor frame besides the dq rotation, which
+    gives exactly the cross product of flux and current.
+    """
+    psi_d, psi_q = flux(i_d, i_q, params)
+    return 1.5 * params.p * (psi_d * i_q - psi_q * i_d)

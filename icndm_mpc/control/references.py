@@ -1,0 +1,275 @@
+"""Current references for a torque command from a model's flux map: MTPA, field weakening, MTPV.
+
+For a torque ``T*`` at electrical speed ``omega_e`` the reference is the smallest current
+``|i|`` with ``tau(i) = T*`` whose steady-state voltage stays within
+``voltage_margin * u_max`` and whose magnitude within ``current_margin * i_max``:
+
+- when the voltage limit is not active this is MTPA (maximum torque per ampere);
+- when it is, the smallest current on the torque contour inside the voltage limit lies on the
+  voltage ellipse: field weakening;
+- when no current meets ``T*`` under both limits, the reference is the largest torque the
+  limits allow (MTPV where the voltage limit binds inside the current circle, else the
+  current limit), flagged as not reached.
+
+The torque ``tau`` and the steady-state voltage come from a
+:class:`~icndm_mpc.control.torque.ModelFluxMap`, so any prediction model gives references:
+the learned one, the datasheet one, the truth as the yardstick. The search runs along current
+angles: on each angle the torque is met to round-off by bisection in ``|i|`` (bracketed on a
+polar grid), so the torque is exact on the model and the angle grid only sets how close to the
+optimal angle the reference is.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import DataFileError, ShapeError
+from icndm_mpc._core.io import atomic_write
+from icndm_mpc._core.validate import as_array
+from icndm_mpc.control.settings import ReferenceSettings
+from icndm_mpc.control.torque import ModelFluxMap
+from icndm_mpc.plants.pmsm import PMSMParams
+
+__all__ = ["CurrentReference", "ReferenceGenerator", "ReferenceLUT", "reference_lut", "MODES"]
+
+#: Operating modes of a reference (``ReferenceLUT.mode`` holds their indices).
+MODES = ("mtpa", "field weakening", "mtpv", "current limit")
+_BISECTIONS = 48
+
+
+@dataclass(frozen=True)
+class CurrentReference:
+    """One current reference.
+
+    Attributes
+    ----------
+    i_d, i_q
+        Currents in A.
+    torque
+        The model's torque at the reference in N m (the command when ``reached``).
+    requested
+        The torque command in N m.
+    mode
+        One of :data:`MODES`.
+    voltage
+        The model's steady-state ``|v|`` at the reference in V.
+    reached
+        Whether ``torque`` meets ``requested`` within the limits.
+    """
+
+    i_d: float
+    i_q: float
+    torque: float
+    requested: float
+    mode: str
+    voltage: float
+    reached: bool
+
+
+class ReferenceGenerator:
+    """Current references of one motor's limits on one flux map (module docstring).
+
+    Parameters
+    ----------
+    fmap
+        The model's flux map (:func:`~icndm_mpc.control.torque.model_flux_map`).
+    params
+        The motor's limits: ``u_max`` and ``i_max`` (its flux map is not read).
+    settings
+        Margins and search resolution (default :class:`ReferenceSettings`).
+    """
+
+    def __init__(self, fmap: ModelFluxMap, params: PMSMParams,
+                 settings: ReferenceSettings | None = None) -> None:
+        self.fmap, self.params = fmap, params
+        self.settings = settings if settings is not None else ReferenceSettings()
+        s = self.settings
+        self.u_lim = s.voltage_margin * params.u_max
+        self.i_lim = s.current_margin * params.i_max
+        self.theta = np.linspace(0.0, np.pi, s.angles)
+        self.radii = np.linspace(0.0, self.i_lim, s.radii)
+        self._polar = {}
+        for sign in (1.0, -1.0):  # upper (motoring, i_q > 0 for most machines) and lower plane
+            i_d = self.radii[:, None] * np.cos(self.theta)[None, :]
+            i_q = sign * self.radii[:, None] * np.sin(self.theta)[None, :]
+            psi_d, psi_q = fmap.flux(i_d, i_q)
+            v0 = fmap.steady_state_voltage(i_d, i_q, 0.0)
+            tau = 1.5 * fmap.pole_pairs * (psi_d * i_q - psi_q * i_d)
+            self._polar[sign] = (i_d, i_q, tau, psi_d, psi_q, v0)
+        self._contours: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _voltage(self, sign: float, omega_e: float) -> np.ndarray:
+        _, _, _, psi_d, psi_q, (v0d, v0q) = self._polar[sign]
+        return np.hypot(v0d - omega_e * psi_q, v0q + omega_e * psi_d)
+
+    def _contour(self, torque: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i_d, i_q, ok)`` per angle: the smallest current on the angle with the model's
+        torque ``torque`` (``ok``: the angle reaches it within ``i_lim``)."""
+        if torque in self._contours:
+            return self._contours[torque]
+        sign = 1.0 if torque >= 0 else -1.0
+        tau = sign * self._polar[sign][2]
+        target = abs(torque)
+        hit = tau[1:] >= target
+        ok = hit.any(axis=0)
+        k = np.where(ok, np.argmax(hit, axis=0) + 1, 1)
+        lo, hi = self.radii[k - 1], self.radii[k]
+        c, s = np.cos(self.theta), sign * np.sin(self.theta)
+        if target > 0:
+            for _ in range(_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                above = sign * self.fmap.torque(mid * c, mid * s) >= target
+                hi, lo = np.where(above, mid, hi), np.where(above, lo, mid)
+        else:
+            hi = np.zeros_like(hi)
+        out = (hi * c, hi * s, ok)
+        self._contours[torque] = out
+        return out
+
+    def max_torque(self, omega_e: float, sign: float = 1.0) -> tuple[float, float, float]:
+        """The largest ``sign * torque`` the limits allow at ``omega_e``: ``(torque, i_d, i_q)``
+        (on the polar grid; ``torque`` carries its sign)."""
+        sign = 1.0 if sign >= 0 else -1.0
+        i_d, i_q, tau, *_ = self._polar[sign]
+        score = np.where(self._voltage(sign, omega_e) <= self.u_lim, sign * tau, -np.inf)
+        k = np.unravel_index(int(np.argmax(score)), score.shape)
+        return float(tau[k]), float(i_d[k]), float(i_q[k])
+
+    def reference(self, torque: float, omega_e: float) -> CurrentReference:
+        """The current reference for ``torque`` (N m) at ``omega_e`` (rad/s electrical)."""
+        torque, omega_e = float(torque), float(omega_e)
+        if not (np.isfinite(torque) and np.isfinite(omega_e)):
+            raise ShapeError(f"reference: expected finite torque and speed, got {torque}, "
+                             f"{omega_e}")
+        i_d, i_q, ok = self._contour(torque)
+        v = np.hypot(*self.fmap.steady_state_voltage(i_d, i_q, omega_e))
+        feasible = ok & (v <= self.u_lim)
+        if feasible.any():
+            mag = np.hypot(i_d, i_q)
+            j = int(np.argmin(np.where(feasible, mag, np.inf)))
+            mtpa = mag[j] <= np.min(np.where(ok, mag, np.inf)) * (1 + 1e-9) + 1e-12
+            return CurrentReference(float(i_d[j]), float(i_q[j]),
+                                    float(self.fmap.torque(i_d[j], i_q[j])), torque,
+                                    "mtpa" if mtpa else "field weakening", float(v[j]), True)
+        return self._limited(torque, omega_e)
+
+    def _limited(self, torque: float, omega_e: float) -> CurrentReference:
+        """No contour point within the limits: the grid point nearest in torque (the largest
+        torque for a command beyond the envelope; the smallest current among equals)."""
+        sign = 1.0 if torque >= 0 else -1.0
+        i_d, i_q, tau, *_ = self._polar[sign]
+        v = self._voltage(sign, omega_e)
+        gap = np.where(v <= self.u_lim, np.abs(tau - torque), np.inf)
+        if not np.isfinite(gap).any():  # not even zero torque: the least voltage there is
+            gap = v
+        best = gap <= gap.min() + 1e-9 * max(1.0, abs(torque))
+        mag = np.where(best, self.radii[:, None] * np.ones_like(tau), np.inf)
+        k = np.unravel_index(int(np.argmin(mag)), mag.shape)
+        reached = bool(v[k] <= self.u_lim and abs(tau[k] - torque) <= 1e-3 * max(1.0, abs(torque)))
+        at_limit = self.radii[k[0]] >= 0.99 * self.i_lim  # within 1 % of the current limit
+        mode = "field weakening" if reached else ("current limit" if at_limit else "mtpv")
+        return CurrentReference(float(i_d[k]), float(i_q[k]), float(tau[k]), torque, mode,
+                                float(v[k]), reached)
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceLUT:
+    """Current references tabulated over torque and speed.
+
+    Attributes
+    ----------
+    torque_Nm, speed_rpm
+        Axes (increasing).
+    i_d, i_q, torque_model_Nm, voltage_V
+        ``(len(torque_Nm), len(speed_rpm))``: references, the model's torque and steady-state
+        ``|v|`` at them.
+    mode
+        Index into :data:`MODES` per entry.
+    max_torque_Nm
+        The torque-speed envelope: largest torque within the limits per speed.
+    meta
+        Where it came from (model, motor, margins).
+    """
+
+    torque_Nm: np.ndarray
+    speed_rpm: np.ndarray
+    i_d: np.ndarray
+    i_q: np.ndarray
+    torque_model_Nm: np.ndarray
+    voltage_V: np.ndarray
+    mode: np.ndarray
+    max_torque_Nm: np.ndarray
+    meta: dict
+
+    _ARRAYS = ("torque_Nm", "speed_rpm", "i_d", "i_q", "torque_model_Nm", "voltage_V", "mode",
+               "max_torque_Nm")
+
+    def lookup(self, torque: Any, speed_rpm: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(i_d, i_q)`` by bilinear interpolation (clipped to the table's axes)."""
+        from scipy.interpolate import RegularGridInterpolator
+
+        t = np.clip(np.asarray(torque, float), self.torque_Nm[0], self.torque_Nm[-1])
+        n = np.clip(np.asarray(speed_rpm, float), self.speed_rpm[0], self.speed_rpm[-1])
+        pts = np.stack(np.broadcast_arrays(t, n), axis=-1)
+        axes = (self.torque_Nm, self.speed_rpm)
+        return (RegularGridInterpolator(axes, self.i_d)(pts),
+                RegularGridInterpolator(axes, self.i_q)(pts))
+
+    def save(self, path: str | Path) -> None:
+        """Write the table as one ``.npz`` (atomically; ``meta`` as JSON)."""
+        def write(fh: Any) -> None:
+            buf = io.BytesIO()
+            np.savez(buf, meta=np.array(json.dumps(self.meta)),
+                     modes=np.array(json.dumps(MODES)),
+                     **{k: getattr(self, k) for k in self._ARRAYS})
+            fh.write(buf.getvalue())
+
+        atomic_write(path, write)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ReferenceLUT:
+        """Read a table written by :meth:`save`.
+
+        Raises
+        ------
+        DataFileError
+            When an array is missing.
+        """
+        with np.load(path) as z:
+            missing = [k for k in (*cls._ARRAYS, "meta") if k not in z]
+            if missing:
+                raise DataFileError(f"{path}: expected a reference table with "
+                                    f"{[*cls._ARRAYS, 'meta']}, missing {missing}")
+            return cls(*(z[k] for k in cls._ARRAYS), meta=json.loads(str(z["meta"])))
+
+
+def reference_lut(gen: ReferenceGenerator, torque_Nm: Any, speed_rpm: Any,
+                  meta: dict | None = None) -> ReferenceLUT:
+    """Tabulate ``gen``'s references over the torque and speed axes (each increasing)."""
+    t = as_array(torque_Nm, "torque_Nm", (None,))
+    n = as_array(speed_rpm, "speed_rpm", (None,))
+    for name, a in (("torque_Nm", t), ("speed_rpm", n)):
+        if len(a) < 2 or np.any(np.diff(a) <= 0):
+            raise ShapeError(f"{name}: expected at least 2 increasing values, got {a.tolist()}")
+    shape = (len(t), len(n))
+    out = {k: np.zeros(shape) for k in ("i_d", "i_q", "torque_model_Nm", "voltage_V")}
+    mode = np.zeros(shape, dtype=np.int64)
+    omegas = gen.params.rpm_to_omega_e(n)
+    for a, tq in enumerate(t):
+        for b, w in enumerate(omegas):
+            r = gen.reference(tq, w)
+            out["i_d"][a, b], out["i_q"][a, b] = r.i_d, r.i_q
+            out["torque_model_Nm"][a, b], out["voltage_V"][a, b] = r.torque, r.voltage
+            mode[a, b] = MODES.index(r.mode)
+    envelope = np.array([gen.max_torque(w)[0] for w in omegas])
+    info = {"voltage_margin": gen.settings.voltage_margin,
+            "current_margin": gen.settings.current_margin, "u_max": gen.params.u_max,
+            "i_max": gen.params.i_max, "source": gen.fmap.source, **(meta or {})}
+    return ReferenceLUT(t, n, out["i_d"], out["i_q"], out["torque_model_Nm"], out["voltage_V"],
+                        mode, envelope, info)

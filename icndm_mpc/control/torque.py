@@ -1,0 +1,272 @@
+"""Torque from a prediction model alone: its flux linkages read off its steady-state voltage map.
+
+Any PMSM prediction model ``di/dt = f(i, [v_d, v_q, omega_e])`` (the learned ICNDM, the
+datasheet :class:`~icndm_mpc.plants.pmsm.PMSMNominal`, the truth) holds the currents ``i``
+constant with one voltage ``v_ss(i, omega_e)`` (``f = 0``, solved by Newton on ``v``). For a
+machine in the rotor frame ``v_ss = R i + omega_e J psi(i)``, so
+
+- the zero-speed map ``v_ss(i, 0)`` is the ``R i`` part (resistance, and whatever the model
+  learned at standstill),
+- the flux linkages are the slope in speed: ``psi_d = (v_q - v_q0) / omega_e``,
+  ``psi_q = -(v_d - v_d0) / omega_e``, fitted by least squares over several speeds, each used
+  only where the model's own ``|v_ss|`` is within the voltage limit (where a model trained on
+  the drive's data has seen such operating points; outside it a neural model extrapolates),
+- the torque is the power balance ``3/2 p (psi_d i_q - psi_q i_d)`` (the air-gap power over the
+  mechanical speed).
+
+:func:`model_flux_map` tabulates this over the current plane (a :class:`ModelFluxMap`, cubic
+splines between the points); :func:`torque_accuracy` states it against the truth plant's
+co-energy torque.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from icndm_mpc._core.errors import DataFileError, ShapeError, SolverError
+from icndm_mpc._core.io import atomic_write
+from icndm_mpc._core.validate import as_array, check_int
+from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque, flux_linkage
+from icndm_mpc.plants.pmsm.flux import FluxMap
+
+__all__ = ["ModelFluxMap", "model_flux_map", "steady_state_inputs", "rated_torque",
+           "max_torque_on_circle", "torque_accuracy", "ACCURACY_BANDS"]
+
+#: Current bands of :func:`torque_accuracy`: ``|i| <= band * i_max``.
+ACCURACY_BANDS = (0.25, 0.5, 0.75, 1.0)
+
+
+def _check_pmsm_model(model: Any) -> None:
+    n, m, e = model.n_states, model.n_inputs, model.n_exogenous
+    if (n, m, e) != (2, 3, 1):
+        raise ShapeError(f"model: expected a PMSM model with x = [i_d, i_q], u = [v_d, v_q, "
+                         f"omega_e] (2 states, 3 inputs, 1 exogenous), got {n}, {m}, {e}")
+
+
+def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int = 20,
+                        tol: float = 1e-9) -> np.ndarray:
+    """The voltages ``v (N, 2)`` with ``model.f(i, [v, omega_e]) = 0`` (Newton on ``v``).
+
+    Parameters
+    ----------
+    model
+        A PMSM :class:`~icndm_mpc.export.PredictionModel`.
+    currents
+        ``(N, 2)`` currents ``(i_d, i_q)`` in A.
+    omega_e
+        ``(N,)`` (or a scalar) electrical speeds in rad/s.
+    iterations, tol
+        Newton iterations at most; converged when every step is below ``tol (1 + |v|)`` V.
+
+    Raises
+    ------
+    SolverError
+        When Newton has not converged at some point (the model's voltage Jacobian singular).
+    """
+    _check_pmsm_model(model)
+    i = as_array(currents, "currents", (None, 2))
+    w = np.broadcast_to(as_array(omega_e, "omega_e"), (len(i),)).astype(float)
+    x, v, om = ca.MX.sym("x", 2), ca.MX.sym("v", 2), ca.MX.sym("w")
+    f = model.f(x, ca.vertcat(v, om))
+    step = ca.Function("newton", [x, v, om], [ca.solve(ca.jacobian(f, v), f)]).map(len(i))
+    volts = np.zeros((len(i), 2))
+    for _ in range(check_int(iterations, "iterations", 1)):
+        dv = np.array(step(i.T, volts.T, w)).T
+        volts -= dv
+        if np.all(np.abs(dv) <= tol * (1.0 + np.abs(volts))):
+            return volts
+    bad = int(np.sum(~np.all(np.abs(dv) <= tol * (1.0 + np.abs(volts)), axis=1)))
+    raise SolverError(f"steady_state_inputs: expected Newton to converge in {iterations} "
+                      f"iterations, got {bad} of {len(i)} points unconverged")
+
+
+@dataclass(frozen=True, eq=False)
+class ModelFluxMap:
+    """A model's flux linkages and zero-speed voltage tabulated over the current plane.
+
+    Attributes
+    ----------
+    i_d, i_q
+        Grid axes in A (increasing).
+    psi_d, psi_q
+        Flux linkages in Wb, shape ``(len(i_d), len(i_q))``.
+    v0_d, v0_q
+        Zero-speed steady-state voltage (the ``R i`` part) in V.
+    covered
+        Where at least one fitted speed was within the voltage limit (elsewhere the flux is the
+        slope at the lowest fitted speed, an extrapolation of the model).
+    pole_pairs
+        Pole pairs of the motor (the torque's ``p``).
+    source
+        What the map came from (the model's repr).
+    """
+
+    i_d: np.ndarray
+    i_q: np.ndarray
+    psi_d: np.ndarray
+    psi_q: np.ndarray
+    v0_d: np.ndarray
+    v0_q: np.ndarray
+    covered: np.ndarray
+    pole_pairs: int
+    source: str = ""
+    _splines: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        from scipy.interpolate import RectBivariateSpline
+
+        shape = (len(self.i_d), len(self.i_q))
+        for name in ("psi_d", "psi_q", "v0_d", "v0_q", "covered"):
+            if np.shape(getattr(self, name)) != shape:
+                raise ShapeError(f"ModelFluxMap.{name}: expected shape {shape}, got "
+                                 f"{np.shape(getattr(self, name))}")
+        for name in ("psi_d", "psi_q", "v0_d", "v0_q"):
+            self._splines[name] = RectBivariateSpline(self.i_d, self.i_q, getattr(self, name))
+
+    def _ev(self, name: str, i_d: Any, i_q: Any) -> np.ndarray:
+        a, b = np.broadcast_arrays(np.asarray(i_d, float), np.asarray(i_q, float))
+        return self._splines[name].ev(a, b)
+
+    def flux(self, i_d: Any, i_q: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(psi_d, psi_q)`` in Wb at the currents (arrays broadcast together)."""
+        return self._ev("psi_d", i_d, i_q), self._ev("psi_q", i_d, i_q)
+
+    def torque(self, i_d: Any, i_q: Any) -> np.ndarray:
+        """Electromagnetic torque ``3/2 p (psi_d i_q - psi_q i_d)`` in N m."""
+        psi_d, psi_q = self.flux(i_d, i_q)
+        return 1.5 * self.pole_pairs * (psi_d * np.asarray(i_q) - psi_q * np.asarray(i_d))
+
+    def steady_state_voltage(self, i_d: Any, i_q: Any, omega_e: Any
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """``v_ss = v0(i) + omega_e J psi(i)`` in V: the model's voltage holding ``i``."""
+        psi_d, psi_q = self.flux(i_d, i_q)
+        return (self._ev("v0_d", i_d, i_q) - omega_e * psi_q,
+                self._ev("v0_q", i_d, i_q) + omega_e * psi_d)
+
+    def save(self, path: str | Path) -> None:
+        """Write the map as one ``.npz`` (atomically)."""
+        arrays = {k: getattr(self, k) for k in ("i_d", "i_q", "psi_d", "psi_q", "v0_d", "v0_q",
+                                                "covered")}
+        meta = json.dumps({"pole_pairs": int(self.pole_pairs), "source": self.source})
+
+        def write(fh: Any) -> None:
+            buf = io.BytesIO()
+            np.savez(buf, meta=np.array(meta), **arrays)
+            fh.write(buf.getvalue())
+
+        atomic_write(path, write)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ModelFluxMap:
+        """Read a map written by :meth:`save`.
+
+        Raises
+        ------
+        DataFileError
+            When the file lacks an array of the map.
+        """
+        with np.load(path) as z:
+            names = ("i_d", "i_q", "psi_d", "psi_q", "v0_d", "v0_q", "covered", "meta")
+            missing = [k for k in names if k not in z]
+            if missing:
+                raise DataFileError(f"{path}: expected a flux map with {list(names)}, "
+                                    f"missing {missing}")
+            meta = json.loads(str(z["meta"]))
+            return cls(*(z[k] for k in names[:-1]), pole_pairs=meta["pole_pairs"],
+                       source=meta["source"])
+
+
+def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int = 10,
+                   extent: float = 1.05) -> ModelFluxMap:
+    """Tabulate a model's flux linkages over ``[-extent i_max, extent i_max]^2``.
+
+    Parameters
+    ----------
+    model
+        A PMSM :class:`~icndm_mpc.export.PredictionModel` (``x = [i_d, i_q]``,
+        ``u = [v_d, v_q, omega_e]``).
+    params
+        The motor's limits: ``p`` (torque), ``i_max`` (the grid), ``u_max`` (which speeds a point
+        is fitted on) and ``n_max`` (the speeds: ``speeds`` equally spaced in
+        ``(0, omega_e_max]``). The model's physics are not read from it.
+    points
+        Grid points per axis.
+    speeds
+        Number of speeds of the least-squares fit.
+    extent
+        Grid half-width in units of ``i_max`` (a margin for the splines at the current limit).
+    """
+    _check_pmsm_model(model)
+    points, speeds = check_int(points, "points", 5), check_int(speeds, "speeds", 1)
+    axis = np.linspace(-extent * params.i_max, extent * params.i_max, points)
+    gd, gq = np.meshgrid(axis, axis, indexing="ij")
+    cur = np.c_[gd.ravel(), gq.ravel()]
+    v0 = steady_state_inputs(model, cur, 0.0)
+    num_d, num_q, den = np.zeros(len(cur)), np.zeros(len(cur)), np.zeros(len(cur))
+    first = None
+    for w in np.linspace(params.omega_e_max / speeds, params.omega_e_max, speeds):
+        dv = steady_state_inputs(model, cur, w) - v0
+        if first is None:
+            first = (dv[:, 1] / w, -dv[:, 0] / w)
+        ok = np.hypot(*(dv + v0).T) <= params.u_max
+        num_d += ok * w * dv[:, 1]
+        num_q -= ok * w * dv[:, 0]
+        den += ok * w * w
+    covered = den > 0
+    safe = np.where(covered, den, 1.0)
+    psi_d = np.where(covered, num_d / safe, first[0])
+    psi_q = np.where(covered, num_q / safe, first[1])
+    shape = gd.shape
+    return ModelFluxMap(axis, axis.copy(), psi_d.reshape(shape), psi_q.reshape(shape),
+                        v0[:, 0].reshape(shape), v0[:, 1].reshape(shape),
+                        covered.reshape(shape), int(params.p), repr(model))
+
+
+def max_torque_on_circle(torque: Any, radius: float, points: int = 3601
+                         ) -> tuple[float, float, float]:
+    """The largest torque of ``torque(i_d, i_q)`` on the circle ``|i| = radius`` (upper half
+    plane, ``points`` angles): ``(torque, i_d, i_q)``."""
+    theta = np.linspace(0.0, np.pi, check_int(points, "points", 3))
+    i_d, i_q = radius * np.cos(theta), radius * np.sin(theta)
+    t = np.asarray(torque(i_d, i_q))
+    k = int(np.argmax(t))
+    return float(t[k]), float(i_d[k]), float(i_q[k])
+
+
+def rated_torque(params: PMSMParams, flux: FluxMap = flux_linkage) -> float:
+    """Rated torque in N m: the largest torque of the flux map ``flux`` (default: the truth) at
+    the nominal current ``i_nom`` (its MTPA point)."""
+    return max_torque_on_circle(lambda a, b: electromagnetic_torque(a, b, params, flux),
+                                params.i_nom)[0]
+
+
+def torque_accuracy(fmap: ModelFluxMap, params: PMSMParams, flux: FluxMap = flux_linkage,
+                    points: int = 41, bands: tuple[float, ...] = ACCURACY_BANDS
+                    ) -> list[dict[str, float]]:
+    """The map's torque against the torque of ``flux`` (default: the truth's co-energy torque).
+
+    The points are a ``points x points`` grid over the current disc ``|i| <= band i_max`` (both
+    half planes, motoring and braking); one row per band with the largest and RMS error in N m
+    and the largest in % of :func:`rated_torque` (of ``flux``).
+    """
+    axis = np.linspace(-params.i_max, params.i_max, check_int(points, "points", 3))
+    gd, gq = (g.ravel() for g in np.meshgrid(axis, axis, indexing="ij"))
+    err = fmap.torque(gd, gq) - electromagnetic_torque(gd, gq, params, flux)
+    radius = np.hypot(gd, gq)
+    rated = rated_torque(params, flux)
+    rows = []
+    for band in bands:
+        mask = radius <= band * params.i_max * (1.0 + 1e-12)
+        e = err[mask]
+        rows.append({"band_i_max": float(band), "points": int(mask.sum()),
+                     "max_abs_error_Nm": float(np.abs(e).max()),
+                     "rms_error_Nm": float(np.sqrt(np.mean(e**2))),
+                     "max_abs_error_pct_rated": float(100.0 * np.abs(e).max() / rated)})
+    return rows
