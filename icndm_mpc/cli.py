@@ -395,6 +395,46 @@ def _run_codegen(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _add_references(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("references", help="current references (MTPA, field weakening, MTPV) "
+                       "for torque commands from a model, as a look-up table (.npz) and a plot")
+    p.add_argument("model", help="nominal (the motor file's datasheet model), truth, or a "
+                   "model: exported .casadi file or checkpoint folder (e.g. models/pmsm_icndm)")
+    p.add_argument("--motor", default=None, help="motor file (limits, pole pairs; default "
+                   "motors/default.toml)")
+    p.add_argument("--out", required=True, help="look-up table (.npz); the plot goes beside it")
+    p.add_argument("--torques", type=int, default=21, help="torque commands, -1.5..1.5 rated")
+    p.add_argument("--speeds", type=int, default=17, help="speeds, 0..n_max")
+    p.add_argument("--voltage-margin", type=float, default=0.9,
+                   help="share of U_dc/sqrt(3) a reference may use in steady state")
+
+
+def _run_references(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from icndm_mpc.campaigns.torque import load_named_model, motor_lut, plot_references
+    from icndm_mpc.control.settings import ReferenceSettings
+    from icndm_mpc.plants.motor import load_motor
+
+    motor = load_motor(args.motor)
+    if args.torques < 2 or args.speeds < 2:
+        raise _UsageError(f"--torques/--speeds: expected >= 2, got {args.torques}, "
+                          f"{args.speeds}")
+    settings = ReferenceSettings(voltage_margin=args.voltage_margin)
+    model = load_named_model(args.model, motor.params)
+    lut, gen = motor_lut(model, motor.params, args.torques, args.speeds, settings, args.model)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lut.save(out)
+    png = plot_references(lut, gen, motor.params, out.with_suffix(".png"))
+    reached = ~np.isin(lut.mode, (2, 3))
+    print(f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
+          f"limits), rated torque {lut.meta['rated_torque_Nm']:.1f} N m; plot {png}")
+    return 0
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -410,6 +450,7 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "codegen": (_add_codegen, _run_codegen),
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
+    "references": (_add_references, _run_references),
 }
 
 

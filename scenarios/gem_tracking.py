@@ -19,6 +19,8 @@ makes unreachable) with
 - ``nominal-nmpc``: NMPC on the constant-inductance model, which is GEM's own motor model (an
   exact-model reference here, not a baseline with model error),
 - ``pi``: PI with decoupling and anti-windup,
+- opt-in (``--controllers``): ``icndm-rti`` and ``nominal-rti`` (the compiled real-time
+  iteration on the same models) and ``icndm-sqp`` (the converged SQP on it),
 
 the fast MPCs also as ``NAME-noest`` (without the offset-free disturbance estimator; ``--noest
 all`` adds the ICNDM NMPC), as in ``scenarios/pmsm_tracking.py``. Controller
@@ -68,7 +70,14 @@ from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage 
 
 __all__ = ["CONTROLLERS", "reference_profile", "build_controller", "retrain", "main"]
 
-CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi")
+#: The controllers this scenario offers: the NMPCs and the PI (the default run,
+#: :data:`DEFAULT_CONTROLLERS`), and the real-time path on the same models: the compiled RTI
+#: (``icndm-rti``, ``nominal-rti``, ``controllers/rti.toml``) and the converged SQP on it
+#: (``icndm-sqp``, ``controllers/sqp.toml``).
+CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi", "icndm-rti", "icndm-sqp", "nominal-rti")
+DEFAULT_CONTROLLERS = ("icndm-nmpc", "nominal-nmpc", "pi")
+#: Controllers on the shipped GEM ICNDM (another motor needs ``--model``).
+SHIPPED_MODELS = ("icndm-nmpc", "icndm-rti", "icndm-sqp")
 MODEL_DIR = RESOURCES / "models" / "gem_icndm"
 TRAIN_CONFIG = MODEL_DIR / "train.toml"
 EXPORTED = MODEL_DIR / "export.casadi"  # card beside it: export.json
@@ -210,6 +219,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     add_tracking_arguments(p, CONTROLLERS, FAST_NOEST, DEFAULT_DURATION,
                            ROOT / "reports" / "gem_tracking",
                            "simulate GEM data, train, certify and export the ICNDM first")
+    p.set_defaults(controllers=",".join(DEFAULT_CONTROLLERS))
     return p.parse_args(argv)
 
 
@@ -219,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from icndm_mpc.plants.gem import GEM_ENV_ID, GEMPlant, gem_version
 
         names = select_controllers(args.controllers, CONTROLLERS)
-        motor = scenario_motor(args, ("icndm-nmpc",), names)
+        motor = scenario_motor(args, SHIPPED_MODELS, names)
         if args.retrain:
             if motor.name != "default" or args.model is not None:
                 raise ConfigError("--retrain: expected the shipped motor and no --model (it "
@@ -236,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              noise_std=sim.noise_std, offset=sim.offset, seed=sim.seed),
             refs, speed, sim,
         )
-        card = _model_card(args.model) if "icndm-nmpc" in names else {}
+        card = _model_card(args.model) if set(names) & set(SHIPPED_MODELS) else {}
         cert = card.get("certificate") or {}
         config = {
             "title": "PMSM current tracking on gym-electric-motor (independent plant)",

@@ -1,7 +1,8 @@
 """Pieces shared by the closed-loop tracking scenarios (``scenarios/*_tracking.py``).
 
 The reference profile (low speed, nominal speed with field weakening, a speed ramp, torque
-steps, a reference the voltage limit makes unreachable), the common command-line options and
+steps, a reference the voltage limit makes unreachable; currents from torque commands through
+the motor file's datasheet model and the reference generator), the common command-line options and
 the loop that runs each controller on a fresh plant.
 """
 
@@ -23,6 +24,7 @@ from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, steady_state_voltage
 
 __all__ = [
     "PROFILE",
+    "profile_references",
     "add_tracking_arguments",
     "motor_sim_settings",
     "scenario_motor",
@@ -35,17 +37,41 @@ __all__ = [
     "select_names",
 ]
 
-#: (segment, share of the duration, speed at start and end in rpm, current references
-#: (i_d*, i_q*) in A held for equal parts of the segment), for the shipped motor; another motor
-#: gets the speeds scaled by its ``n_nom / 3000 rpm`` and the currents by its ``i_max / 400 A``
-#: (:func:`reference_profile`; the factors are exactly 1 for the shipped motor).
+#: (segment, share of the duration, speed at start and end, torque commands held for equal
+#: parts of the segment, how the currents are chosen). Speeds are ``(fraction, "n_nom" or
+#: "n_max")`` of the motor file's speeds, torques fractions of its rated torque (the datasheet
+#: model's MTPA torque at ``i_nom``). ``"generator"``: the current references of the datasheet
+#: model's :class:`~icndm_mpc.control.references.ReferenceGenerator` (MTPA, field weakening
+#: within 90 % of the voltage circle, MTPV) at the segment's highest speed, so they are
+#: reachable on any motor; ``"no field weakening"``: its zero-speed (MTPA) currents, which a
+#: table without the voltage limit would give, held at a speed where they need more voltage
+#: than the inverter has (the segment meant to be unreachable). On the shipped motor the
+#: torques are those of the earlier current references of each segment (rounded).
 PROFILE = (
-    ("low speed", 0.2, 500, 500, ((0, 120), (-40, 250), (0, 60))),
-    ("nominal speed, field weakening", 0.2, 3000, 3000, ((-100, 100), (-120, 150), (-60, 80))),
-    ("speed ramp", 0.2, 1000, 3000, ((-60, 120),)),
-    ("torque steps", 0.2, 2000, 2000, ((-40, 150), (-40, -150), (-40, 180))),
-    ("unreachable (voltage limit)", 0.2, 3000, 3000, ((-80, 110), (0, 250))),
+    ("low speed", 0.2, (1 / 6, "n_nom"), (1 / 6, "n_nom"), (0.25, 0.8, 0.125), "generator"),
+    ("nominal speed, field weakening", 0.2, (1.0, "n_nom"), (1.0, "n_nom"), (0.5, 0.8, 0.3),
+     "generator"),
+    ("speed ramp", 0.2, (1 / 3, "n_nom"), (1.0, "n_nom"), (0.45,), "generator"),
+    ("torque steps", 0.2, (2 / 3, "n_nom"), (2 / 3, "n_nom"), (0.5, -0.5, 0.6), "generator"),
+    ("unreachable (voltage limit)", 0.2, (1.0, "n_max"), (1.0, "n_max"), (0.75, 1.0),
+     "no field weakening"),
 )
+
+
+def profile_references(params: PMSMParams) -> Any:
+    """The reference generator of :func:`reference_profile`: the datasheet (constant-
+    inductance) model of ``params`` with the default margins and a coarser search grid."""
+    from icndm_mpc.control.references import ReferenceGenerator
+    from icndm_mpc.control.settings import ReferenceSettings
+    from icndm_mpc.control.torque import analytic_flux_map
+    from icndm_mpc.plants.pmsm import nominal_flux_linkage
+
+    fmap = analytic_flux_map(params, nominal_flux_linkage, points=41)
+    return ReferenceGenerator(fmap, params, ReferenceSettings(angles=721, radii=201))
+
+
+def _speed(spec: tuple[float, str], params: PMSMParams) -> float:
+    return float(spec[0] * getattr(params, spec[1]))
 
 
 def reference_profile(
@@ -53,19 +79,24 @@ def reference_profile(
     ts: float,
     params: PMSMParams,
     flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
+    generator: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
 
-    Each segment records whether its references are reachable in steady state on the plant
-    whose flux map is ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with
-    ``v_ss = R i + omega J psi(i)``; default: the saturating truth). The speeds and currents of
-    :data:`PROFILE` are scaled to the motor (``n_nom / 3000``, ``i_max / 400``).
+    The currents come from :data:`PROFILE`'s torque commands through ``generator`` (default
+    :func:`profile_references`, the motor file's datasheet model). Each segment records
+    whether its references are reachable in steady state on the plant whose flux map is
+    ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with ``v_ss = R i + omega J psi(i)``; default: the
+    saturating truth).
 
     Raises
     ------
     ConfigError
         If the duration gives fewer than 10 samples per reference.
     """
+    from icndm_mpc.control.torque import rated_torque
+    from icndm_mpc.plants.pmsm import nominal_flux_linkage
+
     n_total = int(round(duration / ts))
     n_refs = sum(len(seg[4]) for seg in PROFILE)
     if n_total < 10 * n_refs:
@@ -73,17 +104,19 @@ def reference_profile(
             f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
             f"got {duration:g} s"
         )
+    gen = profile_references(params) if generator is None else generator
+    rated = rated_torque(params, nominal_flux_linkage)
     refs, speed, segments = [], [], []
     k0 = 0
-    k_n, k_i = params.n_nom / _PROFILE_N_NOM, params.i_max / _PROFILE_I_MAX
-    for i, (name, share, n0, n1, currents) in enumerate(PROFILE):
-        n0, n1 = _scaled(n0, k_n), _scaled(n1, k_n)
-        currents = tuple((_scaled(a, k_i), _scaled(b, k_i)) for a, b in currents)
+    for i, (name, share, s0, s1, torques, how) in enumerate(PROFILE):
+        n0, n1 = _speed(s0, params), _speed(s1, params)
+        w_ref = 0.0 if how == "no field weakening" else params.rpm_to_omega_e(max(n0, n1))
+        currents = [gen.reference(t * rated, w_ref) for t in torques]
         n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
         w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
         r = np.empty((n, 2))
         for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
-            r[idx] = ref
+            r[idx] = (ref.i_d, ref.i_q)
         v_ss = np.hypot(*steady_state_voltage(r[:, 0], r[:, 1], w, params, flux=flux))
         segments.append(
             {
@@ -91,7 +124,9 @@ def reference_profile(
                 "t0": k0 * ts,
                 "t1": (k0 + n) * ts,
                 "speed_rpm": [n0, n1],
-                "references_A": [list(c) for c in currents],
+                "torque_Nm": [t * rated for t in torques],
+                "references_A": [[c.i_d, c.i_q] for c in currents],
+                "reference_modes": [c.mode for c in currents],
                 "max_steady_state_voltage_V": float(v_ss.max()),
                 "reachable": bool(v_ss.max() <= params.u_max),
             }
@@ -100,15 +135,6 @@ def reference_profile(
         speed.append(w)
         k0 += n
     return np.concatenate(refs), np.concatenate(speed), segments
-
-
-#: Nominal speed (rpm) and current limit (A) of the motor :data:`PROFILE` is written for.
-_PROFILE_N_NOM, _PROFILE_I_MAX = 3000.0, 400.0
-
-
-def _scaled(value: int, factor: float) -> int | float:
-    """``value * factor``; the value itself (its type kept) when the factor is 1."""
-    return value if factor == 1.0 else float(value * factor)
 
 
 def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:

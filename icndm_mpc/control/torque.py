@@ -36,7 +36,8 @@ from icndm_mpc._core.validate import as_array, check_int
 from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque, flux_linkage
 from icndm_mpc.plants.pmsm.flux import FluxMap
 
-__all__ = ["ModelFluxMap", "model_flux_map", "steady_state_inputs", "rated_torque",
+__all__ = ["ModelFluxMap", "model_flux_map", "analytic_flux_map", "steady_state_inputs",
+           "rated_torque",
            "max_torque_on_circle", "torque_accuracy", "ACCURACY_BANDS"]
 
 #: Current bands of :func:`torque_accuracy`: ``|i| <= band * i_max``.
@@ -227,6 +228,21 @@ def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int
     return ModelFluxMap(axis, axis.copy(), psi_d.reshape(shape), psi_q.reshape(shape),
                         v0[:, 0].reshape(shape), v0[:, 1].reshape(shape),
                         covered.reshape(shape), int(params.p), repr(model))
+
+
+def analytic_flux_map(params: PMSMParams, flux: FluxMap = flux_linkage, points: int = 61,
+                      extent: float = 1.05) -> ModelFluxMap:
+    """The map of a flux function of the plants (the truth :func:`flux_linkage`, or the
+    datasheet ``nominal_flux_linkage``) on the grid of :func:`model_flux_map`, with
+    ``v0 = R_s i``: what :func:`model_flux_map` gives on that plant's exported model, without
+    the Newton solves."""
+    points = check_int(points, "points", 5)
+    axis = np.linspace(-extent * params.i_max, extent * params.i_max, points)
+    gd, gq = np.meshgrid(axis, axis, indexing="ij")
+    psi_d, psi_q = flux(gd, gq, params)
+    return ModelFluxMap(axis, axis.copy(), np.asarray(psi_d, float), np.asarray(psi_q, float),
+                        params.r_s * gd, params.r_s * gq, np.ones(gd.shape, bool),
+                        int(params.p), getattr(flux, "__name__", "flux"))
 
 
 def max_torque_on_circle(torque: Any, radius: float, points: int = 3601

@@ -1,0 +1,155 @@
+"""Torque in a drive engineer's terms: a model's flux map, its reference table and their plots.
+
+Shared by ``icndm-mpc references`` and ``scenarios/pmsm_torque.py``: the model of a name
+(``nominal``: the motor file's datasheet model, ``truth``: its saturating truth, else a trained
+or exported model), its :class:`~icndm_mpc.control.torque.ModelFluxMap`, the
+:class:`~icndm_mpc.control.references.ReferenceLUT` over torque and speed, and the figures.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import resolve
+from icndm_mpc.control.references import MODES, ReferenceGenerator, ReferenceLUT, reference_lut
+from icndm_mpc.control.settings import ReferenceSettings
+from icndm_mpc.control.torque import model_flux_map, rated_torque
+from icndm_mpc.plants.pmsm import PMSMParams, nominal_flux_linkage, steady_state_voltage
+
+__all__ = ["PHYSICS_MODELS", "load_named_model", "motor_lut", "gen_rated", "plot_references",
+           "plot_torque_error", "voltage_of", "datasheet_rated"]
+
+#: Model names that need no file: the motor file's datasheet and truth models.
+PHYSICS_MODELS = ("nominal", "truth")
+
+
+def load_named_model(name: str, params: PMSMParams) -> Any:
+    """The prediction model ``name``: ``nominal`` (``PMSMNominal(params)``), ``truth``
+    (``PMSMTruth(params)``), or a path (an exported ``.casadi`` file or a checkpoint folder;
+    a shipped name such as ``models/pmsm_icndm`` is found from any directory)."""
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal, PMSMTruth
+
+    if name == "nominal":
+        return to_casadi(PMSMNominal(params))
+    if name == "truth":
+        return to_casadi(PMSMTruth(params))
+    from icndm_mpc.campaigns.registry import user_model
+
+    path = resolve(name)
+    if not path.exists():
+        raise ConfigError(f"MODEL: expected {' or '.join(PHYSICS_MODELS)} or a model path, got "
+                          f"no such path {name}")
+    return user_model(path)
+
+
+def motor_lut(model: Any, params: PMSMParams, torques: int = 21, speeds: int = 17,
+              settings: ReferenceSettings | None = None, source: str = ""
+              ) -> tuple[ReferenceLUT, ReferenceGenerator]:
+    """The reference table of ``model`` for the motor ``params``: ``torques`` commands from
+    ``-1.5`` to ``1.5`` times the model's rated torque (its MTPA torque at ``i_nom``) and
+    ``speeds`` speeds from 0 to ``n_max``; with its generator (for the plots)."""
+    fmap = model_flux_map(model, params)
+    gen = ReferenceGenerator(fmap, params, settings)
+    rated = gen_rated(gen, params)
+    lut = reference_lut(gen, np.linspace(-1.5, 1.5, torques) * rated,
+                        np.linspace(0.0, params.n_max, speeds),
+                        {"model": source, "rated_torque_Nm": rated, "motor": params.to_dict()})
+    return lut, gen
+
+
+def gen_rated(gen: ReferenceGenerator, params: PMSMParams) -> float:
+    """The generator's model's rated torque: its largest torque on ``|i| = i_nom``."""
+    from icndm_mpc.control.torque import max_torque_on_circle
+
+    return max_torque_on_circle(gen.fmap.torque, params.i_nom)[0]
+
+
+def plot_references(lut: ReferenceLUT, gen: ReferenceGenerator, params: PMSMParams,
+                    path: str | Path, speeds_rpm: tuple[float, ...] | None = None) -> Path:
+    """Current plane (constant-torque contours of the model, current circle, voltage
+    ellipses and the references at a few speeds, MTPA at standstill) and the torque-speed
+    envelope, as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.2))
+    lim = params.i_max * 1.05
+    g = np.linspace(-lim, lim, 161)
+    gd, gq = np.meshgrid(g, g, indexing="ij")
+    cs = ax.contour(gd, gq, gen.fmap.torque(gd, gq), levels=12, colors="0.75", linewidths=0.6)
+    ax.clabel(cs, fontsize=6, fmt="%.0f")
+    t = np.linspace(0, 2 * np.pi, 361)
+    ax.plot(params.i_max * np.cos(t), params.i_max * np.sin(t), "k-", lw=1, label="i_max")
+    speeds = speeds_rpm or tuple(np.linspace(0, params.n_max, 5)[1:])
+    for n in speeds:
+        w = params.rpm_to_omega_e(n)
+        ax.contour(gd, gq, np.hypot(*gen.fmap.steady_state_voltage(gd, gq, w)),
+                   levels=[gen.u_lim], linewidths=0.8, linestyles="--")
+        b = int(np.argmin(np.abs(lut.speed_rpm - n)))
+        ax.plot(lut.i_d[:, b], lut.i_q[:, b], ".-", ms=3,
+                label=f"references {lut.speed_rpm[b]:.0f} rpm")
+    ax.plot(lut.i_d[:, 0], lut.i_q[:, 0], "k.-", ms=3, label="MTPA (0 rpm)")
+    ax.set(xlabel="i_d [A]", ylabel="i_q [A]", aspect="equal",
+           title="model torque [N m], voltage limit (dashed) and references")
+    ax.legend(fontsize=7, loc="lower left")
+    bx.plot(lut.speed_rpm, lut.max_torque_Nm, "k-", label="envelope (model, margins)")
+    for m, name in enumerate(MODES):
+        sel = (lut.mode == m) & (lut.torque_Nm[:, None] >= 0)
+        if sel.any():
+            bx.plot(np.broadcast_to(lut.speed_rpm, lut.mode.shape)[sel],
+                    np.broadcast_to(lut.torque_Nm[:, None], lut.mode.shape)[sel], "o", ms=3,
+                    label=name)
+    bx.set(xlabel="speed [rpm]", ylabel="torque [N m]", title="torque-speed envelope, modes")
+    bx.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_torque_error(fmaps: dict[str, Any], params: PMSMParams, rated: float,
+                      path: str | Path) -> Path:
+    """The torque error of each map against the truth over the current plane, in % of rated
+    torque (one panel per map)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from icndm_mpc.plants.pmsm import electromagnetic_torque
+
+    path = Path(path)
+    g = np.linspace(-params.i_max, params.i_max, 121)
+    gd, gq = np.meshgrid(g, g, indexing="ij")
+    inside = np.hypot(gd, gq) <= params.i_max
+    truth = electromagnetic_torque(gd, gq, params)
+    fig, axes = plt.subplots(1, len(fmaps), figsize=(5.5 * len(fmaps), 4.8), squeeze=False)
+    for ax, (name, fmap) in zip(axes[0], fmaps.items(), strict=True):
+        err = np.where(inside, 100.0 * (fmap.torque(gd, gq) - truth) / rated, np.nan)
+        vmax = max(1.0, float(np.nanmax(np.abs(err))))
+        im = ax.pcolormesh(gd, gq, err, cmap="RdBu_r", vmin=-vmax, vmax=vmax, shading="auto")
+        fig.colorbar(im, ax=ax, label="% of rated torque")
+        ax.set(xlabel="i_d [A]", ylabel="i_q [A]", aspect="equal",
+               title=f"{name}: torque error vs truth")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def voltage_of(params: PMSMParams, i_d: float, i_q: float, omega_e: float) -> float:
+    """The truth's steady-state ``|v|`` at the currents."""
+    return float(np.hypot(*steady_state_voltage(i_d, i_q, omega_e, params)))
+
+
+def datasheet_rated(params: PMSMParams) -> float:
+    """The datasheet model's rated torque (MTPA torque at ``i_nom``)."""
+    return rated_torque(params, nominal_flux_linkage)
