@@ -151,14 +151,20 @@ def test_controllers_take_the_motor_files_sample_time_and_delay(tmp_path):
 
 
 def test_reference_profile_scaled_to_the_motor():
-    shipped_refs, shipped_w, segs = reference_profile(0.05, 1e-4, PMSMParams())
-    assert [s["references_A"] for s in segs] == [[list(c) for c in seg[4]] for seg in PROFILE]
-    p = PMSMParams(**M48)
-    refs, w, segs48 = reference_profile(0.05, 1e-4, p)
-    np.testing.assert_allclose(refs, shipped_refs * (155.0 / 400.0), rtol=1e-15)
-    np.testing.assert_allclose(w / p.p, shipped_w / 3, rtol=1e-14)  # same rpm (n_nom 3000)
-    assert np.hypot(refs[:, 0], refs[:, 1]).max() <= p.i_max
-    assert not segs48[-1]["reachable"] and segs48[0]["reachable"]
+    # speeds are fractions of the motor's n_nom / n_max, torques fractions of its datasheet
+    # rated torque; the currents come from the reference generator on its datasheet model
+    from icndm_mpc.control.torque import rated_torque
+
+    for p in (PMSMParams(), PMSMParams(**M48)):
+        refs, w, segs = reference_profile(0.05, 1e-4, p)
+        rated = rated_torque(p, nominal_flux_linkage)
+        for s, seg in zip(segs, PROFILE, strict=True):
+            assert s["speed_rpm"] == [pytest.approx(seg[2][0] * getattr(p, seg[2][1])),
+                                      pytest.approx(seg[3][0] * getattr(p, seg[3][1]))]
+            assert s["torque_Nm"] == pytest.approx([t * rated for t in seg[4]])
+        assert np.hypot(refs[:, 0], refs[:, 1]).max() <= p.i_max
+        assert [s["reachable"] for s in segs] == [True] * 4 + [False]
+        assert w.min() == pytest.approx(p.rpm_to_omega_e(p.n_nom / 6))
 
 
 def test_scenario_refuses_shipped_models_for_another_motor():

@@ -216,10 +216,11 @@ class ReferenceLUT:
 
         t = np.clip(np.asarray(torque, float), self.torque_Nm[0], self.torque_Nm[-1])
         n = np.clip(np.asarray(speed_rpm, float), self.speed_rpm[0], self.speed_rpm[-1])
-        pts = np.stack(np.broadcast_arrays(t, n), axis=-1)
+        t, n = np.broadcast_arrays(t, n)
+        pts = np.stack([t.ravel(), n.ravel()], axis=-1)
         axes = (self.torque_Nm, self.speed_rpm)
-        return (RegularGridInterpolator(axes, self.i_d)(pts),
-                RegularGridInterpolator(axes, self.i_q)(pts))
+        return (RegularGridInterpolator(axes, self.i_d)(pts).reshape(t.shape),
+                RegularGridInterpolator(axes, self.i_q)(pts).reshape(t.shape))
 
     def save(self, path: str | Path) -> None:
         """Write the table as one ``.npz`` (atomically; ``meta`` as JSON)."""
