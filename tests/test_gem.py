@@ -192,3 +192,26 @@ def test_missing_gem_gives_a_clear_error(monkeypatch):
     with pytest.raises(ConfigError, match=r"pip install 'icndm-mpc\[gem\]'"):
         GEMPlant(P)
     assert isinstance(get_system("gem"), GEMSystem)  # the registry itself stays usable
+
+
+@pytest.mark.slow
+def test_gem_scenario_offers_the_rti_and_the_sqp(tmp_path):
+    # the real-time path on GEM without writing code: the compiled RTI on the GEM ICNDM and on
+    # the datasheet model, and the converged SQP, each run (no fallback) into one report
+    import json
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    names = "icndm-rti,icndm-sqp,nominal-rti"
+    cmd = [sys.executable, str(root / "scenarios" / "gem_tracking.py"), "--controllers", names,
+           "--duration", "0.02", "--noest", "none", "--quiet", "--out", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    text = json.dumps(metrics)
+    for name in names.split(","):
+        assert f'"{name}"' in text
+    bad = subprocess.run([*cmd[:3], "icndm-bogus", *cmd[4:]], capture_output=True, text=True,
+                         timeout=120, cwd=root)
+    assert bad.returncode == 2 and "icndm-rti" in bad.stderr

@@ -248,3 +248,32 @@ def test_profile_is_reachable_but_for_its_unreachable_segment(motor_file, tmp_pa
                 assert tau == pytest.approx(t, rel=1e-6)
             else:
                 assert mode in ("mtpv", "current limit") and abs(tau) < abs(t)
+
+
+@pytest.mark.slow
+def test_torque_scenario_quick(tmp_path):
+    # scenarios/pmsm_torque.py --quick: 2 torques x 2 speeds on the shipped saturating motor;
+    # the goal of issue #27 (learned references within 2 % of rated torque) on these points
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "scenarios" / "pmsm_torque.py"), "--quick",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
+                          cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert len(m["operating_points"]) == 4 and m["quick"]
+    assert m["learned_worst_torque_error_pct"] <= 2.0
+    assert m["datasheet_worst_torque_error_pct"] > 3 * m["learned_worst_torque_error_pct"]
+    for run in m["closed_loop"].values():
+        assert run["fallbacks"] == 0 and run["error"] is None
+        assert run["worst_torque_error_pct"] == max(abs(r["torque_error_pct"])
+                                                    for r in run["rows"])
+    report = (tmp_path / "report.md").read_text()
+    assert "max |error| [% rated]" in report.replace("\\|", "|")
+    assert f"{m['learned_worst_torque_error_pct']:.2f} %" in report
+    for png in ("torque_error.png", "references_learned.png"):
+        assert (tmp_path / png).stat().st_size > 0
