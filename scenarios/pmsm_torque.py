@@ -13,7 +13,8 @@ On the saturating truth plant of the motor file (default: the shipped motor):
    (the oracle): per operating point the steady-state torque error in % of rated torque,
    current per N m and voltage margin;
 4. on GEM's constant-inductance motor (``models/gem_icndm``), the GEM ICNDM's torque and
-   references against the datasheet's, statically (there the two should tie).
+   references against the datasheet's, alone and in closed loop on gym-electric-motor with
+   the RTI (there the two should tie).
 
 Writes ``report.md``, ``metrics.json`` (with ``learned_worst_torque_error_pct`` and
 ``datasheet_worst_torque_error_pct`` over the same operating points) and figures to
@@ -109,32 +110,36 @@ def _closed_loop(motor, gens, points, rated, hold, model) -> tuple[dict, str]:
     for k, (pct, rpm) in enumerate(points):
         table.append([f"{pct:g} % at {rpm:.0f} rpm"] + [
             f"{r['rows'][k]['torque_error_pct']:+.2f} % / {r['rows'][k]['current_per_Nm']:.2f} "
-            f"A/Nm / {r['rows'][k]['voltage_margin_pct']:.0f} % ({r['rows'][k]['reference_mode']})"
+            f"A/Nm / {r['rows'][k]['voltage_margin_pct']:.0f} % ({r['rows'][k]['reference_mode']}"
+            + (", voltage saturated)" if r["rows"][k]["voltage_margin_pct"] < 0.5 else ")")
             for r in runs.values()])
     lines.append(markdown_table(header, table))
     return runs, "\n".join(lines)
 
 
-def _gem_section(points_fn, quick: bool) -> tuple[str, dict]:
+def _gem_section(points_fn, hold: float) -> tuple[str, dict]:
     if not GEM_MODEL.is_file():
         return "No GEM ICNDM shipped (models/gem_icndm/export.casadi): skipped.", {}
     from icndm_mpc.campaigns.torque import datasheet_rated
     from icndm_mpc.control.torque import analytic_flux_map
     from icndm_mpc.export import load_prediction_model
+    from icndm_mpc.plants.pmsm import electromagnetic_torque
 
-    gem = load_motor(DEFAULT_MOTOR).params
-    fm = {"gem icndm": model_flux_map(load_prediction_model(GEM_MODEL), gem),
+    motor = load_motor(DEFAULT_MOTOR)
+    gem = motor.params
+    gem_model = load_prediction_model(GEM_MODEL)
+    fm = {"gem icndm": model_flux_map(gem_model, gem),
           "datasheet": analytic_flux_map(gem, nominal_flux_linkage)}
     rated = datasheet_rated(gem)
     acc = {n: torque_accuracy(f, gem, flux=nominal_flux_linkage) for n, f in fm.items()}
     gens = {n: ReferenceGenerator(f, gem) for n, f in fm.items()}
-    from icndm_mpc.plants.pmsm import electromagnetic_torque
-
-    rows, worst = [], {n: 0.0 for n in gens}
+    rows, worst, inside_points = [], {n: 0.0 for n in gens}, []
     for pct, rpm in points_fn(gem):
         cells = [f"{pct:g} % at {rpm:.0f} rpm"]
         # a command beyond the exact model's envelope (with the margins) is no test of a model
         inside = gens["datasheet"].reference(pct / 100 * rated, gem.rpm_to_omega_e(rpm)).reached
+        if inside:
+            inside_points.append((pct, rpm))
         for n, g in gens.items():
             r = g.reference(pct / 100 * rated, gem.rpm_to_omega_e(rpm))
             e = 100 * (electromagnetic_torque(r.i_d, r.i_q, gem, nominal_flux_linkage)
@@ -143,15 +148,49 @@ def _gem_section(points_fn, quick: bool) -> tuple[str, dict]:
                 worst[n] = max(worst[n], abs(float(e)))
             cells.append(f"{e:+.2f} % ({r.mode})" + ("" if inside else " beyond the envelope"))
         rows.append(cells)
-    text = ("GEM's motor has constant inductances (the datasheet model is its exact model). "
-            "Torque estimate against GEM's torque, max |error| in % of rated over |i| <= i_max: "
-            + ", ".join(f"{n} {a[-1]['max_abs_error_pct_rated']:.2f} %" for n, a in acc.items())
-            + ".\n\nReferences alone (GEM's torque at each model's reference, % of rated):\n\n"
+    loops = _gem_closed_loop(motor, gem_model, gens, inside_points, rated, hold)
+    tie = abs(loops["gem icndm"] - loops["datasheet"])
+    acc_rows = [[n, f"<= {r['band_i_max']:g} i_max", f"{r['max_abs_error_pct_rated']:.2f}"]
+                for n, a in acc.items() for r in a]
+    text = ("GEM's motor has constant inductances (the datasheet model is its exact model), so "
+            "the learned model can at best tie the datasheet here. Torque estimate against "
+            "GEM's torque (% of rated):\n\n"
+            + markdown_table(["model", "currents", "max |error| [% rated]"], acc_rows)
+            + "\n\nReferences alone (GEM's torque at each model's reference, % of rated):\n\n"
             + markdown_table(["operating point", *gens], rows)
-            + "\n\nWorst over the commands within the exact model's envelope: "
-            + ", ".join(f"{n} {w:.2f} %" for n, w in worst.items())
-            + ". The closed loop on GEM is not run by this scenario.")
-    return text, {"accuracy": acc, "worst_reference_error_pct": worst}
+            + "\n\nWorst over the commands within the exact model's envelope, references "
+            "alone: " + ", ".join(f"{n} {w:.2f} %" for n, w in worst.items())
+            + f". In closed loop on GEM (GEM ICNDM references + icndm-rti on the GEM ICNDM, "
+            f"datasheet references + nominal-rti, {hold * 1e3:g} ms holds): worst "
+            f"{loops['gem icndm']:.2f} % vs {loops['datasheet']:.2f} % of rated "
+            f"({'a tie within 0.5 %' if tie <= 0.5 else f'{tie:.2f} % apart'}).")
+    return text, {"accuracy": acc, "worst_reference_error_pct": worst,
+                  "closed_loop_worst_torque_error_pct": loops, "points": inside_points}
+
+
+def _gem_closed_loop(motor, gem_model, gens, points, rated, hold) -> dict[str, float]:
+    """Worst steady-state torque error (% of rated) on GEM per reference model."""
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.gem import GEMPlant
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    params, steps = motor.params, max(20, int(round(hold / motor.ts)))
+    sim = SimSettings(ts=motor.ts, delay_steps=motor.delay_steps, progress=False,
+                      stop_on_error=False)
+    sources = {"icndm": lambda p: gem_model, "nominal": lambda p: to_casadi(PMSMNominal(p))}
+    out = {}
+    for name, ctrl in (("gem icndm", "icndm-rti"), ("datasheet", "nominal-rti")):
+        refs, speed, chosen = tr.profile_of(gens[name], params, points, rated, steps)
+        c = build_controller(ctrl, motor, known=(ctrl,), models=sources)
+        plant = GEMPlant(params, ts=motor.ts, delay_steps=motor.delay_steps)
+        try:
+            res = closed_loop(plant, c, refs, speed, sim)
+        finally:
+            plant.env.close()
+        rows = tr.steady_state_rows(res, points, chosen, params, rated, steps,
+                                    nominal_flux_linkage)
+        out[name] = tr.worst_error(rows)
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -183,8 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         static = tr.static_rows(fmaps, {k: g for k, (g, _) in gens.items()}, params, points,
                                 rated)
         runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model)
-        gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds),
-                                     args.quick)
+        gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -54,7 +54,8 @@ def doc_commands() -> list[list[str]]:
 def _tiny(argv: list[str], out: Path, config: Path) -> list[str]:
     """The doc's command with the tiny budget and ``out/m48`` moved to ``out``."""
     small = {"--trajectories": "3", "--steps": "240", "--config": str(config),
-             "--horizon": "40", "--samples": "200", "--pairs": "2"}
+             "--horizon": "40", "--samples": "200", "--pairs": "2", "--torques": "3",
+             "--speeds": "2"}
     res = []
     for i, a in enumerate(argv):
         prev = argv[i - 1] if i else ""
@@ -78,7 +79,7 @@ def test_tutorial_commands_end_to_end(tmp_path):
     commands = doc_commands()
     stages = [c[1] if c[0] == "icndm-mpc" else c[1] for c in commands]
     assert stages == ["simulate", "simulate", "import", "import", "train", "evaluate",
-                      "certify", "export", "scenarios/gem_tracking.py"]
+                      "certify", "export", "references", "scenarios/gem_tracking.py"]
     for argv in commands:
         cmd = _tiny(argv, out, config)
         if cmd[0] == "icndm-mpc":
@@ -105,6 +106,11 @@ def test_tutorial_commands_end_to_end(tmp_path):
     metrics = json.loads((report / "metrics.json").read_text())
     assert {"icndm-nmpc", "nominal-nmpc", "pi"} <= set(json.dumps(metrics).split('"'))
     assert (report / "report.md").is_file()
+    from icndm_mpc.control.references import ReferenceLUT
+
+    lut = ReferenceLUT.load(out / "references.npz")
+    assert lut.i_d.shape == (3, 2) and lut.meta["i_max"] == motor.params.i_max
+    assert np.hypot(lut.i_d, lut.i_q).max() <= motor.params.i_max
 
 
 def test_simulate_with_a_motor_file_and_the_bench_csv(tmp_path, capsys):

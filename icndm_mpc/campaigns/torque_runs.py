@@ -18,7 +18,8 @@ import numpy as np
 
 from icndm_mpc.control.references import ReferenceGenerator
 from icndm_mpc.control.torque import ModelFluxMap
-from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque
+from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque, flux_linkage
+from icndm_mpc.plants.pmsm.flux import FluxMap
 
 __all__ = ["PAIRINGS", "OPERATING_TORQUES", "OPERATING_SPEEDS", "operating_points",
            "profile_of", "static_rows", "steady_state_rows", "worst_error"]
@@ -57,16 +58,18 @@ def profile_of(gen: ReferenceGenerator, params: PMSMParams, points: Sequence[tup
 
 
 def steady_state_rows(result: Any, points: Sequence[tuple[float, float]], chosen: Sequence[Any],
-                      params: PMSMParams, rated: float, steps: int) -> list[dict[str, Any]]:
-    """One row per operating point: steady-state torque error (% of rated), current per N m,
-    voltage margin (share of ``u_max`` left by the mean applied voltage)."""
+                      params: PMSMParams, rated: float, steps: int, flux: FluxMap = flux_linkage
+                      ) -> list[dict[str, Any]]:
+    """One row per operating point: steady-state torque error (% of rated) of the plant whose
+    flux map is ``flux`` (default the saturating truth), current per N m, voltage margin (share
+    of ``u_max`` left by the mean applied voltage)."""
     rows = []
     tail = max(1, int(0.4 * steps))
     for k, ((pct, rpm), ref) in enumerate(zip(points, chosen, strict=True)):
         sl = slice(k * steps + steps - tail, (k + 1) * steps)
         i = result.i_true[1:][sl].mean(axis=0)
         v = result.v_applied[sl].mean(axis=0)
-        tau = float(electromagnetic_torque(i[0], i[1], params))
+        tau = float(electromagnetic_torque(i[0], i[1], params, flux))
         target = pct / 100.0 * rated
         rows.append({
             "torque_pct": pct, "speed_rpm": float(rpm), "command_Nm": target,
