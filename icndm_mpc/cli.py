@@ -415,6 +415,7 @@ def _run_references(args: argparse.Namespace) -> int:
     import numpy as np
 
     from icndm_mpc.campaigns.torque import load_named_model, motor_lut, plot_references
+    from icndm_mpc.control.references import MODES
     from icndm_mpc.control.settings import ReferenceSettings
     from icndm_mpc.plants.motor import load_motor
 
@@ -429,7 +430,7 @@ def _run_references(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     lut.save(out)
     png = plot_references(lut, gen, motor.params, out.with_suffix(".png"))
-    reached = ~np.isin(lut.mode, (2, 3))
+    reached = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
     print(f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
           f"limits), rated torque {lut.meta['rated_torque_Nm']:.1f} N m; plot {png}")
     return 0

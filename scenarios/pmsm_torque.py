@@ -72,7 +72,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _accuracy_section(fmaps: dict, params, rated: float) -> tuple[str, dict]:
+def _accuracy_section(fmaps: dict, params) -> tuple[str, dict]:
     acc = {name: torque_accuracy(f, params) for name, f in fmaps.items()}
     rows = []
     for name, table in acc.items():
@@ -214,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             fmaps[name] = model_flux_map(model, params)
             gens[name] = (ReferenceGenerator(fmaps[name], params), model)
         rated = rated_torque(params)
-        acc_text, acc = _accuracy_section(fmaps, params, rated)
+        acc_text, acc = _accuracy_section(fmaps, params)
         plot_torque_error(fmaps, params, rated, out / "torque_error.png")
         lut, gen = motor_lut(gens["icndm"][1], params, 13, 9, source=learned)
         lut.save(out / "references_learned.npz")

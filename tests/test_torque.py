@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from icndm_mpc._core.errors import ConfigError, DataFileError, ShapeError
+from icndm_mpc._core.errors import ConfigError, DataFileError, ShapeError, SolverError
 from icndm_mpc.campaigns.scenario import PROFILE, reference_profile
 from icndm_mpc.cli import main
 from icndm_mpc.control.references import MODES, ReferenceGenerator, ReferenceLUT, reference_lut
@@ -277,3 +277,27 @@ def test_torque_scenario_quick(tmp_path):
     assert f"{m['learned_worst_torque_error_pct']:.2f} %" in report
     for png in ("torque_error.png", "references_learned.png"):
         assert (tmp_path / png).stat().st_size > 0
+
+
+def test_currents_a_model_cannot_hold_are_filled_not_fitted():
+    # a model whose voltage saturates at 100 V per axis (tanh), with 0.3 Ohm: at standstill it
+    # holds no current above 100 V / 0.3 Ohm = 333 A on an axis. Those points get the nearest
+    # solved point's values (finite splines) and are not `covered`.
+    import casadi as ca
+
+    from icndm_mpc.export import PredictionModel
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 3)
+    vs, r = 100.0 * ca.tanh(u[:2] / 100.0), 0.3
+    f = ca.vertcat((vs[0] - r * x[0] + u[2] * P.l_q * x[1]) / P.l_d,
+                   (vs[1] - r * x[1] - u[2] * (P.l_d * x[0] + P.psi_p)) / P.l_q)
+    model = PredictionModel(ca.Function("f", [x, u], [f]), n_exogenous=1)
+    v, ok = steady_state_inputs(model, [[100.0, 0.0], [350.0, 0.0]], 0.0, strict=False)
+    assert ok.tolist() == [True, False]
+    assert v[0, 0] == pytest.approx(100.0 * math.atanh(100.0 * r / 100.0), rel=1e-9)
+    with pytest.raises(SolverError, match="1 of 1 points unconverged"):
+        steady_state_inputs(model, [[350.0, 0.0]], 0.0)
+    fmap = model_flux_map(model, P, points=11, speeds=3)
+    assert np.all(np.isfinite(fmap.psi_d)) and np.all(np.isfinite(fmap.v0_q))
+    assert not fmap.covered[0, 0] and fmap.covered[5, 5]
+    assert np.isin(fmap.psi_d[0, 0], fmap.psi_d[fmap.covered])  # copied from a solved point

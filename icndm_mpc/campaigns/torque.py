@@ -18,10 +18,10 @@ from icndm_mpc._core.resources import resolve
 from icndm_mpc.control.references import MODES, ReferenceGenerator, ReferenceLUT, reference_lut
 from icndm_mpc.control.settings import ReferenceSettings
 from icndm_mpc.control.torque import model_flux_map, rated_torque
-from icndm_mpc.plants.pmsm import PMSMParams, nominal_flux_linkage, steady_state_voltage
+from icndm_mpc.plants.pmsm import PMSMParams, nominal_flux_linkage
 
 __all__ = ["PHYSICS_MODELS", "load_named_model", "motor_lut", "gen_rated", "plot_references",
-           "plot_torque_error", "voltage_of", "datasheet_rated"]
+           "plot_torque_error", "datasheet_rated"]
 
 #: Model names that need no file: the motor file's datasheet and truth models.
 PHYSICS_MODELS = ("nominal", "truth")
@@ -143,11 +143,6 @@ def plot_torque_error(fmaps: dict[str, Any], params: PMSMParams, rated: float,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def voltage_of(params: PMSMParams, i_d: float, i_q: float, omega_e: float) -> float:
-    """The truth's steady-state ``|v|`` at the currents."""
-    return float(np.hypot(*steady_state_voltage(i_d, i_q, omega_e, params)))
 
 
 def datasheet_rated(params: PMSMParams) -> float:

@@ -41,6 +41,7 @@ __all__ = ["CurrentReference", "ReferenceGenerator", "ReferenceLUT", "reference_
 #: Operating modes of a reference (``ReferenceLUT.mode`` holds their indices).
 MODES = ("mtpa", "field weakening", "mtpv", "current limit")
 _BISECTIONS = 48
+_CACHE = 256  # contours kept (they do not depend on the speed)
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,8 @@ class ReferenceGenerator:
         else:
             hi = np.zeros_like(hi)
         out = (hi * c, hi * s, ok)
+        if len(self._contours) >= _CACHE:  # a table's torques are few; a stream is not
+            self._contours.clear()
         self._contours[torque] = out
         return out
 

@@ -51,9 +51,13 @@ def _check_pmsm_model(model: Any) -> None:
                          f"omega_e] (2 states, 3 inputs, 1 exogenous), got {n}, {m}, {e}")
 
 
-def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int = 20,
-                        tol: float = 1e-9) -> np.ndarray:
-    """The voltages ``v (N, 2)`` with ``model.f(i, [v, omega_e]) = 0`` (Newton on ``v``).
+def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int = 50,
+                        tol: float = 1e-9, strict: bool = True
+                        ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """The voltages ``v (N, 2)`` with ``model.f(i, [v, omega_e]) = 0`` (damped Newton on ``v``).
+
+    Each Newton step is halved (up to 10 times) until it lowers ``|f|`` at that point: far
+    outside its data a neural model's voltage map can bend enough for a full step to overshoot.
 
     Parameters
     ----------
@@ -64,28 +68,59 @@ def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int
     omega_e
         ``(N,)`` (or a scalar) electrical speeds in rad/s.
     iterations, tol
-        Newton iterations at most; converged when every step is below ``tol (1 + |v|)`` V.
+        Newton iterations at most; converged when a step is below ``tol (1 + |v|)`` V.
+    strict
+        Raise on a point that has not converged; else return ``(v, converged (N,))``.
 
     Raises
     ------
     SolverError
-        When Newton has not converged at some point (the model's voltage Jacobian singular).
+        When ``strict`` and Newton has not converged at some point.
     """
     _check_pmsm_model(model)
     i = as_array(currents, "currents", (None, 2))
     w = np.broadcast_to(as_array(omega_e, "omega_e"), (len(i),)).astype(float)
     x, v, om = ca.MX.sym("x", 2), ca.MX.sym("v", 2), ca.MX.sym("w")
     f = model.f(x, ca.vertcat(v, om))
-    step = ca.Function("newton", [x, v, om], [ca.solve(ca.jacobian(f, v), f)]).map(len(i))
+    step = ca.Function("newton", [x, v, om], [ca.solve(ca.jacobian(f, v), f), f]).map(len(i))
+    resid = ca.Function("resid", [x, v, om], [f]).map(len(i))
     volts = np.zeros((len(i), 2))
-    for _ in range(check_int(iterations, "iterations", 1)):
-        dv = np.array(step(i.T, volts.T, w)).T
-        volts -= dv
-        if np.all(np.abs(dv) <= tol * (1.0 + np.abs(volts))):
-            return volts
-    bad = int(np.sum(~np.all(np.abs(dv) <= tol * (1.0 + np.abs(volts)), axis=1)))
-    raise SolverError(f"steady_state_inputs: expected Newton to converge in {iterations} "
-                      f"iterations, got {bad} of {len(i)} points unconverged")
+    done = np.zeros(len(i), bool)
+    iterations = check_int(iterations, "iterations", 1)
+    with np.errstate(invalid="ignore", over="ignore"):  # a point without a root may diverge
+        volts, done = _newton(step, resid, i, w, volts, done, iterations, tol)
+    if strict and not done.all():
+        raise SolverError(f"steady_state_inputs: expected Newton to converge in {iterations} "
+                          f"iterations, got {int((~done).sum())} of {len(i)} points "
+                          f"unconverged")
+    return volts if strict else (volts, done)
+
+
+def _newton(step: Any, resid: Any, i: np.ndarray, w: np.ndarray, volts: np.ndarray,
+            done: np.ndarray, iterations: int, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The damped Newton iterations of :func:`steady_state_inputs`."""
+    norm0 = None
+    for _ in range(iterations):
+        dv, fv = (np.array(a).T for a in step(i.T, volts.T, w))
+        dv[done] = 0.0  # keep converged points where they are
+        norm, scale = np.hypot(*fv.T), np.ones(len(i))
+        for _halving in range(10):
+            trial = volts - scale[:, None] * dv
+            worse = np.hypot(*np.array(resid(i.T, trial.T, w))) > norm
+            worse &= ~done
+            if not worse.any():
+                break
+            scale[worse] *= 0.5
+        volts = trial
+        if norm0 is None:
+            norm0 = norm
+        # converged: a small full Newton step at a residual near zero (where no root exists,
+        # damped steps shrink too, and a flat map gives small steps far from a root)
+        done |= (np.all(np.abs(dv) <= tol * (1.0 + np.abs(volts)), axis=1)
+                 & (norm <= 1e-7 * norm0 + 1e-9))
+        if done.all():
+            break
+    return volts, done
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,7 +137,8 @@ class ModelFluxMap:
         Zero-speed steady-state voltage (the ``R i`` part) in V.
     covered
         Where at least one fitted speed was within the voltage limit (elsewhere the flux is the
-        slope at the lowest fitted speed, an extrapolation of the model).
+        slope at the lowest speed that solved, an extrapolation of the model, or, where the
+        model holds the current at no voltage, the nearest solved point's).
     pole_pairs
         Pole pairs of the motor (the torque's ``p``).
     source
@@ -209,25 +245,44 @@ def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int
     axis = np.linspace(-extent * params.i_max, extent * params.i_max, points)
     gd, gq = np.meshgrid(axis, axis, indexing="ij")
     cur = np.c_[gd.ravel(), gq.ravel()]
-    v0 = steady_state_inputs(model, cur, 0.0)
+    v0, ok0 = steady_state_inputs(model, cur, 0.0, strict=False)
+    v0 = np.where(ok0[:, None], v0, 0.0)  # no steady state: no number (filled below)
     num_d, num_q, den = np.zeros(len(cur)), np.zeros(len(cur)), np.zeros(len(cur))
-    first = None
+    first = np.full((len(cur), 2), np.nan)  # slope at the lowest speed that solved
     for w in np.linspace(params.omega_e_max / speeds, params.omega_e_max, speeds):
-        dv = steady_state_inputs(model, cur, w) - v0
-        if first is None:
-            first = (dv[:, 1] / w, -dv[:, 0] / w)
-        ok = np.hypot(*(dv + v0).T) <= params.u_max
-        num_d += ok * w * dv[:, 1]
-        num_q -= ok * w * dv[:, 0]
-        den += ok * w * w
+        v, ok = steady_state_inputs(model, cur, w, strict=False)
+        ok &= ok0
+        v = np.where(ok[:, None], v, 0.0)  # unsolved points are not used below
+        dv = np.where(ok[:, None], v - v0, 0.0)
+        new = ok & np.isnan(first[:, 0])
+        first[new] = np.c_[dv[new, 1] / w, -dv[new, 0] / w]
+        use = ok & (np.hypot(*v.T) <= params.u_max)
+        num_d += use * w * dv[:, 1]
+        num_q -= use * w * dv[:, 0]
+        den += use * w * w
     covered = den > 0
     safe = np.where(covered, den, 1.0)
-    psi_d = np.where(covered, num_d / safe, first[0])
-    psi_q = np.where(covered, num_q / safe, first[1])
+    psi = np.c_[np.where(covered, num_d / safe, first[:, 0]),
+                np.where(covered, num_q / safe, first[:, 1])]
     shape = gd.shape
-    return ModelFluxMap(axis, axis.copy(), psi_d.reshape(shape), psi_q.reshape(shape),
-                        v0[:, 0].reshape(shape), v0[:, 1].reshape(shape),
-                        covered.reshape(shape), int(params.p), repr(model))
+    fields = _fill_unsolved(np.c_[psi, v0], ~np.isnan(psi[:, 0]), shape, repr(model))
+    return ModelFluxMap(axis, axis.copy(), *fields, covered.reshape(shape), int(params.p),
+                        repr(model))
+
+
+def _fill_unsolved(values: np.ndarray, solved: np.ndarray, shape: tuple[int, int],
+                   what: str) -> list[np.ndarray]:
+    """``values (N, k)`` as ``k`` grids, the points without a steady state (a model that holds
+    no voltage for those currents, typically far outside its data) taken from the nearest
+    solved grid point, so that the splines stay defined; they are not ``covered``."""
+    from scipy.ndimage import distance_transform_edt
+
+    if not solved.any():
+        raise SolverError(f"model_flux_map: expected a steady-state voltage at some current "
+                          f"of the grid, got none for {what}")
+    idx = distance_transform_edt(~solved.reshape(shape), return_distances=False,
+                                 return_indices=True)
+    return [values[:, j].reshape(shape)[idx[0], idx[1]] for j in range(values.shape[1])]
 
 
 def analytic_flux_map(params: PMSMParams, flux: FluxMap = flux_linkage, points: int = 61,
