@@ -181,13 +181,18 @@ def test_reference_settings_are_checked():
         ReferenceSettings(angles=3)
 
 
-def test_references_command(tmp_path, capsys):
+@pytest.mark.slow
+def test_references_command(tmp_path):
     out = tmp_path / "lut.npz"
     assert main(["references", "nominal", "--out", str(out), "--torques", "5",
                  "--speeds", "3"]) == 0
     lut = ReferenceLUT.load(out)
     assert lut.i_d.shape == (5, 3) and (tmp_path / "lut.png").stat().st_size > 0
     assert lut.meta["rated_torque_Nm"] == pytest.approx(rated_torque(P, nominal_flux_linkage))
+
+
+def test_references_command_bad_input(tmp_path, capsys):
+    out = tmp_path / "lut.npz"
     assert main(["references", "no/such/model", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "no such path no/such/model" in err and len(err.strip().splitlines()) == 1
