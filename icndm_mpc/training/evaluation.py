@@ -16,9 +16,10 @@ from icndm_mpc.contraction import Certificate, Domain, certify, rated_domain
 from icndm_mpc.data import Dataset
 from icndm_mpc.nn.base import DynamicsModel
 from icndm_mpc.training.checkpoint import load_checkpoint
+from icndm_mpc.training.config import TrainConfig
 
-__all__ = ["normalized_mse", "certify_checkpoint", "check_dataset", "check_same_data", "evaluate",
-           "rollout", "rollout_windows"]
+__all__ = ["normalized_mse", "val_mse", "violation_fraction", "certify_checkpoint",
+           "check_dataset", "check_same_data", "evaluate", "rollout", "rollout_windows"]
 
 
 def normalized_mse(
@@ -50,6 +51,58 @@ def normalized_mse(
         raise ConfigError(f"x_std: expected standard deviations > 0, got {x_std.tolist()}")
     err = ((pred - x_mean) - (true - x_mean)) / x_std
     return float(np.mean(err**2))
+
+
+def val_mse(model: DynamicsModel, xw: np.ndarray, uw: np.ndarray, ts: float,
+            cfg: TrainConfig) -> float:
+    """Validation error: rollout MSE on normalised states over the windows ``xw``, ``uw``.
+
+    Parameters
+    ----------
+    model
+        The model (rolled out in float32 as trained, with ``cfg.substeps`` and ``cfg.method``).
+    xw, uw
+        Windows of :func:`~icndm_mpc.training.evaluation.rollout_windows`.
+    ts
+        Sample time, s.
+    cfg
+        The training settings.
+
+    Returns
+    -------
+    float
+    """
+    with torch.no_grad():
+        pred = model.rollout(torch.as_tensor(xw[:, 0], dtype=torch.float32),
+                             torch.as_tensor(uw, dtype=torch.float32), ts,
+                             cfg.substeps, cfg.method)
+    norm = model.normalization()
+    return normalized_mse(pred[:, 1:].double().numpy(), xw[:, 1:], norm["x_mean"], norm["x_std"])
+
+
+def violation_fraction(model: DynamicsModel, xm: torch.Tensor, um: torch.Tensor,
+                       beta: float) -> float:
+    """Fraction of the samples ``xm``, ``um`` where the model is not contracting at ``beta``.
+
+    Parameters
+    ----------
+    model
+        A model with a metric (``has_metric``).
+    xm, um
+        States and inputs, physical units.
+    beta
+        Contraction rate, 1/s.
+
+    Returns
+    -------
+    float
+    """
+    from icndm_mpc.contraction import psi, spectral_barrier, time_unit
+
+    with torch.no_grad():
+        p, m, _ = psi(model, xm, um)
+        lam = spectral_barrier(p, m, beta * time_unit(model))
+    return float((lam > 0).float().mean())
 
 
 def rollout(
