@@ -55,6 +55,7 @@ from icndm_mpc.campaigns.registry import build_controller as registry_build  # n
 from icndm_mpc.campaigns.registry import user_model  # noqa: E402
 from icndm_mpc.campaigns.scenario import (  # noqa: E402
     add_tracking_arguments,
+    finish,
     motor_sim_settings,
     planned_runs,
     run_controllers,
@@ -63,7 +64,6 @@ from icndm_mpc.campaigns.scenario import (  # noqa: E402
     select_controllers,
 )
 from icndm_mpc.campaigns.scenario import reference_profile as tracking_profile  # noqa: E402
-from icndm_mpc.closedloop.report import main_table, render_report, write_results  # noqa: E402
 from icndm_mpc.control.base import Controller  # noqa: E402
 from icndm_mpc.export import load_prediction_model, to_casadi  # noqa: E402
 from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, nominal_flux_linkage  # noqa: E402
@@ -294,15 +294,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"{label}: true current above i_max = {params.i_max:.0f} A at {int(over.sum())}"
                     f" of {res.n_steps + 1} samples (max {np.hypot(*res.i_true.T).max():.0f} A, "
                     f"first at t = {1e3 * res.t[int(np.argmax(over))]:.1f} ms)")
-        out = write_results(args.out, results, config)
-        report = render_report(out)
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    metrics = json.loads((out / "metrics.json").read_text())
-    print(main_table(metrics))
-    print(f"report: {report}")
-    return 0
+    return finish(args.out, results, config)
 
 
 if __name__ == "__main__":

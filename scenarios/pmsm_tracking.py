@@ -27,7 +27,6 @@ model, the PI, the sample time and the delay, and scales the reference profile t
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,6 +44,7 @@ from icndm_mpc.campaigns.registry import (  # noqa: E402
 )
 from icndm_mpc.campaigns.scenario import (  # noqa: E402
     add_tracking_arguments,
+    finish,
     motor_sim_settings,
     planned_runs,
     reference_profile,
@@ -54,7 +54,6 @@ from icndm_mpc.campaigns.scenario import (  # noqa: E402
     select_controllers,
     truth_plant,
 )
-from icndm_mpc.closedloop.report import main_table, render_report, write_results  # noqa: E402
 
 #: The controllers this scenario can run (built by
 #: :func:`icndm_mpc.campaigns.registry.build_controller`
@@ -137,15 +136,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "segments": segments,
             "notes": segment_notes(segments, params.u_max),
         }
-        out = write_results(args.out, results, config)
-        report = render_report(out)
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    metrics = json.loads((out / "metrics.json").read_text())
-    print(main_table(metrics))
-    print(f"report: {report}")
-    return 0
+    return finish(args.out, results, config)
 
 
 if __name__ == "__main__":

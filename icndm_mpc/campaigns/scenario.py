@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -17,12 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc.closedloop.report import main_table, render_report, write_results
 from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
 from icndm_mpc.control.base import Controller
 from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, steady_state_voltage
 
 __all__ = [
+    "finish",
     "PROFILE",
     "profile_references",
     "add_tracking_arguments",
@@ -292,3 +296,23 @@ def run_controllers(
                 close()
         print(f"[{label}] done in {time.perf_counter() - t0:.1f} s", flush=True)
     return results
+
+
+def finish(out_dir: str | Path, results: dict[str, ClosedLoopResult],
+           config: dict[str, Any]) -> int:
+    """The tracking scenarios' last step: results and report written, the main table printed.
+
+    Returns
+    -------
+    int
+        The exit code: 0, or 2 with one line on stderr if the results cannot be written.
+    """
+    try:
+        out = write_results(out_dir, results, config)
+        report = render_report(out)
+    except IcndmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(main_table(json.loads((out / "metrics.json").read_text())))
+    print(f"report: {report}")
+    return 0
