@@ -170,12 +170,23 @@ def test_single_sample_spikes_are_predicted_through(nominal_model, build):
     assert dev[True] < 5.0 and dev[False] > 50.0
 
 
-def test_a_stuck_sensor_raises_after_max_implausible(nominal_model):
+def test_an_offset_sensor_reanchors_and_one_out_of_range_raises(nominal_model):
+    # a 300 A offset from sample 20: out of reach of the prediction twice, accepted on the
+    # max_implausible-th (re-anchored, the estimate restarts), plausible afterwards; 700 A
+    # (1.75 i_max) is out of the sensor range
+    spike = lambda k: np.array([0.0, 300.0]) if k >= 20 else np.zeros(2)  # noqa: E731
     ctrl = rti(nominal_model, max_implausible=3)
-    plant = Inverter(PMSMPlant(PMSMTruth(), delay_steps=1),
-                     spike=lambda k: np.array([0.0, 2000.0]) if k >= 20 else np.zeros(2))
+    _, acts, _ = run(ctrl, Inverter(PMSMPlant(PMSMTruth(), delay_steps=1), spike=spike),
+                     np.tile([-40.0, 150.0], (40, 1)), W_1500)
+    assert [k for k, a in enumerate(acts) if a.info["implausible"]] == [20, 21, 22]
+    assert [k for k, a in enumerate(acts) if a.info["reanchored"]] == [22]
+    assert np.all(acts[22].info["disturbance"] == 0.0) and acts[-1].info["reanchor_total"] == 1
+    # out of the sensor range no current could be: never accepted, the 3rd in a row raises
+    ctrl = rti(nominal_model, max_implausible=3, sensor_range=1.5)
+    spike = lambda k: np.array([0.0, 700.0]) if k >= 20 else np.zeros(2)  # noqa: E731
     with pytest.raises(SolverError, match="implausible measurements in a row, got 3"):
-        run(ctrl, plant, np.tile([-40.0, 150.0], (40, 1)), W_1500)
+        run(ctrl, Inverter(PMSMPlant(PMSMTruth(), delay_steps=1), spike=spike),
+            np.tile([-40.0, 150.0], (40, 1)), W_1500)
 
 
 def test_sensor_range_flags_the_first_sample(nominal_model):

@@ -200,6 +200,8 @@ def build_controller(
         cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
     settings = dataclasses.replace(_for_drive(settings, motor, name),
                                    disturbance_estimator=estimator)
+    if settings.speed_max == 0:  # the speed screen's limit from the motor
+        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
     return cls(model, settings, params.u_max, params.i_max)
 
 

@@ -21,7 +21,12 @@ from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
-from icndm_mpc.control.plausibility import PlausibilityCheck, per_volt_reach
+from icndm_mpc.control.plausibility import (
+    RANGE,
+    ExogenousScreen,
+    PlausibilityCheck,
+    per_volt_reach,
+)
 
 __all__ = ["MPCBase"]
 
@@ -52,7 +57,11 @@ class MPCBase(Controller):
     Implausible measurements (``plausibility_check``, :mod:`icndm_mpc.control.plausibility`)
     are replaced by the controller's own one-step prediction and do not reach the disturbance
     estimator; ``Action.info["implausible"]`` flags them, ``info["implausible_total"]`` counts
-    them since :meth:`reset`, the ``max_implausible``-th in a row raises :class:`SolverError`.
+    them since :meth:`reset`. The ``max_implausible``-th out-of-reach measurement in a row is
+    accepted (``info["reanchored"]``, counted in ``info["reanchor_total"]``) and the
+    disturbance estimate restarts; the ``max_implausible``-th out of the sensor range in a row
+    raises :class:`SolverError`. An implausible speed is replaced by the last plausible one
+    (``info["exogenous_implausible"]``, ``info["exogenous_implausible_total"]``).
 
     Attributes
     ----------
@@ -101,6 +110,7 @@ class MPCBase(Controller):
             self.nx, settings.disturbance_gain, settings.disturbance_estimator
         )
         self.plausibility = self._plausibility_check(settings)
+        self.exogenous_screen = ExogenousScreen.from_settings(settings, self.ne)
         self.tube = None
         if settings.current_tightening:
             from icndm_mpc.control.tube import current_tube
@@ -135,6 +145,9 @@ class MPCBase(Controller):
         self._failures = 0
         self._implausible_run = 0  # implausible measurements in a row
         self._implausible_total = 0
+        self._reanchor_total = 0
+        self._reanchored = False
+        self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0}
         self._reset_solver()
 
     # ----------------------------------------------------------- subclasses
@@ -182,8 +195,8 @@ class MPCBase(Controller):
         ShapeError, NonFiniteError, ConfigError
             On a wrongly shaped or non-finite argument or context.
         SolverError
-            On the ``max_failures``-th failed solve or the ``max_implausible``-th implausible
-            measurement in a row.
+            On the ``max_failures``-th failed solve or the ``max_implausible``-th measurement
+            out of the sensor range in a row.
         """
         t0 = time.perf_counter()
         y = _vec(measurement, "measurement", self.nx)
@@ -192,8 +205,12 @@ class MPCBase(Controller):
         applied = self._read_context(context)
         s = self.settings
         est = self.estimator
+        w_flag = False
+        if self.exogenous_screen is not None:
+            w, w_flag = self.exogenous_screen.screen(w, self._w_state)
         # The model's prediction of this measurement (no disturbance): F(x_{k-1}, u_a, w_{k-1}).
         p_y = self._prediction_of_measurement(applied)
+        self._reanchored = False
         y, flagged = self._screen(y, p_y, applied)
         if est.enabled and p_y is not None and not flagged:
             est.update(y, p_y)
@@ -221,7 +238,9 @@ class MPCBase(Controller):
         self._u_last, self._u_issued_radius = u, self._u_now
         self._y_prev, self._w_prev = y, w
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
-                "implausible_total": self._implausible_total}
+                "implausible_total": self._implausible_total, "reanchored": self._reanchored,
+                "reanchor_total": self._reanchor_total, "exogenous_implausible": w_flag,
+                "exogenous_implausible_total": self._w_state["total"]}
         return Action(u.copy(), status, int(iters), time.perf_counter() - t0, info)
 
     def _read_context(self, context: SampleContext | None) -> np.ndarray | None:
@@ -262,12 +281,21 @@ class MPCBase(Controller):
         predicted = None if p_y is None else p_y + self.estimator.value
         use = applied is not None and self.settings.estimator_voltage == "applied"
         u_a = applied if use else self._u_applied
-        if not chk.implausible(y, predicted, self._u_now, u_a):
+        verdict = chk.verdict(y, predicted, self._u_now, u_a)
+        if verdict is None:
             self._implausible_run = 0
             return y, False
         self._implausible_run += 1
         self._implausible_total += 1
         limit = self.settings.max_implausible
+        if self._implausible_run >= limit and verdict != RANGE:
+            # the prediction, not the sensor, is what failed: re-anchor on the measurement
+            # (flagged; kept out of the estimator, which restarts from zero)
+            self._implausible_run = 0
+            self._reanchor_total += 1
+            self._reanchored = True
+            self.estimator.reset()
+            return y, True
         if self._implausible_run >= limit:
             raise SolverError(
                 f"{self.name}: expected at most {limit - 1} implausible measurements in a "

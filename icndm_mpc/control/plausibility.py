@@ -19,9 +19,25 @@ any motor:
 * or when ``|y_k|`` exceeds ``sensor_range * i_max`` (``sensor_range > 0``).
 
 :class:`~icndm_mpc.control.mpc_base.MPCBase` then replaces the sample by ``p`` (it
-predicts through it; at the first sample, with nothing to predict from, by zero current),
-leaves the disturbance estimate alone, counts it (``Action.info``) and raises a
-:class:`~icndm_mpc._core.errors.SolverError` on the ``max_implausible``-th in a row.
+predicts through it; at the first sample, with nothing to predict from, by zero current) and
+leaves the disturbance estimate alone. ``p`` is predicted from the last *accepted* state (the
+chain of predictions since the last plausible measurement), so a bad prediction can only be
+judged against for a few samples: the ``max_implausible``-th out-of-reach measurement in a row
+is accepted instead (the screen *re-anchors* on it, flagged ``Action.info["reanchored"]``) and
+the disturbance estimate restarts from zero. A screen therefore never latches on good samples.
+Only a measurement out of the sensor range, which no current could produce, is never accepted:
+the ``max_implausible``-th of those in a row raises a
+:class:`~icndm_mpc._core.errors.SolverError` (a broken sensor). A non-finite prediction (a model
+driven off its data) makes every measurement out of reach, so the re-anchoring catches it too.
+
+The exogenous inputs (the speed) are screened by :class:`ExogenousScreen`: a speed above the
+motor's limit (``speed_range`` times ``speed_max``, the electrical speed at ``n_max``), or one
+that moved by more than ``speed_step * speed_max`` per sample since the last plausible one, is
+replaced by the last plausible speed (zero at the first sample) and flagged
+(``info["exogenous_implausible"]``). A speed within the limit that breaks only the rate bound
+``max_implausible`` times in a row is accepted (the rate bound, not the speed, was wrong); one
+above the limit never is (no motor spins there). The compiled step
+(``templates/icndm_rti.c``) implements the same rules.
 """
 
 from __future__ import annotations
@@ -33,7 +49,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["PlausibilityCheck", "per_volt_reach"]
+__all__ = ["PlausibilityCheck", "ExogenousScreen", "per_volt_reach", "RANGE", "REACH"]
+
+#: Verdicts of :meth:`PlausibilityCheck.verdict`: out of the sensor range, out of reach.
+RANGE, REACH = "range", "reach"
 
 #: Voltage directions of the reach computation.
 _DIRECTIONS = 16
@@ -110,15 +129,75 @@ class PlausibilityCheck:
         return (self.factor * self.reach * (u_max + math.sqrt(float(u_assumed @ u_assumed)))
                 + self.margin)
 
-    def implausible(self, y: np.ndarray, predicted: np.ndarray | None, u_max: float,
-                    u_assumed: np.ndarray) -> bool:
-        """Whether ``y`` is out of the sensor range or out of reach of ``predicted``.
+    def verdict(self, y: np.ndarray, predicted: np.ndarray | None, u_max: float,
+                u_assumed: np.ndarray) -> str | None:
+        """:data:`RANGE` (out of the sensor range), :data:`REACH` (out of reach of
+        ``predicted``; a non-finite prediction reaches nothing) or ``None`` (plausible).
 
         ``predicted`` is ``None`` at the first sample (only the range is checked).
         """
         if float(y @ y) > self.sensor_range**2:
-            return True
+            return RANGE
         if predicted is None:
-            return False
+            return None
         e = y - predicted
-        return float(e @ e) > self.radius(u_max, u_assumed) ** 2
+        # written so that a NaN distance is out of reach
+        return None if float(e @ e) <= self.radius(u_max, u_assumed) ** 2 else REACH
+
+    def implausible(self, y: np.ndarray, predicted: np.ndarray | None, u_max: float,
+                    u_assumed: np.ndarray) -> bool:
+        """Whether ``y`` is out of the sensor range or out of reach of ``predicted``."""
+        return self.verdict(y, predicted, u_max, u_assumed) is not None
+
+
+@dataclass(frozen=True)
+class ExogenousScreen:
+    """The screen of the exogenous inputs (module docstring), with its state.
+
+    Attributes
+    ----------
+    limit
+        Largest plausible ``|w_j|`` per input (``inf``: none).
+    step
+        Largest plausible change of ``w_j`` per sample (``inf``: none).
+    max_run
+        Rate-bound violations in a row after which the input is accepted (re-anchored).
+    """
+
+    limit: np.ndarray
+    step: np.ndarray
+    max_run: int
+
+    @classmethod
+    def from_settings(cls, s: Any, n_exogenous: int) -> ExogenousScreen | None:
+        """The screen of MPC settings (``None`` without ``plausibility_check`` or
+        ``speed_max``, or with both bounds off)."""
+        if not s.plausibility_check or s.speed_max <= 0 or n_exogenous < 1:
+            return None
+        lim = s.speed_range * s.speed_max if s.speed_range > 0 else math.inf
+        stp = s.speed_step * s.speed_max if s.speed_step > 0 else math.inf
+        if math.isinf(lim) and math.isinf(stp):
+            return None
+        return cls(np.full(n_exogenous, lim), np.full(n_exogenous, stp), int(s.max_implausible))
+
+    def screen(self, w: np.ndarray, state: dict[str, Any]) -> tuple[np.ndarray, bool]:
+        """``(input to use, flagged)``; ``state`` (``good``: last plausible input or ``None``,
+        ``gap``: samples since, ``run``, ``total``) is updated in place."""
+        good = state["good"]
+        if bool(np.any(np.abs(w) > self.limit)):
+            bad_step = False
+            out_of_range = True
+        else:
+            out_of_range = False
+            bad_step = good is not None and bool(
+                np.any(np.abs(w - good) > self.step * state["gap"]))
+        if not (out_of_range or bad_step):
+            state.update(good=w, gap=1, run=0)
+            return w, False
+        state["run"] += 1
+        state["total"] += 1
+        if bad_step and state["run"] >= self.max_run:  # re-anchor on a plausible speed
+            state.update(good=w, gap=1, run=0)
+            return w, True
+        state["gap"] += 1
+        return (np.zeros_like(w) if good is None else good.copy()), True

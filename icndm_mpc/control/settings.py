@@ -81,6 +81,8 @@ def _validate_common(s: Any) -> None:
     positive(s.plausibility_margin, "plausibility_margin", allow_zero=True)
     positive(s.sensor_range, "sensor_range", allow_zero=True)
     check_int(s.max_implausible, "max_implausible", 1)
+    for key in ("speed_max", "speed_range", "speed_step"):
+        positive(getattr(s, key), key, allow_zero=True)
     check_bool(s.current_tightening, "current_tightening")
     if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
         raise ConfigError(f"estimator_voltage: expected one of {ESTIMATOR_VOLTAGES}, got "
@@ -102,7 +104,11 @@ class MPCSettings:
     inverter error) or ``"applied"`` (``SampleContext.applied`` when given: the model error
     alone). ``plausibility_*``, ``sensor_range`` and ``max_implausible``: the screen of implausible
     measurements (:mod:`icndm_mpc.control.plausibility`; margin and range per unit of
-    ``i_max``, range 0: none); ``current_tightening``: the certified tube
+    ``i_max``, range 0: none); ``speed_max`` (rad/s, the electrical speed at the motor's
+    ``n_max``; the registry sets it from the motor, 0: unknown, no speed screen),
+    ``speed_range`` and ``speed_step`` (per unit of ``speed_max``; 0: that bound off): the
+    screen of the measured speed (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`);
+    ``current_tightening``: the certified tube
     (:mod:`icndm_mpc.control.tube`).
     """
 
@@ -124,6 +130,9 @@ class MPCSettings:
     plausibility_margin: float = 0.1
     sensor_range: float = 0.0
     max_implausible: int = 5
+    speed_max: float = 0.0
+    speed_range: float = 1.5
+    speed_step: float = 1.0
     current_tightening: bool = False
 
     def __post_init__(self) -> None:

@@ -26,8 +26,11 @@ Also mirrored in C, with the Python MPCs' semantics:
   construction, as the Python MPCs do, and passed to C; an implausible measurement is replaced
   by the one-step prediction (zeros at the first sample), is not folded into the disturbance
   estimate, is flagged in ``Action.info["implausible"]`` and counted in
-  ``info["implausible_total"]``; the ``max_implausible``-th in a row raises
-  :class:`SolverError`;
+  ``info["implausible_total"]``; the ``max_implausible``-th out of reach in a row is accepted
+  (``info["reanchored"]``, the estimate restarts), the ``max_implausible``-th out of the sensor
+  range in a row raises :class:`SolverError`; the speed screen
+  (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`: ``speed_max``, ``speed_range``,
+  ``speed_step``, ``info["exogenous_implausible"]``);
 * ``current_tightening``: the certified tube of the model card
   (:func:`icndm_mpc.control.tube.current_tube`; :class:`ConfigError` without a passing certificate)
   lowers the current rows' upper bounds of every QP of the sample, by the same scaled amounts
@@ -80,7 +83,8 @@ DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iterat
 
 
 #: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
-#: ``current_tightening``, an array of ``horizon`` doubles (:func:`CSettings`).
+#: ``current_tightening``, an array of ``horizon`` doubles, and ``exogenous_max``,
+#: ``exogenous_step``, arrays of ``n_exogenous`` doubles (:func:`CSettings`).
 SETTINGS_FIELDS = [
     ("delay_compensation", ctypes.c_int),
     ("disturbance_estimator", ctypes.c_int),
@@ -102,11 +106,13 @@ SETTINGS_FIELDS = [
 ]
 
 
-def CSettings(horizon: int) -> type[ctypes.Structure]:  # noqa: N802 - a ctypes type
-    """``icndm_rti_settings`` of ``icndm_rti.h`` for this horizon."""
+def CSettings(horizon: int, n_exogenous: int = 1) -> type[ctypes.Structure]:  # noqa: N802
+    """``icndm_rti_settings`` of ``icndm_rti.h`` for this horizon (a ctypes type)."""
 
     class _CSettings(ctypes.Structure):
-        _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon)]
+        _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon),
+                    ("exogenous_max", ctypes.c_double * n_exogenous),
+                    ("exogenous_step", ctypes.c_double * n_exogenous)]
 
     return _CSettings
 
@@ -134,6 +140,10 @@ def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("implausible_total", ctypes.c_int),
             ("have_prediction", ctypes.c_int),
             ("predicted", ctypes.c_double * nx),
+            ("reanchored", ctypes.c_int),
+            ("reanchor_total", ctypes.c_int),
+            ("exogenous_implausible", ctypes.c_int),
+            ("exogenous_implausible_total", ctypes.c_int),
         ]
 
     return CInfo
@@ -239,9 +249,11 @@ class CompiledRTIController(Controller):
         self._x0 = np.ctypeslib.as_array(self._info.x0)
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
         lib.icndm_rti_fail_next.argtypes = [ctypes.c_int]
-        vals = c_settings(settings, reach, tight)
-        cst = CSettings(self.N)
-        cs = cst(*vals[:-1], (ctypes.c_double * self.N)(*vals[-1]))
+        vals = c_settings(settings, reach, tight, self.ne)
+        cst = CSettings(self.N, self.ne)
+        ne_arr = ctypes.c_double * self.ne
+        cs = cst(*vals[:-3], (ctypes.c_double * self.N)(*vals[-3]), ne_arr(*vals[-2]),
+                 ne_arr(*vals[-1]))
         lib.icndm_rti_init.argtypes = [ctypes.POINTER(cst)]
         if lib.icndm_rti_init(ctypes.byref(cs)) != 0:
             raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
@@ -279,8 +291,8 @@ class CompiledRTIController(Controller):
         ConfigError
             On a context limit that is not a finite number > 0 (nothing changes).
         SolverError
-            On the ``max_failures``-th failed QP or the ``max_implausible``-th implausible
-            measurement in a row.
+            On the ``max_failures``-th failed QP or the ``max_implausible``-th measurement out
+            of the sensor range in a row.
         """
         t0 = time.perf_counter()
         args = (measurement, reference, exogenous)
@@ -334,6 +346,10 @@ class CompiledRTIController(Controller):
         out["x0"] = self._x0.copy()
         out["implausible"] = bool(info.implausible)
         out["implausible_total"] = int(info.implausible_total)
+        out["reanchored"] = bool(info.reanchored)
+        out["reanchor_total"] = int(info.reanchor_total)
+        out["exogenous_implausible"] = bool(info.exogenous_implausible)
+        out["exogenous_implausible_total"] = int(info.exogenous_implausible_total)
         return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
                       time.perf_counter() - t0, out)
 

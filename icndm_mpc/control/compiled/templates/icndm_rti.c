@@ -53,6 +53,10 @@ static double u_last[NU], u_applied[NU], y_prev[NX], w_prev[NE], pred_next[NX], 
 static int have_prev, have_plan, plan_pos, failures, inject;
 static double u_issued_radius = ICNDM_RTI_U_MAX; /* the circle u_last was issued within */
 static int implausible_run, implausible_total;
+static int reanchor_total; /* out-of-reach runs ended by accepting the measurement */
+/* the screen of the exogenous inputs: last plausible w, samples since, run, total */
+static double w_good[NE];
+static int w_have, w_gap = 1, w_run, w_total;
 static double cur_shift[N]; /* scaled shift of the current rows' upper bounds (tightening) */
 static int tighten;
 static double plan[NUH], plan_used[NUH]; /* scratch; that of the last solved QP */
@@ -349,6 +353,10 @@ void icndm_rti_reset(void) {
     memset(xtp, 0, sizeof xtp);
     have_prev = have_plan = plan_pos = failures = have_z = 0;
     implausible_run = implausible_total = 0;
+    reanchor_total = 0;
+    memset(w_good, 0, sizeof w_good);
+    w_have = w_run = w_total = 0;
+    w_gap = 1;
     u_issued_radius = ICNDM_RTI_U_MAX;
     /* a reset run must not inherit an adapted rho (the Python RTI sets OSQP up anew) */
     if (icr_solver.settings->rho != rho0) osqp_update_rho(&icr_solver, rho0);
@@ -370,6 +378,10 @@ int icndm_rti_init(const icndm_rti_settings *s) {
         !(s->sensor_range >= 0.0) || !isfinite(s->sensor_range) || s->max_implausible < 1 ||
         !(s->plausibility_reach >= 0.0) || !isfinite(s->plausibility_reach))
         return ICNDM_RTI_BAD_SETTINGS;
+    for (int j = 0; j < NE; ++j)
+        if (!(s->exogenous_max[j] >= 0.0) || !isfinite(s->exogenous_max[j]) ||
+            !(s->exogenous_step[j] >= 0.0) || !isfinite(s->exogenous_step[j]))
+            return ICNDM_RTI_BAD_SETTINGS;
     for (int k = 0; k < N; ++k)
         if (!(s->current_tightening[k] >= 0.0 && s->current_tightening[k] < 1.0))
             return ICNDM_RTI_BAD_SETTINGS;
@@ -574,29 +586,62 @@ static int predict_measurement(const double *applied, double *p) {
     return 1;
 }
 
-/* Whether y is implausible (PlausibilityCheck.implausible): out of the sensor range, or
- * farther from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin. */
+/* Whether y is implausible (PlausibilityCheck.verdict): 2 out of the sensor range, 1 farther
+ * from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin (or a non-finite
+ * distance), 0 plausible. */
 static int implausible(const double *y, const double *pred, double u_max, const double *ua) {
     double yy = 0.0, ee = 0.0, r;
     int i;
     for (i = 0; i < NX; ++i) yy += y[i] * y[i];
     if (S.sensor_range > 0.0) {
         double rng = S.sensor_range * ICNDM_RTI_I_MAX;
-        if (yy > rng * rng) return 1;
+        if (yy > rng * rng) return 2;
     }
     if (!pred) return 0;
     for (i = 0; i < NX; ++i) ee += (y[i] - pred[i]) * (y[i] - pred[i]);
     r = S.plausibility_factor * S.plausibility_reach *
             (u_max + sqrt(ua[0] * ua[0] + ua[1] * ua[1])) +
         S.plausibility_margin * ICNDM_RTI_I_MAX;
-    return ee > r * r;
+    return !(ee <= r * r); /* a NaN prediction reaches nothing */
+}
+
+/* The screen of the exogenous inputs (ExogenousScreen.screen): the w to use into wv; 1 if w
+ * was implausible: above exogenous_max (replaced), or moved by more than exogenous_step per
+ * sample since the last plausible w (replaced; accepted on the max_implausible-th in a row). */
+static int screen_exogenous(const double *w, double *wv) {
+    int out = 0, bad_step = 0, j;
+    for (j = 0; j < NE; ++j)
+        if (S.exogenous_max[j] > 0.0 && fabs(w[j]) > S.exogenous_max[j]) out = 1;
+    if (!out && w_have)
+        for (j = 0; j < NE; ++j)
+            if (S.exogenous_step[j] > 0.0 && fabs(w[j] - w_good[j]) > S.exogenous_step[j] * w_gap)
+                bad_step = 1;
+    memcpy(wv, w, sizeof(double) * NE);
+    if (!out && !bad_step) {
+        memcpy(w_good, w, sizeof w_good);
+        w_have = w_gap = 1;
+        w_run = 0;
+        return 0;
+    }
+    ++w_run;
+    ++w_total;
+    if (bad_step && w_run >= S.max_implausible) { /* the rate bound was wrong: re-anchor */
+        memcpy(w_good, w, sizeof w_good);
+        w_have = w_gap = 1;
+        w_run = 0;
+        return 1;
+    }
+    ++w_gap;
+    if (w_have) memcpy(wv, w_good, sizeof(double) * NE);
+    else memset(wv, 0, sizeof(double) * NE); /* first sample: nothing plausible yet */
+    return 1;
 }
 
 int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, double u_max,
                        const double *applied, double *u, icndm_rti_info *info) {
     icndm_rti_info scratch;
-    double pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX];
-    int ok, i, have_p, flagged = 0;
+    double pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX], wv[NE];
+    int ok, i, have_p, flagged = 0, w_flag = 0, reanchored = 0;
     if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
     if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
     if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
@@ -607,6 +652,12 @@ int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, doub
     /* a limit equal to the nominal one up to rounding is the nominal one */
     if (fabs(u_max - ICNDM_RTI_U_MAX) <= 1e-12 * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
     memcpy(yv, y, sizeof yv);
+    memcpy(wv, w, sizeof wv);
+    if (S.plausibility_check) w_flag = screen_exogenous(w, wv);
+    w = wv; /* from here on the screened input */
+    info->exogenous_implausible = w_flag;
+    info->exogenous_implausible_total = w_total;
+    info->reanchored = 0;
     have_p = predict_measurement(applied, p);
     info->have_prediction = 0;
     if (S.plausibility_check) {
@@ -622,18 +673,28 @@ int icndm_rti_step_ctx(const double *y, const double *ref, const double *w, doub
         } else {
             ++implausible_run;
             ++implausible_total;
-            if (implausible_run >= S.max_implausible) {
+            if (implausible_run >= S.max_implausible && flagged == 1) {
+                /* the prediction failed, not the sensor: accept y, restart the estimate */
+                implausible_run = 0;
+                ++reanchor_total;
+                reanchored = 1;
+                memset(dist, 0, sizeof dist);
+            } else if (implausible_run >= S.max_implausible) {
                 info->implausible = 1;
                 info->implausible_run = implausible_run;
                 info->implausible_total = implausible_total;
                 info->status = ICNDM_RTI_IMPLAUSIBLE;
                 return ICNDM_RTI_IMPLAUSIBLE;
+            } else if (have_p) {
+                memcpy(yv, pd, sizeof yv);
+            } else {
+                memset(yv, 0, sizeof yv); /* first sample: nothing to predict from */
             }
-            if (have_p) memcpy(yv, pd, sizeof yv);
-            else memset(yv, 0, sizeof yv); /* first sample: nothing to predict from */
         }
     }
-    info->implausible = flagged;
+    info->implausible = flagged != 0;
+    info->reanchored = reanchored;
+    info->reanchor_total = reanchor_total;
     info->implausible_run = implausible_run;
     info->implausible_total = implausible_total;
     if (S.disturbance_estimator && have_p && !flagged)

@@ -12,8 +12,12 @@
  * The step screens the measurement (plausibility_check: a y out of the sensor range, or
  * farther from the one-step prediction p = F(y_prev, u_a) + d than any voltage of the circle
  * could move it, R = factor * reach * (u_max + |u_a|) + margin * I_MAX, is replaced by p, or
- * by zeros at the first sample, and not folded into the estimate; the max_implausible-th in a
- * row is ICNDM_RTI_IMPLAUSIBLE), updates the disturbance estimate, predicts the computation
+ * by zeros at the first sample, and not folded into the estimate; the max_implausible-th out
+ * of reach in a row is accepted instead, flagged reanchored, and the estimate restarts; the
+ * max_implausible-th out of the sensor range in a row is ICNDM_RTI_IMPLAUSIBLE; a w above
+ * exogenous_max, or moved by more than exogenous_step per sample since the last plausible w,
+ * is replaced by that w, or zeros at the first sample, and flagged; the max_implausible-th
+ * rate violation in a row within the limit is accepted), updates the disturbance estimate, predicts the computation
  * delay with the last command (re-projected onto this sample's circle when it shrank since
  * the command was issued), linearises the model along the shifted previous solution,
  * assembles the QP, lowers the current rows' upper bounds by the certified tube
@@ -50,8 +54,8 @@ extern "C" {
 #define ICNDM_RTI_BAD_SETTINGS (-5)    /* icndm_rti_init: a setting out of range */
 #define ICNDM_RTI_BAD_LIMIT (-6)       /* u_max not finite and > 0; nothing changed */
 #define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
-#define ICNDM_RTI_IMPLAUSIBLE (-8)     /* the max_implausible-th implausible y in a row; u
-                                          unchanged, only the implausible counts moved */
+#define ICNDM_RTI_IMPLAUSIBLE (-8)     /* the max_implausible-th y out of the sensor range in
+                                          a row; u unchanged, only the screens' counts moved */
 
 /* Messages in icndm_rti_info.message. */
 #define ICNDM_RTI_MSG_OK 0             /* solved */
@@ -80,13 +84,17 @@ typedef struct {
     double plausibility_factor; /* inflation of the reachable set (>= 1) */
     double plausibility_margin; /* noise and model-error margin, per unit of I_MAX (>= 0) */
     double sensor_range;       /* largest plausible |y|, per unit of I_MAX (0: no range check) */
-    int max_implausible;       /* the max_implausible-th implausible y in a row is an error */
+    int max_implausible;       /* the max_implausible-th y in a row out of reach: accepted
+                                  (re-anchored); out of the sensor range: an error */
     double plausibility_reach; /* the model's per-volt reach rho (A/V, >= 0; icndm_mpc's
                                   per_volt_reach, computed when the code was generated) */
     double current_tightening[ICNDM_RTI_N]; /* per step k = 1..N: 1 - ((I_MAX - c_k)/I_MAX)^2
                                   of the certified tube, in [0, 1) (0: not tightened); the
                                   current rows' scaled upper bounds drop by their row scale
                                   times this */
+    double exogenous_max[ICNDM_RTI_NE];  /* largest plausible |w_j| (>= 0, 0: no limit) */
+    double exogenous_step[ICNDM_RTI_NE]; /* largest plausible change of w_j per sample since
+                                            the last plausible w (>= 0, 0: no rate bound) */
 } icndm_rti_settings;
 
 /* Diagnostics of one step. */
@@ -110,6 +118,10 @@ typedef struct {
     int implausible_total; /* implausible measurements since the last reset */
     int have_prediction;   /* 1: predicted holds the screen's prediction of y */
     double predicted[ICNDM_RTI_NX]; /* the screen's prediction of y: F(y_prev, u_a) + d (A) */
+    int reanchored;        /* 1: y was out of reach max_implausible times in a row, accepted */
+    int reanchor_total;    /* re-anchorings since the last reset */
+    int exogenous_implausible;       /* 1: w was implausible (replaced, or re-anchored on) */
+    int exogenous_implausible_total; /* implausible w since the last reset */
 } icndm_rti_info;
 
 /* The settings of the controller file the code was generated from. */
