@@ -9,6 +9,10 @@ where it applies), and writes ``report.md``, one figure per case and ``metrics.j
 
 Usage: ``python scenarios/pmsm_stress.py [--quick] [--cases a,b] [--duration S] [--out DIR]
 [--seed S] [--quiet]``. ``--quick``: 0.016 s per case (the test's variant, under 3 minutes).
+``speed-glitch`` (:mod:`icndm_mpc.campaigns.speed_glitch`: the four glitches of the measured
+speed for ``icndm-rti``, ``icndm-rti-py``, ``icndm-nmpc`` and the standalone C library, each
+against its glitch-free run; its own profile, so ``--duration`` does not apply) runs by default
+and with ``--cases``; ``--quick`` leaves it out unless ``--cases`` names it.
 """
 
 from __future__ import annotations
@@ -22,7 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 from icndm_mpc._core.errors import IcndmError  # noqa: E402
 from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
+from icndm_mpc.campaigns.speed_glitch import write_glitch_report  # noqa: E402
 from icndm_mpc.campaigns.stress import CASES, render, run_stress  # noqa: E402
+
+GLITCH = "speed-glitch"
 
 DEFAULT_DURATION = 0.04
 QUICK_DURATION = 0.016
@@ -30,7 +37,8 @@ QUICK_DURATION = 0.016
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cases", default=None, help=f"comma-separated subset of {','.join(CASES)}")
+    p.add_argument("--cases", default=None,
+                   help=f"comma-separated subset of {','.join([*CASES, GLITCH])}")
     p.add_argument("--duration", type=float, default=None,
                    help=f"seconds of motor time per case (default {DEFAULT_DURATION:g}, "
                         f"--quick {QUICK_DURATION:g})")
@@ -47,8 +55,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "python scenarios/pmsm_stress.py " + " ".join(sys.argv[1:] if argv is None
                                                             else argv)
     try:
-        cases = select_names(args.cases, list(CASES), "cases", list(CASES))
-        run_stress(cases, duration, args.out, seed=args.seed, progress=not args.quiet,
+        names = [*CASES, GLITCH]
+        default = list(CASES) if args.quick else names
+        cases = select_names(args.cases, default, "cases", names)
+        glitch = Path(args.out) / "speed_glitch.md"
+        glitch.unlink(missing_ok=True)  # a report never shows an earlier run's table
+        if GLITCH in cases:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            write_glitch_report(args.out, seed=args.seed, progress=not args.quiet)
+        stress = [c for c in cases if c != GLITCH]
+        if not stress:
+            print(f"report: {glitch}")
+            return 0
+        run_stress(stress, duration, args.out, seed=args.seed, progress=not args.quiet,
                    command=command.strip())
         report = render(args.out)
     except IcndmError as exc:

@@ -188,3 +188,26 @@ def test_without_the_speed_screen_the_current_screen_does_not_latch(nominal_mode
         flags = [a.info["implausible"] for a in acts[k0 + 1:]]
         assert 1 <= sum(flags) <= 5, name  # the glitch moved the prediction; no latch
         assert not any(a.info["exogenous_implausible"] for a in acts), name
+
+
+# ------------------------------------------------------------------- the campaign
+@needs_gcc
+@pytest.mark.slow
+def test_the_glitch_campaign_judges_against_the_glitch_free_run(nominal_model, tmp_path):
+    # campaigns.speed_glitch on small controllers: the standalone C library stepped with its
+    # compiled-in defaults (the motor's speed limit written into them), and the Python RTI
+    # without a speed screen, which the 1e6 glitch throws off (the verdict can fail)
+    from icndm_mpc.campaigns.speed_glitch import LibraryStepper, glitch_table, run_glitch
+
+    s = RTISettings(horizon=5)
+    lib = LibraryStepper(nominal_model, s, P, tmp_path / "lib")
+    r = run_glitch(lib, 1e6, 1, P)
+    assert r["done"] and r["flagged_good"] == 0 and r["speed_flagged_in_glitch"] == 1
+    assert r["error_glitch"] is None and abs(r["rmse_excess_A"]) < 1e-9
+    unscreened = RTIController(nominal_model, RTISettings(horizon=5, linearization="casadi"),
+                               U_MAX, I_MAX)
+    r0 = run_glitch(unscreened, 1e6, 1, P)
+    assert not r0["done"] and r0["speed_flagged_in_glitch"] == 0
+    assert r0["rmse_excess_A"] > 1.0 and 1 <= r0["flagged_good"] <= 5
+    head, rows = glitch_table({"c-library": [r], "rti-py": [r0]})
+    assert len(rows) == 2 and rows[0][-1] == "yes" and rows[1][-1] == "no"

@@ -20,6 +20,7 @@ and OSQP keys over the file's, the linearised circle, the condensed form).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import stat
@@ -103,7 +104,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         Folder (created; files in it are replaced).
     params
         :class:`~icndm_mpc.plants.pmsm.PMSMParams` of the harness's motor and of the limits
-        (default: the default motor).
+        (default: the default motor); with ``settings.speed_max = 0`` its ``omega_e_max`` is
+        the speed screen's (the library's default settings).
     form
         QP form (:data:`~icndm_mpc.control.qp.QP_FORMS`; ``None``: the settings'
         ``qp_form``).
@@ -120,6 +122,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
     params = params if params is not None else PMSMParams()
+    if settings.speed_max == 0:  # the speed screen's limit from the motor (as the registry)
+        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
     motor = PMSMNominal(params=params)
     out = Path(out)
     form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
