@@ -173,11 +173,16 @@ def test_tightening_on_the_shipped_icndm_equals_the_python_rti(icndm, cache):
 
 
 def test_tightening_in_the_condensed_form_and_without_a_certificate(nominal_model, icndm, cache):
-    # the ICNDM's card on the nominal model (the tube depends on the card alone)
+    # the ICNDM's card on the nominal model (the tube depends on the card alone), bound to it
+    # here on purpose (tests/test_card_binding.py refuses an unbound one)
+    from icndm_mpc.export import to_casadi
+
+    bound = to_casadi(PMSMNominal())
+    bound.update_card(weights_sha256=icndm.card["weights_sha256"])
     s = RTISettings(codegen_dir=cache, horizon=6, current_tightening=True,
                     osqp_eps_abs=1e-9, osqp_eps_rel=1e-9, osqp_max_iter=20000)
-    py = RTIController(nominal_model, s, U_MAX, I_MAX, card=icndm.card)
-    c = CompiledRTIController(nominal_model, s, U_MAX, I_MAX, form="condensed", card=icndm.card)
+    py = RTIController(bound, s, U_MAX, I_MAX, card=icndm.card)
+    c = CompiledRTIController(bound, s, U_MAX, I_MAX, form="condensed", card=icndm.card)
     refs = on_the_limit(200)
     (_, i_py), (_, i_c) = (run(ctrl, PMSMPlant(PMSMTruth(), delay_steps=1), refs, W_1500)
                            for ctrl in (py, c))

@@ -237,11 +237,16 @@ def test_tightening_needs_a_passing_certificate_and_a_bound(nominal_model):
 def test_tightened_bounds_are_the_tube(nominal_model, build):
     """The current rows' bounds: (i_max - c_k)^2 / i_max^2 (NMPC) and that minus 1 on the
     linearised rows (RTI); nothing else moves."""
+    from icndm_mpc.export import to_casadi
+
     c = card("pmsm_icndm")
     S = NMPCSettings if build is NMPC else RTISettings
     extra = {} if build is NMPC else {"linearization": "casadi"}
-    on = build(nominal_model, S(horizon=6, current_tightening=True, **extra), U_MAX, I_MAX,
-               card=c)
+    # the ICNDM's card on a fast model: bound to it here on purpose (the tube's arithmetic;
+    # tests/test_card_binding.py refuses an unbound one)
+    bound = to_casadi(PMSMNominal())
+    bound.update_card(weights_sha256=c["certificate"]["weights_sha256"])
+    on = build(bound, S(horizon=6, current_tightening=True, **extra), U_MAX, I_MAX, card=c)
     off = build(nominal_model, S(horizon=6, **extra), U_MAX, I_MAX)
     tube = current_tube(c, 6, 1e-4, I_MAX, True)
     N, nx = 6, 2

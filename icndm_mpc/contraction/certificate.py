@@ -81,6 +81,9 @@ class Certificate:
         All three checks passed.
     domain
         The domain, as :meth:`Domain.to_json`.
+    weights_sha256
+        :meth:`~icndm_mpc.nn.base.DynamicsModel.weights_sha256` of the certified model (a
+        card's certificate is bound to these weights; ``""`` for a model without it).
     """
 
     beta: float
@@ -99,6 +102,7 @@ class Certificate:
     iss: IssBound
     passed: bool
     domain: dict[str, list[float]]
+    weights_sha256: str = ""
 
     def iss_gains(self) -> dict[str, float]:
         """``{"iss_gain_<state unit>_per_<input unit>": G}`` per group (``iss_gain_<k>``
@@ -323,4 +327,5 @@ def certify(
         alpha1=st["a1"], alpha2=st["a2"], input_lipschitz=st["lu"],
         eigenvalue_passed=viol == 0.0, pair_test=pt, iss=iss,
         passed=bool(viol == 0.0 and pt.passed and iss.passed), domain=domain.to_json(),
+        weights_sha256=model.weights_sha256() if hasattr(model, "weights_sha256") else "",
     )

@@ -66,6 +66,9 @@ class PairTest:
         Median ``|dz(0)|`` of the pairs (normalised states).
     pulled_in
         Pairs whose initial states were moved towards their target to stay in the box.
+    overflowed
+        Pairs a member of which became non-finite (the rollout overflowed): each one fails
+        the test.
     """
 
     passed: bool
@@ -86,6 +89,7 @@ class PairTest:
     exogenous_ranges: tuple[tuple[float, float], ...]
     initial_separation: float
     pulled_in: int
+    overflowed: int = 0
 
 
 def pair_test(
@@ -109,7 +113,8 @@ def pair_test(
     """
     checked, exits = exit_mask(domain, ta, tb)
     t = np.arange(ta.shape[1]) * ts
-    dist = np.linalg.norm((ta - tb) / x_std, axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowed pairs: inf / NaN
+        dist = np.linalg.norm((ta - tb) / x_std, axis=-1)
     d0 = np.maximum(dist[:, :1], 1e-300)
     growth = dist / d0
     rate_checked = rate if math.isfinite(rate) and rate > beta else beta
@@ -123,8 +128,12 @@ def pair_test(
     last = np.maximum(checked.sum(axis=1) - 1, 0)
     apart = int(np.sum(growth[np.arange(ta.shape[0]), last] > 1.0))
     coverage = float(checked[:, 1:].mean()) if ta.shape[1] > 1 else 0.0
+    overflowed = int(np.sum(~(np.isfinite(ta).all(axis=(1, 2)) & np.isfinite(tb).all(axis=(1, 2)))))
     reason = ""
-    if coverage < min_coverage:
+    if overflowed:
+        reason = (f"{overflowed} of {ta.shape[0]} pairs overflowed (a member's rollout became "
+                  "non-finite)")
+    elif coverage < min_coverage:
         reason = (f"coverage {coverage:.3g} < {min_coverage:g}: pairs left the state box "
                   f"({int(np.sum(exits >= 0))} of {ta.shape[0]})")
     elif not ratio <= 1.0:
@@ -139,7 +148,7 @@ def pair_test(
         exit_steps=tuple(int(e) for e in exits), pairs_apart=apart,
         max_growth=float(growth[checked].max()) if checked.any() else math.nan,
         exogenous_ranges=ranges, initial_separation=float(np.median(dist[:, 0])),
-        pulled_in=int(np.sum(pulls > 0)),
+        pulled_in=int(np.sum(pulls > 0)), overflowed=overflowed,
     )
 
 
@@ -217,7 +226,8 @@ def iss_check(
         checked, _ = exit_mask(domain, ta, tc)
         dv = np.linalg.norm(uc[..., list(grp)] - u[..., list(grp)], axis=-1).max(axis=1)
         use = checked & (dv[:, None] > 0)
-        dx = np.linalg.norm(tc - ta, axis=-1)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflowed members: unchecked
+            dx = np.linalg.norm(tc - ta, axis=-1)
         obs = float((dx / np.maximum(dv, 1e-300)[:, None])[use].max()) if use.any() else math.nan
         out.append(IssGroup(inputs=names, units=units, gain=float(gain), observed_gain=obs,
                             ratio=obs / gain if math.isfinite(gain) else math.nan,

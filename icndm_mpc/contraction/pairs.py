@@ -231,12 +231,51 @@ def simulate_members(
     p = pairs.x1.shape[0]
     x0 = np.concatenate([pairs.x1, pairs.x2] + [pairs.x1] * len(pairs.offsets))
     u = np.concatenate([pairs.u, pairs.u, *pairs.offsets])
-    with torch.no_grad():
-        traj = model.rollout(torch.as_tensor(x0, dtype=torch.float64),
-                             torch.as_tensor(u, dtype=torch.float64), ts,
-                             substeps=substeps).numpy()
+    traj = _rollout(model, x0, u, ts, substeps)
     parts = [traj[k * p : (k + 1) * p] for k in range(2 + len(pairs.offsets))]
     return parts[0], parts[1], tuple(parts[2:])
+
+
+def _rollout(model: DynamicsModel, x0: np.ndarray, u: np.ndarray, ts: float,
+             substeps: int) -> np.ndarray:
+    """``model.rollout`` (B, T + 1, n) in float64; a member whose rollout overflows (the
+    model raises on non-finite states, e.g. the flux form's Cholesky factor) is NaN from the
+    sample it overflowed at: a failed pair (:func:`~.checks.pair_test`), not a traceback."""
+
+    def run(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return model.rollout(torch.as_tensor(x, dtype=torch.float64),
+                                 torch.as_tensor(v, dtype=torch.float64), ts,
+                                 substeps=substeps).numpy()
+
+    try:
+        return run(x0, u)
+    except (torch.linalg.LinAlgError, OverflowError, FloatingPointError):
+        pass
+    # after an overflow: all members sample by sample, a failing sample member by member;
+    # a member stops (NaN onwards) at its first non-finite or failing sample
+    errors = (torch.linalg.LinAlgError, OverflowError, FloatingPointError)
+    out = np.full((x0.shape[0], u.shape[1] + 1, x0.shape[1]), np.nan)
+    out[:, 0] = x0
+    x = np.array(x0, dtype=float)
+    alive = np.ones(x0.shape[0], dtype=bool)
+    for k in range(u.shape[1]):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        try:
+            nxt = run(x[idx], u[idx, k : k + 1])[:, -1]
+        except errors:
+            nxt = np.full((idx.size, x0.shape[1]), np.nan)
+            for j, i in enumerate(idx):
+                try:
+                    nxt[j] = run(x[i : i + 1], u[i : i + 1, k : k + 1])[0, -1]
+                except errors:
+                    pass
+        ok = np.all(np.isfinite(nxt), axis=1)
+        out[idx[ok], k + 1] = x[idx[ok]] = nxt[ok]
+        alive[idx[~ok]] = False
+    return out
 
 
 def exit_mask(domain: Domain, *trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

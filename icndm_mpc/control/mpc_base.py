@@ -113,11 +113,12 @@ class MPCBase(Controller):
         self.exogenous_screen = ExogenousScreen.from_settings(settings, self.ne)
         self.tube = None
         if settings.current_tightening:
-            from icndm_mpc.control.tube import current_tube
+            from icndm_mpc.control.tube import check_card_binding, current_tube
 
             card = getattr(model, "card", None) if card is None else card
             self.tube = current_tube(card, self.N, self.ts, self.i_max,
                                      settings.delay_compensation)
+            check_card_binding(card, model)  # ConfigError: a card of other weights
         self._u_now = self.u_max
         self.reset()
 

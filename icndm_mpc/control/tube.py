@@ -46,7 +46,7 @@ from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc._core.io import write_json
 
 __all__ = ["CurrentTube", "current_tube", "measure_model_error", "write_model_error_bound",
-           "attach_card", "CARD_KEY", "main"]
+           "attach_card", "check_card_binding", "CARD_KEY", "main"]
 
 #: The key of the model card that holds the model-error bound.
 CARD_KEY = "model_error_bound"
@@ -115,6 +115,35 @@ def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, fl
     return w, float(kappa), float(rate)
 
 
+def check_card_binding(card: Mapping[str, Any] | None, model: Any) -> None:
+    """Refuse a card whose certificate or model-error bound was computed on other weights.
+
+    ``model``'s weights are its card's ``weights_sha256`` (recorded when a torch model is
+    exported, :func:`~icndm_mpc.export.to_casadi`); the card's ``certificate`` and
+    ``model_error_bound`` each name the weights they were computed on. A card without
+    a certificate is left to :func:`current_tube` to refuse.
+
+    Raises
+    ------
+    ConfigError
+        Naming both hashes, when they differ, or when either side records none.
+    """
+    if not isinstance(card, Mapping) or not isinstance(card.get("certificate"), Mapping):
+        return
+    own = getattr(model, "card", None)
+    actual = own.get("weights_sha256") if isinstance(own, Mapping) else None
+    for key, part in (("certificate", card.get("certificate")), (CARD_KEY, card.get(CARD_KEY))):
+        if not isinstance(part, Mapping):
+            continue
+        claimed = part.get("weights_sha256")
+        if not actual or not claimed or claimed != actual:
+            raise ConfigError(
+                f"model card: expected its {key} computed on this model's weights, got "
+                f"{key}.weights_sha256 = {claimed or 'none recorded'} for a model with "
+                f"weights_sha256 = {actual or 'none recorded'} (recompute it: icndm-mpc "
+                f"certify MODEL --json, python -m icndm_mpc.control.tube MODEL DATA --write)")
+
+
 def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
                  delay_compensation: bool) -> CurrentTube:
     """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
@@ -160,11 +189,14 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     -------
     dict
         ``value`` (the maximum, A), ``statistic``, ``quantile``/``quantile_value``, ``rms``,
-        ``n_samples``, ``data`` (with its sha256 and ``data_command``), ``split``,
+        ``n_samples``, ``data`` (with its sha256, that of the arrays and the metadata
+        ``data_with_meta_sha256``, and ``data_command``), ``weights_sha256`` (the weights the
+        bound was measured on), ``split``,
         ``split_seed``, ``trajectories``, ``ts``, ``norm``,
         ``command``: what :func:`write_model_error_bound` stores.
     """
     from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.data.files import dataset_sha256
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model
     from icndm_mpc.training.checkpoint import load_checkpoint
@@ -178,7 +210,8 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     if split_name not in parts:
         raise ConfigError(f"split: expected one of {sorted(parts)}, got {split_name!r}")
     ds = parts[split_name]
-    pm = to_casadi(load_model(model_dir).double())
+    torch_model = load_model(model_dir).double()
+    pm = to_casadi(torch_model)
     F = pm.discrete(ds.ts)
     n, m = ds.n_states, ds.n_inputs
     x = ds.x[:, :-1].reshape(-1, n)
@@ -195,6 +228,8 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
         "norm": "Euclidean one-step error |x_{k+1} - F(x_k, u_k)| in A, exported model (float64)",
         "data": str(data),
         "data_sha256": hashlib.sha256(Path(data).read_bytes()).hexdigest(),
+        "data_with_meta_sha256": dataset_sha256(data),
+        "weights_sha256": torch_model.weights_sha256(),
         "data_command": data_command,
         "split": split_name,
         "split_seed": seed,

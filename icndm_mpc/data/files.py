@@ -23,7 +23,7 @@ from icndm_mpc._core.errors import ConfigError, DataFileError, IcndmError
 from icndm_mpc._core.io import atomic_write, atomic_write_text, dumps_json, jsonable
 from icndm_mpc.data.dataset import Dataset
 
-__all__ = ["FORMAT_TAG", "FORMAT_VERSION", "load_dataset", "save_dataset"]
+__all__ = ["FORMAT_TAG", "FORMAT_VERSION", "load_dataset", "save_dataset", "dataset_sha256"]
 
 #: Version of the on-disk dataset format (``.npz`` arrays + ``.json`` metadata).
 FORMAT_VERSION = 1
@@ -41,6 +41,17 @@ def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
     if p.suffix in (".npz", ".json"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
+
+
+def dataset_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a dataset file *and* its metadata (``NAME.npz`` then ``NAME.json``, bytes):
+    what a model card's error bound is bound to (the arrays' own checksum leaves ``ts`` and
+    the rest of the metadata out)."""
+    npz, js = _paths(path)
+    h = hashlib.sha256()
+    for f in (npz, js):
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _digest(x: np.ndarray, u: np.ndarray) -> str:

@@ -149,6 +149,8 @@ def _export_torch(model: Any, symbolic: str | None, names: dict[str, Any]) -> Pr
     card: dict[str, Any] = {
         "source": f"torch:{type(model).__name__}",
         "model_type": type(model).model_type,
+        # the identity of the weights: a card's certificate and error bound must name it
+        "weights_sha256": model.weights_sha256(),
     }
     hparams = _json_or_none(model.hparams())
     if hparams is not None:

@@ -64,6 +64,19 @@ class DynamicsModel(nn.Module):
         """Constructor keyword arguments other than dimensions and normalisation."""
         return {}
 
+    def weights_sha256(self) -> str:
+        """SHA-256 of every tensor of the state dict (name, shape, values as float64): the
+        same for the float32 model and its ``.double()`` copy; what model cards are bound to
+        (:func:`icndm_mpc.control.tube.check_card_binding`)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for name, v in sorted(self.state_dict().items()):
+            a = v.detach().cpu().double().contiguous().numpy()
+            h.update(f"{name}:{a.shape};".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
     def normalization(self) -> dict[str, np.ndarray]:
         """The folded-in normalisation as float64 numpy arrays."""
         keys = ("x_mean", "x_std", "u_mean", "u_std", "dx_scale")

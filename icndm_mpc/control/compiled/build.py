@@ -209,7 +209,7 @@ def plausibility_reach(model: Any, s: Any, u_max: float, i_max: float) -> float:
                           float(i_max))
 
 
-def tightening(card: Any, s: Any, i_max: float) -> tuple[Any, np.ndarray]:
+def tightening(card: Any, s: Any, i_max: float, model: Any = None) -> tuple[Any, np.ndarray]:
     """``(tube, t)``: the certified tube of ``card`` (:func:`~icndm_mpc.control.tube.current_tube`)
     and
     ``t = 1 - tube.scaled_sq`` per step (the ``current_tightening`` field of
@@ -218,13 +218,16 @@ def tightening(card: Any, s: Any, i_max: float) -> tuple[Any, np.ndarray]:
     Raises
     ------
     ConfigError
-        With ``current_tightening`` on and a card without a passing certificate.
+        With ``current_tightening`` on and a card without a passing certificate, or one
+        computed on other weights than ``model``'s
+        (:func:`~icndm_mpc.control.tube.check_card_binding`).
     """
     if not getattr(s, "current_tightening", False):
         return None, np.zeros(s.horizon)
-    from icndm_mpc.control.tube import current_tube
+    from icndm_mpc.control.tube import check_card_binding, current_tube
 
     tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation)
+    check_card_binding(card, model)
     return tube, 1.0 - np.asarray(tube.scaled_sq, dtype=float)
 
 
@@ -306,7 +309,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     (d / "icndm_rti.h").write_text(header)
     (d / "icndm_rti.c").write_text(_template("icndm_rti.c"))
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
-    _, tight = tightening(spec.model_card(), s, spec.i_max)
+    _, tight = tightening(spec.model_card(), s, spec.i_max, model)
     defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
                 f"{v:.17g}" if isinstance(v, float) else str(v)
                 for v in c_settings(s, reach, tight, ne)]

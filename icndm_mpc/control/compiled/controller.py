@@ -222,7 +222,7 @@ class CompiledRTIController(Controller):
                                   f"{len(getattr(settings, name))}")
         spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
         # ConfigError: current_tightening without a passing certificate
-        self.tube, tight = tightening(spec.model_card(), settings, self.i_max)
+        self.tube, tight = tightening(spec.model_card(), settings, self.i_max, model)
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)

@@ -13,6 +13,8 @@ Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
 
+A ``card.json`` in ``MODEL_DIR`` whose certificate or model-error bound names other weights
+is refused (:func:`~icndm_mpc.control.tube.check_card_binding`: exit 2, both hashes named).
 ``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
 and OSQP keys over the file's, the linearised circle, the condensed form).
 """
@@ -183,6 +185,11 @@ def run(args: argparse.Namespace) -> int:
 
         settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
+    if (Path(args.model_dir) / "card.json").is_file():
+        from icndm_mpc.control.tube import attach_card, check_card_binding
+
+        # the library carries the card's claims (its tube): never those of other weights
+        check_card_binding(attach_card(model, args.model_dir).card, model)
     out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
                         form=args.form, circle=circle)
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
