@@ -117,7 +117,7 @@ class MPCBase(Controller):
 
             card = getattr(model, "card", None) if card is None else card
             self.tube = current_tube(card, self.N, self.ts, self.i_max,
-                                     settings.delay_compensation)
+                                     settings.delay_compensation, settings.measurement_noise)
             check_card_binding(card, model)  # ConfigError: a card of other weights
         self._u_now = self.u_max
         self.reset()

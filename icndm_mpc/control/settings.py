@@ -81,7 +81,7 @@ def _validate_common(s: Any) -> None:
     positive(s.plausibility_margin, "plausibility_margin", allow_zero=True)
     positive(s.sensor_range, "sensor_range", allow_zero=True)
     check_int(s.max_implausible, "max_implausible", 1)
-    for key in ("speed_max", "speed_range", "speed_step"):
+    for key in ("speed_max", "speed_range", "speed_step", "measurement_noise"):
         positive(getattr(s, key), key, allow_zero=True)
     check_bool(s.current_tightening, "current_tightening")
     if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
@@ -108,8 +108,9 @@ class MPCSettings:
     ``n_max``; the registry sets it from the motor, 0: unknown, no speed screen),
     ``speed_range`` and ``speed_step`` (per unit of ``speed_max``; 0: that bound off): the
     screen of the measured speed (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`);
-    ``current_tightening``: the certified tube
-    (:mod:`icndm_mpc.control.tube`).
+    ``current_tightening``: the tube (certified contraction, calibrated error bound:
+    :mod:`icndm_mpc.control.tube`) and ``measurement_noise`` (A, a bound on the current
+    measurement's error, which the tube adds).
     """
 
     horizon: int = 10
@@ -134,6 +135,7 @@ class MPCSettings:
     speed_range: float = 1.5
     speed_step: float = 1.0
     current_tightening: bool = False
+    measurement_noise: float = 0.0
 
     def __post_init__(self) -> None:
         _validate_common(self)

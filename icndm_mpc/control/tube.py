@@ -1,11 +1,16 @@
-"""Certified constraint tightening of the current limit (issue #13 item 3).
+"""Constraint tightening of the current limit: a certified contraction around a calibrated
+error bound (issue #13 item 3, issue #24).
 
-The tube around a predicted current trajectory, from two measured numbers of the model:
+The tube around a predicted current trajectory, from the model's card:
 
-* ``w``, the model-error bound: the largest one-step prediction error ``|x_{k+1} - F(x_k,
-  u_k)|`` (Euclidean, A) of the exported discrete model on held-out data, the test split of
-  its training dataset (:func:`measure_model_error`; stored in the model's ``card.json`` as
-  ``model_error_bound`` by :func:`write_model_error_bound`);
+* ``w``, the model-error bound, which is *measured*, not certified: either the largest
+  one-step prediction error ``|x_{k+1} - F(x_k, u_k)|`` (Euclidean, A) of the exported discrete
+  model on the test split of its training dataset (:func:`measure_model_error`,
+  ``statistic = "max"``), or a calibrated bound on a separate calibration set with a stated
+  order-statistic rule (:mod:`icndm_mpc.control.calibration`, ``statistic = "calibrated"``:
+  the (1 - eps)-quantile with confidence 1 - delta); stored in the model's ``card.json`` as
+  ``model_error_bound`` by :func:`write_model_error_bound`, bound to the weights it was
+  measured on (:func:`check_card_binding`);
 * the contraction certificate of the card (``certificate``): the certified rate ``r``
   (``pair_test.rate_checked``, 1/s; the pair test checks ``|dx(t)| <= kappa e^(-r t / 2)
   |dx(0)|``) and ``kappa = sqrt(a2 / a1)`` of the metric *in physical state units*
@@ -16,12 +21,15 @@ With ``x_{j+1} = F(x_j, u_j) + e_j``, ``|e_j| <= w`` and ``F`` contracting in th
 ``rho = exp(-r ts / 2)`` per sample (the flow's rate over one sample; the RK4 step
 approximates the flow), the metric distance between the true and the predicted trajectory
 under the same inputs grows by at most ``sqrt(a2) w`` per step and shrinks by ``rho``, so
-after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. Stage ``k`` of the
+after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. A measurement error
+``|n| <= nu`` (``measurement_noise``) of the state the prediction starts from adds its decayed
+image: ``c_m = kappa (nu rho^m + w sum_{j<m} rho^j)``. Stage ``k`` of the
 horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` steps after the measurement
 (``delay = 1`` with delay compensation: ``x0`` is itself a one-step prediction), and its
-current limit becomes ``i_max - c_m``. The bound assumes the measurement is exact and that
-the disturbance estimate does not add error (``w`` is the model's error without it); a
-model without a passing certificate gets no tube (:class:`~icndm_mpc._core.errors.ConfigError`).
+current limit becomes ``i_max - c_m``. The bound assumes the measurement error is within
+``nu`` and that the disturbance estimate does not add error (``w`` is the model's error
+without it); the tube holds where ``w`` does (the data's envelope), which the certificate does
+not prove; a model without a passing certificate gets no tube (:class:`~icndm_mpc._core.errors.ConfigError`).
 
 Command line (measure, and with ``--write`` store in the card)::
 
@@ -145,8 +153,12 @@ def check_card_binding(card: Mapping[str, Any] | None, model: Any) -> None:
 
 
 def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
-                 delay_compensation: bool) -> CurrentTube:
+                 delay_compensation: bool, noise: float = 0.0,
+                 w_scale: float = 1.0) -> CurrentTube:
     """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
+
+    ``noise``: the bound ``nu`` (A) of the measurement error; ``w_scale``: ``w`` times this
+    (``>= 1``: the runtime monitor's adaptive tightening).
 
     Raises
     ------
@@ -155,10 +167,15 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
         reaches the limit within the horizon (nothing left to track in).
     """
     w, kappa, rate = _certificate_terms(card)
+    w *= w_scale
+    nu = float(noise)
+    if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1):
+        raise ConfigError(f"current_tightening: expected noise >= 0 and w_scale >= 1, got "
+                          f"{noise!r}, {w_scale!r}")
     rho = math.exp(-0.5 * rate * ts)
     steps = np.arange(1, horizon + 1) + (1 if delay_compensation else 0)
     geometric = np.array([sum(rho**j for j in range(m)) for m in steps])
-    margins = kappa * w * geometric
+    margins = kappa * (w * geometric + nu * rho**steps)
     limits = i_max - margins
     if limits[-1] <= 0:
         raise ConfigError(

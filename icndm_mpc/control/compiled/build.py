@@ -60,7 +60,8 @@ RUNTIME_SETTINGS = frozenset({
     "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
     "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
-    "speed_max", "speed_range", "speed_step", "current_tightening", "codegen_dir", "backend",
+    "speed_max", "speed_range", "speed_step", "current_tightening", "measurement_noise",
+    "codegen_dir", "backend",
     "linearization"})
 
 
@@ -226,7 +227,8 @@ def tightening(card: Any, s: Any, i_max: float, model: Any = None) -> tuple[Any,
         return None, np.zeros(s.horizon)
     from icndm_mpc.control.tube import check_card_binding, current_tube
 
-    tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation)
+    tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation,
+                        float(s.measurement_noise))
     check_card_binding(card, model)
     return tube, 1.0 - np.asarray(tube.scaled_sq, dtype=float)
 

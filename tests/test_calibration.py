@@ -1,0 +1,82 @@
+"""The calibrated model-error bound (icndm_mpc.control.calibration) and the measurement noise
+in the tube (issue #24 item 2)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import MODELS
+from scipy.stats import binom
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.control.calibration import calibrate_model_error, conformal_rank
+from icndm_mpc.control.tube import current_tube
+
+
+def test_the_rank_is_the_largest_the_binomial_allows():
+    for n, eps, delta in ((9600, 1e-3, 1e-2), (1000, 1e-2, 5e-2), (500, 0.05, 0.1)):
+        k = conformal_rank(n, eps, delta)
+        assert binom.cdf(k - 1, n, eps) <= delta < binom.cdf(k, n, eps)
+    assert conformal_rank(9600, 1e-3, 1e-2) == 3
+    with pytest.raises(ConfigError, match="at least 4603 samples"):
+        conformal_rank(4000, 1e-3, 1e-2)
+    with pytest.raises(ConfigError, match="eps"):
+        conformal_rank(100, 1.5, 0.1)
+
+
+def test_the_rule_holds_on_draws_of_a_known_distribution():
+    # exponential errors: the (1 - eps)-quantile is -ln(eps); the k-th largest of n falls
+    # below it in at most about delta of the calibration sets (and not far less: k is the
+    # largest rank allowed)
+    rng = np.random.default_rng(0)
+    n, eps, delta, reps = 1000, 0.01, 0.05, 4000
+    k = conformal_rank(n, eps, delta)
+    bound = -np.sort(-rng.exponential(size=(reps, n)), axis=1)[:, k - 1]
+    miss = float(np.mean(bound < -math.log(eps)))
+    assert miss <= delta + 3 * math.sqrt(delta * (1 - delta) / reps)
+    assert miss > binom.cdf(k - 2, n, eps) - 3 * math.sqrt(delta / reps)
+
+
+@pytest.mark.slow
+def test_calibration_refuses_the_training_data(tmp_path):
+    from icndm_mpc.data import save_dataset
+    from icndm_mpc.data.simulate import simulate_dataset
+
+    ds = simulate_dataset("pmsm", 1, 20, seed=0)  # the shipped ICNDM's training seed
+    save_dataset(ds, tmp_path / "train_like.npz")
+    with pytest.raises(ConfigError, match="not trained on.*seed 0"):
+        calibrate_model_error(MODELS / "pmsm_icndm", tmp_path / "train_like.npz")
+
+
+@pytest.mark.slow
+def test_a_calibrated_bound_is_bound_to_the_weights_and_data(tmp_path):
+    from icndm_mpc.data import save_dataset
+    from icndm_mpc.data.files import dataset_sha256
+    from icndm_mpc.data.simulate import simulate_dataset
+
+    ds = simulate_dataset("pmsm", 4, 600, seed=7)
+    save_dataset(ds, tmp_path / "cal.npz")
+    rec = calibrate_model_error(MODELS / "pmsm_icndm", tmp_path / "cal.npz", eps=0.01,
+                                delta=0.05, stride=5)
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    assert rec["weights_sha256"] == card["certificate"]["weights_sha256"]
+    assert rec["data_with_meta_sha256"] == dataset_sha256(tmp_path / "cal.npz")
+    assert rec["n_samples"] == 4 * 600 // 5 and rec["rank"] == conformal_rank(480, 0.01, 0.05)
+    assert 0 < rec["value"] <= rec["max"] and rec["statistic"] == "calibrated"
+
+
+def test_measurement_noise_enters_the_tube():
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    base = current_tube(card, 10, 1e-4, 400.0, True)
+    noisy = current_tube(card, 10, 1e-4, 400.0, True, noise=3.0)
+    rho = math.exp(-0.5 * base.rate * 1e-4)
+    m = np.arange(1, 11) + 1
+    np.testing.assert_allclose(noisy.margins - base.margins, base.condition * 3.0 * rho**m,
+                               rtol=1e-12)
+    wide = current_tube(card, 10, 1e-4, 400.0, True, w_scale=2.0)
+    np.testing.assert_allclose(wide.margins, 2 * base.margins, rtol=1e-12)
+    with pytest.raises(ConfigError, match="noise >= 0"):
+        current_tube(card, 10, 1e-4, 400.0, True, noise=-1.0)
