@@ -29,7 +29,8 @@ horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` steps after the measureme
 current limit becomes ``i_max - c_m``. The bound assumes the measurement error is within
 ``nu`` and that the disturbance estimate does not add error (``w`` is the model's error
 without it); the tube holds where ``w`` does (the data's envelope), which the certificate does
-not prove; a model without a passing certificate gets no tube (:class:`~icndm_mpc._core.errors.ConfigError`).
+not prove; a model without a passing certificate gets no tube
+(:class:`~icndm_mpc._core.errors.ConfigError`).
 
 Command line (measure, and with ``--write`` store in the card)::
 
