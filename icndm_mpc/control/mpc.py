@@ -181,6 +181,13 @@ class NMPC(MPCBase):
             return np.concatenate([U, X, np.zeros(N)])
         return self._shift_blocks(self._w0, self.ocp.variable_blocks())
 
+    def _apply_tube(self, tube: Any) -> None:
+        """The tube's scaled limits on the current rows of ``ubg`` (adaptive tightening)."""
+        super()._apply_tube(tube)
+        nx, N = self.nx, self.N
+        self._ubg = self._ubg.copy()
+        self._ubg[nx * N + N :] = tube.scaled_sq
+
     def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(lbx, ubx, ubg)`` of this sample: the circle of radius ``_u_now``."""
         scale = self._u_now / self.u_max

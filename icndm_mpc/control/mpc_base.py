@@ -21,6 +21,7 @@ from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
+from icndm_mpc.control.monitor import ModelMonitor
 from icndm_mpc.control.plausibility import (
     RANGE,
     ExogenousScreen,
@@ -111,14 +112,20 @@ class MPCBase(Controller):
         )
         self.plausibility = self._plausibility_check(settings)
         self.exogenous_screen = ExogenousScreen.from_settings(settings, self.ne)
+        card = getattr(model, "card", None) if card is None else card
+        self._card = card
         self.tube = None
         if settings.current_tightening:
             from icndm_mpc.control.tube import check_card_binding, current_tube
 
-            card = getattr(model, "card", None) if card is None else card
             self.tube = current_tube(card, self.N, self.ts, self.i_max,
                                      settings.delay_compensation, settings.measurement_noise)
             check_card_binding(card, model)  # ConfigError: a card of other weights
+        self._tube0 = self.tube
+        self.monitor = (ModelMonitor.from_card(card, self.nx, self.ne,
+                                               settings.measurement_noise,
+                                               settings.monitor_window, settings.monitor_alarm)
+                        if settings.model_monitor else None)
         self._u_now = self.u_max
         self.reset()
 
@@ -149,6 +156,11 @@ class MPCBase(Controller):
         self._reanchor_total = 0
         self._reanchored = False
         self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0}
+        self._w_scale = 1.0
+        if getattr(self, "_tube0", None) is not None and self.tube is not self._tube0:
+            self._apply_tube(self._tube0)
+        if getattr(self, "monitor", None) is not None:
+            self.monitor.reset()
         self._reset_solver()
 
     # ----------------------------------------------------------- subclasses
@@ -160,6 +172,38 @@ class MPCBase(Controller):
     ) -> tuple[np.ndarray | None, int, dict[str, Any]]:
         """Return ``(plan (N, nu) physical or None on failure, iterations, info)``."""
         raise NotImplementedError
+
+    def _apply_tube(self, tube: Any) -> None:
+        """Use ``tube`` from this sample on (subclasses move their tightened bounds too)."""
+        self.tube = tube
+
+    def _monitor(self, y_raw: np.ndarray, p_y: np.ndarray | None, flagged: bool,
+                 y: np.ndarray, w: np.ndarray) -> dict[str, Any]:
+        """The model monitor's sample (:mod:`icndm_mpc.control.monitor`) and, with
+        ``adaptive_tightening``, the tube of its ``w``; its ``Action.info`` entries."""
+        mon = self.monitor
+        if mon is None:
+            return {}
+        e = None if p_y is None or flagged else math.sqrt(float((y_raw - p_y) @ (y_raw - p_y)))
+        out = mon.update(e, y, w)
+        if self.settings.adaptive_tightening and self._tube0 is not None:
+            scale = mon.w_scale()
+            # recompute only on a 5 % change (the tube is a Python loop over the horizon)
+            if abs(scale - self._w_scale) > 0.05 * self._w_scale or (scale == 1.0 !=
+                                                                      self._w_scale):
+                from icndm_mpc.control.tube import current_tube
+
+                try:
+                    tube = current_tube(self._card, self.N, self.ts, self.i_max,
+                                        self.settings.delay_compensation,
+                                        self.settings.measurement_noise, scale)
+                except ConfigError:  # the tube reached the limit: keep the last one
+                    tube = None
+                if tube is not None:
+                    self._apply_tube(tube)
+                    self._w_scale = scale
+            out["tube_w"] = self.tube.w
+        return out
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         """One step of the model without disturbance, ``F(x, [u, w])``."""
@@ -212,7 +256,9 @@ class MPCBase(Controller):
         # The model's prediction of this measurement (no disturbance): F(x_{k-1}, u_a, w_{k-1}).
         p_y = self._prediction_of_measurement(applied)
         self._reanchored = False
+        y_raw = y
         y, flagged = self._screen(y, p_y, applied)
+        monitored = self._monitor(y_raw, p_y, flagged, y, w)
         if est.enabled and p_y is not None and not flagged:
             est.update(y, p_y)
         d = est.value
@@ -241,7 +287,7 @@ class MPCBase(Controller):
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
                 "implausible_total": self._implausible_total, "reanchored": self._reanchored,
                 "reanchor_total": self._reanchor_total, "exogenous_implausible": w_flag,
-                "exogenous_implausible_total": self._w_state["total"]}
+                "exogenous_implausible_total": self._w_state["total"], **monitored}
         return Action(u.copy(), status, int(iters), time.perf_counter() - t0, info)
 
     def _read_context(self, context: SampleContext | None) -> np.ndarray | None:

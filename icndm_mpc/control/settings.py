@@ -84,6 +84,11 @@ def _validate_common(s: Any) -> None:
     for key in ("speed_max", "speed_range", "speed_step", "measurement_noise"):
         positive(getattr(s, key), key, allow_zero=True)
     check_bool(s.current_tightening, "current_tightening")
+    check_bool(s.model_monitor, "model_monitor")
+    check_bool(s.adaptive_tightening, "adaptive_tightening")
+    check_int(s.monitor_window, "monitor_window", 1)
+    if not 0.0 < positive(s.monitor_alarm, "monitor_alarm") < 1.0:
+        raise ConfigError(f"monitor_alarm: expected a share in (0, 1), got {s.monitor_alarm!r}")
     if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
         raise ConfigError(f"estimator_voltage: expected one of {ESTIMATOR_VOLTAGES}, got "
                           f"{s.estimator_voltage!r}")
@@ -110,7 +115,9 @@ class MPCSettings:
     screen of the measured speed (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`);
     ``current_tightening``: the tube (certified contraction, calibrated error bound:
     :mod:`icndm_mpc.control.tube`) and ``measurement_noise`` (A, a bound on the current
-    measurement's error, which the tube adds).
+    measurement's error, which the tube adds); ``model_monitor``, ``monitor_window``,
+    ``monitor_alarm``, ``adaptive_tightening``: the runtime model monitor
+    (:mod:`icndm_mpc.control.monitor`; Python MPCs).
     """
 
     horizon: int = 10
@@ -136,6 +143,10 @@ class MPCSettings:
     speed_step: float = 1.0
     current_tightening: bool = False
     measurement_noise: float = 0.0
+    model_monitor: bool = True
+    monitor_window: int = 50
+    monitor_alarm: float = 0.2
+    adaptive_tightening: bool = False
 
     def __post_init__(self) -> None:
         _validate_common(self)

@@ -270,9 +270,16 @@ def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any]) ->
 
 def attach_card(model: Any, model_dir: str | Path) -> Any:
     """Copy ``certificate`` and ``model_error_bound`` of ``model_dir/card.json`` onto an
-    exported model's card (``PredictionModel.update_card``), for ``current_tightening``."""
+    exported model's card (``PredictionModel.update_card``), for ``current_tightening``, and
+    the training data's box (``model.json``'s ``domain``) as ``data_region`` (the model
+    monitor's data-covered region)."""
     card = json.loads((Path(model_dir) / "card.json").read_text())
     model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
+    info_file = Path(model_dir) / "model.json"
+    if info_file.is_file():  # the training data's box: where the calibration says anything
+        domain = json.loads(info_file.read_text()).get("domain")
+        if isinstance(domain, Mapping):
+            model.update_card(data_region=domain)
     return model
 
 

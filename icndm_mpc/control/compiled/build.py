@@ -61,7 +61,8 @@ RUNTIME_SETTINGS = frozenset({
     "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
     "speed_max", "speed_range", "speed_step", "current_tightening", "measurement_noise",
-    "codegen_dir", "backend",
+    "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening", "codegen_dir",
+    "backend",
     "linearization"})
 
 

@@ -1,0 +1,130 @@
+"""The runtime model monitor: is the model still inside its calibrated envelope?
+
+The tube (:mod:`icndm_mpc.control.tube`) holds while the one-step error stays within the
+card's calibrated bound ``w``. Each sample the MPC's screen already predicts the measurement,
+``p_k = F(x_{k-1}, u_{k-1}, w_{k-1})`` (no disturbance estimate); the monitor takes the residual
+``r_k = |y_k - p_k|`` and compares it with ``w + 2 nu`` (``nu`` the measurement-noise bound:
+the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
+
+* *exceedance*: ``s_k = (1 - a) s_{k-1} + a [r_k > w + 2 nu]``, ``a = 1 / window``, an
+  exponentially weighted share of the recent samples above the bound; calibrated at
+  ``(1 - eps)``, it is about ``eps`` in the envelope;
+* *bias*: ``b_k = (1 - a) b_{k-1} + a r_k``, the recent mean residual, against
+  ``BIAS_FACTOR`` times the card's calibration RMS plus ``2 nu``: a drift that the bound ``w``
+  still covers (a -20 % flux and resistance drift gives 1.0 A at 1500 rpm on the limit, within
+  the shipped ``w = 1.47 A``) is a model that moved from its calibration all the same;
+* *outside the envelope* while ``s_k > alarm`` (default 0.2 of the last ``window`` samples)
+  or the bias rule fires: the controller reports ``"model outside its calibrated envelope"``
+  (``Action.info["model_monitor"]``);
+* *adaptive tightening* (``adaptive_tightening``): the residual peak ``m_k = max(r_k - 2 nu,
+  lam m_{k-1})``, ``lam = exp(-1 / (10 window))``, replaces ``w`` in the tube while it is above
+  it and the model is outside its envelope: ``w_k = max(w, m_k)`` (the tube's margins scale
+  with ``w_k / w``); back inside its envelope the tube is ``w``'s again.
+
+It also flags a state or speed outside the data-covered box of the card (``data_region``:
+the training data's state and input box, model.json's ``domain``), where the calibration says
+nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR"]
+
+#: The bias rule's threshold, in units of the calibration RMS: the shipped ICNDM's closed-loop
+#: residual at nominal parameters is 1.6 RMS (median, 1500 rpm on the limit), at a -20 % drift
+#: of r_s and psi_p 10.7 RMS (measured).
+BIAS_FACTOR = 5.0
+
+#: The message of a model outside its calibrated envelope.
+OUTSIDE = "model outside its calibrated envelope"
+
+
+@dataclass
+class ModelMonitor:
+    """The monitor's rules (module docstring) and state.
+
+    Attributes
+    ----------
+    w
+        The card's calibrated one-step bound (A).
+    noise
+        Measurement-noise bound ``nu`` (A).
+    window
+        Samples of the exceedance average (``a = 1 / window``).
+    alarm
+        Share of exceeding samples above which the model is outside its envelope.
+    region
+        ``(x_low, x_high, w_low, w_high)``: the data-covered state box and exogenous-input
+        range, or ``None``.
+    """
+
+    w: float
+    noise: float = 0.0
+    window: int = 50
+    alarm: float = 0.2
+    region: tuple[np.ndarray, ...] | None = None
+    rms: float = 0.0
+    share: float = field(default=0.0, init=False)
+    bias: float = field(default=0.0, init=False)
+    peak: float = field(default=0.0, init=False)
+    outside: bool = field(default=False, init=False)
+    samples_outside: int = field(default=0, init=False)
+
+    @classmethod
+    def from_card(cls, card: Mapping[str, Any] | None, n_states: int, n_exogenous: int,
+                  noise: float, window: int, alarm: float) -> ModelMonitor | None:
+        """The monitor of a model card (``None`` without a numeric ``model_error_bound``)."""
+        if not isinstance(card, Mapping):
+            return None
+        bound = card.get("model_error_bound")
+        if not isinstance(bound, Mapping) or not isinstance(bound.get("value"), int | float):
+            return None
+        region = None
+        reg = card.get("data_region")
+        keys = ("x_low", "x_high", "u_low", "u_high")
+        if isinstance(reg, Mapping) and all(k in reg for k in keys) and n_exogenous > 0:
+            xl, xh, ul, uh = (np.asarray(reg[k], dtype=float) for k in keys)
+            region = (xl[:n_states], xh[:n_states], ul[-n_exogenous:], uh[-n_exogenous:])
+        rms = bound.get("rms")
+        rms = float(rms) if isinstance(rms, int | float) and math.isfinite(rms) else 0.0
+        return cls(float(bound["value"]), float(noise), int(window), float(alarm), region, rms)
+
+    def reset(self) -> None:
+        """Forget the statistics."""
+        self.share, self.peak, self.outside, self.samples_outside = 0.0, 0.0, False, 0
+        self.bias = 0.0
+
+    def update(self, residual: float | None, x: np.ndarray, w_exo: np.ndarray) -> dict[str, Any]:
+        """One sample: the residual (``None``: no prediction, e.g. a flagged measurement) and
+        the state and exogenous inputs used; returns the diagnostics of ``Action.info``."""
+        a = 1.0 / self.window
+        if residual is not None and math.isfinite(residual):
+            self.share = (1 - a) * self.share + a * float(residual > self.w + 2 * self.noise)
+            lam = math.exp(-1.0 / (10 * self.window))
+            self.peak = max(residual - 2 * self.noise, lam * self.peak)
+            self.bias = (1 - a) * self.bias + a * float(residual)
+        biased = self.rms > 0 and self.bias > BIAS_FACTOR * self.rms + 2 * self.noise
+        self.outside = self.share > self.alarm or biased
+        self.samples_outside += int(self.outside)
+        off_data = False
+        if self.region is not None:
+            xl, xh, wl, wh = self.region
+            off_data = bool(np.any(x < xl) or np.any(x > xh) or np.any(w_exo < wl)
+                            or np.any(w_exo > wh))
+        return {"model_monitor": OUTSIDE if self.outside else "ok",
+                "monitor_share": self.share, "monitor_bias": self.bias,
+                "monitor_residual": residual,
+                "outside_data": off_data}
+
+    def w_scale(self) -> float:
+        """``w_k / w`` of the adaptive tube (1 inside the envelope)."""
+        if not self.outside or self.w <= 0:
+            return 1.0
+        return max(1.0, self.peak / self.w)

@@ -1,0 +1,112 @@
+"""The runtime model monitor (icndm_mpc.control.monitor, issue #24 item 3): its rules, and the
+Python MPCs' diagnostics and adaptive tube."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import MODELS
+
+from icndm_mpc.control.monitor import BIAS_FACTOR, OUTSIDE, ModelMonitor
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+
+P = PMSMParams()
+W_1500 = P.rpm_to_omega_e(1500.0)
+CARD = {"model_error_bound": {"value": 1.0, "rms": 0.1},
+        "data_region": {"x_low": [-400.0, -400.0], "x_high": [400.0, 400.0],
+                        "u_low": [-170.0, -170.0, -1000.0], "u_high": [170.0, 170.0, 1000.0]}}
+
+pytestmark = pytest.mark.usefixtures("quiet_runtime")
+
+
+def test_the_rules():
+    mon = ModelMonitor.from_card(CARD, 2, 1, 0.0, 10, 0.2)
+    x, w = np.zeros(2), np.array([500.0])
+    out = [mon.update(0.1, x, w) for _ in range(50)]
+    assert all(o["model_monitor"] == "ok" for o in out) and mon.w_scale() == 1.0
+    assert out[-1]["outside_data"] is False
+    # residuals above w: the exceedance share passes 0.2 on the 3rd (1 - 0.9^3 = 0.27)
+    out = [mon.update(3.0, x, w) for _ in range(3)]
+    assert [o["model_monitor"] for o in out] == ["ok", OUTSIDE, OUTSIDE]
+    assert mon.w_scale() == pytest.approx(3.0)  # the adaptive tube's w: the residual peak
+    # a persistent bias within w: outside by the bias rule alone
+    mon.reset()
+    r = BIAS_FACTOR * 0.1 * 1.5
+    out = [mon.update(r, x, w)["model_monitor"] for _ in range(30)]
+    assert out[0] == "ok" and out[-1] == OUTSIDE and mon.share == 0.0
+    assert mon.w_scale() == 1.0  # the peak is within w: the tube stays
+    # the declared noise widens both rules; outside the data box is flagged
+    noisy = ModelMonitor.from_card(CARD, 2, 1, 1.5, 10, 0.2)
+    assert all(noisy.update(3.0, x, w)["model_monitor"] == "ok" for _ in range(30))
+    assert noisy.update(None, x, np.array([1200.0]))["outside_data"] is True
+    assert ModelMonitor.from_card({"certificate": {}}, 2, 1, 0.0, 10, 0.2) is None
+
+
+@pytest.mark.slow
+def test_the_monitor_flags_a_drift_the_bound_still_covers():
+    # the shipped ICNDM in the Python RTI, on the limit at 1500 rpm: nominal plant never
+    # flagged; r_s and psi_p -20 %: one-step residual ~1.0 A, within w = 1.47 A, flagged by
+    # the bias rule within 10 ms (measured 4.0 ms)
+    from icndm_mpc.campaigns.registry import shipped_model
+
+    model = shipped_model(MODELS / "pmsm_icndm")
+    assert "data_region" in model.card
+    ref = np.array([-400 * np.sin(np.pi / 3), 400 * np.cos(np.pi / 3)])
+    first = {}
+    for drift in (0.0, -0.2):
+        p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
+        plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2)
+        ctrl = RTIController(model, RTISettings(linearization="casadi", current_tightening=True,
+                                                adaptive_tightening=True), P.u_max, P.i_max)
+        y = plant.reset()
+        first[drift] = None
+        for k in range(150):
+            a = ctrl.step(y, ref, np.array([W_1500]))
+            y = plant.step(a.u, W_1500)
+            assert np.linalg.norm(plant.i_true) <= P.i_max
+            if a.info["model_monitor"] == OUTSIDE and first[drift] is None:
+                first[drift] = k
+        assert a.info["tube_w"] == pytest.approx(model.card["model_error_bound"]["value"])
+    assert first[0.0] is None
+    assert first[-0.2] is not None and first[-0.2] * 1e-4 <= 10e-3
+
+
+@pytest.mark.parametrize("kind", ["rti", "nmpc"])
+def test_the_adaptive_tube_grows_in_the_python_mpcs(kind):
+    # the ICNDM's certificate with a bound far below the nominal model's error on the
+    # saturating truth (bound to a fresh nominal model here on purpose): outside its envelope,
+    # the tube takes the residual peak, the tightened bounds move, reset restores them
+    import json
+
+    from icndm_mpc.control.mpc import NMPC
+    from icndm_mpc.control.settings import NMPCSettings
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.05, "rms": 0.01}
+    model = to_casadi(PMSMNominal())
+    model.update_card(weights_sha256=card["certificate"]["weights_sha256"])
+    kw = {"horizon": 5, "current_tightening": True, "adaptive_tightening": True}
+    ctrl = (RTIController(model, RTISettings(linearization="casadi", **kw), P.u_max, P.i_max,
+                          card=card) if kind == "rti" else
+            NMPC(model, NMPCSettings(**kw), P.u_max, P.i_max, card=card))
+    limits0 = ctrl.tube.limits.copy()
+    plant = PMSMPlant(PMSMTruth(), delay_steps=1, seed=2)
+    y = plant.reset()
+    for _ in range(60):
+        a = ctrl.step(y, np.array([-150.0, 250.0]), np.array([W_1500]))
+        y = plant.step(a.u, W_1500)
+    assert a.info["model_monitor"] == OUTSIDE and a.info["tube_w"] > 0.05 * 1.5
+    assert np.all(ctrl.tube.limits < limits0)
+    if kind == "rti":
+        np.testing.assert_allclose(ctrl._cur_shift[1], ctrl._Ec[ctrl._cur_shift[0]]
+                                   * (1 - ctrl.tube.scaled_sq))
+    else:
+        np.testing.assert_array_equal(ctrl._ubg[2 * 5 + 5:], ctrl.tube.scaled_sq)
+    ctrl.reset()
+    np.testing.assert_array_equal(ctrl.tube.limits, limits0)
