@@ -64,8 +64,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             Path(args.out).mkdir(parents=True, exist_ok=True)
             write_glitch_report(args.out, seed=args.seed, progress=not args.quiet)
         stress = [c for c in cases if c != GLITCH]
-        if not stress:
-            print(f"report: {glitch}")
+        if not stress:  # the other cases' stored runs, re-rendered with the new table
+            report = render(args.out) if (Path(args.out) / "metrics.json").is_file() else glitch
+            print(f"report: {report}")
             return 0
         run_stress(stress, duration, args.out, seed=args.seed, progress=not args.quiet,
                    command=command.strip())

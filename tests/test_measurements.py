@@ -116,3 +116,25 @@ def test_settings_are_checked():
         import_measurements("x.csv", ImportSettings(**PMSM))
     with pytest.raises(DataFileError, match="no such file"):
         read_columns("/nonexistent/file.csv")
+
+
+def test_the_import_reports_what_the_data_cover(pmsm_ds, tmp_path):
+    # issue #24: samples above i_max counted (a warning), the speed range against n_max
+    from icndm_mpc.data.measurements import import_for_motor
+    from icndm_mpc.plants.motor import load_motor
+
+    import dataclasses
+
+    motor = load_motor("motors/default.toml")
+    ds = dataclasses.replace(pmsm_ds, x=pmsm_ds.x.copy())
+    ds.x[0, 5] = [-300.0, 350.0]  # 461 A: above i_max = 400 A
+    write_csv(ds, tmp_path / "d.csv")
+    got, report = import_for_motor([tmp_path / "d.csv"],
+                                   ImportSettings(**PMSM, trajectory_column="traj"), motor)
+    cov = got.meta["coverage"]
+    assert cov["samples_above_i_max"] == 1 and cov["current_max_per_i_max"] > 1.15
+    w = ds.u[..., 2] / motor.params.omega_e_max
+    assert cov["speed_range_per_max"] == [pytest.approx(w.min()), pytest.approx(w.max())]
+    assert [m for m in report.warnings if "above i_max" in m] == [
+        f"1 of {ds.x.size // 2} current samples above i_max = 400 A (largest 461 A, 1.15 i_max)"]
+    assert report.coverage.startswith("coverage: speed ") and report.coverage in report.summary()

@@ -31,7 +31,7 @@ from icndm_mpc._core.validate import positive
 from icndm_mpc.data import Dataset
 
 __all__ = ["ImportSettings", "ImportReport", "import_measurements", "import_for_motor",
-           "motor_ranges", "read_columns", "write_csv"]
+           "motor_ranges", "read_columns", "write_csv", "pmsm_coverage"]
 
 
 @dataclass(frozen=True)
@@ -106,10 +106,12 @@ class ImportReport:
     sources: list[str] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    coverage: str = ""
 
     def summary(self) -> str:
         lines = [f"{len(self.lengths)} trajectories, {sum(self.lengths)} samples "
                  f"(shortest {min(self.lengths)}, longest {max(self.lengths)})"]
+        lines += [self.coverage] if self.coverage else []
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
@@ -366,8 +368,42 @@ def import_for_motor(
         k = len(settings.states)
         meta.update(state_units=units[:k], input_units=units[k:])
     ds, report = import_measurements(paths, settings, meta=meta)
+    if {"i_d", "i_q", "omega_e"} <= columns:
+        cov = pmsm_coverage(ds, settings, motor.params)
+        report.warnings += cov.pop("warnings")
+        report.coverage = cov.pop("summary")
+        ds.meta["coverage"] = cov  # what the data cover (the dataset carries it)
     if not ranges:
         names = sorted(motor_ranges(motor.params))
         report.warnings.append(f"no column named as the PMSM's ({names}): the motor's unit "
                                f"ranges were not checked")
     return ds, report
+
+
+def pmsm_coverage(ds: Dataset, settings: ImportSettings, params: Any) -> dict[str, Any]:
+    """What a PMSM dataset covers against the motor: the speed range (and its sign) as a share
+    of ``omega_e_max``, the largest ``|i|`` as a share of ``i_max``, the samples above
+    ``i_max`` (counted; a warning)
+    and a one-line ``summary`` (the import prints it)."""
+    names = list(settings.states) + list(settings.inputs)
+    x, u = ds.x, ds.u
+    col = {n: (x[..., settings.states.index(n)] if n in settings.states
+               else u[..., settings.inputs.index(n)]) for n in ("i_d", "i_q", "omega_e")
+           if n in names}
+    w = col["omega_e"] / params.omega_e_max
+    i = np.hypot(col["i_d"], col["i_q"])
+    above = int(np.sum(i > params.i_max))
+    out: dict[str, Any] = {
+        "speed_range_per_max": [float(w.min()), float(w.max())],
+        "current_max_per_i_max": float(i.max() / params.i_max),
+        "samples_above_i_max": above, "samples": int(i.size), "warnings": []}
+    if above:
+        out["warnings"].append(f"{above} of {i.size} current samples above i_max = "
+                               f"{params.i_max:g} A (largest {i.max():.4g} A, "
+                               f"{i.max() / params.i_max:.3g} i_max)")
+    lo, hi = out["speed_range_per_max"]
+    sign = "both signs" if lo < 0 < hi else "positive only" if lo >= 0 else "negative only"
+    out["summary"] = (f"coverage: speed {lo:.2f} to {hi:.2f} of n_max ({sign}), |i| up to "
+                      f"{out['current_max_per_i_max']:.2f} i_max; a model is accurate only where "
+                      f"its data are, whatever domain its contraction is certified on")
+    return out
