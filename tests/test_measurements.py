@@ -120,10 +120,10 @@ def test_settings_are_checked():
 
 def test_the_import_reports_what_the_data_cover(pmsm_ds, tmp_path):
     # issue #24: samples above i_max counted (a warning), the speed range against n_max
+    import dataclasses
+
     from icndm_mpc.data.measurements import import_for_motor
     from icndm_mpc.plants.motor import load_motor
-
-    import dataclasses
 
     motor = load_motor("motors/default.toml")
     ds = dataclasses.replace(pmsm_ds, x=pmsm_ds.x.copy())
