@@ -15,7 +15,8 @@ plant's own model (the oracle), and the PI where it applies:
   (``models/pmsm_icndm_small``, ``models/pmsm_node_small``, same configs otherwise).
 - ``long-horizon``: every MPC with N = 40 instead of 10 (prediction drift over 4 ms).
 - ``current-limit``: references on the current limit ``|i*| = i_max``; the ``-tight`` runs
-  add the controllers' certified current tightening (``current_tightening``).
+  add the controllers' current tube (``current_tightening``: certified contraction, calibrated
+  error bound).
 
 Outcome per run (``metrics.json``): ``max_current_A``, ``current_limit_violations`` (samples of
 ``|i_true| > i_max``), ``rmse_A`` (RMS of ``|i_true - i_ref|``), ``rmse_excess_over_oracle_A``

@@ -104,7 +104,7 @@ def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, fl
         raise ConfigError(
             "current_tightening: expected a model whose contraction certificate passes, got "
             f"passed={cert.get('passed')!r}, pair_test.passed={pair.get('passed')!r} "
-            f"({pair.get('reason') or 'no reason recorded'}): no certified tube"
+            f"({pair.get('reason') or 'no reason recorded'}): no tube"
         )
     bound = card.get(CARD_KEY)
     if not isinstance(bound, Mapping) or not isinstance(bound.get("value"), int | float):

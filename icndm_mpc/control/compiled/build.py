@@ -5,7 +5,7 @@
 * ``icndm_rti.h`` (the one public header: sizes, settings struct, step function) and
   ``icndm_rti.c`` (the step; templates of this package), ``icndm_rti_data.c`` (the default
   settings -- with the model's per-volt reach of the plausibility screen and, with
-  ``current_tightening``, the certified tube of the model's card, both computed here -- and
+  ``current_tightening``, the tube of the model's card, both computed here -- and
   the QP's variable scaling and current-row scaling);
 * ``icndm_rti_model.c``: CasADi's C of the per-sample QP data (:mod:`icndm_mpc.control.qp`:
   warm start, linearisation, assembly) and of the model's step ``F`` (delay prediction and
@@ -212,7 +212,7 @@ def plausibility_reach(model: Any, s: Any, u_max: float, i_max: float) -> float:
 
 
 def tightening(card: Any, s: Any, i_max: float, model: Any = None) -> tuple[Any, np.ndarray]:
-    """``(tube, t)``: the certified tube of ``card`` (:func:`~icndm_mpc.control.tube.current_tube`)
+    """``(tube, t)``: the tube of ``card`` (:func:`~icndm_mpc.control.tube.current_tube`)
     and
     ``t = 1 - tube.scaled_sq`` per step (the ``current_tightening`` field of
     ``icndm_rti_settings``); ``(None, zeros)`` with ``current_tightening`` off.

@@ -31,9 +31,10 @@ Also mirrored in C, with the Python MPCs' semantics:
   range in a row raises :class:`SolverError`; the speed screen
   (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`: ``speed_max``, ``speed_range``,
   ``speed_step``, ``info["exogenous_implausible"]``);
-* ``current_tightening``: the certified tube of the model card
-  (:func:`icndm_mpc.control.tube.current_tube`; :class:`ConfigError` without a passing certificate)
-  lowers the current rows' upper bounds of every QP of the sample, by the same scaled amounts
+* ``current_tightening``: the tube of the model card, a certified contraction around a
+  calibrated error bound (:func:`icndm_mpc.control.tube.current_tube`; :class:`ConfigError`
+  without a passing certificate, or with a card of other weights) lowers the current rows'
+  upper bounds of every QP of the sample, by the same scaled amounts
   as the Python RTI (``tube``: the tube, ``None`` when off).
 
 Not mirrored: ``linearization`` (how the Python RTI evaluates its linearisation; here it is
@@ -181,7 +182,7 @@ class CompiledRTIController(Controller):
     The controller's state lives in its shared library, which each instance loads from a
     private copy. ``Action.info`` holds ``qp_status``, ``message``, ``x_pred`` (on a solved
     QP), ``disturbance``, ``x0``, ``implausible`` and ``implausible_total``, as the Python
-    RTI's. ``tube``: the certified current tube (``None`` unless ``current_tightening``).
+    RTI's. ``tube``: the current tube (``None`` unless ``current_tightening``).
     """
 
     name = "rti-c"
