@@ -102,7 +102,8 @@ def test_the_adaptive_tube_grows_in_the_python_mpcs(kind):
         a = ctrl.step(y, np.array([-150.0, 250.0]), np.array([W_1500]))
         y = plant.step(a.u, W_1500)
     assert a.info["model_monitor"] == OUTSIDE and a.info["tube_w"] > 0.05 * 1.5
-    assert np.all(ctrl.tube.limits < limits0)
+    assert np.all(ctrl.tube.limits < limits0) and ctrl.tube.limits[-1] > 0
+    assert a.info["tube_at_limit"] in (True, False)
     if kind == "rti":
         np.testing.assert_allclose(ctrl._cur_shift[1], ctrl._Ec[ctrl._cur_shift[0]]
                                    * (1 - ctrl.tube.scaled_sq))
@@ -110,3 +111,24 @@ def test_the_adaptive_tube_grows_in_the_python_mpcs(kind):
         np.testing.assert_array_equal(ctrl._ubg[2 * 5 + 5:], ctrl.tube.scaled_sq)
     ctrl.reset()
     np.testing.assert_array_equal(ctrl.tube.limits, limits0)
+
+
+def test_the_adaptive_tube_stops_short_of_the_limit():
+    # a residual peak the tube cannot take (c_N would pass i_max): the largest scale that
+    # keeps 10 % of the last stage's limit, flagged tube_at_limit
+    import json
+
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    model = to_casadi(PMSMNominal())
+    model.update_card(weights_sha256=card["certificate"]["weights_sha256"])
+    ctrl = RTIController(model, RTISettings(linearization="casadi", horizon=5,
+                                            current_tightening=True, adaptive_tightening=True),
+                         P.u_max, P.i_max, card=card)
+    ctrl.monitor.update(200.0, np.zeros(2), np.array([W_1500]))  # outside at once: w x 136
+    ctrl.monitor.share = 1.0
+    info = ctrl._monitor(np.zeros(2), None, False, np.zeros(2), np.array([W_1500]))
+    assert info["tube_at_limit"] is True
+    np.testing.assert_allclose(ctrl.tube.limits[-1], 0.1 * P.i_max, rtol=1e-9)

@@ -19,7 +19,9 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
 * *adaptive tightening* (``adaptive_tightening``): the residual peak ``m_k = max(r_k - 2 nu,
   lam m_{k-1})``, ``lam = exp(-1 / (10 window))``, replaces ``w`` in the tube while it is above
   it and the model is outside its envelope: ``w_k = max(w, m_k)`` (the tube's margins scale
-  with ``w_k / w``); back inside its envelope the tube is ``w``'s again.
+  with ``w_k / w``; where that would take the last stage's limit below 10 % of its
+  noise-only value, the largest scale that keeps it, ``Action.info["tube_at_limit"]``); back
+  inside its envelope the tube is ``w``'s again.
 
 It also flags a state or speed outside the data-covered box of the card (``data_region``:
 the training data's state and input box, model.json's ``domain``), where the calibration says

@@ -193,16 +193,23 @@ class MPCBase(Controller):
                                                                       self._w_scale):
                 from icndm_mpc.control.tube import current_tube
 
-                try:
-                    tube = current_tube(self._card, self.N, self.ts, self.i_max,
+                def tube_of(s: float) -> Any:
+                    return current_tube(self._card, self.N, self.ts, self.i_max,
                                         self.settings.delay_compensation,
-                                        self.settings.measurement_noise, scale)
-                except ConfigError:  # the tube reached the limit: keep the last one
-                    tube = None
-                if tube is not None:
-                    self._apply_tube(tube)
-                    self._w_scale = scale
+                                        self.settings.measurement_noise, s)
+
+                try:
+                    tube = tube_of(scale)
+                except ConfigError:
+                    # the tube would reach the limit: the largest scale that keeps 10 % of
+                    # the last stage's limit (the margins are affine in the scale)
+                    c1, c2 = self._tube0.margins[-1], tube_of(2.0).margins[-1]
+                    scale = float(max(1.0, 0.9 * (self.i_max - (2 * c1 - c2)) / (c2 - c1)))
+                    tube = tube_of(scale)
+                self._apply_tube(tube)
+                self._w_scale = scale
             out["tube_w"] = self.tube.w
+            out["tube_at_limit"] = bool(self._w_scale < mon.w_scale())
         return out
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
