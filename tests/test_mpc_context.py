@@ -170,12 +170,23 @@ def test_single_sample_spikes_are_predicted_through(nominal_model, build):
     assert dev[True] < 5.0 and dev[False] > 50.0
 
 
-def test_a_stuck_sensor_raises_after_max_implausible(nominal_model):
+def test_an_offset_sensor_reanchors_and_one_out_of_range_raises(nominal_model):
+    # a 300 A offset from sample 20: out of reach of the prediction twice, accepted on the
+    # max_implausible-th (re-anchored, the estimate restarts), plausible afterwards; 700 A
+    # (1.75 i_max) is out of the sensor range
+    spike = lambda k: np.array([0.0, 300.0]) if k >= 20 else np.zeros(2)  # noqa: E731
     ctrl = rti(nominal_model, max_implausible=3)
-    plant = Inverter(PMSMPlant(PMSMTruth(), delay_steps=1),
-                     spike=lambda k: np.array([0.0, 2000.0]) if k >= 20 else np.zeros(2))
+    _, acts, _ = run(ctrl, Inverter(PMSMPlant(PMSMTruth(), delay_steps=1), spike=spike),
+                     np.tile([-40.0, 150.0], (40, 1)), W_1500)
+    assert [k for k, a in enumerate(acts) if a.info["implausible"]] == [20, 21, 22]
+    assert [k for k, a in enumerate(acts) if a.info["reanchored"]] == [22]
+    assert np.all(acts[22].info["disturbance"] == 0.0) and acts[-1].info["reanchor_total"] == 1
+    # out of the sensor range no current could be: never accepted, the 3rd in a row raises
+    ctrl = rti(nominal_model, max_implausible=3, sensor_range=1.5)
+    spike = lambda k: np.array([0.0, 700.0]) if k >= 20 else np.zeros(2)  # noqa: E731
     with pytest.raises(SolverError, match="implausible measurements in a row, got 3"):
-        run(ctrl, plant, np.tile([-40.0, 150.0], (40, 1)), W_1500)
+        run(ctrl, Inverter(PMSMPlant(PMSMTruth(), delay_steps=1), spike=spike),
+            np.tile([-40.0, 150.0], (40, 1)), W_1500)
 
 
 def test_sensor_range_flags_the_first_sample(nominal_model):
@@ -226,11 +237,16 @@ def test_tightening_needs_a_passing_certificate_and_a_bound(nominal_model):
 def test_tightened_bounds_are_the_tube(nominal_model, build):
     """The current rows' bounds: (i_max - c_k)^2 / i_max^2 (NMPC) and that minus 1 on the
     linearised rows (RTI); nothing else moves."""
+    from icndm_mpc.export import to_casadi
+
     c = card("pmsm_icndm")
     S = NMPCSettings if build is NMPC else RTISettings
     extra = {} if build is NMPC else {"linearization": "casadi"}
-    on = build(nominal_model, S(horizon=6, current_tightening=True, **extra), U_MAX, I_MAX,
-               card=c)
+    # the ICNDM's card on a fast model: bound to it here on purpose (the tube's arithmetic;
+    # tests/test_card_binding.py refuses an unbound one)
+    bound = to_casadi(PMSMNominal())
+    bound.update_card(weights_sha256=c["certificate"]["weights_sha256"])
+    on = build(bound, S(horizon=6, current_tightening=True, **extra), U_MAX, I_MAX, card=c)
     off = build(nominal_model, S(horizon=6, **extra), U_MAX, I_MAX)
     tube = current_tube(c, 6, 1e-4, I_MAX, True)
     N, nx = 6, 2

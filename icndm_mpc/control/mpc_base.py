@@ -21,7 +21,13 @@ from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
-from icndm_mpc.control.plausibility import PlausibilityCheck, per_volt_reach
+from icndm_mpc.control.monitor import ModelMonitor
+from icndm_mpc.control.plausibility import (
+    RANGE,
+    ExogenousScreen,
+    PlausibilityCheck,
+    per_volt_reach,
+)
 
 __all__ = ["MPCBase"]
 
@@ -52,7 +58,11 @@ class MPCBase(Controller):
     Implausible measurements (``plausibility_check``, :mod:`icndm_mpc.control.plausibility`)
     are replaced by the controller's own one-step prediction and do not reach the disturbance
     estimator; ``Action.info["implausible"]`` flags them, ``info["implausible_total"]`` counts
-    them since :meth:`reset`, the ``max_implausible``-th in a row raises :class:`SolverError`.
+    them since :meth:`reset`. The ``max_implausible``-th out-of-reach measurement in a row is
+    accepted (``info["reanchored"]``, counted in ``info["reanchor_total"]``) and the
+    disturbance estimate restarts; the ``max_implausible``-th out of the sensor range in a row
+    raises :class:`SolverError`. An implausible speed is replaced by the last plausible one
+    (``info["exogenous_implausible"]``, ``info["exogenous_implausible_total"]``).
 
     Attributes
     ----------
@@ -101,13 +111,21 @@ class MPCBase(Controller):
             self.nx, settings.disturbance_gain, settings.disturbance_estimator
         )
         self.plausibility = self._plausibility_check(settings)
+        self.exogenous_screen = ExogenousScreen.from_settings(settings, self.ne)
+        card = getattr(model, "card", None) if card is None else card
+        self._card = card
         self.tube = None
         if settings.current_tightening:
-            from icndm_mpc.control.tube import current_tube
+            from icndm_mpc.control.tube import check_card_binding, current_tube
 
-            card = getattr(model, "card", None) if card is None else card
             self.tube = current_tube(card, self.N, self.ts, self.i_max,
-                                     settings.delay_compensation)
+                                     settings.delay_compensation, settings.measurement_noise)
+            check_card_binding(card, model)  # ConfigError: a card of other weights
+        self._tube0 = self.tube
+        self.monitor = (ModelMonitor.from_card(card, self.nx, self.ne,
+                                               settings.measurement_noise,
+                                               settings.monitor_window, settings.monitor_alarm)
+                        if settings.model_monitor else None)
         self._u_now = self.u_max
         self.reset()
 
@@ -135,6 +153,14 @@ class MPCBase(Controller):
         self._failures = 0
         self._implausible_run = 0  # implausible measurements in a row
         self._implausible_total = 0
+        self._reanchor_total = 0
+        self._reanchored = False
+        self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0}
+        self._w_scale = 1.0
+        if getattr(self, "_tube0", None) is not None and self.tube is not self._tube0:
+            self._apply_tube(self._tube0)
+        if getattr(self, "monitor", None) is not None:
+            self.monitor.reset()
         self._reset_solver()
 
     # ----------------------------------------------------------- subclasses
@@ -146,6 +172,45 @@ class MPCBase(Controller):
     ) -> tuple[np.ndarray | None, int, dict[str, Any]]:
         """Return ``(plan (N, nu) physical or None on failure, iterations, info)``."""
         raise NotImplementedError
+
+    def _apply_tube(self, tube: Any) -> None:
+        """Use ``tube`` from this sample on (subclasses move their tightened bounds too)."""
+        self.tube = tube
+
+    def _monitor(self, y_raw: np.ndarray, p_y: np.ndarray | None, flagged: bool,
+                 y: np.ndarray, w: np.ndarray) -> dict[str, Any]:
+        """The model monitor's sample (:mod:`icndm_mpc.control.monitor`) and, with
+        ``adaptive_tightening``, the tube of its ``w``; its ``Action.info`` entries."""
+        mon = self.monitor
+        if mon is None:
+            return {}
+        e = None if p_y is None or flagged else math.sqrt(float((y_raw - p_y) @ (y_raw - p_y)))
+        out = mon.update(e, y, w)
+        if self.settings.adaptive_tightening and self._tube0 is not None:
+            scale = mon.w_scale()
+            # recompute only on a 5 % change (the tube is a Python loop over the horizon)
+            if abs(scale - self._w_scale) > 0.05 * self._w_scale or (scale == 1.0 !=
+                                                                      self._w_scale):
+                from icndm_mpc.control.tube import current_tube
+
+                def tube_of(s: float) -> Any:
+                    return current_tube(self._card, self.N, self.ts, self.i_max,
+                                        self.settings.delay_compensation,
+                                        self.settings.measurement_noise, s)
+
+                try:
+                    tube = tube_of(scale)
+                except ConfigError:
+                    # the tube would reach the limit: the largest scale that keeps 10 % of
+                    # the last stage's limit (the margins are affine in the scale)
+                    c1, c2 = self._tube0.margins[-1], tube_of(2.0).margins[-1]
+                    scale = float(max(1.0, 0.9 * (self.i_max - (2 * c1 - c2)) / (c2 - c1)))
+                    tube = tube_of(scale)
+                self._apply_tube(tube)
+                self._w_scale = scale
+            out["tube_w"] = self.tube.w
+            out["tube_at_limit"] = bool(self._w_scale < mon.w_scale())
+        return out
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         """One step of the model without disturbance, ``F(x, [u, w])``."""
@@ -182,8 +247,8 @@ class MPCBase(Controller):
         ShapeError, NonFiniteError, ConfigError
             On a wrongly shaped or non-finite argument or context.
         SolverError
-            On the ``max_failures``-th failed solve or the ``max_implausible``-th implausible
-            measurement in a row.
+            On the ``max_failures``-th failed solve or the ``max_implausible``-th measurement
+            out of the sensor range in a row.
         """
         t0 = time.perf_counter()
         y = _vec(measurement, "measurement", self.nx)
@@ -192,9 +257,15 @@ class MPCBase(Controller):
         applied = self._read_context(context)
         s = self.settings
         est = self.estimator
+        w_flag = False
+        if self.exogenous_screen is not None:
+            w, w_flag = self.exogenous_screen.screen(w, self._w_state)
         # The model's prediction of this measurement (no disturbance): F(x_{k-1}, u_a, w_{k-1}).
         p_y = self._prediction_of_measurement(applied)
+        self._reanchored = False
+        y_raw = y
         y, flagged = self._screen(y, p_y, applied)
+        monitored = self._monitor(y_raw, p_y, flagged, y, w)
         if est.enabled and p_y is not None and not flagged:
             est.update(y, p_y)
         d = est.value
@@ -221,7 +292,9 @@ class MPCBase(Controller):
         self._u_last, self._u_issued_radius = u, self._u_now
         self._y_prev, self._w_prev = y, w
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
-                "implausible_total": self._implausible_total}
+                "implausible_total": self._implausible_total, "reanchored": self._reanchored,
+                "reanchor_total": self._reanchor_total, "exogenous_implausible": w_flag,
+                "exogenous_implausible_total": self._w_state["total"], **monitored}
         return Action(u.copy(), status, int(iters), time.perf_counter() - t0, info)
 
     def _read_context(self, context: SampleContext | None) -> np.ndarray | None:
@@ -262,12 +335,21 @@ class MPCBase(Controller):
         predicted = None if p_y is None else p_y + self.estimator.value
         use = applied is not None and self.settings.estimator_voltage == "applied"
         u_a = applied if use else self._u_applied
-        if not chk.implausible(y, predicted, self._u_now, u_a):
+        verdict = chk.verdict(y, predicted, self._u_now, u_a)
+        if verdict is None:
             self._implausible_run = 0
             return y, False
         self._implausible_run += 1
         self._implausible_total += 1
         limit = self.settings.max_implausible
+        if self._implausible_run >= limit and verdict != RANGE:
+            # the prediction, not the sensor, is what failed: re-anchor on the measurement
+            # (flagged; kept out of the estimator, which restarts from zero)
+            self._implausible_run = 0
+            self._reanchor_total += 1
+            self._reanchored = True
+            self.estimator.reset()
+            return y, True
         if self._implausible_run >= limit:
             raise SolverError(
                 f"{self.name}: expected at most {limit - 1} implausible measurements in a "

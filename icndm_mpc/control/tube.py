@@ -1,11 +1,16 @@
-"""Certified constraint tightening of the current limit (issue #13 item 3).
+"""Constraint tightening of the current limit: a certified contraction around a calibrated
+error bound (issue #13 item 3, issue #24).
 
-The tube around a predicted current trajectory, from two measured numbers of the model:
+The tube around a predicted current trajectory, from the model's card:
 
-* ``w``, the model-error bound: the largest one-step prediction error ``|x_{k+1} - F(x_k,
-  u_k)|`` (Euclidean, A) of the exported discrete model on held-out data, the test split of
-  its training dataset (:func:`measure_model_error`; stored in the model's ``card.json`` as
-  ``model_error_bound`` by :func:`write_model_error_bound`);
+* ``w``, the model-error bound, which is *measured*, not certified: either the largest
+  one-step prediction error ``|x_{k+1} - F(x_k, u_k)|`` (Euclidean, A) of the exported discrete
+  model on the test split of its training dataset (:func:`measure_model_error`,
+  ``statistic = "max"``), or a calibrated bound on a separate calibration set with a stated
+  order-statistic rule (:mod:`icndm_mpc.control.calibration`, ``statistic = "calibrated"``:
+  the (1 - eps)-quantile with confidence 1 - delta); stored in the model's ``card.json`` as
+  ``model_error_bound`` by :func:`write_model_error_bound`, bound to the weights it was
+  measured on (:func:`check_card_binding`);
 * the contraction certificate of the card (``certificate``): the certified rate ``r``
   (``pair_test.rate_checked``, 1/s; the pair test checks ``|dx(t)| <= kappa e^(-r t / 2)
   |dx(0)|``) and ``kappa = sqrt(a2 / a1)`` of the metric *in physical state units*
@@ -16,12 +21,16 @@ With ``x_{j+1} = F(x_j, u_j) + e_j``, ``|e_j| <= w`` and ``F`` contracting in th
 ``rho = exp(-r ts / 2)`` per sample (the flow's rate over one sample; the RK4 step
 approximates the flow), the metric distance between the true and the predicted trajectory
 under the same inputs grows by at most ``sqrt(a2) w`` per step and shrinks by ``rho``, so
-after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. Stage ``k`` of the
+after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. A measurement error
+``|n| <= nu`` (``measurement_noise``) of the state the prediction starts from adds its decayed
+image: ``c_m = kappa (nu rho^m + w sum_{j<m} rho^j)``. Stage ``k`` of the
 horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` steps after the measurement
 (``delay = 1`` with delay compensation: ``x0`` is itself a one-step prediction), and its
-current limit becomes ``i_max - c_m``. The bound assumes the measurement is exact and that
-the disturbance estimate does not add error (``w`` is the model's error without it); a
-model without a passing certificate gets no tube (:class:`~icndm_mpc._core.errors.ConfigError`).
+current limit becomes ``i_max - c_m``. The bound assumes the measurement error is within
+``nu`` and that the disturbance estimate does not add error (``w`` is the model's error
+without it); the tube holds where ``w`` does (the data's envelope), which the certificate does
+not prove; a model without a passing certificate gets no tube
+(:class:`~icndm_mpc._core.errors.ConfigError`).
 
 Command line (measure, and with ``--write`` store in the card)::
 
@@ -46,7 +55,7 @@ from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc._core.io import write_json
 
 __all__ = ["CurrentTube", "current_tube", "measure_model_error", "write_model_error_bound",
-           "attach_card", "CARD_KEY", "main"]
+           "attach_card", "check_card_binding", "CARD_KEY", "main"]
 
 #: The key of the model card that holds the model-error bound.
 CARD_KEY = "model_error_bound"
@@ -95,7 +104,7 @@ def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, fl
         raise ConfigError(
             "current_tightening: expected a model whose contraction certificate passes, got "
             f"passed={cert.get('passed')!r}, pair_test.passed={pair.get('passed')!r} "
-            f"({pair.get('reason') or 'no reason recorded'}): no certified tube"
+            f"({pair.get('reason') or 'no reason recorded'}): no tube"
         )
     bound = card.get(CARD_KEY)
     if not isinstance(bound, Mapping) or not isinstance(bound.get("value"), int | float):
@@ -115,9 +124,42 @@ def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, fl
     return w, float(kappa), float(rate)
 
 
+def check_card_binding(card: Mapping[str, Any] | None, model: Any) -> None:
+    """Refuse a card whose certificate or model-error bound was computed on other weights.
+
+    ``model``'s weights are its card's ``weights_sha256`` (recorded when a torch model is
+    exported, :func:`~icndm_mpc.export.to_casadi`); the card's ``certificate`` and
+    ``model_error_bound`` each name the weights they were computed on. A card without
+    a certificate is left to :func:`current_tube` to refuse.
+
+    Raises
+    ------
+    ConfigError
+        Naming both hashes, when they differ, or when either side records none.
+    """
+    if not isinstance(card, Mapping) or not isinstance(card.get("certificate"), Mapping):
+        return
+    own = getattr(model, "card", None)
+    actual = own.get("weights_sha256") if isinstance(own, Mapping) else None
+    for key, part in (("certificate", card.get("certificate")), (CARD_KEY, card.get(CARD_KEY))):
+        if not isinstance(part, Mapping):
+            continue
+        claimed = part.get("weights_sha256")
+        if not actual or not claimed or claimed != actual:
+            raise ConfigError(
+                f"model card: expected its {key} computed on this model's weights, got "
+                f"{key}.weights_sha256 = {claimed or 'none recorded'} for a model with "
+                f"weights_sha256 = {actual or 'none recorded'} (recompute it: icndm-mpc "
+                f"certify MODEL --json, python -m icndm_mpc.control.tube MODEL DATA --write)")
+
+
 def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
-                 delay_compensation: bool) -> CurrentTube:
+                 delay_compensation: bool, noise: float = 0.0,
+                 w_scale: float = 1.0) -> CurrentTube:
     """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
+
+    ``noise``: the bound ``nu`` (A) of the measurement error; ``w_scale``: ``w`` times this
+    (``>= 1``: the runtime monitor's adaptive tightening).
 
     Raises
     ------
@@ -126,10 +168,15 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
         reaches the limit within the horizon (nothing left to track in).
     """
     w, kappa, rate = _certificate_terms(card)
+    w *= w_scale
+    nu = float(noise)
+    if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1):
+        raise ConfigError(f"current_tightening: expected noise >= 0 and w_scale >= 1, got "
+                          f"{noise!r}, {w_scale!r}")
     rho = math.exp(-0.5 * rate * ts)
     steps = np.arange(1, horizon + 1) + (1 if delay_compensation else 0)
     geometric = np.array([sum(rho**j for j in range(m)) for m in steps])
-    margins = kappa * w * geometric
+    margins = kappa * (w * geometric + nu * rho**steps)
     limits = i_max - margins
     if limits[-1] <= 0:
         raise ConfigError(
@@ -160,11 +207,14 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     -------
     dict
         ``value`` (the maximum, A), ``statistic``, ``quantile``/``quantile_value``, ``rms``,
-        ``n_samples``, ``data`` (with its sha256 and ``data_command``), ``split``,
+        ``n_samples``, ``data`` (with its sha256, that of the arrays and the metadata
+        ``data_with_meta_sha256``, and ``data_command``), ``weights_sha256`` (the weights the
+        bound was measured on), ``split``,
         ``split_seed``, ``trajectories``, ``ts``, ``norm``,
         ``command``: what :func:`write_model_error_bound` stores.
     """
     from icndm_mpc.data import load_dataset, split
+    from icndm_mpc.data.files import dataset_sha256
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model
     from icndm_mpc.training.checkpoint import load_checkpoint
@@ -178,7 +228,8 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     if split_name not in parts:
         raise ConfigError(f"split: expected one of {sorted(parts)}, got {split_name!r}")
     ds = parts[split_name]
-    pm = to_casadi(load_model(model_dir).double())
+    torch_model = load_model(model_dir).double()
+    pm = to_casadi(torch_model)
     F = pm.discrete(ds.ts)
     n, m = ds.n_states, ds.n_inputs
     x = ds.x[:, :-1].reshape(-1, n)
@@ -195,6 +246,8 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
         "norm": "Euclidean one-step error |x_{k+1} - F(x_k, u_k)| in A, exported model (float64)",
         "data": str(data),
         "data_sha256": hashlib.sha256(Path(data).read_bytes()).hexdigest(),
+        "data_with_meta_sha256": dataset_sha256(data),
+        "weights_sha256": torch_model.weights_sha256(),
         "data_command": data_command,
         "split": split_name,
         "split_seed": seed,
@@ -217,9 +270,16 @@ def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any]) ->
 
 def attach_card(model: Any, model_dir: str | Path) -> Any:
     """Copy ``certificate`` and ``model_error_bound`` of ``model_dir/card.json`` onto an
-    exported model's card (``PredictionModel.update_card``), for ``current_tightening``."""
+    exported model's card (``PredictionModel.update_card``), for ``current_tightening``, and
+    the training data's box (``model.json``'s ``domain``) as ``data_region`` (the model
+    monitor's data-covered region)."""
     card = json.loads((Path(model_dir) / "card.json").read_text())
     model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
+    info_file = Path(model_dir) / "model.json"
+    if info_file.is_file():  # the training data's box: where the calibration says anything
+        domain = json.loads(info_file.read_text()).get("domain")
+        if isinstance(domain, Mapping):
+            model.update_card(data_region=domain)
     return model
 
 

@@ -5,7 +5,7 @@
 * ``icndm_rti.h`` (the one public header: sizes, settings struct, step function) and
   ``icndm_rti.c`` (the step; templates of this package), ``icndm_rti_data.c`` (the default
   settings -- with the model's per-volt reach of the plausibility screen and, with
-  ``current_tightening``, the certified tube of the model's card, both computed here -- and
+  ``current_tightening``, the tube of the model's card, both computed here -- and
   the QP's variable scaling and current-row scaling);
 * ``icndm_rti_model.c``: CasADi's C of the per-sample QP data (:mod:`icndm_mpc.control.qp`:
   warm start, linearisation, assembly) and of the model's step ``F`` (delay prediction and
@@ -42,7 +42,8 @@ from icndm_mpc.control.qp import QPForm, build_qp
 from icndm_mpc.export.codegen import compile_library
 
 __all__ = ["RUNTIME_SETTINGS", "SOURCES", "ControllerSpec", "write_sources", "build_library",
-           "cache_key", "c_settings", "daqp_files", "daqp_layout", "plausibility_reach",
+           "cache_key", "c_settings", "daqp_files", "daqp_layout", "exogenous_bounds",
+           "plausibility_reach",
            "tightening", "uses_daqp"]
 
 #: The hand-written C of this package (``templates/``).
@@ -59,7 +60,10 @@ RUNTIME_SETTINGS = frozenset({
     "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
     "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
-    "current_tightening", "codegen_dir", "backend", "linearization"})
+    "speed_max", "speed_range", "speed_step", "current_tightening", "measurement_noise",
+    "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening", "codegen_dir",
+    "backend",
+    "linearization"})
 
 
 @dataclass(frozen=True)
@@ -207,8 +211,8 @@ def plausibility_reach(model: Any, s: Any, u_max: float, i_max: float) -> float:
                           float(i_max))
 
 
-def tightening(card: Any, s: Any, i_max: float) -> tuple[Any, np.ndarray]:
-    """``(tube, t)``: the certified tube of ``card`` (:func:`~icndm_mpc.control.tube.current_tube`)
+def tightening(card: Any, s: Any, i_max: float, model: Any = None) -> tuple[Any, np.ndarray]:
+    """``(tube, t)``: the tube of ``card`` (:func:`~icndm_mpc.control.tube.current_tube`)
     and
     ``t = 1 - tube.scaled_sq`` per step (the ``current_tightening`` field of
     ``icndm_rti_settings``); ``(None, zeros)`` with ``current_tightening`` off.
@@ -216,23 +220,41 @@ def tightening(card: Any, s: Any, i_max: float) -> tuple[Any, np.ndarray]:
     Raises
     ------
     ConfigError
-        With ``current_tightening`` on and a card without a passing certificate.
+        With ``current_tightening`` on and a card without a passing certificate, or one
+        computed on other weights than ``model``'s
+        (:func:`~icndm_mpc.control.tube.check_card_binding`).
     """
     if not getattr(s, "current_tightening", False):
         return None, np.zeros(s.horizon)
-    from icndm_mpc.control.tube import current_tube
+    from icndm_mpc.control.tube import check_card_binding, current_tube
 
-    tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation)
+    tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation,
+                        float(s.measurement_noise))
+    check_card_binding(card, model)
     return tube, 1.0 - np.asarray(tube.scaled_sq, dtype=float)
 
 
-def c_settings(s: Any, reach: float = 0.0, tight: Any = None) -> tuple[Any, ...]:
+def exogenous_bounds(s: Any, n_exogenous: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(exogenous_max, exogenous_step)`` of ``icndm_rti_settings``: the bounds of the
+    Python MPCs' :class:`~icndm_mpc.control.plausibility.ExogenousScreen`, 0 where it has none."""
+    from icndm_mpc.control.plausibility import ExogenousScreen
+
+    scr = ExogenousScreen.from_settings(s, n_exogenous)
+    if scr is None:
+        return (0.0,) * n_exogenous, (0.0,) * n_exogenous
+    return tuple(tuple(float(v) if np.isfinite(v) else 0.0 for v in a)
+                 for a in (scr.limit, scr.step))  # type: ignore[return-value]
+
+
+def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
+               n_exogenous: int = 1) -> tuple[Any, ...]:
     """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, in order.
 
     RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
     ``reach``: the screen's per-volt reach (:func:`plausibility_reach`); ``tight``: the
-    tightening per step (:func:`tightening`; ``None``: none). The last field is a tuple of
-    ``horizon`` floats.
+    tightening per step (:func:`tightening`; ``None``: none). The last three fields are tuples:
+    ``horizon`` floats (the tightening), then ``n_exogenous`` floats twice
+    (:func:`exogenous_bounds`).
     """
     t = np.zeros(s.horizon) if tight is None else np.asarray(tight, dtype=float)
     if t.shape != (s.horizon,):
@@ -244,7 +266,7 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None) -> tuple[Any, ...]
             int(s.daqp_max_iter),
             int(s.plausibility_check), float(s.plausibility_factor),
             float(s.plausibility_margin), float(s.sensor_range), int(s.max_implausible),
-            float(reach), tuple(float(v) for v in t))
+            float(reach), tuple(float(v) for v in t), *exogenous_bounds(s, n_exogenous))
 
 
 def _c_array(values: np.ndarray) -> str:
@@ -290,10 +312,10 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     (d / "icndm_rti.h").write_text(header)
     (d / "icndm_rti.c").write_text(_template("icndm_rti.c"))
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
-    _, tight = tightening(spec.model_card(), s, spec.i_max)
+    _, tight = tightening(spec.model_card(), s, spec.i_max, model)
     defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
                 f"{v:.17g}" if isinstance(v, float) else str(v)
-                for v in c_settings(s, reach, tight)]
+                for v in c_settings(s, reach, tight, ne)]
     ec_cur = qp.Ec[qp.row_cur : qp.row_cur + s.horizon]
     (d / "icndm_rti_data.c").write_text(
         "/* icndm_rti_data.c -- generated by icndm_mpc.control.compiled: default settings, "

@@ -13,6 +13,8 @@ Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
 
+A ``card.json`` in ``MODEL_DIR`` whose certificate or model-error bound names other weights
+is refused (:func:`~icndm_mpc.control.tube.check_card_binding`: exit 2, both hashes named).
 ``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
 and OSQP keys over the file's, the linearised circle, the condensed form).
 """
@@ -20,6 +22,7 @@ and OSQP keys over the file's, the linearised circle, the condensed form).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -104,7 +107,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         Folder (created; files in it are replaced).
     params
         :class:`~icndm_mpc.plants.pmsm.PMSMParams` of the harness's motor and of the limits
-        (default: the default motor).
+        (default: the default motor); with ``settings.speed_max = 0`` its ``omega_e_max`` is
+        the speed screen's (the library's default settings).
     form
         QP form (:data:`~icndm_mpc.control.qp.QP_FORMS`; ``None``: the settings'
         ``qp_form``).
@@ -121,6 +125,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
     params = params if params is not None else PMSMParams()
+    if settings.speed_max == 0:  # the speed screen's limit from the motor (as the registry)
+        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
     motor = PMSMNominal(params=params)
     out = Path(out)
     form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
@@ -182,6 +188,11 @@ def run(args: argparse.Namespace) -> int:
 
         settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
+    if (Path(args.model_dir) / "card.json").is_file():
+        from icndm_mpc.control.tube import attach_card, check_card_binding
+
+        # the library carries the card's claims (its tube): never those of other weights
+        check_card_binding(attach_card(model, args.model_dir).card, model)
     existed = Path(args.out).exists()
     try:
         out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
