@@ -27,7 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 from icndm_mpc._core.errors import IcndmError  # noqa: E402
 from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
 from icndm_mpc.campaigns.speed_glitch import write_glitch_report  # noqa: E402
-from icndm_mpc.campaigns.stress import CASES, render, run_stress  # noqa: E402
+from icndm_mpc.campaigns.stress import CASES, run_stress  # noqa: E402
+from icndm_mpc.campaigns.stress_report import render  # noqa: E402
 
 GLITCH = "speed-glitch"
 

@@ -455,7 +455,7 @@ def test_import_accepts_a_byte_order_mark(tmp_path, capsys):
 def test_streamed_csv_blocks_equal_a_plain_parse(tmp_path, monkeypatch):
     import csv as csv_module
 
-    from icndm_mpc.data import measurements
+    from icndm_mpc.data import columns as measurements  # the CSV reader of the import
 
     text = _HEADER + _rows(50) + "1,0,1,2,3,4,300\n" + _rows(7, traj="2") + "\n"
     text = text.replace("0,0.0004,", "0,0.0004,,", 1).replace(",300\n", ",300\n", 1)

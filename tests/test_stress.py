@@ -20,13 +20,13 @@ from icndm_mpc.campaigns.stress import (
     CASE_CONTROLLERS,
     CASES,
     SensorFault,
-    compare,
     planned,
     rotor_angle,
     settings_dir,
     stress_profile,
     training_speed,
 )
+from icndm_mpc.campaigns.stress_report import compare
 from icndm_mpc.closedloop.sim import SimSettings, build_plant
 from icndm_mpc.control.base import load_settings
 from icndm_mpc.control.settings import NMPCSettings
