@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import MODELS
 
-from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError, DataFileError
 from icndm_mpc.cli import main
 from icndm_mpc.control.rti import RTIController
 from icndm_mpc.control.settings import RTISettings
@@ -100,8 +100,9 @@ def test_the_data_digest_covers_the_metadata(tmp_path):
     meta = json.loads((tmp_path / "a.json").read_text())
     meta["ts"] = 2 * meta["ts"]  # the arrays' own checksum does not see this
     (tmp_path / "a.json").write_text(json.dumps(meta))
-    load_dataset(tmp_path / "a.npz")  # still a valid dataset
     assert dataset_sha256(tmp_path / "a.npz") != d0
+    with pytest.raises(DataFileError, match="edited after the file was written"):
+        load_dataset(tmp_path / "a.npz")  # and the file's own metadata checksum refuses it
 
 
 @pytest.mark.slow

@@ -124,18 +124,20 @@ def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, fl
     return w, float(kappa), float(rate)
 
 
-def check_card_binding(card: Mapping[str, Any] | None, model: Any) -> None:
+def check_card_binding(card: Mapping[str, Any] | None, model: Any, require: bool = True) -> None:
     """Refuse a card whose certificate or model-error bound was computed on other weights.
 
     ``model``'s weights are its card's ``weights_sha256`` (recorded when a torch model is
     exported, :func:`~icndm_mpc.export.to_casadi`); the card's ``certificate`` and
     ``model_error_bound`` each name the weights they were computed on. A card without
-    a certificate is left to :func:`current_tube` to refuse.
+    a certificate is left to :func:`current_tube` to refuse. ``require``: a hash that is not
+    recorded is refused too (where the card's claims are used: the tightening); without it
+    only two recorded hashes that differ are (a card copied onto other weights).
 
     Raises
     ------
     ConfigError
-        Naming both hashes, when they differ, or when either side records none.
+        Naming both hashes, when they differ, or (``require``) when either side records none.
     """
     if not isinstance(card, Mapping) or not isinstance(card.get("certificate"), Mapping):
         return
@@ -145,6 +147,8 @@ def check_card_binding(card: Mapping[str, Any] | None, model: Any) -> None:
         if not isinstance(part, Mapping):
             continue
         claimed = part.get("weights_sha256")
+        if not require and not (actual and claimed):
+            continue
         if not actual or not claimed or claimed != actual:
             raise ConfigError(
                 f"model card: expected its {key} computed on this model's weights, got "

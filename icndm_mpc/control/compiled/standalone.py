@@ -191,8 +191,10 @@ def run(args: argparse.Namespace) -> int:
     if (Path(args.model_dir) / "card.json").is_file():
         from icndm_mpc.control.tube import attach_card, check_card_binding
 
-        # the library carries the card's claims (its tube): never those of other weights
-        check_card_binding(attach_card(model, args.model_dir).card, model)
+        # never a card of other weights; an unbound card (no hashes recorded) only where the
+        # library carries its claims (the tube)
+        check_card_binding(attach_card(model, args.model_dir).card, model,
+                           require=settings.current_tightening)
     existed = Path(args.out).exists()
     try:
         out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
