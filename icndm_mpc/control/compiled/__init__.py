@@ -3,8 +3,9 @@
 * :mod:`~icndm_mpc.control.qp`: the RTI's QP per sample as one CasADi Function, sparse (as
   the Python RTI) or condensed (states eliminated);
 * :mod:`~icndm_mpc.control.compiled.build`: the C sources (the step template, CasADi's C of the QP
-  data and the model, the QP solver: OSQP's generated C, or DAQP's static library from the
-  casadi package for the condensed form, ``qp_solver``) and their cached build;
+  data and the model, the QP solver: OSQP's generated C, or DAQP compiled from its sources
+  for the condensed form, ``qp_solver``) and their cached build;
+* :mod:`~icndm_mpc.control.compiled.daqp_source`: DAQP's source distribution (fetched once);
 * :mod:`~icndm_mpc.control.compiled.controller`: :class:`CompiledRTIController`, the Python
   controller (one ``ctypes`` call per sample; the RTI's default backend, ``MODEL-rti``);
 * :mod:`~icndm_mpc.control.compiled.sqp`: :class:`CompiledSQPController` (``sqp-c``), the same

@@ -4,9 +4,13 @@
 :class:`~icndm_mpc.control.rti.RTIController` (same settings dataclass, same limits, ``reset()``,
 ``step(measurement, reference, exogenous) -> Action``) and the same per-sample maths, but the
 whole sample -- delay prediction, disturbance estimate, warm start, linearisation, QP assembly
-and solve (OSQP's generated C), fallback, projection onto the voltage circle -- is the C
-function ``icndm_rti_step`` (:mod:`icndm_mpc.control.compiled.build`). Python only copies the three
-arguments into buffers, makes the call and wraps the result in an :class:`Action`.
+and solve (DAQP compiled from its sources, or OSQP's generated C), fallback, projection onto
+the voltage circle -- is the C function ``icndm_rti_step`` (:mod:`icndm_mpc.control.compiled
+.build`). Python only copies the three arguments into buffers, makes the call and wraps the
+result in an :class:`Action`. Each controller owns its ``icndm_rti_workspace`` (a buffer of
+the library's size); a DAQP library is loaded once and shared, an OSQP one (whose generated
+solver is static) is loaded as a private copy per controller. On load, the library's
+``icndm_rti_layout`` (struct sizes, return codes) is checked against the mirrors here.
 
 A :class:`~icndm_mpc.control.base.SampleContext` is mirrored in C: ``context.u_max`` is this
 sample's circle (the polygon's facets, the linearised circle and the projection scale with it),
@@ -50,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
+from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.compiled.build import (
@@ -63,10 +67,19 @@ from icndm_mpc.control.compiled.build import (
 from icndm_mpc.control.inject import MESSAGE as INJECTED_MESSAGE
 from icndm_mpc.control.settings import CIRCLES, QP_FORMS
 
-__all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings"]
+__all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings", "CODES", "MESSAGES",
+           "check_layout", "load_library"]
 
-#: Return code of the max_implausible-th implausible measurement in a row (``icndm_rti.h``).
-IMPLAUSIBLE = -8
+#: Return codes of ``icndm_rti_step`` (``icndm_rti.h``; checked against the library on load).
+CODES = {"OK": 0, "FALLBACK": 1, "BAD_MEASUREMENT": -1, "BAD_REFERENCE": -2,
+         "BAD_EXOGENOUS": -3, "SOLVER_ERROR": -4, "BAD_SETTINGS": -5, "BAD_LIMIT": -6,
+         "BAD_APPLIED": -7, "IMPLAUSIBLE": -8}
+#: Its messages (``icndm_rti_info.message``).
+MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
+#: Return code of the max_implausible-th implausible measurement in a row.
+IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
+#: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
+LAYOUT_VERSION = 1
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -168,10 +181,12 @@ class CompiledRTIController(Controller):
 
     Notes
     -----
-    The controller's state lives in its shared library, which each instance loads from a
-    private copy. ``Action.info`` holds ``qp_status``, ``message``, ``x_pred`` (on a solved
-    QP), ``disturbance``, ``x0``, ``implausible`` and ``implausible_total``, as the Python
-    RTI's. ``tube``: the certified current tube (``None`` unless ``current_tightening``).
+    The controller's state lives in its own workspace buffer (``icndm_rti_workspace``); a DAQP
+    library is loaded once per process, an OSQP library (a static solver) once per
+    controller, from a private copy. ``Action.info`` holds ``qp_status``, ``message``,
+    ``x_pred`` (on a solved QP), ``disturbance``, ``x0``, ``implausible`` and
+    ``implausible_total``, as the Python RTI's. ``tube``: the certified current tube
+    (``None`` unless ``current_tightening``).
     """
 
     name = "rti-c"
@@ -217,39 +232,46 @@ class CompiledRTIController(Controller):
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.library = build_library(spec, cache)
-        self._lib = _load_private(self.library)
+        daqp = settings.qp_solver == "daqp"
+        self._lib = load_library(self.library) if daqp else _load_private(self.library)
         lib = self._lib
+        ws_size = check_layout(lib, self.nx, self.nu, self.ne, self.N, daqp)
+        # this controller's workspace (8-byte aligned; the C wires pointers into it at init)
+        self._ws = (ctypes.c_double * (ws_size // 8 + 1))()
+        wsa = ctypes.addressof(self._ws)
         # measurement, reference, exogenous, u, applied; plan of solve_from
         self._bufs = [np.zeros(n) for n in (self.nx, self.nx, self.ne, self.nu, self.nu)]
         self._plan = np.zeros((self.N, self.nu))
         self._info = _info_type(self.nx, self.N)()
         step = lib.icndm_rti_step_ctx
         vp = ctypes.c_void_p
-        step.argtypes = [vp, vp, vp, ctypes.c_double, vp, vp, vp]
+        step.argtypes = [vp, vp, vp, vp, ctypes.c_double, vp, vp, vp]
         step.restype = ctypes.c_int
         b0, b1, b2, b3, b4 = (b.ctypes.data for b in self._bufs)
         ia = ctypes.addressof(self._info)
         um = self.u_max
-        self._call = lambda: step(b0, b1, b2, um, None, b3, ia)
-        self._call_ctx = lambda u_max, applied: step(b0, b1, b2, u_max, applied, b3, ia)
+        self._call = lambda: step(wsa, b0, b1, b2, um, None, b3, ia)
+        self._call_ctx = lambda u_max, applied: step(wsa, b0, b1, b2, u_max, applied, b3, ia)
         self._applied_addr = b4
-        lib.icndm_rti_solve_from.argtypes = [vp] * 5 + [ctypes.c_double, vp, vp]
+        self._wsa = wsa
+        lib.icndm_rti_solve_from.argtypes = [vp] * 6 + [ctypes.c_double, vp, vp]
         lib.icndm_rti_solve_from.restype = ctypes.c_int
         self._d = np.ctypeslib.as_array(self._info.disturbance)
         self._x0 = np.ctypeslib.as_array(self._info.x0)
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
-        lib.icndm_rti_fail_next.argtypes = [ctypes.c_int]
+        lib.icndm_rti_fail_next.argtypes = [vp, ctypes.c_int]
+        lib.icndm_rti_reset.argtypes = [vp]
         vals = c_settings(settings, reach, tight)
         cst = CSettings(self.N)
         cs = cst(*vals[:-1], (ctypes.c_double * self.N)(*vals[-1]))
-        lib.icndm_rti_init.argtypes = [ctypes.POINTER(cst)]
-        if lib.icndm_rti_init(ctypes.byref(cs)) != 0:
+        lib.icndm_rti_init.argtypes = [vp, vp]
+        if lib.icndm_rti_init(wsa, ctypes.addressof(cs)) != 0:
             raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
         self._shapes = ((self.nx,), (self.nx,), (self.ne,))
 
     def reset(self) -> None:
         """Forget warm starts, the disturbance estimate, past commands and failure counts."""
-        self._lib.icndm_rti_reset()
+        self._lib.icndm_rti_reset(self._wsa)
 
     def fail_next(self, n: int = 1) -> None:
         """Test hook: treat the next ``n`` QPs as failed (the solver is not called).
@@ -258,7 +280,7 @@ class CompiledRTIController(Controller):
         """
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise ConfigError(f"n: expected an int >= 0, got {n!r}")
-        self._lib.icndm_rti_fail_next(n)
+        self._lib.icndm_rti_fail_next(self._wsa, n)
 
     def step(self, measurement: Any, reference: Any, exogenous: Any,
              context: SampleContext | None = None) -> Action:
@@ -319,12 +341,12 @@ class CompiledRTIController(Controller):
             self._raise(rc, args)
         msg = info.message
         out: dict[str, Any] = {}
-        if msg == 2:
+        if msg == MESSAGES["INJECTED"]:
             out["message"] = INJECTED
         else:
             qs = info.qp_status
             out["qp_status"] = qs
-            out["message"] = "ok" if msg == 0 else self._status(qs)
+            out["message"] = "ok" if msg == MESSAGES["OK"] else self._status(qs)
             if rc == 0:
                 out["x_pred"] = self._xp.copy()
             out["qps"] = info.qps
@@ -349,7 +371,7 @@ class CompiledRTIController(Controller):
             (x0, "x0", self.nx), (u_prev, "u_prev", self.nu), (exogenous, "exogenous", self.ne),
             (reference, "reference", self.nx), (disturbance, "disturbance", self.nx))]
         um = self.u_max if u_max is None else positive(u_max, "u_max")
-        rc = self._lib.icndm_rti_solve_from(*(v.ctypes.data for v in vals), um,
+        rc = self._lib.icndm_rti_solve_from(self._wsa, *(v.ctypes.data for v in vals), um,
                                             self._plan.ctypes.data,
                                             ctypes.addressof(self._info))
         return self._plan.copy() if rc == 0 else None
@@ -363,13 +385,14 @@ class CompiledRTIController(Controller):
         return f"osqp status {qp_status}"
 
     def _raise(self, rc: int, args: tuple[Any, ...]) -> None:
-        if -3 <= rc <= -1:
+        if CODES["BAD_EXOGENOUS"] <= rc <= CODES["BAD_MEASUREMENT"]:
             i = -rc - 1
             as_array(args[i], _ARGS[i], self._shapes[i])  # raises NonFiniteError
             raise ShapeError(f"{_ARGS[i]}: expected finite values")  # not reached
-        if rc == -4:
+        if rc == CODES["SOLVER_ERROR"]:
             info = self._info
-            last = INJECTED if info.message == 2 else self._status(info.qp_status)
+            last = INJECTED if info.message == MESSAGES["INJECTED"] else self._status(
+                info.qp_status)
             raise SolverError(
                 f"{self.name}: expected at most {self.settings.max_failures - 1} failed solves "
                 f"in a row, got {info.failures} (last: {last})"
@@ -386,8 +409,50 @@ class CompiledRTIController(Controller):
         raise SolverError(f"{self.name}: the compiled step returned {rc}")
 
 
+_LOADED: dict[str, ctypes.CDLL] = {}
+
+
+def load_library(library: Path) -> ctypes.CDLL:
+    """The library, loaded once per process (its controllers' state is their workspaces)."""
+    key = str(Path(library).resolve())
+    if key not in _LOADED:
+        _LOADED[key] = ctypes.CDLL(key)
+    return _LOADED[key]
+
+
+def check_layout(lib: ctypes.CDLL, nx: int, nu: int, ne: int, horizon: int,
+                 daqp: bool) -> int:
+    """Compare the library's ``icndm_rti_layout`` with the ctypes mirrors here; returns
+    ``ICNDM_RTI_WORKSPACE_SIZE``.
+
+    Raises
+    ------
+    ExportError
+        On any difference (a library generated by another version of this package).
+    """
+    n = 22
+    buf = (ctypes.c_int * n)()
+    lib.icndm_rti_layout.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.icndm_rti_layout.restype = ctypes.c_int
+    got_n = lib.icndm_rti_layout(ctypes.addressof(buf), n)
+    got = list(buf)
+    want = [LAYOUT_VERSION, ctypes.sizeof(CSettings(horizon)),
+            ctypes.sizeof(_info_type(nx, horizon)), got[3], nx, nu, ne, horizon, int(daqp),
+            *CODES.values(), *MESSAGES.values()]
+    names = ["layout version", "sizeof(icndm_rti_settings)", "sizeof(icndm_rti_info)",
+             "workspace size", "NX", "NU", "NE", "N", "ICNDM_RTI_DAQP",
+             *(f"ICNDM_RTI_{k}" for k in CODES), *(f"ICNDM_RTI_MSG_{k}" for k in MESSAGES)]
+    bad = [f"{nm}: expected {w}, got {g}" for nm, w, g in zip(names, want, got, strict=True)
+           if w != g]
+    if got_n != n or bad or got[3] <= 0:
+        raise ExportError(f"compiled controller: its layout differs from the ctypes mirrors "
+                          f"({'; '.join(bad) or f'{got_n} values, workspace {got[3]}'})")
+    return got[3]
+
+
 def _load_private(library: Path) -> ctypes.CDLL:
-    """Load a private copy of ``library`` (its controller state is global to the copy)."""
+    """Load a private copy of ``library`` (an OSQP build: its generated solver is global to
+    the copy)."""
     fd, tmp = tempfile.mkstemp(suffix=".so", prefix="rtic_", dir=library.parent)
     os.close(fd)
     try:

@@ -1,8 +1,9 @@
 """A standalone C controller library with a closed-loop harness; the ``codegen`` command.
 
-:func:`write_library` writes into one folder the compiled RTI's C (:mod:`icndm_mpc.control.compiled
-.build`: ``icndm_rti.h``, ``icndm_rti.c``, ``icndm_rti_data.c``, ``icndm_rti_model.c``,
-``osqp/``, with ``qp_solver = "daqp"`` also ``daqp/``), ``plant_model.c`` (CasADi's C of the
+:func:`write_library` writes into one folder the compiled RTI's C
+(:mod:`icndm_mpc.control.compiled.build`: ``icndm_rti.h``, ``icndm_rti.c``,
+``icndm_rti_data.c``, ``icndm_rti_model.c``, ``osqp/``, or with ``qp_solver = "daqp"``
+``icndm_rti_daqp.c`` and ``daqp/``: DAQP's sources), ``plant_model.c`` (CasADi's C of the
 nominal motor's RK4 step with the PMSM parameters of the model's data set, or the default
 motor), ``main.c`` (a closed loop of ``icndm_rti_step`` against that plant over a reference
 profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``) and
@@ -33,11 +34,11 @@ from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc.control.compiled.build import (
     FLAGS,
     ControllerSpec,
-    daqp_files,
     uses_daqp,
     write_sources,
 )
 from icndm_mpc.control.compiled.controller import DEFAULT_FORM
+from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
 from icndm_mpc.control.settings import QP_FORMS
 
 __all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
@@ -58,10 +59,16 @@ BUILD_SH = """#!/bin/sh
 # Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
 set -e
 cd "$(dirname "$0")"
-${CC:-cc} ${CFLAGS:--O2} -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private@DAQP_INC@ \\
-    main.c plant_model.c icndm_rti.c icndm_rti_data.c icndm_rti_model.c \\
-    osqp/icr_workspace.c osqp/src/*.c@DAQP_LIB@ -o closed_loop -lm
+${CC:-cc} ${CFLAGS:--O2} @INCLUDES@ \\
+    main.c plant_model.c icndm_rti_model.c @LIBRARY@ -o closed_loop -lm
 """
+#: The library's C files and -I flags in the output folder, by QP solver.
+LIBRARY_FILES = {
+    True: ("icndm_rti.c icndm_rti_data.c icndm_rti_daqp.c "
+           + " ".join(f"daqp/src/{f}" for f in DAQP_CORE), "-I. -Idaqp/include"),
+    False: ("icndm_rti.c icndm_rti_data.c osqp/icr_workspace.c osqp/src/*.c",
+            "-I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private"),
+}
 
 
 def motor_params(model_dir: str | os.PathLike | None) -> Any:
@@ -138,9 +145,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         main = main.replace(f"@{k}@", str(v))
     (out / "main.c").write_text(main)
     sh = out / "build.sh"
-    daqp = uses_daqp(settings)  # its static library, copied from casadi by write_sources
-    sh.write_text(BUILD_SH.replace("@DAQP_INC@", " -Idaqp" if daqp else "").replace(
-        "@DAQP_LIB@", f" daqp/{daqp_files()[1].name}" if daqp else ""))
+    files, includes = LIBRARY_FILES[uses_daqp(settings)]
+    sh.write_text(BUILD_SH.replace("@INCLUDES@", includes).replace("@LIBRARY@", files))
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
 

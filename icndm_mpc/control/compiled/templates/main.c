@@ -49,6 +49,7 @@ int main(int argc, char **argv) {
     double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     const double *parg[8];
     double *pres[8];
+    static icndm_rti_workspace ws; /* the controller's state */
     icndm_rti_info info;
     long k, fallbacks = 0;
     if (steps < 1) {
@@ -57,12 +58,12 @@ int main(int argc, char **argv) {
     }
     times = malloc(sizeof(double) * (size_t)steps);
     cpu = malloc(sizeof(double) * (size_t)steps);
-    if (!times || !cpu || icndm_rti_init(&icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
+    if (!times || !cpu || icndm_rti_init(&ws, &icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
     for (k = 0; k < steps; ++k) {
         const double *ref = REFS[(k / 200) % N_REF];
         se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
         double c0 = clock_s(CLOCK_THREAD_CPUTIME_ID), t0 = seconds();
-        int rc = icndm_rti_step(x, ref, w, u, &info);
+        int rc = icndm_rti_step(&ws, x, ref, w, u, &info);
         times[k] = seconds() - t0;
         cpu[k] = clock_s(CLOCK_THREAD_CPUTIME_ID) - c0;
         if (rc < 0) {
