@@ -217,18 +217,6 @@ def test_daqp_layout_makes_the_slacks_simple_bounds(nominal):
                               form="sparse")
 
 
-def test_daqp_missing_from_casadi_is_named(monkeypatch, tmp_path):
-    # DAQP comes with the casadi package: a casadi without it is a clear ConfigError
-    from icndm_mpc.control.compiled import build
-
-    inc, lib = build.daqp_files()
-    assert (inc / "api.h").is_file() and lib.suffix == ".a"
-    monkeypatch.setattr(build.ca, "__file__", str(tmp_path / "casadi" / "__init__.py"))
-    with pytest.raises(ConfigError, match="qp_solver = 'daqp': expected DAQP's headers and "
-                                          "static library in the casadi package"):
-        build.daqp_files()
-
-
 def test_daqp_falls_back_and_names_its_exit_flag(nominal, cache):
     # an overflowing measurement: DAQP reports the QP infeasible, the step falls back (flagged)
     # to the shifted plan as OSQP's does, the message names DAQP's exit flag; a reset recovers
@@ -272,20 +260,24 @@ def test_instances_are_independent(nominal, cache):
 
 @pytest.mark.parametrize("solver", ["osqp", "daqp"])
 def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, solver):
-    # the dataclass's settings (OSQP) and the shipped file's (DAQP: its static library and
-    # headers travel in the folder, build.sh links them)
+    # the dataclass's settings (OSQP: its generated C and licence) and the shipped file's
+    # (DAQP: its sources and licence travel in the folder, build.sh compiles them; no OSQP)
     s = RTISettings() if solver == "osqp" else load_settings(
         RTISettings, RESOURCES / "controllers" / "rti.toml")
     assert s.qp_solver == solver
     out = write_library(icndm, s, tmp_path / "lib",
                         params=motor_params(RESOURCES / "models" / "pmsm_icndm"))
     names = {p.name for p in out.iterdir()}
-    assert {"icndm_rti.h", "main.c", "build.sh", "icndm_rti_model.c", "osqp"} <= names
-    assert ("daqp" in names) == (solver == "daqp")
-    if solver == "daqp":  # MIT: its notice travels with the copy
+    assert {"icndm_rti.h", "main.c", "build.sh", "icndm_rti_model.c", solver} <= names
+    assert ("daqp" in names) == (solver == "daqp") == ("osqp" not in names)
+    if solver == "daqp":  # MIT: its notice travels with the sources
         assert "MIT License" in (out / "daqp" / "LICENSE").read_text()
+    else:  # Apache-2.0
+        assert "Apache License" in (out / "osqp" / "LICENSE").read_text()
     assert ("daqp/" in (out / "build.sh").read_text()) == (solver == "daqp")
-    assert len([n for n in names if n.endswith(".h")]) == 1  # one header
+    # one public header (the internal one is the workspace's layout)
+    assert {n for n in names if n.endswith(".h")} == {"icndm_rti.h", "icndm_rti_internal.h"} | (
+        {"daqp_version.h"} if solver == "daqp" else set())
     subprocess.run(["sh", str(out / "build.sh")], check=True, capture_output=True, timeout=300)
     proc = subprocess.run([str(out / "closed_loop"), "3000"], check=True, capture_output=True,
                           text=True, timeout=120)

@@ -95,7 +95,7 @@ int main(int argc, char **argv) {
            ICNDM_RTI_CONDENSED);
     printf("cpu_median_us=%.2f cpu_p99_us=%.2f cpu_max_us=%.2f\n", 1e6 * cpu[steps / 2],
            1e6 * cpu[(long)(0.99 * (double)(steps - 1))], 1e6 * cpu[steps - 1]);
-    printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.4f\n",
+    printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.9f\n",
            1e6 * times[steps / 2], 1e6 * times[(long)(0.99 * (double)(steps - 1))],
            1e6 * times[steps - 1], sqrt(se / (double)steps));
     free(times);

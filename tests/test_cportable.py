@@ -1,0 +1,113 @@
+"""The compiled RTI as a portable C library (issue #25): one workspace per controller (two in
+one process, one library loaded once), no heap, no operating system, no writable statics,
+the layout checked on load, DAQP from its source distribution."""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from icndm_mpc._core.errors import ExportError
+from icndm_mpc.control.compiled import CompiledRTIController, daqp_source
+from icndm_mpc.control.compiled.controller import check_layout
+from icndm_mpc.control.compiled.footprint import (
+    HEAP,
+    compile_objects,
+    section_sizes,
+    undefined_symbols,
+)
+from icndm_mpc.control.compiled.standalone import write_library
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.plants.pmsm import PMSMNominal
+
+NOMINAL = PMSMNominal()
+U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
+W_NOM = NOMINAL.motor_params.omega_e_nom
+
+pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler"),
+              pytest.mark.usefixtures("quiet_runtime")]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("cportable"))
+
+
+def _settings(cache, **kw):
+    return RTISettings(codegen_dir=cache, horizon=5, qp_solver="daqp", qp_form="condensed",
+                       **kw)
+
+
+def _drive(ctrl, ys, ref, w):
+    return np.array([ctrl.step(y, ref, w).u for y in ys])
+
+
+def test_two_workspaces_share_one_library_and_run_independently(nominal_model, cache):
+    s = _settings(cache)
+    a, b = (CompiledRTIController(nominal_model, s, U_MAX, I_MAX) for _ in range(2))
+    assert a._lib is b._lib  # one image in the process, two workspaces
+    rng = np.random.default_rng(4)
+    ya, yb = rng.normal(0.0, 30.0, (40, 2)), rng.normal(50.0, 30.0, (40, 2))
+    ref_a, ref_b, w = np.array([-20.0, 50.0]), np.array([-60.0, 150.0]), np.array([W_NOM])
+    ua, ub = [], []
+    for k in range(40):  # interleaved, with different data
+        ua.append(a.step(ya[k], ref_a, w).u)
+        ub.append(b.step(yb[k], ref_b, w).u)
+    alone_a = _drive(CompiledRTIController(nominal_model, s, U_MAX, I_MAX), ya, ref_a, w)
+    alone_b = _drive(CompiledRTIController(nominal_model, s, U_MAX, I_MAX), yb, ref_b, w)
+    np.testing.assert_array_equal(np.array(ua), alone_a)
+    np.testing.assert_array_equal(np.array(ub), alone_b)
+    assert np.abs(alone_a - alone_b).max() > 1.0  # the two runs differ: a shared state shows
+
+
+def test_layout_is_checked_against_the_ctypes_mirrors(nominal_model, cache):
+    c = CompiledRTIController(nominal_model, _settings(cache), U_MAX, I_MAX)
+    size = check_layout(c._lib, 2, 2, 1, 5, True)
+    assert size >= 8 and ctypes.sizeof(c._ws) >= size
+    with pytest.raises(ExportError, match=r"sizeof\(icndm_rti_settings\): expected \d+, got "
+                                          r"\d+; sizeof\(icndm_rti_info\): expected"):
+        check_layout(c._lib, 2, 2, 1, 6, True)
+    with pytest.raises(ExportError, match="ICNDM_RTI_DAQP: expected 0, got 1"):
+        check_layout(c._lib, 2, 2, 1, 5, False)
+
+
+@pytest.fixture(scope="module")
+def library(nominal_model, tmp_path_factory):
+    s = RTISettings(horizon=5, qp_solver="daqp", qp_form="condensed")
+    return write_library(nominal_model, s, tmp_path_factory.mktemp("portable") / "lib")
+
+
+def test_library_has_no_heap_no_os_and_no_writable_statics(library, tmp_path):
+    names = {p.name for p in library.iterdir()}
+    assert "osqp" not in names and {"daqp", "icndm_rti_daqp.c", "daqp_version.h"} <= names
+    assert "MIT License" in (library / "daqp" / "LICENSE").read_text()
+    objs = compile_objects(library, tmp_path, "gcc", ("-O2", "-std=c11", "-Wall", "-Werror"))
+    need = undefined_symbols(objs)
+    assert not need & HEAP, need
+    # libm and the string functions only: no clock, no stdio, nothing of the OS
+    assert need <= {"memcpy", "memset", "memmove", "sqrt", "tanh", "exp", "expm1", "log1p",
+                    "fabs", "log", "fmax", "fmin", "pow"}, need
+    sizes = section_sizes(objs)
+    assert sizes["data"] + sizes["bss"] <= 64, sizes
+    assert sizes["text"] > 1000
+
+
+def test_daqp_sources_are_fetched_once_and_a_failed_fetch_is_named(monkeypatch, tmp_path):
+    archive = daqp_source.sdist()  # cached after the first generation
+    assert archive.name == f"daqp-{daqp_source.DAQP_VERSION}.tar.gz"
+    dest = daqp_source.unpack(tmp_path / "daqp")
+    assert {f"{f}" for f in daqp_source.DAQP_CORE} <= {p.name for p in (dest / "src").iterdir()}
+    assert (dest / "include" / "types.h").is_file()
+
+    def no_network(cmd, **kw):
+        return subprocess.CompletedProcess(cmd, 1, "", "ERROR: No matching distribution\n")
+
+    monkeypatch.setattr(daqp_source.subprocess, "run", no_network)
+    with pytest.raises(ExportError, match=r"qp_solver = 'daqp': expected pip to fetch "
+                                          r"daqp-\S+\.tar\.gz, got exit 1 \(ERROR: No "
+                                          r"matching distribution\); or place the file in"):
+        daqp_source.sdist(tmp_path / "empty")
