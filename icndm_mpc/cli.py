@@ -384,6 +384,12 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--form", choices=("sparse", "condensed"), default=None,
                    help="QP form (default: the compiled controller's default)")
+    p.add_argument("--sqp", action="store_true",
+                   help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
+    p.add_argument("--motor", default=None,
+                   help="motor file of the harness (plant, limits; references scaled to it)")
+    p.add_argument("--footprint", action="store_true",
+                   help="measure flash, RAM, stack, instructions per step (footprint.md)")
 
 
 def _run_codegen(args: argparse.Namespace) -> int:

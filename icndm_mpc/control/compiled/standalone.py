@@ -13,6 +13,13 @@ CasADi at run time.
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
+        [--motor FILE] [--footprint]
+
+``--motor FILE``: the harness's plant and limits from a motor file
+(:func:`~icndm_mpc.plants.motor.load_motor`), its references scaled to that motor
+(:func:`reachable_steps`). ``--footprint``: also measure the library's footprint
+(:func:`~icndm_mpc.control.compiled.footprint.report`: flash, RAM, stack per installed
+toolchain, instructions per step) into ``footprint.md`` and ``footprint.json``.
 
 ``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
 and OSQP keys over the file's, the linearised circle, the condensed form).
@@ -42,7 +49,7 @@ from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
 from icndm_mpc.control.settings import QP_FORMS
 
 __all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
-           "run"]
+           "run", "reachable_steps"]
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
@@ -89,6 +96,25 @@ def motor_params(model_dir: str | os.PathLike | None) -> Any:
     return resolve_params(None, params)
 
 
+def reachable_steps(params: Any, margin: float = 0.9) -> tuple[tuple[float, float], ...]:
+    """:data:`REFERENCE_STEPS` for another motor: scaled by its ``i_max`` / 400 A, then each
+    shrunk (by 10 % at a time) until the constant-inductance steady state at the nominal speed,
+    ``v = (R i_d - w L_q i_q, R i_q + w (L_d i_d + psi))``, is within ``margin`` of the
+    voltage circle: references the motor can reach."""
+    w, r, u_max = float(params.omega_e_nom), float(params.r_s), float(params.u_max)
+    out = []
+    for d, q in REFERENCE_STEPS:
+        d, q = d * params.i_max / 400.0, q * params.i_max / 400.0
+        for _ in range(60):
+            vd = r * d - w * params.l_q * q
+            vq = r * q + w * (params.l_d * d + params.psi_p)
+            if (vd * vd + vq * vq) ** 0.5 <= margin * u_max:
+                break
+            d, q = 0.9 * d, 0.9 * q
+        out.append((round(d, 6), round(q, 6)))
+    return tuple(out)
+
+
 def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
     gen = ca.CodeGenerator(name, {"with_header": False})
     for f in functions:
@@ -97,7 +123,8 @@ def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
-                  form: str | None = None, circle: str = "polygon") -> Path:
+                  form: str | None = None, circle: str = "polygon",
+                  refs: Any = None) -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -117,6 +144,9 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     circle
         ``"polygon"`` (the RTI) or ``"linearized"`` (the SQP of
         :mod:`~icndm_mpc.control.compiled.sqp`, with its settings).
+    refs
+        The harness's current references (A), 200 samples each (default
+        :data:`REFERENCE_STEPS`).
 
     Returns
     -------
@@ -137,10 +167,11 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     x, u = plant.sx_in()
     pf = ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
     _generate([pf], "plant_model.c", out)
-    refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in REFERENCE_STEPS)
+    steps = REFERENCE_STEPS if refs is None else tuple(tuple(map(float, r)) for r in refs)
+    refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in steps)
     main = resources.files("icndm_mpc.control.compiled").joinpath("templates", "main.c").read_text()
     for k, v in {"PLANT_SZ_IW": pf.sz_iw(), "PLANT_SZ_W": pf.sz_w(),
-                 "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(REFERENCE_STEPS),
+                 "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(steps),
                  "REFS": refs}.items():
         main = main.replace(f"@{k}@", str(v))
     (out / "main.c").write_text(main)
@@ -165,6 +196,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="QP form (default: the settings file's qp_form)")
     p.add_argument("--sqp", action="store_true",
                    help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
+    p.add_argument("--motor", default=None,
+                   help="motor file of the harness (plant, limits; references scaled to it)")
+    p.add_argument("--footprint", action="store_true",
+                   help="measure flash, RAM, stack, instructions per step (footprint.md)")
     p.set_defaults(func=run)
     return p
 
@@ -185,7 +220,24 @@ def run(args: argparse.Namespace) -> int:
 
         settings, circle = sqp_settings(settings), "linearized"
     model = to_casadi(load_model(args.model_dir).double())
-    out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
-                        form=args.form, circle=circle)
+    params, refs = motor_params(args.model_dir), None
+    if getattr(args, "motor", None):
+        from icndm_mpc.plants.motor import load_motor
+
+        params = load_motor(args.motor).params
+        refs = reachable_steps(params)
+    out = write_library(model, settings, args.out, params=params, form=args.form,
+                        circle=circle, refs=refs)
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
+    if getattr(args, "footprint", False):
+        import tempfile
+
+        from icndm_mpc._core.io import atomic_write_text, write_json
+        from icndm_mpc.control.compiled.footprint import report
+
+        with tempfile.TemporaryDirectory() as work:
+            md, data = report(out, work)
+        atomic_write_text(out / "footprint.md", md)
+        write_json(out / "footprint.json", data)
+        print(md)
     return 0
