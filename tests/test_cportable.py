@@ -16,11 +16,13 @@ from icndm_mpc.control.compiled import CompiledRTIController, daqp_source
 from icndm_mpc.control.compiled.controller import check_layout
 from icndm_mpc.control.compiled.footprint import (
     HEAP,
+    STACK_FLAGS,
     compile_objects,
     section_sizes,
+    stack_depth,
     undefined_symbols,
 )
-from icndm_mpc.control.compiled.standalone import write_library
+from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS, reachable_steps, write_library
 from icndm_mpc.control.settings import RTISettings
 from icndm_mpc.plants.pmsm import PMSMNominal
 
@@ -85,7 +87,8 @@ def test_library_has_no_heap_no_os_and_no_writable_statics(library, tmp_path):
     names = {p.name for p in library.iterdir()}
     assert "osqp" not in names and {"daqp", "icndm_rti_daqp.c", "daqp_version.h"} <= names
     assert "MIT License" in (library / "daqp" / "LICENSE").read_text()
-    objs = compile_objects(library, tmp_path, "gcc", ("-O2", "-std=c11", "-Wall", "-Werror"))
+    objs = compile_objects(library, tmp_path, "gcc",
+                           ("-O2", "-std=c11", "-Wall", "-Werror", *STACK_FLAGS))
     need = undefined_symbols(objs)
     assert not need & HEAP, need
     # libm and the string functions only: no clock, no stdio, nothing of the OS
@@ -94,6 +97,24 @@ def test_library_has_no_heap_no_os_and_no_writable_statics(library, tmp_path):
     sizes = section_sizes(objs)
     assert sizes["data"] + sizes["bss"] <= 64, sizes
     assert sizes["text"] > 1000
+    stack, chain = stack_depth(objs)  # the worst path from the step, through the QP solver
+    assert chain[0] == "icndm_rti_step" and stack >= 1000, (stack, chain)
+
+
+def test_harness_references_are_scaled_to_a_motor_and_reachable():
+    from icndm_mpc.plants.motor import load_motor
+
+    default = load_motor().params
+    assert reachable_steps(default, margin=10.0) == REFERENCE_STEPS  # no limit: unchanged
+    p = load_motor("motors/example_48v.toml").params
+    steps = reachable_steps(p)
+    assert len(steps) == len(REFERENCE_STEPS)
+    for (d, q), (d0, q0) in zip(steps, REFERENCE_STEPS, strict=True):
+        scale = p.i_max / 400.0
+        assert abs(d) <= abs(d0) * scale + 1e-9 and abs(q) <= abs(q0) * scale + 1e-9
+        w = p.omega_e_nom  # the constant-inductance steady state is inside the circle
+        v = np.hypot(p.r_s * d - w * p.l_q * q, p.r_s * q + w * (p.l_d * d + p.psi_p))
+        assert v <= 0.9 * p.u_max + 1e-9
 
 
 def test_daqp_sources_are_fetched_once_and_a_failed_fetch_is_named(monkeypatch, tmp_path):

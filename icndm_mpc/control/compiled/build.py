@@ -348,7 +348,7 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
         + (nxh * nuh + 2 * nxh if cond else 3)  # icr_qp's outputs
         + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "QP_SZ_W", "F_SZ_IW", "F_SZ_W")))
     if int(sizes["DAQP"]):
-        entries += (2 * nz * nz + 5 * nz + 4 * nz * nc + 11 * nc  # the adapter's, DAQP's
+        entries += (2 * nz * nz + 5 * nz + 3 * nz * nc + 11 * nc  # the adapter's, DAQP's
                     + 6 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 3 * nz)
     total = 8 * entries + 2048
     return -(-total // 64) * 64

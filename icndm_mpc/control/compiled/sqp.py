@@ -18,7 +18,8 @@ three changes that make its fixed point the NMPC's solution (:class:`~icndm_mpc.
   model contracts, so short steps from the shifted solution converge; the limit only tames the
   torque reversals, where the first relinearisation moves the trajectory furthest.
 
-Each SQP iteration is one evaluation of the compiled QP data and one warm-started OSQP solve,
+Each SQP iteration is one evaluation of the compiled QP data and one warm-started QP solve
+(DAQP from the last working set, or OSQP from its last iterate),
 all inside the one C call per sample. Without convergence after ``sqp_iterations`` the last
 iterate is used and ``Action.info["converged"]`` is false (``info["qps"]``: QPs solved,
 ``info["sqp_step"]``: the last step).

@@ -162,14 +162,16 @@ static int dq_load(icr_state *st) {
     const int ms = icr_dq_ms, ng = NC - icr_dq_ms;
     const double zero_tol = wk->settings->zero_tol;
     double *v = q->v;
-    /* A's general rows column-major (the pattern is fixed, so its zeros stay zero), the bound
-     * rows' coefficients */
+    /* A's general rows column-major into Mc, where M = A R^-1 then forms in place (column j
+     * of A only has rows it can touch, the first icr_dq_reach[j]), the bound rows'
+     * coefficients */
     for (int c = 0; c < NZ; ++c) {
         int j = icr_dq_iperm[c];
+        memset(q->Mc + j * NC, 0, sizeof(double) * icr_dq_reach[j]);
         for (int k = icr_A_colptr[c]; k < icr_A_colptr[c + 1]; ++k) {
             int d = icr_dq_row[icr_A_rowind[k]];
             if (d < ms) q->coef[d] = st->o_ax[k];
-            else q->Ac[j * NC + (d - ms)] = st->o_ax[k];
+            else q->Mc[j * NC + (d - ms)] = st->o_ax[k];
         }
         q->q[j] = st->o_q[c];
     }
@@ -178,7 +180,6 @@ static int dq_load(icr_state *st) {
     for (int j = 0; j < NZ; ++j) {
         double *mj = q->Mc + j * NC, inv = 1.0 / q->R[j * NZ + j];
         const int nj = icr_dq_reach[j];
-        memcpy(mj, q->Ac + j * NC, sizeof(double) * nj);
         for (int i = 0; i < j; ++i) {
             const double *mi = q->Mc + i * NC;
             double rij = q->R[j * NZ + i];

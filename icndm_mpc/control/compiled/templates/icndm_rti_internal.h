@@ -30,8 +30,7 @@ typedef struct {
     double R[ICR_NZ * ICR_NZ];   /* H = R'R, R upper, column-major, DAQP's variable order */
     double W[ICR_NZ * ICR_NZ];   /* the Cholesky factor's working copy of H */
     double rk[ICR_NZ];
-    double Ac[ICR_NZ * ICR_NCON]; /* A's general rows, column-major */
-    double Mc[ICR_NZ * ICR_NCON]; /* M = A R^-1, column-major */
+    double Mc[ICR_NZ * ICR_NCON]; /* A's general rows, then M = A R^-1, column-major */
     double s[ICR_NCON], Mv[ICR_NCON], q[ICR_NZ], coef[ICR_NZ];
     double Mraw[ICR_NCON * ICR_NZ]; /* M row-major, unnormalised: the problem DAQP refines on */
     double bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON], sc[ICR_NCON];
