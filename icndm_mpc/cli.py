@@ -390,6 +390,8 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
                    help="motor file of the harness (plant, limits; references scaled to it)")
     p.add_argument("--footprint", action="store_true",
                    help="measure flash, RAM, stack, instructions per step (footprint.md)")
+    p.add_argument("--precision", choices=("double", "single"), default="double",
+                   help="the library's real type (default double)")
 
 
 def _run_codegen(args: argparse.Namespace) -> int:

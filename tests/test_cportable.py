@@ -132,3 +132,33 @@ def test_daqp_sources_are_fetched_once_and_a_failed_fetch_is_named(monkeypatch, 
                                           r"daqp-\S+\.tar\.gz, got exit 1 \(ERROR: No "
                                           r"matching distribution\); or place the file in"):
         daqp_source.sdist(tmp_path / "empty")
+
+
+def _harness_rmse(lib, tmp_path) -> tuple[float, str]:
+    import os
+    import re
+
+    env = {**os.environ, "CFLAGS": "-O2 -ffp-contract=off -Wall -Werror=incompatible-pointer-types"}
+    subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True, env=env,
+                   timeout=600)
+    out = subprocess.run([str(lib / "closed_loop"), "3000"], check=True, capture_output=True,
+                         text=True, timeout=300).stdout
+    fb = re.search(r"fallbacks=(\d+)", out).group(1)
+    return float(re.search(r"rmse_A=(\S+)\s*$", out).group(1)), fb
+
+
+@pytest.mark.slow
+def test_single_precision_library_tracks_as_the_double_one(nominal_model, tmp_path):
+    from icndm_mpc.control.base import load_settings
+
+    s = load_settings(RTISettings, "controllers/rti.toml")  # DAQP, N = 10
+    runs = {}
+    for precision in ("double", "single"):
+        lib = write_library(nominal_model, s, tmp_path / precision, precision=precision)
+        header = (lib / "icndm_rti.h").read_text()
+        assert f"typedef {'float' if precision == 'single' else 'double'} icndm_rti_real;" in header
+        runs[precision] = _harness_rmse(lib, tmp_path)
+    (rd, fd), (rs, fs) = runs["double"], runs["single"]
+    assert fd == fs  # the same fallbacks
+    assert abs(rs - rd) <= 0.5, runs  # the goal
+    assert 1.0 < rd < 80.0

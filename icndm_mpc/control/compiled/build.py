@@ -48,7 +48,8 @@ from icndm_mpc.control.compiled import daqp_source
 from icndm_mpc.control.qp import QPForm, build_qp
 from icndm_mpc.export.codegen import compile_library
 
-__all__ = ["RUNTIME_SETTINGS", "SOURCES", "ControllerSpec", "write_sources", "build_library",
+__all__ = ["RUNTIME_SETTINGS", "SOURCES", "PRECISIONS", "ControllerSpec", "write_sources",
+           "build_library",
            "cache_key", "c_settings", "osqp_licence", "daqp_layout", "plausibility_reach",
            "tightening", "uses_daqp", "workspace_bound", "source_files", "include_flags",
            "CLOCK_SOURCE"]
@@ -60,6 +61,8 @@ SOURCES = ("icndm_rti.h", "icndm_rti_internal.h", "icndm_rti.c", "icndm_rti_daqp
 # contraction, so that the compiled sample computes what the Python RTI's pieces compute.
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
 _PREFIX = "icr_"  # OSQP's generated names (icr_solver, icr_workspace.h)
+#: The library's real types (``icndm_rti_real``): ``codegen --precision``.
+PRECISIONS = ("double", "single")
 #: Settings that reach the C at ``icndm_rti_init`` (the settings struct) or only the Python
 #: side, not the generated code: not part of :func:`cache_key`.
 RUNTIME_SETTINGS = frozenset({
@@ -89,6 +92,9 @@ class ControllerSpec:
     card
         The model card of the default settings' tube with ``current_tightening`` (``None``:
         ``model.card``).
+    precision
+        The library's real type, ``"double"`` or ``"single"`` (:data:`PRECISIONS`; the
+        Python-loaded library is double).
     """
 
     model: Any
@@ -98,8 +104,12 @@ class ControllerSpec:
     form: str
     circle: str = "polygon"
     card: Any = None
+    precision: str = "double"
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision: expected one of {PRECISIONS}, got "
+                              f"{self.precision!r}")
         if uses_daqp(self.settings) and self.form != "condensed":
             # DAQP is dense: the settings forbid the pair, but a form passed apart may not
             raise ConfigError(f"form: qp_solver = 'daqp' expects 'condensed', got {self.form!r}"
@@ -156,7 +166,8 @@ def cache_key(spec: ControllerSpec) -> str:
     code = sorted((k, v) for k, v in asdict(s).items() if k not in RUNTIME_SETTINGS)
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(code),
-                 repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle)),
+                 repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle,
+                       spec.precision)),
                  osqp.__version__, ca.__version__, daqp_source.DAQP_VERSION, _cpu_tag(),
                  *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
@@ -301,6 +312,8 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "TS": f"{float(s.ts):.17g}", "CONDENSED": int(qp.p_varies), "NZ": qp.n_z,
         "NCON": qp.n_con, "NNZ_A": qp.A.nnz, "NNZ_P": qp.P.nnz if qp.p_varies else 0,
         "ROW_CUR": qp.row_cur, "DAQP": int(daqp),
+        "SINGLE": int(spec.precision == "single"),
+        "REAL": "float" if spec.precision == "single" else "double",
     }
     for tag, fun in (("QP", qp.fun), ("F", F)):
         sizes.update({f"{tag}_SZ_ARG": fun.sz_arg(), f"{tag}_SZ_RES": fun.sz_res(),
@@ -324,8 +337,8 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "scaling */\n"
         '#include "icndm_rti.h"\n\n'
         f"const icndm_rti_settings icndm_rti_defaults = {{{', '.join(map(str, defaults))}}};\n\n"
-        f"const double icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n\n"
-        f"const double icr_Ec_cur[ICNDM_RTI_N] = {{\n    {_c_array(ec_cur)}\n}};\n"
+        f"const icndm_rti_real icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n\n"
+        f"const icndm_rti_real icr_Ec_cur[ICNDM_RTI_N] = {{\n    {_c_array(ec_cur)}\n}};\n"
         + (_patterns(qp) if daqp else ""))
     return qp, [qp.fun, F]
 
@@ -334,23 +347,27 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
     """``ICNDM_RTI_WORKSPACE_SIZE``: bytes that hold ``icr_state`` (``icndm_rti_internal.h``)
     for these sizes (the header's ``@...@`` values).
 
-    Every array counted at 8 bytes an entry (ints too), plus 2 kB for the scalars, padding
+    Every array counted at the size of a real (8 bytes, 4 in single precision) an entry
+    (ints and CasADi's 8-byte integer work vectors at 8), plus 2 kB for the scalars, padding
     and DAQP's three structs: a bound, which ``icndm_rti.c`` checks with a static assertion
     when it compiles (a layout that outgrew it stops the build), rounded up to 64 bytes.
     """
     nz, nc, n = int(sizes["NZ"]), int(sizes["NCON"]), int(sizes["N"])
     nx, nu, ne = int(sizes["NX"]), int(sizes["NU"]), int(sizes["NE"])
     nuh, nxh, cond = nu * n, nx * n, int(sizes["CONDENSED"])
-    entries = (
+    real = 4 if int(sizes.get("SINGLE", 0)) else 8
+    reals = (
         (20 + n)  # the settings
         + 3 * nu + 3 * nx + ne + n + 2 * nuh + nz + nc + nxh  # closed-loop state, warm start
         + max(int(sizes["NNZ_P"]), 1) + int(sizes["NNZ_A"]) + 3 * nc + 2 * nz
         + (nxh * nuh + 2 * nxh if cond else 3)  # icr_qp's outputs
-        + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "QP_SZ_W", "F_SZ_IW", "F_SZ_W")))
+        + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W")))
+    wide = sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "F_SZ_IW"))
     if int(sizes["DAQP"]):
-        entries += (2 * nz * nz + 5 * nz + 3 * nz * nc + 11 * nc  # the adapter's, DAQP's
-                    + 6 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 3 * nz)
-    total = 8 * entries + 2048
+        reals += (2 * nz * nz + 4 * nz + 3 * nz * nc + 10 * nc  # the adapter's, DAQP's
+                  + 5 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 2 * nz)
+        wide += nc + (nz + 1) + nz  # sense, WS, prox_mask (ints)
+    total = real * reals + 8 * wide + 2048
     return -(-total // 64) * 64
 
 

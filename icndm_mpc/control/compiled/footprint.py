@@ -65,6 +65,8 @@ def compile_objects(out: str | os.PathLike, dest: str | os.PathLike, cc: str = "
     inc = ["-I" + str(out), "-I" + str(out / "daqp" / "include"), "-I" + str(out / "osqp"),
            "-I" + str(out / "osqp" / "inc" / "public"),
            "-I" + str(out / "osqp" / "inc" / "private")]
+    if "#define ICNDM_RTI_SINGLE 1" in (out / "icndm_rti.h").read_text():
+        inc.append("-DDAQP_SINGLE_PRECISION")
     objs = []
     for i, src in enumerate(library_sources(out)):
         obj = dest / f"{i:02d}_{src.stem}.o"

@@ -13,13 +13,15 @@ CasADi at run time.
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
-        [--motor FILE] [--footprint]
+        [--motor FILE] [--footprint] [--precision double|single]
 
 ``--motor FILE``: the harness's plant and limits from a motor file
 (:func:`~icndm_mpc.plants.motor.load_motor`), its references scaled to that motor
 (:func:`reachable_steps`). ``--footprint``: also measure the library's footprint
 (:func:`~icndm_mpc.control.compiled.footprint.report`: flash, RAM, stack per installed
 toolchain, instructions per step) into ``footprint.md`` and ``footprint.json``.
+``--precision single``: every real of the library in ``float`` (``icndm_rti_real``; DAQP with
+``DAQP_SINGLE_PRECISION``, CasADi's ``casadi_real``), the harness's plant in double.
 
 ``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
 and OSQP keys over the file's, the linearised circle, the condensed form).
@@ -40,6 +42,7 @@ import casadi as ca
 from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc.control.compiled.build import (
     FLAGS,
+    PRECISIONS,
     ControllerSpec,
     uses_daqp,
     write_sources,
@@ -115,8 +118,9 @@ def reachable_steps(params: Any, margin: float = 0.9) -> tuple[tuple[float, floa
     return tuple(out)
 
 
-def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
-    gen = ca.CodeGenerator(name, {"with_header": False})
+def _generate(functions: list[ca.Function], name: str, directory: Path,
+              real: str = "double") -> None:
+    gen = ca.CodeGenerator(name, {"with_header": False, "casadi_real": real})
     for f in functions:
         gen.add(f)
     gen.generate(str(directory) + os.sep)
@@ -124,7 +128,7 @@ def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
                   form: str | None = None, circle: str = "polygon",
-                  refs: Any = None) -> Path:
+                  refs: Any = None, precision: str = "double") -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -147,6 +151,9 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     refs
         The harness's current references (A), 200 samples each (default
         :data:`REFERENCE_STEPS`).
+    precision
+        ``"double"`` or ``"single"``: the library's real type, the model's C included (the
+        harness's plant stays double).
 
     Returns
     -------
@@ -160,9 +167,10 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     motor = PMSMNominal(params=params)
     out = Path(out)
     form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
-    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle)
+    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle,
+                          precision=precision)
     _, funs = write_sources(spec, out)
-    _generate(funs, "icndm_rti_model.c", out)
+    _generate(funs, "icndm_rti_model.c", out, "float" if precision == "single" else "double")
     plant = to_casadi(motor).discrete(settings.ts).expand()
     x, u = plant.sx_in()
     pf = ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
@@ -177,6 +185,8 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     (out / "main.c").write_text(main)
     sh = out / "build.sh"
     files, includes = LIBRARY_FILES[uses_daqp(settings)]
+    if precision == "single" and uses_daqp(settings):
+        includes += " -DDAQP_SINGLE_PRECISION"  # DAQP's c_float is float
     sh.write_text(BUILD_SH.replace("@INCLUDES@", includes).replace("@LIBRARY@", files))
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
@@ -200,6 +210,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="motor file of the harness (plant, limits; references scaled to it)")
     p.add_argument("--footprint", action="store_true",
                    help="measure flash, RAM, stack, instructions per step (footprint.md)")
+    p.add_argument("--precision", choices=PRECISIONS, default="double",
+                   help="the library's real type (default double)")
     p.set_defaults(func=run)
     return p
 
@@ -227,7 +239,8 @@ def run(args: argparse.Namespace) -> int:
         params = load_motor(args.motor).params
         refs = reachable_steps(params)
     out = write_library(model, settings, args.out, params=params, form=args.form,
-                        circle=circle, refs=refs)
+                        circle=circle, refs=refs,
+                        precision=getattr(args, "precision", "double"))
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
     if getattr(args, "footprint", False):
         import tempfile

@@ -22,11 +22,11 @@
 _Static_assert(sizeof(icr_state) <= ICNDM_RTI_WORKSPACE_SIZE,
                "icr_state does not fit icndm_rti_workspace: regenerate the sources");
 
-int icr_qp(const double **arg, double **res, icr_int *iw, double *w, int mem);
-int icr_F(const double **arg, double **res, icr_int *iw, double *w, int mem);
+int icr_qp(const icr_real **arg, icr_real **res, icr_int *iw, icr_real *w, int mem);
+int icr_F(const icr_real **arg, icr_real **res, icr_int *iw, icr_real *w, int mem);
 
-extern const double icr_Dz[ICR_NZ]; /* Ruiz scaling of the variables: z / limits = Dz z' */
-extern const double icr_Ec_cur[ICNDM_RTI_N]; /* Ruiz scaling of the current-limit rows */
+extern const icr_real icr_Dz[ICR_NZ]; /* Ruiz scaling of the variables: z / limits = Dz z' */
+extern const icr_real icr_Ec_cur[ICNDM_RTI_N]; /* Ruiz scaling of the current-limit rows */
 
 #define NX ICNDM_RTI_NX
 #define NU ICNDM_RTI_NU
@@ -51,13 +51,13 @@ double ICNDM_RTI_CLOCK(void); /* monotonic seconds, supplied by the caller's bui
 #endif
 
 /* F(x, [u, w]) of the prediction model, without the disturbance. */
-static int model_step(icr_state *st, const double *x, const double *u, const double *w,
-                      double *out) {
-    double uw[NU + NE];
-    const double *arg[ICR_F_SZ_ARG > 2 ? ICR_F_SZ_ARG : 2];
-    double *res[ICR_F_SZ_RES > 1 ? ICR_F_SZ_RES : 1];
-    memcpy(uw, u, sizeof(double) * NU);
-    memcpy(uw + NU, w, sizeof(double) * NE);
+static int model_step(icr_state *st, const icr_real *x, const icr_real *u, const icr_real *w,
+                      icr_real *out) {
+    icr_real uw[NU + NE];
+    const icr_real *arg[ICR_F_SZ_ARG > 2 ? ICR_F_SZ_ARG : 2];
+    icr_real *res[ICR_F_SZ_RES > 1 ? ICR_F_SZ_RES : 1];
+    memcpy(uw, u, sizeof(icr_real) * NU);
+    memcpy(uw + NU, w, sizeof(icr_real) * NE);
     arg[0] = x;
     arg[1] = uw;
     res[0] = out;
@@ -74,7 +74,7 @@ static double now(void) {
 #endif
 }
 
-static int all_finite(const double *v, int n) {
+static int all_finite(const icr_real *v, int n) {
     for (int i = 0; i < n; ++i)
         if (!isfinite(v[i])) return 0;
     return 1;
@@ -142,7 +142,7 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
 #if !ICNDM_RTI_DAQP
     {
         OSQPSettings os;
-        double rho0 = st->magic == ICR_MAGIC ? st->rho0 : icr_solver.settings->rho;
+        icr_real rho0 = st->magic == ICR_MAGIC ? st->rho0 : icr_solver.settings->rho;
         os = *icr_solver.settings;
         os.eps_abs = s->osqp_eps_abs;
         os.eps_rel = s->osqp_eps_rel;
@@ -154,7 +154,7 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
     /* the injection hook survives a re-init, as it survives reset */
     inject = st->magic == ICR_MAGIC ? st->inject : 0;
     if (st->magic != ICR_MAGIC) {
-        double rho0 = st->rho0;
+        icr_real rho0 = st->rho0;
         memset(st, 0, sizeof *st);
         st->rho0 = rho0;
 #if ICNDM_RTI_DAQP
@@ -197,36 +197,36 @@ static int usable(int status) {
 }
 
 /* Largest change of a scaled input (fraction of u_max) between z_new and z_old. */
-static double input_step(const double *z_new, const double *z_old) {
-    double m = 0.0;
+static icr_real input_step(const icr_real *z_new, const icr_real *z_old) {
+    icr_real m = 0.0;
     for (int i = 0; i < NUH; ++i) {
-        double v = fabs((z_new[i] - z_old[i]) * icr_Dz[i]);
+        icr_real v = ICR_FABS((z_new[i] - z_old[i]) * icr_Dz[i]);
         if (v > m) m = v;
     }
     return m;
 }
 
 /* z_new <- z_old + a (z_new - z_old), entry by entry. */
-static void damp(double *z_new, const double *z_old, int n, double a) {
+static void damp(icr_real *z_new, const icr_real *z_old, int n, icr_real a) {
     for (int i = 0; i < n; ++i) z_new[i] = z_old[i] + a * (z_new[i] - z_old[i]);
 }
 
 /* The linearisation point of the current QP (scaled z, y; predicted states / i_max). */
 typedef struct {
-    double z[ICR_NZ], y[ICR_NCON], x[NXH];
+    icr_real z[ICR_NZ], y[ICR_NCON], x[NXH];
 } icr_point;
 
 /* One solve from x0 (an RTI step, or SQP iterations to sqp_tol): 1 and the st->plan on success.
  * Each QP is linearised at the last iterate; with sqp_step_limit > 0 the step from one
  * iterate to the next is scaled back so that no input moves by more than that fraction of
  * u_max (a step limit: the globalisation of the SQP). */
-static int solve(icr_state *st, const double *x0, const double *u_prev, const double *d,
-                 const double *w, const double *ref, double rho, icndm_rti_info *info) {
-    const double *arg[ICR_QP_SZ_ARG > 10 ? ICR_QP_SZ_ARG : 10];
-    double *res[ICR_QP_SZ_RES > 10 ? ICR_QP_SZ_RES : 10];
-    double mode = st->have_z ? 1.0 : 0.0, step = 0.0, last_step = 0.0;
-    double limit = st->S.sqp_step_limit;
-    double zc[ICR_NZ], yc[ICR_NCON], xc[NXH];
+static int solve(icr_state *st, const icr_real *x0, const icr_real *u_prev, const icr_real *d,
+                 const icr_real *w, const icr_real *ref, icr_real rho, icndm_rti_info *info) {
+    const icr_real *arg[ICR_QP_SZ_ARG > 10 ? ICR_QP_SZ_ARG : 10];
+    icr_real *res[ICR_QP_SZ_RES > 10 ? ICR_QP_SZ_RES : 10];
+    icr_real mode = st->have_z ? 1.0 : 0.0, step = 0.0, last_step = 0.0;
+    icr_real limit = st->S.sqp_step_limit;
+    icr_real zc[ICR_NZ], yc[ICR_NCON], xc[NXH];
     icr_point lin;
     int status = 0;
     int iters = 0, qps = 0, converged = 0;
@@ -281,7 +281,7 @@ static int solve(icr_state *st, const double *x0, const double *u_prev, const do
 #if ICNDM_RTI_CONDENSED
         /* the predicted states of the solution, scaled: the next linearisation trajectory */
         for (int r = 0; r < NXH; ++r) {
-            double acc = st->o_g[r];
+            icr_real acc = st->o_g[r];
             for (int c = 0; c < NUH; ++c) acc += st->o_G[r + c * NXH] * zc[c];
             xc[r] = acc;
         }
@@ -295,7 +295,7 @@ static int solve(icr_state *st, const double *x0, const double *u_prev, const do
         last_step = step;
         if (limit > 0.0 && it > 0 && step > limit) {
             /* the first QP's step from the shifted plan is the RTI's and stays whole */
-            double a = limit / step;
+            icr_real a = limit / step;
             damp(zc, lin.z, ICR_NZ, a);
             damp(yc, lin.y, ICR_NCON, a);
 #if ICNDM_RTI_CONDENSED
@@ -331,9 +331,9 @@ static int solve(icr_state *st, const double *x0, const double *u_prev, const do
     return all_finite(st->plan, NUH);
 }
 
-int icndm_rti_solve_from(icndm_rti_workspace *ws, const double *x0, const double *u_prev,
-                         const double *w, const double *ref, const double *d, double u_max,
-                         double *plan_out, icndm_rti_info *info) {
+int icndm_rti_solve_from(icndm_rti_workspace *ws, const icr_real *x0, const icr_real *u_prev,
+                         const icr_real *w, const icr_real *ref, const icr_real *d, icr_real u_max,
+                         icr_real *plan_out, icndm_rti_info *info) {
     icndm_rti_info scratch;
     icr_state *st = state_of(ws);
     if (!st) return ICNDM_RTI_BAD_SETTINGS;
@@ -354,10 +354,10 @@ int icndm_rti_solve_from(icndm_rti_workspace *ws, const double *x0, const double
 }
 
 /* u scaled onto the circle of radius r if outside it (in place; MPCBase._in_circle). */
-static void in_circle(double *u, double r) {
-    double norm = sqrt(u[0] * u[0] + u[1] * u[1]);
+static void in_circle(icr_real *u, icr_real r) {
+    icr_real norm = ICR_SQRT(u[0] * u[0] + u[1] * u[1]);
     if (norm > r) {
-        double f = r / norm;
+        icr_real f = r / norm;
         for (int i = 0; i < NU; ++i) u[i] *= f;
     }
 }
@@ -365,10 +365,10 @@ static void in_circle(double *u, double r) {
 /* The model's prediction of this measurement, F(y_prev, u_a, w_prev) without the disturbance
  * (MPCBase._prediction_of_measurement); 0 where there is none (first sample, or not needed).
  * applied (may be NULL): the voltage that acted on [t_{k-1}, t_k) as the plant reports it. */
-static int predict_measurement(icr_state *st, const double *applied, double *p) {
+static int predict_measurement(icr_state *st, const icr_real *applied, icr_real *p) {
     if (!st->have_prev) return 0;
     if (applied) model_step(st, st->y_prev, applied, st->w_prev, p);
-    else if (st->S.delay_compensation) memcpy(p, st->pred_next, sizeof(double) * NX);
+    else if (st->S.delay_compensation) memcpy(p, st->pred_next, sizeof(icr_real) * NX);
     else if (st->S.disturbance_estimator || st->S.plausibility_check)
         model_step(st, st->y_prev, st->u_applied, st->w_prev, p);
     else return 0;
@@ -377,13 +377,13 @@ static int predict_measurement(icr_state *st, const double *applied, double *p) 
 
 /* Whether y is implausible (PlausibilityCheck.implausible): out of the sensor range, or
  * farther from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin. */
-static int implausible(const icr_state *st, const double *y, const double *pred, double u_max,
-                       const double *ua) {
-    double yy = 0.0, ee = 0.0, r;
+static int implausible(const icr_state *st, const icr_real *y, const icr_real *pred, icr_real u_max,
+                       const icr_real *ua) {
+    icr_real yy = 0.0, ee = 0.0, r;
     int i;
     for (i = 0; i < NX; ++i) yy += y[i] * y[i];
     if (st->S.sensor_range > 0.0) {
-        double rng = st->S.sensor_range * ICNDM_RTI_I_MAX;
+        icr_real rng = st->S.sensor_range * ICNDM_RTI_I_MAX;
         if (yy > rng * rng) return 1;
     }
     if (!pred) return 0;
@@ -394,11 +394,11 @@ static int implausible(const icr_state *st, const double *y, const double *pred,
     return ee > r * r;
 }
 
-int icndm_rti_step_ctx(icndm_rti_workspace *ws, const double *y, const double *ref,
-                       const double *w, double u_max, const double *applied, double *u,
+int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_real *ref,
+                       const icr_real *w, icr_real u_max, const icr_real *applied, icr_real *u,
                        icndm_rti_info *info) {
     icndm_rti_info scratch;
-    double pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX];
+    icr_real pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX];
     int ok, i, have_p, flagged = 0;
     icr_state *st;
     if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
@@ -419,7 +419,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const double *y, const double *r
         if (have_p)
             for (i = 0; i < NX; ++i) pd[i] = p[i] + st->dist[i];
         memcpy(ua, applied ? applied : st->u_applied, sizeof ua);
-        flagged = implausible(st, y, have_p ? pd : (const double *)0, u_max, ua);
+        flagged = implausible(st, y, have_p ? pd : (const icr_real *)0, u_max, ua);
         if (have_p) memcpy(info->predicted, pd, sizeof pd);
         info->have_prediction = have_p;
         if (!flagged) {
@@ -506,7 +506,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const double *y, const double *r
     return info->status;
 }
 
-int icndm_rti_step(icndm_rti_workspace *ws, const double *y, const double *ref,
-                   const double *w, double *u, icndm_rti_info *info) {
-    return icndm_rti_step_ctx(ws, y, ref, w, ICNDM_RTI_U_MAX, (const double *)0, u, info);
+int icndm_rti_step(icndm_rti_workspace *ws, const icr_real *y, const icr_real *ref,
+                   const icr_real *w, icr_real *u, icndm_rti_info *info) {
+    return icndm_rti_step_ctx(ws, y, ref, w, ICNDM_RTI_U_MAX, (const icr_real *)0, u, info);
 }

@@ -33,6 +33,9 @@
  * calls nothing of the operating system: the step is not timed here (the caller measures
  * it; t_qp_data and t_qp are 0 unless the library is built with -DICNDM_RTI_CLOCK=fn, fn a
  * double fn(void) of monotonic seconds that the caller supplies).
+ *
+ * Precision: every real of the library (the API's included) is icndm_rti_real, double or
+ * float as generated (ICNDM_RTI_SINGLE; codegen --precision).
  */
 #ifndef ICNDM_RTI_H
 #define ICNDM_RTI_H
@@ -40,6 +43,10 @@
 #ifdef __cplusplus
 extern "C" {
 #endif
+
+/* The library's real type (double unless generated with --precision single). */
+#define ICNDM_RTI_SINGLE @SINGLE@
+typedef @REAL@ icndm_rti_real;
 
 /* Sizes and limits (compiled in). */
 #define ICNDM_RTI_NX @NX@            /* states (currents) */
@@ -78,27 +85,27 @@ extern "C" {
 typedef struct {
     int delay_compensation;    /* 1: start the horizon at the one-step prediction */
     int disturbance_estimator; /* 1: offset-free estimate of an additive disturbance */
-    double disturbance_gain;   /* its filter constant in (0, 1] */
+    icndm_rti_real disturbance_gain;   /* its filter constant in (0, 1] */
     int max_failures;          /* the max_failures-th failed QP in a row is an error (>= 1) */
     int sqp_iterations;        /* extra SQP iterations per sample (>= 0; with sqp_tol > 0
                                   the most: it stops when converged) */
-    double sqp_tol;            /* stop when no input moves by more than this fraction of
+    icndm_rti_real sqp_tol;            /* stop when no input moves by more than this fraction of
                                   u_max between two iterates (0: always sqp_iterations) */
-    double sqp_step_limit;     /* scale an SQP step back so that no input moves by more
+    icndm_rti_real sqp_step_limit;     /* scale an SQP step back so that no input moves by more
                                   than this fraction of u_max (0: full steps) */
-    double osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
-    double osqp_eps_rel;
+    icndm_rti_real osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
+    icndm_rti_real osqp_eps_rel;
     int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
     int daqp_max_iter;         /* DAQP iterations per QP (>= 1); a QP that needs more
                                   fails (the fallback), which bounds the step */
     int plausibility_check;    /* 1: screen the measurement (see above) */
-    double plausibility_factor; /* inflation of the reachable set (>= 1) */
-    double plausibility_margin; /* noise and model-error margin, per unit of I_MAX (>= 0) */
-    double sensor_range;       /* largest plausible |y|, per unit of I_MAX (0: no range check) */
+    icndm_rti_real plausibility_factor; /* inflation of the reachable set (>= 1) */
+    icndm_rti_real plausibility_margin; /* noise and model-error margin, per unit of I_MAX (>= 0) */
+    icndm_rti_real sensor_range;       /* largest plausible |y|, per unit of I_MAX (0: no range check) */
     int max_implausible;       /* the max_implausible-th implausible y in a row is an error */
-    double plausibility_reach; /* the model's per-volt reach rho (A/V, >= 0; icndm_mpc's
+    icndm_rti_real plausibility_reach; /* the model's per-volt reach rho (A/V, >= 0; icndm_mpc's
                                   per_volt_reach, computed when the code was generated) */
-    double current_tightening[ICNDM_RTI_N]; /* per step k = 1..N: 1 - ((I_MAX - c_k)/I_MAX)^2
+    icndm_rti_real current_tightening[ICNDM_RTI_N]; /* per step k = 1..N: 1 - ((I_MAX - c_k)/I_MAX)^2
                                   of the certified tube, in [0, 1) (0: not tightened); the
                                   current rows' scaled upper bounds drop by their row scale
                                   times this */
@@ -114,18 +121,18 @@ typedef struct {
     int failures;     /* failed QPs in a row */
     int qps;          /* QPs solved this sample (1 + SQP iterations) */
     int converged;    /* 1: the SQP met sqp_tol */
-    double step;      /* the last SQP step: largest input change / u_max */
-    double disturbance[ICNDM_RTI_NX];             /* estimate used in this step (A) */
-    double x0[ICNDM_RTI_NX];                      /* start of the horizon (A) */
-    double x_pred[ICNDM_RTI_N * ICNDM_RTI_NX];    /* predicted currents, step-major (A) */
-    double t_qp_data; /* s spent in the QP data (linearisation, assembly), this sample; 0
+    icndm_rti_real step;      /* the last SQP step: largest input change / u_max */
+    icndm_rti_real disturbance[ICNDM_RTI_NX];             /* estimate used in this step (A) */
+    icndm_rti_real x0[ICNDM_RTI_NX];                      /* start of the horizon (A) */
+    icndm_rti_real x_pred[ICNDM_RTI_N * ICNDM_RTI_NX];    /* predicted currents, step-major (A) */
+    icndm_rti_real t_qp_data; /* s spent in the QP data (linearisation, assembly), this sample; 0
                          without ICNDM_RTI_CLOCK (the library reads no clock) */
-    double t_qp;      /* s spent in the QP solver (update, factorisation, solve); the same */
+    icndm_rti_real t_qp;      /* s spent in the QP solver (update, factorisation, solve); the same */
     int implausible;       /* 1: y was implausible (replaced by predicted, or zeros) */
     int implausible_run;   /* implausible measurements in a row */
     int implausible_total; /* implausible measurements since the last reset */
     int have_prediction;   /* 1: predicted holds the screen's prediction of y */
-    double predicted[ICNDM_RTI_NX]; /* the screen's prediction of y: F(y_prev, u_a) + d (A) */
+    icndm_rti_real predicted[ICNDM_RTI_NX]; /* the screen's prediction of y: F(y_prev, u_a) + d (A) */
 } icndm_rti_info;
 
 /* All mutable state of one controller (opaque; aligned for any of its members). */
@@ -148,23 +155,23 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *settings);
 void icndm_rti_reset(icndm_rti_workspace *ws);
 
 /* One sample (see above); info may be NULL. */
-int icndm_rti_step(icndm_rti_workspace *ws, const double *y, const double *ref,
-                   const double *w, double *u, icndm_rti_info *info);
+int icndm_rti_step(icndm_rti_workspace *ws, const icndm_rti_real *y, const icndm_rti_real *ref,
+                   const icndm_rti_real *w, icndm_rti_real *u, icndm_rti_info *info);
 
 /* One sample with this sample's voltage limit u_max (V; the circle and the polygon scale
  * with it; within 1e-12 relative of U_MAX it is U_MAX) and the voltage applied on the plant
  * during the last sample (NULL: as issued; given, the estimator and the screen predict y with
  * it: icndm_mpc's estimator_voltage = "applied"). */
-int icndm_rti_step_ctx(icndm_rti_workspace *ws, const double *y, const double *ref,
-                       const double *w, double u_max, const double *applied, double *u,
+int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icndm_rti_real *y, const icndm_rti_real *ref,
+                       const icndm_rti_real *w, icndm_rti_real u_max, const icndm_rti_real *applied, icndm_rti_real *u,
                        icndm_rti_info *info);
 
 /* An open-loop solve from given x0, last command u_prev, disturbance d and limit u_max:
  * the plan (N x NU, step-major, V) into plan_out; warm-started from, and then replacing, the
  * last solution. Leaves the closed-loop bookkeeping (estimate, commands) alone. */
-int icndm_rti_solve_from(icndm_rti_workspace *ws, const double *x0, const double *u_prev,
-                         const double *w, const double *ref, const double *d, double u_max,
-                         double *plan_out, icndm_rti_info *info);
+int icndm_rti_solve_from(icndm_rti_workspace *ws, const icndm_rti_real *x0, const icndm_rti_real *u_prev,
+                         const icndm_rti_real *w, const icndm_rti_real *ref, const icndm_rti_real *d, icndm_rti_real u_max,
+                         icndm_rti_real *plan_out, icndm_rti_info *info);
 
 /* Test hook: treat the next n QPs as failed (the solver is not called); survives reset. */
 void icndm_rti_fail_next(icndm_rti_workspace *ws, int n);

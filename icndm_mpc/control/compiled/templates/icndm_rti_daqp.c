@@ -31,7 +31,8 @@
 #define ICR_STR(x) ICR_STR_(x)
 _Static_assert(ICR_DAQP_MAJOR == 0 && ICR_DAQP_MINOR == 11,
                "icndm_rti_daqp.c: written for DAQP 0.11 (daqp_version.h)");
-_Static_assert(sizeof(c_float) == sizeof(double), "DAQP built in double precision");
+_Static_assert(sizeof(c_float) == sizeof(icndm_rti_real),
+               "DAQP built in the library's precision (-DDAQP_SINGLE_PRECISION: single)");
 _Static_assert(offsetof(DAQPProblem, problem_type) == offsetof(DAQPProblem, nh) + sizeof(int),
                "DAQPProblem of DAQP 0.11");
 _Static_assert(offsetof(DAQPSettings, presolve) == offsetof(DAQPSettings, eq_reduction) +
@@ -130,7 +131,7 @@ void icr_daqp_init(icr_state *st) {
  * columns. */
 static int dq_factor(icr_state *st) {
     icr_daqp *q = &st->dq;
-    const double tol = q->settings.zero_tol;
+    const c_float tol = q->settings.zero_tol;
     /* zeros first: the last factor's fill-in must not survive where P has no entry */
     memset(q->W, 0, sizeof q->W);
     for (int c = 0; c < NZ; ++c)
@@ -139,14 +140,14 @@ static int dq_factor(icr_state *st) {
             q->W[i < j ? j * NZ + i : i * NZ + j] = st->o_px[k]; /* upper, column-major */
         }
     for (int k = 0; k < NZ; ++k) {
-        double d = q->W[k * NZ + k], inv;
+        c_float d = q->W[k * NZ + k], inv;
         if (!(d > tol)) return 0;
-        d = sqrt(d);
+        d = ICR_SQRT(d);
         inv = 1.0 / d;
         q->R[k * NZ + k] = d;
         for (int j = k + 1; j < NZ; ++j) q->R[j * NZ + k] = q->rk[j] = q->W[j * NZ + k] * inv;
         for (int j = k + 1; j < NZ; ++j) {
-            double *wj = q->W + j * NZ, rkj = q->rk[j];
+            c_float *wj = q->W + j * NZ, rkj = q->rk[j];
             if (rkj == 0.0) continue; /* nothing to update (e.g. below an uncoupled slack) */
             for (int i = k + 1; i <= j; ++i) wj[i] -= q->rk[i] * rkj;
         }
@@ -160,14 +161,14 @@ static int dq_load(icr_state *st) {
     icr_daqp *q = &st->dq;
     DAQPWorkspace *wk = &q->work;
     const int ms = icr_dq_ms, ng = NC - icr_dq_ms;
-    const double zero_tol = wk->settings->zero_tol;
-    double *v = q->v;
+    const c_float zero_tol = wk->settings->zero_tol;
+    c_float *v = q->v;
     /* A's general rows column-major into Mc, where M = A R^-1 then forms in place (column j
      * of A only has rows it can touch, the first icr_dq_reach[j]), the bound rows'
      * coefficients */
     for (int c = 0; c < NZ; ++c) {
         int j = icr_dq_iperm[c];
-        memset(q->Mc + j * NC, 0, sizeof(double) * icr_dq_reach[j]);
+        memset(q->Mc + j * NC, 0, sizeof(c_float) * icr_dq_reach[j]);
         for (int k = icr_A_colptr[c]; k < icr_A_colptr[c + 1]; ++k) {
             int d = icr_dq_row[icr_A_rowind[k]];
             if (d < ms) q->coef[d] = st->o_ax[k];
@@ -178,11 +179,11 @@ static int dq_load(icr_state *st) {
     /* M = A R^-1, column j: (A_j - sum_{i<j} M_i R_ij) / R_jj, over the rows it can touch
      * (the rest of Mc is never written: zero) */
     for (int j = 0; j < NZ; ++j) {
-        double *mj = q->Mc + j * NC, inv = 1.0 / q->R[j * NZ + j];
+        c_float *mj = q->Mc + j * NC, inv = 1.0 / q->R[j * NZ + j];
         const int nj = icr_dq_reach[j];
         for (int i = 0; i < j; ++i) {
-            const double *mi = q->Mc + i * NC;
-            double rij = q->R[j * NZ + i];
+            const c_float *mi = q->Mc + i * NC;
+            c_float rij = q->R[j * NZ + i];
             const int ni = icr_dq_reach[i];
             if (rij != 0.0)
                 for (int r = 0; r < ni; ++r) mj[r] -= mi[r] * rij;
@@ -191,8 +192,8 @@ static int dq_load(icr_state *st) {
     }
     /* v = R^-T q (forward) */
     for (int j = 0; j < NZ; ++j) {
-        const double *rj = q->R + j * NZ;
-        double s = q->q[j];
+        const c_float *rj = q->R + j * NZ;
+        c_float s = q->q[j];
         for (int i = 0; i < j; ++i) s -= rj[i] * v[i];
         v[j] = s / rj[j];
     }
@@ -201,9 +202,9 @@ static int dq_load(icr_state *st) {
     for (int r = 0; r < NC; ++r) {
         int d = icr_dq_row[r];
         if (d < ms) {
-            double f = q->R[d * NZ + d] / q->coef[d];
-            double lf = st->o_l[r] <= -1e30 ? (f > 0.0 ? -1e30 : 1e30) : st->o_l[r] * f;
-            double uf = st->o_u[r] >= 1e30 ? (f > 0.0 ? 1e30 : -1e30) : st->o_u[r] * f;
+            c_float f = q->R[d * NZ + d] / q->coef[d];
+            c_float lf = st->o_l[r] <= -1e30 ? (f > 0.0 ? -1e30 : 1e30) : st->o_l[r] * f;
+            c_float uf = st->o_u[r] >= 1e30 ? (f > 0.0 ? 1e30 : -1e30) : st->o_u[r] * f;
             q->bl[d] = f > 0.0 ? lf : uf;
             q->bu[d] = f > 0.0 ? uf : lf;
         } else {
@@ -220,9 +221,9 @@ static int dq_load(icr_state *st) {
     memset(q->s, 0, sizeof q->s);
     memset(q->Mv, 0, sizeof q->Mv);
     for (int j = 0; j < NZ; ++j) {
-        const double *mj = q->Mc + j * NC;
+        const c_float *mj = q->Mc + j * NC;
         const int nj = icr_dq_reach[j];
-        double vj = v[j];
+        c_float vj = v[j];
         for (int r = 0; r < nj; ++r) {
             q->s[r] += mj[r] * mj[r];
             q->Mv[r] += mj[r] * vj;
@@ -230,12 +231,12 @@ static int dq_load(icr_state *st) {
     }
     for (int r = 0; r < ng; ++r) {
         int d = ms + r;
-        double sc;
+        c_float sc;
         if (q->s[r] < zero_tol) { /* a zero row: ignored, as DAQP does */
             q->sense[d] = DAQP_IMMUTABLE;
             sc = 1.0;
         } else {
-            sc = 1.0 / sqrt(q->s[r]);
+            sc = 1.0 / ICR_SQRT(q->s[r]);
         }
         q->scaling[d] = sc;
         q->sc[r] = sc;
@@ -245,7 +246,7 @@ static int dq_load(icr_state *st) {
     /* DAQP's M (row-major), normalised, and unnormalised for its refinement: the entries left
      * of a row's first column stay zero */
     for (int j = 0; j < NZ; ++j) {
-        const double *mj = q->Mc + j * NC;
+        const c_float *mj = q->Mc + j * NC;
         const int nj = icr_dq_reach[j];
         for (int r = 0; r < nj; ++r) {
             q->Mraw[r * NZ + j] = mj[r];
@@ -255,7 +256,7 @@ static int dq_load(icr_state *st) {
     /* as DAQP's update: crossed bounds are infeasible, equal ones an equality (kept active);
      * a row immutable last time (zero or equal) that is neither now is a free row again */
     for (int i = 0; i < NC; ++i) {
-        double diff = q->bu[i] - q->bl[i];
+        c_float diff = q->bu[i] - q->bl[i];
         if (i >= ms && q->s[i - ms] < zero_tol) continue;
         if (q->sense[i] & DAQP_IMMUTABLE) q->sense[i] = 0;
         if (diff < -wk->settings->primal_tol) return DAQP_EXIT_INFEASIBLE;
@@ -285,7 +286,7 @@ static int dq_ldp(DAQPWorkspace *w) {
     return flag;
 }
 
-int icr_daqp_solve(icr_state *st, double *z, double *y, int *iters) {
+int icr_daqp_solve(icr_state *st, c_float *z, c_float *y, int *iters) {
     icr_daqp *q = &st->dq;
     DAQPWorkspace *w = &q->work;
     int flag;
@@ -320,7 +321,7 @@ int icr_daqp_solve(icr_state *st, double *z, double *y, int *iters) {
     }
     /* t: DAQP's x; z = R^-1 t (backward, column by column), back into the QP's order */
     for (int j = NZ - 1; j >= 0; --j) {
-        const double *rj = q->R + j * NZ;
+        const c_float *rj = q->R + j * NZ;
         w->x[j] /= rj[j];
         for (int i = 0; i < j; ++i) w->x[i] -= rj[i] * w->x[j];
     }
@@ -332,7 +333,7 @@ int icr_daqp_solve(icr_state *st, double *z, double *y, int *iters) {
     memset(q->lam, 0, sizeof q->lam);
     for (int i = 0; i < w->n_active; ++i) {
         const int id = w->WS[i], sn = q->sense[id];
-        const double lam = w->lam_star[i];
+        const c_float lam = w->lam_star[i];
         int wrong = (sn & DAQP_LOWER) ? lam > 0.0 : lam < 0.0;
         q->lam[id] = (!(sn & (DAQP_IMMUTABLE | DAQP_SOFT)) && wrong) ? 0.0 : lam;
     }

@@ -17,6 +17,16 @@
 #endif
 
 typedef long long int icr_int; /* CasADi's casadi_int in the generated code */
+typedef icndm_rti_real icr_real; /* CasADi's casadi_real, DAQP's c_float */
+
+/* libm in the library's precision */
+#if ICNDM_RTI_SINGLE
+#define ICR_SQRT sqrtf
+#define ICR_FABS fabsf
+#else
+#define ICR_SQRT sqrt
+#define ICR_FABS fabs
+#endif
 
 #define ICR_NUH (ICNDM_RTI_NU * ICNDM_RTI_N)
 #define ICR_NXH (ICNDM_RTI_NX * ICNDM_RTI_N)
@@ -27,18 +37,18 @@ typedef long long int icr_int; /* CasADi's casadi_int in the generated code */
  * workspace, whose arrays are these members (wired in icr_daqp_init; DAQP allocates
  * nothing). nz variables, nc rows (ms of them simple bounds). */
 typedef struct {
-    double R[ICR_NZ * ICR_NZ];   /* H = R'R, R upper, column-major, DAQP's variable order */
-    double W[ICR_NZ * ICR_NZ];   /* the Cholesky factor's working copy of H */
-    double rk[ICR_NZ];
-    double Mc[ICR_NZ * ICR_NCON]; /* A's general rows, then M = A R^-1, column-major */
-    double s[ICR_NCON], Mv[ICR_NCON], q[ICR_NZ], coef[ICR_NZ];
-    double Mraw[ICR_NCON * ICR_NZ]; /* M row-major, unnormalised: the problem DAQP refines on */
-    double bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON], sc[ICR_NCON];
+    icr_real R[ICR_NZ * ICR_NZ];   /* H = R'R, R upper, column-major, DAQP's variable order */
+    icr_real W[ICR_NZ * ICR_NZ];   /* the Cholesky factor's working copy of H */
+    icr_real rk[ICR_NZ];
+    icr_real Mc[ICR_NZ * ICR_NCON]; /* A's general rows, then M = A R^-1, column-major */
+    icr_real s[ICR_NCON], Mv[ICR_NCON], q[ICR_NZ], coef[ICR_NZ];
+    icr_real Mraw[ICR_NCON * ICR_NZ]; /* M row-major, unnormalised: the problem DAQP refines on */
+    icr_real bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON], sc[ICR_NCON];
     /* DAQP's workspace arrays (the sizes of DAQP's allocate_daqp_workspace/_ldp, ns = 0) */
-    double M[ICR_NCON * ICR_NZ], v[ICR_NZ], dupper[ICR_NCON], dlower[ICR_NCON];
-    double scaling[ICR_NCON];
+    icr_real M[ICR_NCON * ICR_NZ], v[ICR_NZ], dupper[ICR_NCON], dlower[ICR_NCON];
+    icr_real scaling[ICR_NCON];
     int sense[ICR_NCON];
-    double lam_w[ICR_NZ + 1], lam_star[ICR_NZ + 1], D[ICR_NZ + 1], xldl[ICR_NZ + 1],
+    icr_real lam_w[ICR_NZ + 1], lam_star[ICR_NZ + 1], D[ICR_NZ + 1], xldl[ICR_NZ + 1],
         zldl[ICR_NZ + 1], L[(ICR_NZ + 1) * (ICR_NZ + 2) / 2], u[ICR_NZ], xold[ICR_NZ];
     int WS[ICR_NZ + 1], prox_mask[ICR_NZ];
     DAQPProblem qp;
@@ -51,26 +61,26 @@ typedef struct {
 typedef struct {
     unsigned magic; /* ICR_MAGIC once initialised */
     icndm_rti_settings S;
-    double rho0; /* OSQP's rho as generated (OSQP builds) */
-    double u_last[ICNDM_RTI_NU], u_applied[ICNDM_RTI_NU], y_prev[ICNDM_RTI_NX],
+    icr_real rho0; /* OSQP's rho as generated (OSQP builds) */
+    icr_real u_last[ICNDM_RTI_NU], u_applied[ICNDM_RTI_NU], y_prev[ICNDM_RTI_NX],
         w_prev[ICNDM_RTI_NE], pred_next[ICNDM_RTI_NX], dist[ICNDM_RTI_NX];
     int have_prev, have_plan, plan_pos, failures, inject;
-    double u_issued_radius; /* the circle u_last was issued within */
+    icr_real u_issued_radius; /* the circle u_last was issued within */
     int implausible_run, implausible_total;
-    double cur_shift[ICNDM_RTI_N]; /* scaled shift of the current rows' upper bounds */
+    icr_real cur_shift[ICNDM_RTI_N]; /* scaled shift of the current rows' upper bounds */
     int tighten;
-    double plan[ICR_NUH], plan_used[ICR_NUH]; /* scratch; that of the last solved QP */
-    double zs[ICR_NZ], ys[ICR_NCON], xtp[ICR_NXH];
+    icr_real plan[ICR_NUH], plan_used[ICR_NUH]; /* scratch; that of the last solved QP */
+    icr_real zs[ICR_NZ], ys[ICR_NCON], xtp[ICR_NXH];
     int have_z;
     /* icr_qp's outputs and both Functions' work vectors */
-    double o_px[ICR_POS(ICR_NNZ_P)], o_ax[ICR_NNZ_A], o_l[ICR_NCON], o_u[ICR_NCON],
+    icr_real o_px[ICR_POS(ICR_NNZ_P)], o_ax[ICR_NNZ_A], o_l[ICR_NCON], o_u[ICR_NCON],
         o_q[ICR_NZ], o_zws[ICR_NZ], o_yws[ICR_NCON], o_xl[ICNDM_RTI_CONDENSED ? ICR_NXH : 1];
-    double o_G[ICNDM_RTI_CONDENSED ? ICR_NXH * ICR_NUH : 1],
+    icr_real o_G[ICNDM_RTI_CONDENSED ? ICR_NXH * ICR_NUH : 1],
         o_g[ICNDM_RTI_CONDENSED ? ICR_NXH : 1];
     icr_int qp_iw[ICR_POS(ICR_QP_SZ_IW)];
-    double qp_w[ICR_POS(ICR_QP_SZ_W)];
+    icr_real qp_w[ICR_POS(ICR_QP_SZ_W)];
     icr_int f_iw[ICR_POS(ICR_F_SZ_IW)];
-    double f_w[ICR_POS(ICR_F_SZ_W)];
+    icr_real f_w[ICR_POS(ICR_F_SZ_W)];
 #if ICNDM_RTI_DAQP
     icr_daqp dq;
 #endif
@@ -83,7 +93,7 @@ typedef struct {
  * st->o_* from the last working set: DAQP's exit flag (> 0 solved), z and the multipliers
  * (OSQP's convention) into z, y; DAQP's iterations into iters. */
 void icr_daqp_init(icr_state *st);
-int icr_daqp_solve(icr_state *st, double *z, double *y, int *iters);
+int icr_daqp_solve(icr_state *st, icr_real *z, icr_real *y, int *iters);
 #endif
 
 #endif /* ICNDM_RTI_INTERNAL_H */

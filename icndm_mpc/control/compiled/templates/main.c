@@ -43,7 +43,9 @@ static int cmp(const void *a, const void *b) {
 
 int main(int argc, char **argv) {
     long steps = argc > 1 ? atol(argv[1]) : 100000L;
-    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], w[1] = {OMEGA_E};
+    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2];
+    /* the controller's side in the library's precision (the plant stays double) */
+    icndm_rti_real xr[2], ur[2], refr[2], wr[1] = {(icndm_rti_real)OMEGA_E};
     double uin[3], xn[2], se = 0.0, *times, *cpu;
     plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
     double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
@@ -63,7 +65,11 @@ int main(int argc, char **argv) {
         const double *ref = REFS[(k / 200) % N_REF];
         se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
         double c0 = clock_s(CLOCK_THREAD_CPUTIME_ID), t0 = seconds();
-        int rc = icndm_rti_step(&ws, x, ref, w, u, &info);
+        xr[0] = (icndm_rti_real)x[0];
+        xr[1] = (icndm_rti_real)x[1];
+        refr[0] = (icndm_rti_real)ref[0];
+        refr[1] = (icndm_rti_real)ref[1];
+        int rc = icndm_rti_step(&ws, xr, refr, wr, ur, &info);
         times[k] = seconds() - t0;
         cpu[k] = clock_s(CLOCK_THREAD_CPUTIME_ID) - c0;
         if (rc < 0) {
@@ -71,6 +77,8 @@ int main(int argc, char **argv) {
             return 1;
         }
         fallbacks += rc == ICNDM_RTI_FALLBACK;
+        u[0] = ur[0];
+        u[1] = ur[1];
         /* inverter: the voltage circle, then the one-step computation delay */
         double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
         if (nrm > ICNDM_RTI_U_MAX) {
@@ -79,7 +87,7 @@ int main(int argc, char **argv) {
         }
         uin[0] = pending[0];
         uin[1] = pending[1];
-        uin[2] = w[0];
+        uin[2] = OMEGA_E;
         pending[0] = u[0];
         pending[1] = u[1];
         parg[0] = x;
