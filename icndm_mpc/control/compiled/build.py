@@ -44,7 +44,10 @@ import osqp
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.io import atomic_write_text
 from icndm_mpc.control import qp as qp_module
+from icndm_mpc.control.compiled import daqp_layout as daqp_layout_module
 from icndm_mpc.control.compiled import daqp_source
+from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
+from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
 from icndm_mpc.control.qp import QPForm, build_qp
 from icndm_mpc.export.codegen import compile_library
 
@@ -156,9 +159,9 @@ def cache_key(spec: ControllerSpec) -> str:
     A cached library's compiled-in ``icndm_rti_defaults`` are then those of the settings it was
     first built for; the Python controller always calls ``icndm_rti_init``.
 
-    The sources of this module and of :mod:`~icndm_mpc.control.qp` are part of it: a change
-    of
-    the QP's construction must not load a library built before it.
+    The sources of this module, of :mod:`~icndm_mpc.control.qp` and of
+    :mod:`~icndm_mpc.control.compiled.daqp_layout` are part of it: a change of the QP's
+    construction must not load a library built before it.
     """
     s = spec.settings
     fj = spec.model.jacobians(s.ts, substeps=s.substeps)
@@ -170,7 +173,8 @@ def cache_key(spec: ControllerSpec) -> str:
                        spec.precision)),
                  osqp.__version__, ca.__version__, daqp_source.DAQP_VERSION, _cpu_tag(),
                  *(_template(n) for n in SOURCES),
-                 *(Path(f).read_text() for f in (__file__, qp_module.__file__))):
+                 *(Path(f).read_text() for f in (__file__, qp_module.__file__,
+                                                  daqp_layout_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
 
@@ -269,11 +273,6 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None) -> tuple[Any, ...]
             float(reach), tuple(float(v) for v in t))
 
 
-def _c_array(values: np.ndarray) -> str:
-    return ",\n    ".join(", ".join(f"{v:.17g}" for v in values[i : i + 4])
-                          for i in range(0, len(values), 4))
-
-
 def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
                   qp: QPForm | None = None) -> tuple[QPForm, list[ca.Function]]:
     """Write the controller's C (module docstring) into ``directory``.
@@ -339,7 +338,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         f"const icndm_rti_settings icndm_rti_defaults = {{{', '.join(map(str, defaults))}}};\n\n"
         f"const icndm_rti_real icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n\n"
         f"const icndm_rti_real icr_Ec_cur[ICNDM_RTI_N] = {{\n    {_c_array(ec_cur)}\n}};\n"
-        + (_patterns(qp) if daqp else ""))
+        + (patterns(qp) if daqp else ""))
     return qp, [qp.fun, F]
 
 
@@ -369,86 +368,6 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
         wide += nc + (nz + 1) + nz  # sense, WS, prox_mask (ints)
     total = real * reals + 8 * wide + 2048
     return -(-total // 64) * 64
-
-
-def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
-    """How the QP goes to DAQP: ``(perm, rows, ms, reach)``.
-
-    A row with one structurally non-zero entry, on a variable whose Hessian column has only
-    its diagonal (the slacks' ``s >= 0`` of the condensed form), becomes one of DAQP's simple
-    bounds: in DAQP's variables ``t = R z`` (``H = R'R``) it stays a bound on one ``t``, which
-    DAQP's active-set updates treat at no cost. Those variables come first.
-
-    The general rows are ordered by their first non-zero column in DAQP's variables: ``R^-1``
-    is upper triangular, so row ``r`` of ``A R^-1`` is zero left of that column, and column
-    ``j`` of ``A R^-1`` touches only the rows that start at or before ``j``, a prefix (the
-    polygon rows of late stages start late: about half of ``A R^-1`` is structurally zero).
-
-    Returns
-    -------
-    perm
-        ``perm[j]``: the QP variable that is DAQP's ``j`` (bound variables first).
-    rows
-        ``rows[r]``: DAQP's index of QP row ``r`` (``< ms``: the simple bound of DAQP's
-        variable ``rows[r]``, else the general row ``rows[r] - ms``).
-    ms
-        The number of simple bounds.
-    reach
-        ``reach[j]``: the general rows that start at or before DAQP's column ``j`` (the
-        first ``reach[j]`` of them).
-    """
-    if not qp.p_varies:
-        raise ConfigError("qp_solver = 'daqp': expected the condensed form")
-    P = (qp.P + qp.P.T).tocsc()
-    A = qp.A.tocsr()
-    bound_cols: list[int] = []
-    bound_row: dict[int, int] = {}
-    for r in range(A.shape[0]):
-        cols = A.indices[A.indptr[r] : A.indptr[r + 1]]
-        if len(cols) != 1:
-            continue
-        c = int(cols[0])
-        if c in bound_row or set(P.indices[P.indptr[c] : P.indptr[c + 1]].tolist()) != {c}:
-            continue
-        bound_row[c] = r
-        bound_cols.append(c)
-    perm = np.array(bound_cols + [c for c in range(qp.n_z) if c not in bound_row], dtype=int)
-    iperm = np.empty_like(perm)
-    iperm[perm] = np.arange(qp.n_z)
-    rows = np.empty(qp.n_con, dtype=int)
-    general: list[tuple[int, int]] = []  # (first DAQP column, QP row)
-    for r in range(qp.n_con):
-        cols = A.indices[A.indptr[r] : A.indptr[r + 1]]
-        if len(cols) == 1 and bound_row.get(int(cols[0])) == r:
-            rows[r] = bound_cols.index(int(cols[0]))
-        else:
-            general.append((int(iperm[cols].min()) if len(cols) else qp.n_z, r))
-    general.sort()  # stable in the QP's row order within one start
-    ms = len(bound_cols)
-    for g, (_, r) in enumerate(general):
-        rows[r] = ms + g
-    starts = np.array([s for s, _ in general], dtype=int)
-    reach = np.searchsorted(starts, np.arange(qp.n_z), side="right")
-    return perm, rows, ms, reach
-
-
-def _patterns(qp: QPForm) -> str:
-    """The CSC patterns of ``P`` and ``A`` and :func:`daqp_layout` as C arrays."""
-    perm, rows, ms, reach = daqp_layout(qp)
-    iperm = np.argsort(perm)
-
-    def ints(values: Any) -> str:
-        return _c_array([int(v) for v in values])
-
-    out = "".join(
-        f"\nconst int icr_{m}_colptr[ICR_NZ + 1] = {{\n    {ints(M.indptr)}\n}};\n"
-        f"const int icr_{m}_rowind[{len(M.indices)}] = {{\n    {ints(M.indices)}\n}};\n"
-        for m, M in (("P", qp.P), ("A", qp.A)))
-    return out + (f"\nconst int icr_dq_ms = {ms};\n"
-                  f"const int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
-                  f"const int icr_dq_iperm[ICR_NZ] = {{\n    {ints(iperm)}\n}};\n"
-                  f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
-                  f"const int icr_dq_reach[ICR_NZ] = {{\n    {ints(reach)}\n}};\n")
 
 
 #: The caller's clock of the Python path's library (``-DICNDM_RTI_CLOCK``): the library
