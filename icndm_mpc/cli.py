@@ -392,6 +392,8 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
                    help="measure flash, RAM, stack, instructions per step (footprint.md)")
     p.add_argument("--precision", choices=("double", "single"), default="double",
                    help="the library's real type (default double)")
+    p.add_argument("--prefix", default=None,
+                   help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
 
 
 def _run_codegen(args: argparse.Namespace) -> int:

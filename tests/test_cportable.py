@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from icndm_mpc._core.errors import ExportError
+from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc.control.compiled import CompiledRTIController, daqp_source
 from icndm_mpc.control.compiled.controller import check_layout
 from icndm_mpc.control.compiled.footprint import (
@@ -162,3 +162,54 @@ def test_single_precision_library_tracks_as_the_double_one(nominal_model, tmp_pa
     assert fd == fs  # the same fallbacks
     assert abs(rs - rd) <= 0.5, runs  # the issue's goal
     assert 1.0 < rd < 80.0
+
+
+TWO = r"""
+#include <stdio.h>
+#include "pa.h"
+#include "pb.h"
+int main(int argc, char **argv) {
+    static pa_workspace wa;
+    static pb_workspace wb;
+    double y[2] = {3.0, -4.0}, r[2] = {-20.0, 50.0}, w[1] = {%r}, ua[2], ub[2];
+    int both = argc < 2;
+    if (pa_init(&wa, &pa_defaults) != PA_OK) return 1;
+    if (both && pb_init(&wb, &pb_defaults) != PB_OK) return 1;
+    for (int k = 0; k < 30; ++k) {
+        y[0] += 1.0;
+        if (pa_step(&wa, y, r, w, ua, 0) != PA_OK) return 2;
+        printf("a %%.17g %%.17g\n", ua[0], ua[1]);
+        if (both && pb_step(&wb, y, r, w, ub, 0) != PB_OK) return 3;
+        if (both) printf("b %%.17g %%.17g\n", ub[0], ub[1]);
+    }
+    return 0;
+}
+"""
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_two_prefixed_libraries_link_into_one_program(nominal_model, tmp_path, solver):
+    # codegen --prefix: every global symbol renamed, so two controllers (different horizons)
+    # link into one C program; a's commands do not depend on b being there
+    libs = {}
+    for prefix, horizon in (("pa", 5), ("pb", 7)):
+        s = RTISettings(horizon=horizon, qp_solver=solver, qp_form="condensed")
+        libs[prefix] = write_library(nominal_model, s, tmp_path / prefix, prefix=prefix)
+        subprocess.run(["sh", str(libs[prefix] / "build.sh")], check=True, capture_output=True,
+                       timeout=600)
+        assert (libs[prefix] / f"lib{prefix}.o").is_file()
+        assert "icndm_rti" not in (libs[prefix] / f"{prefix}.h").read_text().split("*/", 1)[1]
+    src = tmp_path / "two.c"
+    src.write_text(TWO % W_NOM)
+    exe = tmp_path / "two"
+    subprocess.run(["gcc", "-O2", f"-I{libs['pa']}", f"-I{libs['pb']}", str(src),
+                    str(libs["pa"] / "libpa.o"), str(libs["pb"] / "libpb.o"), "-o", str(exe),
+                    "-lm"], check=True, capture_output=True, timeout=300)
+    both = subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout
+    alone = subprocess.run([str(exe), "a"], check=True, capture_output=True, text=True).stdout
+    a = [ln for ln in both.splitlines() if ln.startswith("a ")]
+    b = [ln for ln in both.splitlines() if ln.startswith("b ")]
+    assert a == alone.splitlines() and len(a) == len(b) == 30
+    assert a != [ln.replace("b ", "a ", 1) for ln in b]  # two controllers, two answers
+    with pytest.raises(ConfigError, match="prefix: expected a lower-case C identifier"):
+        write_library(nominal_model, RTISettings(), tmp_path / "bad", prefix="Bad-Name")

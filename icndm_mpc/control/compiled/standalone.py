@@ -13,15 +13,17 @@ CasADi at run time.
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
-        [--motor FILE] [--footprint] [--precision double|single]
+        [--motor FILE] [--footprint] [--precision double|single] [--prefix NAME]
 
 ``--motor FILE``: the harness's plant and limits from a motor file
 (:func:`~icndm_mpc.plants.motor.load_motor`), its references scaled to that motor
 (:func:`reachable_steps`). ``--footprint``: also measure the library's footprint
 (:func:`~icndm_mpc.control.compiled.footprint.report`: flash, RAM, stack per installed
 toolchain, instructions per step) into ``footprint.md`` and ``footprint.json``.
-``--precision single``: every real of the library in ``float`` (``icndm_rti_real``; DAQP with
-``DAQP_SINGLE_PRECISION``, CasADi's ``casadi_real``), the harness's plant in double.
+``--prefix NAME``: the library as ``libNAME.o`` with its symbols renamed ``NAME_...``
+(``NAME.h``), so that two libraries link into one program. ``--precision single``: every
+real of the library in ``float`` (``icndm_rti_real``; DAQP with ``DAQP_SINGLE_PRECISION``,
+CasADi's ``casadi_real``), the harness's plant in double.
 
 ``--sqp`` writes the converged SQP (:mod:`~icndm_mpc.control.compiled.sqp`: its defaults for the SQP
 and OSQP keys over the file's, the linearised circle, the condensed form).
@@ -32,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import stat
 from importlib import resources
 from pathlib import Path
@@ -71,6 +74,24 @@ set -e
 cd "$(dirname "$0")"
 ${CC:-cc} ${CFLAGS:--O2} @INCLUDES@ \\
     main.c plant_model.c icndm_rti_model.c @LIBRARY@ -o closed_loop -lm
+"""
+PREFIXED_SH = """#!/bin/sh
+# Builds lib@P@.o: the library with every global symbol renamed @P@_... (icndm_rti_step is
+# @P@_step; declared in @P@.h), so that libraries of other prefixes link into the same program;
+# then ./closed_loop against it. CC, CFLAGS, NM and OBJCOPY choose the tools.
+set -e
+cd "$(dirname "$0")"
+CC=${CC:-cc}
+rm -rf obj && mkdir obj
+for f in icndm_rti_model.c @LIBRARY@; do
+    $CC ${CFLAGS:--O2} @INCLUDES@ -c "$f" -o "obj/$(echo "$f" | tr / _).o"
+done
+$CC -r -nostdlib -o whole.o obj/*.o
+${NM:-nm} -g --defined-only whole.o |
+    awk '{ t = $3; sub(/^icndm_rti_/, "", t); print $3 " @P@_" t }' > obj/rename.txt
+${OBJCOPY:-objcopy} --redefine-syms=obj/rename.txt whole.o lib@P@.o
+rm -f whole.o
+$CC ${CFLAGS:--O2} -I. main.c plant_model.c lib@P@.o -o closed_loop -lm
 """
 #: The library's C files and -I flags in the output folder, by QP solver.
 LIBRARY_FILES = {
@@ -128,7 +149,8 @@ def _generate(functions: list[ca.Function], name: str, directory: Path,
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
                   form: str | None = None, circle: str = "polygon",
-                  refs: Any = None, precision: str = "double") -> Path:
+                  refs: Any = None, precision: str = "double",
+                  prefix: str | None = None) -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -154,6 +176,13 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     precision
         ``"double"`` or ``"single"``: the library's real type, the model's C included (the
         harness's plant stays double).
+    prefix
+        ``None``, or a C identifier (lower case): build.sh then builds ``lib<prefix>.o``, the
+        library with every global symbol renamed ``<prefix>_...`` (:data:`PREFIXED_SH`),
+        declared in ``<prefix>.h`` (``icndm_rti_`` names as ``<prefix>_``, ``ICNDM_RTI_`` and
+        ``ICR_`` macros as ``<PREFIX>_``, ``<PREFIX>_ICR_``): libraries of two prefixes link
+        into one program, OSQP builds included (whose generated solver is static: one
+        controller per prefix).
 
     Returns
     -------
@@ -163,6 +192,10 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     from icndm_mpc.export import to_casadi
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
+    if prefix is not None and (not re.fullmatch(r"[a-z][a-z0-9_]{0,30}", prefix)
+                               or prefix.startswith(("icndm_rti", "icr_", "daqp", "osqp"))):
+        raise ConfigError(f"prefix: expected a lower-case C identifier (not icndm_rti, icr_, "
+                          f"daqp, osqp...), got {prefix!r}")
     params = params if params is not None else PMSMParams()
     motor = PMSMNominal(params=params)
     out = Path(out)
@@ -182,14 +215,26 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
                  "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(steps),
                  "REFS": refs}.items():
         main = main.replace(f"@{k}@", str(v))
-    (out / "main.c").write_text(main)
     sh = out / "build.sh"
     files, includes = LIBRARY_FILES[uses_daqp(settings)]
     if precision == "single" and uses_daqp(settings):
         includes += " -DDAQP_SINGLE_PRECISION"  # DAQP's c_float is float
-    sh.write_text(BUILD_SH.replace("@INCLUDES@", includes).replace("@LIBRARY@", files))
+    script = BUILD_SH
+    if prefix is not None:
+        (out / f"{prefix}.h").write_text(_prefixed((out / "icndm_rti.h").read_text(), prefix))
+        main = _prefixed(main, prefix).replace('"icndm_rti.h"', f'"{prefix}.h"')
+        script = PREFIXED_SH.replace("@P@", prefix)
+    (out / "main.c").write_text(main)
+    sh.write_text(script.replace("@INCLUDES@", includes).replace("@LIBRARY@", files))
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
+
+
+def _prefixed(text: str, prefix: str) -> str:
+    """The public names of ``text`` under ``prefix`` (:func:`write_library`)."""
+    up = prefix.upper()
+    return (text.replace("icndm_rti_", f"{prefix}_").replace("ICNDM_RTI_", f"{up}_")
+            .replace("ICR_", f"{up}_ICR_"))
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -212,6 +257,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="measure flash, RAM, stack, instructions per step (footprint.md)")
     p.add_argument("--precision", choices=PRECISIONS, default="double",
                    help="the library's real type (default double)")
+    p.add_argument("--prefix", default=None,
+                   help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
     p.set_defaults(func=run)
     return p
 
@@ -240,7 +287,8 @@ def run(args: argparse.Namespace) -> int:
         refs = reachable_steps(params)
     out = write_library(model, settings, args.out, params=params, form=args.form,
                         circle=circle, refs=refs,
-                        precision=getattr(args, "precision", "double"))
+                        precision=getattr(args, "precision", "double"),
+                        prefix=getattr(args, "prefix", None))
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
     if getattr(args, "footprint", False):
         import tempfile

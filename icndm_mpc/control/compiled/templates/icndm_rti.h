@@ -29,7 +29,8 @@
  * any number of DAQP controllers run side by side in one program. The workspace holds
  * pointers into itself: initialise it where it lives and do not copy it. OSQP's generated
  * solver is static (its workspace is file-scope data of the generated code): an OSQP build
- * is one instance per generated library. The library allocates nothing (no malloc) and
+ * is one instance per generated library (codegen --prefix renames a library's symbols, so
+ * that libraries of two prefixes link into one program). The library allocates nothing (no malloc) and
  * calls nothing of the operating system: the step is not timed here (the caller measures
  * it; t_qp_data and t_qp are 0 unless the library is built with -DICNDM_RTI_CLOCK=fn, fn a
  * double fn(void) of monotonic seconds that the caller supplies).
