@@ -288,6 +288,10 @@ def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, sol
     assert 0 < med <= p99 <= mx
     assert "fallbacks=0" in proc.stdout
     assert 1.0 < rmse < 80.0  # steps and field-weakening points: transients, no divergence
+    # the yardstick: the same loop with the exact constant-inductance model predicting
+    ym = re.search(r"yardstick_rmse_A=(\S+) yardstick_fallbacks=0", proc.stdout)
+    assert ym, proc.stdout
+    assert 1.0 < float(ym.group(1)) < 80.0 and float(ym.group(1)) != rmse
 
 
 def _ipopt_record(model, refs, speed, horizon=10):

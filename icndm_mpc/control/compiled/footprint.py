@@ -186,8 +186,9 @@ def measure(out: str | os.PathLike, work: str | os.PathLike) -> dict[str, dict]:
 
 def _callgrind(exe: Path, steps: int, dest: Path) -> tuple[int, Path]:
     prof = dest / f"callgrind.{steps}.out"
+    # (the harness's second argument 0: no yardstick loop in the count)
     _run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={prof}", str(exe),
-          str(steps)], "valgrind", timeout=1800)
+          str(steps), "0"], "valgrind", timeout=1800)
     m = re.search(r"^(?:summary|totals):\s*(\d+)", prof.read_text(), re.MULTILINE)
     if not m:
         raise ExportError(f"{prof}: expected callgrind's totals, found none")

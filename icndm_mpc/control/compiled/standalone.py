@@ -6,7 +6,9 @@
 ``icndm_rti_daqp.c`` and ``daqp/``: DAQP's sources), ``plant_model.c`` (CasADi's C of the
 nominal motor's RK4 step with the PMSM parameters of the model's data set, or the default
 motor), ``main.c`` (a closed loop of ``icndm_rti_step`` against that plant over a reference
-profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``) and
+profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``, and before it
+``yardstick_rmse_A``: the same loop with the controller of ``yardstick/``, whose prediction
+model is the exact constant-inductance model) and
 ``build.sh`` (plain ``cc``, builds ``./closed_loop``). Nothing in the folder needs Python or
 CasADi at run time.
 
@@ -72,8 +74,8 @@ BUILD_SH = """#!/bin/sh
 # Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
 set -e
 cd "$(dirname "$0")"
-${CC:-cc} ${CFLAGS:--O2} @INCLUDES@ \\
-    main.c plant_model.c icndm_rti_model.c @LIBRARY@ -o closed_loop -lm
+@YARD_PRE@${CC:-cc} ${CFLAGS:--O2} @INCLUDES@@YARD_INC@ \\
+    main.c plant_model.c icndm_rti_model.c @LIBRARY@@YARD_LINK@ -o closed_loop -lm
 """
 PREFIXED_SH = """#!/bin/sh
 # Builds lib@P@.o: the library with every global symbol renamed @P@_... (icndm_rti_step is
@@ -82,16 +84,17 @@ PREFIXED_SH = """#!/bin/sh
 set -e
 cd "$(dirname "$0")"
 CC=${CC:-cc}
-rm -rf obj && mkdir obj
+case $CC in *gcc) T=${CC%gcc} ;; *) T= ;; esac  # aarch64-linux-gnu-gcc: aarch64-linux-gnu-nm
+@YARD_PRE@rm -rf obj && mkdir obj
 for f in icndm_rti_model.c @LIBRARY@; do
     $CC ${CFLAGS:--O2} @INCLUDES@ -c "$f" -o "obj/$(echo "$f" | tr / _).o"
 done
 $CC -r -nostdlib -o whole.o obj/*.o
-${NM:-nm} -g --defined-only whole.o |
+${NM:-${T}nm} -g --defined-only whole.o |
     awk '{ t = $3; sub(/^icndm_rti_/, "", t); print $3 " @P@_" t }' > obj/rename.txt
-${OBJCOPY:-objcopy} --redefine-syms=obj/rename.txt whole.o lib@P@.o
+${OBJCOPY:-${T}objcopy} --redefine-syms=obj/rename.txt whole.o lib@P@.o
 rm -f whole.o
-$CC ${CFLAGS:--O2} -I. main.c plant_model.c lib@P@.o -o closed_loop -lm
+$CC ${CFLAGS:--O2} -I.@YARD_INC@ main.c plant_model.c lib@P@.o@YARD_LINK@ -o closed_loop -lm
 """
 #: The library's C files and -I flags in the output folder, by QP solver.
 LIBRARY_FILES = {
@@ -150,7 +153,7 @@ def _generate(functions: list[ca.Function], name: str, directory: Path,
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
                   form: str | None = None, circle: str = "polygon",
                   refs: Any = None, precision: str = "double",
-                  prefix: str | None = None) -> Path:
+                  prefix: str | None = None, yardstick: bool = True) -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -183,6 +186,11 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         ``ICR_`` macros as ``<PREFIX>_``, ``<PREFIX>_ICR_``): libraries of two prefixes link
         into one program, OSQP builds included (whose generated solver is static: one
         controller per prefix).
+    yardstick
+        Also write ``yardstick/``: the same controller with the exact constant-inductance
+        model of ``params`` as its prediction model (prefix ``yard``), which the harness runs
+        after its own closed loop and prints as ``yardstick_rmse_A``: a yardstick for
+        ``rmse_A`` on any motor.
 
     Returns
     -------
@@ -213,19 +221,28 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     main = resources.files("icndm_mpc.control.compiled").joinpath("templates", "main.c").read_text()
     for k, v in {"PLANT_SZ_IW": pf.sz_iw(), "PLANT_SZ_W": pf.sz_w(),
                  "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(steps),
-                 "REFS": refs}.items():
+                 "REFS": refs, "YARDSTICK": int(yardstick)}.items():
         main = main.replace(f"@{k}@", str(v))
     sh = out / "build.sh"
     files, includes = LIBRARY_FILES[uses_daqp(settings)]
     if precision == "single" and uses_daqp(settings):
         includes += " -DDAQP_SINGLE_PRECISION"  # DAQP's c_float is float
     script = BUILD_SH
+    yard = {"@YARD_PRE@": "", "@YARD_INC@": "", "@YARD_LINK@": ""}
+    if yardstick:
+        write_library(to_casadi(motor), settings, out / "yardstick", params=params, form=form,
+                      circle=circle, refs=steps, precision=precision, prefix="yard",
+                      yardstick=False)
+        yard = {"@YARD_PRE@": "sh yardstick/build.sh\n", "@YARD_INC@": " -Iyardstick",
+                "@YARD_LINK@": " yardstick/libyard.o"}
     if prefix is not None:
         (out / f"{prefix}.h").write_text(_prefixed((out / "icndm_rti.h").read_text(), prefix))
         main = _prefixed(main, prefix).replace('"icndm_rti.h"', f'"{prefix}.h"')
         script = PREFIXED_SH.replace("@P@", prefix)
     (out / "main.c").write_text(main)
-    sh.write_text(script.replace("@INCLUDES@", includes).replace("@LIBRARY@", files))
+    for k, v in {"@INCLUDES@": includes, "@LIBRARY@": files, **yard}.items():
+        script = script.replace(k, v)
+    sh.write_text(script)
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
 

@@ -5,7 +5,11 @@
  * Plant: the constant-inductance PMSM (RK4, one step per sample, plant_F in plant_model.c)
  * behind the inverter's voltage circle with a one-step computation delay, no noise.
  * Reference: current steps held for 200 samples each at the nominal speed.
- * Usage: ./closed_loop [STEPS] (default 100000). Last line:
+ * Usage: ./closed_loop [STEPS [YARDSTICK]] (default 100000 steps; YARDSTICK 0: no yardstick
+ * loop). With a yardstick (generated beside this library in yardstick/, the prefix yard_: the
+ * same controller with the exact constant-inductance model as its prediction model) the same
+ * closed loop is run again with it after the timed run and printed as yardstick_rmse_A.
+ * Last line:
  *     median_us=M p99_us=P max_us=X rmse_A=R
  * (step times of icndm_rti_step, wall clock; rmse_A: RMS of |i - i_ref| over the run); the
  * line before it: cpu_median_us=M cpu_p99_us=P cpu_max_us=X (the thread's CPU time per step,
@@ -35,6 +39,53 @@ static double clock_s(clockid_t id) {
 }
 
 static double seconds(void) { return clock_s(CLOCK_MONOTONIC); }
+
+#define ICR_YARDSTICK @YARDSTICK@
+#if ICR_YARDSTICK
+#include "yard.h"
+/* The same closed loop (plant, references, inverter) with the yardstick controller: its
+ * rmse_A, or -1 on an error; its fallbacks into *fallbacks. */
+static double yardstick_rmse(long steps, long *fallbacks) {
+    static yard_workspace yw;
+    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], uin[3], xn[2], se = 0.0;
+    yard_real xr[2], ur[2], refr[2], wr[1] = {(yard_real)OMEGA_E};
+    plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
+    double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
+    const double *parg[8];
+    double *pres[8];
+    if (yard_init(&yw, &yard_defaults) != YARD_OK) return -1.0;
+    for (long k = 0; k < steps; ++k) {
+        const double *ref = REFS[(k / 200) % N_REF];
+        se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
+        xr[0] = (yard_real)x[0];
+        xr[1] = (yard_real)x[1];
+        refr[0] = (yard_real)ref[0];
+        refr[1] = (yard_real)ref[1];
+        int rc = yard_step(&yw, xr, refr, wr, ur, (yard_info *)0);
+        if (rc < 0) return -1.0;
+        *fallbacks += rc == YARD_FALLBACK;
+        u[0] = ur[0];
+        u[1] = ur[1];
+        double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
+        if (nrm > YARD_U_MAX) {
+            u[0] *= YARD_U_MAX / nrm;
+            u[1] *= YARD_U_MAX / nrm;
+        }
+        uin[0] = pending[0];
+        uin[1] = pending[1];
+        uin[2] = OMEGA_E;
+        pending[0] = u[0];
+        pending[1] = u[1];
+        parg[0] = x;
+        parg[1] = uin;
+        pres[0] = xn;
+        plant_F(parg, pres, piw, pw, 0);
+        x[0] = xn[0];
+        x[1] = xn[1];
+    }
+    return sqrt(se / (double)steps);
+}
+#endif
 
 static int cmp(const void *a, const void *b) {
     double x = *(const double *)a, y = *(const double *)b;
@@ -101,6 +152,18 @@ int main(int argc, char **argv) {
     qsort(cpu, (size_t)steps, sizeof(double), cmp);
     printf("steps=%ld fallbacks=%ld horizon=%d condensed=%d\n", steps, fallbacks, ICNDM_RTI_N,
            ICNDM_RTI_CONDENSED);
+#if ICR_YARDSTICK
+    if (!(argc > 2 && atol(argv[2]) == 0)) {
+        long yfb = 0;
+        double yr = yardstick_rmse(steps, &yfb);
+        if (yr < 0.0) {
+            fprintf(stderr, "the yardstick controller failed\n");
+            return 1;
+        }
+        printf("yardstick_rmse_A=%.9f yardstick_fallbacks=%ld (the exact constant-inductance "
+               "model as the prediction model)\n", yr, yfb);
+    }
+#endif
     printf("cpu_median_us=%.2f cpu_p99_us=%.2f cpu_max_us=%.2f\n", 1e6 * cpu[steps / 2],
            1e6 * cpu[(long)(0.99 * (double)(steps - 1))], 1e6 * cpu[steps - 1]);
     printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.9f\n",
