@@ -394,6 +394,16 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--form", choices=("sparse", "condensed"), default=None,
                    help="QP form (default: the compiled controller's default)")
+    p.add_argument("--sqp", action="store_true",
+                   help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
+    p.add_argument("--motor", default=None,
+                   help="motor file of the harness (plant, limits; references scaled to it)")
+    p.add_argument("--footprint", action="store_true",
+                   help="measure flash, RAM, stack, instructions per step (footprint.md)")
+    p.add_argument("--precision", choices=("double", "single"), default="double",
+                   help="the library's real type (default double)")
+    p.add_argument("--prefix", default=None,
+                   help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
 
 
 def _run_codegen(args: argparse.Namespace) -> int:

@@ -84,37 +84,44 @@ class LibraryStepper(Controller):
     name = "c-library"
 
     def __init__(self, model: Any, settings: Any, params: Any, folder: Path) -> None:
-        from icndm_mpc.control.compiled.controller import _info_type
+        from icndm_mpc.control.compiled.build import include_flags, source_files, uses_daqp
+        from icndm_mpc.control.compiled.controller import _info_type, check_layout
         from icndm_mpc.control.compiled.standalone import write_library
 
         write_library(model, settings, folder, params=params)
         lib = folder / "libicndm_rti.so"
-        src = ["icndm_rti.c", "icndm_rti_data.c", "icndm_rti_model.c", "osqp/icr_workspace.c",
-               *sorted(str(p.relative_to(folder)) for p in (folder / "osqp" / "src").glob("*.c"))]
-        daqp = sorted(str(p.relative_to(folder)) for p in folder.glob("daqp/*.a"))
-        cmd = ["cc", "-O2", "-fPIC", "-shared", "-I.", "-Iosqp", "-Iosqp/inc/public",
-               "-Iosqp/inc/private", "-Idaqp", *src, *daqp, "-o", lib.name, "-lm"]
+        daqp = uses_daqp(settings)
+        src = [str(f.relative_to(folder)) for f in source_files(folder, daqp)]
+        cmd = ["cc", "-O2", "-fPIC", "-shared", *include_flags(folder, daqp), *src,
+               "icndm_rti_model.c", "-o", lib.name, "-lm"]
         proc = subprocess.run(cmd, cwd=folder, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise ExportError(f"c-library: expected the library to compile, got: "
                               f"{proc.stderr[-2000:]}")
         self._lib = ctypes.CDLL(str(lib))
+        nx, ne = int(model.n_states), int(model.n_exogenous)
+        size = check_layout(self._lib, nx, int(model.n_inputs) - ne, ne, int(settings.horizon),
+                            daqp)
+        self._ws = (ctypes.c_double * (size // 8 + 1))()  # its state: the library's defaults
+        vp = ctypes.c_void_p
+        self._lib.icndm_rti_step.argtypes = [vp] * 6
         self._lib.icndm_rti_step.restype = ctypes.c_int
+        self._lib.icndm_rti_reset.argtypes = [vp]
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.settings = settings
-        self._info = _info_type(int(model.n_states), int(settings.horizon))()
+        self._info = _info_type(nx, int(settings.horizon))()
         self._u = np.zeros(2)
 
     def reset(self) -> None:
-        self._lib.icndm_rti_reset()
+        self._lib.icndm_rti_reset(ctypes.addressof(self._ws))
 
     def step(self, measurement: np.ndarray, reference: np.ndarray, exogenous: np.ndarray,
              context: SampleContext | None = None) -> Action:
         bufs = [np.ascontiguousarray(v, dtype=float) for v in (measurement, reference,
                                                                 exogenous)]
-        rc = self._lib.icndm_rti_step(*(ctypes.c_void_p(b.ctypes.data) for b in bufs),
-                                      ctypes.c_void_p(self._u.ctypes.data),
-                                      ctypes.byref(self._info))
+        rc = self._lib.icndm_rti_step(ctypes.addressof(self._ws),
+                                      *(b.ctypes.data for b in bufs), self._u.ctypes.data,
+                                      ctypes.addressof(self._info))
         info = {f: bool(getattr(self._info, f)) for f in _FLAGS}
         return Action(self._u.copy(), "ok" if rc == 0 else f"rc {rc}", self._info.iterations,
                       0.0, info)

@@ -1,17 +1,31 @@
 """A standalone C controller library with a closed-loop harness; the ``codegen`` command.
 
-:func:`write_library` writes into one folder the compiled RTI's C (:mod:`icndm_mpc.control.compiled
-.build`: ``icndm_rti.h``, ``icndm_rti.c``, ``icndm_rti_data.c``, ``icndm_rti_model.c``,
-``osqp/``, with ``qp_solver = "daqp"`` also ``daqp/``), ``plant_model.c`` (CasADi's C of the
+:func:`write_library` writes into one folder the compiled RTI's C
+(:mod:`icndm_mpc.control.compiled.build`: ``icndm_rti.h``, ``icndm_rti.c``,
+``icndm_rti_data.c``, ``icndm_rti_model.c``, ``osqp/``, or with ``qp_solver = "daqp"``
+``icndm_rti_daqp.c`` and ``daqp/``: DAQP's sources), ``plant_model.c`` (CasADi's C of the
 nominal motor's RK4 step with the PMSM parameters of the model's data set, or the default
 motor), ``main.c`` (a closed loop of ``icndm_rti_step`` against that plant over a reference
-profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``) and
+profile, printing as its last line ``median_us=M p99_us=P max_us=X rmse_A=R``, and before it
+``yardstick_rmse_A``: the same loop with the controller of ``yardstick/``, whose prediction
+model is the exact constant-inductance model) and
 ``build.sh`` (plain ``cc``, builds ``./closed_loop``). Nothing in the folder needs Python or
 CasADi at run time.
 
 Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
+        [--motor FILE] [--footprint] [--precision double|single] [--prefix NAME]
+
+``--motor FILE``: the harness's plant and limits from a motor file
+(:func:`~icndm_mpc.plants.motor.load_motor`), its references scaled to that motor
+(:func:`reachable_steps`). ``--footprint``: also measure the library's footprint
+(:func:`~icndm_mpc.control.compiled.footprint.report`: flash, RAM, stack per installed
+toolchain, instructions per step) into ``footprint.md`` and ``footprint.json``.
+``--prefix NAME``: the library as ``libNAME.o`` with its symbols renamed ``NAME_...``
+(``NAME.h``), so that two libraries link into one program. ``--precision single``: every
+real of the library in ``float`` (``icndm_rti_real``; DAQP with ``DAQP_SINGLE_PRECISION``,
+CasADi's ``casadi_real``), the harness's plant in double.
 
 A ``card.json`` in ``MODEL_DIR`` whose certificate or model-error bound names other weights
 is refused (:func:`~icndm_mpc.control.tube.check_card_binding`: exit 2, both hashes named).
@@ -25,6 +39,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import shutil
 import stat
 from importlib import resources
@@ -36,16 +51,17 @@ import casadi as ca
 from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc.control.compiled.build import (
     FLAGS,
+    PRECISIONS,
     ControllerSpec,
-    daqp_files,
     uses_daqp,
     write_sources,
 )
 from icndm_mpc.control.compiled.controller import DEFAULT_FORM
+from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
 from icndm_mpc.control.settings import QP_FORMS
 
 __all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
-           "run"]
+           "run", "reachable_steps"]
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
@@ -62,10 +78,35 @@ BUILD_SH = """#!/bin/sh
 # Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler).
 set -e
 cd "$(dirname "$0")"
-${CC:-cc} ${CFLAGS:--O2} -I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private@DAQP_INC@ \\
-    main.c plant_model.c icndm_rti.c icndm_rti_data.c icndm_rti_model.c \\
-    osqp/icr_workspace.c osqp/src/*.c@DAQP_LIB@ -o closed_loop -lm
+@YARD_PRE@${CC:-cc} ${CFLAGS:--O2} @INCLUDES@@YARD_INC@ \\
+    main.c plant_model.c icndm_rti_model.c @LIBRARY@@YARD_LINK@ -o closed_loop -lm
 """
+PREFIXED_SH = """#!/bin/sh
+# Builds lib@P@.o: the library with every global symbol renamed @P@_... (icndm_rti_step is
+# @P@_step; declared in @P@.h), so that libraries of other prefixes link into the same program;
+# then ./closed_loop against it. CC, CFLAGS, NM and OBJCOPY choose the tools.
+set -e
+cd "$(dirname "$0")"
+CC=${CC:-cc}
+case $CC in *gcc) T=${CC%gcc} ;; *) T= ;; esac  # aarch64-linux-gnu-gcc: aarch64-linux-gnu-nm
+@YARD_PRE@rm -rf obj && mkdir obj
+for f in icndm_rti_model.c @LIBRARY@; do
+    $CC ${CFLAGS:--O2} @INCLUDES@ -c "$f" -o "obj/$(echo "$f" | tr / _).o"
+done
+$CC -r -nostdlib -o whole.o obj/*.o
+${NM:-${T}nm} -g --defined-only whole.o |
+    awk '{ t = $3; sub(/^icndm_rti_/, "", t); print $3 " @P@_" t }' > obj/rename.txt
+${OBJCOPY:-${T}objcopy} --redefine-syms=obj/rename.txt whole.o lib@P@.o
+rm -f whole.o
+$CC ${CFLAGS:--O2} -I.@YARD_INC@ main.c plant_model.c lib@P@.o@YARD_LINK@ -o closed_loop -lm
+"""
+#: The library's C files and -I flags in the output folder, by QP solver.
+LIBRARY_FILES = {
+    True: ("icndm_rti.c icndm_rti_data.c icndm_rti_daqp.c "
+           + " ".join(f"daqp/src/{f}" for f in DAQP_CORE), "-I. -Idaqp/include"),
+    False: ("icndm_rti.c icndm_rti_data.c osqp/icr_workspace.c osqp/src/*.c",
+            "-I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private"),
+}
 
 
 def motor_params(model_dir: str | os.PathLike | None) -> Any:
@@ -86,15 +127,37 @@ def motor_params(model_dir: str | os.PathLike | None) -> Any:
     return resolve_params(None, params)
 
 
-def _generate(functions: list[ca.Function], name: str, directory: Path) -> None:
-    gen = ca.CodeGenerator(name, {"with_header": False})
+def reachable_steps(params: Any, margin: float = 0.9) -> tuple[tuple[float, float], ...]:
+    """:data:`REFERENCE_STEPS` for another motor: scaled by its ``i_max`` / 400 A, then each
+    shrunk (by 10 % at a time) until the constant-inductance steady state at the nominal speed,
+    ``v = (R i_d - w L_q i_q, R i_q + w (L_d i_d + psi))``, is within ``margin`` of the
+    voltage circle: references the motor can reach."""
+    w, r, u_max = float(params.omega_e_nom), float(params.r_s), float(params.u_max)
+    out = []
+    for d, q in REFERENCE_STEPS:
+        d, q = d * params.i_max / 400.0, q * params.i_max / 400.0
+        for _ in range(60):
+            vd = r * d - w * params.l_q * q
+            vq = r * q + w * (params.l_d * d + params.psi_p)
+            if (vd * vd + vq * vq) ** 0.5 <= margin * u_max:
+                break
+            d, q = 0.9 * d, 0.9 * q
+        out.append((round(d, 6), round(q, 6)))
+    return tuple(out)
+
+
+def _generate(functions: list[ca.Function], name: str, directory: Path,
+              real: str = "double") -> None:
+    gen = ca.CodeGenerator(name, {"with_header": False, "casadi_real": real})
     for f in functions:
         gen.add(f)
     gen.generate(str(directory) + os.sep)
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
-                  form: str | None = None, circle: str = "polygon") -> Path:
+                  form: str | None = None, circle: str = "polygon",
+                  refs: Any = None, precision: str = "double",
+                  prefix: str | None = None, yardstick: bool = True) -> Path:
     """Write the standalone controller library and its closed-loop harness into ``out``.
 
     Parameters
@@ -115,6 +178,24 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     circle
         ``"polygon"`` (the RTI) or ``"linearized"`` (the SQP of
         :mod:`~icndm_mpc.control.compiled.sqp`, with its settings).
+    refs
+        The harness's current references (A), 200 samples each (default
+        :data:`REFERENCE_STEPS`).
+    precision
+        ``"double"`` or ``"single"``: the library's real type, the model's C included (the
+        harness's plant stays double).
+    prefix
+        ``None``, or a C identifier (lower case): build.sh then builds ``lib<prefix>.o``, the
+        library with every global symbol renamed ``<prefix>_...`` (:data:`PREFIXED_SH`),
+        declared in ``<prefix>.h`` (``icndm_rti_`` names as ``<prefix>_``, ``ICNDM_RTI_`` and
+        ``ICR_`` macros as ``<PREFIX>_``, ``<PREFIX>_ICR_``): libraries of two prefixes link
+        into one program, OSQP builds included (whose generated solver is static: one
+        controller per prefix).
+    yardstick
+        Also write ``yardstick/``: the same controller with the exact constant-inductance
+        model of ``params`` as its prediction model (prefix ``yard``), which the harness runs
+        after its own closed loop and prints as ``yardstick_rmse_A``: a yardstick for
+        ``rmse_A`` on any motor.
 
     Returns
     -------
@@ -124,32 +205,60 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     from icndm_mpc.export import to_casadi
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
+    if prefix is not None and (not re.fullmatch(r"[a-z][a-z0-9_]{0,30}", prefix)
+                               or prefix.startswith(("icndm_rti", "icr_", "daqp", "osqp"))):
+        raise ConfigError(f"prefix: expected a lower-case C identifier (not icndm_rti, icr_, "
+                          f"daqp, osqp...), got {prefix!r}")
     params = params if params is not None else PMSMParams()
     if settings.speed_max == 0:  # the speed screen's limit from the motor (as the registry)
         settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
     motor = PMSMNominal(params=params)
     out = Path(out)
     form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
-    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle)
+    spec = ControllerSpec(model, settings, motor.u_max, motor.i_max, form, circle,
+                          precision=precision)
     _, funs = write_sources(spec, out)
-    _generate(funs, "icndm_rti_model.c", out)
+    _generate(funs, "icndm_rti_model.c", out, "float" if precision == "single" else "double")
     plant = to_casadi(motor).discrete(settings.ts).expand()
     x, u = plant.sx_in()
     pf = ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
     _generate([pf], "plant_model.c", out)
-    refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in REFERENCE_STEPS)
+    steps = REFERENCE_STEPS if refs is None else tuple(tuple(map(float, r)) for r in refs)
+    refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in steps)
     main = resources.files("icndm_mpc.control.compiled").joinpath("templates", "main.c").read_text()
     for k, v in {"PLANT_SZ_IW": pf.sz_iw(), "PLANT_SZ_W": pf.sz_w(),
-                 "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(REFERENCE_STEPS),
-                 "REFS": refs}.items():
+                 "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(steps),
+                 "REFS": refs, "YARDSTICK": int(yardstick)}.items():
         main = main.replace(f"@{k}@", str(v))
-    (out / "main.c").write_text(main)
     sh = out / "build.sh"
-    daqp = uses_daqp(settings)  # its static library, copied from casadi by write_sources
-    sh.write_text(BUILD_SH.replace("@DAQP_INC@", " -Idaqp" if daqp else "").replace(
-        "@DAQP_LIB@", f" daqp/{daqp_files()[1].name}" if daqp else ""))
+    files, includes = LIBRARY_FILES[uses_daqp(settings)]
+    if precision == "single" and uses_daqp(settings):
+        includes += " -DDAQP_SINGLE_PRECISION"  # DAQP's c_float is float
+    script = BUILD_SH
+    yard = {"@YARD_PRE@": "", "@YARD_INC@": "", "@YARD_LINK@": ""}
+    if yardstick:
+        write_library(to_casadi(motor), settings, out / "yardstick", params=params, form=form,
+                      circle=circle, refs=steps, precision=precision, prefix="yard",
+                      yardstick=False)
+        yard = {"@YARD_PRE@": "sh yardstick/build.sh\n", "@YARD_INC@": " -Iyardstick",
+                "@YARD_LINK@": " yardstick/libyard.o"}
+    if prefix is not None:
+        (out / f"{prefix}.h").write_text(_prefixed((out / "icndm_rti.h").read_text(), prefix))
+        main = _prefixed(main, prefix).replace('"icndm_rti.h"', f'"{prefix}.h"')
+        script = PREFIXED_SH.replace("@P@", prefix)
+    (out / "main.c").write_text(main)
+    for k, v in {"@INCLUDES@": includes, "@LIBRARY@": files, **yard}.items():
+        script = script.replace(k, v)
+    sh.write_text(script)
     sh.chmod(sh.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
     return out
+
+
+def _prefixed(text: str, prefix: str) -> str:
+    """The public names of ``text`` under ``prefix`` (:func:`write_library`)."""
+    up = prefix.upper()
+    return (text.replace("icndm_rti_", f"{prefix}_").replace("ICNDM_RTI_", f"{up}_")
+            .replace("ICR_", f"{up}_ICR_"))
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -166,6 +275,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="QP form (default: the settings file's qp_form)")
     p.add_argument("--sqp", action="store_true",
                    help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
+    p.add_argument("--motor", default=None,
+                   help="motor file of the harness (plant, limits; references scaled to it)")
+    p.add_argument("--footprint", action="store_true",
+                   help="measure flash, RAM, stack, instructions per step (footprint.md)")
+    p.add_argument("--precision", choices=PRECISIONS, default="double",
+                   help="the library's real type (default double)")
+    p.add_argument("--prefix", default=None,
+                   help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
     p.set_defaults(func=run)
     return p
 
@@ -195,13 +312,32 @@ def run(args: argparse.Namespace) -> int:
         # library carries its claims (the tube)
         check_card_binding(attach_card(model, args.model_dir).card, model,
                            require=settings.current_tightening)
+    params, refs = motor_params(args.model_dir), None
+    if getattr(args, "motor", None):
+        from icndm_mpc.plants.motor import load_motor
+
+        params = load_motor(args.motor).params
+        refs = reachable_steps(params)
     existed = Path(args.out).exists()
     try:
-        out = write_library(model, settings, args.out, params=motor_params(args.model_dir),
-                            form=args.form, circle=circle)
+        out = write_library(model, settings, args.out, params=params, form=args.form,
+                            circle=circle, refs=refs,
+                            precision=getattr(args, "precision", "double"),
+                            prefix=getattr(args, "prefix", None))
     except BaseException:
         if not existed:  # a failed codegen leaves no folder it created
             shutil.rmtree(args.out, ignore_errors=True)
         raise
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
+    if getattr(args, "footprint", False):
+        import tempfile
+
+        from icndm_mpc._core.io import atomic_write_text, write_json
+        from icndm_mpc.control.compiled.footprint import report
+
+        with tempfile.TemporaryDirectory() as work:
+            md, data = report(out, work)
+        atomic_write_text(out / "footprint.md", md)
+        write_json(out / "footprint.json", data)
+        print(md)
     return 0

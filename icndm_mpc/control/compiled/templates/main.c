@@ -5,7 +5,11 @@
  * Plant: the constant-inductance PMSM (RK4, one step per sample, plant_F in plant_model.c)
  * behind the inverter's voltage circle with a one-step computation delay, no noise.
  * Reference: current steps held for 200 samples each at the nominal speed.
- * Usage: ./closed_loop [STEPS] (default 100000). Last line:
+ * Usage: ./closed_loop [STEPS [YARDSTICK]] (default 100000 steps; YARDSTICK 0: no yardstick
+ * loop). With a yardstick (generated beside this library in yardstick/, the prefix yard_: the
+ * same controller with the exact constant-inductance model as its prediction model) the same
+ * closed loop is run again with it after the timed run and printed as yardstick_rmse_A.
+ * Last line:
  *     median_us=M p99_us=P max_us=X rmse_A=R
  * (step times of icndm_rti_step, wall clock; rmse_A: RMS of |i - i_ref| over the run); the
  * line before it: cpu_median_us=M cpu_p99_us=P cpu_max_us=X (the thread's CPU time per step,
@@ -36,6 +40,53 @@ static double clock_s(clockid_t id) {
 
 static double seconds(void) { return clock_s(CLOCK_MONOTONIC); }
 
+#define ICR_YARDSTICK @YARDSTICK@
+#if ICR_YARDSTICK
+#include "yard.h"
+/* The same closed loop (plant, references, inverter) with the yardstick controller: its
+ * rmse_A, or -1 on an error; its fallbacks into *fallbacks. */
+static double yardstick_rmse(long steps, long *fallbacks) {
+    static yard_workspace yw;
+    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], uin[3], xn[2], se = 0.0;
+    yard_real xr[2], ur[2], refr[2], wr[1] = {(yard_real)OMEGA_E};
+    plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
+    double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
+    const double *parg[8];
+    double *pres[8];
+    if (yard_init(&yw, &yard_defaults) != YARD_OK) return -1.0;
+    for (long k = 0; k < steps; ++k) {
+        const double *ref = REFS[(k / 200) % N_REF];
+        se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
+        xr[0] = (yard_real)x[0];
+        xr[1] = (yard_real)x[1];
+        refr[0] = (yard_real)ref[0];
+        refr[1] = (yard_real)ref[1];
+        int rc = yard_step(&yw, xr, refr, wr, ur, (yard_info *)0);
+        if (rc < 0) return -1.0;
+        *fallbacks += rc == YARD_FALLBACK;
+        u[0] = ur[0];
+        u[1] = ur[1];
+        double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
+        if (nrm > YARD_U_MAX) {
+            u[0] *= YARD_U_MAX / nrm;
+            u[1] *= YARD_U_MAX / nrm;
+        }
+        uin[0] = pending[0];
+        uin[1] = pending[1];
+        uin[2] = OMEGA_E;
+        pending[0] = u[0];
+        pending[1] = u[1];
+        parg[0] = x;
+        parg[1] = uin;
+        pres[0] = xn;
+        plant_F(parg, pres, piw, pw, 0);
+        x[0] = xn[0];
+        x[1] = xn[1];
+    }
+    return sqrt(se / (double)steps);
+}
+#endif
+
 static int cmp(const void *a, const void *b) {
     double x = *(const double *)a, y = *(const double *)b;
     return (x > y) - (x < y);
@@ -43,12 +94,15 @@ static int cmp(const void *a, const void *b) {
 
 int main(int argc, char **argv) {
     long steps = argc > 1 ? atol(argv[1]) : 100000L;
-    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], w[1] = {OMEGA_E};
+    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2];
+    /* the controller's side in the library's precision (the plant stays double) */
+    icndm_rti_real xr[2], ur[2], refr[2], wr[1] = {(icndm_rti_real)OMEGA_E};
     double uin[3], xn[2], se = 0.0, *times, *cpu;
     plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
     double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     const double *parg[8];
     double *pres[8];
+    static icndm_rti_workspace ws; /* the controller's state */
     icndm_rti_info info;
     long k, fallbacks = 0;
     if (steps < 1) {
@@ -57,12 +111,16 @@ int main(int argc, char **argv) {
     }
     times = malloc(sizeof(double) * (size_t)steps);
     cpu = malloc(sizeof(double) * (size_t)steps);
-    if (!times || !cpu || icndm_rti_init(&icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
+    if (!times || !cpu || icndm_rti_init(&ws, &icndm_rti_defaults) != ICNDM_RTI_OK) return 1;
     for (k = 0; k < steps; ++k) {
         const double *ref = REFS[(k / 200) % N_REF];
         se += (x[0] - ref[0]) * (x[0] - ref[0]) + (x[1] - ref[1]) * (x[1] - ref[1]);
         double c0 = clock_s(CLOCK_THREAD_CPUTIME_ID), t0 = seconds();
-        int rc = icndm_rti_step(x, ref, w, u, &info);
+        xr[0] = (icndm_rti_real)x[0];
+        xr[1] = (icndm_rti_real)x[1];
+        refr[0] = (icndm_rti_real)ref[0];
+        refr[1] = (icndm_rti_real)ref[1];
+        int rc = icndm_rti_step(&ws, xr, refr, wr, ur, &info);
         times[k] = seconds() - t0;
         cpu[k] = clock_s(CLOCK_THREAD_CPUTIME_ID) - c0;
         if (rc < 0) {
@@ -70,6 +128,8 @@ int main(int argc, char **argv) {
             return 1;
         }
         fallbacks += rc == ICNDM_RTI_FALLBACK;
+        u[0] = ur[0];
+        u[1] = ur[1];
         /* inverter: the voltage circle, then the one-step computation delay */
         double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
         if (nrm > ICNDM_RTI_U_MAX) {
@@ -78,7 +138,7 @@ int main(int argc, char **argv) {
         }
         uin[0] = pending[0];
         uin[1] = pending[1];
-        uin[2] = w[0];
+        uin[2] = OMEGA_E;
         pending[0] = u[0];
         pending[1] = u[1];
         parg[0] = x;
@@ -92,9 +152,21 @@ int main(int argc, char **argv) {
     qsort(cpu, (size_t)steps, sizeof(double), cmp);
     printf("steps=%ld fallbacks=%ld horizon=%d condensed=%d\n", steps, fallbacks, ICNDM_RTI_N,
            ICNDM_RTI_CONDENSED);
+#if ICR_YARDSTICK
+    if (!(argc > 2 && atol(argv[2]) == 0)) {
+        long yfb = 0;
+        double yr = yardstick_rmse(steps, &yfb);
+        if (yr < 0.0) {
+            fprintf(stderr, "the yardstick controller failed\n");
+            return 1;
+        }
+        printf("yardstick_rmse_A=%.9f yardstick_fallbacks=%ld (the exact constant-inductance "
+               "model as the prediction model)\n", yr, yfb);
+    }
+#endif
     printf("cpu_median_us=%.2f cpu_p99_us=%.2f cpu_max_us=%.2f\n", 1e6 * cpu[steps / 2],
            1e6 * cpu[(long)(0.99 * (double)(steps - 1))], 1e6 * cpu[steps - 1]);
-    printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.4f\n",
+    printf("median_us=%.2f p99_us=%.2f max_us=%.2f rmse_A=%.9f\n",
            1e6 * times[steps / 2], 1e6 * times[(long)(0.99 * (double)(steps - 1))],
            1e6 * times[steps - 1], sqrt(se / (double)steps));
     free(times);
