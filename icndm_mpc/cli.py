@@ -427,6 +427,8 @@ def _add_references(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speeds", type=int, default=17, help="speeds, 0..n_max")
     p.add_argument("--voltage-margin", type=float, default=0.9,
                    help="share of U_dc/sqrt(3) a reference may use in steady state")
+    p.add_argument("--grid", type=int, default=61, help="points per axis of the flux map the "
+                   "model's torque is read from (over +-i_max)")
 
 
 def _run_references(args: argparse.Namespace) -> int:
@@ -443,9 +445,12 @@ def _run_references(args: argparse.Namespace) -> int:
     if args.torques < 2 or args.speeds < 2:
         raise _UsageError(f"--torques/--speeds: expected >= 2, got {args.torques}, "
                           f"{args.speeds}")
+    if args.grid < 5:
+        raise _UsageError(f"--grid: expected >= 5 points per axis, got {args.grid}")
     settings = ReferenceSettings(voltage_margin=args.voltage_margin)
     model = load_named_model(args.model, motor.params)
-    lut, gen = motor_lut(model, motor.params, args.torques, args.speeds, settings, args.model)
+    lut, gen = motor_lut(model, motor.params, args.torques, args.speeds, settings, args.model,
+                         grid=args.grid)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     lut.save(out)

@@ -55,7 +55,7 @@ def _tiny(argv: list[str], out: Path, config: Path) -> list[str]:
     """The doc's command with the tiny budget and ``out/m48`` moved to ``out``."""
     small = {"--trajectories": "3", "--steps": "240", "--config": str(config),
              "--horizon": "40", "--samples": "200", "--pairs": "2", "--torques": "3",
-             "--speeds": "2"}
+             "--speeds": "2", "--grid": "15"}
     res = []
     for i, a in enumerate(argv):
         prev = argv[i - 1] if i else ""

@@ -48,12 +48,13 @@ def load_named_model(name: str, params: PMSMParams) -> Any:
 
 
 def motor_lut(model: Any, params: PMSMParams, torques: int = 21, speeds: int = 17,
-              settings: ReferenceSettings | None = None, source: str = ""
+              settings: ReferenceSettings | None = None, source: str = "", grid: int = 61
               ) -> tuple[ReferenceLUT, ReferenceGenerator]:
     """The reference table of ``model`` for the motor ``params``: ``torques`` commands from
     ``-1.5`` to ``1.5`` times the model's rated torque (its MTPA torque at ``i_nom``) and
-    ``speeds`` speeds from 0 to ``n_max``; with its generator (for the plots)."""
-    fmap = model_flux_map(model, params)
+    ``speeds`` speeds from 0 to ``n_max``, the model's torque read from a ``grid`` x ``grid``
+    flux map; with its generator (for the plots)."""
+    fmap = model_flux_map(model, params, points=grid)
     gen = ReferenceGenerator(fmap, params, settings)
     rated = gen_rated(gen, params)
     lut = reference_lut(gen, np.linspace(-1.5, 1.5, torques) * rated,

@@ -82,8 +82,9 @@ def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int
     w = np.broadcast_to(as_array(omega_e, "omega_e"), (len(i),)).astype(float)
     x, v, om = ca.MX.sym("x", 2), ca.MX.sym("v", 2), ca.MX.sym("w")
     f = model.f(x, ca.vertcat(v, om))
-    step = ca.Function("newton", [x, v, om], [ca.solve(ca.jacobian(f, v), f), f]).map(len(i))
-    resid = ca.Function("resid", [x, v, om], [f]).map(len(i))
+    step = _scalar(ca.Function("newton", [x, v, om], [ca.solve(ca.jacobian(f, v), f), f]))
+    resid = _scalar(ca.Function("resid", [x, v, om], [f]))
+    step, resid = step.map(len(i)), resid.map(len(i))
     volts = np.zeros((len(i), 2))
     done = np.zeros(len(i), bool)
     iterations = check_int(iterations, "iterations", 1)
@@ -94,6 +95,15 @@ def steady_state_inputs(model: Any, currents: Any, omega_e: Any, iterations: int
                           f"iterations, got {int((~done).sum())} of {len(i)} points "
                           f"unconverged")
     return volts if strict else (volts, done)
+
+
+def _scalar(f: ca.Function) -> ca.Function:
+    """``f`` expanded to scalar (SX) code where it can be: a neural model's MX graph costs
+    several times as much per evaluation, and Newton evaluates it over thousands of points."""
+    try:
+        return f.expand()
+    except RuntimeError:
+        return f
 
 
 def _newton(step: Any, resid: Any, i: np.ndarray, w: np.ndarray, volts: np.ndarray,
