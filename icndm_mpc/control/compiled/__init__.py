@@ -11,7 +11,7 @@
 * :mod:`~icndm_mpc.control.compiled.sqp`: :class:`CompiledSQPController` (``sqp-c``), the same
   machinery iterated to a tolerance: a converged SQP whose fixed point is the NMPC's;
 * :mod:`~icndm_mpc.control.compiled.standalone`: a standalone C library with a closed-loop harness
-  (``main.c``, ``build.sh``), and the ``codegen`` command's ``add_parser`` / ``run``;
+  (``main.c``, ``build.sh``), and ``run``, the ``codegen`` command (its parser is the CLI's);
 * :mod:`~icndm_mpc.control.compiled.backends`: :func:`make_rti`, the RTI of a ``backend``.
 """
 

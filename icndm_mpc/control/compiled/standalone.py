@@ -12,7 +12,7 @@ model is the exact constant-inductance model) and
 ``build.sh`` (plain ``cc``, builds ``./closed_loop``). Nothing in the folder needs Python or
 CasADi at run time.
 
-Command line (wired into ``icndm-mpc`` by :func:`add_parser` and :func:`run`)::
+Command line (``icndm-mpc codegen``: the CLI's parser, then :func:`run`)::
 
     icndm-mpc codegen MODEL_DIR --controller controllers/rti.toml --out DIR [--form F] [--sqp]
         [--motor FILE] [--footprint] [--precision double|single] [--prefix NAME]
@@ -51,17 +51,15 @@ import casadi as ca
 from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc.control.compiled.build import (
     FLAGS,
-    PRECISIONS,
     ControllerSpec,
     uses_daqp,
     write_sources,
 )
 from icndm_mpc.control.compiled.controller import DEFAULT_FORM
 from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
-from icndm_mpc.control.settings import QP_FORMS
 
-__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "add_parser",
-           "run", "reachable_steps"]
+__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "run",
+           "reachable_steps"]
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
@@ -259,32 +257,6 @@ def _prefixed(text: str, prefix: str) -> str:
     up = prefix.upper()
     return (text.replace("icndm_rti_", f"{prefix}_").replace("ICNDM_RTI_", f"{up}_")
             .replace("ICR_", f"{up}_ICR_"))
-
-
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``codegen`` command to an ``argparse`` sub-parser collection."""
-    p = subparsers.add_parser(
-        "codegen", help="write the compiled RTI as a standalone C library with a closed loop",
-        description=__doc__.split("\n\n")[0],
-    )
-    p.add_argument("model_dir", help="trained model folder (checkpoint)")
-    p.add_argument("--controller", default="controllers/rti.toml",
-                   help="RTI settings (TOML, RTISettings)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--form", choices=QP_FORMS, default=None,
-                   help="QP form (default: the settings file's qp_form)")
-    p.add_argument("--sqp", action="store_true",
-                   help="the SQP iterated to a tolerance (sqp-c) instead of the RTI")
-    p.add_argument("--motor", default=None,
-                   help="motor file of the harness (plant, limits; references scaled to it)")
-    p.add_argument("--footprint", action="store_true",
-                   help="measure flash, RAM, stack, instructions per step (footprint.md)")
-    p.add_argument("--precision", choices=PRECISIONS, default="double",
-                   help="the library's real type (default double)")
-    p.add_argument("--prefix", default=None,
-                   help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
-    p.set_defaults(func=run)
-    return p
 
 
 def run(args: argparse.Namespace) -> int:

@@ -40,6 +40,32 @@ static double clock_s(clockid_t id) {
 
 static double seconds(void) { return clock_s(CLOCK_MONOTONIC); }
 
+/* One sample of the plant under the command u (V): the inverter's circle |u| <= u_max, the
+ * one-step computation delay (pending: the command issued last sample), the motor (x, A). */
+static void plant_sample(double *x, double *pending, const double *u, double u_max) {
+    double v[2] = {u[0], u[1]}, uin[3], xn[2];
+    plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
+    double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
+    const double *parg[8];
+    double *pres[8];
+    double nrm = sqrt(v[0] * v[0] + v[1] * v[1]);
+    if (nrm > u_max) {
+        v[0] *= u_max / nrm;
+        v[1] *= u_max / nrm;
+    }
+    uin[0] = pending[0];
+    uin[1] = pending[1];
+    uin[2] = OMEGA_E;
+    pending[0] = v[0];
+    pending[1] = v[1];
+    parg[0] = x;
+    parg[1] = uin;
+    pres[0] = xn;
+    plant_F(parg, pres, piw, pw, 0);
+    x[0] = xn[0];
+    x[1] = xn[1];
+}
+
 #define ICR_YARDSTICK @YARDSTICK@
 #if ICR_YARDSTICK
 #include "yard.h"
@@ -47,12 +73,8 @@ static double seconds(void) { return clock_s(CLOCK_MONOTONIC); }
  * rmse_A, or -1 on an error; its fallbacks into *fallbacks. */
 static double yardstick_rmse(long steps, long *fallbacks) {
     static yard_workspace yw;
-    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], uin[3], xn[2], se = 0.0;
+    double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2], se = 0.0;
     yard_real xr[2], ur[2], refr[2], wr[1] = {(yard_real)OMEGA_E};
-    plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
-    double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
-    const double *parg[8];
-    double *pres[8];
     if (yard_init(&yw, &yard_defaults) != YARD_OK) return -1.0;
     for (long k = 0; k < steps; ++k) {
         const double *ref = REFS[(k / 200) % N_REF];
@@ -66,22 +88,7 @@ static double yardstick_rmse(long steps, long *fallbacks) {
         *fallbacks += rc == YARD_FALLBACK;
         u[0] = ur[0];
         u[1] = ur[1];
-        double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
-        if (nrm > YARD_U_MAX) {
-            u[0] *= YARD_U_MAX / nrm;
-            u[1] *= YARD_U_MAX / nrm;
-        }
-        uin[0] = pending[0];
-        uin[1] = pending[1];
-        uin[2] = OMEGA_E;
-        pending[0] = u[0];
-        pending[1] = u[1];
-        parg[0] = x;
-        parg[1] = uin;
-        pres[0] = xn;
-        plant_F(parg, pres, piw, pw, 0);
-        x[0] = xn[0];
-        x[1] = xn[1];
+        plant_sample(x, pending, u, YARD_U_MAX);
     }
     return sqrt(se / (double)steps);
 }
@@ -97,11 +104,7 @@ int main(int argc, char **argv) {
     double x[2] = {0.0, 0.0}, pending[2] = {0.0, 0.0}, u[2];
     /* the controller's side in the library's precision (the plant stays double) */
     icndm_rti_real xr[2], ur[2], refr[2], wr[1] = {(icndm_rti_real)OMEGA_E};
-    double uin[3], xn[2], se = 0.0, *times, *cpu;
-    plant_int piw[PLANT_SZ_IW > 0 ? PLANT_SZ_IW : 1];
-    double pw[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
-    const double *parg[8];
-    double *pres[8];
+    double se = 0.0, *times, *cpu;
     static icndm_rti_workspace ws; /* the controller's state */
     icndm_rti_info info;
     long k, fallbacks = 0;
@@ -130,23 +133,7 @@ int main(int argc, char **argv) {
         fallbacks += rc == ICNDM_RTI_FALLBACK;
         u[0] = ur[0];
         u[1] = ur[1];
-        /* inverter: the voltage circle, then the one-step computation delay */
-        double nrm = sqrt(u[0] * u[0] + u[1] * u[1]);
-        if (nrm > ICNDM_RTI_U_MAX) {
-            u[0] *= ICNDM_RTI_U_MAX / nrm;
-            u[1] *= ICNDM_RTI_U_MAX / nrm;
-        }
-        uin[0] = pending[0];
-        uin[1] = pending[1];
-        uin[2] = OMEGA_E;
-        pending[0] = u[0];
-        pending[1] = u[1];
-        parg[0] = x;
-        parg[1] = uin;
-        pres[0] = xn;
-        plant_F(parg, pres, piw, pw, 0);
-        x[0] = xn[0];
-        x[1] = xn[1];
+        plant_sample(x, pending, u, ICNDM_RTI_U_MAX);
     }
     qsort(times, (size_t)steps, sizeof(double), cmp);
     qsort(cpu, (size_t)steps, sizeof(double), cmp);
