@@ -19,7 +19,7 @@ demo: $(STAMP)
 
 # Two pytest workers (pytest-xdist), one per core; a test file stays on one worker, so that
 # its module fixtures (trained models, compiled controllers) are built once.
-PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile
+PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile --durations=15
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check icndm_mpc scenarios tests benchmarks
