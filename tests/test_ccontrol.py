@@ -258,6 +258,7 @@ def test_instances_are_independent(nominal, cache):
     np.testing.assert_array_equal(a.step(y, ref, w).u, first_b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["osqp", "daqp"])
 def test_standalone_library_builds_and_runs_its_closed_loop(icndm, tmp_path, solver):
     # the dataclass's settings (OSQP: its generated C and licence) and the shipped file's
@@ -326,6 +327,7 @@ def _replay(ctrl, rec, refs, speed):
     return np.array(dv)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["osqp", "daqp"])
 def test_sqp_meets_ipopt_where_the_rti_does_not(nominal, cache, solver):
     # with either QP solver: the SQP's Hessian takes the circle's curvature from the QP's

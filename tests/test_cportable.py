@@ -187,6 +187,7 @@ int main(int argc, char **argv) {
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 def test_two_prefixed_libraries_link_into_one_program(nominal_model, tmp_path, solver):
     # codegen --prefix: every global symbol renamed, so two controllers (different horizons)
