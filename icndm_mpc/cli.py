@@ -432,13 +432,7 @@ def _add_references(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_references(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
-    from icndm_mpc.campaigns.torque import load_named_model, motor_lut, plot_references
-    from icndm_mpc.control.references import MODES
-    from icndm_mpc.control.settings import ReferenceSettings
+    from icndm_mpc.campaigns.torque import write_references
     from icndm_mpc.plants.motor import load_motor
 
     motor = load_motor(args.motor)
@@ -447,17 +441,8 @@ def _run_references(args: argparse.Namespace) -> int:
                           f"{args.speeds}")
     if args.grid < 5:
         raise _UsageError(f"--grid: expected >= 5 points per axis, got {args.grid}")
-    settings = ReferenceSettings(voltage_margin=args.voltage_margin)
-    model = load_named_model(args.model, motor.params)
-    lut, gen = motor_lut(model, motor.params, args.torques, args.speeds, settings, args.model,
-                         grid=args.grid)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    lut.save(out)
-    png = plot_references(lut, gen, motor.params, out.with_suffix(".png"))
-    reached = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
-    print(f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
-          f"limits), rated torque {lut.meta['rated_torque_Nm']:.1f} N m; plot {png}")
+    print(write_references(args.model, motor.params, args.out, args.torques, args.speeds,
+                           args.grid, args.voltage_margin))
     return 0
 
 

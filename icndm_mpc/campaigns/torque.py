@@ -20,7 +20,8 @@ from icndm_mpc.control.settings import ReferenceSettings
 from icndm_mpc.control.torque import model_flux_map, rated_torque
 from icndm_mpc.plants.pmsm import PMSMParams, nominal_flux_linkage
 
-__all__ = ["PHYSICS_MODELS", "load_named_model", "motor_lut", "gen_rated", "plot_references",
+__all__ = ["PHYSICS_MODELS", "write_references",
+           "load_named_model", "motor_lut", "gen_rated", "plot_references",
            "plot_torque_error", "datasheet_rated"]
 
 #: Model names that need no file: the motor file's datasheet and truth models.
@@ -149,3 +150,20 @@ def plot_torque_error(fmaps: dict[str, Any], params: PMSMParams, rated: float,
 def datasheet_rated(params: PMSMParams) -> float:
     """The datasheet model's rated torque (MTPA torque at ``i_nom``)."""
     return rated_torque(params, nominal_flux_linkage)
+
+
+def write_references(name: str, params: PMSMParams, out: str | Path, torques: int = 21,
+                     speeds: int = 17, grid: int = 61, voltage_margin: float = 0.9) -> str:
+    """The ``references`` command: the look-up table of the model ``name``
+    (:func:`load_named_model`) for the motor ``params`` written to ``out`` (``.npz``) with its
+    plot beside it; returns the summary line."""
+    settings = ReferenceSettings(voltage_margin=voltage_margin)
+    model = load_named_model(name, params)
+    lut, gen = motor_lut(model, params, torques, speeds, settings, name, grid=grid)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lut.save(out)
+    png = plot_references(lut, gen, params, out.with_suffix(".png"))
+    reached = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
+    return (f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
+            f"limits), rated torque {lut.meta['rated_torque_Nm']:.1f} N m; plot {png}")
