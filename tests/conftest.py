@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from icndm_mpc._core.resources import RESOURCES
@@ -18,6 +20,26 @@ from icndm_mpc._core.resources import RESOURCES
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = RESOURCES / "models"
 CONTROLLERS = RESOURCES / "controllers"
+
+
+def duffing(x, u, t=0.0):
+    # Driven Duffing x'' + 1.0 x' + x + 0.3 x^3 = u (a well-damped hardening spring: contracting
+    # on the data range, so the prior fits; the chaotic regime cannot: docs/design.md section 4).
+    return np.stack([x[:, 1], -1.0 * x[:, 1] - x[:, 0] - 0.3 * x[:, 0] ** 3 + u[:, 0]], -1)
+
+
+def duffing_data(n: int, steps: int, seed: int, ts: float = 0.05) -> Any:
+    """A small seeded Duffing dataset (training and safety tests): ``n`` trajectories of
+    ``steps`` samples under piecewise-constant inputs."""
+    from icndm_mpc.data import Dataset
+    from icndm_mpc.plants.base import rk4_zoh
+
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-1.5, 1.5, (n, steps // 20, 1)), 20, axis=1)
+    x0 = rng.uniform(-1, 1, (n, 2))
+    meta = {"system": "duffing-test", "seed": seed, "state_names": ["x", "v"],
+            "input_names": ["u"], "exogenous_inputs": []}
+    return Dataset(rk4_zoh(duffing, x0, u, ts, 10), u, ts, meta)
 
 
 @pytest.fixture(scope="session")

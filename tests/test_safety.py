@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import duffing_data
 
 from icndm_mpc import cli
 from icndm_mpc._core.errors import DataFileError, ModelFileError, TrainingError
 from icndm_mpc.data import Dataset, save_dataset
-from icndm_mpc.plants.base import rk4_zoh
 from icndm_mpc.training import TrainConfig, build_model, fit, load_model, loop
 from icndm_mpc.training.output import output_lock, staging_dir
 
@@ -34,22 +34,9 @@ SMALL = dict(epochs=2, steps_per_epoch=3, batch_size=4, window=5, n_contraction=
 HP = dict(hidden=(8,), encoder_hidden=(), latent=2, metric_hidden=(4,))
 
 
-def _duffing(x, u, t=0.0):
-    return np.stack([x[:, 1], -1.0 * x[:, 1] - x[:, 0] - 0.3 * x[:, 0] ** 3 + u[:, 0]], -1)
-
-
-def _data(n: int, steps: int, seed: int, ts: float = 0.05) -> Dataset:
-    rng = np.random.default_rng(seed)
-    u = np.repeat(rng.uniform(-1.5, 1.5, (n, steps // 20, 1)), 20, axis=1)
-    x0 = rng.uniform(-1, 1, (n, 2))
-    meta = {"system": "duffing-test", "seed": seed, "state_names": ["x", "v"],
-            "input_names": ["u"], "exogenous_inputs": []}
-    return Dataset(rk4_zoh(_duffing, x0, u, ts, 10), u, ts, meta)
-
-
 @pytest.fixture(scope="module")
 def data():
-    return _data(6, 100, 0), _data(2, 100, 1)
+    return duffing_data(6, 100, 0), duffing_data(2, 100, 1)
 
 
 def _bytes(folder: Path) -> dict[str, bytes]:
@@ -145,7 +132,7 @@ def test_resume_refuses_another_dataset_other_settings_and_damaged_files(
     with pytest.raises(KeyboardInterrupt):
         fit(build_model("icndm", train, seed=1, **HP), train, val, cfg, out, progress=False)
     monkeypatch.undo()
-    other = _data(6, 100, 5)
+    other = duffing_data(6, 100, 5)
     with pytest.raises(TrainingError, match="expected the dataset of the run .* got another"):
         fit(build_model("icndm", other, seed=1, **HP), other, val, cfg, out, resume=True,
             progress=False)
@@ -171,8 +158,8 @@ def test_resume_refuses_another_dataset_other_settings_and_damaged_files(
 
 def test_cli_resume_on_another_dataset_exits_2(data, tmp_path, capsys, monkeypatch):
     train, _ = data
-    a = save_dataset(_data(8, 100, 0), tmp_path / "a.npz")
-    b = save_dataset(_data(8, 100, 7), tmp_path / "b.npz")
+    a = save_dataset(duffing_data(8, 100, 0), tmp_path / "a.npz")
+    b = save_dataset(duffing_data(8, 100, 7), tmp_path / "b.npz")
     cfg = tmp_path / "c.toml"
     cfg.write_text("\n".join(f"{k} = {v}" for k, v in SMALL.items())
                    + "\n[model]\nhidden = [8]\nmetric_hidden = [4]\n")
@@ -194,7 +181,7 @@ def test_cli_resume_on_another_dataset_exits_2(data, tmp_path, capsys, monkeypat
 def test_sigkilled_cli_train_leaves_the_model_byte_identical(data, tmp_path):
     """The issue's "done when", shortened: SIGKILL once the run has written its first epoch."""
     train, _ = data
-    ds = save_dataset(_data(8, 100, 0), tmp_path / "d.npz")
+    ds = save_dataset(duffing_data(8, 100, 0), tmp_path / "d.npz")
     cfg = tmp_path / "c.toml"
     cfg.write_text("\n".join(f"{k} = {v}" for k, v in {**SMALL, "epochs": 1}.items())
                    + "\n[model]\nhidden = [8]\nmetric_hidden = [4]\n")

@@ -5,15 +5,13 @@ from __future__ import annotations
 import json
 import math
 
-import numpy as np
 import pytest
 import torch
+from conftest import duffing_data
 
 from icndm_mpc._core.errors import ConfigError, ModelFileError, ShapeError, TrainingError
-from icndm_mpc.data import Dataset
 from icndm_mpc.nn import MODEL_TYPES
 from icndm_mpc.nn.base import DynamicsModel
-from icndm_mpc.plants.base import rk4_zoh
 from icndm_mpc.training import (
     TrainConfig,
     build_model,
@@ -29,21 +27,6 @@ from icndm_mpc.training import (
 torch.set_num_threads(1)
 
 
-def _duffing(x, u, t=0.0):
-    # Driven Duffing x'' + 1.0 x' + x + 0.3 x^3 = u (a well-damped hardening spring: contracting
-    # on the data range, so the prior fits; the chaotic regime cannot: docs/design.md section 4).
-    return np.stack([x[:, 1], -1.0 * x[:, 1] - x[:, 0] - 0.3 * x[:, 0] ** 3 + u[:, 0]], -1)
-
-
-def _data(n: int, steps: int, seed: int, ts: float = 0.05) -> Dataset:
-    rng = np.random.default_rng(seed)
-    u = np.repeat(rng.uniform(-1.5, 1.5, (n, steps // 20, 1)), 20, axis=1)
-    x0 = rng.uniform(-1, 1, (n, 2))
-    meta = {"system": "duffing-test", "seed": seed, "state_names": ["x", "v"],
-            "input_names": ["u"], "exogenous_inputs": []}
-    return Dataset(rk4_zoh(_duffing, x0, u, ts, 10), u, ts, meta)
-
-
 SMALL = dict(epochs=2, steps_per_epoch=3, batch_size=4, window=5, n_contraction=16,
              val_horizon=20, val_windows=4, monitor_samples=64, cert_samples=64, cert_pairs=2,
              cert_horizon=20, threads=1)
@@ -52,7 +35,7 @@ HP = dict(hidden=(8,), encoder_hidden=(), latent=2, metric_hidden=(4,))
 
 @pytest.fixture(scope="module")
 def data():
-    return _data(6, 100, 0), _data(2, 100, 1)
+    return duffing_data(6, 100, 0), duffing_data(2, 100, 1)
 
 
 def test_config_validation_and_files(tmp_path):
@@ -75,9 +58,9 @@ def test_config_validation_and_files(tmp_path):
     js.write_text(json.dumps({"window": 7}))
     assert load_train_config(js)[0].window == 7
     with pytest.raises(ConfigError, match="model"):
-        build_model("nope", _data(1, 20, 0))
+        build_model("nope", duffing_data(1, 20, 0))
     with pytest.raises(ConfigError, match="hyper-parameters"):
-        build_model("icndm", _data(1, 20, 0), widht=3)
+        build_model("icndm", duffing_data(1, 20, 0), widht=3)
 
 
 @pytest.mark.slow
@@ -252,7 +235,7 @@ def test_cli_train_certify_evaluate(tmp_path, capsys):
     from icndm_mpc.cli import main
     from icndm_mpc.data import save_dataset
 
-    ds = _data(6, 60, 2)
+    ds = duffing_data(6, 60, 2)
     data = save_dataset(ds, tmp_path / "d.npz")
     cfg = tmp_path / "c.toml"
     small = {**SMALL, "cert_horizon": 30, "val_horizon": 30}

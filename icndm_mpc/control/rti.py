@@ -45,7 +45,6 @@ import osqp
 from icndm_mpc._core.errors import ConfigError, ShapeError
 from icndm_mpc.control.linearization import make_linearization
 from icndm_mpc.control.mpc_base import MPCBase
-from icndm_mpc.control.ocp import TrackingOCP
 from icndm_mpc.control.qp import build_qp
 from icndm_mpc.control.settings import RTISettings
 
@@ -100,8 +99,6 @@ class RTIController(MPCBase):
             raise ShapeError(
                 f"model: the voltage polygon needs 2 manipulated inputs, got {self.nu}"
             )
-        self.ocp = TrackingOCP.from_settings(settings, self.nx, self.nu, self.ne,
-                                             self.u_max, self.i_max)
         self._build()
 
     # ------------------------------------------------------------------ build
@@ -115,7 +112,6 @@ class RTIController(MPCBase):
         s, N = self.settings, self.N
         qp = build_qp(self.model, s, self.u_max, self.i_max, "sparse")
         self.qp_form = qp
-        self.n_lin = s.linearization_points or N
         self.nz, self.n_con = qp.n_z, qp.n_con
         self._Dz, self._Ec = qp.Dz, qp.Ec
         self._row_cur = qp.row_cur

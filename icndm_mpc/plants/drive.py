@@ -15,7 +15,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import as_array, positive
 
-__all__ = ["DelayLine", "CurrentSensor", "check_delay", "check_seed"]
+__all__ = ["DelayLine", "CurrentSensor", "SensedPlant", "check_delay", "check_seed"]
 
 
 def check_delay(delay_steps: Any, most: int | None = None) -> int:
@@ -93,3 +93,22 @@ class CurrentSensor:
         if self.noise_std > 0:
             y = y + self.noise_std * self._rng.standard_normal(2)
         return y
+
+
+class SensedPlant:
+    """A plant's ``noise_std``, ``offset`` and ``seed``: those of its ``sensor``
+    (:class:`CurrentSensor`), read where they are kept."""
+
+    sensor: CurrentSensor
+
+    @property
+    def noise_std(self) -> float:
+        return self.sensor.noise_std
+
+    @property
+    def offset(self) -> np.ndarray:
+        return self.sensor.offset
+
+    @property
+    def seed(self) -> int:
+        return self.sensor.seed

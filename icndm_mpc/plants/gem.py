@@ -53,7 +53,7 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
-from icndm_mpc.plants.drive import CurrentSensor, DelayLine, check_delay
+from icndm_mpc.plants.drive import CurrentSensor, DelayLine, SensedPlant, check_delay
 from icndm_mpc.plants.pmsm.excitation import check_counts, excitation_draws, pi_excitation
 from icndm_mpc.plants.pmsm.models import PMSMBase, PMSMNominal
 from icndm_mpc.plants.pmsm.params import PMSMParams, resolve_params
@@ -106,7 +106,7 @@ def _require_gem() -> Any:
     return gym_electric_motor
 
 
-class GEMPlant:
+class GEMPlant(SensedPlant):
     """GEM's ``Cont-CC-PMSM-v0`` as a :class:`icndm_mpc.plants.protocol.Plant` of
     :func:`~icndm_mpc.closedloop.sim.closed_loop` (constant supply: ``u_dc_measured`` is ``u_dc``).
 
@@ -147,8 +147,6 @@ class GEMPlant:
         self._line = DelayLine(check_delay(delay_steps, most=1))
         self.delay_steps = self._line.steps
         self.sensor = CurrentSensor(noise_std, offset, seed)
-        self.noise_std, self.offset, self.seed = self.sensor.noise_std, self.sensor.offset, \
-            self.sensor.seed
         self.env, self._solver = self._make_env()
         self._build_indices()
         self.reset()

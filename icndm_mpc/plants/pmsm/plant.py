@@ -16,7 +16,7 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, SolverError
 from icndm_mpc._core.validate import as_array, positive
-from icndm_mpc.plants.drive import CurrentSensor, DelayLine
+from icndm_mpc.plants.drive import CurrentSensor, DelayLine, SensedPlant
 from icndm_mpc.plants.pmsm.flux import flux_linkage
 from icndm_mpc.plants.pmsm.integration import rk4_flux_dq, rk4_nominal_dq
 from icndm_mpc.plants.pmsm.models import PMSMNominal, PMSMTruth
@@ -39,7 +39,7 @@ def project_to_circle(v: np.ndarray, u_max: float) -> np.ndarray:
     return v * (u_max / np.maximum(norm, u_max))[..., None]
 
 
-class PMSMPlant:
+class PMSMPlant(SensedPlant):
     """The PMSM behind its inverter and current sensors, stepped one sample at a time.
 
     Parameters
@@ -101,8 +101,6 @@ class PMSMPlant:
         self._line = DelayLine(delay_steps)
         self.delay_steps = self._line.steps
         self.sensor = CurrentSensor(noise_std, offset, seed)
-        self.noise_std, self.offset, self.seed = self.sensor.noise_std, self.sensor.offset, \
-            self.sensor.seed
         self.set_u_dc(u_dc)
         if sensor_fault is not None and not callable(sensor_fault):
             raise ConfigError(f"sensor_fault: expected None or a callable (k, y) -> y, got "
