@@ -60,12 +60,46 @@ def test_a_calibrated_bound_is_bound_to_the_weights_and_data(tmp_path):
     ds = simulate_dataset("pmsm", 4, 600, seed=7)
     save_dataset(ds, tmp_path / "cal.npz")
     rec = calibrate_model_error(MODELS / "pmsm_icndm", tmp_path / "cal.npz", eps=0.01,
-                                delta=0.05, stride=5)
+                                delta=0.2, stride=5, steps=4)
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
     assert rec["weights_sha256"] == card["certificate"]["weights_sha256"]
     assert rec["data_with_meta_sha256"] == dataset_sha256(tmp_path / "cal.npz")
-    assert rec["n_samples"] == 4 * 600 // 5 and rec["rank"] == conformal_rank(480, 0.01, 0.05)
+    # starts 0, 5, .., 595 (596 + 4 <= 600): 120 per trajectory; the 8 bounds share delta
+    n = 4 * 120
+    assert rec["n_samples"] == n and rec["rank"] == conformal_rank(n, 0.01, 0.2 / 8)
     assert 0 < rec["value"] <= rec["max"] and rec["statistic"] == "calibrated"
+    assert rec["value"] == rec["m_step"][0] and len(rec["m_step"]) == len(rec["sensitivity"]) == 4
+    # the errors of an open-loop prediction grow with its length, a gain is near 1 at m = 1
+    assert np.all(np.diff(rec["m_step"]) > 0) and 0.5 < rec["sensitivity"][0] < 2.0
+
+
+def test_the_m_step_rollout_and_its_gains():
+    # against a linear model x+ = A x + B u, whose F^m and dF^m/dx are known exactly
+    from types import SimpleNamespace
+
+    import casadi as ca
+
+    from icndm_mpc.control.calibration import _rollout_errors
+
+    rng = np.random.default_rng(3)
+    A, B = np.array([[0.9, 0.2], [-0.1, 0.8]]), rng.normal(size=(2, 1))
+    x, u = ca.MX.sym("x", 2), ca.MX.sym("u", 1)
+    F = ca.Function("F", [x, u], [A @ x + B @ u])
+    FJ = ca.Function("FJ", [x, u], [A @ x + B @ u, ca.DM(A), ca.DM(B)])
+    us = rng.normal(size=(2, 12, 1))
+    xs = np.zeros((2, 13, 2))
+    xs[:, 0] = rng.normal(size=(2, 2))
+    for k in range(12):
+        xs[:, k + 1] = xs[:, k] @ A.T + us[:, k] @ B.T + 0.01 * (k + 1)  # a known error
+    ds = SimpleNamespace(x=xs, u=us, n_states=2, n_inputs=1)
+    err, gain = _rollout_errors(F, FJ, ds, 3, 4)
+    assert err.shape == gain.shape == (3, 2 * 3)  # starts 0, 4, 8
+    for m in (1, 2, 3):
+        np.testing.assert_allclose(gain[m - 1], np.linalg.norm(np.linalg.matrix_power(A, m),
+                                                                2), rtol=1e-12)
+    s, m = 4, 2  # start 4, two steps by hand
+    pred = (xs[0, s] @ A.T + us[0, s] @ B.T) @ A.T + us[0, s + 1] @ B.T
+    np.testing.assert_allclose(err[m - 1, 1], np.linalg.norm(xs[0, s + m] - pred), rtol=1e-9)
 
 
 def test_measurement_noise_enters_the_tube():
@@ -74,7 +108,15 @@ def test_measurement_noise_enters_the_tube():
     noisy = current_tube(card, 10, 1e-4, 400.0, True, noise=3.0)
     rho = math.exp(-0.5 * base.rate * 1e-4)
     m = np.arange(1, 11) + 1
-    np.testing.assert_allclose(noisy.margins - base.margins, base.condition * 3.0 * rho**m,
+    gain = np.minimum(base.condition * rho**m,
+                      np.asarray(card["model_error_bound"]["sensitivity"])[m - 1])
+    np.testing.assert_allclose(noisy.margins - base.margins, 3.0 * gain, rtol=1e-12)
+    assert np.all(gain < base.condition * rho**m)  # the calibrated gain is the sharper
+    # without a calibrated gain: the certified one, kappa rho^m
+    bound = {k: v for k, v in card["model_error_bound"].items() if k != "sensitivity"}
+    plain = current_tube({**card, "model_error_bound": bound}, 10, 1e-4, 400.0, True,
+                         noise=3.0)
+    np.testing.assert_allclose(plain.margins - base.margins, base.condition * 3.0 * rho**m,
                                rtol=1e-12)
     wide = current_tube(card, 10, 1e-4, 400.0, True, w_scale=2.0)
     np.testing.assert_allclose(wide.margins, 2 * base.margins, rtol=1e-12)

@@ -17,12 +17,26 @@ prediction and the scenario approach):
 calibration set (its excitation, speeds, currents) and says nothing outside that envelope: the
 runtime model monitor (:mod:`icndm_mpc.control.mpc_base`) watches for that.
 
+What is calibrated (:func:`calibrate_model_error`), for ``m = 1..M`` open-loop steps
+(``M = steps``, default :data:`STEPS`) from every ``stride``-th sample of the calibration set,
+under the recorded inputs:
+
+* ``b_m``: the ``k``-th largest open-loop error ``|x_{s+m} - F^m(x_s; u_s..u_{s+m-1})|``
+  (``b_1 = w``, the one-step bound, the card's ``value``);
+* ``g_m``: the ``k``-th largest gain ``||dF^m/dx_s||_2`` (the sensitivity of the prediction
+  to its initial state: what a measurement error of the state it starts from becomes after
+  ``m`` steps, to first order).
+
+Each of the ``2 M`` bounds takes ``k`` for ``delta / (2 M)``, so that all of them hold together
+with confidence ``1 - delta`` (a union bound over the ``m``'s); the tube
+(:mod:`icndm_mpc.control.tube`) takes the smaller of each and the certified propagation.
+
 The calibration set must not be the training data: a dataset whose metadata names the
 training dataset's generator seed is refused (:class:`~icndm_mpc._core.errors.ConfigError`).
 
 Command line (``--write`` stores the record as the card's ``model_error_bound``)::
 
-    icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 1 --out out/pmsm_cal.npz
+    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz
     python -m icndm_mpc.control.calibration models/pmsm_icndm out/pmsm_cal.npz --write
 """
 
@@ -40,7 +54,11 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_int, positive
 
-__all__ = ["RULE", "conformal_rank", "calibrate_model_error", "main"]
+__all__ = ["RULE", "STEPS", "conformal_rank", "calibrate_model_error", "main"]
+
+#: Open-loop steps calibrated by default: N + 1 of the shipped settings (N = 10 with delay
+#: compensation).
+STEPS = 11
 
 #: The rule, as the card states it.
 RULE = ("k-th largest of n one-step errors, k the largest with BinomCDF(k - 1; n, eps) <= "
@@ -73,17 +91,61 @@ def conformal_rank(n: int, eps: float, delta: float) -> int:
     return int(ks[ok].max())
 
 
+def _rollout_errors(F: Any, FJ: Any, ds: Any, steps: int, stride: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Open-loop errors ``|x_{s+m} - F^m(x_s; u_s..u_{s+m-1})|`` and gains
+    ``||dF^m/dx_s||_2`` (the largest singular value, the chain of the one-step Jacobians along
+    the prediction), ``m = 1..steps``, each (steps, n) over the starts ``s`` (every
+    ``stride``-th sample with ``s + steps`` in the trajectory)."""
+    n, m = ds.n_states, ds.n_inputs
+    starts = np.arange(0, ds.u.shape[1] - steps + 1, stride)
+    if starts.size == 0:
+        raise ConfigError(f"calibration data: expected trajectories of at least {steps} steps "
+                          f"(the calibrated horizon), got {ds.u.shape[1]}")
+    x = ds.x[:, starts].reshape(-1, n)
+    b = x.shape[0]
+    Fb, FJb = F.map(b), FJ.map(b)
+    jac = np.broadcast_to(np.eye(n), (b, n, n)).copy()
+    err, gain = np.empty((steps, b)), np.empty((steps, b))
+    for j in range(steps):
+        u = ds.u[:, starts + j].reshape(-1, m)
+        _, a, _ = FJb(x.T, u.T)
+        a = np.asarray(a).reshape(n, b, n).transpose(1, 0, 2)  # [A_1 | A_2 ...]: (b, n, n)
+        jac = a @ jac
+        x = np.asarray(Fb(x.T, u.T)).T
+        err[j] = np.linalg.norm(ds.x[:, starts + j + 1].reshape(-1, n) - x, axis=1)
+        gain[j] = np.linalg.norm(jac, ord=2, axis=(1, 2))
+    return err, gain
+
+
 def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 1e-3,
-                          delta: float = 1e-2, stride: int = 10,
-                          data_command: str = "") -> dict[str, Any]:
-    """The calibrated bound ``w = e_[k]`` of the exported model on a calibration dataset.
+                          delta: float = 1e-2, stride: int = 10, data_command: str = "",
+                          steps: int = STEPS) -> dict[str, Any]:
+    """The calibrated bounds of the exported model on a calibration dataset (module docstring).
+
+    Parameters
+    ----------
+    model_dir, data
+        A checkpoint folder and a dataset it was not trained on.
+    eps, delta
+        Every bound is the ``k``-th largest of its ``n`` samples, ``k`` for
+        ``(eps, delta / (2 steps))``: jointly, all ``2 steps`` bounds hold with confidence
+        ``1 - delta`` (union bound).
+    stride
+        Every ``stride``-th sample starts a rollout.
+    data_command
+        The command that regenerated ``data`` (recorded as it is).
+    steps
+        ``M``: the open-loop steps calibrated (the tube uses the certified propagation beyond).
 
     Returns
     -------
     dict
-        ``value`` (``e_[k]``, A), ``statistic = "calibrated"``, ``rule``, ``eps``, ``delta``,
-        ``n_samples`` (``n``), ``rank`` (``k``), ``stride``, ``max``, ``rms``, the data and
-        weights hashes: what :func:`~icndm_mpc.control.tube.write_model_error_bound` stores.
+        ``value`` (``w = b_1``, A), ``m_step`` (``b_1..b_M``, A), ``sensitivity``
+        (``g_1..g_M``), ``statistic = "calibrated"``, ``rule``, ``eps``, ``delta``,
+        ``delta_each``, ``n_samples`` (``n``), ``rank`` (``k``), ``stride``, ``max``
+        (one-step), ``rms`` (one-step), the data and weights hashes: what
+        :func:`~icndm_mpc.control.tube.write_model_error_bound` stores.
 
     Raises
     ------
@@ -97,6 +159,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     from icndm_mpc.training.checkpoint import load_checkpoint
 
     stride = check_int(stride, "stride", 1)
+    steps = check_int(steps, "steps", 1)
     _, info = load_checkpoint(model_dir)
     train = info.get("dataset_meta") or {}
     ds = load_dataset(data)
@@ -106,24 +169,27 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
                           f"{data} drawn with the training data's seed {train.get('seed')} "
                           f"(simulate it with another --seed)")
     torch_model = load_model(model_dir).double()
-    F = to_casadi(torch_model).discrete(ds.ts)
-    n, m = ds.n_states, ds.n_inputs
-    x = ds.x[:, :-1:stride].reshape(-1, n)
-    u = ds.u[:, ::stride].reshape(-1, m)
-    nxt = ds.x[:, 1::stride].reshape(-1, n)
-    pred = np.asarray(F.map(x.shape[0])(x.T, u.T)).T
-    err = np.sort(np.linalg.norm(nxt - pred, axis=1))[::-1]
-    k = conformal_rank(err.size, eps, delta)
+    pm = to_casadi(torch_model)
+    err, gain = _rollout_errors(pm.discrete(ds.ts), pm.jacobians(ds.ts), ds, steps, stride)
+    delta_each = float(delta) / (2 * steps)
+    k = conformal_rank(err.shape[1], eps, delta_each)
+    b = np.sort(err, axis=1)[:, ::-1][:, k - 1]
+    g = np.sort(gain, axis=1)[:, ::-1][:, k - 1]
     return {
-        "value": float(err[k - 1]), "statistic": "calibrated", "rule": RULE,
-        "eps": float(eps), "delta": float(delta), "n_samples": int(err.size), "rank": k,
-        "stride": stride, "max": float(err[0]), "rms": float(np.sqrt(np.mean(err**2))),
-        "norm": "Euclidean one-step error |x_{k+1} - F(x_k, u_k)| in A, exported model (float64)",
+        "value": float(b[0]), "m_step": [float(v) for v in b],
+        "sensitivity": [float(v) for v in g], "statistic": "calibrated", "rule": RULE,
+        "eps": float(eps), "delta": float(delta), "delta_each": delta_each,
+        "n_samples": int(err.shape[1]), "rank": k, "stride": stride, "steps": steps,
+        "max": float(err[0].max()), "rms": float(np.sqrt(np.mean(err[0] ** 2))),
+        "norm": ("Euclidean open-loop error |x_{s+m} - F^m(x_s, u_s..u_{s+m-1})| in A, m = "
+                 "1..steps (value: m = 1), exported model (float64); sensitivity: the largest "
+                 "singular value of dF^m/dx_s"),
         "data": str(data), "data_with_meta_sha256": dataset_sha256(data),
         "data_command": data_command, "data_seed": ds.meta.get("seed"),
         "weights_sha256": torch_model.weights_sha256(), "ts": float(ds.ts),
         "command": (f"python -m icndm_mpc.control.calibration {model_dir} {data} --eps {eps:g} "
-                    f"--delta {delta:g} --stride {stride} --write"),
+                    f"--delta {delta:g} --stride {stride} --steps {steps} --write"
+                    + (f" --data-command '{data_command}'" if data_command else "")),
     }
 
 
@@ -138,11 +204,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--eps", type=float, default=1e-3, help="quantile level 1 - eps")
     p.add_argument("--delta", type=float, default=1e-2, help="confidence 1 - delta")
     p.add_argument("--stride", type=int, default=10, help="every stride-th sample enters")
+    p.add_argument("--steps", type=int, default=STEPS, help="open-loop steps M calibrated")
     p.add_argument("--data-command", default="", help="the command that regenerated DATA")
     p.add_argument("--write", action="store_true", help="store it as the card's bound")
     args = p.parse_args(argv)
     rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta, args.stride,
-                                args.data_command)
+                                args.data_command, args.steps)
     print(json.dumps(rec, indent=2))
     if args.write:
         print(f"wrote {write_model_error_bound(args.model_dir, rec)}")

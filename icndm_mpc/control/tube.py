@@ -1,41 +1,56 @@
-"""Constraint tightening of the current limit: a certified contraction around a calibrated
-error bound (issue #13 item 3, issue #24).
+"""Constraint tightening of the current limit: a calibrated error bound, kept finite by the
+certified contraction (issue #13 item 3, issue #24).
 
-The tube around a predicted current trajectory, from the model's card:
+Stage ``k`` of the horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` open-loop steps after
+the measurement (``delay = 1`` with delay compensation: ``x0`` is itself a one-step
+prediction), and its current limit becomes ``i_max - c_m``. The tube ``c_m`` bounds
+``|x_m - xhat_m|``, the true state against the prediction from the measured state under the
+same inputs, as the sum of a model-error and a measurement-noise term:
 
-* ``w``, the model-error bound, which is *measured*, not certified: either the largest
-  one-step prediction error ``|x_{k+1} - F(x_k, u_k)|`` (Euclidean, A) of the exported discrete
-  model on the test split of its training dataset (:func:`measure_model_error`,
-  ``statistic = "max"``), or a calibrated bound on a separate calibration set with a stated
-  order-statistic rule (:mod:`icndm_mpc.control.calibration`, ``statistic = "calibrated"``:
-  the (1 - eps)-quantile with confidence 1 - delta); stored in the model's ``card.json`` as
-  ``model_error_bound`` by :func:`write_model_error_bound`, bound to the weights it was
-  measured on (:func:`check_card_binding`);
-* the contraction certificate of the card (``certificate``): the certified rate ``r``
-  (``pair_test.rate_checked``, 1/s; the pair test checks ``|dx(t)| <= kappa e^(-r t / 2)
-  |dx(0)|``) and ``kappa = sqrt(a2 / a1)`` of the metric *in physical state units*
-  (``certificate.iss.condition``; ``alpha1``, ``alpha2`` themselves are in the normalised
-  coordinates of training, so their ratio is not the condition in A).
+    c_m = min(b_m, kappa w sum_{j<m} rho^j) + min(g_m, kappa rho^m) nu
 
-With ``x_{j+1} = F(x_j, u_j) + e_j``, ``|e_j| <= w`` and ``F`` contracting in the metric at
-``rho = exp(-r ts / 2)`` per sample (the flow's rate over one sample; the RK4 step
-approximates the flow), the metric distance between the true and the predicted trajectory
-under the same inputs grows by at most ``sqrt(a2) w`` per step and shrinks by ``rho``, so
-after ``m`` steps ``|x_m - xhat_m| <= c_m = kappa w sum_{j<m} rho^j``. A measurement error
-``|n| <= nu`` (``measurement_noise``) of the state the prediction starts from adds its decayed
-image: ``c_m = kappa (nu rho^m + w sum_{j<m} rho^j)``. Stage ``k`` of the
-horizon (``X_k``, ``k = 1..N``) lies ``m = k + delay`` steps after the measurement
-(``delay = 1`` with delay compensation: ``x0`` is itself a one-step prediction), and its
-current limit becomes ``i_max - c_m``. The bound assumes the measurement error is within
-``nu`` and that the disturbance estimate does not add error (``w`` is the model's error
-without it); the tube holds where ``w`` does (the data's envelope), which the certificate does
-not prove; a model without a passing certificate gets no tube
-(:class:`~icndm_mpc._core.errors.ConfigError`).
+* ``kappa w sum_{j<m} rho^j`` is the *certified propagation* of the one-step bound ``w``:
+  with ``x_{j+1} = F(x_j, u_j) + e_j``, ``|e_j| <= w`` and ``F`` contracting in the metric at
+  ``rho = exp(-r ts / 2)`` per sample, the metric distance grows by at most ``sqrt(a2) w`` per
+  step and shrinks by ``rho``. ``r`` (``pair_test.rate_checked``, 1/s) and ``kappa =
+  sqrt(a2 / a1)`` in physical units (``certificate.iss.condition``) are certified; ``w`` is
+  not. At ``rho = 0.9986`` per sample and ``kappa = 5.3`` (the shipped ICNDM) this hardly
+  contracts over the horizon and ``kappa`` multiplies every term: ``c_2 = 10.6 w``.
+* ``b_m`` is the *calibrated* ``m``-step open-loop error and ``g_m`` the calibrated gain
+  ``||dF^m/dx||`` (:mod:`icndm_mpc.control.calibration`: order statistics on a calibration
+  set that is not the training data; ``w = b_1``; all ``2 M`` bounds jointly with confidence
+  ``1 - delta``, a union bound over the ``m``'s); ``kappa rho^m`` is the certified gain of an
+  initial-state error; ``nu`` bounds the measurement error (``measurement_noise``).
+* Both terms of each ``min`` hold (the calibrated one with the stated confidence, for data
+  drawn like the calibration set; the certified one wherever ``w`` does), so their minimum
+  does. Beyond the calibrated ``M`` steps (``m > M``: a longer horizon) the propagation alone
+  is used: the certificate is what keeps the bound finite there.
 
-Command line (measure, and with ``--write`` store in the card)::
+The adaptive tube (the runtime monitor's ``w_k = max(w, m_k)``, ``w_scale = w_k / w``) scales
+the model-error term (both bounds of its ``min``) by ``w_scale``; the noise term stays.
 
+The bound assumes the measurement error is within ``nu`` and that the disturbance estimate
+does not add error (``w`` and ``b_m`` are the model's error without it); it holds where the
+calibration does (the data's envelope; the monitor, :mod:`icndm_mpc.control.monitor`, watches
+it), which the certificate does not prove; a model without a passing certificate gets no tube
+(:class:`~icndm_mpc._core.errors.ConfigError`). A card without ``m_step`` (an older bound,
+e.g. ``statistic = "max"``: the largest one-step error on the test split,
+:func:`measure_model_error`) gets the propagation alone, ``c_m = kappa (w sum_{j<m} rho^j + nu
+rho^m)``.
+
+Why the propagated tube of the test split's maximum (``w = 1.47 A``) gave a 15.6 A shortfall on
+the limit: in steady state the plan holds the current constant, the later stages' limits are
+soft (their slack is cheap to leave to the next sample's plan), and the current the plant
+gets is stage 1's, ``i_max - c_2 = i_max - kappa w (1 + rho)``: the shortfall is ``c_2``, and
+``kappa`` makes it ``10.6 w``.
+
+Command lines (``--write`` stores the record in the card; ``--key`` under another key)::
+
+    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz
+    python -m icndm_mpc.control.calibration models/pmsm_icndm out/pmsm_cal.npz --write
     icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz
-    python -m icndm_mpc.control.tube models/pmsm_icndm out/pmsm.npz --write
+    python -m icndm_mpc.control.tube models/pmsm_icndm out/pmsm.npz --write \
+        --key model_error_bound_test_max
 """
 
 from __future__ import annotations
@@ -79,6 +94,10 @@ class CurrentTube:
         ``i_max - c`` (A), shape (N,).
     scaled_sq
         ``(limits / i_max)^2``: the scaled bound of the current rows, shape (N,).
+    propagated
+        The certified propagation of ``w`` alone per stage (A), shape (N,).
+    calibrated
+        Per stage: whether the calibrated ``m``-step bound was the smaller, shape (N,).
     """
 
     w: float
@@ -87,6 +106,8 @@ class CurrentTube:
     margins: np.ndarray
     limits: np.ndarray
     scaled_sq: np.ndarray
+    propagated: np.ndarray | None = None
+    calibrated: np.ndarray | None = None
 
 
 def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, float]:
@@ -157,13 +178,25 @@ def check_card_binding(card: Mapping[str, Any] | None, model: Any, require: bool
                 f"certify MODEL --json, python -m icndm_mpc.control.tube MODEL DATA --write)")
 
 
+def _calibrated(bound: Mapping[str, Any], key: str) -> np.ndarray:
+    """The card's per-step list ``key`` (``m = 1..M``; empty when it has none)."""
+    vals = bound.get(key)
+    if vals is None:
+        return np.empty(0)
+    arr = np.asarray(vals, dtype=float) if isinstance(vals, list) else np.array([np.nan])
+    if arr.ndim != 1 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ConfigError(f"current_tightening: expected {CARD_KEY}.{key} as a list of finite "
+                          f"values >= 0 (m = 1..M), got {vals!r}")
+    return arr
+
+
 def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
                  delay_compensation: bool, noise: float = 0.0,
                  w_scale: float = 1.0) -> CurrentTube:
     """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
 
-    ``noise``: the bound ``nu`` (A) of the measurement error; ``w_scale``: ``w`` times this
-    (``>= 1``: the runtime monitor's adaptive tightening).
+    ``noise``: the bound ``nu`` (A) of the measurement error; ``w_scale``: the model-error
+    term times this (``>= 1``: the runtime monitor's adaptive tightening).
 
     Raises
     ------
@@ -172,22 +205,31 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
         reaches the limit within the horizon (nothing left to track in).
     """
     w, kappa, rate = _certificate_terms(card)
-    w *= w_scale
     nu = float(noise)
     if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1):
         raise ConfigError(f"current_tightening: expected noise >= 0 and w_scale >= 1, got "
                           f"{noise!r}, {w_scale!r}")
+    bound = card[CARD_KEY]  # type: ignore[index]
+    b_cal, g_cal = _calibrated(bound, "m_step"), _calibrated(bound, "sensitivity")
     rho = math.exp(-0.5 * rate * ts)
     steps = np.arange(1, horizon + 1) + (1 if delay_compensation else 0)
-    geometric = np.array([sum(rho**j for j in range(m)) for m in steps])
-    margins = kappa * (w * geometric + nu * rho**steps)
+    geometric = (1.0 - rho**steps) / (1.0 - rho)  # sum_{j<m} rho^j
+    propagated = kappa * w * geometric
+    model = propagated.copy()
+    cal = steps <= b_cal.size
+    model[cal] = np.minimum(propagated[cal], b_cal[steps[cal] - 1])
+    gain = kappa * rho**steps
+    has_g = steps <= g_cal.size
+    gain[has_g] = np.minimum(gain[has_g], g_cal[steps[has_g] - 1])
+    margins = w_scale * model + nu * gain
     limits = i_max - margins
     if limits[-1] <= 0:
         raise ConfigError(
             f"current_tightening: expected a tube inside the limit i_max = {i_max} A over the "
-            f"horizon, got c_N = {margins[-1]:.4g} A (w = {w:.4g} A, condition = {kappa:.4g})"
-        )
-    return CurrentTube(w, kappa, rate, margins, limits, (limits / i_max) ** 2)
+            f"horizon, got c_N = {margins[-1]:.4g} A (w = {w * w_scale:.4g} A, condition = "
+            f"{kappa:.4g})")
+    return CurrentTube(w * w_scale, kappa, rate, margins, limits, (limits / i_max) ** 2,
+                       w_scale * propagated, model < propagated)
 
 
 def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str = "test",
@@ -263,11 +305,15 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     }
 
 
-def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any]) -> Path:
-    """Add (or replace) ``model_error_bound`` in ``model_dir/card.json``; nothing else changes."""
-    path = Path(model_dir) / "card.json"
+def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any],
+                            key: str = CARD_KEY) -> Path:
+    """Add (or replace) ``key`` (default ``model_error_bound``, the one the tube uses) in
+    ``model_dir/card.json``; nothing else changes."""
+    from icndm_mpc._core.resources import resolve
+
+    path = resolve(model_dir) / "card.json"  # models/NAME: the shipped one
     card = json.loads(path.read_text())
-    card[CARD_KEY] = dict(record)
+    card[key] = dict(record)
     write_json(path, card)
     return path
 
@@ -296,12 +342,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--data-command", default="", help="the command that regenerated DATA")
     p.add_argument("--write", action="store_true", help="store the result in card.json")
+    p.add_argument("--key", default=CARD_KEY, help=f"the card's key (default {CARD_KEY}, the "
+                   "one the tube uses)")
     args = p.parse_args(argv)
     rec = measure_model_error(args.model_dir, args.data, args.split,
                               data_command=args.data_command)
+    if args.key != CARD_KEY:
+        rec["command"] += f" --key {args.key}"
     print(json.dumps({k: v for k, v in rec.items() if k != "trajectories"}, indent=2))
     if args.write:
-        print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
+        print(f"wrote {write_model_error_bound(args.model_dir, rec, args.key)}")
     return 0
 
 
