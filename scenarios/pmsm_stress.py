@@ -11,8 +11,13 @@ Usage: ``python scenarios/pmsm_stress.py [--quick] [--cases a,b] [--duration S] 
 [--seed S] [--quiet]``. ``--quick``: 0.016 s per case (the test's variant, under 3 minutes).
 ``speed-glitch`` (:mod:`icndm_mpc.campaigns.speed_glitch`: the four glitches of the measured
 speed for ``icndm-rti``, ``icndm-rti-py``, ``icndm-nmpc`` and the standalone C library, each
-against its glitch-free run; its own profile, so ``--duration`` does not apply) runs by default
-and with ``--cases``; ``--quick`` leaves it out unless ``--cases`` names it.
+against its glitch-free run; its own profile, so ``--duration`` does not apply) and
+``current-limit-tubes`` (:mod:`icndm_mpc.campaigns.stress_tubes`: the current limit under 2 A
+noise and a -10 % / -20 % drift of r_s and psi_p, with the fixed, calibrated and adaptive tubes
+side by side, ``tubes.md``) run by default and with ``--cases``; ``--quick`` leaves them out
+unless ``--cases`` names them. Their tables join the report; run alone, they replace only
+their own table (the other cases' stored runs are re-rendered), and a rerun of the other
+cases without them drops their earlier tables.
 """
 
 from __future__ import annotations
@@ -29,8 +34,10 @@ from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
 from icndm_mpc.campaigns.speed_glitch import write_glitch_report  # noqa: E402
 from icndm_mpc.campaigns.stress import CASES, run_stress  # noqa: E402
 from icndm_mpc.campaigns.stress_report import render  # noqa: E402
+from icndm_mpc.campaigns.stress_tubes import write_tube_report  # noqa: E402
 
 GLITCH = "speed-glitch"
+TUBES = "current-limit-tubes"
 
 DEFAULT_DURATION = 0.04
 QUICK_DURATION = 0.016
@@ -56,17 +63,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "python scenarios/pmsm_stress.py " + " ".join(sys.argv[1:] if argv is None
                                                             else argv)
     try:
-        names = [*CASES, GLITCH]
+        names = [*CASES, GLITCH, TUBES]
         default = list(CASES) if args.quick else names
         cases = select_names(args.cases, default, "cases", names)
-        glitch = Path(args.out) / "speed_glitch.md"
-        glitch.unlink(missing_ok=True)  # a report never shows an earlier run's table
+        stress = [c for c in cases if c not in (GLITCH, TUBES)]
+        out = Path(args.out)
+        for name, table in ((GLITCH, "speed_glitch.md"), (TUBES, "tubes.md")):
+            if name in cases or stress:  # a report never shows an earlier run's table
+                (out / table).unlink(missing_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
         if GLITCH in cases:
-            Path(args.out).mkdir(parents=True, exist_ok=True)
             write_glitch_report(args.out, seed=args.seed, progress=not args.quiet)
-        stress = [c for c in cases if c != GLITCH]
-        if not stress:  # the other cases' stored runs, re-rendered with the new table
-            report = render(args.out) if (Path(args.out) / "metrics.json").is_file() else glitch
+        if TUBES in cases:
+            write_tube_report(args.out, duration, seed=args.seed, progress=not args.quiet)
+        if not stress:  # the other cases' stored runs, re-rendered with the new tables
+            report = (render(args.out) if (out / "metrics.json").is_file() else
+                      out / ("tubes.md" if TUBES in cases else "speed_glitch.md"))
             print(f"report: {report}")
             return 0
         run_stress(stress, duration, args.out, seed=args.seed, progress=not args.quiet,

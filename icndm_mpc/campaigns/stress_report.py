@@ -133,9 +133,9 @@ def render(out_dir: str | Path) -> Path:
         marks = [int(k) for k in metrics["case_info"][name]["glitch_samples"]]
         currents_figure(out / f"case_{name}.png", results, name, marks)
         lines += case_section(name, metrics)
-    glitch = out / "speed_glitch.md"  # campaigns.speed_glitch, when it ran
-    if glitch.is_file():
-        lines += [glitch.read_text()]
+    for table in ("tubes.md", "speed_glitch.md"):  # stress_tubes, speed_glitch, when they ran
+        if (out / table).is_file():
+            lines += [(out / table).read_text()]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines))
     return path

@@ -24,6 +24,7 @@ __all__ = [
     "current_violations",
     "timing_stats",
     "summarize",
+    "monitor_summary",
     "reference_holds",
     "steady_state",
     "excess_over",
@@ -321,7 +322,8 @@ def summarize(
         above
         ``i_max``), ``max_voltage_v``, ``max_current_a``, ``step_time_median_s``,
         ``step_time_p90_s``, ``step_time_p99_s``, ``step_time_max_s``, ``fallbacks``,
-        ``failed_steps``, ``iterations_mean``, ``n_steps``, ``duration_s``, ``error``.
+        ``failed_steps``, ``iterations_mean``, ``n_steps``, ``duration_s``, ``error``,
+        ``model_monitor`` (:func:`monitor_summary`).
         Undefined values (no steps, none settled) are ``None``, so the dict is valid JSON.
     """
     missing = [a for a in ("u_max", "i_max", "n_steps", "settings", "i_ref", "i_true", "v_cmd",
@@ -371,7 +373,31 @@ def summarize(
     out["n_steps"] = n
     out["duration_s"] = n * ts
     out["error"] = result.error
+    out["model_monitor"] = monitor_summary(result)
     return {k: (_none_if_nan(v) if isinstance(v, float) else v) for k, v in out.items()}
+
+
+def monitor_summary(result: Any) -> dict[str, Any] | None:
+    """The runtime model monitor's verdict of a run (``None`` when the controller reports no
+    monitor): ``verdict`` ("model outside its calibrated envelope" when any sample was
+    flagged, else "inside its calibrated envelope"), ``first_flag_s`` (time of the first
+    flagged sample, ``None`` if none), ``samples_flagged``, ``samples_outside_data`` (state or
+    speed outside the card's data-covered box) and ``first_outside_data_s``."""
+    from icndm_mpc.control.monitor import OUTSIDE
+
+    flags = getattr(result, "model_outside", None)
+    if flags is None:
+        return None
+    off = getattr(result, "outside_data", None)
+    off = np.zeros_like(flags) if off is None else np.asarray(off)
+    ts = float(result.settings.ts)
+    first = np.flatnonzero(flags)
+    first_off = np.flatnonzero(off)
+    return {"verdict": OUTSIDE if first.size else "inside its calibrated envelope",
+            "first_flag_s": float(first[0] * ts) if first.size else None,
+            "samples_flagged": int(first.size),
+            "samples_outside_data": int(first_off.size),
+            "first_outside_data_s": float(first_off[0] * ts) if first_off.size else None}
 
 
 # --- steady state and comparison with a reference controller (issue #13) --------------------

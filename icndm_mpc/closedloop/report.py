@@ -31,6 +31,7 @@ __all__ = [
     "format_value",
     "load_results",
     "main_table",
+    "monitor_table",
     "render_report",
     "segment_table",
     "steady_state_table",
@@ -296,6 +297,21 @@ def main_table(metrics: Mapping[str, Any]) -> str:
     return markdown_table(["controller", *[c[0] for c in MAIN_COLUMNS]], rows)
 
 
+def monitor_table(metrics: Mapping[str, Any]) -> str | None:
+    """The runtime model monitor's verdict per controller that reports one
+    (:func:`~icndm_mpc.closedloop.metrics.monitor_summary`), or ``None`` when none does."""
+    rows = []
+    for name, m in metrics["controllers"].items():
+        mon = m.get("model_monitor")
+        if mon:
+            rows.append([name, mon["verdict"], format_value(mon["first_flag_s"], 1e3, ".1f"),
+                         str(mon["samples_flagged"]), str(mon["samples_outside_data"])])
+    if not rows:
+        return None
+    return markdown_table(["controller", "model monitor", "first flagged [ms]",
+                           "samples flagged", "samples outside the data"], rows)
+
+
 def segment_table(metrics: Mapping[str, Any]) -> str | None:
     """RMSE per reference segment, or ``None`` without segments."""
     ctrl = metrics["controllers"]
@@ -382,6 +398,12 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         main_table(metrics),
         "",
     ]
+    monitor = monitor_table(metrics)
+    if monitor:
+        lines += ["## Runtime model monitor", "", "Residuals of the one-step prediction "
+                  "against the card's calibrated bound (`icndm_mpc/control/monitor.py`); "
+                  "`samples outside the data`: state or speed outside the training data's box.",
+                  "", monitor, ""]
     seg = segment_table(metrics)
     steady = steady_state_table(metrics)
     if steady:

@@ -43,6 +43,8 @@ _ARRAYS = (
 )
 #: Arrays that results written before the measured DC link lack (rebuilt on load).
 _OPTIONAL = ("u_limit", "clipped")
+#: The runtime model monitor's flags per sample (``None``: the controller reports none).
+_MONITOR = ("model_outside", "outside_data")
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +89,11 @@ class ClosedLoopResult:
     clipped
         Whether the inverter clipped the voltage that acted during each sample (T,); default:
         rebuilt from the commands, the delay and ``u_limit`` (exact for a constant circle).
+    model_outside, outside_data
+        The runtime model monitor's flags per sample (T,) bool
+        (:mod:`icndm_mpc.control.monitor`: "model outside its calibrated envelope"; a state or
+        speed outside the card's data-covered box); ``None`` when the controller reports no
+        monitor (``Action.info["model_monitor"]`` absent).
     """
 
     t: np.ndarray
@@ -107,6 +114,8 @@ class ClosedLoopResult:
     meta: dict[str, Any] = field(default_factory=dict)
     u_limit: np.ndarray | None = None
     clipped: np.ndarray | None = None
+    model_outside: np.ndarray | None = None
+    outside_data: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.status)
@@ -138,6 +147,15 @@ class ClosedLoopResult:
             object.__setattr__(self, "settings", dataclasses.replace(
                 self.settings, ts=float(self.t[1] - self.t[0])))
         self._limit_arrays(n)
+        for name in _MONITOR:
+            flags = getattr(self, name)
+            if flags is None:
+                continue
+            flags = np.asarray(flags)
+            if flags.shape != (n,) or flags.dtype != np.bool_:
+                raise ShapeError(f"ClosedLoopResult.{name}: expected a bool array of shape "
+                                 f"({n},), got {flags.dtype} {flags.shape}")
+            object.__setattr__(self, name, flags)
 
     def _limit_arrays(self, n: int) -> None:
         """Validate ``u_limit`` and ``clipped``, or fill them in (see the class docstring)."""
@@ -191,6 +209,7 @@ class ClosedLoopResult:
         npz, js = _paths(path)
         npz.parent.mkdir(parents=True, exist_ok=True)
         arrays = {name: getattr(self, name) for name in (*_ARRAYS, *_OPTIONAL)}
+        arrays.update({n: getattr(self, n) for n in _MONITOR if getattr(self, n) is not None})
         meta = {
             "format": _FORMAT,
             "version": _VERSION,
@@ -232,7 +251,8 @@ class ClosedLoopResult:
         try:
             with np.load(npz, allow_pickle=False) as data:
                 arrays = {name: data[name] for name in _ARRAYS}
-                arrays.update({name: data[name] for name in _OPTIONAL if name in data})
+                arrays.update({name: data[name] for name in (*_OPTIONAL, *_MONITOR)
+                               if name in data})
         except FileNotFoundError as exc:
             raise DataFileError(f"{npz}: expected the result arrays (.npz), found nothing") \
                 from exc

@@ -222,6 +222,8 @@ def closed_loop(
         meta=meta,
         u_limit=rec["u_limit"][:m],
         clipped=rec["clipped"][:m],
+        model_outside=rec["model_outside"][:m] if rec["monitored"] else None,
+        outside_data=rec["outside_data"][:m] if rec["monitored"] else None,
     )
     if exc_out is not None and settings.stop_on_error:
         exc_out.partial_result = result  # type: ignore[attr-defined]
@@ -238,7 +240,9 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
         "i_meas": np.full((n + 1, 2), np.nan), "i_true": np.full((n + 1, 2), np.nan),
         "v_cmd": np.full((n, 2), np.nan), "v_applied": np.full((n, 2), np.nan),
         "status": [], "iterations": np.zeros(n, dtype=np.int64), "compute": np.zeros(n),
-        "u_limit": np.full(n, np.nan), "clipped": np.zeros(n, dtype=bool)}
+        "u_limit": np.full(n, np.nan), "clipped": np.zeros(n, dtype=bool),
+        "model_outside": np.zeros(n, dtype=bool), "outside_data": np.zeros(n, dtype=bool),
+        "monitored": False}
     rec["i_meas"][0] = plant.reset(settings.i0, seed=int(settings.seed))
     rec["i_true"][0] = plant.i_true
     controller.reset()
@@ -265,5 +269,10 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
         rec["status"].append(action.status)
         rec["iterations"][k] = action.iterations
         rec["compute"][k] = action.compute_time_s
+        info = action.info or {}
+        if "model_monitor" in info:  # the runtime model monitor's verdict of this sample
+            rec["monitored"] = True
+            rec["model_outside"][k] = info["model_monitor"] != "ok"
+            rec["outside_data"][k] = bool(info.get("outside_data"))
     bar.close()
     return rec, error, exc_out
