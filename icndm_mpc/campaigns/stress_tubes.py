@@ -135,7 +135,8 @@ def run_tubes(duration: float, *, conditions: Sequence[str] = tuple(CONDITIONS),
                     mon = o["model_monitor"] or {}
                     print(f"[tubes] {c:12s} {cond:9s} {tube:10s} above "
                           f"{o['samples_above_i_max']:3d}  shortfall {o['shortfall_A']:6.2f} A"
-                          f"  first flag {mon.get('first_flag_s')}  ({o['wall_time_s']:.1f} s)", flush=True)
+                          f"  first flag {mon.get('first_flag_s')}  ({o['wall_time_s']:.1f} s)",
+                          flush=True)
     return {"runs": runs, "config": {"duration_s": duration, "seed": seed, "eps": _EPS,
                                      "controllers": list(controllers),
                                      "conditions": {k: CONDITIONS[k] for k in conditions},
