@@ -156,7 +156,8 @@ CASES: dict[str, StressCase] = {c.name: c for c in (
     StressCase("long-horizon", "every MPC with N = 40 prediction steps (10 in the shipped "
                "settings)", _STEPS, overrides=_N40),
     StressCase("current-limit", "references on the current limit |i*| = i_max = 400 A at "
-               "1500 rpm, with and without the certified current tightening",
+               "1500 rpm, with and without the current tube (calibrated error bound, certified "
+               "contraction)",
                ((1500.0, _on_limit(-150.0)), (1500.0, _on_limit(-250.0)),
                 (1500.0, _on_limit(-100.0)), (1500.0, _on_limit(-200.0))),
                tight=True, pi=True),
