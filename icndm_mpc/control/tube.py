@@ -39,10 +39,11 @@ e.g. ``statistic = "max"``: the largest one-step error on the test split,
 rho^m)``.
 
 Why the propagated tube of the test split's maximum (``w = 1.47 A``) gave a 15.6 A shortfall on
-the limit: in steady state the plan holds the current constant, the later stages' limits are
-soft (their slack is cheap to leave to the next sample's plan), and the current the plant
-gets is stage 1's, ``i_max - c_2 = i_max - kappa w (1 + rho)``: the shortfall is ``c_2``, and
-``kappa`` makes it ``10.6 w``.
+the limit: in steady state every stage of the plan rides its own limit (measured in the Python
+RTI at 1500 rpm: ``|X_k|`` = 384.5, 376.7, ..., 314.8 A against limits 384.4, 376.6, ...,
+314.8 A; the plan ramps the current down along the horizon), and only stage 1 is ever applied:
+the plant's current is ``i_max - c_2 = i_max - kappa w (1 + rho)``, the shortfall is ``c_2``,
+and ``kappa`` makes it ``10.6 w``. With the calibrated ``b_2 = 2.29 A`` it is 2.29 A.
 
 Command lines (``--write`` stores the record in the card; ``--key`` under another key)::
 
