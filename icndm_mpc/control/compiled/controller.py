@@ -198,9 +198,9 @@ class CompiledRTIController(Controller):
     library is loaded once per process, an OSQP library (a static solver) once per
     controller, from a private copy. ``Action.info`` holds ``qp_status``, ``message``,
     ``x_pred`` (on a solved QP), ``disturbance``, ``x0``, ``implausible`` and
-    ``implausible_total``, as the Python RTI's. ``tube``: the current tube (calibrated error bound, certified contraction:
-    :func:`~icndm_mpc.control.tube.current_tube`)
-    (``None`` unless ``current_tightening``).
+    ``implausible_total``, as the Python RTI's. ``tube``: the current tube (calibrated error
+    bound, certified contraction: :func:`~icndm_mpc.control.tube.current_tube`; ``None``
+    unless ``current_tightening``).
     """
 
     name = "rti-c"
