@@ -315,11 +315,15 @@ def _add_certify(sub: argparse._SubParsersAction) -> None:
 def _run_certify(args: argparse.Namespace) -> int:
     import json
 
+    from icndm_mpc.data.coverage import render_comparison
     from icndm_mpc.training import certify_checkpoint
+    from icndm_mpc.training.evaluation import certificate_coverage
 
     cert = certify_checkpoint(args.model_dir, beta=args.beta, n_samples=args.samples,
                               n_pairs=args.pairs, horizon=args.horizon, seed=args.seed)
-    print(json.dumps(cert.to_json(), indent=2) if args.json else cert.summary())
+    cov = certificate_coverage(args.model_dir, cert)  # the data beside the certified domain
+    print(json.dumps({**cert.to_json(), "data_coverage": cov}, indent=2) if args.json else
+          "\n".join([cert.summary(), *render_comparison(cov)]))
     return 0 if cert.passed else 1
 
 
@@ -366,8 +370,9 @@ def _evaluation_data(args: argparse.Namespace, meta: dict) -> tuple[Any, str]:
 def _run_evaluate(args: argparse.Namespace) -> int:
     import json
 
+    from icndm_mpc.data.coverage import outside_lines
     from icndm_mpc.training import evaluate, load_checkpoint
-    from icndm_mpc.training.evaluation import check_same_data
+    from icndm_mpc.training.evaluation import check_same_data, data_coverage
 
     model, info = load_checkpoint(args.model_dir)
     ds, what = _evaluation_data(args, dict(info.get("dataset_meta") or {}))
@@ -377,6 +382,9 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         except IcndmError as exc:
             raise _UsageError(f"{exc}; pass --allow-other-data to evaluate anyway") from None
     res = evaluate(model, ds, args.horizon)
+    res["data_coverage"] = data_coverage(info, ds)  # warned on stderr: stdout stays JSON
+    for line in outside_lines(res["data_coverage"], f"evaluate {what}"):
+        print(line, file=sys.stderr)
     if args.json:
         print(json.dumps(res, indent=2))
     else:

@@ -19,7 +19,8 @@ from icndm_mpc.training.checkpoint import load_checkpoint
 from icndm_mpc.training.config import TrainConfig
 
 __all__ = ["normalized_mse", "val_mse", "violation_fraction", "certify_checkpoint",
-           "check_dataset", "check_same_data", "evaluate", "rollout", "rollout_windows"]
+           "certificate_coverage", "check_dataset", "check_same_data", "data_coverage",
+           "evaluate", "rollout", "rollout_windows"]
 
 
 def normalized_mse(
@@ -337,3 +338,45 @@ def certify_checkpoint(
     return certify(model, domain, beta, float(info["ts"]), n_samples=n_samples, n_pairs=n_pairs,
                    horizon=horizon, meta=meta, substeps=int(cfg.get("substeps", 1)), seed=seed)
 
+
+
+def _units(info: dict[str, Any]) -> dict[str, str]:
+    """Variable name -> unit of a ``model.json`` record (where its dataset recorded them)."""
+    meta = info.get("dataset_meta") or {}
+    out = {}
+    for names, units in (("state_names", "state_units"), ("input_names", "input_units")):
+        out.update(zip(meta.get(names) or [], meta.get(units) or [], strict=False))
+    return out
+
+
+def certificate_coverage(path: str | Path, cert: Certificate) -> dict[str, Any]:
+    """The data region of checkpoint ``path`` beside the domain ``cert`` certified
+    (:func:`icndm_mpc.data.coverage.compare_regions`; ``data_region`` added: the data's
+    box per variable)."""
+    from icndm_mpc.data.coverage import compare_regions, data_region, region_from_box
+
+    info = load_checkpoint(path)[1]
+    data = data_region(info)
+    names = list(data)
+    n = int(info.get("n_states", len(cert.domain["x_low"])))
+    certified = region_from_box(cert.domain, names[:n], names[n:])
+    return {**compare_regions(certified, data, _units(info)),
+            "data_region": {k: list(v) for k, v in data.items()}}
+
+
+def data_coverage(info: dict[str, Any], ds: Dataset) -> dict[str, Any]:
+    """The samples of ``ds`` (every state and input sample) outside the data region of the
+    model whose ``model.json`` record is ``info``
+    (:func:`icndm_mpc.data.coverage.outside_region`)."""
+    from icndm_mpc.data.coverage import data_region, outside_region
+
+    region = data_region(info)
+    names = list(region)
+    n = ds.n_states
+    if len(names) != n + ds.n_inputs:
+        raise ShapeError(f"data coverage: expected {len(names) - n} inputs (the model's), got "
+                         f"{ds.n_inputs}")
+    # a state sample and the input held from it are one sample: the last state has no input
+    values = {name: ds.x[:, :-1, k] for k, name in enumerate(names[:n])}
+    values.update({name: ds.u[..., k] for k, name in enumerate(names[n:])})
+    return outside_region(values, region)

@@ -1,0 +1,159 @@
+"""The data-covered region beside the certified domain (issue #24 item 4): certify reports
+where they differ, evaluate and the closed-loop reports warn when samples run outside it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import duffing_data
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.resources import resolve
+from icndm_mpc.contraction import Domain
+from icndm_mpc.data import Dataset
+from icndm_mpc.data.coverage import (
+    compare_regions,
+    data_region,
+    outside_lines,
+    outside_region,
+    render_comparison,
+)
+
+torch.set_num_threads(1)
+
+
+def test_data_region_undoes_the_training_margin():
+    rng = np.random.default_rng(3)
+    x, u = rng.normal(size=(4, 50, 2)) * [3.0, 0.5], rng.uniform(-2, 5, (4, 50, 1))
+    info = {"domain": Domain.from_data(x, u, 0.1, 0.05).to_json(), "n_states": 2, "n_inputs": 1,
+            "train_config": {"margin": 0.1, "input_margin": 0.05},
+            "dataset_meta": {"state_names": ["a", "b"], "input_names": ["c"]}}
+    reg = data_region(info)
+    assert list(reg) == ["a", "b", "c"]
+    np.testing.assert_allclose([reg["a"], reg["b"]], np.c_[x.reshape(-1, 2).min(0),
+                                                           x.reshape(-1, 2).max(0)], rtol=1e-12)
+    np.testing.assert_allclose(reg["c"], [u.min(), u.max()], rtol=1e-12)
+    with pytest.raises(ConfigError, match="'domain'"):
+        data_region({"n_states": 2})
+
+
+def test_compare_regions_names_both_kinds_of_difference():
+    cmp = compare_regions({"w": (-10.0, 10.0), "i": (0.0, 5.0), "v": (-1.0, 1.0)},
+                          {"w": (2.0, 7.0), "i": (-1.0, 6.0), "v": (-1.0, 1.0 - 1e-6)},
+                          {"w": "rad/s"})
+    rows = {r["name"]: r for r in cmp["variables"]}
+    assert cmp["differs"]
+    assert rows["w"]["certified_not_seen"] == [[-10.0, 2.0], [7.0, 10.0]]
+    assert rows["w"]["seen_not_certified"] == []
+    assert rows["i"]["seen_not_certified"] == [[-1.0, 0.0], [5.0, 6.0]]
+    assert rows["v"]["certified_not_seen"] == [] == rows["v"]["seen_not_certified"]  # rounding
+    text = "\n".join(render_comparison(cmp))
+    assert "w: certified [-10, 10] rad/s, data [2, 7] rad/s; certified but never seen in data " \
+           "[-10, 2] and [7, 10]" in text
+    assert "i: certified [0, 5], data [-1, 6]; seen but not certified [-1, 0] and [5, 6]" in text
+    assert "v: certified [-1, 1], data [-1, 1]; the same" in text
+    same = compare_regions({"w": (0.0, 1.0)}, {"w": (0.0, 1.0)})
+    assert not same["differs"] and "accurate only where" not in "\n".join(render_comparison(same))
+
+
+def test_outside_region_counts_per_variable_and_together():
+    a = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    b = np.array([5.0, -1.0, 0.0, 0.0, 9.0])
+    res = outside_region({"a": a, "b": b, "other": a}, {"a": (0.5, 3.5), "b": (0.0, 6.0)})
+    assert res["samples"] == 5 and res["outside"] == 3 and res["share"] == pytest.approx(0.6)
+    assert res["variables"]["a"] | {} == {"outside": 2, "share": 0.4, "below": 1, "above": 1,
+                                          "min": 0.0, "max": 4.0, "region": [0.5, 3.5]}
+    assert res["variables"]["b"]["below"] == 1 and res["variables"]["b"]["above"] == 1
+    assert "other" not in res["variables"]
+    lines = outside_lines(res, "run x")
+    assert lines[0] == ("warning: run x: 3 of 5 samples (60 %) outside the model's data-covered "
+                        "region")
+    assert any("a: 2 samples (40 %)" in line for line in lines)
+    inside = outside_region({"a": a[1:4]}, {"a": (0.5, 3.5)})
+    assert inside["outside"] == 0 and outside_lines(inside, "x") == []
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """An (untrained) ICNDM checkpoint on a Duffing dataset, its data and folder."""
+    from icndm_mpc.training import TrainConfig, build_model, save_checkpoint
+
+    train = duffing_data(4, 60, 0)
+    cfg = TrainConfig(margin=0.1, cert_horizon=20)
+    model = build_model("icndm", train, seed=0, hidden=(8,), encoder_hidden=(), latent=2,
+                        metric_hidden=(4,))
+    folder = tmp_path_factory.mktemp("cov") / "m"
+    save_checkpoint(model, folder, config=cfg, dataset_meta=train.meta, ts=train.ts,
+                    domain=Domain.from_data(train.x, train.u, cfg.margin), card={})
+    return folder, train
+
+
+def test_certify_reports_the_data_beside_the_certified_domain(tiny_model, capsys):
+    from icndm_mpc.cli import main
+
+    folder, train = tiny_model
+    args = ["certify", str(folder), "--samples", "64", "--pairs", "2", "--horizon", "10"]
+    rc = main([*args, "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc in (0, 1)
+    cov = out["data_coverage"]
+    x = train.x.reshape(-1, 2)
+    np.testing.assert_allclose(cov["data_region"]["x"], [x[:, 0].min(), x[:, 0].max()],
+                               rtol=1e-9)
+    rows = {r["name"]: r for r in cov["variables"]}
+    # the certified state box is the data's widened by 10 % of the range on each side
+    r = x[:, 1].max() - x[:, 1].min()
+    np.testing.assert_allclose(rows["v"]["certified_not_seen"],
+                               [[x[:, 1].min() - 0.1 * r, x[:, 1].min()],
+                                [x[:, 1].max(), x[:, 1].max() + 0.1 * r]], rtol=1e-9)
+    assert rows["u"]["certified_not_seen"] == [] and cov["differs"]
+    main(args)
+    text = capsys.readouterr().out
+    assert "data coverage (the training data's box) against the certified domain" in text
+    assert "x: certified" in text and "certified but never seen in data" in text
+
+
+@pytest.mark.slow
+def test_certify_of_the_shipped_model_names_the_unseen_speeds(capsys):
+    from icndm_mpc.cli import main
+    from icndm_mpc.plants.pmsm import PMSMParams
+
+    folder = resolve("models/pmsm_icndm")
+    main(["certify", str(folder), "--samples", "64", "--pairs", "1", "--horizon", "10",
+          "--json"])
+    cov = json.loads(capsys.readouterr().out)["data_coverage"]
+    w = {r["name"]: r for r in cov["variables"]}["omega_e"]
+    w_max = PMSMParams(**json.loads((folder / "model.json").read_text())["dataset_meta"][
+        "params"]).omega_e_max
+    assert w["certified"] == pytest.approx([-w_max, w_max])  # the rated range
+    lo, hi = w["data"]
+    assert -w_max < lo < 0 < hi < w_max
+    np.testing.assert_allclose(w["certified_not_seen"], [[-w_max, lo], [hi, w_max]])
+
+
+def test_evaluate_warns_on_data_outside_the_covered_region(tiny_model, tmp_path, capsys):
+    from icndm_mpc.cli import main
+    from icndm_mpc.data import save_dataset
+
+    folder, train = tiny_model
+    def base(path):
+        return ["evaluate", str(folder), str(path), "--horizon", "5", "--json"]
+
+    assert main(base(save_dataset(train, tmp_path / "same.npz"))) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["data_coverage"]["outside"] == 0 and "warning" not in cap.err
+    wide = Dataset(train.x * [1.5, 1.0], train.u, train.ts, train.meta)
+    assert main(base(save_dataset(wide, tmp_path / "wide.npz"))) == 0
+    cap = capsys.readouterr()
+    x = train.x[:, :-1, 0].reshape(-1)
+    lo, hi = train.x[..., 0].min(), train.x[..., 0].max()
+    expected = int(np.sum((1.5 * x < lo) | (1.5 * x > hi)))
+    assert expected > 0
+    res = json.loads(cap.out)["data_coverage"]
+    assert res["outside"] == expected == res["variables"]["x"]["outside"]
+    assert res["variables"]["v"]["outside"] == 0
+    assert f"warning: evaluate all: {expected} of {x.size} samples" in cap.err
+    assert "x: " in cap.err and "v: " not in cap.err
