@@ -13,6 +13,7 @@ from conftest import duffing_data
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import resolve
 from icndm_mpc.contraction import Domain
+from icndm_mpc.control.base import Action, Controller
 from icndm_mpc.data import Dataset
 from icndm_mpc.data.coverage import (
     compare_regions,
@@ -157,3 +158,56 @@ def test_evaluate_warns_on_data_outside_the_covered_region(tiny_model, tmp_path,
     assert res["variables"]["v"]["outside"] == 0
     assert f"warning: evaluate all: {expected} of {x.size} samples" in cap.err
     assert "x: " in cap.err and "v: " not in cap.err
+
+
+class _ModelController(Controller):
+    """A constant-voltage controller whose model card carries a data region."""
+
+    name, ts, delay_steps = "scripted", 1e-4, 1
+
+    def __init__(self, region):
+        from types import SimpleNamespace
+
+        card = {} if region is None else {"data_region": region}
+        self.model = SimpleNamespace(card=card, state_names=["i_d", "i_q"], n_inputs=3,
+                                     input_names=["v_d", "v_q", "omega_e"], n_exogenous=1)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, measurement, reference, exogenous):
+        return Action(u=np.array([5.0, 20.0]), status="ok", iterations=1, compute_time_s=1e-6)
+
+
+def test_the_closed_loop_report_warns_when_a_controller_ran_outside_its_data(tmp_path):
+    from icndm_mpc.closedloop.report import render_report, write_results
+    from icndm_mpc.closedloop.sim import SimSettings, closed_loop
+    from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
+
+    p = PMSMParams()
+    n = 80
+    ref, w = np.zeros((n, 2)), np.linspace(200.0, 400.0, n)
+    box = {"x_low": [-500.0, -500.0], "x_high": [500.0, 500.0],
+           "u_low": [-200.0, -200.0, -10.0], "u_high": [200.0, 200.0, 300.0]}
+    runs = {name: closed_loop(PMSMNominal(p), _ModelController(region), ref, w,
+                              SimSettings(progress=False))
+            for name, region in (("off", box), ("none", None))}
+    assert runs["off"].meta["data_region"] == {"i_d": [-500.0, 500.0], "i_q": [-500.0, 500.0],
+                                               "omega_e": [-10.0, 300.0]}
+    assert "data_region" not in runs["none"].meta
+    expected = int(np.sum(w > 300.0))
+    assert 0 < expected < n
+    out = write_results(tmp_path / "r", runs, {"title": "t"})
+    text = render_report(out).read_text()
+    assert "## Data coverage" in text
+    assert (f"**warning** `off` ran outside its model's data-covered region: {expected} of {n} "
+            f"samples ({100 * expected / n:.3g} %); omega_e {expected}") in text
+    assert "`none`" not in text.split("## Data coverage")[1].split("##")[0]
+    metrics = json.loads((out / "metrics.json").read_text())["controllers"]
+    assert metrics["off"]["data_coverage"]["variables"]["i_d"]["outside"] == 0
+    assert metrics["none"]["data_coverage"] is None
+    # inside everywhere: said so, no warning
+    wide = {**box, "u_high": [200.0, 200.0, 1000.0]}
+    res = closed_loop(PMSMNominal(p), _ModelController(wide), ref, w, SimSettings(progress=False))
+    text = render_report(write_results(tmp_path / "in", {"in": res}, {})).read_text()
+    assert f"- `in`: all {n} samples inside" in text and "**warning**" not in text

@@ -27,6 +27,8 @@ __all__ = [
     "ORACLE",
     "SEGMENT_KEYS",
     "STEADY_KEYS",
+    "coverage_metrics",
+    "coverage_section",
     "currents_figure",
     "format_value",
     "load_results",
@@ -335,6 +337,44 @@ def steady_state_table(metrics: Mapping[str, Any]) -> str | None:
     return markdown_table(header, rows)
 
 
+def coverage_metrics(res: ClosedLoopResult) -> dict[str, Any] | None:
+    """The samples of a run outside its model's data-covered region (the true currents and
+    the speed at the sample instants against ``meta["data_region"]``, recorded by
+    :func:`~icndm_mpc.closedloop.sim.closed_loop`; :func:`icndm_mpc.data.coverage.outside_region`),
+    or ``None`` for a controller without a model card's region."""
+    from icndm_mpc.data.coverage import outside_region
+
+    region = res.meta.get("data_region")
+    if not isinstance(region, Mapping) or len(region) != 3:  # two currents and the speed
+        return None
+    names = list(region)
+    values = {names[0]: res.i_true[:-1, 0], names[1]: res.i_true[:-1, 1], names[2]: res.omega_e}
+    return outside_region(values, {k: tuple(v) for k, v in region.items()})
+
+
+def coverage_section(controllers: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The report's "Data coverage" section: a warning per controller whose run left its
+    model's data-covered region (``metrics["data_coverage"]`` of :func:`coverage_metrics`);
+    empty when no controller has a region."""
+    checked = {n: m["data_coverage"] for n, m in controllers.items() if m.get("data_coverage")}
+    if not checked:
+        return []
+    lines = ["## Data coverage", "",
+             "Samples where the true currents or the speed were outside the box of the model's "
+             "training data (its card's `data_region`, the box the model monitor checks): there "
+             "the model's accuracy was never seen, whatever its certificate says.", ""]
+    for name, cov in checked.items():
+        if not cov["outside"]:
+            lines.append(f"- `{name}`: all {cov['samples']} samples inside")
+            continue
+        per = ", ".join(f"{v} {r['outside']} ({100 * r['share']:.3g} %)"
+                        for v, r in cov["variables"].items() if r["outside"])
+        lines.append(f"- **warning** `{name}` ran outside its model's data-covered region: "
+                     f"{cov['outside']} of {cov['samples']} samples "
+                     f"({100 * cov['share']:.3g} %); {per}")
+    return [*lines, ""]
+
+
 def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     """Compute ``metrics.json`` from the saved results and write ``report.md`` and the figures.
 
@@ -358,6 +398,7 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         m = summarize(res)
         m["segments"] = _segment_metrics(res, segments)
         m.update(_worst_steady_state(res, m, segments))
+        m["data_coverage"] = coverage_metrics(res)
         controllers[name] = m
     _add_excess_over_oracle(controllers)
     metrics = {"controllers": controllers, "config": config}
@@ -388,6 +429,7 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         lines += ["## Steady state per reference segment", "", steady, ""]
     if seg:
         lines += ["## RMSE per reference segment", "", seg, ""]
+    lines += coverage_section(controllers)
     errors = {n: m["error"] for n, m in controllers.items() if m.get("error")}
     if errors:
         lines += ["## Runs that ended early", ""]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -136,7 +137,28 @@ def _run_meta(controller: Controller, plant: Any) -> dict[str, Any]:
         meta["plant"] = type(motor).__name__
         if hasattr(motor, "params") and callable(motor.params):
             meta["motor_params"] = jsonable(motor.params())
+    region = _coverage_region(controller)
+    if region is not None:
+        meta["data_region"] = region
     return meta
+
+
+def _coverage_region(controller: Controller) -> dict[str, list[float]] | None:
+    """The data-covered region of the controller's model (its card's ``data_region``, the box
+    the model monitor checks) over its states and exogenous inputs, by name; ``None`` without
+    one (the report's coverage section, :func:`~icndm_mpc.closedloop.report.coverage_section`)."""
+    from icndm_mpc.data.coverage import region_from_box
+
+    model = getattr(controller, "model", None)
+    card = getattr(model, "card", None)
+    if not isinstance(card, Mapping) or not isinstance(card.get("data_region"), Mapping):
+        return None
+    try:
+        region = region_from_box(card["data_region"], model.state_names, model.input_names)
+    except ConfigError:
+        return None  # a box of another model: nothing to check against
+    keep = [*model.state_names, *model.input_names[model.n_inputs - model.n_exogenous:]]
+    return {k: list(region[k]) for k in keep}
 
 
 def closed_loop(
