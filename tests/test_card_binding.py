@@ -119,3 +119,38 @@ def test_certify_on_an_overflowing_model_fails_without_a_traceback(tmp_path, cap
     assert main(["certify", str(folder), "--samples", "2000", "--pairs", "8"]) == 1
     out = capsys.readouterr().out
     assert "certificate FAILED" in out and "pairs overflowed" in out
+
+
+SHIPPED = ("pmsm_icndm", "pmsm_icndm_small", "gem_icndm", "pmsm_node", "pmsm_node_small")
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_card_is_bound_to_its_weights(name):
+    from icndm_mpc.training import load_model
+
+    digest = load_model(MODELS / name).weights_sha256()
+    card = json.loads((MODELS / name / "card.json").read_text())
+    assert card["certificate"]["weights_sha256"] == digest
+    if card["certificate"]["passed"]:  # a calibrated bound only where there is a tube
+        assert card[CARD_KEY]["weights_sha256"] == digest
+        assert len(card[CARD_KEY]["data_with_meta_sha256"]) == 64
+    else:
+        assert CARD_KEY not in card
+
+
+def test_a_scenario_refuses_a_card_copied_onto_other_weights(tmp_path):
+    from icndm_mpc.campaigns.registry import build_controller, shipped_model
+    from icndm_mpc.plants.pmsm import PMSMParams
+
+    folder = tmp_path / "small_with_the_big_card"
+    shutil.copytree(MODELS / "pmsm_icndm_small", folder)
+    shipped_model(folder)  # its own card: accepted
+    shutil.copy(MODELS / "pmsm_icndm" / "card.json", folder / "card.json")
+    small = json.loads((MODELS / "pmsm_icndm_small" / "card.json").read_text())
+    big = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    mine, theirs = big["certificate"]["weights_sha256"], small["certificate"]["weights_sha256"]
+    with pytest.raises(ConfigError, match=f"= {mine} for a model with weights_sha256 = {theirs}"):
+        shipped_model(folder)
+    with pytest.raises(ConfigError, match=mine):  # the scenarios build their models so
+        build_controller("icndm-nmpc", PMSMParams(), models={"icndm": lambda p: shipped_model(
+            folder)})

@@ -75,13 +75,25 @@ ModelSource = Callable[[PMSMParams], Any]
 
 def shipped_model(folder: str | Path) -> Any:
     """The trained model in ``folder`` exported to CasADi in float64, with the certificate and
-    model-error bound of its card (what ``current_tightening`` needs)."""
-    from icndm_mpc.control.tube import attach_card
+    model-error bound of its card (what ``current_tightening`` needs).
+
+    Raises
+    ------
+    ConfigError
+        When the card's certificate or model-error bound names other weights than the folder's
+        (:func:`~icndm_mpc.control.tube.check_card_binding`, both hashes named): a scenario
+        never reports a model under another model's card.
+    """
+    from icndm_mpc.control.tube import attach_card, check_card_binding
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model  # torch: only when a neural model is asked for
 
     model = to_casadi(load_model(folder).double())
-    return attach_card(model, folder) if (Path(folder) / "card.json").is_file() else model
+    if not (Path(folder) / "card.json").is_file():
+        return model
+    model = attach_card(model, folder)
+    check_card_binding(model.card, model, require=False)  # a recorded hash must match
+    return model
 
 
 def user_model(path: str | Path) -> Any:
