@@ -30,6 +30,7 @@ from icndm_mpc.control.base import Controller, load_settings
 from icndm_mpc.control.compiled.backends import make_rti
 from icndm_mpc.control.mpc import NMPC
 from icndm_mpc.control.pi import PIController
+from icndm_mpc.control.plausibility import for_drive as speed_screen_for
 from icndm_mpc.control.settings import NMPCSettings, PISettings, RTISettings
 from icndm_mpc.plants.motor import Motor
 from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
@@ -212,8 +213,8 @@ def build_controller(
         cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
     settings = dataclasses.replace(_for_drive(settings, motor, name),
                                    disturbance_estimator=estimator)
-    if settings.speed_max == 0:  # the speed screen's limit from the motor
-        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
+    # the speed screen's limit from the motor, its rate bound from the motor file's mechanics
+    settings = speed_screen_for(settings, motor if motor is not None else params)
     return cls(model, settings, params.u_max, params.i_max)
 
 

@@ -37,7 +37,13 @@ replaced by the last plausible speed (zero at the first sample) and flagged
 (``info["exogenous_implausible"]``). A speed within the limit that breaks only the rate bound
 ``max_implausible`` times in a row is accepted (the rate bound, not the speed, was wrong); one
 above the limit never is (no motor spins there). The compiled step
-(``templates/icndm_rti.c``) implements the same rules.
+(``templates/icndm_rti.c``) implements the same rules, with the same bounds as data
+(``build.exogenous_bounds``). The rate bound of a controller built for a motor file with
+``[mechanics]`` (:func:`for_drive`) is the mechanics' ``speed_safety`` x ``p (t_peak +
+t_load_max) / j * ts`` (:meth:`~icndm_mpc.plants.motor.Motor.speed_rate`: the speed cannot
+change faster; the factor, 2 by default, leaves room for the speed measurement's own noise);
+without mechanics it stays ``speed_step * speed_max`` (default 1.0 speed_max per sample, a
+fallback that only catches gross glitches).
 """
 
 from __future__ import annotations
@@ -49,7 +55,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["PlausibilityCheck", "ExogenousScreen", "per_volt_reach", "RANGE", "REACH"]
+__all__ = ["PlausibilityCheck", "ExogenousScreen", "for_drive", "per_volt_reach", "RANGE",
+           "REACH"]
 
 #: Verdicts of :meth:`PlausibilityCheck.verdict`: out of the sensor range, out of reach.
 RANGE, REACH = "range", "reach"
@@ -201,3 +208,34 @@ class ExogenousScreen:
             return w, True
         state["gap"] += 1
         return (np.zeros_like(w) if good is None else good.copy()), True
+
+
+def for_drive(settings: Any, drive: Any) -> Any:
+    """MPC settings with the speed screen's bounds of a drive (module docstring).
+
+    Parameters
+    ----------
+    settings
+        MPC settings (:class:`~icndm_mpc.control.settings.MPCSettings` or a subclass).
+    drive
+        A :class:`~icndm_mpc.plants.motor.Motor` (motor file) or its ``PMSMParams``.
+
+    Returns
+    -------
+    settings
+        With ``speed_max = omega_e_max`` where it is 0 (unknown), and, for a motor file with
+        ``[mechanics]`` and ``speed_safety > 0``, ``speed_step = speed_safety * speed_rate /
+        speed_max`` (the rate bound per unit of ``speed_max``); otherwise as given.
+    """
+    import dataclasses
+
+    params = getattr(drive, "params", drive)
+    if not hasattr(params, "omega_e_max"):
+        return settings
+    if settings.speed_max == 0:  # the speed screen's limit from the motor
+        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
+    rate = drive.speed_rate() if callable(getattr(drive, "speed_rate", None)) else None
+    if rate is not None and settings.speed_safety > 0 and settings.speed_max > 0:
+        settings = dataclasses.replace(
+            settings, speed_step=settings.speed_safety * rate / settings.speed_max)
+    return settings

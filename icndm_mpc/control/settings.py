@@ -104,7 +104,7 @@ def _validate_common(s: Any) -> None:
     positive(s.plausibility_margin, "plausibility_margin", allow_zero=True)
     positive(s.sensor_range, "sensor_range", allow_zero=True)
     check_int(s.max_implausible, "max_implausible", 1)
-    for key in ("speed_max", "speed_range", "speed_step", "measurement_noise"):
+    for key in ("speed_max", "speed_range", "speed_step", "speed_safety", "measurement_noise"):
         positive(getattr(s, key), key, allow_zero=True)
     check_bool(s.current_tightening, "current_tightening")
     check_bool(s.model_monitor, "model_monitor")
@@ -136,6 +136,11 @@ class MPCSettings:
     ``n_max``; the registry sets it from the motor, 0: unknown, no speed screen),
     ``speed_range`` and ``speed_step`` (per unit of ``speed_max``; 0: that bound off): the
     screen of the measured speed (:class:`~icndm_mpc.control.plausibility.ExogenousScreen`);
+    ``speed_safety``: the rate bound from a motor file's mechanics, ``speed_safety`` times
+    :meth:`~icndm_mpc.plants.motor.Motor.speed_rate`, replaces ``speed_step`` where the
+    controller is built for a motor file with ``[mechanics]``
+    (:func:`~icndm_mpc.control.plausibility.for_drive`; 0: ``speed_step`` as given, which is
+    also the fallback, 1.0, without mechanics);
     ``current_tightening``: the tube (certified contraction, calibrated error bound:
     :mod:`icndm_mpc.control.tube`) and ``measurement_noise`` (A, a bound on the current
     measurement's error, which the tube adds); ``model_monitor``, ``monitor_window``,
@@ -164,6 +169,7 @@ class MPCSettings:
     speed_max: float = 0.0
     speed_range: float = 1.5
     speed_step: float = 1.0
+    speed_safety: float = 2.0
     current_tightening: bool = False
     measurement_noise: float = 0.0
     model_monitor: bool = True

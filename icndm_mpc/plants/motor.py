@@ -8,7 +8,14 @@ Tables:
 - ``[saturation]`` (optional): ``l_d_inf``, ``i_sat_d``, ``l_q_inf``, ``i_sat_q``, ``l_cross``,
   ``i_cross``. Left out, the truth model has no saturation (constant inductances): a motor file
   never inherits another motor's saturation;
-- ``[drive]``: ``ts`` (s) and ``delay_steps`` (samples of computation delay).
+- ``[drive]``: ``ts`` (s) and ``delay_steps`` (samples of computation delay);
+- ``[mechanics]`` (optional): ``j`` (kg m^2, the inertia on the shaft: the rotor alone is the
+  smallest a drive can have, so the largest speed rate), ``t_peak`` (N m, the largest
+  electromagnetic torque; default the bound ``3/2 p i_max (psi_p + |l_d - l_q| i_max / 2)``
+  of the constant-inductance torque over the current circle) and ``t_load_max`` (N m, the
+  largest load torque; default ``t_peak``, a load as strong as the motor). They bound how fast
+  the speed can change: ``|d omega_e| <= p (t_peak + t_load_max) / j * ts`` per sample
+  (:meth:`Motor.speed_rate`, the default rate bound of the controllers' speed screen).
 
 Unknown tables or keys are a :class:`~icndm_mpc._core.errors.ConfigError` naming them, and so is
 every
@@ -26,14 +33,58 @@ from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import RESOURCES, resolve
 from icndm_mpc._core.validate import positive
 
-__all__ = ["Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
-           "SATURATION_KEYS"]
+__all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
+           "MECHANICS_KEYS", "SATURATION_KEYS"]
 
 #: The shipped motor file (package data: ``icndm_mpc/resources/motors/default.toml``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
 MOTOR_KEYS = ("p", "l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom")
 SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
 _DRIVE_KEYS = ("ts", "delay_steps")
+MECHANICS_KEYS = ("j", "t_peak", "t_load_max")
+
+
+@dataclass(frozen=True)
+class Mechanics:
+    """The shaft of a drive (module docstring, ``[mechanics]``).
+
+    Attributes
+    ----------
+    j
+        Inertia in kg m^2.
+    t_peak
+        Largest electromagnetic torque in N m.
+    t_load_max
+        Largest load torque in N m.
+    """
+
+    j: float
+    t_peak: float
+    t_load_max: float
+
+    def __post_init__(self) -> None:
+        positive(self.j, "mechanics j")
+        positive(self.t_peak, "mechanics t_peak")
+        positive(self.t_load_max, "mechanics t_load_max", allow_zero=True)
+
+    def to_dict(self) -> dict[str, float]:
+        """The table's values."""
+        return {"j": self.j, "t_peak": self.t_peak, "t_load_max": self.t_load_max}
+
+
+def _mechanics(table: dict[str, Any], params: Any) -> Mechanics | None:
+    """``[mechanics]`` with its defaults (module docstring), ``None`` without the table."""
+    if not table:
+        return None
+    if "j" not in table:
+        raise ConfigError("[mechanics]: missing key ['j'] (the inertia, kg m^2; leave the "
+                          "table out for a motor without mechanics)")
+    t_peak = table.get("t_peak", 1.5 * params.p * params.i_max
+                       * (params.psi_p + abs(params.l_d - params.l_q) * params.i_max / 2))
+    values = (table["j"], t_peak, table.get("t_load_max", t_peak))
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        raise ConfigError(f"[mechanics]: expected numbers, got {table}")
+    return Mechanics(*(float(v) for v in values))  # (load_motor names the file)
 
 
 @dataclass(frozen=True)
@@ -52,6 +103,8 @@ class Motor:
         The file's stem (``default`` for ``motors/default.toml``).
     saturated
         Whether the file gave saturation data.
+    mechanics
+        The shaft (:class:`Mechanics`), or ``None`` where the file has no ``[mechanics]``.
     """
 
     params: Any
@@ -59,6 +112,7 @@ class Motor:
     delay_steps: int
     name: str = "motor"
     saturated: bool = True
+    mechanics: Mechanics | None = None
 
     def __post_init__(self) -> None:
         positive(self.ts, "motor ts")
@@ -80,8 +134,19 @@ class Motor:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable summary (stored in datasets, cards and reports)."""
-        return {"name": self.name, "params": self.params.to_dict(), "ts": self.ts,
-                "delay_steps": self.delay_steps, "saturated": self.saturated}
+        out = {"name": self.name, "params": self.params.to_dict(), "ts": self.ts,
+               "delay_steps": self.delay_steps, "saturated": self.saturated}
+        if self.mechanics is not None:
+            out["mechanics"] = self.mechanics.to_dict()
+        return out
+
+    def speed_rate(self) -> float | None:
+        """The largest change of the electrical speed in one sample the mechanics allow,
+        ``p (t_peak + t_load_max) / j * ts`` in rad/s (``None`` without ``[mechanics]``)."""
+        m = self.mechanics
+        if m is None:
+            return None
+        return float(self.params.p * (m.t_peak + m.t_load_max) / m.j * self.ts)
 
 
 def _table(doc: dict[str, Any], name: str, keys: tuple[str, ...], where: str,
@@ -123,10 +188,10 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
                           f"0x{exc.object[exc.start]:02x}, which is not UTF-8") from None
     except IsADirectoryError:
         raise ConfigError(f"{where}: expected a TOML file, got a folder") from None
-    unknown = sorted(set(doc) - {"motor", "saturation", "drive"})
+    unknown = sorted(set(doc) - {"motor", "saturation", "drive", "mechanics"})
     if unknown:
         raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "
-                          f"[drive]")
+                          f"[drive], [mechanics]")
     motor = _table(doc, "motor", MOTOR_KEYS, where, required=True)
     missing = [k for k in MOTOR_KEYS if k not in motor]
     if missing:
@@ -144,9 +209,11 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     missing = [k for k in _DRIVE_KEYS if k not in drive]
     if missing:
         raise ConfigError(f"{where}: [drive]: missing keys {missing}")
+    mech = _table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
     try:
         params = PMSMParams(**motor, **sat)
-        return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated)
+        return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
+                     _mechanics(mech, params))
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     except TypeError as exc:

@@ -72,7 +72,8 @@ RUNTIME_SETTINGS = frozenset({
     "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
     "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
-    "speed_max", "speed_range", "speed_step", "current_tightening", "measurement_noise",
+    "speed_max", "speed_range", "speed_step", "speed_safety", "current_tightening",
+    "measurement_noise",
     "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening", "codegen_dir",
     "backend",
     "linearization"})

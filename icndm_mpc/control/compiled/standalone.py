@@ -36,7 +36,6 @@ and OSQP keys over the file's, the linearised circle, the condensed form).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import re
@@ -168,8 +167,10 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         Folder (created; files in it are replaced).
     params
         :class:`~icndm_mpc.plants.pmsm.PMSMParams` of the harness's motor and of the limits
-        (default: the default motor); with ``settings.speed_max = 0`` its ``omega_e_max`` is
-        the speed screen's (the library's default settings).
+        (default: the default motor), or a :class:`~icndm_mpc.plants.motor.Motor`; the speed
+        screen's bounds as the registry's
+        (:func:`~icndm_mpc.control.plausibility.for_drive`: ``omega_e_max`` where
+        ``settings.speed_max = 0``, a Motor's mechanics the rate bound).
     form
         QP form (:data:`~icndm_mpc.control.qp.QP_FORMS`; ``None``: the settings'
         ``qp_form``).
@@ -207,9 +208,11 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
                                or prefix.startswith(("icndm_rti", "icr_", "daqp", "osqp"))):
         raise ConfigError(f"prefix: expected a lower-case C identifier (not icndm_rti, icr_, "
                           f"daqp, osqp...), got {prefix!r}")
-    params = params if params is not None else PMSMParams()
-    if settings.speed_max == 0:  # the speed screen's limit from the motor (as the registry)
-        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
+    from icndm_mpc.control.plausibility import for_drive
+
+    drive = params if params is not None else PMSMParams()
+    params = getattr(drive, "params", drive)
+    settings = for_drive(settings, drive)  # the speed screen's bounds (as the registry's)
     motor = PMSMNominal(params=params)
     out = Path(out)
     form = getattr(settings, "qp_form", DEFAULT_FORM) if form is None else form
@@ -288,8 +291,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "motor", None):
         from icndm_mpc.plants.motor import load_motor
 
-        params = load_motor(args.motor).params
-        refs = reachable_steps(params)
+        params = load_motor(args.motor)  # a Motor: its mechanics bound the speed's rate
+        refs = reachable_steps(params.params)
     existed = Path(args.out).exists()
     try:
         out = write_library(model, settings, args.out, params=params, form=args.form,
