@@ -253,16 +253,8 @@ def _run_train(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from icndm_mpc._core.io import write_json
     from icndm_mpc.data import Dataset, load_dataset, split
-    from icndm_mpc.training import (
-        TrainConfig,
-        build_model,
-        evaluate,
-        fit,
-        load_checkpoint,
-        load_train_config,
-    )
+    from icndm_mpc.training import TrainConfig, build_model, fit, load_train_config
 
     cfg, hparams = load_train_config(args.config) if args.config else (TrainConfig(), {})
     over = {k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None}
@@ -278,18 +270,15 @@ def _run_train(args: argparse.Namespace) -> int:
     else:
         train, val, _ = split(ds, _fractions(args.split, 3), seed=args.split_seed)
     model = build_model(args.model, train, seed=cfg.seed, **hparams)
+    # the test evaluation enters the card before the swap, under the run's lock
     res = fit(model, train, val, cfg, args.out, resume=args.resume, command=_train_command(args),
-              progress=not args.quiet)
+              progress=not args.quiet, test=test)
     print(f"wrote {args.out}: best epoch {res.best_epoch}, validation rollout MSE "
           f"{res.best_val_mse:.4g} (initial {res.initial_val_mse:.4g}), {res.seconds:.0f} s")
     if res.certificate is not None:
         print(res.certificate.summary())
-    if test is not None:  # the saved model, as `icndm-mpc evaluate` loads it
-        ev = evaluate(load_checkpoint(args.out)[0], test, min(cfg.val_horizon, test.n_steps))
-        card_path = Path(args.out) / "card.json"
-        card = json.loads(card_path.read_text())
-        write_json(card_path, {**card, "test_data": str(Path(args.test)),
-                               "evaluation_test": ev})
+    if test is not None:
+        ev = json.loads((Path(args.out) / "card.json").read_text())["evaluation_test"]
         print(f"test set {args.test}: {test.n_trajectories} trajectories, "
               f"{_evaluation_line(ev)}")
     return 0

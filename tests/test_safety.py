@@ -310,6 +310,33 @@ def test_codegen_folders_of_others_or_writable_by_others_are_refused(tmp_path):
             compile_library([_tiny_function()], theirs)
 
 
+@pytest.mark.parametrize("umask", [0o002, 0o022, 0o277])
+def test_a_codegen_folder_we_create_is_0700_whatever_the_umask(tmp_path, umask, monkeypatch):
+    # umask 002 (a shared group's default) must not give a folder that we then refuse, and
+    # 0277 must not give one we cannot write; a group-writable folder that already exists
+    # is still refused
+    from icndm_mpc._core.errors import ConfigError
+    from icndm_mpc.export.codegen import compile_library, private_dir
+
+    old = os.umask(umask)
+    try:
+        made = private_dir(tmp_path / "p" / "cache")
+        assert (made.stat().st_mode & 0o777) == 0o700
+        assert compile_library([_tiny_function()], tmp_path / "q" / "cache").compiled
+        # a file system that ignores the mode asked for (default ACLs, some mounts)
+        mkdir = os.mkdir
+        monkeypatch.setattr(os, "mkdir", lambda p, mode=0o777, **kw: mkdir(p, 0o777, **kw))
+        assert (private_dir(tmp_path / "r").stat().st_mode & 0o777) == 0o700
+        monkeypatch.undo()
+        existing = tmp_path / "group"
+        existing.mkdir()
+        existing.chmod(0o770)
+        with pytest.raises(ConfigError, match=r"writable by group or others \(mode 0770\)"):
+            private_dir(existing)
+    finally:
+        os.umask(old)
+
+
 def test_a_tampered_or_unhashed_cached_library_is_rebuilt_not_loaded(tmp_path):
     from icndm_mpc.control.compiled.controller import _load_private
     from icndm_mpc.export.codegen import CompiledFunction, check_library, compile_library

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import duffing_data
@@ -287,3 +288,36 @@ def test_flux_form_trains_round_trips_and_rejects_a_metric_warmup(data, tmp_path
     assert info["hparams"]["flux_units"] == 4
     x, u = torch.randn(5, 2, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64)
     assert torch.equal(res.model.double()(x, u), loaded.double()(x, u))
+
+
+def test_the_test_evaluation_enters_the_card_before_the_swap_under_the_lock(data, tmp_path,
+                                                                             monkeypatch):
+    # issue #24: `train --test` added the test evaluation after the swap, outside the lock
+    from icndm_mpc.data import Dataset
+
+    train, val = data
+    test = duffing_data(2, 100, 7)
+    train = Dataset(train.x, train.u, train.ts, {**train.meta, "test_data": "t.npz"})
+    seen = {}
+    promote = loop.promote
+
+    def spy(stage, out):
+        seen["card"] = json.loads((stage / "card.json").read_text())
+        seen["locked"] = out.with_name(f".{out.name}.lock").is_file()
+        promote(stage, out)
+
+    monkeypatch.setattr(loop, "promote", spy)
+    out = tmp_path / "m"
+    model = build_model("icndm", train, seed=1, **HP)
+    res = fit(model, train, val, TrainConfig(**{**SMALL, "cert_samples": 0}), out,
+              progress=False, test=test)
+    assert seen["locked"] and "evaluation_test" in seen["card"]
+    card = json.loads((out / "card.json").read_text())
+    assert card["evaluation_test"] == seen["card"]["evaluation_test"]
+    assert card["test_data"] == "t.npz"
+    assert card["evaluation_test"] == evaluate(load_checkpoint(out)[0], test, 20)
+    assert res.out_dir == out.resolve()
+    with pytest.raises(ShapeError, match="test: expected 2 states and 1 inputs"):
+        fit(model, train, val, TrainConfig(**SMALL), tmp_path / "n", progress=False,
+            test=Dataset(test.x, np.concatenate([test.u, test.u], -1), test.ts, test.meta))
+    assert not (tmp_path / "n").exists()

@@ -82,8 +82,9 @@ def user_cache_dir() -> Path:
 
 
 def private_dir(path: str | os.PathLike) -> Path:
-    """``path`` as a folder fit to load code from: created (mode 0700) when missing, refused when
-    it is owned by another user or writable by group or others.
+    """``path`` as a folder fit to load code from: created when missing and set to mode 0700
+    whatever the umask (or a file system's default modes) gave it, refused when an existing one
+    is owned by another user or writable by group or others.
 
     Raises
     ------
@@ -93,7 +94,12 @@ def private_dir(path: str | os.PathLike) -> Path:
     path = Path(path)
     if not path.is_dir():
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.mkdir(mode=0o700, exist_ok=True)
+        try:
+            path.mkdir(mode=0o700)
+        except FileExistsError:
+            pass  # made by another process meanwhile: checked below as any existing folder
+        else:  # ours: the mode asked for, not the umask's (0277 would leave it unwritable)
+            os.chmod(path, 0o700)
     if not hasattr(os, "getuid"):  # Windows: the user's profile folder is private already
         return path
     st = os.stat(path)

@@ -32,6 +32,7 @@ from icndm_mpc.training.checkpoint import save_checkpoint
 from icndm_mpc.training.config import TrainConfig
 from icndm_mpc.training.evaluation import (
     check_dataset,
+    evaluate,
     rollout_windows,
     val_mse,
     violation_fraction,
@@ -400,6 +401,15 @@ def _epochs(run: _Run, best: _Best, history: list[dict[str, float]], first: int,
     return best
 
 
+def _evaluate_test(model: DynamicsModel, test: Dataset, cfg: TrainConfig, stage: Path,
+                   name: Any) -> None:
+    """``evaluation_test`` (and ``test_data``) of the kept model into the staged card."""
+    ev = evaluate(model, test, min(cfg.val_horizon, test.n_steps))
+    card = json.loads((stage / "card.json").read_text())
+    extra = {"test_data": str(name)} if name is not None else {}
+    write_json(stage / "card.json", {**card, **extra, "evaluation_test": ev})
+
+
 def fit(
     model: DynamicsModel,
     train: Dataset,
@@ -410,6 +420,7 @@ def fit(
     resume: bool = False,
     command: str | None = None,
     progress: bool = True,
+    test: Dataset | None = None,
 ) -> TrainResult:
     """Train ``model`` on ``train`` with ``L_pred + lambda_c L_c + lambda_u L_u``.
 
@@ -435,6 +446,11 @@ def fit(
         The command line that regenerates the folder, recorded in ``card.json``.
     progress
         Show a tqdm bar with the three loss terms.
+    test
+        A separate test set: the kept model's :func:`~icndm_mpc.training.evaluate` on it (at
+        ``min(val_horizon, test.n_steps)``) enters the card as ``evaluation_test`` (and
+        ``train.meta["test_data"]`` as ``test_data``) before the swap, under the lock, so the
+        folder never holds a model without its test evaluation.
 
     Returns
     -------
@@ -452,6 +468,8 @@ def fit(
     cfg = config or TrainConfig()
     check_dataset(model, train, "train")
     check_dataset(model, val, "val")
+    if test is not None:
+        check_dataset(model, test, "test")
     if train.n_steps < cfg.window:
         raise ShapeError(f"train: expected >= {cfg.window} steps (window), got {train.n_steps}")
     out = Path(out_dir).resolve() if out_dir is not None else None
@@ -480,6 +498,8 @@ def fit(
                 raise
             result = _finish(run, best, history, initial_val, t_start)
             if stage is not None:
+                if test is not None:
+                    _evaluate_test(result.model, test, cfg, stage, train.meta.get("test_data"))
                 promote(stage, out)
             return replace(result, out_dir=out)
     finally:
