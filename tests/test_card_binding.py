@@ -154,3 +154,31 @@ def test_a_scenario_refuses_a_card_copied_onto_other_weights(tmp_path):
     with pytest.raises(ConfigError, match=mine):  # the scenarios build their models so
         build_controller("icndm-nmpc", PMSMParams(), models={"icndm": lambda p: shipped_model(
             folder)})
+
+
+def test_a_dataset_written_before_the_metadata_checksum_warns_with_the_rewrite(tmp_path):
+    import subprocess
+    import sys
+    import warnings
+
+    from icndm_mpc.data import load_dataset, save_dataset
+    from icndm_mpc.data.simulate import simulate_dataset
+
+    ds = simulate_dataset("vanderpol", 2, 20, seed=0)
+    save_dataset(ds, tmp_path / "old.npz")
+    header = json.loads((tmp_path / "old.json").read_text())
+    del header["arrays"]["meta_sha256"]  # as written before the checksum existed
+    (tmp_path / "old.json").write_text(json.dumps(header))
+    with pytest.warns(UserWarning, match="written before the metadata checksum") as rec:
+        old = load_dataset(tmp_path / "old.npz")
+    np.testing.assert_array_equal(old.x, ds.x)
+    command = str(rec[0].message).split("rewrite it once with: ")[1]
+    assert command.startswith('python -c "')
+    code = command[len('python -c "'):-1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # rewritten: no warning
+        new = load_dataset(tmp_path / "old.npz")
+    np.testing.assert_array_equal(new.x, ds.x)
+    np.testing.assert_array_equal(new.u, ds.u)
+    assert new.ts == ds.ts and new.meta == old.meta

@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import os
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -220,8 +221,14 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     ------
     DataFileError
         If a file is missing, truncated or corrupt, of another format or version, if the
-        arrays do not match the recorded shapes or checksum, or the names do not match the
-        shapes. The message names what was expected and what was found.
+        arrays do not match the recorded shapes or checksum, the metadata its checksum, or the
+        names do not match the shapes. The message names what was expected and what was found.
+
+    Warns
+    -----
+    UserWarning
+        For a file written before the metadata checksum (``meta_sha256``): loaded, with the
+        command that rewrites it.
     """
     npz, js = _paths(path)
     for p in (npz, js):
@@ -273,9 +280,16 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         )
     meta = {k: v for k, v in header.items() if k not in _RESERVED}
     _check_meta(meta, x.shape, u.shape, str(js))
-    # files written before the metadata checksum have none; every file written now has one
+    # files written before the metadata checksum have none (a warning with the command that
+    # rewrites them); every file written now has one
     recorded = arrays.get("meta_sha256")
-    if recorded is not None and recorded != _meta_digest(header.get("ts"), meta):
+    if recorded is None:
+        warnings.warn(
+            f"{js}: written before the metadata checksum (no meta_sha256): its sample time and "
+            f"metadata are not protected against edits; rewrite it once with: python -c "
+            f"\"from icndm_mpc.data import load_dataset, save_dataset; "
+            f"save_dataset(load_dataset('{npz}'), '{npz}')\"", UserWarning, stacklevel=2)
+    elif recorded != _meta_digest(header.get("ts"), meta):
         raise DataFileError(
             f"{js}: the sample time or metadata ({', '.join(('ts',) + _MEANING_KEYS)}) were "
             f"edited after the file was written: expected meta_sha256 {recorded}, got "
