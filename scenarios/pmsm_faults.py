@@ -130,6 +130,12 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         lines.append(f"- `{fname}`: {info['description']}{extra}")
     lines += ["", "## Controllers that lost tracking or violated a limit", ""]
     lines += findings or ["- none"]
+    off = [f"- **{c}** under `{f}`: {m['data_coverage']['outside']} of "
+           f"{m['data_coverage']['samples']} samples outside its model's data-covered region "
+           f"(the training data's box: true currents and speed)"
+           for f, per in metrics["faults"].items() for c, m in per.items()
+           if (m.get("data_coverage") or {}).get("outside")]
+    lines += ["", "## Runs outside the model's data", ""] + (off or ["- none"])
     for cname, why in metrics.get("skipped", {}).items():
         lines.append(f"- **{cname}** not run: {why}")
     seg_ms = cfg["duration_s"] / len(cfg["references_A"]) * 1e3

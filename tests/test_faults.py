@@ -154,6 +154,34 @@ def test_evaluate_run_exact_numbers() -> None:
                               173.0)["recovered"]
 
 
+def test_a_faulted_run_outside_its_models_data_is_reported() -> None:
+    import dataclasses
+
+    n = 100
+    ref = np.tile([0.0, 100.0], (n, 1))
+    i_true = np.tile([0.0, 100.0], (n + 1, 1))
+    i_true[70:, 1] = 250.0  # the last 30 samples above the data's i_q
+    base = _result(i_true, ref, np.zeros((n, 2)), ["ok"] * n, 170.0)
+    assert F.evaluate_run(base, [], 173.0)["data_coverage"] is None  # no model card: no check
+    region = {"i_d": [-50.0, 50.0], "i_q": [0.0, 200.0], "omega_e": [-1.0, 1.0]}
+    res = dataclasses.replace(base, meta={"data_region": region})
+    cov = F.evaluate_run(res, [], 173.0)["data_coverage"]
+    assert cov["outside"] == 30 == cov["variables"]["i_q"]["above"]
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("pmsm_faults", ROOT / "scenarios" /
+                                                  "pmsm_faults.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    metrics = F.run_campaign(["pi"], ["none"], duration=0.02, progress=False)
+    row = metrics["faults"]["none"]["pi"]
+    assert row["data_coverage"] is None  # the PI has no model
+    row["data_coverage"] = cov
+    text = script.render_markdown(metrics)
+    assert "## Runs outside the model's data" in text
+    assert "- **pi** under `none`: 30 of 100 samples outside its model's data-covered" in text
+
+
 def test_extra_delay_plant_shifts_the_command_by_one_sample() -> None:
     sim = SimSettings(ts=1e-4, delay_steps=1)
     plain = build_plant(PMSMTruth(P), sim)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc.closedloop.metrics import limit_violations, summarize
+from icndm_mpc.closedloop.report import coverage_metrics
 from icndm_mpc.closedloop.result import ClosedLoopResult
 
 __all__ = ["RECOVERY_BAND_A", "evaluate_run", "failure_reasons"]
@@ -80,6 +81,7 @@ def evaluate_run(result: ClosedLoopResult, segments: Sequence[dict], controller_
         "step_time_p99_s": m["step_time_p99_s"],
         "n_steps": n,
         "error": result.error,
+        "data_coverage": coverage_metrics(result),  # None without a model card's region
     }
 
 
