@@ -372,7 +372,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             raise _UsageError(f"{exc}; pass --allow-other-data to evaluate anyway") from None
     res = evaluate(model, ds, args.horizon)
     res["data_coverage"] = data_coverage(info, ds)  # warned on stderr: stdout stays JSON
-    for line in outside_lines(res["data_coverage"], f"evaluate {what}"):
+    for line in outside_lines(res["data_coverage"], f"evaluate {args.data or what}"):
         print(line, file=sys.stderr)
     if args.json:
         print(json.dumps(res, indent=2))

@@ -156,7 +156,7 @@ def test_evaluate_warns_on_data_outside_the_covered_region(tiny_model, tmp_path,
     res = json.loads(cap.out)["data_coverage"]
     assert res["outside"] == expected == res["variables"]["x"]["outside"]
     assert res["variables"]["v"]["outside"] == 0
-    assert f"warning: evaluate all: {expected} of {x.size} samples" in cap.err
+    assert f"warning: evaluate {tmp_path / 'wide.npz'}: {expected} of {x.size} samples" in cap.err
     assert "x: " in cap.err and "v: " not in cap.err
 
 
@@ -211,3 +211,17 @@ def test_the_closed_loop_report_warns_when_a_controller_ran_outside_its_data(tmp
     res = closed_loop(PMSMNominal(p), _ModelController(wide), ref, w, SimSettings(progress=False))
     text = render_report(write_results(tmp_path / "in", {"in": res}, {})).read_text()
     assert f"- `in`: all {n} samples inside" in text and "**warning**" not in text
+
+
+def test_the_monitor_and_the_reports_check_the_same_region_as_certify():
+    from icndm_mpc.campaigns.registry import shipped_model
+
+    folder = resolve("models/pmsm_icndm")
+    info = json.loads((folder / "model.json").read_text())
+    card = shipped_model(folder).card["data_region"]
+    reg = data_region(info)
+    assert card["x_low"] == [reg["i_d"][0], reg["i_q"][0]]
+    assert card["u_high"] == [reg["v_d"][1], reg["v_q"][1], reg["omega_e"][1]]
+    # strictly inside the stored (widened) state box, equal to it on the inputs (no margin)
+    assert all(a > b for a, b in zip(card["x_low"], info["domain"]["x_low"], strict=True))
+    np.testing.assert_allclose(card["u_low"], info["domain"]["u_low"], rtol=1e-12)

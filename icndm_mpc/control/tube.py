@@ -275,15 +275,22 @@ def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any]) ->
 def attach_card(model: Any, model_dir: str | Path) -> Any:
     """Copy ``certificate`` and ``model_error_bound`` of ``model_dir/card.json`` onto an
     exported model's card (``PredictionModel.update_card``), for ``current_tightening``, and
-    the training data's box (``model.json``'s ``domain``) as ``data_region`` (the model
-    monitor's data-covered region)."""
+    the training data's box as ``data_region`` (the model monitor's and the reports'
+    data-covered region: ``model.json``'s ``domain`` without the training margin,
+    :func:`icndm_mpc.data.coverage.data_region`, as certify and evaluate report it)."""
+    from icndm_mpc.data.coverage import data_region
+
     card = json.loads((Path(model_dir) / "card.json").read_text())
     model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
     info_file = Path(model_dir) / "model.json"
     if info_file.is_file():  # the training data's box: where the calibration says anything
-        domain = json.loads(info_file.read_text()).get("domain")
-        if isinstance(domain, Mapping):
-            model.update_card(data_region=domain)
+        info = json.loads(info_file.read_text())
+        if isinstance(info.get("domain"), Mapping):
+            rng = list(data_region(info).values())
+            n = len(info["domain"]["x_low"])
+            model.update_card(data_region={
+                "x_low": [r[0] for r in rng[:n]], "x_high": [r[1] for r in rng[:n]],
+                "u_low": [r[0] for r in rng[n:]], "u_high": [r[1] for r in rng[n:]]})
     return model
 
 

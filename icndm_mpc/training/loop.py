@@ -405,8 +405,8 @@ def _evaluate_test(model: DynamicsModel, test: Dataset, cfg: TrainConfig, stage:
                    name: Any) -> None:
     """``evaluation_test`` (and ``test_data``) of the kept model into the staged card."""
     ev = evaluate(model, test, min(cfg.val_horizon, test.n_steps))
-    card = json.loads((stage / "card.json").read_text())
     extra = {"test_data": str(name)} if name is not None else {}
+    card = json.loads((stage / "card.json").read_text())
     write_json(stage / "card.json", {**card, **extra, "evaluation_test": ev})
 
 
@@ -447,10 +447,9 @@ def fit(
     progress
         Show a tqdm bar with the three loss terms.
     test
-        A separate test set: the kept model's :func:`~icndm_mpc.training.evaluate` on it (at
-        ``min(val_horizon, test.n_steps)``) enters the card as ``evaluation_test`` (and
-        ``train.meta["test_data"]`` as ``test_data``) before the swap, under the lock, so the
-        folder never holds a model without its test evaluation.
+        A separate test set: ``evaluate`` of the kept model on it (at ``min(val_horizon,
+        test.n_steps)``) enters the card as ``evaluation_test`` (``train.meta["test_data"]``
+        as ``test_data``) before the swap, under the lock.
 
     Returns
     -------
