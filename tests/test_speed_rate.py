@@ -114,3 +114,21 @@ def test_the_registry_builds_controllers_with_the_derived_bound():
     assert ctrl.exogenous_screen.step.tolist() == pytest.approx([2.0 * motor.speed_rate()])
     ctrl = build_controller("nominal-nmpc", motor.params)
     assert ctrl.exogenous_screen.step.tolist() == [motor.params.omega_e_max]
+
+
+def test_codegen_writes_the_derived_bound_into_the_librarys_default_settings(nominal_model,
+                                                                           tmp_path):
+    from icndm_mpc.control.compiled.standalone import write_library
+
+    motor = load_motor(DEFAULT_MOTOR)
+    s = RTISettings(horizon=3, qp_solver="osqp")
+    texts = {}
+    for name, drive in (("motor", motor), ("params", motor.params)):
+        out = write_library(nominal_model, s, tmp_path / name, params=drive, yardstick=False)
+        texts[name] = (out / "icndm_rti_data.c").read_text().split("icndm_rti_defaults")[1]
+    step = exogenous_bounds(for_drive(s, motor), 1)[1][0]
+    assert step == pytest.approx(2.0 * motor.speed_rate(), rel=1e-12)
+    derived = f"{{{step:.17g}}}"
+    fallback = f"{{{motor.params.omega_e_max:.17g}}}"
+    assert derived in texts["motor"] and fallback not in texts["motor"]
+    assert fallback in texts["params"] and derived not in texts["params"]
