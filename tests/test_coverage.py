@@ -56,6 +56,7 @@ def test_compare_regions_names_both_kinds_of_difference():
            "[-10, 2] and [7, 10]" in text
     assert "i: certified [0, 5], data [-1, 6]; seen but not certified [-1, 0] and [5, 6]" in text
     assert "v: certified [-1, 1], data [-1, 1]; the same" in text
+    assert render_comparison({"unavailable": "why"}) == ["data coverage: not available (why)"]
     same = compare_regions({"w": (0.0, 1.0)}, {"w": (0.0, 1.0)})
     assert not same["differs"] and "accurate only where" not in "\n".join(render_comparison(same))
 

@@ -136,7 +136,10 @@ def _interval(iv: Sequence[float]) -> str:
 
 
 def render_comparison(cmp: Mapping[str, Any]) -> list[str]:
-    """Lines of :func:`compare_regions`: the two ranges per variable and where they differ."""
+    """Lines of :func:`compare_regions`: the two ranges per variable and where they differ
+    (one line saying why for a record ``{"unavailable": reason}``)."""
+    if "unavailable" in cmp:
+        return [f"data coverage: not available ({cmp['unavailable']})"]
     lines = ["data coverage (the training data's box) against the certified domain:"]
     for r in cmp["variables"]:
         unit = f" {r['unit']}" if r["unit"] else ""

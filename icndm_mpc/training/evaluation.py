@@ -352,14 +352,18 @@ def _units(info: dict[str, Any]) -> dict[str, str]:
 def certificate_coverage(path: str | Path, cert: Certificate) -> dict[str, Any]:
     """The data region of checkpoint ``path`` beside the domain ``cert`` certified
     (:func:`icndm_mpc.data.coverage.compare_regions`; ``data_region`` added: the data's
-    box per variable)."""
+    box per variable); ``{"unavailable": reason}`` where the record does not name them (the
+    certificate stands without it)."""
     from icndm_mpc.data.coverage import compare_regions, data_region, region_from_box
 
     info = load_checkpoint(path)[1]
-    data = data_region(info)
-    names = list(data)
-    n = int(info.get("n_states", len(cert.domain["x_low"])))
-    certified = region_from_box(cert.domain, names[:n], names[n:])
+    try:
+        data = data_region(info)
+        names = list(data)
+        n = int(info.get("n_states", len(cert.domain["x_low"])))
+        certified = region_from_box(cert.domain, names[:n], names[n:])
+    except ConfigError as exc:
+        return {"unavailable": str(exc)}
     return {**compare_regions(certified, data, _units(info)),
             "data_region": {k: list(v) for k, v in data.items()}}
 
