@@ -30,6 +30,7 @@ from icndm_mpc.control.base import Controller, load_settings
 from icndm_mpc.control.compiled.backends import make_rti
 from icndm_mpc.control.mpc import NMPC
 from icndm_mpc.control.pi import PIController
+from icndm_mpc.control.plausibility import for_drive as speed_screen_for
 from icndm_mpc.control.settings import NMPCSettings, PISettings, RTISettings
 from icndm_mpc.plants.motor import Motor
 from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMTruth
@@ -75,13 +76,25 @@ ModelSource = Callable[[PMSMParams], Any]
 
 def shipped_model(folder: str | Path) -> Any:
     """The trained model in ``folder`` exported to CasADi in float64, with the certificate and
-    model-error bound of its card (what ``current_tightening`` needs)."""
-    from icndm_mpc.control.tube import attach_card
+    model-error bound of its card (what ``current_tightening`` needs).
+
+    Raises
+    ------
+    ConfigError
+        When the card's certificate or model-error bound names other weights than the folder's
+        (:func:`~icndm_mpc.control.tube.check_card_binding`, both hashes named): a scenario
+        never reports a model under another model's card.
+    """
+    from icndm_mpc.control.tube import attach_card, check_card_binding
     from icndm_mpc.export import to_casadi
     from icndm_mpc.training import load_model  # torch: only when a neural model is asked for
 
     model = to_casadi(load_model(folder).double())
-    return attach_card(model, folder) if (Path(folder) / "card.json").is_file() else model
+    if not (Path(folder) / "card.json").is_file():
+        return model
+    model = attach_card(model, folder)
+    check_card_binding(model.card, model, require=False)  # a recorded hash must match
+    return model
 
 
 def user_model(path: str | Path) -> Any:
@@ -200,8 +213,8 @@ def build_controller(
         cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
     settings = dataclasses.replace(_for_drive(settings, motor, name),
                                    disturbance_estimator=estimator)
-    if settings.speed_max == 0:  # the speed screen's limit from the motor
-        settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
+    # the speed screen's limit from the motor, its rate bound from the motor file's mechanics
+    settings = speed_screen_for(settings, motor if motor is not None else params)
     return cls(model, settings, params.u_max, params.i_max)
 
 
