@@ -46,6 +46,7 @@ from icndm_mpc._core.io import atomic_write_text
 from icndm_mpc.control import qp as qp_module
 from icndm_mpc.control.compiled import daqp_layout as daqp_layout_module
 from icndm_mpc.control.compiled import daqp_source
+from icndm_mpc.control.compiled import monitoring as monitoring_module
 from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
 from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
 from icndm_mpc.control.qp import QPForm, build_qp
@@ -57,7 +58,8 @@ __all__ = ["RUNTIME_SETTINGS", "SOURCES", "PRECISIONS", "ControllerSpec", "write
            "workspace_bound", "source_files", "include_flags", "CLOCK_SOURCE"]
 
 #: The hand-written C of this package (``templates/``).
-SOURCES = ("icndm_rti.h", "icndm_rti_internal.h", "icndm_rti.c", "icndm_rti_daqp.c")
+SOURCES = ("icndm_rti.h", "icndm_rti_internal.h", "icndm_rti.c", "icndm_rti_daqp.c",
+           "icndm_rti_monitor.c")
 #: Compiler flags of the library (the expanded neural model compiles in seconds).
 # -O3 -march=native: about 10 % off the step (measured with benchmarks/rti_c.py); no FMA
 # contraction, so that the compiled sample computes what the Python RTI's pieces compute.
@@ -176,7 +178,8 @@ def cache_key(spec: ControllerSpec) -> str:
                  osqp.__version__, ca.__version__, daqp_source.DAQP_VERSION, _cpu_tag(),
                  *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__,
-                                                  daqp_layout_module.__file__))):
+                                                  daqp_layout_module.__file__,
+                                                  monitoring_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
 
@@ -271,15 +274,19 @@ def exogenous_bounds(s: Any, n_exogenous: int) -> tuple[tuple[float, ...], tuple
 
 
 def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
-               n_exogenous: int = 1) -> tuple[Any, ...]:
+               n_exogenous: int = 1, monitor: tuple[Any, ...] | None = None,
+               n_states: int = 2) -> tuple[Any, ...]:
     """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, in order.
 
     RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
     ``reach``: the screen's per-volt reach (:func:`plausibility_reach`); ``tight``: the
     tightening per step (:func:`tightening`; ``None``: none). The last three fields are tuples:
     ``horizon`` floats (the tightening), then ``n_exogenous`` floats twice
-    (:func:`exogenous_bounds`).
+    (:func:`exogenous_bounds`), then the model monitor's fields (``monitor``:
+    :func:`~icndm_mpc.control.compiled.monitoring.monitor_values`; ``None``: the monitor off).
     """
+    if monitor is None:
+        monitor = monitoring_module.off_values(n_states, n_exogenous, s.horizon)
     t = np.zeros(s.horizon) if tight is None else np.asarray(tight, dtype=float)
     if t.shape != (s.horizon,):
         raise ConfigError(f"current_tightening: expected {s.horizon} values, got {t.shape}")
@@ -290,7 +297,8 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
             int(s.daqp_max_iter),
             int(s.plausibility_check), float(s.plausibility_factor),
             float(s.plausibility_margin), float(s.sensor_range), int(s.max_implausible),
-            float(reach), tuple(float(v) for v in t), *exogenous_bounds(s, n_exogenous))
+            float(reach), tuple(float(v) for v in t), *exogenous_bounds(s, n_exogenous),
+            *monitor)
 
 
 def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
@@ -342,13 +350,15 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     for k, v in sizes.items():
         header = header.replace(f"@{k}@", str(v))
     atomic_write_text(d / "icndm_rti.h", header)
-    for name in ("icndm_rti_internal.h", "icndm_rti.c"):
+    for name in ("icndm_rti_internal.h", "icndm_rti.c", "icndm_rti_monitor.c"):
         atomic_write_text(d / name, _template(name))
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
-    _, tight = tightening(spec.model_card(), s, spec.i_max, model)
+    tube, tight = tightening(spec.model_card(), s, spec.i_max, model)
+    mon = monitoring_module.monitor_values(spec.model_card(), s, int(model.n_states), ne,
+                                           spec.i_max, tube)
     defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
                 f"{v:.17g}" if isinstance(v, float) else str(v)
-                for v in c_settings(s, reach, tight, ne)]
+                for v in c_settings(s, reach, tight, ne, mon, int(model.n_states))]
     ec_cur = qp.Ec[qp.row_cur : qp.row_cur + s.horizon]
     atomic_write_text(
         d / "icndm_rti_data.c",
@@ -380,7 +390,8 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
         + 3 * nu + 3 * nx + 2 * ne + n + 2 * nuh + nz + nc + nxh  # closed-loop state, warm start
         + max(int(sizes["NNZ_P"]), 1) + int(sizes["NNZ_A"]) + 3 * nc + 2 * nz
         + (nxh * nuh + 2 * nxh if cond else 3)  # icr_qp's outputs
-        + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W")))
+        + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W"))
+        + monitoring_module.monitor_reals(nx, ne, n))  # the model monitor's
     wide = sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "F_SZ_IW"))
     if int(sizes["DAQP"]):
         reals += (2 * nz * nz + 4 * nz + 3 * nz * nc + 10 * nc  # the adapter's, DAQP's
@@ -408,7 +419,7 @@ def source_files(directory: str | os.PathLike, daqp: bool) -> list[Path]:
     C ``icndm_rti_model.c``): the step and its data, then DAQP's core and the adapter, or
     OSQP's generated solver."""
     d = Path(directory)
-    own = [d / "icndm_rti.c", d / "icndm_rti_data.c"]
+    own = [d / "icndm_rti.c", d / "icndm_rti_data.c", d / "icndm_rti_monitor.c"]
     if daqp:
         return [*own, d / "icndm_rti_daqp.c",
                 *(d / "daqp" / "src" / f for f in daqp_source.DAQP_CORE)]

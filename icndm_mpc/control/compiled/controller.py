@@ -61,6 +61,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
+from icndm_mpc.control.compiled import monitoring
 from icndm_mpc.control.compiled.build import (
     ControllerSpec,
     build_library,
@@ -84,7 +85,7 @@ MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
 #: Return code of the max_implausible-th implausible measurement in a row.
 IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
 #: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -99,7 +100,8 @@ DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iterat
 
 #: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
 #: ``current_tightening``, an array of ``horizon`` doubles, and ``exogenous_max``,
-#: ``exogenous_step``, arrays of ``n_exogenous`` doubles (:func:`CSettings`).
+#: ``exogenous_step``, arrays of ``n_exogenous`` doubles, then the model monitor's
+#: (:func:`~icndm_mpc.control.compiled.monitoring.settings_fields`; :func:`CSettings`).
 SETTINGS_FIELDS = [
     ("delay_compensation", ctypes.c_int),
     ("disturbance_estimator", ctypes.c_int),
@@ -121,13 +123,15 @@ SETTINGS_FIELDS = [
 ]
 
 
-def CSettings(horizon: int, n_exogenous: int = 1) -> type[ctypes.Structure]:  # noqa: N802
-    """``icndm_rti_settings`` of ``icndm_rti.h`` for this horizon (a ctypes type)."""
+def CSettings(horizon: int, n_exogenous: int = 1,  # noqa: N802
+              n_states: int = 2) -> type[ctypes.Structure]:
+    """``icndm_rti_settings`` of ``icndm_rti.h`` for these sizes (a ctypes type)."""
 
     class _CSettings(ctypes.Structure):
         _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon),
                     ("exogenous_max", ctypes.c_double * n_exogenous),
-                    ("exogenous_step", ctypes.c_double * n_exogenous)]
+                    ("exogenous_step", ctypes.c_double * n_exogenous),
+                    *monitoring.settings_fields(n_states, n_exogenous, horizon)]
 
     return _CSettings
 
@@ -159,6 +163,7 @@ def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("reanchor_total", ctypes.c_int),
             ("exogenous_implausible", ctypes.c_int),
             ("exogenous_implausible_total", ctypes.c_int),
+            *monitoring.info_fields(),
         ]
 
     return CInfo
@@ -241,6 +246,9 @@ class CompiledRTIController(Controller):
         spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
         # ConfigError: current_tightening without a passing certificate
         self.tube, tight = tightening(spec.model_card(), settings, self.i_max, model)
+        mon = monitoring.monitor_values(spec.model_card(), settings, self.nx, self.ne,
+                                        self.i_max, self.tube)
+        self._monitor_on, self._adaptive = bool(mon[0]), bool(mon[1])
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
@@ -274,11 +282,12 @@ class CompiledRTIController(Controller):
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
         lib.icndm_rti_fail_next.argtypes = [vp, ctypes.c_int]
         lib.icndm_rti_reset.argtypes = [vp]
-        vals = c_settings(settings, reach, tight, self.ne)
-        cst = CSettings(self.N, self.ne)
-        ne_arr = ctypes.c_double * self.ne
-        cs = cst(*vals[:-3], (ctypes.c_double * self.N)(*vals[-3]), ne_arr(*vals[-2]),
-                 ne_arr(*vals[-1]))
+        vals = c_settings(settings, reach, tight, self.ne, mon, self.nx)
+        cst = CSettings(self.N, self.ne, self.nx)
+        cs = cst(*(ft(*v) if isinstance(v, tuple) else v
+                   for (_, ft), v in zip(cst._fields_, vals, strict=True)))
+        lib.icndm_rti_monitor.argtypes = [vp, vp]
+        self._stats = monitoring.stats_type(self.N)()
         lib.icndm_rti_init.argtypes = [vp, vp]
         if lib.icndm_rti_init(wsa, ctypes.addressof(cs)) != 0:
             raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
@@ -375,8 +384,18 @@ class CompiledRTIController(Controller):
         out["reanchor_total"] = int(info.reanchor_total)
         out["exogenous_implausible"] = bool(info.exogenous_implausible)
         out["exogenous_implausible_total"] = int(info.exogenous_implausible_total)
+        if self._monitor_on:  # the Python MPCs' entries (icndm_mpc.control.monitor)
+            out.update(monitoring.action_info(info, self._adaptive))
         return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
                       time.perf_counter() - t0, out)
+
+    def monitor_stats(self) -> dict[str, Any]:
+        """The C monitor's statistics (``icndm_rti_monitor``;
+        :func:`~icndm_mpc.control.compiled.monitoring.stats`): ``share``, ``bias``, ``peak``,
+        ``outside``, ``samples_outside``, ``w_scale``, ``tube_w``, the tube's ``margins``..."""
+        if self._lib.icndm_rti_monitor(self._wsa, ctypes.addressof(self._stats)) != 0:
+            raise ExportError("compiled controller: icndm_rti_monitor refused its workspace")
+        return monitoring.stats(self._stats)
 
     def solve_from(self, x0: Any, u_prev: Any, exogenous: Any, reference: Any,
                    disturbance: Any, u_max: float | None = None) -> np.ndarray | None:
@@ -449,18 +468,21 @@ def check_layout(lib: ctypes.CDLL, nx: int, nu: int, ne: int, horizon: int,
     ExportError
         On any difference (a library generated by another version of this package).
     """
-    n = 22
+    n = 26
     buf = (ctypes.c_int * n)()
     lib.icndm_rti_layout.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.icndm_rti_layout.restype = ctypes.c_int
     got_n = lib.icndm_rti_layout(ctypes.addressof(buf), n)
     got = list(buf)
-    want = [LAYOUT_VERSION, ctypes.sizeof(CSettings(horizon, ne)),
+    want = [LAYOUT_VERSION, ctypes.sizeof(CSettings(horizon, ne, nx)),
             ctypes.sizeof(_info_type(nx, horizon)), got[3], nx, nu, ne, horizon, int(daqp),
-            *CODES.values(), *MESSAGES.values()]
+            *CODES.values(), *MESSAGES.values(), *monitoring.FLAGS.values(),
+            ctypes.sizeof(monitoring.stats_type(horizon))]
     names = ["layout version", "sizeof(icndm_rti_settings)", "sizeof(icndm_rti_info)",
              "workspace size", "NX", "NU", "NE", "N", "ICNDM_RTI_DAQP",
-             *(f"ICNDM_RTI_{k}" for k in CODES), *(f"ICNDM_RTI_MSG_{k}" for k in MESSAGES)]
+             *(f"ICNDM_RTI_{k}" for k in CODES), *(f"ICNDM_RTI_MSG_{k}" for k in MESSAGES),
+             *(f"ICNDM_RTI_MSG_{k}" for k in monitoring.FLAGS),
+             "sizeof(icndm_rti_monitor_stats)"]
     bad = [f"{nm}: expected {w}, got {g}" for nm, w, g in zip(names, want, got, strict=True)
            if w != g]
     if got_n != n or bad or got[3] <= 0:

@@ -100,9 +100,10 @@ $CC ${CFLAGS:--O2} -I.@YARD_INC@ main.c plant_model.c lib@P@.o@YARD_LINK@ -o clo
 """
 #: The library's C files and -I flags in the output folder, by QP solver.
 LIBRARY_FILES = {
-    True: ("icndm_rti.c icndm_rti_data.c icndm_rti_daqp.c "
+    True: ("icndm_rti.c icndm_rti_data.c icndm_rti_monitor.c icndm_rti_daqp.c "
            + " ".join(f"daqp/src/{f}" for f in DAQP_CORE), "-I. -Idaqp/include"),
-    False: ("icndm_rti.c icndm_rti_data.c osqp/icr_workspace.c osqp/src/*.c",
+    False: ("icndm_rti.c icndm_rti_data.c icndm_rti_monitor.c osqp/icr_workspace.c "
+            "osqp/src/*.c",
             "-I. -Iosqp -Iosqp/inc/public -Iosqp/inc/private"),
 }
 

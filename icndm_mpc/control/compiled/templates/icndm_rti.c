@@ -119,6 +119,7 @@ static void reset(icr_state *st) {
     /* a reset run must not inherit an adapted rho (the Python RTI sets OSQP up anew) */
     if (icr_solver.settings->rho != st->rho0) osqp_update_rho(&icr_solver, st->rho0);
 #endif
+    icr_monitor_reset(st); /* and the calibrated tube */
 }
 
 void icndm_rti_reset(icndm_rti_workspace *ws) {
@@ -138,7 +139,8 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
         !(s->plausibility_factor >= 1.0) || !isfinite(s->plausibility_factor) ||
         !(s->plausibility_margin >= 0.0) || !isfinite(s->plausibility_margin) ||
         !(s->sensor_range >= 0.0) || !isfinite(s->sensor_range) || s->max_implausible < 1 ||
-        !(s->plausibility_reach >= 0.0) || !isfinite(s->plausibility_reach))
+        !(s->plausibility_reach >= 0.0) || !isfinite(s->plausibility_reach) ||
+        !icr_monitor_valid(s))
         return ICNDM_RTI_BAD_SETTINGS;
     for (int j = 0; j < NE; ++j)
         if (!(s->exogenous_max[j] >= 0.0) || !isfinite(s->exogenous_max[j]) ||
@@ -189,7 +191,9 @@ int icndm_rti_layout(int *out, int n) {
         ICNDM_RTI_OK, ICNDM_RTI_FALLBACK, ICNDM_RTI_BAD_MEASUREMENT, ICNDM_RTI_BAD_REFERENCE,
         ICNDM_RTI_BAD_EXOGENOUS, ICNDM_RTI_SOLVER_ERROR, ICNDM_RTI_BAD_SETTINGS,
         ICNDM_RTI_BAD_LIMIT, ICNDM_RTI_BAD_APPLIED, ICNDM_RTI_IMPLAUSIBLE,
-        ICNDM_RTI_MSG_OK, ICNDM_RTI_MSG_SOLVER, ICNDM_RTI_MSG_INJECTED};
+        ICNDM_RTI_MSG_OK, ICNDM_RTI_MSG_SOLVER, ICNDM_RTI_MSG_INJECTED,
+        ICNDM_RTI_MSG_OUTSIDE_ENVELOPE, ICNDM_RTI_MSG_OUTSIDE_DATA, ICNDM_RTI_MSG_TUBE_AT_LIMIT,
+        (int)sizeof(icndm_rti_monitor_stats)};
     for (int i = 0; i < n && i < ICNDM_RTI_N_LAYOUT; ++i) out[i] = v[i];
     return ICNDM_RTI_N_LAYOUT;
 }
@@ -499,6 +503,8 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     info->reanchor_total = st->reanchor_total;
     info->implausible_run = st->implausible_run;
     info->implausible_total = st->implausible_total;
+    /* the model monitor on the screen's residual (and with it the adaptive tube) */
+    icr_monitor_sample(st, y, have_p ? p : (const icr_real *)0, flagged != 0, yv, w, info);
     if (st->S.disturbance_estimator && have_p && !flagged)
         for (i = 0; i < NX; ++i)
             st->dist[i] += st->S.disturbance_gain * (yv[i] - p[i] - st->dist[i]);

@@ -21,8 +21,10 @@
  * rate violation in a row within the limit is accepted), updates the disturbance estimate,
  * predicts the computation delay with the last command (re-projected onto this sample's circle when it shrank since
  * the command was issued), linearises the model along the shifted previous solution,
- * assembles the QP, lowers the current rows' upper bounds by the certified tube
- * (current_tightening), solves it (DAQP compiled from its sources, or OSQP's generated code:
+ * runs the model monitor on the screen's residual (model_monitor: the verdict in
+ * info->monitor_flags, the statistics from icndm_rti_monitor), assembles the QP, lowers the
+ * current rows' upper bounds by the tube (current_tightening; with adaptive_tightening grown
+ * by the monitor while the model is outside its envelope), solves it (DAQP compiled from its sources, or OSQP's generated code:
  * ICNDM_RTI_DAQP) within a fixed iteration budget, falls back to the previous plan on a
  * failed QP, and projects the command onto the voltage circle. Horizon, weights, limits and
  * the model are compiled in (see the generating controller file). The same sample as
@@ -65,7 +67,7 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 1      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 2      /* of the workspace API and the structs below */
 
 /* Return codes of icndm_rti_step and icndm_rti_init. */
 #define ICNDM_RTI_OK 0                 /* the QP solved; u is its first input */
@@ -85,6 +87,21 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_MSG_SOLVER 1         /* the QP solver's status qp_status (OSQP: 7 iteration
                                           limit, used; DAQP: its exit flag, < 0 failed) */
 #define ICNDM_RTI_MSG_INJECTED 2       /* failure injected by icndm_rti_fail_next */
+
+/* Bits of icndm_rti_info.monitor_flags: the runtime model monitor's verdict on this sample
+ * (icndm_rti_monitor.c; icndm_mpc.control.monitor's rules: the one-step residual
+ * r = |y - F(y_prev, u_a)| (no disturbance estimate; none for an implausible y) against the
+ * card's calibrated bound w + 2 nu: the exceedance share s = (1 - a) s + a [r > w + 2 nu],
+ * a = 1 / monitor_window, and the bias b = (1 - a) b + a r; outside while s > monitor_alarm or
+ * b > monitor_bias_factor * monitor_rms + 2 nu (rms > 0); with adaptive_tightening the
+ * tube's margins become c0 + (w_k / w) cw, w_k = max(w, m), m = max(r - 2 nu, lam m),
+ * lam = exp(-1 / (10 window)), recomputed on a 5 % change of w_k / w, while outside). */
+#define ICNDM_RTI_MSG_OUTSIDE_ENVELOPE 4 /* model outside its calibrated envelope */
+#define ICNDM_RTI_MSG_OUTSIDE_DATA 8     /* y or w outside the data-covered region (the card's
+                                            data_region box) */
+#define ICNDM_RTI_MSG_TUBE_AT_LIMIT 16   /* the adaptive tube wanted a larger w_k than keeps 10 %
+                                            of the last stage's noise-only limit (or is within
+                                            the 5 % band of its last change) */
 
 /* Settings that can change without regenerating the code. */
 typedef struct {
@@ -120,6 +137,23 @@ typedef struct {
     icndm_rti_real exogenous_max[ICNDM_RTI_NE];  /* largest plausible |w_j| (>= 0, 0: none) */
     icndm_rti_real exogenous_step[ICNDM_RTI_NE]; /* largest plausible change of w_j per sample
                                     since the last plausible w (>= 0, 0: no rate bound) */
+    /* the runtime model monitor (see ICNDM_RTI_MSG_OUTSIDE_ENVELOPE; icndm_mpc computes these
+       from the model card as for its Python MPCs: model_error_bound's value and rms,
+       data_region, the settings' measurement_noise, monitor_window, monitor_alarm) */
+    int model_monitor;          /* 1: the monitor runs (0: no verdict, no adaptive tube) */
+    int adaptive_tightening;    /* 1: outside the envelope the tube grows (needs the tube) */
+    int monitor_window;         /* samples of the averages (>= 1) */
+    icndm_rti_real monitor_alarm;       /* exceedance share of "outside", in (0, 1) */
+    icndm_rti_real monitor_w;           /* the card's calibrated one-step bound w (A, >= 0) */
+    icndm_rti_real monitor_noise;       /* measurement-noise bound nu (A, >= 0) */
+    icndm_rti_real monitor_rms;         /* calibration RMS (A, >= 0; 0: no bias rule) */
+    icndm_rti_real monitor_bias_factor; /* the bias rule's factor on monitor_rms (>= 0) */
+    int monitor_region;         /* 1: check y and w against the data-covered box below */
+    icndm_rti_real region_x_low[ICNDM_RTI_NX], region_x_high[ICNDM_RTI_NX];
+    icndm_rti_real region_w_low[ICNDM_RTI_NE], region_w_high[ICNDM_RTI_NE];
+    icndm_rti_real tube_margin0[ICNDM_RTI_N];  /* the tube's margin c_k at w = 0 (A, >= 0) */
+    icndm_rti_real tube_margin_w[ICNDM_RTI_N]; /* and its growth per unit of w_k / w (A, >= 0):
+                                    c_k = c0_k + (w_k / w) cw_k (current_tightening's c_k at 1) */
 } icndm_rti_settings;
 
 /* Diagnostics of one step. */
@@ -149,7 +183,29 @@ typedef struct {
     int reanchor_total;    /* re-anchorings since the last reset */
     int exogenous_implausible;       /* 1: w was implausible (replaced, or re-anchored on) */
     int exogenous_implausible_total; /* implausible w since the last reset */
+    int monitor_flags;     /* ICNDM_RTI_MSG_OUTSIDE_ENVELOPE | _OUTSIDE_DATA | _TUBE_AT_LIMIT
+                              (0 with the monitor off) */
+    int have_residual;     /* 1: monitor_residual holds this sample's residual */
+    icndm_rti_real monitor_residual; /* |y - F(y_prev, u_a)| (A) */
+    icndm_rti_real monitor_share;    /* the exceedance share s after this sample */
+    icndm_rti_real monitor_bias;     /* the mean residual b after this sample (A) */
+    icndm_rti_real tube_w;           /* w_k of the tube used in this sample (A; w unless the
+                                        adaptive tube grew) */
 } icndm_rti_info;
+
+/* The monitor's statistics (icndm_rti_monitor). */
+typedef struct {
+    int active;           /* 1: the monitor runs (model_monitor) */
+    int adaptive;         /* 1: it scales the tube (adaptive_tightening) */
+    int flags;            /* ICNDM_RTI_MSG_OUTSIDE_* bits of the last sample */
+    int samples_outside;  /* samples outside the envelope since the last reset */
+    icndm_rti_real share; /* exceedance share s */
+    icndm_rti_real bias;  /* mean residual b (A) */
+    icndm_rti_real peak;  /* residual peak m (A, less 2 nu) */
+    icndm_rti_real w_scale; /* w_k / w of the tube in use (1: the calibrated tube) */
+    icndm_rti_real tube_w;  /* w_k (A) */
+    icndm_rti_real margins[ICNDM_RTI_N]; /* the tube's margins c_k in use (A) */
+} icndm_rti_monitor_stats;
 
 /* All mutable state of one controller (opaque; aligned for any of its members). */
 typedef union {
@@ -189,6 +245,10 @@ int icndm_rti_solve_from(icndm_rti_workspace *ws, const icndm_rti_real *x0, cons
                          const icndm_rti_real *w, const icndm_rti_real *ref, const icndm_rti_real *d, icndm_rti_real u_max,
                          icndm_rti_real *plan_out, icndm_rti_info *info);
 
+/* The model monitor's statistics into out: 0, or ICNDM_RTI_BAD_SETTINGS (an uninitialised ws
+ * or a NULL argument; out unchanged). */
+int icndm_rti_monitor(const icndm_rti_workspace *ws, icndm_rti_monitor_stats *out);
+
 /* Test hook: treat the next n QPs as failed (the solver is not called); survives reset. */
 void icndm_rti_fail_next(icndm_rti_workspace *ws, int n);
 
@@ -196,9 +256,10 @@ void icndm_rti_fail_next(icndm_rti_workspace *ws, int n);
  * for i < n of ICNDM_RTI_LAYOUT_VERSION, sizeof(icndm_rti_settings), sizeof(icndm_rti_info),
  * ICNDM_RTI_WORKSPACE_SIZE, NX, NU, NE, N, ICNDM_RTI_DAQP, then the return codes OK,
  * FALLBACK, BAD_MEASUREMENT, BAD_REFERENCE, BAD_EXOGENOUS, SOLVER_ERROR, BAD_SETTINGS,
- * BAD_LIMIT, BAD_APPLIED, IMPLAUSIBLE and the messages OK, SOLVER, INJECTED; returns how many
- * values there are (ICNDM_RTI_N_LAYOUT). */
-#define ICNDM_RTI_N_LAYOUT 22
+ * BAD_LIMIT, BAD_APPLIED, IMPLAUSIBLE, the messages OK, SOLVER, INJECTED, the monitor's bits
+ * OUTSIDE_ENVELOPE, OUTSIDE_DATA, TUBE_AT_LIMIT and sizeof(icndm_rti_monitor_stats); returns
+ * how many values there are (ICNDM_RTI_N_LAYOUT). */
+#define ICNDM_RTI_N_LAYOUT 26
 int icndm_rti_layout(int *out, int n);
 
 /* Internal sizes (generated code). */

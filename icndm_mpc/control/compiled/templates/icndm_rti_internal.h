@@ -58,6 +58,15 @@ typedef struct {
 } icr_daqp;
 #endif
 
+/* The runtime model monitor's state (icndm_rti_monitor.c). */
+typedef struct {
+    icr_real share, bias, peak; /* ModelMonitor's s, b, m */
+    icr_real lam;               /* the peak's decay exp(-1 / (10 window)) */
+    icr_real scale;             /* w_k / w of the tube in use */
+    icr_real margins[ICNDM_RTI_N]; /* the tube's margins in use (A) */
+    int outside, flags, samples_outside;
+} icr_monitor;
+
 typedef struct {
     unsigned magic; /* ICR_MAGIC once initialised */
     icndm_rti_settings S;
@@ -88,9 +97,20 @@ typedef struct {
 #if ICNDM_RTI_DAQP
     icr_daqp dq;
 #endif
+    icr_monitor mon;
 } icr_state;
 
 #define ICR_MAGIC 0x1c4d3a71u
+
+/* icndm_rti_monitor.c: the monitor's settings valid (1) or not (0); its reset (the
+ * calibrated tube back in st->cur_shift); one sample: y_raw the measurement, p its prediction
+ * without the disturbance (NULL: none), flagged whether y_raw was implausible, yv and w the
+ * state and exogenous inputs used; this sample's verdict into info, and with
+ * adaptive_tightening the tube's shift of the current rows into st->cur_shift. */
+int icr_monitor_valid(const icndm_rti_settings *s);
+void icr_monitor_reset(icr_state *st);
+void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
+                        const icr_real *yv, const icr_real *w, icndm_rti_info *info);
 
 #if ICNDM_RTI_DAQP
 /* icndm_rti_daqp.c: wire DAQP's workspace to st->dq (no allocation); solve the QP in

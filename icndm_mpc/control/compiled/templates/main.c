@@ -9,7 +9,11 @@
  * loop). With a yardstick (generated beside this library in yardstick/, the prefix yard_: the
  * same controller with the exact constant-inductance model as its prediction model) the same
  * closed loop is run again with it after the timed run and printed as yardstick_rmse_A.
- * Last line:
+ * After the first line (steps, fallbacks) the model monitor's verdict on the run:
+ *     monitor=ok|outside|off samples_outside=S first_outside=K outside_data=D
+ *     tube_at_limit=L share=... bias_A=... peak_A=... tube_w_A=...
+ * (outside: the model was outside its calibrated envelope at S samples, the first at step K;
+ * D samples outside the data-covered region; off: the library has no monitor). Last line:
  *     median_us=M p99_us=P max_us=X rmse_A=R
  * (step times of icndm_rti_step, wall clock; rmse_A: RMS of |i - i_ref| over the run); the
  * line before it: cpu_median_us=M cpu_p99_us=P cpu_max_us=X (the thread's CPU time per step,
@@ -107,7 +111,8 @@ int main(int argc, char **argv) {
     double se = 0.0, *times, *cpu;
     static icndm_rti_workspace ws; /* the controller's state */
     icndm_rti_info info;
-    long k, fallbacks = 0;
+    icndm_rti_monitor_stats mon;
+    long k, fallbacks = 0, outside = 0, first_outside = -1, off_data = 0, at_limit = 0;
     if (steps < 1) {
         fprintf(stderr, "usage: %s [STEPS >= 1]\n", argv[0]);
         return 2;
@@ -131,14 +136,25 @@ int main(int argc, char **argv) {
             return 1;
         }
         fallbacks += rc == ICNDM_RTI_FALLBACK;
+        if (info.monitor_flags & ICNDM_RTI_MSG_OUTSIDE_ENVELOPE) {
+            if (first_outside < 0) first_outside = k;
+            ++outside;
+        }
+        off_data += (info.monitor_flags & ICNDM_RTI_MSG_OUTSIDE_DATA) != 0;
+        at_limit += (info.monitor_flags & ICNDM_RTI_MSG_TUBE_AT_LIMIT) != 0;
         u[0] = ur[0];
         u[1] = ur[1];
         plant_sample(x, pending, u, ICNDM_RTI_U_MAX);
     }
+    if (icndm_rti_monitor(&ws, &mon) != ICNDM_RTI_OK) return 1;
     qsort(times, (size_t)steps, sizeof(double), cmp);
     qsort(cpu, (size_t)steps, sizeof(double), cmp);
     printf("steps=%ld fallbacks=%ld horizon=%d condensed=%d\n", steps, fallbacks, ICNDM_RTI_N,
            ICNDM_RTI_CONDENSED);
+    printf("monitor=%s samples_outside=%ld first_outside=%ld outside_data=%ld tube_at_limit=%ld "
+           "share=%.4f bias_A=%.4f peak_A=%.4f tube_w_A=%.4f\n",
+           !mon.active ? "off" : outside ? "outside" : "ok", outside, first_outside, off_data,
+           at_limit, (double)mon.share, (double)mon.bias, (double)mon.peak, (double)mon.tube_w);
 #if ICR_YARDSTICK
     if (!(argc > 2 && atol(argv[2]) == 0)) {
         long yfb = 0;

@@ -1,0 +1,159 @@
+"""The runtime model monitor of the compiled RTI (``templates/icndm_rti_monitor.c``): its
+settings from the model card, its ctypes mirrors and its ``Action.info`` entries.
+
+The C monitor runs :class:`~icndm_mpc.control.monitor.ModelMonitor`'s rules and
+:meth:`~icndm_mpc.control.mpc_base.MPCBase._monitor`'s adaptive tube on the same residual
+(the screen's ``|y - F(y_prev, u_a)|``). Its settings are computed here the way the Python
+MPCs get theirs: :meth:`ModelMonitor.from_card` of the controller's card (the calibrated bound
+``w`` and its RMS, the data-covered region) with ``measurement_noise``, ``monitor_window`` and
+``monitor_alarm``, the bias factor :data:`~icndm_mpc.control.monitor.BIAS_FACTOR`; the
+adaptive tube's margins ``c_k(s) = c0_k + s cw_k`` from
+:func:`~icndm_mpc.control.tube.current_tube` at ``w_scale`` 1 and 2 (the margins are affine
+in the scale, which Python's at-limit rule assumes too; checked at 1.5 here).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import ConfigError
+
+__all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts", "settings_fields",
+           "info_fields", "stats_type", "action_info", "stats", "monitor_reals"]
+
+#: Bits of ``icndm_rti_info.monitor_flags`` (``ICNDM_RTI_MSG_*``; checked on load).
+FLAGS = {"OUTSIDE_ENVELOPE": 4, "OUTSIDE_DATA": 8, "TUBE_AT_LIMIT": 16}
+
+
+def tube_parts(card: Any, s: Any, i_max: float, tube: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(c0, cw)``: the tube's margins ``c_k(s) = c0_k + s cw_k`` (A, per stage), zeros
+    without a tube.
+
+    Raises
+    ------
+    ConfigError
+        If :func:`~icndm_mpc.control.tube.current_tube` is not affine in its ``w_scale``.
+    """
+    n = int(s.horizon)
+    if tube is None:
+        return np.zeros(n), np.zeros(n)
+    from icndm_mpc.control.tube import current_tube
+
+    # the margins do not depend on i_max: a far limit keeps the scales 2 and 1.5 inside it
+    far = 1e12 * float(i_max)
+
+    def margins(scale: float) -> np.ndarray:
+        return np.asarray(current_tube(card, n, float(s.ts), far, s.delay_compensation,
+                                       float(s.measurement_noise), scale).margins, dtype=float)
+
+    m1 = np.asarray(tube.margins, dtype=float)
+    cw = margins(2.0) - m1
+    c0 = m1 - cw
+    if not np.allclose(c0 + 1.5 * cw, margins(1.5), rtol=1e-12, atol=1e-12 * float(i_max)):
+        raise ConfigError("adaptive_tightening: expected the tube's margins affine in w "
+                          "(current_tube at w_scale 1, 1.5, 2), got another dependence")
+    # a noise-free tube is c0 = 0 up to rounding; keep the C's check (c0 >= 0) satisfied
+    return np.maximum(c0, 0.0), np.maximum(cw, 0.0)
+
+
+def off_values(nx: int, ne: int, horizon: int) -> tuple[Any, ...]:
+    """The monitor's fields of ``icndm_rti_settings`` with the monitor off."""
+    z = (0.0,)
+    return (0, 0, 1, 0.5, 0.0, 0.0, 0.0, 0.0, 0, z * nx, z * nx, z * ne, z * ne,
+            z * horizon, z * horizon)
+
+
+def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_max: float,
+                   tube: Any) -> tuple[Any, ...]:
+    """The monitor's fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order.
+
+    ``card``: the controller's model card; ``tube``: its tube (``None`` without
+    ``current_tightening``). The monitor is off (``model_monitor = 0``) where the Python MPCs
+    have none: ``model_monitor`` false or a card without a numeric ``model_error_bound``.
+    """
+    from icndm_mpc.control.monitor import BIAS_FACTOR, ModelMonitor
+
+    mon = (ModelMonitor.from_card(card, nx, ne, s.measurement_noise, s.monitor_window,
+                                  s.monitor_alarm) if s.model_monitor else None)
+    if mon is None:
+        return off_values(nx, ne, int(s.horizon))
+    c0, cw = tube_parts(card, s, i_max, tube)
+    adaptive = int(bool(s.adaptive_tightening) and tube is not None)
+    if mon.region is None:
+        region: tuple[tuple[float, ...], ...] = ((0.0,) * nx,) * 2 + ((0.0,) * ne,) * 2
+    else:
+        region = tuple(tuple(float(v) for v in a) for a in mon.region)
+    return (1, adaptive, int(mon.window), float(mon.alarm), float(mon.w), float(mon.noise),
+            float(mon.rms), float(BIAS_FACTOR), int(mon.region is not None), *region,
+            tuple(map(float, c0)), tuple(map(float, cw)))
+
+
+def settings_fields(nx: int, ne: int, horizon: int) -> list[tuple[str, Any]]:
+    """The monitor's ctypes fields of ``icndm_rti_settings`` (after ``exogenous_step``)."""
+    d, i = ctypes.c_double, ctypes.c_int
+    return [("model_monitor", i), ("adaptive_tightening", i), ("monitor_window", i),
+            ("monitor_alarm", d), ("monitor_w", d), ("monitor_noise", d), ("monitor_rms", d),
+            ("monitor_bias_factor", d), ("monitor_region", i),
+            ("region_x_low", d * nx), ("region_x_high", d * nx), ("region_w_low", d * ne),
+            ("region_w_high", d * ne), ("tube_margin0", d * horizon),
+            ("tube_margin_w", d * horizon)]
+
+
+def info_fields() -> list[tuple[str, Any]]:
+    """The monitor's ctypes fields of ``icndm_rti_info`` (after
+    ``exogenous_implausible_total``)."""
+    d, i = ctypes.c_double, ctypes.c_int
+    return [("monitor_flags", i), ("have_residual", i), ("monitor_residual", d),
+            ("monitor_share", d), ("monitor_bias", d), ("tube_w", d)]
+
+
+def stats_type(horizon: int) -> type[ctypes.Structure]:
+    """``icndm_rti_monitor_stats`` of ``icndm_rti.h`` for this horizon."""
+    d, i = ctypes.c_double, ctypes.c_int
+
+    class CMonitorStats(ctypes.Structure):
+        _fields_ = [("active", i), ("adaptive", i), ("flags", i), ("samples_outside", i),
+                    ("share", d), ("bias", d), ("peak", d), ("w_scale", d), ("tube_w", d),
+                    ("margins", d * horizon)]
+
+    return CMonitorStats
+
+
+def action_info(info: Any, adaptive: bool) -> dict[str, Any]:
+    """The monitor's ``Action.info`` entries of a step's ``icndm_rti_info``: those of the
+    Python MPCs (``model_monitor``, ``monitor_share``, ``monitor_bias``, ``monitor_residual``,
+    ``outside_data``; with the adaptive tube ``tube_w``, ``tube_at_limit``)."""
+    from icndm_mpc.control.monitor import OUTSIDE
+
+    f = int(info.monitor_flags)
+    out = {"model_monitor": OUTSIDE if f & FLAGS["OUTSIDE_ENVELOPE"] else "ok",
+           "monitor_share": float(info.monitor_share), "monitor_bias": float(info.monitor_bias),
+           "monitor_residual": float(info.monitor_residual) if info.have_residual else None,
+           "outside_data": bool(f & FLAGS["OUTSIDE_DATA"])}
+    if adaptive:
+        out["tube_w"] = float(info.tube_w)
+        out["tube_at_limit"] = bool(f & FLAGS["TUBE_AT_LIMIT"])
+    return out
+
+
+def stats(st: Any) -> dict[str, Any]:
+    """An ``icndm_rti_monitor_stats`` as a dict (``margins`` an array, ``flags`` decoded)."""
+    f = int(st.flags)
+    return {"active": bool(st.active), "adaptive": bool(st.adaptive),
+            "outside": bool(f & FLAGS["OUTSIDE_ENVELOPE"]),
+            "outside_data": bool(f & FLAGS["OUTSIDE_DATA"]),
+            "tube_at_limit": bool(f & FLAGS["TUBE_AT_LIMIT"]),
+            "samples_outside": int(st.samples_outside), "share": float(st.share),
+            "bias": float(st.bias), "peak": float(st.peak), "w_scale": float(st.w_scale),
+            "tube_w": float(st.tube_w), "margins": np.ctypeslib.as_array(st.margins).copy()}
+
+
+def monitor_reals(nx: int, ne: int, horizon: int) -> int:
+    """Reals the monitor adds to ``icr_state``: its settings (twice the box, two margin
+    arrays, six scalars) and its state (five scalars, the margins in use); ints counted as
+    reals (a bound)."""
+    return 2 * nx + 2 * ne + 3 * horizon + 20

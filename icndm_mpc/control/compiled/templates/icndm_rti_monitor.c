@@ -1,0 +1,156 @@
+/*
+ * icndm_rti_monitor.c -- the runtime model monitor of the compiled RTI (template of
+ * icndm_mpc.control.compiled; read icndm_rti.h, ICNDM_RTI_MSG_OUTSIDE_ENVELOPE).
+ *
+ * The rules of icndm_mpc.control.monitor.ModelMonitor (update, w_scale) and of
+ * MPCBase._monitor (the adaptive tube: recomputed on a 5 % change of w_k / w, the largest
+ * scale that keeps 10 % of the last stage's noise-only limit where the tube would reach the
+ * limit), sample for sample and in the same order of operations, so that the statistics
+ * agree with the Python MPCs' to rounding. Its state is st->mon (icndm_rti_internal.h).
+ */
+#include <math.h>
+#include <string.h>
+
+#include "icndm_rti_internal.h"
+
+extern const icr_real icr_Ec_cur[ICNDM_RTI_N]; /* Ruiz scaling of the current-limit rows */
+
+#define NX ICNDM_RTI_NX
+#define NE ICNDM_RTI_NE
+#define N ICNDM_RTI_N
+
+static int finite_at_least(icr_real v, icr_real low) { return v >= low && isfinite(v); }
+
+int icr_monitor_valid(const icndm_rti_settings *s) {
+    int i;
+    if (!s->model_monitor) return 1; /* the other fields are not read */
+    if (s->monitor_window < 1 || !(s->monitor_alarm > 0.0 && s->monitor_alarm < 1.0) ||
+        !finite_at_least(s->monitor_w, 0.0) || !finite_at_least(s->monitor_noise, 0.0) ||
+        !finite_at_least(s->monitor_rms, 0.0) || !finite_at_least(s->monitor_bias_factor, 0.0))
+        return 0;
+    for (i = 0; i < NX; ++i)
+        if (!isfinite(s->region_x_low[i]) || !isfinite(s->region_x_high[i])) return 0;
+    for (i = 0; i < NE; ++i)
+        if (!isfinite(s->region_w_low[i]) || !isfinite(s->region_w_high[i])) return 0;
+    for (i = 0; i < N; ++i)
+        if (!finite_at_least(s->tube_margin0[i], 0.0) ||
+            !finite_at_least(s->tube_margin_w[i], 0.0))
+            return 0;
+    return 1;
+}
+
+/* The tube of scale s into st->cur_shift and st->mon.margins: at 1 the calibrated tube of
+ * current_tightening (as icndm_rti_init sets it), else E_k (1 - ((I_MAX - c_k) / I_MAX)^2),
+ * c_k = c0_k + s cw_k (the Python RTI's shift of current_tube(..., w_scale=s)). */
+static void apply_scale(icr_state *st, icr_real s) {
+    const icndm_rti_settings *S = &st->S;
+    int k, any = 0;
+    st->mon.scale = s;
+    for (k = 0; k < N; ++k) {
+        icr_real c = S->tube_margin0[k] + s * S->tube_margin_w[k];
+        icr_real lim = (ICNDM_RTI_I_MAX - c) / ICNDM_RTI_I_MAX;
+        st->mon.margins[k] = c;
+        st->cur_shift[k] = s == 1.0 ? icr_Ec_cur[k] * S->current_tightening[k]
+                                    : icr_Ec_cur[k] * (1.0 - lim * lim);
+        if (S->current_tightening[k] != 0.0) any = 1;
+    }
+    st->tighten = any || s != 1.0;
+}
+
+void icr_monitor_reset(icr_state *st) {
+    icr_monitor *m = &st->mon;
+    m->share = m->bias = m->peak = 0.0;
+    m->outside = m->flags = m->samples_outside = 0;
+    m->lam = st->S.model_monitor ? exp(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
+    apply_scale(st, 1.0);
+}
+
+/* ModelMonitor.w_scale: w_k / w while outside the envelope, else 1. */
+static icr_real wanted_scale(const icr_state *st) {
+    icr_real r;
+    if (!st->mon.outside || st->S.monitor_w <= 0.0) return 1.0;
+    r = st->mon.peak / st->S.monitor_w;
+    return r > 1.0 ? r : 1.0;
+}
+
+/* MPCBase._monitor's adaptive tube: the scale to use for `want`, the monitor's w_k / w. */
+static void adapt(icr_state *st, icr_real want) {
+    icr_real s = want, c0, cw, cur = st->mon.scale;
+    if (!(ICR_FABS(want - cur) > 0.05 * cur || (want == 1.0 && cur != 1.0))) return;
+    c0 = st->S.tube_margin0[N - 1];
+    cw = st->S.tube_margin_w[N - 1];
+    if (ICNDM_RTI_I_MAX - (c0 + s * cw) <= 0.0) {
+        /* the tube would reach the limit: the largest scale that keeps 10 % of the last
+         * stage's noise-only limit (max(1, ...) as in Python: a NaN gives 1) */
+        icr_real q = 0.9 * (ICNDM_RTI_I_MAX - c0) / cw;
+        s = q > 1.0 ? q : 1.0;
+    }
+    apply_scale(st, s);
+}
+
+void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
+                        const icr_real *yv, const icr_real *w, icndm_rti_info *info) {
+    const icndm_rti_settings *S = &st->S;
+    icr_monitor *m = &st->mon;
+    icr_real a, r = 0.0, nu2, want;
+    int i, off = 0, have_r = p && !flagged;
+    info->monitor_flags = 0;
+    info->have_residual = 0;
+    info->monitor_residual = 0.0;
+    info->tube_w = S->monitor_w * m->scale;
+    if (!S->model_monitor) {
+        info->monitor_share = info->monitor_bias = 0.0;
+        return;
+    }
+    a = 1.0 / (icr_real)S->monitor_window;
+    nu2 = 2 * S->monitor_noise;
+    if (have_r) {
+        icr_real ee = 0.0;
+        for (i = 0; i < NX; ++i) ee += (y_raw[i] - p[i]) * (y_raw[i] - p[i]);
+        r = ICR_SQRT(ee);
+        info->have_residual = 1;
+        info->monitor_residual = r;
+    }
+    if (have_r && isfinite(r)) {
+        icr_real decayed = m->lam * m->peak;
+        m->share = (1 - a) * m->share + a * (r > S->monitor_w + nu2 ? 1.0 : 0.0);
+        m->peak = r - nu2 >= decayed ? r - nu2 : decayed;
+        m->bias = (1 - a) * m->bias + a * r;
+    }
+    m->outside = m->share > S->monitor_alarm ||
+                 (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2);
+    m->samples_outside += m->outside;
+    if (S->monitor_region) {
+        for (i = 0; i < NX; ++i)
+            if (yv[i] < S->region_x_low[i] || yv[i] > S->region_x_high[i]) off = 1;
+        for (i = 0; i < NE; ++i)
+            if (w[i] < S->region_w_low[i] || w[i] > S->region_w_high[i]) off = 1;
+    }
+    m->flags = (m->outside ? ICNDM_RTI_MSG_OUTSIDE_ENVELOPE : 0) |
+               (off ? ICNDM_RTI_MSG_OUTSIDE_DATA : 0);
+    if (S->adaptive_tightening) {
+        want = wanted_scale(st);
+        adapt(st, want);
+        if (m->scale < want) m->flags |= ICNDM_RTI_MSG_TUBE_AT_LIMIT;
+    }
+    info->monitor_flags = m->flags;
+    info->monitor_share = m->share;
+    info->monitor_bias = m->bias;
+    info->tube_w = S->monitor_w * m->scale;
+}
+
+int icndm_rti_monitor(const icndm_rti_workspace *ws, icndm_rti_monitor_stats *out) {
+    const icr_state *st = (const icr_state *)ws;
+    if (!ws || !out || st->magic != ICR_MAGIC) return ICNDM_RTI_BAD_SETTINGS;
+    out->active = st->S.model_monitor != 0;
+    out->adaptive = st->S.model_monitor && st->S.adaptive_tightening;
+    out->flags = st->mon.flags;
+    out->samples_outside = st->mon.samples_outside;
+    out->share = st->mon.share;
+    out->bias = st->mon.bias;
+    out->peak = st->mon.peak;
+    out->w_scale = st->mon.scale;
+    out->tube_w = st->S.monitor_w * st->mon.scale;
+    memcpy(out->margins, st->mon.margins, sizeof out->margins);
+    return ICNDM_RTI_OK;
+}

@@ -1,0 +1,271 @@
+"""The runtime model monitor in the compiled RTI (templates/icndm_rti_monitor.c, issue #24
+item 3): the same statistics, flags and adaptive tube as the Python MPCs' (control.monitor,
+MPCBase._monitor), in the wrapper's Action.info, and in the standalone harness's output."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import MODELS
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.control.compiled import CompiledRTIController, monitoring
+from icndm_mpc.control.monitor import OUTSIDE
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+
+P = PMSMParams()
+W_1500 = P.rpm_to_omega_e(1500.0)
+#: Tight OSQP tolerances: the sparse compiled QP then has the Python RTI's iterates.
+TIGHT = {"osqp_eps_abs": 1e-7, "osqp_eps_rel": 1e-7, "osqp_max_iter": 4000}
+
+pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler"),
+              pytest.mark.usefixtures("quiet_runtime")]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("cmonitor"))
+
+
+@pytest.fixture(scope="module")
+def tight_card():
+    """The shipped ICNDM's certificate with a bound far below the nominal model's error on
+    the saturating truth (w = 0.02 A: outside at once, the tube grows to its limit) and a
+    data box that the loop leaves (i_q > 200 A, and the speed above 1.2 x 1500 rpm), bound
+    to a fresh nominal model on purpose (as tests/test_monitor.py)."""
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.02, "rms": 0.005}
+    card["data_region"] = {"x_low": [-300.0, -300.0], "x_high": [300.0, 200.0],
+                           "u_low": [-200.0, -200.0, 0.0], "u_high": [200.0, 200.0, 1.2 * W_1500]}
+    model = to_casadi(PMSMNominal())
+    model.update_card(weights_sha256=card["certificate"]["weights_sha256"])
+    return model, card
+
+
+def settings(cache, **kw):
+    base = {"codegen_dir": cache, "horizon": 5, "current_tightening": True,
+            "adaptive_tightening": True, "monitor_window": 10, "measurement_noise": 0.3,
+            "qp_solver": "osqp", "qp_form": "sparse"}
+    return RTISettings(**{**base, **kw})
+
+
+REFS = np.repeat([[-150.0, 250.0], [-50.0, 100.0], [-250.0, 300.0]], 100, axis=0)
+
+
+def speed(k):
+    return np.array([W_1500 if k < 250 else 1.3 * W_1500])
+
+
+def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
+    # the C controller's closed loop; each sample's residual, state and speed fed to the
+    # Python RTI's monitor (ModelMonitor.update and MPCBase._monitor's adaptive tube): the
+    # same statistics, flags, scale and margins (measured: statistics equal to the bit,
+    # margins within 2.3e-13 A)
+    model, card = tight_card
+    s = settings(cache)
+    c = CompiledRTIController(model, s, P.u_max, P.i_max, card=card)
+    py = RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max, P.i_max,
+                       card=card)
+    plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=0.1, seed=2)
+    y = plant.reset()
+    seen = {"outside": 0, "outside_data": 0, "tube_at_limit": 0, "scales": set()}
+    for k, ref in enumerate(REFS):
+        a = c.step(y, ref, speed(k))
+        st = c.monitor_stats()
+        r = a.info["monitor_residual"]
+        assert (r is None) == (k == 0)  # no prediction at the first sample
+        e = np.array([0.0 if r is None else r, 0.0])
+        out = py._monitor(e, None if r is None else np.zeros(2), a.info["implausible"], y,
+                          speed(k))
+        mon = py.monitor
+        for key in ("model_monitor", "outside_data", "tube_at_limit"):
+            assert a.info[key] == out[key], (k, key)
+        assert st["samples_outside"] == mon.samples_outside
+        np.testing.assert_allclose([st["share"], st["bias"], st["peak"], st["w_scale"]],
+                                   [mon.share, mon.bias, mon.peak, py._w_scale],
+                                   rtol=1e-12, atol=0)
+        np.testing.assert_allclose(a.info["tube_w"], out["tube_w"], rtol=1e-12)
+        np.testing.assert_allclose(st["margins"], py.tube.margins, rtol=0,
+                                   atol=1e-12 * P.i_max)
+        np.testing.assert_allclose(a.info["monitor_share"], mon.share, rtol=1e-12)
+        seen["outside"] += a.info["model_monitor"] == OUTSIDE
+        seen["outside_data"] += a.info["outside_data"]
+        seen["tube_at_limit"] += a.info["tube_at_limit"]
+        seen["scales"].add(st["w_scale"])
+        y = plant.step(a.u, speed(k)[0])
+    # every rule was exercised (the test can fail): outside, off the data, the tube grown in
+    # steps of more than 5 % and held short of the limit
+    assert 0 < seen["outside"] < len(REFS)
+    assert 0 < seen["outside_data"] < len(REFS)
+    assert seen["tube_at_limit"] > 0 and len(seen["scales"]) > 10
+    # reset: the calibrated tube and fresh statistics
+    c.reset()
+    st = c.monitor_stats()
+    assert st["w_scale"] == 1.0 and st["share"] == st["bias"] == st["peak"] == 0.0
+    np.testing.assert_allclose(st["margins"], c.tube.margins, rtol=1e-12)
+
+
+def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cache):
+    # both closed loops (sparse QP): the same currents, verdicts and adaptive margins in
+    # every sample, with a bound (w = 0.5 A) that the tube grows from to 8.2 A, held at the
+    # limit in 45 samples, and the tightened rows active (|i| 254 A, last stage's limit down
+    # to 140 A). The C margins are c0 + s cw, Python's kappa (s w geo + nu rho^m): equal to
+    # ~1e-13 A, which ADMM's stopping test turns into loop differences of its tolerance
+    # (measured 9e-4 A at eps 1e-7, 2.8e-6 A at 1e-9, 5.6e-8 A at 1e-11), hence 1e-11 here
+    model, card = tight_card
+    card = {**card, "model_error_bound": {**card["model_error_bound"], "value": 0.5,
+                                          "rms": 0.125}}
+    refs = np.repeat([[-50.0, 100.0], [-150.0, 200.0], [0.0, -150.0]], 100, axis=0)
+    s = settings(cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11, osqp_max_iter=40000)
+
+    def loop(ctrl):
+        plant = PMSMPlant(PMSMTruth(), delay_steps=1, seed=4)
+        y = plant.reset()
+        rows = []
+        for k, ref in enumerate(refs):
+            a = ctrl.step(y, ref, speed(k))
+            y = plant.step(a.u, speed(k)[0])
+            margins = (ctrl.monitor_stats()["margins"] if isinstance(ctrl, CompiledRTIController)
+                       else ctrl.tube.margins)
+            rows.append((plant.i_true.copy(), margins.copy(), a.info["model_monitor"],
+                         a.info.get("tube_at_limit"), a.info.get("tube_w")))
+        return rows
+
+    py = loop(RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max,
+                            P.i_max, card=card))
+    c = loop(CompiledRTIController(model, s, P.u_max, P.i_max, card=card))
+    assert max(np.abs(a[0] - b[0]).max() for a, b in zip(py, c, strict=True)) < 1e-6
+    assert [r[2:4] for r in py] == [r[2:4] for r in c]
+    for a, b in zip(py, c, strict=True):
+        np.testing.assert_allclose(b[1], a[1], rtol=1e-8)
+    assert max(r[4] for r in c) > 10 * 0.5 and sum(r[3] for r in c) > 0  # grown, at limit
+    # the calibrated tube alone (no adaptive tightening) runs another loop
+    off = loop(CompiledRTIController(model, dataclasses.replace(s, adaptive_tightening=False),
+                                     P.u_max, P.i_max, card=card))
+    assert max(np.abs(a[0] - b[0]).max() for a, b in zip(off, c, strict=True)) > 1.0
+    assert all(r[4] is None for r in off)
+
+
+def test_the_monitor_off_and_a_bad_monitor_setting(tight_card, cache, monkeypatch):
+    model, card = tight_card
+    # model_monitor = false, or a card without a calibrated bound: no entries (as in Python)
+    quiet = CompiledRTIController(model, settings(cache, model_monitor=False), P.u_max,
+                                  P.i_max, card=card)
+    a = quiet.step(np.zeros(2), np.array([-50.0, 100.0]), speed(0))
+    assert "model_monitor" not in a.info and not quiet.monitor_stats()["active"]
+    bare = CompiledRTIController(model, settings(cache, current_tightening=False),
+                                 P.u_max, P.i_max, card={"certificate": card["certificate"]})
+    assert "model_monitor" not in bare.step(np.zeros(2), np.zeros(2), speed(0)).info
+    # without the tube the monitor runs, the adaptive tube does not
+    plain = CompiledRTIController(model, settings(cache, current_tightening=False), P.u_max,
+                                  P.i_max, card=card)
+    info = plain.step(np.zeros(2), np.zeros(2), speed(0)).info
+    assert info["model_monitor"] == "ok" and "tube_w" not in info
+    assert plain.monitor_stats()["active"] and not plain.monitor_stats()["adaptive"]
+    # icndm_rti_init refuses a monitor setting out of range (an alarm share of 1.5)
+    real = monitoring.monitor_values
+
+    def bad(*args, **kw):
+        v = list(real(*args, **kw))
+        v[3] = 1.5
+        return tuple(v)
+
+    monkeypatch.setattr(monitoring, "monitor_values", bad)
+    with pytest.raises(ConfigError, match="rejected by the compiled controller"):
+        CompiledRTIController(model, settings(cache), P.u_max, P.i_max, card=card)
+
+
+@pytest.mark.slow
+def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
+    # the registry's icndm-rti (compiled, DAQP) and icndm-rti-py (Python, OSQP) with the tube
+    # and the adaptive tightening, on the limit at 1500 rpm: nominal plant never flagged;
+    # r_s and psi_p -20 %: flagged by the bias rule at the same sample in both (measured:
+    # sample 41, 4.1 ms; the two loops differ by ~1e-3 A, DAQP's exact QP against OSQP's
+    # eps 1e-3, which moves the residual by ~1e-6 A: the first flag may move by a sample
+    # where the bias crosses its threshold that closely, hence the one-sample allowance)
+    from icndm_mpc._core.resources import RESOURCES
+    from icndm_mpc.campaigns.registry import build_controller
+
+    text = (RESOURCES / "controllers" / "rti.toml").read_text()
+    for key, new in (("current_tightening", "true"), ("adaptive_tightening", "true"),
+                     ("codegen_dir", json.dumps(str(tmp_path / "cache")))):
+        text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {new}", text)
+        assert n == 1
+    (tmp_path / "rti.toml").write_text(text)
+    ref = np.array([-400 * np.sin(np.pi / 3), 400 * np.cos(np.pi / 3)])
+    first = {}
+    for name in ("icndm-rti", "icndm-rti-py"):
+        ctrl = build_controller(name, P, settings_dir=tmp_path)
+        assert isinstance(ctrl, CompiledRTIController) == (name == "icndm-rti")
+        for drift in (0.0, -0.2):
+            p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
+            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2)
+            y = plant.reset()
+            ctrl.reset()
+            first[name, drift] = None
+            for k in range(150):
+                a = ctrl.step(y, ref, np.array([W_1500]))
+                y = plant.step(a.u, W_1500)
+                assert np.linalg.norm(plant.i_true) <= P.i_max
+                if a.info["model_monitor"] == OUTSIDE and first[name, drift] is None:
+                    first[name, drift] = k
+            assert a.info["outside_data"] is False
+    assert first["icndm-rti", 0.0] is None and first["icndm-rti-py", 0.0] is None
+    c, py = first["icndm-rti", -0.2], first["icndm-rti-py", -0.2]
+    assert c is not None and py is not None and c * 1e-4 <= 10e-3
+    assert abs(c - py) <= 1, (c, py)
+
+
+@pytest.mark.slow
+def test_the_harness_prints_the_monitor_verdict(tmp_path):
+    # the standalone harness (constant-inductance plant, reference steps) with the shipped
+    # ICNDM and its card: a monitor line whose counts are those of the same closed loop run
+    # through the Python wrapper of the same C (built with other flags: equal to rounding)
+    from icndm_mpc.campaigns.registry import shipped_model
+    from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS, motor_params, write_library
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    model = shipped_model(MODELS / "pmsm_icndm")
+    params = motor_params(MODELS / "pmsm_icndm")
+    s = RTISettings(codegen_dir=str(tmp_path / "cache"), speed_max=float(params.omega_e_max))
+    out = write_library(model, s, tmp_path / "lib", params=params, yardstick=False)
+    subprocess.run(["sh", str(out / "build.sh")], check=True, capture_output=True, timeout=300)
+    steps = 2000
+    proc = subprocess.run([str(out / "closed_loop"), str(steps)], check=True,
+                          capture_output=True, text=True, timeout=120)
+    m = re.search(r"^monitor=(ok|outside) samples_outside=(\d+) first_outside=(-?\d+) "
+                  r"outside_data=(\d+) tube_at_limit=0 share=\S+ bias_A=\S+ peak_A=\S+ "
+                  r"tube_w_A=(\S+)$", proc.stdout, re.M)
+    assert m, proc.stdout
+    verdict, n_out, first, n_off = m.group(1), *map(int, m.group(2, 3, 4))
+    assert float(m.group(5)) == pytest.approx(model.card["model_error_bound"]["value"], 1e-4)
+    # the same loop in Python: the harness's plant, delay and inverter circle
+    motor = PMSMNominal(params=params)
+    plant = to_casadi(motor).discrete(s.ts)
+    ctrl = CompiledRTIController(model, s, motor.u_max, motor.i_max)
+    x, pending, flags = np.zeros(2), np.zeros(2), []
+    w = np.array([float(params.omega_e_nom)])
+    for k in range(steps):
+        a = ctrl.step(x, np.array(REFERENCE_STEPS[(k // 200) % len(REFERENCE_STEPS)]), w)
+        flags.append((a.info["model_monitor"] == OUTSIDE, a.info["outside_data"]))
+        v = a.u * min(1.0, motor.u_max / max(np.hypot(*a.u), 1e-300))
+        x = np.asarray(plant(x, np.r_[pending, w])).ravel()
+        pending = v
+    py_out = sum(f[0] for f in flags)
+    py_first = next((k for k, f in enumerate(flags) if f[0]), -1)
+    assert verdict == ("outside" if py_out else "ok")
+    assert abs(n_out - py_out) <= 2 and abs(first - py_first) <= 1, (n_out, py_out, first,
+                                                                    py_first)
+    assert n_off == sum(f[1] for f in flags)
