@@ -190,10 +190,11 @@ def test_the_monitor_off_and_a_bad_monitor_setting(tight_card, cache, monkeypatc
 def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
     # the registry's icndm-rti (compiled, DAQP) and icndm-rti-py (Python, OSQP) with the tube
     # and the adaptive tightening, on the limit at 1500 rpm: nominal plant never flagged;
-    # r_s and psi_p -20 %: flagged by the bias rule at the same sample in both (measured:
-    # sample 41, 4.1 ms; the two loops differ by ~1e-3 A, DAQP's exact QP against OSQP's
-    # eps 1e-3, which moves the residual by ~1e-6 A: the first flag may move by a sample
-    # where the bias crosses its threshold that closely, hence the one-sample allowance)
+    # r_s and psi_p -20 %: flagged by the bias rule within one sample of each other
+    # (measured: sample 41 in C, 40 in Python, 4.1 / 4.0 ms). The two loops differ by up to
+    # 0.03 A (DAQP's exact QP against OSQP's eps 1e-3 in rti.toml), which moves the residual
+    # mean the bias rule averages: it crosses its threshold one sample apart, hence the
+    # one-sample allowance (with tight OSQP tolerances both flag at 41)
     from icndm_mpc._core.resources import RESOURCES
     from icndm_mpc.campaigns.registry import build_controller
 

@@ -140,7 +140,7 @@ class MPCSettings:
     :mod:`icndm_mpc.control.tube`) and ``measurement_noise`` (A, a bound on the current
     measurement's error, which the tube adds); ``model_monitor``, ``monitor_window``,
     ``monitor_alarm``, ``adaptive_tightening``: the runtime model monitor
-    (:mod:`icndm_mpc.control.monitor`; Python MPCs).
+    (:mod:`icndm_mpc.control.monitor`; every MPC, the compiled RTI's in C).
     """
 
     horizon: int = 10

@@ -3,8 +3,9 @@
 :func:`write_sources` writes, into one folder, everything the controller is made of:
 
 * ``icndm_rti.h`` (the one public header: sizes, settings struct, workspace, step function),
-  ``icndm_rti_internal.h`` (the workspace's layout) and ``icndm_rti.c`` (the step; templates
-  of this package), ``icndm_rti_data.c`` (the default
+  ``icndm_rti_internal.h`` (the workspace's layout), ``icndm_rti.c`` (the step) and
+  ``icndm_rti_monitor.c`` (the runtime model monitor; templates of this package),
+  ``icndm_rti_data.c`` (the default
   settings -- with the model's per-volt reach of the plausibility screen and, with
   ``current_tightening``, the tube of the model's card, both computed here -- and
   the QP's variable scaling and current-row scaling);
