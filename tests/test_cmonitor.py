@@ -116,18 +116,23 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
     np.testing.assert_allclose(st["margins"], c.tube.margins, rtol=1e-12)
 
 
-def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cache):
-    # both closed loops (sparse QP): the same currents, verdicts and adaptive margins in
+@pytest.mark.parametrize("solver, form", [  # DAQP's: its own library, compiled for it
+    ("osqp", "sparse"), pytest.param("daqp", "condensed", marks=pytest.mark.slow)])
+def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cache, solver, form):
+    # both closed loops (the compiled one with OSQP's sparse QP or DAQP's condensed one;
+    # the Python RTI's OSQP): the same currents, verdicts and adaptive margins in
     # every sample, with a bound (w = 0.5 A) that the tube grows from to 8.2 A, held at the
     # limit in 45 samples, and the tightened rows active (|i| 254 A, last stage's limit down
     # to 140 A). The C margins are c0 + s cw, Python's kappa (s w geo + nu rho^m): equal to
     # ~1e-13 A, which ADMM's stopping test turns into loop differences of its tolerance
-    # (measured 9e-4 A at eps 1e-7, 2.8e-6 A at 1e-9, 5.6e-8 A at 1e-11), hence 1e-11 here
+    # (measured 9e-4 A at eps 1e-7, 2.8e-6 A at 1e-9, 5.6e-8 A at 1e-11), hence 1e-11 here;
+    # DAQP against that: 1.4e-7 A
     model, card = tight_card
     card = {**card, "model_error_bound": {**card["model_error_bound"], "value": 0.5,
                                           "rms": 0.125}}
     refs = np.repeat([[-50.0, 100.0], [-150.0, 200.0], [0.0, -150.0]], 100, axis=0)
-    s = settings(cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11, osqp_max_iter=40000)
+    s = settings(cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11, osqp_max_iter=40000,
+                 qp_solver=solver, qp_form=form)
 
     def loop(ctrl):
         plant = PMSMPlant(PMSMTruth(), delay_steps=1, seed=4)
@@ -142,8 +147,9 @@ def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cach
                          a.info.get("tube_at_limit"), a.info.get("tube_w")))
         return rows
 
-    py = loop(RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max,
-                            P.i_max, card=card))
+    py = loop(RTIController(model, dataclasses.replace(s, linearization="casadi", qp_solver="osqp",
+                                                       qp_form="sparse"), P.u_max, P.i_max,
+                            card=card))
     c = loop(CompiledRTIController(model, s, P.u_max, P.i_max, card=card))
     assert max(np.abs(a[0] - b[0]).max() for a, b in zip(py, c, strict=True)) < 1e-6
     assert [r[2:4] for r in py] == [r[2:4] for r in c]
