@@ -38,14 +38,14 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tight_card():
     """The shipped ICNDM's certificate with a bound far below the nominal model's error on
-    the saturating truth (w = 0.02 A: outside at once, the tube grows to its limit) and a
+    the saturating truth (w = 0.01 A: outside at once, the tube grows to its limit) and a
     data box that the loop leaves (i_q > 200 A, and the speed above 1.2 x 1500 rpm), bound
     to a fresh nominal model on purpose (as tests/test_monitor.py)."""
     from icndm_mpc.export import to_casadi
     from icndm_mpc.plants.pmsm import PMSMNominal
 
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
-    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.02, "rms": 0.005}
+    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.01, "rms": 0.0025}
     card["data_region"] = {"x_low": [-300.0, -300.0], "x_high": [300.0, 200.0],
                            "u_low": [-200.0, -200.0, 0.0], "u_high": [200.0, 200.0, 1.2 * W_1500]}
     model = to_casadi(PMSMNominal())
@@ -71,15 +71,21 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
     # the C controller's closed loop; each sample's residual, state and speed fed to the
     # Python RTI's monitor (ModelMonitor.update and MPCBase._monitor's adaptive tube): the
     # same statistics, flags, scale and margins (measured: statistics equal to the bit,
-    # margins within 2.3e-13 A)
+    # margins within 4.3e-13 A). A 30 A offset on i_d for samples 120-124 (plausible: within
+    # the screen's reach) makes a residual peak the tube cannot take: the clamp at 10 % of
+    # the last stage's noise-only limit
     model, card = tight_card
+    i_max, c0, _ = P.i_max, *monitoring.tube_parts(card, settings(cache), P.i_max,
+                                                   CompiledRTIController(
+                                                       model, settings(cache), P.u_max,
+                                                       P.i_max, card=card).tube)
     s = settings(cache)
     c = CompiledRTIController(model, s, P.u_max, P.i_max, card=card)
     py = RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max, P.i_max,
                        card=card)
     plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=0.1, seed=2)
     y = plant.reset()
-    seen = {"outside": 0, "outside_data": 0, "tube_at_limit": 0, "scales": set()}
+    seen = {"outside": 0, "outside_data": 0, "tube_at_limit": 0, "scales": set(), "clamped": 0}
     for k, ref in enumerate(REFS):
         a = c.step(y, ref, speed(k))
         st = c.monitor_stats()
@@ -103,12 +109,14 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
         seen["outside_data"] += a.info["outside_data"]
         seen["tube_at_limit"] += a.info["tube_at_limit"]
         seen["scales"].add(st["w_scale"])
-        y = plant.step(a.u, speed(k)[0])
+        seen["clamped"] += abs(st["margins"][-1] - (i_max - 0.1 * (i_max - c0[-1]))) < 1e-9
+        y = plant.step(a.u, speed(k)[0]) + (np.array([30.0, 0.0]) if 119 <= k < 124 else 0.0)
+        assert not a.info["implausible"]
     # every rule was exercised (the test can fail): outside, off the data, the tube grown in
     # steps of more than 5 % and held short of the limit
     assert 0 < seen["outside"] < len(REFS)
     assert 0 < seen["outside_data"] < len(REFS)
-    assert seen["tube_at_limit"] > 0 and len(seen["scales"]) > 10
+    assert seen["tube_at_limit"] >= seen["clamped"] > 0 and len(seen["scales"]) > 10
     # reset: the calibrated tube and fresh statistics
     c.reset()
     st = c.monitor_stats()

@@ -223,7 +223,8 @@ extern const icndm_rti_settings icndm_rti_defaults;
 int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *settings);
 
 /* Forget warm starts, the disturbance estimate, past commands, failures, implausible counts,
- * adapted rho (an uninitialised ws: nothing). */
+ * adapted rho, the model monitor's statistics and its adaptive tube (the calibrated one is
+ * used again; an uninitialised ws: nothing). */
 void icndm_rti_reset(icndm_rti_workspace *ws);
 
 /* One sample (see above); info may be NULL. */
