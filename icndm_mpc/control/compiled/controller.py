@@ -210,8 +210,9 @@ class CompiledRTIController(Controller):
     library is loaded once per process, an OSQP library (a static solver) once per
     controller, from a private copy. ``Action.info`` holds ``qp_status``, ``message``,
     ``x_pred`` (on a solved QP), ``disturbance``, ``x0``, ``implausible`` and
-    ``implausible_total``, as the Python RTI's. ``tube``: the certified current tube
-    (``None`` unless ``current_tightening``).
+    ``implausible_total``, as the Python RTI's, and the model monitor's entries. ``tube``:
+    the calibrated tube (``None`` unless ``current_tightening``); the adaptive tube's margins
+    in use are :meth:`monitor_stats`'s ``margins`` (the Python RTI moves its ``tube``).
     """
 
     name = "rti-c"
