@@ -41,12 +41,9 @@ Also mirrored in C, with the Python MPCs' semantics:
   upper bounds of every QP of the sample, by the same scaled amounts
   as the Python RTI (``tube``: the tube, ``None`` when off).
 
-* the runtime model monitor (``model_monitor``, ``monitor_window``, ``monitor_alarm``,
-  ``adaptive_tightening``; :mod:`icndm_mpc.control.monitor`, in C ``icndm_rti_monitor.c``, its
-  settings from the card by :mod:`~icndm_mpc.control.compiled.monitoring`): the Python MPCs'
-  ``Action.info`` entries (``model_monitor``, ``monitor_share``, ``monitor_bias``,
-  ``monitor_residual``, ``outside_data``; with the adaptive tube ``tube_w``,
-  ``tube_at_limit``) and :meth:`CompiledRTIController.monitor_stats`.
+* the runtime model monitor and its adaptive tube (:mod:`icndm_mpc.control.monitor`;
+  :mod:`~icndm_mpc.control.compiled.monitoring`): the Python MPCs' ``Action.info`` entries
+  and :meth:`CompiledRTIController.monitor_stats`.
 
 Not mirrored: ``linearization`` (how the Python RTI evaluates its linearisation; here it is
 always compiled, at the ``linearization_points`` of the settings as there) and
