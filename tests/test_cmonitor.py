@@ -45,7 +45,11 @@ def tight_card():
     from icndm_mpc.plants.pmsm import PMSMNominal
 
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
-    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.01, "rms": 0.0025}
+    # the propagated tube of that w alone: the shipped card's calibrated m-step bounds (of the
+    # ICNDM, not of this model) would cap it
+    bound = {k: v for k, v in card["model_error_bound"].items()
+             if k not in ("m_step", "sensitivity")}
+    card["model_error_bound"] = {**bound, "value": 0.01, "rms": 0.0025}
     card["data_region"] = {"x_low": [-300.0, -300.0], "x_high": [300.0, 200.0],
                            "u_low": [-200.0, -200.0, 0.0], "u_high": [200.0, 200.0, 1.2 * W_1500]}
     model = to_casadi(PMSMNominal())
@@ -205,7 +209,8 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
     # the registry's icndm-rti (compiled, DAQP) and icndm-rti-py (Python, OSQP) with the tube
     # and the adaptive tightening, on the limit at 1500 rpm: nominal plant never flagged;
     # r_s and psi_p -20 %: flagged by the bias rule within one sample of each other
-    # (measured: sample 41 in C, 40 in Python, 4.1 / 4.0 ms). The two loops differ by up to
+    # (measured: sample 58 in both with the calibrated card; 41 in C and 40 in Python with the
+    # card before, at w = 1.47 A: 4.1 / 4.0 ms). The two loops differ by up to
     # 0.03 A (DAQP's exact QP against OSQP's eps 1e-3 in rti.toml), which moves the residual
     # mean the bias rule averages: it crosses its threshold one sample apart, hence the
     # one-sample allowance (with tight OSQP tolerances both flag at 41)
