@@ -133,8 +133,8 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
 def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cache, solver, form):
     # both closed loops (the compiled one with OSQP's sparse QP or DAQP's condensed one;
     # the Python RTI's OSQP): the same currents, verdicts and adaptive margins in
-    # every sample, with a bound (w = 0.5 A) that the tube grows from to 8.2 A, held at the
-    # limit in 45 samples, and the tightened rows active (|i| 254 A, last stage's limit down
+    # every sample, with a bound (w = 0.5 A) that the tube grows from to 8.2 A and the
+    # tightened rows active (|i| 254 A, last stage's limit down
     # to 140 A). The C margins are c0 + s cw, Python's kappa (s w geo + nu rho^m): equal to
     # ~1e-13 A, which ADMM's stopping test turns into loop differences of its tolerance
     # (measured 9e-4 A at eps 1e-7, 2.8e-6 A at 1e-9, 5.6e-8 A at 1e-11), hence 1e-11 here;
@@ -167,7 +167,8 @@ def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cach
     assert [r[2:4] for r in py] == [r[2:4] for r in c]
     for a, b in zip(py, c, strict=True):
         np.testing.assert_allclose(b[1], a[1], rtol=1e-8)
-    assert max(r[4] for r in c) > 10 * 0.5 and sum(r[3] for r in c) > 0  # grown, at limit
+    # grown tenfold; never held at the limit here (the replay test above clamps)
+    assert max(r[4] for r in c) > 10 * 0.5 and not any(r[3] for r in c)
     # the calibrated tube alone (no adaptive tightening) runs another loop
     off = loop(CompiledRTIController(model, dataclasses.replace(s, adaptive_tightening=False),
                                      P.u_max, P.i_max, card=card))

@@ -157,6 +157,7 @@ class MPCBase(Controller):
         self._reanchored = False
         self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0}
         self._w_scale = 1.0
+        self._clamped = False
         if getattr(self, "_tube0", None) is not None and self.tube is not self._tube0:
             self._apply_tube(self._tube0)
         if getattr(self, "monitor", None) is not None:
@@ -193,23 +194,28 @@ class MPCBase(Controller):
                                                                       self._w_scale):
                 from icndm_mpc.control.tube import current_tube
 
-                def tube_of(s: float) -> Any:
-                    return current_tube(self._card, self.N, self.ts, self.i_max,
+                def tube_of(s: float, i_max: float) -> Any:
+                    return current_tube(self._card, self.N, self.ts, i_max,
                                         self.settings.delay_compensation,
                                         self.settings.measurement_noise, s)
 
                 try:
-                    tube = tube_of(scale)
+                    tube = tube_of(scale, self.i_max)
+                    self._clamped = False
                 except ConfigError:
                     # the tube would reach the limit: the largest scale that keeps 10 % of
-                    # the last stage's limit (the margins are affine in the scale)
-                    c1, c2 = self._tube0.margins[-1], tube_of(2.0).margins[-1]
+                    # the last stage's noise-only limit (the margins are affine in the scale
+                    # and do not depend on i_max: a far limit gives the scale-2 margins)
+                    c1 = self._tube0.margins[-1]
+                    c2 = tube_of(2.0, 1e12 * self.i_max).margins[-1]
                     scale = float(max(1.0, 0.9 * (self.i_max - (2 * c1 - c2)) / (c2 - c1)))
-                    tube = tube_of(scale)
+                    tube = tube_of(scale, self.i_max)
+                    self._clamped = True
                 self._apply_tube(tube)
                 self._w_scale = scale
             out["tube_w"] = self.tube.w
-            out["tube_at_limit"] = bool(self._w_scale < mon.w_scale())
+            # held short of the limit at the last recompute (not: inside the 5 % band)
+            out["tube_at_limit"] = self._clamped
         return out
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -60,7 +60,7 @@ static void apply_scale(icr_state *st, icr_real s) {
 void icr_monitor_reset(icr_state *st) {
     icr_monitor *m = &st->mon;
     m->share = m->bias = m->peak = 0.0;
-    m->outside = m->flags = m->samples_outside = 0;
+    m->outside = m->flags = m->samples_outside = m->clamped = 0;
     m->lam = st->S.model_monitor ? exp(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
     apply_scale(st, 1.0);
 }
@@ -79,7 +79,8 @@ static void adapt(icr_state *st, icr_real want) {
     if (!(ICR_FABS(want - cur) > 0.05 * cur || (want == 1.0 && cur != 1.0))) return;
     c0 = st->S.tube_margin0[N - 1];
     cw = st->S.tube_margin_w[N - 1];
-    if (ICNDM_RTI_I_MAX - (c0 + s * cw) <= 0.0) {
+    st->mon.clamped = ICNDM_RTI_I_MAX - (c0 + s * cw) <= 0.0;
+    if (st->mon.clamped) {
         /* the tube would reach the limit: the largest scale that keeps 10 % of the last
          * stage's noise-only limit (max(1, ...) as in Python: a NaN gives 1) */
         icr_real q = 0.9 * (ICNDM_RTI_I_MAX - c0) / cw;
@@ -131,7 +132,8 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     if (S->adaptive_tightening) {
         want = wanted_scale(st);
         adapt(st, want);
-        if (m->scale < want) m->flags |= ICNDM_RTI_MSG_TUBE_AT_LIMIT;
+        /* held short of the limit at the last recompute (not: inside the 5 % band) */
+        if (m->clamped) m->flags |= ICNDM_RTI_MSG_TUBE_AT_LIMIT;
     }
     info->monitor_flags = m->flags;
     info->monitor_share = m->share;
