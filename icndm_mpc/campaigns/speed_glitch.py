@@ -10,8 +10,9 @@ the :data:`GOOD` samples after the glitch: how many the controller flagged (``im
 ``exogenous_implausible``), and the RMS of ``|i_true - i_ref|`` there against the glitch-free
 run's.
 
-The controllers are the registry's (:func:`~icndm_mpc.campaigns.registry.build_controller`,
-the speed screen's ``speed_max`` from the motor) plus ``c-library``: the standalone C library of
+The controllers are the registry's (:func:`~icndm_mpc.campaigns.registry.build_controller`
+for the default motor file: the speed screen's ``speed_max`` and, from the file's
+``[mechanics]``, its rate bound) plus ``c-library``: the standalone C library of
 ``icndm-mpc codegen`` (:func:`~icndm_mpc.control.compiled.standalone.write_library`) compiled as
 a shared library and stepped with its compiled-in default settings (:class:`LibraryStepper`).
 """
@@ -136,16 +137,16 @@ def glitch_profile(count: int, params: PMSMParams) -> tuple[np.ndarray, np.ndarr
     return refs, np.full(T, params.rpm_to_omega_e(1500.0)), slice(_K0 + count, T)
 
 
-def _controller(name: str, params: PMSMParams, tmp: Path) -> Controller:
+def _controller(name: str, motor: Any, tmp: Path) -> Controller:
     if name != "c-library":
-        return build_controller(name, params)
+        return build_controller(name, motor)
     from icndm_mpc._core.resources import RESOURCES
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.settings import RTISettings
 
     settings = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     model = shipped_model(RESOURCES / "models" / "pmsm_icndm")
-    return LibraryStepper(model, settings, params, tmp / "c-library")
+    return LibraryStepper(model, settings, motor, tmp / "c-library")
 
 
 def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
@@ -178,12 +179,18 @@ def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
 
 def run_glitches(controllers: Sequence[str] = GLITCH_CONTROLLERS, seed: int = 0,
                  progress: bool = False) -> dict[str, list[dict[str, Any]]]:
-    """Every glitch of :data:`GLITCHES` for every controller: ``{name: [run_glitch, ...]}``."""
-    params = PMSMParams()
+    """Every glitch of :data:`GLITCHES` for every controller: ``{name: [run_glitch, ...]}``.
+
+    The controllers are built for the default motor file (:func:`~icndm_mpc.plants.motor.
+    load_motor`): the speed screen's rate bound from its mechanics, as a drive gets it."""
+    from icndm_mpc.plants.motor import load_motor
+
+    motor = load_motor()
+    params = motor.params
     out: dict[str, list[dict[str, Any]]] = {}
     with tempfile.TemporaryDirectory(prefix="speed-glitch-") as tmp:
         for name in controllers:
-            ctrl = _controller(name, params, Path(tmp))
+            ctrl = _controller(name, motor, Path(tmp))
             out[name] = []
             for value, count in GLITCHES:
                 r = run_glitch(ctrl, value, count, params, seed)
@@ -221,12 +228,19 @@ def write_glitch_report(out_dir: str | Path, controllers: Sequence[str] = GLITCH
                                            "seed": seed, "results": results})
     head, rows = glitch_table(results)
     said = ", ".join(f"{v:.0e} rad/s x {n}" for v, n in GLITCHES)
+    from icndm_mpc.plants.motor import load_motor
+
+    motor = load_motor()
+    rate = motor.speed_rate()
+    bound = ("no [mechanics]: the fallback bound" if rate is None else
+             f"its [mechanics] give at most {rate:.3g} rad/s per sample")
     text = "\n".join([
         "## speed-glitch", "",
         f"The speed the controller is told is {said} from sample {_K0} (the plant turns at "
         f"1500 rpm throughout; saturating truth, one-step delay, no noise, seed {seed}); each "
         f"run is judged on the {GOOD} samples after the glitch against the same controller's "
-        "glitch-free run (target: at most 5 flagged, RMSE within 1 A).", "",
+        "glitch-free run (target: at most 5 flagged, RMSE within 1 A). The controllers are "
+        f"built for the default motor file ({bound}; the screens' defaults).", "",
         markdown_table(head, rows), ""])
     path = out / "speed_glitch.md"
     atomic_write_text(path, text)
