@@ -330,7 +330,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "U_MAX": f"{float(spec.u_max):.17g}", "I_MAX": f"{float(spec.i_max):.17g}",
         "TS": f"{float(s.ts):.17g}", "CONDENSED": int(qp.p_varies), "NZ": qp.n_z,
         "NCON": qp.n_con, "NNZ_A": qp.A.nnz, "NNZ_P": qp.P.nnz if qp.p_varies else 0,
-        "ROW_CUR": qp.row_cur, "DAQP": int(daqp),
+        "ROW_CUR": qp.row_cur, "DAQP": int(daqp), "DQ_MS": daqp_layout(qp)[2] if daqp else 0,
         "SINGLE": int(spec.precision == "single"),
         "REAL": "float" if spec.precision == "single" else "double",
     }
@@ -383,7 +383,10 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
         + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W")))
     wide = sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "F_SZ_IW"))
     if int(sizes["DAQP"]):
-        reals += (2 * nz * nz + 4 * nz + 3 * nz * nc + 10 * nc  # the adapter's, DAQP's
+        ms = int(sizes["DQ_MS"])
+        nud, ng = max(nz - ms, 1), max(nc - ms, 1)
+        reals += (nud * nud + nud + 2 * max(ms, 1) + 2 * nz + 3 * nc  # the adapter's
+                  + ng * nz + nz + 3 * nc  # DAQP's M, v, d, scaling
                   + 5 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 2 * nz)
         wide += nc + (nz + 1) + nz  # sense, WS, prox_mask (ints)
     total = real * reals + 8 * wide + 2048

@@ -82,19 +82,54 @@ def daqp_layout(qp: QPForm) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
 
 
 def patterns(qp: QPForm) -> str:
-    """The CSC patterns of ``P`` and ``A`` and :func:`daqp_layout` as C arrays."""
-    perm, rows, ms, reach = daqp_layout(qp)
+    """:func:`daqp_layout` and the index maps of the DAQP adapter as C arrays.
+
+    With ``ms`` simple bounds first, ``H`` in DAQP's order is ``diag(h_s)`` and a coupled
+    block ``H_u`` (``nu = nz - ms``): ``icr_dq_pdst[k]`` is where ``P``'s entry ``k`` goes
+    (``>= 0``: ``H_u``'s upper triangle, row-major ``a nu + b``; ``< 0``: ``h_s[-1 - k]``).
+    The general rows in DAQP's order as CSR: ``icr_dq_gptr`` (``nc - ms + 1``),
+    ``icr_dq_gcol`` (DAQP's columns, ascending) and ``icr_dq_gax`` (the entry's index in
+    ``A``'s CSC values); ``icr_dq_bax[j]``: that of simple bound ``j``'s coefficient.
+
+    Raises
+    ------
+    ConfigError
+        If ``P`` couples a simple-bound variable (:func:`daqp_layout` never makes one).
+    """
+    perm, rows, ms, _ = daqp_layout(qp)
     iperm = np.argsort(perm)
+    nu = qp.n_z - ms
 
     def ints(values: Any) -> str:
-        return c_array([int(v) for v in values])
+        return c_array([int(v) for v in values]) if len(values) else "0"
 
-    out = "".join(
-        f"\nconst int icr_{m}_colptr[ICR_NZ + 1] = {{\n    {ints(M.indptr)}\n}};\n"
-        f"const int icr_{m}_rowind[{len(M.indices)}] = {{\n    {ints(M.indices)}\n}};\n"
-        for m, M in (("P", qp.P), ("A", qp.A)))
-    return out + (f"\nconst int icr_dq_ms = {ms};\n"
-                  f"const int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
-                  f"const int icr_dq_iperm[ICR_NZ] = {{\n    {ints(iperm)}\n}};\n"
-                  f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
-                  f"const int icr_dq_reach[ICR_NZ] = {{\n    {ints(reach)}\n}};\n")
+    P = qp.P.tocsc()
+    pdst = []
+    for c in range(qp.n_z):
+        for k in range(P.indptr[c], P.indptr[c + 1]):
+            a, b = sorted((int(iperm[P.indices[k]]), int(iperm[c])))
+            if a < ms and a != b:
+                raise ConfigError(f"daqp layout: expected no coupling of simple-bound "
+                                  f"variable {a}, got P entry ({a}, {b})")
+            pdst.append(-1 - a if a < ms else (a - ms) * nu + (b - ms))
+    A = qp.A.tocsc()
+    entries: list[list[tuple[int, int]]] = [[] for _ in range(qp.n_con - ms)]
+    bax = np.zeros(max(ms, 1), dtype=int)
+    for c in range(qp.n_z):
+        for k in range(A.indptr[c], A.indptr[c + 1]):
+            d = int(rows[A.indices[k]])
+            if d < ms:
+                bax[d] = k
+            else:
+                entries[d - ms].append((int(iperm[c]), k))
+    gptr = np.cumsum([0] + [len(e) for e in entries])
+    flat = [e for row in entries for e in sorted(row)]
+    return (f"\nconst int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
+            f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
+            f"const int icr_dq_pdst[{max(len(pdst), 1)}] = {{\n    {ints(pdst)}\n}};\n"
+            f"const int icr_dq_gptr[{len(gptr)}] = {{\n    {ints(gptr)}\n}};\n"
+            f"const int icr_dq_gcol[{max(len(flat), 1)}] = {{\n    "
+            f"{ints([c for c, _ in flat])}\n}};\n"
+            f"const int icr_dq_gax[{max(len(flat), 1)}] = {{\n    "
+            f"{ints([k for _, k in flat])}\n}};\n"
+            f"const int icr_dq_bax[{len(bax)}] = {{\n    {ints(bax)}\n}};\n")

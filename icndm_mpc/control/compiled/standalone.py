@@ -150,6 +150,15 @@ def _generate(functions: list[ca.Function], name: str, directory: Path,
     for f in functions:
         gen.add(f)
     gen.generate(str(directory) + os.sep)
+    if real == "float":
+        # CasADi names libm's double functions (tanh): <tgmath.h> makes them the float ones
+        # for float arguments (tanhf), as a float build means (measured: the single library
+        # spent 9 % of its instructions in double tanh and its expm1)
+        path = Path(directory) / name
+        text = path.read_text()
+        if "#include <math.h>" not in text:
+            raise ConfigError(f"{path}: expected CasADi's #include <math.h>, found none")
+        path.write_text(text.replace("#include <math.h>", "#include <tgmath.h>", 1))
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,

@@ -207,6 +207,7 @@ int icndm_rti_layout(int *out, int n);
 #define ICR_NNZ_A @NNZ_A@
 #define ICR_NNZ_P @NNZ_P@
 #define ICR_ROW_CUR @ROW_CUR@ /* first current-limit row of the constraints */
+#define ICR_DQ_MS @DQ_MS@ /* DAQP's simple bounds (the uncoupled slacks' rows; 0: OSQP) */
 #define ICR_QP_SZ_ARG @QP_SZ_ARG@
 #define ICR_QP_SZ_RES @QP_SZ_RES@
 #define ICR_QP_SZ_IW @QP_SZ_IW@

@@ -14,9 +14,14 @@
  * variable order): t't / 2 + (R^-T q)'t, l <= (A R^-1) t <= u, DAQP's "LDP" with an identity
  * Hessian; the active-set iterations are DAQP's own. A bound row on a variable that H does not
  * couple stays a bound on one t (t_j = R_jj z_j): a simple bound, at no cost in DAQP's updates.
- * The transformation (Cholesky factor, M = A R^-1, DAQP's row normalisation and shifted
- * bounds) is done here column by column, so that the compiler vectorises over the rows:
- * DAQP's own loops are latency-bound dot products (4x slower measured on this QP).
+ * The transformation is DAQP's own (its update_Rinv and update_M: R^-1 explicitly, M = A R^-1,
+ * rows normalised), written for this QP's structure, which is known when the code is
+ * generated: H is diag(h_s) on the ms simple-bound variables and a dense block H_u on the nu
+ * others, so R and R^-1 are diag(sqrt(h_s)) and the nu x nu triangles of H_u, factored and
+ * inverted in place (row-major: every inner loop runs along contiguous rows); a row of A has
+ * a few entries (a polygon row two, on one stage's inputs), so its row of M is the sum of
+ * that many rows of R^-1 (icr_dq_gptr/gcol/gax: A's general rows as CSR), formed in DAQP's
+ * row-major M directly, with its norm and M v in the same pass. No dense product, no copy.
  */
 #include <math.h>
 #include <stddef.h>
@@ -50,15 +55,28 @@ _Static_assert(DAQP_ACTIVE == 1 && DAQP_IMMUTABLE == 4 && DAQP_EXIT_OPTIMAL == 1
 #define NZ ICR_NZ
 #define NC ICR_NCON
 
-/* The QP's CSC patterns and its layout for DAQP (icndm_rti_data.c; icndm_mpc.control.compiled.build
- * .daqp_layout): DAQP's variable j is the QP's perm[j] (iperm the inverse); QP row r is DAQP's
- * simple bound of variable row[r] if row[r] < ms, else its general row row[r]. */
-extern const int icr_P_colptr[ICR_NZ + 1], icr_P_rowind[ICR_POS(ICR_NNZ_P)];
-extern const int icr_A_colptr[ICR_NZ + 1], icr_A_rowind[ICR_NNZ_A];
-extern const int icr_dq_ms, icr_dq_perm[ICR_NZ], icr_dq_iperm[ICR_NZ], icr_dq_row[ICR_NCON];
-/* icr_dq_reach[j]: the general rows (sorted by their first column) that column j of A R^-1
- * can touch are the first icr_dq_reach[j]; the others are zero there */
-extern const int icr_dq_reach[ICR_NZ];
+/* The QP's layout for DAQP (icndm_rti_data.c; icndm_mpc.control.compiled.daqp_layout
+ * .patterns): DAQP's variable j is the QP's perm[j]; QP row r is DAQP's simple bound of
+ * variable row[r] if row[r] < ms, else its general row row[r]; P's entry k goes to H_u[pdst[k]]
+ * (row-major upper) or, if pdst[k] < 0, to h_s[-1 - pdst[k]]; DAQP's general row g has the
+ * entries gptr[g] .. gptr[g + 1] - 1: DAQP's columns gcol (ascending), A's entries gax; the
+ * coefficient of simple bound j is A's entry bax[j]. */
+extern const int icr_dq_perm[ICR_NZ], icr_dq_row[ICR_NCON], icr_dq_pdst[];
+extern const int icr_dq_gptr[ICR_DQ_NG + 1], icr_dq_gcol[], icr_dq_gax[], icr_dq_bax[];
+
+/* The inner loops run along a row of R, R^-1 or M, a few to nu entries: unrolled 4 times
+ * (GCC, Clang), the loop's overhead is a quarter per entry on a scalar FPU. */
+#if defined(__GNUC__) && !defined(__clang__)
+#define ICR_UNROLL _Pragma("GCC unroll 4")
+#elif defined(__clang__)
+#define ICR_UNROLL _Pragma("clang loop unroll_count(4)")
+#else
+#define ICR_UNROLL
+#endif
+
+#define MS ICR_DQ_MS
+#define NU_D ICR_DQ_NU
+#define NG ICR_DQ_NG
 
 void icr_daqp_init(icr_state *st) {
     icr_daqp *q = &st->dq;
@@ -86,11 +104,12 @@ void icr_daqp_init(icr_state *st) {
     s->eq_reduction = DAQP_EQ_REDUCTION_OFF;
     s->presolve = 0;
     /* the problem DAQP refines its primal solution on (daqp_refine_primal): the LDP's rows
-     * unnormalised, its bounds; t't/2 + v't (H, f unused there) */
+     * and bounds, normalised (dq_ldp refines before the multipliers are scaled back);
+     * t't/2 + v't (H, f unused there) */
     q->qp.n = NZ;
     q->qp.m = NC;
-    q->qp.ms = icr_dq_ms;
-    q->qp.A = q->Mraw;
+    q->qp.ms = MS;
+    q->qp.A = q->M;
     q->qp.bupper = q->bu;
     q->qp.blower = q->bl;
     q->qp.sense = q->sense;
@@ -100,14 +119,14 @@ void icr_daqp_init(icr_state *st) {
     w->qp = &q->qp;
     w->n = NZ;
     w->m = NC;
-    w->ms = icr_dq_ms;
+    w->ms = MS;
     w->M = q->M;
     w->dupper = q->dupper;
     w->dlower = q->dlower;
     w->v = q->v;
     w->sense = q->sense;
     w->scaling = q->scaling;
-    for (int i = 0; i < icr_dq_ms; ++i) q->scaling[i] = 1.0;
+    for (int i = 0; i < MS; ++i) q->scaling[i] = 1.0;
     w->u = q->u;
     w->x = q->u; /* as DAQP's allocation: x shares u */
     w->xold = q->xold;
@@ -125,34 +144,105 @@ void icr_daqp_init(icr_state *st) {
     q->cold = 1;
 }
 
-/* R (column-major upper, H = R'R) of icr_qp's upper triangle of H, in DAQP's order: 0 if H
- * is not positive definite, a pivot at or below DAQP's zero_tol included (DAQP's own
- * factorisation tests the same). Right-looking: the trailing update runs down contiguous
- * columns. */
+/* R^-1 (H = R'R) of icr_qp's upper triangle of H, in DAQP's order: rs (the simple-bound
+ * variables' R) and U (R^-1 of the coupled block); 0 if H is not positive definite, a pivot
+ * at or below DAQP's zero_tol included (DAQP's own factorisation tests the same). */
 static int dq_factor(icr_state *st) {
     icr_daqp *q = &st->dq;
     const c_float tol = q->settings.zero_tol;
+    c_float *U = q->U, *tmp = q->tmp;
     /* zeros first: the last factor's fill-in must not survive where P has no entry */
-    memset(q->W, 0, sizeof q->W);
-    for (int c = 0; c < NZ; ++c)
-        for (int k = icr_P_colptr[c]; k < icr_P_colptr[c + 1]; ++k) {
-            int i = icr_dq_iperm[icr_P_rowind[k]], j = icr_dq_iperm[c];
-            q->W[i < j ? j * NZ + i : i * NZ + j] = st->o_px[k]; /* upper, column-major */
-        }
-    for (int k = 0; k < NZ; ++k) {
-        c_float d = q->W[k * NZ + k], inv;
+    memset(U, 0, sizeof q->U);
+    for (int k = 0; k < ICR_NNZ_P; ++k) {
+        int d = icr_dq_pdst[k];
+        if (d < 0) q->rs[-1 - d] = st->o_px[k];
+        else U[d] = st->o_px[k];
+    }
+    for (int j = 0; j < MS; ++j) {
+        if (!(q->rs[j] > tol)) return 0;
+        q->rs[j] = ICR_SQRT(q->rs[j]);
+    }
+    /* Cholesky, right-looking: row k of R, then the trailing rows' update */
+    for (int k = 0; k < NU_D; ++k) {
+        c_float *rk = U + k * NU_D, d = rk[k], inv;
         if (!(d > tol)) return 0;
         d = ICR_SQRT(d);
         inv = 1.0 / d;
-        q->R[k * NZ + k] = d;
-        for (int j = k + 1; j < NZ; ++j) q->R[j * NZ + k] = q->rk[j] = q->W[j * NZ + k] * inv;
-        for (int j = k + 1; j < NZ; ++j) {
-            c_float *wj = q->W + j * NZ, rkj = q->rk[j];
-            if (rkj == 0.0) continue; /* nothing to update (e.g. below an uncoupled slack) */
-            for (int i = k + 1; i <= j; ++i) wj[i] -= q->rk[i] * rkj;
+        rk[k] = d;
+        ICR_UNROLL
+        for (int j = k + 1; j < NU_D; ++j) rk[j] *= inv;
+        for (int i = k + 1; i < NU_D; ++i) {
+            c_float *ri = U + i * NU_D, rki = rk[i];
+            if (rki == 0.0) continue; /* nothing to update */
+            ICR_UNROLL
+            for (int j = i; j < NU_D; ++j) ri[j] -= rki * rk[j];
         }
     }
+    /* R^-1 in place, bottom-up: row i of R^-1 is -(R_i,i+1: R^-1_i+1:) / R_ii, from the rows
+     * below, already inverted, and row i of R, still there */
+    for (int i = NU_D - 1; i >= 0; --i) {
+        c_float *ri = U + i * NU_D, inv = 1.0 / ri[i];
+        for (int j = i + 1; j < NU_D; ++j) tmp[j] = 0.0;
+        for (int k = i + 1; k < NU_D; ++k) {
+            const c_float *rk = U + k * NU_D, rik = ri[k];
+            if (rik == 0.0) continue;
+            ICR_UNROLL
+            for (int j = k; j < NU_D; ++j) tmp[j] += rik * rk[j];
+        }
+        ri[i] = inv;
+        for (int j = i + 1; j < NU_D; ++j) ri[j] = -tmp[j] * inv;
+    }
     return 1;
+}
+
+/* R^-1 x in place (x in DAQP's order; row i of R^-1 reads x_i.. only). */
+static void dq_rinv(const icr_daqp *q, c_float *x) {
+    for (int j = 0; j < MS; ++j) x[j] /= q->rs[j];
+    for (int i = 0; i < NU_D; ++i) {
+        const c_float *ri = q->U + i * NU_D;
+        c_float *t = x + MS, acc = 0.0;
+        ICR_UNROLL
+        for (int j = i; j < NU_D; ++j) acc += ri[j] * t[j];
+        t[i] = acc;
+    }
+}
+
+/* Row g of M = A R^-1 into DAQP's row-major M (its entries off the row's pattern are never
+ * written: zero since init), normalised to unit norm (DAQP's normalize_M); its scaling, or 0
+ * for a zero row (|row|^2 < zero_tol: left as it is). */
+static c_float dq_row(icr_state *st, int g, c_float zero_tol) {
+    icr_daqp *q = &st->dq;
+    c_float *m = q->M + g * NZ, *mu = m + MS, s = 0.0, sc;
+    const int b = icr_dq_gptr[g], e = icr_dq_gptr[g + 1];
+    int k = b, c0 = NU_D;
+    for (; k < e && icr_dq_gcol[k] < MS; ++k) { /* t_c = rs_c z_c */
+        const int c = icr_dq_gcol[k];
+        c_float x = st->o_ax[icr_dq_gax[k]] / q->rs[c];
+        m[c] = x;
+        s += x * x;
+    }
+    if (k < e) { /* the coupled columns: the sum of A's entries times rows of R^-1 */
+        const c_float a = st->o_ax[icr_dq_gax[k]], *ri;
+        c0 = icr_dq_gcol[k] - MS;
+        ri = q->U + c0 * NU_D;
+        ICR_UNROLL
+        for (int j = c0; j < NU_D; ++j) mu[j] = a * ri[j];
+        for (++k; k < e; ++k) {
+            const int c = icr_dq_gcol[k] - MS;
+            const c_float a2 = st->o_ax[icr_dq_gax[k]];
+            ri = q->U + c * NU_D;
+            ICR_UNROLL
+            for (int j = c; j < NU_D; ++j) mu[j] += a2 * ri[j];
+        }
+        ICR_UNROLL
+        for (int j = c0; j < NU_D; ++j) s += mu[j] * mu[j];
+    }
+    if (s < zero_tol) return 0.0;
+    sc = 1.0 / ICR_SQRT(s);
+    for (k = b; k < e && icr_dq_gcol[k] < MS; ++k) m[icr_dq_gcol[k]] *= sc;
+    ICR_UNROLL
+    for (int j = c0; j < NU_D; ++j) mu[j] *= sc;
+    return sc;
 }
 
 /* This QP as DAQP's LDP, into DAQP's workspace; DAQP_EXIT_INFEASIBLE if a row's bounds cross
@@ -160,49 +250,24 @@ static int dq_factor(icr_state *st) {
 static int dq_load(icr_state *st) {
     icr_daqp *q = &st->dq;
     DAQPWorkspace *wk = &q->work;
-    const int ms = icr_dq_ms, ng = NC - icr_dq_ms;
-    const c_float zero_tol = wk->settings->zero_tol;
+    const c_float zero_tol = wk->settings->zero_tol, primal_tol = wk->settings->primal_tol;
     c_float *v = q->v;
-    /* A's general rows column-major into Mc, where M = A R^-1 then forms in place (column j
-     * of A only has rows it can touch, the first icr_dq_reach[j]), the bound rows'
-     * coefficients */
-    for (int c = 0; c < NZ; ++c) {
-        int j = icr_dq_iperm[c];
-        memset(q->Mc + j * NC, 0, sizeof(c_float) * icr_dq_reach[j]);
-        for (int k = icr_A_colptr[c]; k < icr_A_colptr[c + 1]; ++k) {
-            int d = icr_dq_row[icr_A_rowind[k]];
-            if (d < ms) q->coef[d] = st->o_ax[k];
-            else q->Mc[j * NC + (d - ms)] = st->o_ax[k];
-        }
-        q->q[j] = st->o_q[c];
-    }
-    /* M = A R^-1, column j: (A_j - sum_{i<j} M_i R_ij) / R_jj, over the rows it can touch
-     * (the rest of Mc is never written: zero) */
-    for (int j = 0; j < NZ; ++j) {
-        c_float *mj = q->Mc + j * NC, inv = 1.0 / q->R[j * NZ + j];
-        const int nj = icr_dq_reach[j];
-        for (int i = 0; i < j; ++i) {
-            const c_float *mi = q->Mc + i * NC;
-            c_float rij = q->R[j * NZ + i];
-            const int ni = icr_dq_reach[i];
-            if (rij != 0.0)
-                for (int r = 0; r < ni; ++r) mj[r] -= mi[r] * rij;
-        }
-        for (int r = 0; r < nj; ++r) mj[r] *= inv;
-    }
-    /* v = R^-T q (forward) */
-    for (int j = 0; j < NZ; ++j) {
-        const c_float *rj = q->R + j * NZ;
-        c_float s = q->q[j];
-        for (int i = 0; i < j; ++i) s -= rj[i] * v[i];
-        v[j] = s / rj[j];
+    for (int j = 0; j < NZ; ++j) q->q[j] = st->o_q[icr_dq_perm[j]];
+    for (int j = 0; j < MS; ++j) q->coef[j] = st->o_ax[icr_dq_bax[j]];
+    /* v = R^-T q: v_s = q_s / rs, v_u = (R^-1)' q_u (row by row of R^-1) */
+    for (int j = 0; j < MS; ++j) v[j] = q->q[j] / q->rs[j];
+    for (int j = MS; j < NZ; ++j) v[j] = 0.0;
+    for (int i = 0; i < NU_D; ++i) {
+        const c_float *ri = q->U + i * NU_D, qi = q->q[MS + i];
+        ICR_UNROLL
+        for (int j = i; j < NU_D; ++j) v[MS + j] += ri[j] * qi;
     }
     /* bounds in DAQP's order; a bound row a z_j in [l, u] is t_j = f a z_j, f = R_jj / a:
      * t_j in [f l, f u], the ends swapped when f < 0 (a < 0); infinities stay infinite */
     for (int r = 0; r < NC; ++r) {
         int d = icr_dq_row[r];
-        if (d < ms) {
-            c_float f = q->R[d * NZ + d] / q->coef[d];
+        if (d < MS) {
+            c_float f = q->rs[d] / q->coef[d];
             c_float lf = st->o_l[r] <= -1e30 ? (f > 0.0 ? -1e30 : 1e30) : st->o_l[r] * f;
             c_float uf = st->o_u[r] >= 1e30 ? (f > 0.0 ? 1e30 : -1e30) : st->o_u[r] * f;
             q->bl[d] = f > 0.0 ? lf : uf;
@@ -212,55 +277,40 @@ static int dq_load(icr_state *st) {
             q->bu[d] = st->o_u[r];
         }
     }
-    /* DAQP's update_d for the simple bounds (Rinv = I: d = b + v) */
-    for (int j = 0; j < ms; ++j) {
+    /* DAQP's update_d for the simple bounds (Rinv = I: d = b + v); as DAQP's update: crossed
+     * bounds are infeasible, equal ones an equality (kept active); a row immutable last time
+     * (zero or equal) that is neither now is a free row again */
+    for (int j = 0; j < MS; ++j) {
+        c_float diff = q->bu[j] - q->bl[j];
         q->dupper[j] = q->bu[j] + v[j];
         q->dlower[j] = q->bl[j] + v[j];
+        if (q->sense[j] & DAQP_IMMUTABLE) q->sense[j] = 0;
+        if (diff < -primal_tol) return DAQP_EXIT_INFEASIBLE;
+        if (diff < zero_tol) q->sense[j] |= DAQP_ACTIVE + DAQP_IMMUTABLE;
     }
-    /* its normalize_M and update_d for the general rows: unit norm, d = (b + M v) scaling */
-    memset(q->s, 0, sizeof q->s);
-    memset(q->Mv, 0, sizeof q->Mv);
-    for (int j = 0; j < NZ; ++j) {
-        const c_float *mj = q->Mc + j * NC;
-        const int nj = icr_dq_reach[j];
-        c_float vj = v[j];
-        for (int r = 0; r < nj; ++r) {
-            q->s[r] += mj[r] * mj[r];
-            q->Mv[r] += mj[r] * vj;
-        }
-    }
-    for (int r = 0; r < ng; ++r) {
-        int d = ms + r;
-        c_float sc;
-        if (q->s[r] < zero_tol) { /* a zero row: ignored, as DAQP does */
+    /* the general rows: M's row (normalised), DAQP's update_d with M v = A H^-1 q = A w
+     * (w = R^-1 v: A's few entries a row, not M's), the same checks; the bounds kept
+     * normalised for the refinement */
+    memcpy(q->tmp2, v, sizeof q->tmp2);
+    dq_rinv(q, q->tmp2);
+    for (int g = 0; g < NG; ++g) {
+        const int d = MS + g;
+        c_float mv = 0.0, sc = dq_row(st, g, zero_tol), diff = q->bu[d] - q->bl[d];
+        for (int k = icr_dq_gptr[g]; k < icr_dq_gptr[g + 1]; ++k)
+            mv += st->o_ax[icr_dq_gax[k]] * q->tmp2[icr_dq_gcol[k]];
+        if (sc == 0.0) { /* a zero row: ignored, as DAQP does */
             q->sense[d] = DAQP_IMMUTABLE;
             sc = 1.0;
         } else {
-            sc = 1.0 / ICR_SQRT(q->s[r]);
+            if (q->sense[d] & DAQP_IMMUTABLE) q->sense[d] = 0;
+            if (diff < -primal_tol) return DAQP_EXIT_INFEASIBLE;
+            if (diff < zero_tol) q->sense[d] |= DAQP_ACTIVE + DAQP_IMMUTABLE;
         }
         q->scaling[d] = sc;
-        q->sc[r] = sc;
-        q->dupper[d] = (q->bu[d] + q->Mv[r]) * sc;
-        q->dlower[d] = (q->bl[d] + q->Mv[r]) * sc;
-    }
-    /* DAQP's M (row-major), normalised, and unnormalised for its refinement: the entries left
-     * of a row's first column stay zero */
-    for (int j = 0; j < NZ; ++j) {
-        const c_float *mj = q->Mc + j * NC;
-        const int nj = icr_dq_reach[j];
-        for (int r = 0; r < nj; ++r) {
-            q->Mraw[r * NZ + j] = mj[r];
-            q->M[r * NZ + j] = mj[r] * q->sc[r];
-        }
-    }
-    /* as DAQP's update: crossed bounds are infeasible, equal ones an equality (kept active);
-     * a row immutable last time (zero or equal) that is neither now is a free row again */
-    for (int i = 0; i < NC; ++i) {
-        c_float diff = q->bu[i] - q->bl[i];
-        if (i >= ms && q->s[i - ms] < zero_tol) continue;
-        if (q->sense[i] & DAQP_IMMUTABLE) q->sense[i] = 0;
-        if (diff < -wk->settings->primal_tol) return DAQP_EXIT_INFEASIBLE;
-        if (diff < zero_tol) q->sense[i] |= DAQP_ACTIVE + DAQP_IMMUTABLE;
+        q->dupper[d] = (q->bu[d] + mv) * sc;
+        q->dlower[d] = (q->bl[d] + mv) * sc;
+        q->bu[d] *= sc;
+        q->bl[d] *= sc;
     }
     return 0;
 }
@@ -274,14 +324,22 @@ static void dq_clear_working_set(icr_daqp *q) {
 /* DAQP's daqp_solve for this workspace (no branch and bound, hierarchy, AVI, proximal
  * iterations or equality elimination): the LDP's active-set iterations, x = t, the refinement
  * of x; DAQP's exit flag. (daqp_solve's noise-floor recheck of a solution only turns an
- * optimum into an inexact one, still > 0: solved here either way.) */
+ * optimum into an inexact one, still > 0: solved here either way.) DAQP refines on the
+ * problem with unnormalised rows and scales the multipliers back first; here it refines on
+ * the normalised rows (the LDP itself, scaling = 1: the same step, since DAQP's residual is
+ * the row's times its scaling), then the multipliers are scaled back: no unnormalised copy
+ * of M. */
 static int dq_ldp(DAQPWorkspace *w) {
     int flag;
     w->outer_iter = 1;
     flag = daqp_ldp(w);
     if (flag > 0) {
-        ldp2qp_solution(w);
+        c_float *scaling = w->scaling;
+        w->scaling = NULL;
+        ldp2qp_solution(w); /* x = u - v */
         daqp_refine_primal(w);
+        w->scaling = scaling;
+        for (int i = 0; i < w->n_active; ++i) w->lam_star[i] *= scaling[w->WS[i]];
     }
     return flag;
 }
@@ -319,12 +377,8 @@ int icr_daqp_solve(icr_state *st, c_float *z, c_float *y, int *iters) {
         q->cold = 1;
         return flag;
     }
-    /* t: DAQP's x; z = R^-1 t (backward, column by column), back into the QP's order */
-    for (int j = NZ - 1; j >= 0; --j) {
-        const c_float *rj = q->R + j * NZ;
-        w->x[j] /= rj[j];
-        for (int i = 0; i < j; ++i) w->x[i] -= rj[i] * w->x[j];
-    }
+    /* t: DAQP's x; z = R^-1 t, back into the QP's order */
+    dq_rinv(q, w->x);
     for (int j = 0; j < NZ; ++j) z[icr_dq_perm[j]] = w->x[j];
     /* the multipliers of DAQP's rows before their normalisation (ldp2qp_solution scaled
      * lam_star back), zero off the working set and, as DAQP reports them, where a mutable
@@ -339,7 +393,7 @@ int icr_daqp_solve(icr_state *st, c_float *z, c_float *y, int *iters) {
     }
     for (int i = 0; i < NC; ++i) {
         int d = icr_dq_row[i];
-        y[i] = d < icr_dq_ms ? q->lam[d] * q->R[d * NZ + d] / q->coef[d] : q->lam[d];
+        y[i] = d < MS ? q->lam[d] * q->rs[d] / q->coef[d] : q->lam[d];
     }
     return flag;
 }

@@ -33,19 +33,20 @@ typedef icndm_rti_real icr_real; /* CasADi's casadi_real, DAQP's c_float */
 #define ICR_POS(n) ((n) > 0 ? (n) : 1) /* a C array has at least one element */
 
 #if ICNDM_RTI_DAQP
+#define ICR_DQ_NU (ICR_NZ - ICR_DQ_MS)  /* DAQP's variables that H couples */
+#define ICR_DQ_NG (ICR_NCON - ICR_DQ_MS) /* DAQP's general rows */
 /* The DAQP adapter's state (icndm_rti_daqp.c): the QP in DAQP's variables and DAQP's own
  * workspace, whose arrays are these members (wired in icr_daqp_init; DAQP allocates
- * nothing). nz variables, nc rows (ms of them simple bounds). */
+ * nothing). nz variables (ms simple bounds, whose H is diagonal, then nu coupled), nc rows. */
 typedef struct {
-    icr_real R[ICR_NZ * ICR_NZ];   /* H = R'R, R upper, column-major, DAQP's variable order */
-    icr_real W[ICR_NZ * ICR_NZ];   /* the Cholesky factor's working copy of H */
-    icr_real rk[ICR_NZ];
-    icr_real Mc[ICR_NZ * ICR_NCON]; /* A's general rows, then M = A R^-1, column-major */
-    icr_real s[ICR_NCON], Mv[ICR_NCON], q[ICR_NZ], coef[ICR_NZ];
-    icr_real Mraw[ICR_NCON * ICR_NZ]; /* M row-major, unnormalised: the problem DAQP refines on */
-    icr_real bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON], sc[ICR_NCON];
+    icr_real U[ICR_POS(ICR_DQ_NU) * ICR_POS(ICR_DQ_NU)]; /* H's coupled block, then its R
+                                     (H = R'R), then R^-1: row-major upper, in place */
+    icr_real tmp[ICR_POS(ICR_DQ_NU)]; /* a row of R^-1 being formed */
+    icr_real rs[ICR_POS(ICR_DQ_MS)], coef[ICR_POS(ICR_DQ_MS)]; /* R, A on the simple bounds */
+    icr_real q[ICR_NZ], tmp2[ICR_NZ]; /* q, then H^-1 q, in DAQP's order */
+    icr_real bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON]; /* bounds of M's rows (normalised) */
     /* DAQP's workspace arrays (the sizes of DAQP's allocate_daqp_workspace/_ldp, ns = 0) */
-    icr_real M[ICR_NCON * ICR_NZ], v[ICR_NZ], dupper[ICR_NCON], dlower[ICR_NCON];
+    icr_real M[ICR_POS(ICR_DQ_NG) * ICR_NZ], v[ICR_NZ], dupper[ICR_NCON], dlower[ICR_NCON];
     icr_real scaling[ICR_NCON];
     int sense[ICR_NCON];
     icr_real lam_w[ICR_NZ + 1], lam_star[ICR_NZ + 1], D[ICR_NZ + 1], xldl[ICR_NZ + 1],
