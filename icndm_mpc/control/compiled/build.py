@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import re
 import shutil
 from dataclasses import asdict, dataclass
 from importlib import resources
@@ -41,7 +42,7 @@ import casadi as ca
 import numpy as np
 import osqp
 
-from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc._core.io import atomic_write_text
 from icndm_mpc.control import qp as qp_module
 from icndm_mpc.control.compiled import daqp_layout as daqp_layout_module
@@ -54,7 +55,8 @@ from icndm_mpc.export.codegen import compile_library
 __all__ = ["RUNTIME_SETTINGS", "SOURCES", "PRECISIONS", "ControllerSpec", "write_sources",
            "build_library", "cache_key", "c_settings", "osqp_licence", "daqp_layout",
            "exogenous_bounds", "plausibility_reach", "tightening", "uses_daqp",
-           "workspace_bound", "source_files", "include_flags", "CLOCK_SOURCE"]
+           "workspace_bound", "generated_work", "source_files", "include_flags",
+           "CLOCK_SOURCE"]
 
 #: The hand-written C of this package (``templates/``).
 SOURCES = ("icndm_rti.h", "icndm_rti_internal.h", "icndm_rti.c", "icndm_rti_daqp.c")
@@ -334,9 +336,10 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "SINGLE": int(spec.precision == "single"),
         "REAL": "float" if spec.precision == "single" else "double",
     }
+    work = generated_work([qp.fun, F])
     for tag, fun in (("QP", qp.fun), ("F", F)):
         sizes.update({f"{tag}_SZ_ARG": fun.sz_arg(), f"{tag}_SZ_RES": fun.sz_res(),
-                      f"{tag}_SZ_IW": fun.sz_iw(), f"{tag}_SZ_W": fun.sz_w()})
+                      f"{tag}_SZ_IW": fun.sz_iw(), f"{tag}_SZ_W": work[fun.name()]})
     sizes["WS_SIZE"] = workspace_bound(sizes)
     header = _template("icndm_rti.h")
     for k, v in sizes.items():
@@ -362,14 +365,46 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     return qp, [qp.fun, F]
 
 
+def generated_work(funs: list[ca.Function]) -> dict[str, int]:
+    """The real work vector each Function's generated C indexes (its ``NAME_work``'s
+    ``sz_w``), by name.
+
+    CasADi's C of an SX function keeps its temporaries in locals and that of an MX function
+    calls its SX parts without their virtual machine's registers, so the generated code needs
+    less than ``Function.sz_w()`` (measured: ``icr_qp`` 1919 of 2072, ``icr_F`` 0 of 402 reals):
+    the workspace holds what the code uses, read from CasADi's own code (generated in memory
+    with the options of :func:`~icndm_mpc.export.codegen.compile_library` and of the
+    standalone library; the real type does not change it).
+
+    Raises
+    ------
+    ExportError
+        If the generated code states no ``sz_w`` for a Function.
+    """
+    gen = ca.CodeGenerator("icr_sizes.c", {"with_header": False})
+    for f in funs:
+        gen.add(f)
+    code = gen.dump()
+    out = {}
+    for f in funs:
+        m = re.search(rf"int {re.escape(f.name())}_work\([^)]*\) \{{.*?\*sz_w = (\d+);", code,
+                      re.S)
+        if m is None:
+            raise ExportError(f"{f.name()}: expected CasADi's {f.name()}_work in its generated "
+                              f"code, found none")
+        out[f.name()] = int(m.group(1))
+    return out
+
+
 def workspace_bound(sizes: dict[str, Any]) -> int:
     """``ICNDM_RTI_WORKSPACE_SIZE``: bytes that hold ``icr_state`` (``icndm_rti_internal.h``)
     for these sizes (the header's ``@...@`` values).
 
-    Every array counted at the size of a real (8 bytes, 4 in single precision) an entry
-    (ints and CasADi's 8-byte integer work vectors at 8), plus 2 kB for the scalars, padding
-    and DAQP's three structs: a bound, which ``icndm_rti.c`` checks with a static assertion
-    when it compiles (a layout that outgrew it stops the build), rounded up to 64 bytes.
+    Every array counted at the size of a real (8 bytes, 4 in single precision) an entry,
+    ints at 4 and CasADi's integer work vectors at 8, plus 1 kB for the scalars, padding and
+    DAQP's three structs (about 550 bytes with 8-byte pointers): a bound, which
+    ``icndm_rti.c`` checks with a static assertion when it compiles on each target (a layout
+    that outgrew it stops the build), rounded up to 64 bytes.
     """
     nz, nc, n = int(sizes["NZ"]), int(sizes["NCON"]), int(sizes["N"])
     nx, nu, ne = int(sizes["NX"]), int(sizes["NU"]), int(sizes["NE"])
@@ -382,14 +417,15 @@ def workspace_bound(sizes: dict[str, Any]) -> int:
         + (nxh * nuh + 2 * nxh if cond else 3)  # icr_qp's outputs
         + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W")))
     wide = sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "F_SZ_IW"))
+    ints = 0
     if int(sizes["DAQP"]):
         ms = int(sizes["DQ_MS"])
         nud, ng = max(nz - ms, 1), max(nc - ms, 1)
-        reals += (nud * nud + nud + 2 * max(ms, 1) + 2 * nz + 3 * nc  # the adapter's
+        reals += (nud * nud + 2 * max(ms, 1) + nz  # the adapter's
                   + ng * nz + nz + 3 * nc  # DAQP's M, v, d, scaling
                   + 5 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 2 * nz)
-        wide += nc + (nz + 1) + nz  # sense, WS, prox_mask (ints)
-    total = real * reals + 8 * wide + 2048
+        ints += nc + (nz + 1) + nz  # sense, WS, prox_mask
+    total = real * reals + 8 * wide + 4 * ints + 1024
     return -(-total // 64) * 64
 
 

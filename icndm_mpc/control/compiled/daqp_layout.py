@@ -89,7 +89,8 @@ def patterns(qp: QPForm) -> str:
     (``>= 0``: ``H_u``'s upper triangle, row-major ``a nu + b``; ``< 0``: ``h_s[-1 - k]``).
     The general rows in DAQP's order as CSR: ``icr_dq_gptr`` (``nc - ms + 1``),
     ``icr_dq_gcol`` (DAQP's columns, ascending) and ``icr_dq_gax`` (the entry's index in
-    ``A``'s CSC values); ``icr_dq_bax[j]``: that of simple bound ``j``'s coefficient.
+    ``A``'s CSC values); ``icr_dq_qrow``: the QP row of DAQP's row; ``icr_dq_bax[j]``: that
+    of simple bound ``j``'s coefficient.
 
     Raises
     ------
@@ -126,6 +127,7 @@ def patterns(qp: QPForm) -> str:
     flat = [e for row in entries for e in sorted(row)]
     return (f"\nconst int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
             f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
+            f"const int icr_dq_qrow[ICR_NCON] = {{\n    {ints(np.argsort(rows))}\n}};\n"
             f"const int icr_dq_pdst[{max(len(pdst), 1)}] = {{\n    {ints(pdst)}\n}};\n"
             f"const int icr_dq_gptr[{len(gptr)}] = {{\n    {ints(gptr)}\n}};\n"
             f"const int icr_dq_gcol[{max(len(flat), 1)}] = {{\n    "

@@ -57,11 +57,12 @@ _Static_assert(DAQP_ACTIVE == 1 && DAQP_IMMUTABLE == 4 && DAQP_EXIT_OPTIMAL == 1
 
 /* The QP's layout for DAQP (icndm_rti_data.c; icndm_mpc.control.compiled.daqp_layout
  * .patterns): DAQP's variable j is the QP's perm[j]; QP row r is DAQP's simple bound of
- * variable row[r] if row[r] < ms, else its general row row[r]; P's entry k goes to H_u[pdst[k]]
+ * variable row[r] if row[r] < ms, else its general row row[r] (qrow the inverse); P's entry k goes to H_u[pdst[k]]
  * (row-major upper) or, if pdst[k] < 0, to h_s[-1 - pdst[k]]; DAQP's general row g has the
  * entries gptr[g] .. gptr[g + 1] - 1: DAQP's columns gcol (ascending), A's entries gax; the
  * coefficient of simple bound j is A's entry bax[j]. */
-extern const int icr_dq_perm[ICR_NZ], icr_dq_row[ICR_NCON], icr_dq_pdst[];
+extern const int icr_dq_perm[ICR_NZ], icr_dq_row[ICR_NCON], icr_dq_qrow[ICR_NCON],
+    icr_dq_pdst[];
 extern const int icr_dq_gptr[ICR_DQ_NG + 1], icr_dq_gcol[], icr_dq_gax[], icr_dq_bax[];
 
 /* The inner loops run along a row of R, R^-1 or M, a few to nu entries: unrolled 4 times
@@ -103,15 +104,15 @@ void icr_daqp_init(icr_state *st) {
     s->time_limit = 0;
     s->eq_reduction = DAQP_EQ_REDUCTION_OFF;
     s->presolve = 0;
-    /* the problem DAQP refines its primal solution on (daqp_refine_primal): the LDP's rows
-     * and bounds, normalised (dq_ldp refines before the multipliers are scaled back);
-     * t't/2 + v't (H, f unused there) */
+    /* the problem DAQP refines its primal solution on (daqp_refine_primal): the LDP itself,
+     * its normalised rows and shifted bounds d (dq_ldp refines u before x = u - v and before
+     * the multipliers are scaled back); u'u/2 (H, f unused there) */
     q->qp.n = NZ;
     q->qp.m = NC;
     q->qp.ms = MS;
     q->qp.A = q->M;
-    q->qp.bupper = q->bu;
-    q->qp.blower = q->bl;
+    q->qp.bupper = q->dupper;
+    q->qp.blower = q->dlower;
     q->qp.sense = q->sense;
     q->qp.nh = 0;
     /* the workspace: the pointers DAQP's setup would allocate, none of the optional parts
@@ -150,7 +151,7 @@ void icr_daqp_init(icr_state *st) {
 static int dq_factor(icr_state *st) {
     icr_daqp *q = &st->dq;
     const c_float tol = q->settings.zero_tol;
-    c_float *U = q->U, *tmp = q->tmp;
+    c_float *U = q->U, *tmp = q->q; /* (q is loaded after this: scratch here) */
     /* zeros first: the last factor's fill-in must not survive where P has no entry */
     memset(U, 0, sizeof q->U);
     for (int k = 0; k < ICR_NNZ_P; ++k) {
@@ -262,7 +263,7 @@ static int dq_load(icr_state *st) {
         ICR_UNROLL
         for (int j = i; j < NU_D; ++j) v[MS + j] += ri[j] * qi;
     }
-    /* bounds in DAQP's order; a bound row a z_j in [l, u] is t_j = f a z_j, f = R_jj / a:
+    /* bounds in DAQP's order (into d, shifted below); a bound row a z_j in [l, u] is t_j = f a z_j, f = R_jj / a:
      * t_j in [f l, f u], the ends swapped when f < 0 (a < 0); infinities stay infinite */
     for (int r = 0; r < NC; ++r) {
         int d = icr_dq_row[r];
@@ -270,34 +271,33 @@ static int dq_load(icr_state *st) {
             c_float f = q->rs[d] / q->coef[d];
             c_float lf = st->o_l[r] <= -1e30 ? (f > 0.0 ? -1e30 : 1e30) : st->o_l[r] * f;
             c_float uf = st->o_u[r] >= 1e30 ? (f > 0.0 ? 1e30 : -1e30) : st->o_u[r] * f;
-            q->bl[d] = f > 0.0 ? lf : uf;
-            q->bu[d] = f > 0.0 ? uf : lf;
+            q->dlower[d] = f > 0.0 ? lf : uf;
+            q->dupper[d] = f > 0.0 ? uf : lf;
         } else {
-            q->bl[d] = st->o_l[r];
-            q->bu[d] = st->o_u[r];
+            q->dlower[d] = st->o_l[r];
+            q->dupper[d] = st->o_u[r];
         }
     }
     /* DAQP's update_d for the simple bounds (Rinv = I: d = b + v); as DAQP's update: crossed
      * bounds are infeasible, equal ones an equality (kept active); a row immutable last time
      * (zero or equal) that is neither now is a free row again */
     for (int j = 0; j < MS; ++j) {
-        c_float diff = q->bu[j] - q->bl[j];
-        q->dupper[j] = q->bu[j] + v[j];
-        q->dlower[j] = q->bl[j] + v[j];
+        c_float diff = q->dupper[j] - q->dlower[j];
+        q->dupper[j] += v[j];
+        q->dlower[j] += v[j];
         if (q->sense[j] & DAQP_IMMUTABLE) q->sense[j] = 0;
         if (diff < -primal_tol) return DAQP_EXIT_INFEASIBLE;
         if (diff < zero_tol) q->sense[j] |= DAQP_ACTIVE + DAQP_IMMUTABLE;
     }
     /* the general rows: M's row (normalised), DAQP's update_d with M v = A H^-1 q = A w
-     * (w = R^-1 v: A's few entries a row, not M's), the same checks; the bounds kept
-     * normalised for the refinement */
-    memcpy(q->tmp2, v, sizeof q->tmp2);
-    dq_rinv(q, q->tmp2);
+     * (w = R^-1 v: A's few entries a row, not M's), the same checks */
+    memcpy(q->q, v, sizeof q->q); /* (q has served: w = H^-1 q in its place) */
+    dq_rinv(q, q->q);
     for (int g = 0; g < NG; ++g) {
         const int d = MS + g;
-        c_float mv = 0.0, sc = dq_row(st, g, zero_tol), diff = q->bu[d] - q->bl[d];
+        c_float mv = 0.0, sc = dq_row(st, g, zero_tol), diff = q->dupper[d] - q->dlower[d];
         for (int k = icr_dq_gptr[g]; k < icr_dq_gptr[g + 1]; ++k)
-            mv += st->o_ax[icr_dq_gax[k]] * q->tmp2[icr_dq_gcol[k]];
+            mv += st->o_ax[icr_dq_gax[k]] * q->q[icr_dq_gcol[k]];
         if (sc == 0.0) { /* a zero row: ignored, as DAQP does */
             q->sense[d] = DAQP_IMMUTABLE;
             sc = 1.0;
@@ -307,10 +307,8 @@ static int dq_load(icr_state *st) {
             if (diff < zero_tol) q->sense[d] |= DAQP_ACTIVE + DAQP_IMMUTABLE;
         }
         q->scaling[d] = sc;
-        q->dupper[d] = (q->bu[d] + mv) * sc;
-        q->dlower[d] = (q->bl[d] + mv) * sc;
-        q->bu[d] *= sc;
-        q->bl[d] *= sc;
+        q->dupper[d] = (q->dupper[d] + mv) * sc;
+        q->dlower[d] = (q->dlower[d] + mv) * sc;
     }
     return 0;
 }
@@ -324,11 +322,12 @@ static void dq_clear_working_set(icr_daqp *q) {
 /* DAQP's daqp_solve for this workspace (no branch and bound, hierarchy, AVI, proximal
  * iterations or equality elimination): the LDP's active-set iterations, x = t, the refinement
  * of x; DAQP's exit flag. (daqp_solve's noise-floor recheck of a solution only turns an
- * optimum into an inexact one, still > 0: solved here either way.) DAQP refines on the
- * problem with unnormalised rows and scales the multipliers back first; here it refines on
- * the normalised rows (the LDP itself, scaling = 1: the same step, since DAQP's residual is
- * the row's times its scaling), then the multipliers are scaled back: no unnormalised copy
- * of M. */
+ * optimum into an inexact one, still > 0: solved here either way.) DAQP refines x = u - v
+ * on the problem with unnormalised rows, with the multipliers scaled back; here it refines
+ * u on the LDP itself (normalised rows, scaling = 1, bounds d = (b + M v) scaling): the
+ * residuals M u - d = (A R^-1 t - b) scaling are the ones DAQP scales, so the step is the
+ * same; then x = u - v and the multipliers are scaled back. No unnormalised copy of M or of
+ * the bounds. */
 static int dq_ldp(DAQPWorkspace *w) {
     int flag;
     w->outer_iter = 1;
@@ -336,8 +335,8 @@ static int dq_ldp(DAQPWorkspace *w) {
     if (flag > 0) {
         c_float *scaling = w->scaling;
         w->scaling = NULL;
-        ldp2qp_solution(w); /* x = u - v */
-        daqp_refine_primal(w);
+        daqp_refine_primal(w); /* of u (x is u until ldp2qp_solution) */
+        ldp2qp_solution(w);    /* x = u - v */
         w->scaling = scaling;
         for (int i = 0; i < w->n_active; ++i) w->lam_star[i] *= scaling[w->WS[i]];
     }
@@ -384,16 +383,13 @@ int icr_daqp_solve(icr_state *st, c_float *z, c_float *y, int *iters) {
      * lam_star back), zero off the working set and, as DAQP reports them, where a mutable
      * hard row's has the wrong sign (within dual_tol); then the QP's rows (OSQP's sign: > 0
      * at an upper bound); a bound row a z_j is t_j = R_jj z_j */
-    memset(q->lam, 0, sizeof q->lam);
+    memset(y, 0, sizeof(c_float) * NC);
     for (int i = 0; i < w->n_active; ++i) {
         const int id = w->WS[i], sn = q->sense[id];
         const c_float lam = w->lam_star[i];
         int wrong = (sn & DAQP_LOWER) ? lam > 0.0 : lam < 0.0;
-        q->lam[id] = (!(sn & (DAQP_IMMUTABLE | DAQP_SOFT)) && wrong) ? 0.0 : lam;
-    }
-    for (int i = 0; i < NC; ++i) {
-        int d = icr_dq_row[i];
-        y[i] = d < MS ? q->lam[d] * q->rs[d] / q->coef[d] : q->lam[d];
+        c_float l = (!(sn & (DAQP_IMMUTABLE | DAQP_SOFT)) && wrong) ? 0.0 : lam;
+        y[icr_dq_qrow[id]] = id < MS ? l * q->rs[id] / q->coef[id] : l;
     }
     return flag;
 }

@@ -41,10 +41,8 @@ typedef icndm_rti_real icr_real; /* CasADi's casadi_real, DAQP's c_float */
 typedef struct {
     icr_real U[ICR_POS(ICR_DQ_NU) * ICR_POS(ICR_DQ_NU)]; /* H's coupled block, then its R
                                      (H = R'R), then R^-1: row-major upper, in place */
-    icr_real tmp[ICR_POS(ICR_DQ_NU)]; /* a row of R^-1 being formed */
     icr_real rs[ICR_POS(ICR_DQ_MS)], coef[ICR_POS(ICR_DQ_MS)]; /* R, A on the simple bounds */
-    icr_real q[ICR_NZ], tmp2[ICR_NZ]; /* q, then H^-1 q, in DAQP's order */
-    icr_real bu[ICR_NCON], bl[ICR_NCON], lam[ICR_NCON]; /* bounds of M's rows (normalised) */
+    icr_real q[ICR_NZ]; /* scratch of R^-1's rows, then q, then H^-1 q, in DAQP's order */
     /* DAQP's workspace arrays (the sizes of DAQP's allocate_daqp_workspace/_ldp, ns = 0) */
     icr_real M[ICR_POS(ICR_DQ_NG) * ICR_NZ], v[ICR_NZ], dupper[ICR_NCON], dlower[ICR_NCON];
     icr_real scaling[ICR_NCON];
