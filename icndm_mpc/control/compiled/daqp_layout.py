@@ -90,7 +90,9 @@ def patterns(qp: QPForm) -> str:
     The general rows in DAQP's order as CSR: ``icr_dq_gptr`` (``nc - ms + 1``),
     ``icr_dq_gcol`` (DAQP's columns, ascending) and ``icr_dq_gax`` (the entry's index in
     ``A``'s CSC values); ``icr_dq_qrow``: the QP row of DAQP's row; ``icr_dq_bax[j]``: that
-    of simple bound ``j``'s coefficient.
+    of simple bound ``j``'s coefficient; ``icr_dq_gpair[g]``: for a general row of two entries,
+    both on coupled columns, the index of its column pair (rows of one pair share R^-1's Gram
+    matrix of those two rows), else -1.
 
     Raises
     ------
@@ -125,6 +127,10 @@ def patterns(qp: QPForm) -> str:
                 entries[d - ms].append((int(iperm[c]), k))
     gptr = np.cumsum([0] + [len(e) for e in entries])
     flat = [e for row in entries for e in sorted(row)]
+    pairs: dict[tuple[int, int], int] = {}
+    gpair = [pairs.setdefault((row[0][0], row[1][0]), len(pairs))
+             if len(row) == 2 and min(c for c, _ in row) >= ms else -1
+             for row in (sorted(r) for r in entries)]
     return (f"\nconst int icr_dq_perm[ICR_NZ] = {{\n    {ints(perm)}\n}};\n"
             f"const int icr_dq_row[ICR_NCON] = {{\n    {ints(rows)}\n}};\n"
             f"const int icr_dq_qrow[ICR_NCON] = {{\n    {ints(np.argsort(rows))}\n}};\n"
@@ -134,4 +140,5 @@ def patterns(qp: QPForm) -> str:
             f"{ints([c for c, _ in flat])}\n}};\n"
             f"const int icr_dq_gax[{max(len(flat), 1)}] = {{\n    "
             f"{ints([k for _, k in flat])}\n}};\n"
-            f"const int icr_dq_bax[{len(bax)}] = {{\n    {ints(bax)}\n}};\n")
+            f"const int icr_dq_bax[{len(bax)}] = {{\n    {ints(bax)}\n}};\n"
+            f"const int icr_dq_gpair[{max(len(gpair), 1)}] = {{\n    {ints(gpair)}\n}};\n")

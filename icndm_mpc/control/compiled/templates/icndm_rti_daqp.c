@@ -60,10 +60,12 @@ _Static_assert(DAQP_ACTIVE == 1 && DAQP_IMMUTABLE == 4 && DAQP_EXIT_OPTIMAL == 1
  * variable row[r] if row[r] < ms, else its general row row[r] (qrow the inverse); P's entry k goes to H_u[pdst[k]]
  * (row-major upper) or, if pdst[k] < 0, to h_s[-1 - pdst[k]]; DAQP's general row g has the
  * entries gptr[g] .. gptr[g + 1] - 1: DAQP's columns gcol (ascending), A's entries gax; the
- * coefficient of simple bound j is A's entry bax[j]. */
+ * coefficient of simple bound j is A's entry bax[j]; gpair[g] >= 0: row g has two entries, on
+ * coupled columns, and rows of the same gpair combine the same two columns. */
 extern const int icr_dq_perm[ICR_NZ], icr_dq_row[ICR_NCON], icr_dq_qrow[ICR_NCON],
     icr_dq_pdst[];
 extern const int icr_dq_gptr[ICR_DQ_NG + 1], icr_dq_gcol[], icr_dq_gax[], icr_dq_bax[];
+extern const int icr_dq_gpair[ICR_DQ_NG];
 
 /* The inner loops run along a row of R, R^-1 or M, a few to nu entries: unrolled 4 times
  * (GCC, Clang), the loop's overhead is a quarter per entry on a scalar FPU. */
@@ -208,14 +210,62 @@ static void dq_rinv(const icr_daqp *q, c_float *x) {
     }
 }
 
+/* The Gram matrix of the two rows of R^-1 that a two-entry row of A combines (cached: the
+ * rows of one stage's polygon come one after another and share it). */
+typedef struct {
+    int pair;
+    c_float g11, g12, g22;
+} dq_gram;
+
+/* Row g of M when A's row g has two entries, both on coupled columns c1 < c2 (a polygon
+ * row: one stage's two inputs): its norm from the Gram matrix of R^-1's rows c1, c2 first,
+ * so that the normalised row is formed in one pass, a1 sc R^-1_c1 + a2 sc R^-1_c2. 0 (then
+ * the row is formed entry by entry, dq_row) where the two nearly cancel (the Gram form would
+ * lose digits) or the row is zero. */
+static int dq_pair_row(icr_state *st, int g, dq_gram *gr, c_float *sc_out) {
+    icr_daqp *q = &st->dq;
+    const int k = icr_dq_gptr[g], c1 = icr_dq_gcol[k] - MS, c2 = icr_dq_gcol[k + 1] - MS;
+    const c_float a1 = st->o_ax[icr_dq_gax[k]], a2 = st->o_ax[icr_dq_gax[k + 1]];
+    const c_float *r1 = q->U + c1 * NU_D, *r2 = q->U + c2 * NU_D;
+    c_float *mu = q->M + g * NZ + MS, s, sum, sc, al, be;
+    if (gr->pair != icr_dq_gpair[g]) {
+        c_float g11 = 0.0, g12 = 0.0, g22 = 0.0;
+        ICR_UNROLL
+        for (int j = c1; j < c2; ++j) g11 += r1[j] * r1[j];
+        ICR_UNROLL
+        for (int j = c2; j < NU_D; ++j) {
+            g11 += r1[j] * r1[j];
+            g12 += r1[j] * r2[j];
+            g22 += r2[j] * r2[j];
+        }
+        gr->pair = icr_dq_gpair[g];
+        gr->g11 = g11;
+        gr->g12 = g12;
+        gr->g22 = g22;
+    }
+    sum = a1 * a1 * gr->g11 + a2 * a2 * gr->g22;
+    s = sum + 2.0 * a1 * a2 * gr->g12;
+    if (!(s > 0.01 * sum)) return 0;
+    sc = 1.0 / ICR_SQRT(s);
+    al = a1 * sc;
+    be = a2 * sc;
+    ICR_UNROLL
+    for (int j = c1; j < c2; ++j) mu[j] = al * r1[j];
+    ICR_UNROLL
+    for (int j = c2; j < NU_D; ++j) mu[j] = al * r1[j] + be * r2[j];
+    *sc_out = sc;
+    return 1;
+}
+
 /* Row g of M = A R^-1 into DAQP's row-major M (its entries off the row's pattern are never
  * written: zero since init), normalised to unit norm (DAQP's normalize_M); its scaling, or 0
  * for a zero row (|row|^2 < zero_tol: left as it is). */
-static c_float dq_row(icr_state *st, int g, c_float zero_tol) {
+static c_float dq_row(icr_state *st, int g, c_float zero_tol, dq_gram *gr) {
     icr_daqp *q = &st->dq;
     c_float *m = q->M + g * NZ, *mu = m + MS, s = 0.0, sc;
     const int b = icr_dq_gptr[g], e = icr_dq_gptr[g + 1];
     int k = b, c0 = NU_D;
+    if (icr_dq_gpair[g] >= 0 && dq_pair_row(st, g, gr, &sc)) return sc;
     for (; k < e && icr_dq_gcol[k] < MS; ++k) { /* t_c = rs_c z_c */
         const int c = icr_dq_gcol[k];
         c_float x = st->o_ax[icr_dq_gax[k]] / q->rs[c];
@@ -253,6 +303,7 @@ static int dq_load(icr_state *st) {
     DAQPWorkspace *wk = &q->work;
     const c_float zero_tol = wk->settings->zero_tol, primal_tol = wk->settings->primal_tol;
     c_float *v = q->v;
+    dq_gram gram = {-1, 0.0, 0.0, 0.0};
     for (int j = 0; j < NZ; ++j) q->q[j] = st->o_q[icr_dq_perm[j]];
     for (int j = 0; j < MS; ++j) q->coef[j] = st->o_ax[icr_dq_bax[j]];
     /* v = R^-T q: v_s = q_s / rs, v_u = (R^-1)' q_u (row by row of R^-1) */
@@ -295,7 +346,7 @@ static int dq_load(icr_state *st) {
     dq_rinv(q, q->q);
     for (int g = 0; g < NG; ++g) {
         const int d = MS + g;
-        c_float mv = 0.0, sc = dq_row(st, g, zero_tol), diff = q->dupper[d] - q->dlower[d];
+        c_float mv = 0.0, sc = dq_row(st, g, zero_tol, &gram), diff = q->dupper[d] - q->dlower[d];
         for (int k = icr_dq_gptr[g]; k < icr_dq_gptr[g + 1]; ++k)
             mv += st->o_ax[icr_dq_gax[k]] * q->q[icr_dq_gcol[k]];
         if (sc == 0.0) { /* a zero row: ignored, as DAQP does */
