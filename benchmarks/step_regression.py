@@ -14,7 +14,9 @@ tree over all rounds, the per-round medians, and the ratio current / base of the
 (the done-when: within 10 %, i.e. <= 1.10).
 
 Usage: ``python benchmarks/step_regression.py [--base 761e86b] [--duration 0.15]
-[--rounds 5] [--out reports/controller_step]``. Run it on a quiet machine: it times.
+[--rounds 5] [--out reports/controller_step]`` (the default ``--out``). Run it on a quiet
+machine: it times. A check that it runs (not a measurement): ``--duration 0.012 --rounds 2
+--out /tmp/x``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -159,15 +162,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--base", default="761e86b", help="the commit to compare with")
     ap.add_argument("--duration", type=float, default=0.15, help="reference profile (s)")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--out", default="", help="write step_regression.md/.json here")
+    ap.add_argument("--out", default=str(ROOT / "reports" / "controller_step"),
+                    help="write step_regression.md/.json here ('' : print only)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)  # plant: |v| = 0 on the first sample
     work = Path(tempfile.mkdtemp(prefix="step_regression_"))
     base = work / "base"
     t0 = time.perf_counter()
-    n = record_inputs(args.duration, str(work / "cache_rec"), work / "inputs.npz")
+    n = record_inputs(args.duration, str(work / "cache_head"), work / "inputs.npz")
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
                           capture_output=True, text=True).stdout.strip()
+    if subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                      capture_output=True, text=True).stdout.strip():
+        head += "-dirty"  # the working tree's code, not the commit's
     _base_tree(args.base, base)
     workers: dict[str, Worker] = {}
     try:
@@ -182,6 +189,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             w.close()
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)],
                        capture_output=True)
+        shutil.rmtree(work, ignore_errors=True)
     out = {"base": args.base, "head": head, "samples": n, "rounds": args.rounds,
            "load": list(os.getloadavg()), "run_s": time.perf_counter() - t0,
            "trees": {k: {**stats_us(np.concatenate(v)),
@@ -194,6 +202,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.out:
         from icndm_mpc._core.io import atomic_write_text, write_json
 
+        Path(args.out).mkdir(parents=True, exist_ok=True)
         atomic_write_text(Path(args.out) / "step_regression.md", md)
         write_json(Path(args.out) / "step_regression.json", out)
     return out

@@ -21,6 +21,7 @@ from icndm_mpc.control.compiled.footprint import (
     section_sizes,
     stack_depth,
     undefined_symbols,
+    workspace_size,
 )
 from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS, reachable_steps, write_library
 from icndm_mpc.control.settings import RTISettings
@@ -101,6 +102,75 @@ def test_library_has_no_heap_no_os_and_no_writable_statics(library, tmp_path):
     assert chain[0] == "icndm_rti_step" and stack >= 1000, (stack, chain)
 
 
+def test_workspace_holds_the_work_vectors_the_generated_code_indexes(library):
+    # the header's CasADi work sizes are those of the generated C (its NAME_work), which needs
+    # fewer than Function.sz_w() (its SX parts' temporaries are locals): not more, not fewer
+    import re
+
+    header = (library / "icndm_rti.h").read_text()
+    code = (library / "icndm_rti_model.c").read_text()
+    for fun, tag in (("icr_qp", "QP"), ("icr_F", "F")):
+        generated = re.search(rf"int {fun}_work\([^)]*\) \{{.*?\*sz_w = (\d+);", code, re.S)
+        stated = re.search(rf"#define ICR_{tag}_SZ_W (\d+)", header)
+        assert generated and stated and generated.group(1) == stated.group(1), fun
+
+
+def _c_ints(text, name):
+    import re
+
+    m = re.search(rf"const int {name}\[[^\]]*\] = \{{([^}}]*)\}}", text)
+    return np.array([int(v) for v in m.group(1).replace("\n", " ").split(",")])
+
+
+def test_daqp_index_maps_rebuild_the_qp_in_daqps_order(nominal_model):
+    # the adapter's maps (daqp_layout.patterns): H's entries into diag(h_s) and H_u's upper
+    # triangle, A's general rows as CSR over A's CSC values, the bound rows' coefficients, the
+    # row maps and the pairs of the two-entry rows reproduce H and A permuted to DAQP's order
+    from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
+    from icndm_mpc.control.qp import build_qp
+
+    qp = build_qp(nominal_model, RTISettings(horizon=4), U_MAX, I_MAX, "condensed")
+    perm, rows, ms, _ = daqp_layout(qp)
+    text = patterns(qp)
+    c = {n: _c_ints(text, f"icr_dq_{n}") for n in
+         ("perm", "row", "qrow", "pdst", "gptr", "gcol", "gax", "bax", "gpair")}
+    rng = np.random.default_rng(0)
+    P, A = qp.P.tocsc().copy(), qp.A.tocsc().copy()
+    P.data, A.data = rng.normal(size=P.nnz), rng.normal(size=A.nnz)  # every entry its own
+    full = np.triu(P.toarray()) + np.triu(P.toarray(), 1).T
+    H = full[np.ix_(perm, perm)]
+    nu = qp.n_z - ms
+    hs, Hu = np.zeros(ms), np.zeros(nu * nu)
+    for k, d in enumerate(c["pdst"]):
+        if d < 0:
+            hs[-1 - d] = P.data[k]
+        else:
+            Hu[d] = P.data[k]
+    np.testing.assert_array_equal(hs, np.diag(H)[:ms])
+    np.testing.assert_array_equal(Hu.reshape(nu, nu), np.triu(H[ms:, ms:]))
+    assert not H[:ms, ms:].any() and not np.triu(H[:ms, :ms], 1).any()
+    Ad = A.toarray()
+    G = np.zeros((qp.n_con - ms, qp.n_z))
+    for g in range(qp.n_con - ms):
+        ks = range(c["gptr"][g], c["gptr"][g + 1])
+        assert list(c["gcol"][ks]) == sorted(c["gcol"][ks])
+        G[g, c["gcol"][ks]] = A.data[c["gax"][ks]]
+        if c["gpair"][g] >= 0:
+            assert len(ks) == 2 and c["gcol"][ks].min() >= ms
+    np.testing.assert_array_equal(G, Ad[np.argsort(rows)[ms:]][:, perm])
+    for j in range(ms):
+        r = np.argsort(rows)[j]
+        assert Ad[r, perm[j]] == A.data[c["bax"][j]] != 0
+    np.testing.assert_array_equal(c["perm"], perm)
+    np.testing.assert_array_equal(c["row"], rows)
+    np.testing.assert_array_equal(c["row"][c["qrow"]], np.arange(qp.n_con))
+    pairs = {}
+    for g in np.flatnonzero(c["gpair"] >= 0):  # one pair of columns per index
+        key = tuple(c["gcol"][c["gptr"][g]:c["gptr"][g] + 2])
+        assert pairs.setdefault(c["gpair"][g], key) == key
+    assert len(set(pairs.values())) == len(pairs) == qp.n_u // 2  # one per stage's polygon
+
+
 def test_harness_references_are_scaled_to_a_motor_and_reachable():
     from icndm_mpc.plants.motor import load_motor
 
@@ -161,6 +231,9 @@ def test_single_precision_library_tracks_as_the_double_one(nominal_model, tmp_pa
     (rd, fd), (rs, fs) = runs["double"], runs["single"]
     assert fd == fs  # the same fallbacks
     assert abs(rs - rd) <= 0.5, runs  # the issue's goal
+    # the issue's RAM goal, met in single precision at N = 10 (measured 32,384 B; double
+    # 63,040 B)
+    assert workspace_size(tmp_path / "single") <= 32 * 1024
     assert 1.0 < rd < 80.0
 
 

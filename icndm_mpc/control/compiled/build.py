@@ -17,9 +17,9 @@
 * with ``qp_solver = "daqp"``: ``icndm_rti_daqp.c`` (the adapter), ``daqp_version.h`` and
   ``daqp/``: DAQP's C sources (``include/``, ``src/``) and its MIT licence, unpacked from its
   source distribution on the package registry (:mod:`~icndm_mpc.control.compiled.daqp_source`,
-  fetched once into a cache like any build dependency), and the QP's CSC patterns in
-  ``icndm_rti_data.c`` (DAQP takes dense matrices). No OSQP code is written, compiled or
-  linked then.
+  fetched once into a cache like any build dependency), and the QP's layout for DAQP in
+  ``icndm_rti_data.c`` (:func:`~icndm_mpc.control.compiled.daqp_layout.patterns`). No OSQP
+  code is written, compiled or linked then.
 
 :func:`build_library` compiles them with :func:`icndm_mpc.export.codegen.compile_library` (the
 package's one compile-and-cache helper: the key names the model, the settings, the limits and
@@ -366,15 +366,11 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
 
 
 def generated_work(funs: list[ca.Function]) -> dict[str, int]:
-    """The real work vector each Function's generated C indexes (its ``NAME_work``'s
-    ``sz_w``), by name.
+    """The work vector each Function's generated C indexes (``NAME_work``'s ``sz_w``), by name.
 
-    CasADi's C of an SX function keeps its temporaries in locals and that of an MX function
-    calls its SX parts without their virtual machine's registers, so the generated code needs
-    less than ``Function.sz_w()`` (measured: ``icr_qp`` 1919 of 2072, ``icr_F`` 0 of 402 reals):
-    the workspace holds what the code uses, read from CasADi's own code (generated in memory
-    with the options of :func:`~icndm_mpc.export.codegen.compile_library` and of the
-    standalone library; the real type does not change it).
+    CasADi's C keeps an SX function's temporaries in locals, so it needs less than
+    ``Function.sz_w()`` (``icr_qp`` 1919 of 2072, ``icr_F`` 0 of 402 reals): read from
+    CasADi's code, generated in memory with the options of the real generation.
 
     Raises
     ------

@@ -20,7 +20,7 @@ from icndm_mpc._core.errors import ExportError
 from icndm_mpc.control.compiled.build import source_files
 
 __all__ = ["HEAP", "STACK_FLAGS", "library_sources", "compile_objects", "undefined_symbols",
-           "section_sizes", "stack_depth", "TARGETS", "workspace_size", "measure",
+           "section_sizes", "stack_depth", "TARGETS", "workspace_size", "state_size", "measure",
            "instructions_per_step"]
 
 #: The C library's heap functions: none may be referenced.
@@ -162,6 +162,35 @@ def workspace_size(out: str | os.PathLike) -> int:
     return int(m.group(1))
 
 
+def state_size(out: str | os.PathLike, work: str | os.PathLike, cc: str = "cc",
+               cflags: tuple[str, ...] = ("-O2",), nm: str = "nm") -> int:
+    """``sizeof(icr_state)`` for a target: the bytes of the workspace the state occupies
+    (``ICNDM_RTI_WORKSPACE_SIZE`` is a bound of it), read from a probe object's symbol size.
+
+    Raises
+    ------
+    ExportError
+        If the compiler or ``nm`` fails, or the probe's size is not listed.
+    """
+    out, work = Path(out), Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    probe = work / "icr_state_probe.c"
+    probe.write_text('#include "icndm_rti_internal.h"\n'
+                     "const unsigned char icr_state_probe[sizeof(icr_state)] = {0};\n")
+    obj = work / "icr_state_probe.o"
+    single = "#define ICNDM_RTI_SINGLE 1" in (out / "icndm_rti.h").read_text()
+    inc = ["-I" + str(out), "-I" + str(out / "daqp" / "include"), "-I" + str(out / "osqp"),
+           "-I" + str(out / "osqp" / "inc" / "public"),
+           "-I" + str(out / "osqp" / "inc" / "private"),
+           *(["-DDAQP_SINGLE_PRECISION"] if single else [])]
+    _run([cc, *cflags, *inc, "-c", str(probe), "-o", str(obj)], "compile the state probe")
+    for line in _run([nm, "-S", "-P", str(obj)], "nm").splitlines():
+        parts = line.split()
+        if parts and parts[0] == "icr_state_probe" and len(parts) >= 4:
+            return int(parts[3], 16)
+    raise ExportError(f"{obj}: expected the size of icr_state_probe, found none")
+
+
 def measure(out: str | os.PathLike, work: str | os.PathLike) -> dict[str, dict]:
     """Flash, static RAM, workspace, worst stack and outside symbols of the library of
     ``out`` for each of :data:`TARGETS` whose compiler is installed (the others:
@@ -178,7 +207,8 @@ def measure(out: str | os.PathLike, work: str | os.PathLike) -> dict[str, dict]:
         sizes = section_sizes(objs, size)
         stack, chain = stack_depth(objs)
         need = undefined_symbols(objs, nm)
-        rows[name] = {**sizes, "workspace": ws, "stack": stack,
+        state = state_size(out, Path(work) / name.split()[0] / "probe", cc, flags, nm)
+        rows[name] = {**sizes, "workspace": ws, "state": state, "stack": stack,
                       "stack_chain": [c.rsplit(":", 1)[-1] for c in chain],
                       "heap": sorted(need & HEAP), "outside": sorted(need)}
     return rows
@@ -235,10 +265,11 @@ def _harness(out: Path, work: Path) -> Path:
 
 
 def report(out: str | os.PathLike, work: str | os.PathLike, clock_mhz: float = 600.0,
-           steps: int = 1000) -> tuple[str, dict]:
+           steps: int = 1000, top: int = 12) -> tuple[str, dict]:
     """The footprint table of a generated folder: ``(markdown, data)``.
 
-    Per target (:func:`measure`): flash, static RAM, the workspace, the worst stack; and the
+    Per target (:func:`measure`): flash, static RAM, the workspace (the bound the caller
+    allocates, and ``sizeof(icr_state)`` in it: :func:`state_size`), the worst stack; and the
     instructions per step of the host harness under callgrind
     (:func:`instructions_per_step`; ``None`` without valgrind), with the time that count
     would take at ``clock_mhz`` and one instruction per cycle, an estimate for a Cortex-M7.
@@ -252,14 +283,16 @@ def report(out: str | os.PathLike, work: str | os.PathLike, clock_mhz: float = 6
     rows = measure(out, work)
     ins = None
     if shutil.which("valgrind"):
-        ins = instructions_per_step(_harness(out, work), work / "callgrind", steps)
-    table = [[name, *(["not installed: " + r["missing"], "", "", "", ""] if "missing" in r
+        ins = instructions_per_step(_harness(out, work), work / "callgrind", steps, top)
+    table = [[name, *(["not installed: " + r["missing"], "", "", "", "", ""] if "missing" in r
                       else [f"{r['flash']:,} B", f"{r['ram']} B", f"{r['workspace']:,} B",
-                            f"{r['stack']:,} B", ", ".join(r["heap"]) or "none"])]
+                            f"{r['state']:,} B", f"{r['stack']:,} B",
+                            ", ".join(r["heap"]) or "none"])]
              for name, r in rows.items()]
     md = ["# Footprint of the compiled RTI library (no harness)", "",
           markdown_table(["target", "flash (text + data)", "static RAM (data + bss)",
-                          "workspace (caller's)", "worst stack", "heap calls"], table), ""]
+                          "workspace (caller's)", "of it the state", "worst stack",
+                          "heap calls"], table), ""]
     if ins is not None:
         per = ins["per_step"]
         md += [f"Instructions per step, host x86-64 build (`-O2 -ffp-contract=off`), "

@@ -144,6 +144,13 @@ def reachable_steps(params: Any, margin: float = 0.9) -> tuple[tuple[float, floa
     return tuple(out)
 
 
+#: libm's functions that CasADi's C may call, each with a float variant (``NAMEf``).
+_LIBM = ("sqrt", "exp", "expm1", "log", "log1p", "log10", "pow", "tanh", "sinh", "cosh",
+         "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "asinh", "acosh", "atanh",
+         "fabs", "fmin", "fmax", "floor", "ceil", "fmod", "erf", "erfc", "copysign", "round",
+         "trunc", "hypot", "cbrt")
+
+
 def _generate(functions: list[ca.Function], name: str, directory: Path,
               real: str = "double") -> None:
     gen = ca.CodeGenerator(name, {"with_header": False, "casadi_real": real})
@@ -151,14 +158,18 @@ def _generate(functions: list[ca.Function], name: str, directory: Path,
         gen.add(f)
     gen.generate(str(directory) + os.sep)
     if real == "float":
-        # CasADi names libm's double functions (tanh): <tgmath.h> makes them the float ones
-        # for float arguments (tanhf), as a float build means (measured: the single library
-        # spent 9 % of its instructions in double tanh and its expm1)
+        # CasADi names libm's double functions (tanh): in a float build they are the float
+        # ones (tanhf), defined after <math.h> (newlib's <tgmath.h> does not compile with
+        # arm-none-eabi-gcc 12; measured: the single library spent 9 % of its instructions
+        # in double tanh and its expm1)
         path = Path(directory) / name
         text = path.read_text()
         if "#include <math.h>" not in text:
             raise ConfigError(f"{path}: expected CasADi's #include <math.h>, found none")
-        path.write_text(text.replace("#include <math.h>", "#include <tgmath.h>", 1))
+        used = [f for f in _LIBM if re.search(rf"\b{f}\(", text)]
+        floats = "".join(f"#define {f} {f}f\n" for f in used)
+        path.write_text(text.replace("#include <math.h>", "#include <math.h>\n/* float "
+                                     "build: libm's float functions */\n" + floats, 1))
 
 
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,

@@ -14,14 +14,19 @@
  * variable order): t't / 2 + (R^-T q)'t, l <= (A R^-1) t <= u, DAQP's "LDP" with an identity
  * Hessian; the active-set iterations are DAQP's own. A bound row on a variable that H does not
  * couple stays a bound on one t (t_j = R_jj z_j): a simple bound, at no cost in DAQP's updates.
- * The transformation is DAQP's own (its update_Rinv and update_M: R^-1 explicitly, M = A R^-1,
- * rows normalised), written for this QP's structure, which is known when the code is
- * generated: H is diag(h_s) on the ms simple-bound variables and a dense block H_u on the nu
- * others, so R and R^-1 are diag(sqrt(h_s)) and the nu x nu triangles of H_u, factored and
- * inverted in place (row-major: every inner loop runs along contiguous rows); a row of A has
- * a few entries (a polygon row two, on one stage's inputs), so its row of M is the sum of
- * that many rows of R^-1 (icr_dq_gptr/gcol/gax: A's general rows as CSR), formed in DAQP's
- * row-major M directly, with its norm and M v in the same pass. No dense product, no copy.
+ * The transformation follows DAQP's own (utils.c: daqp_update_Rinv, daqp_update_M,
+ * daqp_normalize_M, daqp_update_d: R^-1 explicitly, M = A R^-1, rows of unit norm, shifted
+ * bounds), written for this QP's structure, which is known when the code is generated: H is
+ * diag(h_s) on the ms simple-bound variables and a dense block H_u on the nu others, so R^-1
+ * is diag(1 / sqrt(h_s)) and the inverse of H_u's factor, factored and inverted in place
+ * (row-major: every inner loop runs along a contiguous row); a row of A has a few entries
+ * (icr_dq_gptr/gcol/gax: A's general rows as CSR), so its row of M is the sum of that many
+ * rows of R^-1, formed in DAQP's row-major M directly; a two-entry row (a polygon row, on
+ * one stage's two inputs) in one pass, its norm first from the Gram matrix of its two rows
+ * of R^-1; M v = A (H^-1 q) from A's entries. No dense product, no copy of M. (Measured with
+ * callgrind on the harness, shipped ICNDM, N = 10, double: icr_daqp_solve's own instructions
+ * per step from 133,000 to 63,000 against the column-by-column dense transformation this
+ * replaced; the workspace from 136,640 to 63,040 bytes.)
  */
 #include <math.h>
 #include <stddef.h>
