@@ -504,7 +504,8 @@ def test_default_compiled_closed_loop_equals_the_python_rti(cache, solver):
     # saturating plant, delay, noise, 1000 steps, the Python RTI's OSQP at tight tolerances.
     # The condensed QP is the sparse one with the states eliminated, so ADMM's answers agree
     # to its tolerance: measured 3.5e-6 A at 1e-10, 2.5e-7 A at 1e-11, 2.6e-8 A at 1e-12.
-    # DAQP's active set solves the QP to its own (default) tolerances: measured 4.4e-7 A.
+    # DAQP's active set solves the QP to its own (default) tolerances: measured 4.4e-7 A
+    # (4.7e-7 A with the adapter's structured transformation: other rounding, the same QP).
     from icndm_mpc.campaigns.registry import MODEL_DIRS, shipped_model
 
     model = shipped_model(MODEL_DIRS["icndm"])
