@@ -53,6 +53,7 @@ always compiled, at the ``linearization_points`` of the settings as there) and
 from __future__ import annotations
 
 import ctypes
+import operator
 import os
 import shutil
 import tempfile
@@ -86,6 +87,12 @@ CODES = {"OK": 0, "FALLBACK": 1, "BAD_MEASUREMENT": -1, "BAD_REFERENCE": -2,
          "BAD_APPLIED": -7, "IMPLAUSIBLE": -8}
 #: Its messages (``icndm_rti_info.message``).
 MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
+_OK, _INJECTED = MESSAGES["OK"], MESSAGES["INJECTED"]
+#: The fields of ``icndm_rti_info`` that every step reads, in one call (the hot path).
+_INFO = operator.attrgetter("message", "qp_status", "qps", "step", "converged", "implausible",
+                            "implausible_total", "reanchored", "reanchor_total",
+                            "exogenous_implausible", "exogenous_implausible_total",
+                            "iterations")
 #: Return code of the max_implausible-th implausible measurement in a row.
 IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
 #: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
@@ -370,30 +377,30 @@ class CompiledRTIController(Controller):
         info = self._info
         if rc < 0:
             self._raise(rc, args)
-        msg = info.message
+        (msg, qs, qps, sqp_step, converged, implausible, implausible_total, reanchored,
+         reanchor_total, exo, exo_total, iterations) = _INFO(info)
         out: dict[str, Any] = {}
-        if msg == MESSAGES["INJECTED"]:
+        if msg == _INJECTED:
             out["message"] = INJECTED
         else:
-            qs = info.qp_status
             out["qp_status"] = qs
-            out["message"] = "ok" if msg == MESSAGES["OK"] else self._status(qs)
+            out["message"] = "ok" if msg == _OK else self._status(qs)
             if rc == 0:
                 out["x_pred"] = self._xp.copy()
-            out["qps"] = info.qps
-            out["sqp_step"] = info.step
-            out["converged"] = bool(info.converged)
+            out["qps"] = qps
+            out["sqp_step"] = sqp_step
+            out["converged"] = bool(converged)
         out["disturbance"] = self._d.copy()
         out["x0"] = self._x0.copy()
-        out["implausible"] = bool(info.implausible)
-        out["implausible_total"] = int(info.implausible_total)
-        out["reanchored"] = bool(info.reanchored)
-        out["reanchor_total"] = int(info.reanchor_total)
-        out["exogenous_implausible"] = bool(info.exogenous_implausible)
-        out["exogenous_implausible_total"] = int(info.exogenous_implausible_total)
+        out["implausible"] = bool(implausible)
+        out["implausible_total"] = implausible_total
+        out["reanchored"] = bool(reanchored)
+        out["reanchor_total"] = reanchor_total
+        out["exogenous_implausible"] = bool(exo)
+        out["exogenous_implausible_total"] = exo_total
         if self._monitor_on:  # the Python MPCs' entries (icndm_mpc.control.monitor)
             out.update(monitoring.action_info(info, self._adaptive))
-        return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", info.iterations,
+        return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", iterations,
                       time.perf_counter() - t0, out)
 
     def monitor_stats(self) -> dict[str, Any]:

@@ -15,18 +15,22 @@ in the scale, which Python's at-limit rule assumes too; checked at 1.5 here).
 from __future__ import annotations
 
 import ctypes
+import operator
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.control.monitor import OUTSIDE
 
 __all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts", "settings_fields",
            "info_fields", "stats_type", "action_info", "stats", "monitor_reals"]
 
 #: Bits of ``icndm_rti_info.monitor_flags`` (``ICNDM_RTI_MSG_*``; checked on load).
 FLAGS = {"OUTSIDE_ENVELOPE": 4, "OUTSIDE_DATA": 8, "TUBE_AT_LIMIT": 16}
+_OUTSIDE, _DATA, _AT_LIMIT = (FLAGS["OUTSIDE_ENVELOPE"], FLAGS["OUTSIDE_DATA"],
+                              FLAGS["TUBE_AT_LIMIT"])
 
 
 def tube_parts(card: Any, s: Any, i_max: float, tube: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -123,20 +127,22 @@ def stats_type(horizon: int) -> type[ctypes.Structure]:
     return CMonitorStats
 
 
+#: The monitor's fields of ``icndm_rti_info``, read in one call (a step's hot path).
+_INFO = operator.attrgetter("monitor_flags", "monitor_share", "monitor_bias", "monitor_residual",
+                            "have_residual", "tube_w")
+
+
 def action_info(info: Any, adaptive: bool) -> dict[str, Any]:
     """The monitor's ``Action.info`` entries of a step's ``icndm_rti_info``: those of the
     Python MPCs (``model_monitor``, ``monitor_share``, ``monitor_bias``, ``monitor_residual``,
     ``outside_data``; with the adaptive tube ``tube_w``, ``tube_at_limit``)."""
-    from icndm_mpc.control.monitor import OUTSIDE
-
-    f = int(info.monitor_flags)
-    out = {"model_monitor": OUTSIDE if f & FLAGS["OUTSIDE_ENVELOPE"] else "ok",
-           "monitor_share": float(info.monitor_share), "monitor_bias": float(info.monitor_bias),
-           "monitor_residual": float(info.monitor_residual) if info.have_residual else None,
-           "outside_data": bool(f & FLAGS["OUTSIDE_DATA"])}
+    f, share, bias, residual, have, tube_w = _INFO(info)
+    out = {"model_monitor": OUTSIDE if f & _OUTSIDE else "ok", "monitor_share": share,
+           "monitor_bias": bias, "monitor_residual": residual if have else None,
+           "outside_data": bool(f & _DATA)}
     if adaptive:
-        out["tube_w"] = float(info.tube_w)
-        out["tube_at_limit"] = bool(f & FLAGS["TUBE_AT_LIMIT"])
+        out["tube_w"] = tube_w
+        out["tube_at_limit"] = bool(f & _AT_LIMIT)
     return out
 
 
