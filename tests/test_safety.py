@@ -338,7 +338,7 @@ def test_a_codegen_folder_we_create_is_0700_whatever_the_umask(tmp_path, umask, 
 
 
 def test_a_tampered_or_unhashed_cached_library_is_rebuilt_not_loaded(tmp_path):
-    from icndm_mpc.control.compiled.controller import _load_private
+    from icndm_mpc.control.compiled.abi import load_private
     from icndm_mpc.export.codegen import CompiledFunction, check_library, compile_library
 
     first = compile_library([_tiny_function()], tmp_path)
@@ -348,7 +348,7 @@ def test_a_tampered_or_unhashed_cached_library_is_rebuilt_not_loaded(tmp_path):
     first.library.write_bytes(good + b"planted")
     assert not check_library(first.library)
     with pytest.raises(Exception, match="does not match the SHA-256"):
-        _load_private(first.library)  # the compiled controller's loader checks the copy too
+        load_private(first.library)  # the compiled controller's loader checks the copy too
     again = compile_library([_tiny_function()], tmp_path)
     assert again.compiled and again.library.read_bytes() == good
     Path(str(again.library) + ".sha256").unlink()

@@ -85,8 +85,8 @@ class LibraryStepper(Controller):
     name = "c-library"
 
     def __init__(self, model: Any, settings: Any, params: Any, folder: Path) -> None:
+        from icndm_mpc.control.compiled.abi import check_layout, info_type
         from icndm_mpc.control.compiled.build import include_flags, source_files, uses_daqp
-        from icndm_mpc.control.compiled.controller import _info_type, check_layout
         from icndm_mpc.control.compiled.standalone import write_library
 
         write_library(model, settings, folder, params=params)
@@ -110,7 +110,7 @@ class LibraryStepper(Controller):
         self._lib.icndm_rti_reset.argtypes = [vp]
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.settings = settings
-        self._info = _info_type(nx, int(settings.horizon))()
+        self._info = info_type(nx, int(settings.horizon))()
         self._u = np.zeros(2)
 
     def reset(self) -> None:

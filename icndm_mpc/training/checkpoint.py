@@ -1,4 +1,5 @@
-"""Checkpoint folders: :func:`save_checkpoint`, :func:`load_checkpoint`, :func:`load_model`.
+"""Checkpoint folders: :func:`save_checkpoint`, :func:`load_checkpoint`, :func:`load_model`;
+the resume state of a run (:func:`read_last`).
 
 Layout (format ``icndm-mpc-model``, version 1)::
 
@@ -20,14 +21,16 @@ previous checkpoint readable. A training run writes into ``OUT.unfinished`` (mar
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from icndm_mpc._core.errors import ModelFileError
+from icndm_mpc._core.errors import ModelFileError, TrainingError
 from icndm_mpc._core.io import atomic_write, write_json
 from icndm_mpc._core.resources import resolve
 from icndm_mpc.contraction import Domain
@@ -36,7 +39,7 @@ from icndm_mpc.training.config import TrainConfig
 from icndm_mpc.training.output import check_finished
 
 __all__ = ["CHECKPOINT_FORMAT", "FORMAT_VERSION", "load_checkpoint", "load_model",
-           "save_checkpoint"]
+           "save_checkpoint", "read_last", "last_number"]
 
 #: Identifies a checkpoint folder written by this module.
 CHECKPOINT_FORMAT = "icndm-mpc-model"
@@ -219,3 +222,30 @@ def load_model(path: str | Path) -> DynamicsModel:
     model, info = load_checkpoint(path)
     model.meta = dict(info.get("dataset_meta") or {})
     return model
+
+
+def last_number(v: Any) -> float | int:
+    """A number of ``last.json`` (``null``: NaN, the JSON policy's non-finite; ints stay)."""
+    if v is None:
+        return math.nan
+    return v if isinstance(v, int) and not isinstance(v, bool) else float(v)
+
+
+def read_last(out: Path) -> dict[str, Any]:
+    """``last.json``, checked against the sha256 of ``last.pt`` it records."""
+    pt, js = out / "last.pt", out / "last.json"
+    if not pt.is_file() or not js.is_file():
+        raise TrainingError(f"resume: expected {pt} and {js} from an earlier run, found "
+                            f"{'neither' if not pt.is_file() and not js.is_file() else 'one'}; "
+                            "train without --resume")
+    try:
+        meta = json.loads(js.read_text())
+        digest = hashlib.sha256(pt.read_bytes()).hexdigest()
+        ok = isinstance(meta, dict) and meta.get("last_pt_sha256") == digest
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        ok = False
+    if not ok:
+        raise TrainingError(f"resume: {js} is damaged or does not belong to {pt.name} (a run "
+                            "killed between the two writes, or an edited file); train without "
+                            "--resume")
+    return meta

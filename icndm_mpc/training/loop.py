@@ -28,7 +28,7 @@ from icndm_mpc._core.io import atomic_write, jsonable, write_json
 from icndm_mpc.contraction import Certificate, Domain, certify, contraction_loss, rated_domain
 from icndm_mpc.data import Dataset
 from icndm_mpc.nn.base import DynamicsModel
-from icndm_mpc.training.checkpoint import save_checkpoint
+from icndm_mpc.training.checkpoint import last_number, read_last, save_checkpoint
 from icndm_mpc.training.config import TrainConfig
 from icndm_mpc.training.evaluation import (
     check_dataset,
@@ -188,7 +188,7 @@ def _resume(run: _Run) -> tuple[_Best, list[dict[str, float]], int, float]:
     (no pickle of the output folder is executed); everything else is JSON.
     """
     out, cfg = run.out, run.cfg
-    meta = _read_last(out)
+    meta = read_last(out)
     if meta.get("data_hash") != run.data_hash:
         raise TrainingError(
             f"resume: expected the dataset of the run in {out} (sha256 "
@@ -213,37 +213,10 @@ def _resume(run: _Run) -> tuple[_Best, list[dict[str, float]], int, float]:
                             f"{str(exc).splitlines()[0] if str(exc) else ''}); train without "
                             "--resume") from None
     run.rng.bit_generator.state = meta["rng"]
-    best = _Best(key=tuple(_num(v) for v in meta["best_key"]), epoch=int(meta["best_epoch"]),
-                 val=_num(meta["best_val"]), state=best_state)
-    history = [{k: _num(v) for k, v in h.items()} for h in meta["history"]]
-    return best, history, int(meta["epoch"]) + 1, _num(meta.get("initial_val"))
-
-
-def _num(v: Any) -> float | int:
-    """A number of ``last.json`` (``null``: NaN, the JSON policy's non-finite; ints stay)."""
-    if v is None:
-        return math.nan
-    return v if isinstance(v, int) and not isinstance(v, bool) else float(v)
-
-
-def _read_last(out: Path) -> dict[str, Any]:
-    """``last.json``, checked against the sha256 of ``last.pt`` it records."""
-    pt, js = out / "last.pt", out / "last.json"
-    if not pt.is_file() or not js.is_file():
-        raise TrainingError(f"resume: expected {pt} and {js} from an earlier run, found "
-                            f"{'neither' if not pt.is_file() and not js.is_file() else 'one'}; "
-                            "train without --resume")
-    try:
-        meta = json.loads(js.read_text())
-        digest = hashlib.sha256(pt.read_bytes()).hexdigest()
-        ok = isinstance(meta, dict) and meta.get("last_pt_sha256") == digest
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        ok = False
-    if not ok:
-        raise TrainingError(f"resume: {js} is damaged or does not belong to {pt.name} (a run "
-                            "killed between the two writes, or an edited file); train without "
-                            "--resume")
-    return meta
+    best = _Best(key=tuple(last_number(v) for v in meta["best_key"]), epoch=int(meta["best_epoch"]),
+                 val=last_number(meta["best_val"]), state=best_state)
+    history = [{k: last_number(v) for k, v in h.items()} for h in meta["history"]]
+    return best, history, int(meta["epoch"]) + 1, last_number(meta.get("initial_val"))
 
 
 def _save_last(run: _Run, epoch: int, history: list[dict[str, float]], best: _Best,

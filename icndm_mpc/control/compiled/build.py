@@ -46,9 +46,11 @@ import osqp
 from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc._core.io import atomic_write_text
 from icndm_mpc.control import qp as qp_module
+from icndm_mpc.control.compiled import abi as abi_module
 from icndm_mpc.control.compiled import daqp_layout as daqp_layout_module
 from icndm_mpc.control.compiled import daqp_source
 from icndm_mpc.control.compiled import monitoring as monitoring_module
+from icndm_mpc.control.compiled.abi import workspace_bound
 from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
 from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
 from icndm_mpc.control.qp import QPForm, build_qp
@@ -183,7 +185,8 @@ def cache_key(spec: ControllerSpec) -> str:
                  *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__,
                                                   daqp_layout_module.__file__,
-                                                  monitoring_module.__file__))):
+                                                  monitoring_module.__file__,
+                                                  abi_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
 
@@ -402,40 +405,6 @@ def generated_work(funs: list[ca.Function]) -> dict[str, int]:
                               f"code, found none")
         out[f.name()] = int(m.group(1))
     return out
-
-
-def workspace_bound(sizes: dict[str, Any]) -> int:
-    """``ICNDM_RTI_WORKSPACE_SIZE``: bytes that hold ``icr_state`` (``icndm_rti_internal.h``)
-    for these sizes (the header's ``@...@`` values).
-
-    Every array counted at the size of a real (8 bytes, 4 in single precision) an entry,
-    ints at 4 and CasADi's integer work vectors at 8, plus 1 kB for the scalars, padding and
-    DAQP's three structs (about 550 bytes with 8-byte pointers): a bound, which
-    ``icndm_rti.c`` checks with a static assertion when it compiles on each target (a layout
-    that outgrew it stops the build), rounded up to 64 bytes.
-    """
-    nz, nc, n = int(sizes["NZ"]), int(sizes["NCON"]), int(sizes["N"])
-    nx, nu, ne = int(sizes["NX"]), int(sizes["NU"]), int(sizes["NE"])
-    nuh, nxh, cond = nu * n, nx * n, int(sizes["CONDENSED"])
-    real = 4 if int(sizes.get("SINGLE", 0)) else 8
-    reals = (
-        (20 + n + 2 * ne)  # the settings
-        + 3 * nu + 3 * nx + 2 * ne + n + 2 * nuh + nz + nc + nxh  # closed-loop state, warm start
-        + max(int(sizes["NNZ_P"]), 1) + int(sizes["NNZ_A"]) + 3 * nc + 2 * nz
-        + (nxh * nuh + 2 * nxh if cond else 3)  # icr_qp's outputs
-        + sum(max(int(sizes[k]), 1) for k in ("QP_SZ_W", "F_SZ_W"))
-        + monitoring_module.monitor_reals(nx, ne, n))  # the model monitor's
-    wide = sum(max(int(sizes[k]), 1) for k in ("QP_SZ_IW", "F_SZ_IW"))
-    ints = 0
-    if int(sizes["DAQP"]):
-        ms = int(sizes["DQ_MS"])
-        nud, ng = max(nz - ms, 1), max(nc - ms, 1)
-        reals += (nud * nud + 2 * max(ms, 1) + nz  # the adapter's
-                  + ng * nz + nz + 3 * nc  # DAQP's M, v, d, scaling
-                  + 5 * (nz + 1) + (nz + 1) * (nz + 2) // 2 + 2 * nz)
-        ints += nc + (nz + 1) + nz  # sense, WS, prox_mask
-    total = real * reals + 8 * wide + 4 * ints + 1024
-    return -(-total // 64) * 64
 
 
 #: The caller's clock of the Python path's library (``-DICNDM_RTI_CLOCK``): the library

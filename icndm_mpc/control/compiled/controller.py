@@ -54,9 +54,6 @@ from __future__ import annotations
 
 import ctypes
 import operator
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -67,6 +64,17 @@ from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError, SolverE
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.compiled import monitoring
+from icndm_mpc.control.compiled.abi import (
+    CODES,
+    DAQP_EXIT_FLAGS,
+    IMPLAUSIBLE,
+    MESSAGES,
+    CSettings,
+    check_layout,
+    info_type,
+    load_library,
+    load_private,
+)
 from icndm_mpc.control.compiled.build import (
     ControllerSpec,
     build_library,
@@ -76,27 +84,18 @@ from icndm_mpc.control.compiled.build import (
 )
 from icndm_mpc.control.inject import MESSAGE as INJECTED_MESSAGE
 from icndm_mpc.control.settings import CIRCLES, QP_FORMS
-from icndm_mpc.export.codegen import check_library, user_cache_dir
+from icndm_mpc.export.codegen import user_cache_dir
 
 __all__ = ["CompiledRTIController", "DEFAULT_FORM", "CSettings", "CODES", "MESSAGES",
            "check_layout", "load_library"]
 
-#: Return codes of ``icndm_rti_step`` (``icndm_rti.h``; checked against the library on load).
-CODES = {"OK": 0, "FALLBACK": 1, "BAD_MEASUREMENT": -1, "BAD_REFERENCE": -2,
-         "BAD_EXOGENOUS": -3, "SOLVER_ERROR": -4, "BAD_SETTINGS": -5, "BAD_LIMIT": -6,
-         "BAD_APPLIED": -7, "IMPLAUSIBLE": -8}
-#: Its messages (``icndm_rti_info.message``).
-MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
+#: ``icndm_rti_info.message`` values the step reads.
 _OK, _INJECTED = MESSAGES["OK"], MESSAGES["INJECTED"]
 #: The fields of ``icndm_rti_info`` that every step reads, in one call (the hot path).
 _INFO = operator.attrgetter("message", "qp_status", "qps", "step", "converged", "implausible",
                             "implausible_total", "reanchored", "reanchor_total",
                             "exogenous_implausible", "exogenous_implausible_total",
                             "iterations")
-#: Return code of the max_implausible-th implausible measurement in a row.
-IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
-#: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
-LAYOUT_VERSION = 2
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -104,82 +103,6 @@ DEFAULT_FORM = "condensed"
 #: :func:`icndm_mpc.control.inject.fail_next_solves`.
 INJECTED = INJECTED_MESSAGE
 _ARGS = ("measurement", "reference", "exogenous")
-#: DAQP's failure exit flags (its ``constants.h``).
-DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
-                   -5: "nonconvex", -6: "overdetermined initial working set"}
-
-
-#: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
-#: ``current_tightening``, an array of ``horizon`` doubles, and ``exogenous_max``,
-#: ``exogenous_step``, arrays of ``n_exogenous`` doubles, then the model monitor's
-#: (:func:`~icndm_mpc.control.compiled.monitoring.settings_fields`; :func:`CSettings`).
-SETTINGS_FIELDS = [
-    ("delay_compensation", ctypes.c_int),
-    ("disturbance_estimator", ctypes.c_int),
-    ("disturbance_gain", ctypes.c_double),
-    ("max_failures", ctypes.c_int),
-    ("sqp_iterations", ctypes.c_int),
-    ("sqp_tol", ctypes.c_double),
-    ("sqp_step_limit", ctypes.c_double),
-    ("osqp_eps_abs", ctypes.c_double),
-    ("osqp_eps_rel", ctypes.c_double),
-    ("osqp_max_iter", ctypes.c_int),
-    ("daqp_max_iter", ctypes.c_int),
-    ("plausibility_check", ctypes.c_int),
-    ("plausibility_factor", ctypes.c_double),
-    ("plausibility_margin", ctypes.c_double),
-    ("sensor_range", ctypes.c_double),
-    ("max_implausible", ctypes.c_int),
-    ("plausibility_reach", ctypes.c_double),
-]
-
-
-def CSettings(horizon: int, n_exogenous: int = 1,  # noqa: N802
-              n_states: int = 2) -> type[ctypes.Structure]:
-    """``icndm_rti_settings`` of ``icndm_rti.h`` for these sizes (a ctypes type)."""
-
-    class _CSettings(ctypes.Structure):
-        _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon),
-                    ("exogenous_max", ctypes.c_double * n_exogenous),
-                    ("exogenous_step", ctypes.c_double * n_exogenous),
-                    *monitoring.settings_fields(n_states, n_exogenous, horizon)]
-
-    return _CSettings
-
-
-def _info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
-    """``icndm_rti_info`` of ``icndm_rti.h`` for these sizes."""
-
-    class CInfo(ctypes.Structure):
-        _fields_ = [
-            ("status", ctypes.c_int),
-            ("qp_status", ctypes.c_int),
-            ("iterations", ctypes.c_int),
-            ("message", ctypes.c_int),
-            ("failures", ctypes.c_int),
-            ("qps", ctypes.c_int),
-            ("converged", ctypes.c_int),
-            ("step", ctypes.c_double),
-            ("disturbance", ctypes.c_double * nx),
-            ("x0", ctypes.c_double * nx),
-            ("x_pred", ctypes.c_double * (nx * horizon)),
-            ("t_qp_data", ctypes.c_double),
-            ("t_qp", ctypes.c_double),
-            ("implausible", ctypes.c_int),
-            ("implausible_run", ctypes.c_int),
-            ("implausible_total", ctypes.c_int),
-            ("have_prediction", ctypes.c_int),
-            ("predicted", ctypes.c_double * nx),
-            ("reanchored", ctypes.c_int),
-            ("reanchor_total", ctypes.c_int),
-            ("exogenous_implausible", ctypes.c_int),
-            ("exogenous_implausible_total", ctypes.c_int),
-            *monitoring.info_fields(),
-        ]
-
-    return CInfo
-
-
 def _default_cache() -> Path:
     # the per-user private cache, never a shared temp folder another user could plant code in
     return user_cache_dir()
@@ -268,7 +191,7 @@ class CompiledRTIController(Controller):
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         self.library = build_library(spec, cache)
         daqp = settings.qp_solver == "daqp"
-        self._lib = load_library(self.library) if daqp else _load_private(self.library)
+        self._lib = load_library(self.library) if daqp else load_private(self.library)
         lib = self._lib
         ws_size = check_layout(lib, self.nx, self.nu, self.ne, self.N, daqp)
         # this controller's workspace (8-byte aligned; the C wires pointers into it at init)
@@ -277,7 +200,7 @@ class CompiledRTIController(Controller):
         # measurement, reference, exogenous, u, applied; plan of solve_from
         self._bufs = [np.zeros(n) for n in (self.nx, self.nx, self.ne, self.nu, self.nu)]
         self._plan = np.zeros((self.N, self.nu))
-        self._info = _info_type(self.nx, self.N)()
+        self._info = info_type(self.nx, self.N)()
         step = lib.icndm_rti_step_ctx
         vp = ctypes.c_void_p
         step.argtypes = [vp, vp, vp, vp, ctypes.c_double, vp, vp, vp]
@@ -459,63 +382,3 @@ class CompiledRTIController(Controller):
                 f"{self._bufs[0].tolist()} A, {pred})"
             )
         raise SolverError(f"{self.name}: the compiled step returned {rc}")
-
-
-_LOADED: dict[str, ctypes.CDLL] = {}
-
-
-def load_library(library: Path) -> ctypes.CDLL:
-    """The library, loaded once per process (its controllers' state is their workspaces)."""
-    key = str(Path(library).resolve())
-    if key not in _LOADED:
-        _LOADED[key] = ctypes.CDLL(key)
-    return _LOADED[key]
-
-
-def check_layout(lib: ctypes.CDLL, nx: int, nu: int, ne: int, horizon: int,
-                 daqp: bool) -> int:
-    """Compare the library's ``icndm_rti_layout`` with the ctypes mirrors here; returns
-    ``ICNDM_RTI_WORKSPACE_SIZE``.
-
-    Raises
-    ------
-    ExportError
-        On any difference (a library generated by another version of this package).
-    """
-    n = 26
-    buf = (ctypes.c_int * n)()
-    lib.icndm_rti_layout.argtypes = [ctypes.c_void_p, ctypes.c_int]
-    lib.icndm_rti_layout.restype = ctypes.c_int
-    got_n = lib.icndm_rti_layout(ctypes.addressof(buf), n)
-    got = list(buf)
-    want = [LAYOUT_VERSION, ctypes.sizeof(CSettings(horizon, ne, nx)),
-            ctypes.sizeof(_info_type(nx, horizon)), got[3], nx, nu, ne, horizon, int(daqp),
-            *CODES.values(), *MESSAGES.values(), *monitoring.FLAGS.values(),
-            ctypes.sizeof(monitoring.stats_type(horizon))]
-    names = ["layout version", "sizeof(icndm_rti_settings)", "sizeof(icndm_rti_info)",
-             "workspace size", "NX", "NU", "NE", "N", "ICNDM_RTI_DAQP",
-             *(f"ICNDM_RTI_{k}" for k in CODES), *(f"ICNDM_RTI_MSG_{k}" for k in MESSAGES),
-             *(f"ICNDM_RTI_MSG_{k}" for k in monitoring.FLAGS),
-             "sizeof(icndm_rti_monitor_stats)"]
-    bad = [f"{nm}: expected {w}, got {g}" for nm, w, g in zip(names, want, got, strict=True)
-           if w != g]
-    if got_n != n or bad or got[3] <= 0:
-        raise ExportError(f"compiled controller: its layout differs from the ctypes mirrors "
-                          f"({'; '.join(bad) or f'{got_n} values, workspace {got[3]}'})")
-    return got[3]
-
-
-def _load_private(library: Path) -> ctypes.CDLL:
-    """Load a private copy of ``library`` (an OSQP build: its generated solver is global to
-    the copy)."""
-    fd, tmp = tempfile.mkstemp(suffix=".so", prefix="rtic_", dir=library.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(library, tmp)
-        if not check_library(library, tmp):  # the copy is what runs: it must be what was built
-            raise ExportError(f"{library}: does not match the SHA-256 stored at build time; "
-                              "not loaded (delete it to rebuild)")
-        return ctypes.CDLL(tmp)
-    finally:
-        os.unlink(tmp)  # the mapping stays valid; nothing is left on disk
-
