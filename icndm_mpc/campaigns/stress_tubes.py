@@ -55,8 +55,9 @@ CONDITIONS: dict[str, tuple[float, float]] = {
     "drift-20%": (0.0, -0.2)}
 #: The tubes (module docstring).
 TUBES = ("none", "fixed", "calibrated", "adaptive")
-#: The controllers (the Python MPCs: the runtime monitor's adaptive tube is theirs).
-TUBE_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py")
+#: The controllers: the NMPC, the Python RTI and the compiled RTI (its C step runs the same
+#: monitor and adaptive tube).
+TUBE_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
 _EPS = 1e-3
 _MODEL = RESOURCES / "models" / "pmsm_icndm"
 _OLD_KEY = "model_error_bound_test_max"
@@ -110,7 +111,7 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
     i = np.linalg.norm(res.i_true, axis=1)
     short = [params.i_max - float(np.mean(i[s["k1"] - max(1, (s["k1"] - s["k0"]) // 5):
                                             s["k1"]])) for s in segments]
-    tube_obj = getattr(ctrl, "_tube0", None)
+    tube_obj = getattr(ctrl, "_tube0", getattr(ctrl, "tube", None))  # the compiled: its tube
     return {"samples_above_i_max": int(np.count_nonzero(i > params.i_max + 1e-6)),
             "max_current_A": float(i.max()), "shortfall_A": max(short),
             "margin_stage1_A": None if tube_obj is None else float(tube_obj.margins[0]),
@@ -185,8 +186,7 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         "margin of stage 1 at the start; shortfall: i_max minus the mean |i_true| over the "
         "last 20 % of each segment, the worst segment; first flagged: the monitor's first "
         "'model outside its calibrated envelope' from the start of the run (the drift is "
-        "there from t = 0). (The `-tight` runs of the current-limit case above are as "
-        "stored: run before the calibrated tube was shipped, with the fixed one.)", "",
+        "there from t = 0).", "",
         tube_table(metrics), ""])
     path = out / "tubes.md"
     atomic_write_text(path, text)
