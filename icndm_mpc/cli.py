@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from icndm_mpc._core.errors import IcndmError
+from icndm_mpc._core.errors import ConfigError, IcndmError
 
 __all__ = ["main", "build_parser"]
 
@@ -371,8 +371,14 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         except IcndmError as exc:
             raise _UsageError(f"{exc}; pass --allow-other-data to evaluate anyway") from None
     res = evaluate(model, ds, args.horizon)
-    res["data_coverage"] = data_coverage(info, ds)  # warned on stderr: stdout stays JSON
-    for line in outside_lines(res["data_coverage"], f"evaluate {args.data or what}"):
+    try:
+        res["data_coverage"] = data_coverage(info, ds)  # warned on stderr: stdout stays JSON
+    except ConfigError as exc:  # a checkpoint saved without its data's domain
+        res["data_coverage"] = {"unavailable": str(exc)}
+    cov = res["data_coverage"]
+    lines = ([f"note: evaluate: no data coverage ({cov['unavailable']})"]
+             if "unavailable" in cov else outside_lines(cov, f"evaluate {args.data or what}"))
+    for line in lines:
         print(line, file=sys.stderr)
     if args.json:
         print(json.dumps(res, indent=2))

@@ -182,3 +182,30 @@ def test_a_dataset_written_before_the_metadata_checksum_warns_with_the_rewrite(t
     np.testing.assert_array_equal(new.x, ds.x)
     np.testing.assert_array_equal(new.u, ds.u)
     assert new.ts == ds.ts and new.meta == old.meta
+
+
+def test_the_monitor_refuses_a_card_of_other_weights(models):
+    # the monitor's w, rms and data box are the card's claims too: with the tightening off,
+    # a card copied onto other weights is refused (Python and compiled), its own accepted
+    icndm, node = models["icndm"], models["node"]
+    s = RTISettings(horizon=5, linearization="casadi", model_monitor=True)
+    assert RTIController(icndm, s, U_MAX, I_MAX).monitor is not None
+    mine, theirs = icndm.card["weights_sha256"], node.card["weights_sha256"]
+    with pytest.raises(ConfigError, match=f"weights_sha256 = {mine}.*{theirs}"):
+        RTIController(node, s, U_MAX, I_MAX, card=icndm.card)
+    off = RTISettings(horizon=5, linearization="casadi", model_monitor=False)
+    RTIController(node, off, U_MAX, I_MAX, card=icndm.card)  # nothing of the card is used
+
+
+def test_the_tube_refuses_another_sample_time_and_bad_arguments(models):
+    from icndm_mpc.control.tube import current_tube
+
+    card = models["icndm"].card
+    ts = card[CARD_KEY]["ts"]
+    assert current_tube(card, 10, ts, I_MAX, True).margins.shape == (10,)
+    with pytest.raises(ConfigError, match=r"measured at, ts = 0.0001 s, got ts = 5e-05 s"):
+        current_tube(card, 10, ts / 2, I_MAX, True)
+    for horizon, t, i_max in ((0, ts, I_MAX), (10, float("nan"), I_MAX),
+                              (10, -ts, I_MAX), (10, ts, float("inf"))):
+        with pytest.raises(ConfigError, match="expected"):
+            current_tube(card, horizon, t, i_max, True)

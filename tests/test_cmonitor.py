@@ -113,14 +113,18 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
         seen["outside_data"] += a.info["outside_data"]
         seen["tube_at_limit"] += a.info["tube_at_limit"]
         seen["scales"].add(st["w_scale"])
-        seen["clamped"] += abs(st["margins"][-1] - (i_max - 0.1 * (i_max - c0[-1]))) < 1e-9
+        cap = i_max - 0.1 * (i_max - c0[-1])  # the last stage's margin at the capped scale
+        seen["clamped"] += abs(st["margins"][-1] - cap) < 1e-9
+        assert st["margins"][-1] <= cap + 1e-9  # never looser than the cap (monotone)
         y = plant.step(a.u, speed(k)[0]) + (np.array([30.0, 0.0]) if 119 <= k < 124 else 0.0)
         assert not a.info["implausible"]
     # every rule was exercised (the test can fail): outside, off the data, the tube grown in
     # steps of more than 5 % and held short of the limit
     assert 0 < seen["outside"] < len(REFS)
     assert 0 < seen["outside_data"] < len(REFS)
-    assert seen["tube_at_limit"] >= seen["clamped"] > 0 and len(seen["scales"]) > 10
+    # (the flag: the monitor asks for more than the cap; the tube stays at the cap until the
+    # request falls 5 % below it: here every flagged sample is at the cap, and more are)
+    assert 0 < seen["tube_at_limit"] <= seen["clamped"] and len(seen["scales"]) > 10
     # reset: the calibrated tube and fresh statistics
     c.reset()
     st = c.monitor_stats()

@@ -132,3 +132,22 @@ def test_codegen_writes_the_derived_bound_into_the_librarys_default_settings(nom
     fallback = f"{{{motor.params.omega_e_max:.17g}}}"
     assert derived in texts["motor"] and fallback not in texts["motor"]
     assert fallback in texts["params"] and derived not in texts["params"]
+
+
+def test_an_empty_mechanics_table_is_refused(tmp_path):
+    text = (MOTORS / "default.toml").read_text()
+    head = text[:text.index("[mechanics]")]
+    (tmp_path / "m.toml").write_text(head + "[mechanics]\n")
+    with pytest.raises(ConfigError, match=r"\[mechanics\]: missing key \['j'\]"):
+        load_motor(tmp_path / "m.toml")
+
+
+def test_the_rate_bound_is_per_sample_of_the_controllers_sample_time():
+    import dataclasses
+
+    motor = load_motor()
+    s = RTISettings()
+    at = {ts: for_drive(dataclasses.replace(s, ts=ts), motor) for ts in (motor.ts, motor.ts / 2)}
+    per_sample = {ts: v.speed_step * v.speed_max for ts, v in at.items()}
+    assert per_sample[motor.ts] == pytest.approx(s.speed_safety * motor.speed_rate(), rel=1e-12)
+    assert per_sample[motor.ts / 2] == pytest.approx(per_sample[motor.ts] / 2, rel=1e-12)

@@ -12,10 +12,14 @@ prediction and the scenario approach):
     ``delta`` over the draw of the calibration set.
 
 (``e_[k] < q`` means fewer than ``k`` samples reached ``q``, an event of probability
-``P(Bin(n, eps) <= k - 1)``.) The samples along one trajectory are correlated, so only every
-``stride``-th sample enters (``n`` counts those); the rule holds for data drawn like the
-calibration set (its excitation, speeds, currents) and says nothing outside that envelope: the
-runtime model monitor (:mod:`icndm_mpc.control.mpc_base`) watches for that.
+``P(Bin(n, eps) <= k - 1)``.) Only every ``stride``-th sample enters (``n`` counts those), but
+that does not make them independent: on the shipped ICNDM's simulated data the one-step
+error's autocorrelation is 0.26-0.71 at lag 10 and 0.12-0.47 at lag 50 (four trajectories), so
+``1 - delta`` is the rule's *nominal* confidence, not a proven one; the trajectories are
+independent, and a trajectory-level statistic would be the rigorous version. The rule is
+meant for data drawn like the calibration set (its excitation, speeds, currents) and says
+nothing outside that envelope: the runtime model monitor (:mod:`icndm_mpc.control.mpc_base`)
+watches for that.
 
 What is calibrated (:func:`calibrate_model_error`), for ``m = 1..M`` open-loop steps
 (``M = steps``, default :data:`STEPS`) from every ``stride``-th sample of the calibration set,

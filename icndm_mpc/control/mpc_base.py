@@ -122,6 +122,11 @@ class MPCBase(Controller):
                                      settings.delay_compensation, settings.measurement_noise)
             check_card_binding(card, model)  # ConfigError: a card of other weights
         self._tube0 = self.tube
+        self._cap: float | None = None
+        if settings.model_monitor:  # its w, rms and data box are the card's claims too
+            from icndm_mpc.control.tube import check_card_binding
+
+            check_card_binding(card, model, require=False)
         self.monitor = (ModelMonitor.from_card(card, self.nx, self.ne,
                                                settings.measurement_noise,
                                                settings.monitor_window, settings.monitor_alarm)
@@ -188,35 +193,41 @@ class MPCBase(Controller):
         e = None if p_y is None or flagged else math.sqrt(float((y_raw - p_y) @ (y_raw - p_y)))
         out = mon.update(e, y, w)
         if self.settings.adaptive_tightening and self._tube0 is not None:
-            scale = mon.w_scale()
+            want = mon.w_scale()
+            cap = self._scale_cap()
+            scale = min(want, cap)  # monotone: a larger peak never gives a looser tube
             # recompute only on a 5 % change (the tube is a Python loop over the horizon)
             if abs(scale - self._w_scale) > 0.05 * self._w_scale or (scale == 1.0 !=
                                                                       self._w_scale):
                 from icndm_mpc.control.tube import current_tube
 
-                def tube_of(s: float, i_max: float) -> Any:
-                    return current_tube(self._card, self.N, self.ts, i_max,
-                                        self.settings.delay_compensation,
-                                        self.settings.measurement_noise, s)
-
-                try:
-                    tube = tube_of(scale, self.i_max)
-                    self._clamped = False
-                except ConfigError:
-                    # the tube would reach the limit: the largest scale that keeps 10 % of
-                    # the last stage's noise-only limit (the margins are affine in the scale
-                    # and do not depend on i_max: a far limit gives the scale-2 margins)
-                    c1 = self._tube0.margins[-1]
-                    c2 = tube_of(2.0, 1e12 * self.i_max).margins[-1]
-                    scale = float(max(1.0, 0.9 * (self.i_max - (2 * c1 - c2)) / (c2 - c1)))
-                    tube = tube_of(scale, self.i_max)
-                    self._clamped = True
-                self._apply_tube(tube)
+                self._apply_tube(current_tube(self._card, self.N, self.ts, self.i_max,
+                                              self.settings.delay_compensation,
+                                              self.settings.measurement_noise, scale))
                 self._w_scale = scale
+            self._clamped = want > cap
             out["tube_w"] = self.tube.w
-            # held short of the limit at the last recompute (not: inside the 5 % band)
+            # the monitor asks for more than the cap: the tube is held short of the limit
             out["tube_at_limit"] = self._clamped
         return out
+
+    def _scale_cap(self) -> float:
+        """The largest adaptive scale: the one that keeps 10 % of the last stage's noise-only
+        limit, ``max(1, 0.9 (i_max - c0) / cw)`` with the margins ``c(s) = c0 + s cw``
+        (affine in the scale; from the tube at scales 1 and 2, the latter at a far limit, as
+        the compiled step's ``tube_parts``); computed once."""
+        if self._cap is None:
+            from icndm_mpc.control.tube import current_tube
+
+            c1 = float(self._tube0.margins[-1])
+            c2 = float(current_tube(self._card, self.N, self.ts, 1e12 * self.i_max,
+                                    self.settings.delay_compensation,
+                                    self.settings.measurement_noise, 2.0).margins[-1])
+            cw = max(c2 - c1, 0.0)
+            c0 = max(c1 - cw, 0.0)
+            self._cap = (math.inf if cw <= 0.0 else
+                         max(1.0, 0.9 * (self.i_max - c0) / cw))
+        return self._cap
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         """One step of the model without disturbance, ``F(x, [u, w])``."""

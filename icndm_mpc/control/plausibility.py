@@ -235,6 +235,8 @@ def for_drive(settings: Any, drive: Any) -> Any:
     if settings.speed_max == 0:  # the speed screen's limit from the motor
         settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
     rate = drive.speed_rate() if callable(getattr(drive, "speed_rate", None)) else None
+    if rate is not None:  # per sample of the motor file's ts: per sample of the controller's
+        rate = rate * float(settings.ts) / float(drive.ts)
     if rate is not None and settings.speed_safety > 0 and settings.speed_max > 0:
         settings = dataclasses.replace(
             settings, speed_step=settings.speed_safety * rate / settings.speed_max)

@@ -21,10 +21,13 @@ same inputs, as the sum of a model-error and a measurement-noise term:
   set that is not the training data; ``w = b_1``; all ``2 M`` bounds jointly with confidence
   ``1 - delta``, a union bound over the ``m``'s); ``kappa rho^m`` is the certified gain of an
   initial-state error; ``nu`` bounds the measurement error (``measurement_noise``).
-* Both terms of each ``min`` hold (the calibrated one with the stated confidence, for data
-  drawn like the calibration set; the certified one wherever ``w`` does), so their minimum
-  does. Beyond the calibrated ``M`` steps (``m > M``: a longer horizon) the propagation alone
-  is used: the certificate is what keeps the bound finite there.
+* Both terms of each ``min`` bound the same ``(1 - eps)`` quantile (the calibrated one with
+  the rule's nominal confidence, for data drawn like the calibration set: its samples are
+  correlated, :mod:`icndm_mpc.control.calibration`; the certified one wherever ``w`` does; the
+  noise term to first order, ``g_m`` being a Jacobian's norm), so their minimum does. Beyond
+  the calibrated ``M`` steps (``m > M``: a longer horizon) the propagation alone is used: the
+  certificate is what keeps the bound finite there. The bounds are per sample of the
+  calibration's ``ts``: another sample time is refused.
 
 The adaptive tube (the runtime monitor's ``w_k = max(w, m_k)``, ``w_scale = w_k / w``) scales
 the model-error term (both bounds of its ``min``) by ``w_scale``; the noise term stays.
@@ -206,6 +209,19 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
         reaches the limit within the horizon (nothing left to track in).
     """
     w, kappa, rate = _certificate_terms(card)
+    if not (isinstance(horizon, int | np.integer) and not isinstance(horizon, bool)
+            and horizon >= 1):
+        raise ConfigError(f"current_tightening: expected a horizon >= 1, got {horizon!r}")
+    for name, v in (("ts", ts), ("i_max", i_max)):
+        if not (isinstance(v, int | float | np.floating) and math.isfinite(v) and v > 0):
+            raise ConfigError(f"current_tightening: expected a finite {name} > 0, got {v!r}")
+    cal_ts = card[CARD_KEY].get("ts")  # type: ignore[index]
+    if isinstance(cal_ts, int | float) and not math.isclose(float(cal_ts), float(ts),
+                                                            rel_tol=1e-9):
+        # the bounds are per sample of the calibration's sample time
+        raise ConfigError(f"current_tightening: expected the sample time the card's "
+                          f"{CARD_KEY} was measured at, ts = {cal_ts!r} s, got ts = {ts!r} s "
+                          "(recompute the bound at this sample time)")
     nu = float(noise)
     if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1):
         raise ConfigError(f"current_tightening: expected noise >= 0 and w_scale >= 1, got "

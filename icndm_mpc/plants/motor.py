@@ -72,9 +72,9 @@ class Mechanics:
         return {"j": self.j, "t_peak": self.t_peak, "t_load_max": self.t_load_max}
 
 
-def _mechanics(table: dict[str, Any], params: Any) -> Mechanics | None:
+def _mechanics(table: dict[str, Any] | None, params: Any) -> Mechanics | None:
     """``[mechanics]`` with its defaults (module docstring), ``None`` without the table."""
-    if not table:
+    if table is None:
         return None
     if "j" not in table:
         raise ConfigError("[mechanics]: missing key ['j'] (the inertia, kg m^2; leave the "
@@ -209,7 +209,9 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     missing = [k for k in _DRIVE_KEYS if k not in drive]
     if missing:
         raise ConfigError(f"{where}: [drive]: missing keys {missing}")
-    mech = _table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
+    # an empty [mechanics] table is one without its required j, not a motor without mechanics
+    mech = (_table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
+            if "mechanics" in doc else None)
     try:
         params = PMSMParams(**motor, **sat)
         return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,

@@ -183,6 +183,10 @@ class CompiledRTIController(Controller):
         spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
         # ConfigError: current_tightening without a passing certificate
         self.tube, tight = tightening(spec.model_card(), settings, self.i_max, model)
+        if settings.model_monitor:  # the monitor's w, rms and data box are the card's too
+            from icndm_mpc.control.tube import check_card_binding
+
+            check_card_binding(spec.model_card(), model, require=False)
         mon = monitoring.monitor_values(spec.model_card(), settings, self.nx, self.ne,
                                         self.i_max, self.tube)
         self._monitor_on, self._adaptive = bool(mon[0]), bool(mon[1])

@@ -64,7 +64,7 @@ typedef struct {
     icr_real scale;             /* w_k / w of the tube in use */
     icr_real margins[ICNDM_RTI_N]; /* the tube's margins in use (A) */
     int outside, flags, samples_outside;
-    int clamped; /* the last recompute held the tube short of the limit */
+    int clamped; /* the monitor asks for more than the capped scale */
 } icr_monitor;
 
 typedef struct {

@@ -73,19 +73,20 @@ static icr_real wanted_scale(const icr_state *st) {
     return r > 1.0 ? r : 1.0;
 }
 
-/* MPCBase._monitor's adaptive tube: the scale to use for `want`, the monitor's w_k / w. */
+/* MPCBase._monitor's adaptive tube: the scale for `want`, the monitor's w_k / w, capped at the
+ * one that keeps 10 % of the last stage's noise-only limit, max(1, 0.9 (I_MAX - c0) / cw)
+ * (MPCBase._scale_cap; a NaN gives 1): a larger peak never gives a looser tube. */
 static void adapt(icr_state *st, icr_real want) {
-    icr_real s = want, c0, cw, cur = st->mon.scale;
-    if (!(ICR_FABS(want - cur) > 0.05 * cur || (want == 1.0 && cur != 1.0))) return;
-    c0 = st->S.tube_margin0[N - 1];
-    cw = st->S.tube_margin_w[N - 1];
-    st->mon.clamped = ICNDM_RTI_I_MAX - (c0 + s * cw) <= 0.0;
-    if (st->mon.clamped) {
-        /* the tube would reach the limit: the largest scale that keeps 10 % of the last
-         * stage's noise-only limit (max(1, ...) as in Python: a NaN gives 1) */
-        icr_real q = 0.9 * (ICNDM_RTI_I_MAX - c0) / cw;
-        s = q > 1.0 ? q : 1.0;
+    icr_real s = want, cur = st->mon.scale;
+    const icr_real c0 = st->S.tube_margin0[N - 1], cw = st->S.tube_margin_w[N - 1];
+    st->mon.clamped = 0;
+    if (cw > 0.0) {
+        icr_real cap = 0.9 * (ICNDM_RTI_I_MAX - c0) / cw;
+        if (!(cap > 1.0)) cap = 1.0;
+        st->mon.clamped = want > cap;
+        if (st->mon.clamped) s = cap;
     }
+    if (!(ICR_FABS(s - cur) > 0.05 * cur || (s == 1.0 && cur != 1.0))) return;
     apply_scale(st, s);
 }
 
@@ -132,7 +133,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     if (S->adaptive_tightening) {
         want = wanted_scale(st);
         adapt(st, want);
-        /* held short of the limit at the last recompute (not: inside the 5 % band) */
+        /* the monitor asks for more than the cap: the tube is held short of the limit */
         if (m->clamped) m->flags |= ICNDM_RTI_MSG_TUBE_AT_LIMIT;
     }
     info->monitor_flags = m->flags;
