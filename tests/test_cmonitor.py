@@ -294,3 +294,27 @@ def test_the_harness_prints_the_monitor_verdict(tmp_path):
     assert abs(n_out - py_out) <= 2 and abs(first - py_first) <= 1, (n_out, py_out, first,
                                                                     py_first)
     assert n_off == sum(f[1] for f in flags)
+
+
+def test_codegen_writes_a_library_with_the_tube_and_the_adaptive_tube(tmp_path):
+    # the harness's yardstick (the exact model, no card) is generated without the card's
+    # claims: codegen with the tube on works, and the library's defaults carry the tube's
+    # margins and, for the default motor's model, the mechanics' speed-rate bound
+    from icndm_mpc._core.resources import RESOURCES
+    from icndm_mpc.cli import main
+    from icndm_mpc.plants.motor import load_motor
+
+    text = (RESOURCES / "controllers" / "rti.toml").read_text()
+    for key in ("current_tightening", "adaptive_tightening"):
+        text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = true", text)
+        assert n == 1
+    (tmp_path / "rti.toml").write_text(text)
+    out = tmp_path / "lib"
+    assert main(["codegen", str(MODELS / "pmsm_icndm"), "--controller",
+                 str(tmp_path / "rti.toml"), "--out", str(out)]) == 0
+    data = (out / "icndm_rti_data.c").read_text()
+    motor = load_motor()
+    assert f"{{{2.0 * motor.speed_rate():.17g}}}" in data  # speed_safety 2 x the mechanics
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    assert f"{card['model_error_bound']['value']:.17g}" in data  # the monitor's w
+    assert (out / "yardstick" / "icndm_rti_data.c").is_file()

@@ -36,6 +36,7 @@ and OSQP keys over the file's, the linearised circle, the condensed form).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -259,7 +260,10 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     script = BUILD_SH
     yard = {"@YARD_PRE@": "", "@YARD_INC@": "", "@YARD_LINK@": ""}
     if yardstick:
-        write_library(to_casadi(motor), settings, out / "yardstick", params=params, form=form,
+        # the exact model has no card: no tube, no monitor (the controller is otherwise the same)
+        plain = dataclasses.replace(settings, current_tightening=False,
+                                    adaptive_tightening=False, model_monitor=False)
+        write_library(to_casadi(motor), plain, out / "yardstick", params=params, form=form,
                       circle=circle, refs=steps, precision=precision, prefix="yard",
                       yardstick=False)
         yard = {"@YARD_PRE@": "sh yardstick/build.sh\n", "@YARD_INC@": " -Iyardstick",
@@ -308,12 +312,14 @@ def run(args: argparse.Namespace) -> int:
         # library carries its claims (the tube)
         check_card_binding(attach_card(model, args.model_dir).card, model,
                            require=settings.current_tightening)
+    from icndm_mpc.plants.motor import load_motor
+
     params, refs = motor_params(args.model_dir), None
     if getattr(args, "motor", None):
-        from icndm_mpc.plants.motor import load_motor
-
         params = load_motor(args.motor)  # a Motor: its mechanics bound the speed's rate
         refs = reachable_steps(params.params)
+    elif load_motor().params == params:  # the model's motor is the default motor file's:
+        params = load_motor()  # its mechanics bound the speed's rate, as the registry's
     existed = Path(args.out).exists()
     try:
         out = write_library(model, settings, args.out, params=params, form=args.form,

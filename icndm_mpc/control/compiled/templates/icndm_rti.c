@@ -84,7 +84,7 @@ static int all_finite(const icr_real *v, int n) {
 static icr_state *state_of(icndm_rti_workspace *ws) {
     icr_state *st = (icr_state *)ws;
     if (!ws) return (icr_state *)0;
-    if (st->magic != ICR_MAGIC && icndm_rti_init(ws, &icndm_rti_defaults) != ICNDM_RTI_OK)
+    if (!ICR_LIVE(st) && icndm_rti_init(ws, &icndm_rti_defaults) != ICNDM_RTI_OK)
         return (icr_state *)0;
     return st;
 }
@@ -124,7 +124,7 @@ static void reset(icr_state *st) {
 
 void icndm_rti_reset(icndm_rti_workspace *ws) {
     icr_state *st = (icr_state *)ws;
-    if (ws && st->magic == ICR_MAGIC) reset(st);
+    if (ws && ICR_LIVE(st)) reset(st);
 }
 
 int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
@@ -152,7 +152,7 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
 #if !ICNDM_RTI_DAQP
     {
         OSQPSettings os;
-        icr_real rho0 = st->magic == ICR_MAGIC ? st->rho0 : icr_solver.settings->rho;
+        icr_real rho0 = ICR_LIVE(st) ? st->rho0 : icr_solver.settings->rho;
         os = *icr_solver.settings;
         os.eps_abs = s->osqp_eps_abs;
         os.eps_rel = s->osqp_eps_rel;
@@ -162,8 +162,8 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
     }
 #endif
     /* the injection hook survives a re-init, as it survives reset */
-    inject = st->magic == ICR_MAGIC ? st->inject : 0;
-    if (st->magic != ICR_MAGIC) {
+    inject = ICR_LIVE(st) ? st->inject : 0;
+    if (!ICR_LIVE(st)) {
         icr_real rho0 = st->rho0;
         memset(st, 0, sizeof *st);
         st->rho0 = rho0;
@@ -180,6 +180,7 @@ int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
         if (st->S.current_tightening[k] != 0.0) st->tighten = 1;
     }
     st->magic = ICR_MAGIC;
+    st->self = st;
     reset(st);
     return ICNDM_RTI_OK;
 }
@@ -402,7 +403,7 @@ static int implausible(const icr_state *st, const icr_real *y, const icr_real *p
     if (!pred) return 0;
     for (i = 0; i < NX; ++i) ee += (y[i] - pred[i]) * (y[i] - pred[i]);
     r = st->S.plausibility_factor * st->S.plausibility_reach *
-            (u_max + sqrt(ua[0] * ua[0] + ua[1] * ua[1])) +
+            (u_max + ICR_SQRT(ua[0] * ua[0] + ua[1] * ua[1])) +
         st->S.plausibility_margin * ICNDM_RTI_I_MAX;
     return !(ee <= r * r); /* a NaN prediction reaches nothing */
 }
@@ -413,11 +414,11 @@ static int implausible(const icr_state *st, const icr_real *y, const icr_real *p
 static int screen_exogenous(icr_state *st, const icr_real *w, icr_real *wv) {
     int out = 0, bad_step = 0, j;
     for (j = 0; j < NE; ++j)
-        if (st->S.exogenous_max[j] > 0.0 && fabs(w[j]) > st->S.exogenous_max[j]) out = 1;
+        if (st->S.exogenous_max[j] > 0.0 && ICR_FABS(w[j]) > st->S.exogenous_max[j]) out = 1;
     if (!out && st->w_have)
         for (j = 0; j < NE; ++j)
             if (st->S.exogenous_step[j] > 0.0 &&
-                fabs(w[j] - st->w_good[j]) > st->S.exogenous_step[j] * st->w_gap)
+                ICR_FABS(w[j] - st->w_good[j]) > st->S.exogenous_step[j] * st->w_gap)
                 bad_step = 1;
     memcpy(wv, w, sizeof(icr_real) * NE);
     if (!out && !bad_step) {
@@ -456,7 +457,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     if (!st) return ICNDM_RTI_BAD_SETTINGS;
     if (!info) info = &scratch;
     /* a limit equal to the nominal one up to rounding is the nominal one */
-    if (fabs(u_max - ICNDM_RTI_U_MAX) <= 1e-12 * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
+    if (ICR_FABS(u_max - ICNDM_RTI_U_MAX) <= ICR_SNAP * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
     memcpy(yv, y, sizeof yv);
     memcpy(wv, w, sizeof wv);
     if (st->S.plausibility_check) w_flag = screen_exogenous(st, w, wv);

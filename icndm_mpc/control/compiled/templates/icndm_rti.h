@@ -33,7 +33,8 @@
  * Instances: every mutable value of the step, DAQP's workspace included, lives in the
  * caller's icndm_rti_workspace (ICNDM_RTI_WORKSPACE_SIZE bytes, a compile-time constant):
  * any number of DAQP controllers run side by side in one program. The workspace holds
- * pointers into itself: initialise it where it lives and do not copy it. OSQP's generated
+ * pointers into itself: initialise it where it lives (a copy is not a controller: the step
+ * and the getters treat it as uninitialised, and icndm_rti_init starts it afresh). OSQP's generated
  * solver is static (its workspace is file-scope data of the generated code): an OSQP build
  * is one instance per generated library (codegen --prefix renames a library's symbols, so
  * that libraries of two prefixes link into one program). The library allocates nothing (no malloc) and

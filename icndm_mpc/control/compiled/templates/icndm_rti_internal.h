@@ -23,9 +23,13 @@ typedef icndm_rti_real icr_real; /* CasADi's casadi_real, DAQP's c_float */
 #if ICNDM_RTI_SINGLE
 #define ICR_SQRT sqrtf
 #define ICR_FABS fabsf
+#define ICR_EXP expf
+#define ICR_SNAP 1e-6f /* a limit within float rounding of the nominal one is it */
 #else
 #define ICR_SQRT sqrt
 #define ICR_FABS fabs
+#define ICR_EXP exp
+#define ICR_SNAP 1e-12
 #endif
 
 #define ICR_NUH (ICNDM_RTI_NU * ICNDM_RTI_N)
@@ -69,6 +73,8 @@ typedef struct {
 
 typedef struct {
     unsigned magic; /* ICR_MAGIC once initialised */
+    const void *self; /* where it was initialised: a copied workspace is not (DAQP's
+                       * pointers point into the original) */
     icndm_rti_settings S;
     icr_real rho0; /* OSQP's rho as generated (OSQP builds) */
     icr_real u_last[ICNDM_RTI_NU], u_applied[ICNDM_RTI_NU], y_prev[ICNDM_RTI_NX],
@@ -101,6 +107,8 @@ typedef struct {
 } icr_state;
 
 #define ICR_MAGIC 0x1c4d3a71u
+/* initialised, and here: a workspace copied elsewhere is re-initialised, not used */
+#define ICR_LIVE(st) ((st)->magic == ICR_MAGIC && (st)->self == (const void *)(st))
 
 /* icndm_rti_monitor.c: the monitor's settings valid (1) or not (0); its reset (the
  * calibrated tube back in st->cur_shift); one sample: y_raw the measurement, p its prediction

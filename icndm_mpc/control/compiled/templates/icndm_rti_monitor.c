@@ -8,6 +8,7 @@
  * limit), sample for sample and in the same order of operations, so that the statistics
  * agree with the Python MPCs' to rounding. Its state is st->mon (icndm_rti_internal.h).
  */
+#include <limits.h>
 #include <math.h>
 #include <string.h>
 
@@ -61,7 +62,7 @@ void icr_monitor_reset(icr_state *st) {
     icr_monitor *m = &st->mon;
     m->share = m->bias = m->peak = 0.0;
     m->outside = m->flags = m->samples_outside = m->clamped = 0;
-    m->lam = st->S.model_monitor ? exp(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
+    m->lam = st->S.model_monitor ? ICR_EXP(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
     apply_scale(st, 1.0);
 }
 
@@ -121,7 +122,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     }
     m->outside = m->share > S->monitor_alarm ||
                  (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2);
-    m->samples_outside += m->outside;
+    if (m->outside && m->samples_outside < INT_MAX) ++m->samples_outside; /* saturates */
     if (S->monitor_region) {
         for (i = 0; i < NX; ++i)
             if (yv[i] < S->region_x_low[i] || yv[i] > S->region_x_high[i]) off = 1;
@@ -144,7 +145,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
 
 int icndm_rti_monitor(const icndm_rti_workspace *ws, icndm_rti_monitor_stats *out) {
     const icr_state *st = (const icr_state *)ws;
-    if (!ws || !out || st->magic != ICR_MAGIC) return ICNDM_RTI_BAD_SETTINGS;
+    if (!ws || !out || !ICR_LIVE(st)) return ICNDM_RTI_BAD_SETTINGS;
     out->active = st->S.model_monitor != 0;
     out->adaptive = st->S.model_monitor && st->S.adaptive_tightening;
     out->flags = st->mon.flags;
