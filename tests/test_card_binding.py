@@ -203,7 +203,7 @@ def test_the_tube_refuses_another_sample_time_and_bad_arguments(models):
     card = models["icndm"].card
     ts = card[CARD_KEY]["ts"]
     assert current_tube(card, 10, ts, I_MAX, True).margins.shape == (10,)
-    with pytest.raises(ConfigError, match=r"measured at, ts = 0.0001 s, got ts = 5e-05 s"):
+    with pytest.raises(ConfigError, match=rf"measured at, ts = {ts!r} s, got ts = {ts / 2!r} s"):
         current_tube(card, 10, ts / 2, I_MAX, True)
     for horizon, t, i_max in ((0, ts, I_MAX), (10, float("nan"), I_MAX),
                               (10, -ts, I_MAX), (10, ts, float("inf"))):

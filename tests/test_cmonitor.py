@@ -23,8 +23,6 @@ from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
 
 P = PMSMParams()
 W_1500 = P.rpm_to_omega_e(1500.0)
-#: Tight OSQP tolerances: the sparse compiled QP then has the Python RTI's iterates.
-TIGHT = {"osqp_eps_abs": 1e-7, "osqp_eps_rel": 1e-7, "osqp_max_iter": 4000}
 
 pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler"),
               pytest.mark.usefixtures("quiet_runtime")]

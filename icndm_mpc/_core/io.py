@@ -19,8 +19,8 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_write_text", "dumps_json", "jsonable", "markdown_table",
-           "write_json"]
+__all__ = ["atomic_write", "atomic_write_npz", "atomic_write_text", "dumps_json", "jsonable",
+           "markdown_table", "write_json"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> None:
@@ -62,6 +62,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     data = text.encode()
     atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_npz(path: str | os.PathLike, **arrays: Any) -> None:
+    """Write ``arrays`` as one ``.npz`` (``np.savez``) to ``path`` atomically."""
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
 def jsonable(obj: Any) -> Any:

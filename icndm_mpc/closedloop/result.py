@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, DataFileError, ShapeError
-from icndm_mpc._core.io import atomic_write, dumps_json
+from icndm_mpc._core.io import atomic_write_npz, atomic_write_text, dumps_json
 from icndm_mpc._core.validate import as_array, from_mapping
 from icndm_mpc.closedloop.settings import SimSettings
 from icndm_mpc.control.base import STATUSES
@@ -222,8 +222,8 @@ class ClosedLoopResult:
             "meta": self.meta,
         }
         text = dumps_json(meta)  # before any file is touched: a bad meta leaves nothing behind
-        atomic_write(npz, lambda f: np.savez(f, **arrays))
-        atomic_write(js, lambda f: f.write(text.encode()))
+        atomic_write_npz(npz, **arrays)
+        atomic_write_text(js, text)
         return npz, js
 
     @classmethod

@@ -116,17 +116,18 @@ class MPCBase(Controller):
         self._card = card
         self.tube = None
         if settings.current_tightening:
-            from icndm_mpc.control.tube import check_card_binding, current_tube
+            from icndm_mpc.control.tube import current_tube
 
             self.tube = current_tube(card, self.N, self.ts, self.i_max,
                                      settings.delay_compensation, settings.measurement_noise)
-            check_card_binding(card, model)  # ConfigError: a card of other weights
-        self._tube0 = self.tube
-        self._cap: float | None = None
-        if settings.model_monitor:  # its w, rms and data box are the card's claims too
+        if settings.current_tightening or settings.model_monitor:
             from icndm_mpc.control.tube import check_card_binding
 
-            check_card_binding(card, model, require=False)
+            # ConfigError: a card of other weights (the tube's and the monitor's w, rms and
+            # data box are its claims); unrecorded hashes only refused where the tube uses it
+            check_card_binding(card, model, require=settings.current_tightening)
+        self._tube0 = self.tube
+        self._cap: float | None = None
         self.monitor = (ModelMonitor.from_card(card, self.nx, self.ne,
                                                settings.measurement_noise,
                                                settings.monitor_window, settings.monitor_alarm)

@@ -21,7 +21,6 @@ optimal angle the reference is.
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._core.errors import DataFileError, ShapeError
-from icndm_mpc._core.io import atomic_write
+from icndm_mpc._core.io import atomic_write_npz
 from icndm_mpc._core.validate import as_array
 from icndm_mpc.control.settings import ReferenceSettings
 from icndm_mpc.control.torque import ModelFluxMap
@@ -227,14 +226,9 @@ class ReferenceLUT:
 
     def save(self, path: str | Path) -> None:
         """Write the table as one ``.npz`` (atomically; ``meta`` as JSON)."""
-        def write(fh: Any) -> None:
-            buf = io.BytesIO()
-            np.savez(buf, meta=np.array(json.dumps(self.meta)),
-                     modes=np.array(json.dumps(MODES)),
-                     **{k: getattr(self, k) for k in self._ARRAYS})
-            fh.write(buf.getvalue())
-
-        atomic_write(path, write)
+        atomic_write_npz(path, meta=np.array(json.dumps(self.meta)),
+                         modes=np.array(json.dumps(MODES)),
+                         **{k: getattr(self, k) for k in self._ARRAYS})
 
     @classmethod
     def load(cls, path: str | Path) -> ReferenceLUT:

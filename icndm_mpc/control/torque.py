@@ -21,7 +21,6 @@ co-energy torque.
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from icndm_mpc._core.errors import DataFileError, ShapeError, SolverError
-from icndm_mpc._core.io import atomic_write
+from icndm_mpc._core.io import atomic_write_npz
 from icndm_mpc._core.validate import as_array, check_int
 from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque, flux_linkage
 from icndm_mpc.plants.pmsm.flux import FluxMap
@@ -203,12 +202,7 @@ class ModelFluxMap:
                                                 "covered")}
         meta = json.dumps({"pole_pairs": int(self.pole_pairs), "source": self.source})
 
-        def write(fh: Any) -> None:
-            buf = io.BytesIO()
-            np.savez(buf, meta=np.array(meta), **arrays)
-            fh.write(buf.getvalue())
-
-        atomic_write(path, write)
+        atomic_write_npz(path, meta=np.array(meta), **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> ModelFluxMap:

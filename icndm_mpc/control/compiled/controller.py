@@ -183,7 +183,7 @@ class CompiledRTIController(Controller):
         spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
         # ConfigError: current_tightening without a passing certificate
         self.tube, tight = tightening(spec.model_card(), settings, self.i_max, model)
-        if settings.model_monitor:  # the monitor's w, rms and data box are the card's too
+        if settings.model_monitor and not settings.current_tightening:  # (tightening checks)
             from icndm_mpc.control.tube import check_card_binding
 
             check_card_binding(spec.model_card(), model, require=False)

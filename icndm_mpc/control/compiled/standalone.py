@@ -315,11 +315,12 @@ def run(args: argparse.Namespace) -> int:
     from icndm_mpc.plants.motor import load_motor
 
     params, refs = motor_params(args.model_dir), None
+    default = load_motor()
     if getattr(args, "motor", None):
         params = load_motor(args.motor)  # a Motor: its mechanics bound the speed's rate
         refs = reachable_steps(params.params)
-    elif load_motor().params == params:  # the model's motor is the default motor file's:
-        params = load_motor()  # its mechanics bound the speed's rate, as the registry's
+    elif default.params == params:  # the model's motor is the default motor file's:
+        params = default  # its mechanics bound the speed's rate, as the registry's
     existed = Path(args.out).exists()
     try:
         out = write_library(model, settings, args.out, params=params, form=args.form,
