@@ -72,14 +72,21 @@ def np_norm(u: list[float]) -> float:
 
 @pytest.mark.slow
 def test_wheel_carries_every_shipped_file(installed):
-    """Each tracked file under icndm_mpc/resources is in the wheel, byte for byte."""
-    tracked = subprocess.run(["git", "ls-files", "icndm_mpc/resources"], cwd=ROOT,
+    """Each tracked file under the top-level models/, controllers/ and motors/ is in the wheel
+    (under icndm_mpc/resources/), byte for byte, and the wheel carries no other such file."""
+    from icndm_mpc._core.resources import KINDS
+
+    tracked = subprocess.run(["git", "ls-files", *KINDS], cwd=ROOT,
                              capture_output=True, text=True, check=True).stdout.split()
     if not tracked:
         pytest.skip("not a git checkout: the tracked files are unknown")
-    missing = [f for f in tracked if not (installed / f).is_file()
-               or (installed / f).read_bytes() != (ROOT / f).read_bytes()]
+    packaged = installed / "icndm_mpc" / "resources"
+    missing = [f for f in tracked if not (packaged / f).is_file()
+               or (packaged / f).read_bytes() != (ROOT / f).read_bytes()]
     assert missing == []
+    extra = sorted(p.relative_to(packaged).as_posix() for p in packaged.rglob("*")
+                   if p.is_file() and p.relative_to(packaged).as_posix() not in tracked)
+    assert extra == []
 
 
 @pytest.mark.slow

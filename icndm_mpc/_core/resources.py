@@ -1,7 +1,9 @@
 """Files shipped inside the package: controller settings, motor files and trained models.
 
-They are package data (``icndm_mpc/resources/``), read where the package is installed: from a
-checkout with an editable install that is the checkout, from a wheel its ``site-packages``.
+A checkout keeps one copy of each at its top level (``controllers/``, ``motors/``, ``models/``);
+``icndm_mpc/resources/`` holds a link to each, through which the wheel carries them as package
+data. They are read where the package is installed: from a checkout with an editable install
+that is the checkout, from a wheel its ``site-packages``.
 """
 
 from __future__ import annotations
@@ -59,7 +61,10 @@ def shipped_name(path: str | Path) -> str:
     Results and cards record shipped models as ``models/NAME``, the same on every machine.
     """
     p = Path(path).resolve()
-    try:
-        return p.relative_to(RESOURCES.resolve()).as_posix()
-    except ValueError:
-        return str(path)
+    for kind in KINDS:
+        # each kind's folder resolved on its own: in a checkout it is a link to the top level
+        try:
+            return (Path(kind) / p.relative_to((RESOURCES / kind).resolve())).as_posix()
+        except ValueError:
+            continue
+    return str(path)

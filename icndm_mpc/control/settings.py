@@ -10,7 +10,8 @@ Each class is read from its TOML file by :func:`~icndm_mpc.control.base.load_set
 * :class:`ReferenceSettings`: the current-reference generator (MTPA, field weakening, MTPV)
   of :mod:`icndm_mpc.control.references`.
 
-The shipped files are in ``icndm_mpc/resources/controllers/`` and document every key. This
+The shipped files are in ``controllers/`` (package data through ``icndm_mpc/resources/``) and
+document every key. This
 module imports no solver: a setting is checked against the tuples of choices here, which the
 solvers' modules import from it.
 """

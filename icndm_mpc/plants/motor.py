@@ -36,7 +36,7 @@ from icndm_mpc._core.validate import positive
 __all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
            "MECHANICS_KEYS", "SATURATION_KEYS"]
 
-#: The shipped motor file (package data: ``icndm_mpc/resources/motors/default.toml``).
+#: The shipped motor file (``motors/default.toml``; package data through ``icndm_mpc/resources``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
 MOTOR_KEYS = ("p", "l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom")
 SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
