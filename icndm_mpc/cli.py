@@ -418,6 +418,28 @@ def _run_codegen(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _add_fmu(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fmu", help="the compiled RTI (or, with --plant, the model) as an FMI 2.0 "
+                       "co-simulation FMU (docs/fmu.md)")
+    p.add_argument("model", help="model folder (e.g. models/pmsm_icndm) or nominal (the motor "
+                   "file's datasheet model)")
+    p.add_argument("--out", required=True, help="the FMU file (NAME.fmu)")
+    p.add_argument("--plant", action="store_true", help="the model as a plant FMU instead")
+    p.add_argument("--controller", default="controllers/rti.toml",
+                   help="RTI settings file (qp_solver = 'daqp')")
+    p.add_argument("--motor", default=None, help="motor file (limits, ts, delay)")
+    p.add_argument("--precision", choices=("double", "single"), default="double",
+                   help="the controller library's real type (default double)")
+    p.add_argument("--substeps", type=int, default=1, help="RK4 substeps of the plant per "
+                   "sample (--plant)")
+
+
+def _run_fmu(args: argparse.Namespace) -> int:
+    from icndm_mpc.control.compiled.fmu import run
+
+    return run(args)
+
+
 def _add_references(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("references", help="current references (MTPA, field weakening, MTPV) "
                        "for torque commands from a model, as a look-up table (.npz) and a plot")
@@ -462,6 +484,7 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "evaluate": (_add_evaluate, _run_evaluate),
     "export": (_add_export, _run_export),
     "codegen": (_add_codegen, _run_codegen),
+    "fmu": (_add_fmu, _run_fmu),
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
     "references": (_add_references, _run_references),

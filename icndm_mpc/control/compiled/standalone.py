@@ -59,7 +59,7 @@ from icndm_mpc.control.compiled.controller import DEFAULT_FORM
 from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
 
 __all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "run",
-           "reachable_steps"]
+           "reachable_steps", "plant_function"]
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
@@ -173,6 +173,15 @@ def _generate(functions: list[ca.Function], name: str, directory: Path,
                                      "build: libm's float functions */\n" + floats, 1))
 
 
+def plant_function(model: Any, ts: float, substeps: int = 1) -> ca.Function:
+    """``plant_F(x, u) -> x_next``: the harness's plant step, one RK4 sample of ``model`` (a
+    :class:`~icndm_mpc.export.PredictionModel`; the harness's is the nominal motor's) as
+    scalar code (the C of ``plant_model.c``, and of the FMUs' plant)."""
+    plant = model.discrete(ts, substeps=substeps).expand()
+    x, u = plant.sx_in()
+    return ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
+
+
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
                   form: str | None = None, circle: str = "polygon",
                   refs: Any = None, precision: str = "double",
@@ -242,9 +251,7 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
                           precision=precision)
     _, funs = write_sources(spec, out)
     _generate(funs, "icndm_rti_model.c", out, "float" if precision == "single" else "double")
-    plant = to_casadi(motor).discrete(settings.ts).expand()
-    x, u = plant.sx_in()
-    pf = ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
+    pf = plant_function(to_casadi(motor), settings.ts)
     _generate([pf], "plant_model.c", out)
     steps = REFERENCE_STEPS if refs is None else tuple(tuple(map(float, r)) for r in refs)
     refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in steps)
