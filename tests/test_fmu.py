@@ -30,7 +30,11 @@ from icndm_mpc._core.errors import ExportError
 from icndm_mpc.cli import main
 from icndm_mpc.control.compiled import CompiledRTIController, fmu_package
 from icndm_mpc.control.compiled.fmu import write_controller_fmu, write_plant_fmu
-from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS, plant_function
+from icndm_mpc.control.compiled.standalone import (
+    REFERENCE_STEPS,
+    plant_function,
+    write_library,
+)
 from icndm_mpc.control.plausibility import for_drive
 from icndm_mpc.control.settings import RTISettings
 from icndm_mpc.export import to_casadi
@@ -155,6 +159,7 @@ def _fmu_loop(built, refs):
     return np.array(xs), np.array(us), statuses
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_fmpy_validates_both_fmus(built):
     assert validate_fmu(str(built["c"])) == []
     assert validate_fmu(str(built["m"])) == []
@@ -169,6 +174,7 @@ def test_fmpy_validates_both_fmus(built):
     assert ranges["u_dc"] == (0.0, 1.5 * PARAMS.u_dc)
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_closed_loop_matches_the_library_and_the_harness_plant(built):
     refs = _refs(300)
     x_lib, u_lib = _library_loop(built, refs)
@@ -182,6 +188,25 @@ def test_closed_loop_matches_the_library_and_the_harness_plant(built):
     assert np.all(err[99::100] < 0.5 * err[::100]) and err[99] < 1e-6
 
 
+@pytest.mark.slow
+def test_closed_loop_matches_the_harness_rmse(built, tmp_path):
+    """The harness of ``codegen`` (main.c, its plant, REFERENCE_STEPS held 200 samples) for
+    the same controller prints the RMSE of the FMUs' closed loop."""
+    lib = write_library(built["model"], built["settings"], tmp_path / "lib", params=PARAMS,
+                        yardstick=False)
+    subprocess.run(["sh", str(lib / "build.sh")], check=True, capture_output=True)
+    n = 400
+    res = subprocess.run([str(lib / "closed_loop"), str(n), "0"], check=True,
+                         capture_output=True, text=True)
+    last = dict(kv.split("=") for kv in res.stdout.strip().splitlines()[-1].split())
+    refs = _refs(n, hold=200)
+    x_fmu, _, statuses = _fmu_loop(built, refs)
+    rmse = float(np.sqrt(np.mean(np.sum((x_fmu - refs) ** 2, axis=1))))
+    assert abs(rmse - float(last["rmse_A"])) <= 1e-9  # printed to 1e-9 A
+    assert all(s == (OK, 0) for s in statuses)
+
+
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_simulate_fmu_on_recorded_inputs_gives_the_librarys_voltages(built):
     refs = _refs(200)
     x_lib, u_lib = _library_loop(built, refs)
@@ -202,6 +227,7 @@ def test_simulate_fmu_on_recorded_inputs_gives_the_librarys_voltages(built):
     assert np.all(res["status"][1:] == 0)
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_nan_and_out_of_range_inputs_give_a_status_and_a_warning(built):
     ctl = Slave(built["c"], built["cu"])
     ctl.set(i_d_ref=-50.0, i_q_ref=100.0, omega_e=W_NOM)
@@ -240,6 +266,7 @@ def _run(slave, data, t0=0):
     return np.array(out)
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_two_instances_are_independent_and_a_reset_starts_afresh(built):
     rng = np.random.default_rng(3)
     da = [(rng.normal(0, 20, 2), (-20.0, 50.0)) for _ in range(30)]
@@ -261,6 +288,7 @@ def test_two_instances_are_independent_and_a_reset_starts_afresh(built):
         s.close()
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_the_sources_rebuild_into_the_same_fmu(built, tmp_path):
     d = tmp_path / "rebuilt"
     shutil.copytree(built["cu"], d)
@@ -280,7 +308,33 @@ def test_the_sources_rebuild_into_the_same_fmu(built, tmp_path):
     assert (d / "sources" / "build.sh").is_file()
 
 
-def test_the_write_is_atomic(built, tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_the_learned_plant_fmu_steps_the_exported_model(root, tmp_path):
+    """``fmu MODEL --plant``: the learned model's RK4 step (the exported CasADi step) behind
+    the circle, without delay here."""
+    out = tmp_path / "learned.fmu"
+    assert main(["fmu", "models/pmsm_icndm_small", "--plant", "--out", str(out)]) == 0
+    assert validate_fmu(str(out)) == []
+    from icndm_mpc.training import load_model
+
+    pm = to_casadi(load_model(root / "models" / "pmsm_icndm_small").double())
+    F = pm.discrete(TS)
+    plant = Slave(out, extract(str(out)), "learned", delay_steps=0, i_d0=-20.0, i_q0=40.0)
+    rng = np.random.default_rng(2)
+    x = np.array([-20.0, 40.0])
+    for k in range(20):
+        v = rng.uniform(-60.0, 60.0, 2)
+        plant.set(v_d=v[0], v_q=v[1], omega_e=W_NOM)
+        assert plant.step(k * TS) == OK
+        x = np.asarray(F(x, np.r_[v, W_NOM])).ravel()
+        assert np.allclose(plant.get("i_d", "i_q"), x, rtol=0.0, atol=1e-9)
+        assert plant.get("v_d_applied", "v_q_applied") == list(v)
+    assert np.ptp(x) > 1.0  # the currents moved
+    plant.close()
+
+
+def test_the_write_is_atomic(tmp_path, monkeypatch):
+    model = to_casadi(PMSMNominal(PARAMS))
     out = tmp_path / "m.fmu"
     out.write_bytes(b"old")
 
@@ -289,10 +343,10 @@ def test_the_write_is_atomic(built, tmp_path, monkeypatch):
 
     monkeypatch.setattr(fmu_package, "compile_binary", fail)
     with pytest.raises(ExportError):
-        write_plant_fmu(built["model"], out, params=PARAMS, ts=TS)
+        write_plant_fmu(model, out, params=PARAMS, ts=TS)
     assert out.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["m.fmu"]
     monkeypatch.undo()
-    write_plant_fmu(built["model"], out, params=PARAMS, ts=TS)
+    write_plant_fmu(model, out, params=PARAMS, ts=TS)
     with zipfile.ZipFile(out) as z:
         assert "binaries/linux64/icndm_plant.so" in z.namelist()
 
