@@ -355,6 +355,8 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, root):
     rti = (root / "controllers" / "rti.toml").read_text()
     osqp = tmp_path / "osqp.toml"
     osqp.write_text(rti.replace('qp_solver = "daqp"', 'qp_solver = "osqp"'))
+    fast = tmp_path / "fast_rti.toml"
+    fast.write_text(rti.replace("ts = 1e-4", "ts = 5e-5"))
     motor = tmp_path / "fast.toml"
     motor.write_text((root / "motors" / "default.toml").read_text()
                      .replace("ts = 1e-4", "ts = 5e-5"))
@@ -364,6 +366,9 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, root):
          "qp_solver"),
         (["fmu", "models/pmsm_icndm_small", "--motor", str(motor), "--out",
           str(tmp_path / "a.fmu")], "ts = 0.0001 s"),
+        (["fmu", "nominal", "--controller", str(fast), "--out", str(tmp_path / "a.fmu")],
+         "got ts = 5e-05 s"),
+        (["fmu", "nominal", "--out", str(tmp_path / "a.zip")], "NAME.fmu"),
     ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()

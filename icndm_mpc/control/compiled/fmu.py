@@ -374,9 +374,21 @@ def run(args: argparse.Namespace) -> int:
     motor = load_motor(args.motor) if args.motor else None
     default = load_motor()
     settings = None if args.plant else load_settings(RTISettings, args.controller)
+    if settings is not None and not uses_daqp(settings):  # before anything loads
+        raise ConfigError(f"--controller {args.controller}: expected qp_solver = 'daqp' for an "
+                          f"FMU (OSQP's generated solver is static: one instance per "
+                          f"process), got {settings.qp_solver!r}")
+
+    def check_ts(model_ts: float, whose: str) -> None:
+        if motor is not None:
+            _same_ts(motor.ts, model_ts, f"--motor {args.motor}", whose)
+        if settings is not None:
+            _same_ts(settings.ts, model_ts, f"--controller {args.controller}", whose)
+
     if args.model == "nominal":
         drive = motor or default
         model, model_ts, whose = to_casadi(PMSMNominal(drive.params)), drive.ts, "the motor file"
+        check_ts(model_ts, whose)
         name = f"datasheet model of {drive.name}"
     else:
         model_dir = resolve(args.model)
@@ -384,9 +396,8 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"MODEL: expected a model folder or 'nominal', got {args.model}")
         from icndm_mpc.training import load_model
 
-        model_ts, whose = _model_ts(Path(model_dir)), f"{model_dir}/model.json"
-        if motor is not None:  # before the model loads
-            _same_ts(motor.ts, model_ts, f"--motor {args.motor}", whose)
+        model_ts = _model_ts(Path(model_dir))
+        check_ts(model_ts, f"{model_dir}/model.json")  # before the model loads
         model = to_casadi(load_model(model_dir).double())
         params = motor_params(model_dir)
         drive = motor or (default if default.params == params else params)
@@ -408,7 +419,6 @@ def run(args: argparse.Namespace) -> int:
                               substeps=args.substeps, name=name)
         print(f"wrote {out} (plant: {name}, ts = {model_ts:g} s, delay_steps = {delay})")
         return 0
-    _same_ts(settings.ts, model_ts, f"--controller {args.controller}", whose)
     if motor is not None:
         settings = dataclasses.replace(settings, delay_compensation=delay == 1)
     out = write_controller_fmu(model, settings, args.out, drive=drive,

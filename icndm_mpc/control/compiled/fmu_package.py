@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import shutil
 import subprocess
 import tempfile
 import xml.etree.ElementTree as ET
@@ -371,9 +370,3 @@ def check_fmu(path: str | os.PathLike, identifier: str) -> None:
     if missing:
         raise ExportError(f"{path}: expected {missing} in the FMU, found none")
 
-
-def copy_into(files: Mapping[str, Path], sources: Path) -> None:
-    """Copy ``{name: file}`` into ``sources`` (flat: FMI 2.0 lists sources without include
-    paths)."""
-    for name, f in files.items():
-        shutil.copyfile(f, sources / name)
