@@ -12,6 +12,9 @@
   machinery iterated to a tolerance: a converged SQP whose fixed point is the NMPC's;
 * :mod:`~icndm_mpc.control.compiled.standalone`: a standalone C library with a closed-loop harness
   (``main.c``, ``build.sh``), and ``run``, the ``codegen`` command (its parser is the CLI's);
+* :mod:`~icndm_mpc.control.compiled.fmu`: the library (DAQP) and a PMSM current model as FMI
+  2.0 co-simulation FMUs, and ``run``, the ``fmu`` command (:mod:`~icndm_mpc.control.compiled
+  .fmu_package`: the FMU's variables, wrapper, binary and archive);
 * :mod:`~icndm_mpc.control.compiled.backends`: :func:`make_rti`, the RTI of a ``backend``.
 """
 
