@@ -257,6 +257,34 @@ def test_nan_and_out_of_range_inputs_give_a_status_and_a_warning(built):
     plant.close()
 
 
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
+def test_extreme_inputs_never_fail_a_step(built):
+    """Seeded draws of NaN, inf, huge, zero and negative values on every input: each step is
+    fmi2OK or fmi2Warning, the commands stay finite, inside the sample's circle, or hold."""
+    rng = np.random.default_rng(11)
+    odd = [float("nan"), float("inf"), -float("inf"), 1e308, -1e308, 0.0, -5.0, 1e6]
+    ctl = Slave(built["c"], built["cu"], "fuzz")
+    names = ("i_d", "i_q", "omega_e", "i_d_ref", "i_q_ref", "u_dc")
+    seen, last = set(), [0.0, 0.0]
+    for k in range(300):
+        vals = {n: (rng.choice(odd) if rng.random() < 0.3 else rng.normal(0.0, 100.0))
+                for n in names}
+        if rng.random() < 0.5:
+            vals["u_dc"] = PARAMS.u_dc
+        ctl.set(**vals)
+        assert ctl.step(k * TS) in (OK, WARNING)
+        v_d, v_q, status = ctl.get("v_d", "v_q", "status")
+        seen.add(status)
+        if status >= 0:  # a stepped sample: inside this sample's circle
+            assert np.hypot(v_d, v_q) <= vals["u_dc"] / np.sqrt(3.0) * (1 + 1e-9)
+        else:  # a refused one: the command holds
+            assert [v_d, v_q] == last
+        assert np.isfinite([v_d, v_q]).all()
+        last = [v_d, v_q]
+    assert {-1, -6, 0} <= seen  # refused and stepped samples both occurred
+    ctl.close()
+
+
 def _run(slave, data, t0=0):
     out = []
     for k, (y, ref) in enumerate(data):
