@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import shutil
 import subprocess
 import tempfile
 import xml.etree.ElementTree as ET
@@ -31,6 +32,7 @@ from importlib import resources
 from pathlib import Path
 
 from icndm_mpc._core.errors import ConfigError, ExportError
+from icndm_mpc._core.io import atomic_write
 
 __all__ = ["Variable", "FMU_TEMPLATES", "CFLAGS", "guid", "model_description", "variables_c",
            "template", "compile_binary", "write_fmu", "check_fmu", "UNITS"]
@@ -291,8 +293,9 @@ def write_fmu(out: str | os.PathLike, *, sources: Path, files: Sequence[str],
     """Write the FMU ``out`` from the C in ``sources`` (the model's files ``files`` and
     everything they include; the wrapper and the variables are added here).
 
-    The ``.fmu`` is built beside ``out`` and renamed over it once :func:`check_fmu` accepts
-    it: a failure leaves ``out`` as it was and nothing beside it.
+    The ``.fmu`` is built in a temporary folder beside ``out`` and, once :func:`check_fmu`
+    accepts it, written over ``out`` by :func:`~icndm_mpc._core.io.atomic_write`: a failure
+    leaves ``out`` as it was and nothing beside it.
 
     Returns
     -------
@@ -331,15 +334,9 @@ def write_fmu(out: str | os.PathLike, *, sources: Path, files: Sequence[str],
             for name, text in (documentation or {}).items():
                 z.writestr(f"documentation/{name}", text)
         check_fmu(tmp, identifier)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, out)
+        with open(tmp, "rb") as fh:  # the checked archive, renamed over out
+            atomic_write(out, lambda dst: shutil.copyfileobj(fh, dst))
     return out
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def check_fmu(path: str | os.PathLike, identifier: str) -> None:
