@@ -94,15 +94,18 @@ def test_a_context_that_says_what_was_assumed_changes_nothing(nominal_model, bui
 @pytest.mark.parametrize("build", [nmpc, rti])
 @pytest.mark.parametrize("ratio", [0.8, 1.1])
 def test_the_measured_circle_bounds_the_commands(nominal_model, build, ratio):
-    """Unreachable reference: commands saturate on the measured circle, smaller or larger."""
+    """Unreachable reference: commands saturate on the measured circle when it is smaller, on
+    the controller's own (nominal) circle when it is larger: a reported limit above u_max
+    never widens the commands."""
     refs = np.tile([0.0, 350.0], (40, 1))
     um = ratio * U_MAX
     us, acts, _ = run(build(nominal_model), PMSMPlant(NOMINAL, substeps=1, delay_steps=1), refs,
                       2 * W_1500, lambda p, k: SampleContext(u_max=um))
     norms = np.linalg.norm(us, axis=1)
-    assert norms.max() <= um + 1e-9
-    floor = um * (np.cos(np.pi / 16) if build is rti else 1.0) * (1 - 1e-3)
-    assert np.all(norms[10:] > floor)  # saturated on that circle, not on the nominal one
+    bound = min(um, U_MAX)
+    assert norms.max() <= bound + 1e-9
+    floor = bound * (np.cos(np.pi / 16) if build is rti else 1.0) * (1 - 1e-3)
+    assert np.all(norms[10:] > floor)  # saturated on that circle
     assert all(a.status == "ok" for a in acts)
 
 

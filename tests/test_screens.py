@@ -132,7 +132,10 @@ def test_speed_glitches_leave_the_good_samples_alone(nominal_model, cache):
             assert acts[-1].info["exogenous_implausible_total"] == n
             rmse = [np.sqrt(np.mean(np.sum((i[good] - refs[good]) ** 2, axis=1)))
                     for i in (i_true, i_free)]
-            assert abs(rmse[0] - rmse[1]) < 1.0, (name, value, n, rmse)
+            # not worse by more than 1 A: while the speed is screened out the estimate holds,
+            # which here also keeps it out of the reference step's transient inside the
+            # glitch (rti-py, 3e4 x 10: 3.06 A against 7.51 A glitch-free, measured)
+            assert rmse[0] - rmse[1] < 1.0, (name, value, n, rmse)
 
 
 @needs_gcc
@@ -141,7 +144,10 @@ def test_speed_screen_and_reanchoring_equal_in_python_and_c(nominal_model, cache
     # step within the limit but above the rate bound (replaced 4 times, accepted on the 5th),
     # and a persistent 300 A offset of the current sensor (out of reach 4 times, re-anchored
     # on the 5th: the estimate restarts, no SolverError)
-    s = RTISettings(codegen_dir=cache, horizon=5, speed_max=W_MAX, speed_step=0.05, **TIGHT)
+    # After the re-anchorings the QPs are hard (up to 47,000 ADMM iterations): at 1e-7 the two
+    # OSQPs part by 1e-3 A near their iteration limit, at 1e-9 they agree to 1e-7 A (measured)
+    s = RTISettings(codegen_dir=cache, horizon=5, speed_max=W_MAX, speed_step=0.05,
+                    osqp_eps_abs=1e-9, osqp_eps_rel=1e-9, osqp_max_iter=200000)
     py = RTIController(nominal_model, s, U_MAX, I_MAX)
     c = CompiledRTIController(nominal_model, s, U_MAX, I_MAX, form="sparse")
     T = 160
@@ -203,7 +209,9 @@ def test_the_glitch_campaign_judges_against_the_glitch_free_run(nominal_model, t
     lib = LibraryStepper(nominal_model, s, P, tmp_path / "lib")
     r = run_glitch(lib, 1e6, 1, P)
     assert r["done"] and r["flagged_good"] == 0 and r["speed_flagged_in_glitch"] == 1
-    assert r["error_glitch"] is None and abs(r["rmse_excess_A"]) < 1e-9
+    # the sample after the glitch is kept out of the estimator (its prediction used the
+    # replaced speed): the two runs part by about 2e-5 A there, no longer bit for bit
+    assert r["error_glitch"] is None and 0.0 < abs(r["rmse_excess_A"]) < 1e-3
     unscreened = RTIController(nominal_model, RTISettings(horizon=5, linearization="casadi"),
                                U_MAX, I_MAX)
     r0 = run_glitch(unscreened, 1e6, 1, P)

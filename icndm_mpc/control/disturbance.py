@@ -73,6 +73,12 @@ class DisturbanceEstimator:
         """Forget the estimate."""
         self._d = np.zeros(self.n_states)
 
+    def restart(self, value: np.ndarray) -> None:
+        """Restart the estimate from ``value`` (shape (n_states,), finite; ignored when
+        disabled)."""
+        if self.enabled:
+            self._d = as_array(value, "disturbance", (self.n_states,)).copy()
+
     def update(self, measured: np.ndarray, predicted: np.ndarray) -> np.ndarray:
         """Fold in one prediction error and return the new estimate.
 

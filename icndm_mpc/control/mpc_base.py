@@ -26,6 +26,8 @@ from icndm_mpc.control.plausibility import (
     RANGE,
     ExogenousScreen,
     PlausibilityCheck,
+    applied_plausible,
+    clip_reference,
     per_volt_reach,
 )
 
@@ -51,9 +53,13 @@ class MPCBase(Controller):
 
     Fallback: when :meth:`_solve` fails or returns non-finite values, the controller applies the
     next input of the previous plan (shifted once per failed step; the last command once the plan
-    is used up, i.e. zero voltage change) and flags the step ``"fallback"``. The
-    ``max_failures``-th failure in a row raises :class:`SolverError`. Tests and the fault
-    campaign inject failures with :func:`icndm_mpc.control.inject.fail_next_solves`.
+    is used up, i.e. zero voltage change) and flags the step ``"fallback"``. A failed solve
+    also restarts the solver (its warm start, :meth:`_recover_solver`) and the disturbance
+    estimate, as a drive's firmware would (``info["recovered"]``): whatever made it fail is
+    not carried into the next sample's problem. The ``max_failures``-th failure in a row
+    raises :class:`SolverError` (after that restart: the next sample may solve again, and a
+    solved sample resets the count). Tests and the fault campaign inject failures with
+    :func:`icndm_mpc.control.inject.fail_next_solves`.
 
     Implausible measurements (``plausibility_check``, :mod:`icndm_mpc.control.plausibility`)
     are replaced by the controller's own one-step prediction and do not reach the disturbance
@@ -62,7 +68,16 @@ class MPCBase(Controller):
     accepted (``info["reanchored"]``, counted in ``info["reanchor_total"]``) and the
     disturbance estimate restarts; the ``max_implausible``-th out of the sensor range in a row
     raises :class:`SolverError`. An implausible speed is replaced by the last plausible one
-    (``info["exogenous_implausible"]``, ``info["exogenous_implausible_total"]``).
+    (``info["exogenous_implausible"]``, ``info["exogenous_implausible_total"]``), and the next
+    sample, whose prediction used it, is kept out of the estimator; when the speed screen
+    re-anchors (accepts a speed after a jump), the estimate learnt with the old speed is
+    dropped and restarts from this sample's one-step residual with the accepted speed,
+    ``y - F(y_prev, u_a, w)`` (zero when the current was implausible too). An applied
+    voltage out of range (``applied_plausible``) is replaced by the command as issued and
+    keeps the sample out of the estimator (``info["applied_implausible"]``); a reference
+    beyond ``REFERENCE_RANGE * i_max`` is scaled onto that circle
+    (``info["reference_clipped"]``); a context limit above ``u_max`` is ``u_max`` (the
+    commands never leave the controller's own circle).
 
     Attributes
     ----------
@@ -161,7 +176,8 @@ class MPCBase(Controller):
         self._implausible_total = 0
         self._reanchor_total = 0
         self._reanchored = False
-        self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0}
+        self._w_state = {"good": None, "gap": 1, "run": 0, "total": 0, "reanchor": False}
+        self._w_flag_prev = False  # the last sample's speed was screened out
         self._w_scale = 1.0
         self._clamped = False
         if getattr(self, "_tube0", None) is not None and self.tube is not self._tube0:
@@ -173,6 +189,11 @@ class MPCBase(Controller):
     # ----------------------------------------------------------- subclasses
     def _reset_solver(self) -> None:
         """Drop warm-start data (subclasses)."""
+
+    def _recover_solver(self) -> None:
+        """Restart the solver after a failed solve (its warm start; subclasses keep their
+        diagnostics)."""
+        self._reset_solver()
 
     def _solve(
         self, x0: np.ndarray, u_prev: np.ndarray, w: np.ndarray, ref: np.ndarray, d: np.ndarray
@@ -275,17 +296,29 @@ class MPCBase(Controller):
         applied = self._read_context(context)
         s = self.settings
         est = self.estimator
-        w_flag = False
+        ref, ref_clipped = clip_reference(ref, self.i_max)
+        applied_flag = False
+        if applied is not None and s.estimator_voltage == "applied" and not applied_plausible(
+                applied, self.u_max):
+            applied, applied_flag = None, True  # the command as issued instead
+        w_flag = w_reanchor = False
         if self.exogenous_screen is not None:
             w, w_flag = self.exogenous_screen.screen(w, self._w_state)
+            w_reanchor = self._w_state["reanchor"]
         # The model's prediction of this measurement (no disturbance): F(x_{k-1}, u_a, w_{k-1}).
         p_y = self._prediction_of_measurement(applied)
         self._reanchored = False
         y_raw = y
         y, flagged = self._screen(y, p_y, applied)
         monitored = self._monitor(y_raw, p_y, flagged, y, w)
-        if est.enabled and p_y is not None and not flagged:
+        if w_reanchor:
+            self._restart_estimate(y, applied, w, flagged)
+        elif est.enabled and p_y is not None and not (flagged or self._w_flag_prev
+                                                      or applied_flag):
+            # p_y predicts y with the last sample's speed: not learnt from where that speed
+            # was screened out (a guess), nor from an applied voltage screened out
             est.update(y, p_y)
+        self._w_flag_prev = w_flag and not w_reanchor  # a re-anchoring uses the measured one
         d = est.value
         if s.delay_compensation:
             # With a one-step computation delay the command computed now acts from t_{k+1}:
@@ -302,6 +335,7 @@ class MPCBase(Controller):
         if plan is not None and not np.isfinite(plan).all():
             plan, info = None, {**info, "message": "non-finite solution"}
         u, status = self._apply(plan, info)
+        info = {**info, "recovered": plan is None}
         if s.delay_compensation:
             self._pred_next = pred_now
             self._u_applied = u_act
@@ -312,7 +346,9 @@ class MPCBase(Controller):
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
                 "implausible_total": self._implausible_total, "reanchored": self._reanchored,
                 "reanchor_total": self._reanchor_total, "exogenous_implausible": w_flag,
-                "exogenous_implausible_total": self._w_state["total"], **monitored}
+                "exogenous_implausible_total": self._w_state["total"],
+                "applied_implausible": applied_flag, "reference_clipped": ref_clipped,
+                **monitored}
         return Action(u.copy(), status, int(iters), time.perf_counter() - t0, info)
 
     def _read_context(self, context: SampleContext | None) -> np.ndarray | None:
@@ -326,8 +362,10 @@ class MPCBase(Controller):
             )
         u_now = self.u_max if context.u_max is None else positive(context.u_max, "context.u_max")
         # A measured limit equal to the nominal one up to rounding is the nominal one (so that
-        # a drive reporting the nominal DC link runs exactly as without a context).
-        self._u_now = self.u_max if abs(u_now - self.u_max) <= 1e-12 * self.u_max else u_now
+        # a drive reporting the nominal DC link runs exactly as without a context); one above
+        # it is the nominal one too: the commands stay inside the circle the controller (and
+        # the compiled step's ICNDM_RTI_U_MAX) was built for.
+        self._u_now = self.u_max if u_now - self.u_max >= -1e-12 * self.u_max else u_now
         if context.applied is None:
             return None
         return _vec(context.applied, "context.applied", self.nu)
@@ -344,6 +382,22 @@ class MPCBase(Controller):
             return None
         return self._predict(self._y_prev, self._u_applied, self._w_prev)
 
+    def _u_assumed(self, applied: np.ndarray | None) -> np.ndarray:
+        """The voltage taken to have acted on ``[t_{k-1}, t_k)``: reported or as issued."""
+        if applied is not None and self.settings.estimator_voltage == "applied":
+            return applied
+        return self._u_applied
+
+    def _restart_estimate(self, y: np.ndarray, applied: np.ndarray | None, w: np.ndarray,
+                          flagged: bool) -> None:
+        """The estimate after the speed screen re-anchored: this sample's one-step residual
+        with the accepted speed (zero without a plausible measurement to compute it from)."""
+        est = self.estimator
+        if not est.enabled or self._y_prev is None or flagged:
+            est.reset()
+            return
+        est.restart(y - self._predict(self._y_prev, self._u_assumed(applied), w))
+
     def _screen(self, y: np.ndarray, p_y: np.ndarray | None,
                 applied: np.ndarray | None) -> tuple[np.ndarray, bool]:
         """The state to use for this sample and whether ``y`` was implausible."""
@@ -351,8 +405,7 @@ class MPCBase(Controller):
         if chk is None:
             return y, False
         predicted = None if p_y is None else p_y + self.estimator.value
-        use = applied is not None and self.settings.estimator_voltage == "applied"
-        u_a = applied if use else self._u_applied
+        u_a = self._u_assumed(applied)
         verdict = chk.verdict(y, predicted, self._u_now, u_a)
         if verdict is None:
             self._implausible_run = 0
@@ -390,6 +443,10 @@ class MPCBase(Controller):
         s = self.settings
         if plan is None:
             self._failures += 1
+            # firmware's recovery: whatever made this solve fail (a warm start or an estimate
+            # driven off by bad inputs) is not carried into the next sample's problem
+            self.estimator.reset()
+            self._recover_solver()
             if self._failures >= s.max_failures:
                 raise SolverError(
                     f"{self.name}: expected at most {s.max_failures - 1} failed solves in a row, "

@@ -44,6 +44,15 @@ t_load_max) / j * ts`` (:meth:`~icndm_mpc.plants.motor.Motor.speed_rate`: the sp
 change faster; the factor, 2 by default, leaves room for the speed measurement's own noise);
 without mechanics it stays ``speed_step * speed_max`` (default 1.0 speed_max per sample, a
 fallback that only catches gross glitches).
+
+The other inputs of a sample are screened too, with fixed rules (the same in C, where the
+generated header carries these constants): an applied voltage (``SampleContext.applied``,
+used with ``estimator_voltage = "applied"``) longer than :data:`APPLIED_RANGE` times the
+controller's ``u_max`` is one no inverter of this drive applied (:func:`applied_plausible`):
+the step uses the command as issued instead and keeps the sample out of the estimator; a
+reference longer than :data:`REFERENCE_RANGE` times ``i_max`` is scaled onto that circle
+(:func:`clip_reference`): it is beyond the current limit either way, and a reference of
+1e300 A would otherwise overflow the QP's data.
 """
 
 from __future__ import annotations
@@ -56,10 +65,16 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["PlausibilityCheck", "ExogenousScreen", "for_drive", "per_volt_reach", "RANGE",
-           "REACH"]
+           "REACH", "APPLIED_RANGE", "REFERENCE_RANGE", "applied_plausible", "clip_reference"]
 
 #: Verdicts of :meth:`PlausibilityCheck.verdict`: out of the sensor range, out of reach.
 RANGE, REACH = "range", "reach"
+
+#: An applied voltage longer than this times ``u_max`` is implausible (the inverter's circle is
+#: ``u_max``; the half above it leaves room for a measured DC link above the nominal one).
+APPLIED_RANGE = 1.5
+#: A reference longer than this times ``i_max`` is scaled onto that circle.
+REFERENCE_RANGE = 2.0
 
 #: Voltage directions of the reach computation.
 _DIRECTIONS = 16
@@ -108,6 +123,23 @@ def per_volt_reach(F: Any, n_states: int, n_inputs: int, n_exogenous: int, u_max
     plus = np.asarray(Fm(X, ca.DM(np.vstack([V, W]))))
     minus = np.asarray(Fm(X, ca.DM(np.vstack([-V, W]))))
     return float(np.max(np.linalg.norm(plus - minus, axis=0)) / (2.0 * u_max))
+
+
+def applied_plausible(applied: np.ndarray, u_max: float) -> bool:
+    """Whether a reported applied voltage lies within ``APPLIED_RANGE * u_max`` (module
+    docstring)."""
+    lim = APPLIED_RANGE * u_max
+    return float(applied @ applied) <= lim * lim
+
+
+def clip_reference(ref: np.ndarray, i_max: float) -> tuple[np.ndarray, bool]:
+    """``(reference to use, clipped)``: ``ref`` scaled onto the circle of radius
+    ``REFERENCE_RANGE * i_max`` when it is longer (module docstring)."""
+    lim = REFERENCE_RANGE * i_max
+    norm = math.hypot(*ref.tolist())  # no overflow for a reference of 1e300 A
+    if norm <= lim:
+        return ref, False
+    return ref * (lim / norm), True
 
 
 @dataclass(frozen=True)
@@ -189,8 +221,10 @@ class ExogenousScreen:
 
     def screen(self, w: np.ndarray, state: dict[str, Any]) -> tuple[np.ndarray, bool]:
         """``(input to use, flagged)``; ``state`` (``good``: last plausible input or ``None``,
-        ``gap``: samples since, ``run``, ``total``) is updated in place."""
+        ``gap``: samples since, ``run``, ``total``, ``reanchor``: whether this sample
+        re-anchored) is updated in place."""
         good = state["good"]
+        state["reanchor"] = False
         if bool(np.any(np.abs(w) > self.limit)):
             bad_step = False
             out_of_range = True
@@ -204,7 +238,7 @@ class ExogenousScreen:
         state["run"] += 1
         state["total"] += 1
         if bad_step and state["run"] >= self.max_run:  # re-anchor on a plausible speed
-            state.update(good=w, gap=1, run=0)
+            state.update(good=w, gap=1, run=0, reanchor=True)
             return w, True
         state["gap"] += 1
         return (np.zeros_like(w) if good is None else good.copy()), True

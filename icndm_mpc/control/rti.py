@@ -155,6 +155,11 @@ class RTIController(MPCBase):
                                       "solve", "info", "solution"))
         self._raw = raw if ok else None
 
+    def _recover_solver(self) -> None:
+        # a fresh OSQP (its rho adapted to the failed QP) and no warm start; diagnostics kept
+        self._new_qp()
+        self._zs = self._ys = None
+
     def _reset_solver(self) -> None:
         if hasattr(self, "_setup_args"):
             self._new_qp()

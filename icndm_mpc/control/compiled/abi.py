@@ -29,7 +29,7 @@ MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
 #: Return code of the max_implausible-th implausible measurement in a row.
 IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
 #: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
-LAYOUT_VERSION = 2
+LAYOUT_VERSION = 3
 #: DAQP's failure exit flags (its ``constants.h``).
 DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
                    -5: "nonconvex", -6: "overdetermined initial working set"}
@@ -101,6 +101,9 @@ def info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("exogenous_implausible", ctypes.c_int),
             ("exogenous_implausible_total", ctypes.c_int),
             *monitoring.info_fields(),
+            ("applied_implausible", ctypes.c_int),
+            ("reference_clipped", ctypes.c_int),
+            ("recovered", ctypes.c_int),
         ]
 
     return CInfo

@@ -53,6 +53,7 @@ from icndm_mpc.control.compiled import monitoring as monitoring_module
 from icndm_mpc.control.compiled.abi import workspace_bound
 from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
 from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
+from icndm_mpc.control.plausibility import APPLIED_RANGE, REFERENCE_RANGE
 from icndm_mpc.control.qp import QPForm, build_qp
 from icndm_mpc.export.codegen import compile_library
 
@@ -180,7 +181,7 @@ def cache_key(spec: ControllerSpec) -> str:
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(code),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle,
-                       spec.precision)),
+                       spec.precision, APPLIED_RANGE, REFERENCE_RANGE)),
                  osqp.__version__, ca.__version__, daqp_source.DAQP_VERSION, _cpu_tag(),
                  *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__,
@@ -347,6 +348,8 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "NCON": qp.n_con, "NNZ_A": qp.A.nnz, "NNZ_P": qp.P.nnz if qp.p_varies else 0,
         "ROW_CUR": qp.row_cur, "DAQP": int(daqp), "DQ_MS": daqp_layout(qp)[2] if daqp else 0,
         "SINGLE": int(spec.precision == "single"),
+        "APPLIED_RANGE": repr(float(APPLIED_RANGE)),
+        "REFERENCE_RANGE": repr(float(REFERENCE_RANGE)),
         "REAL": "float" if spec.precision == "single" else "double",
     }
     work = generated_work([qp.fun, F])

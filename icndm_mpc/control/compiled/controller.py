@@ -95,7 +95,8 @@ _OK, _INJECTED = MESSAGES["OK"], MESSAGES["INJECTED"]
 _INFO = operator.attrgetter("message", "qp_status", "qps", "step", "converged", "implausible",
                             "implausible_total", "reanchored", "reanchor_total",
                             "exogenous_implausible", "exogenous_implausible_total",
-                            "iterations")
+                            "iterations", "applied_implausible", "reference_clipped",
+                            "recovered")
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -305,7 +306,8 @@ class CompiledRTIController(Controller):
         if rc < 0:
             self._raise(rc, args)
         (msg, qs, qps, sqp_step, converged, implausible, implausible_total, reanchored,
-         reanchor_total, exo, exo_total, iterations) = _INFO(info)
+         reanchor_total, exo, exo_total, iterations, applied_bad, ref_clipped,
+         recovered) = _INFO(info)
         out: dict[str, Any] = {}
         if msg == _INJECTED:
             out["message"] = INJECTED
@@ -325,6 +327,9 @@ class CompiledRTIController(Controller):
         out["reanchor_total"] = reanchor_total
         out["exogenous_implausible"] = bool(exo)
         out["exogenous_implausible_total"] = exo_total
+        out["applied_implausible"] = bool(applied_bad)
+        out["reference_clipped"] = bool(ref_clipped)
+        out["recovered"] = bool(recovered)
         if self._monitor_on:  # the Python MPCs' entries (icndm_mpc.control.monitor)
             out.update(monitoring.action_info(info, self._adaptive))
         return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", iterations,

@@ -110,7 +110,7 @@ static void reset(icr_state *st) {
     st->implausible_run = st->implausible_total = 0;
     st->reanchor_total = 0;
     memset(st->w_good, 0, sizeof st->w_good);
-    st->w_have = st->w_run = st->w_total = 0;
+    st->w_have = st->w_run = st->w_total = st->w_flag_prev = 0;
     st->w_gap = 1;
     st->u_issued_radius = ICNDM_RTI_U_MAX;
 #if ICNDM_RTI_DAQP
@@ -198,6 +198,54 @@ int icndm_rti_layout(int *out, int n) {
     for (int i = 0; i < n && i < ICNDM_RTI_N_LAYOUT; ++i) out[i] = v[i];
     return ICNDM_RTI_N_LAYOUT;
 }
+
+/* ---- fault handling: every return writes info->status; the inputs' own screens; the
+ * recovery after a failed QP (MPCBase._apply, plausibility.applied_plausible,
+ * clip_reference; the ranges are generated from icndm_mpc's constants) ---- */
+
+static int ended(icndm_rti_info *info, int rc) {
+    info->status = rc;
+    return rc;
+}
+
+/* Whether an applied voltage lies within ICNDM_RTI_APPLIED_RANGE * U_MAX. */
+static int applied_plausible(const icr_real *a) {
+    icr_real lim = (icr_real)ICNDM_RTI_APPLIED_RANGE * ICNDM_RTI_U_MAX, aa = 0.0;
+    for (int i = 0; i < NU; ++i) aa += a[i] * a[i];
+    return aa <= lim * lim; /* an overflow to inf is out of range */
+}
+
+/* ref scaled onto the circle of ICNDM_RTI_REFERENCE_RANGE * I_MAX into out when it is
+ * longer: 1 if so (the norm computed without overflow for a reference of 1e300 A). */
+static int clip_reference(const icr_real *ref, icr_real *out) {
+    icr_real lim = (icr_real)ICNDM_RTI_REFERENCE_RANGE * ICNDM_RTI_I_MAX, m = 0.0, ss = 0.0, f;
+    int i;
+    memcpy(out, ref, sizeof(icr_real) * NX);
+    for (i = 0; i < NX; ++i)
+        if (ICR_FABS(ref[i]) > m) m = ICR_FABS(ref[i]);
+    if (m <= 0.0) return 0;
+    for (i = 0; i < NX; ++i) ss += (ref[i] / m) * (ref[i] / m);
+    if (m * ICR_SQRT(ss) <= lim) return 0;
+    f = lim / (m * ICR_SQRT(ss));
+    for (i = 0; i < NX; ++i) out[i] = ref[i] * f;
+    return 1;
+}
+
+/* After a failed QP, as a drive's firmware would: no warm start, a cold solver, no estimate. */
+static void recover(icr_state *st) {
+    memset(st->zs, 0, sizeof st->zs);
+    memset(st->ys, 0, sizeof st->ys);
+    memset(st->xtp, 0, sizeof st->xtp);
+    st->have_z = 0;
+    memset(st->dist, 0, sizeof st->dist);
+#if ICNDM_RTI_DAQP
+    st->dq.cold = 1;
+#else
+    if (icr_solver.settings->rho != st->rho0) osqp_update_rho(&icr_solver, st->rho0);
+#endif
+}
+
+/* ---- end of fault handling ---- */
 
 static int usable(int status) {
 #if ICNDM_RTI_DAQP
@@ -349,13 +397,13 @@ int icndm_rti_solve_from(icndm_rti_workspace *ws, const icr_real *x0, const icr_
                          icr_real *plan_out, icndm_rti_info *info) {
     icndm_rti_info scratch;
     icr_state *st = state_of(ws);
-    if (!st) return ICNDM_RTI_BAD_SETTINGS;
     if (!info) info = &scratch;
+    if (!st) return ended(info, ICNDM_RTI_BAD_SETTINGS);
     if (!all_finite(x0, NX) || !all_finite(u_prev, NU) || !all_finite(d, NX))
-        return ICNDM_RTI_BAD_MEASUREMENT;
-    if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
-    if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
-    if (!(u_max > 0.0) || !isfinite(u_max)) return ICNDM_RTI_BAD_LIMIT;
+        return ended(info, ICNDM_RTI_BAD_MEASUREMENT);
+    if (!all_finite(ref, NX)) return ended(info, ICNDM_RTI_BAD_REFERENCE);
+    if (!all_finite(w, NE)) return ended(info, ICNDM_RTI_BAD_EXOGENOUS);
+    if (!(u_max > 0.0) || !isfinite(u_max)) return ended(info, ICNDM_RTI_BAD_LIMIT);
     info->t_qp_data = info->t_qp = 0.0;
     if (!solve(st, x0, u_prev, d, w, ref, u_max / ICNDM_RTI_U_MAX, info)) {
         info->status = ICNDM_RTI_FALLBACK;
@@ -410,7 +458,8 @@ static int implausible(const icr_state *st, const icr_real *y, const icr_real *p
 
 /* The screen of the exogenous inputs (ExogenousScreen.screen): the w to use into wv; 1 if w
  * was implausible: above exogenous_max (replaced), or moved by more than exogenous_step per
- * sample since the last plausible w (replaced; accepted on the max_implausible-th in a row). */
+ * sample since the last plausible w (replaced; accepted on the max_implausible-th in a row:
+ * then 2, a re-anchoring). */
 static int screen_exogenous(icr_state *st, const icr_real *w, icr_real *wv) {
     int out = 0, bad_step = 0, j;
     for (j = 0; j < NE; ++j)
@@ -433,7 +482,7 @@ static int screen_exogenous(icr_state *st, const icr_real *w, icr_real *wv) {
         memcpy(st->w_good, w, sizeof st->w_good);
         st->w_have = st->w_gap = 1;
         st->w_run = 0;
-        return 1;
+        return 2;
     }
     ++st->w_gap;
     if (st->w_have) memcpy(wv, st->w_good, sizeof(icr_real) * NE);
@@ -445,19 +494,28 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
                        const icr_real *w, icr_real u_max, const icr_real *applied, icr_real *u,
                        icndm_rti_info *info) {
     icndm_rti_info scratch;
-    icr_real pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX], wv[NE];
-    int ok, i, have_p, flagged = 0, w_flag = 0, reanchored = 0;
+    icr_real pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX], wv[NE], rv[NX];
+    int ok, i, have_p, flagged = 0, w_flag = 0, reanchored = 0, applied_flag = 0;
     icr_state *st;
-    if (!all_finite(y, NX)) return ICNDM_RTI_BAD_MEASUREMENT;
-    if (!all_finite(ref, NX)) return ICNDM_RTI_BAD_REFERENCE;
-    if (!all_finite(w, NE)) return ICNDM_RTI_BAD_EXOGENOUS;
-    if (!(u_max > 0.0) || !isfinite(u_max)) return ICNDM_RTI_BAD_LIMIT;
-    if (applied && !all_finite(applied, NU)) return ICNDM_RTI_BAD_APPLIED;
-    st = state_of(ws);
-    if (!st) return ICNDM_RTI_BAD_SETTINGS;
     if (!info) info = &scratch;
-    /* a limit equal to the nominal one up to rounding is the nominal one */
-    if (ICR_FABS(u_max - ICNDM_RTI_U_MAX) <= ICR_SNAP * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
+    if (!all_finite(y, NX)) return ended(info, ICNDM_RTI_BAD_MEASUREMENT);
+    if (!all_finite(ref, NX)) return ended(info, ICNDM_RTI_BAD_REFERENCE);
+    if (!all_finite(w, NE)) return ended(info, ICNDM_RTI_BAD_EXOGENOUS);
+    if (!(u_max > 0.0) || !isfinite(u_max)) return ended(info, ICNDM_RTI_BAD_LIMIT);
+    if (applied && !all_finite(applied, NU)) return ended(info, ICNDM_RTI_BAD_APPLIED);
+    st = state_of(ws);
+    if (!st) return ended(info, ICNDM_RTI_BAD_SETTINGS);
+    /* a limit equal to the nominal one up to rounding is the nominal one, and so is one above
+     * it: the command never leaves the compiled circle */
+    if (u_max - ICNDM_RTI_U_MAX >= -ICR_SNAP * ICNDM_RTI_U_MAX) u_max = ICNDM_RTI_U_MAX;
+    info->reference_clipped = clip_reference(ref, rv);
+    ref = rv;
+    if (applied && !applied_plausible(applied)) { /* the command as issued instead */
+        applied = (const icr_real *)0;
+        applied_flag = 1;
+    }
+    info->applied_implausible = applied_flag;
+    info->recovered = 0;
     memcpy(yv, y, sizeof yv);
     memcpy(wv, w, sizeof wv);
     if (st->S.plausibility_check) w_flag = screen_exogenous(st, w, wv);
@@ -506,9 +564,22 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     info->implausible_total = st->implausible_total;
     /* the model monitor on the screen's residual (and with it the adaptive tube) */
     icr_monitor_sample(st, y, have_p ? p : (const icr_real *)0, flagged != 0, yv, w, info);
-    if (st->S.disturbance_estimator && have_p && !flagged)
+    if (w_flag == 2) {
+        /* the speed screen re-anchored: the estimate learnt with the old speed restarts from
+         * this sample's residual with the accepted one (MPCBase._restart_estimate) */
+        if (st->S.disturbance_estimator && st->have_prev && !flagged) {
+            model_step(st, st->y_prev, applied ? applied : st->u_applied, w, pd);
+            for (i = 0; i < NX; ++i) st->dist[i] = yv[i] - pd[i];
+        } else {
+            memset(st->dist, 0, sizeof st->dist);
+        }
+    } else if (st->S.disturbance_estimator && have_p && !flagged && !st->w_flag_prev &&
+               !applied_flag) {
+        /* p used the last sample's speed: not learnt from where that one was screened out */
         for (i = 0; i < NX; ++i)
             st->dist[i] += st->S.disturbance_gain * (yv[i] - p[i] - st->dist[i]);
+    }
+    st->w_flag_prev = w_flag == 1; /* a re-anchoring uses the measured w */
     memcpy(ua, st->u_last, sizeof ua); /* what the plant applies on [t_k, t_{k+1}) */
     if (st->S.delay_compensation) {
         /* the command computed now acts from t_{k+1}: start the horizon at the prediction of
@@ -534,6 +605,8 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     }
     if (!ok) {
         info->failures = ++st->failures;
+        recover(st);
+        info->recovered = 1;
         if (st->failures >= st->S.max_failures) {
             info->status = ICNDM_RTI_SOLVER_ERROR;
             return ICNDM_RTI_SOLVER_ERROR;

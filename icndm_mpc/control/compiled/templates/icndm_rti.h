@@ -26,7 +26,13 @@
  * current rows' upper bounds by the tube (current_tightening; with adaptive_tightening grown
  * by the monitor while the model is outside its envelope), solves it (DAQP compiled from its sources, or OSQP's generated code:
  * ICNDM_RTI_DAQP) within a fixed iteration budget, falls back to the previous plan on a
- * failed QP, and projects the command onto the voltage circle. Horizon, weights, limits and
+ * failed QP (and restarts the solver's warm start and the estimate, so that the next sample
+ * solves afresh: info->recovered), and projects the command onto the voltage circle. An
+ * applied voltage out of range is ignored (applied_implausible), a reference beyond
+ * REFERENCE_RANGE * I_MAX scaled onto it (reference_clipped); a sample whose speed is
+ * screened out, or whose applied voltage is, does not move the estimate, and a speed
+ * re-anchoring restarts it from the residual with the accepted speed. Every return writes
+ * info->status (when info is not NULL). Horizon, weights, limits and
  * the model are compiled in (see the generating controller file). The same sample as
  * icndm_mpc's Python RTIController.
  *
@@ -68,7 +74,12 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 2      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 3      /* of the workspace API and the structs below */
+#define ICNDM_RTI_APPLIED_RANGE @APPLIED_RANGE@ /* an applied voltage longer than this times
+                                     U_MAX is implausible: the command as issued is used, the
+                                     sample kept out of the estimate (applied_implausible) */
+#define ICNDM_RTI_REFERENCE_RANGE @REFERENCE_RANGE@ /* a reference longer than this times I_MAX
+                                     is scaled onto that circle (reference_clipped) */
 
 /* Return codes of icndm_rti_step and icndm_rti_init. */
 #define ICNDM_RTI_OK 0                 /* the QP solved; u is its first input */
@@ -76,7 +87,9 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_BAD_MEASUREMENT (-1) /* non-finite y; nothing changed */
 #define ICNDM_RTI_BAD_REFERENCE (-2)   /* non-finite ref; nothing changed */
 #define ICNDM_RTI_BAD_EXOGENOUS (-3)   /* non-finite w; nothing changed */
-#define ICNDM_RTI_SOLVER_ERROR (-4)    /* the max_failures-th failed QP in a row; u unchanged */
+#define ICNDM_RTI_SOLVER_ERROR (-4)    /* the max_failures-th failed QP in a row; u unchanged
+                                          (the solver restarted as after every failed QP: a
+                                          later sample may solve, and resets the count) */
 #define ICNDM_RTI_BAD_SETTINGS (-5)    /* icndm_rti_init: a setting out of range */
 #define ICNDM_RTI_BAD_LIMIT (-6)       /* u_max not finite and > 0; nothing changed */
 #define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
@@ -192,6 +205,10 @@ typedef struct {
     icndm_rti_real monitor_bias;     /* the mean residual b after this sample (A) */
     icndm_rti_real tube_w;           /* w_k of the tube used in this sample (A; w unless the
                                         adaptive tube grew) */
+    int applied_implausible; /* 1: the applied voltage was out of range (ignored) */
+    int reference_clipped;   /* 1: ref was scaled onto REFERENCE_RANGE * I_MAX */
+    int recovered;           /* 1: the QP failed; the solver's warm start and the disturbance
+                                estimate were reset for the next sample */
 } icndm_rti_info;
 
 /* The monitor's statistics (icndm_rti_monitor). */
@@ -233,7 +250,7 @@ int icndm_rti_step(icndm_rti_workspace *ws, const icndm_rti_real *y, const icndm
                    const icndm_rti_real *w, icndm_rti_real *u, icndm_rti_info *info);
 
 /* One sample with this sample's voltage limit u_max (V; the circle and the polygon scale
- * with it; within 1e-12 relative of U_MAX it is U_MAX) and the voltage applied on the plant
+ * with it; within 1e-12 relative of U_MAX, or above it, it is U_MAX) and the voltage applied on the plant
  * during the last sample (NULL: as issued; given, the estimator and the screen predict y with
  * it: icndm_mpc's estimator_voltage = "applied"). */
 int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icndm_rti_real *y, const icndm_rti_real *ref,

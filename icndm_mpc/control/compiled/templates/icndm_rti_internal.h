@@ -86,6 +86,7 @@ typedef struct {
     /* the screen of the exogenous inputs: last plausible w, samples since, run, total */
     icr_real w_good[ICNDM_RTI_NE];
     int w_have, w_gap, w_run, w_total;
+    int w_flag_prev; /* the last sample's w was screened out (its prediction not learnt from) */
     icr_real cur_shift[ICNDM_RTI_N]; /* scaled shift of the current rows' upper bounds */
     int tighten;
     icr_real plan[ICR_NUH], plan_used[ICR_NUH]; /* scratch; that of the last solved QP */
