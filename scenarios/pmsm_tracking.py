@@ -43,6 +43,7 @@ from icndm_mpc.campaigns.registry import (  # noqa: E402
     standard_model_sources,
 )
 from icndm_mpc.campaigns.scenario import (  # noqa: E402
+    MAIN_DURATION,
     add_tracking_arguments,
     finish,
     motor_sim_settings,
@@ -62,7 +63,7 @@ from icndm_mpc.campaigns.scenario import (  # noqa: E402
 #: ``icndm-rti-py``,
 #: the converged ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
 CONTROLLERS = KNOWN_CONTROLLERS
-DEFAULT_DURATION = 0.1
+DEFAULT_DURATION = MAIN_DURATION  # the main profile's own length: its physical speed rates
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")

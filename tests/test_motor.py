@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -158,13 +159,17 @@ def test_reference_profile_scaled_to_the_motor():
     for p in (PMSMParams(), PMSMParams(**M48)):
         refs, w, segs = reference_profile(0.05, 1e-4, p)
         rated = rated_torque(p, nominal_flux_linkage)
-        for s, seg in zip(segs, PROFILE, strict=True):
-            assert s["speed_rpm"] == [pytest.approx(seg[2][0] * getattr(p, seg[2][1])),
-                                      pytest.approx(seg[3][0] * getattr(p, seg[3][1]))]
-            assert s["torque_Nm"] == pytest.approx([t * rated for t in seg[4]])
+        doc = tomllib.loads(PROFILE.read_text())["segment"]
+        for s, seg in zip(segs, doc, strict=True):
+            assert s["speed_rpm"] == pytest.approx([v / 100 * p.n_nom for v in seg["speed_pct"]])
+            assert s["torque_Nm"] == pytest.approx([t / 100 * rated for t in seg["torque_pct"]])
         assert np.hypot(refs[:, 0], refs[:, 1]).max() <= p.i_max
-        assert [s["reachable"] for s in segs] == [True] * 4 + [False]
-        assert w.min() == pytest.approx(p.rpm_to_omega_e(p.n_nom / 6))
+        # the unreachable segment (MTPA currents at n_nom) is so where the voltage limit binds
+        # at n_nom: on the shipped motor, not on this 48 V one with the shipped saturation
+        assert all(s["reachable"] for s in segs if not s["name"].startswith("unreachable"))
+        assert [s["reachable"] for s in segs if s["name"].startswith("unreachable")] == [
+            p != PMSMParams()]
+        assert w.min() == pytest.approx(p.rpm_to_omega_e(0.1667 * p.n_nom))
 
 
 def test_scenario_refuses_shipped_models_for_another_motor():

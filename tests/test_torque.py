@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from icndm_mpc._core.errors import ConfigError, DataFileError, ShapeError, SolverError
+from icndm_mpc.campaigns.profile import load_profile
 from icndm_mpc.campaigns.scenario import PROFILE, reference_profile
 from icndm_mpc.cli import main
 from icndm_mpc.control.references import MODES, ReferenceGenerator, ReferenceLUT, reference_lut
@@ -239,13 +240,16 @@ def test_profile_is_reachable_but_for_its_unreachable_segment(motor_file, tmp_pa
         motor_file.write_text(MOTOR_400V)
     p = load_motor(motor_file).params
     refs, w, segs = reference_profile(0.05, 1e-4, p)
-    assert [s["name"] for s in segs] == [seg[0] for seg in PROFILE]
-    assert [s["reachable"] for s in segs] == [True, True, True, True, False]
+    assert [s["name"] for s in segs] == [seg.name for seg in load_profile(PROFILE, p)]
+    assert [s["reachable"] for s in segs] == [
+        not s["name"].startswith("unreachable") for s in segs]
     assert np.hypot(refs[:, 0], refs[:, 1]).max() <= p.i_max
-    assert w.max() == pytest.approx(p.omega_e_max)
+    assert w.max() == pytest.approx(p.rpm_to_omega_e(p.n_nom))
     # each reference meets its torque command on the datasheet model that made it
     # (or, beyond the motor's envelope at that speed, its largest torque within the margins)
-    for s in segs[:-1]:
+    for s in segs:
+        if s["name"].startswith("unreachable"):
+            continue
         for (i_d, i_q), t, mode in zip(s["references_A"], s["torque_Nm"], s["reference_modes"],
                                        strict=True):
             tau = electromagnetic_torque(i_d, i_q, p, nominal_flux_linkage)

@@ -1,6 +1,8 @@
-"""Files shipped inside the package: controller settings, motor files and trained models.
+"""Files shipped inside the package: controller settings, motor files, reference profiles and
+trained models.
 
-A checkout keeps one copy of each at its top level (``controllers/``, ``motors/``, ``models/``);
+A checkout keeps one copy of each at its top level (``controllers/``, ``motors/``,
+``profiles/``, ``models/``);
 ``icndm_mpc/resources/`` holds a link to each, through which the wheel carries them as package
 data. They are read where the package is installed: from a checkout with an editable install
 that is the checkout, from a wheel its ``site-packages``.
@@ -16,10 +18,10 @@ from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["RESOURCES", "KINDS", "resource_path", "resolve", "shipped_name"]
 
-#: The folder of the shipped files: ``controllers/``, ``motors/`` and ``models/``.
+#: The folder of the shipped files: ``controllers/``, ``motors/``, ``profiles/`` and ``models/``.
 RESOURCES = Path(str(resources.files("icndm_mpc"))) / "resources"
 #: The kinds of shipped file, each a folder of :data:`RESOURCES`.
-KINDS = ("controllers", "motors", "models")
+KINDS = ("controllers", "motors", "profiles", "models")
 
 
 def resolve(path: str | os.PathLike) -> Path:

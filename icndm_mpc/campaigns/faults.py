@@ -34,6 +34,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError, DataFileError, IcndmError
 from icndm_mpc._core.validate import positive
 from icndm_mpc.campaigns.fault_outcome import RECOVERY_BAND_A, evaluate_run, failure_reasons
+from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.campaigns.registry import CONTROLLERS, build_controller, model_identity
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext
@@ -264,18 +265,26 @@ def fault_profile(duration: float, ts: float, speed_events: bool, params: PMSMPa
     if speed_events and len(currents) != 4:
         raise ConfigError(f"speed_events: expected 4 reference segments, got {len(currents)}")
     parts = np.array_split(np.arange(n), len(currents))
-    refs = np.empty((n, 2))
-    rpm = np.full(n, SPEED_RPM)
-    for idx, ref in zip(parts, currents, strict=True):
-        refs[idx] = ref
+    # (first sample, speed at its start and end in rpm) of each piece of constant reference and
+    # linear speed: a step to 3000 rpm half-way through segment 2, a reversal to -1500 rpm in
+    # 2 ms half-way through segment 3, a step to -500 rpm half-way through segment 4
+    pieces = [[(int(p[0]), SPEED_RPM, SPEED_RPM)] for p in parts]
     if speed_events:
         mid = [int(p[len(p) // 2]) for p in parts]
-        rpm[mid[1]:] = 3000.0
-        ramp = max(2, int(round(2e-3 / ts)))  # reversal in 2 ms
-        rpm[mid[2]:mid[2] + ramp] = np.linspace(3000.0, -1500.0, ramp)
-        rpm[mid[2] + ramp:] = -1500.0
-        rpm[mid[3]:] = -500.0
-    w = params.rpm_to_omega_e(rpm)
+        ramp = max(2, int(round(2e-3 / ts)))
+        if mid[2] + ramp > parts[3][0]:
+            raise ConfigError(f"duration: expected segment 3 to hold the 2 ms speed reversal "
+                              f"after its middle, got {len(parts[2])} samples")
+        pieces[1].append((mid[1], 3000.0, 3000.0))
+        pieces[2] = [(int(parts[2][0]), 3000.0, 3000.0), (mid[2], 3000.0, -1500.0),
+                     (mid[2] + ramp, -1500.0, -1500.0)]
+        pieces[3] = [(int(parts[3][0]), -1500.0, -1500.0), (mid[3], -500.0, -500.0)]
+    ends = [k for p in pieces for k, *_ in p][1:] + [n]
+    starts = [(ref, k, s0, s1) for p, ref in zip(pieces, currents, strict=True)
+              for k, s0, s1 in p]
+    segs = [Segment(f"segment at sample {k}", (k1 - k) * ts, (s0, s1), currents=(ref,))
+            for (ref, k, s0, s1), k1 in zip(starts, ends, strict=True)]
+    refs, w, _ = build_profile(segs, ts, params)
     v_ss = np.hypot(*steady_state_voltage(refs[:, 0], refs[:, 1], w, params))
     u_lim = np.array([params.u_dc if u_dc is None else u_dc(k) for k in range(n)]) / np.sqrt(3.0)
     segments = []

@@ -1,9 +1,11 @@
 """Pieces shared by the closed-loop tracking scenarios (``scenarios/*_tracking.py``).
 
-The reference profile (low speed, nominal speed with field weakening, a speed ramp, torque
-steps, a reference the voltage limit makes unreachable; currents from torque commands through
-the motor file's datasheet model and the reference generator), the common command-line options and
-the loop that runs each controller on a fresh plant.
+The main reference profile (``profiles/main.toml``: low speed, a speed ramp, nominal speed with
+field weakening, a reference the voltage limit makes unreachable, a deceleration and torque
+steps, the speed changing no faster than the motor's mechanics allow; currents from torque
+commands through the motor file's datasheet model and the reference generator, built by
+:func:`~icndm_mpc.campaigns.profile.build_profile`), the common command-line options and the
+loop that runs each controller on a fresh plant.
 """
 
 from __future__ import annotations
@@ -20,10 +22,18 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc.campaigns.profile import (
+    MAIN_PROFILE,
+    build_profile,
+    load_profile,
+    profile_references,
+    scaled,
+    total_duration,
+)
 from icndm_mpc.closedloop.report import main_table, render_report, write_results
 from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
 from icndm_mpc.control.base import Controller
-from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, steady_state_voltage
+from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage
 
 __all__ = [
     "finish",
@@ -35,110 +45,52 @@ __all__ = [
     "truth_plant",
     "planned_runs",
     "reference_profile",
+    "MAIN_DURATION",
     "run_controllers",
     "segment_notes",
     "select_controllers",
     "select_names",
 ]
 
-#: (segment, share of the duration, speed at start and end, torque commands held for equal
-#: parts of the segment, how the currents are chosen). Speeds are ``(fraction, "n_nom" or
-#: "n_max")`` of the motor file's speeds, torques fractions of its rated torque (the datasheet
-#: model's MTPA torque at ``i_nom``). ``"generator"``: the current references of the datasheet
-#: model's :class:`~icndm_mpc.control.references.ReferenceGenerator` (MTPA, field weakening
-#: within 90 % of the voltage circle, MTPV) at the segment's highest speed, so they are
-#: reachable on any motor; ``"no field weakening"``: its zero-speed (MTPA) currents, which a
-#: table without the voltage limit would give, held at a speed where they need more voltage
-#: than the inverter has (the segment meant to be unreachable). On the shipped motor the
-#: torques are those of the earlier current references of each segment (rounded).
-PROFILE = (
-    ("low speed", 0.2, (1 / 6, "n_nom"), (1 / 6, "n_nom"), (0.25, 0.8, 0.125), "generator"),
-    ("nominal speed, field weakening", 0.2, (1.0, "n_nom"), (1.0, "n_nom"), (0.5, 0.8, 0.3),
-     "generator"),
-    ("speed ramp", 0.2, (1 / 3, "n_nom"), (1.0, "n_nom"), (0.45,), "generator"),
-    ("torque steps", 0.2, (2 / 3, "n_nom"), (2 / 3, "n_nom"), (0.5, -0.5, 0.6), "generator"),
-    ("unreachable (voltage limit)", 0.2, (1.0, "n_max"), (1.0, "n_max"), (0.75, 1.0),
-     "no field weakening"),
-)
-
-
-def profile_references(params: PMSMParams) -> Any:
-    """The reference generator of :func:`reference_profile`: the datasheet (constant-
-    inductance) model of ``params`` with the default margins and a coarser search grid."""
-    from icndm_mpc.control.references import ReferenceGenerator
-    from icndm_mpc.control.settings import ReferenceSettings
-    from icndm_mpc.control.torque import analytic_flux_map
-    from icndm_mpc.plants.pmsm import nominal_flux_linkage
-
-    fmap = analytic_flux_map(params, nominal_flux_linkage, points=41)
-    return ReferenceGenerator(fmap, params, ReferenceSettings(angles=721, radii=201))
-
-
-def _speed(spec: tuple[float, str], params: PMSMParams) -> float:
-    return float(spec[0] * getattr(params, spec[1]))
+#: The main scenario's profile file (``profiles/main.toml``): low speed, a speed ramp, nominal
+#: speed with field weakening, a reference the voltage limit makes unreachable, a deceleration
+#: and torque steps, at the rates the shipped motor's mechanics allow (speeds in % of the
+#: motor's ``n_nom``, torques in % of its datasheet rated torque: it scales to any motor).
+PROFILE = MAIN_PROFILE
+#: Its length in s (0.123): the tracking scenario's default ``--duration``.
+MAIN_DURATION = total_duration(PROFILE)
 
 
 def reference_profile(
-    duration: float,
+    duration: float | None,
     ts: float,
     params: PMSMParams,
     flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
     generator: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
+    """The main profile's reference currents (T, 2), electrical speed (T,) and segment table.
 
-    The currents come from :data:`PROFILE`'s torque commands through ``generator`` (default
-    :func:`profile_references`, the motor file's datasheet model). Each segment records
-    whether its references are reachable in steady state on the plant whose flux map is
-    ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with ``v_ss = R i + omega J psi(i)``; default: the
-    saturating truth).
+    :data:`PROFILE` loaded for ``params`` and built by
+    :func:`~icndm_mpc.campaigns.profile.build_profile` (``generator``, ``flux``: see there),
+    its segments scaled to ``duration`` s in all (``None``: the file's own length, the one at
+    which its speed changes are physical).
 
     Raises
     ------
     ConfigError
         If the duration gives fewer than 10 samples per reference.
     """
-    from icndm_mpc.control.torque import rated_torque
-    from icndm_mpc.plants.pmsm import nominal_flux_linkage
-
-    n_total = int(round(duration / ts))
-    n_refs = sum(len(seg[4]) for seg in PROFILE)
-    if n_total < 10 * n_refs:
+    segments = load_profile(PROFILE, params)
+    if duration is not None:
+        segments = scaled(segments, duration)
+    n_refs = sum(s.commands for s in segments)
+    total = total_duration(segments)
+    if int(round(total / ts)) < 10 * n_refs:
         raise ConfigError(
             f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
-            f"got {duration:g} s"
+            f"got {total:g} s"
         )
-    gen = profile_references(params) if generator is None else generator
-    rated = rated_torque(params, nominal_flux_linkage)
-    refs, speed, segments = [], [], []
-    k0 = 0
-    for i, (name, share, s0, s1, torques, how) in enumerate(PROFILE):
-        n0, n1 = _speed(s0, params), _speed(s1, params)
-        w_ref = 0.0 if how == "no field weakening" else params.rpm_to_omega_e(max(n0, n1))
-        currents = [gen.reference(t * rated, w_ref) for t in torques]
-        n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
-        w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
-        r = np.empty((n, 2))
-        for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
-            r[idx] = (ref.i_d, ref.i_q)
-        v_ss = np.hypot(*steady_state_voltage(r[:, 0], r[:, 1], w, params, flux=flux))
-        segments.append(
-            {
-                "name": name,
-                "t0": k0 * ts,
-                "t1": (k0 + n) * ts,
-                "speed_rpm": [n0, n1],
-                "torque_Nm": [t * rated for t in torques],
-                "references_A": [[c.i_d, c.i_q] for c in currents],
-                "reference_modes": [c.mode for c in currents],
-                "max_steady_state_voltage_V": float(v_ss.max()),
-                "reachable": bool(v_ss.max() <= params.u_max),
-            }
-        )
-        refs.append(r)
-        speed.append(w)
-        k0 += n
-    return np.concatenate(refs), np.concatenate(speed), segments
+    return build_profile(segments, ts, params, generator=generator, flux=flux)
 
 
 def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._core.errors import ExportError
+from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.campaigns.registry import build_controller, shipped_model
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext
@@ -44,6 +45,7 @@ GLITCHES = ((1e6, 1), (1e5, 1), (3e4, 10), (1e4, 100))
 GOOD = 200
 #: Controllers of the campaign (``c-library``: :class:`LibraryStepper`).
 GLITCH_CONTROLLERS = ("icndm-rti", "icndm-rti-py", "icndm-nmpc", "c-library")
+TS = 1e-4  # s, the sample time of the glitch runs
 _K0 = 50  # first glitch sample (after the first reference step has settled)
 _FLAGS = ("implausible", "exogenous_implausible", "reanchored")
 
@@ -132,9 +134,12 @@ def glitch_profile(count: int, params: PMSMParams) -> tuple[np.ndarray, np.ndarr
     """References (T, 2) in A (a step half-way through the glitch), the electrical speed (T,)
     at 1500 rpm and the judged samples of a glitch of ``count`` samples at sample 50."""
     T = _K0 + count + GOOD
-    refs = np.tile([-40.0, 150.0], (T, 1))
-    refs[_K0 + count // 2:] = [-60.0, 220.0]
-    return refs, np.full(T, params.rpm_to_omega_e(1500.0)), slice(_K0 + count, T)
+    k = _K0 + count // 2
+    segments = (Segment("before the step", k * TS, (1500.0, 1500.0), currents=((-40.0, 150.0),)),
+                Segment("after the step", (T - k) * TS, (1500.0, 1500.0),
+                        currents=((-60.0, 220.0),)))
+    refs, speed, _ = build_profile(segments, TS, params)
+    return refs, speed, slice(_K0 + count, T)
 
 
 def _controller(name: str, motor: Any, tmp: Path) -> Controller:
@@ -153,7 +158,7 @@ def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
                seed: int = 0) -> dict[str, Any]:
     """One glitch and its glitch-free twin for ``ctrl``: flagged good samples, RMSEs (A)."""
     refs, speed, good = glitch_profile(count, params)
-    sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
+    sim = SimSettings(ts=TS, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
     out: dict[str, Any] = {"value_rad_s": value, "count": count}
     for tag, glitches in (("free", {}), ("glitch", {_K0 + j: value for j in range(count)})):
         wrapped = SpeedSensorFault(ctrl, glitches)

@@ -47,6 +47,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import RESOURCES, shipped_name
 from icndm_mpc.campaigns.fault_outcome import evaluate_run
+from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.campaigns.registry import (
     CONTROLLER_FILES,
     MODEL_DIRS,
@@ -57,7 +58,7 @@ from icndm_mpc.campaigns.registry import (
 from icndm_mpc.campaigns.stress_report import verdicts
 from icndm_mpc.closedloop.metrics import excess_over, summarize
 from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
-from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth, steady_state_voltage
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
 __all__ = [
     "CASES",
@@ -189,18 +190,21 @@ def stress_profile(case: StressCase, duration: float, ts: float,
         raise ConfigError(f"duration: expected at least {30 * len(case.segments) * ts:g} s "
                           f"(30 samples per segment), got {duration:g} s")
     w_train = training_speed() if case.speed_factor else None
-    refs, speed, segments = np.empty((n, 2)), np.empty(n), []
-    for idx, (s, ref) in zip(np.array_split(np.arange(n), len(case.segments)), case.segments,
-                             strict=True):
-        w = s * w_train if w_train is not None else params.rpm_to_omega_e(s)
-        refs[idx], speed[idx] = ref, w
-        v_ss = float(np.hypot(*steady_state_voltage(np.array([ref[0]]), np.array([ref[1]]),
-                                                    np.array([w]), params))[0])
-        segments.append({"k0": int(idx[0]), "k1": int(idx[-1]) + 1, "t0": idx[0] * ts,
-                         "t1": (idx[-1] + 1) * ts, "speed_rpm": w / params.rpm_to_omega_e(1.0),
-                         "speed_over_training": abs(w) / (w_train or training_speed()),
-                         "references_A": list(ref), "max_steady_state_voltage_V": v_ss,
-                         "reachable": bool(v_ss <= params.u_max)})
+    per_rpm = params.rpm_to_omega_e(1.0)
+    parts = np.array_split(np.arange(n), len(case.segments))
+    segs = []
+    for i, (idx, (s, ref)) in enumerate(zip(parts, case.segments, strict=True)):
+        rpm = s * w_train / per_rpm if w_train is not None else s
+        segs.append(Segment(f"{case.name} {i + 1}", len(idx) * ts, (rpm, rpm),
+                            currents=(ref,)))
+    refs, speed, table = build_profile(segs, ts, params)
+    segments = [{"k0": t["k0"], "k1": t["k1"], "t0": t["t0"], "t1": t["t1"],
+                 "speed_rpm": float(speed[t["k0"]] / per_rpm),
+                 "speed_over_training": abs(speed[t["k0"]]) / (w_train or training_speed()),
+                 "references_A": list(ref),
+                 "max_steady_state_voltage_V": t["max_steady_state_voltage_V"],
+                 "reachable": t["reachable"]} for t, (_, ref) in zip(table, case.segments,
+                                                                        strict=True)]
     return refs, speed, segments
 
 

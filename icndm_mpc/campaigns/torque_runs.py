@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.control.references import ReferenceGenerator
 from icndm_mpc.control.torque import ModelFluxMap
 from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque, flux_linkage
@@ -45,16 +46,17 @@ def operating_points(params: PMSMParams, torques: Sequence[float] = OPERATING_TO
 
 
 def profile_of(gen: ReferenceGenerator, params: PMSMParams, points: Sequence[tuple[float, float]],
-               rated: float, steps: int) -> tuple[np.ndarray, np.ndarray, list[Any]]:
-    """Reference currents ``(len(points) * steps, 2)``, speeds and the references per point."""
-    refs, speed, chosen = [], [], []
-    for pct, rpm in points:
-        w = params.rpm_to_omega_e(rpm)
-        r = gen.reference(pct / 100.0 * rated, w)
-        chosen.append(r)
-        refs.append(np.tile([r.i_d, r.i_q], (steps, 1)))
-        speed.append(np.full(steps, w))
-    return np.concatenate(refs), np.concatenate(speed), chosen
+               rated: float, steps: int, ts: float = 1e-4
+               ) -> tuple[np.ndarray, np.ndarray, list[Any]]:
+    """Reference currents ``(len(points) * steps, 2)``, speeds and the references per point
+    (each point held ``steps`` samples of ``ts``)."""
+    chosen = [gen.reference(pct / 100.0 * rated, params.rpm_to_omega_e(rpm))
+              for pct, rpm in points]
+    segments = [Segment(f"{pct:g} % at {rpm:g} rpm", steps * ts, (rpm, rpm),
+                        currents=((r.i_d, r.i_q),))
+                for (pct, rpm), r in zip(points, chosen, strict=True)]
+    refs, speed, _ = build_profile(segments, ts, params)
+    return refs, speed, chosen
 
 
 def steady_state_rows(result: Any, points: Sequence[tuple[float, float]], chosen: Sequence[Any],
