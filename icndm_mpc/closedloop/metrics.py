@@ -323,7 +323,9 @@ def summarize(
         ``i_max``), ``max_voltage_v``, ``max_current_a``, ``step_time_median_s``,
         ``step_time_p90_s``, ``step_time_p99_s``, ``step_time_max_s``, ``fallbacks``,
         ``failed_steps``, ``iterations_mean``, ``n_steps``, ``duration_s``, ``error``,
-        ``model_monitor`` (:func:`monitor_summary`).
+        ``model_monitor`` (:func:`monitor_summary`), ``monitor_flags`` (its flagged samples)
+        and ``speed_screen_flags`` (samples whose measured speed the screen held; ``None``
+        without a monitor or screen).
         Undefined values (no steps, none settled) are ``None``, so the dict is valid JSON.
     """
     missing = [a for a in ("u_max", "i_max", "n_steps", "settings", "i_ref", "i_true", "v_cmd",
@@ -374,6 +376,10 @@ def summarize(
     out["duration_s"] = n * ts
     out["error"] = result.error
     out["model_monitor"] = monitor_summary(result)
+    out["monitor_flags"] = (None if out["model_monitor"] is None
+                            else out["model_monitor"]["samples_flagged"])
+    speed = getattr(result, "speed_flagged", None)
+    out["speed_screen_flags"] = None if speed is None else int(np.count_nonzero(speed))
     return {k: (_none_if_nan(v) if isinstance(v, float) else v) for k, v in out.items()}
 
 

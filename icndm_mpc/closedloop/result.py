@@ -43,8 +43,9 @@ _ARRAYS = (
 )
 #: Arrays that results written before the measured DC link lack (rebuilt on load).
 _OPTIONAL = ("u_limit", "clipped")
-#: The runtime model monitor's flags per sample (``None``: the controller reports none).
-_MONITOR = ("model_outside", "outside_data")
+#: The runtime model monitor's and the speed screen's flags per sample (``None``: the
+#: controller reports none).
+_MONITOR = ("model_outside", "outside_data", "speed_flagged")
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +95,9 @@ class ClosedLoopResult:
         (:mod:`icndm_mpc.control.monitor`: "model outside its calibrated envelope"; a state or
         speed outside the card's data-covered box); ``None`` when the controller reports no
         monitor (``Action.info["model_monitor"]`` absent).
+    speed_flagged
+        Whether the MPC's speed screen held the measured speed as implausible (T,) bool
+        (``Action.info["exogenous_implausible"]``); ``None`` for a controller without a screen.
     """
 
     t: np.ndarray
@@ -116,6 +120,7 @@ class ClosedLoopResult:
     clipped: np.ndarray | None = None
     model_outside: np.ndarray | None = None
     outside_data: np.ndarray | None = None
+    speed_flagged: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.status)
