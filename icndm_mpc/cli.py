@@ -62,6 +62,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
         motor = load_motor(args.motor)
         ts = motor.ts if ts is None else ts
         params, extra = {"params": motor.params}, {"motor": motor.to_dict()}
+        if args.system == "pmsm":  # the truth behind the motor file's inverter
+            params["inverter"] = motor.inverter
     ds = simulate_dataset(args.system, args.trajectories, args.steps, seed=args.seed, ts=ts,
                           **params)
     if extra:

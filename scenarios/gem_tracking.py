@@ -126,7 +126,8 @@ def build_controller(name: str, params: Any, estimator: bool = True,
     ``params`` is a ``PMSMParams`` or a :class:`~icndm_mpc.plants.motor.Motor` (its ``ts`` and
     ``delay_steps`` then replace the settings files')."""
     return registry_build(name, params, estimator, known=CONTROLLERS,
-                          models=model_sources(model), settings_dir=CONTROLLER_FILES)
+                          models=model_sources(model), settings_dir=CONTROLLER_FILES,
+                          deadtime=False)  # GEM's inverter is ideal
 
 
 def retrain(progress: bool = True) -> dict:

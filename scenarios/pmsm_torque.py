@@ -181,7 +181,8 @@ def _gem_closed_loop(motor, gem_model, gens, points, rated, hold) -> dict[str, f
     out = {}
     for name, ctrl in (("gem icndm", "icndm-rti"), ("datasheet", "nominal-rti")):
         refs, speed, chosen = tr.profile_of(gens[name], params, points, rated, steps)
-        c = build_controller(ctrl, motor, known=(ctrl,), models=sources)
+        c = build_controller(ctrl, motor, known=(ctrl,), models=sources,
+                             deadtime=False)  # GEM's inverter is ideal
         plant = GEMPlant(params, ts=motor.ts, delay_steps=motor.delay_steps)
         try:
             res = closed_loop(plant, c, refs, speed, sim)

@@ -157,6 +157,7 @@ def build_controller(
     known: Sequence[str] = CONTROLLERS,
     models: Mapping[str, ModelSource] | None = None,
     settings_dir: str | Path = CONTROLLER_FILES,
+    deadtime: bool = True,
 ) -> Controller:
     """A controller by name with the settings in ``settings_dir/*.toml``.
 
@@ -176,7 +177,10 @@ def build_controller(
     models
         Model sources by prefix (default: :func:`standard_model_sources`).
     settings_dir
-        Folder of ``nmpc.toml``, ``rti.toml`` and ``pi.toml``.
+        Folder of ``nmpc.toml``, ``rti.toml``, ``pi.toml`` (and ``deadtime.toml``).
+    deadtime
+        Whether physics-model controllers get the dead-time compensation of ``deadtime.toml``
+        for the motor's inverter (false for a plant without the motor file's inverter).
 
     Raises
     ------
@@ -193,7 +197,8 @@ def build_controller(
                           f"{type(params).__name__}")
     if name == "pi":
         pi = load_settings(PISettings, settings_dir / "pi.toml")
-        return PIController(params, _for_drive(pi, motor, name))
+        return _compensated(PIController(params, _for_drive(pi, motor, name)), name, motor,
+                            params, settings_dir, deadtime)
     prefix, _, algorithm = name.partition("-")
     sources = standard_model_sources() if models is None else models
     if algorithm not in _ALGORITHMS or prefix not in sources:
@@ -215,7 +220,32 @@ def build_controller(
                                    disturbance_estimator=estimator)
     # the speed screen's limit from the motor, its rate bound from the motor file's mechanics
     settings = speed_screen_for(settings, motor if motor is not None else params)
-    return cls(model, settings, params.u_max, params.i_max)
+    return _compensated(cls(model, settings, params.u_max, params.i_max), name, motor, params,
+                        settings_dir, deadtime)
+
+
+#: Model prefixes that get the dead-time compensation (physics models, which hold no
+#: inverter; the learned ones learn it from data), besides the PI.
+COMPENSATED = ("nominal", "oracle")
+
+
+def _compensated(ctrl: Controller, name: str, motor: Any, params: PMSMParams,
+                 settings_dir: Path, deadtime: bool) -> Controller:
+    """``ctrl`` with the dead-time compensation of ``settings_dir/deadtime.toml`` where it is
+    a physics-model controller (:data:`COMPENSATED`, ``pi``) driving an inverter the motor
+    states (none without the file or with ``deadtime`` false)."""
+    from icndm_mpc.control.deadtime import DeadTimeCompensated, DeadTimeSettings
+    from icndm_mpc.plants.pmsm.inverter import Inverter
+
+    path = settings_dir / "deadtime.toml"
+    inverter = motor.inverter if motor is not None else Inverter()
+    if not (deadtime and path.is_file() and inverter.enabled
+            and (name == "pi" or name.partition("-")[0] in COMPENSATED)):
+        return ctrl
+    settings = load_settings(DeadTimeSettings, path)
+    if not settings.enabled:
+        return ctrl
+    return DeadTimeCompensated(ctrl, inverter, params.u_dc, settings)
 
 
 def available_controllers(names: Sequence[str] = CONTROLLERS) -> list[str]:

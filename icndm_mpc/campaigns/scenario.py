@@ -165,12 +165,12 @@ def motor_sim_settings(motor: Any, args: argparse.Namespace, **extra: Any) -> Si
 
 def truth_plant(motor: Any, sim: SimSettings) -> Any:
     """The saturating truth plant of ``motor`` behind its inverter, delay and sensors (its
-    ``ts`` and ``delay_steps`` from the motor file)."""
+    ``ts``, ``delay_steps`` and ``[inverter]`` from the motor file)."""
     from icndm_mpc.plants.pmsm import PMSMPlant, PMSMTruth
 
     return PMSMPlant(PMSMTruth(motor.params), ts=motor.ts, delay_steps=motor.delay_steps,
                      noise_std=sim.noise_std, offset=sim.offset, seed=int(sim.seed),
-                     substeps=sim.substeps)
+                     substeps=sim.substeps, inverter=motor.inverter)
 
 
 def select_controllers(text: str, known: Sequence[str]) -> list[str]:

@@ -50,14 +50,17 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
     ``motor``: a :class:`~icndm_mpc.plants.motor.Motor` (a motor file: its parameters, the truth
     model
     when it has saturation data, and its ``[drive]`` ``ts`` and ``delay_steps``) or a
-    ``PMSMTruth`` / ``PMSMNominal`` (sample time and delay from the shipped motor file). Set
+    ``PMSMTruth`` / ``PMSMNominal`` (sample time and delay from the shipped motor file, the
+    typical inverter). Set
     ``settings.ts`` / ``delay_steps`` override them.
     """
     from icndm_mpc.plants.motor import Motor
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
+    inverter = {}
     if isinstance(motor, Motor):
         drive = (float(motor.ts), int(motor.delay_steps))
+        inverter = {"inverter": motor.inverter}
         motor = PMSMTruth(motor.params) if motor.saturated else PMSMNominal(motor.params)
     else:
         drive = default_drive()
@@ -69,6 +72,7 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
         noise_std=settings.noise_std,
         offset=settings.offset,
         seed=int(settings.seed),
+        **inverter,
     )
 
 

@@ -15,7 +15,12 @@ Tables:
   of the constant-inductance torque over the current circle) and ``t_load_max`` (N m, the
   largest load torque; default ``t_peak``, a load as strong as the motor). They bound how fast
   the speed can change: ``|d omega_e| <= p (t_peak + t_load_max) / j * ts`` per sample
-  (:meth:`Motor.speed_rate`, the default rate bound of the controllers' speed screen).
+  (:meth:`Motor.speed_rate`, the default rate bound of the controllers' speed screen);
+- ``[inverter]`` (optional): ``enabled`` (true/false), ``dead_time`` (s), ``v_device`` (V),
+  ``i_zero`` (A), ``rotation`` (true/false): the truth plant's dead time, device drop and PWM
+  rotation (:class:`~icndm_mpc.plants.pmsm.inverter.Inverter`, whose module says where typical
+  values come from). A missing key, or the whole table left out, takes the typical value;
+  ``enabled = false`` turns the inverter's non-idealities off.
 
 Unknown tables or keys are a :class:`~icndm_mpc._core.errors.ConfigError` naming them, and so is
 every
@@ -32,9 +37,10 @@ from typing import Any
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import RESOURCES, resolve
 from icndm_mpc._core.validate import positive
+from icndm_mpc.plants.pmsm.inverter import INVERTER_KEYS, Inverter
 
 __all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
-           "MECHANICS_KEYS", "SATURATION_KEYS"]
+           "MECHANICS_KEYS", "SATURATION_KEYS", "INVERTER_KEYS"]
 
 #: The shipped motor file (``motors/default.toml``; package data through ``icndm_mpc/resources``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
@@ -105,6 +111,9 @@ class Motor:
         Whether the file gave saturation data.
     mechanics
         The shaft (:class:`Mechanics`), or ``None`` where the file has no ``[mechanics]``.
+    inverter
+        The truth plant's inverter (:class:`~icndm_mpc.plants.pmsm.inverter.Inverter`;
+        ``None``: the typical one).
     """
 
     params: Any
@@ -113,8 +122,14 @@ class Motor:
     name: str = "motor"
     saturated: bool = True
     mechanics: Mechanics | None = None
+    inverter: Any = None
 
     def __post_init__(self) -> None:
+        if self.inverter is None:
+            object.__setattr__(self, "inverter", Inverter())
+        elif not isinstance(self.inverter, Inverter):
+            raise ConfigError(f"motor inverter: expected an Inverter, got "
+                              f"{type(self.inverter).__name__}")
         positive(self.ts, "motor ts")
         # a current loop sampled slower than the currents settle is no current loop (and the
         # plant's Newton step in flux coordinates stops converging far beyond it)
@@ -138,6 +153,7 @@ class Motor:
                "delay_steps": self.delay_steps, "saturated": self.saturated}
         if self.mechanics is not None:
             out["mechanics"] = self.mechanics.to_dict()
+        out["inverter"] = self.inverter.to_dict()
         return out
 
     def speed_rate(self) -> float | None:
@@ -188,10 +204,10 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
                           f"0x{exc.object[exc.start]:02x}, which is not UTF-8") from None
     except IsADirectoryError:
         raise ConfigError(f"{where}: expected a TOML file, got a folder") from None
-    unknown = sorted(set(doc) - {"motor", "saturation", "drive", "mechanics"})
+    unknown = sorted(set(doc) - {"motor", "saturation", "drive", "mechanics", "inverter"})
     if unknown:
         raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "
-                          f"[drive], [mechanics]")
+                          f"[drive], [mechanics], [inverter]")
     motor = _table(doc, "motor", MOTOR_KEYS, where, required=True)
     missing = [k for k in MOTOR_KEYS if k not in motor]
     if missing:
@@ -212,10 +228,11 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     # an empty [mechanics] table is one without its required j, not a motor without mechanics
     mech = (_table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
             if "mechanics" in doc else None)
+    inverter = _table(doc, "inverter", INVERTER_KEYS, where, required=False)
     try:
         params = PMSMParams(**motor, **sat)
         return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
-                     _mechanics(mech, params))
+                     _mechanics(mech, params), Inverter(**inverter))
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     except TypeError as exc:

@@ -13,6 +13,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import positive
 from icndm_mpc.plants.pmsm.flux import steady_state_voltage
+from icndm_mpc.plants.pmsm.inverter import Inverter, terminal_voltage
 from icndm_mpc.plants.pmsm.models import PMSMBase, PMSMNominal, PMSMTruth, motor_state
 from icndm_mpc.plants.pmsm.params import SHIPPED, PMSMParams, scaled_default
 from icndm_mpc.plants.pmsm.plant import project_to_circle
@@ -227,6 +228,7 @@ def excite(
     params: PMSMParams | None = None,
     truth: bool = True,
     substeps: int | None = None,
+    inverter: Inverter | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Training data: the PMSM in closed loop with a PI tracking random current references.
 
@@ -251,8 +253,12 @@ def excite(
       [0, DITHER_FRACTION u_max] (4.6 % of the circle: 8 V on the shipped 300 V motor), added
       to the PI output.
 
-    The *applied* voltages (inside the circle) and the speed are recorded as ``u``; the
-    currents stay within about 1.03 ``i_max`` (the dither's excursions).
+    The *commanded* voltages (inside the circle) and the speed are recorded as ``u``: what a
+    drive knows. With an ``inverter`` its dead time, device drop and PWM rotation act between
+    the command and the motor (:func:`~icndm_mpc.plants.pmsm.inverter.terminal_voltage`, the
+    electrical angle starting at 0 and turning with each trajectory's speed), so a model
+    trained on the data learns them; without one the command is what acts. The currents stay
+    within about 1.03 ``i_max`` (the dither's excursions).
 
     Parameters
     ----------
@@ -268,6 +274,8 @@ def excite(
         Simulate the saturating :class:`PMSMTruth` (default) or the :class:`PMSMNominal`.
     substeps
         RK4 substeps per sample (default: the motor's ``default_substeps``).
+    inverter
+        The inverter between command and motor (``None``: none, the command acts).
 
     Returns
     -------
@@ -284,8 +292,17 @@ def excite(
     rng = np.random.default_rng(seed)
     draws = excitation_draws(rng, motor, n, t_len)
 
+    theta = np.zeros(n)
+    on = inverter is not None and inverter.enabled
+
     def step(i: np.ndarray, state: Any, v: np.ndarray, w: np.ndarray) -> tuple[Any, ...]:
-        uk = np.concatenate([v, w[:, None]], axis=1)
+        nonlocal theta
+        v_act = v
+        if on:
+            v_act = np.stack(terminal_voltage(v[:, 0], v[:, 1], i[:, 0], i[:, 1], theta, w,
+                                              motor.motor_params.u_dc, ts, inverter), axis=1)
+            theta = np.remainder(theta + w * ts, 2.0 * np.pi)
+        uk = np.concatenate([v_act, w[:, None]], axis=1)
         state, i = motor.advance(state, i, uk, ts, substeps)
         return i, state, v
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ShapeError
+from icndm_mpc._core.errors import ConfigError, ShapeError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.plants.base import System
 from icndm_mpc.plants.pmsm.flux import (
@@ -42,6 +42,15 @@ class PMSMBase(System):
     flux_map: FluxMap | None = None
 
     def __init__(self, params: PMSMParams | None = None, **overrides: Any) -> None:
+        from icndm_mpc.plants.pmsm.inverter import Inverter
+
+        inverter = overrides.pop("inverter", Inverter() if isinstance(self, PMSMTruth) else None)
+        if inverter is not None and not isinstance(inverter, Inverter):
+            raise ConfigError(f"inverter: expected None or an Inverter, got "
+                              f"{type(inverter).__name__}")
+        #: The inverter of the excitation's data (:func:`~icndm_mpc.plants.pmsm.excite`):
+        #: by default the typical one for the truth, none for the nominal model.
+        self.inverter = inverter
         self.motor_params = resolve_params(params, overrides)
 
     def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
@@ -79,10 +88,14 @@ class PMSMBase(System):
         from icndm_mpc.plants.pmsm.excitation import excite
 
         truth = isinstance(self, PMSMTruth)
+        inv = self.inverter
         x, u = excite(n_trajectories, n_steps, seed, ts=ts, params=self.motor_params,
-                      truth=truth)
-        return x, u, {"kind": "closed-loop PI excitation (icndm_mpc.plants.pmsm.excite)",
-                      "truth": truth}
+                      truth=truth, inverter=inv)
+        meta = {"kind": "closed-loop PI excitation (icndm_mpc.plants.pmsm.excite)",
+                "truth": truth}
+        if inv is not None and inv.enabled:  # the commands were recorded, not the terminals'
+            meta["inverter"] = inv.to_dict()
+        return x, u, meta
 
     def _check(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = as_array(x, "x", (None, 2))

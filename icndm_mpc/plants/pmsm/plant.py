@@ -1,4 +1,5 @@
-"""The PMSM behind its inverter (voltage circle), computation delay and current sensors.
+"""The PMSM behind its inverter (voltage circle, dead time, device drop, the PWM's rotation),
+computation delay and current sensors.
 
 :class:`PMSMPlant` implements :class:`icndm_mpc.plants.protocol.Plant`: besides the currents it
 reports the
@@ -19,6 +20,7 @@ from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.plants.drive import CurrentSensor, DelayLine, SensedPlant
 from icndm_mpc.plants.pmsm.flux import flux_linkage
 from icndm_mpc.plants.pmsm.integration import rk4_flux_dq, rk4_nominal_dq
+from icndm_mpc.plants.pmsm.inverter import TYPICAL, Inverter, terminal_voltage
 from icndm_mpc.plants.pmsm.models import PMSMNominal, PMSMTruth
 
 __all__ = ["PMSMPlant", "project_to_circle", "CLIP_RTOL"]
@@ -66,6 +68,11 @@ class PMSMPlant(SensedPlant):
     sensor_fault
         Optional ``(k, measurement) -> measurement`` applied to every measured current (the
         fault campaign's spikes), after the noise and offset.
+    inverter
+        The inverter's dead time, device drop and PWM rotation
+        (:class:`~icndm_mpc.plants.pmsm.inverter.Inverter`; default its typical values, the
+        shipped motor file's ``[inverter]``); ``None`` or one with ``enabled = False``: the
+        command acts as commanded (the plant before the inverter, bit for bit).
 
     Notes
     -----
@@ -73,6 +80,11 @@ class PMSMPlant(SensedPlant):
     circle ``|v| <= u_dc(k) / sqrt(3)`` (scaled onto the circle, angle preserved), after the
     delay: a command is clipped against the DC link of the sample in which it acts. The drive
     measures the DC link without error: :attr:`u_dc_measured` is ``u_dc(k)`` at sample ``k``.
+    The inverter's non-idealities then act on the clipped command
+    (:func:`~icndm_mpc.plants.pmsm.inverter.terminal_voltage`, from the currents and the
+    electrical angle at the sample's start; the angle starts at 0 on every reset and turns with
+    the speed). :attr:`last_applied_voltage` is the command after the circle (what the drive
+    knows), :attr:`last_terminal_voltage` what reached the motor.
     """
 
     def __init__(
@@ -86,6 +98,7 @@ class PMSMPlant(SensedPlant):
         seed: int = 0,
         u_dc: float | UdcSchedule | None = None,
         sensor_fault: SensorFault | None = None,
+        inverter: Inverter | None = TYPICAL,
     ) -> None:
         motor = PMSMTruth() if motor is None else motor
         if not isinstance(motor, PMSMTruth | PMSMNominal):
@@ -106,6 +119,10 @@ class PMSMPlant(SensedPlant):
             raise ConfigError(f"sensor_fault: expected None or a callable (k, y) -> y, got "
                               f"{type(sensor_fault).__name__}")
         self.sensor_fault = sensor_fault
+        if inverter is not None and not isinstance(inverter, Inverter):
+            raise ConfigError(f"inverter: expected None or an Inverter, got "
+                              f"{type(inverter).__name__}")
+        self.inverter = inverter if inverter is not None and inverter.enabled else None
         self.reset()
 
     def set_u_dc(self, u_dc: float | UdcSchedule | None) -> None:
@@ -174,8 +191,15 @@ class PMSMPlant(SensedPlant):
 
     @property
     def last_applied_voltage(self) -> np.ndarray:
-        """Voltage (2,) in V that acted during the last sample (after the circle and delay)."""
+        """Voltage (2,) in V commanded to the modulator for the last sample (after the circle
+        and delay): what the drive knows of the voltage that acted."""
         return self._v_applied.copy()
+
+    @property
+    def last_terminal_voltage(self) -> np.ndarray:
+        """Mean voltage (2,) in V at the motor's terminals during the last sample (the applied
+        voltage through the inverter's dead time, device drop and rotation)."""
+        return self._v_terminal.copy()
 
     def reset(self, i0: Any = (0.0, 0.0), v0: Any = (0.0, 0.0),
               seed: int | None = None) -> np.ndarray:
@@ -197,6 +221,8 @@ class PMSMPlant(SensedPlant):
         # the commands issued but not yet applied (clipped when they act)
         self._line.fill(v0.copy())
         self._v_applied = np.zeros(2)
+        self._v_terminal = np.zeros(2)
+        self._theta = 0.0
         self._clipped = False
         self.sensor.reseed(seed)
         self.k = 0
@@ -228,6 +254,12 @@ class PMSMPlant(SensedPlant):
         if norm > u_now:
             v = project_to_circle(v, u_now)
         v_d, v_q = float(v[0]), float(v[1])
+        if self.inverter is not None:
+            i_d, i_q = self._state[-2:]
+            v_d, v_q = (float(c) for c in terminal_voltage(
+                v_d, v_q, i_d, i_q, self._theta, w, u_now * math.sqrt(3.0), self.ts,
+                self.inverter))
+            self._theta = math.remainder(self._theta + w * self.ts, 2.0 * math.pi)
         p = self.motor.motor_params
         try:
             if isinstance(self.motor, PMSMTruth):
@@ -242,6 +274,7 @@ class PMSMPlant(SensedPlant):
                               f"sample {self.k}")
         self._state = state
         self._v_applied = v.copy()
+        self._v_terminal = np.array([v_d, v_q])
         self._clipped = clipped
         self.k += 1
         return self._measure()
