@@ -45,8 +45,10 @@ from icndm_mpc.campaigns.registry import (  # noqa: E402
 from icndm_mpc.campaigns.scenario import (  # noqa: E402
     MAIN_DURATION,
     add_tracking_arguments,
+    drive_config,
     finish,
     motor_sim_settings,
+    own_references,
     planned_runs,
     reference_profile,
     run_controllers,
@@ -114,12 +116,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim = motor_sim_settings(motor, args)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         models = standard_model_sources(args.model)
+        own, ref_notes = own_references(names, motor, args.duration, models)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
             lambda name, estimator: build_controller(name, motor, estimator, known=CONTROLLERS,
                                                      models=models),
             lambda: truth_plant(motor, sim),
-            refs, speed, sim,
+            refs, speed, sim, references=own,
         )
         config = {
             "title": "PMSM current tracking on the saturating truth plant",
@@ -135,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
             **({} if args.model is None else {"icndm_model": str(args.model)}),
             "segments": segments,
-            "notes": segment_notes(segments, params.u_max),
+            **drive_config(params, own),
+            "notes": segment_notes(segments, params.u_max) + ref_notes,
         }
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -57,11 +57,13 @@ CONTROLLER_FILES = RESOURCES / "controllers"
 #: Folders of the shipped trained models by model prefix.
 MODEL_DIRS: dict[str, Path] = {"icndm": RESOURCES / "models" / "pmsm_icndm",
                                "node": RESOURCES / "models" / "pmsm_node"}
-#: The controllers of the main scenario (``scenarios/pmsm_tracking.py``), in report order.
-MAIN_CONTROLLERS = ("icndm-nmpc", "icndm-rti", "nominal-nmpc", "node-nmpc", "pi", "oracle-nmpc")
+#: The controllers of the main scenario (``scenarios/pmsm_tracking.py``), in report order: the
+#: compiled RTI solves its QP with DAQP, ``icndm-rti-py`` (the Python reference) with OSQP.
+MAIN_CONTROLLERS = ("icndm-nmpc", "icndm-rti", "icndm-rti-py", "nominal-nmpc", "node-nmpc",
+                    "pi", "oracle-nmpc")
 #: Every controller the registry builds with the standard model sources: the main ones plus
 #: ``nominal-rti`` (the RTI on the physics model, useful while no trained model is shipped).
-CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti", "icndm-rti-py", "icndm-sqp", "nominal-sqp")
+CONTROLLERS = (*MAIN_CONTROLLERS, "nominal-rti", "icndm-sqp", "nominal-sqp")
 #: Label suffix of a run without the disturbance estimator.
 NOEST_SUFFIX = "-noest"
 #: ``rti``: the RTI of ``rti.toml`` (its ``backend``: the compiled sample of

@@ -15,7 +15,7 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,9 @@ __all__ = [
     "planned_runs",
     "reference_profile",
     "MAIN_DURATION",
+    "reference_model",
+    "own_references",
+    "drive_config",
     "run_controllers",
     "segment_notes",
     "select_controllers",
@@ -91,6 +94,70 @@ def reference_profile(
             f"got {total:g} s"
         )
     return build_profile(segments, ts, params, generator=generator, flux=flux)
+
+
+def reference_model(name: str) -> str:
+    """The model whose references controller ``name`` follows: its own prediction model's
+    (``icndm``, ``node``, ``nominal``, ``oracle``: the truth); the PI the datasheet model's."""
+    base = name[: -len("-noest")] if name.endswith("-noest") else name
+    return "nominal" if base == "pi" else base.partition("-")[0]
+
+
+def own_references(
+    names: Sequence[str],
+    motor: Any,
+    duration: float | None,
+    models: Mapping[str, Callable[[PMSMParams], Any]],
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray, list[dict]]], list[str]]:
+    """The main profile for each controller with its own model's references
+    (:func:`reference_model`): torque commands through the reference generator on that model's
+    flux map (:func:`~icndm_mpc.control.torque.model_flux_map` of a learned model from its
+    steady-state voltages, the truth's or the datasheet's analytic map), so that the torque it
+    produces shows what its model knows. Returns ``name -> (refs, omega_e, segments)`` and
+    notes: a model whose flux map cannot be read falls back to the datasheet's references,
+    named in a note.
+    """
+    from icndm_mpc.control.references import ReferenceGenerator
+    from icndm_mpc.control.settings import ReferenceSettings
+    from icndm_mpc.control.torque import analytic_flux_map, model_flux_map
+
+    params, ts = motor.params, motor.ts
+    settings = ReferenceSettings(angles=721, radii=201)
+    by_model: dict[str, Any] = {}
+    notes = []
+    for name in names:
+        key = reference_model(name)
+        if key in by_model:
+            continue
+        gen = None
+        if key == "oracle":
+            gen = ReferenceGenerator(analytic_flux_map(params, flux_linkage, points=41), params,
+                                     settings)
+        elif key != "nominal" and key in models:
+            try:
+                fmap = model_flux_map(models[key](params), params, points=41)
+                gen = ReferenceGenerator(fmap, params, settings)
+            except IcndmError as exc:
+                notes.append(f"`{key}` model: no flux map ({exc}); its controllers follow "
+                             "the datasheet model's references")
+        by_model[key] = reference_profile(duration, ts, params, generator=gen)
+    return {n: by_model[reference_model(n)] for n in names}, notes
+
+
+def drive_config(params: PMSMParams, references: Mapping[str, Any] | None = None
+                 ) -> dict[str, Any]:
+    """What the report's torque columns need (``rated_torque_Nm``: the datasheet model's MTPA
+    torque at ``i_nom``; ``torque_flux``: the plant's flux map) and, with ``references``, which
+    model's references each controller followed."""
+    from icndm_mpc.control.torque import rated_torque
+    from icndm_mpc.plants.pmsm import nominal_flux_linkage
+
+    out: dict[str, Any] = {"rated_torque_Nm": rated_torque(params, nominal_flux_linkage),
+                           "torque_flux": "truth"}
+    if references is not None:
+        out["reference_models"] = {n: reference_model(n) for n in references}
+        out["references_by_controller"] = {n: r[2] for n, r in references.items()}
+    return out
 
 
 def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:
@@ -228,10 +295,13 @@ def run_controllers(
     refs: np.ndarray,
     speed: np.ndarray,
     sim: SimSettings,
+    references: Mapping[str, tuple[np.ndarray, np.ndarray, Any]] | None = None,
 ) -> dict[str, ClosedLoopResult]:
     """Run each planned controller on a fresh plant; ``NAME-noest`` labels the runs without
-    the estimator. A run that ends on a :class:`~icndm_mpc._core.errors.SolverError` is kept,
-    truncated, with its error (``stop_on_error`` is forced off)."""
+    the estimator. ``references`` (controller name -> ``(refs, omega_e, ...)``, e.g.
+    :func:`own_references`) replaces ``refs`` and ``speed`` for the names it holds. A run that
+    ends on a :class:`~icndm_mpc._core.errors.SolverError` is kept, truncated, with its error
+    (``stop_on_error`` is forced off)."""
     sim = dataclasses.replace(sim, stop_on_error=False)
     results = {}
     for name, estimator in runs:
@@ -240,8 +310,10 @@ def run_controllers(
         ctrl = build(name, estimator)
         plant = make_plant()
         print(f"[{label}] running {len(refs)} steps", flush=True)
+        r, w = (refs, speed) if references is None or name not in references \
+            else references[name][:2]
         try:
-            results[label] = closed_loop(plant, ctrl, refs, speed, sim)
+            results[label] = closed_loop(plant, ctrl, r, w, sim)
         finally:
             close = getattr(getattr(plant, "env", None), "close", None)
             if close is not None:

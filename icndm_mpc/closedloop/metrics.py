@@ -7,6 +7,7 @@ The rollout error of a model on a dataset is training's
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +29,10 @@ __all__ = [
     "reference_holds",
     "steady_state",
     "excess_over",
+    "hold_windows",
+    "torque_errors",
+    "sixth_harmonic",
+    "solver_label",
 ]
 
 
@@ -497,3 +502,76 @@ def excess_over(
         v = m.get(key)
         out[name] = None if v is None or ref is None else float(v) - float(ref)
     return out
+
+
+# --- what a drive engineer reads: torque, low-speed distortion, the solver ----------------
+
+
+def hold_windows(segment: Mapping[str, Any], ts: float, tail: float = 0.5
+                 ) -> list[tuple[int, int]]:
+    """The settled sample ranges of a segment's commands: the last ``tail`` of each of the
+    equal parts its ``references_A`` are held for (``k0``, ``k1`` of the segment table)."""
+    k0, k1 = int(segment["k0"]), int(segment["k1"])
+    parts = np.array_split(np.arange(k0, k1), len(segment["references_A"]))
+    return [(int(p[0] + len(p) - max(1, int(round(tail * len(p))))), int(p[-1]) + 1)
+            for p in parts if len(p)]
+
+
+def torque_errors(result: Any, segments: Sequence[Mapping[str, Any]], params: Any,
+                  rated: float, flux: Any = None) -> list[dict[str, Any]]:
+    """Torque produced against torque requested, per command of the segments that have
+    torques: the plant's torque (flux map ``flux``, default the saturating truth's co-energy
+    torque) at the mean true current of the settled part of each hold, its error in % of
+    ``rated``. Holds past the end of a truncated run are left out."""
+    from icndm_mpc.plants.pmsm import electromagnetic_torque, flux_linkage
+
+    flux = flux_linkage if flux is None else flux
+    i = np.asarray(result.i_true)[1:]
+    out = []
+    for seg in segments:
+        torques = seg.get("torque_Nm")
+        if not torques:
+            continue
+        for (a, b), t in zip(hold_windows(seg, float(result.settings.ts)), torques,
+                             strict=True):
+            if b > len(i):
+                continue
+            mean = i[a:b].mean(axis=0)
+            tau = float(electromagnetic_torque(mean[0], mean[1], params, flux))
+            out.append({"segment": seg["name"], "requested_Nm": float(t), "produced_Nm": tau,
+                        "error_pct_rated": 100.0 * (tau - float(t)) / rated,
+                        "reachable": bool(seg.get("reachable", True))})
+    return out
+
+
+def sixth_harmonic(result: Any, window: tuple[int, int], harmonic: int = 6) -> float | None:
+    """Amplitude (A) of the ``harmonic``-th harmonic of the electrical angle in the dq
+    current error over the samples ``window``: a least-squares fit of ``a + b k + c cos(h
+    theta) + d sin(h theta)`` per axis (the angle integrated from the speed), the dq vector's
+    ``sqrt(c_d^2 + d_d^2 + c_q^2 + d_q^2)``. ``None`` over fewer than 10 samples or less than
+    a quarter period."""
+    a, b = window
+    ts = float(result.settings.ts)
+    w = np.asarray(result.omega_e, dtype=float)
+    theta = np.concatenate([[0.0], np.cumsum(w * ts)])[:-1]
+    if b - a < 10 or abs(theta[b - 1] - theta[a]) * harmonic < 0.5 * np.pi:
+        return None
+    err = np.asarray(result.i_true)[1:][a:b] - np.asarray(result.i_ref)[a:b]
+    th = harmonic * theta[a:b]
+    k = np.arange(b - a, dtype=float)
+    basis = np.stack([np.ones_like(k), k, np.cos(th), np.sin(th)], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, err, rcond=None)
+    return float(np.sqrt(np.sum(coef[2:] ** 2)))
+
+
+def solver_label(meta: Mapping[str, Any]) -> str:
+    """The solver a run's controller used, from its recorded settings: the RTI's QP solver
+    (``DAQP``/``OSQP``: the compiled sample's ``qp_solver``, the Python reference's OSQP), the
+    NMPC's NLP solver, ``-`` for a controller without one (the PI)."""
+    s = meta.get("controller_settings") or {}
+    if "qp_solver" in s:
+        qp = "osqp" if s.get("backend") == "python" else str(s["qp_solver"])
+        return {"osqp": "OSQP", "daqp": "DAQP"}.get(qp, qp)
+    if "solver" in s:
+        return f"{s['solver']} (NLP)"
+    return "-"

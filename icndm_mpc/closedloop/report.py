@@ -19,7 +19,15 @@ import numpy as np
 
 from icndm_mpc._core.errors import DataFileError
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
-from icndm_mpc.closedloop.metrics import excess_over, steady_state, summarize
+from icndm_mpc.closedloop.metrics import (
+    excess_over,
+    hold_windows,
+    sixth_harmonic,
+    solver_label,
+    steady_state,
+    summarize,
+    torque_errors,
+)
 from icndm_mpc.closedloop.sim import ClosedLoopResult
 
 __all__ = [
@@ -52,31 +60,38 @@ _STEADY_LABELS = {"ss_p2p_a": "p-p", "ss_offset_a": "offset"}
 #: ``oracle-nmpc-noest`` when there is one).
 ORACLE = "oracle-nmpc"
 
-#: Column name, metrics key, unit scale, format of the main table. The first columns separate
-#: the controllers where they differ: the RMSE is dominated by the voltage-limited step
-#: transients that every MPC shares, the steady state (worst reachable segment) shows limit
-#: cycles and offsets.
+#: Column name, metrics key, unit scale, format of the main table. It leads with what a drive
+#: engineer reads: the solver, the current error (RMSE, and the worst steady offset over the
+#: reachable segments; per segment below), the torque produced against the torque requested
+#: (worst |error| over the reachable holds, % of rated), the low-speed distortion (the sixth
+#: harmonic of the electrical angle in the dq current error, worst hold of the slowest
+#: segment), limit violations, the step time and the monitor's and speed screen's flags.
 MAIN_COLUMNS = (
+    ("solver", "solver", None, "s"),
     ("RMSE ‖e‖ [A]", "rmse_i", 1.0, ".3f"),
+    ("steady offset [A]", "ss_offset_a", 1.0, ".1f"),
+    ("torque error [% rated]", "torque_error_max_pct", 1.0, ".2f"),
+    ("6th harmonic, low speed [A]", "sixth_harmonic_low_speed_a", 1.0, ".2f"),
+    ("V viol.", "voltage_violations", 1.0, "d"),
+    ("I viol.", "current_violations", 1.0, "d"),
+    ("step p99 [us]", "step_time_p99_s", 1e6, ".0f"),
+    ("monitor flags", "monitor_flags", 1.0, "d"),
+    ("speed-screen flags", "speed_screen_flags", 1.0, "d"),
     ("excess over oracle [A]", "rmse_excess_over_oracle_a", 1.0, ".3f"),
     ("steady p-p [A]", "ss_p2p_a", 1.0, ".1f"),
-    ("steady offset [A]", "ss_offset_a", 1.0, ".1f"),
-    ("RMSE i_d [A]", "rmse_id", 1.0, ".3f"),
-    ("RMSE i_q [A]", "rmse_iq", 1.0, ".3f"),
     ("overshoot i_d [%]", "overshoot_id_pct", 1.0, ".1f"),
     ("overshoot i_q [%]", "overshoot_iq_pct", 1.0, ".1f"),
     ("settling i_d [ms]", "settling_time_id_s", 1e3, ".2f"),
     ("settling i_q [ms]", "settling_time_iq_s", 1e3, ".2f"),
-    ("V viol.", "voltage_violations", 1.0, "d"),
-    ("I viol.", "current_violations", 1.0, "d"),
     ("step median [us]", "step_time_median_s", 1e6, ".0f"),
-    ("step p99 [us]", "step_time_p99_s", 1e6, ".0f"),
     ("fallbacks", "fallbacks", 1.0, "d"),
 )
 
 
-def format_value(value: Any, scale: float = 1.0, fmt: str = ".3g") -> str:
-    """Format a metrics value for a Markdown table (``-`` for ``None``/NaN)."""
+def format_value(value: Any, scale: float | None = 1.0, fmt: str = ".3g") -> str:
+    """Format a metrics value for a Markdown table (``-`` for ``None``/NaN; text as it is)."""
+    if isinstance(value, str):
+        return value
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-"
     if fmt == "d":
@@ -391,6 +406,38 @@ def coverage_section(controllers: Mapping[str, Mapping[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
+def drive_metrics(res: ClosedLoopResult, segments: Sequence[Mapping[str, Any]],
+                  config: Mapping[str, Any]) -> dict[str, Any]:
+    """The torque and low-speed numbers of a run (``None`` where the configuration lacks what
+    they need): ``torque`` (per hold, :func:`~icndm_mpc.closedloop.metrics.torque_errors`,
+    with ``config["motor"]``'s parameters, ``config["rated_torque_Nm"]`` and
+    ``config["torque_flux"]``: ``"truth"`` or ``"nominal"``), ``torque_error_max_pct`` (worst
+    |error| over the reachable holds) and ``sixth_harmonic_low_speed_a`` (worst hold of the
+    slowest reachable segment)."""
+    from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, nominal_flux_linkage
+
+    out: dict[str, Any] = {"torque": None, "torque_error_max_pct": None,
+                           "sixth_harmonic_low_speed_a": None}
+    segs = [s for s in segments if "k0" in s and s.get("references_A")]
+    if not segs or not res.n_steps:
+        return out
+    rated, motor = config.get("rated_torque_Nm"), config.get("motor")
+    if rated and isinstance(motor, Mapping) and any(s.get("torque_Nm") for s in segs):
+        flux = nominal_flux_linkage if config.get("torque_flux") == "nominal" else flux_linkage
+        rows = torque_errors(res, segs, PMSMParams(**motor), float(rated), flux)
+        out["torque"] = rows
+        vals = [abs(r["error_pct_rated"]) for r in rows if r["reachable"]]
+        out["torque_error_max_pct"] = max(vals, default=None)
+    reach = [s for s in segs if s.get("reachable", True)]
+    if reach:
+        slow = min(reach, key=lambda s: max(abs(v) for v in s["speed_rpm"]))
+        amps = [sixth_harmonic(res, w) for w in hold_windows(slow, float(res.settings.ts))
+                if w[1] <= res.n_steps]
+        amps = [a for a in amps if a is not None]
+        out["sixth_harmonic_low_speed_a"] = max(amps, default=None)
+    return out
+
+
 def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     """Compute ``metrics.json`` from the saved results and write ``report.md`` and the figures.
 
@@ -415,6 +462,8 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
         m["segments"] = _segment_metrics(res, segments)
         m.update(_worst_steady_state(res, m, segments))
         m["data_coverage"] = coverage_metrics(res)
+        m["solver"] = solver_label(res.meta)
+        m.update(drive_metrics(res, segments, config))
         controllers[name] = m
     _add_excess_over_oracle(controllers)
     metrics = {"controllers": controllers, "config": config}
@@ -427,7 +476,14 @@ def render_report(result_dir: str | Path, *, title: str | None = None) -> Path:
     lines += [
         "All figures below are read from `metrics.json` (true currents against references; "
         "limit violations count commanded voltages outside the circle and true currents above "
-        "the current limit). `excess over oracle`: RMSE of the current error minus that of "
+        "the current limit). `solver`: the RTI's QP solver or the NMPC's NLP solver. `torque "
+        "error`: the plant's torque at the settled mean current of each hold against the "
+        "torque requested, in % of the rated torque, the worst over the reachable holds. "
+        "`6th harmonic, low speed`: amplitude of the sixth harmonic of the electrical angle "
+        "in the dq current error (the inverter's dead time), worst hold of the slowest "
+        "segment. `monitor flags`: samples the runtime model monitor flagged; `speed-screen "
+        "flags`: samples whose measured speed the screen held. `excess over oracle`: RMSE of "
+        "the current error minus that of "
         f"`{ORACLE}` (the truth plant's own model in the same MPC). `steady p-p` and `steady "
         "offset`: peak-to-peak and |mean| of the current error over the second half of each "
         "constant reference, the largest over the segments whose references are reachable "
