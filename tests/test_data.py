@@ -103,7 +103,10 @@ def test_simulate_dataset_pmsm_uses_closed_loop_excitation():
     pmsm = pytest.importorskip("icndm_mpc.plants.pmsm")
     for name, truth in (("pmsm", True), ("pmsm_nominal", False)):
         ds = simulate_dataset(name, 2, 40, seed=3)
-        x, u = pmsm.excite(2, 40, 3, ts=1e-4, truth=truth)
+        # the truth's data behind the typical inverter (commands recorded), the nominal's not
+        inverter = get_system(name).inverter
+        assert (inverter is not None) is truth
+        x, u = pmsm.excite(2, 40, 3, ts=1e-4, truth=truth, inverter=inverter)
         np.testing.assert_array_equal(ds.x, x)
         np.testing.assert_array_equal(ds.u, u)
         assert ds.ts == 1e-4 and ds.meta["generator"]["truth"] is truth

@@ -214,3 +214,40 @@ def test_excess_over_reference() -> None:
     vals = {"a": {"r": 5.0}, "oracle": {"r": 3.5}, "b": {"r": None}}
     assert excess_over(vals, "oracle", "r") == {"a": 1.5, "oracle": 0.0, "b": None}
     assert excess_over(vals, "missing", "r") == {"a": None, "oracle": None, "b": None}
+
+
+def _fake(i_true, i_ref, omega, ts=1e-4):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(i_true=i_true, i_ref=i_ref, omega_e=omega, n_steps=len(i_ref),
+                           settings=SimpleNamespace(ts=ts))
+
+
+def test_sixth_harmonic_reads_the_amplitude_of_a_synthetic_ripple():
+    from icndm_mpc.closedloop.metrics import sixth_harmonic
+
+    n, ts, w = 600, 1e-4, 157.0
+    theta = np.arange(n) * w * ts
+    ref = np.tile([-50.0, 80.0], (n, 1))
+    err = np.stack([1.5 * np.cos(6 * theta + 0.3), 2.0 * np.sin(6 * theta) + 0.4], axis=1)
+    i_true = np.vstack([ref[:1], ref + err])
+    amp = sixth_harmonic(_fake(i_true, ref, np.full(n, w)), (100, 600))
+    assert amp == pytest.approx(math.hypot(1.5, 2.0), rel=1e-9)
+    assert sixth_harmonic(_fake(i_true, ref, np.full(n, w)), (100, 105)) is None
+
+
+def test_torque_errors_compare_the_plants_torque_with_the_request():
+    from icndm_mpc.closedloop.metrics import torque_errors
+    from icndm_mpc.plants.pmsm import PMSMParams, electromagnetic_torque
+
+    p = PMSMParams()
+    i = np.array([-60.0, 120.0])
+    tau = float(electromagnetic_torque(i[0], i[1], p))
+    n = 100
+    ref = np.tile(i, (n, 1))
+    res = _fake(np.vstack([ref[:1], ref]), ref, np.zeros(n))
+    seg = {"name": "s", "k0": 0, "k1": n, "torque_Nm": [tau, tau + 10.0],
+           "references_A": [list(i), list(i)], "reachable": True}
+    rows = torque_errors(res, [seg], p, rated=100.0)
+    assert [r["error_pct_rated"] for r in rows] == [pytest.approx(0.0, abs=1e-9),
+                                                   pytest.approx(-10.0)]

@@ -16,7 +16,7 @@ from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.base import Controller
 from icndm_mpc.control.pi import PIController, PIDesign, design_pi, limit_voltage
 from icndm_mpc.control.settings import PISettings
-from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
+from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant
 
 P = PMSMParams()
 TS = 1e-4
@@ -142,7 +142,9 @@ def reachable_run():
     ref = np.zeros((n, 2))
     ref[20:] = (-40.0, 60.0)
     ctrl = PIController(P, PISettings())
-    res = closed_loop(PMSMNominal(P), ctrl, ref, np.full(n, 300.0), SimSettings(progress=False))
+    # the design check: the nominal motor behind an ideal inverter (no dead time)
+    plant = PMSMPlant(PMSMNominal(P), ts=1e-4, delay_steps=1, inverter=None)
+    res = closed_loop(plant, ctrl, ref, np.full(n, 300.0), SimSettings(progress=False))
     return ctrl, res
 
 

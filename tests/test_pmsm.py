@@ -192,7 +192,7 @@ def test_nominal_plant_matches_exact_solution():
                          P.r_s * x0[1] + w * (P.l_d * x0[0] + P.psi_p)])
         v = v_ss + rng.uniform(-5, 5, (n_steps, 2))
         ref = _exact_nominal(x0, v, w, ts)
-        plant = PMSMPlant(PMSMNominal(), ts=ts)
+        plant = PMSMPlant(PMSMNominal(), ts=ts, inverter=None)  # the motor alone
         got = [plant.reset(x0)]
         got += [plant.step(vk, w) for vk in v]
         scale = np.max(np.abs(ref))
@@ -204,10 +204,15 @@ def test_nominal_plant_matches_exact_solution():
 def test_truth_plant_steps_like_simulate():
     truth = PMSMTruth()
     x, u = excite(1, 100, seed=8)
-    plant = PMSMPlant(truth)
+    plant = PMSMPlant(truth, inverter=None)  # the motor alone
     got = [plant.reset(x[0, 0])] + [plant.step(uk[:2], uk[2]) for uk in u[0]]
     np.testing.assert_allclose(np.array(got), truth.simulate(x[0, 0], u[0]), rtol=0, atol=1e-10)
     np.testing.assert_array_equal(plant.i_true, got[-1])
+    # behind the typical inverter the plant steps the recorded commands as the excitation did
+    x, u = excite(1, 100, seed=8, inverter=truth.inverter)
+    plant = PMSMPlant(truth)
+    got = [plant.reset(x[0, 0])] + [plant.step(uk[:2], uk[2]) for uk in u[0]]
+    np.testing.assert_allclose(np.array(got), x[0], rtol=0, atol=1e-10)
 
 
 # --- inverter, delay, noise ----------------------------------------------------------------------
