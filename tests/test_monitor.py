@@ -13,6 +13,7 @@ from icndm_mpc.control.monitor import BIAS_FACTOR, OUTSIDE, ModelMonitor
 from icndm_mpc.control.rti import RTIController
 from icndm_mpc.control.settings import RTISettings
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+from icndm_mpc.plants.pmsm.inverter import TYPICAL
 
 P = PMSMParams()
 W_1500 = P.rpm_to_omega_e(1500.0)
@@ -57,9 +58,13 @@ def test_the_monitor_flags_a_drift_the_bound_still_covers():
     assert "data_region" in model.card
     ref = np.array([-400 * np.sin(np.pi / 3), 400 * np.cos(np.pi / 3)])
     first = {}
-    for drift in (0.0, -0.2):
-        p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
-        plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2)
+    # the plant of the shipped model's data and calibration: the motor behind an ideal
+    # inverter (behind the typical one, last, the model is outside its envelope: it never saw
+    # the dead time)
+    for drift, inverter in ((0.0, None), (-0.2, None), ("inverter", TYPICAL)):
+        k_drift = 0.0 if drift == "inverter" else drift
+        p = dataclasses.replace(P, r_s=P.r_s * (1 + k_drift), psi_p=P.psi_p * (1 + k_drift))
+        plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=inverter)
         ctrl = RTIController(model, RTISettings(linearization="casadi", current_tightening=True,
                                                 adaptive_tightening=True), P.u_max, P.i_max)
         y = plant.reset()
@@ -70,9 +75,11 @@ def test_the_monitor_flags_a_drift_the_bound_still_covers():
             assert np.linalg.norm(plant.i_true) <= P.i_max
             if a.info["model_monitor"] == OUTSIDE and first[drift] is None:
                 first[drift] = k
-        assert a.info["tube_w"] == pytest.approx(model.card["model_error_bound"]["value"])
+        assert a.info["tube_w"] == pytest.approx(model.card["model_error_bound"]["value"]) \
+            or drift == "inverter"
     assert first[0.0] is None
     assert first[-0.2] is not None and first[-0.2] * 1e-4 <= 10e-3
+    assert first["inverter"] is not None
 
 
 @pytest.mark.parametrize("kind", ["rti", "nmpc"])
