@@ -18,6 +18,12 @@ from icndm_mpc.control.tube import CARD_KEY, current_tube, write_model_error_bou
 from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
 NOMINAL = PMSMNominal()
+
+
+def _ideal() -> PMSMPlant:
+    """The nominal motor behind an ideal inverter: these checks are of the MPC's context
+    logic, against inverters the tests write themselves (no dead time)."""
+    return PMSMPlant(NOMINAL, substeps=1, delay_steps=1, inverter=None)
 U_MAX, I_MAX = NOMINAL.u_max, NOMINAL.i_max
 W_1500 = 1500 / 60 * 2 * np.pi * NOMINAL.motor_params.p  # electrical rad/s
 
@@ -85,7 +91,7 @@ def test_a_context_that_says_what_was_assumed_changes_nothing(nominal_model, bui
     for name, ctx in (("none", None),
                       ("same", lambda p, k: SampleContext(U_MAX, p.last_applied_voltage))):
         ctrl = build(nominal_model, estimator_voltage="applied")
-        out[name], _, _ = run(ctrl, PMSMPlant(NOMINAL, substeps=1, delay_steps=1), refs, W_1500,
+        out[name], _, _ = run(ctrl, _ideal(), refs, W_1500,
                               ctx)
     np.testing.assert_allclose(out["same"], out["none"], rtol=0, atol=1e-9)
     assert np.abs(out["none"]).max() > 10.0  # the commands did something
@@ -97,7 +103,7 @@ def test_the_measured_circle_bounds_the_commands(nominal_model, build, ratio):
     """Unreachable reference: commands saturate on the measured circle, smaller or larger."""
     refs = np.tile([0.0, 350.0], (40, 1))
     um = ratio * U_MAX
-    us, acts, _ = run(build(nominal_model), PMSMPlant(NOMINAL, substeps=1, delay_steps=1), refs,
+    us, acts, _ = run(build(nominal_model), _ideal(), refs,
                       2 * W_1500, lambda p, k: SampleContext(u_max=um))
     norms = np.linalg.norm(us, axis=1)
     assert norms.max() <= um + 1e-9
@@ -134,7 +140,7 @@ def test_estimator_voltage_with_a_scaling_or_rotating_inverter(nominal_model, ga
     refs = np.tile(ref, (250, 1))
     off = {}
     for mode in ("issued", "applied"):
-        plant = Inverter(PMSMPlant(NOMINAL, substeps=1, delay_steps=1), gain=gain)
+        plant = Inverter(_ideal(), gain=gain)
         _, _, true = run(rti(nominal_model, estimator_voltage=mode), plant, refs, W_1500,
                          lambda p, k: SampleContext(applied=p.last_applied_voltage))
         off[mode] = np.abs(true[-30:] - ref).max()
