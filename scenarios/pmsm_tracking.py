@@ -43,9 +43,12 @@ from icndm_mpc.campaigns.registry import (  # noqa: E402
     standard_model_sources,
 )
 from icndm_mpc.campaigns.scenario import (  # noqa: E402
+    MAIN_DURATION,
     add_tracking_arguments,
+    drive_config,
     finish,
     motor_sim_settings,
+    own_references,
     planned_runs,
     reference_profile,
     run_controllers,
@@ -62,7 +65,7 @@ from icndm_mpc.campaigns.scenario import (  # noqa: E402
 #: ``icndm-rti-py``,
 #: the converged ``icndm-sqp`` (``nominal-sqp``) and ``nominal-rti`` are opt-in.
 CONTROLLERS = KNOWN_CONTROLLERS
-DEFAULT_DURATION = 0.1
+DEFAULT_DURATION = MAIN_DURATION  # the main profile's own length: its physical speed rates
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
@@ -113,12 +116,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim = motor_sim_settings(motor, args)
         refs, speed, segments = reference_profile(args.duration, sim.ts, params)
         models = standard_model_sources(args.model)
+        own, ref_notes = own_references(names, motor, args.duration, models)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
             lambda name, estimator: build_controller(name, motor, estimator, known=CONTROLLERS,
                                                      models=models),
             lambda: truth_plant(motor, sim),
-            refs, speed, sim,
+            refs, speed, sim, references=own,
         )
         config = {
             "title": "PMSM current tracking on the saturating truth plant",
@@ -134,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
             **({} if args.model is None else {"icndm_model": str(args.model)}),
             "segments": segments,
-            "notes": segment_notes(segments, params.u_max),
+            **drive_config(params, own),
+            "notes": segment_notes(segments, params.u_max) + ref_notes,
         }
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -1,9 +1,11 @@
 """Pieces shared by the closed-loop tracking scenarios (``scenarios/*_tracking.py``).
 
-The reference profile (low speed, nominal speed with field weakening, a speed ramp, torque
-steps, a reference the voltage limit makes unreachable; currents from torque commands through
-the motor file's datasheet model and the reference generator), the common command-line options and
-the loop that runs each controller on a fresh plant.
+The main reference profile (``profiles/main.toml``: low speed, a speed ramp, nominal speed with
+field weakening, a reference the voltage limit makes unreachable, a deceleration and torque
+steps, the speed changing no faster than the motor's mechanics allow; currents from torque
+commands through the motor file's datasheet model and the reference generator, built by
+:func:`~icndm_mpc.campaigns.profile.build_profile`), the common command-line options and the
+loop that runs each controller on a fresh plant.
 """
 
 from __future__ import annotations
@@ -13,17 +15,25 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc.campaigns.profile import (
+    MAIN_PROFILE,
+    build_profile,
+    load_profile,
+    profile_references,
+    scaled,
+    total_duration,
+)
 from icndm_mpc.closedloop.report import main_table, render_report, write_results
 from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
 from icndm_mpc.control.base import Controller
-from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage, steady_state_voltage
+from icndm_mpc.plants.pmsm import PMSMParams, flux_linkage
 
 __all__ = [
     "finish",
@@ -35,110 +45,119 @@ __all__ = [
     "truth_plant",
     "planned_runs",
     "reference_profile",
+    "MAIN_DURATION",
+    "reference_model",
+    "own_references",
+    "drive_config",
     "run_controllers",
     "segment_notes",
     "select_controllers",
     "select_names",
 ]
 
-#: (segment, share of the duration, speed at start and end, torque commands held for equal
-#: parts of the segment, how the currents are chosen). Speeds are ``(fraction, "n_nom" or
-#: "n_max")`` of the motor file's speeds, torques fractions of its rated torque (the datasheet
-#: model's MTPA torque at ``i_nom``). ``"generator"``: the current references of the datasheet
-#: model's :class:`~icndm_mpc.control.references.ReferenceGenerator` (MTPA, field weakening
-#: within 90 % of the voltage circle, MTPV) at the segment's highest speed, so they are
-#: reachable on any motor; ``"no field weakening"``: its zero-speed (MTPA) currents, which a
-#: table without the voltage limit would give, held at a speed where they need more voltage
-#: than the inverter has (the segment meant to be unreachable). On the shipped motor the
-#: torques are those of the earlier current references of each segment (rounded).
-PROFILE = (
-    ("low speed", 0.2, (1 / 6, "n_nom"), (1 / 6, "n_nom"), (0.25, 0.8, 0.125), "generator"),
-    ("nominal speed, field weakening", 0.2, (1.0, "n_nom"), (1.0, "n_nom"), (0.5, 0.8, 0.3),
-     "generator"),
-    ("speed ramp", 0.2, (1 / 3, "n_nom"), (1.0, "n_nom"), (0.45,), "generator"),
-    ("torque steps", 0.2, (2 / 3, "n_nom"), (2 / 3, "n_nom"), (0.5, -0.5, 0.6), "generator"),
-    ("unreachable (voltage limit)", 0.2, (1.0, "n_max"), (1.0, "n_max"), (0.75, 1.0),
-     "no field weakening"),
-)
-
-
-def profile_references(params: PMSMParams) -> Any:
-    """The reference generator of :func:`reference_profile`: the datasheet (constant-
-    inductance) model of ``params`` with the default margins and a coarser search grid."""
-    from icndm_mpc.control.references import ReferenceGenerator
-    from icndm_mpc.control.settings import ReferenceSettings
-    from icndm_mpc.control.torque import analytic_flux_map
-    from icndm_mpc.plants.pmsm import nominal_flux_linkage
-
-    fmap = analytic_flux_map(params, nominal_flux_linkage, points=41)
-    return ReferenceGenerator(fmap, params, ReferenceSettings(angles=721, radii=201))
-
-
-def _speed(spec: tuple[float, str], params: PMSMParams) -> float:
-    return float(spec[0] * getattr(params, spec[1]))
+#: The main scenario's profile file (``profiles/main.toml``): low speed, a speed ramp, nominal
+#: speed with field weakening, a reference the voltage limit makes unreachable, a deceleration
+#: and torque steps, at the rates the shipped motor's mechanics allow (speeds in % of the
+#: motor's ``n_nom``, torques in % of its datasheet rated torque: it scales to any motor).
+PROFILE = MAIN_PROFILE
+#: Its length in s (0.123): the tracking scenario's default ``--duration``.
+MAIN_DURATION = total_duration(PROFILE)
 
 
 def reference_profile(
-    duration: float,
+    duration: float | None,
     ts: float,
     params: PMSMParams,
     flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
     generator: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """The reference currents (T, 2), electrical speed (T,) and segment table for ``duration``.
+    """The main profile's reference currents (T, 2), electrical speed (T,) and segment table.
 
-    The currents come from :data:`PROFILE`'s torque commands through ``generator`` (default
-    :func:`profile_references`, the motor file's datasheet model). Each segment records
-    whether its references are reachable in steady state on the plant whose flux map is
-    ``flux`` (``|v_ss| <= U_dc / sqrt(3)`` with ``v_ss = R i + omega J psi(i)``; default: the
-    saturating truth).
+    :data:`PROFILE` loaded for ``params`` and built by
+    :func:`~icndm_mpc.campaigns.profile.build_profile` (``generator``, ``flux``: see there),
+    its segments scaled to ``duration`` s in all (``None``: the file's own length, the one at
+    which its speed changes are physical).
 
     Raises
     ------
     ConfigError
         If the duration gives fewer than 10 samples per reference.
     """
+    segments = load_profile(PROFILE, params)
+    if duration is not None:
+        segments = scaled(segments, duration)
+    n_refs = sum(s.commands for s in segments)
+    total = total_duration(segments)
+    if int(round(total / ts)) < 10 * n_refs:
+        raise ConfigError(
+            f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
+            f"got {total:g} s"
+        )
+    return build_profile(segments, ts, params, generator=generator, flux=flux)
+
+
+def reference_model(name: str) -> str:
+    """The model whose references controller ``name`` follows: its own prediction model's
+    (``icndm``, ``node``, ``nominal``, ``oracle``: the truth); the PI the datasheet model's."""
+    base = name[: -len("-noest")] if name.endswith("-noest") else name
+    return "nominal" if base == "pi" else base.partition("-")[0]
+
+
+def own_references(
+    names: Sequence[str],
+    motor: Any,
+    duration: float | None,
+    models: Mapping[str, Callable[[PMSMParams], Any]],
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray, list[dict]]], list[str]]:
+    """The main profile for each controller with its own model's references
+    (:func:`reference_model`): torque commands through the reference generator on that model's
+    flux map (:func:`~icndm_mpc.control.torque.model_flux_map` of a learned model from its
+    steady-state voltages, the truth's or the datasheet's analytic map), so that the torque it
+    produces shows what its model knows. Returns ``name -> (refs, omega_e, segments)`` and
+    notes: a model whose flux map cannot be read falls back to the datasheet's references,
+    named in a note.
+    """
+    from icndm_mpc.control.references import ReferenceGenerator
+    from icndm_mpc.control.settings import ReferenceSettings
+    from icndm_mpc.control.torque import analytic_flux_map, model_flux_map
+
+    params, ts = motor.params, motor.ts
+    settings = ReferenceSettings(angles=721, radii=201)
+    by_model: dict[str, Any] = {}
+    notes = []
+    for name in names:
+        key = reference_model(name)
+        if key in by_model:
+            continue
+        gen = None
+        if key == "oracle":
+            gen = ReferenceGenerator(analytic_flux_map(params, flux_linkage, points=41), params,
+                                     settings)
+        elif key != "nominal" and key in models:
+            try:
+                fmap = model_flux_map(models[key](params), params, points=41)
+                gen = ReferenceGenerator(fmap, params, settings)
+            except IcndmError as exc:
+                notes.append(f"`{key}` model: no flux map ({exc}); its controllers follow "
+                             "the datasheet model's references")
+        by_model[key] = reference_profile(duration, ts, params, generator=gen)
+    return {n: by_model[reference_model(n)] for n in names}, notes
+
+
+def drive_config(params: PMSMParams, references: Mapping[str, Any] | None = None
+                 ) -> dict[str, Any]:
+    """What the report's torque columns need (``rated_torque_Nm``: the datasheet model's MTPA
+    torque at ``i_nom``; ``torque_flux``: the plant's flux map) and, with ``references``, which
+    model's references each controller followed."""
     from icndm_mpc.control.torque import rated_torque
     from icndm_mpc.plants.pmsm import nominal_flux_linkage
 
-    n_total = int(round(duration / ts))
-    n_refs = sum(len(seg[4]) for seg in PROFILE)
-    if n_total < 10 * n_refs:
-        raise ConfigError(
-            f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
-            f"got {duration:g} s"
-        )
-    gen = profile_references(params) if generator is None else generator
-    rated = rated_torque(params, nominal_flux_linkage)
-    refs, speed, segments = [], [], []
-    k0 = 0
-    for i, (name, share, s0, s1, torques, how) in enumerate(PROFILE):
-        n0, n1 = _speed(s0, params), _speed(s1, params)
-        w_ref = 0.0 if how == "no field weakening" else params.rpm_to_omega_e(max(n0, n1))
-        currents = [gen.reference(t * rated, w_ref) for t in torques]
-        n = n_total - k0 if i == len(PROFILE) - 1 else int(round(share * n_total))
-        w = params.rpm_to_omega_e(np.linspace(n0, n1, n))
-        r = np.empty((n, 2))
-        for idx, ref in zip(np.array_split(np.arange(n), len(currents)), currents, strict=True):
-            r[idx] = (ref.i_d, ref.i_q)
-        v_ss = np.hypot(*steady_state_voltage(r[:, 0], r[:, 1], w, params, flux=flux))
-        segments.append(
-            {
-                "name": name,
-                "t0": k0 * ts,
-                "t1": (k0 + n) * ts,
-                "speed_rpm": [n0, n1],
-                "torque_Nm": [t * rated for t in torques],
-                "references_A": [[c.i_d, c.i_q] for c in currents],
-                "reference_modes": [c.mode for c in currents],
-                "max_steady_state_voltage_V": float(v_ss.max()),
-                "reachable": bool(v_ss.max() <= params.u_max),
-            }
-        )
-        refs.append(r)
-        speed.append(w)
-        k0 += n
-    return np.concatenate(refs), np.concatenate(speed), segments
+    out: dict[str, Any] = {"rated_torque_Nm": rated_torque(params, nominal_flux_linkage),
+                           "torque_flux": "truth"}
+    if references is not None:
+        out["reference_models"] = {n: reference_model(n) for n in references}
+        out["references_by_controller"] = {n: r[2] for n, r in references.items()}
+    return out
 
 
 def segment_notes(segments: Sequence[dict], u_max: float) -> list[str]:
@@ -213,12 +232,12 @@ def motor_sim_settings(motor: Any, args: argparse.Namespace, **extra: Any) -> Si
 
 def truth_plant(motor: Any, sim: SimSettings) -> Any:
     """The saturating truth plant of ``motor`` behind its inverter, delay and sensors (its
-    ``ts`` and ``delay_steps`` from the motor file)."""
+    ``ts``, ``delay_steps`` and ``[inverter]`` from the motor file)."""
     from icndm_mpc.plants.pmsm import PMSMPlant, PMSMTruth
 
     return PMSMPlant(PMSMTruth(motor.params), ts=motor.ts, delay_steps=motor.delay_steps,
                      noise_std=sim.noise_std, offset=sim.offset, seed=int(sim.seed),
-                     substeps=sim.substeps)
+                     substeps=sim.substeps, inverter=motor.inverter)
 
 
 def select_controllers(text: str, known: Sequence[str]) -> list[str]:
@@ -276,10 +295,13 @@ def run_controllers(
     refs: np.ndarray,
     speed: np.ndarray,
     sim: SimSettings,
+    references: Mapping[str, tuple[np.ndarray, np.ndarray, Any]] | None = None,
 ) -> dict[str, ClosedLoopResult]:
     """Run each planned controller on a fresh plant; ``NAME-noest`` labels the runs without
-    the estimator. A run that ends on a :class:`~icndm_mpc._core.errors.SolverError` is kept,
-    truncated, with its error (``stop_on_error`` is forced off)."""
+    the estimator. ``references`` (controller name -> ``(refs, omega_e, ...)``, e.g.
+    :func:`own_references`) replaces ``refs`` and ``speed`` for the names it holds. A run that
+    ends on a :class:`~icndm_mpc._core.errors.SolverError` is kept, truncated, with its error
+    (``stop_on_error`` is forced off)."""
     sim = dataclasses.replace(sim, stop_on_error=False)
     results = {}
     for name, estimator in runs:
@@ -288,8 +310,10 @@ def run_controllers(
         ctrl = build(name, estimator)
         plant = make_plant()
         print(f"[{label}] running {len(refs)} steps", flush=True)
+        r, w = (refs, speed) if references is None or name not in references \
+            else references[name][:2]
         try:
-            results[label] = closed_loop(plant, ctrl, refs, speed, sim)
+            results[label] = closed_loop(plant, ctrl, r, w, sim)
         finally:
             close = getattr(getattr(plant, "env", None), "close", None)
             if close is not None:

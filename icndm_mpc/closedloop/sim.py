@@ -50,14 +50,17 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
     ``motor``: a :class:`~icndm_mpc.plants.motor.Motor` (a motor file: its parameters, the truth
     model
     when it has saturation data, and its ``[drive]`` ``ts`` and ``delay_steps``) or a
-    ``PMSMTruth`` / ``PMSMNominal`` (sample time and delay from the shipped motor file). Set
+    ``PMSMTruth`` / ``PMSMNominal`` (sample time and delay from the shipped motor file, the
+    typical inverter). Set
     ``settings.ts`` / ``delay_steps`` override them.
     """
     from icndm_mpc.plants.motor import Motor
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
+    inverter = {}
     if isinstance(motor, Motor):
         drive = (float(motor.ts), int(motor.delay_steps))
+        inverter = {"inverter": motor.inverter}
         motor = PMSMTruth(motor.params) if motor.saturated else PMSMNominal(motor.params)
     else:
         drive = default_drive()
@@ -69,6 +72,7 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
         noise_std=settings.noise_std,
         offset=settings.offset,
         seed=int(settings.seed),
+        **inverter,
     )
 
 
@@ -246,6 +250,7 @@ def closed_loop(
         clipped=rec["clipped"][:m],
         model_outside=rec["model_outside"][:m] if rec["monitored"] else None,
         outside_data=rec["outside_data"][:m] if rec["monitored"] else None,
+        speed_flagged=rec["speed_flagged"][:m] if rec["screened"] else None,
     )
     if exc_out is not None and settings.stop_on_error:
         exc_out.partial_result = result  # type: ignore[attr-defined]
@@ -264,7 +269,7 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
         "status": [], "iterations": np.zeros(n, dtype=np.int64), "compute": np.zeros(n),
         "u_limit": np.full(n, np.nan), "clipped": np.zeros(n, dtype=bool),
         "model_outside": np.zeros(n, dtype=bool), "outside_data": np.zeros(n, dtype=bool),
-        "monitored": False}
+        "monitored": False, "speed_flagged": np.zeros(n, dtype=bool), "screened": False}
     rec["i_meas"][0] = plant.reset(settings.i0, seed=int(settings.seed))
     rec["i_true"][0] = plant.i_true
     controller.reset()
@@ -296,5 +301,8 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
             rec["monitored"] = True
             rec["model_outside"][k] = info["model_monitor"] != "ok"
             rec["outside_data"][k] = bool(info.get("outside_data"))
+        if "exogenous_implausible" in info:  # the speed screen held this sample's speed
+            rec["screened"] = True
+            rec["speed_flagged"][k] = bool(info["exogenous_implausible"])
     bar.close()
     return rec, error, exc_out
