@@ -449,6 +449,33 @@ def _run_references(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_track(sub: argparse._SubParsersAction) -> None:
+    from icndm_mpc.campaigns import track
+
+    track.add_arguments(sub.add_parser("track", help="closed-loop current tracking of "
+                                       "controllers on a motor's plant, with its report"), None)
+
+
+def _run_track(args: argparse.Namespace) -> int:
+    from icndm_mpc.campaigns import track
+
+    return track.run(args)
+
+
+def _add_torque(sub: argparse._SubParsersAction) -> None:
+    from icndm_mpc.campaigns import torque_scenario
+
+    torque_scenario.add_arguments(sub.add_parser("torque", help="torque estimate and references "
+                                                 "of a learned model against the datasheet's, "
+                                                 "with its report"), None)
+
+
+def _run_torque(args: argparse.Namespace) -> int:
+    from icndm_mpc.campaigns import torque_scenario
+
+    return torque_scenario.run(args)
+
+
 class _UsageError(IcndmError, ValueError):
     """A missing or contradictory command-line argument."""
 
@@ -465,6 +492,8 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
     "references": (_add_references, _run_references),
+    "track": (_add_track, _run_track),
+    "torque": (_add_torque, _run_torque),
 }
 
 

@@ -156,18 +156,21 @@ def add_tracking_arguments(
     controllers: Sequence[str],
     fast_noest: Sequence[str],
     default_duration: float,
-    default_out: Path,
-    retrain_help: str,
+    default_out: str | Path | None,
+    retrain_help: str | None,
 ) -> argparse.ArgumentParser:
-    """The options every tracking scenario takes."""
+    """The options every tracking scenario takes (``--out`` required where ``default_out`` is
+    ``None``; ``--retrain`` only with a ``retrain_help``)."""
     parser.add_argument("--controllers", default=",".join(controllers),
                         help=f"comma-separated subset of {','.join(controllers)}")
     parser.add_argument("--duration", type=float, default=default_duration,
                         help="seconds of motor time; the reference profile is scaled to it")
-    parser.add_argument("--out", default=str(default_out), help="report folder")
+    parser.add_argument("--out", default=None if default_out is None else str(default_out),
+                        required=default_out is None, help="report folder")
     parser.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    parser.add_argument("--retrain", action="store_true", help=retrain_help)
+    if retrain_help is not None:
+        parser.add_argument("--retrain", action="store_true", help=retrain_help)
     parser.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
                         help="which MPCs also run without the disturbance estimator "
                              f"(fast: {','.join(fast_noest)})")
