@@ -24,6 +24,7 @@ if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
         SolverError,
         TrainingError,
     )
+    from icndm_mpc.campaigns.facade import make_controller
     from icndm_mpc.closedloop.report import render_report
     from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, closed_loop
     from icndm_mpc.contraction import Certificate, Domain, certify
@@ -44,6 +45,7 @@ if TYPE_CHECKING:  # the eager imports, for type checkers and IDEs
     from icndm_mpc.export import PredictionModel, load_prediction_model, to_casadi
     from icndm_mpc.nn import ICNDM, MODEL_TYPES, DynamicsModel
     from icndm_mpc.plants import SYSTEM_NAMES, System, get_system
+    from icndm_mpc.plants.motor import Motor, load_motor
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams, PMSMPlant, PMSMTruth
     from icndm_mpc.training import TrainConfig, TrainResult, evaluate, fit, load_model
 
@@ -74,6 +76,8 @@ _SOURCES: dict[str, str] = {
     **dict.fromkeys(("SYSTEM_NAMES", "System", "get_system"), "plants"),
     **dict.fromkeys(("PMSMNominal", "PMSMParams", "PMSMPlant", "PMSMTruth"), "plants.pmsm"),
     **dict.fromkeys(("TrainConfig", "TrainResult", "evaluate", "fit", "load_model"), "training"),
+    **dict.fromkeys(("Motor", "load_motor"), "plants.motor"),
+    "make_controller": "campaigns.facade",
 }
 
 __all__ = [
@@ -91,6 +95,7 @@ __all__ = [
     "IcndmError",
     "MODEL_TYPES",
     "ModelFileError",
+    "Motor",
     "NMPC",
     "NMPCSettings",
     "NonFiniteError",
@@ -120,8 +125,10 @@ __all__ = [
     "get_system",
     "load_dataset",
     "load_model",
+    "load_motor",
     "load_prediction_model",
     "load_settings",
+    "make_controller",
     "make_rti",
     "render_report",
     "save_dataset",

@@ -45,6 +45,7 @@ __all__ = [
     "available_controllers",
     "build_controller",
     "controller_label",
+    "from_settings",
     "model_identity",
     "parse_label",
     "shipped_model",
@@ -99,8 +100,11 @@ def shipped_model(folder: str | Path) -> Any:
 
 def user_model(path: str | Path) -> Any:
     """A user's model: an exported CasADi file (``icndm-mpc export``, loaded with CasADi only)
-    or a checkpoint folder (exported here in float64)."""
-    path = Path(path)
+    or a checkpoint folder (exported here in float64); ``models/NAME`` names a shipped one
+    where no such local path exists."""
+    from icndm_mpc._core.resources import resolve
+
+    path = resolve(path)
     if path.is_dir():
         return shipped_model(path)
     if not path.is_file():
@@ -201,20 +205,69 @@ def build_controller(
                           f"{sorted(sources)} and ALGORITHM in {_ALGORITHMS}")
     model = sources[prefix](params)
     if algorithm in ("rti", "rti-py"):
-        cls, settings = make_rti, load_settings(RTISettings, settings_dir / "rti.toml")
+        settings = load_settings(RTISettings, settings_dir / "rti.toml")
         if algorithm == "rti-py":
             settings = dataclasses.replace(settings, backend="python")
     elif algorithm == "sqp":
-        from icndm_mpc.control.compiled import CompiledSQPController
         from icndm_mpc.control.settings import SQPSettings
 
-        cls, settings = CompiledSQPController, load_settings(SQPSettings, settings_dir / "sqp.toml")
+        settings = load_settings(SQPSettings, settings_dir / "sqp.toml")
     else:
-        cls, settings = NMPC, load_settings(NMPCSettings, settings_dir / "nmpc.toml")
-    settings = dataclasses.replace(_for_drive(settings, motor, name),
-                                   disturbance_estimator=estimator)
+        settings = load_settings(NMPCSettings, settings_dir / "nmpc.toml")
+    return from_settings(settings, motor if motor is not None else params, model, estimator,
+                         name=name)
+
+
+def from_settings(settings: Any, motor: Any, model: Any = None, estimator: bool | None = None,
+                  *, name: str = "controller") -> Controller:
+    """The controller of a settings object for a motor: PI (:class:`PISettings`), NMPC
+    (:class:`NMPCSettings`), RTI (:class:`RTISettings`, its ``backend``) or converged SQP
+    (``SQPSettings``) on ``model``, with the limits ``u_max``, ``i_max`` of the motor and (for a
+    :class:`~icndm_mpc.plants.motor.Motor`) its sample time and delay.
+
+    Parameters
+    ----------
+    settings
+        The controller's settings.
+    motor
+        A :class:`~icndm_mpc.plants.motor.Motor` or ``PMSMParams``.
+    model
+        The prediction model (``PredictionModel``) of an MPC; unused by the PI.
+    estimator
+        MPCs: the offset-free disturbance estimator on or off (``None``: as ``settings``).
+    name
+        The controller's name in messages.
+
+    Raises
+    ------
+    ConfigError
+        On settings of another type, or an MPC without a model.
+    """
+    from icndm_mpc.control.settings import SQPSettings
+
+    params = motor.params if isinstance(motor, Motor) else motor
+    drive = motor if isinstance(motor, Motor) else None
+    if isinstance(settings, PISettings):
+        return PIController(params, _for_drive(settings, drive, name))
+    if isinstance(settings, SQPSettings):
+        from icndm_mpc.control.compiled import CompiledSQPController
+
+        cls: Any = CompiledSQPController
+    elif isinstance(settings, RTISettings):
+        cls = make_rti
+    elif isinstance(settings, NMPCSettings):
+        cls = NMPC
+    else:
+        raise ConfigError(f"{name}: expected PISettings, NMPCSettings, RTISettings or "
+                          f"SQPSettings, got {type(settings).__name__}")
+    if model is None:
+        raise ConfigError(f"{name}: expected a prediction model for {type(settings).__name__}, "
+                          "got none")
+    settings = _for_drive(settings, drive, name)
+    if estimator is not None:
+        settings = dataclasses.replace(settings, disturbance_estimator=estimator)
     # the speed screen's limit from the motor, its rate bound from the motor file's mechanics
-    settings = speed_screen_for(settings, motor if motor is not None else params)
+    settings = speed_screen_for(settings, drive if drive is not None else params)
     return cls(model, settings, params.u_max, params.i_max)
 
 
