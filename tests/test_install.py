@@ -99,3 +99,66 @@ def test_cli_from_the_wheel_reads_a_shipped_model_by_its_name(installed, tmp_pat
     proc = run_installed(installed, ["-c", code], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "ICNDM"
+
+
+@pytest.mark.slow
+def test_track_from_the_wheel_writes_the_report(installed, tmp_path):
+    # the closed loop as a command of the installed package, with a motor file, and with a
+    # model for icndm-rti; the report's table rows are the controllers that ran
+    runs = {"datasheet": ["--motor", "motors/default.toml", "--controllers", "pi,nominal-rti"],
+            "model": ["--model", "models/pmsm_icndm", "--controllers", "icndm-rti"]}
+    for name, args in runs.items():
+        out = tmp_path / name
+        proc = run_installed(installed, ["-m", "icndm_mpc.cli", "track", *args, "--duration",
+                                         "0.03", "--noest", "none", "--quiet", "--out",
+                                         str(out)], tmp_path)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert set(metrics["controllers"]) == set(args[3].split(","))
+        report = (out / "report.md").read_text()
+        for label, m in metrics["controllers"].items():
+            assert m["n_steps"] == 300 and m["fallbacks"] == 0
+            assert f"| {label} | {m['rmse_i']:.3f} |" in report
+
+
+@pytest.mark.slow
+def test_track_refuses_the_shipped_icndm_on_another_motor_in_one_line(installed, tmp_path):
+    proc = run_installed(installed, ["-m", "icndm_mpc.cli", "track", "--motor",
+                                     "motors/example_48v.toml", "--controllers", "icndm-rti",
+                                     "--out", str(tmp_path / "x")], tmp_path)
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "--model" in proc.stderr
+
+
+@pytest.mark.slow
+def test_the_facade_imports_from_the_wheel(installed, tmp_path):
+    code = ("from icndm_mpc import load_motor, make_controller; "
+            "c = make_controller('pi', load_motor('motors/example_48v.toml')); "
+            "print(c.ts, c.delay_steps)")
+    proc = run_installed(installed, ["-c", code], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["0.0001", "1"]
+
+
+@pytest.mark.slow
+def test_torque_from_the_wheel_writes_its_report(installed, tmp_path):
+    # icndm-mpc torque --quick (2 torques x 2 speeds on the shipped saturating motor) from the
+    # installed package; the goal of issue #27 (learned references within 2 % of rated
+    # torque) on these points, and every report figure from its metrics
+    out = tmp_path / "torque"
+    proc = run_installed(installed, ["-m", "icndm_mpc.cli", "torque", "--quick", "--out",
+                                     str(out)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert len(m["operating_points"]) == 4 and m["quick"]
+    assert m["learned_worst_torque_error_pct"] <= 2.0
+    assert m["datasheet_worst_torque_error_pct"] > 3 * m["learned_worst_torque_error_pct"]
+    for run in m["closed_loop"].values():
+        assert run["fallbacks"] == 0 and run["error"] is None
+        assert run["worst_torque_error_pct"] == max(abs(r["torque_error_pct"])
+                                                    for r in run["rows"])
+    report = (out / "report.md").read_text()
+    assert "max |error| [% rated]" in report.replace("\\|", "|")
+    assert f"{m['learned_worst_torque_error_pct']:.2f} %" in report
+    for png in ("torque_error.png", "references_learned.png"):
+        assert (out / png).stat().st_size > 0

@@ -149,8 +149,9 @@ def test_beyond_the_envelope_gives_the_largest_torque_within_the_limits(nominal_
 def test_lut_lookup_save_and_load(nominal_gen, tmp_path):
     lut = reference_lut(nominal_gen, [-100.0, 0.0, 50.0, 150.0], [0.0, 2000.0, 4000.0])
     assert lut.i_d.shape == (4, 3) and set(np.unique(lut.mode)) <= set(range(len(MODES)))
-    i_d, i_q = lut.lookup(50.0, 2000.0)
-    assert (float(i_d), float(i_q)) == (lut.i_d[2, 1], lut.i_q[2, 1])
+    got = lut.lookup(50.0, 2000.0)
+    assert (float(got.i_d), float(got.i_q)) == (lut.i_d[2, 1], lut.i_q[2, 1])
+    assert float(got.torque_Nm) == lut.torque_model_Nm[2, 1] and not got.outside
     path = tmp_path / "lut.npz"
     lut.save(path)
     back = ReferenceLUT.load(path)
@@ -255,33 +256,20 @@ def test_profile_is_reachable_but_for_its_unreachable_segment(motor_file, tmp_pa
                 assert mode in ("mtpv", "current limit") and abs(tau) < abs(t)
 
 
-@pytest.mark.slow
-def test_torque_scenario_quick(tmp_path):
-    # scenarios/pmsm_torque.py --quick: 2 torques x 2 speeds on the shipped saturating motor;
-    # the goal of issue #27 (learned references within 2 % of rated torque) on these points
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    done = subprocess.run([sys.executable, str(root / "scenarios" / "pmsm_torque.py"), "--quick",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
-                          cwd=root)
-    assert done.returncode == 0, done.stderr[-2000:]
-    m = json.loads((tmp_path / "metrics.json").read_text())
-    assert len(m["operating_points"]) == 4 and m["quick"]
-    assert m["learned_worst_torque_error_pct"] <= 2.0
-    assert m["datasheet_worst_torque_error_pct"] > 3 * m["learned_worst_torque_error_pct"]
-    for run in m["closed_loop"].values():
-        assert run["fallbacks"] == 0 and run["error"] is None
-        assert run["worst_torque_error_pct"] == max(abs(r["torque_error_pct"])
-                                                    for r in run["rows"])
-    report = (tmp_path / "report.md").read_text()
-    assert "max |error| [% rated]" in report.replace("\\|", "|")
-    assert f"{m['learned_worst_torque_error_pct']:.2f} %" in report
-    for png in ("torque_error.png", "references_learned.png"):
-        assert (tmp_path / png).stat().st_size > 0
+def test_lut_lookup_flags_or_refuses_points_outside_its_table(nominal_gen):
+    # a torque beyond the axis and a speed beyond n_max are read at the edge and flagged, the
+    # reached torque is the edge's, not the command's; outside="raise" refuses them
+    lut = reference_lut(nominal_gen, [-100.0, 0.0, 100.0], [0.0, 2000.0])
+    got = lut.lookup([50.0, 200.0, 50.0], [1000.0, 1000.0, 3000.0])
+    assert got.outside.tolist() == [False, True, True]
+    assert got.torque_read_Nm.tolist() == [50.0, 100.0, 50.0]
+    assert got.speed_read_rpm.tolist() == [1000.0, 1000.0, 2000.0]
+    edge = lut.lookup(100.0, 1000.0)
+    assert float(got.torque_Nm[1]) == float(edge.torque_Nm) and float(got.i_q[1]) == float(edge.i_q)
+    with pytest.raises(ConfigError, match=r"200 N m at 1000 rpm \(2 of 3 points outside\)"):
+        lut.lookup([50.0, 200.0, 50.0], [1000.0, 1000.0, 3000.0], outside="raise")
+    with pytest.raises(ConfigError, match="outside"):
+        lut.lookup(0.0, 0.0, outside="clip")
 
 
 def test_currents_a_model_cannot_hold_are_filled_not_fitted():

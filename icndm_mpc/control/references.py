@@ -28,14 +28,15 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import DataFileError, ShapeError
+from icndm_mpc._core.errors import ConfigError, DataFileError, ShapeError
 from icndm_mpc._core.io import atomic_write_npz
 from icndm_mpc._core.validate import as_array
 from icndm_mpc.control.settings import ReferenceSettings
 from icndm_mpc.control.torque import ModelFluxMap
 from icndm_mpc.plants.pmsm import PMSMParams
 
-__all__ = ["CurrentReference", "ReferenceGenerator", "ReferenceLUT", "reference_lut", "MODES"]
+__all__ = ["CurrentReference", "LOOKUP_OUTSIDE", "LUTPoint", "ReferenceGenerator", "ReferenceLUT",
+           "reference_lut", "MODES"]
 
 #: Operating modes of a reference (``ReferenceLUT.mode`` holds their indices).
 MODES = ("mtpa", "field weakening", "mtpv", "current limit")
@@ -180,6 +181,35 @@ class ReferenceGenerator:
                                 float(v[k]), reached)
 
 
+#: What :meth:`ReferenceLUT.lookup` does with a point beyond the table's axes.
+LOOKUP_OUTSIDE = ("flag", "raise")
+
+
+@dataclass(frozen=True)
+class LUTPoint:
+    """What :meth:`ReferenceLUT.lookup` reached.
+
+    Attributes
+    ----------
+    i_d, i_q
+        The current references (A).
+    torque_Nm
+        The model's torque at them (interpolated): below the command where the table's own
+        reference is at the limits, or where the command lay beyond the torque axis.
+    torque_read_Nm, speed_read_rpm
+        Where the table was read: the command, clipped to the axes.
+    outside
+        Per point: the command lay beyond the table's axes (read at the edge instead).
+    """
+
+    i_d: np.ndarray
+    i_q: np.ndarray
+    torque_Nm: np.ndarray
+    torque_read_Nm: np.ndarray
+    speed_read_rpm: np.ndarray
+    outside: np.ndarray
+
+
 @dataclass(frozen=True, eq=False)
 class ReferenceLUT:
     """Current references tabulated over torque and speed.
@@ -212,17 +242,43 @@ class ReferenceLUT:
     _ARRAYS = ("torque_Nm", "speed_rpm", "i_d", "i_q", "torque_model_Nm", "voltage_V", "mode",
                "max_torque_Nm")
 
-    def lookup(self, torque: Any, speed_rpm: Any) -> tuple[np.ndarray, np.ndarray]:
-        """``(i_d, i_q)`` by bilinear interpolation (clipped to the table's axes)."""
+    def lookup(self, torque: Any, speed_rpm: Any, *, outside: str = "flag") -> LUTPoint:
+        """References for torque commands (N m) at speeds (rpm), by bilinear interpolation.
+
+        Parameters
+        ----------
+        torque, speed_rpm
+            Broadcast against each other.
+        outside
+            A point beyond the table's axes: ``"flag"`` reads the table at its edge (the point
+            it reached) and flags it in :attr:`LUTPoint.outside`; ``"raise"`` refuses it.
+
+        Raises
+        ------
+        ConfigError
+            With ``outside="raise"``, naming the first point outside and the axes' ranges; or
+            on another ``outside``.
+        """
         from scipy.interpolate import RegularGridInterpolator
 
-        t = np.clip(np.asarray(torque, float), self.torque_Nm[0], self.torque_Nm[-1])
-        n = np.clip(np.asarray(speed_rpm, float), self.speed_rpm[0], self.speed_rpm[-1])
-        t, n = np.broadcast_arrays(t, n)
+        if outside not in LOOKUP_OUTSIDE:
+            raise ConfigError(f"outside: expected one of {LOOKUP_OUTSIDE}, got {outside!r}")
+        t0, n0 = np.broadcast_arrays(np.asarray(torque, float), np.asarray(speed_rpm, float))
+        t = np.clip(t0, self.torque_Nm[0], self.torque_Nm[-1])
+        n = np.clip(n0, self.speed_rpm[0], self.speed_rpm[-1])
+        out = (t != t0) | (n != n0) | ~np.isfinite(t0) | ~np.isfinite(n0)
+        if outside == "raise" and out.any():
+            k = int(np.flatnonzero(out.ravel())[0])
+            raise ConfigError(
+                f"lookup: expected torque in [{self.torque_Nm[0]:g}, {self.torque_Nm[-1]:g}] "
+                f"N m and speed in [{self.speed_rpm[0]:g}, {self.speed_rpm[-1]:g}] rpm (the "
+                f"table's axes), got {t0.ravel()[k]:g} N m at {n0.ravel()[k]:g} rpm "
+                f"({int(out.sum())} of {out.size} points outside)")
         pts = np.stack([t.ravel(), n.ravel()], axis=-1)
         axes = (self.torque_Nm, self.speed_rpm)
-        return (RegularGridInterpolator(axes, self.i_d)(pts).reshape(t.shape),
-                RegularGridInterpolator(axes, self.i_q)(pts).reshape(t.shape))
+        read = {k: RegularGridInterpolator(axes, getattr(self, k))(pts).reshape(t.shape)
+                for k in ("i_d", "i_q", "torque_model_Nm")}
+        return LUTPoint(read["i_d"], read["i_q"], read["torque_model_Nm"], t, n, out)
 
     def save(self, path: str | Path) -> None:
         """Write the table as one ``.npz`` (atomically; ``meta`` as JSON)."""
