@@ -148,13 +148,16 @@ def load_train_config(path: str | Path) -> tuple[TrainConfig, dict[str, Any]]:
     """Read a TOML or JSON training configuration.
 
     Top-level keys are :class:`TrainConfig` fields; an optional ``model`` table holds the model's
-    hyper-parameters (constructor keywords). Unknown keys are rejected.
+    hyper-parameters (constructor keywords). Unknown keys are rejected. A path names a file
+    first, then a shipped one (``models/gem_icndm/train.toml`` from any folder).
 
     Returns
     -------
     config, model_kwargs
     """
-    path = Path(path)
+    from icndm_mpc._core.resources import resolve
+
+    path = resolve(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
