@@ -97,7 +97,7 @@ def _closed_loop(motor, gens, points, rated, hold, model) -> tuple[dict, str]:
     runs, lines = {}, []
     for label, (ref_model, ctrl) in tr.PAIRINGS.items():
         gen = gens[ref_model][0]
-        refs, speed, chosen = tr.profile_of(gen, params, points, rated, steps)
+        refs, speed, chosen = tr.profile_of(gen, params, points, rated, steps, motor.ts)
         t0 = time.perf_counter()
         c = build_controller(ctrl, motor, known=(*CONTROLLERS, "oracle-rti"), models=sources)
         res = closed_loop(truth_plant(motor, sim), c, refs, speed, sim)
@@ -182,7 +182,7 @@ def _gem_closed_loop(motor, gem_model, gens, points, rated, hold) -> dict[str, f
     sources = {"icndm": lambda p: gem_model, "nominal": lambda p: to_casadi(PMSMNominal(p))}
     out = {}
     for name, ctrl in (("gem icndm", "icndm-rti"), ("datasheet", "nominal-rti")):
-        refs, speed, chosen = tr.profile_of(gens[name], params, points, rated, steps)
+        refs, speed, chosen = tr.profile_of(gens[name], params, points, rated, steps, motor.ts)
         c = build_controller(ctrl, motor, known=(ctrl,), models=sources)
         plant = GEMPlant(params, ts=motor.ts, delay_steps=motor.delay_steps)
         try:

@@ -24,6 +24,7 @@ from typing import Any
 
 from icndm_mpc._core.errors import ConfigError, IcndmError
 from icndm_mpc.campaigns.registry import CONTROLLERS, MAIN_CONTROLLERS
+from icndm_mpc.campaigns.scenario import MAIN_DURATION
 
 __all__ = [
     "DEFAULT_DURATION",
@@ -36,7 +37,7 @@ __all__ = [
     "run",
 ]
 
-DEFAULT_DURATION = 0.1
+DEFAULT_DURATION = MAIN_DURATION  # the main profile's own length: its physical speed rates
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
