@@ -67,10 +67,11 @@ def reference_profile(
     params: PMSMParams,
     flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
     generator: Any = None,
+    profile: str | Path | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """The main profile's reference currents (T, 2), electrical speed (T,) and segment table.
 
-    :data:`PROFILE` loaded for ``params`` and built by
+    :data:`PROFILE` (or the profile file ``profile``) loaded for ``params`` and built by
     :func:`~icndm_mpc.campaigns.profile.build_profile` (``generator``, ``flux``: see there),
     its segments scaled to ``duration`` s in all (``None``: the file's own length, the one at
     which its speed changes are physical).
@@ -80,7 +81,7 @@ def reference_profile(
     ConfigError
         If the duration gives fewer than 10 samples per reference.
     """
-    segments = load_profile(PROFILE, params)
+    segments = load_profile(PROFILE if profile is None else profile, params)
     if duration is not None:
         segments = scaled(segments, duration)
     n_refs = sum(s.commands for s in segments)

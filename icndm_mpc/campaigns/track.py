@@ -37,7 +37,8 @@ __all__ = [
     "run",
 ]
 
-DEFAULT_DURATION = MAIN_DURATION  # the main profile's own length: its physical speed rates
+#: The main profile's own length (its physical speed rates), the default ``--duration``.
+DEFAULT_DURATION = MAIN_DURATION
 #: MPCs also run without the disturbance estimator by default: the fast ones (the NMPC on a
 #: neural model costs ~15-40 ms per step); ``--noest all`` adds the neural NMPCs.
 FAST_NOEST = ("icndm-rti", "nominal-nmpc", "oracle-nmpc")
@@ -55,7 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser, default_out: str | Path | Non
 
     add_tracking_arguments(parser, CONTROLLERS, FAST_NOEST, DEFAULT_DURATION, default_out,
                            retrain_help)
-    parser.set_defaults(controllers=None)
+    parser.set_defaults(controllers=None, duration=None)
+    parser.add_argument("--profile", default=None, help="reference profile file ([[segment]] "
+                        "tables of speed and torque or currents, see "
+                        "icndm_mpc.campaigns.profile; default profiles/main.toml); --duration "
+                        "scales it (default: its own length)")
     parser.add_argument("--plant", default="truth", help="the plant: truth (the motor file's "
                         "simulated truth behind its inverter), gem (gym-electric-motor, extra "
                         "gem) or module:NAME, a plant class or factory of yours "
@@ -165,7 +170,9 @@ def run(args: argparse.Namespace, before: Callable[[], None] | None = None) -> i
         params = motor.params
         # reachability judged with the plant's own flux map where it is known
         flux = nominal_flux_linkage if args.plant == "gem" else flux_linkage
-        refs, speed, segments = reference_profile(args.duration, sim.ts, params, flux=flux)
+        refs, speed, segments = reference_profile(args.duration, sim.ts, params, flux=flux,
+                                                  profile=args.profile)
+        duration = len(refs) * sim.ts
         models = standard_model_sources(args.model)
         results = run_controllers(
             planned_runs(names, args.noest, FAST_NOEST),
@@ -176,12 +183,13 @@ def run(args: argparse.Namespace, before: Callable[[], None] | None = None) -> i
         config = {
             "title": f"PMSM current tracking on the {kind}",
             "description": (
-                f"{args.duration:g} s of motor time at Ts = {sim.ts:g} s "
+                f"{duration:g} s of motor time at Ts = {sim.ts:g} s "
                 f"({len(refs)} steps), {_delay_words(sim.delay_steps)}, sensor noise std "
                 f"{args.noise:g} A, seed {args.seed}. `NAME-noest`: the same MPC without the "
                 "offset-free disturbance estimator."
             ),
-            "duration_s": args.duration,
+            "duration_s": duration,
+            **({} if args.profile is None else {"profile": str(args.profile)}),
             "sim": sim.to_dict(),
             "motor": params.to_dict(),
             **({} if motor.name == "default" else {"motor_file": motor.to_dict()}),
