@@ -122,3 +122,25 @@ def test_measurement_noise_enters_the_tube():
     np.testing.assert_allclose(wide.margins, 2 * base.margins, rtol=1e-12)
     with pytest.raises(ConfigError, match="noise >= 0"):
         current_tube(card, 10, 1e-4, 400.0, True, noise=-1.0)
+
+
+@pytest.mark.slow
+def test_a_small_calibration_set_takes_a_smaller_stride_or_fails_in_one_line(tmp_path, capsys):
+    from icndm_mpc.control.calibration import main
+    from icndm_mpc.data import save_dataset
+    from icndm_mpc.data.simulate import simulate_dataset
+
+    # 2 x 300 samples: stride 10 gives 2 x 30 starts, fewer than the rule needs at
+    # eps = 0.05, delta = 0.1 shared by 2 x 4 bounds (86); the largest stride that gives enough
+    save_dataset(simulate_dataset("pmsm", 2, 300, seed=7), tmp_path / "small.npz")
+    args = [str(MODELS / "pmsm_icndm"), str(tmp_path / "small.npz"), "--eps", "0.05",
+            "--delta", "0.1", "--steps", "4"]
+    assert main(args) == 0
+    rec = json.loads(capsys.readouterr().out)
+    need = math.ceil(math.log(0.1 / 8) / math.log1p(-0.05))
+    enough = [k for k in range(10, 0, -1) if 2 * len(range(0, 297, k)) >= need]
+    assert 2 * len(range(0, 297, 10)) < need and rec["stride"] == enough[0]
+    assert rec["n_samples"] == 2 * len(range(0, 297, rec["stride"]))
+    assert main([*args[:3], "0.001"]) == 2  # even every sample is too few at eps = 1e-3
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "from every sample" in err

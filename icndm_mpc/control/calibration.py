@@ -49,20 +49,23 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.errors import ConfigError, IcndmError
 from icndm_mpc._core.validate import check_int, positive
 
-__all__ = ["RULE", "STEPS", "conformal_rank", "calibrate_model_error", "main"]
+__all__ = ["RULE", "STEPS", "STRIDE", "conformal_rank", "calibrate_model_error", "main"]
 
 #: Open-loop steps calibrated by default: N + 1 of the shipped settings (N = 10 with delay
 #: compensation).
 STEPS = 11
+#: Every this-many-th sample starts a rollout by default (starts 10 apart are less correlated).
+STRIDE = 10
 
 #: The rule, as the card states it.
 RULE = ("k-th largest of n one-step errors, k the largest with BinomCDF(k - 1; n, eps) <= "
@@ -122,8 +125,33 @@ def _rollout_errors(F: Any, FJ: Any, ds: Any, steps: int, stride: int
     return err, gain
 
 
+def _stride(stride: int | None, ds: Any, steps: int, eps: float, delta_each: float) -> int:
+    """``stride``, or for ``None`` the largest of :data:`STRIDE` .. 1 whose starts are enough
+    samples for the rule (a small calibration set takes every sample rather than failing).
+
+    Raises
+    ------
+    ConfigError
+        When even every sample is too few, naming the samples needed and the set's size.
+    """
+    def starts(k: int) -> int:
+        return ds.x.shape[0] * len(range(0, ds.u.shape[1] - steps + 1, k))
+
+    if stride is not None:
+        return check_int(stride, "stride", 1)
+    need = math.ceil(math.log(delta_each) / math.log1p(-eps))
+    for k in range(STRIDE, 0, -1):
+        if starts(k) >= need:
+            return k
+    raise ConfigError(f"calibration: expected at least {need} rollout starts for eps = {eps:g}, "
+                      f"delta = {2 * steps * delta_each:g} over {steps} steps, got "
+                      f"{starts(1)} even from every sample ({ds.x.shape[0]} trajectories of "
+                      f"{ds.u.shape[1]} steps): a larger calibration set, or a larger --eps")
+
+
 def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 1e-3,
-                          delta: float = 1e-2, stride: int = 10, data_command: str = "",
+                          delta: float = 1e-2, stride: int | None = STRIDE,
+                          data_command: str = "",
                           steps: int = STEPS) -> dict[str, Any]:
     """The calibrated bounds of the exported model on a calibration dataset (module docstring).
 
@@ -136,7 +164,8 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         ``(eps, delta / (2 steps))``: jointly, all ``2 steps`` bounds hold with confidence
         ``1 - delta`` (union bound).
     stride
-        Every ``stride``-th sample starts a rollout.
+        Every ``stride``-th sample starts a rollout; ``None``: :data:`STRIDE`, or less where
+        the set is too small for it.
     data_command
         The command that regenerated ``data`` (recorded as it is).
     steps
@@ -162,11 +191,11 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     from icndm_mpc.training import load_model
     from icndm_mpc.training.checkpoint import load_checkpoint
 
-    stride = check_int(stride, "stride", 1)
     steps = check_int(steps, "steps", 1)
     _, info = load_checkpoint(model_dir)
     train = info.get("dataset_meta") or {}
     ds = load_dataset(data)
+    stride = _stride(stride, ds, steps, eps, delta / (2 * steps))
     if (ds.meta.get("system") == train.get("system") and "seed" in train
             and ds.meta.get("seed") == train.get("seed")):
         raise ConfigError(f"calibration data: expected data the model was not trained on, got "
@@ -207,16 +236,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("data")
     p.add_argument("--eps", type=float, default=1e-3, help="quantile level 1 - eps")
     p.add_argument("--delta", type=float, default=1e-2, help="confidence 1 - delta")
-    p.add_argument("--stride", type=int, default=10, help="every stride-th sample enters")
+    p.add_argument("--stride", type=int, default=None, help=f"every stride-th sample enters "
+                   f"(default {STRIDE}, or less where the set is too small for it)")
     p.add_argument("--steps", type=int, default=STEPS, help="open-loop steps M calibrated")
     p.add_argument("--data-command", default="", help="the command that regenerated DATA")
     p.add_argument("--write", action="store_true", help="store it as the card's bound")
     args = p.parse_args(argv)
-    rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta, args.stride,
-                                args.data_command, args.steps)
-    print(json.dumps(rec, indent=2))
-    if args.write:
-        print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
+    try:
+        rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta,
+                                    args.stride, args.data_command, args.steps)
+        print(json.dumps(rec, indent=2))
+        if args.write:
+            print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
+    except IcndmError as exc:
+        print(f"{p.prog}: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
