@@ -426,8 +426,12 @@ def _add_references(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motor", default=None, help="motor file (limits, pole pairs; default "
                    "motors/default.toml)")
     p.add_argument("--out", required=True, help="look-up table (.npz); the plot goes beside it")
-    p.add_argument("--torques", type=int, default=21, help="torque commands, -1.5..1.5 rated")
-    p.add_argument("--speeds", type=int, default=17, help="speeds, 0..n_max")
+    p.add_argument("--torques", type=int, default=21, help="torque commands over the axis")
+    p.add_argument("--speeds", type=int, default=17, help="speeds over the axis")
+    p.add_argument("--max-torque", default="150%", help="the torque axis' top (the axis is "
+                   "symmetric): N m, or P%% of the motor file's rated torque t_nom")
+    p.add_argument("--max-speed", type=float, default=None, help="the speed axis' top in rpm "
+                   "(default and at most the motor's n_max)")
     p.add_argument("--voltage-margin", type=float, default=0.9,
                    help="share of U_dc/sqrt(3) a reference may use in steady state")
     p.add_argument("--grid", type=int, default=61, help="points per axis of the flux map the "
@@ -444,8 +448,8 @@ def _run_references(args: argparse.Namespace) -> int:
                           f"{args.speeds}")
     if args.grid < 5:
         raise _UsageError(f"--grid: expected >= 5 points per axis, got {args.grid}")
-    print(write_references(args.model, motor.params, args.out, args.torques, args.speeds,
-                           args.grid, args.voltage_margin))
+    print(write_references(args.model, motor, args.out, args.torques, args.speeds,
+                           args.grid, args.voltage_margin, args.max_torque, args.max_speed))
     return 0
 
 

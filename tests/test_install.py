@@ -153,11 +153,22 @@ def test_torque_from_the_wheel_writes_its_report(installed, tmp_path):
     assert len(m["operating_points"]) == 4 and m["quick"]
     assert m["learned_worst_torque_error_pct"] <= 2.0
     assert m["datasheet_worst_torque_error_pct"] > 3 * m["learned_worst_torque_error_pct"]
+    # the headline is over the points inside the motor's envelope (its truth's references
+    # reach them), the rest reported apart; the errors are in % of the nameplate t_nom
+    assert m["rated_torque_Nm"] == 138.9 and "t_nom" in m["rated_torque_source"]
+    inside = m["inside_envelope"]
+    assert any(inside)
     for run in m["closed_loop"].values():
         assert run["fallbacks"] == 0 and run["error"] is None
-        assert run["worst_torque_error_pct"] == max(abs(r["torque_error_pct"])
-                                                    for r in run["rows"])
+        errors = [abs(r["torque_error_pct"]) for r in run["rows"]]
+        assert [r["inside_envelope"] for r in run["rows"]] == inside
+        pairs = list(zip(errors, inside, strict=True))
+        assert run["worst_torque_error_pct"] == max(e for e, ok in pairs if ok)
+        beyond = [e for e, ok in pairs if not ok]
+        if beyond:
+            assert run["beyond_envelope_worst_torque_error_pct"] == max(beyond)
     report = (out / "report.md").read_text()
+    assert "(saturating truth plant)" in report.splitlines()[0]
     assert "max |error| [% rated]" in report.replace("\\|", "|")
     assert f"{m['learned_worst_torque_error_pct']:.2f} %" in report
     for png in ("torque_error.png", "references_learned.png"):

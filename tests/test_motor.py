@@ -199,3 +199,23 @@ def test_gem_takes_the_unseen_motor():
         assert plant.u_max == pytest.approx(48.0 / math.sqrt(3.0), rel=1e-15)
     finally:
         plant.env.close()
+
+
+def test_nameplate_torque_from_the_motor_file_else_the_truths_mtpa(tmp_path):
+    from icndm_mpc.campaigns.torque import nameplate_torque
+    from icndm_mpc.control.torque import rated_torque
+
+    shipped = load_motor()
+    assert shipped.t_nom == 138.9 and nameplate_torque(shipped)[0] == 138.9
+    # the documented derivation of the shipped value: the saturating truth's MTPA at i_nom
+    assert rated_torque(shipped.params) == pytest.approx(shipped.t_nom, abs=0.05)
+    text = EXAMPLE.read_text()
+    (tmp_path / "no_t.toml").write_text(
+        "\n".join(ln for ln in text.splitlines() if not ln.startswith("t_nom")))
+    bare = load_motor(tmp_path / "no_t.toml")
+    assert bare.t_nom is None and "t_nom" not in bare.to_dict()
+    value, where = nameplate_torque(bare)
+    assert value == rated_torque(bare.params) and "no t_nom" in where
+    (tmp_path / "bad_t.toml").write_text(text.replace("t_nom = 11.67", "t_nom = -1.0"))
+    with pytest.raises(ConfigError, match="t_nom"):
+        load_motor(tmp_path / "bad_t.toml")

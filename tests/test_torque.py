@@ -190,7 +190,16 @@ def test_references_command(tmp_path):
                  "--speeds", "3"]) == 0
     lut = ReferenceLUT.load(out)
     assert lut.i_d.shape == (5, 3) and (tmp_path / "lut.png").stat().st_size > 0
-    assert lut.meta["rated_torque_Nm"] == pytest.approx(rated_torque(P, nominal_flux_linkage))
+    # in nameplate terms: the motor file's t_nom, the torque axis +-150 % of it by default
+    t_nom = load_motor().t_nom
+    assert lut.meta["rated_torque_Nm"] == t_nom and "t_nom" in lut.meta["rated_torque_source"]
+    assert lut.torque_Nm[-1] == pytest.approx(1.5 * t_nom) and lut.speed_rpm[-1] == P.n_max
+    assert lut.meta["interpolation"]["cells"] > 0
+    for top, want in (("200%", 2.0 * t_nom), ("50", 50.0)):
+        assert main(["references", "nominal", "--out", str(out), "--torques", "3", "--speeds",
+                     "2", "--max-torque", top, "--max-speed", "1000"]) == 0
+        lut = ReferenceLUT.load(out)
+        assert lut.torque_Nm[-1] == pytest.approx(want) and lut.speed_rpm[-1] == 1000.0
 
 
 def test_references_command_bad_input(tmp_path, capsys):
@@ -199,6 +208,13 @@ def test_references_command_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no such path no/such/model" in err and len(err.strip().splitlines()) == 1
     assert main(["references", "truth", "--out", str(out), "--torques", "1"]) == 2
+    capsys.readouterr()
+    for flag, value, words in (("--max-torque", "lots", "P% of the rated torque"),
+                               ("--max-speed", "9000", "n_max = 4000")):
+        assert main(["references", "nominal", "--out", str(out), "--torques", "3",
+                     "--speeds", "2", flag, value]) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1, err
 
 
 #: A 400 V, p = 3, 8400 rpm-nominal motor for the profile test. Chosen: the shipped motor

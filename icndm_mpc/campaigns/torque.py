@@ -20,9 +20,9 @@ from icndm_mpc.control.settings import ReferenceSettings
 from icndm_mpc.control.torque import model_flux_map, rated_torque
 from icndm_mpc.plants.pmsm import PMSMParams, nominal_flux_linkage
 
-__all__ = ["PHYSICS_MODELS", "write_references",
-           "load_named_model", "motor_lut", "gen_rated", "plot_references",
-           "plot_torque_error", "datasheet_rated"]
+__all__ = ["PHYSICS_MODELS", "write_references", "nameplate_torque", "torque_axis",
+           "interpolation_error", "load_named_model", "motor_lut", "gen_rated",
+           "plot_references", "plot_torque_error", "datasheet_rated"]
 
 #: Model names that need no file: the motor file's datasheet and truth models.
 PHYSICS_MODELS = ("nominal", "truth")
@@ -48,20 +48,82 @@ def load_named_model(name: str, params: PMSMParams) -> Any:
     return user_model(path)
 
 
+def nameplate_torque(motor: Any) -> tuple[float, str]:
+    """The rated torque errors are stated against, and where it comes from: the motor file's
+    ``t_nom``, else its simulated truth's MTPA torque at ``i_nom``."""
+    if getattr(motor, "t_nom", None) is not None:
+        return float(motor.t_nom), f"the nameplate's t_nom of motor {motor.name}"
+    return rated_torque(motor.params), (f"motor {getattr(motor, 'name', '')} has no t_nom: the "
+                                        "truth's MTPA torque at i_nom")
+
+
+def torque_axis(text: str | float, rated: float) -> float:
+    """The torque axis' top in N m from ``text``: a number of N m, or ``P%`` of ``rated``.
+
+    Raises
+    ------
+    ConfigError
+        On anything else, or a top that is not positive.
+    """
+    raw = str(text).strip()
+    try:
+        value = float(raw[:-1]) * rated / 100.0 if raw.endswith("%") else float(raw)
+    except ValueError:
+        raise ConfigError(f"torque axis: expected N m or P% of the rated torque {rated:.4g} N m, "
+                          f"got {text!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise ConfigError(f"torque axis: expected a top above 0 N m, got {text!r}")
+    return value
+
+
 def motor_lut(model: Any, params: PMSMParams, torques: int = 21, speeds: int = 17,
-              settings: ReferenceSettings | None = None, source: str = "", grid: int = 61
-              ) -> tuple[ReferenceLUT, ReferenceGenerator]:
+              settings: ReferenceSettings | None = None, source: str = "", grid: int = 61,
+              rated: float | None = None, torque_max: float | None = None,
+              speed_max: float | None = None) -> tuple[ReferenceLUT, ReferenceGenerator]:
     """The reference table of ``model`` for the motor ``params``: ``torques`` commands from
-    ``-1.5`` to ``1.5`` times the model's rated torque (its MTPA torque at ``i_nom``) and
-    ``speeds`` speeds from 0 to ``n_max``, the model's torque read from a ``grid`` x ``grid``
-    flux map; with its generator (for the plots)."""
+    ``-torque_max`` to ``torque_max`` N m (default 1.5 x ``rated``, itself by default the
+    model's own rated torque, its MTPA torque at ``i_nom``) and ``speeds`` speeds from 0 to
+    ``speed_max`` rpm (default and at most ``n_max``), the model's torque read from a ``grid``
+    x ``grid`` flux map; with its generator (for the plots).
+
+    Raises
+    ------
+    ConfigError
+        On a ``speed_max`` above the motor's ``n_max`` or not above 0.
+    """
     fmap = model_flux_map(model, params, points=grid)
     gen = ReferenceGenerator(fmap, params, settings)
-    rated = gen_rated(gen, params)
-    lut = reference_lut(gen, np.linspace(-1.5, 1.5, torques) * rated,
-                        np.linspace(0.0, params.n_max, speeds),
+    rated = gen_rated(gen, params) if rated is None else float(rated)
+    top = 1.5 * rated if torque_max is None else float(torque_max)
+    n_top = params.n_max if speed_max is None else float(speed_max)
+    if not 0.0 < n_top <= params.n_max:
+        raise ConfigError(f"speed axis: expected a top speed in (0, n_max = {params.n_max:g}] "
+                          f"rpm, got {n_top:g} rpm")
+    lut = reference_lut(gen, np.linspace(-top, top, torques), np.linspace(0.0, n_top, speeds),
                         {"model": source, "rated_torque_Nm": rated, "motor": params.to_dict()})
     return lut, gen
+
+
+def interpolation_error(lut: ReferenceLUT, gen: ReferenceGenerator, rated: float) -> dict:
+    """What the table's bilinear interpolation adds, in % of ``rated``: the model's torque at
+    the looked-up currents against the command, at the centre of every cell whose four corners
+    the generator reached (MTPA or field weakening), beside the generator's own error there."""
+    ok = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
+    inner = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    t_mid = 0.5 * (lut.torque_Nm[:-1] + lut.torque_Nm[1:])
+    n_mid = 0.5 * (lut.speed_rpm[:-1] + lut.speed_rpm[1:])
+    worst, worst_direct, at = 0.0, 0.0, None
+    for a, b in zip(*np.nonzero(inner), strict=True):
+        t, n = float(t_mid[a]), float(n_mid[b])
+        read = lut.lookup(t, n)
+        err = 100.0 * abs(float(gen.fmap.torque(read.i_d, read.i_q)) - t) / rated
+        direct = gen.reference(t, gen.params.rpm_to_omega_e(n))
+        worst_direct = max(worst_direct, 100.0 * abs(direct.torque - t) / rated)
+        if err > worst:
+            worst, at = err, (t, n)
+    return {"cells": int(inner.sum()), "max_error_pct_rated": worst,
+            "generator_max_error_pct_rated": worst_direct,
+            "worst_at": None if at is None else {"torque_Nm": at[0], "speed_rpm": at[1]}}
 
 
 def gen_rated(gen: ReferenceGenerator, params: PMSMParams) -> float:
@@ -152,18 +214,32 @@ def datasheet_rated(params: PMSMParams) -> float:
     return rated_torque(params, nominal_flux_linkage)
 
 
-def write_references(name: str, params: PMSMParams, out: str | Path, torques: int = 21,
-                     speeds: int = 17, grid: int = 61, voltage_margin: float = 0.9) -> str:
+def write_references(name: str, motor: Any, out: str | Path, torques: int = 21,
+                     speeds: int = 17, grid: int = 61, voltage_margin: float = 0.9,
+                     torque_max: str | float = "150%", speed_max: float | None = None) -> str:
     """The ``references`` command: the look-up table of the model ``name``
-    (:func:`load_named_model`) for the motor ``params`` written to ``out`` (``.npz``) with its
-    plot beside it; returns the summary line."""
+    (:func:`load_named_model`) for ``motor`` (a :class:`~icndm_mpc.plants.motor.Motor`), its
+    torque axis up to ``torque_max`` (N m, or ``P%`` of the nameplate torque,
+    :func:`nameplate_torque`) and its speed axis up to ``speed_max`` rpm (default ``n_max``),
+    written to ``out`` (``.npz``) with its plot beside it; returns the summary line, with what
+    the interpolation adds (:func:`interpolation_error`)."""
+    params = motor.params
     settings = ReferenceSettings(voltage_margin=voltage_margin)
     model = load_named_model(name, params)
-    lut, gen = motor_lut(model, params, torques, speeds, settings, name, grid=grid)
+    rated, where = nameplate_torque(motor)
+    lut, gen = motor_lut(model, params, torques, speeds, settings, name, grid=grid, rated=rated,
+                         torque_max=torque_axis(torque_max, rated), speed_max=speed_max)
+    lut.meta["rated_torque_source"] = where
+    interp = interpolation_error(lut, gen, rated)
+    lut.meta["interpolation"] = interp
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     lut.save(out)
     png = plot_references(lut, gen, params, out.with_suffix(".png"))
     reached = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
     return (f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
-            f"limits), rated torque {lut.meta['rated_torque_Nm']:.1f} N m; plot {png}")
+            f"limits), torque axis +-{lut.torque_Nm[-1]:.4g} N m, speeds 0-"
+            f"{lut.speed_rpm[-1]:.0f} rpm; rated torque {rated:.4g} N m ({where}); "
+            f"interpolation adds at most {interp['max_error_pct_rated']:.3f} % of rated at the "
+            f"centres of {interp['cells']} reached cells (the generator alone "
+            f"{interp['generator_max_error_pct_rated']:.3f} %); plot {png}")

@@ -45,12 +45,13 @@ from icndm_mpc.campaigns.registry import (
 from icndm_mpc.campaigns.torque import (
     load_named_model,
     motor_lut,
+    nameplate_torque,
     plot_references,
     plot_torque_error,
 )
 from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.control.references import ReferenceGenerator
-from icndm_mpc.control.torque import model_flux_map, rated_torque, torque_accuracy
+from icndm_mpc.control.torque import model_flux_map, torque_accuracy
 from icndm_mpc.plants.motor import DEFAULT_MOTOR, load_motor
 from icndm_mpc.plants.pmsm import nominal_flux_linkage
 
@@ -71,11 +72,12 @@ def add_arguments(p: argparse.ArgumentParser,
     p.add_argument("--motor", default=None, help="motor file (default motors/default.toml)")
     p.add_argument("--model", default=None, help="the learned model (default the shipped "
                    "models/pmsm_icndm, trained on the shipped motor)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
-def _accuracy_section(fmaps: dict, params) -> tuple[str, dict]:
-    acc = {name: torque_accuracy(f, params) for name, f in fmaps.items()}
+def _accuracy_section(fmaps: dict, params, rated: float) -> tuple[str, dict]:
+    acc = {name: torque_accuracy(f, params, rated=rated) for name, f in fmaps.items()}
     rows = []
     for name, table in acc.items():
         for r in table:
@@ -87,7 +89,7 @@ def _accuracy_section(fmaps: dict, params) -> tuple[str, dict]:
     return text, acc
 
 
-def _closed_loop(motor, gens, points, rated, hold, model) -> tuple[dict, str]:
+def _closed_loop(motor, gens, points, rated, hold, model, inside, bar) -> tuple[dict, str]:
     params, steps = motor.params, max(20, int(round(hold / motor.ts)))
     sim = SimSettings(ts=motor.ts, delay_steps=motor.delay_steps, progress=False,
                       stop_on_error=False)
@@ -96,21 +98,29 @@ def _closed_loop(motor, gens, points, rated, hold, model) -> tuple[dict, str]:
     sources = standard_model_sources(model)
     runs, lines = {}, []
     for label, (ref_model, ctrl) in tr.PAIRINGS.items():
+        bar.set_description(f"closed loop: {label}")
         gen = gens[ref_model][0]
         refs, speed, chosen = tr.profile_of(gen, params, points, rated, steps, motor.ts)
         t0 = time.perf_counter()
         c = build_controller(ctrl, motor, known=(*CONTROLLERS, "oracle-rti"), models=sources)
         res = closed_loop(truth_plant(motor, sim), c, refs, speed, sim)
         rows = tr.steady_state_rows(res, points, chosen, params, rated, steps)
+        for row, ok in zip(rows, inside, strict=True):
+            row["inside_envelope"] = ok
         fallbacks = int((res.status == "fallback").sum())
         runs[label] = {"rows": rows, "fallbacks": fallbacks, "error": res.error,
-                       "worst_torque_error_pct": tr.worst_error(rows)}
-        print(f"[{label}] {len(refs)} steps in {time.perf_counter() - t0:.1f} s, worst "
-              f"{runs[label]['worst_torque_error_pct']:.2f} % rated", flush=True)
+                       "worst_torque_error_pct": tr.worst_error(
+                           rows, lambda r: r["inside_envelope"]),
+                       "beyond_envelope_worst_torque_error_pct": tr.worst_error(
+                           rows, lambda r: not r["inside_envelope"])}
+        bar.write(f"[{label}] {len(refs)} steps in {time.perf_counter() - t0:.1f} s, worst "
+                  f"{runs[label]['worst_torque_error_pct']:.2f} % rated inside the envelope")
+        bar.update()
     header = ["operating point", *runs]
     table = []
     for k, (pct, rpm) in enumerate(points):
-        table.append([f"{pct:g} % at {rpm:.0f} rpm"] + [
+        where = "" if inside[k] else " (beyond the motor's envelope)"
+        table.append([f"{pct:g} % at {rpm:.0f} rpm{where}"] + [
             f"{r['rows'][k]['torque_error_pct']:+.2f} % / {r['rows'][k]['current_per_Nm']:.2f} "
             f"A/Nm / {r['rows'][k]['voltage_margin_pct']:.0f} % ({r['rows'][k]['reference_mode']}"
             + (", voltage saturated)" if r["rows"][k]["voltage_margin_pct"] < 0.5 else ")")
@@ -211,21 +221,40 @@ def run(args: argparse.Namespace) -> int:
             else tr.OPERATING_SPEEDS
         points = tr.operating_points(params, torques, speeds)
         learned = args.model or "models/pmsm_icndm"
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=3 + 2 + len(tr.PAIRINGS) + 1, unit="stage", disable=args.quiet)
         fmaps, gens = {}, {}
         for name, src in (("icndm", learned), ("nominal", "nominal"), ("truth", "truth")):
+            bar.set_description(f"flux map: {name}")
             model = load_named_model(src, params)
             fmaps[name] = model_flux_map(model, params)
             gens[name] = (ReferenceGenerator(fmaps[name], params), model)
-        rated = rated_torque(params)
-        acc_text, acc = _accuracy_section(fmaps, params)
+            bar.update()
+        rated, rated_source = nameplate_torque(motor)
+        # the motor's envelope: the commands its own (truth) references reach within the limits
+        inside = [gens["truth"][0].reference(pct / 100 * rated, params.rpm_to_omega_e(rpm)
+                                             ).reached for pct, rpm in points]
+        bar.set_description("torque accuracy")
+        acc_text, acc = _accuracy_section(fmaps, params, rated)
         plot_torque_error(fmaps, params, rated, out / "torque_error.png")
-        lut, gen = motor_lut(gens["icndm"][1], params, 13, 9, source=learned)
+        bar.update()
+        bar.set_description("learned reference table")
+        lut, gen = motor_lut(gens["icndm"][1], params, 13, 9, source=learned, rated=rated)
         lut.save(out / "references_learned.npz")
         plot_references(lut, gen, params, out / "references_learned.png")
         static = tr.static_rows(fmaps, {k: g for k, (g, _) in gens.items()}, params, points,
                                 rated)
-        runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model)
-        gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
+        bar.update()
+        runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model, inside, bar)
+        bar.set_description("GEM")
+        if load_motor(DEFAULT_MOTOR).params == params:
+            gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
+        else:  # the shipped GEM ICNDM is the shipped motor's
+            gem_text, gem = (f"Skipped: the shipped GEM ICNDM was trained on the shipped motor, "
+                             f"not on `{motor.name}`."), {}
+        bar.update()
+        bar.close()
     except IcndmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -237,7 +266,8 @@ def run(args: argparse.Namespace) -> int:
         "pi_datasheet_worst_torque_error_pct": runs["datasheet refs + pi"]
         ["worst_torque_error_pct"],
         "oracle_worst_torque_error_pct": runs["truth refs + oracle-rti"]["worst_torque_error_pct"],
-        "rated_torque_Nm": rated, "hold_s": hold, "quick": args.quick,
+        "rated_torque_Nm": rated, "rated_torque_source": rated_source,
+        "inside_envelope": inside, "hold_s": hold, "quick": args.quick,
         "operating_points": points, "torque_accuracy": acc, "static_reference_errors": static,
         "closed_loop": runs, "gem": gem, "motor": params.to_dict(), "model": learned,
     }
@@ -247,15 +277,28 @@ def run(args: argparse.Namespace) -> int:
         [[f"{r['torque_pct']:g} % at {r['speed_rpm']:.0f} rpm",
           *(f"{r[k]:+.2f} % ({r[k + ' mode']})" for k in ("icndm", "nominal", "truth"))]
          for r in static])
-    report = f"""# Torque from the learned flux map (saturating truth plant)
+    plant = "saturating truth plant" if motor.saturated else \
+        "simulated truth plant, constant inductances"
+    beyond = [f"{pct:g} % at {rpm:.0f} rpm" for (pct, rpm), ok in zip(points, inside,
+                                                                      strict=True) if not ok]
+    beyond_text = (
+        "Beyond the motor's envelope (its own references cannot reach the command within the "
+        f"limits; reported apart, not in the headline): {', '.join(beyond)}; worst there: "
+        f"learned + ICNDM RTI "
+        f"{runs['learned refs + icndm-rti']['beyond_envelope_worst_torque_error_pct']:.2f} %, "
+        f"datasheet + nominal RTI "
+        f"{runs['datasheet refs + nominal-rti']['beyond_envelope_worst_torque_error_pct']:.2f} "
+        "%." if beyond else "Every operating point lies inside the motor's envelope.")
+    report = f"""# Torque from the learned flux map ({plant})
 
-Rated torque {rated:.1f} N m (the truth's MTPA torque at i_nom = {params.i_nom:g} A). Motor:
+Rated torque {rated:.1f} N m ({rated_source}; errors are in % of it). Motor:
 `{motor.name}`; learned model `{learned}`. Operating points held {hold * 1e3:g} ms each; steady
 state = mean true current over the last 40 % of the hold, torque = the truth's co-energy torque
 there. References use 90 % of the voltage circle (ReferenceSettings.voltage_margin).
 
-**Worst steady-state torque error, same operating points: learned references + ICNDM RTI
-{learned_worst:.2f} % of rated; datasheet references + nominal RTI {datasheet_worst:.2f} %.**
+**Worst steady-state torque error over the operating points inside the motor's envelope:
+learned references + ICNDM RTI {learned_worst:.2f} % of rated; datasheet references + nominal
+RTI {datasheet_worst:.2f} %.** {beyond_text}
 
 ## Torque estimate against the truth's co-energy torque
 

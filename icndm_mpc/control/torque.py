@@ -323,19 +323,20 @@ def rated_torque(params: PMSMParams, flux: FluxMap = flux_linkage) -> float:
 
 
 def torque_accuracy(fmap: ModelFluxMap, params: PMSMParams, flux: FluxMap = flux_linkage,
-                    points: int = 41, bands: tuple[float, ...] = ACCURACY_BANDS
-                    ) -> list[dict[str, float]]:
+                    points: int = 41, bands: tuple[float, ...] = ACCURACY_BANDS,
+                    rated: float | None = None) -> list[dict[str, float]]:
     """The map's torque against the torque of ``flux`` (default: the truth's co-energy torque).
 
     The points are a ``points x points`` grid over the current disc ``|i| <= band i_max`` (both
     half planes, motoring and braking); one row per band with the largest and RMS error in N m
-    and the largest in % of :func:`rated_torque` (of ``flux``).
+    and the largest in % of ``rated`` (default :func:`rated_torque` of ``flux``; a motor's
+    nameplate torque where it has one).
     """
     axis = np.linspace(-params.i_max, params.i_max, check_int(points, "points", 3))
     gd, gq = (g.ravel() for g in np.meshgrid(axis, axis, indexing="ij"))
     err = fmap.torque(gd, gq) - electromagnetic_torque(gd, gq, params, flux)
     radius = np.hypot(gd, gq)
-    rated = rated_torque(params, flux)
+    rated = rated_torque(params, flux) if rated is None else float(rated)
     rows = []
     for band in bands:
         mask = radius <= band * params.i_max * (1.0 + 1e-12)

@@ -4,7 +4,9 @@
 Tables:
 
 - ``[motor]``: the :class:`~icndm_mpc.plants.pmsm.PMSMParams` fields by their names (``p``,
-  ``l_d``, ``l_q``, ``r_s``, ``psi_p``, ``i_max``, ``u_dc``, ``n_max``, ``i_nom``, ``n_nom``);
+  ``l_d``, ``l_q``, ``r_s``, ``psi_p``, ``i_max``, ``u_dc``, ``n_max``, ``i_nom``, ``n_nom``),
+  and optionally the nameplate's rated torque ``t_nom`` (N m, at ``i_nom``: the torque that
+  reference tables, the torque scenario and its reports state their errors against);
 - ``[saturation]`` (optional): ``l_d_inf``, ``i_sat_d``, ``l_q_inf``, ``i_sat_q``, ``l_cross``,
   ``i_cross``. Left out, the truth model has no saturation (constant inductances): a motor file
   never inherits another motor's saturation;
@@ -34,11 +36,13 @@ from icndm_mpc._core.resources import RESOURCES, resolve
 from icndm_mpc._core.validate import positive
 
 __all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
-           "MECHANICS_KEYS", "SATURATION_KEYS"]
+           "NAMEPLATE_KEYS", "MECHANICS_KEYS", "SATURATION_KEYS"]
 
 #: The shipped motor file (``motors/default.toml``; package data through ``icndm_mpc/resources``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
 MOTOR_KEYS = ("p", "l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_nom", "n_nom")
+#: Optional keys of ``[motor]`` that are the nameplate's, not the motor model's.
+NAMEPLATE_KEYS = ("t_nom",)
 SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
 _DRIVE_KEYS = ("ts", "delay_steps")
 MECHANICS_KEYS = ("j", "t_peak", "t_load_max")
@@ -105,6 +109,8 @@ class Motor:
         Whether the file gave saturation data.
     mechanics
         The shaft (:class:`Mechanics`), or ``None`` where the file has no ``[mechanics]``.
+    t_nom
+        The nameplate's rated torque in N m, or ``None`` where the file gives none.
     """
 
     params: Any
@@ -113,9 +119,12 @@ class Motor:
     name: str = "motor"
     saturated: bool = True
     mechanics: Mechanics | None = None
+    t_nom: float | None = None
 
     def __post_init__(self) -> None:
         positive(self.ts, "motor ts")
+        if self.t_nom is not None:
+            positive(self.t_nom, "motor t_nom")
         # a current loop sampled slower than the currents settle is no current loop (and the
         # plant's Newton step in flux coordinates stops converging far beyond it)
         p = self.params
@@ -138,6 +147,8 @@ class Motor:
                "delay_steps": self.delay_steps, "saturated": self.saturated}
         if self.mechanics is not None:
             out["mechanics"] = self.mechanics.to_dict()
+        if self.t_nom is not None:
+            out["t_nom"] = self.t_nom
         return out
 
     def speed_rate(self) -> float | None:
@@ -192,7 +203,8 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     if unknown:
         raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "
                           f"[drive], [mechanics]")
-    motor = _table(doc, "motor", MOTOR_KEYS, where, required=True)
+    motor = _table(doc, "motor", MOTOR_KEYS + NAMEPLATE_KEYS, where, required=True)
+    t_nom = motor.pop("t_nom", None)
     missing = [k for k in MOTOR_KEYS if k not in motor]
     if missing:
         raise ConfigError(f"{where}: [motor]: missing keys {missing}")
@@ -215,7 +227,7 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     try:
         params = PMSMParams(**motor, **sat)
         return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
-                     _mechanics(mech, params))
+                     _mechanics(mech, params), None if t_nom is None else float(t_nom))
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     except TypeError as exc:
