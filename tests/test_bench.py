@@ -222,21 +222,27 @@ def test_paper_configs_cover_the_paper_grid() -> None:
         assert len({json.dumps(c.train, sort_keys=True) for c in cells}) == 1
 
 
-def test_cli_bench_arguments() -> None:
-    from icndm_mpc.cli import build_parser, main
+def test_cli_bench_runs_the_paper_grid_it_was_asked_for(monkeypatch, tmp_path, capsys) -> None:
+    # what `icndm-mpc bench` runs: the paper grid with the options given (the grid itself is
+    # the other tests'), its report path printed; without --out nothing runs and it exits 2
+    import icndm_mpc.campaigns.bench as bench
+    from icndm_mpc.cli import main
 
-    args = build_parser().parse_args(
-        ["bench", "paper", "--quick", "--scheduler", "tcp://h:8786", "--out", "d"]
-    )
-    assert (args.suite, args.quick, args.scheduler, args.out) == (
-        "paper",
-        True,
-        "tcp://h:8786",
-        "d",
-    )
+    calls = []
+
+    def fake_run_paper(out, quick, scheduler, n_workers):
+        calls.append((out, quick, scheduler, n_workers))
+        return tmp_path / "report.md"
+
+    monkeypatch.setattr(bench, "run_paper", fake_run_paper)
+    assert main(["bench", "paper", "--quick", "--scheduler", "tcp://h:8786", "--out",
+                 str(tmp_path)]) == 0
+    assert calls == [(str(tmp_path), True, "tcp://h:8786", calls[0][3])]
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'report.md'}"
     with pytest.raises(SystemExit) as exc:
-        main(["bench", "paper"])  # --out is required
-    assert exc.value.code == 2
+        main(["bench", "paper"])
+    assert exc.value.code == 2 and "--out" in capsys.readouterr().err
+    assert len(calls) == 1
 
 
 def test_identical_cells_are_reused_from_another_grid(local_run, tmp_path) -> None:

@@ -21,8 +21,22 @@ NORM = {
 }
 
 
-def test_registry_holds_icndm():
-    assert MODEL_TYPES["icndm"] is ICNDM
+def test_the_registry_builds_an_icndm_with_the_training_splits_normalisation():
+    from icndm_mpc.data import simulate_dataset
+    from icndm_mpc.training import build_model
+
+    ds = simulate_dataset("vanderpol", 2, 40, seed=0)
+    m = build_model("icndm", ds, seed=0)
+    assert isinstance(m, MODEL_TYPES["icndm"]) and isinstance(m, ICNDM)
+    x = ds.x.reshape(-1, ds.x.shape[-1])
+    np.testing.assert_allclose(m.x_mean.numpy(), x.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(m.x_std.numpy(), x.std(0), rtol=1e-5)
+    # the same seed gives the same weights, another seed others
+    same, other = build_model("icndm", ds, seed=0), build_model("icndm", ds, seed=1)
+    w = [p.detach() for p in m.parameters()]
+    assert all(torch.equal(a, b.detach()) for a, b in zip(w, same.parameters(), strict=True))
+    assert not all(torch.equal(a, b.detach()) for a, b in zip(w, other.parameters(),
+                                                             strict=True))
 
 
 def test_forward_is_scaled_field_of_normalised_inputs():

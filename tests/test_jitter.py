@@ -49,6 +49,15 @@ def test_merge_shifts_the_second_recording() -> None:
 
 
 def test_recording_is_a_consistent_trace() -> None:
+    # a 1 ns threshold makes nearly every interval between two clock readings a gap, so the
+    # bookkeeping is checked on a quiet host too: the gaps tile the span, none overlaps
+    tr = record_gaps(0.005, threshold_s=1e-9)
+    assert tr.lengths_s.size > 100
+    assert 0.5 * tr.span_s < tr.lengths_s.sum() <= tr.span_s + 1e-12
+    assert tr.span_s >= 0.005
+    ends = tr.starts_s + tr.lengths_s
+    assert np.all(tr.starts_s[1:] >= ends[:-1] - 1e-12)
+    assert ends[-1] <= tr.span_s + 1e-12
     tr = record_gaps(0.05, threshold_s=1e-6)
     assert tr.span_s >= 0.05
     assert np.all(tr.lengths_s > 1e-6)

@@ -116,9 +116,12 @@ def test_excess_and_steady_state_columns_come_from_metrics(report_dir: Path) -> 
 @pytest.mark.slow
 def test_report_renders_again_identically(report_dir: Path) -> None:
     before = json.loads((report_dir / "metrics.json").read_text())
+    text = (report_dir / "report.md").read_text()
+    (report_dir / "report.md").unlink()  # rendered again from the saved results alone
     render_report(report_dir)
     after = json.loads((report_dir / "metrics.json").read_text())
     assert before == after
+    assert (report_dir / "report.md").read_text() == text
 
 
 def test_unknown_controller_is_rejected(tmp_path: Path) -> None:
