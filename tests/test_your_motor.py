@@ -64,9 +64,16 @@ def _tiny(argv: list[str], out: Path, config: Path) -> list[str]:
             if prev == "--trajectories" and "--seed" in argv and \
                     argv[argv.index("--seed") + 1] == "1":
                 a = "2"  # the test bench's second session: fewer trajectories
+            if prev == "--trajectories" and "--seed" in argv and \
+                    argv[argv.index("--seed") + 1] == "2":
+                a = "4"  # the calibration session: enough rollout starts at eps = 0.01
         res.append(a.replace("out/m48", str(out)))
     if res[:2] == ["python", "scenarios/gem_tracking.py"]:
         res = [sys.executable, *res[1:], "--duration", "0.02", "--noest", "none", "--quiet"]
+    elif res[0] == "python":
+        res = [sys.executable, *res[1:]]
+    elif res[1] == "track":
+        res = [*res, "--duration", "0.02", "--noest", "none", "--quiet"]
     return res
 
 
@@ -79,7 +86,8 @@ def test_tutorial_commands_end_to_end(tmp_path):
     commands = doc_commands()
     stages = [c[1] if c[0] == "icndm-mpc" else c[1] for c in commands]
     assert stages == ["simulate", "simulate", "import", "import", "train", "evaluate",
-                      "certify", "export", "references", "scenarios/gem_tracking.py"]
+                      "certify", "export", "simulate", "import", "-m", "references",
+                      "scenarios/gem_tracking.py", "track"]
     for argv in commands:
         cmd = _tiny(argv, out, config)
         if cmd[0] == "icndm-mpc":
@@ -111,6 +119,14 @@ def test_tutorial_commands_end_to_end(tmp_path):
     lut = ReferenceLUT.load(out / "references.npz")
     assert lut.i_d.shape == (3, 2) and lut.meta["i_max"] == motor.params.i_max
     assert np.hypot(lut.i_d, lut.i_q).max() <= motor.params.i_max
+    # the calibration stored its bounds in the card; the NMPC on the model folder ran with its
+    # monitor (the report's monitor section)
+    bound = json.loads((out / "model" / "card.json").read_text())["model_error_bound"]
+    assert bound["statistic"] == "calibrated" and bound["eps"] == 0.01
+    track = json.loads((out / "track" / "metrics.json").read_text())
+    assert set(track["controllers"]) == {"icndm-nmpc", "pi"}
+    assert track["controllers"]["icndm-nmpc"]["fallbacks"] == 0
+    assert "Runtime model monitor" in (out / "track" / "report.md").read_text()
 
 
 def test_simulate_with_a_motor_file_and_the_bench_csv(tmp_path, capsys):
@@ -219,3 +235,16 @@ def test_a_bad_motor_file_is_one_line_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "i_nom: expected <= i_max = 155, got 180" in err
     assert not list(tmp_path.glob("d.*"))
+
+
+def test_every_shell_block_in_docs_is_run_by_a_test():
+    # docs/*.md: each ```bash block is the tutorial's (run above, command by command) or the
+    # suite's own entry points (docs/testing.md: `make test` is what runs this test)
+    tutorial = re.search(r"<!-- tutorial -->\s*```bash\n(.*?)```", DOC.read_text(), re.S)
+    suite = {"make test", "make test-fast"}
+    for doc in sorted((ROOT / "docs").glob("*.md")):
+        for block in re.findall(r"```(?:bash|sh|console)\n(.*?)```", doc.read_text(), re.S):
+            if doc == DOC and block == tutorial.group(1):
+                continue
+            commands = {ln.split("#")[0].strip() for ln in block.splitlines()} - {""}
+            assert commands <= suite, (doc.name, sorted(commands - suite))
