@@ -248,3 +248,16 @@ def test_every_shell_block_in_docs_is_run_by_a_test():
                 continue
             commands = {ln.split("#")[0].strip() for ln in block.splitlines()} - {""}
             assert commands <= suite, (doc.name, sorted(commands - suite))
+
+
+def test_the_tutorials_training_config_resolves_from_any_folder(tmp_path, monkeypatch):
+    # `train --config models/gem_icndm/train.toml` outside a checkout: the shipped file, unless
+    # a local file of that name exists
+    from icndm_mpc.training import load_train_config
+
+    monkeypatch.chdir(tmp_path)
+    cfg, hparams = load_train_config("models/gem_icndm/train.toml")
+    assert cfg.epochs == 40 and hparams["flux_units"] == 16
+    (tmp_path / "models" / "gem_icndm").mkdir(parents=True)
+    (tmp_path / "models" / "gem_icndm" / "train.toml").write_text("epochs = 3\n")
+    assert load_train_config("models/gem_icndm/train.toml")[0].epochs == 3
