@@ -450,8 +450,12 @@ def _add_references(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motor", default=None, help="motor file (limits, pole pairs; default "
                    "motors/default.toml)")
     p.add_argument("--out", required=True, help="look-up table (.npz); the plot goes beside it")
-    p.add_argument("--torques", type=int, default=21, help="torque commands, -1.5..1.5 rated")
-    p.add_argument("--speeds", type=int, default=17, help="speeds, 0..n_max")
+    p.add_argument("--torques", type=int, default=21, help="torque commands over the axis")
+    p.add_argument("--speeds", type=int, default=17, help="speeds over the axis")
+    p.add_argument("--max-torque", default="150%", help="the torque axis' top (the axis is "
+                   "symmetric): N m, or P%% of the motor file's rated torque t_nom")
+    p.add_argument("--max-speed", type=float, default=None, help="the speed axis' top in rpm "
+                   "(default and at most the motor's n_max)")
     p.add_argument("--voltage-margin", type=float, default=0.9,
                    help="share of U_dc/sqrt(3) a reference may use in steady state")
     p.add_argument("--grid", type=int, default=61, help="points per axis of the flux map the "
@@ -468,9 +472,36 @@ def _run_references(args: argparse.Namespace) -> int:
                           f"{args.speeds}")
     if args.grid < 5:
         raise _UsageError(f"--grid: expected >= 5 points per axis, got {args.grid}")
-    print(write_references(args.model, motor.params, args.out, args.torques, args.speeds,
-                           args.grid, args.voltage_margin))
+    print(write_references(args.model, motor, args.out, args.torques, args.speeds,
+                           args.grid, args.voltage_margin, args.max_torque, args.max_speed))
     return 0
+
+
+def _add_track(sub: argparse._SubParsersAction) -> None:
+    from icndm_mpc.campaigns import track
+
+    track.add_arguments(sub.add_parser("track", help="closed-loop current tracking of "
+                                       "controllers on a motor's plant, with its report"), None)
+
+
+def _run_track(args: argparse.Namespace) -> int:
+    from icndm_mpc.campaigns import track
+
+    return track.run(args)
+
+
+def _add_torque(sub: argparse._SubParsersAction) -> None:
+    from icndm_mpc.campaigns import torque_scenario
+
+    torque_scenario.add_arguments(sub.add_parser("torque", help="torque estimate and references "
+                                                 "of a learned model against the datasheet's, "
+                                                 "with its report"), None)
+
+
+def _run_torque(args: argparse.Namespace) -> int:
+    from icndm_mpc.campaigns import torque_scenario
+
+    return torque_scenario.run(args)
 
 
 class _UsageError(IcndmError, ValueError):
@@ -490,6 +521,8 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
     "references": (_add_references, _run_references),
+    "track": (_add_track, _run_track),
+    "torque": (_add_torque, _run_torque),
 }
 
 

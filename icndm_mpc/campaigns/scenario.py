@@ -70,10 +70,11 @@ def reference_profile(
     params: PMSMParams,
     flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
     generator: Any = None,
+    profile: str | Path | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """The main profile's reference currents (T, 2), electrical speed (T,) and segment table.
 
-    :data:`PROFILE` loaded for ``params`` and built by
+    :data:`PROFILE` (or the profile file ``profile``) loaded for ``params`` and built by
     :func:`~icndm_mpc.campaigns.profile.build_profile` (``generator``, ``flux``: see there),
     its segments scaled to ``duration`` s in all (``None``: the file's own length, the one at
     which its speed changes are physical).
@@ -83,7 +84,7 @@ def reference_profile(
     ConfigError
         If the duration gives fewer than 10 samples per reference.
     """
-    segments = load_profile(PROFILE, params)
+    segments = load_profile(PROFILE if profile is None else profile, params)
     if duration is not None:
         segments = scaled(segments, duration)
     n_refs = sum(s.commands for s in segments)
@@ -108,6 +109,8 @@ def own_references(
     motor: Any,
     duration: float | None,
     models: Mapping[str, Callable[[PMSMParams], Any]],
+    flux: Callable[[np.ndarray, np.ndarray, PMSMParams], tuple[Any, Any]] = flux_linkage,
+    profile: str | Path | None = None,
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray, list[dict]]], list[str]]:
     """The main profile for each controller with its own model's references
     (:func:`reference_model`): torque commands through the reference generator on that model's
@@ -115,7 +118,8 @@ def own_references(
     steady-state voltages, the truth's or the datasheet's analytic map), so that the torque it
     produces shows what its model knows. Returns ``name -> (refs, omega_e, segments)`` and
     notes: a model whose flux map cannot be read falls back to the datasheet's references,
-    named in a note.
+    named in a note. ``flux`` (the plant's flux map, for reachability and the oracle) and
+    ``profile`` as in :func:`reference_profile`.
     """
     from icndm_mpc.control.references import ReferenceGenerator
     from icndm_mpc.control.settings import ReferenceSettings
@@ -131,7 +135,7 @@ def own_references(
             continue
         gen = None
         if key == "oracle":
-            gen = ReferenceGenerator(analytic_flux_map(params, flux_linkage, points=41), params,
+            gen = ReferenceGenerator(analytic_flux_map(params, flux, points=41), params,
                                      settings)
         elif key != "nominal" and key in models:
             try:
@@ -140,7 +144,8 @@ def own_references(
             except IcndmError as exc:
                 notes.append(f"`{key}` model: no flux map ({exc}); its controllers follow "
                              "the datasheet model's references")
-        by_model[key] = reference_profile(duration, ts, params, generator=gen)
+        by_model[key] = reference_profile(duration, ts, params, flux=flux, generator=gen,
+                                          profile=profile)
     return {n: by_model[reference_model(n)] for n in names}, notes
 
 
@@ -175,18 +180,21 @@ def add_tracking_arguments(
     controllers: Sequence[str],
     fast_noest: Sequence[str],
     default_duration: float,
-    default_out: Path,
-    retrain_help: str,
+    default_out: str | Path | None,
+    retrain_help: str | None,
 ) -> argparse.ArgumentParser:
-    """The options every tracking scenario takes."""
+    """The options every tracking scenario takes (``--out`` required where ``default_out`` is
+    ``None``; ``--retrain`` only with a ``retrain_help``)."""
     parser.add_argument("--controllers", default=",".join(controllers),
                         help=f"comma-separated subset of {','.join(controllers)}")
     parser.add_argument("--duration", type=float, default=default_duration,
                         help="seconds of motor time; the reference profile is scaled to it")
-    parser.add_argument("--out", default=str(default_out), help="report folder")
+    parser.add_argument("--out", default=None if default_out is None else str(default_out),
+                        required=default_out is None, help="report folder")
     parser.add_argument("--noise", type=float, default=0.0, help="current-sensor noise std in A")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    parser.add_argument("--retrain", action="store_true", help=retrain_help)
+    if retrain_help is not None:
+        parser.add_argument("--retrain", action="store_true", help=retrain_help)
     parser.add_argument("--noest", choices=("fast", "all", "none"), default="fast",
                         help="which MPCs also run without the disturbance estimator "
                              f"(fast: {','.join(fast_noest)})")
