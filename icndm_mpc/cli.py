@@ -1,9 +1,9 @@
 """The ``icndm-mpc`` command line.
 
 Each sub-command is a pair ``_add_NAME(subparsers)`` / ``_run_NAME(args) -> int`` registered in
-:data:`COMMANDS`. Errors of the toolkit (:class:`~icndm_mpc._core.errors.IcndmError`) and bad
-arguments
-end with exit code 2 and a one-line message, never a traceback.
+:data:`COMMANDS`. Errors of the toolkit (:class:`~icndm_mpc._core.errors.IcndmError`), OS
+errors (read-only, full, missing paths) and bad arguments end with exit code 2 and a one-line
+message, never a traceback (:func:`~icndm_mpc._core.errors.run_reporting`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc._core.errors import ConfigError, IcndmError, run_reporting
 
 __all__ = ["main", "build_parser"]
 
@@ -39,6 +39,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--list", action="store_true", help="list the plants and exit")
 
 
+#: Upper bounds of ``simulate``'s sizes (checked before any work: the largest is a few GiB).
+SIMULATE_BOUNDS = {"trajectories": 10_000, "steps": 1_000_000, "samples": 50_000_000}
+
 #: The plants a motor file describes.
 _MOTOR_SYSTEMS = ("pmsm", "pmsm_nominal", "gem")
 
@@ -52,6 +55,14 @@ def _run_simulate(args: argparse.Namespace) -> int:
         return 0
     if args.system is None or (args.out is None and args.csv is None):
         raise _UsageError("simulate needs SYSTEM and --out FILE.npz (or --csv FILE.csv)")
+    from icndm_mpc._core.validate import check_size
+
+    check_size(args.trajectories, "--trajectories", 1, SIMULATE_BOUNDS["trajectories"])
+    check_size(args.steps, "--steps", 1, SIMULATE_BOUNDS["steps"])
+    if args.trajectories * args.steps > SIMULATE_BOUNDS["samples"]:
+        raise _UsageError(f"--trajectories x --steps: expected at most "
+                          f"{SIMULATE_BOUNDS['samples']:,} samples, got "
+                          f"{args.trajectories * args.steps:,}")
     ts, params, extra = args.ts, {}, {}
     if args.motor is not None:
         from icndm_mpc.plants.motor import load_motor
@@ -407,6 +418,8 @@ def _add_codegen(sub: argparse._SubParsersAction) -> None:
                    help="the library's real type (default double)")
     p.add_argument("--prefix", default=None,
                    help="rename the library's symbols PREFIX_... (lib<PREFIX>.o, <PREFIX>.h)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty --out that is "
+                   "not a previous codegen output (only the files codegen writes are replaced)")
 
 
 def _run_codegen(args: argparse.Namespace) -> int:
@@ -426,27 +439,45 @@ def _add_references(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--motor", default=None, help="motor file (limits, pole pairs; default "
                    "motors/default.toml)")
     p.add_argument("--out", required=True, help="look-up table (.npz); the plot goes beside it")
-    p.add_argument("--torques", type=int, default=21, help="torque commands, -1.5..1.5 rated")
-    p.add_argument("--speeds", type=int, default=17, help="speeds, 0..n_max")
+    p.add_argument("--torques", type=int, default=21, help="torque commands, -1.5..1.5 rated "
+                   f"(2..{REFERENCE_BOUNDS['torques']})")
+    p.add_argument("--speeds", type=int, default=17,
+                   help=f"speeds, 0..n_max (2..{REFERENCE_BOUNDS['speeds']})")
     p.add_argument("--voltage-margin", type=float, default=0.9,
                    help="share of U_dc/sqrt(3) a reference may use in steady state")
     p.add_argument("--grid", type=int, default=61, help="points per axis of the flux map the "
-                   "model's torque is read from (over +-i_max)")
+                   f"model's torque is read from (over +-i_max; 5..{REFERENCE_BOUNDS['grid']})")
+
+
+#: Upper bounds of the reference table's sizes, checked before any work (the table is
+#: torques x speeds solves; the flux map grid^2 model evaluations; a few minutes at most).
+REFERENCE_BOUNDS = {"torques": 201, "speeds": 201, "grid": 401}
 
 
 def _run_references(args: argparse.Namespace) -> int:
+    from icndm_mpc._core.validate import check_size
     from icndm_mpc.campaigns.torque import write_references
     from icndm_mpc.plants.motor import load_motor
 
+    for name, low in (("torques", 2), ("speeds", 2), ("grid", 5)):
+        check_size(getattr(args, name), f"--{name}", low, REFERENCE_BOUNDS[name])
     motor = load_motor(args.motor)
-    if args.torques < 2 or args.speeds < 2:
-        raise _UsageError(f"--torques/--speeds: expected >= 2, got {args.torques}, "
-                          f"{args.speeds}")
-    if args.grid < 5:
-        raise _UsageError(f"--grid: expected >= 5 points per axis, got {args.grid}")
     print(write_references(args.model, motor.params, args.out, args.torques, args.speeds,
                            args.grid, args.voltage_margin))
     return 0
+
+
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    from icndm_mpc.control.calibration import add_arguments
+
+    add_arguments(sub.add_parser("calibrate", help="calibrate a model's one-step error bound on "
+                                 "data it never saw (the tube's w; --write stores it)"))
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from icndm_mpc.control.calibration import run
+
+    return run(args)
 
 
 class _UsageError(IcndmError, ValueError):
@@ -465,6 +496,7 @@ COMMANDS: dict[str, tuple[Callable, Callable[[argparse.Namespace], int]]] = {
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
     "references": (_add_references, _run_references),
+    "calibrate": (_add_calibrate, _run_calibrate),
 }
 
 
@@ -484,14 +516,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    try:
-        return COMMANDS[args.command][1](args)
-    except IcndmError as exc:
-        print(f"icndm-mpc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"icndm-mpc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_reporting(f"icndm-mpc {args.command}", COMMANDS[args.command][1], args)
 
 
 if __name__ == "__main__":

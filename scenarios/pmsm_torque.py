@@ -35,7 +35,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from icndm_mpc._core.errors import ConfigError, IcndmError  # noqa: E402
+from icndm_mpc._core.errors import ConfigError, IcndmError, one_line, run_reporting  # noqa: E402
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json  # noqa: E402
 from icndm_mpc._core.resources import RESOURCES  # noqa: E402
 from icndm_mpc.campaigns import torque_runs as tr  # noqa: E402
@@ -194,12 +194,21 @@ def _gem_closed_loop(motor, gem_model, gens, points, rated, hold) -> dict[str, f
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The scenario; a refusal or an OS error is one line on stderr, exit 2."""
+    return run_reporting(f"{Path(__file__).name}", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
     try:
         motor = load_motor(args.motor)
-        if motor.name != "default" and args.model is None:
+        shipped = load_motor(DEFAULT_MOTOR)
+        # the shipped ICNDM knows the shipped motor's currents at its ts: another [mechanics]
+        # (inertia, load) changes no current of the model
+        if (motor.params != shipped.params or motor.ts != shipped.ts) and args.model is None:
             raise ConfigError(f"--motor {args.motor}: the shipped ICNDM was trained on the "
-                              "shipped motor; expected --model PATH")
+                              "shipped motor's [motor], [saturation] and ts; expected --model "
+                              "PATH for another motor")
         params, out = motor.params, Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         hold = args.hold if args.hold is not None else (0.005 if args.quick else DEFAULT_HOLD)
@@ -223,8 +232,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 rated)
         runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model)
         gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
-    except IcndmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (IcndmError, OSError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     learned_worst = runs["learned refs + icndm-rti"]["worst_torque_error_pct"]
     datasheet_worst = runs["datasheet refs + nominal-rti"]["worst_torque_error_pct"]

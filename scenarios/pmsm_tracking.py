@@ -33,7 +33,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from icndm_mpc._core.errors import IcndmError  # noqa: E402
+from icndm_mpc._core.errors import IcndmError, one_line, run_reporting  # noqa: E402
 from icndm_mpc.campaigns.registry import (  # noqa: E402
     CONTROLLERS as KNOWN_CONTROLLERS,
 )
@@ -103,6 +103,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The scenario; a refusal or an OS error is one line on stderr, exit 2."""
+    return run_reporting(f"{Path(__file__).name}", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
     try:
         names = select_controllers(args.controllers, CONTROLLERS)
@@ -136,8 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "segments": segments,
             "notes": segment_notes(segments, params.u_max),
         }
-    except IcndmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (IcndmError, OSError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     return finish(args.out, results, config)
 

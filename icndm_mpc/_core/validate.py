@@ -68,6 +68,8 @@ def as_array(
 
 def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
     """Check that a scalar is finite and positive (or non-negative) and return it as float."""
+    if isinstance(value, bool | str | bytes):  # float(True) is 1.0, float("1e-4") a number
+        raise ConfigError(f"{name}: expected a number, got {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
@@ -128,6 +130,38 @@ def check_int(value: Any, name: str, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ConfigError(f"{name}: expected an int >= {low}, got {value!r}")
     return value
+
+
+def check_size(value: Any, name: str, low: int, high: int) -> int:
+    """Check that a size a user sets (grid points, samples, horizon) is an ``int`` in
+    ``[low, high]``; ``high`` is the documented upper bound that keeps the work bounded.
+
+    Raises
+    ------
+    ConfigError
+        If it is not an int or outside the range (the message names both bounds).
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ConfigError(f"{name}: expected an int in [{low}, {high}], got {value!r}")
+    return value
+
+
+def in_range(value: Any, name: str, low: float, high: float, unit: str = "") -> float:
+    """Check that ``value`` is a finite number (not a bool or a string) in ``[low, high]``;
+    return it as float.
+
+    Raises
+    ------
+    ConfigError
+        Naming the range and the unit.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ConfigError(f"{name}: expected a number, got {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and low <= v <= high):
+        raise ConfigError(f"{name}: expected a finite value in [{low:g}, {high:g}]"
+                          f"{' ' + unit if unit else ''}, got {value!r}")
+    return v
 
 
 def check_bool(value: Any, name: str) -> bool:

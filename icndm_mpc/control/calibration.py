@@ -42,6 +42,11 @@ Command line (``--write`` stores the record as the card's ``model_error_bound``)
 
     icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz
     python -m icndm_mpc.control.calibration models/pmsm_icndm out/pmsm_cal.npz --write
+
+(``icndm-mpc calibrate`` is the same command.) The data are checked first
+(:func:`check_calibration_data`: excitation, coverage of the model's data region, units), and
+``--write`` refuses a bound more than :data:`SHRINK_MAX` times below the card's unless
+``--force`` (:func:`check_shrink`).
 """
 
 from __future__ import annotations
@@ -58,7 +63,9 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_int, positive
 
-__all__ = ["RULE", "STEPS", "conformal_rank", "calibrate_model_error", "main"]
+__all__ = ["RULE", "STEPS", "MAX_STEPS", "COVERAGE_MIN", "UNIT_FACTOR", "SHRINK_MAX",
+           "conformal_rank", "calibrate_model_error", "check_calibration_data", "check_shrink",
+           "add_arguments", "run", "main"]
 
 #: Open-loop steps calibrated by default: N + 1 of the shipped settings (N = 10 with delay
 #: compensation).
@@ -69,6 +76,12 @@ RULE = ("k-th largest of n one-step errors, k the largest with BinomCDF(k - 1; n
         "delta: bounds the (1 - eps)-quantile of the one-step error with confidence 1 - delta "
         "(order statistics, as in split conformal prediction), for data drawn like the "
         "calibration set")
+
+
+def _check_levels(eps: float, delta: float) -> None:
+    for name, v in (("eps", eps), ("delta", delta)):
+        if not (0.0 < positive(v, name) < 1.0):
+            raise ConfigError(f"{name}: expected a value in (0, 1), got {v!r}")
 
 
 def conformal_rank(n: int, eps: float, delta: float) -> int:
@@ -83,9 +96,7 @@ def conformal_rank(n: int, eps: float, delta: float) -> int:
     from scipy.stats import binom
 
     n = check_int(n, "n", 1)
-    for name, v in (("eps", eps), ("delta", delta)):
-        if not (0.0 < positive(v, name) < 1.0):
-            raise ConfigError(f"{name}: expected a value in (0, 1), got {v!r}")
+    _check_levels(eps, delta)
     ks = np.arange(1, n + 1)
     ok = binom.cdf(ks - 1, n, eps) <= delta
     if not ok[0]:
@@ -120,6 +131,90 @@ def _rollout_errors(F: Any, FJ: Any, ds: Any, steps: int, stride: int
         err[j] = np.linalg.norm(ds.x[:, starts + j + 1].reshape(-1, n) - x, axis=1)
         gain[j] = np.linalg.norm(jac, ord=2, axis=(1, 2))
     return err, gain
+
+
+#: The least share of the model's data region (per state and input) the calibration data
+#: must span: a bound calibrated on a corner of the region says nothing about the rest.
+COVERAGE_MIN = 0.5
+#: The most the calibration data may exceed the region's extent (per variable, as a factor of
+#: its largest magnitude): beyond it the data are in another unit (mA for A, ...).
+UNIT_FACTOR = 10.0
+#: The most a new bound may shrink the card's previous one without ``--force``.
+SHRINK_MAX = 2.0
+
+
+def check_calibration_data(info: dict[str, Any], ds: Any, where: str) -> None:
+    """Refuse calibration data that cannot calibrate the model of ``info`` (its
+    ``model.json``): other names, ts or dimensions; not finite; a variable that is not excited
+    (constant, e.g. all-zero data); data spanning less than :data:`COVERAGE_MIN` of the model's
+    data region on any variable; or values beyond :data:`UNIT_FACTOR` times the region's
+    magnitude (another unit).
+
+    Raises
+    ------
+    ConfigError
+        Naming the variable, what was expected and what the data hold.
+    """
+    from icndm_mpc.data.coverage import data_region
+    from icndm_mpc.training.evaluation import check_same_data
+
+    check_same_data(info, ds, f"calibration data {where}")
+    n, m = int(info.get("n_states", ds.n_states)), int(info.get("n_inputs", ds.n_inputs))
+    if (ds.n_states, ds.n_inputs) != (n, m):
+        raise ConfigError(f"calibration data {where}: expected {n} states and {m} inputs (the "
+                          f"model's), got {ds.n_states} and {ds.n_inputs}")
+    if not (np.all(np.isfinite(ds.x)) and np.all(np.isfinite(ds.u))):
+        raise ConfigError(f"calibration data {where}: expected finite values, got NaN or inf")
+    values = [ds.x[..., i] for i in range(n)] + [ds.u[..., j] for j in range(m)]
+    try:
+        region = data_region(info)
+    except ConfigError:
+        region = {}
+    names = list(region) or [f"x{i}" for i in range(n)] + [f"u{j}" for j in range(m)]
+    for name, v in zip(names, values, strict=False):
+        lo, hi = float(v.min()), float(v.max())
+        if not hi > lo:
+            raise ConfigError(f"calibration data {where}: expected {name} excited (varying), "
+                              f"got the constant {lo:g}")
+        if name not in region:
+            continue
+        r_lo, r_hi = region[name]
+        scale = max(abs(r_lo), abs(r_hi))
+        if max(abs(lo), abs(hi)) > UNIT_FACTOR * scale > 0:
+            raise ConfigError(f"calibration data {where}: expected {name} within "
+                              f"{UNIT_FACTOR:g} x the model's data region [{r_lo:.4g}, "
+                              f"{r_hi:.4g}], got [{lo:.4g}, {hi:.4g}] (another unit?)")
+        width = r_hi - r_lo
+        span = (min(hi, r_hi) - max(lo, r_lo)) / width if width > 0 else 1.0
+        if span < COVERAGE_MIN:
+            raise ConfigError(f"calibration data {where}: expected {name} to span at least "
+                              f"{COVERAGE_MIN:.0%} of the model's data region [{r_lo:.4g}, "
+                              f"{r_hi:.4g}], got [{lo:.4g}, {hi:.4g}] ({max(span, 0):.0%})")
+
+
+def check_shrink(model_dir: str | Path, record: dict[str, Any], force: bool = False) -> None:
+    """Refuse a new bound smaller than the card's previous one by more than
+    :data:`SHRINK_MAX` unless ``force`` (a bound that falls that far is more likely data that
+    miss the errors than a better model).
+
+    Raises
+    ------
+    ConfigError
+        Naming both values.
+    """
+    from icndm_mpc._core.resources import resolve
+    from icndm_mpc.control.tube import CARD_KEY
+
+    try:
+        card = json.loads((resolve(model_dir) / "card.json").read_text())
+        old = float(card[CARD_KEY]["value"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    new = float(record["value"])
+    if not force and old > 0 and new * SHRINK_MAX < old:
+        raise ConfigError(f"calibration: the new bound {new:.4g} A is below the card's "
+                          f"{old:.4g} A / {SHRINK_MAX:g}; expected at most a {SHRINK_MAX:g}x "
+                          f"shrink (check the data's excitation and coverage), or --force")
 
 
 def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 1e-3,
@@ -164,6 +259,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
 
     stride = check_int(stride, "stride", 1)
     steps = check_int(steps, "steps", 1)
+    _check_levels(eps, delta)  # before any work
     _, info = load_checkpoint(model_dir)
     train = info.get("dataset_meta") or {}
     ds = load_dataset(data)
@@ -172,6 +268,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         raise ConfigError(f"calibration data: expected data the model was not trained on, got "
                           f"{data} drawn with the training data's seed {train.get('seed')} "
                           f"(simulate it with another --seed)")
+    check_calibration_data(info, ds, str(data))
     torch_model = load_model(model_dir).double()
     pm = to_casadi(torch_model)
     err, gain = _rollout_errors(pm.discrete(ds.ts), pm.jacobians(ds.ts), ds, steps, stride)
@@ -197,27 +294,50 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m icndm_mpc.control.calibration MODEL_DIR DATA.npz [--write]``."""
-    from icndm_mpc.control.tube import write_model_error_bound
-
-    p = argparse.ArgumentParser(prog="python -m icndm_mpc.control.calibration",
-                                description=__doc__.split("\n")[0])
-    p.add_argument("model_dir")
-    p.add_argument("data")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of ``icndm-mpc calibrate`` (and of ``python -m`` this module)."""
+    p.add_argument("model_dir", help="model folder (checkpoint with card.json)")
+    p.add_argument("data", help="calibration dataset (.npz) the model was not trained on")
     p.add_argument("--eps", type=float, default=1e-3, help="quantile level 1 - eps")
     p.add_argument("--delta", type=float, default=1e-2, help="confidence 1 - delta")
     p.add_argument("--stride", type=int, default=10, help="every stride-th sample enters")
-    p.add_argument("--steps", type=int, default=STEPS, help="open-loop steps M calibrated")
+    p.add_argument("--steps", type=int, default=STEPS,
+                   help=f"open-loop steps M calibrated (1..{MAX_STEPS})")
     p.add_argument("--data-command", default="", help="the command that regenerated DATA")
     p.add_argument("--write", action="store_true", help="store it as the card's bound")
-    args = p.parse_args(argv)
+    p.add_argument("--force", action="store_true", help=f"with --write: accept a bound more "
+                   f"than {SHRINK_MAX:g}x below the card's")
+
+
+#: The most open-loop steps calibrated (the tube's horizon plus the delay, with room).
+MAX_STEPS = 200
+
+
+def run(args: argparse.Namespace) -> int:
+    """Calibrate (and with ``--write`` store) the bound of ``args``; returns the exit code."""
+    from icndm_mpc._core.validate import check_size
+    from icndm_mpc.control.tube import write_model_error_bound
+
+    check_size(args.steps, "--steps", 1, MAX_STEPS)
     rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta, args.stride,
                                 args.data_command, args.steps)
+    if args.write:
+        check_shrink(args.model_dir, rec, args.force)
     print(json.dumps(rec, indent=2))
     if args.write:
         print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m icndm_mpc.control.calibration MODEL_DIR DATA.npz [--write]`` (the same as
+    ``icndm-mpc calibrate``): errors in one line, exit 2."""
+    from icndm_mpc._core.errors import OneLineParser, run_reporting
+
+    prog = "python -m icndm_mpc.control.calibration"
+    p = OneLineParser(prog=prog, description=__doc__.split("\n")[0])
+    add_arguments(p)
+    return run_reporting(prog, run, p.parse_args(argv))
 
 
 if __name__ == "__main__":  # pragma: no cover

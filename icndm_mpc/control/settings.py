@@ -52,8 +52,10 @@ def check_weights(value: Any, name: str) -> tuple[float, ...]:
     return tuple(positive(v, f"{name}[{i}]", allow_zero=True) for i, v in enumerate(value))
 
 
-#: The longest prediction horizon (steps) an MPC accepts: 0.1 s at the motors' 100 us.
-MAX_HORIZON = 1000
+#: The longest prediction horizon (steps) an MPC accepts: 20 ms at the motors' 100 us (the
+#: shipped controllers use 10). The QP's set-up grows as N^2 to N^3: N = 1000 ran for minutes
+#: in the Python RTI and in codegen before its first step.
+MAX_HORIZON = 200
 
 
 def _bytes(n: float) -> str:

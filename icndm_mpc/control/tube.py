@@ -74,7 +74,7 @@ from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc._core.io import write_json
 
 __all__ = ["CurrentTube", "current_tube", "measure_model_error", "write_model_error_bound",
-           "attach_card", "check_card_binding", "CARD_KEY", "main"]
+           "attach_card", "check_card_binding", "record_digest", "CARD_KEY", "main"]
 
 #: The key of the model card that holds the model-error bound.
 CARD_KEY = "model_error_bound"
@@ -159,13 +159,27 @@ def check_card_binding(card: Mapping[str, Any] | None, model: Any, require: bool
     recorded is refused too (where the card's claims are used: the tightening); without it
     only two recorded hashes that differ are (a card copied onto other weights).
 
+    The numbers of ``model_error_bound`` are bound by its ``record_sha256``
+    (:func:`record_digest`): a record that does not match it is refused (with ``require``, one
+    without it too).
+
     Raises
     ------
     ConfigError
-        Naming both hashes, when they differ, or (``require``) when either side records none.
+        Naming both hashes, when they differ, or (``require``) when either side records none;
+        on a model-error record edited after it was written.
     """
     if not isinstance(card, Mapping) or not isinstance(card.get("certificate"), Mapping):
         return
+    bound = card.get(CARD_KEY)
+    if isinstance(bound, Mapping) and (require or "record_sha256" in bound):
+        stored = bound.get("record_sha256")
+        if stored != record_digest(bound):
+            raise ConfigError(
+                f"model card: expected its {CARD_KEY} to match its record_sha256, got "
+                f"{'none recorded' if stored is None else 'a record edited after it was written'}"
+                f" (value = {bound.get('value')!r}); recompute it with its command: "
+                f"{bound.get('command', 'icndm-mpc calibrate MODEL DATA --write')}")
     own = getattr(model, "card", None)
     actual = own.get("weights_sha256") if isinstance(own, Mapping) else None
     for key, part in (("certificate", card.get("certificate")), (CARD_KEY, card.get(CARD_KEY))):
@@ -322,15 +336,29 @@ def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str
     }
 
 
+def record_digest(record: Mapping[str, Any]) -> str:
+    """SHA-256 of a card's record (its canonical strict JSON, ``record_sha256`` left out): the
+    hash that binds its numbers, so that an edited bound is refused
+    (:func:`check_card_binding`)."""
+    import hashlib
+
+    from icndm_mpc._core.io import dumps_json
+
+    body = {k: v for k, v in record.items() if k != "record_sha256"}
+    return hashlib.sha256(dumps_json(body, indent=None, sort_keys=True).encode()).hexdigest()
+
+
 def write_model_error_bound(model_dir: str | Path, record: Mapping[str, Any],
                             key: str = CARD_KEY) -> Path:
     """Add (or replace) ``key`` (default ``model_error_bound``, the one the tube uses) in
-    ``model_dir/card.json``; nothing else changes."""
+    ``model_dir/card.json``, with its :func:`record_digest` as ``record_sha256``; nothing else
+    changes."""
     from icndm_mpc._core.resources import resolve
 
     path = resolve(model_dir) / "card.json"  # models/NAME: the shipped one
     card = json.loads(path.read_text())
-    card[key] = dict(record)
+    rec = {k: v for k, v in record.items() if k != "record_sha256"}
+    card[key] = {**rec, "record_sha256": record_digest(rec)}
     write_json(path, card)
     return path
 

@@ -10,6 +10,7 @@ rejects truncated, foreign or inconsistent files with a
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, DataFileError, IcndmError
-from icndm_mpc._core.io import atomic_write, atomic_write_text, dumps_json, jsonable
+from icndm_mpc._core.io import dumps_json, finish_interrupted, jsonable, staged_outputs
 from icndm_mpc.data.dataset import Dataset
 
 __all__ = ["FORMAT_TAG", "FORMAT_VERSION", "load_dataset", "save_dataset", "dataset_sha256"]
@@ -199,8 +200,17 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
     }
     text = dumps_json(header, indent=2)  # before any write: a bad header writes nothing
     npz.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(npz, lambda fh: _write_npz(fh, {"x": ds.x, "u": ds.u}))
-    atomic_write_text(js, text)
+    with staged_outputs(npz, js) as (tmp_npz, tmp_js):  # the pair: both or neither
+        with open(tmp_npz, "wb") as fh:
+            _write_npz(fh, {"x": ds.x, "u": ds.u})
+        tmp_js.write_text(text)
+        try:  # loads back, the shapes as written
+            with np.load(tmp_npz) as z:
+                same = z["x"].shape == ds.x.shape and z["u"].shape == ds.u.shape
+        except (ValueError, EOFError, zipfile.BadZipFile):
+            same = False
+        if not same:
+            raise OSError(errno.EIO, "the written arrays did not load back")
     return npz
 
 
@@ -231,6 +241,7 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         command that rewrites it.
     """
     npz, js = _paths(path)
+    finish_interrupted(npz)  # a killed save of the pair completes first
     for p in (npz, js):
         if not p.is_file():
             raise DataFileError(

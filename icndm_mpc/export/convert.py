@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc._core.io import jsonable
@@ -108,6 +109,20 @@ def _json_or_none(obj: Any) -> Any:
         return None
 
 
+def _check_scales(norm: Any, where: str) -> None:
+    """The normalisation's scales are finite and positive, its means finite (a zero scale
+    divides an input away: the model silently loses it)."""
+    for key in ("x_std", "u_std", "dx_scale", "x_mean", "u_mean"):
+        if key not in norm:
+            continue
+        v = np.asarray(norm[key], dtype=float)
+        bad = ~np.isfinite(v) if key.endswith("mean") else ~(np.isfinite(v) & (v > 0))
+        if bad.any():
+            want = "finite" if key.endswith("mean") else "finite and > 0"
+            raise ExportError(f"{where} normalisation {key}: expected {want} entries, got "
+                              f"{v.tolist()} (entries {np.flatnonzero(bad).tolist()})")
+
+
 def _field_and_metric(model: Any, sym: type) -> tuple[ca.Function, ca.Function | None]:
     """``f`` in physical units and the metric ``M(x)`` (or None) of a torch model."""
     from icndm_mpc.nn.base import DynamicsModel
@@ -121,6 +136,7 @@ def _field_and_metric(model: Any, sym: type) -> tuple[ca.Function, ca.Function |
         )
     n, m = model.n_states, model.n_inputs
     norm = model.normalization()
+    _check_scales(norm, type(model).__name__)
     x, u = sym.sym("x", n), sym.sym("u", m)
     xn = (x - ca.DM(norm["x_mean"])) / ca.DM(norm["x_std"])
     un = (u - ca.DM(norm["u_mean"])) / ca.DM(norm["u_std"])

@@ -14,6 +14,7 @@ The card is also written beside the file as ``<path without suffix>.json``.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 from pathlib import Path
@@ -22,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 
 from icndm_mpc._core.errors import ModelFileError
-from icndm_mpc._core.io import dumps_json, write_json
+from icndm_mpc._core.io import dumps_json, finish_interrupted, staged_outputs
 from icndm_mpc._core.resources import resolve
 
 if TYPE_CHECKING:
@@ -57,9 +58,9 @@ def save_prediction_model(
         main = pm.f
         card.update(main="f")
     path.parent.mkdir(parents=True, exist_ok=True)
-    # FileSerializer needs a path: write a temporary file and rename it (never half-written)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    card_text = dumps_json(card)
+    # the model and its card are one pair: both replaced or neither (staged_outputs)
+    with staged_outputs(path, path.with_suffix(".json")) as (tmp, tmp_card):
         ser = ca.FileSerializer(str(tmp))
         ser.pack(main)
         ser.pack(dumps_json(card, indent=None))
@@ -68,12 +69,21 @@ def save_prediction_model(
         if pm.metric is not None:
             ser.pack(pm.metric)
         del ser  # flushes and closes the file
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    write_json(path.with_suffix(".json"), card)
+        tmp_card.write_text(card_text)
+        _check_written(tmp, card)
     return path
+
+
+def _check_written(tmp: Path, card: dict[str, Any]) -> None:
+    """The file just written loads back with its card (CasADi's serialiser reports no write
+    error: a full disk leaves a truncated file that only reading finds)."""
+    try:
+        _, got, _, _ = _unpack(tmp)
+    except (RuntimeError, ValueError, ModelFileError) as exc:
+        raise OSError(errno.EIO, f"the written model did not load back ({type(exc).__name__}; "
+                      f"{tmp.stat().st_size} bytes): disk full?") from exc
+    if got.get("model_hash", card.get("model_hash")) != card.get("model_hash"):
+        raise OSError(errno.EIO, "the written model loaded back with another model_hash")
 
 
 def _unpack(path: Path) -> tuple[ca.Function, dict[str, Any], ca.Function, ca.Function | None]:
@@ -111,6 +121,7 @@ def read_prediction_model(cls: type[PredictionModel], path: str | os.PathLike) -
         If the file is missing, truncated, corrupt or not written by :meth:`save`.
     """
     path = resolve(path)
+    finish_interrupted(path)  # a killed save of the pair completes first
     if not path.is_file():
         raise ModelFileError(f"{path}: expected an exported model file, found none")
     head = path.read_bytes()[:64]

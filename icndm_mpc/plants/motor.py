@@ -34,7 +34,7 @@ from icndm_mpc._core.resources import RESOURCES, resolve
 from icndm_mpc._core.validate import positive
 
 __all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
-           "MECHANICS_KEYS", "SATURATION_KEYS"]
+           "MECHANICS_KEYS", "SATURATION_KEYS", "RANGES"]
 
 #: The shipped motor file (``motors/default.toml``; package data through ``icndm_mpc/resources``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
@@ -42,6 +42,29 @@ MOTOR_KEYS = ("p", "l_d", "l_q", "r_s", "psi_p", "i_max", "u_dc", "n_max", "i_no
 SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
 _DRIVE_KEYS = ("ts", "delay_steps")
 MECHANICS_KEYS = ("j", "t_peak", "t_load_max")
+
+#: The range a motor file's number may take, per ``[table] key`` (unit): wide enough for any
+#: drive from a servo to a traction motor, narrow enough that nothing derived from them (the
+#: voltage circle, the speed's rate bound, the numbers written into generated C) overflows.
+RANGES: dict[str, tuple[float, float, str]] = {
+    "p": (1, 100, ""), "l_d": (1e-9, 10.0, "H"), "l_q": (1e-9, 10.0, "H"),
+    "r_s": (1e-6, 1e3, "Ohm"), "psi_p": (1e-6, 100.0, "V s"), "i_max": (1e-3, 1e5, "A"),
+    "u_dc": (0.1, 1e5, "V"), "n_max": (1.0, 1e6, "rpm"), "i_nom": (1e-3, 1e5, "A"),
+    "n_nom": (1.0, 1e6, "rpm"), "l_d_inf": (1e-9, 10.0, "H"), "i_sat_d": (1e-3, 1e6, "A"),
+    "l_q_inf": (1e-9, 10.0, "H"), "i_sat_q": (1e-3, 1e6, "A"), "l_cross": (0.0, 10.0, "H"),
+    "i_cross": (1e-3, 1e6, "A"), "ts": (1e-7, 1.0, "s"), "delay_steps": (0, 100, "samples"),
+    "j": (1e-8, 1e5, "kg m^2"), "t_peak": (1e-6, 1e6, "N m"), "t_load_max": (0.0, 1e6, "N m"),
+}
+
+
+def _check_ranges(table: str, values: dict[str, Any], where: str) -> None:
+    """Every number of ``[table]`` in :data:`RANGES` (a ConfigError naming the file's key)."""
+    from icndm_mpc._core.validate import in_range
+
+    for key, value in values.items():
+        if key in RANGES:
+            low, high, unit = RANGES[key]
+            in_range(value, f"{where}: [{table}] {key}", low, high, unit)
 
 
 @dataclass(frozen=True)
@@ -212,6 +235,12 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     # an empty [mechanics] table is one without its required j, not a motor without mechanics
     mech = (_table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
             if "mechanics" in doc else None)
+    for name, table in (("motor", motor), ("saturation", sat if saturated else {}),
+                        ("drive", drive), ("mechanics", mech or {})):
+        _check_ranges(name, table, where)
+    if isinstance(drive["delay_steps"], float):
+        raise ConfigError(f"{where}: [drive] delay_steps: expected an integer, got "
+                          f"{drive['delay_steps']!r}")
     try:
         params = PMSMParams(**motor, **sat)
         return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,

@@ -152,7 +152,13 @@ def _load_weights(model: DynamicsModel, path: Path) -> None:
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types on a damaged file
-        raise ModelFileError(f"{weights}: corrupt: cannot be loaded ({exc})") from exc
+        # torch's text on a refused pickle is pages long: its first line says what it met
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()),
+                     type(exc).__name__)
+        kind = ("holds a pickled object other than tensors (refused: loading it would run "
+                "code)" if "weights_only" in str(exc) or "Unpickl" in type(exc).__name__
+                else "cannot be loaded")
+        raise ModelFileError(f"{weights}: corrupt: {kind} ({first[:200]})") from exc
     if not isinstance(state, dict):
         raise ModelFileError(f"{weights}: expected a state dict, got {type(state).__name__}")
     for name, tensor in state.items():

@@ -13,7 +13,6 @@ a killed run leaves behind never blocks; a run that ends removes it.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import os
 import shutil
@@ -21,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from icndm_mpc._core.errors import ModelFileError, TrainingError
-from icndm_mpc._core.io import write_json
+from icndm_mpc._core.io import replace_dir, write_json
 
 __all__ = ["MARKER", "TRAINING_FILES", "begin", "check_finished", "output_lock", "promote",
            "staging_dir"]
@@ -135,17 +134,6 @@ def begin(out: Path, *, resume: bool, resume_command: str) -> Path:
     return stage
 
 
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap folders ``a`` and ``b`` in one step (Linux ``renameat2(RENAME_EXCHANGE)``)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
-
-
 def promote(stage: Path, out: Path) -> None:
     """Replace ``out`` by the finished staging folder ``stage`` (files of ``out`` that training
     does not write, e.g. a README, are carried over)."""
@@ -158,13 +146,4 @@ def promote(stage: Path, out: Path) -> None:
                 else:
                     shutil.copy2(item, stage / item.name)
     (stage / MARKER).unlink(missing_ok=True)
-    if not out.exists():
-        os.replace(stage, out)
-        return
-    if not _exchange(stage, out):  # two renames: a kill between them leaves both folders
-        old = out.with_name(f".{out.name}.replaced")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-        os.replace(stage, out)
-        stage = old
-    shutil.rmtree(stage, ignore_errors=True)
+    replace_dir(stage, out)

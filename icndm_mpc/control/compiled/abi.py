@@ -129,6 +129,10 @@ def check_layout(lib: ctypes.CDLL, nx: int, nu: int, ne: int, horizon: int,
     """
     n = 26
     buf = (ctypes.c_int * n)()
+    if not hasattr(lib, "icndm_rti_layout"):  # another library under the cache's name
+        raise ExportError(f"compiled controller {getattr(lib, '_name', '')}: expected a library "
+                          "of icndm-mpc (with icndm_rti_layout), got another; delete it to "
+                          "rebuild")
     lib.icndm_rti_layout.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.icndm_rti_layout.restype = ctypes.c_int
     got_n = lib.icndm_rti_layout(ctypes.addressof(buf), n)

@@ -38,10 +38,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import re
 import shutil
 import stat
+import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -49,6 +51,7 @@ from typing import Any
 import casadi as ca
 
 from icndm_mpc._core.errors import ConfigError, ModelFileError
+from icndm_mpc._core.io import staged_dir
 from icndm_mpc.control.compiled.build import (
     FLAGS,
     ControllerSpec,
@@ -58,8 +61,14 @@ from icndm_mpc.control.compiled.build import (
 from icndm_mpc.control.compiled.controller import DEFAULT_FORM
 from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
 
-__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "run",
-           "reachable_steps"]
+__all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "RESERVED_PREFIXES", "MARKER", "write_library",
+           "motor_params", "run", "reachable_steps", "check_out", "drive_settings"]
+
+#: Prefixes the library's own names and the harness's use (``yard``: the yardstick's library,
+#: ``plant``: the harness's plant): refused as ``--prefix``.
+RESERVED_PREFIXES = ("icndm_rti", "icr_", "daqp", "osqp", "yard", "plant", "casadi")
+#: The file that marks a folder as written by ``codegen`` (so a later run may replace it).
+MARKER = ".icndm-codegen"
 
 #: Current references (A) of the harness, 200 samples each, at the nominal speed (the steps
 #: of ``benchmarks/controller_step.py``: feasible and field-weakening points).
@@ -226,10 +235,16 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     from icndm_mpc.export import to_casadi
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMParams
 
+    # the yardstick's own library is the one writer of the prefix `yard`
+    reserved = RESERVED_PREFIXES if yardstick else tuple(p for p in RESERVED_PREFIXES
+                                                          if p != "yard")
     if prefix is not None and (not re.fullmatch(r"[a-z][a-z0-9_]{0,30}", prefix)
-                               or prefix.startswith(("icndm_rti", "icr_", "daqp", "osqp"))):
-        raise ConfigError(f"prefix: expected a lower-case C identifier (not icndm_rti, icr_, "
-                          f"daqp, osqp...), got {prefix!r}")
+                               or prefix.startswith(reserved)):
+        raise ConfigError(f"prefix: expected a lower-case C identifier not starting with "
+                          f"{', '.join(RESERVED_PREFIXES)}, got {prefix!r}")
+    if precision == "single" and not uses_daqp(settings):
+        raise ConfigError("precision: 'single' expects qp_solver = 'daqp' (OSQP's generated "
+                          "solver is double only); got qp_solver = 'osqp'")
     from icndm_mpc.control.plausibility import for_drive
 
     drive = params if params is not None else PMSMParams()
@@ -287,6 +302,78 @@ def _prefixed(text: str, prefix: str) -> str:
             .replace("ICR_", f"{up}_ICR_"))
 
 
+def check_out(out: Path, force: bool = False) -> bool:
+    """Whether ``codegen --out`` may replace ``out`` as a whole (absent, empty or marked as a
+    previous output of codegen, :data:`MARKER`); ``False`` for a user's non-empty folder taken
+    with ``force`` (then only the entries codegen writes are replaced, the rest is kept).
+
+    Raises
+    ------
+    ConfigError
+        When ``out`` is a file, or a non-empty folder without the marker and not ``force``.
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: expected a folder (absent, empty or a previous "
+                          f"codegen output), got a file")
+    if not out.exists() or (out / MARKER).is_file() or not any(out.iterdir()):
+        return True
+    if not force:
+        raise ConfigError(f"--out {out}: expected an empty folder or a previous codegen "
+                          f"output (marked {MARKER}), got a folder of other files; codegen "
+                          f"never deletes what it did not write: choose another folder, or "
+                          f"--force to replace only the files codegen writes")
+    return False
+
+
+def _swap_in(stage: Path, out: Path, whole: bool) -> None:
+    """The finished ``stage`` in the place of ``out``: as a whole, or (a user's folder taken
+    with ``--force``) entry by entry, each written entry replacing the one of its name."""
+    from icndm_mpc._core.io import replace_dir
+
+    if whole:
+        replace_dir(stage, out)
+        return
+    for item in sorted(stage.iterdir()):
+        target = out / item.name
+        if target.is_dir() and not target.is_symlink() and item.is_dir():
+            replace_dir(item, target)
+        else:
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            os.replace(item, target)
+
+
+def _model_ts(model_dir: Path) -> float | None:
+    """The sample time the model was trained at (``model.json``'s ``ts``), if recorded."""
+    try:
+        ts = json.loads((Path(model_dir) / "model.json").read_text()).get("ts")
+    except (OSError, ValueError):
+        return None
+    return float(ts) if isinstance(ts, int | float) and not isinstance(ts, bool) else None
+
+
+def drive_settings(settings: Any, motor: Any, model_ts: float | None) -> Any:
+    """``settings`` for the drive of a motor file: its ``ts`` and its delay
+    (``delay_compensation`` for ``delay_steps = 1``), as the registry's controllers take them.
+
+    Raises
+    ------
+    ConfigError
+        When the motor's ``ts`` is not the model's (the model and its calibration are per
+        sample time) or its ``delay_steps`` is not 1 (the harness's plant and the library's
+        delay compensation model one sample of computation delay).
+    """
+    if model_ts is not None and not math.isclose(motor.ts, model_ts, rel_tol=1e-9):
+        raise ConfigError(f"--motor {motor.name}: expected ts = {model_ts:g} s (the model's "
+                          f"sample time: the model and its calibration are per ts), got "
+                          f"ts = {motor.ts:g} s")
+    if motor.delay_steps != 1:
+        raise ConfigError(f"--motor {motor.name}: expected delay_steps = 1 (the harness and the "
+                          f"library's delay compensation model one sample), got "
+                          f"{motor.delay_steps}")
+    return dataclasses.replace(settings, ts=motor.ts, delay_compensation=True)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the ``codegen`` command; returns the exit code (errors raise IcndmError)."""
     from icndm_mpc._core.resources import resolve
@@ -319,28 +406,28 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "motor", None):
         params = load_motor(args.motor)  # a Motor: its mechanics bound the speed's rate
         refs = reachable_steps(params.params)
+        settings = drive_settings(settings, params, _model_ts(args.model_dir))
     elif default.params == params:  # the model's motor is the default motor file's:
         params = default  # its mechanics bound the speed's rate, as the registry's
-    existed = Path(args.out).exists()
-    try:
-        out = write_library(model, settings, args.out, params=params, form=args.form,
-                            circle=circle, refs=refs,
-                            precision=getattr(args, "precision", "double"),
-                            prefix=getattr(args, "prefix", None))
-    except BaseException:
-        if not existed:  # a failed codegen leaves no folder it created
-            shutil.rmtree(args.out, ignore_errors=True)
-        raise
+    final = Path(args.out)
+    ours = check_out(final, force=getattr(args, "force", False))
+    # everything is written into a folder beside --out and swapped in when complete
+    with staged_dir(final, lambda stage, out: _swap_in(stage, out, whole=ours)) as stage:
+        write_library(model, settings, stage, params=params, form=args.form,
+                      circle=circle, refs=refs, precision=getattr(args, "precision", "double"),
+                      prefix=getattr(args, "prefix", None))
+        if getattr(args, "footprint", False):
+            from icndm_mpc._core.io import atomic_write_text, write_json
+            from icndm_mpc.control.compiled.footprint import report
+
+            with tempfile.TemporaryDirectory() as work:
+                md, data = report(stage, work)
+            atomic_write_text(stage / "footprint.md", md)
+            write_json(stage / "footprint.json", data)
+            print(md)
+        if ours:  # a user's folder taken with --force stays the user's
+            (stage / MARKER).write_text("written by icndm-mpc codegen: a later codegen --out "
+                                        "replaces this folder as a whole\n")
+    out = final
     print(f"wrote {out} (build: sh {out / 'build.sh'}; run: {out / 'closed_loop'} [STEPS])")
-    if getattr(args, "footprint", False):
-        import tempfile
-
-        from icndm_mpc._core.io import atomic_write_text, write_json
-        from icndm_mpc.control.compiled.footprint import report
-
-        with tempfile.TemporaryDirectory() as work:
-            md, data = report(out, work)
-        atomic_write_text(out / "footprint.md", md)
-        write_json(out / "footprint.json", data)
-        print(md)
     return 0

@@ -1,0 +1,428 @@
+"""Reliability: every bad input and OS error in one line (exit 2), outputs written all or
+nothing, nothing of the user's deleted, bounded work, calibration that checks its data.
+
+The table :data:`CASES` is the fault campaign's list: each case runs ``icndm-mpc`` in-process
+(``cli.main``) and must end with exit code 2 and exactly one line on stderr, naming what was
+refused. The full-disk cases run a command in a subprocess under ``RLIMIT_FSIZE`` (a file-size
+limit: writes beyond it fail with ``EFBIG`` as on a full disk) over a previous output and check
+that it is left byte for byte as it was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from icndm_mpc import cli
+from icndm_mpc._core.errors import ConfigError, OutputError, one_line, run_reporting
+from icndm_mpc._core.io import atomic_write_text, finish_interrupted, staged_outputs
+
+SMALL = ROOT / "models" / "pmsm_icndm_small"
+DEFAULT_MOTOR = (ROOT / "motors" / "default.toml").read_text()
+
+
+def _motor(tmp: Path, name: str, old: str, new: str) -> str:
+    text = DEFAULT_MOTOR.replace(old, new, 1)
+    assert text != DEFAULT_MOTOR, old
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, str]:
+    """The campaign's bad inputs, written once."""
+    import torch
+
+    tmp = tmp_path_factory.mktemp("campaign")
+    f = {"tmp": str(tmp)}
+    f["ts_str"] = _motor(tmp, "ts_str", "ts = 1e-4", 'ts = "abc"')
+    f["ts_bool"] = _motor(tmp, "ts_bool", "ts = 1e-4", "ts = true")
+    f["ts_5e5"] = _motor(tmp, "ts_5e5", "ts = 1e-4", "ts = 5e-5")
+    f["ts_tiny"] = _motor(tmp, "ts_tiny", "ts = 1e-4", "ts = 1e-12")
+    f["delay2"] = _motor(tmp, "delay2", "delay_steps = 1", "delay_steps = 2")
+    f["delay_huge"] = _motor(tmp, "delay_huge", "delay_steps = 1", "delay_steps = 1000000")
+    f["t_peak"] = _motor(tmp, "t_peak", "t_peak = 283.0", "t_peak = 1e308")
+    f["j_tiny"] = _motor(tmp, "j_tiny", "j = 0.03883", "j = 5e-324")
+    f["u_dc"] = _motor(tmp, "u_dc", "u_dc = 300.0", "u_dc = 1e300")
+    f["mech"] = _motor(tmp, "mech", "j = 0.03883", "j = 0.5")
+    (tmp / "afile").write_text("a user's file\n")
+    f["afile"] = str(tmp / "afile")
+    user = tmp / "user"
+    (user / "daqp").mkdir(parents=True)
+    (user / "main.c").write_text("int main(void) { return 0; }\n")
+    (user / "daqp" / "mine.c").write_text("/* the user's */\n")
+    f["user"] = str(user)
+    # a model whose weights.pt holds a pickled object (refused by weights_only loading)
+    pickled = tmp / "pickled"
+    shutil.copytree(SMALL, pickled)
+    torch.save({"payload": argparse_namespace()}, pickled / "weights.pt")
+    f["pickled"] = str(pickled)
+    zero = tmp / "zero_std"
+    shutil.copytree(SMALL, zero)
+    state = torch.load(zero / "weights.pt", weights_only=True)
+    state["x_std"][0] = 0.0  # the buffers travel in the weights
+    torch.save(state, zero / "weights.pt")
+    f["zero_std"] = str(zero)
+    rti = (ROOT / "controllers" / "rti.toml").read_text()
+    for name, old, new in (("h1000", "horizon = 10 ", "horizon = 1000 "),
+                           ("osqp", 'qp_solver = "daqp"', 'qp_solver = "osqp"')):
+        assert old in rti, old
+        (tmp / f"{name}.toml").write_text(rti.replace(old, new, 1))
+        f[name] = str(tmp / f"{name}.toml")
+    return f
+
+
+def argparse_namespace():
+    import argparse
+
+    return argparse.Namespace(code="not a tensor")
+
+
+def _cal_data(tmp: Path, name: str, scale: float = 1.0, zero: bool = False,
+              trajectories: int = 4, steps: int = 400) -> str:
+    from icndm_mpc.data import Dataset, save_dataset, simulate_dataset
+
+    ds = simulate_dataset("pmsm", trajectories, steps, seed=7, ts=1e-4)
+    x = np.zeros_like(ds.x) if zero else ds.x * scale
+    u = np.zeros_like(ds.u) if zero else ds.u
+    return str(save_dataset(Dataset(x, u, ds.ts, ds.meta), tmp / f"{name}.npz"))
+
+
+@pytest.fixture(scope="module")
+def cal(files) -> dict[str, str]:
+    tmp = Path(files["tmp"])
+    return {"zeros": _cal_data(tmp, "zeros", zero=True),
+            "mega": _cal_data(tmp, "mega", scale=1e6),
+            "short": _cal_data(tmp, "short", trajectories=1, steps=30)}
+
+
+def _one_line(rc: int, err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2, (rc, err)
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, str]:
+    try:
+        rc = cli.main(argv)
+    except SystemExit as exc:  # argparse's own refusals
+        rc = exc.code
+    return rc, capsys.readouterr().err
+
+
+# (case, argv with {placeholders} of `files`/`cal`, what the one line must say)
+CASES = [
+    ("drive ts a string (references)", "references nominal --motor {ts_str} --out {tmp}/r.npz",
+     "[drive] ts: expected a number"),
+    ("drive ts a string (codegen)", "codegen models/pmsm_icndm_small --motor {ts_str} "
+     "--out {tmp}/cg", "[drive] ts: expected a number"),
+    ("drive ts true", "references nominal --motor {ts_bool} --out {tmp}/r.npz",
+     "[drive] ts: expected a number"),
+    ("drive ts 1e-12", "simulate pmsm --motor {ts_tiny} --out {tmp}/s.npz",
+     "[drive] ts: expected a finite value in [1e-07, 1]"),
+    ("delay 1e6", "simulate pmsm --motor {delay_huge} --out {tmp}/s.npz",
+     "[drive] delay_steps"),
+    ("t_peak 1e308", "simulate pmsm --motor {t_peak} --out {tmp}/s.npz", "[mechanics] t_peak"),
+    ("j 5e-324", "simulate pmsm --motor {j_tiny} --out {tmp}/s.npz", "[mechanics] j"),
+    ("u_dc 1e300", "references nominal --motor {u_dc} --out {tmp}/r.npz", "[motor] u_dc"),
+    ("codegen motor ts", "codegen models/pmsm_icndm_small --motor {ts_5e5} --out {tmp}/cg",
+     "expected ts = 0.0001 s (the model's sample time"),
+    ("codegen motor delay", "codegen models/pmsm_icndm_small --motor {delay2} --out {tmp}/cg",
+     "expected delay_steps = 1"),
+    ("codegen --out a file", "codegen models/pmsm_icndm_small --out {afile}",
+     "expected a folder"),
+    ("codegen --out a user's folder", "codegen models/pmsm_icndm_small --out {user}",
+     "codegen never deletes what it did not write"),
+    ("codegen --prefix yard", "codegen models/pmsm_icndm_small --out {tmp}/cg --prefix yard",
+     "prefix: expected a lower-case C identifier not starting with"),
+    ("codegen single with OSQP", "codegen models/pmsm_icndm_small --controller {osqp} "
+     "--out {tmp}/cg --precision single", "precision: 'single' expects qp_solver = 'daqp'"),
+    ("codegen horizon 1000", "codegen models/pmsm_icndm_small --controller {h1000} "
+     "--out {tmp}/cg", "horizon: expected at most 200 steps"),
+    ("references --grid 100000", "references nominal --out {tmp}/r.npz --grid 100000",
+     "--grid: expected an int in [5, 401]"),
+    ("references --torques 100000", "references nominal --out {tmp}/r.npz --torques 100000",
+     "--torques: expected an int in [2, 201]"),
+    ("simulate too large", "simulate pmsm --trajectories 10000 --steps 1000000 --out "
+     "{tmp}/s.npz", "expected at most 50,000,000 samples"),
+    ("pickle in weights.pt", "export {pickled} --ts 1e-4 --out {tmp}/p.casadi",
+     "holds a pickled object other than tensors"),
+    ("x_std = 0", "export {zero_std} --ts 1e-4 --out {tmp}/z.casadi",
+     "normalisation x_std: expected finite and > 0"),
+    ("export under a file", "export models/pmsm_icndm_small --ts 1e-4 --out {afile}/F.casadi",
+     "File exists"),
+    ("simulate under a file", "simulate pmsm --trajectories 1 --steps 5 --out {afile}/s.npz",
+     "File exists"),
+    ("import a missing file", "import {tmp}/missing.csv --states i_d,i_q --inputs v_d,v_q,"
+     "omega_e --exogenous omega_e --ts 1e-4 --out {tmp}/i.npz", "missing.csv"),
+    ("train a missing dataset", "train {tmp}/missing.npz --out {tmp}/m", "missing"),
+    ("evaluate a missing model", "evaluate {tmp}/nomodel {tmp}/x.npz --horizon 5", "nomodel"),
+    ("calibrate all-zero data", "calibrate models/pmsm_icndm_small {zeros}",
+     "expected i_d excited (varying), got the constant 0"),
+    ("calibrate currents x 1e6", "calibrate models/pmsm_icndm_small {mega}", "another unit?"),
+    ("calibrate too little data", "calibrate models/pmsm_icndm_small {short}",
+     "calibration data"),
+    ("calibrate --eps 0", "calibrate models/pmsm_icndm_small {mega} --eps 0", "eps"),
+    ("calibrate --stride 0", "calibrate models/pmsm_icndm_small {zeros} --stride 0",
+     "stride: expected an int >= 1"),
+    ("calibrate --steps 0", "calibrate models/pmsm_icndm_small {zeros} --steps 0",
+     "--steps: expected an int in [1, 200]"),
+    ("calibrate a missing dataset", "calibrate models/pmsm_icndm_small {tmp}/none.npz", "none"),
+    ("calibrate a missing model", "calibrate {tmp}/nomodel {zeros}", "nomodel"),
+    ("calibrate a bad option", "calibrate models/pmsm_icndm_small {zeros} --eps abc",
+     "invalid float value"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case,argv,says", CASES, ids=[c[0] for c in CASES])
+def test_campaign_case_is_one_line_exit_2(case, argv, says, files, cal, capsys):
+    line = _one_line(*_cli(argv.format(**files, **cal).split(), capsys))
+    assert says in line, line
+
+
+def test_codegen_refusal_keeps_the_users_folder(files, capsys):
+    user = Path(files["user"])
+    before = sorted(p.relative_to(user) for p in user.rglob("*"))
+    _one_line(*_cli(["codegen", "models/pmsm_icndm_small", "--out", str(user)], capsys))
+    assert sorted(p.relative_to(user) for p in user.rglob("*")) == before
+    assert (user / "daqp" / "mine.c").read_text() == "/* the user's */\n"
+
+
+def test_write_sources_never_clears_a_folder(tmp_path, nominal_model):
+    from icndm_mpc.control.compiled.build import ControllerSpec, write_sources
+    from icndm_mpc.control.settings import RTISettings
+
+    (tmp_path / "osqp").mkdir()
+    (tmp_path / "osqp" / "mine.c").write_text("x")
+    spec = ControllerSpec(nominal_model, RTISettings(qp_solver="osqp", horizon=3), 170.0,
+                          400.0, "sparse")
+    with pytest.raises(ConfigError, match="expected a new or empty folder"):
+        write_sources(spec, tmp_path)
+    assert (tmp_path / "osqp" / "mine.c").read_text() == "x"
+
+
+def test_c_numbers_refuses_nan_inf_and_overflow():
+    from icndm_mpc.control.compiled.build import c_numbers
+
+    c_numbers("ok", (1.0, (2.0, 3.0), np.ones(3)))
+    for bad in (float("nan"), float("inf"), 1e300):
+        with pytest.raises(ConfigError, match="expected finite numbers of magnitude"):
+            c_numbers("limits", (1.0, bad))
+
+
+def test_torque_scenario_takes_a_motor_whose_mechanics_differ(files, monkeypatch, capsys):
+    sys.path.insert(0, str(ROOT / "scenarios"))
+    try:
+        import pmsm_torque
+    finally:
+        sys.path.remove(str(ROOT / "scenarios"))
+
+    def reached(*_a, **_k):  # the first thing after the motor's checks
+        raise ConfigError("reached the models")
+
+    monkeypatch.setattr(pmsm_torque, "load_named_model", reached)
+    rc = pmsm_torque.main(["--motor", files["mech"], "--out", f"{files['tmp']}/tq"])
+    assert "reached the models" in _one_line(rc, capsys.readouterr().err)
+    rc = pmsm_torque.main(["--motor", files["u_dc"], "--out", f"{files['tmp']}/tq"])
+    assert "[motor] u_dc" in _one_line(rc, capsys.readouterr().err)
+
+
+def test_tracking_scenario_refuses_a_string_ts_in_one_line(files, capsys):
+    sys.path.insert(0, str(ROOT / "scenarios"))
+    try:
+        import pmsm_tracking
+    finally:
+        sys.path.remove(str(ROOT / "scenarios"))
+    rc = pmsm_tracking.main(["--motor", files["ts_str"], "--out", f"{files['tmp']}/tr"])
+    assert "[drive] ts: expected a number" in _one_line(rc, capsys.readouterr().err)
+
+
+# ----------------------------------------------------------------------------- the mechanism
+
+
+def test_run_reporting_turns_errors_into_one_line(capsys):
+    def fails(exc):
+        raise exc
+
+    assert run_reporting("prog", fails, ConfigError("a\nb  c")) == 2
+    assert capsys.readouterr().err == "prog: error: a b c\n"
+    assert run_reporting("prog", fails, PermissionError(13, "Permission denied", "/x")) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    with pytest.raises(ZeroDivisionError):  # a bug keeps its traceback
+        run_reporting("prog", lambda: 1 / 0)
+    assert len(one_line(ConfigError("x" * 5000))) <= 600
+
+
+def test_staged_outputs_swap_a_pair_or_nothing(tmp_path):
+    a, b = tmp_path / "F.casadi", tmp_path / "F.json"
+    a.write_text("old a")
+    b.write_text("old b")
+    with pytest.raises(RuntimeError), staged_outputs(a, b) as (ta, tb):
+        ta.write_text("new a")
+        tb.write_text("new b")
+        raise RuntimeError("the check failed")
+    assert (a.read_text(), b.read_text()) == ("old a", "old b")
+    with staged_outputs(a, b) as (ta, tb):
+        ta.write_text("new a")
+        tb.write_text("new b")
+    assert (a.read_text(), b.read_text()) == ("new a", "new b")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["F.casadi", "F.json"]  # no .tmp
+
+
+def test_staged_outputs_os_error_is_one_output_error(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OutputError, match="nothing written"):
+        atomic_write_text(tmp_path / "afile" / "out.json", "{}")
+
+
+def test_a_kill_between_the_renames_is_rolled_forward(tmp_path):
+    """A writer killed after its first rename (os._exit: no clean-up runs) leaves a journal;
+    the next reader completes the pair."""
+    script = (
+        "import os, sys\n"
+        "from pathlib import Path\n"
+        "import icndm_mpc._core.io as io\n"
+        "real, n = os.replace, [0]\n"
+        "def replace(a, b):\n"
+        "    if str(b).endswith(('F.casadi', 'F.json')):\n"
+        "        n[0] += 1\n"
+        "        if n[0] == 2: os._exit(9)\n"
+        "    real(a, b)\n"
+        "io.os.replace = replace\n"
+        "d = Path(sys.argv[1])\n"
+        "with io.staged_outputs(d / 'F.casadi', d / 'F.json') as (a, b):\n"
+        "    a.write_text('new model'); b.write_text('new card')\n")
+    (tmp_path / "F.casadi").write_text("old model")
+    (tmp_path / "F.json").write_text("old card")
+    rc = subprocess.run([sys.executable, "-c", script, str(tmp_path)], timeout=60).returncode
+    assert rc == 9
+    assert (tmp_path / "F.casadi").read_text() == "new model"
+    assert (tmp_path / "F.json").read_text() == "old card"  # the kill's moment
+    finish_interrupted(tmp_path / "F.casadi")
+    assert (tmp_path / "F.json").read_text() == "new card"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["F.casadi", "F.json"]
+
+
+def test_temporaries_of_a_killed_writer_are_removed(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    left = tmp_path / f".F.json.{dead}.abcd.tmp"
+    left.write_text("half")
+    atomic_write_text(tmp_path / "F.json", "{}")
+    assert not left.exists()
+
+
+# ----------------------------------------------------------------------------- full disk
+
+
+def _limited(argv: list[str], limit: int) -> subprocess.CompletedProcess:
+    """``icndm-mpc ARGV`` with every file limited to ``limit`` bytes (writes beyond fail with
+    EFBIG, as on a full disk; SIGXFSZ ignored so that the write call reports it)."""
+    import resource
+    import signal
+
+    def limit_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    return subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *argv], capture_output=True,
+                          text=True, timeout=600, preexec_fn=limit_files, env=env, cwd=ROOT)
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.mark.slow
+def test_full_disk_export_keeps_the_previous_pair(tmp_path, capsys):
+    out = tmp_path / "F.casadi"
+    assert cli.main(["export", str(SMALL), "--ts", "1e-4", "--out", str(out)]) == 0
+    capsys.readouterr()
+    before = _snapshot(tmp_path)
+    proc = _limited(["export", str(SMALL), "--ts", "1e-4", "--substeps", "2", "--out",
+                     str(out)], 4096)
+    line = _one_line(proc.returncode, proc.stderr)
+    assert "left as they were" in line, line
+    assert _snapshot(tmp_path) == before  # the old pair, byte for byte, and no temporary
+
+
+@pytest.mark.slow
+def test_full_disk_train_keeps_the_previous_model(tmp_path):
+    from icndm_mpc.data import save_dataset, simulate_dataset
+
+    data = save_dataset(simulate_dataset("duffing", 6, 60, seed=0), tmp_path / "d.npz")
+    model = tmp_path / "m"
+    train = ["train", str(data), "--model", "dnn", "--out", str(model), "--epochs", "1",
+             "--quiet"]
+    assert subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *train], cwd=ROOT,
+                          capture_output=True, timeout=600).returncode == 0
+    before = _snapshot(model)
+    proc = _limited([*train[:-2], "2", "--quiet"], 2048)
+    line = _one_line(proc.returncode, proc.stderr)
+    assert "could not write" in line, line
+    assert _snapshot(model) == before
+
+
+@pytest.mark.slow
+def test_full_disk_codegen_keeps_the_previous_output(tmp_path, capsys):
+    out = tmp_path / "cg"
+    argv = ["codegen", "models/pmsm_icndm_small", "--out", str(out)]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    (out / "closed_loop").write_bytes(b"built by build.sh")  # a previous output, in use
+    before = _snapshot(out)
+    proc = _limited(argv, 8192)
+    line = _one_line(proc.returncode, proc.stderr)
+    assert "File too large" in line and "left as it was" in line, line
+    assert _snapshot(out) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["cg"]  # no staging folder left
+    # a previous output of codegen (its marker) is replaced as a whole; a user's is refused
+    assert cli.main([*argv, "--prefix", "mine"]) == 0
+    assert (out / "mine.h").is_file() and not (out / "closed_loop").exists()
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def test_calibration_bound_shrink_needs_force(tmp_path):
+    from icndm_mpc.control.calibration import SHRINK_MAX, check_shrink
+
+    model = tmp_path / "m"
+    model.mkdir()
+    (model / "card.json").write_text(json.dumps({"model_error_bound": {"value": 5.99}}))
+    check_shrink(model, {"value": 5.99 / SHRINK_MAX})
+    with pytest.raises(ConfigError, match="expected at most a 2x shrink"):
+        check_shrink(model, {"value": 0.16})
+    check_shrink(model, {"value": 0.16}, force=True)
+
+
+def test_edited_error_bound_is_refused(tmp_path):
+    from icndm_mpc.control.tube import CARD_KEY, check_card_binding, record_digest
+
+    card = json.loads((SMALL / "card.json").read_text())
+    bound = card[CARD_KEY]
+    assert bound["record_sha256"] == record_digest(bound)  # the shipped card is sealed
+
+    class Model:
+        card = {"weights_sha256": bound["weights_sha256"]}
+
+    check_card_binding(card, Model())
+    edited = {**card, CARD_KEY: {**bound, "value": 0.0}}
+    with pytest.raises(ConfigError, match="a record edited after it was written"):
+        check_card_binding(edited, Model(), require=False)
+    unsealed = {**card, CARD_KEY: {k: v for k, v in bound.items() if k != "record_sha256"}}
+    with pytest.raises(ConfigError, match="none recorded"):
+        check_card_binding(unsealed, Model(), require=True)
