@@ -55,10 +55,10 @@ def _run_simulate(args: argparse.Namespace) -> int:
         return 0
     if args.system is None or (args.out is None and args.csv is None):
         raise _UsageError("simulate needs SYSTEM and --out FILE.npz (or --csv FILE.csv)")
-    from icndm_mpc._core.validate import check_size
-
-    check_size(args.trajectories, "--trajectories", 1, SIMULATE_BOUNDS["trajectories"])
-    check_size(args.steps, "--steps", 1, SIMULATE_BOUNDS["steps"])
+    for name in ("trajectories", "steps"):  # (the lower bounds: simulate_dataset's)
+        if getattr(args, name) > SIMULATE_BOUNDS[name]:
+            raise _UsageError(f"--{name}: expected at most {SIMULATE_BOUNDS[name]:,}, got "
+                              f"{getattr(args, name):,}")
     if args.trajectories * args.steps > SIMULATE_BOUNDS["samples"]:
         raise _UsageError(f"--trajectories x --steps: expected at most "
                           f"{SIMULATE_BOUNDS['samples']:,} samples, got "

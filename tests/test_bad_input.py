@@ -38,6 +38,7 @@ from icndm_mpc._core.errors import (
     ExportError,
     ModelFileError,
     NonFiniteError,
+    OutputError,
     ShapeError,
     SolverError,
 )
@@ -525,9 +526,9 @@ def test_failed_result_save_leaves_no_partial_file(tmp_path: Path, pi: PIControl
     npz, js = res.save(tmp_path / "r")
     before = {n: (tmp_path / n).read_bytes() for n in _files(tmp_path)}
     monkeypatch.setattr(np, "savez", _fail_after_partial_write(0))
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         res.save(tmp_path / "r")
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         res.save(tmp_path / "new")
     assert {n: (tmp_path / n).read_bytes() for n in _files(tmp_path)} == before
 
@@ -537,7 +538,7 @@ def test_failed_dataset_save_leaves_no_partial_file(tmp_path: Path, duffing_ds: 
     import icndm_mpc.data.files as dataset_file_mod
 
     monkeypatch.setattr(dataset_file_mod, "_write_npz", _fail_after_partial_write(0))
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         save_dataset(duffing_ds, tmp_path / "ds.npz")
     assert _files(tmp_path) == set()
 
@@ -551,7 +552,7 @@ def test_failed_checkpoint_save_leaves_no_partial_file(tmp_path: Path, duffing_d
     save_checkpoint(build_model("node", duffing_ds, seed=1), d, ts=duffing_ds.ts)
     before = {n: (d / n).read_bytes() for n in _files(d)}
     monkeypatch.setattr(torch, "save", _fail_after_partial_write(1))
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         save_checkpoint(build_model("node", duffing_ds, seed=2), d, ts=duffing_ds.ts)
     assert {n: (d / n).read_bytes() for n in _files(d)} == before
     assert load_model(d).n_states == 2
@@ -571,7 +572,7 @@ def test_failed_prediction_model_save_leaves_no_partial_file(
             raise _DiskFull("no space left on device")
 
     monkeypatch.setattr(ca, "FileSerializer", Failing)
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         pm.save(tmp_path / "pm.casadi", ts=1e-4)
     assert _files(tmp_path) == set()
 
@@ -590,7 +591,7 @@ def test_failed_scenario_json_write_leaves_no_partial_file(
         raise _DiskFull("rename failed")
 
     monkeypatch.setattr(os, "replace", failing_replace)
-    with pytest.raises(_DiskFull):
+    with pytest.raises(OutputError):  # the OSError, one line saying so
         write_json(target, {"new": 2})
     monkeypatch.setattr(os, "replace", real_replace)
     assert _files(tmp_path) == {"metrics.json"}

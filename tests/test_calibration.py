@@ -59,8 +59,9 @@ def test_a_calibrated_bound_is_bound_to_the_weights_and_data(tmp_path):
 
     ds = simulate_dataset("pmsm", 4, 600, seed=7)
     save_dataset(ds, tmp_path / "cal.npz")
+    # a short set (33 % of the region's i_q): this test is about the hashes, not coverage
     rec = calibrate_model_error(MODELS / "pmsm_icndm", tmp_path / "cal.npz", eps=0.01,
-                                delta=0.2, stride=5, steps=4)
+                                delta=0.2, stride=5, steps=4, coverage=0.3)
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
     assert rec["weights_sha256"] == card["certificate"]["weights_sha256"]
     assert rec["data_with_meta_sha256"] == dataset_sha256(tmp_path / "cal.npz")

@@ -96,7 +96,7 @@ def staged_outputs(*paths: str | os.PathLike) -> Iterator[tuple[Path, ...]]:
         if isinstance(exc, OutputError):
             raise
         names = ", ".join(t.name for t in targets)
-        before = ("the previous " + names + " left as they were"
+        before = (f"the previous {names} left as {'they were' if len(targets) > 1 else 'it was'}"
                   if any(t.exists() for t in targets) else "nothing written")
         where = f": {exc.filename}" if exc.filename else ""
         raise OutputError(f"{targets[0]}: could not write {names} "

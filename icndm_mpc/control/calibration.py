@@ -143,12 +143,13 @@ UNIT_FACTOR = 10.0
 SHRINK_MAX = 2.0
 
 
-def check_calibration_data(info: dict[str, Any], ds: Any, where: str) -> None:
+def check_calibration_data(info: dict[str, Any], ds: Any, where: str,
+                           coverage: float = COVERAGE_MIN) -> None:
     """Refuse calibration data that cannot calibrate the model of ``info`` (its
     ``model.json``): other names, ts or dimensions; not finite; a variable that is not excited
-    (constant, e.g. all-zero data); data spanning less than :data:`COVERAGE_MIN` of the model's
-    data region on any variable; or values beyond :data:`UNIT_FACTOR` times the region's
-    magnitude (another unit).
+    (constant, e.g. all-zero data); data spanning less than ``coverage`` (default
+    :data:`COVERAGE_MIN`) of the model's data region on any variable; or values beyond
+    :data:`UNIT_FACTOR` times the region's magnitude (another unit).
 
     Raises
     ------
@@ -186,9 +187,9 @@ def check_calibration_data(info: dict[str, Any], ds: Any, where: str) -> None:
                               f"{r_hi:.4g}], got [{lo:.4g}, {hi:.4g}] (another unit?)")
         width = r_hi - r_lo
         span = (min(hi, r_hi) - max(lo, r_lo)) / width if width > 0 else 1.0
-        if span < COVERAGE_MIN:
+        if span < coverage:
             raise ConfigError(f"calibration data {where}: expected {name} to span at least "
-                              f"{COVERAGE_MIN:.0%} of the model's data region [{r_lo:.4g}, "
+                              f"{coverage:.0%} of the model's data region [{r_lo:.4g}, "
                               f"{r_hi:.4g}], got [{lo:.4g}, {hi:.4g}] ({max(span, 0):.0%})")
 
 
@@ -219,7 +220,8 @@ def check_shrink(model_dir: str | Path, record: dict[str, Any], force: bool = Fa
 
 def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 1e-3,
                           delta: float = 1e-2, stride: int = 10, data_command: str = "",
-                          steps: int = STEPS) -> dict[str, Any]:
+                          steps: int = STEPS, coverage: float = COVERAGE_MIN
+                          ) -> dict[str, Any]:
     """The calibrated bounds of the exported model on a calibration dataset (module docstring).
 
     Parameters
@@ -236,6 +238,9 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         The command that regenerated ``data`` (recorded as it is).
     steps
         ``M``: the open-loop steps calibrated (the tube uses the certified propagation beyond).
+    coverage
+        The least share of the model's data region the data must span per variable
+        (:func:`check_calibration_data`; recorded).
 
     Returns
     -------
@@ -268,7 +273,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         raise ConfigError(f"calibration data: expected data the model was not trained on, got "
                           f"{data} drawn with the training data's seed {train.get('seed')} "
                           f"(simulate it with another --seed)")
-    check_calibration_data(info, ds, str(data))
+    check_calibration_data(info, ds, str(data), coverage)
     torch_model = load_model(model_dir).double()
     pm = to_casadi(torch_model)
     err, gain = _rollout_errors(pm.discrete(ds.ts), pm.jacobians(ds.ts), ds, steps, stride)
@@ -281,6 +286,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         "sensitivity": [float(v) for v in g], "statistic": "calibrated", "rule": RULE,
         "eps": float(eps), "delta": float(delta), "delta_each": delta_each,
         "n_samples": int(err.shape[1]), "rank": k, "stride": stride, "steps": steps,
+        **({} if coverage == COVERAGE_MIN else {"coverage_min": float(coverage)}),
         "max": float(err[0].max()), "rms": float(np.sqrt(np.mean(err[0] ** 2))),
         "norm": ("Euclidean open-loop error |x_{s+m} - F^m(x_s, u_s..u_{s+m-1})| in A, m = "
                  "1..steps (value: m = 1), exported model (float64); sensitivity: the largest "

@@ -235,19 +235,23 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     # an empty [mechanics] table is one without its required j, not a motor without mechanics
     mech = (_table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
             if "mechanics" in doc else None)
-    for name, table in (("motor", motor), ("saturation", sat if saturated else {}),
-                        ("drive", drive), ("mechanics", mech or {})):
-        _check_ranges(name, table, where)
+    _check_ranges("drive", drive, where)
     if isinstance(drive["delay_steps"], float):
         raise ConfigError(f"{where}: [drive] delay_steps: expected an integer, got "
                           f"{drive['delay_steps']!r}")
     try:
-        params = PMSMParams(**motor, **sat)
-        return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
-                     _mechanics(mech, params))
-    except ConfigError as exc:
+        params = PMSMParams(**motor, **sat)  # its problems first, all of them together
+        mechanics = _mechanics(mech, params)
+    except (ConfigError, TypeError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
-    except TypeError as exc:
+    # then the ranges beyond which nothing derived stays finite (the file's key named)
+    for name, table in (("motor", motor), ("saturation", sat if saturated else {}),
+                        ("mechanics", mech or {})):
+        _check_ranges(name, table, where)
+    try:
+        return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
+                     mechanics)
+    except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
 
 
