@@ -426,3 +426,66 @@ def test_edited_error_bound_is_refused(tmp_path):
     unsealed = {**card, CARD_KEY: {k: v for k, v in bound.items() if k != "record_sha256"}}
     with pytest.raises(ConfigError, match="none recorded"):
         check_card_binding(unsealed, Model(), require=True)
+
+
+# ----------------------------------------------------------------------------- concurrency
+
+BUILD = """
+import sys
+from icndm_mpc.control.compiled.controller import CompiledRTIController
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.export import to_casadi
+from icndm_mpc.plants.pmsm import PMSMNominal
+
+plant = PMSMNominal()
+s = RTISettings(codegen_dir=sys.argv[1], horizon=3, qp_solver="osqp", qp_form="sparse",
+                current_tightening=False, model_monitor=False)
+c = CompiledRTIController(to_casadi(plant), s, plant.u_max, plant.i_max)
+print(c.library)
+"""
+
+
+@pytest.mark.slow
+def test_eight_concurrent_builds_of_one_controller_all_succeed(tmp_path):
+    """Eight processes build the same controller into one empty cache at once: each gets the
+    library (one compiles under the cache's lock, the others load it), and the cache holds
+    one library, its sources and no temporaries."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(8)]
+    outs = [p.communicate(timeout=900) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 8, [err[-2000:] for _, err in outs]
+    libraries = {out.strip() for out, _ in outs}
+    assert len(libraries) == 1
+    names = sorted(p.name for p in cache.iterdir())
+    assert [n for n in names if n.endswith(".so")] == [Path(libraries.pop()).name]
+    assert not [n for n in names if n.startswith(".") or n.endswith(".tmp")], names
+    assert len([n for n in names if n.startswith("ccontrol_src_")]) == 1
+
+
+@pytest.mark.slow
+def test_a_foreign_library_in_the_cache_is_one_line(tmp_path):
+    """A library replaced in the cache together with its .sha256 is refused in one line."""
+    from icndm_mpc._core.errors import ExportError
+
+    cache = tmp_path / "cache"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    first = subprocess.run([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-2000:]
+    lib = Path(first.stdout.strip())
+    src = tmp_path / "foreign.c"
+    src.write_text("int foreign(void) { return 1; }\n")
+    subprocess.run(["gcc", "-shared", "-fPIC", str(src), "-o", str(lib)], check=True)
+    import hashlib
+
+    digest = hashlib.sha256(lib.read_bytes()).hexdigest()
+    lib.with_name(lib.name + ".sha256").write_text(digest + "\n")
+    again = subprocess.run([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert again.returncode != 0
+    assert f"{ExportError.__module__}.ExportError: compiled controller" in again.stderr
+    assert "expected a library of icndm-mpc (with icndm_rti_layout), got another" in again.stderr
+    assert "AttributeError" not in again.stderr

@@ -493,13 +493,13 @@ def test_streamed_csv_blocks_equal_a_plain_parse(tmp_path, monkeypatch):
 def test_settings_lines_name_the_actual_problem(tmp_path):
     from icndm_mpc._core.errors import ConfigError
     from icndm_mpc.control.base import load_settings
-    from icndm_mpc.control.settings import RTISettings
+    from icndm_mpc.control.settings import MAX_HORIZON, RTISettings
 
     with pytest.raises(ConfigError, match=r"current_weights and terminal_weights: expected one "
                        r"weight per current in each .* got 1 \(\[1\.0\]\) and 2"):
         RTISettings(current_weights=(1.0,))
-    with pytest.raises(ConfigError, match=r"horizon: expected at most 1000 steps, got 1000000 "
-                       r"\(.* would alone need 29.1 TiB of memory\)"):
+    with pytest.raises(ConfigError, match=rf"horizon: expected at most {MAX_HORIZON} steps, got "
+                       r"1000000 \(.* would alone need 29.1 TiB of memory\)"):
         RTISettings(horizon=1000000)
     empty = tmp_path / "rti.toml"
     empty.write_text("# nothing\n")

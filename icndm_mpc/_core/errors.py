@@ -82,7 +82,7 @@ def one_line(exc: BaseException) -> str:
 
 def run_reporting(prog: str, fn: Callable[..., int], *args: Any, **kwargs: Any) -> int:
     """``fn(*args, **kwargs)``, its exit code; a refusal or an OS error instead prints one line
-    ``PROG: error: MESSAGE`` on stderr and returns 2 (an interrupt: one line, 130).
+    ``PROG: error: MESSAGE`` on stderr and returns 2.
 
     The one place a command turns errors into the CLI's contract: ``icndm-mpc``'s sub-commands
     and the scenarios call their work through it, and a new command does the same::
@@ -91,17 +91,14 @@ def run_reporting(prog: str, fn: Callable[..., int], *args: Any, **kwargs: Any) 
 
     Caught: every :class:`IcndmError` (bad input, refused files, :class:`OutputError`) and
     every ``OSError`` (read-only, full, missing, wrong type of path). Anything else is a bug
-    and keeps its traceback.
+    and keeps its traceback; ``KeyboardInterrupt`` passes (a staged write it interrupts leaves
+    the previous outputs).
     """
     try:
         return fn(*args, **kwargs)
     except (IcndmError, OSError) as exc:
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted (the previous outputs are left as they were)",
-              file=sys.stderr)
-        return 130
 
 
 class OneLineParser(argparse.ArgumentParser):
