@@ -87,22 +87,17 @@ def argparse_namespace():
     return argparse.Namespace(code="not a tensor")
 
 
-def _cal_data(tmp: Path, name: str, scale: float = 1.0, zero: bool = False,
-              trajectories: int = 4, steps: int = 400) -> str:
-    from icndm_mpc.data import Dataset, save_dataset, simulate_dataset
-
-    ds = simulate_dataset("pmsm", trajectories, steps, seed=7, ts=1e-4)
-    x = np.zeros_like(ds.x) if zero else ds.x * scale
-    u = np.zeros_like(ds.u) if zero else ds.u
-    return str(save_dataset(Dataset(x, u, ds.ts, ds.meta), tmp / f"{name}.npz"))
-
-
 @pytest.fixture(scope="module")
 def cal(files) -> dict[str, str]:
+    """Calibration sets of the small model's kind: all zero, currents x 1e6, too short."""
+    from icndm_mpc.data import Dataset, save_dataset, simulate_dataset
+
     tmp = Path(files["tmp"])
-    return {"zeros": _cal_data(tmp, "zeros", zero=True),
-            "mega": _cal_data(tmp, "mega", scale=1e6),
-            "short": _cal_data(tmp, "short", trajectories=1, steps=30)}
+    ds = simulate_dataset("pmsm", 1, 30, seed=7, ts=1e-4)
+    sets = {"zeros": (np.zeros_like(ds.x), np.zeros_like(ds.u)), "mega": (ds.x * 1e6, ds.u),
+            "short": (ds.x, ds.u)}
+    return {k: str(save_dataset(Dataset(x, u, ds.ts, ds.meta), tmp / f"{k}.npz"))
+            for k, (x, u) in sets.items()}
 
 
 def _one_line(rc: int, err: str) -> str:
@@ -326,19 +321,19 @@ def test_temporaries_of_a_killed_writer_are_removed(tmp_path):
 # ----------------------------------------------------------------------------- full disk
 
 
-def _limited(argv: list[str], limit: int) -> subprocess.CompletedProcess:
-    """``icndm-mpc ARGV`` with every file limited to ``limit`` bytes (writes beyond fail with
-    EFBIG, as on a full disk; SIGXFSZ ignored so that the write call reports it)."""
-    import resource
-    import signal
+LIMITED = """
+import json, resource, signal, sys
+from icndm_mpc import cli
 
-    def limit_files():
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
-    return subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *argv], capture_output=True,
-                          text=True, timeout=600, preexec_fn=limit_files, env=env, cwd=ROOT)
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write call reports EFBIG instead
+runs = json.loads(sys.argv[1])
+out = []
+for limit, argv in runs:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
+    out.append(cli.main(argv))
+    sys.stderr.write("@@\\n")
+print(json.dumps(out))
+"""
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
@@ -347,51 +342,78 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.slow
-def test_full_disk_export_keeps_the_previous_pair(tmp_path, capsys):
-    out = tmp_path / "F.casadi"
-    assert cli.main(["export", str(SMALL), "--ts", "1e-4", "--out", str(out)]) == 0
-    capsys.readouterr()
-    before = _snapshot(tmp_path)
-    proc = _limited(["export", str(SMALL), "--ts", "1e-4", "--substeps", "2", "--out",
-                     str(out)], 4096)
-    line = _one_line(proc.returncode, proc.stderr)
-    assert "left as they were" in line, line
-    assert _snapshot(tmp_path) == before  # the old pair, byte for byte, and no temporary
-
-
-@pytest.mark.slow
-def test_full_disk_train_keeps_the_previous_model(tmp_path):
+def test_full_disk_keeps_the_previous_outputs_of_export_train_and_codegen(tmp_path):
+    """Export, train and codegen over previous outputs, every file limited to a few KiB
+    (RLIMIT_FSIZE: writes beyond it fail with EFBIG, as on a full disk; one subprocess): each
+    exits 2 with one line saying the previous outputs are left, and they are, byte for byte,
+    with nothing of the attempt left beside them."""
+    from icndm_mpc.control.compiled.standalone import MARKER
     from icndm_mpc.data import save_dataset, simulate_dataset
 
-    data = save_dataset(simulate_dataset("duffing", 6, 60, seed=0), tmp_path / "d.npz")
-    model = tmp_path / "m"
-    train = ["train", str(data), "--model", "dnn", "--out", str(model), "--epochs", "1",
-             "--quiet"]
-    assert subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *train], cwd=ROOT,
-                          capture_output=True, timeout=600).returncode == 0
-    before = _snapshot(model)
-    proc = _limited([*train[:-2], "2", "--quiet"], 2048)
-    line = _one_line(proc.returncode, proc.stderr)
-    assert "could not write" in line, line
-    assert _snapshot(model) == before
+    data = save_dataset(simulate_dataset("duffing", 4, 40, seed=0), tmp_path / "d.npz")
+    cfg = tmp_path / "train.toml"
+    cfg.write_text("epochs = 1\nsteps_per_epoch = 2\nbatch_size = 4\nwindow = 5\n"
+                   "val_horizon = 10\nval_windows = 2\ncert_samples = 0\nthreads = 1\n")
+    export, model, cg = tmp_path / "export", tmp_path / "model", tmp_path / "cg"
+    export.mkdir()
+    (export / "F.casadi").write_bytes(b"the previous model")
+    (export / "F.json").write_text('{"previous": "card"}')
+    shutil.copytree(SMALL, model)
+    cg.mkdir()
+    (cg / MARKER).write_text("a previous codegen output\n")
+    (cg / "main.c").write_text("/* previous */\n")
+    (cg / "closed_loop").write_bytes(b"built by build.sh")
+    before = {d: _snapshot(d) for d in (export, model, cg)}
+    runs = [(4096, ["export", str(SMALL), "--ts", "1e-4", "--out", str(export / "F.casadi")]),
+            (2048, ["train", str(data), "--model", "node", "--config", str(cfg), "--out",
+                    str(model), "--quiet"]),
+            (8192, ["codegen", str(SMALL), "--out", str(cg)])]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    proc = subprocess.run([sys.executable, "-c", LIMITED, json.dumps(runs)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    codes, errs = json.loads(proc.stdout.splitlines()[-1]), proc.stderr.split("@@\n")[:3]
+    # export: CasADi's serialiser reports no error, the file's load-back check finds it
+    for (_, argv), code, err, says in zip(runs, codes, errs, (
+            "did not load back", "(File too large", "(File too large"), strict=True):
+        line = _one_line(code, err)
+        assert says in line and ("left as they were" in line or "left as it was" in line), (
+            argv[0], line)
+    for d, snap in before.items():
+        assert _snapshot(d) == snap, d
+    # (train keeps its run in model.unfinished for --resume, as after a kill)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cg", "d.json", "d.npz", "export",
+                                                          "model", "model.unfinished",
+                                                          "train.toml"]
 
 
-@pytest.mark.slow
-def test_full_disk_codegen_keeps_the_previous_output(tmp_path, capsys):
+def test_codegen_replaces_its_own_previous_output_as_a_whole(tmp_path, monkeypatch, capsys):
+    """A marked folder is codegen's: replaced as a whole (the swap, not a merge)."""
+    from icndm_mpc.control.compiled import standalone
+
     out = tmp_path / "cg"
-    argv = ["codegen", "models/pmsm_icndm_small", "--out", str(out)]
-    assert cli.main(argv) == 0
-    capsys.readouterr()
-    (out / "closed_loop").write_bytes(b"built by build.sh")  # a previous output, in use
-    before = _snapshot(out)
-    proc = _limited(argv, 8192)
-    line = _one_line(proc.returncode, proc.stderr)
-    assert "File too large" in line and "left as it was" in line, line
-    assert _snapshot(out) == before
+    out.mkdir()
+    (out / standalone.MARKER).write_text("x")
+    (out / "closed_loop").write_bytes(b"old")
+
+    def fake(model, settings, stage, **kw):  # the library's content is not the point here
+        (Path(stage) / "main.c").write_text("new")
+        (Path(stage) / "build.sh").write_text("true")
+
+    monkeypatch.setattr(standalone, "write_library", fake)
+    assert cli.main(["codegen", "models/pmsm_icndm_small", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted([standalone.MARKER, "build.sh",
+                                                            "main.c"])
     assert [p.name for p in tmp_path.iterdir()] == ["cg"]  # no staging folder left
-    # a previous output of codegen (its marker) is replaced as a whole; a user's is refused
-    assert cli.main([*argv, "--prefix", "mine"]) == 0
-    assert (out / "mine.h").is_file() and not (out / "closed_loop").exists()
+    # a user's folder with --force: only codegen's entries are replaced, the rest kept
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    (user / "main.c").write_text("mine")
+    assert cli.main(["codegen", "models/pmsm_icndm_small", "--out", str(user), "--force"]) == 0
+    assert (user / "notes.txt").read_text() == "mine" and (user / "main.c").read_text() == "new"
+    assert not (user / standalone.MARKER).exists()  # still the user's: refused without --force
+    capsys.readouterr()
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -449,7 +471,8 @@ print(c.library)
 def test_eight_concurrent_builds_of_one_controller_all_succeed(tmp_path):
     """Eight processes build the same controller into one empty cache at once: each gets the
     library (one compiles under the cache's lock, the others load it), and the cache holds
-    one library, its sources and no temporaries."""
+    one library, its sources and no temporaries. Then a foreign library with a matching
+    .sha256 under its name is refused naming it (no AttributeError)."""
     cache = tmp_path / "cache"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     procs = [subprocess.Popen([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
@@ -463,29 +486,18 @@ def test_eight_concurrent_builds_of_one_controller_all_succeed(tmp_path):
     assert [n for n in names if n.endswith(".so")] == [Path(libraries.pop()).name]
     assert not [n for n in names if n.startswith(".") or n.endswith(".tmp")], names
     assert len([n for n in names if n.startswith("ccontrol_src_")]) == 1
+    # a library replaced in the cache together with its .sha256: refused in one message
+    import hashlib
 
-
-@pytest.mark.slow
-def test_a_foreign_library_in_the_cache_is_one_line(tmp_path):
-    """A library replaced in the cache together with its .sha256 is refused in one line."""
     from icndm_mpc._core.errors import ExportError
 
-    cache = tmp_path / "cache"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    first = subprocess.run([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=900)
-    assert first.returncode == 0, first.stderr[-2000:]
-    lib = Path(first.stdout.strip())
+    lib = cache / [n for n in names if n.endswith(".so")][0]
     src = tmp_path / "foreign.c"
     src.write_text("int foreign(void) { return 1; }\n")
     subprocess.run(["gcc", "-shared", "-fPIC", str(src), "-o", str(lib)], check=True)
-    import hashlib
-
-    digest = hashlib.sha256(lib.read_bytes()).hexdigest()
-    lib.with_name(lib.name + ".sha256").write_text(digest + "\n")
+    lib.with_name(lib.name + ".sha256").write_text(hashlib.sha256(lib.read_bytes()).hexdigest())
     again = subprocess.run([sys.executable, "-c", BUILD, str(cache)], cwd=ROOT, env=env,
                            capture_output=True, text=True, timeout=900)
-    assert again.returncode != 0
-    assert f"{ExportError.__module__}.ExportError: compiled controller" in again.stderr
+    assert again.returncode != 0 and "AttributeError" not in again.stderr
+    assert f"{ExportError.__module__}.ExportError: compiled controller " in again.stderr
     assert "expected a library of icndm-mpc (with icndm_rti_layout), got another" in again.stderr
-    assert "AttributeError" not in again.stderr

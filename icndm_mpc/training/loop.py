@@ -474,5 +474,15 @@ def fit(
                     _evaluate_test(result.model, test, cfg, stage, train.meta.get("test_data"))
                 promote(stage, out)
             return replace(result, out_dir=out)
+    except OSError as exc:  # a full disk or a read-only folder: --out is untouched
+        if out is None:
+            raise
+        from icndm_mpc._core.errors import OutputError, one_line
+
+        cause = exc.__cause__ if isinstance(exc, OutputError) else exc
+        reason = getattr(cause, "strerror", None) or one_line(exc)
+        kept = "the previous model folder left as it was" if out.exists() else "nothing written"
+        raise OutputError(f"train --out {out}: could not write it ({reason}); {kept} (the run "
+                          f"so far is in {out.name}.unfinished: --resume continues it)") from exc
     finally:
         torch.set_num_threads(old_threads)
