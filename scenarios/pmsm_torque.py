@@ -17,6 +17,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from icndm_mpc._core.errors import run_reporting  # noqa: E402
 from icndm_mpc.campaigns import torque_scenario  # noqa: E402
 
 __all__ = ["main", "parse_args"]
@@ -29,6 +30,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The scenario; a refusal or an OS error is one line on stderr, exit 2."""
+    return run_reporting(f"{Path(__file__).name}", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     return torque_scenario.run(parse_args(argv))
 
 

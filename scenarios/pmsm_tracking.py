@@ -36,6 +36,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from icndm_mpc._core.errors import run_reporting  # noqa: E402
 from icndm_mpc.campaigns import track  # noqa: E402
 from icndm_mpc.campaigns.registry import CONTROLLERS  # noqa: E402
 
@@ -67,6 +68,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The scenario; a refusal or an OS error is one line on stderr, exit 2."""
+    return run_reporting(f"{Path(__file__).name}", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
     return track.run(args, before=retrain if args.retrain else None)
 

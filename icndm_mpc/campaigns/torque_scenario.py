@@ -33,7 +33,7 @@ import sys
 import time
 from pathlib import Path
 
-from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc._core.errors import ConfigError, IcndmError, one_line
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
 from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.campaigns import torque_runs as tr
@@ -211,9 +211,13 @@ def run(args: argparse.Namespace) -> int:
     code (2 with one line on stderr on a toolkit error)."""
     try:
         motor = load_motor(args.motor)
-        if motor.name != "default" and args.model is None:
+        shipped = load_motor(DEFAULT_MOTOR)
+        # the shipped ICNDM knows the shipped motor's currents at its ts: another [mechanics]
+        # (inertia, load) changes no current of the model
+        if (motor.params != shipped.params or motor.ts != shipped.ts) and args.model is None:
             raise ConfigError(f"--motor {args.motor}: the shipped ICNDM was trained on the "
-                              "shipped motor; expected --model PATH")
+                              "shipped motor's [motor], [saturation] and ts; expected --model "
+                              "PATH for another motor")
         params, out = motor.params, Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         hold = args.hold if args.hold is not None else (0.005 if args.quick else DEFAULT_HOLD)
@@ -256,8 +260,8 @@ def run(args: argparse.Namespace) -> int:
                              f"not on `{motor.name}`."), {}
         bar.update()
         bar.close()
-    except IcndmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (IcndmError, OSError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     learned_worst = runs["learned refs + icndm-rti"]["worst_torque_error_pct"]
     datasheet_worst = runs["datasheet refs + nominal-rti"]["worst_torque_error_pct"]

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc._core.errors import ConfigError, IcndmError, one_line
 from icndm_mpc.campaigns.registry import CONTROLLERS, MAIN_CONTROLLERS
 from icndm_mpc.campaigns.scenario import MAIN_DURATION
 
@@ -205,7 +205,7 @@ def run(args: argparse.Namespace, before: Callable[[], None] | None = None) -> i
             **drive_config(params, own),
             "notes": segment_notes(segments, params.u_max) + ref_notes,
         }
-    except IcndmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (IcndmError, OSError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     return finish(args.out, results, config)
