@@ -2,10 +2,8 @@
 qemu-user and prints the host build's rmse_A; the library compiles for a Cortex-M7 (newlib,
 hard float) with no heap.
 
-The toolchains are Debian packages. Where one is missing the tests install it (as root, with
-apt-get: ``apt-get install`` and, only if that fails, ``apt-get update`` once first), and skip
-with a line naming what is missing where that is impossible; ``ICNDM_MPC_NO_APT=1`` turns the
-install off.
+The toolchains are Debian packages, installed by ``make cross-tools`` (a prerequisite of
+``make test``); where one is missing the test skips, naming it and its package.
 """
 
 from __future__ import annotations
@@ -40,33 +38,16 @@ PACKAGES = {
     "/usr/lib/arm-none-eabi/include/math.h": ("libnewlib-arm-none-eabi",),
 }
 M7 = ("-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard", "-mthumb")
-_tried: set[str] = set()
-
-
-def _missing(tools: tuple[str, ...]) -> list[str]:
-    return [t for t in tools if not (Path(t).is_file() if t.startswith("/") else shutil.which(t))]
 
 
 def toolchain(*tools: str) -> None:
-    """Install the packages of the missing ``tools`` if possible (once a session), else skip
-    naming them."""
-    missing = _missing(tools)
-    can = (os.environ.get("ICNDM_MPC_NO_APT") != "1" and shutil.which("apt-get") is not None
-           and hasattr(os, "geteuid") and os.geteuid() == 0)
-    pkgs = sorted({p for t in missing for p in PACKAGES[t]} - _tried)
-    if missing and can and pkgs:
-        _tried.update(pkgs)
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        install = ["apt-get", "install", "-y", "-q", "--no-install-recommends", *pkgs]
-        if subprocess.run(install, env=env, capture_output=True, timeout=900).returncode:
-            subprocess.run(["apt-get", "update", "-q"], env=env, capture_output=True,
-                           timeout=300)
-            subprocess.run(install, env=env, capture_output=True, timeout=900)
-        missing = _missing(tools)
+    """Skip, naming the missing ``tools`` and their packages (``make cross-tools``)."""
+    missing = [t for t in tools if not (Path(t).is_file() if t.startswith("/")
+                                        else shutil.which(t))]
     if missing:
         pkgs = sorted({p for t in missing for p in PACKAGES[t]})
-        pytest.skip(f"missing {', '.join(missing)} (Debian packages {' '.join(pkgs)}; "
-                    f"not installable here)")
+        pytest.skip(f"missing {', '.join(missing)} (Debian packages {' '.join(pkgs)}: "
+                    f"make cross-tools)")
 
 
 @pytest.fixture(scope="module")
