@@ -19,9 +19,15 @@ from pathlib import Path
 from icndm_mpc._core.errors import ExportError
 from icndm_mpc.control.compiled.build import source_files
 
-__all__ = ["HEAP", "STACK_FLAGS", "library_sources", "compile_objects", "undefined_symbols",
-           "section_sizes", "stack_depth", "TARGETS", "workspace_size", "state_size", "measure",
-           "instructions_per_step"]
+__all__ = ["SINGLE_FLAGS", "HEAP", "STACK_FLAGS", "library_sources", "compile_objects",
+           "undefined_symbols", "section_sizes", "stack_depth", "TARGETS", "workspace_size",
+           "state_size", "measure", "instructions_per_step"]
+
+#: Flags of the library's files (not the harness's double plant) in single precision: DAQP's
+#: ``c_float`` is float, and unsuffixed constants are float (DAQP's own sources, which are not
+#: ours to edit, and ours write ``2.0`` for a real: without it each such constant promotes its
+#: expression to double, software floating point on a single-precision FPU).
+SINGLE_FLAGS = ("-DDAQP_SINGLE_PRECISION", "-fsingle-precision-constant")
 
 #: The C library's heap functions: none may be referenced.
 HEAP = frozenset({"malloc", "calloc", "realloc", "free", "aligned_alloc", "posix_memalign"})
@@ -66,7 +72,7 @@ def compile_objects(out: str | os.PathLike, dest: str | os.PathLike, cc: str = "
            "-I" + str(out / "osqp" / "inc" / "public"),
            "-I" + str(out / "osqp" / "inc" / "private")]
     if "#define ICNDM_RTI_SINGLE 1" in (out / "icndm_rti.h").read_text():
-        inc.append("-DDAQP_SINGLE_PRECISION")
+        inc.extend(SINGLE_FLAGS)
     objs = []
     for i, src in enumerate(library_sources(out)):
         obj = dest / f"{i:02d}_{src.stem}.o"
@@ -182,7 +188,7 @@ def state_size(out: str | os.PathLike, work: str | os.PathLike, cc: str = "cc",
     inc = ["-I" + str(out), "-I" + str(out / "daqp" / "include"), "-I" + str(out / "osqp"),
            "-I" + str(out / "osqp" / "inc" / "public"),
            "-I" + str(out / "osqp" / "inc" / "private"),
-           *(["-DDAQP_SINGLE_PRECISION"] if single else [])]
+           *(SINGLE_FLAGS if single else ())]
     _run([cc, *cflags, *inc, "-c", str(probe), "-o", str(obj)], "compile the state probe")
     for line in _run([nm, "-S", "-P", str(obj)], "nm").splitlines():
         parts = line.split()

@@ -21,7 +21,9 @@ Command line (``icndm-mpc codegen``: the CLI's parser, then :func:`run`)::
 (:func:`~icndm_mpc.plants.motor.load_motor`), its references scaled to that motor
 (:func:`reachable_steps`). ``--footprint``: also measure the library's footprint
 (:func:`~icndm_mpc.control.compiled.footprint.report`: flash, RAM, stack per installed
-toolchain, instructions per step) into ``footprint.md`` and ``footprint.json``.
+toolchain, instructions per step) and the Cortex-M7 count
+(:func:`~icndm_mpc.control.compiled.target.report`) into ``footprint.md`` and
+``footprint.json``.
 ``--prefix NAME``: the library as ``libNAME.o`` with its symbols renamed ``NAME_...``
 (``NAME.h``), so that two libraries link into one program. ``--precision single``: every
 real of the library in ``float`` (``icndm_rti_real``; DAQP with ``DAQP_SINGLE_PRECISION``,
@@ -57,6 +59,7 @@ from icndm_mpc.control.compiled.build import (
 )
 from icndm_mpc.control.compiled.controller import DEFAULT_FORM
 from icndm_mpc.control.compiled.daqp_source import DAQP_CORE
+from icndm_mpc.control.compiled.footprint import SINGLE_FLAGS
 
 __all__ = ["REFERENCE_STEPS", "NATIVE_CFLAGS", "write_library", "motor_params", "run",
            "reachable_steps"]
@@ -78,6 +81,20 @@ set -e
 cd "$(dirname "$0")"
 @YARD_PRE@${CC:-cc} ${CFLAGS:--O2} @INCLUDES@@YARD_INC@ \\
     main.c plant_model.c icndm_rti_model.c @LIBRARY@@YARD_LINK@ -o closed_loop -lm
+"""
+#: build.sh of a single-precision library: its files with the single flags (float constants:
+#: :data:`~icndm_mpc.control.compiled.footprint.SINGLE_FLAGS`), the harness's double plant and
+#: main.c without them.
+SINGLE_SH = """#!/bin/sh
+# Builds ./closed_loop from the generated sources (plain cc; CC=... to choose the compiler):
+# the single-precision library with its own flags, then the harness (double) against it.
+set -e
+cd "$(dirname "$0")"
+@YARD_PRE@rm -rf obj && mkdir obj
+for f in icndm_rti_model.c @LIBRARY@; do
+    ${CC:-cc} ${CFLAGS:--O2} @INCLUDES@ -c "$f" -o "obj/$(echo "$f" | tr / _).o"
+done
+${CC:-cc} ${CFLAGS:--O2} -I.@YARD_INC@ main.c plant_model.c obj/*.o@YARD_LINK@ -o closed_loop -lm
 """
 PREFIXED_SH = """#!/bin/sh
 # Builds lib@P@.o: the library with every global symbol renamed @P@_... (icndm_rti_step is
@@ -255,9 +272,10 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
         main = main.replace(f"@{k}@", str(v))
     sh = out / "build.sh"
     files, includes = LIBRARY_FILES[uses_daqp(settings)]
-    if precision == "single" and uses_daqp(settings):
-        includes += " -DDAQP_SINGLE_PRECISION"  # DAQP's c_float is float
     script = BUILD_SH
+    if precision == "single":
+        includes += " " + " ".join(SINGLE_FLAGS)  # DAQP's c_float is float; float constants
+        script = SINGLE_SH
     yard = {"@YARD_PRE@": "", "@YARD_INC@": "", "@YARD_LINK@": ""}
     if yardstick:
         # the exact model has no card: no tube, no monitor (the controller is otherwise the same)
@@ -336,10 +354,16 @@ def run(args: argparse.Namespace) -> int:
         import tempfile
 
         from icndm_mpc._core.io import atomic_write_text, write_json
+        from icndm_mpc.control.compiled import target
         from icndm_mpc.control.compiled.footprint import report
 
         with tempfile.TemporaryDirectory() as work:
             md, data = report(out, work)
+            # the Cortex-M7 count (the x86 callgrind count above stays as a cross-check)
+            tmd, data["cortex_m7"] = target.report(
+                out, Path(work) / "target", target.target_refs(getattr(params, "params", params),
+                                                               refs))
+        md += "\n" + tmd
         atomic_write_text(out / "footprint.md", md)
         write_json(out / "footprint.json", data)
         print(md)

@@ -1,0 +1,89 @@
+"""The library on a Cortex-M7: a short recorded sequence counted in unicorn (as a Cortex-M7)
+against the committed figure of ``icndm-mpc codegen ... --precision single --footprint``
+(``reports/controller_step/footprint_m7_single.json``), and the closed loop on qemu's MPS2
+AN500 board printing the host's rmse_A.
+
+The cross tools are Debian packages (``make cross-tools``) and unicorn a Python package (the
+dev extra); where one is missing the tests skip, naming it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc.control.compiled import target
+
+pytestmark = pytest.mark.slow
+
+FIGURES = Path(__file__).resolve().parents[1] / "reports" / "controller_step" / \
+    "footprint_m7_single.json"
+
+
+def _need(loop: bool = False) -> None:
+    miss = target.missing_tools(loop)
+    if miss:
+        pytest.skip(f"missing {', '.join(miss)} (make cross-tools; pip install -e '.[dev]')")
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    """The codegen library in single precision (shipped ICNDM, shipped rti.toml), as
+    ``icndm-mpc codegen models/pmsm_icndm --precision single`` writes it."""
+    _need()
+    from icndm_mpc.control.base import load_settings
+    from icndm_mpc.control.compiled.standalone import write_library
+    from icndm_mpc.control.settings import RTISettings
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.motor import load_motor
+    from icndm_mpc.training import load_model
+
+    model = to_casadi(load_model(RESOURCES / "models" / "pmsm_icndm").double())
+    s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
+    motor = load_motor()  # the shipped model's motor: codegen takes the default motor file
+    out = write_library(model, s, tmp_path_factory.mktemp("m7") / "lib", params=motor,
+                        precision="single", yardstick=False)
+    return out, target.target_refs(motor.params)
+
+
+def test_short_sequence_counted_on_the_target_stays_at_the_committed_figure(library, tmp_path):
+    out, refs = library
+    ref = json.loads(FIGURES.read_text())["cortex_m7"]["short"]
+    got = target.measure(out, tmp_path, refs, target.SHORT["hold"], target.SHORT["steps"])
+    assert got["mismatches"] == [], got["mismatches"]
+    assert got["steps"] == ref["steps"] == target.SHORT["steps"]
+    total, committed = sum(got["per_step"]), sum(ref["per_step"])
+    assert total <= 1.02 * committed, (total, committed, got["per_step"], ref["per_step"])
+    assert got["max"] <= 1.02 * ref["max"], (got["max"], ref["max"])
+    assert got["stack"] > 0 and got["workspace"] > 0
+
+
+def test_count_sees_a_change_of_the_work(library, tmp_path):
+    """The replay's outputs are checked step by step: a host record that differs in one
+    step's QP iterations is flagged at that step."""
+    out, refs = library
+    hold, steps = target.SHORT["hold"], target.SHORT["steps"]
+    rec = target.record(out, tmp_path, refs, hold, steps)
+    bad = rec.codes.copy()
+    bad[steps // 2, 1] += 1
+    elf = target.build_elf(out, tmp_path, "replay", refs, hold, steps, rec.inputs)
+    forged = target.Record(rec.inputs, bad, rec.u, rec.rmse)
+    c = target.count(elf, forged)
+    assert len(c.per_step) == steps and np.all(c.per_step > 1000)
+    assert any(f"step {steps // 2}:" in m for m in c.mismatches), c.mismatches
+
+
+def test_closed_loop_on_the_mps2_an500_board_prints_the_hosts_rmse(library, tmp_path):
+    _need(loop=True)
+    out, refs = library
+    hold, steps = 20, 120
+    host = target.record(out, tmp_path, refs, hold, steps)
+    elf = target.build_elf(out, tmp_path, "loop", refs, hold, steps)
+    rmse, fallbacks = target.run_loop(elf, timeout=300)
+    assert fallbacks == int((host.codes[:, 0] == 1).sum())
+    assert abs(rmse - host.rmse) <= 1e-3, (rmse, host.rmse)
+    assert 1.0 < host.rmse < 400.0
