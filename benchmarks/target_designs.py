@@ -32,9 +32,29 @@ DESIGNS = {
 }
 
 
+def _write(dest: Path, rows: list, data: dict, hold: int, steps: int, nref: int) -> None:
+    from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+    from icndm_mpc.control.compiled import target
+
+    md = ["# Cortex-M7 instructions per step against tracking, one point per design", "",
+          f"Written by `python benchmarks/target_designs.py --hold {hold}`: shipped "
+          f"ICNDM, `controllers/rti.toml` with the keys named, single precision, "
+          f"`arm-none-eabi-gcc {' '.join(target.M7_FLAGS['single'])}"
+          f" -ffp-contract=off`; the harness's closed loop ({steps} steps, {nref} "
+          f"references held {hold} samples, one beyond the current limit) recorded on "
+          f"the host and counted in unicorn as a Cortex-M7. rmse_A: that loop's (nominal "
+          f"plant), a proxy, not the main scenario's. Goals: median <= 30,000, worst <= "
+          f"60,000 (one 100 us sample at 600 MHz, one cycle per instruction), 0 soft-float "
+          f"calls, workspace + stack <= 32,768 B.", "",
+          markdown_table(["design", "median", "p99", "max", "soft-float calls / step",
+                          "workspace + stack", "rmse_A (A)", "fallbacks",
+                          "outputs equal host"], rows), ""]
+    atomic_write_text(dest / "target_designs.md", "\n".join(md))
+    write_json(dest / "target_designs.json", data)
+
+
 def main() -> None:
     from icndm_mpc._core.errors import ExportError
-    from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
     from icndm_mpc._core.resources import RESOURCES
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.compiled import target
@@ -65,6 +85,7 @@ def main() -> None:
             except ExportError as exc:  # e.g. the closed loop's max_failures-th failed QP
                 data[name] = {"changes": DESIGNS[name], "error": str(exc)}
                 rows.append([name, "failed: " + str(exc)[:80], "", "", "", "", "", "", ""])
+                _write(Path(args.out), rows, data, args.hold, steps, len(refs))
                 continue
         m.pop("per_step")
         data[name] = {"changes": DESIGNS[name], **m}
@@ -73,22 +94,7 @@ def main() -> None:
                      f"{m['rmse_A']:.3f}", str(m["fallbacks"]),
                      "yes" if m["outputs_equal"] else "no"])
         print(rows[-1], flush=True)
-    md = ["# Cortex-M7 instructions per step against tracking, one point per design", "",
-          f"Written by `python benchmarks/target_designs.py --hold {args.hold}`: shipped "
-          f"ICNDM, `controllers/rti.toml` with the keys named, single precision, "
-          f"`arm-none-eabi-gcc {' '.join(target.M7_FLAGS['single'])}"
-          f" -ffp-contract=off`; the harness's closed loop ({steps} steps, {len(refs)} "
-          f"references held {args.hold} samples, one beyond the current limit) recorded on "
-          f"the host and counted in unicorn as a Cortex-M7. rmse_A: that loop's (nominal "
-          f"plant), a proxy, not the main scenario's. Goals: median <= 30,000, worst <= "
-          f"60,000 (one 100 us sample at 600 MHz, one cycle per instruction), 0 soft-float "
-          f"calls, workspace + stack <= 32,768 B.", "",
-          markdown_table(["design", "median", "p99", "max", "soft-float calls / step",
-                          "workspace + stack", "rmse_A (A)", "fallbacks",
-                          "outputs equal host"], rows), ""]
-    dest = Path(args.out)
-    atomic_write_text(dest / "target_designs.md", "\n".join(md))
-    write_json(dest / "target_designs.json", data)
+        _write(Path(args.out), rows, data, args.hold, steps, len(refs))  # after each design
     print(json.dumps({k: v.get("median") for k, v in data.items()}))
 
 

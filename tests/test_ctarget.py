@@ -45,15 +45,18 @@ def library(tmp_path_factory):
     model = to_casadi(load_model(RESOURCES / "models" / "pmsm_icndm").double())
     s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
     motor = load_motor()  # the shipped model's motor: codegen takes the default motor file
-    out = write_library(model, s, tmp_path_factory.mktemp("m7") / "lib", params=motor,
-                        precision="single", yardstick=False)
-    return out, target.target_refs(motor.params)
+    root = tmp_path_factory.mktemp("m7")
+    out = write_library(model, s, root / "lib", params=motor, precision="single",
+                        yardstick=False)
+    # one compile of the library's objects per toolchain for all tests of the module
+    return out, target.target_refs(motor.params), root / "objects"
 
 
 def test_short_sequence_counted_on_the_target_stays_at_the_committed_figure(library, tmp_path):
-    out, refs = library
+    out, refs, cache = library
     ref = json.loads(FIGURES.read_text())["cortex_m7"]["short"]
-    got = target.measure(out, tmp_path, refs, target.SHORT["hold"], target.SHORT["steps"])
+    got = target.measure(out, tmp_path, refs, target.SHORT["hold"], target.SHORT["steps"],
+                         cache=cache)
     assert got["mismatches"] == [], got["mismatches"]
     assert got["steps"] == ref["steps"] == target.SHORT["steps"]
     total, committed = sum(got["per_step"]), sum(ref["per_step"])
@@ -65,12 +68,12 @@ def test_short_sequence_counted_on_the_target_stays_at_the_committed_figure(libr
 def test_count_sees_a_change_of_the_work(library, tmp_path):
     """The replay's outputs are checked step by step: a host record that differs in one
     step's QP iterations is flagged at that step."""
-    out, refs = library
+    out, refs, cache = library
     hold, steps = target.SHORT["hold"], target.SHORT["steps"]
-    rec = target.record(out, tmp_path, refs, hold, steps)
+    rec = target.record(out, tmp_path, refs, hold, steps, cache)
     bad = rec.codes.copy()
     bad[steps // 2, 1] += 1
-    elf = target.build_elf(out, tmp_path, "replay", refs, hold, steps, rec.inputs)
+    elf = target.build_elf(out, tmp_path, "replay", refs, hold, steps, rec.inputs, cache=cache)
     forged = target.Record(rec.inputs, bad, rec.u, rec.rmse)
     c = target.count(elf, forged)
     assert len(c.per_step) == steps and np.all(c.per_step > 1000)
@@ -79,10 +82,10 @@ def test_count_sees_a_change_of_the_work(library, tmp_path):
 
 def test_closed_loop_on_the_mps2_an500_board_prints_the_hosts_rmse(library, tmp_path):
     _need(loop=True)
-    out, refs = library
+    out, refs, cache = library
     hold, steps = 20, 120
-    host = target.record(out, tmp_path, refs, hold, steps)
-    elf = target.build_elf(out, tmp_path, "loop", refs, hold, steps)
+    host = target.record(out, tmp_path, refs, hold, steps, cache)
+    elf = target.build_elf(out, tmp_path, "loop", refs, hold, steps, cache=cache)
     rmse, fallbacks = target.run_loop(elf, timeout=300)
     assert fallbacks == int((host.codes[:, 0] == 1).sum())
     assert abs(rmse - host.rmse) <= 1e-3, (rmse, host.rmse)

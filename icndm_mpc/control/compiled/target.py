@@ -210,7 +210,7 @@ def _library_objects(out: Path, work: Path, cc: str, flags: tuple[str, ...]) -> 
 
 
 def record(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 200,
-           steps: int = 2000) -> Record:
+           steps: int = 2000, cache: str | os.PathLike | None = None) -> Record:
     """The host's closed loop of the library in ``out`` over the profile, recorded step by
     step (host ``cc -O2 -ffp-contract=off``; see the module's docstring).
 
@@ -224,7 +224,7 @@ def record(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
     write_driver(out, refs, hold, steps)
     exe = work / "target_record"
     flags = ("-O2", *PARITY_FLAGS)
-    objs = _library_objects(out, work, "cc", flags)
+    objs = _library_objects(out, Path(cache or work), "cc", flags)
     _run(["cc", *flags, "-DICR_MODE=0", *_includes(out), str(out / "target_main.c"),
           str(out / "plant_model.c"), *map(str, objs), "-o", str(exe), "-lm"],
          "build the recorder")
@@ -241,7 +241,8 @@ def record(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
 
 def build_elf(out: str | os.PathLike, work: str | os.PathLike, mode: str, refs, hold: int,
               steps: int, inputs: np.ndarray | None = None,
-              extra_flags: tuple[str, ...] = ()) -> Path:
+              extra_flags: tuple[str, ...] = (), cache: str | os.PathLike | None = None
+              ) -> Path:
     """The bare-metal ELF of the library in ``out`` for a Cortex-M7 (:data:`M7_FLAGS` of its
     precision and :data:`PARITY_FLAGS`): ``mode`` ``"replay"`` (the recorded ``inputs``) or
     ``"loop"`` (the closed loop with the plant), linked with newlib's libm.
@@ -258,7 +259,7 @@ def build_elf(out: str | os.PathLike, work: str | os.PathLike, mode: str, refs, 
     write_driver(out, refs, hold, steps, inputs if mode == "replay" else None)
     flags = (*M7_FLAGS["single" if _single(out) else "double"], *PARITY_FLAGS, *extra_flags,
              "-std=gnu11", "-ffunction-sections", "-fdata-sections")
-    objs = _library_objects(out, work, CROSS_CC, flags)
+    objs = _library_objects(out, Path(cache or work), CROSS_CC, flags)
     srcs = [out / "target_main.c", out / "target_startup.c"]
     if mode == "loop":
         srcs.append(out / "plant_model.c")
@@ -427,8 +428,8 @@ def _compare(mu, addr: int, size: int, rec: Record, steps: int, atol: float | No
     tol = atol if atol is not None else (1e-3 if row == 20 else 1e-6) * scale
     mism = []
     for k in np.nonzero((codes != rec.codes).any(axis=1))[0][:5]:
-        mism.append(f"step {k}: (rc, iterations, flags) {tuple(codes[k])} on the target, "
-                    f"{tuple(rec.codes[k])} on the host")
+        mism.append(f"step {k}: (rc, iterations, flags) {tuple(map(int, codes[k]))} on the "
+                    f"target, {tuple(map(int, rec.codes[k]))} on the host")
     du = np.abs(u - rec.u).max(axis=1)
     for k in np.nonzero(du > tol)[0][:5]:
         mism.append(f"step {k}: |u - u_host| = {du[k]:.3g} V > {tol:.3g} V")
@@ -458,8 +459,8 @@ def run_loop(elf: str | os.PathLike, timeout: float = 600.0) -> tuple[float, int
 SHORT = {"hold": 4, "steps": 12}
 
 
-def measure(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int, steps: int
-            ) -> dict:
+def measure(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int, steps: int,
+            cache: str | os.PathLike | None = None) -> dict:
     """Record the host's loop over the profile, count its replay on the target and check
     it: the figures of :func:`report` (JSON-able), ``per_step`` included.
 
@@ -469,8 +470,8 @@ def measure(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int, st
         If a tool is missing or fails.
     """
     out, work = Path(out), Path(work)
-    rec = record(out, work, refs, hold, steps)
-    elf = build_elf(out, work, "replay", refs, hold, steps, rec.inputs)
+    rec = record(out, work, refs, hold, steps, cache)
+    elf = build_elf(out, work, "replay", refs, hold, steps, rec.inputs, cache=cache)
     c = count(elf, rec)
     n = len(c.per_step)
     syms = _symbols(elf)
@@ -500,8 +501,8 @@ def report(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
         return (f"Cortex-M7 count: not made (missing {', '.join(miss)}).\n",
                 {"missing": miss})
     work = Path(work)
-    seq = measure(out, work / "sequence", refs, hold, steps)
-    short = measure(out, work / "short", refs, SHORT["hold"], SHORT["steps"])
+    seq = measure(out, work / "sequence", refs, hold, steps, cache=work)
+    short = measure(out, work / "short", refs, SHORT["hold"], SHORT["steps"], cache=work)
     ok = "equal to the host build's at every step" if not seq["mismatches"] else \
         "NOT equal to the host's: " + "; ".join(seq["mismatches"])
     md = [f"## Cortex-M7, counted (unicorn {_unicorn_version()} as a Cortex-M7)", "",
