@@ -132,6 +132,43 @@ def test_excitation_amplitudes_scale_with_the_motor():
     assert np.abs(omega).max() <= p.omega_e_max * (1 + 1e-12)
 
 
+def test_rated_draws_reach_the_rated_region_behind_the_inverter():
+    # the training data's draws reach i_max and n_max in both directions, from the same
+    # sequence of draws as the earlier reach, and keep the inverter's voltage loss free
+    from icndm_mpc.plants.pmsm.excitation import inverter_headroom
+    from icndm_mpc.plants.pmsm.flux import steady_state_voltage
+    from icndm_mpc.plants.pmsm.inverter import TYPICAL, Inverter
+
+    motor = PMSMTruth()
+    p = motor.motor_params
+    head = inverter_headroom(TYPICAL, p.u_dc, 1e-4)
+    assert head == pytest.approx(4.0 / math.pi * (TYPICAL.dead_time / 1e-4 * p.u_dc
+                                                  + TYPICAL.v_device), rel=1e-15)
+    assert inverter_headroom(None, p.u_dc, 1e-4) == 0.0
+    assert inverter_headroom(Inverter(enabled=False), p.u_dc, 1e-4) == 0.0
+    rngs = [np.random.default_rng(3) for _ in range(2)]
+    earlier = excitation_draws(rngs[0], motor, 12, 1500)
+    omega, ref, _, _ = excitation_draws(rngs[1], motor, 12, 1500, rated=True, headroom=head)
+    assert rngs[0].random() == rngs[1].random()  # the same draws were taken
+    for w in (omega, earlier[0]):
+        assert np.abs(w).max() <= p.omega_e_max * (1 + 1e-12)
+    assert omega.max() == pytest.approx(p.omega_e_max, rel=1e-12)
+    assert omega.min() == pytest.approx(-p.omega_e_max, rel=1e-12)
+    assert max(earlier[0].max(), -earlier[0].min()) < p.omega_e_max * (1 - 1e-3)
+    mag = np.hypot(ref[..., 0], ref[..., 1])
+    assert 0.95 * p.i_max < mag.max() <= p.i_max
+    assert np.hypot(earlier[1][..., 0], earlier[1][..., 1]).max() <= 0.95 * p.i_max
+    # every reference fits with the headroom at its sample's speed (drawn at the segment's
+    # top speed); the same draws without the headroom give some that do not
+    def short(h: float) -> int:
+        w, r, _, _ = excitation_draws(np.random.default_rng(3), motor, 12, 1500, True, h)
+        j, k = np.nonzero(np.hypot(r[..., 0], r[..., 1]) > 0)
+        v_d, v_q = steady_state_voltage(r[j, k, 0], r[j, k, 1], w[j, k], p, motor.flux_map)
+        return int(np.sum(np.hypot(v_d, v_q) + head > 0.95 * p.u_max))
+
+    assert short(head) == 0 < short(0.0)
+
+
 def test_controllers_take_the_motor_files_sample_time_and_delay(tmp_path):
     text = EXAMPLE.read_text()
     f = tmp_path / "m.toml"

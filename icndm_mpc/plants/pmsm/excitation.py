@@ -19,7 +19,7 @@ from icndm_mpc.plants.pmsm.params import SHIPPED, PMSMParams, scaled_default
 from icndm_mpc.plants.pmsm.plant import project_to_circle
 
 __all__ = ["DITHER_FRACTION", "MotorStep", "check_counts", "dither_amplitude",
-           "excitation_draws", "excite", "limit_priority", "pi_excitation"]
+           "excitation_draws", "excite", "inverter_headroom", "limit_priority", "pi_excitation"]
 
 #: Largest voltage-dither amplitude in V on the shipped motor (300 V DC link); another motor
 #: gets it scaled by its voltage circle (:func:`dither_amplitude`), the same fraction of
@@ -44,14 +44,28 @@ def _holds(rng: np.random.Generator, n_steps: int, min_hold: int, max_hold: int)
     return starts
 
 
-def _speed_profile(rng: np.random.Generator, n_steps: int, p: PMSMParams) -> np.ndarray:
+#: With ``rated`` draws (:func:`excitation_draws`) the uniform speed draws span this multiple
+#: of ``n_max`` and are clipped to it: a fifth of them sit at ``n_max`` exactly, so that a
+#: few dozen trajectories reach the rated speed in both directions (a uniform draw up to
+#: ``n_max`` comes near it only by chance), with the same number of draws from the generator.
+RATED_SPEED_SPAN = 1.25
+
+#: Largest current reference as a share of ``i_max``: the rated region (``rated`` draws), or
+#: the margin of the earlier excitation (kept by gym-electric-motor's data, whose shipped model
+#: was trained on it).
+REFERENCE_REACH = {True: 1.0, False: 0.95}
+
+
+def _speed_profile(rng: np.random.Generator, n_steps: int, p: PMSMParams,
+                   rated: bool = False) -> np.ndarray:
     """One electrical-speed profile (T,) in rad/s: constant, ramp, steps or near-nominal."""
+    span = RATED_SPEED_SPAN if rated else 1.0
 
     def draw() -> float:
         if rng.random() < 0.4:  # much of the time near nominal speed
             n = p.n_nom * rng.uniform(0.85, 1.12)
         else:
-            n = p.n_max * rng.uniform(0.0, 1.0)
+            n = p.n_max * rng.uniform(0.0, span)
         n = min(n, p.n_max)
         return -n if rng.random() < 0.2 else n
 
@@ -75,20 +89,20 @@ def _speed_profile(rng: np.random.Generator, n_steps: int, p: PMSMParams) -> np.
 
 
 def _reference(rng: np.random.Generator, motor: PMSMBase, omega_e: float,
-               n_cand: int = 48) -> np.ndarray:
-    """A current reference (2,) in the disk ``|i| <= 0.95 i_max`` whose steady-state voltage
-    at speed ``omega_e`` fits in 95 % of the circle (the one needing the least voltage if
-    none of ``n_cand`` candidates does). At high speed this is field weakening: the feasible
-    set shrinks around ``i_d = -psi_p / L_d``."""
+               n_cand: int = 48, reach: float = 0.95, headroom: float = 0.0) -> np.ndarray:
+    """A current reference (2,) in the disk ``|i| <= reach i_max`` whose steady-state voltage
+    at speed ``omega_e`` plus ``headroom`` (V) fits in 95 % of the circle (the one needing
+    the least voltage if none of ``n_cand`` candidates does). At high speed this is field
+    weakening: the feasible set shrinks around ``i_d = -psi_p / L_d``."""
     p = motor.motor_params
-    r = 0.95 * p.i_max * np.sqrt(rng.uniform(0.0, 1.0, n_cand))
+    r = reach * p.i_max * np.sqrt(rng.uniform(0.0, 1.0, n_cand))
     phi = rng.uniform(0.0, 2 * np.pi, n_cand)
     cand = np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
     # bias towards the motor's operating half-plane i_d <= 0
     flip = rng.random(n_cand) < 0.6
     cand[flip, 0] = -np.abs(cand[flip, 0])
     v_d, v_q = steady_state_voltage(cand[:, 0], cand[:, 1], omega_e, p, motor.flux_map)
-    vol = np.hypot(v_d, v_q) / p.u_max
+    vol = (np.hypot(v_d, v_q) + headroom) / p.u_max
     ok = np.flatnonzero(vol <= 0.95)
     return cand[ok[0]] if ok.size else cand[int(np.argmin(vol))]
 
@@ -121,7 +135,8 @@ def limit_priority(
 
 
 def excitation_draws(
-    rng: np.random.Generator, motor: PMSMBase, n: int, t_len: int
+    rng: np.random.Generator, motor: PMSMBase, n: int, t_len: int, rated: bool = False,
+    headroom: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The random parts of :func:`excite`, drawn in a fixed order from ``rng``.
 
@@ -132,6 +147,13 @@ def excitation_draws(
     references with ``i_max``, dither with ``u_max``; hold times are in samples and the PI
     bandwidths in rad/s. Shared with other data sources (gym-electric-motor) so that the same seed
     gives the same excitation.
+
+    ``rated``: the draws reach the rated region, references up to ``i_max`` and a fifth of the
+    uniform speed draws at ``n_max`` (:data:`REFERENCE_REACH`, :data:`RATED_SPEED_SPAN`);
+    otherwise references up to 0.95 ``i_max`` and speeds uniform below ``n_max``. Both take
+    the same draws from ``rng`` in the same order. ``headroom`` (V) is kept free of the
+    references' steady-state voltage: the voltage an inverter loses (:func:`inverter_headroom`),
+    without which the PI behind it runs out of voltage at ``n_max`` and loses the current.
     """
     p = motor.motor_params
     omega = np.empty((n, t_len))
@@ -139,7 +161,7 @@ def excitation_draws(
     dither = np.empty((n, t_len, 2))
     wc = np.empty(n)
     for j in range(n):
-        omega[j] = _speed_profile(rng, t_len, p)
+        omega[j] = _speed_profile(rng, t_len, p, rated)
         starts = _holds(rng, t_len, 30, 300)
         for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
             if rng.random() < 0.05:
@@ -148,13 +170,23 @@ def excitation_draws(
                 # feasible until the next reference has been reached (speed steps)
                 window = omega[j, lo:min(hi + 300, t_len)]
                 w_top = float(window[np.argmax(np.abs(window))])
-                ref[j, lo:hi] = _reference(rng, motor, w_top)
+                ref[j, lo:hi] = _reference(rng, motor, w_top, reach=REFERENCE_REACH[rated],
+                                           headroom=headroom)
         amp = rng.uniform(0.0, dither_amplitude(p))
         starts = _holds(rng, t_len, 1, 10)
         for lo, hi in zip(starts, [*starts[1:], t_len], strict=True):
             dither[j, lo:hi] = rng.uniform(-amp, amp, 2)
         wc[j] = 2 * np.pi * rng.uniform(100.0, 500.0)
     return omega, ref, dither, wc
+
+
+def inverter_headroom(inverter: Inverter | None, u_dc: float, ts: float) -> float:
+    """The dq voltage in V that ``inverter`` loses against the command: the fundamental
+    (``4 / pi`` times) of the square-wave phase error of its dead time and device drop; 0
+    without one (or one not enabled)."""
+    if inverter is None or not inverter.enabled:
+        return 0.0
+    return 4.0 / np.pi * inverter.phase_voltage(u_dc, ts)
 
 
 def check_counts(n_trajectories: Any, n_steps: Any) -> tuple[int, int]:
@@ -229,6 +261,7 @@ def excite(
     truth: bool = True,
     substeps: int | None = None,
     inverter: Inverter | None = None,
+    rated: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Training data: the PMSM in closed loop with a PI tracking random current references.
 
@@ -236,12 +269,13 @@ def excite(
     so the motor is excited in closed loop (docs/design.md section 7):
 
     - speed (exogenous, held by a load machine), one profile per trajectory: constant, a ramp,
-      steps, or nominal speed with a slow 5 % ripple; speeds up to ``n_max``, 40 % of the draws
-      at 0.85-1.12 ``n_nom``, 20 % negative;
-    - references: piecewise constant, held 30-300 samples, uniform in ``|i| <= 0.95 i_max``
+      steps, or nominal speed with a slow 5 % ripple; speeds up to ``n_max`` (a fifth of the
+      uniform draws at ``n_max``), 40 % of the draws at 0.85-1.12 ``n_nom``, 20 % negative;
+    - references: piecewise constant, held 30-300 samples, uniform in ``|i| <= i_max``
       (``i_d`` folded to ``<= 0`` with probability 0.6, 5 % zero), each one feasible (steady-state
-      voltage within 95 % of the circle) at the segment's top speed incl. the next 300 samples,
-      so that at high speed they are field-weakening points with negative ``i_d``;
+      voltage plus the inverter's loss within 95 % of the circle) at the segment's top speed
+      incl. the next 300 samples, so that at high speed they are field-weakening points with
+      negative ``i_d``;
     - the PI: discrete, on the flux error ``psi(i_ref) - psi(i)`` with the motor's own flux map,
       i.e. a current PI with gains ``L_diff omega_c`` (bandwidth ``omega_c`` drawn per trajectory
       in 2 pi [100, 500] rad/s, integral corner a decade lower), decoupling feed-forward
@@ -258,7 +292,7 @@ def excite(
     the command and the motor (:func:`~icndm_mpc.plants.pmsm.inverter.terminal_voltage`, the
     electrical angle starting at 0 and turning with each trajectory's speed), so a model
     trained on the data learns them; without one the command is what acts. The currents stay
-    within about 1.03 ``i_max`` (the dither's excursions).
+    within about 1.05 ``i_max`` (the dither's excursions).
 
     Parameters
     ----------
@@ -276,6 +310,9 @@ def excite(
         RK4 substeps per sample (default: the motor's ``default_substeps``).
     inverter
         The inverter between command and motor (``None``: none, the command acts).
+    rated
+        Draws that reach the rated region (:func:`excitation_draws`; default): references up
+        to ``i_max``, speeds at ``n_max`` in both directions; ``False``: the earlier reach.
 
     Returns
     -------
@@ -290,7 +327,8 @@ def excite(
     if substeps < 1:
         raise ConfigError(f"substeps: expected an integer >= 1, got {substeps}")
     rng = np.random.default_rng(seed)
-    draws = excitation_draws(rng, motor, n, t_len)
+    draws = excitation_draws(rng, motor, n, t_len, rated,
+                             inverter_headroom(inverter, motor.motor_params.u_dc, ts))
 
     theta = np.zeros(n)
     on = inverter is not None and inverter.enabled
