@@ -22,6 +22,17 @@ MODELS = RESOURCES / "models"
 CONTROLLERS = RESOURCES / "controllers"
 
 
+def with_bound(card: dict, drop: tuple[str, ...] = (), **values: Any) -> dict:
+    """``card`` with its model-error bound's ``values`` set and its keys ``drop`` left out,
+    sealed again (``record_sha256``): the tests' own bounds, which the controllers would
+    otherwise refuse as edited."""
+    from icndm_mpc.control.tube import CARD_KEY, record_digest
+
+    bound = {k: v for k, v in card[CARD_KEY].items() if k not in drop}
+    bound.update(values)
+    return {**card, CARD_KEY: {**bound, "record_sha256": record_digest(bound)}}
+
+
 def duffing(x, u, t=0.0):
     # Driven Duffing x'' + 1.0 x' + x + 0.3 x^3 = u (a well-damped hardening spring: contracting
     # on the data range, so the prior fits; the chaotic regime cannot: docs/design.md section 4).

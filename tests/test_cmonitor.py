@@ -12,7 +12,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import MODELS
+from conftest import MODELS, with_bound
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.compiled import CompiledRTIController, monitoring
@@ -45,9 +45,7 @@ def tight_card():
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
     # the propagated tube of that w alone: the shipped card's calibrated m-step bounds (of the
     # ICNDM, not of this model) would cap it
-    bound = {k: v for k, v in card["model_error_bound"].items()
-             if k not in ("m_step", "sensitivity")}
-    card["model_error_bound"] = {**bound, "value": 0.01, "rms": 0.0025}
+    card = with_bound(card, ("m_step", "sensitivity"), value=0.01, rms=0.0025)
     card["data_region"] = {"x_low": [-300.0, -300.0], "x_high": [300.0, 200.0],
                            "u_low": [-200.0, -200.0, 0.0], "u_high": [200.0, 200.0, 1.2 * W_1500]}
     model = to_casadi(PMSMNominal())
@@ -77,12 +75,9 @@ def test_the_c_monitor_replays_the_python_monitor(tight_card, cache):
     # the screen's reach) makes a residual peak the tube cannot take: the clamp at 10 % of
     # the last stage's noise-only limit
     model, card = tight_card
-    i_max, c0, _ = P.i_max, *monitoring.tube_parts(card, settings(cache), P.i_max,
-                                                   CompiledRTIController(
-                                                       model, settings(cache), P.u_max,
-                                                       P.i_max, card=card).tube)
     s = settings(cache)
     c = CompiledRTIController(model, s, P.u_max, P.i_max, card=card)
+    i_max, (c0, _) = P.i_max, monitoring.tube_parts(s.horizon, c.tube)
     py = RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max, P.i_max,
                        card=card)
     plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=0.1, seed=2)
@@ -142,8 +137,7 @@ def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cach
     # (measured 9e-4 A at eps 1e-7, 2.8e-6 A at 1e-9, 5.6e-8 A at 1e-11), hence 1e-11 here;
     # DAQP against that: 1.4e-7 A
     model, card = tight_card
-    card = {**card, "model_error_bound": {**card["model_error_bound"], "value": 0.5,
-                                          "rms": 0.125}}
+    card = with_bound(card, value=0.5, rms=0.125)
     refs = np.repeat([[-50.0, 100.0], [-150.0, 200.0], [0.0, -150.0]], 100, axis=0)
     s = settings(cache, osqp_eps_abs=1e-11, osqp_eps_rel=1e-11, osqp_max_iter=40000,
                  qp_solver=solver, qp_form=form)
@@ -216,7 +210,9 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
     # card before, at w = 1.47 A: 4.1 / 4.0 ms). The two loops differ by up to
     # 0.03 A (DAQP's exact QP against OSQP's eps 1e-3 in rti.toml), which moves the residual
     # mean the bias rule averages: it crosses its threshold one sample apart, hence the
-    # one-sample allowance (with tight OSQP tolerances both flag at 41)
+    # one-sample allowance (with tight OSQP tolerances both flag at 41). The plant has no
+    # inverter: its uncompensated dead time is a model error of its own, which the monitor
+    # rightly flags (at sample 14 on the nominal plant), not the drift under test
     from icndm_mpc._core.resources import RESOURCES
     from icndm_mpc.campaigns.registry import build_controller
 
@@ -233,7 +229,7 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
         assert isinstance(ctrl, CompiledRTIController) == (name == "icndm-rti")
         for drift in (0.0, -0.2):
             p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
-            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2)
+            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=None)
             y = plant.reset()
             ctrl.reset()
             first[name, drift] = None

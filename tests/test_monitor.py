@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import MODELS
+from conftest import MODELS, with_bound
 
 from icndm_mpc.control.monitor import BIAS_FACTOR, OUTSIDE, ModelMonitor
 from icndm_mpc.control.rti import RTIController
@@ -95,7 +95,7 @@ def test_the_adaptive_tube_grows_in_the_python_mpcs(kind):
     from icndm_mpc.plants.pmsm import PMSMNominal
 
     card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
-    card["model_error_bound"] = {**card["model_error_bound"], "value": 0.05, "rms": 0.01}
+    card = with_bound(card, value=0.05, rms=0.01)
     model = to_casadi(PMSMNominal())
     model.update_card(weights_sha256=card["certificate"]["weights_sha256"])
     kw = {"horizon": 5, "current_tightening": True, "adaptive_tightening": True}

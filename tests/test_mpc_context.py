@@ -257,6 +257,23 @@ def test_the_shipped_tube_is_the_calibrated_bound_within_the_propagation():
             current_tube({**c, CARD_KEY: {**c[CARD_KEY], "m_step": bad}}, 10, 1e-4, I_MAX, True)
 
 
+def test_the_tube_keeps_its_noise_and_model_error_parts():
+    # with measurement noise the margins are w_scale times the model-error part plus the
+    # noise part, at every scale; the scale cap keeps 10 % of the last stage's noise-only limit
+    c = card("pmsm_icndm")
+    one = current_tube(c, 10, 1e-4, I_MAX, True, noise=0.7)
+    assert np.all(one.noise_margin > 0) and np.all(one.model_margin > 0)
+    for scale in (1.0, 1.5, 3.0):
+        np.testing.assert_allclose(current_tube(c, 10, 1e-4, I_MAX, True, 0.7, scale).margins,
+                                   scale * one.model_margin + one.noise_margin, rtol=1e-12)
+    cap = one.scale_cap(I_MAX)
+    c_cap = cap * one.model_margin[-1] + one.noise_margin[-1]
+    np.testing.assert_allclose(I_MAX - c_cap, 0.1 * (I_MAX - one.noise_margin[-1]), rtol=1e-12)
+    np.testing.assert_allclose(current_tube(c, 10, 1e-4, I_MAX, True, 0.7, cap).margins[-1],
+                               c_cap, rtol=1e-12)
+    assert current_tube(c, 10, 1e-4, I_MAX, True).noise_margin.max() == 0.0
+
+
 def test_tightening_needs_a_passing_certificate_and_a_bound(nominal_model):
     with pytest.raises(ConfigError, match="certificate passes"):
         NMPC(nominal_model, NMPCSettings(horizon=6, current_tightening=True), U_MAX, I_MAX,

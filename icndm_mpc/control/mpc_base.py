@@ -234,21 +234,10 @@ class MPCBase(Controller):
         return out
 
     def _scale_cap(self) -> float:
-        """The largest adaptive scale: the one that keeps 10 % of the last stage's noise-only
-        limit, ``max(1, 0.9 (i_max - c0) / cw)`` with the margins ``c(s) = c0 + s cw``
-        (affine in the scale; from the tube at scales 1 and 2, the latter at a far limit, as
-        the compiled step's ``tube_parts``); computed once."""
+        """The largest adaptive scale (:meth:`~icndm_mpc.control.tube.CurrentTube.scale_cap`
+        of the tube at scale 1); computed once."""
         if self._cap is None:
-            from icndm_mpc.control.tube import current_tube
-
-            c1 = float(self._tube0.margins[-1])
-            c2 = float(current_tube(self._card, self.N, self.ts, 1e12 * self.i_max,
-                                    self.settings.delay_compensation,
-                                    self.settings.measurement_noise, 2.0).margins[-1])
-            cw = max(c2 - c1, 0.0)
-            c0 = max(c1 - cw, 0.0)
-            self._cap = (math.inf if cw <= 0.0 else
-                         max(1.0, 0.9 * (self.i_max - c0) / cw))
+            self._cap = self._tube0.scale_cap(self.i_max)
         return self._cap
 
     def _predict(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:

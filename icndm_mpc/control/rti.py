@@ -46,7 +46,7 @@ from icndm_mpc._core.errors import ConfigError, ShapeError
 from icndm_mpc.control.linearization import make_linearization
 from icndm_mpc.control.mpc_base import MPCBase
 from icndm_mpc.control.qp import build_qp
-from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.control.settings import RTISettings, osqp_rho_interval
 
 __all__ = ["RTIController", "DIAGNOSTICS_KEPT"]
 
@@ -133,9 +133,7 @@ class RTIController(MPCBase):
             "check_termination": s.osqp_check_termination,
             "check_dualgap": s.osqp_check_dualgap,
             "scaling": 0,  # scaled once, in build_qp
-            # A fixed interval: the default (0) adapts rho on wall-clock time, which would
-            # make closed-loop runs depend on machine load.
-            "adaptive_rho_interval": 25,
+            "adaptive_rho_interval": osqp_rho_interval(s),
         })
         self._new_qp()
 

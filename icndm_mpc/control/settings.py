@@ -32,7 +32,18 @@ __all__ = ["MPCSettings", "NMPCSettings", "RTISettings", "SQPSettings", "PISetti
            "ReferenceSettings", "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS",
            "BACKENDS", "LINEARIZATIONS",
            "QP_FORMS", "QP_SOLVERS", "CIRCLES", "SQP_KEYS", "ANTI_WINDUP", "VOLTAGE_LIMITS",
-           "MAX_HORIZON", "check_weights", "sqp_settings"]
+           "MAX_HORIZON", "OSQP_RHO_INTERVAL", "check_weights", "osqp_rho_interval",
+           "sqp_settings"]
+
+#: OSQP's ``adaptive_rho_interval`` of the RTI, a fixed interval: OSQP's default (0) adapts
+#: rho on wall-clock time, which would make closed-loop runs depend on machine load.
+OSQP_RHO_INTERVAL = 25
+
+
+def osqp_rho_interval(settings: Any) -> int:
+    """OSQP's ``adaptive_rho_interval`` for ``settings``: the SQP's ``osqp_rho_interval``, else
+    :data:`OSQP_RHO_INTERVAL` (the RTI has no field of it)."""
+    return int(getattr(settings, "osqp_rho_interval", OSQP_RHO_INTERVAL))
 
 #: The voltage the estimator's one-step prediction uses: the command as issued, or the
 #: voltage the plant reports it applied (``SampleContext.applied``, when given).
@@ -350,7 +361,7 @@ class SQPSettings(RTISettings):
     osqp_eps_abs: float = 1e-5
     osqp_eps_rel: float = 1e-5
     osqp_max_iter: int = 100
-    osqp_rho_interval: int = 25
+    osqp_rho_interval: int = OSQP_RHO_INTERVAL
 
     def __post_init__(self) -> None:
         super().__post_init__()

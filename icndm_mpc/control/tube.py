@@ -102,6 +102,9 @@ class CurrentTube:
         The certified propagation of ``w`` alone per stage (A), shape (N,).
     calibrated
         Per stage: whether the calibrated ``m``-step bound was the smaller, shape (N,).
+    model_margin, noise_margin
+        The margins' two parts per stage (A, shape (N,)): the model-error term at scale 1
+        and the measurement-noise term, ``margins = w_scale model_margin + noise_margin``.
     """
 
     w: float
@@ -112,6 +115,14 @@ class CurrentTube:
     scaled_sq: np.ndarray
     propagated: np.ndarray | None = None
     calibrated: np.ndarray | None = None
+    model_margin: np.ndarray | None = None
+    noise_margin: np.ndarray | None = None
+
+    def scale_cap(self, i_max: float) -> float:
+        """The largest adaptive scale: the one that keeps 10 % of the last stage's noise-only
+        limit, ``max(1, 0.9 (i_max - c0_N) / cw_N)`` (``inf`` without a model-error term)."""
+        cw, c0 = float(self.model_margin[-1]), float(self.noise_margin[-1])
+        return math.inf if cw <= 0.0 else max(1.0, 0.9 * (float(i_max) - c0) / cw)
 
 
 def _certificate_terms(card: Mapping[str, Any] | None) -> tuple[float, float, float]:
@@ -252,7 +263,8 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
     gain = kappa * rho**steps
     has_g = steps <= g_cal.size
     gain[has_g] = np.minimum(gain[has_g], g_cal[steps[has_g] - 1])
-    margins = w_scale * model + nu * gain
+    noise_margin = nu * gain
+    margins = w_scale * model + noise_margin
     limits = i_max - margins
     if limits[-1] <= 0:
         raise ConfigError(
@@ -260,7 +272,7 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
             f"horizon, got c_N = {margins[-1]:.4g} A (w = {w * w_scale:.4g} A, condition = "
             f"{kappa:.4g})")
     return CurrentTube(w * w_scale, kappa, rate, margins, limits, (limits / i_max) ** 2,
-                       w_scale * propagated, model < propagated)
+                       w_scale * propagated, model < propagated, model, noise_margin)
 
 
 def measure_model_error(model_dir: str | Path, data: str | Path, split_name: str = "test",

@@ -58,6 +58,7 @@ from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
 from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
 from icndm_mpc.control.plausibility import APPLIED_RANGE, REFERENCE_RANGE
 from icndm_mpc.control.qp import QPForm, build_qp
+from icndm_mpc.control.settings import osqp_rho_interval
 from icndm_mpc.export.codegen import compile_library, private_dir
 
 __all__ = ["RUNTIME_SETTINGS", "SOURCES", "PRECISIONS", "ControllerSpec", "write_sources",
@@ -222,7 +223,8 @@ def _model_step(spec: ControllerSpec) -> ca.Function:
 def _osqp_options(s: Any) -> dict[str, Any]:
     """OSQP's settings of the Python RTI (``scaling = 0``: the QP comes scaled).
 
-    ``adaptive_rho_interval`` is 25 as in the Python RTI, or the SQP's ``osqp_rho_interval``.
+    ``adaptive_rho_interval``: :func:`~icndm_mpc.control.settings.osqp_rho_interval`, as in the
+    Python RTI.
     """
     if s.osqp_polishing:
         raise ConfigError("osqp_polishing: expected false for the compiled RTI "
@@ -231,7 +233,7 @@ def _osqp_options(s: Any) -> dict[str, Any]:
         "verbose": False, "eps_abs": s.osqp_eps_abs, "eps_rel": s.osqp_eps_rel,
         "max_iter": s.osqp_max_iter, "polishing": False, "warm_starting": True,
         "check_termination": s.osqp_check_termination, "check_dualgap": s.osqp_check_dualgap,
-        "scaling": 0, "adaptive_rho_interval": int(getattr(s, "osqp_rho_interval", 25)),
+        "scaling": 0, "adaptive_rho_interval": osqp_rho_interval(s),
     }
 
 
@@ -369,7 +371,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
     tube, tight = tightening(spec.model_card(), s, spec.i_max, model)
     mon = monitoring_module.monitor_values(spec.model_card(), s, int(model.n_states), ne,
-                                           spec.i_max, tube)
+                                           tube)
     defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
                 f"{v:.17g}" if isinstance(v, float) else str(v)
                 for v in c_settings(s, reach, tight, ne, mon, int(model.n_states))]

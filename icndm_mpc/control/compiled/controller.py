@@ -189,7 +189,7 @@ class CompiledRTIController(Controller):
 
             check_card_binding(spec.model_card(), model, require=False)
         mon = monitoring.monitor_values(spec.model_card(), settings, self.nx, self.ne,
-                                        self.i_max, self.tube)
+                                        self.tube)
         self._monitor_on, self._adaptive = bool(mon[0]), bool(mon[1])
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()

@@ -191,7 +191,7 @@ def _settings_values(spec: ControllerSpec) -> dict[str, Any]:
     nx, ne = int(model.n_states), int(model.n_exogenous)
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
     tube, tight = tightening(spec.model_card(), s, spec.i_max, model)
-    mon = monitor_values(spec.model_card(), s, nx, ne, spec.i_max, tube)
+    mon = monitor_values(spec.model_card(), s, nx, ne, tube)
     vals = c_settings(s, reach, tight, ne, mon, nx)
     fields = [f for f, _ in CSettings(s.horizon, ne, nx)._fields_]
     out: dict[str, Any] = {}

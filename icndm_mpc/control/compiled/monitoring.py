@@ -7,9 +7,8 @@ The C monitor runs :class:`~icndm_mpc.control.monitor.ModelMonitor`'s rules and
 MPCs get theirs: :meth:`ModelMonitor.from_card` of the controller's card (the calibrated bound
 ``w`` and its RMS, the data-covered region) with ``measurement_noise``, ``monitor_window`` and
 ``monitor_alarm``, the bias factor :data:`~icndm_mpc.control.monitor.BIAS_FACTOR`; the
-adaptive tube's margins ``c_k(s) = c0_k + s cw_k`` from
-:func:`~icndm_mpc.control.tube.current_tube` at ``w_scale`` 1 and 2 (the margins are affine
-in the scale, which Python's at-limit rule assumes too; checked at 1.5 here).
+adaptive tube's margins ``c_k(s) = c0_k + s cw_k`` are the tube's own parts (its noise and
+model-error terms, :class:`~icndm_mpc.control.tube.CurrentTube`), as in Python's at-limit rule.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.monitor import OUTSIDE
 
 __all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts", "settings_fields",
@@ -33,35 +31,14 @@ _OUTSIDE, _DATA, _AT_LIMIT = (FLAGS["OUTSIDE_ENVELOPE"], FLAGS["OUTSIDE_DATA"],
                               FLAGS["TUBE_AT_LIMIT"])
 
 
-def tube_parts(card: Any, s: Any, i_max: float, tube: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``(c0, cw)``: the tube's margins ``c_k(s) = c0_k + s cw_k`` (A, per stage), zeros
-    without a tube.
-
-    Raises
-    ------
-    ConfigError
-        If :func:`~icndm_mpc.control.tube.current_tube` is not affine in its ``w_scale``.
-    """
-    n = int(s.horizon)
+def tube_parts(horizon: int, tube: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(c0, cw)``: the tube's margins ``c_k(s) = c0_k + s cw_k`` (A, per stage; its noise
+    and model-error parts, :class:`~icndm_mpc.control.tube.CurrentTube`), zeros over the
+    ``horizon`` without a tube."""
     if tube is None:
-        return np.zeros(n), np.zeros(n)
-    from icndm_mpc.control.tube import current_tube
-
-    # the margins do not depend on i_max: a far limit keeps the scales 2 and 1.5 inside it
-    far = 1e12 * float(i_max)
-
-    def margins(scale: float) -> np.ndarray:
-        return np.asarray(current_tube(card, n, float(s.ts), far, s.delay_compensation,
-                                       float(s.measurement_noise), scale).margins, dtype=float)
-
-    m1 = np.asarray(tube.margins, dtype=float)
-    cw = margins(2.0) - m1
-    c0 = m1 - cw
-    if not np.allclose(c0 + 1.5 * cw, margins(1.5), rtol=1e-12, atol=1e-12 * float(i_max)):
-        raise ConfigError("adaptive_tightening: expected the tube's margins affine in w "
-                          "(current_tube at w_scale 1, 1.5, 2), got another dependence")
-    # a noise-free tube is c0 = 0 up to rounding; keep the C's check (c0 >= 0) satisfied
-    return np.maximum(c0, 0.0), np.maximum(cw, 0.0)
+        return np.zeros(int(horizon)), np.zeros(int(horizon))
+    return (np.maximum(np.asarray(tube.noise_margin, dtype=float), 0.0),
+            np.maximum(np.asarray(tube.model_margin, dtype=float), 0.0))
 
 
 def off_values(nx: int, ne: int, horizon: int) -> tuple[Any, ...]:
@@ -71,7 +48,7 @@ def off_values(nx: int, ne: int, horizon: int) -> tuple[Any, ...]:
             z * horizon, z * horizon)
 
 
-def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_max: float,
+def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
                    tube: Any) -> tuple[Any, ...]:
     """The monitor's fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order.
 
@@ -85,7 +62,7 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_m
                                   s.monitor_alarm) if s.model_monitor else None)
     if mon is None:
         return off_values(nx, ne, int(s.horizon))
-    c0, cw = tube_parts(card, s, i_max, tube)
+    c0, cw = tube_parts(s.horizon, tube)
     adaptive = int(bool(s.adaptive_tightening) and tube is not None)
     if mon.region is None:
         region: tuple[tuple[float, ...], ...] = ((0.0,) * nx,) * 2 + ((0.0,) * ne,) * 2
