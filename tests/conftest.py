@@ -22,6 +22,25 @@ MODELS = RESOURCES / "models"
 CONTROLLERS = RESOURCES / "controllers"
 
 
+#: The markers (``<!-- NAME -->`` before a ```bash block in docs/) whose commands a test runs,
+#: with the test file that runs them (every other block holds the suite's own make targets).
+DOC_BLOCKS = {"tutorial": "test_your_motor.py", "fmu-commands": "test_fmu.py"}
+
+
+def doc_commands(doc: Path, marker: str) -> list[list[str]]:
+    """The commands (one per line, ``\\`` continuations joined, comments dropped) of the
+    ```bash block after ``<!-- marker -->`` in ``doc``."""
+    import re
+    import shlex
+
+    block = re.search(rf"<!-- {re.escape(marker)} -->\s*```bash\n(.*?)```", doc.read_text(),
+                      re.S)
+    assert block, f"{doc.name}: expected a ```bash block after <!-- {marker} -->"
+    text = block.group(1).replace("\\\n", " ")
+    return [shlex.split(line, comments=True) for line in text.splitlines()
+            if line.strip() and not line.lstrip().startswith("#")]
+
+
 def with_bound(card: dict, drop: tuple[str, ...] = (), **values: Any) -> dict:
     """``card`` with its model-error bound's ``values`` set and its keys ``drop`` left out,
     sealed again (``record_sha256``): the tests' own bounds, which the controllers would

@@ -13,6 +13,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from conftest import doc_commands
 from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (
@@ -359,6 +360,23 @@ def test_the_learned_plant_fmu_steps_the_exported_model(root, tmp_path):
         assert plant.get("v_d_applied", "v_q_applied") == list(v)
     assert np.ptp(x) > 1.0  # the currents moved
     plant.close()
+
+
+@pytest.mark.slow
+def test_the_docs_commands_write_their_fmus(root, tmp_path, monkeypatch):
+    # docs/fmu.md's commands verbatim, in an empty folder: each writes the FMU it names, of
+    # the kind it names (the controller's inputs are the currents and their references, a
+    # plant's the voltages), and fmpy validates it
+    monkeypatch.chdir(tmp_path)
+    commands = doc_commands(root / "docs" / "fmu.md", "fmu-commands")
+    assert commands and all(c[:2] == ["icndm-mpc", "fmu"] for c in commands)
+    for argv in commands:
+        assert main(argv[1:]) == 0, argv
+        out = tmp_path / argv[argv.index("--out") + 1]
+        assert validate_fmu(str(out)) == []
+        inputs = {v.name for v in read_model_description(str(out)).modelVariables
+                  if v.causality == "input"}
+        assert ("v_d" in inputs) == ("--plant" in argv), (argv, sorted(inputs))
 
 
 def test_the_write_is_atomic(tmp_path, monkeypatch):

@@ -46,11 +46,15 @@ def installed(tmp_path_factory) -> Path:
     return site
 
 
-def run_installed(site: Path, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+def run_installed(site: Path, args: list[str], cwd: Path,
+                  program: str | None = None) -> subprocess.CompletedProcess:
+    """``python ARGS`` (or the wheel's ``program`` from its ``bin/``, e.g. ``icndm-mpc``) with
+    the wheel's copy of the package imported."""
     # PYTHONPATH comes before the editable install's finder, so the wheel's copy is imported
     env = {**os.environ, "PYTHONPATH": str(site)}
-    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=600)
+    head = [sys.executable] if program is None else [str(site / "bin" / program)]
+    return subprocess.run([*head, *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=600)
 
 
 @pytest.mark.slow
@@ -109,9 +113,9 @@ def test_track_from_the_wheel_writes_the_report(installed, tmp_path):
             "model": ["--model", "models/pmsm_icndm", "--controllers", "icndm-rti"]}
     for name, args in runs.items():
         out = tmp_path / name
-        proc = run_installed(installed, ["-m", "icndm_mpc.cli", "track", *args, "--duration",
-                                         "0.03", "--noest", "none", "--quiet", "--out",
-                                         str(out)], tmp_path)
+        proc = run_installed(installed, ["track", *args, "--duration", "0.03", "--noest",
+                                         "none", "--quiet", "--out", str(out)], tmp_path,
+                             program="icndm-mpc")
         assert proc.returncode == 0, proc.stderr[-2000:]
         metrics = json.loads((out / "metrics.json").read_text())
         assert set(metrics["controllers"]) == set(args[3].split(","))
@@ -141,13 +145,24 @@ def test_the_facade_imports_from_the_wheel(installed, tmp_path):
 
 
 @pytest.mark.slow
+def test_the_readme_example_runs_from_the_wheel(installed, tmp_path):
+    from test_readme import readme_example
+
+    script = tmp_path / "example.py"
+    script.write_text(readme_example())
+    proc = run_installed(installed, [str(script)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert [ln.split(":")[0] for ln in proc.stdout.strip().splitlines()] == ["pi", "icndm-rti"]
+
+
+@pytest.mark.slow
 def test_torque_from_the_wheel_writes_its_report(installed, tmp_path):
-    # icndm-mpc torque --quick (2 torques x 2 speeds on the shipped saturating motor) from the
-    # installed package; the goal of issue #27 (learned references within 2 % of rated
-    # torque) on these points, and every report figure from its metrics
+    # icndm-mpc torque --quick (2 torques x 2 speeds on the shipped saturating motor), the
+    # wheel's console script; the learned references' goal (within 2 % of rated torque) on
+    # these points, and every report figure from its metrics
     out = tmp_path / "torque"
-    proc = run_installed(installed, ["-m", "icndm_mpc.cli", "torque", "--quick", "--out",
-                                     str(out)], tmp_path)
+    proc = run_installed(installed, ["torque", "--quick", "--out", str(out)], tmp_path,
+                         program="icndm-mpc")
     assert proc.returncode == 0, proc.stderr[-2000:]
     m = json.loads((out / "metrics.json").read_text())
     assert len(m["operating_points"]) == 4 and m["quick"]
@@ -155,7 +170,9 @@ def test_torque_from_the_wheel_writes_its_report(installed, tmp_path):
     assert m["datasheet_worst_torque_error_pct"] > 3 * m["learned_worst_torque_error_pct"]
     # the headline is over the points inside the motor's envelope (its truth's references
     # reach them), the rest reported apart; the errors are in % of the nameplate t_nom
-    assert m["rated_torque_Nm"] == 138.9 and "t_nom" in m["rated_torque_source"]
+    from icndm_mpc.plants.motor import load_motor
+
+    assert m["rated_torque_Nm"] == load_motor().t_nom and "t_nom" in m["rated_torque_source"]
     inside = m["inside_envelope"]
     assert any(inside)
     for run in m["closed_loop"].values():

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DOC_BLOCKS, doc_commands
 
 from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.cli import main
@@ -40,15 +41,6 @@ latent = 4
 encoder_hidden = [8]
 flux_units = 4
 """
-
-
-def doc_commands() -> list[list[str]]:
-    """The commands of the doc's tutorial block (``icndm-mpc ...`` and ``python scenarios/...``)."""
-    block = re.search(r"<!-- tutorial -->\s*```bash\n(.*?)```", DOC.read_text(), re.S)
-    assert block, "docs/your_motor.md: expected a ```bash block after <!-- tutorial -->"
-    text = block.group(1).replace("\\\n", " ")
-    return [shlex.split(line) for line in text.splitlines() if line.strip()
-            and not line.lstrip().startswith("#")]
 
 
 def _tiny(argv: list[str], out: Path, config: Path) -> list[str]:
@@ -83,7 +75,7 @@ def test_tutorial_commands_end_to_end(tmp_path):
     config = tmp_path / "tiny.toml"
     config.write_text(TINY)
     out = tmp_path / "m48"
-    commands = doc_commands()
+    commands = doc_commands(DOC, "tutorial")
     stages = [c[1] if c[0] == "icndm-mpc" else c[1] for c in commands]
     assert stages == ["simulate", "simulate", "import", "import", "train", "evaluate",
                       "certify", "export", "simulate", "import", "-m", "references",
@@ -238,16 +230,21 @@ def test_a_bad_motor_file_is_one_line_exit_2(tmp_path, capsys):
 
 
 def test_every_shell_block_in_docs_is_run_by_a_test():
-    # docs/*.md: each ```bash block is the tutorial's (run above, command by command) or the
-    # suite's own entry points (docs/testing.md: `make test` is what runs this test)
-    tutorial = re.search(r"<!-- tutorial -->\s*```bash\n(.*?)```", DOC.read_text(), re.S)
-    suite = {"make test", "make test-fast"}
+    # docs/*.md: each ```bash block is marked as one a test runs command by command (the
+    # tutorial above, the FMU commands in test_fmu.py: the test file names the marker) or
+    # holds the suite's own entry points (docs/testing.md: `make test` is what runs this test)
+    suite, seen = {"make test", "make test-fast"}, set()
     for doc in sorted((ROOT / "docs").glob("*.md")):
-        for block in re.findall(r"```(?:bash|sh|console)\n(.*?)```", doc.read_text(), re.S):
-            if doc == DOC and block == tutorial.group(1):
+        for marker, block in re.findall(r"(?:<!-- ([\w-]+) -->\s*)?```(?:bash|sh|console)\n"
+                                        r"(.*?)```", doc.read_text(), re.S):
+            if marker in DOC_BLOCKS:
+                runner = (ROOT / "tests" / DOC_BLOCKS[marker]).read_text()
+                assert f'"{marker}")' in runner, (doc.name, marker, DOC_BLOCKS[marker])
+                seen.add(marker)
                 continue
             commands = {ln.split("#")[0].strip() for ln in block.splitlines()} - {""}
             assert commands <= suite, (doc.name, sorted(commands - suite))
+    assert seen == set(DOC_BLOCKS)
 
 
 def test_the_tutorials_training_config_resolves_from_any_folder(tmp_path, monkeypatch):

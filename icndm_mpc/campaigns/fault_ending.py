@@ -77,18 +77,19 @@ def ramp_profile(params: Any, ts: float, duration: float = 0.12,
                  torque: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
     """References (T, 2) and electrical speed (T,): a ramp from ``n_nom / 3`` to ``n_nom``
     under the reference generator's currents for ``torque`` times the rated torque at the
-    top speed, scaled onto the current limit (``|i*| = i_max``: any overshoot crosses it)."""
-    from icndm_mpc.campaigns.scenario import profile_references
+    top speed, scaled onto the current limit (``|i*| = i_max``: any overshoot crosses it),
+    as one :class:`~icndm_mpc.campaigns.profile.Segment` of given currents."""
+    from icndm_mpc.campaigns.profile import Segment, build_profile, profile_references
     from icndm_mpc.control.torque import rated_torque
     from icndm_mpc.plants.pmsm import nominal_flux_linkage
 
-    T = int(round(duration / ts))
     gen = profile_references(params)
     w_top = params.rpm_to_omega_e(params.n_nom)
     ref = gen.reference(torque * rated_torque(params, nominal_flux_linkage), w_top)
-    i_ref = np.array([ref.i_d, ref.i_q])
-    refs = np.tile(i_ref * (params.i_max / np.linalg.norm(i_ref)), (T, 1))
-    speed = params.rpm_to_omega_e(np.linspace(params.n_nom / 3, params.n_nom, T))
+    i_ref = np.array([ref.i_d, ref.i_q]) * (params.i_max / math.hypot(ref.i_d, ref.i_q))
+    ramp = Segment("ramp on the current limit", duration, (params.n_nom / 3, params.n_nom),
+                   currents=((float(i_ref[0]), float(i_ref[1])),))
+    refs, speed, _ = build_profile([ramp], ts, params)
     return refs, speed
 
 

@@ -110,20 +110,21 @@ def interpolation_error(lut: ReferenceLUT, gen: ReferenceGenerator, rated: float
     the generator reached (MTPA or field weakening), beside the generator's own error there."""
     ok = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
     inner = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
-    t_mid = 0.5 * (lut.torque_Nm[:-1] + lut.torque_Nm[1:])
-    n_mid = 0.5 * (lut.speed_rpm[:-1] + lut.speed_rpm[1:])
-    worst, worst_direct, at = 0.0, 0.0, None
-    for a, b in zip(*np.nonzero(inner), strict=True):
-        t, n = float(t_mid[a]), float(n_mid[b])
-        read = lut.lookup(t, n)
-        err = 100.0 * abs(float(gen.fmap.torque(read.i_d, read.i_q)) - t) / rated
-        direct = gen.reference(t, gen.params.rpm_to_omega_e(n))
-        worst_direct = max(worst_direct, 100.0 * abs(direct.torque - t) / rated)
-        if err > worst:
-            worst, at = err, (t, n)
-    return {"cells": int(inner.sum()), "max_error_pct_rated": worst,
-            "generator_max_error_pct_rated": worst_direct,
-            "worst_at": None if at is None else {"torque_Nm": at[0], "speed_rpm": at[1]}}
+    a, b = np.nonzero(inner)
+    t = 0.5 * (lut.torque_Nm[:-1] + lut.torque_Nm[1:])[a]
+    n = 0.5 * (lut.speed_rpm[:-1] + lut.speed_rpm[1:])[b]
+    if t.size == 0:
+        return {"cells": 0, "max_error_pct_rated": 0.0, "generator_max_error_pct_rated": 0.0,
+                "worst_at": None}
+    read = lut.lookup(t, n)  # all centres at once: one interpolation, one flux-map call
+    err = 100.0 * np.abs(np.asarray(gen.fmap.torque(read.i_d, read.i_q), float) - t) / rated
+    direct = [gen.reference(tk, gen.params.rpm_to_omega_e(nk)).torque
+              for tk, nk in zip(t, n, strict=True)]
+    j = int(np.argmax(err))
+    return {"cells": int(t.size), "max_error_pct_rated": float(err[j]),
+            "generator_max_error_pct_rated": float(100.0 * np.max(np.abs(
+                np.asarray(direct) - t)) / rated),
+            "worst_at": {"torque_Nm": float(t[j]), "speed_rpm": float(n[j])}}
 
 
 def gen_rated(gen: ReferenceGenerator, params: PMSMParams) -> float:
