@@ -26,6 +26,26 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
 It also flags a state or speed outside the data-covered box of the card (``data_region``:
 the training data's state and input box, model.json's ``domain``), where the calibration says
 nothing.
+
+The *reaction* (``monitor_reaction``) is what the controller does while the model is outside
+its envelope:
+
+* ``"none"`` (the default): it reports the verdict and changes nothing. A reaction trades
+  torque for trust on a verdict whose false-alarm rate is calibrated only inside the envelope,
+  and the monitor still flags a healthy encoder's quantised speed at low speed: derating or
+  stopping by default would derate or stop healthy drives.
+* ``"derate"``: the current limit is lowered by the current error the residual implies. A
+  current sensor of gain ``g`` (``y = g i``) under a model ``F`` that is affine in the state
+  (``F(x) = A x + b``) leaves the residual ``r_k = y_k - p_k = (g - 1) b`` and, with the secant
+  ``v_k = ((1 + h) F(y_{k-1} / (1 + h)) - F(y_{k-1})) / h = b`` (``h`` = :data:`GAIN_STEP`, the
+  same inputs), the estimate ``g_hat = 1 + E[r . v] / E[v . v]`` (averages over ``window``
+  samples, the weighting of ``b_k``). Keeping ``|y| <= L`` keeps ``|i| <= L / g``: the limit
+  drops by ``delta = (1 - g_hat) i_max`` (0 for a sensor that reads high), the largest
+  ``delta`` since the flag is held until the monitor's all-clear (no longer outside), and at
+  most ``0.9`` of the last stage's limit (10 % is kept, as with the adaptive tube).
+* ``"safe"``: a defined stop: from the first flagged sample on, the current reference is zero
+  and held there until :meth:`reset` (the all-clear does not release it: a drive stopped for an
+  untrusted model or sensor restarts on the operator's reset, not on its own).
 """
 
 from __future__ import annotations
@@ -37,7 +57,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR"]
+from icndm_mpc._core.errors import ConfigError
+
+__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "REACTIONS", "GAIN_STEP", "DERATE_KEEP"]
 
 #: The bias rule's threshold, in units of the calibration RMS: the shipped ICNDM's closed-loop
 #: residual at nominal parameters is 1.6 RMS (median, 1500 rpm on the limit), at a -20 % drift
@@ -47,6 +69,17 @@ BIAS_FACTOR = 5.0
 
 #: The message of a model outside its calibrated envelope.
 OUTSIDE = "model outside its calibrated envelope"
+
+#: What the controller does while the model is outside its envelope (module docstring); the
+#: compiled step's ``monitor_reaction`` is the index.
+REACTIONS = ("none", "derate", "safe")
+
+#: The secant's relative step ``h`` of the sensor-gain estimate: the size of the gain errors
+#: it is for, so that a model that is only nearly affine is sampled where they act.
+GAIN_STEP = 0.05
+
+#: Share of the last stage's limit that a derating keeps.
+DERATE_KEEP = 0.1
 
 
 @dataclass
@@ -74,15 +107,26 @@ class ModelMonitor:
     alarm: float = 0.2
     region: tuple[np.ndarray, ...] | None = None
     rms: float = 0.0
+    reaction: str = "none"
     share: float = field(default=0.0, init=False)
     bias: float = field(default=0.0, init=False)
     peak: float = field(default=0.0, init=False)
     outside: bool = field(default=False, init=False)
     samples_outside: int = field(default=0, init=False)
+    rv: float = field(default=0.0, init=False)
+    vv: float = field(default=0.0, init=False)
+    derating: float = field(default=0.0, init=False)
+    stopped: bool = field(default=False, init=False)
+
+    def __post_init__(self) -> None:
+        if self.reaction not in REACTIONS:
+            raise ConfigError(f"monitor_reaction: expected one of {REACTIONS}, got "
+                              f"{self.reaction!r}")
 
     @classmethod
     def from_card(cls, card: Mapping[str, Any] | None, n_states: int, n_exogenous: int,
-                  noise: float, window: int, alarm: float) -> ModelMonitor | None:
+                  noise: float, window: int, alarm: float,
+                  reaction: str = "none") -> ModelMonitor | None:
         """The monitor of a model card (``None`` without a numeric ``model_error_bound``)."""
         if not isinstance(card, Mapping):
             return None
@@ -97,25 +141,37 @@ class ModelMonitor:
             region = (xl[:n_states], xh[:n_states], ul[-n_exogenous:], uh[-n_exogenous:])
         rms = bound.get("rms")
         rms = float(rms) if isinstance(rms, int | float) and math.isfinite(rms) else 0.0
-        return cls(float(bound["value"]), float(noise), int(window), float(alarm), region, rms)
+        return cls(float(bound["value"]), float(noise), int(window), float(alarm), region, rms,
+                   reaction)
 
     def reset(self) -> None:
         """Forget the statistics."""
         self.share, self.peak, self.outside, self.samples_outside = 0.0, 0.0, False, 0
-        self.bias = 0.0
+        self.bias = self.rv = self.vv = self.derating = 0.0
+        self.stopped = False
 
-    def update(self, residual: float | None, x: np.ndarray, w_exo: np.ndarray) -> dict[str, Any]:
-        """One sample: the residual (``None``: no prediction, e.g. a flagged measurement) and
-        the state and exogenous inputs used; returns the diagnostics of ``Action.info``."""
+    def update(self, residual: float | None, x: np.ndarray, w_exo: np.ndarray,
+               gain_terms: tuple[float, float] | None = None) -> dict[str, Any]:
+        """One sample: the residual (``None``: no prediction, e.g. a flagged measurement), the
+        state and exogenous inputs used and, for ``"derate"``, ``(r . v, v . v)`` of the
+        sensor-gain estimate (``None``: not computed); returns the diagnostics of
+        ``Action.info``."""
         a = 1.0 / self.window
         if residual is not None and math.isfinite(residual):
             self.share = (1 - a) * self.share + a * float(residual > self.w + 2 * self.noise)
             lam = math.exp(-1.0 / (10 * self.window))
             self.peak = max(residual - 2 * self.noise, lam * self.peak)
             self.bias = (1 - a) * self.bias + a * float(residual)
+            if gain_terms is not None and all(map(math.isfinite, gain_terms)):
+                self.rv = (1 - a) * self.rv + a * float(gain_terms[0])
+                self.vv = (1 - a) * self.vv + a * float(gain_terms[1])
         biased = self.rms > 0 and self.bias > BIAS_FACTOR * self.rms + 2 * self.noise
         self.outside = self.share > self.alarm or biased
         self.samples_outside += int(self.outside)
+        if self.reaction == "safe" and self.outside:
+            self.stopped = True
+        if self.reaction == "derate":
+            self.derating = max(self.derating, 1.0 - self.gain()) if self.outside else 0.0
         off_data = False
         if self.region is not None:
             xl, xh, wl, wh = self.region
@@ -125,6 +181,15 @@ class ModelMonitor:
                 "monitor_share": self.share, "monitor_bias": self.bias,
                 "monitor_residual": residual,
                 "outside_data": off_data}
+
+    def gain(self) -> float:
+        """The sensor-gain estimate ``g_hat`` (1 before any excitation)."""
+        return 1.0 + self.rv / self.vv if self.vv > 0 else 1.0
+
+    def derate(self, i_max: float, last_limit: float) -> float:
+        """The derating ``delta`` of the current limit (A): the held ``(1 - g_hat) i_max``,
+        at most ``(1 - DERATE_KEEP)`` of ``last_limit``, the last stage's limit without it."""
+        return min(self.derating * i_max, (1.0 - DERATE_KEEP) * last_limit)
 
     def w_scale(self) -> float:
         """``w_k / w`` of the adaptive tube (1 inside the envelope)."""

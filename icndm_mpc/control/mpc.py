@@ -182,11 +182,12 @@ class NMPC(MPCBase):
         return self._shift_blocks(self._w0, self.ocp.variable_blocks())
 
     def _apply_tube(self, tube: Any) -> None:
-        """The tube's scaled limits on the current rows of ``ubg`` (adaptive tightening)."""
+        """The tube's scaled limits on the current rows of ``ubg`` (adaptive tightening, the
+        monitor's derating; ``None``: the untightened 1)."""
         super()._apply_tube(tube)
         nx, N = self.nx, self.N
         self._ubg = self._ubg.copy()
-        self._ubg[nx * N + N :] = tube.scaled_sq
+        self._ubg[nx * N + N :] = 1.0 if tube is None else tube.scaled_sq
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(lbx, ubx, ubg)`` of this sample: the circle of radius ``_u_now``."""

@@ -21,7 +21,7 @@ from icndm_mpc._core.errors import ConfigError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
 from icndm_mpc.control.disturbance import DisturbanceEstimator
-from icndm_mpc.control.monitor import ModelMonitor
+from icndm_mpc.control.monitor import GAIN_STEP, ModelMonitor
 from icndm_mpc.control.plausibility import (
     RANGE,
     ExogenousScreen,
@@ -145,8 +145,14 @@ class MPCBase(Controller):
         self._cap: float | None = None
         self.monitor = (ModelMonitor.from_card(card, self.nx, self.ne,
                                                settings.measurement_noise,
-                                               settings.monitor_window, settings.monitor_alarm)
+                                               settings.monitor_window, settings.monitor_alarm,
+                                               settings.monitor_reaction)
                         if settings.model_monitor else None)
+        if self.monitor is None and settings.monitor_reaction != "none":
+            raise ConfigError(
+                f"monitor_reaction: expected 'none' without the model monitor (model_monitor "
+                f"= true and a card with a numeric model_error_bound), got "
+                f"{settings.monitor_reaction!r} (model_monitor = {settings.model_monitor})")
         self._u_now = self.u_max
         self.reset()
 
@@ -180,8 +186,11 @@ class MPCBase(Controller):
         self._w_flag_prev = False  # the last sample's speed was screened out
         self._w_scale = 1.0
         self._clamped = False
-        if getattr(self, "_tube0", None) is not None and self.tube is not self._tube0:
-            self._apply_tube(self._tube0)
+        self._derate = 0.0
+        if hasattr(self, "_tube0"):
+            self._base_tube = self._tube0  # the tube before a derating (adaptive or not)
+            if self.tube is not self._tube0:
+                self._apply_tube(self._tube0)
         if getattr(self, "monitor", None) is not None:
             self.monitor.reset()
         self._reset_solver()
@@ -202,18 +211,26 @@ class MPCBase(Controller):
         raise NotImplementedError
 
     def _apply_tube(self, tube: Any) -> None:
-        """Use ``tube`` from this sample on (subclasses move their tightened bounds too)."""
+        """Use ``tube`` from this sample on (``None``: the limit untightened; subclasses move
+        their tightened bounds too)."""
         self.tube = tube
 
     def _monitor(self, y_raw: np.ndarray, p_y: np.ndarray | None, flagged: bool,
-                 y: np.ndarray, w: np.ndarray) -> dict[str, Any]:
-        """The model monitor's sample (:mod:`icndm_mpc.control.monitor`) and, with
-        ``adaptive_tightening``, the tube of its ``w``; its ``Action.info`` entries."""
+                 y: np.ndarray, w: np.ndarray,
+                 applied: np.ndarray | None = None) -> dict[str, Any]:
+        """The model monitor's sample (:mod:`icndm_mpc.control.monitor`), with
+        ``adaptive_tightening`` the tube of its ``w`` and its reaction's derating; its
+        ``Action.info`` entries."""
         mon = self.monitor
         if mon is None:
             return {}
-        e = None if p_y is None or flagged else math.sqrt(float((y_raw - p_y) @ (y_raw - p_y)))
-        out = mon.update(e, y, w)
+        r = None if p_y is None or flagged else y_raw - p_y
+        terms = None
+        if mon.reaction == "derate" and r is not None:
+            v = self._gain_secant(p_y, applied)
+            terms = (float(r @ v), float(v @ v))
+        out = mon.update(None if r is None else math.sqrt(float(r @ r)), y, w, terms)
+        base = self._base_tube
         if self.settings.adaptive_tightening and self._tube0 is not None:
             want = mon.w_scale()
             cap = self._scale_cap()
@@ -223,15 +240,50 @@ class MPCBase(Controller):
                                                                       self._w_scale):
                 from icndm_mpc.control.tube import current_tube
 
-                self._apply_tube(current_tube(self._card, self.N, self.ts, self.i_max,
-                                              self.settings.delay_compensation,
-                                              self.settings.measurement_noise, scale))
+                self._base_tube = current_tube(self._card, self.N, self.ts, self.i_max,
+                                               self.settings.delay_compensation,
+                                               self.settings.measurement_noise, scale)
                 self._w_scale = scale
             self._clamped = want > cap
-            out["tube_w"] = self.tube.w
+            out["tube_w"] = self._base_tube.w
             # the monitor asks for more than the cap: the tube is held short of the limit
             out["tube_at_limit"] = self._clamped
+        if mon.reaction == "derate":
+            self._derate_tube(base is not self._base_tube)
+            out["derate"] = self._derate
+            out["sensor_gain"] = mon.gain()
+        elif base is not self._base_tube:
+            self._apply_tube(self._base_tube)
+        out["safe_stop"] = mon.stopped
         return out
+
+    def _gain_secant(self, p_y: np.ndarray, applied: np.ndarray | None) -> np.ndarray:
+        """``v = ((1 + h) F(y_prev / (1 + h)) - p_y) / h`` with the inputs of ``p_y``, the
+        regressor of the sensor-gain estimate (:mod:`icndm_mpc.control.monitor`)."""
+        h = GAIN_STEP
+        scaled = self._predict(self._y_prev / (1.0 + h), self._u_assumed(applied), self._w_prev)
+        return ((1.0 + h) * scaled - p_y) / h
+
+    def _derate_tube(self, base_changed: bool) -> None:
+        """The tube of this sample's derating: the base tube's margins plus ``delta`` at every
+        stage (the base tube itself at ``delta = 0``)."""
+        from icndm_mpc.control.tube import CurrentTube
+
+        base = self._base_tube
+        c_last = 0.0 if base is None else float(base.margins[-1])
+        delta = self.monitor.derate(self.i_max, self.i_max - c_last)
+        if delta == self._derate and not base_changed:
+            return
+        self._derate = delta
+        if delta == 0.0:
+            self._apply_tube(base)
+            return
+        margins = (np.zeros(self.N) if base is None else base.margins) + delta
+        limits = self.i_max - margins
+        w_base = 0.0 if base is None else base.w
+        kappa, rate = (0.0, 0.0) if base is None else (base.condition, base.rate)
+        self._apply_tube(CurrentTube(w_base, kappa, rate, margins, limits,
+                                     (limits / self.i_max) ** 2))
 
     def _scale_cap(self) -> float:
         """The largest adaptive scale: the one that keeps 10 % of the last stage's noise-only
@@ -310,7 +362,9 @@ class MPCBase(Controller):
         self._reanchored = False
         y_raw = y
         y, flagged = self._screen(y, p_y, applied)
-        monitored = self._monitor(y_raw, p_y, flagged, y, w)
+        monitored = self._monitor(y_raw, p_y, flagged, y, w, applied)
+        if self.monitor is not None and self.monitor.stopped:
+            ref = np.zeros(self.nx)  # the safe reaction's stop, held until reset
         if w_reanchor:
             self._restart_estimate(y, applied, w, flagged)
         elif est.enabled and p_y is not None and not (flagged or self._w_flag_prev

@@ -199,10 +199,11 @@ class RTIController(MPCBase):
         return ax, lo, up, q, z_ws, y_ws
 
     def _apply_tube(self, tube: Any) -> None:
-        """The tube's shift of the current rows' upper bounds (adaptive tightening)."""
+        """The tube's shift of the current rows' upper bounds (adaptive tightening, the
+        monitor's derating; ``None``: no shift)."""
         super()._apply_tube(tube)
         rows = slice(self._row_cur, self._row_cur + self.N)
-        self._cur_shift = (rows, self._Ec[rows] * (1.0 - tube.scaled_sq))
+        self._cur_shift = None if tube is None else (rows, self._Ec[rows] * (1.0 - tube.scaled_sq))
 
     def _qp_solve(
         self, ax: np.ndarray, lo: np.ndarray, up: np.ndarray, q: np.ndarray | None,

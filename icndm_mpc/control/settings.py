@@ -27,6 +27,7 @@ from typing import Any
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_bool, check_int, positive
 from icndm_mpc.control.base import load_settings
+from icndm_mpc.control.monitor import REACTIONS
 
 __all__ = ["MPCSettings", "NMPCSettings", "RTISettings", "SQPSettings", "PISettings",
            "ReferenceSettings", "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS",
@@ -115,6 +116,9 @@ def _validate_common(s: Any) -> None:
     check_int(s.monitor_window, "monitor_window", 1)
     if not 0.0 < positive(s.monitor_alarm, "monitor_alarm") < 1.0:
         raise ConfigError(f"monitor_alarm: expected a share in (0, 1), got {s.monitor_alarm!r}")
+    if s.monitor_reaction not in REACTIONS:
+        raise ConfigError(f"monitor_reaction: expected one of {REACTIONS}, got "
+                          f"{s.monitor_reaction!r}")
     if s.estimator_voltage not in ESTIMATOR_VOLTAGES:
         raise ConfigError(f"estimator_voltage: expected one of {ESTIMATOR_VOLTAGES}, got "
                           f"{s.estimator_voltage!r}")
@@ -148,7 +152,11 @@ class MPCSettings:
     :mod:`icndm_mpc.control.tube`) and ``measurement_noise`` (A, a bound on the current
     measurement's error, which the tube adds); ``model_monitor``, ``monitor_window``,
     ``monitor_alarm``, ``adaptive_tightening``: the runtime model monitor
-    (:mod:`icndm_mpc.control.monitor`; every MPC, the compiled RTI's in C).
+    (:mod:`icndm_mpc.control.monitor`; every MPC, the compiled RTI's in C);
+    ``monitor_reaction``: what it does while the model is outside its envelope, ``"none"``
+    (the default: a verdict only; why, in :mod:`icndm_mpc.control.monitor`), ``"derate"``
+    (the current limit lowered by the sensor-gain error the residual implies) or ``"safe"``
+    (zero current, held until ``reset``).
     """
 
     horizon: int = 10
@@ -179,6 +187,7 @@ class MPCSettings:
     monitor_window: int = 50
     monitor_alarm: float = 0.2
     adaptive_tightening: bool = False
+    monitor_reaction: str = "none"
 
     def __post_init__(self) -> None:
         _validate_common(self)

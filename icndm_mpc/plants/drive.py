@@ -65,7 +65,8 @@ class DelayLine:
 
 
 class CurrentSensor:
-    """The current measurement: true current plus offset plus zero-mean Gaussian noise.
+    """The current measurement: gain times the true current, plus offset, plus zero-mean
+    Gaussian noise.
 
     Parameters
     ----------
@@ -75,12 +76,16 @@ class CurrentSensor:
         Offset ``(d, q)`` in A.
     seed
         Seed of the noise generator; :meth:`reseed` restarts it (every plant reset does).
+    gain
+        The sensor's gain (``> 0``; 1: exact, 0.95: it reads 5 % low).
     """
 
-    def __init__(self, noise_std: float = 0.0, offset: Any = (0.0, 0.0), seed: int = 0) -> None:
+    def __init__(self, noise_std: float = 0.0, offset: Any = (0.0, 0.0), seed: int = 0,
+                 gain: float = 1.0) -> None:
         self.noise_std = positive(noise_std, "noise_std", allow_zero=True)
         self.offset = as_array(offset, "offset", (2,))
         self.seed = check_seed(seed)
+        self.gain = positive(gain, "gain")
         self.reseed()
 
     def reseed(self, seed: int | None = None) -> None:
@@ -89,7 +94,7 @@ class CurrentSensor:
 
     def measure(self, i: Any) -> np.ndarray:
         """The measurement (2,) of the true current ``i`` (2,) in A."""
-        y = np.asarray(i, dtype=float) + self.offset
+        y = self.gain * np.asarray(i, dtype=float) + self.offset
         if self.noise_std > 0:
             y = y + self.noise_std * self._rng.standard_normal(2)
         return y

@@ -85,7 +85,8 @@ RUNTIME_SETTINGS = frozenset({
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
     "speed_max", "speed_range", "speed_step", "speed_safety", "current_tightening",
     "measurement_noise",
-    "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening", "codegen_dir",
+    "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening",
+    "monitor_reaction", "codegen_dir",
     "backend",
     "linearization"})
 

@@ -191,6 +191,7 @@ class CompiledRTIController(Controller):
         mon = monitoring.monitor_values(spec.model_card(), settings, self.nx, self.ne,
                                         self.i_max, self.tube)
         self._monitor_on, self._adaptive = bool(mon[0]), bool(mon[1])
+        self._derating = mon[-1] == 1  # the derate reaction (monitoring.monitor_values)
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
         cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
         self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
@@ -331,7 +332,7 @@ class CompiledRTIController(Controller):
         out["reference_clipped"] = bool(ref_clipped)
         out["recovered"] = bool(recovered)
         if self._monitor_on:  # the Python MPCs' entries (icndm_mpc.control.monitor)
-            out.update(monitoring.action_info(info, self._adaptive))
+            out.update(monitoring.action_info(info, self._adaptive, self._derating))
         return Action(self._bufs[3].copy(), "ok" if rc == 0 else "fallback", iterations,
                       time.perf_counter() - t0, out)
 

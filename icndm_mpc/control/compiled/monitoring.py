@@ -68,7 +68,7 @@ def off_values(nx: int, ne: int, horizon: int) -> tuple[Any, ...]:
     """The monitor's fields of ``icndm_rti_settings`` with the monitor off."""
     z = (0.0,)
     return (0, 0, 1, 0.5, 0.0, 0.0, 0.0, 0.0, 0, z * nx, z * nx, z * ne, z * ne,
-            z * horizon, z * horizon)
+            z * horizon, z * horizon, 0)
 
 
 def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_max: float,
@@ -79,11 +79,16 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_m
     ``current_tightening``). The monitor is off (``model_monitor = 0``) where the Python MPCs
     have none: ``model_monitor`` false or a card without a numeric ``model_error_bound``.
     """
-    from icndm_mpc.control.monitor import BIAS_FACTOR, ModelMonitor
+    from icndm_mpc.control.monitor import BIAS_FACTOR, REACTIONS, ModelMonitor
 
     mon = (ModelMonitor.from_card(card, nx, ne, s.measurement_noise, s.monitor_window,
-                                  s.monitor_alarm) if s.model_monitor else None)
+                                  s.monitor_alarm, s.monitor_reaction)
+           if s.model_monitor else None)
     if mon is None:
+        if s.monitor_reaction != "none":
+            raise ConfigError(f"monitor_reaction: expected 'none' without the model monitor "
+                              f"(model_monitor = true and a card with a numeric "
+                              f"model_error_bound), got {s.monitor_reaction!r}")
         return off_values(nx, ne, int(s.horizon))
     c0, cw = tube_parts(card, s, i_max, tube)
     adaptive = int(bool(s.adaptive_tightening) and tube is not None)
@@ -93,7 +98,7 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int, i_m
         region = tuple(tuple(float(v) for v in a) for a in mon.region)
     return (1, adaptive, int(mon.window), float(mon.alarm), float(mon.w), float(mon.noise),
             float(mon.rms), float(BIAS_FACTOR), int(mon.region is not None), *region,
-            tuple(map(float, c0)), tuple(map(float, cw)))
+            tuple(map(float, c0)), tuple(map(float, cw)), REACTIONS.index(mon.reaction))
 
 
 def settings_fields(nx: int, ne: int, horizon: int) -> list[tuple[str, Any]]:
@@ -104,7 +109,7 @@ def settings_fields(nx: int, ne: int, horizon: int) -> list[tuple[str, Any]]:
             ("monitor_bias_factor", d), ("monitor_region", i),
             ("region_x_low", d * nx), ("region_x_high", d * nx), ("region_w_low", d * ne),
             ("region_w_high", d * ne), ("tube_margin0", d * horizon),
-            ("tube_margin_w", d * horizon)]
+            ("tube_margin_w", d * horizon), ("monitor_reaction", i)]
 
 
 def info_fields() -> list[tuple[str, Any]]:
@@ -112,7 +117,8 @@ def info_fields() -> list[tuple[str, Any]]:
     ``exogenous_implausible_total``)."""
     d, i = ctypes.c_double, ctypes.c_int
     return [("monitor_flags", i), ("have_residual", i), ("monitor_residual", d),
-            ("monitor_share", d), ("monitor_bias", d), ("tube_w", d)]
+            ("monitor_share", d), ("monitor_bias", d), ("tube_w", d), ("derate", d),
+            ("sensor_gain", d), ("safe_stop", i)]
 
 
 def stats_type(horizon: int) -> type[ctypes.Structure]:
@@ -129,20 +135,25 @@ def stats_type(horizon: int) -> type[ctypes.Structure]:
 
 #: The monitor's fields of ``icndm_rti_info``, read in one call (a step's hot path).
 _INFO = operator.attrgetter("monitor_flags", "monitor_share", "monitor_bias", "monitor_residual",
-                            "have_residual", "tube_w")
+                            "have_residual", "tube_w", "derate", "sensor_gain", "safe_stop")
 
 
-def action_info(info: Any, adaptive: bool) -> dict[str, Any]:
+def action_info(info: Any, adaptive: bool, derating: bool = False) -> dict[str, Any]:
     """The monitor's ``Action.info`` entries of a step's ``icndm_rti_info``: those of the
     Python MPCs (``model_monitor``, ``monitor_share``, ``monitor_bias``, ``monitor_residual``,
-    ``outside_data``; with the adaptive tube ``tube_w``, ``tube_at_limit``)."""
-    f, share, bias, residual, have, tube_w = _INFO(info)
+    ``outside_data``, ``safe_stop``; with the adaptive tube ``tube_w``, ``tube_at_limit``;
+    with the derate reaction ``derate``, ``sensor_gain``)."""
+    f, share, bias, residual, have, tube_w, derate, gain, stop = _INFO(info)
     out = {"model_monitor": OUTSIDE if f & _OUTSIDE else "ok", "monitor_share": share,
            "monitor_bias": bias, "monitor_residual": residual if have else None,
            "outside_data": bool(f & _DATA)}
     if adaptive:
         out["tube_w"] = tube_w
         out["tube_at_limit"] = bool(f & _AT_LIMIT)
+    if derating:
+        out["derate"] = derate
+        out["sensor_gain"] = gain
+    out["safe_stop"] = bool(stop)
     return out
 
 
@@ -160,6 +171,6 @@ def stats(st: Any) -> dict[str, Any]:
 
 def monitor_reals(nx: int, ne: int, horizon: int) -> int:
     """Reals the monitor adds to ``icr_state``: its settings (twice the box, two margin
-    arrays, six scalars) and its state (five scalars, the margins in use); ints counted as
+    arrays, seven scalars) and its state (ten scalars, the margins in use); ints counted as
     reals (a bound)."""
-    return 2 * nx + 2 * ne + 3 * horizon + 20
+    return 2 * nx + 2 * ne + 3 * horizon + 26

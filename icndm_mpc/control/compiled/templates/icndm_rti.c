@@ -436,6 +436,18 @@ static int predict_measurement(icr_state *st, const icr_real *applied, icr_real 
     return 1;
 }
 
+/* The sensor-gain secant v = ((1 + h) F(y_prev / (1 + h)) - p) / h with the inputs of p
+ * (MPCBase._gain_secant; h = GAIN_STEP of icndm_mpc.control.monitor). */
+static void gain_secant(icr_state *st, const icr_real *applied, const icr_real *p,
+                        icr_real *v) {
+    const icr_real h = 0.05;
+    icr_real ys[NX], fs[NX];
+    int i;
+    for (i = 0; i < NX; ++i) ys[i] = st->y_prev[i] / (1.0 + h);
+    model_step(st, ys, applied ? applied : st->u_applied, st->w_prev, fs);
+    for (i = 0; i < NX; ++i) v[i] = ((1.0 + h) * fs[i] - p[i]) / h;
+}
+
 /* Whether y is implausible (PlausibilityCheck.verdict): 2 out of the sensor range, 1 farther
  * from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin (or a non-finite
  * distance), 0 plausible. */
@@ -495,7 +507,8 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
                        icndm_rti_info *info) {
     icndm_rti_info scratch;
     icr_real pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX], wv[NE], rv[NX];
-    int ok, i, have_p, flagged = 0, w_flag = 0, reanchored = 0, applied_flag = 0;
+    icr_real sv[NX];
+    int ok, i, have_p, have_v, flagged = 0, w_flag = 0, reanchored = 0, applied_flag = 0;
     icr_state *st;
     if (!info) info = &scratch;
     if (!all_finite(y, NX)) return ended(info, ICNDM_RTI_BAD_MEASUREMENT);
@@ -562,8 +575,13 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     info->reanchor_total = st->reanchor_total;
     info->implausible_run = st->implausible_run;
     info->implausible_total = st->implausible_total;
-    /* the model monitor on the screen's residual (and with it the adaptive tube) */
-    icr_monitor_sample(st, y, have_p ? p : (const icr_real *)0, flagged != 0, yv, w, info);
+    /* the model monitor on the screen's residual (and with it the adaptive tube and the
+     * reaction) */
+    have_v = st->S.model_monitor && st->S.monitor_reaction == 1 && have_p && !flagged;
+    if (have_v) gain_secant(st, applied, p, sv);
+    icr_monitor_sample(st, y, have_p ? p : (const icr_real *)0, flagged != 0, yv, w,
+                       have_v ? sv : (const icr_real *)0, info);
+    if (st->mon.stopped) memset(rv, 0, sizeof rv); /* the safe reaction: held until reset */
     if (w_flag == 2) {
         /* the speed screen re-anchored: the estimate learnt with the old speed restarts from
          * this sample's residual with the accepted one (MPCBase._restart_estimate) */

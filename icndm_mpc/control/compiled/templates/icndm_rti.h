@@ -168,6 +168,12 @@ typedef struct {
     icndm_rti_real tube_margin0[ICNDM_RTI_N];  /* the tube's margin c_k at w = 0 (A, >= 0) */
     icndm_rti_real tube_margin_w[ICNDM_RTI_N]; /* and its growth per unit of w_k / w (A, >= 0):
                                     c_k = c0_k + (w_k / w) cw_k (current_tightening's c_k at 1) */
+    int monitor_reaction; /* while outside the envelope: 0 none (a verdict only), 1 derate (the
+                             current limit lowered by (1 - g) I_MAX, g the sensor gain the
+                             residual implies, the largest since the flag held until the
+                             all-clear, at most 90 % of the last stage's limit), 2 safe (zero
+                             current reference from the first flag, held until
+                             icndm_rti_reset); icndm_mpc.control.monitor's REACTIONS */
 } icndm_rti_settings;
 
 /* Diagnostics of one step. */
@@ -205,6 +211,9 @@ typedef struct {
     icndm_rti_real monitor_bias;     /* the mean residual b after this sample (A) */
     icndm_rti_real tube_w;           /* w_k of the tube used in this sample (A; w unless the
                                         adaptive tube grew) */
+    icndm_rti_real derate;      /* the derating of the current limit in this sample (A) */
+    icndm_rti_real sensor_gain; /* the sensor-gain estimate g (1 unless reaction derate) */
+    int safe_stop;              /* 1: the safe reaction holds the current at zero */
     int applied_implausible; /* 1: the applied voltage was out of range (ignored) */
     int reference_clipped;   /* 1: ref was scaled onto REFERENCE_RANGE * I_MAX */
     int recovered;           /* 1: the QP failed; the solver's warm start and the disturbance

@@ -69,6 +69,10 @@ typedef struct {
     icr_real margins[ICNDM_RTI_N]; /* the tube's margins in use (A) */
     int outside, flags, samples_outside;
     int clamped; /* the monitor asks for more than the capped scale */
+    icr_real rv, vv;  /* the sensor-gain estimate's averages of r . v and v . v */
+    icr_real derating; /* the held 1 - g of the derate reaction */
+    icr_real derate;   /* its derating of the current limit in use (A) */
+    int stopped;       /* the safe reaction's stop */
 } icr_monitor;
 
 typedef struct {
@@ -114,12 +118,14 @@ typedef struct {
 /* icndm_rti_monitor.c: the monitor's settings valid (1) or not (0); its reset (the
  * calibrated tube back in st->cur_shift); one sample: y_raw the measurement, p its prediction
  * without the disturbance (NULL: none), flagged whether y_raw was implausible, yv and w the
- * state and exogenous inputs used; this sample's verdict into info, and with
- * adaptive_tightening the tube's shift of the current rows into st->cur_shift. */
+ * state and exogenous inputs used, v the sensor-gain secant (NULL: none); this sample's
+ * verdict into info, and with adaptive_tightening or the derate reaction the tube's shift of
+ * the current rows into st->cur_shift. */
 int icr_monitor_valid(const icndm_rti_settings *s);
 void icr_monitor_reset(icr_state *st);
 void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
-                        const icr_real *yv, const icr_real *w, icndm_rti_info *info);
+                        const icr_real *yv, const icr_real *w, const icr_real *v,
+                        icndm_rti_info *info);
 
 #if ICNDM_RTI_DAQP
 /* icndm_rti_daqp.c: wire DAQP's workspace to st->dq (no allocation); solve the QP in

@@ -27,7 +27,8 @@ int icr_monitor_valid(const icndm_rti_settings *s) {
     if (!s->model_monitor) return 1; /* the other fields are not read */
     if (s->monitor_window < 1 || !(s->monitor_alarm > 0.0 && s->monitor_alarm < 1.0) ||
         !finite_at_least(s->monitor_w, 0.0) || !finite_at_least(s->monitor_noise, 0.0) ||
-        !finite_at_least(s->monitor_rms, 0.0) || !finite_at_least(s->monitor_bias_factor, 0.0))
+        !finite_at_least(s->monitor_rms, 0.0) || !finite_at_least(s->monitor_bias_factor, 0.0) ||
+        s->monitor_reaction < 0 || s->monitor_reaction > 2)
         return 0;
     for (i = 0; i < NX; ++i)
         if (!isfinite(s->region_x_low[i]) || !isfinite(s->region_x_high[i])) return 0;
@@ -40,28 +41,31 @@ int icr_monitor_valid(const icndm_rti_settings *s) {
     return 1;
 }
 
-/* The tube of scale s into st->cur_shift and st->mon.margins: at 1 the calibrated tube of
- * current_tightening (as icndm_rti_init sets it), else E_k (1 - ((I_MAX - c_k) / I_MAX)^2),
- * c_k = c0_k + s cw_k (the Python RTI's shift of current_tube(..., w_scale=s)). */
+/* The tube of scale s, lowered by the derating st->mon.derate, into st->cur_shift and
+ * st->mon.margins: at 1 and no derating the calibrated tube of current_tightening (as
+ * icndm_rti_init sets it), else E_k (1 - ((I_MAX - c_k) / I_MAX)^2), c_k = c0_k + s cw_k +
+ * derate (the Python RTI's shift of current_tube(..., w_scale=s) and MPCBase._derate_tube). */
 static void apply_scale(icr_state *st, icr_real s) {
     const icndm_rti_settings *S = &st->S;
+    const icr_real dr = st->mon.derate;
     int k, any = 0;
     st->mon.scale = s;
     for (k = 0; k < N; ++k) {
-        icr_real c = S->tube_margin0[k] + s * S->tube_margin_w[k];
+        icr_real c = S->tube_margin0[k] + s * S->tube_margin_w[k] + dr;
         icr_real lim = (ICNDM_RTI_I_MAX - c) / ICNDM_RTI_I_MAX;
         st->mon.margins[k] = c;
-        st->cur_shift[k] = s == 1.0 ? icr_Ec_cur[k] * S->current_tightening[k]
-                                    : icr_Ec_cur[k] * (1.0 - lim * lim);
+        st->cur_shift[k] = s == 1.0 && dr == 0.0 ? icr_Ec_cur[k] * S->current_tightening[k]
+                                                 : icr_Ec_cur[k] * (1.0 - lim * lim);
         if (S->current_tightening[k] != 0.0) any = 1;
     }
-    st->tighten = any || s != 1.0;
+    st->tighten = any || s != 1.0 || dr != 0.0;
 }
 
 void icr_monitor_reset(icr_state *st) {
     icr_monitor *m = &st->mon;
     m->share = m->bias = m->peak = 0.0;
-    m->outside = m->flags = m->samples_outside = m->clamped = 0;
+    m->outside = m->flags = m->samples_outside = m->clamped = m->stopped = 0;
+    m->rv = m->vv = m->derating = m->derate = 0.0;
     m->lam = st->S.model_monitor ? ICR_EXP(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
     apply_scale(st, 1.0);
 }
@@ -91,16 +95,37 @@ static void adapt(icr_state *st, icr_real want) {
     apply_scale(st, s);
 }
 
+/* The derate reaction (ModelMonitor.derate, MPCBase._derate_tube): (1 - g) I_MAX, held, at
+ * most 90 % of the last stage's limit without it; the tube moved where it changed or the
+ * scale did (rescaled: moved). */
+static void derate(icr_state *st, int rescaled) {
+    icr_monitor *m = &st->mon;
+    icr_real c_last = m->margins[N - 1] - m->derate, cap, d;
+    cap = 0.9 * (ICNDM_RTI_I_MAX - c_last);
+    d = m->derating * ICNDM_RTI_I_MAX;
+    if (d > cap) d = cap;
+    if (d == m->derate && !rescaled) return;
+    m->derate = d;
+    apply_scale(st, m->scale);
+}
+
+/* ModelMonitor.gain: 1 + E[r . v] / E[v . v] (1 before any excitation). */
+static icr_real gain(const icr_monitor *m) { return m->vv > 0.0 ? 1.0 + m->rv / m->vv : 1.0; }
+
 void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
-                        const icr_real *yv, const icr_real *w, icndm_rti_info *info) {
+                        const icr_real *yv, const icr_real *w, const icr_real *v,
+                        icndm_rti_info *info) {
     const icndm_rti_settings *S = &st->S;
     icr_monitor *m = &st->mon;
-    icr_real a, r = 0.0, nu2, want;
+    icr_real a, r = 0.0, nu2, want, scale0 = m->scale;
     int i, off = 0, have_r = p && !flagged;
     info->monitor_flags = 0;
     info->have_residual = 0;
     info->monitor_residual = 0.0;
     info->tube_w = S->monitor_w * m->scale;
+    info->derate = m->derate;
+    info->sensor_gain = 1.0;
+    info->safe_stop = m->stopped;
     if (!S->model_monitor) {
         info->monitor_share = info->monitor_bias = 0.0;
         return;
@@ -119,10 +144,26 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         m->share = (1 - a) * m->share + a * (r > S->monitor_w + nu2 ? 1.0 : 0.0);
         m->peak = r - nu2 >= decayed ? r - nu2 : decayed;
         m->bias = (1 - a) * m->bias + a * r;
+        if (v) {
+            icr_real rv = 0.0, vv = 0.0;
+            for (i = 0; i < NX; ++i) {
+                rv += (y_raw[i] - p[i]) * v[i];
+                vv += v[i] * v[i];
+            }
+            if (isfinite(rv) && isfinite(vv)) {
+                m->rv = (1 - a) * m->rv + a * rv;
+                m->vv = (1 - a) * m->vv + a * vv;
+            }
+        }
     }
     m->outside = m->share > S->monitor_alarm ||
                  (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2);
     if (m->outside && m->samples_outside < INT_MAX) ++m->samples_outside; /* saturates */
+    if (S->monitor_reaction == 2 && m->outside) m->stopped = 1;
+    if (S->monitor_reaction == 1) {
+        icr_real lack = 1.0 - gain(m);
+        m->derating = !m->outside ? 0.0 : (lack > m->derating ? lack : m->derating);
+    }
     if (S->monitor_region) {
         for (i = 0; i < NX; ++i)
             if (yv[i] < S->region_x_low[i] || yv[i] > S->region_x_high[i]) off = 1;
@@ -137,6 +178,12 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         /* the monitor asks for more than the cap: the tube is held short of the limit */
         if (m->clamped) m->flags |= ICNDM_RTI_MSG_TUBE_AT_LIMIT;
     }
+    if (S->monitor_reaction == 1) {
+        derate(st, m->scale != scale0);
+        info->sensor_gain = gain(m);
+    }
+    info->derate = m->derate;
+    info->safe_stop = m->stopped;
     info->monitor_flags = m->flags;
     info->monitor_share = m->share;
     info->monitor_bias = m->bias;
