@@ -173,3 +173,33 @@ def test_the_compiled_step_reacts_as_the_python_rti(model, cache, reaction):
         np.testing.assert_allclose([i["sensor_gain"] for _, i in c],
                                    [i["sensor_gain"] for _, i in py], rtol=1e-9)
         assert c[-1][1]["derate"] > 0.03 * P.i_max
+
+
+def test_the_reaction_is_recorded_counted_and_reported(model, tmp_path):
+    # per sample in the closed-loop result (and its files), counted in metrics, in the report
+    from icndm_mpc.closedloop.metrics import summarize
+    from icndm_mpc.closedloop.report import monitor_table
+    from icndm_mpc.closedloop.result import ClosedLoopResult
+    from icndm_mpc.closedloop.sim import SimSettings, closed_loop
+
+    plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=2, inverter=None)
+    plant.sensor = CurrentSensor(0.0, (0.0, 0.0), 2, GAIN)
+    n = 60
+    res = closed_loop(plant, RTIController(model, RTISettings(
+        linearization="casadi", current_tightening=True, monitor_reaction="derate"),
+        P.u_max, P.i_max), np.tile(REF, (n, 1)), np.full(n, W_1500),
+        SimSettings(ts=1e-4, delay_steps=1, progress=False))
+    derated = res.monitor_derate > 0
+    assert res.safe_stop is not None and not res.safe_stop.any()
+    assert derated.any() and not derated[:5].any()
+    assert np.array_equal(derated, derated & res.model_outside)  # only while outside
+    mon = summarize(res)["model_monitor"]
+    assert mon["samples_derated"] == int(derated.sum())
+    assert mon["derate_max_A"] == pytest.approx(res.monitor_derate.max())
+    assert mon["samples_safe_stop"] == 0
+    res.save(tmp_path / "run")
+    back = ClosedLoopResult.load(tmp_path / "run")
+    np.testing.assert_array_equal(back.monitor_derate, res.monitor_derate)
+    np.testing.assert_array_equal(back.safe_stop, res.safe_stop)
+    table = monitor_table({"controllers": {"icndm-rti-py": {"model_monitor": mon}}})
+    assert "samples derated" in table and str(mon["samples_derated"]) in table

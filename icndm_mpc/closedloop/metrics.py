@@ -393,7 +393,9 @@ def monitor_summary(result: Any) -> dict[str, Any] | None:
     monitor): ``verdict`` ("model outside its calibrated envelope" when any sample was
     flagged, else "inside its calibrated envelope"), ``first_flag_s`` (time of the first
     flagged sample, ``None`` if none), ``samples_flagged``, ``samples_outside_data`` (state or
-    speed outside the card's data-covered box) and ``first_outside_data_s``."""
+    speed outside the card's data-covered box), ``first_outside_data_s`` and its reaction:
+    ``samples_derated`` (the current limit lowered), ``derate_max_A`` (the largest derating,
+    ``None`` without one) and ``samples_safe_stop`` (the safe stop held)."""
     from icndm_mpc.control.monitor import OUTSIDE
 
     flags = getattr(result, "model_outside", None)
@@ -408,7 +410,18 @@ def monitor_summary(result: Any) -> dict[str, Any] | None:
             "first_flag_s": float(first[0] * ts) if first.size else None,
             "samples_flagged": int(first.size),
             "samples_outside_data": int(first_off.size),
-            "first_outside_data_s": float(first_off[0] * ts) if first_off.size else None}
+            "first_outside_data_s": float(first_off[0] * ts) if first_off.size else None,
+            **_reaction_summary(result)}
+
+
+def _reaction_summary(result: Any) -> dict[str, Any]:
+    """The monitor's reaction of a run (:func:`monitor_summary`'s last three entries)."""
+    derate = getattr(result, "monitor_derate", None)
+    stop = getattr(result, "safe_stop", None)
+    derated = np.zeros(0) if derate is None else np.asarray(derate)[np.asarray(derate) > 0]
+    return {"samples_derated": int(derated.size),
+            "derate_max_A": float(derated.max()) if derated.size else None,
+            "samples_safe_stop": 0 if stop is None else int(np.count_nonzero(stop))}
 
 
 # --- steady state and comparison with a reference controller (issue #13) --------------------

@@ -322,11 +322,15 @@ def monitor_table(metrics: Mapping[str, Any]) -> str | None:
         mon = m.get("model_monitor")
         if mon:
             rows.append([name, mon["verdict"], format_value(mon["first_flag_s"], 1e3, ".1f"),
-                         str(mon["samples_flagged"]), str(mon["samples_outside_data"])])
+                         str(mon["samples_flagged"]), str(mon["samples_outside_data"]),
+                         str(mon.get("samples_derated", 0)),
+                         format_value(mon.get("derate_max_A"), 1.0, ".1f"),
+                         str(mon.get("samples_safe_stop", 0))])
     if not rows:
         return None
     return markdown_table(["controller", "model monitor", "first flagged [ms]",
-                           "samples flagged", "samples outside the data"], rows)
+                           "samples flagged", "samples outside the data", "samples derated",
+                           "largest derating [A]", "samples in the safe stop"], rows)
 
 
 def segment_table(metrics: Mapping[str, Any]) -> str | None:

@@ -45,7 +45,9 @@ _ARRAYS = (
 _OPTIONAL = ("u_limit", "clipped")
 #: The runtime model monitor's and the speed screen's flags per sample (``None``: the
 #: controller reports none).
-_MONITOR = ("model_outside", "outside_data", "speed_flagged")
+_MONITOR = ("model_outside", "outside_data", "speed_flagged", "safe_stop")
+#: The monitor's reaction per sample in A (``None``: the controller reports no monitor).
+_REACTION = ("monitor_derate",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +100,10 @@ class ClosedLoopResult:
     speed_flagged
         Whether the MPC's speed screen held the measured speed as implausible (T,) bool
         (``Action.info["exogenous_implausible"]``); ``None`` for a controller without a screen.
+    monitor_derate, safe_stop
+        The monitor's reaction per sample (``monitor_reaction``): the derating of the current
+        limit (T,) in A (``Action.info["derate"]``, 0 without it) and whether the safe stop
+        held the current at zero (T,) bool; ``None`` without a monitor.
     """
 
     t: np.ndarray
@@ -121,6 +127,8 @@ class ClosedLoopResult:
     model_outside: np.ndarray | None = None
     outside_data: np.ndarray | None = None
     speed_flagged: np.ndarray | None = None
+    monitor_derate: np.ndarray | None = None
+    safe_stop: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.status)
@@ -161,6 +169,15 @@ class ClosedLoopResult:
                 raise ShapeError(f"ClosedLoopResult.{name}: expected a bool array of shape "
                                  f"({n},), got {flags.dtype} {flags.shape}")
             object.__setattr__(self, name, flags)
+        for name in _REACTION:
+            values = getattr(self, name)
+            if values is None:
+                continue
+            values = np.asarray(values)
+            if values.shape != (n,) or values.dtype != np.float64:
+                raise ShapeError(f"ClosedLoopResult.{name}: expected a float64 array of shape "
+                                 f"({n},), got {values.dtype} {values.shape}")
+            object.__setattr__(self, name, values)
 
     def _limit_arrays(self, n: int) -> None:
         """Validate ``u_limit`` and ``clipped``, or fill them in (see the class docstring)."""
@@ -214,7 +231,8 @@ class ClosedLoopResult:
         npz, js = _paths(path)
         npz.parent.mkdir(parents=True, exist_ok=True)
         arrays = {name: getattr(self, name) for name in (*_ARRAYS, *_OPTIONAL)}
-        arrays.update({n: getattr(self, n) for n in _MONITOR if getattr(self, n) is not None})
+        arrays.update({n: getattr(self, n) for n in (*_MONITOR, *_REACTION)
+                       if getattr(self, n) is not None})
         meta = {
             "format": _FORMAT,
             "version": _VERSION,
@@ -256,7 +274,7 @@ class ClosedLoopResult:
         try:
             with np.load(npz, allow_pickle=False) as data:
                 arrays = {name: data[name] for name in _ARRAYS}
-                arrays.update({name: data[name] for name in (*_OPTIONAL, *_MONITOR)
+                arrays.update({name: data[name] for name in (*_OPTIONAL, *_MONITOR, *_REACTION)
                                if name in data})
         except FileNotFoundError as exc:
             raise DataFileError(f"{npz}: expected the result arrays (.npz), found nothing") \

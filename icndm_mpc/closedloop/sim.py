@@ -251,6 +251,8 @@ def closed_loop(
         model_outside=rec["model_outside"][:m] if rec["monitored"] else None,
         outside_data=rec["outside_data"][:m] if rec["monitored"] else None,
         speed_flagged=rec["speed_flagged"][:m] if rec["screened"] else None,
+        monitor_derate=rec["monitor_derate"][:m] if rec["monitored"] else None,
+        safe_stop=rec["safe_stop"][:m] if rec["monitored"] else None,
     )
     if exc_out is not None and settings.stop_on_error:
         exc_out.partial_result = result  # type: ignore[attr-defined]
@@ -269,7 +271,8 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
         "status": [], "iterations": np.zeros(n, dtype=np.int64), "compute": np.zeros(n),
         "u_limit": np.full(n, np.nan), "clipped": np.zeros(n, dtype=bool),
         "model_outside": np.zeros(n, dtype=bool), "outside_data": np.zeros(n, dtype=bool),
-        "monitored": False, "speed_flagged": np.zeros(n, dtype=bool), "screened": False}
+        "monitored": False, "speed_flagged": np.zeros(n, dtype=bool), "screened": False,
+        "monitor_derate": np.zeros(n), "safe_stop": np.zeros(n, dtype=bool)}
     rec["i_meas"][0] = plant.reset(settings.i0, seed=int(settings.seed))
     rec["i_true"][0] = plant.i_true
     controller.reset()
@@ -301,6 +304,8 @@ def _run(plant: Any, controller: Controller, ref: np.ndarray, omega: np.ndarray,
             rec["monitored"] = True
             rec["model_outside"][k] = info["model_monitor"] != "ok"
             rec["outside_data"][k] = bool(info.get("outside_data"))
+            rec["monitor_derate"][k] = float(info.get("derate", 0.0))
+            rec["safe_stop"][k] = bool(info.get("safe_stop"))
         if "exogenous_implausible" in info:  # the speed screen held this sample's speed
             rec["screened"] = True
             rec["speed_flagged"][k] = bool(info["exogenous_implausible"])
