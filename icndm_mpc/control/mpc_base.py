@@ -131,10 +131,7 @@ class MPCBase(Controller):
         self._card = card
         self.tube = None
         if settings.current_tightening:
-            from icndm_mpc.control.tube import current_tube
-
-            self.tube = current_tube(card, self.N, self.ts, self.i_max,
-                                     settings.delay_compensation, settings.measurement_noise)
+            self.tube = self._tube_at(1.0)
         if settings.current_tightening or settings.model_monitor:
             from icndm_mpc.control.tube import check_card_binding
 
@@ -238,11 +235,7 @@ class MPCBase(Controller):
             # recompute only on a 5 % change (the tube is a Python loop over the horizon)
             if abs(scale - self._w_scale) > 0.05 * self._w_scale or (scale == 1.0 !=
                                                                       self._w_scale):
-                from icndm_mpc.control.tube import current_tube
-
-                self._base_tube = current_tube(self._card, self.N, self.ts, self.i_max,
-                                               self.settings.delay_compensation,
-                                               self.settings.measurement_noise, scale)
+                self._base_tube = self._tube_at(scale)
                 self._w_scale = scale
             self._clamped = want > cap
             out["tube_w"] = self._base_tube.w
@@ -256,6 +249,17 @@ class MPCBase(Controller):
             self._apply_tube(self._base_tube)
         out["safe_stop"] = mon.stopped
         return out
+
+    def _tube_at(self, scale: float, limit: float | None = None) -> Any:
+        """The card's tube at ``w_scale = scale`` with this controller's noise and sensor
+        terms (the sensor term of ``i_max`` also at another ``limit``: a far one, for the
+        margins' growth alone)."""
+        from icndm_mpc.control.tube import current_tube, sensor_margin
+
+        s = self.settings
+        return current_tube(self._card, self.N, self.ts,
+                            self.i_max if limit is None else limit, s.delay_compensation,
+                            s.measurement_noise, scale, sensor_margin(s, self.i_max))
 
     def _gain_secant(self, p_y: np.ndarray, applied: np.ndarray | None) -> np.ndarray:
         """``v = ((1 + h) F(y_prev / (1 + h)) - p_y) / h`` with the inputs of ``p_y``, the
@@ -291,12 +295,8 @@ class MPCBase(Controller):
         (affine in the scale; from the tube at scales 1 and 2, the latter at a far limit, as
         the compiled step's ``tube_parts``); computed once."""
         if self._cap is None:
-            from icndm_mpc.control.tube import current_tube
-
             c1 = float(self._tube0.margins[-1])
-            c2 = float(current_tube(self._card, self.N, self.ts, 1e12 * self.i_max,
-                                    self.settings.delay_compensation,
-                                    self.settings.measurement_noise, 2.0).margins[-1])
+            c2 = float(self._tube_at(2.0, 1e12 * self.i_max).margins[-1])
             cw = max(c2 - c1, 0.0)
             c0 = max(c1 - cw, 0.0)
             self._cap = (math.inf if cw <= 0.0 else

@@ -259,7 +259,9 @@ def for_drive(settings: Any, drive: Any) -> Any:
     settings
         With ``speed_max = omega_e_max`` where it is 0 (unknown), and, for a motor file with
         ``[mechanics]`` and ``speed_safety > 0``, ``speed_step = speed_safety * speed_rate /
-        speed_max`` (the rate bound per unit of ``speed_max``); otherwise as given.
+        speed_max`` (the rate bound per unit of ``speed_max``); otherwise as given; and,
+        where both are 0, the current sensor's tolerances of the motor file's ``[sensors]``
+        (``current_gain_tolerance``, ``current_offset_tolerance``: the tube's sensor term).
     """
     import dataclasses
 
@@ -268,6 +270,12 @@ def for_drive(settings: Any, drive: Any) -> Any:
         return settings
     if settings.speed_max == 0:  # the speed screen's limit from the motor
         settings = dataclasses.replace(settings, speed_max=float(params.omega_e_max))
+    sensors = getattr(drive, "sensors", None)
+    if sensors is not None and settings.current_gain_tolerance == 0 \
+            and settings.current_offset_tolerance == 0:  # the tube's sensor term
+        settings = dataclasses.replace(settings,
+                                       current_gain_tolerance=sensors.current_gain_tol,
+                                       current_offset_tolerance=sensors.current_offset_tol)
     rate = drive.speed_rate() if callable(getattr(drive, "speed_rate", None)) else None
     if rate is not None:  # per sample of the motor file's ts: per sample of the controller's
         rate = rate * float(settings.ts) / float(drive.ts)

@@ -116,6 +116,11 @@ def _validate_common(s: Any) -> None:
     check_int(s.monitor_window, "monitor_window", 1)
     if not 0.0 < positive(s.monitor_alarm, "monitor_alarm") < 1.0:
         raise ConfigError(f"monitor_alarm: expected a share in (0, 1), got {s.monitor_alarm!r}")
+    if not 0.0 <= positive(s.current_gain_tolerance, "current_gain_tolerance",
+                           allow_zero=True) < 0.5:
+        raise ConfigError(f"current_gain_tolerance: expected a fraction in [0, 0.5), got "
+                          f"{s.current_gain_tolerance!r}")
+    positive(s.current_offset_tolerance, "current_offset_tolerance", allow_zero=True)
     if s.monitor_reaction not in REACTIONS:
         raise ConfigError(f"monitor_reaction: expected one of {REACTIONS}, got "
                           f"{s.monitor_reaction!r}")
@@ -156,7 +161,10 @@ class MPCSettings:
     ``monitor_reaction``: what it does while the model is outside its envelope, ``"none"``
     (the default: a verdict only; why, in :mod:`icndm_mpc.control.monitor`), ``"derate"``
     (the current limit lowered by the sensor-gain error the residual implies) or ``"safe"``
-    (zero current, held until ``reset``).
+    (zero current, held until ``reset``); ``current_gain_tolerance`` (a fraction) and
+    ``current_offset_tolerance`` (A): the current sensor's declared tolerances (a motor file's
+    ``[sensors]``, :func:`~icndm_mpc.control.plausibility.for_drive`), which the tube adds to
+    every stage's margin as ``gain_tol i_max + offset_tol``.
     """
 
     horizon: int = 10
@@ -188,6 +196,8 @@ class MPCSettings:
     monitor_alarm: float = 0.2
     adaptive_tightening: bool = False
     monitor_reaction: str = "none"
+    current_gain_tolerance: float = 0.0
+    current_offset_tolerance: float = 0.0
 
     def __post_init__(self) -> None:
         _validate_common(self)

@@ -73,7 +73,8 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError, ModelFileError
 from icndm_mpc._core.io import write_json
 
-__all__ = ["CurrentTube", "current_tube", "measure_model_error", "write_model_error_bound",
+__all__ = ["CurrentTube", "current_tube", "sensor_margin", "measure_model_error",
+           "write_model_error_bound",
            "attach_card", "check_card_binding", "record_digest", "CARD_KEY", "main"]
 
 #: The key of the model card that holds the model-error bound.
@@ -208,13 +209,26 @@ def _calibrated(bound: Mapping[str, Any], key: str) -> np.ndarray:
     return arr
 
 
+def sensor_margin(settings: Any, i_max: float) -> float:
+    """The tube's sensor term (A): ``current_gain_tolerance i_max + current_offset_tolerance``.
+
+    A sensor of gain ``g >= 1 - tol`` and offset within ``+- off`` keeps ``|i| <= (|y| + off)
+    / g``: holding the measured current ``tol i_max + off`` inside the limit holds the true one
+    inside it to first order in ``tol``. Every stage gets it (each constrains the prediction
+    from the measured current).
+    """
+    return (float(getattr(settings, "current_gain_tolerance", 0.0)) * float(i_max)
+            + float(getattr(settings, "current_offset_tolerance", 0.0)))
+
+
 def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max: float,
                  delay_compensation: bool, noise: float = 0.0,
-                 w_scale: float = 1.0) -> CurrentTube:
+                 w_scale: float = 1.0, sensor: float = 0.0) -> CurrentTube:
     """The tightened limits ``i_max - c_{k + delay}``, ``k = 1..N`` (module docstring).
 
     ``noise``: the bound ``nu`` (A) of the measurement error; ``w_scale``: the model-error
-    term times this (``>= 1``: the runtime monitor's adaptive tightening).
+    term times this (``>= 1``: the runtime monitor's adaptive tightening); ``sensor``: the
+    sensor term added to every margin (A, :func:`sensor_margin`).
 
     Raises
     ------
@@ -237,9 +251,10 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
                           f"{CARD_KEY} was measured at, ts = {cal_ts!r} s, got ts = {ts!r} s "
                           "(recompute the bound at this sample time)")
     nu = float(noise)
-    if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1):
-        raise ConfigError(f"current_tightening: expected noise >= 0 and w_scale >= 1, got "
-                          f"{noise!r}, {w_scale!r}")
+    if not (math.isfinite(nu) and nu >= 0 and math.isfinite(w_scale) and w_scale >= 1
+            and math.isfinite(sensor) and sensor >= 0):
+        raise ConfigError(f"current_tightening: expected noise >= 0, w_scale >= 1 and a "
+                          f"sensor margin >= 0, got {noise!r}, {w_scale!r}, {sensor!r}")
     bound = card[CARD_KEY]  # type: ignore[index]
     b_cal, g_cal = _calibrated(bound, "m_step"), _calibrated(bound, "sensitivity")
     rho = math.exp(-0.5 * rate * ts)
@@ -252,7 +267,7 @@ def current_tube(card: Mapping[str, Any] | None, horizon: int, ts: float, i_max:
     gain = kappa * rho**steps
     has_g = steps <= g_cal.size
     gain[has_g] = np.minimum(gain[has_g], g_cal[steps[has_g] - 1])
-    margins = w_scale * model + nu * gain
+    margins = w_scale * model + nu * gain + float(sensor)
     limits = i_max - margins
     if limits[-1] <= 0:
         raise ConfigError(

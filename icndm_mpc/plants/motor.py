@@ -22,7 +22,15 @@ Tables:
   ``i_zero`` (A), ``rotation`` (true/false): the truth plant's dead time, device drop and PWM
   rotation (:class:`~icndm_mpc.plants.pmsm.inverter.Inverter`, whose module says where typical
   values come from). A missing key, or the whole table left out, takes the typical value;
-  ``enabled = false`` turns the inverter's non-idealities off.
+  ``enabled = false`` turns the inverter's non-idealities off;
+- ``[sensors]`` (optional): the current sensor's ``current_gain_tol`` (its gain within ``1 +-
+  tol``, a fraction) and ``current_offset_tol`` (its offset within ``+- tol`` in A), the speed
+  sensor's resolution, ``encoder_lines`` (an incremental encoder, counted on all four edges)
+  or ``resolver_bits`` (a resolver's converter), one of them, and ``speed_filter`` (s, the
+  window the speed is differenced over). The controllers' tube adds ``current_gain_tol i_max
+  + current_offset_tol`` to the current limit's margin
+  (:func:`~icndm_mpc.control.plausibility.for_drive`); :meth:`Sensors.speed_quantum` is the
+  speed's step. Left out: exact sensors, and no declared speed resolution.
 
 Unknown tables or keys are a :class:`~icndm_mpc._core.errors.ConfigError` naming them, and so is
 every
@@ -31,6 +39,7 @@ value :class:`PMSMParams` rejects (non-positive inductances, nominal above the l
 
 from __future__ import annotations
 
+import math
 import os
 import tomllib
 from dataclasses import dataclass
@@ -41,8 +50,9 @@ from icndm_mpc._core.resources import RESOURCES, resolve
 from icndm_mpc._core.validate import positive
 from icndm_mpc.plants.pmsm.inverter import INVERTER_KEYS, Inverter
 
-__all__ = ["Mechanics", "Motor", "load_motor", "motor_meta", "DEFAULT_MOTOR", "MOTOR_KEYS",
-           "NAMEPLATE_KEYS", "MECHANICS_KEYS", "SATURATION_KEYS", "INVERTER_KEYS", "RANGES"]
+__all__ = ["Mechanics", "Motor", "Sensors", "load_motor", "motor_meta", "DEFAULT_MOTOR",
+           "MOTOR_KEYS", "NAMEPLATE_KEYS", "MECHANICS_KEYS", "SATURATION_KEYS", "INVERTER_KEYS",
+           "SENSOR_KEYS", "RANGES"]
 
 #: The shipped motor file (``motors/default.toml``; package data through ``icndm_mpc/resources``).
 DEFAULT_MOTOR = RESOURCES / "motors" / "default.toml"
@@ -52,6 +62,8 @@ NAMEPLATE_KEYS = ("t_nom",)
 SATURATION_KEYS = ("l_d_inf", "i_sat_d", "l_q_inf", "i_sat_q", "l_cross", "i_cross")
 _DRIVE_KEYS = ("ts", "delay_steps")
 MECHANICS_KEYS = ("j", "t_peak", "t_load_max")
+SENSOR_KEYS = ("current_gain_tol", "current_offset_tol", "encoder_lines", "resolver_bits",
+               "speed_filter")
 
 #: The range a motor file's number may take, per ``[table] key`` (unit): wide enough for any
 #: drive from a servo to a traction motor, narrow enough that nothing derived from them (the
@@ -64,6 +76,9 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "l_q_inf": (1e-9, 10.0, "H"), "i_sat_q": (1e-3, 1e6, "A"), "l_cross": (0.0, 10.0, "H"),
     "i_cross": (1e-3, 1e6, "A"), "ts": (1e-7, 1.0, "s"), "delay_steps": (0, 100, "samples"),
     "j": (1e-8, 1e5, "kg m^2"), "t_peak": (1e-6, 1e6, "N m"), "t_load_max": (0.0, 1e6, "N m"),
+    "current_gain_tol": (0.0, 0.5, ""), "current_offset_tol": (0.0, 1e4, "A"),
+    "encoder_lines": (1, 1e7, "lines"), "resolver_bits": (1, 32, "bits"),
+    "speed_filter": (1e-7, 1.0, "s"),
 }
 
 
@@ -105,6 +120,79 @@ class Mechanics:
         return {"j": self.j, "t_peak": self.t_peak, "t_load_max": self.t_load_max}
 
 
+@dataclass(frozen=True)
+class Sensors:
+    """The drive's sensors (module docstring, ``[sensors]``).
+
+    Attributes
+    ----------
+    current_gain_tol
+        The current sensor's gain lies within ``1 +- current_gain_tol``.
+    current_offset_tol
+        Its offset lies within ``+- current_offset_tol`` (A).
+    encoder_lines, resolver_bits
+        The speed sensor: an encoder's lines or a resolver's bits (one of them, or neither).
+    speed_filter
+        The window the speed is differenced over (s; ``None`` without a speed sensor).
+    """
+
+    current_gain_tol: float = 0.0
+    current_offset_tol: float = 0.0
+    encoder_lines: int | None = None
+    resolver_bits: int | None = None
+    speed_filter: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.encoder_lines is not None and self.resolver_bits is not None:
+            raise ConfigError("[sensors]: expected encoder_lines or resolver_bits, got both")
+        for key in ("encoder_lines", "resolver_bits"):
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ConfigError(f"[sensors] {key}: expected an integer, got {v!r}")
+        speed_sensor = self.encoder_lines is not None or self.resolver_bits is not None
+        if speed_sensor != (self.speed_filter is not None):
+            raise ConfigError("[sensors]: expected speed_filter with encoder_lines or "
+                              f"resolver_bits (both or neither), got speed_filter = "
+                              f"{self.speed_filter!r}, encoder_lines = {self.encoder_lines!r}, "
+                              f"resolver_bits = {self.resolver_bits!r}")
+
+    def counts_per_rev(self) -> int | None:
+        """Position counts per mechanical revolution (``None``: no speed sensor)."""
+        if self.encoder_lines is not None:
+            return 4 * self.encoder_lines
+        if self.resolver_bits is not None:
+            return 2 ** self.resolver_bits
+        return None
+
+    def speed_quantum(self, pole_pairs: int) -> float | None:
+        """The measured electrical speed's step, ``2 pi p / (counts speed_filter)`` (rad/s):
+        one count more or less in the filter's window (``None``: no speed sensor)."""
+        counts = self.counts_per_rev()
+        if counts is None or self.speed_filter is None:
+            return None
+        return 2.0 * math.pi * pole_pairs / (counts * self.speed_filter)
+
+    def current_margin(self, i_max: float) -> float:
+        """The current error the tolerances allow at the limit, ``gain_tol i_max +
+        offset_tol`` (A)."""
+        return self.current_gain_tol * i_max + self.current_offset_tol
+
+    def to_dict(self) -> dict[str, Any]:
+        """The table's values (those given)."""
+        return {k: getattr(self, k) for k in SENSOR_KEYS if getattr(self, k) is not None}
+
+
+def _sensors(table: dict[str, Any]) -> Sensors:
+    """``[sensors]`` with its defaults (exact current sensor, no speed sensor)."""
+    for key, v in table.items():
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ConfigError(f"[sensors] {key}: expected a number, got {v!r}")
+    floats = {k: float(table[k]) for k in ("current_gain_tol", "current_offset_tol",
+                                           "speed_filter") if k in table}
+    ints = {k: table[k] for k in ("encoder_lines", "resolver_bits") if k in table}
+    return Sensors(**floats, **ints)
+
+
 def _mechanics(table: dict[str, Any] | None, params: Any) -> Mechanics | None:
     """``[mechanics]`` with its defaults (module docstring), ``None`` without the table."""
     if table is None:
@@ -143,6 +231,8 @@ class Motor:
         ``None``: the typical one).
     t_nom
         The nameplate's rated torque in N m, or ``None`` where the file gives none.
+    sensors
+        The current and speed sensors (:class:`Sensors`; exact ones without ``[sensors]``).
     """
 
     params: Any
@@ -153,8 +243,12 @@ class Motor:
     mechanics: Mechanics | None = None
     inverter: Any = None
     t_nom: float | None = None
+    sensors: Sensors = Sensors()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.sensors, Sensors):
+            raise ConfigError(f"motor sensors: expected Sensors, got "
+                              f"{type(self.sensors).__name__}")
         if self.inverter is None:
             object.__setattr__(self, "inverter", Inverter())
         elif not isinstance(self.inverter, Inverter):
@@ -188,6 +282,8 @@ class Motor:
         out["inverter"] = self.inverter.to_dict()
         if self.t_nom is not None:
             out["t_nom"] = self.t_nom
+        if self.sensors != Sensors():
+            out["sensors"] = self.sensors.to_dict()
         return out
 
     def speed_rate(self) -> float | None:
@@ -238,10 +334,11 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
                           f"0x{exc.object[exc.start]:02x}, which is not UTF-8") from None
     except IsADirectoryError:
         raise ConfigError(f"{where}: expected a TOML file, got a folder") from None
-    unknown = sorted(set(doc) - {"motor", "saturation", "drive", "mechanics", "inverter"})
+    unknown = sorted(set(doc) - {"motor", "saturation", "drive", "mechanics", "inverter",
+                                 "sensors"})
     if unknown:
         raise ConfigError(f"{where}: unknown tables {unknown}; expected [motor], [saturation], "
-                          f"[drive], [mechanics], [inverter]")
+                          f"[drive], [mechanics], [inverter], [sensors]")
     motor = _table(doc, "motor", MOTOR_KEYS + NAMEPLATE_KEYS, where, required=True)
     t_nom = motor.pop("t_nom", None)
     missing = [k for k in MOTOR_KEYS if k not in motor]
@@ -264,6 +361,7 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
     mech = (_table(doc, "mechanics", MECHANICS_KEYS, where, required=False)
             if "mechanics" in doc else None)
     inverter = _table(doc, "inverter", INVERTER_KEYS, where, required=False)
+    sensor_table = _table(doc, "sensors", SENSOR_KEYS, where, required=False)
     _check_ranges("drive", drive, where)
     if isinstance(drive["delay_steps"], float):
         raise ConfigError(f"{where}: [drive] delay_steps: expected an integer, got "
@@ -272,15 +370,17 @@ def load_motor(path: str | os.PathLike | None = None) -> Motor:
         params = PMSMParams(**motor, **sat)  # its problems first, all of them together
         mechanics = _mechanics(mech, params)
         drive_inverter = Inverter(**inverter)
+        sensors = _sensors(sensor_table)
     except (ConfigError, TypeError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
     # then the ranges beyond which nothing derived stays finite (the file's key named)
     for name, table in (("motor", motor), ("saturation", sat if saturated else {}),
-                        ("mechanics", mech or {})):
+                        ("mechanics", mech or {}), ("sensors", sensor_table)):
         _check_ranges(name, table, where)
     try:
         return Motor(params, float(drive["ts"]), drive["delay_steps"], path.stem, saturated,
-                     mechanics, drive_inverter, None if t_nom is None else float(t_nom))
+                     mechanics, drive_inverter, None if t_nom is None else float(t_nom),
+                     sensors)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
 

@@ -86,7 +86,7 @@ RUNTIME_SETTINGS = frozenset({
     "speed_max", "speed_range", "speed_step", "speed_safety", "current_tightening",
     "measurement_noise",
     "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening",
-    "monitor_reaction", "codegen_dir",
+    "monitor_reaction", "current_gain_tolerance", "current_offset_tolerance", "codegen_dir",
     "backend",
     "linearization"})
 
@@ -265,10 +265,10 @@ def tightening(card: Any, s: Any, i_max: float, model: Any = None) -> tuple[Any,
     """
     if not getattr(s, "current_tightening", False):
         return None, np.zeros(s.horizon)
-    from icndm_mpc.control.tube import check_card_binding, current_tube
+    from icndm_mpc.control.tube import check_card_binding, current_tube, sensor_margin
 
     tube = current_tube(card, s.horizon, float(s.ts), float(i_max), s.delay_compensation,
-                        float(s.measurement_noise))
+                        float(s.measurement_noise), 1.0, sensor_margin(s, i_max))
     check_card_binding(card, model)
     return tube, 1.0 - np.asarray(tube.scaled_sq, dtype=float)
 

@@ -45,14 +45,17 @@ def tube_parts(card: Any, s: Any, i_max: float, tube: Any) -> tuple[np.ndarray, 
     n = int(s.horizon)
     if tube is None:
         return np.zeros(n), np.zeros(n)
-    from icndm_mpc.control.tube import current_tube
+    from icndm_mpc.control.tube import current_tube, sensor_margin
 
-    # the margins do not depend on i_max: a far limit keeps the scales 2 and 1.5 inside it
+    # the margins do not depend on i_max (the sensor term is that of i_max): a far limit
+    # keeps the scales 2 and 1.5 inside it
     far = 1e12 * float(i_max)
+    sensor = sensor_margin(s, i_max)
 
     def margins(scale: float) -> np.ndarray:
         return np.asarray(current_tube(card, n, float(s.ts), far, s.delay_compensation,
-                                       float(s.measurement_noise), scale).margins, dtype=float)
+                                       float(s.measurement_noise), scale, sensor).margins,
+                          dtype=float)
 
     m1 = np.asarray(tube.margins, dtype=float)
     cw = margins(2.0) - m1

@@ -1,0 +1,122 @@
+"""Sensor tolerances of a drive (plants.motor's [sensors], control.tube.sensor_margin): the
+motor file declares them, the controllers' tube covers the current sensor's gain and offset
+tolerance in Python and in the compiled step's settings."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import MODELS
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.control.plausibility import for_drive
+from icndm_mpc.control.rti import RTIController
+from icndm_mpc.control.settings import RTISettings
+from icndm_mpc.control.tube import current_tube, sensor_margin
+from icndm_mpc.plants.drive import CurrentSensor
+from icndm_mpc.plants.motor import DEFAULT_MOTOR, Sensors, load_motor
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+
+P = PMSMParams()
+W_1500 = P.rpm_to_omega_e(1500.0)
+REF = P.i_max * np.array([-np.sin(np.pi / 3), np.cos(np.pi / 3)])
+TABLE = ("\n[sensors]\ncurrent_gain_tol = 0.01\ncurrent_offset_tol = 0.5\n"
+         "encoder_lines = 2048\nspeed_filter = 1e-3\n")
+
+pytestmark = pytest.mark.usefixtures("quiet_runtime")
+
+
+def motor_file(tmp_path, extra):
+    path = tmp_path / "sensed.toml"
+    path.write_text(DEFAULT_MOTOR.read_text() + extra)
+    return path
+
+
+def test_the_motor_file_declares_its_sensors(tmp_path):
+    motor = load_motor(motor_file(tmp_path, TABLE))
+    s = motor.sensors
+    assert (s.current_gain_tol, s.current_offset_tol, s.encoder_lines, s.speed_filter) == \
+        (0.01, 0.5, 2048, 1e-3)
+    # one count of a quadrature encoder in the filter's window, in electrical rad/s
+    assert s.speed_quantum(P.p) == pytest.approx(2 * math.pi * P.p / (4 * 2048 * 1e-3))
+    assert Sensors(resolver_bits=12, speed_filter=1e-3).counts_per_rev() == 4096
+    assert motor.to_dict()["sensors"]["encoder_lines"] == 2048
+    assert s.current_margin(400.0) == pytest.approx(4.5)
+    # left out: exact sensors, nothing declared
+    plain = load_motor()
+    assert plain.sensors == Sensors() and "sensors" not in plain.to_dict()
+    assert plain.sensors.speed_quantum(P.p) is None
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("\n[sensors]\nencoder_lines = 1024\nresolver_bits = 12\nspeed_filter = 1e-3\n",
+     "expected encoder_lines or resolver_bits, got both"),
+    ("\n[sensors]\nencoder_lines = 1024\n", "expected speed_filter with encoder_lines"),
+    ("\n[sensors]\ncurrent_gain_tol = 0.7\n", r"\[sensors\] current_gain_tol"),
+    ("\n[sensors]\nencoder_lines = 10.5\nspeed_filter = 1e-3\n", "expected an integer"),
+    ("\n[sensors]\nhall = 3\n", r"unknown keys \['hall'\]"),
+])
+def test_a_bad_sensors_table_names_the_problem(tmp_path, extra, message):
+    with pytest.raises(ConfigError, match=message):
+        load_motor(motor_file(tmp_path, extra))
+
+
+def test_the_tube_adds_the_sensor_term_in_python_and_for_the_compiled_step(tmp_path):
+    import json
+
+    from icndm_mpc.control.compiled import monitoring
+    from icndm_mpc.control.compiled.build import tightening
+    from icndm_mpc.export import to_casadi
+    from icndm_mpc.plants.pmsm import PMSMNominal
+
+    motor = load_motor(motor_file(tmp_path, TABLE))
+    s = for_drive(RTISettings(linearization="casadi", horizon=5, current_tightening=True),
+                  motor)
+    assert (s.current_gain_tolerance, s.current_offset_tolerance) == (0.01, 0.5)
+    assert sensor_margin(s, P.i_max) == pytest.approx(0.01 * P.i_max + 0.5)
+    with pytest.raises(ConfigError, match="current_gain_tolerance"):
+        RTISettings(current_gain_tolerance=0.5)
+    card = json.loads((MODELS / "pmsm_icndm" / "card.json").read_text())
+    model = to_casadi(PMSMNominal())
+    model.update_card(weights_sha256=card["certificate"]["weights_sha256"])
+    bare = current_tube(card, 5, s.ts, P.i_max, True, 0.0)
+    ctrl = RTIController(model, s, P.u_max, P.i_max, card=card)
+    np.testing.assert_allclose(ctrl.tube.margins, bare.margins + 4.5, rtol=1e-12)
+    # the compiled step's fields: its tightening and the monitor's c0 + cw
+    tube, tight = tightening(card, s, P.i_max, model)
+    np.testing.assert_allclose(tube.margins, ctrl.tube.margins, rtol=1e-12)
+    np.testing.assert_allclose(tight, 1 - ((P.i_max - ctrl.tube.margins) / P.i_max) ** 2,
+                               rtol=1e-12)
+    c0, cw = monitoring.tube_parts(card, s, P.i_max, tube)
+    np.testing.assert_allclose(c0 + cw, ctrl.tube.margins, rtol=1e-9)
+    assert np.all(c0 >= 4.5 - 1e-9)  # the sensor term does not grow with the adaptive scale
+
+
+@pytest.mark.parametrize("gain", [0.99, 1.01])
+def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
+    # the shipped ICNDM with the calibrated tube on the limit at 1500 rpm (the motor behind
+    # an ideal inverter, the plant of its calibration): a sensor 1 % low crosses i_max
+    # without the sensor term, never with a 1 % tolerance declared
+    from icndm_mpc.campaigns.registry import shipped_model
+
+    model = shipped_model(MODELS / "pmsm_icndm")
+
+    def peak(tol):
+        s = RTISettings(linearization="casadi", current_tightening=True,
+                        current_gain_tolerance=tol)
+        ctrl = RTIController(model, s, P.u_max, P.i_max)
+        plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=3, inverter=None)
+        plant.sensor = CurrentSensor(0.0, (0.0, 0.0), 3, gain)
+        y = plant.reset()
+        worst = -math.inf
+        for _ in range(150):
+            a = ctrl.step(y, REF, np.array([W_1500]))
+            y = plant.step(a.u, W_1500)
+            worst = max(worst, float(np.linalg.norm(plant.i_true)) - P.i_max)
+        return worst
+
+    assert peak(0.01) <= 0.0
+    if gain < 1:
+        assert peak(0.0) > 0.0  # the fault the term is for
