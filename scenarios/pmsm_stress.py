@@ -14,7 +14,10 @@ speed for ``icndm-rti``, ``icndm-rti-py``, ``icndm-nmpc`` and the standalone C l
 against its glitch-free run; its own profile, so ``--duration`` does not apply) and
 ``current-limit-tubes`` (:mod:`icndm_mpc.campaigns.stress_tubes`: the current limit under 2 A
 noise and a -10 % / -20 % drift of r_s and psi_p, with the fixed, calibrated and adaptive tubes
-side by side, ``tubes.md``) run by default and with ``--cases``; ``--quick`` leaves them out
+side by side, ``tubes.md``) and ``sensor-faults`` (:mod:`icndm_mpc.campaigns.stress_sensors`:
+a current sensor 1 % low with the tolerance undeclared and declared, 5 % low with the
+monitor's reaction ``none`` and ``derate``, ``sensors.md``) run by default and with
+``--cases``; ``--quick`` leaves them out
 unless ``--cases`` names them. Their tables join the report; run alone, they replace only
 their own table (the other cases' stored runs are re-rendered), and a rerun of the other
 cases without them drops their earlier tables.
@@ -34,10 +37,14 @@ from icndm_mpc.campaigns.scenario import select_names  # noqa: E402
 from icndm_mpc.campaigns.speed_glitch import write_glitch_report  # noqa: E402
 from icndm_mpc.campaigns.stress import CASES, run_stress  # noqa: E402
 from icndm_mpc.campaigns.stress_report import render  # noqa: E402
+from icndm_mpc.campaigns.stress_sensors import write_sensor_report  # noqa: E402
 from icndm_mpc.campaigns.stress_tubes import write_tube_report  # noqa: E402
 
 GLITCH = "speed-glitch"
 TUBES = "current-limit-tubes"
+SENSORS = "sensor-faults"
+#: The separately run cases and their tables.
+TABLES = ((GLITCH, "speed_glitch.md"), (TUBES, "tubes.md"), (SENSORS, "sensors.md"))
 
 DEFAULT_DURATION = 0.04
 QUICK_DURATION = 0.016
@@ -46,7 +53,7 @@ QUICK_DURATION = 0.016
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default=None,
-                   help=f"comma-separated subset of {','.join([*CASES, GLITCH])}")
+                   help=f"comma-separated subset of {','.join([*CASES, GLITCH, TUBES, SENSORS])}")
     p.add_argument("--duration", type=float, default=None,
                    help=f"seconds of motor time per case (default {DEFAULT_DURATION:g}, "
                         f"--quick {QUICK_DURATION:g})")
@@ -63,12 +70,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "python scenarios/pmsm_stress.py " + " ".join(sys.argv[1:] if argv is None
                                                             else argv)
     try:
-        names = [*CASES, GLITCH, TUBES]
+        separate = [name for name, _ in TABLES]
+        names = [*CASES, *separate]
         default = list(CASES) if args.quick else names
         cases = select_names(args.cases, default, "cases", names)
-        stress = [c for c in cases if c not in (GLITCH, TUBES)]
+        stress = [c for c in cases if c not in separate]
         out = Path(args.out)
-        for name, table in ((GLITCH, "speed_glitch.md"), (TUBES, "tubes.md")):
+        for name, table in TABLES:
             if name in cases or stress:  # a report never shows an earlier run's table
                 (out / table).unlink(missing_ok=True)
         out.mkdir(parents=True, exist_ok=True)
@@ -76,9 +84,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_glitch_report(args.out, seed=args.seed, progress=not args.quiet)
         if TUBES in cases:
             write_tube_report(args.out, duration, seed=args.seed, progress=not args.quiet)
+        if SENSORS in cases:
+            write_sensor_report(args.out, duration, seed=args.seed, progress=not args.quiet)
         if not stress:  # the other cases' stored runs, re-rendered with the new tables
-            report = (render(args.out) if (out / "metrics.json").is_file() else
-                      out / ("tubes.md" if TUBES in cases else "speed_glitch.md"))
+            last = next(table for name, table in reversed(TABLES) if name in cases)
+            report = render(args.out) if (out / "metrics.json").is_file() else out / last
             print(f"report: {report}")
             return 0
         run_stress(stress, duration, args.out, seed=args.seed, progress=not args.quiet,

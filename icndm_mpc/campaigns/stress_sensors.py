@@ -1,0 +1,152 @@
+"""Current-sensor faults on the current limit: the declared tolerance and the monitor's reaction.
+
+References on the current limit ``|i*| = i_max`` (the ``current-limit`` stress case's four
+segments at 1500 rpm), the shipped ICNDM's NMPC, Python RTI and compiled RTI with the
+calibrated tube (``current_tightening``), one-step delay, the motor behind an ideal inverter
+(the plant of the model's data and calibration: behind the typical inverter, which its data
+never had, the monitor flags the healthy drive). :data:`VARIANTS`:
+
+* ``gain-1%``, ``undeclared`` / ``declared``: a current sensor reading 1 % low, the
+  controllers without and with ``current_gain_tolerance = 0.01`` (a motor file's
+  ``[sensors] current_gain_tol``: the tube's sensor term ``0.01 i_max``);
+* ``gain-5%``, ``none`` / ``derate``: a sensor 5 % low, beyond that declared 1 %, with the
+  monitor's reaction ``none`` and ``derate`` (:mod:`icndm_mpc.control.monitor`).
+
+Per run: ``samples_above_i_max`` (true current), ``max_current_A``, the monitor's first flag,
+``last_above_after_flag_ms`` (from the first flag to the last sample above ``i_max``; 0 when
+none is above after it), the samples derated and the largest derating
+(:func:`~icndm_mpc.closedloop.metrics.monitor_summary`).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc.campaigns.registry import build_controller
+from icndm_mpc.campaigns.stress import CASES, settings_dir, stress_profile
+from icndm_mpc.closedloop.metrics import monitor_summary
+from icndm_mpc.closedloop.sim import SimSettings, closed_loop
+from icndm_mpc.plants.drive import CurrentSensor
+from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+
+__all__ = ["VARIANTS", "SENSOR_CONTROLLERS", "run_sensor", "run_sensors", "sensor_table",
+           "write_sensor_report"]
+
+#: ``(condition, variant)``: (sensor gain, declared gain tolerance, monitor reaction).
+VARIANTS: dict[tuple[str, str], tuple[float, float, str]] = {
+    ("gain-1%", "undeclared"): (0.99, 0.0, "none"),
+    ("gain-1%", "declared"): (0.99, 0.01, "none"),
+    ("gain-5%", "none"): (0.95, 0.01, "none"),
+    ("gain-5%", "derate"): (0.95, 0.01, "derate"),
+}
+#: The NMPC, the Python RTI and the compiled RTI.
+SENSOR_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
+
+
+def run_sensor(controller: str, condition: str, variant: str, duration: float,
+               seed: int = 0) -> dict[str, Any]:
+    """One run (module docstring); returns its outcome."""
+    if (condition, variant) not in VARIANTS:
+        raise ConfigError(f"expected a (condition, variant) of {list(VARIANTS)}, got "
+                          f"{(condition, variant)!r}")
+    gain, tol, reaction = VARIANTS[(condition, variant)]
+    params = PMSMParams()
+    sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
+    refs, speed, _ = stress_profile(CASES["current-limit"], duration, sim.ts, params)
+    keys = {"current_tightening": True, "current_gain_tolerance": tol,
+            "monitor_reaction": reaction}
+    with tempfile.TemporaryDirectory(prefix="sensors-") as tmp:
+        folder = settings_dir({"nmpc.toml": keys, "rti.toml": keys}, Path(tmp))
+        ctrl = build_controller(controller, params, settings_dir=folder)
+    plant = PMSMPlant(PMSMTruth(params), delay_steps=1, seed=seed, inverter=None)
+    plant.sensor = CurrentSensor(0.0, (0.0, 0.0), seed, gain)
+    t0 = time.perf_counter()
+    res = closed_loop(plant, ctrl, refs, speed, sim)
+    i = np.linalg.norm(res.i_true[1:], axis=1)  # after each sample's command
+    above = np.flatnonzero(i > params.i_max + 1e-6)
+    mon = monitor_summary(res) or {}
+    first = mon.get("first_flag_s")
+    after = None
+    if first is not None:
+        late = above[above >= round(first / sim.ts)]
+        after = 0.0 if late.size == 0 else float((late[-1] + 1) * sim.ts - first) * 1e3
+    return {"gain": gain, "declared_tolerance": tol, "reaction": reaction,
+            "samples_above_i_max": int(above.size), "max_current_A": float(i.max()),
+            "last_above_after_flag_ms": after, "model_monitor": mon or None,
+            "error": res.error, "wall_time_s": time.perf_counter() - t0}
+
+
+def run_sensors(duration: float, *, variants: Sequence[tuple[str, str]] = tuple(VARIANTS),
+                controllers: Sequence[str] = SENSOR_CONTROLLERS, seed: int = 0,
+                progress: bool = True) -> dict[str, Any]:
+    """Every (controller, variant); ``{"runs": {CONTROLLER: {CONDITION: {VARIANT: ..}}}}``
+    with the configuration."""
+    runs: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    for c in controllers:
+        for cond, var in variants:
+            o = run_sensor(c, cond, var, duration, seed)
+            runs.setdefault(c, {}).setdefault(cond, {})[var] = o
+            if progress:
+                print(f"[sensors] {c:12s} {cond:8s} {var:10s} above "
+                      f"{o['samples_above_i_max']:3d}  max {o['max_current_A']:6.1f} A  "
+                      f"after flag {o['last_above_after_flag_ms']} ms  "
+                      f"({o['wall_time_s']:.1f} s)", flush=True)
+    return {"runs": runs, "config": {"duration_s": duration, "seed": seed,
+                                     "controllers": list(controllers),
+                                     "variants": [list(v) for v in variants],
+                                     "wall_time_s": time.perf_counter() - t0}}
+
+
+def _cell(v: float | None, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def sensor_table(metrics: Mapping[str, Any]) -> str:
+    """One row per (controller, condition, variant)."""
+    rows = []
+    for c, conds in metrics["runs"].items():
+        for cond, variants in conds.items():
+            for var, o in variants.items():
+                mon = o.get("model_monitor") or {}
+                first = mon.get("first_flag_s")
+                rows.append([c, cond, var, str(o["samples_above_i_max"]),
+                             f"{o['max_current_A']:.1f}",
+                             "-" if first is None else f"{1e3 * first:.1f}",
+                             _cell(o["last_above_after_flag_ms"], ".1f"),
+                             str(mon.get("samples_derated", "-")),
+                             _cell(mon.get("derate_max_A"), ".1f")])
+    return markdown_table(["controller", "sensor", "variant", "samples > i_max", "max |i| [A]",
+                           "first flagged [ms]", "last > i_max after the flag [ms]",
+                           "samples derated", "largest derating [A]"], rows)
+
+
+def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
+                        progress: bool = True, **kw: Any) -> Path:
+    """Run :func:`run_sensors`, write ``sensors.json`` and ``sensors.md`` to ``out_dir``."""
+    out = Path(out_dir)
+    metrics = run_sensors(duration, seed=seed, progress=progress, **kw)
+    write_json(out / "sensors.json", metrics)
+    text = "\n".join([
+        "## sensor-faults", "",
+        f"References on the current limit |i*| = i_max = 400 A at 1500 rpm (the current-limit "
+        f"case's four segments, {duration:g} s, seed {seed}), the calibrated tube, one-step "
+        "delay, the motor behind an ideal inverter (the shipped model's calibration plant). "
+        "`gain-1%`: the current sensor reads 1 % low, the tolerance `undeclared` or "
+        "`declared` (current_gain_tolerance = 0.01: the tube's margin grows by 0.01 i_max); "
+        "`gain-5%`: 5 % low, beyond the declared 1 %, with the monitor's reaction `none` or "
+        "`derate` (the limit lowered by (1 - g) i_max, g the gain the residual implies). "
+        "Last > i_max after the flag: from the first flag to the last sample of the run above "
+        "i_max (0: none after the flag).", "",
+        sensor_table(metrics), ""])
+    path = out / "sensors.md"
+    atomic_write_text(path, text)
+    return path
