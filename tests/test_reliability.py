@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +38,34 @@ def _motor(tmp: Path, name: str, old: str, new: str) -> str:
     return str(path)
 
 
+def _make_read_only(folder: Path) -> Callable[[], None]:
+    """Make ``folder`` refuse new files (mode 0555; for root, who ignores modes, the immutable
+    attribute); returns the undo. Skips where neither refuses a file."""
+    folder.chmod(0o555)
+    undo = [lambda: folder.chmod(0o755)]
+    if _writable(folder) and shutil.which("chattr"):
+        if subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0:
+            undo.insert(0, lambda: subprocess.run(["chattr", "-i", str(folder)], check=True))
+    if _writable(folder):
+        for step in undo:
+            step()
+        pytest.skip("no way to make a folder read-only here")
+    return lambda: [step() for step in undo]
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        (folder / ".probe").touch()
+    except OSError:
+        return False
+    (folder / ".probe").unlink()
+    return True
+
+
 @pytest.fixture(scope="module")
-def files(tmp_path_factory) -> dict[str, str]:
-    """The campaign's bad inputs, written once."""
+def files(tmp_path_factory) -> Iterator[dict[str, str]]:
+    """The campaign's bad inputs, written once; ``ro`` (an empty folder) and ``ro_model`` (a
+    model folder) refuse new files."""
     import torch
 
     tmp = tmp_path_factory.mktemp("campaign")
@@ -78,7 +104,15 @@ def files(tmp_path_factory) -> dict[str, str]:
         assert old in rti, old
         (tmp / f"{name}.toml").write_text(rti.replace(old, new, 1))
         f[name] = str(tmp / f"{name}.toml")
-    return f
+    (tmp / "dir.fmu").mkdir()
+    f["dir_fmu"] = str(tmp / "dir.fmu")
+    (tmp / "ro").mkdir()
+    shutil.copytree(SMALL, tmp / "ro_model")
+    f["ro"], f["ro_model"] = str(tmp / "ro"), str(tmp / "ro_model")
+    undo = [_make_read_only(tmp / "ro"), _make_read_only(tmp / "ro_model")]
+    yield f
+    for step in undo:
+        step()
 
 
 def argparse_namespace():
@@ -176,6 +210,50 @@ CASES = [
     ("calibrate a missing model", "calibrate {tmp}/nomodel {zeros}", "nomodel"),
     ("calibrate a bad option", "calibrate models/pmsm_icndm_small {zeros} --eps abc",
      "invalid float value"),
+    ("calibrate --write into a read-only model", "calibrate {ro_model} {zeros} --write",
+     "could not write it ("),
+    # the commands of the toolkit's campaigns and the FMU: their outputs checked before work
+    ("track --out a file", "track --controllers pi --out {afile}", "expected a folder"),
+    ("track --out under a file", "track --controllers pi --out {afile}/r", "is a file"),
+    ("track --out read-only", "track --controllers pi --out {ro}/r",
+     "could not write it ("),
+    ("track --out a user's folder", "track --controllers pi --out {user}",
+     "track never deletes what it did not write"),
+    ("track --duration 1e9", "track --controllers pi --duration 1e9 --out {tmp}/tr",
+     "duration: expected at most"),
+    ("track --duration nan", "track --controllers pi --duration nan --out {tmp}/tr",
+     "duration: expected a finite number"),
+    ("track drive ts a string", "track --controllers pi --motor {ts_str} --out {tmp}/tr",
+     "[drive] ts: expected a number"),
+    ("track unknown controller", "track --controllers pi,nope --out {tmp}/tr",
+     "--controllers: expected a non-empty subset"),
+    ("track a missing profile", "track --controllers pi --profile {tmp}/none.toml --out "
+     "{tmp}/tr", "none.toml"),
+    ("track a plant not importable", "track --controllers pi --plant nomodule:X --out "
+     "{tmp}/tr", "--plant nomodule:X: expected an importable module:NAME"),
+    ("torque --out a file", "torque --quick --out {afile}", "expected a folder"),
+    ("torque --out read-only", "torque --quick --out {ro}/t",
+     "could not write it ("),
+    ("torque --out a user's folder", "torque --quick --out {user}",
+     "torque never deletes what it did not write"),
+    ("torque --hold 1e9", "torque --hold 1e9 --out {tmp}/tq", "--hold: expected a finite value"),
+    ("torque --hold nan", "torque --hold nan --out {tmp}/tq", "--hold: expected a finite value"),
+    ("torque motor u_dc 1e300", "torque --quick --motor {u_dc} --out {tmp}/tq", "[motor] u_dc"),
+    ("fmu --out not .fmu", "fmu nominal --out {tmp}/x.zip", "expected a file NAME.fmu"),
+    ("fmu --out a folder", "fmu nominal --out {dir_fmu}", "got a folder"),
+    ("fmu --out under a file", "fmu nominal --out {afile}/x.fmu", "is a file"),
+    ("fmu --out read-only", "fmu nominal --out {ro}/x.fmu",
+     "could not write it ("),
+    ("fmu --substeps 100000", "fmu nominal --plant --substeps 100000 --out {tmp}/p.fmu",
+     "--substeps: expected an int in [1, "),
+    ("fmu horizon 1000", "fmu nominal --controller {h1000} --out {tmp}/c.fmu",
+     "horizon: expected at most 200 steps"),
+    ("fmu OSQP", "fmu nominal --controller {osqp} --out {tmp}/c.fmu",
+     "expected qp_solver = 'daqp'"),
+    ("fmu motor ts", "fmu models/pmsm_icndm_small --motor {ts_5e5} --out {tmp}/c.fmu",
+     "expected ts = 0.0001 s"),
+    ("fmu drive ts a string", "fmu nominal --motor {ts_str} --out {tmp}/c.fmu",
+     "[drive] ts: expected a number"),
 ]
 
 

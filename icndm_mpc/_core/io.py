@@ -28,9 +28,14 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_write_npz", "atomic_write_text", "dumps_json",
-           "finish_interrupted", "jsonable", "markdown_table", "replace_dir", "staged_dir",
-           "staged_outputs", "write_json"]
+__all__ = ["REPORT_MARKER", "atomic_write", "atomic_write_npz", "atomic_write_text",
+           "check_writable", "dumps_json", "finish_interrupted", "jsonable", "markdown_table",
+           "owned_dir", "replace_dir", "report_dir", "staged_dir", "staged_outputs",
+           "write_json"]
+
+#: The file that marks a folder as a report of the toolkit (``track``, ``torque``, the tracking
+#: scenarios): a later run may replace such a folder as a whole, never a folder without it.
+REPORT_MARKER = ".icndm-report"
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any],
@@ -223,6 +228,83 @@ def staged_dir(out: str | os.PathLike,
     finally:
         if stage is not None:
             shutil.rmtree(stage, ignore_errors=True)
+
+
+def check_writable(out: str | os.PathLike) -> Path:
+    """Check, before any work, that ``out`` can be written: its nearest existing ancestor is a
+    folder in which a file can be created (and removed). Returns ``out`` as a path.
+
+    Raises
+    ------
+    OutputError
+        When an ancestor of ``out`` is a file, or the folder refuses a new file (read-only,
+        full, no permission); nothing is written.
+    """
+    from icndm_mpc._core.errors import OutputError
+
+    out = Path(out)
+    base = out.parent
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise OutputError(f"{out}: could not write it ({base} is a file, expected a folder); "
+                          "nothing written")
+    try:
+        fd, probe = tempfile.mkstemp(dir=base, prefix=f".{out.name}.{os.getpid()}.",
+                                     suffix=".tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{out}: could not write it ({exc.strerror or exc}: {base}); nothing "
+                          "written") from exc
+    return out
+
+
+def owned_dir(out: str | os.PathLike, marker: str, command: str,
+              force: bool | None = None) -> bool:
+    """Whether ``command`` may replace the output folder ``out`` as a whole: it is absent,
+    empty or a previous output of its own (it holds the file ``marker``).
+
+    ``force`` ``None``: the command has no ``--force`` (a user's non-empty folder is refused);
+    ``True``: a user's non-empty folder is taken (the function returns ``False``: the caller
+    then replaces only the entries it writes and keeps the rest). The outputs are checked to be
+    writable (:func:`check_writable`) before any work.
+
+    Raises
+    ------
+    ConfigError
+        When ``out`` is a file, or a non-empty folder without ``marker`` and not ``force``.
+    OutputError
+        When ``out`` cannot be written.
+    """
+    from icndm_mpc._core.errors import ConfigError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: expected a folder (absent, empty or a previous "
+                          f"{command} output), got a file")
+    check_writable(out)
+    if not out.exists() or (out / marker).is_file() or not any(out.iterdir()):
+        return True
+    if not force:
+        raise ConfigError(
+            f"--out {out}: expected an empty folder or a previous {command} output (marked "
+            f"{marker}), got a folder of other files; {command} never deletes what it did not "
+            "write: choose another folder"
+            + (", or --force to replace only the files it writes" if force is False else ""))
+    return False
+
+
+@contextlib.contextmanager
+def report_dir(out: str | os.PathLike, command: str) -> Iterator[Path]:
+    """A report folder written as a whole: :func:`owned_dir` (a folder of the user's is
+    refused, one of :data:`REPORT_MARKER` replaced), then :func:`staged_dir` with the marker
+    in it. A failure or a kill leaves the previous report as it was."""
+    owned_dir(out, REPORT_MARKER, command)
+    with staged_dir(out) as stage:
+        (stage / REPORT_MARKER).write_text(f"written by icndm-mpc {command}: a later run "
+                                           "replaces this folder as a whole\n")
+        yield stage
 
 
 def replace_dir(stage: str | os.PathLike, out: str | os.PathLike) -> None:

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from icndm_mpc._core.errors import ConfigError, IcndmError
+from icndm_mpc._core.errors import ConfigError, IcndmError, one_line
+from icndm_mpc._core.io import report_dir
 from icndm_mpc.campaigns.profile import (
     MAIN_PROFILE,
     build_profile,
@@ -46,6 +47,7 @@ __all__ = [
     "planned_runs",
     "reference_profile",
     "MAIN_DURATION",
+    "MAX_PROFILE_STEPS",
     "reference_model",
     "own_references",
     "drive_config",
@@ -62,6 +64,9 @@ __all__ = [
 PROFILE = MAIN_PROFILE
 #: Its length in s (0.123): the tracking scenario's default ``--duration``.
 MAIN_DURATION = total_duration(PROFILE)
+#: The most samples a profile may have (``--duration`` / ``ts``; 100 s at 1e-4 s), checked
+#: before any work: each controller's run is that many steps (a progress bar shows them).
+MAX_PROFILE_STEPS = 1_000_000
 
 
 def reference_profile(
@@ -82,13 +87,17 @@ def reference_profile(
     Raises
     ------
     ConfigError
-        If the duration gives fewer than 10 samples per reference.
+        If the duration gives fewer than 10 samples per reference, or more than
+        :data:`MAX_PROFILE_STEPS` samples in all.
     """
     segments = load_profile(PROFILE if profile is None else profile, params)
     if duration is not None:
         segments = scaled(segments, duration)
     n_refs = sum(s.commands for s in segments)
     total = total_duration(segments)
+    if not total / ts <= MAX_PROFILE_STEPS:  # before anything is built (and NaN refused)
+        raise ConfigError(f"duration: expected at most {MAX_PROFILE_STEPS * ts:g} s "
+                          f"({MAX_PROFILE_STEPS:,} samples of {ts:g} s), got {total:g} s")
     if int(round(total / ts)) < 10 * n_refs:
         raise ConfigError(
             f"duration: expected at least {10 * n_refs * ts:g} s (10 samples per reference), "
@@ -332,19 +341,23 @@ def run_controllers(
 
 def finish(out_dir: str | Path, results: dict[str, ClosedLoopResult],
            config: dict[str, Any]) -> int:
-    """The tracking scenarios' last step: results and report written, the main table printed.
+    """The tracking scenarios' last step: results and report written into ``out_dir`` as a
+    whole (:func:`~icndm_mpc._core.io.report_dir`: a folder of the user's is refused, a
+    previous report replaced), the main table printed.
 
     Returns
     -------
     int
         The exit code: 0, or 2 with one line on stderr if the results cannot be written.
     """
-    try:
-        out = write_results(out_dir, results, config)
-        report = render_report(out)
-    except IcndmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    out = Path(out_dir)
+    try:  # the folder as a whole: a full disk or a kill leaves the previous report
+        with report_dir(out, "track") as stage:
+            write_results(stage, results, config)
+            render_report(stage)
+    except (IcndmError, OSError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     print(main_table(json.loads((out / "metrics.json").read_text())))
-    print(f"report: {report}")
+    print(f"report: {out / 'report.md'}")
     return 0

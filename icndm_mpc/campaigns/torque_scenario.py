@@ -29,12 +29,13 @@ Options: :func:`add_arguments`; :func:`run` runs them.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
+from typing import Any
 
-from icndm_mpc._core.errors import ConfigError, IcndmError, one_line
-from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
+from icndm_mpc._core.errors import ConfigError
+from icndm_mpc._core.io import atomic_write_text, markdown_table, report_dir, write_json
+from icndm_mpc._core.validate import in_range
 from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.campaigns import torque_runs as tr
 from icndm_mpc.campaigns.registry import (
@@ -55,9 +56,12 @@ from icndm_mpc.control.torque import model_flux_map, torque_accuracy
 from icndm_mpc.plants.motor import DEFAULT_MOTOR, load_motor
 from icndm_mpc.plants.pmsm import nominal_flux_linkage
 
-__all__ = ["DEFAULT_HOLD", "GEM_MODEL", "add_arguments", "run"]
+__all__ = ["DEFAULT_HOLD", "GEM_MODEL", "MAX_HOLD", "add_arguments", "run"]
 
 DEFAULT_HOLD = 0.02
+#: The longest ``--hold`` in s, checked before any work (10,000 samples per operating point
+#: at 1e-4 s; the closed loops run that for each point and pairing).
+MAX_HOLD = 1.0
 GEM_MODEL = RESOURCES / "models" / "gem_icndm" / "export.casadi"
 
 
@@ -68,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser,
                    required=default_out is None, help="report folder")
     p.add_argument("--quick", action="store_true", help="2 torques x 2 speeds, 5 ms holds")
     p.add_argument("--hold", type=float, default=None, help=f"seconds per operating point "
-                   f"(default {DEFAULT_HOLD:g}, --quick 0.005)")
+                   f"(default {DEFAULT_HOLD:g}, --quick 0.005; at most {MAX_HOLD:g})")
     p.add_argument("--motor", default=None, help="motor file (default motors/default.toml)")
     p.add_argument("--model", default=None, help="the learned model (default the shipped "
                    "models/pmsm_icndm, trained on the shipped motor)")
@@ -207,62 +211,78 @@ def _gem_closed_loop(motor, gem_model, gens, points, rated, hold) -> dict[str, f
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the scenario of :func:`add_arguments`'s options and write its report; the exit
-    code (2 with one line on stderr on a toolkit error)."""
-    try:
-        motor = load_motor(args.motor)
-        shipped = load_motor(DEFAULT_MOTOR)
-        # the shipped ICNDM knows the shipped motor's currents at its ts: another [mechanics]
-        # (inertia, load) changes no current of the model
-        if (motor.params != shipped.params or motor.ts != shipped.ts) and args.model is None:
-            raise ConfigError(f"--motor {args.motor}: the shipped ICNDM was trained on the "
-                              "shipped motor's [motor], [saturation] and ts; expected --model "
-                              "PATH for another motor")
-        params, out = motor.params, Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        hold = args.hold if args.hold is not None else (0.005 if args.quick else DEFAULT_HOLD)
-        torques = (25.0, 100.0) if args.quick else tr.OPERATING_TORQUES
-        speeds = (tr.OPERATING_SPEEDS[0], tr.OPERATING_SPEEDS[-1]) if args.quick \
-            else tr.OPERATING_SPEEDS
-        points = tr.operating_points(params, torques, speeds)
-        learned = args.model or "models/pmsm_icndm"
-        from tqdm.auto import tqdm
+    """Run the scenario of :func:`add_arguments`'s options and write its report folder as a
+    whole (:func:`~icndm_mpc._core.io.report_dir`: a folder of the user's is refused before any
+    work, a previous report replaced only when the new one is complete); returns 0.
 
-        bar = tqdm(total=3 + 2 + len(tr.PAIRINGS) + 1, unit="stage", disable=args.quiet)
-        fmaps, gens = {}, {}
-        for name, src in (("icndm", learned), ("nominal", "nominal"), ("truth", "truth")):
-            bar.set_description(f"flux map: {name}")
-            model = load_named_model(src, params)
-            fmaps[name] = model_flux_map(model, params)
-            gens[name] = (ReferenceGenerator(fmaps[name], params), model)
-            bar.update()
-        rated, rated_source = nameplate_torque(motor)
-        # the motor's envelope: the commands its own (truth) references reach within the limits
-        inside = [gens["truth"][0].reference(pct / 100 * rated, params.rpm_to_omega_e(rpm)
-                                             ).reached for pct, rpm in points]
-        bar.set_description("torque accuracy")
-        acc_text, acc = _accuracy_section(fmaps, params, rated)
-        plot_torque_error(fmaps, params, rated, out / "torque_error.png")
+    Raises
+    ------
+    IcndmError, OSError
+        On bad options or files, and when the report cannot be written (the callers report
+        them in one line, exit 2: :func:`~icndm_mpc._core.errors.run_reporting`).
+    """
+    motor = load_motor(args.motor)
+    shipped = load_motor(DEFAULT_MOTOR)
+    # the shipped ICNDM knows the shipped motor's currents at its ts: another [mechanics]
+    # (inertia, load) changes no current of the model
+    if (motor.params != shipped.params or motor.ts != shipped.ts) and args.model is None:
+        raise ConfigError(f"--motor {args.motor}: the shipped ICNDM was trained on the "
+                          "shipped motor's [motor], [saturation] and ts; expected --model "
+                          "PATH for another motor")
+    hold = args.hold if args.hold is not None else (0.005 if args.quick else DEFAULT_HOLD)
+    in_range(hold, "--hold", motor.ts, MAX_HOLD, "s")
+    out = Path(args.out)
+    with report_dir(out, "torque") as stage:
+        learned_worst, datasheet_worst = _report(args, motor, hold, stage)
+    print(f"learned worst {learned_worst:.2f} % rated, datasheet worst {datasheet_worst:.2f} %; "
+          f"report: {out / 'report.md'}")
+    return 0
+
+
+def _report(args: argparse.Namespace, motor: Any, hold: float,
+            out: Path) -> tuple[float, float]:
+    """The scenario's runs, figures, ``metrics.json`` and ``report.md`` written into ``out``;
+    the learned and the datasheet worst torque errors (% rated)."""
+    params = motor.params
+    torques = (25.0, 100.0) if args.quick else tr.OPERATING_TORQUES
+    speeds = (tr.OPERATING_SPEEDS[0], tr.OPERATING_SPEEDS[-1]) if args.quick \
+        else tr.OPERATING_SPEEDS
+    points = tr.operating_points(params, torques, speeds)
+    learned = args.model or "models/pmsm_icndm"
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=3 + 2 + len(tr.PAIRINGS) + 1, unit="stage", disable=args.quiet)
+    fmaps, gens = {}, {}
+    for name, src in (("icndm", learned), ("nominal", "nominal"), ("truth", "truth")):
+        bar.set_description(f"flux map: {name}")
+        model = load_named_model(src, params)
+        fmaps[name] = model_flux_map(model, params)
+        gens[name] = (ReferenceGenerator(fmaps[name], params), model)
         bar.update()
-        bar.set_description("learned reference table")
-        lut, gen = motor_lut(gens["icndm"][1], params, 13, 9, source=learned, rated=rated)
-        lut.save(out / "references_learned.npz")
-        plot_references(lut, gen, params, out / "references_learned.png")
-        static = tr.static_rows(fmaps, {k: g for k, (g, _) in gens.items()}, params, points,
-                                rated)
-        bar.update()
-        runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model, inside, bar)
-        bar.set_description("GEM")
-        if load_motor(DEFAULT_MOTOR).params == params:
-            gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
-        else:  # the shipped GEM ICNDM is the shipped motor's
-            gem_text, gem = (f"Skipped: the shipped GEM ICNDM was trained on the shipped motor, "
-                             f"not on `{motor.name}`."), {}
-        bar.update()
-        bar.close()
-    except (IcndmError, OSError) as exc:
-        print(f"error: {one_line(exc)}", file=sys.stderr)
-        return 2
+    rated, rated_source = nameplate_torque(motor)
+    # the motor's envelope: the commands its own (truth) references reach within the limits
+    inside = [gens["truth"][0].reference(pct / 100 * rated, params.rpm_to_omega_e(rpm)
+                                         ).reached for pct, rpm in points]
+    bar.set_description("torque accuracy")
+    acc_text, acc = _accuracy_section(fmaps, params, rated)
+    plot_torque_error(fmaps, params, rated, out / "torque_error.png")
+    bar.update()
+    bar.set_description("learned reference table")
+    lut, gen = motor_lut(gens["icndm"][1], params, 13, 9, source=learned, rated=rated)
+    lut.save(out / "references_learned.npz")
+    plot_references(lut, gen, params, out / "references_learned.png")
+    static = tr.static_rows(fmaps, {k: g for k, (g, _) in gens.items()}, params, points,
+                            rated)
+    bar.update()
+    runs, cl_text = _closed_loop(motor, gens, points, rated, hold, args.model, inside, bar)
+    bar.set_description("GEM")
+    if load_motor(DEFAULT_MOTOR).params == params:
+        gem_text, gem = _gem_section(lambda p: tr.operating_points(p, torques, speeds), hold)
+    else:  # the shipped GEM ICNDM is the shipped motor's
+        gem_text, gem = (f"Skipped: the shipped GEM ICNDM was trained on the shipped motor, "
+                         f"not on `{motor.name}`."), {}
+    bar.update()
+    bar.close()
     learned_worst = runs["learned refs + icndm-rti"]["worst_torque_error_pct"]
     datasheet_worst = runs["datasheet refs + nominal-rti"]["worst_torque_error_pct"]
     metrics = {
@@ -333,7 +353,5 @@ Cell: torque error / current per N m / voltage margin (1 - |v applied| / u_max) 
 {gem_text}
 """
     atomic_write_text(out / "report.md", report)
-    print(f"learned worst {learned_worst:.2f} % rated, datasheet worst {datasheet_worst:.2f} %; "
-          f"report: {out / 'report.md'}")
-    return 0
+    return learned_worst, datasheet_worst
 

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from icndm_mpc._core.errors import ConfigError, IcndmError, one_line
+from icndm_mpc._core.io import REPORT_MARKER, owned_dir
 from icndm_mpc.campaigns.registry import CONTROLLERS, MAIN_CONTROLLERS
 from icndm_mpc.campaigns.scenario import MAIN_DURATION
 
@@ -164,6 +165,7 @@ def run(args: argparse.Namespace, before: Callable[[], None] | None = None) -> i
     from icndm_mpc.plants.pmsm import flux_linkage, nominal_flux_linkage
 
     try:
+        owned_dir(args.out, REPORT_MARKER, "track")  # a run's minutes never lost on --out
         names, motor = _plan(args)
         sim = motor_sim_settings(motor, args)
         make_plant, kind = plant_factory(args.plant, motor, sim)

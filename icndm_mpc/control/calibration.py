@@ -352,10 +352,13 @@ MAX_STEPS = 200
 
 def run(args: argparse.Namespace) -> int:
     """Calibrate (and with ``--write`` store) the bound of ``args``; returns the exit code."""
+    from icndm_mpc._core.io import check_writable
     from icndm_mpc._core.validate import check_size
     from icndm_mpc.control.tube import write_model_error_bound
 
     check_size(args.steps, "--steps", 1, MAX_STEPS)
+    if args.write:  # a read-only or full model folder refused before the calibration's work
+        check_writable(Path(args.model_dir) / "card.json")
     rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta, args.stride,
                                 args.data_command, args.steps)
     if args.write:

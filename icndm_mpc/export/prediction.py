@@ -27,10 +27,14 @@ from icndm_mpc._core.validate import positive
 from icndm_mpc.export.codegen import DEFAULT_FLAGS, compile_library
 from icndm_mpc.export.files import read_prediction_model, save_prediction_model
 
-__all__ = ["PredictionModel", "GeneratedCode", "load_prediction_model", "METHODS"]
+__all__ = ["PredictionModel", "GeneratedCode", "load_prediction_model", "METHODS",
+           "MAX_SUBSTEPS"]
 
 #: Integration methods of :meth:`PredictionModel.discrete`.
 METHODS = ("rk4", "euler")
+#: The most integrator steps per sample: the discrete step's expression (and its generated C)
+#: grows with them, so the bound keeps export, codegen and the FMU's build bounded.
+MAX_SUBSTEPS = 100
 
 Sym = Any  # casadi.SX or casadi.MX expression
 
@@ -67,8 +71,10 @@ def _check_names(names: Sequence[str] | None, n: int, what: str, default: str) -
 
 
 def _check_substeps(substeps: Any) -> int:
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ConfigError(f"substeps: expected an integer >= 1, got {substeps!r}")
+    if (isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer))
+            or not 1 <= substeps <= MAX_SUBSTEPS):
+        raise ConfigError(f"substeps: expected an integer in [1, {MAX_SUBSTEPS}], got "
+                          f"{substeps!r}")
     return int(substeps)
 
 

@@ -359,9 +359,12 @@ def _same_ts(ts: float, model_ts: float, what: str, whose: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the ``fmu`` command; returns the exit code (errors raise IcndmError)."""
+    from icndm_mpc._core.io import check_writable
     from icndm_mpc._core.resources import resolve
+    from icndm_mpc._core.validate import check_size
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.compiled.standalone import motor_params
+    from icndm_mpc.export.prediction import MAX_SUBSTEPS
     from icndm_mpc.control.settings import RTISettings
     from icndm_mpc.export import to_casadi
     from icndm_mpc.plants.motor import load_motor
@@ -369,8 +372,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not str(args.out).endswith(".fmu"):
         raise ConfigError(f"--out: expected a file NAME.fmu, got {args.out}")
-    if getattr(args, "substeps", 1) < 1:
-        raise ConfigError(f"--substeps: expected >= 1, got {args.substeps}")
+    if Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out}: expected a file NAME.fmu, got a folder")
+    check_writable(args.out)  # before anything is built
+    check_size(getattr(args, "substeps", 1), "--substeps", 1, MAX_SUBSTEPS)
     motor = load_motor(args.motor) if args.motor else None
     default = load_motor()
     settings = None if args.plant else load_settings(RTISettings, args.controller)

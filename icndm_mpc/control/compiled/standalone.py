@@ -53,7 +53,7 @@ from typing import Any
 import casadi as ca
 
 from icndm_mpc._core.errors import ConfigError, ModelFileError
-from icndm_mpc._core.io import staged_dir
+from icndm_mpc._core.io import owned_dir, staged_dir
 from icndm_mpc.control.compiled.build import (
     FLAGS,
     ControllerSpec,
@@ -332,23 +332,9 @@ def check_out(out: Path, force: bool = False) -> bool:
     """Whether ``codegen --out`` may replace ``out`` as a whole (absent, empty or marked as a
     previous output of codegen, :data:`MARKER`); ``False`` for a user's non-empty folder taken
     with ``force`` (then only the entries codegen writes are replaced, the rest is kept).
-
-    Raises
-    ------
-    ConfigError
-        When ``out`` is a file, or a non-empty folder without the marker and not ``force``.
+    :func:`~icndm_mpc._core.io.owned_dir`: its errors, checked before anything is built.
     """
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: expected a folder (absent, empty or a previous "
-                          f"codegen output), got a file")
-    if not out.exists() or (out / MARKER).is_file() or not any(out.iterdir()):
-        return True
-    if not force:
-        raise ConfigError(f"--out {out}: expected an empty folder or a previous codegen "
-                          f"output (marked {MARKER}), got a folder of other files; codegen "
-                          f"never deletes what it did not write: choose another folder, or "
-                          f"--force to replace only the files codegen writes")
-    return False
+    return owned_dir(out, MARKER, "codegen", bool(force))
 
 
 def _swap_in(stage: Path, out: Path, whole: bool) -> None:
