@@ -247,6 +247,26 @@ def test_daqp_falls_back_and_names_its_exit_flag(nominal, cache):
         dataclasses.replace(s, daqp_max_iter=0)
 
 
+def test_a_spent_daqp_budget_goes_on_from_the_working_set_reached(nominal, cache):
+    # from rest a reference jump's QP needs n active-set iterations; with a budget of a third
+    # of them the step falls back (flagged) and the next samples go on from the working set
+    # reached, so the QP is solved before max_failures fallbacks in a row (starting over each
+    # sample it never would be)
+    s = RTISettings(codegen_dir=cache, horizon=5, max_failures=5, qp_solver="daqp")
+    y, ref, w = np.zeros(2), np.array([-0.5 * I_MAX, 0.8 * I_MAX]), np.array([W_NOM])
+    n = CompiledRTIController(nominal, s, U_MAX, I_MAX).step(y, ref, w).iterations
+    assert n >= 6, n
+    c = CompiledRTIController(nominal, dataclasses.replace(s, daqp_max_iter=-(-n // 3)),
+                              U_MAX, I_MAX)
+    statuses = []
+    for _ in range(s.max_failures):
+        statuses.append(c.step(y, ref, w).status)
+        if statuses[-1] == "ok":
+            break
+    assert statuses[0] == "fallback" and statuses[-1] == "ok", statuses
+    assert set(statuses[:-1]) == {"fallback"}, statuses
+
+
 def test_instances_are_independent(nominal, cache):
     s = RTISettings(codegen_dir=cache, horizon=5)
     a, b = (CompiledRTIController(nominal, s, U_MAX, I_MAX) for _ in range(2))

@@ -231,16 +231,19 @@ static int clip_reference(const icr_real *ref, icr_real *out) {
     return 1;
 }
 
-/* After a failed QP, as a drive's firmware would: no warm start, a cold solver, no estimate. */
-static void recover(icr_state *st) {
+/* After a failed QP, as a drive's firmware would: no warm start, a cold solver, no estimate.
+ * (The DAQP adapter keeps its working set after a spent iteration budget: see
+ * icr_daqp_solve.) */
+static void recover(icr_state *st, int qp_status) {
     memset(st->zs, 0, sizeof st->zs);
     memset(st->ys, 0, sizeof st->ys);
     memset(st->xtp, 0, sizeof st->xtp);
     st->have_z = 0;
     memset(st->dist, 0, sizeof st->dist);
 #if ICNDM_RTI_DAQP
-    st->dq.cold = 1;
+    if (qp_status != ICR_DQ_BUDGET_SPENT) st->dq.cold = 1;
 #else
+    (void)qp_status;
     if (icr_solver.settings->rho != st->rho0) osqp_update_rho(&icr_solver, st->rho0);
 #endif
 }
@@ -605,7 +608,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     }
     if (!ok) {
         info->failures = ++st->failures;
-        recover(st);
+        recover(st, info->qp_status);
         info->recovered = 1;
         if (st->failures >= st->S.max_failures) {
             info->status = ICNDM_RTI_SOLVER_ERROR;

@@ -133,7 +133,8 @@ typedef struct {
     icndm_rti_real osqp_eps_rel;
     int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
     int daqp_max_iter;         /* DAQP iterations per QP (>= 1); a QP that needs more
-                                  fails (the fallback), which bounds the step */
+                                  fails (the fallback), which bounds the step; the next
+                                  sample goes on from the working set reached */
     int plausibility_check;    /* 1: screen the measurement (see above) */
     icndm_rti_real plausibility_factor; /* inflation of the reachable set (>= 1) */
     icndm_rti_real plausibility_margin; /* noise and model-error margin, per unit of I_MAX

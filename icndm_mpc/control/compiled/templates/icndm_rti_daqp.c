@@ -54,7 +54,8 @@ _Static_assert(offsetof(DAQPWorkspace, M) == offsetof(DAQPWorkspace, ms) + sizeo
 _Static_assert(offsetof(DAQPWorkspace, state) > offsetof(DAQPWorkspace, w_us),
                "DAQPWorkspace of DAQP 0.11: the soft weights, then state, last");
 _Static_assert(DAQP_ACTIVE == 1 && DAQP_IMMUTABLE == 4 && DAQP_EXIT_OPTIMAL == 1 &&
-                   DAQP_EXIT_INFEASIBLE == -1 && DAQP_EXIT_NONCONVEX == -5,
+                   DAQP_EXIT_INFEASIBLE == -1 && DAQP_EXIT_NONCONVEX == -5 &&
+                   DAQP_EXIT_ITERLIMIT == ICR_DQ_BUDGET_SPENT,
                "DAQP 0.11's sense bits and exit flags");
 
 #define NZ ICR_NZ
@@ -429,7 +430,10 @@ int icr_daqp_solve(icr_state *st, c_float *z, c_float *y, int *iters) {
     flag = dq_ldp(w);
     *iters = w->iterations;
     if (flag < 0) {
-        q->cold = 1;
+        /* a spent budget keeps the working set reached: the next sample's QP, much the same,
+         * goes on from it, so that one needing more than the budget ends within a few
+         * samples instead of starting over each time */
+        q->cold = flag != ICR_DQ_BUDGET_SPENT;
         return flag;
     }
     /* t: DAQP's x; z = R^-1 t, back into the QP's order */

@@ -59,6 +59,8 @@ typedef struct {
     DAQPWorkspace work;
     int cold; /* 1: start from an empty working set */
 } icr_daqp;
+/* DAQP's exit flag when the iteration budget (daqp_max_iter) ran out */
+#define ICR_DQ_BUDGET_SPENT (-4)
 #endif
 
 /* The runtime model monitor's state (icndm_rti_monitor.c). */
