@@ -31,9 +31,10 @@ def _need(loop: bool = False) -> None:
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory):
-    """The codegen library in single precision (shipped ICNDM, shipped rti.toml), as
-    ``icndm-mpc codegen models/pmsm_icndm --precision single`` writes it."""
+def libraries(tmp_path_factory):
+    """The codegen library by precision (shipped ICNDM, shipped rti.toml), as ``icndm-mpc
+    codegen models/pmsm_icndm --precision P`` writes it, each built once for the module:
+    ``(folder, references, object cache)``."""
     _need()
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.compiled.standalone import write_library
@@ -42,14 +43,27 @@ def library(tmp_path_factory):
     from icndm_mpc.plants.motor import load_motor
     from icndm_mpc.training import load_model
 
-    model = to_casadi(load_model(RESOURCES / "models" / "pmsm_icndm").double())
-    s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
-    motor = load_motor()  # the shipped model's motor: codegen takes the default motor file
-    root = tmp_path_factory.mktemp("m7")
-    out = write_library(model, s, root / "lib", params=motor, precision="single",
-                        yardstick=False)
-    # one compile of the library's objects per toolchain for all tests of the module
-    return out, target.target_refs(motor.params), root / "objects"
+    built: dict = {}
+
+    def get(precision: str):
+        if precision not in built:
+            model = to_casadi(load_model(RESOURCES / "models" / "pmsm_icndm").double())
+            s = load_settings(RTISettings, RESOURCES / "controllers" / "rti.toml")
+            motor = load_motor()  # the shipped model's motor: codegen's default motor file
+            root = tmp_path_factory.mktemp(f"m7_{precision}")
+            out = write_library(model, s, root / "lib", params=motor, precision=precision,
+                                yardstick=False)
+            # one compile of the library's objects per toolchain for all tests of the module
+            built[precision] = (out, target.target_refs(motor.params), root / "objects")
+        return built[precision]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def library(libraries):
+    """The single-precision library of the committed figure."""
+    return libraries("single")
 
 
 def test_short_sequence_counted_on_the_target_stays_at_the_committed_figure(library, tmp_path):
@@ -80,13 +94,24 @@ def test_count_sees_a_change_of_the_work(library, tmp_path):
     assert any(f"step {steps // 2}:" in m for m in c.mismatches), c.mismatches
 
 
-def test_closed_loop_on_the_mps2_an500_board_prints_the_hosts_rmse(library, tmp_path):
+#: The closed loop's rmse_A on the board against the host's, by precision: double is the
+#: host's arithmetic (no contraction on either); single differs in libm's last bits.
+LOOP_ATOL = {"double": 1e-6, "single": 1e-3}
+
+
+@pytest.mark.parametrize("precision", ["single", "double"])
+def test_closed_loop_on_the_mps2_an500_board_prints_the_host_harness_rmse(libraries, precision,
+                                                                          tmp_path):
+    """The harness's own profile (main.c's references, 200 samples each) once through: the
+    board's rmse_A against what the host's harness prints."""
     _need(loop=True)
-    out, refs, cache = library
-    hold, steps = 20, 120
-    host = target.record(out, tmp_path, refs, hold, steps, cache)
-    elf = target.build_elf(out, tmp_path, "loop", refs, hold, steps, cache=cache)
+    from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS
+
+    out, _, cache = libraries(precision)
+    hold, steps = 200, 200 * len(REFERENCE_STEPS)
+    harness, harness_fallbacks = target.harness_rmse(out, tmp_path, steps, cache)
+    elf = target.build_elf(out, tmp_path, "loop", REFERENCE_STEPS, hold, steps, cache=cache)
     rmse, fallbacks = target.run_loop(elf, timeout=300)
-    assert fallbacks == int((host.codes[:, 0] == 1).sum())
-    assert abs(rmse - host.rmse) <= 1e-3, (rmse, host.rmse)
-    assert 1.0 < host.rmse < 400.0
+    assert fallbacks == harness_fallbacks
+    assert abs(rmse - harness) <= LOOP_ATOL[precision], (rmse, harness)
+    assert 1.0 < harness < 400.0

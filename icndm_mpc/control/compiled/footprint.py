@@ -278,8 +278,8 @@ def report(out: str | os.PathLike, work: str | os.PathLike, clock_mhz: float = 6
     allocates, and ``sizeof(icr_state)`` in it: :func:`state_size`), the worst stack; and the
     instructions per step of the host harness under callgrind
     (:func:`instructions_per_step`; ``None`` without valgrind), with the time that count
-    would take at ``clock_mhz`` and one instruction per cycle, an estimate for a Cortex-M7.
-    The installed qemu has no TCG plugins, so no ARM instruction count is made here.
+    would take at ``clock_mhz`` and one instruction per cycle, an x86 estimate kept as a
+    cross-check of the count on the target (:func:`~icndm_mpc.control.compiled.target.report`).
     """
     import shutil
 
@@ -304,9 +304,8 @@ def report(out: str | os.PathLike, work: str | os.PathLike, clock_mhz: float = 6
         md += [f"Instructions per step, host x86-64 build (`-O2 -ffp-contract=off`), "
                f"callgrind, marginal between {ins['steps'][0]} and {ins['steps'][1]} steps "
                f"of the harness (plant step included): {per:,.0f}. At {clock_mhz:.0f} MHz and "
-               f"one instruction per cycle that is {per / clock_mhz:.0f} us: an estimate "
-               f"for a Cortex-M7, not an ARM count (the installed qemu has no TCG "
-               f"instruction-count plugin, so no ARM count was made).", "",
+               f"one instruction per cycle that is {per / clock_mhz:.0f} us: an x86 "
+               f"estimate, a cross-check of the count on the Cortex-M7 (below).", "",
                markdown_table(["function (exclusive)", "share"],
                               [[f, f"{s:.1f} %"] for f, s in ins["by_function"]]), ""]
     else:

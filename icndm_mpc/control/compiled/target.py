@@ -49,7 +49,7 @@ from icndm_mpc.control.compiled.footprint import (
 
 __all__ = ["M7_FLAGS", "CROSS_CC", "QEMU", "CURRENT_LIMIT_STEP", "Record", "Count", "missing_tools",
            "target_refs", "write_driver", "record", "build_elf", "count", "run_loop",
-           "SOFT_FLOAT", "SHORT", "measure", "report", "PARITY_FLAGS"]
+           "SOFT_FLOAT", "SHORT", "measure", "report", "PARITY_FLAGS", "harness_rmse"]
 
 #: arm-none-eabi-gcc's flags for a Cortex-M7 with its FPU, by the library's precision: the
 #: single-precision FPU (fpv5-sp-d16) for single, the double-precision one for double.
@@ -237,6 +237,35 @@ def record(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
     codes = np.array([[int(v) for v in r[5:8]] for r in rows], dtype=np.int64)
     u = np.array([[float.fromhex(v) for v in r[8:10]] for r in rows])
     return Record(inputs, codes, u, float(m.group(1)))
+
+
+def harness_rmse(out: str | os.PathLike, work: str | os.PathLike, steps: int,
+                 cache: str | os.PathLike | None = None) -> tuple[float, int]:
+    """The host harness's own closed loop (the folder's ``main.c``: its references held 200
+    samples each) over ``steps`` samples without the yardstick, built as :func:`record`
+    builds (``cc -O2 -ffp-contract=off``, the same library objects): ``(rmse_A, fallbacks)``
+    it printed.
+
+    Raises
+    ------
+    ExportError
+        If the build or the run fails or prints no rmse_A.
+    """
+    out, work = Path(out), Path(work)
+    if steps < 1:
+        raise ConfigError(f"harness steps: expected >= 1, got {steps}")
+    work.mkdir(parents=True, exist_ok=True)
+    exe = work / "closed_loop"
+    flags = ("-O2", *PARITY_FLAGS)
+    objs = _library_objects(out, Path(cache or work), "cc", flags)
+    _run(["cc", *flags, *_includes(out), str(out / "main.c"), str(out / "plant_model.c"),
+          *map(str, objs), "-o", str(exe), "-lm"], "build the harness")
+    text = _run([str(exe), str(steps), "0"], "run the harness")
+    rmse = re.search(r"rmse_A=(\S+)", text)
+    fb = re.search(r"fallbacks=(\d+)", text)
+    if rmse is None or fb is None:
+        raise ExportError(f"harness: expected rmse_A and fallbacks, got {text.strip()[-200:]!r}")
+    return float(rmse.group(1)), int(fb.group(1))
 
 
 def build_elf(out: str | os.PathLike, work: str | os.PathLike, mode: str, refs, hold: int,
