@@ -35,8 +35,8 @@ from typing import Any
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.io import atomic_write_text, markdown_table, report_dir, write_json
-from icndm_mpc._core.validate import in_range
 from icndm_mpc._core.resources import RESOURCES
+from icndm_mpc._core.validate import in_range
 from icndm_mpc.campaigns import torque_runs as tr
 from icndm_mpc.campaigns.registry import (
     CONTROLLERS,

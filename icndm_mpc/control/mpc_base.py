@@ -250,15 +250,13 @@ class MPCBase(Controller):
         out["safe_stop"] = mon.stopped
         return out
 
-    def _tube_at(self, scale: float, limit: float | None = None) -> Any:
+    def _tube_at(self, scale: float) -> Any:
         """The card's tube at ``w_scale = scale`` with this controller's noise and sensor
-        terms (the sensor term of ``i_max`` also at another ``limit``: a far one, for the
-        margins' growth alone)."""
+        terms."""
         from icndm_mpc.control.tube import current_tube, sensor_margin
 
         s = self.settings
-        return current_tube(self._card, self.N, self.ts,
-                            self.i_max if limit is None else limit, s.delay_compensation,
+        return current_tube(self._card, self.N, self.ts, self.i_max, s.delay_compensation,
                             s.measurement_noise, scale, sensor_margin(s, self.i_max))
 
     def _gain_secant(self, p_y: np.ndarray, applied: np.ndarray | None) -> np.ndarray:

@@ -364,9 +364,9 @@ def run(args: argparse.Namespace) -> int:
     from icndm_mpc._core.validate import check_size
     from icndm_mpc.control.base import load_settings
     from icndm_mpc.control.compiled.standalone import motor_params
-    from icndm_mpc.export.prediction import MAX_SUBSTEPS
     from icndm_mpc.control.settings import RTISettings
     from icndm_mpc.export import to_casadi
+    from icndm_mpc.export.prediction import MAX_SUBSTEPS
     from icndm_mpc.plants.motor import load_motor
     from icndm_mpc.plants.pmsm import PMSMNominal
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.monitor import OUTSIDE
 
 __all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts", "settings_fields",
