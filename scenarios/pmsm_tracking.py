@@ -47,11 +47,17 @@ RETRAIN_COMMANDS = (
     "simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz",
     "train out/pmsm.npz --model icndm --out models/pmsm_icndm --config models/pmsm_icndm.toml",
     "train out/pmsm.npz --model node --out models/pmsm_node --config models/pmsm_node.toml",
+    # the ICNDM's tube and monitor: its m-step bounds on data it was not trained on (seed 1)
+    "simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz",
+    "calibrate models/pmsm_icndm out/pmsm_cal.npz --eps 0.001 --delta 0.01 --stride 10 "
+    "--steps 11 --write --data-command 'icndm-mpc simulate pmsm --trajectories 96 --steps 4000 "
+    "--seed 1 --out out/pmsm_cal.npz'",
 )
 
 
 def retrain() -> None:
-    """Regenerate ``models/pmsm_icndm`` and ``models/pmsm_node`` (``icndm-mpc`` commands)."""
+    """Regenerate ``models/pmsm_icndm`` (trained, certified, calibrated) and ``models/pmsm_node``
+    (``icndm-mpc`` commands)."""
     import shlex
     import subprocess
 

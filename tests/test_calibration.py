@@ -131,17 +131,20 @@ def test_a_small_calibration_set_takes_a_smaller_stride_or_fails_in_one_line(tmp
     from icndm_mpc.data import save_dataset
     from icndm_mpc.data.simulate import simulate_dataset
 
-    # 2 x 300 samples: stride 10 gives 2 x 30 starts, fewer than the rule needs at
-    # eps = 0.05, delta = 0.1 shared by 2 x 4 bounds (86); the largest stride that gives enough
-    save_dataset(simulate_dataset("pmsm", 2, 300, seed=7), tmp_path / "small.npz")
+    # 5 x 150 samples (seed 7: they span the model's data region as calibration data must):
+    # stride 10 gives 5 x 15 starts, fewer than the rule needs at eps = 0.05, delta = 0.1
+    # shared by 2 x 4 bounds (86); the largest stride that gives enough is taken
+    n, steps = 5, 150
+    save_dataset(simulate_dataset("pmsm", n, steps, seed=7), tmp_path / "small.npz")
     args = [str(MODELS / "pmsm_icndm"), str(tmp_path / "small.npz"), "--eps", "0.05",
             "--delta", "0.1", "--steps", "4"]
     assert main(args) == 0
     rec = json.loads(capsys.readouterr().out)
     need = math.ceil(math.log(0.1 / 8) / math.log1p(-0.05))
-    enough = [k for k in range(10, 0, -1) if 2 * len(range(0, 297, k)) >= need]
-    assert 2 * len(range(0, 297, 10)) < need and rec["stride"] == enough[0]
-    assert rec["n_samples"] == 2 * len(range(0, 297, rec["stride"]))
+    starts = range(0, steps - 3, 1)
+    enough = [k for k in range(10, 0, -1) if n * len(starts[::k]) >= need]
+    assert n * len(starts[::10]) < need and rec["stride"] == enough[0]
+    assert rec["n_samples"] == n * len(starts[::rec["stride"]])
     assert main([*args[:3], "0.001"]) == 2  # even every sample is too few at eps = 1e-3
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "from every sample" in err

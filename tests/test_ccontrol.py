@@ -332,7 +332,15 @@ def _ipopt_record(model, refs, speed, horizon=10):
         return a
 
     n.step = step
-    closed_loop(PMSMTruth(), n, refs, speed, SimSettings(noise_std=0.5, seed=1, progress=False))
+    # the states the SQP is compared at: the truth behind an ideal inverter (its dead time would
+    # only move them; the comparison is of the QPs at the same states)
+    from icndm_mpc.plants.pmsm import PMSMPlant
+    from icndm_mpc.plants.protocol import default_drive
+
+    ts, delay = default_drive()
+    plant = PMSMPlant(PMSMTruth(), ts=ts, delay_steps=delay, noise_std=0.5, seed=1,
+                      inverter=None)
+    closed_loop(plant, n, refs, speed, SimSettings(noise_std=0.5, seed=1, progress=False))
     u = np.array(u)
     return np.array(x0), np.array(d), u, np.vstack([np.zeros((1, 2)), u[:-1]])
 
@@ -454,6 +462,7 @@ def test_registry_builds_the_compiled_controllers(cache, tmp_path):
     # MODEL-rti (compiled by default) and MODEL-sqp through the scenarios' registry
     from icndm_mpc.campaigns.registry import CONTROLLER_FILES, build_controller
     from icndm_mpc.control.compiled.sqp import CompiledSQPController
+    from icndm_mpc.control.deadtime import DeadTimeCompensated
     from icndm_mpc.plants.pmsm import PMSMParams
 
     settings = tmp_path / "controllers"
@@ -464,7 +473,8 @@ def test_registry_builds_the_compiled_controllers(cache, tmp_path):
     known = ("nominal-rti", "nominal-sqp")
     for name, cls in zip(known, (CompiledRTIController, CompiledSQPController), strict=True):
         ctrl = build_controller(name, PMSMParams(), known=known, settings_dir=settings)
-        assert type(ctrl) is cls
+        # a physics-model MPC drives the typical inverter through the dead-time feed-forward
+        assert type(ctrl) is DeadTimeCompensated and type(ctrl.inner) is cls
         a = ctrl.step(np.zeros(2), np.array([-20.0, 50.0]), np.array([W_NOM]))
         assert a.status == "ok" and np.hypot(*a.u) <= U_MAX * (1 + 1e-9)
 
@@ -511,8 +521,8 @@ def test_registry_rti_is_compiled_and_rti_py_the_reference(cache, tmp_path):
     f = settings / "rti.toml"
     f.write_text(f.read_text().replace('codegen_dir = ""', f'codegen_dir = "{cache}"'))
     known = ("nominal-rti", "nominal-rti-py")
-    c = build_controller("nominal-rti", PMSMParams(), known=known, settings_dir=settings)
-    py = build_controller("nominal-rti-py", PMSMParams(), known=known, settings_dir=settings)
+    c, py = (build_controller(n, PMSMParams(), known=known, settings_dir=settings).inner
+             for n in known)  # each inside the dead-time feed-forward (type checked above)
     assert type(c) is CompiledRTIController and type(py) is RTIController
     assert c.settings == dataclasses.replace(py.settings, backend="c")
 

@@ -56,6 +56,12 @@ class Sensor:
         return y if self.spike is None else y + self.spike(self.k)
 
 
+def _ideal():
+    """The truth plant behind an ideal inverter: the two implementations are compared at the
+    same states (the dead time's sign switching would magnify their rounding)."""
+    return PMSMPlant(PMSMTruth(), delay_steps=1, inverter=None)
+
+
 def spikes(period=50, amp=1500.0):
     """+d, +q, -d, -q single-sample spikes every ``period`` samples, and two in a row."""
     dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
@@ -128,7 +134,7 @@ def test_max_implausible_in_a_row_raises_in_both(nominal_model, cache):
     py, c = pair(nominal_model, s)
     refs = np.tile([-40.0, 150.0], (40, 1))
     for ctrl in (py, c):
-        plant = Sensor(PMSMPlant(PMSMTruth(), delay_steps=1),
+        plant = Sensor(_ideal(),
                        lambda k: np.array([0.0, 2000.0]) if k >= 20 else np.zeros(2))
         with pytest.raises(SolverError, match="implausible measurements in a row, got 3") as e:
             run(ctrl, plant, refs, W_1500)
@@ -168,7 +174,7 @@ def test_tightening_on_the_shipped_icndm_equals_the_python_rti(icndm, cache):
     np.testing.assert_array_equal(c.tube.limits, py.tube.limits)
     refs = on_the_limit(300)
     ctx = lambda p, k: SampleContext(p.u_max, p.last_applied_voltage)  # noqa: E731
-    (a_py, i_py), (a_c, i_c) = (run(ctrl, PMSMPlant(PMSMTruth(), delay_steps=1), refs, W_1500,
+    (a_py, i_py), (a_c, i_c) = (run(ctrl, _ideal(), refs, W_1500,
                                     ctx) for ctrl in (py, c))
     assert np.abs(i_c - i_py).max() < 1e-6
     assert all(a.status == "ok" for a in a_c)
@@ -176,7 +182,7 @@ def test_tightening_on_the_shipped_icndm_equals_the_python_rti(icndm, cache):
     off = CompiledRTIController(model, RTISettings(codegen_dir=cache, **TIGHT), U_MAX, I_MAX,
                                 form="sparse")
     assert off.tube is None
-    _, i_off = run(off, PMSMPlant(PMSMTruth(), delay_steps=1), refs, W_1500, ctx)
+    _, i_off = run(off, _ideal(), refs, W_1500, ctx)
     assert np.abs(i_off - i_c).max() > 1.0
     assert np.linalg.norm(i_c, axis=1).max() < I_MAX - 10.0 < np.linalg.norm(i_off, axis=1).max()
 
@@ -197,7 +203,7 @@ def test_tightening_in_the_condensed_form_and_without_a_certificate(nominal_mode
     py = RTIController(bound, s, U_MAX, I_MAX, card=card)
     c = CompiledRTIController(bound, s, U_MAX, I_MAX, form="condensed", card=card)
     refs = on_the_limit(200)
-    (_, i_py), (_, i_c) = (run(ctrl, PMSMPlant(PMSMTruth(), delay_steps=1), refs, W_1500)
+    (_, i_py), (_, i_c) = (run(ctrl, _ideal(), refs, W_1500)
                            for ctrl in (py, c))
     assert np.abs(i_c - i_py).max() < 1e-3
     assert np.linalg.norm(i_c, axis=1).max() < I_MAX - 10.0  # the tube acted
@@ -227,7 +233,7 @@ def test_shrinking_voltage_limit_equals_the_python_rti(nominal_model, cache):
     um = U_MAX * sag
     um[:50] = U_MAX * (1 + 9e-13)
     ctx = lambda p, k: SampleContext(u_max=float(um[k]))  # noqa: E731
-    (a_py, i_py), (a_c, i_c) = (run(ctrl, PMSMPlant(PMSMTruth(), delay_steps=1), refs, 2 * W_1500,
+    (a_py, i_py), (a_c, i_c) = (run(ctrl, _ideal(), refs, 2 * W_1500,
                                     ctx) for ctrl in (py, c))
     assert np.abs(i_c - i_py).max() < 2e-5
     u_c = np.array([a.u for a in a_c])

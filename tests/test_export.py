@@ -340,7 +340,7 @@ def test_step_settings_are_validated_and_cached():
     assert pm.discrete(TS) is not pm.discrete(2 * TS)
     with pytest.raises(ConfigError, match="ts: expected a finite number > 0"):
         pm.discrete(0.0)
-    with pytest.raises(ConfigError, match="substeps: expected an integer >= 1"):
+    with pytest.raises(ConfigError, match=r"substeps: expected an integer in \[1, "):
         pm.discrete(TS, substeps=0)
     with pytest.raises(ConfigError, match="method: expected one of"):
         pm.discrete(TS, method="rk45")

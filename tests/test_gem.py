@@ -78,7 +78,7 @@ def test_agrees_with_our_nominal_plant_under_varying_speed():
     v = rng.uniform(-60.0, 60.0, (150, 2))
     w = np.linspace(-1200.0, 1200.0, 150)
     gem_plant = GEMPlant(P, ts=1e-4)
-    ours = PMSMPlant(PMSMNominal(P), ts=1e-4)
+    ours = PMSMPlant(PMSMNominal(P), ts=1e-4, inverter=None)  # GEM has no dead time
     gem_plant.reset((50.0, -30.0))
     ours.reset((50.0, -30.0))
     for k in range(150):

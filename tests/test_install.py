@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -122,7 +123,9 @@ def test_track_from_the_wheel_writes_the_report(installed, tmp_path):
         report = (out / "report.md").read_text()
         for label, m in metrics["controllers"].items():
             assert m["n_steps"] == 300 and m["fallbacks"] == 0
-            assert f"| {label} | {m['rmse_i']:.3f} |" in report
+            # the main table's row: controller, QP solver, RMSE
+            assert re.search(rf"\| {re.escape(label)} \| [^|]+ \| {m['rmse_i']:.3f} \|",
+                             report), label
 
 
 @pytest.mark.slow

@@ -84,7 +84,7 @@ def test_tiny_cell_end_to_end(tmp_path) -> None:
 
     ds = simulate_dataset("pmsm", 4, 150, seed=0)
     path = save_dataset(ds, tmp_path / "d.npz")
-    spec = choice_cells(str(path), dataset_digest(ds), TINY, [0], ["node"], duration=0.012,
+    spec = choice_cells(str(path), dataset_digest(ds), TINY, [0], ["node"], duration=0.013,
                         horizons=(10, 20))[0]
     spec = ChoiceSpec.from_json({**spec.to_json(), "loop": {**spec.loop,
                                                             "runs": [["rti", False]]}})

@@ -1,5 +1,9 @@
 """NMPC: settings, offset-free tracking, the voltage circle, delay compensation, fallbacks."""
 
+# The plants here act the command as commanded (inverter=None): these tests are about the
+# controller's arithmetic against its model; the inverter's dead time is tests/test_inverter.py's
+# and the scenarios'.
+
 from __future__ import annotations
 
 import numpy as np
@@ -90,7 +94,7 @@ def test_disturbance_estimator_is_the_filtered_prediction_error():
 def test_nmpc_tracks_a_reachable_step_without_offset(nominal_model, solver):
     """Nominal plant with its own model, one-step delay, no noise: exact steady state."""
     ctrl = NMPC(nominal_model, NMPCSettings(horizon=8, solver=solver), U_MAX, I_MAX)
-    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1, inverter=None)
     ref = np.array([-50.0, 100.0])
     ys, us, acts = run(ctrl, plant, ref, W_NOM, 150)
     assert all(a.status == "ok" for a in acts)
@@ -103,7 +107,7 @@ def test_nmpc_tracks_a_reachable_step_without_offset(nominal_model, solver):
 
 def test_nmpc_respects_the_circle_on_an_unreachable_reference(nominal_model):
     ctrl = NMPC(nominal_model, NMPCSettings(horizon=6), U_MAX, I_MAX)
-    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1, inverter=None)
     ys, us, _ = run(ctrl, plant, np.array([0.0, 350.0]), W_NOM, 60)
     norms = np.linalg.norm(us, axis=1)
     assert norms.max() <= U_MAX + 1e-9
@@ -113,7 +117,7 @@ def test_nmpc_respects_the_circle_on_an_unreachable_reference(nominal_model):
 def test_delay_compensation_predicts_the_next_measurement(nominal_model):
     """With the exact model, x0 (the one-step prediction) equals the next measurement."""
     ctrl = NMPC(nominal_model, NMPCSettings(horizon=6), U_MAX, I_MAX)
-    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1, inverter=None)
     y = plant.reset()
     for _ in range(20):
         a = ctrl.step(y, np.array([-20.0, 60.0]), np.array([W_NOM]))
@@ -128,7 +132,7 @@ def test_disturbance_estimator_removes_the_model_mismatch_offset(nominal_model):
     for est in (True, False):
         ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, disturbance_estimator=est),
                     U_MAX, I_MAX)
-        plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=1)
+        plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=1, inverter=None)
         ys, _, _ = run(ctrl, plant, ref, W_NOM, 250)
         err[est] = np.max(np.abs(ys[-20:] - ref))
     assert err[True] < 1e-3
@@ -213,7 +217,7 @@ def test_offset_free_without_delay(nominal_model):
     """No computation delay, no compensation: the estimator uses the command just applied."""
     ctrl = NMPC(nominal_model, NMPCSettings(horizon=6, solver="sqpmethod",
                                             delay_compensation=False), U_MAX, I_MAX)
-    plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=0)
+    plant = PMSMPlant(PMSMTruth(), substeps=2, delay_steps=0, inverter=None)
     ref = np.array([-60.0, 90.0])
     ys, _, acts = run(ctrl, plant, ref, W_NOM, 200)
     assert np.max(np.abs(ys[-20:] - ref)) < 1e-3

@@ -333,7 +333,8 @@ def test_the_bound_is_one_added_key(tmp_path):
     (tmp_path / "card.json").write_text(json.dumps(before))
     write_model_error_bound(tmp_path, {"value": 1.0})
     after = json.loads((tmp_path / "card.json").read_text())
-    assert after == {**before, CARD_KEY: {"value": 1.0}}
+    sealed = after[CARD_KEY].pop("record_sha256")  # the record sealed as it is written
+    assert after == {**before, CARD_KEY: {"value": 1.0}} and len(sealed) == 64
 
 
 # --------------------------------------------------------------------------- shipped ICNDM

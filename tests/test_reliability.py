@@ -304,7 +304,9 @@ def test_torque_scenario_takes_a_motor_whose_mechanics_differ(files, monkeypatch
     def reached(*_a, **_k):  # the first thing after the motor's checks
         raise ConfigError("reached the models")
 
-    monkeypatch.setattr(pmsm_torque, "load_named_model", reached)
+    from icndm_mpc.campaigns import torque_scenario
+
+    monkeypatch.setattr(torque_scenario, "load_named_model", reached)
     rc = pmsm_torque.main(["--motor", files["mech"], "--out", f"{files['tmp']}/tq"])
     assert "reached the models" in _one_line(rc, capsys.readouterr().err)
     rc = pmsm_torque.main(["--motor", files["u_dc"], "--out", f"{files['tmp']}/tq"])
@@ -425,9 +427,11 @@ def test_full_disk_keeps_the_previous_outputs_of_export_train_and_codegen(tmp_pa
     (RLIMIT_FSIZE: writes beyond it fail with EFBIG, as on a full disk; one subprocess): each
     exits 2 with one line saying the previous outputs are left, and they are, byte for byte,
     with nothing of the attempt left beside them."""
+    from icndm_mpc.control.compiled.daqp_source import sdist
     from icndm_mpc.control.compiled.standalone import MARKER
     from icndm_mpc.data import save_dataset, simulate_dataset
 
+    sdist()  # DAQP's sources in the user's cache first: the writes of codegen are under test
     data = save_dataset(simulate_dataset("duffing", 4, 40, seed=0), tmp_path / "d.npz")
     cfg = tmp_path / "train.toml"
     cfg.write_text("epochs = 1\nsteps_per_epoch = 2\nbatch_size = 4\nwindow = 5\n"

@@ -1,5 +1,9 @@
 """SQP/OSQP RTI: convergence to the NMPC, polygon, compiled vs CasADi linearisation, fallbacks."""
 
+# The plants here act the command as commanded (inverter=None): these tests are about the
+# controller's arithmetic against its model; the inverter's dead time is tests/test_inverter.py's
+# and the scenarios'.
+
 from __future__ import annotations
 
 import numpy as np
@@ -111,7 +115,7 @@ def test_compiled_expanded_neural_model_agrees_with_casadi(codegen_dir, form):
 
 def test_rti_tracks_without_offset_and_stays_in_the_polygon(nominal_model, codegen_dir):
     ctrl = rti(nominal_model, codegen_dir, horizon=8)
-    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1)
+    plant = PMSMPlant(NOMINAL, substeps=1, delay_steps=1, inverter=None)
     y = plant.reset()
     ref = np.array([-50.0, 100.0])
     ys, us = [], []

@@ -38,7 +38,8 @@ def cache(tmp_path_factory):
 def run(ctrl, speed, refs, spike=None, seed=1):
     """Closed loop by hand: the plant turns at 1500 rpm, the controller is told ``speed[k]``
     and sees the measurement plus ``spike(k)``. Returns (actions, true currents)."""
-    plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=0.5, seed=seed)
+    # an ideal inverter: the speed screen is under test, not the bare MPCs' dead-time error
+    plant = PMSMPlant(PMSMTruth(), delay_steps=1, noise_std=0.5, seed=seed, inverter=None)
     y = plant.reset()
     ctrl.reset()
     acts, true = [], []
@@ -207,7 +208,7 @@ def test_the_glitch_campaign_judges_against_the_glitch_free_run(nominal_model, t
 
     s = RTISettings(horizon=5)
     lib = LibraryStepper(nominal_model, s, P, tmp_path / "lib")
-    r = run_glitch(lib, 1e6, 1, P)
+    r = run_glitch(lib, 1e6, 1, P, inverter=None)  # the held-out sample's effect alone
     assert r["done"] and r["flagged_good"] == 0 and r["speed_flagged_in_glitch"] == 1
     # the sample after the glitch is kept out of the estimator (its prediction used the
     # replaced speed): the two runs part by about 2e-5 A there, no longer bit for bit

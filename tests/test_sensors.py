@@ -89,7 +89,7 @@ def test_the_tube_adds_the_sensor_term_in_python_and_for_the_compiled_step(tmp_p
     np.testing.assert_allclose(tube.margins, ctrl.tube.margins, rtol=1e-12)
     np.testing.assert_allclose(tight, 1 - ((P.i_max - ctrl.tube.margins) / P.i_max) ** 2,
                                rtol=1e-12)
-    c0, cw = monitoring.tube_parts(card, s, P.i_max, tube)
+    c0, cw = monitoring.tube_parts(s.horizon, tube)
     np.testing.assert_allclose(c0 + cw, ctrl.tube.margins, rtol=1e-9)
     assert np.all(c0 >= 4.5 - 1e-9)  # the sensor term does not grow with the adaptive scale
 

@@ -117,7 +117,12 @@ def test_tutorial_commands_end_to_end(tmp_path):
     assert bound["statistic"] == "calibrated" and bound["eps"] == 0.01
     track = json.loads((out / "track" / "metrics.json").read_text())
     assert set(track["controllers"]) == {"icndm-nmpc", "pi"}
-    assert track["controllers"]["icndm-nmpc"]["fallbacks"] == 0
+    # the tiny model (2 epochs on 3 short trajectories) is no controller: its loop runs every
+    # sample, and the monitor sees it leave its data on the profile's top speeds
+    run = track["controllers"]["icndm-nmpc"]
+    assert run["error"] is None and run["n_steps"] == 200
+    mon = run["model_monitor"]
+    assert mon["samples_outside_data"] > 0 and mon["samples_flagged"] == run["monitor_flags"]
     assert "Runtime model monitor" in (out / "track" / "report.md").read_text()
 
 

@@ -155,14 +155,16 @@ def _controller(name: str, motor: Any, tmp: Path) -> Controller:
 
 
 def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
-               seed: int = 0) -> dict[str, Any]:
-    """One glitch and its glitch-free twin for ``ctrl``: flagged good samples, RMSEs (A)."""
+               seed: int = 0, **plant: Any) -> dict[str, Any]:
+    """One glitch and its glitch-free twin for ``ctrl``: flagged good samples, RMSEs (A).
+    ``plant``: :func:`~icndm_mpc.closedloop.sim.build_plant`'s override (``inverter=``)."""
     refs, speed, good = glitch_profile(count, params)
     sim = SimSettings(ts=TS, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
     out: dict[str, Any] = {"value_rad_s": value, "count": count}
     for tag, glitches in (("free", {}), ("glitch", {_K0 + j: value for j in range(count)})):
         wrapped = SpeedSensorFault(ctrl, glitches)
-        res = closed_loop(build_plant(PMSMTruth(params), sim), wrapped, refs, speed, sim)
+        res = closed_loop(build_plant(PMSMTruth(params), sim, **plant), wrapped, refs, speed,
+                          sim)
         err = np.linalg.norm(res.i_true[1:] - res.i_ref, axis=1)
         n = len(res.i_ref)
         ok = res.error is None and n == len(refs)

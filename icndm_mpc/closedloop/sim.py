@@ -44,7 +44,7 @@ from icndm_mpc.plants.protocol import (
 __all__ = ["SimSettings", "ClosedLoopResult", "closed_loop", "build_plant"]
 
 
-def build_plant(motor: Any, settings: SimSettings) -> Any:
+def build_plant(motor: Any, settings: SimSettings, **override: Any) -> Any:
     """A :class:`~icndm_mpc.plants.pmsm.PMSMPlant` around ``motor`` configured by ``settings``.
 
     ``motor``: a :class:`~icndm_mpc.plants.motor.Motor` (a motor file: its parameters, the truth
@@ -52,7 +52,9 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
     when it has saturation data, and its ``[drive]`` ``ts`` and ``delay_steps``) or a
     ``PMSMTruth`` / ``PMSMNominal`` (sample time and delay from the shipped motor file, the
     typical inverter). Set
-    ``settings.ts`` / ``delay_steps`` override them.
+    ``settings.ts`` / ``delay_steps`` override them; ``inverter=`` (an
+    :class:`~icndm_mpc.plants.pmsm.inverter.Inverter`, or ``None`` for the command acting as
+    commanded) overrides the motor's inverter.
     """
     from icndm_mpc.plants.motor import Motor
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
@@ -64,6 +66,10 @@ def build_plant(motor: Any, settings: SimSettings) -> Any:
         motor = PMSMTruth(motor.params) if motor.saturated else PMSMNominal(motor.params)
     else:
         drive = default_drive()
+    unknown = sorted(set(override) - {"inverter"})
+    if unknown:
+        raise ConfigError(f"build_plant: expected only the keyword inverter=, got {unknown}")
+    inverter.update(override)
     return PMSMPlant(
         motor,
         ts=drive[0] if settings.ts is None else settings.ts,

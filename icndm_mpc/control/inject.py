@@ -17,6 +17,7 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_int
+from icndm_mpc.control.base import ControllerWrapper
 from icndm_mpc.control.mpc_base import MPCBase
 
 __all__ = ["fail_next_solves", "can_inject"]
@@ -38,9 +39,18 @@ class _FailingSolve:
         return self.solve(*args)
 
 
+def _solver_owner(controller: Any) -> Any:
+    """The controller that solves: ``controller`` itself, or the one inside its wrappers
+    (:class:`~icndm_mpc.control.base.ControllerWrapper`, e.g. the dead-time feed-forward)."""
+    while isinstance(controller, ControllerWrapper):
+        controller = controller.inner
+    return controller
+
+
 def can_inject(controller: Any) -> bool:
-    """Whether :func:`fail_next_solves` applies to ``controller`` (NMPC, RTI, compiled RTI:
-    yes; PI: no)."""
+    """Whether :func:`fail_next_solves` applies to ``controller`` (NMPC, RTI, compiled RTI,
+    also inside a wrapper: yes; PI: no)."""
+    controller = _solver_owner(controller)
     return isinstance(controller, MPCBase) or callable(getattr(controller, "fail_next", None))
 
 
@@ -67,6 +77,7 @@ def fail_next_solves(controller: Any, n: int) -> None:
         raise ConfigError(
             f"controller: expected an NMPC or RTI controller, got {type(controller).__name__}"
         )
+    controller = _solver_owner(controller)
     if not isinstance(controller, MPCBase):
         controller.fail_next(n)  # the compiled step's own hook (same semantics, in C)
         return
