@@ -307,7 +307,7 @@ def test_torque_scenario_takes_a_motor_whose_mechanics_differ(files, monkeypatch
     from icndm_mpc.campaigns import torque_scenario
 
     monkeypatch.setattr(torque_scenario, "load_named_model", reached)
-    rc = pmsm_torque.main(["--motor", files["mech"], "--out", f"{files['tmp']}/tq"])
+    rc = pmsm_torque.main(["--motor", files["mech"], "--out", f"{files['tmp']}/tq", "--quiet"])
     assert "reached the models" in _one_line(rc, capsys.readouterr().err)
     rc = pmsm_torque.main(["--motor", files["u_dc"], "--out", f"{files['tmp']}/tq"])
     assert "[motor] u_dc" in _one_line(rc, capsys.readouterr().err)

@@ -1,7 +1,9 @@
 """The current limit under noise and drift, three tubes side by side (issue #24 item 6).
 
 References on the current limit ``|i*| = i_max`` (the ``current-limit`` stress case's four
-segments at 1500 rpm) on the saturating truth plant, one-step delay, under four
+segments at 1500 rpm) on the saturating truth plant behind an ideal inverter (the shipped
+model's data and calibration plant: behind the typical inverter its monitor would flag the
+dead time it never saw, at every condition), one-step delay, under four
 :data:`CONDITIONS`: nominal, 2 A current-sensor noise (std per axis), and ``r_s`` and ``psi_p``
 of the plant both 10 % and 20 % below the values the model was trained on. Each runs with
 four :data:`TUBES`:
@@ -107,7 +109,7 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
     truth = dataclasses.replace(params, r_s=params.r_s * (1 + drift),
                                 psi_p=params.psi_p * (1 + drift))
     t0 = time.perf_counter()
-    res = closed_loop(build_plant(PMSMTruth(truth), sim), ctrl, refs, speed, sim)
+    res = closed_loop(build_plant(PMSMTruth(truth), sim, inverter=None), ctrl, refs, speed, sim)
     i = np.linalg.norm(res.i_true, axis=1)
     short = [params.i_max - float(np.mean(i[s["k1"] - max(1, (s["k1"] - s["k0"]) // 5):
                                             s["k1"]])) for s in segments]
@@ -176,8 +178,9 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
     text = "\n".join([
         "## current-limit-tubes", "",
         f"References on the current limit |i*| = i_max = 400 A at 1500 rpm (the current-limit "
-        f"case's four segments, {duration:g} s, seed {seed}), saturating truth, one-step "
-        f"delay. Conditions: nominal; 2 A sensor noise per axis (the calibrated and adaptive "
+        f"case's four segments, {duration:g} s, seed {seed}), saturating truth behind an ideal "
+        f"inverter (the shipped model's calibration plant), one-step delay. Conditions: "
+        f"nominal; 2 A sensor noise per axis (the calibrated and adaptive "
         f"tubes with measurement_noise = nu = {nu:.2f} A, exceeded with probability 1e-3); "
         "r_s and psi_p of the plant 10 % and 20 % low. Tubes: `fixed` the tube before #24 "
         "(certified propagation of the test split's max one-step error 1.47 A, no noise "
