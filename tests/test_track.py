@@ -31,10 +31,10 @@ PLANT = textwrap.dedent("""
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant
 
     class MyPlant(PMSMPlant):
-        # the motor file's constant-inductance motor, as a user's own class
+        # the motor file's constant-inductance motor behind its inverter, as a user's own class
         def __init__(self, motor):
             super().__init__(PMSMNominal(motor.params), ts=motor.ts,
-                             delay_steps=motor.delay_steps)
+                             delay_steps=motor.delay_steps, inverter=motor.inverter)
 """)
 
 
