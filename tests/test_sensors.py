@@ -120,3 +120,44 @@ def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
     assert peak(0.01) <= 0.0
     if gain < 1:
         assert peak(0.0) > 0.0  # the fault the term is for
+
+
+ENCODER = "\n[sensors]\nencoder_lines = 1024\nspeed_filter = 1e-3\n"
+
+
+def _sweep(motor):
+    """The true electrical speed of a sweep from standstill: 100 rpm held, then up to n_max at
+    72 % of the mechanics' rate, n_max held."""
+    p = motor.params
+    w100 = p.rpm_to_omega_e(100.0)
+    ramp = np.arange(w100, p.omega_e_max, 0.72 * motor.speed_rate())
+    return np.concatenate([np.zeros(20), np.full(300, w100), ramp, np.full(60, p.omega_e_max)])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["nominal-rti-py", "nominal-rti"])
+def test_a_healthy_encoder_raises_no_speed_flag_from_standstill_to_n_max(tmp_path, name):
+    # a 1024-line encoder differenced over 1 ms: 4.6 rad/s (electrical) a count, the speed
+    # moving by two counts in a sample at 100 rpm; declared in [sensors], the speed screen
+    # takes the quantum into its rate bound and flags nothing; the same speeds without the
+    # declaration are flagged (the test can fail)
+    from icndm_mpc.campaigns.registry import build_controller
+    from icndm_mpc.campaigns.speed_glitch import SpeedSensorFault
+    from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
+
+    declared = load_motor(motor_file(tmp_path, ENCODER))
+    speed = _sweep(declared)
+    measured = declared.sensors.measure_speed(speed, declared.ts, declared.params.p)
+    q = declared.sensors.speed_quantum(declared.params.p)
+    assert np.abs(np.diff(measured)).max() > 2.0 * declared.speed_rate()  # beyond the shaft's
+    assert np.abs(measured - speed)[20:].max() < 2 * q + declared.speed_rate() * 10
+    refs = np.tile([-20.0, 60.0], (speed.size, 1))
+    sim = SimSettings(ts=declared.ts, delay_steps=1, progress=False, stop_on_error=False)
+    flagged = {}
+    for label, motor in (("declared", declared), ("undeclared", load_motor())):
+        ctrl = SpeedSensorFault(build_controller(name, motor, known=(name,)),
+                                dict(enumerate(measured)))
+        res = closed_loop(build_plant(declared, sim), ctrl, refs, speed, sim)
+        assert res.error is None and len(res.i_ref) == speed.size
+        flagged[label] = sum(ctrl.flags["exogenous_implausible"])
+    assert flagged["declared"] == 0 and flagged["undeclared"] > 10, flagged

@@ -258,8 +258,10 @@ def for_drive(settings: Any, drive: Any) -> Any:
     -------
     settings
         With ``speed_max = omega_e_max`` where it is 0 (unknown), and, for a motor file with
-        ``[mechanics]`` and ``speed_safety > 0``, ``speed_step = speed_safety * speed_rate /
-        speed_max`` (the rate bound per unit of ``speed_max``); otherwise as given; and,
+        ``[mechanics]`` and ``speed_safety > 0``, ``speed_step = (speed_safety * speed_rate +
+        2 q) / speed_max`` (the rate bound per unit of ``speed_max``; ``q`` the declared speed
+        sensor's quantum, :meth:`~icndm_mpc.plants.motor.Sensors.speed_quantum`, 0 without
+        one: a healthy quantised speed is no glitch); otherwise as given; and,
         where both are 0, the current sensor's tolerances of the motor file's ``[sensors]``
         (``current_gain_tolerance``, ``current_offset_tolerance``: the tube's sensor term).
     """
@@ -279,7 +281,11 @@ def for_drive(settings: Any, drive: Any) -> Any:
     rate = drive.speed_rate() if callable(getattr(drive, "speed_rate", None)) else None
     if rate is not None:  # per sample of the motor file's ts: per sample of the controller's
         rate = rate * float(settings.ts) / float(drive.ts)
+    quantum = (sensors.speed_quantum(int(params.p)) if sensors is not None
+               and hasattr(sensors, "speed_quantum") else None)
     if rate is not None and settings.speed_safety > 0 and settings.speed_max > 0:
-        settings = dataclasses.replace(
-            settings, speed_step=settings.speed_safety * rate / settings.speed_max)
+        # a quantised speed moves by up to two counts a sample (one entering the filter's
+        # window, one leaving it) on top of what the shaft can do
+        step = settings.speed_safety * rate + (2.0 * quantum if quantum else 0.0)
+        settings = dataclasses.replace(settings, speed_step=step / settings.speed_max)
     return settings

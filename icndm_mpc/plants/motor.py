@@ -30,7 +30,9 @@ Tables:
   window the speed is differenced over). The controllers' tube adds ``current_gain_tol i_max
   + current_offset_tol`` to the current limit's margin
   (:func:`~icndm_mpc.control.plausibility.for_drive`); :meth:`Sensors.speed_quantum` is the
-  speed's step. Left out: exact sensors, and no declared speed resolution.
+  speed's step, which the speed screen's rate bound allows twice a sample (a healthy quantised
+  speed is no glitch), and :meth:`Sensors.measure_speed` the speed such a sensor reports. Left
+  out: exact sensors, and no declared speed resolution.
 
 Unknown tables or keys are a :class:`~icndm_mpc._core.errors.ConfigError` naming them, and so is
 every
@@ -44,6 +46,8 @@ import os
 import tomllib
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import RESOURCES, resolve
@@ -171,6 +175,36 @@ class Sensors:
         if counts is None or self.speed_filter is None:
             return None
         return 2.0 * math.pi * pole_pairs / (counts * self.speed_filter)
+
+    def measure_speed(self, omega_e: Any, ts: float, pole_pairs: int,
+                      theta0: float = 0.0) -> np.ndarray:
+        """The electrical speed this sensor reports for the true speed ``omega_e`` (rad/s, one
+        per sample of ``ts``): the mechanical angle counted in :meth:`counts_per_rev` steps
+        (from ``theta0`` rad), differenced over the ``speed_filter`` window (``round(
+        speed_filter / ts)`` samples, at least one; shorter at the start). Without a declared
+        speed sensor, ``omega_e`` itself.
+
+        Raises
+        ------
+        ConfigError
+            If ``omega_e`` is not a finite 1-D array or ``ts`` not > 0.
+        """
+        w = np.asarray(omega_e, dtype=float)
+        if w.ndim != 1 or not np.all(np.isfinite(w)):
+            raise ConfigError(f"measure_speed: expected a finite 1-D speed profile, got shape "
+                              f"{w.shape}")
+        if not (isinstance(ts, int | float) and math.isfinite(ts) and ts > 0):
+            raise ConfigError(f"measure_speed: expected ts > 0, got {ts!r}")
+        counts = self.counts_per_rev()
+        if counts is None or self.speed_filter is None:
+            return w.copy()
+        n = max(1, int(round(self.speed_filter / ts)))
+        # the angle at the end of each sample, counted: floor of the position in counts
+        theta_m = float(theta0) + np.cumsum(w) * ts / pole_pairs
+        c = np.floor(np.concatenate([[float(theta0)], theta_m]) * counts / (2 * math.pi))
+        lag = np.minimum(np.arange(1, w.size + 1), n)
+        k = np.arange(1, w.size + 1)
+        return (c[k] - c[k - lag]) * (2 * math.pi / counts) * pole_pairs / (lag * ts)
 
     def current_margin(self, i_max: float) -> float:
         """The current error the tolerances allow at the limit, ``gain_tol i_max +
