@@ -173,3 +173,34 @@ def test_datasets_record_the_commanded_voltages():
         np.testing.assert_allclose(i, x[:, k + 1], atol=1e-9)
     x_ideal, _ = excite(2, 60, seed=4, params=P, inverter=None)
     assert np.abs(x_ideal - x).max() > 1.0  # A: the inverter changes the data
+
+
+def test_the_feed_forward_goes_where_the_model_lacks_the_inverter():
+    # a dataset says whether its commands acted through the dead time; a learned model trained
+    # behind an ideal inverter (the shipped ICNDM's data) drives the inverter through the same
+    # feed-forward as the datasheet model; one trained through it, or on unknown data, not
+    from icndm_mpc.campaigns.registry import build_controller, shipped_model
+    from icndm_mpc.plants.pmsm.inverter import EXCITATION_KIND, data_inverter
+
+    kind = f"{EXCITATION_KIND} (icndm_mpc.plants.pmsm.excite)"
+    assert data_inverter({"generator": {"kind": kind, "truth": True}}) is False
+    assert data_inverter({"generator": {"kind": kind, "truth": True,
+                                        "inverter": {"enabled": True}}}) is True
+    assert data_inverter({"generator": {"kind": kind, "inverter": {"enabled": False}}}) is False
+    assert data_inverter({"source": "measured.csv"}) is None and data_inverter(None) is None
+    motor = load_motor()
+    shipped = shipped_model("models/pmsm_icndm")
+    assert shipped.card["data_inverter"] is False  # its data predate the plant's inverter
+    cards = {"ideal": False, "through": True, "unknown": None}
+    wrapped = {}
+    for label, flag in cards.items():
+        def source(params, flag=flag):
+            m = shipped_model("models/pmsm_icndm")
+            m.update_card(data_inverter=flag)
+            return m
+        ctrl = build_controller("icndm-rti-py", motor, models={"icndm": source})
+        wrapped[label] = isinstance(ctrl, DeadTimeCompensated)
+    assert wrapped == {"ideal": True, "through": False, "unknown": False}
+    # deadtime=False (the campaigns whose plant is behind an ideal inverter): none fed forward
+    assert not isinstance(build_controller("icndm-rti-py", motor, deadtime=False),
+                          DeadTimeCompensated)

@@ -204,7 +204,7 @@ def build_controller(
     if name == "pi":
         pi = load_settings(PISettings, settings_dir / "pi.toml")
         return _compensated(PIController(params, _for_drive(pi, motor, name)), name, motor,
-                            params, settings_dir, deadtime)
+                            params, settings_dir, deadtime, None)
     prefix, _, algorithm = name.partition("-")
     sources = standard_model_sources() if models is None else models
     if algorithm not in _ALGORITHMS or prefix not in sources:
@@ -223,7 +223,7 @@ def build_controller(
         settings = load_settings(NMPCSettings, settings_dir / "nmpc.toml")
     ctrl = from_settings(settings, motor if motor is not None else params, model, estimator,
                          name=name)
-    return _compensated(ctrl, name, motor, params, settings_dir, deadtime)
+    return _compensated(ctrl, name, motor, params, settings_dir, deadtime, model)
 
 
 def from_settings(settings: Any, motor: Any, model: Any = None, estimator: bool | None = None,
@@ -285,17 +285,22 @@ COMPENSATED = ("nominal", "oracle")
 
 
 def _compensated(ctrl: Controller, name: str, motor: Any, params: PMSMParams,
-                 settings_dir: Path, deadtime: bool) -> Controller:
-    """``ctrl`` with the dead-time compensation of ``settings_dir/deadtime.toml`` where it is
-    a physics-model controller (:data:`COMPENSATED`, ``pi``) driving an inverter the motor
-    states (none without the file or with ``deadtime`` false)."""
+                 settings_dir: Path, deadtime: bool, model: Any) -> Controller:
+    """``ctrl`` with the dead-time compensation of ``settings_dir/deadtime.toml`` where it
+    drives an inverter the motor states and its model does not hold one: a physics-model
+    controller (:data:`COMPENSATED`, ``pi``), or a learned model whose training data acted as
+    commanded (its card's ``data_inverter`` false: simulated behind an ideal inverter; a model
+    trained on data through the inverter learned it, one of unknown data is left as it is);
+    none without the file or with ``deadtime`` false."""
     from icndm_mpc.control.deadtime import DeadTimeCompensated, DeadTimeSettings
     from icndm_mpc.plants.pmsm.inverter import Inverter
 
     path = settings_dir / "deadtime.toml"
     inverter = motor.inverter if motor is not None else Inverter()
+    card = getattr(model, "card", None)
+    ideal_data = isinstance(card, Mapping) and card.get("data_inverter") is False
     if not (deadtime and path.is_file() and inverter.enabled
-            and (name == "pi" or name.partition("-")[0] in COMPENSATED)):
+            and (name == "pi" or name.partition("-")[0] in COMPENSATED or ideal_data)):
         return ctrl
     settings = load_settings(DeadTimeSettings, path)
     if not settings.enabled:

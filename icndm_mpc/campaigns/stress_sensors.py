@@ -65,7 +65,8 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
             "monitor_reaction": reaction}
     with tempfile.TemporaryDirectory(prefix="sensors-") as tmp:
         folder = settings_dir({"nmpc.toml": keys, "rti.toml": keys}, Path(tmp))
-        ctrl = build_controller(controller, params, settings_dir=folder)
+        # the plant is behind an ideal inverter: no dead-time feed-forward
+        ctrl = build_controller(controller, params, settings_dir=folder, deadtime=False)
     plant = PMSMPlant(PMSMTruth(params), delay_steps=1, seed=seed, inverter=None)
     plant.sensor = CurrentSensor(0.0, (0.0, 0.0), seed, gain)
     t0 = time.perf_counter()

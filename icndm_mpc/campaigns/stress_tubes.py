@@ -104,8 +104,9 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
     refs, speed, segments = stress_profile(CASES["current-limit"], duration, sim.ts, params)
     with tempfile.TemporaryDirectory(prefix="tubes-") as tmp:
         folder = _settings_dir(Path(tmp), tube, noise_bound(sigma) if sigma else 0.0)
+        # the plant is behind an ideal inverter: no dead-time feed-forward
         ctrl = build_controller(controller, params, models={"icndm": _source(tube)},
-                                settings_dir=folder)
+                                settings_dir=folder, deadtime=False)
     truth = dataclasses.replace(params, r_s=params.r_s * (1 + drift),
                                 psi_p=params.psi_p * (1 + drift))
     t0 = time.perf_counter()

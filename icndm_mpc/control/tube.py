@@ -396,8 +396,11 @@ def attach_card(model: Any, model_dir: str | Path) -> Any:
     exported model's card (``PredictionModel.update_card``), for ``current_tightening``, and
     the training data's box as ``data_region`` (the model monitor's and the reports'
     data-covered region: ``model.json``'s ``domain`` without the training margin,
-    :func:`icndm_mpc.data.coverage.data_region`, as certify and evaluate report it)."""
+    :func:`icndm_mpc.data.coverage.data_region`, as certify and evaluate report it), and
+    whether the training data's commands acted through an inverter's dead time as
+    ``data_inverter`` (:func:`~icndm_mpc.plants.pmsm.inverter.data_inverter`)."""
     from icndm_mpc.data.coverage import data_region
+    from icndm_mpc.plants.pmsm.inverter import data_inverter
 
     card = json.loads((Path(model_dir) / "card.json").read_text())
     model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
@@ -410,6 +413,7 @@ def attach_card(model: Any, model_dir: str | Path) -> Any:
             model.update_card(data_region={
                 "x_low": [r[0] for r in rng[:n]], "x_high": [r[1] for r in rng[:n]],
                 "u_low": [r[0] for r in rng[n:]], "u_high": [r[1] for r in rng[n:]]})
+        model.update_card(data_inverter=data_inverter(info.get("dataset_meta")))
     return model
 
 

@@ -34,7 +34,12 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["Inverter", "TYPICAL", "INVERTER_KEYS", "phase_currents", "dq_of_phases",
-           "dead_time_error", "terminal_voltage", "mean_dead_time_error"]
+           "dead_time_error", "terminal_voltage", "mean_dead_time_error", "data_inverter",
+           "EXCITATION_KIND"]
+
+#: The ``generator.kind`` of the datasets the toolkit's PMSM excitation simulates
+#: (:func:`icndm_mpc.plants.pmsm.excite`); before the inverter they recorded none.
+EXCITATION_KIND = "closed-loop PI excitation"
 
 #: The keys of a motor file's ``[inverter]`` table.
 INVERTER_KEYS = ("enabled", "dead_time", "v_device", "i_zero", "rotation")
@@ -154,3 +159,20 @@ def mean_dead_time_error(i_d: Any, i_q: Any, v_phase: float, i_zero: float,
     i_q = np.asarray(i_q, dtype=float)[..., None]
     d, q = dead_time_error(i_d, i_q, th, th, v_phase, i_zero)
     return d.mean(axis=-1), q.mean(axis=-1)
+
+
+def data_inverter(meta: Any) -> bool | None:
+    """Whether a dataset's commands acted through an inverter's dead time, from its metadata
+    (``meta["generator"]``): ``True`` or ``False`` where the simulation recorded its inverter
+    (``enabled``), ``False`` for the toolkit's PMSM excitation that recorded none (simulated
+    before the truth plant had an inverter: the command acted as commanded), ``None`` where
+    nothing says (measured data: a real drive's inverter is in them)."""
+    gen = meta.get("generator") if isinstance(meta, dict) else None
+    if not isinstance(gen, dict):
+        return None
+    inv = gen.get("inverter")
+    if isinstance(inv, dict):
+        return bool(inv.get("enabled", True))
+    if str(gen.get("kind", "")).startswith(EXCITATION_KIND) and gen.get("truth"):
+        return False
+    return None
