@@ -28,7 +28,11 @@ REPORTS = Path(__file__).resolve().parents[1] / "reports" / "controller_step"
 
 
 def _row(label: str, d: dict) -> list[str]:
-    s = d["cortex_m7"]["sequence"]
+    m7 = d["cortex_m7"]
+    if "sequence" not in m7:  # the double library: not counted, run on the board instead
+        why = m7.get("not_counted") or f"missing {', '.join(m7.get('missing', []))}"
+        return [label, "not counted", "", "", "", "", "", "", "", why]
+    s = m7["sequence"]
     return [label, f"{s['median']:,.0f}", f"{s['p99']:,.0f}", f"{s['max']:,}",
             f"{s['soft_float_calls_per_step']:,.1f}",
             f"{s['soft_float_instructions_per_step']:,.0f}", f"{s['workspace']:,} B",

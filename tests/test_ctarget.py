@@ -115,3 +115,21 @@ def test_closed_loop_on_the_mps2_an500_board_prints_the_host_harness_rmse(librar
     assert fallbacks == harness_fallbacks
     assert abs(rmse - harness) <= LOOP_ATOL[precision], (rmse, harness)
     assert 1.0 < harness < 400.0
+
+
+def test_the_double_librarys_target_report_runs_it_on_the_board(libraries, tmp_path):
+    # unicorn takes no double-precision arithmetic: the report says so and gives the board's
+    # closed loop against the host harness's instead of failing the footprint
+    _need(loop=True)
+    out, _, _ = libraries("double")
+    md, data = target.report(out, tmp_path, target.target_refs(load_motor_params()))
+    assert data["not_counted"] == target.DOUBLE_NOT_COUNTED and "Not counted" in md
+    loop = data["loop"]
+    assert loop["fallbacks"] == loop["host_fallbacks"]
+    assert abs(loop["rmse_A"] - loop["host_rmse_A"]) <= LOOP_ATOL["double"]
+
+
+def load_motor_params():
+    from icndm_mpc.plants.motor import load_motor
+
+    return load_motor().params

@@ -49,7 +49,8 @@ from icndm_mpc.control.compiled.footprint import (
 
 __all__ = ["M7_FLAGS", "CROSS_CC", "QEMU", "CURRENT_LIMIT_STEP", "Record", "Count", "missing_tools",
            "target_refs", "write_driver", "record", "build_elf", "count", "run_loop",
-           "SOFT_FLOAT", "SHORT", "measure", "report", "PARITY_FLAGS", "harness_rmse"]
+           "SOFT_FLOAT", "SHORT", "measure", "report", "PARITY_FLAGS", "harness_rmse",
+           "DOUBLE_NOT_COUNTED"]
 
 #: arm-none-eabi-gcc's flags for a Cortex-M7 with its FPU, by the library's precision: the
 #: single-precision FPU (fpv5-sp-d16) for single, the double-precision one for double.
@@ -258,7 +259,9 @@ def harness_rmse(out: str | os.PathLike, work: str | os.PathLike, steps: int,
     exe = work / "closed_loop"
     flags = ("-O2", *PARITY_FLAGS)
     objs = _library_objects(out, Path(cache or work), "cc", flags)
-    _run(["cc", *flags, *_includes(out), str(out / "main.c"), str(out / "plant_model.c"),
+    # the harness without its yardstick (a library of its own that is not compared here)
+    _run(["cc", *flags, "-DICR_YARDSTICK=0", *_includes(out), str(out / "main.c"),
+          str(out / "plant_model.c"),
           *map(str, objs), "-o", str(exe), "-lm"], "build the harness")
     text = _run([str(exe), str(steps), "0"], "run the harness")
     rmse = re.search(r"rmse_A=(\S+)", text)
@@ -530,6 +533,8 @@ def report(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
         return (f"Cortex-M7 count: not made (missing {', '.join(miss)}).\n",
                 {"missing": miss})
     work = Path(work)
+    if not _single(Path(out)):
+        return _double_report(Path(out), work)
     seq = measure(out, work / "sequence", refs, hold, steps, cache=work)
     short = measure(out, work / "short", refs, SHORT["hold"], SHORT["steps"], cache=work)
     ok = "equal to the host build's at every step" if not seq["mismatches"] else \
@@ -556,6 +561,32 @@ def report(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
           f"Short sequence ({SHORT['steps']} steps, held {SHORT['hold']}): median "
           f"{short['median']:,.0f}, max {short['max']:,} (the regression test's figure).", ""]
     return "\n".join(md), {"sequence": seq, "short": short}
+
+
+#: Why the double library is not counted: what unicorn's Cortex-M7 does with it.
+DOUBLE_NOT_COUNTED = ("unicorn's Cortex-M7 takes no double-precision FPU arithmetic (the first "
+                      "one, vcmpe.f64 in icndm_rti_init, faults: UC_ERR_INSN_INVALID)")
+
+
+def _double_report(out: Path, work: Path) -> tuple[str, dict]:
+    """The double library on the target: not counted (:data:`DOUBLE_NOT_COUNTED`); its closed
+    loop on qemu's mps2-an500 against the host harness's (the harness's own profile once)."""
+    from icndm_mpc.control.compiled.standalone import REFERENCE_STEPS
+
+    hold = 200
+    steps = hold * len(REFERENCE_STEPS)
+    host, host_fb = harness_rmse(out, work / "harness", steps, cache=work)
+    elf = build_elf(out, work / "loop", "loop", REFERENCE_STEPS, hold, steps, cache=work)
+    board, board_fb = run_loop(elf)
+    md = ["## Cortex-M7, double", "",
+          f"Not counted: {DOUBLE_NOT_COUNTED}; the single library is counted "
+          "(`--precision single`). The closed loop on qemu's `mps2-an500` board (a Cortex-M7, "
+          f"`arm-none-eabi-gcc {' '.join(M7_FLAGS['double'])}`), the harness's own profile "
+          f"({steps} steps): rmse_A {board:.9g} with {board_fb} fallbacks, the host harness "
+          f"{host:.9g} with {host_fb}.", ""]
+    return "\n".join(md), {"not_counted": DOUBLE_NOT_COUNTED, "loop": {
+        "steps": steps, "rmse_A": board, "fallbacks": board_fb, "host_rmse_A": host,
+        "host_fallbacks": host_fb}}
 
 
 def _unicorn_version() -> str:

@@ -70,7 +70,9 @@ static void plant_sample(double *x, double *pending, const double *u, double u_m
     x[1] = xn[1];
 }
 
+#ifndef ICR_YARDSTICK /* -DICR_YARDSTICK=0 builds the harness without its yardstick */
 #define ICR_YARDSTICK @YARDSTICK@
+#endif
 #if ICR_YARDSTICK
 #include "yard.h"
 /* The same closed loop (plant, references, inverter) with the yardstick controller: its
