@@ -310,11 +310,11 @@ def test_mpc_step_accepts_a_beyond_limit_reference_softly(nmpc: NMPC) -> None:
 
 
 @pytest.mark.parametrize("content, match", [
-    (b"horizon = 10\nfoo = 1\n", "unknown key"),
+    (b"[horizon]\nhorizon = 10\n[solver]\nfoo = 1\n", "unknown key"),
     (b"horizon = [1, 2\n", "valid TOML"),
     (bytes(range(128, 256)), "UTF-8"),
-    (b'solver = "magic"\n', "solver"),
-    (b"horizon = 1e400\n", "horizon"),
+    (b'[solver]\nsolver = "magic"\n', "solver"),
+    (b"[horizon]\nhorizon = 1e400\n", "horizon"),
 ])
 def test_load_settings_bad_files(tmp_path: Path, content: bytes, match: str) -> None:
     f = tmp_path / "s.toml"
@@ -682,3 +682,38 @@ def test_console_entry_point_one_line_error(tmp_path: Path) -> None:
                           timeout=300)
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+# ----------------------------------------------------------------- settings nested by concern
+def test_every_mpc_setting_has_one_table():
+    import dataclasses
+
+    from icndm_mpc.control.settings import MPC_TABLES, NMPCSettings, RTISettings, SQPSettings
+
+    placed = [k for keys in MPC_TABLES.values() for k in keys]
+    assert len(placed) == len(set(placed))
+    for cls in (NMPCSettings, RTISettings, SQPSettings):
+        assert {f.name for f in dataclasses.fields(cls)} <= set(placed), cls.__name__
+
+
+@pytest.mark.parametrize("text, says", [
+    # a flat file of before the nesting: every key named with its table
+    ("horizon = 10\nmove_weights = [1e-3, 1e-3]\nqp_solver = \"daqp\"\n",
+     r"got keys outside them: horizon -> \[horizon\], move_weights -> \[horizon\], "
+     r"qp_solver -> \[solver\]"),
+    ("[solver]\nhorizon = 10\n", r"\[solver\]: expected horizon in \[horizon\]"),
+    ("[horizon]\nhorizn = 10\n", r"\[horizon\]: unknown key 'horizn'; expected one of"),
+    ("[tube]\ncurrent_tightening = true\n", r"got keys outside them: unknown \['tube'\]"),
+    ("[solver]\nsolver = \"ipopt\"\n", r"\[solver\]: unknown key 'solver'"),  # an NMPC key
+])
+def test_a_settings_key_outside_its_table_is_named_with_its_place(tmp_path, text, says):
+    from icndm_mpc.control.settings import RTISettings
+
+    path = tmp_path / "rti.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=says):
+        load_settings(RTISettings, path)
+    nested = tmp_path / "ok.toml"
+    nested.write_text("[horizon]\nhorizon = 6\n[solver]\nqp_solver = \"osqp\"\n")
+    s = load_settings(RTISettings, nested)
+    assert (s.horizon, s.qp_solver) == (6, "osqp")

@@ -263,10 +263,11 @@ def test_nlpsol_options_merge_over_the_defaults(nominal_model, tmp_path):
     with pytest.raises(ConfigError, match="nlpsol_options"):
         NMPCSettings(nlpsol_options=[1, 2])
     f = tmp_path / "opts.toml"
-    f.write_text("solver = \"sqpmethod\"\nhorizn = 4\n[nlpsol_options]\nmax_iter = 3\n")
-    with pytest.raises(ConfigError, match="horizn"):  # unknown top-level keys still rejected
+    f.write_text("[solver]\nsolver = \"sqpmethod\"\nhorizn = 4\n[solver.nlpsol_options]\n"
+                 "max_iter = 3\n")
+    with pytest.raises(ConfigError, match="horizn"):  # unknown keys still rejected
         load_settings(NMPCSettings, f)
-    f.write_text("solver = \"sqpmethod\"\n[nlpsol_options]\nmax_iter = 3\n")
+    f.write_text("[solver]\nsolver = \"sqpmethod\"\n[solver.nlpsol_options]\nmax_iter = 3\n")
     loaded = load_settings(NMPCSettings, f)
     assert nlpsol_options(loaded)["max_iter"] == 3
     assert loaded == NMPCSettings(solver="sqpmethod", nlpsol_options={"max_iter": 3})

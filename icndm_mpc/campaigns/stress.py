@@ -58,6 +58,7 @@ from icndm_mpc.campaigns.registry import (
 from icndm_mpc.campaigns.stress_report import verdicts
 from icndm_mpc.closedloop.metrics import excess_over, summarize
 from icndm_mpc.closedloop.sim import ClosedLoopResult, SimSettings, build_plant, closed_loop
+from icndm_mpc.control.settings import MPC_TABLES
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
 __all__ = [
@@ -280,7 +281,14 @@ def settings_dir(overrides: Mapping[str, Mapping[str, Any]], root: Path) -> Path
         for key, value in keys.items():
             pat = re.compile(rf"^{re.escape(key)}\s*=[^#\n]*", re.MULTILINE)
             line = f"{key} = {_toml_value(value)} "
-            text = pat.sub(line, text, count=1) if pat.search(text) else f"{line}\n{text}"
+            if pat.search(text):
+                text = pat.sub(line, text, count=1)
+                continue
+            table = next((t for t, ks in MPC_TABLES.items() if key in ks), None)
+            head = re.compile(rf"^\[{table}\][^\n]*\n", re.MULTILINE) if table else None
+            m = head.search(text) if head else None
+            # an absent key goes into its table (the settings' nesting), else at the top
+            text = (text[:m.end()] + f"{line}\n" + text[m.end():]) if m else f"{line}\n{text}"
         path.write_text(text)
     return out
 

@@ -14,7 +14,7 @@ from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.resources import resolve
 from icndm_mpc._core.validate import from_mapping
 
-__all__ = ["Action", "Controller", "ControllerWrapper", "STATUSES", "SampleContext",
+__all__ = ["unnest", "Action", "Controller", "ControllerWrapper", "STATUSES", "SampleContext",
            "load_settings"]
 
 #: Per-step solver status: ``ok`` solved, ``fallback`` a flagged substitute was applied,
@@ -174,4 +174,46 @@ def load_settings(cls: type[S], path: str | Path, section: str | None = None) ->
         if section not in data:
             raise ConfigError(f"{path}: expected a [{section}] table, found {sorted(data)}")
         data, where = data[section], f"{path} [{section}]"
+    tables = getattr(cls, "TABLES", None)
+    if tables:
+        data = unnest(cls, data, tables, where)
     return from_mapping(cls, data, where)
+
+
+def unnest(cls: type, data: Any, tables: Any, where: str) -> dict[str, Any]:
+    """The flat keys of a settings file nested by concern (``tables``: table -> its keys).
+
+    Raises
+    ------
+    ConfigError
+        Naming each key outside its table and the table it belongs in (a flat file of before
+        the nesting: every key and its new place), a table that is not one of ``tables``, or
+        an unknown key with the keys its table takes.
+    """
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    home = {k: t for t, keys in tables.items() for k in keys}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table of settings, got {type(data).__name__}")
+    outside = [k for k, v in data.items() if k not in tables or not isinstance(v, dict)]
+    if outside:
+        moved = [f"{k} -> [{home[k]}]" for k in outside if k in home]
+        other = [k for k in outside if k not in home]
+        raise ConfigError(
+            f"{where}: expected every key in its table ({', '.join(f'[{t}]' for t in tables)}),"
+            f" got keys outside them: " + ", ".join(moved)
+            + (f"{'; ' if moved else ''}unknown {other}" if other else ""))
+    flat: dict[str, Any] = {}
+    for table, sub in data.items():
+        if not isinstance(sub, dict):
+            raise ConfigError(f"{where}: expected [{table}] to be a table, got {sub!r}")
+        for key, value in sub.items():
+            if key not in names:
+                raise ConfigError(f"{where} [{table}]: unknown key {key!r}; expected one of "
+                                  f"{sorted(names & set(tables[table]))}")
+            if home[key] != table:
+                raise ConfigError(f"{where} [{table}]: expected {key} in [{home[key]}], got it "
+                                  f"in [{table}]")
+            flat[key] = value
+    return flat

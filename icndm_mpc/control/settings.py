@@ -22,7 +22,7 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_bool, check_int, positive
@@ -33,7 +33,7 @@ __all__ = ["MPCSettings", "NMPCSettings", "RTISettings", "SQPSettings", "PISetti
            "ReferenceSettings", "ESTIMATOR_VOLTAGES", "NMPC_SOLVERS", "NMPC_HESSIANS",
            "BACKENDS", "LINEARIZATIONS",
            "QP_FORMS", "QP_SOLVERS", "CIRCLES", "SQP_KEYS", "ANTI_WINDUP", "VOLTAGE_LIMITS",
-           "MAX_HORIZON", "OSQP_RHO_INTERVAL", "check_weights", "osqp_rho_interval",
+           "MAX_HORIZON", "MPC_TABLES", "OSQP_RHO_INTERVAL", "check_weights", "osqp_rho_interval",
            "sqp_settings"]
 
 #: OSQP's ``adaptive_rho_interval`` of the RTI, a fixed interval: OSQP's default (0) adapts
@@ -144,6 +144,31 @@ def _validate_common(s: Any) -> None:
     object.__setattr__(s, "terminal_weights", t)
 
 
+#: The tables of an MPC settings file, by concern, and the keys each holds (every field of
+#: :class:`MPCSettings` and its subclasses in one table;
+#: :func:`~icndm_mpc.control.base.load_settings` reads them into the flat dataclass and
+#: refuses a key outside its table, naming the table it belongs in).
+MPC_TABLES: dict[str, tuple[str, ...]] = {
+    "horizon": ("horizon", "ts", "substeps", "current_weights", "move_weights",
+               "terminal_weights"),
+    "constraints": ("slack_weight_linear", "slack_weight_quadratic", "polygon_sides",
+                   "current_tightening", "measurement_noise", "current_gain_tolerance",
+                   "current_offset_tolerance"),
+    "estimator": ("delay_compensation", "disturbance_estimator", "disturbance_gain",
+                 "estimator_voltage"),
+    "screens": ("plausibility_check", "plausibility_factor", "plausibility_margin",
+               "sensor_range", "max_implausible", "speed_max", "speed_range", "speed_step",
+               "speed_safety"),
+    "monitor": ("model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening",
+               "monitor_reaction"),
+    "solver": ("max_failures", "solver", "hessian", "max_iter", "tol", "nlpsol_options",
+              "backend", "linearization", "linearization_points", "sqp_iterations", "sqp_tol",
+              "sqp_step_limit", "qp_form", "qp_solver", "daqp_max_iter", "osqp_eps_abs",
+              "osqp_eps_rel", "osqp_max_iter", "osqp_polishing", "osqp_check_termination",
+              "osqp_check_dualgap", "osqp_rho_interval", "codegen_dir"),
+}
+
+
 @dataclass(frozen=True)
 class MPCSettings:
     """Settings shared by every MPC variant (:class:`NMPCSettings`, ``RTISettings``).
@@ -177,6 +202,9 @@ class MPCSettings:
     ``[sensors]``, :func:`~icndm_mpc.control.plausibility.for_drive`), which the tube adds to
     every stage's margin as ``gain_tol i_max + offset_tol``.
     """
+
+    #: The file's tables (:data:`MPC_TABLES`).
+    TABLES: ClassVar[dict[str, tuple[str, ...]]] = MPC_TABLES
 
     horizon: int = 10
     ts: float = 1e-4
