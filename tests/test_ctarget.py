@@ -99,7 +99,7 @@ def test_count_sees_a_change_of_the_work(library, tmp_path):
 LOOP_ATOL = {"double": 1e-6, "single": 1e-3}
 
 
-@pytest.mark.parametrize("precision", ["single", "double"])
+@pytest.mark.parametrize("precision", ["single"])  # double: the target report's test below
 def test_closed_loop_on_the_mps2_an500_board_prints_the_host_harness_rmse(libraries, precision,
                                                                           tmp_path):
     """The harness's own profile (main.c's references, 200 samples each) once through: the
@@ -125,8 +125,9 @@ def test_the_double_librarys_target_report_runs_it_on_the_board(libraries, tmp_p
     md, data = target.report(out, tmp_path, target.target_refs(load_motor_params()))
     assert data["not_counted"] == target.DOUBLE_NOT_COUNTED and "Not counted" in md
     loop = data["loop"]
-    assert loop["fallbacks"] == loop["host_fallbacks"]
+    assert loop["fallbacks"] == loop["host_fallbacks"] and loop["steps"] == 1000
     assert abs(loop["rmse_A"] - loop["host_rmse_A"]) <= LOOP_ATOL["double"]
+    assert 1.0 < loop["host_rmse_A"] < 400.0
 
 
 def load_motor_params():

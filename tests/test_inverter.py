@@ -141,6 +141,27 @@ def test_wrapper_feeds_forward_and_shortens_the_circle():
     np.testing.assert_allclose(inner.seen.applied, -ff)
 
 
+def test_the_advance_follows_the_speed_the_screen_accepted():
+    # a speed the inner controller flags implausible (a glitch) must not turn the command:
+    # the last accepted speed holds
+    class _Screened(_Fixed):
+        def step(self, measurement, reference, exogenous, context=None) -> Action:
+            a = super().step(measurement, reference, exogenous, context)
+            return Action(a.u, info={"exogenous_implausible": float(exogenous[0]) > 1e4})
+
+    ctrl = DeadTimeCompensated(_Screened(), INV, 300.0)
+    ctrl.reset()
+    y, ctx = np.array([-80.0, 120.0]), SampleContext(u_max=300.0 / math.sqrt(3.0))
+    good = ctrl.step(y, np.zeros(2), np.array([300.0]), ctx).u
+    glitch = ctrl.step(y, np.zeros(2), np.array([1e6]), ctx).u
+    np.testing.assert_allclose(glitch, good, rtol=1e-14)  # turned at 300 rad/s, not 1e6
+    ctrl.reset()
+    first = ctrl.step(y, np.zeros(2), np.array([1e6]), ctx).u  # nothing accepted yet: no turn
+    ff = feed_forward(y, INV, 300.0, TS)
+    np.testing.assert_allclose(first, [20.0 + ff[0], 90.0 + ff[1]], rtol=1e-14)
+    assert not np.allclose(good, first)
+
+
 def test_motor_file_inverter_table(tmp_path):
     motor = load_motor()
     assert motor.inverter == Inverter() and motor.inverter.enabled

@@ -86,6 +86,11 @@ class DeadTimeCompensated(ControllerWrapper):
         self.inverter = inverter
         self.u_dc = positive(u_dc, "u_dc")
         self.compensation = settings
+        self._speed: float | None = None  # the last speed the inner controller accepted
+
+    def reset(self) -> None:
+        self._speed = None
+        super().reset()
 
     def _turn(self, v: np.ndarray, angle: float) -> np.ndarray:
         c, s = math.cos(angle), math.sin(angle)
@@ -97,17 +102,25 @@ class DeadTimeCompensated(ControllerWrapper):
         u_dc = self.u_dc if ctx.u_max is None else ctx.u_max * math.sqrt(3.0)
         ff = feed_forward(np.asarray(measurement, dtype=float), self.inverter, u_dc,
                           self.ts, self.compensation.scale)
-        half = (0.5 * float(np.asarray(exogenous).reshape(-1)[0]) * self.ts
-                if self.compensation.rotation else 0.0)
+        told = float(np.asarray(exogenous).reshape(-1)[0])
+        rotate = 0.5 * self.ts if self.compensation.rotation else 0.0
         u_lim = u_dc / math.sqrt(3.0)
+        # the voltage applied during the last sample turned at that sample's accepted speed
+        last = told if self._speed is None else self._speed
         inner_ctx = SampleContext(
             u_max=max(u_lim - float(np.hypot(*ff)), 0.5 * u_lim),
             applied=None if ctx.applied is None else self._turn(
-                np.asarray(ctx.applied, dtype=float) - ff, -half))
+                np.asarray(ctx.applied, dtype=float) - ff, -rotate * last))
         action = self.inner.step(measurement, reference, exogenous, inner_ctx)
+        # the advance follows the speed the inner controller's screen accepted: a speed it
+        # flags implausible (a glitch) turns nothing, the last accepted one holds
+        info_in = action.info or {}
+        if not info_in.get("exogenous_implausible", False) and math.isfinite(told):
+            self._speed = told
+        speed = self._speed if self._speed is not None else 0.0
         # the inverter turns both the command and its error (taken at the sample's middle
         # angle) by -omega_e ts / 2: the advance first, then the feed-forward
-        u = self._turn(np.asarray(action.u, dtype=float), half) + ff
+        u = self._turn(np.asarray(action.u, dtype=float), rotate * speed) + ff
         info = {**(action.info or {}), "deadtime_feed_forward": ff}
         return Action(u, action.status, action.iterations, action.compute_time_s, info)
 
