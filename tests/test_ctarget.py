@@ -121,16 +121,17 @@ def test_the_double_librarys_target_report_runs_it_on_the_board(libraries, tmp_p
     # unicorn takes no double-precision arithmetic: the report says so and gives the board's
     # closed loop against the host harness's instead of failing the footprint
     _need(loop=True)
-    out, _, _ = libraries("double")
-    md, data = target.report(out, tmp_path, target.target_refs(load_motor_params()))
-    assert data["not_counted"] == target.DOUBLE_NOT_COUNTED and "Not counted" in md
+    from icndm_mpc._core.errors import ExportError
+
+    out, refs, cache = libraries("double")
+    # the reason the report gives holds: a replay of the double library faults in unicorn
+    with pytest.raises(ExportError, match="UC_ERR_INSN_INVALID"):
+        target.measure(out, tmp_path / "m", refs, target.SHORT["hold"], target.SHORT["steps"],
+                       cache=cache)
+    md, data = target.report(out, tmp_path / "r", refs)
+    assert "Not counted" in md and "not_counted" in data
     loop = data["loop"]
     assert loop["fallbacks"] == loop["host_fallbacks"] and loop["steps"] == 1000
     assert abs(loop["rmse_A"] - loop["host_rmse_A"]) <= LOOP_ATOL["double"]
     assert 1.0 < loop["host_rmse_A"] < 400.0
 
-
-def load_motor_params():
-    from icndm_mpc.plants.motor import load_motor
-
-    return load_motor().params

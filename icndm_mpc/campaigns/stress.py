@@ -270,8 +270,9 @@ def _toml_value(value: Any) -> str:
 
 
 def settings_dir(overrides: Mapping[str, Mapping[str, Any]], root: Path) -> Path:
-    """A copy of ``controllers/`` in ``root`` with top-level keys of its TOML files replaced
-    (added at the top when absent), so that :func:`~icndm_mpc.campaigns.registry.build_controller`
+    """A copy of ``controllers/`` in ``root`` with keys of its TOML files replaced (an absent
+    key added into its table of :data:`~icndm_mpc.control.settings.MPC_TABLES`, else at the
+    top), so that :func:`~icndm_mpc.campaigns.registry.build_controller`
     builds the changed controllers with everything else as shipped."""
     out = root / "controllers"
     shutil.copytree(CONTROLLER_FILES, out, dirs_exist_ok=True)

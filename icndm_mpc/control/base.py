@@ -205,9 +205,7 @@ def unnest(cls: type, data: Any, tables: Any, where: str) -> dict[str, Any]:
             f" got keys outside them: " + ", ".join(moved)
             + (f"{'; ' if moved else ''}unknown {other}" if other else ""))
     flat: dict[str, Any] = {}
-    for table, sub in data.items():
-        if not isinstance(sub, dict):
-            raise ConfigError(f"{where}: expected [{table}] to be a table, got {sub!r}")
+    for table, sub in data.items():  # every value a table (checked above)
         for key, value in sub.items():
             if key not in names:
                 raise ConfigError(f"{where} [{table}]: unknown key {key!r}; expected one of "

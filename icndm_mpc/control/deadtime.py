@@ -106,16 +106,19 @@ class DeadTimeCompensated(ControllerWrapper):
         rotate = 0.5 * self.ts if self.compensation.rotation else 0.0
         u_lim = u_dc / math.sqrt(3.0)
         # the voltage applied during the last sample turned at that sample's accepted speed
-        last = told if self._speed is None else self._speed
+        last = 0.0 if self._speed is None else self._speed  # as it was turned
         inner_ctx = SampleContext(
             u_max=max(u_lim - float(np.hypot(*ff)), 0.5 * u_lim),
             applied=None if ctx.applied is None else self._turn(
                 np.asarray(ctx.applied, dtype=float) - ff, -rotate * last))
         action = self.inner.step(measurement, reference, exogenous, inner_ctx)
         # the advance follows the speed the inner controller's screen accepted: a speed it
-        # flags implausible (a glitch) turns nothing, the last accepted one holds
+        # flags implausible (a glitch) turns nothing, the last accepted one holds; a speed it
+        # re-anchors on is accepted
         info_in = action.info or {}
-        if not info_in.get("exogenous_implausible", False) and math.isfinite(told):
+        accepted = (not info_in.get("exogenous_implausible", False)
+                    or info_in.get("exogenous_reanchored", False))
+        if accepted and math.isfinite(told):
             self._speed = told
         speed = self._speed if self._speed is not None else 0.0
         # the inverter turns both the command and its error (taken at the sample's middle

@@ -391,6 +391,7 @@ class MPCBase(Controller):
         info = {**info, "disturbance": d, "x0": x0, "implausible": flagged,
                 "implausible_total": self._implausible_total, "reanchored": self._reanchored,
                 "reanchor_total": self._reanchor_total, "exogenous_implausible": w_flag,
+                "exogenous_reanchored": w_reanchor,
                 "exogenous_implausible_total": self._w_state["total"],
                 "applied_implausible": applied_flag, "reference_clipped": ref_clipped,
                 **monitored}

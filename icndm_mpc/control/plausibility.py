@@ -281,7 +281,7 @@ def for_drive(settings: Any, drive: Any) -> Any:
     rate = drive.speed_rate() if callable(getattr(drive, "speed_rate", None)) else None
     if rate is not None:  # per sample of the motor file's ts: per sample of the controller's
         rate = rate * float(settings.ts) / float(drive.ts)
-    quantum = (sensors.speed_quantum(int(params.p)) if sensors is not None
+    quantum = (sensors.speed_quantum(int(params.p), float(drive.ts)) if sensors is not None
                and hasattr(sensors, "speed_quantum") else None)
     if rate is not None and settings.speed_safety > 0 and settings.speed_max > 0:
         # a quantised speed moves by up to two counts a sample (one entering the filter's

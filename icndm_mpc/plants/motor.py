@@ -168,20 +168,29 @@ class Sensors:
             return 2 ** self.resolver_bits
         return None
 
-    def speed_quantum(self, pole_pairs: int) -> float | None:
-        """The measured electrical speed's step, ``2 pi p / (counts speed_filter)`` (rad/s):
-        one count more or less in the filter's window (``None``: no speed sensor)."""
+    def speed_quantum(self, pole_pairs: int, ts: float | None = None) -> float | None:
+        """The measured electrical speed's step, ``2 pi p / (counts window)`` (rad/s): one
+        count more or less in the filter's window, ``speed_filter`` or, sampled every ``ts``,
+        the :meth:`window` it takes (``None``: no speed sensor)."""
         counts = self.counts_per_rev()
         if counts is None or self.speed_filter is None:
             return None
-        return 2.0 * math.pi * pole_pairs / (counts * self.speed_filter)
+        window = self.speed_filter if ts is None else self.window(ts) * ts
+        return 2.0 * math.pi * pole_pairs / (counts * window)
+
+    def window(self, ts: float) -> int:
+        """Samples of ``ts`` the speed is differenced over: ``round(speed_filter / ts)``, at
+        least one (1 without a speed sensor)."""
+        if self.speed_filter is None:
+            return 1
+        return max(1, int(round(self.speed_filter / ts)))
 
     def measure_speed(self, omega_e: Any, ts: float, pole_pairs: int,
                       theta0: float = 0.0) -> np.ndarray:
         """The electrical speed this sensor reports for the true speed ``omega_e`` (rad/s, one
-        per sample of ``ts``): the mechanical angle counted in :meth:`counts_per_rev` steps
-        (from ``theta0`` rad), differenced over the ``speed_filter`` window (``round(
-        speed_filter / ts)`` samples, at least one; shorter at the start). Without a declared
+        per sample of ``ts``): the mechanical angle at each sample instant (from ``theta0``
+        rad, the speed constant before the first sample), counted in :meth:`counts_per_rev`
+        steps and differenced over the :meth:`window` of ``speed_filter``. Without a declared
         speed sensor, ``omega_e`` itself.
 
         Raises
@@ -190,7 +199,7 @@ class Sensors:
             If ``omega_e`` is not a finite 1-D array or ``ts`` not > 0.
         """
         w = np.asarray(omega_e, dtype=float)
-        if w.ndim != 1 or not np.all(np.isfinite(w)):
+        if w.ndim != 1 or w.size == 0 or not np.all(np.isfinite(w)):
             raise ConfigError(f"measure_speed: expected a finite 1-D speed profile, got shape "
                               f"{w.shape}")
         if not (isinstance(ts, int | float) and math.isfinite(ts) and ts > 0):
@@ -198,13 +207,13 @@ class Sensors:
         counts = self.counts_per_rev()
         if counts is None or self.speed_filter is None:
             return w.copy()
-        n = max(1, int(round(self.speed_filter / ts)))
-        # the angle at the end of each sample, counted: floor of the position in counts
-        theta_m = float(theta0) + np.cumsum(w) * ts / pole_pairs
-        c = np.floor(np.concatenate([[float(theta0)], theta_m]) * counts / (2 * math.pi))
-        lag = np.minimum(np.arange(1, w.size + 1), n)
-        k = np.arange(1, w.size + 1)
-        return (c[k] - c[k - lag]) * (2 * math.pi / counts) * pole_pairs / (lag * ts)
+        n = self.window(ts)
+        # the angle at the instants k = -n .. T-1: turning at w[0] before the first sample,
+        # then sample k's angle is that reached by the end of sample k - 1 (no look-ahead)
+        before = float(theta0) - w[0] * ts / pole_pairs * np.arange(n, 0, -1)
+        after = float(theta0) + np.concatenate([[0.0], np.cumsum(w[:-1])]) * ts / pole_pairs
+        c = np.floor(np.concatenate([before, after]) * counts / (2 * math.pi))
+        return (c[n:] - c[:-n]) * (2 * math.pi / counts) * pole_pairs / (n * ts)
 
     def current_margin(self, i_max: float) -> float:
         """The current error the tolerances allow at the limit, ``gain_tol i_max +

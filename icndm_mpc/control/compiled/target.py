@@ -525,7 +525,9 @@ def report(out: str | os.PathLike, work: str | os.PathLike, refs, hold: int = 20
            steps: int = 1200) -> tuple[str, dict]:
     """The Cortex-M7 figures of the library in ``out``: ``(markdown, data)``, with ``data``
     ``{"sequence": measure(profile), "short": measure(SHORT)}`` (``{"missing": [...]}``
-    where a tool is absent)."""
+    where a tool is absent; for a double library ``{"not_counted": reason, "loop": ...}``,
+    its closed loop on the board over the harness's own profile, ``hold`` and ``steps``
+    apart: :data:`DOUBLE_NOT_COUNTED`)."""
     from icndm_mpc._core.io import markdown_table
 
     miss = missing_tools()
