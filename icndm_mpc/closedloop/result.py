@@ -160,24 +160,18 @@ class ClosedLoopResult:
             object.__setattr__(self, "settings", dataclasses.replace(
                 self.settings, ts=float(self.t[1] - self.t[0])))
         self._limit_arrays(n)
-        for name in _MONITOR:
-            flags = getattr(self, name)
-            if flags is None:
-                continue
-            flags = np.asarray(flags)
-            if flags.shape != (n,) or flags.dtype != np.bool_:
-                raise ShapeError(f"ClosedLoopResult.{name}: expected a bool array of shape "
-                                 f"({n},), got {flags.dtype} {flags.shape}")
-            object.__setattr__(self, name, flags)
-        for name in _REACTION:
-            values = getattr(self, name)
-            if values is None:
-                continue
-            values = np.asarray(values)
-            if values.shape != (n,) or values.dtype != np.float64:
-                raise ShapeError(f"ClosedLoopResult.{name}: expected a float64 array of shape "
-                                 f"({n},), got {values.dtype} {values.shape}")
-            object.__setattr__(self, name, values)
+        # the monitor's per-sample flags (bool) and reaction (float64), each optional
+        for names, dtype in ((_MONITOR, np.bool_), (_REACTION, np.float64)):
+            for name in names:
+                values = getattr(self, name)
+                if values is None:
+                    continue
+                values = np.asarray(values)
+                if values.shape != (n,) or values.dtype != dtype:
+                    raise ShapeError(f"ClosedLoopResult.{name}: expected a "
+                                     f"{np.dtype(dtype).name} array of shape ({n},), got "
+                                     f"{values.dtype} {values.shape}")
+                object.__setattr__(self, name, values)
 
     def _limit_arrays(self, n: int) -> None:
         """Validate ``u_limit`` and ``clipped``, or fill them in (see the class docstring)."""

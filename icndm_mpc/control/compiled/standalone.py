@@ -209,6 +209,15 @@ def plant_function(model: Any, ts: float, substeps: int = 1) -> ca.Function:
     return ca.Function("plant_F", [x, u], [plant(x, u)], {"cse": True})
 
 
+def harness_template(name: str) -> str:
+    """The template ``name`` of a harness (``main.c``, ``target_main.c``) with the plant
+    sample they share inlined (``templates/plant_sample.h`` at ``@PLANT_SAMPLE@``)."""
+    files = resources.files("icndm_mpc.control.compiled").joinpath("templates")
+    sample = files.joinpath("plant_sample.h").read_text()
+    body = sample[sample.index("*/\n") + 3:]  # without the file's own comment
+    return files.joinpath(name).read_text().replace("@PLANT_SAMPLE@\n", body)
+
+
 def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: Any = None,
                   form: str | None = None, circle: str = "polygon",
                   refs: Any = None, precision: str = "double",
@@ -288,7 +297,7 @@ def write_library(model: Any, settings: Any, out: str | os.PathLike, *, params: 
     _generate([pf], "plant_model.c", out)
     steps = REFERENCE_STEPS if refs is None else tuple(tuple(map(float, r)) for r in refs)
     refs = ", ".join(f"{{{a!r}, {b!r}}}" for a, b in steps)
-    main = resources.files("icndm_mpc.control.compiled").joinpath("templates", "main.c").read_text()
+    main = harness_template("main.c")
     for k, v in {"PLANT_SZ_IW": pf.sz_iw(), "PLANT_SZ_W": pf.sz_w(),
                  "OMEGA_E": repr(float(params.omega_e_nom)), "N_REF": len(steps),
                  "REFS": refs, "YARDSTICK": int(yardstick)}.items():

@@ -175,7 +175,10 @@ def write_driver(out: str | os.PathLike, refs, hold: int, steps: int,
         raise ConfigError(f"target profile: expected hold >= 1, steps >= 1 and references, got "
                           f"hold={hold}, steps={steps}, {len(refs)} references")
     siw, sw, omega = _plant_sizes(out)
-    for name in ("target_main.c", "target_startup.c", "target.ld"):
+    from icndm_mpc.control.compiled.standalone import harness_template
+
+    (out / "target_main.c").write_text(harness_template("target_main.c"))
+    for name in ("target_startup.c", "target.ld"):
         (out / name).write_text(_template(name))
     lines = ["/* target_record.h -- the profile of target_main.c (generated) */",
              f"#define REC_STEPS {steps}", f"#define REC_HOLD {hold}",
