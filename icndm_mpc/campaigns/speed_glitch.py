@@ -32,7 +32,7 @@ import numpy as np
 from icndm_mpc._core.errors import ExportError
 from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.campaigns.registry import build_controller, shipped_model
-from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
+from icndm_mpc.closedloop.sim import MOTOR_INVERTER, SimSettings, build_plant, closed_loop
 from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
@@ -155,16 +155,16 @@ def _controller(name: str, motor: Any, tmp: Path) -> Controller:
 
 
 def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
-               seed: int = 0, **plant: Any) -> dict[str, Any]:
+               seed: int = 0, inverter: Any = MOTOR_INVERTER) -> dict[str, Any]:
     """One glitch and its glitch-free twin for ``ctrl``: flagged good samples, RMSEs (A).
-    ``plant``: :func:`~icndm_mpc.closedloop.sim.build_plant`'s override (``inverter=``)."""
+    ``inverter``: the plant's (:func:`~icndm_mpc.closedloop.sim.build_plant`; ``None``: ideal)."""
     refs, speed, good = glitch_profile(count, params)
     sim = SimSettings(ts=TS, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
     out: dict[str, Any] = {"value_rad_s": value, "count": count}
     for tag, glitches in (("free", {}), ("glitch", {_K0 + j: value for j in range(count)})):
         wrapped = SpeedSensorFault(ctrl, glitches)
-        res = closed_loop(build_plant(PMSMTruth(params), sim, **plant), wrapped, refs, speed,
-                          sim)
+        plant = build_plant(PMSMTruth(params), sim, inverter=inverter)
+        res = closed_loop(plant, wrapped, refs, speed, sim)
         err = np.linalg.norm(res.i_true[1:] - res.i_ref, axis=1)
         n = len(res.i_ref)
         ok = res.error is None and n == len(refs)

@@ -41,10 +41,15 @@ from icndm_mpc.plants.protocol import (
     default_drive,
 )
 
-__all__ = ["SimSettings", "ClosedLoopResult", "closed_loop", "build_plant"]
+__all__ = ["SimSettings", "ClosedLoopResult", "closed_loop", "build_plant", "MOTOR_INVERTER"]
 
 
-def build_plant(motor: Any, settings: SimSettings, **override: Any) -> Any:
+#: ``build_plant``'s default inverter: the motor file's for a Motor, else the typical one.
+MOTOR_INVERTER: Any = object()
+
+
+def build_plant(motor: Any, settings: SimSettings, *,
+                inverter: Any = MOTOR_INVERTER) -> Any:
     """A :class:`~icndm_mpc.plants.pmsm.PMSMPlant` around ``motor`` configured by ``settings``.
 
     ``motor``: a :class:`~icndm_mpc.plants.motor.Motor` (a motor file: its parameters, the truth
@@ -59,17 +64,13 @@ def build_plant(motor: Any, settings: SimSettings, **override: Any) -> Any:
     from icndm_mpc.plants.motor import Motor
     from icndm_mpc.plants.pmsm import PMSMNominal, PMSMPlant, PMSMTruth
 
-    inverter = {}
+    chosen = {} if inverter is MOTOR_INVERTER else {"inverter": inverter}
     if isinstance(motor, Motor):
         drive = (float(motor.ts), int(motor.delay_steps))
-        inverter = {"inverter": motor.inverter}
+        chosen.setdefault("inverter", motor.inverter)
         motor = PMSMTruth(motor.params) if motor.saturated else PMSMNominal(motor.params)
     else:
         drive = default_drive()
-    unknown = sorted(set(override) - {"inverter"})
-    if unknown:
-        raise ConfigError(f"build_plant: expected only the keyword inverter=, got {unknown}")
-    inverter.update(override)
     return PMSMPlant(
         motor,
         ts=drive[0] if settings.ts is None else settings.ts,
@@ -78,7 +79,7 @@ def build_plant(motor: Any, settings: SimSettings, **override: Any) -> Any:
         noise_std=settings.noise_std,
         offset=settings.offset,
         seed=int(settings.seed),
-        **inverter,
+        **chosen,
     )
 
 
