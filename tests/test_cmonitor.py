@@ -192,12 +192,11 @@ def test_the_monitor_off_and_a_bad_monitor_setting(tight_card, cache, monkeypatc
     real = monitoring.monitor_values
 
     def bad(*args, **kw):
-        v = list(real(*args, **kw))
-        v[3] = 1.5
-        return tuple(v)
+        return {**real(*args, **kw), "monitor_alarm": 1.5}
 
     monkeypatch.setattr(monitoring, "monitor_values", bad)
-    with pytest.raises(ConfigError, match="rejected by the compiled controller"):
+    with pytest.raises(ConfigError, match=r"the compiled controller refused monitor_alarm: "
+                                          r"expected in \(0, 1\), got 1.5"):
         CompiledRTIController(model, settings(cache), P.u_max, P.i_max, card=card)
 
 

@@ -259,6 +259,17 @@ def test_nan_and_out_of_range_inputs_give_a_status_and_a_warning(built):
 
 
 @pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
+def test_a_refused_parameter_is_named_in_the_log(built):
+    ctl = Slave(built["c"], built["cu"])
+    ctl.fmu.reset()
+    with pytest.raises(FMICallException):  # within its declared 0..1, but the library's
+        ctl.start(disturbance_gain=0.0)     # rule is (0, 1]: icndm_rti_init refuses it
+    assert any(s == 3 and "(disturbance_gain: expected in (0, 1])" in m
+               for s, m in ctl.log), ctl.log
+    ctl.fmu.freeInstance()
+
+
+@pytest.mark.slow  # the module's FMUs compile (about 10 s of CPU, once)
 def test_extreme_inputs_never_fail_a_step(built):
     """Seeded draws of NaN, inf, huge, zero and negative values on every input: each step is
     fmi2OK or fmi2Warning, the commands stay finite, inside the sample's circle, or hold."""

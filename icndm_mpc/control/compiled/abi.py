@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from icndm_mpc._core.errors import ExportError
-from icndm_mpc.control.compiled import monitoring
+from icndm_mpc.control.compiled import monitoring, settings_table
 from icndm_mpc.export.codegen import check_library
 
 __all__ = ["CODES", "MESSAGES", "IMPLAUSIBLE", "LAYOUT_VERSION", "DAQP_EXIT_FLAGS",
-           "SETTINGS_FIELDS", "CSettings", "info_type", "load_library", "load_private",
+           "CSettings", "info_type", "load_library", "load_private",
            "check_layout", "workspace_bound"]
 
 #: Return codes of ``icndm_rti_step`` (``icndm_rti.h``; checked against the library on load).
@@ -29,46 +29,19 @@ MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
 #: Return code of the max_implausible-th implausible measurement in a row.
 IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
 #: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
-LAYOUT_VERSION = 3
+LAYOUT_VERSION = 4
 #: DAQP's failure exit flags (its ``constants.h``).
 DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
                    -5: "nonconvex", -6: "overdetermined initial working set"}
 
 
-#: The scalar fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order; then
-#: ``current_tightening``, an array of ``horizon`` doubles, and ``exogenous_max``,
-#: ``exogenous_step``, arrays of ``n_exogenous`` doubles, then the model monitor's
-#: (:func:`~icndm_mpc.control.compiled.monitoring.settings_fields`; :func:`CSettings`).
-SETTINGS_FIELDS = [
-    ("delay_compensation", ctypes.c_int),
-    ("disturbance_estimator", ctypes.c_int),
-    ("disturbance_gain", ctypes.c_double),
-    ("max_failures", ctypes.c_int),
-    ("sqp_iterations", ctypes.c_int),
-    ("sqp_tol", ctypes.c_double),
-    ("sqp_step_limit", ctypes.c_double),
-    ("osqp_eps_abs", ctypes.c_double),
-    ("osqp_eps_rel", ctypes.c_double),
-    ("osqp_max_iter", ctypes.c_int),
-    ("daqp_max_iter", ctypes.c_int),
-    ("plausibility_check", ctypes.c_int),
-    ("plausibility_factor", ctypes.c_double),
-    ("plausibility_margin", ctypes.c_double),
-    ("sensor_range", ctypes.c_double),
-    ("max_implausible", ctypes.c_int),
-    ("plausibility_reach", ctypes.c_double),
-]
-
-
 def CSettings(horizon: int, n_exogenous: int = 1,  # noqa: N802
               n_states: int = 2) -> type[ctypes.Structure]:
-    """``icndm_rti_settings`` of ``icndm_rti.h`` for these sizes (a ctypes type)."""
+    """``icndm_rti_settings`` of ``icndm_rti.h`` for these sizes (a ctypes type, from
+    :mod:`~icndm_mpc.control.compiled.settings_table`)."""
 
     class _CSettings(ctypes.Structure):
-        _fields_ = [*SETTINGS_FIELDS, ("current_tightening", ctypes.c_double * horizon),
-                    ("exogenous_max", ctypes.c_double * n_exogenous),
-                    ("exogenous_step", ctypes.c_double * n_exogenous),
-                    *monitoring.settings_fields(n_states, n_exogenous, horizon)]
+        _fields_ = settings_table.ctypes_fields(n_states, n_exogenous, horizon)
 
     return _CSettings
 
@@ -154,7 +127,23 @@ def check_layout(lib: ctypes.CDLL, nx: int, nu: int, ne: int, horizon: int,
     if got_n != n or bad or got[3] <= 0:
         raise ExportError(f"compiled controller: its layout differs from the ctypes mirrors "
                           f"({'; '.join(bad) or f'{got_n} values, workspace {got[3]}'})")
+    _check_settings_offsets(lib, CSettings(horizon, ne, nx))
     return got[3]
+
+
+def _check_settings_offsets(lib: ctypes.CDLL, mirror: type[ctypes.Structure]) -> None:
+    """Compare every field's offset in ``icndm_rti_settings`` with the mirror's, by name
+    (the library lists its offsets in the table's order)."""
+    names = [f.name for f in settings_table.FIELDS]
+    buf = (ctypes.c_int * len(names))()
+    lib.icndm_rti_settings_layout.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.icndm_rti_settings_layout.restype = ctypes.c_int
+    got_n = lib.icndm_rti_settings_layout(ctypes.addressof(buf), len(names))
+    bad = [f"{f}: expected offset {getattr(mirror, f).offset}, got {g}"
+           for f, g in zip(names, buf, strict=True) if getattr(mirror, f).offset != g]
+    if got_n != len(names) or bad:
+        raise ExportError(f"compiled controller: icndm_rti_settings differs from its ctypes "
+                          f"mirror ({'; '.join(bad) or f'{got_n} fields, {len(names)} mirrored'})")
 
 
 def load_private(library: Path) -> ctypes.CDLL:

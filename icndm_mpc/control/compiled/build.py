@@ -36,7 +36,7 @@ import platform
 import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -51,7 +51,7 @@ from icndm_mpc._core.io import atomic_write_text
 from icndm_mpc.control import qp as qp_module
 from icndm_mpc.control.compiled import abi as abi_module
 from icndm_mpc.control.compiled import daqp_layout as daqp_layout_module
-from icndm_mpc.control.compiled import daqp_source
+from icndm_mpc.control.compiled import daqp_source, settings_table
 from icndm_mpc.control.compiled import monitoring as monitoring_module
 from icndm_mpc.control.compiled.abi import workspace_bound
 from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
@@ -175,9 +175,9 @@ def cache_key(spec: ControllerSpec) -> str:
     A cached library's compiled-in ``icndm_rti_defaults`` are then those of the settings it was
     first built for; the Python controller always calls ``icndm_rti_init``.
 
-    The sources of this module, of :mod:`~icndm_mpc.control.qp` and of
-    :mod:`~icndm_mpc.control.compiled.daqp_layout` are part of it: a change of the QP's
-    construction must not load a library built before it.
+    The sources of this module, of :mod:`~icndm_mpc.control.qp`, of
+    :mod:`~icndm_mpc.control.compiled.daqp_layout` and of the settings' table are part of
+    it: a change of the QP's construction must not load a library built before it.
     """
     s = spec.settings
     fj = spec.model.jacobians(s.ts, substeps=s.substeps)
@@ -192,6 +192,7 @@ def cache_key(spec: ControllerSpec) -> str:
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__,
                                                   daqp_layout_module.__file__,
                                                   monitoring_module.__file__,
+                                                  settings_table.__file__,
                                                   abi_module.__file__))):
         h.update(part.encode())
     return h.hexdigest()[:20]
@@ -288,31 +289,39 @@ def exogenous_bounds(s: Any, n_exogenous: int) -> tuple[tuple[float, ...], tuple
 
 
 def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
-               n_exogenous: int = 1, monitor: tuple[Any, ...] | None = None,
-               n_states: int = 2) -> tuple[Any, ...]:
-    """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, in order.
+               n_exogenous: int = 1, monitor: Mapping[str, Any] | None = None,
+               n_states: int = 2) -> dict[str, Any]:
+    """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, by name
+    (:data:`~icndm_mpc.control.compiled.settings_table.FIELDS`).
 
     RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
     ``reach``: the screen's per-volt reach (:func:`plausibility_reach`); ``tight``: the
-    tightening per step (:func:`tightening`; ``None``: none). The last three fields are tuples:
-    ``horizon`` floats (the tightening), then ``n_exogenous`` floats twice
-    (:func:`exogenous_bounds`), then the model monitor's fields (``monitor``:
-    :func:`~icndm_mpc.control.compiled.monitoring.monitor_values`; ``None``: the monitor off).
+    tightening per step (:func:`tightening`; ``None``: none); arrays are tuples. ``monitor``:
+    the model monitor's fields (:func:`~icndm_mpc.control.compiled.monitoring.monitor_values`;
+    ``None``: the monitor off).
     """
     if monitor is None:
         monitor = monitoring_module.off_values(n_states, n_exogenous, s.horizon)
     t = np.zeros(s.horizon) if tight is None else np.asarray(tight, dtype=float)
     if t.shape != (s.horizon,):
         raise ConfigError(f"current_tightening: expected {s.horizon} values, got {t.shape}")
-    return (int(s.delay_compensation), int(s.disturbance_estimator),
-            float(s.disturbance_gain), int(s.max_failures), int(s.sqp_iterations),
-            float(getattr(s, "sqp_tol", 0.0)), float(getattr(s, "sqp_step_limit", 0.0)),
-            float(s.osqp_eps_abs), float(s.osqp_eps_rel), int(s.osqp_max_iter),
-            int(s.daqp_max_iter),
-            int(s.plausibility_check), float(s.plausibility_factor),
-            float(s.plausibility_margin), float(s.sensor_range), int(s.max_implausible),
-            float(reach), tuple(float(v) for v in t), *exogenous_bounds(s, n_exogenous),
-            *monitor)
+    ex_max, ex_step = exogenous_bounds(s, n_exogenous)
+    return {
+        "delay_compensation": int(s.delay_compensation),
+        "disturbance_estimator": int(s.disturbance_estimator),
+        "disturbance_gain": float(s.disturbance_gain), "max_failures": int(s.max_failures),
+        "sqp_iterations": int(s.sqp_iterations),
+        "sqp_tol": float(getattr(s, "sqp_tol", 0.0)),
+        "sqp_step_limit": float(getattr(s, "sqp_step_limit", 0.0)),
+        "osqp_eps_abs": float(s.osqp_eps_abs), "osqp_eps_rel": float(s.osqp_eps_rel),
+        "osqp_max_iter": int(s.osqp_max_iter), "daqp_max_iter": int(s.daqp_max_iter),
+        "plausibility_check": int(s.plausibility_check),
+        "plausibility_factor": float(s.plausibility_factor),
+        "plausibility_margin": float(s.plausibility_margin),
+        "sensor_range": float(s.sensor_range), "max_implausible": int(s.max_implausible),
+        "plausibility_reach": float(reach),
+        "current_tightening": tuple(float(v) for v in t),
+        "exogenous_max": ex_max, "exogenous_step": ex_step, **monitor}
 
 
 def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
@@ -364,6 +373,8 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
                       f"{tag}_SZ_IW": fun.sz_iw(), f"{tag}_SZ_W": work[fun.name()]})
     sizes["WS_SIZE"] = workspace_bound(sizes)
     header = _template("icndm_rti.h")
+    sizes["SETTINGS_STRUCT"] = settings_table.c_struct()
+    sizes["SETTINGS_CODES"] = settings_table.c_codes()
     for k, v in sizes.items():
         header = header.replace(f"@{k}@", str(v))
     atomic_write_text(d / "icndm_rti.h", header)
@@ -373,19 +384,22 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
     tube, tight = tightening(spec.model_card(), s, spec.i_max, model)
     mon = monitoring_module.monitor_values(spec.model_card(), s, int(model.n_states), ne,
                                            tube)
-    defaults = [f"{{{', '.join(f'{x:.17g}' for x in v)}}}" if isinstance(v, tuple) else
-                f"{v:.17g}" if isinstance(v, float) else str(v)
-                for v in c_settings(s, reach, tight, ne, mon, int(model.n_states))]
+    nx = int(model.n_states)
+    values = c_settings(s, reach, tight, ne, mon, nx)
+    c_numbers("icndm_rti_defaults", [v for x in values.values()
+                                     for v in (x if isinstance(x, tuple) else (x,))])
     ec_cur = qp.Ec[qp.row_cur : qp.row_cur + s.horizon]
-    c_numbers("icndm_rti_defaults", c_settings(s, reach, tight, ne, mon, int(model.n_states)))
     c_numbers("icr_Dz (the QP's scaling)", qp.Dz)
     c_numbers("icr_Ec_cur (the current rows' scaling)", ec_cur)
     atomic_write_text(
         d / "icndm_rti_data.c",
-        "/* icndm_rti_data.c -- generated by icndm_mpc.control.compiled: default settings, "
-        "scaling */\n"
+        "/* icndm_rti_data.c -- generated by icndm_mpc.control.compiled: default settings and "
+        "their checks, scaling */\n"
+        "#include <math.h>\n#include <stddef.h>\n\n"
         '#include "icndm_rti.h"\n\n'
-        f"const icndm_rti_settings icndm_rti_defaults = {{{', '.join(map(str, defaults))}}};\n\n"
+        "const icndm_rti_settings icndm_rti_defaults = "
+        f"{settings_table.c_defaults(values, nx, ne, s.horizon)};\n\n"
+        f"{settings_table.c_functions()}\n"
         f"const icndm_rti_real icr_Dz[ICR_NZ] = {{\n    {_c_array(qp.Dz)}\n}};\n\n"
         f"const icndm_rti_real icr_Ec_cur[ICNDM_RTI_N] = {{\n    {_c_array(ec_cur)}\n}};\n"
         + (patterns(qp) if daqp else ""))

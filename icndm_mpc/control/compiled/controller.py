@@ -63,7 +63,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError, ExportError, ShapeError, SolverError
 from icndm_mpc._core.validate import as_array, positive
 from icndm_mpc.control.base import Action, Controller, SampleContext
-from icndm_mpc.control.compiled import monitoring
+from icndm_mpc.control.compiled import monitoring, settings_table
 from icndm_mpc.control.compiled.abi import (
     CODES,
     DAQP_EXIT_FLAGS,
@@ -83,6 +83,7 @@ from icndm_mpc.control.compiled.build import (
     tightening,
 )
 from icndm_mpc.control.inject import MESSAGE as INJECTED_MESSAGE
+from icndm_mpc.control.monitor import REACTIONS
 from icndm_mpc.control.settings import CIRCLES, QP_FORMS
 from icndm_mpc.export.codegen import user_cache_dir
 
@@ -150,6 +151,19 @@ class CompiledRTIController(Controller):
     def __init__(self, model: Any, settings: Any, u_max: float, i_max: float,
                  form: str | None = None, circle: str = "polygon",
                  card: Any = None) -> None:
+        # the set-up in its steps: checks, derived values, build, bindings, the library's init
+        spec = self._check(model, settings, u_max, i_max, form, circle, card)
+        values = self._derive(spec)
+        daqp = settings.qp_solver == "daqp"
+        cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
+        self.library = build_library(spec, cache)
+        self._lib = load_library(self.library) if daqp else load_private(self.library)
+        self._bind(check_layout(self._lib, self.nx, self.nu, self.ne, self.N, daqp))
+        self._init(values)
+
+    def _check(self, model: Any, settings: Any, u_max: float, i_max: float, form: str | None,
+               circle: str, card: Any) -> ControllerSpec:
+        """Check the arguments and keep them; the generator's :class:`ControllerSpec`."""
         from icndm_mpc.control.settings import RTISettings
 
         if not isinstance(settings, RTISettings):
@@ -160,19 +174,19 @@ class CompiledRTIController(Controller):
             raise ConfigError(f"form: expected one of {QP_FORMS}, got {form!r}")
         if circle not in CIRCLES:
             raise ConfigError(f"circle: expected one of {CIRCLES}, got {circle!r}")
-        self.circle = circle
-        self._use_applied = getattr(settings, "estimator_voltage", "issued") == "applied"
         for attr in ("n_states", "n_inputs", "n_exogenous", "jacobians", "discrete"):
             if not hasattr(model, attr):
                 raise ConfigError(
                     f"model: expected a PredictionModel with {attr!r}, got {type(model).__name__}"
                 )
-        self.model, self.settings, self.form = model, settings, form
+        self.model, self.settings, self.form, self.circle = model, settings, form, circle
+        self._use_applied = getattr(settings, "estimator_voltage", "issued") == "applied"
         self.u_max = positive(u_max, "u_max")
         self.i_max = positive(i_max, "i_max")
         self.nx, self.ne = int(model.n_states), int(model.n_exogenous)
         self.nu = int(model.n_inputs) - self.ne
         self.N = settings.horizon
+        self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
         if self.nu != 2:
             raise ShapeError(
                 f"model: the voltage polygon needs 2 manipulated inputs, got {self.nu}"
@@ -181,7 +195,12 @@ class CompiledRTIController(Controller):
             if len(getattr(settings, name)) != n:
                 raise ConfigError(f"{name}: expected {n} entries, got "
                                   f"{len(getattr(settings, name))}")
-        spec = ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
+        return ControllerSpec(model, settings, self.u_max, self.i_max, form, circle, card)
+
+    def _derive(self, spec: ControllerSpec) -> dict[str, Any]:
+        """The tube, the monitor's values and the screen's reach: the library's settings by
+        field (:func:`~icndm_mpc.control.compiled.build.c_settings`)."""
+        settings, model = spec.settings, spec.model
         # ConfigError: current_tightening without a passing certificate
         self.tube, tight = tightening(spec.model_card(), settings, self.i_max, model)
         if settings.model_monitor and not settings.current_tightening:  # (tightening checks)
@@ -190,16 +209,15 @@ class CompiledRTIController(Controller):
             check_card_binding(spec.model_card(), model, require=False)
         mon = monitoring.monitor_values(spec.model_card(), settings, self.nx, self.ne,
                                         self.tube)
-        self._monitor_on, self._adaptive = bool(mon[0]), bool(mon[1])
-        self._derating = mon[-1] == 1  # the derate reaction (monitoring.monitor_values)
+        self._monitor_on = bool(mon["model_monitor"])
+        self._adaptive = bool(mon["adaptive_tightening"])
+        self._derating = REACTIONS[mon["monitor_reaction"]] == "derate"
         reach = plausibility_reach(model, settings, self.u_max, self.i_max)
-        cache = Path(settings.codegen_dir) if settings.codegen_dir else _default_cache()
-        self.ts, self.delay_steps = float(settings.ts), int(settings.delay_compensation)
-        self.library = build_library(spec, cache)
-        daqp = settings.qp_solver == "daqp"
-        self._lib = load_library(self.library) if daqp else load_private(self.library)
+        return c_settings(settings, reach, tight, self.ne, mon, self.nx)
+
+    def _bind(self, ws_size: int) -> None:
+        """This controller's workspace, its buffers and the library's functions' types."""
         lib = self._lib
-        ws_size = check_layout(lib, self.nx, self.nu, self.ne, self.N, daqp)
         # this controller's workspace (8-byte aligned; the C wires pointers into it at init)
         self._ws = (ctypes.c_double * (ws_size // 8 + 1))()
         wsa = ctypes.addressof(self._ws)
@@ -225,16 +243,20 @@ class CompiledRTIController(Controller):
         self._xp = np.ctypeslib.as_array(self._info.x_pred).reshape(self.N, self.nx)
         lib.icndm_rti_fail_next.argtypes = [vp, ctypes.c_int]
         lib.icndm_rti_reset.argtypes = [vp]
-        vals = c_settings(settings, reach, tight, self.ne, mon, self.nx)
-        cst = CSettings(self.N, self.ne, self.nx)
-        cs = cst(*(ft(*v) if isinstance(v, tuple) else v
-                   for (_, ft), v in zip(cst._fields_, vals, strict=True)))
         lib.icndm_rti_monitor.argtypes = [vp, vp]
         self._stats = monitoring.stats_type(self.N)()
         lib.icndm_rti_init.argtypes = [vp, vp]
-        if lib.icndm_rti_init(wsa, ctypes.addressof(cs)) != 0:
-            raise ConfigError(f"settings: rejected by the compiled controller: {settings}")
+        lib.icndm_rti_init.restype = ctypes.c_int
         self._shapes = ((self.nx,), (self.nx,), (self.ne,))
+
+    def _init(self, values: dict[str, Any]) -> None:
+        """``icndm_rti_init`` with these settings; a refusal names the field."""
+        cs = settings_table.pack(values, self.nx, self.ne, self.N,
+                                 CSettings(self.N, self.ne, self.nx))
+        rc = self._lib.icndm_rti_init(self._wsa, ctypes.addressof(cs))
+        if rc != 0:
+            raise ConfigError(f"settings: the compiled controller refused "
+                              f"{settings_table.refusal(rc, values)}")
 
     def reset(self) -> None:
         """Forget warm starts, the disturbance estimate, past commands and failure counts."""

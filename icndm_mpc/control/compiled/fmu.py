@@ -39,8 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from icndm_mpc._core.errors import ConfigError, ModelFileError, ShapeError
-from icndm_mpc.control.compiled import daqp_source
-from icndm_mpc.control.compiled.abi import CSettings
+from icndm_mpc.control.compiled import daqp_source, settings_table
 from icndm_mpc.control.compiled.build import (
     ControllerSpec,
     c_settings,
@@ -192,15 +191,7 @@ def _settings_values(spec: ControllerSpec) -> dict[str, Any]:
     reach = plausibility_reach(model, s, spec.u_max, spec.i_max)
     tube, tight = tightening(spec.model_card(), s, spec.i_max, model)
     mon = monitor_values(spec.model_card(), s, nx, ne, tube)
-    vals = c_settings(s, reach, tight, ne, mon, nx)
-    fields = [f for f, _ in CSettings(s.horizon, ne, nx)._fields_]
-    out: dict[str, Any] = {}
-    for f, v in zip(fields, vals, strict=True):
-        if isinstance(v, tuple):
-            out.update({f"{f}[{k}]": x for k, x in enumerate(v)})
-        else:
-            out[f] = v
-    return out
+    return settings_table.flat_values(c_settings(s, reach, tight, ne, mon, nx))
 
 
 def _flat_sources(lib: Path, dest: Path, single: bool) -> list[str]:

@@ -23,7 +23,7 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.monitor import OUTSIDE
 
-__all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts", "settings_fields",
+__all__ = ["FLAGS", "monitor_values", "off_values", "tube_parts",
            "info_fields", "stats_type", "action_info", "stats", "monitor_reals"]
 
 #: Bits of ``icndm_rti_info.monitor_flags`` (``ICNDM_RTI_MSG_*``; checked on load).
@@ -42,16 +42,19 @@ def tube_parts(horizon: int, tube: Any) -> tuple[np.ndarray, np.ndarray]:
             np.maximum(np.asarray(tube.model_margin, dtype=float), 0.0))
 
 
-def off_values(nx: int, ne: int, horizon: int) -> tuple[Any, ...]:
-    """The monitor's fields of ``icndm_rti_settings`` with the monitor off."""
+def off_values(nx: int, ne: int, horizon: int) -> dict[str, Any]:
+    """The monitor's fields of ``icndm_rti_settings`` with the monitor off, by name."""
     z = (0.0,)
-    return (0, 0, 1, 0.5, 0.0, 0.0, 0.0, 0.0, 0, z * nx, z * nx, z * ne, z * ne,
-            z * horizon, z * horizon, 0)
+    return {"model_monitor": 0, "adaptive_tightening": 0, "monitor_window": 1,
+            "monitor_alarm": 0.5, "monitor_w": 0.0, "monitor_noise": 0.0, "monitor_rms": 0.0,
+            "monitor_bias_factor": 0.0, "monitor_region": 0, "region_x_low": z * nx,
+            "region_x_high": z * nx, "region_w_low": z * ne, "region_w_high": z * ne,
+            "tube_margin0": z * horizon, "tube_margin_w": z * horizon, "monitor_reaction": 0}
 
 
 def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
-                   tube: Any) -> tuple[Any, ...]:
-    """The monitor's fields of ``icndm_rti_settings`` (``icndm_rti.h``), in order.
+                   tube: Any) -> dict[str, Any]:
+    """The monitor's fields of ``icndm_rti_settings`` (``icndm_rti.h``), by name.
 
     ``card``: the controller's model card; ``tube``: its tube (``None`` without
     ``current_tightening``). The monitor is off (``model_monitor = 0``) where the Python MPCs
@@ -74,20 +77,15 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
         region: tuple[tuple[float, ...], ...] = ((0.0,) * nx,) * 2 + ((0.0,) * ne,) * 2
     else:
         region = tuple(tuple(float(v) for v in a) for a in mon.region)
-    return (1, adaptive, int(mon.window), float(mon.alarm), float(mon.w), float(mon.noise),
-            float(mon.rms), float(BIAS_FACTOR), int(mon.region is not None), *region,
-            tuple(map(float, c0)), tuple(map(float, cw)), REACTIONS.index(mon.reaction))
-
-
-def settings_fields(nx: int, ne: int, horizon: int) -> list[tuple[str, Any]]:
-    """The monitor's ctypes fields of ``icndm_rti_settings`` (after ``exogenous_step``)."""
-    d, i = ctypes.c_double, ctypes.c_int
-    return [("model_monitor", i), ("adaptive_tightening", i), ("monitor_window", i),
-            ("monitor_alarm", d), ("monitor_w", d), ("monitor_noise", d), ("monitor_rms", d),
-            ("monitor_bias_factor", d), ("monitor_region", i),
-            ("region_x_low", d * nx), ("region_x_high", d * nx), ("region_w_low", d * ne),
-            ("region_w_high", d * ne), ("tube_margin0", d * horizon),
-            ("tube_margin_w", d * horizon), ("monitor_reaction", i)]
+    lows_highs = dict(zip(("region_x_low", "region_x_high", "region_w_low", "region_w_high"),
+                          region, strict=True))
+    return {"model_monitor": 1, "adaptive_tightening": adaptive,
+            "monitor_window": int(mon.window), "monitor_alarm": float(mon.alarm),
+            "monitor_w": float(mon.w), "monitor_noise": float(mon.noise),
+            "monitor_rms": float(mon.rms), "monitor_bias_factor": float(BIAS_FACTOR),
+            "monitor_region": int(mon.region is not None), **lows_highs,
+            "tube_margin0": tuple(map(float, c0)), "tube_margin_w": tuple(map(float, cw)),
+            "monitor_reaction": REACTIONS.index(mon.reaction)}
 
 
 def info_fields() -> list[tuple[str, Any]]:

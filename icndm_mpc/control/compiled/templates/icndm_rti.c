@@ -130,25 +130,10 @@ void icndm_rti_reset(icndm_rti_workspace *ws) {
 int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *s) {
     icr_state *st = (icr_state *)ws;
     int inject;
-    if (!ws || !s || s->disturbance_gain <= 0.0 || s->disturbance_gain > 1.0 ||
-        !(s->disturbance_gain == s->disturbance_gain) || s->max_failures < 1 ||
-        s->sqp_iterations < 0 || !(s->sqp_tol >= 0.0) || !(s->sqp_step_limit >= 0.0) ||
-        s->osqp_eps_abs < 0.0 || s->osqp_eps_rel < 0.0 ||
-        (s->osqp_eps_abs == 0.0 && s->osqp_eps_rel == 0.0) || s->osqp_max_iter < 1 ||
-        s->daqp_max_iter < 1 ||
-        !(s->plausibility_factor >= 1.0) || !isfinite(s->plausibility_factor) ||
-        !(s->plausibility_margin >= 0.0) || !isfinite(s->plausibility_margin) ||
-        !(s->sensor_range >= 0.0) || !isfinite(s->sensor_range) || s->max_implausible < 1 ||
-        !(s->plausibility_reach >= 0.0) || !isfinite(s->plausibility_reach) ||
-        !icr_monitor_valid(s))
-        return ICNDM_RTI_BAD_SETTINGS;
-    for (int j = 0; j < NE; ++j)
-        if (!(s->exogenous_max[j] >= 0.0) || !isfinite(s->exogenous_max[j]) ||
-            !(s->exogenous_step[j] >= 0.0) || !isfinite(s->exogenous_step[j]))
-            return ICNDM_RTI_BAD_SETTINGS;
-    for (int k = 0; k < N; ++k)
-        if (!(s->current_tightening[k] >= 0.0 && s->current_tightening[k] < 1.0))
-            return ICNDM_RTI_BAD_SETTINGS;
+    int bad;
+    if (!ws || !s) return ICNDM_RTI_BAD_SETTINGS;
+    bad = icr_settings_check(s);
+    if (bad != 0) return bad;
 #if !ICNDM_RTI_DAQP
     {
         OSQPSettings os;

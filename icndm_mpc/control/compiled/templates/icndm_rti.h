@@ -74,7 +74,7 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 3      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 4      /* of the workspace API and the structs below */
 #define ICNDM_RTI_APPLIED_RANGE @APPLIED_RANGE@ /* an applied voltage longer than this times
                                      U_MAX is implausible: the command as issued is used, the
                                      sample kept out of the estimate (applied_implausible) */
@@ -95,6 +95,9 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
 #define ICNDM_RTI_IMPLAUSIBLE (-8)     /* the max_implausible-th y out of the sensor range in
                                           a row; u unchanged, only the screens' counts moved */
+/* icndm_rti_init's code for each bad field of icndm_rti_settings (icndm_rti_bad_setting
+ * names it) */
+@SETTINGS_CODES@
 
 /* Messages in icndm_rti_info.message. */
 #define ICNDM_RTI_MSG_OK 0             /* solved */
@@ -117,65 +120,7 @@ typedef @REAL@ icndm_rti_real;
                                             of the last stage's noise-only limit (or is within
                                             the 5 % band of its last change) */
 
-/* Settings that can change without regenerating the code. */
-typedef struct {
-    int delay_compensation;    /* 1: start the horizon at the one-step prediction */
-    int disturbance_estimator; /* 1: offset-free estimate of an additive disturbance */
-    icndm_rti_real disturbance_gain;   /* its filter constant in (0, 1] */
-    int max_failures;          /* the max_failures-th failed QP in a row is an error (>= 1) */
-    int sqp_iterations;        /* extra SQP iterations per sample (>= 0; with sqp_tol > 0
-                                  the most: it stops when converged) */
-    icndm_rti_real sqp_tol;            /* stop when no input moves by more than this fraction of
-                                  u_max between two iterates (0: always sqp_iterations) */
-    icndm_rti_real sqp_step_limit;     /* scale an SQP step back so that no input moves by more
-                                  than this fraction of u_max (0: full steps) */
-    icndm_rti_real osqp_eps_abs;       /* OSQP tolerances (>= 0, not both 0) */
-    icndm_rti_real osqp_eps_rel;
-    int osqp_max_iter;         /* ADMM iterations per QP (>= 1) */
-    int daqp_max_iter;         /* DAQP iterations per QP (>= 1); a QP that needs more
-                                  fails (the fallback), which bounds the step; the next
-                                  sample goes on from the working set reached */
-    int plausibility_check;    /* 1: screen the measurement (see above) */
-    icndm_rti_real plausibility_factor; /* inflation of the reachable set (>= 1) */
-    icndm_rti_real plausibility_margin; /* noise and model-error margin, per unit of I_MAX
-                                           (>= 0) */
-    icndm_rti_real sensor_range; /* largest plausible |y|, per unit of I_MAX (0: no range
-                                    check) */
-    int max_implausible;       /* the max_implausible-th y in a row out of reach: accepted
-                                  (re-anchored); out of the sensor range: an error */
-    icndm_rti_real plausibility_reach; /* the model's per-volt reach rho (A/V, >= 0; icndm_mpc's
-                                  per_volt_reach, computed when the code was generated) */
-    icndm_rti_real current_tightening[ICNDM_RTI_N]; /* per step k = 1..N: 1 - ((I_MAX - c_k)/I_MAX)^2
-                                  of the certified tube, in [0, 1) (0: not tightened); the
-                                  current rows' scaled upper bounds drop by their row scale
-                                  times this */
-    icndm_rti_real exogenous_max[ICNDM_RTI_NE];  /* largest plausible |w_j| (>= 0, 0: none) */
-    icndm_rti_real exogenous_step[ICNDM_RTI_NE]; /* largest plausible change of w_j per sample
-                                    since the last plausible w (>= 0, 0: no rate bound) */
-    /* the runtime model monitor (see ICNDM_RTI_MSG_OUTSIDE_ENVELOPE; icndm_mpc computes these
-       from the model card as for its Python MPCs: model_error_bound's value and rms,
-       data_region, the settings' measurement_noise, monitor_window, monitor_alarm) */
-    int model_monitor;          /* 1: the monitor runs (0: no verdict, no adaptive tube) */
-    int adaptive_tightening;    /* 1: outside the envelope the tube grows (needs the tube) */
-    int monitor_window;         /* samples of the averages (>= 1) */
-    icndm_rti_real monitor_alarm;       /* exceedance share of "outside", in (0, 1) */
-    icndm_rti_real monitor_w;           /* the card's calibrated one-step bound w (A, >= 0) */
-    icndm_rti_real monitor_noise;       /* measurement-noise bound nu (A, >= 0) */
-    icndm_rti_real monitor_rms;         /* calibration RMS (A, >= 0; 0: no bias rule) */
-    icndm_rti_real monitor_bias_factor; /* the bias rule's factor on monitor_rms (>= 0) */
-    int monitor_region;         /* 1: check y and w against the data-covered box below */
-    icndm_rti_real region_x_low[ICNDM_RTI_NX], region_x_high[ICNDM_RTI_NX];
-    icndm_rti_real region_w_low[ICNDM_RTI_NE], region_w_high[ICNDM_RTI_NE];
-    icndm_rti_real tube_margin0[ICNDM_RTI_N];  /* the tube's margin c_k at w = 0 (A, >= 0) */
-    icndm_rti_real tube_margin_w[ICNDM_RTI_N]; /* and its growth per unit of w_k / w (A, >= 0):
-                                    c_k = c0_k + (w_k / w) cw_k (current_tightening's c_k at 1) */
-    int monitor_reaction; /* while outside the envelope: 0 none (a verdict only), 1 derate (the
-                             current limit lowered by (1 - g) I_MAX, g the sensor gain the
-                             residual implies, the largest since the flag held until the
-                             all-clear, at most 90 % of the last stage's limit), 2 safe (zero
-                             current reference from the first flag, held until
-                             icndm_rti_reset); icndm_mpc.control.monitor's REACTIONS */
-} icndm_rti_settings;
+@SETTINGS_STRUCT@
 
 /* Diagnostics of one step. */
 typedef struct {
@@ -246,9 +191,19 @@ typedef union {
 /* The settings of the controller file the code was generated from. */
 extern const icndm_rti_settings icndm_rti_defaults;
 
-/* Apply settings and reset ws; 0 or ICNDM_RTI_BAD_SETTINGS (then nothing changes). A step on
- * a workspace that was never initialised initialises it with icndm_rti_defaults first. */
+/* Apply settings and reset ws; 0, ICNDM_RTI_BAD_SETTINGS (ws or settings NULL, or OSQP
+ * refused its tolerances), or the first bad field's ICNDM_RTI_BAD_SETTING_<NAME> (then
+ * nothing changes). A step on a workspace that was never initialised initialises it with
+ * icndm_rti_defaults first. */
 int icndm_rti_init(icndm_rti_workspace *ws, const icndm_rti_settings *settings);
+
+/* The field of an ICNDM_RTI_BAD_SETTING_<NAME> code and its rule ("disturbance_gain:
+ * expected in (0, 1]"); NULL for any other code. */
+const char *icndm_rti_bad_setting(int code);
+
+/* offsetof(icndm_rti_settings, f) of every field f in the struct's order into out[k] for
+ * k < n, for bindings that mirror the struct by name; returns the number of fields. */
+int icndm_rti_settings_layout(int *out, int n);
 
 /* Forget warm starts, the disturbance estimate, past commands, failures, implausible counts,
  * adapted rho, the model monitor's statistics and its adaptive tube (the calibrated one is

@@ -58,6 +58,82 @@ _Static_assert(DAQP_ACTIVE == 1 && DAQP_IMMUTABLE == 4 && DAQP_EXIT_OPTIMAL == 1
                    DAQP_EXIT_ITERLIMIT == ICR_DQ_BUDGET_SPENT,
                "DAQP 0.11's sense bits and exit flags");
 
+/* Every field of DAQP's structs that this adapter writes, and those it leaves 0 (NULL: a part
+ * not used) by its memset, with the type it gives them. DAQP's public set-up (setup_daqp,
+ * allocate_daqp_workspace, daqp_default_settings in api.c) allocates from the heap, which this
+ * library may not: the adapter fills the structs itself, so that a release which renames,
+ * retypes or drops one of them stops the build here rather than the solve at run time
+ * (tests/test_daqp_fields.py checks that each field written below has its line). */
+#define ICR_DAQP_FIELD(T, f, type) \
+    _Static_assert(_Generic(((T *)0)->f, type: 1, default: 0), #T "." #f ": " #type \
+                   " in DAQP 0.11")
+ICR_DAQP_FIELD(DAQPSettings, primal_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, dual_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, zero_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, pivot_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, progress_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, cycle_tol, int);
+ICR_DAQP_FIELD(DAQPSettings, iter_limit, int);
+ICR_DAQP_FIELD(DAQPSettings, fval_bound, c_float);
+ICR_DAQP_FIELD(DAQPSettings, eps_prox, c_float);
+ICR_DAQP_FIELD(DAQPSettings, eta_prox, c_float);
+ICR_DAQP_FIELD(DAQPSettings, rho_soft, c_float);
+ICR_DAQP_FIELD(DAQPSettings, w_soft, c_float);
+ICR_DAQP_FIELD(DAQPSettings, rel_subopt, c_float);
+ICR_DAQP_FIELD(DAQPSettings, abs_subopt, c_float);
+ICR_DAQP_FIELD(DAQPSettings, sing_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, refactor_tol, c_float);
+ICR_DAQP_FIELD(DAQPSettings, time_limit, c_float);
+ICR_DAQP_FIELD(DAQPSettings, eq_reduction, int);
+ICR_DAQP_FIELD(DAQPSettings, presolve, int);
+ICR_DAQP_FIELD(DAQPProblem, n, int);
+ICR_DAQP_FIELD(DAQPProblem, m, int);
+ICR_DAQP_FIELD(DAQPProblem, ms, int);
+ICR_DAQP_FIELD(DAQPProblem, A, c_float *);
+ICR_DAQP_FIELD(DAQPProblem, bupper, c_float *);
+ICR_DAQP_FIELD(DAQPProblem, blower, c_float *);
+ICR_DAQP_FIELD(DAQPProblem, sense, int *);
+ICR_DAQP_FIELD(DAQPProblem, nh, int);
+ICR_DAQP_FIELD(DAQPProblem, H, c_float *);        /* 0: unused by daqp_refine_primal */
+ICR_DAQP_FIELD(DAQPProblem, f, c_float *);        /* 0 */
+ICR_DAQP_FIELD(DAQPProblem, break_points, int *); /* 0: no hierarchy */
+ICR_DAQP_FIELD(DAQPProblem, problem_type, int);   /* 0: a QP */
+ICR_DAQP_FIELD(DAQPWorkspace, qp, DAQPProblem *);
+ICR_DAQP_FIELD(DAQPWorkspace, n, int);
+ICR_DAQP_FIELD(DAQPWorkspace, m, int);
+ICR_DAQP_FIELD(DAQPWorkspace, ms, int);
+ICR_DAQP_FIELD(DAQPWorkspace, M, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, dupper, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, dlower, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, v, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, sense, int *);
+ICR_DAQP_FIELD(DAQPWorkspace, scaling, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, u, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, x, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, xold, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, lam, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, lam_star, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, L, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, D, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, xldl, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, zldl, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, WS, int *);
+ICR_DAQP_FIELD(DAQPWorkspace, prox_mask, int *);
+ICR_DAQP_FIELD(DAQPWorkspace, settings, DAQPSettings *);
+ICR_DAQP_FIELD(DAQPWorkspace, outer_iter, int);
+ICR_DAQP_FIELD(DAQPWorkspace, Rinv, c_float *);           /* 0: R^-1 applied here (dq_rinv) */
+ICR_DAQP_FIELD(DAQPWorkspace, RinvD, c_float *);          /* 0 */
+ICR_DAQP_FIELD(DAQPWorkspace, bnb, DAQPBnB *);            /* 0: no branch and bound */
+ICR_DAQP_FIELD(DAQPWorkspace, hierarchy, DAQPHierarchy *); /* 0: not hierarchical */
+ICR_DAQP_FIELD(DAQPWorkspace, avi, DAQPAVI *);            /* 0: a QP */
+ICR_DAQP_FIELD(DAQPWorkspace, eq, DAQPEqElim *);          /* 0: no equality elimination */
+ICR_DAQP_FIELD(DAQPWorkspace, timer, void *);             /* 0: no time limit */
+ICR_DAQP_FIELD(DAQPWorkspace, Mu, c_float *);             /* 0: no batched feasibility scan */
+ICR_DAQP_FIELD(DAQPWorkspace, rho_ls, c_float *);         /* 0: uniform soft weights */
+ICR_DAQP_FIELD(DAQPWorkspace, rho_us, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, w_ls, c_float *);
+ICR_DAQP_FIELD(DAQPWorkspace, w_us, c_float *);
+
 #define NZ ICR_NZ
 #define NC ICR_NCON
 

@@ -117,13 +117,16 @@ typedef struct {
 /* initialised, and here: a workspace copied elsewhere is re-initialised, not used */
 #define ICR_LIVE(st) ((st)->magic == ICR_MAGIC && (st)->self == (const void *)(st))
 
-/* icndm_rti_monitor.c: the monitor's settings valid (1) or not (0); its reset (the
+/* icndm_rti_data.c (generated from icndm_mpc.control.compiled.settings_table): 0, or the
+ * code of the first field of s that breaks its rule. */
+int icr_settings_check(const icndm_rti_settings *s);
+
+/* icndm_rti_monitor.c: the monitor's reset (the
  * calibrated tube back in st->cur_shift); one sample: y_raw the measurement, p its prediction
  * without the disturbance (NULL: none), flagged whether y_raw was implausible, yv and w the
  * state and exogenous inputs used, v the sensor-gain secant (NULL: none); this sample's
  * verdict into info, and with adaptive_tightening or the derate reaction the tube's shift of
  * the current rows into st->cur_shift. */
-int icr_monitor_valid(const icndm_rti_settings *s);
 void icr_monitor_reset(icr_state *st);
 void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
                         const icr_real *yv, const icr_real *w, const icr_real *v,

@@ -20,27 +20,6 @@ extern const icr_real icr_Ec_cur[ICNDM_RTI_N]; /* Ruiz scaling of the current-li
 #define NE ICNDM_RTI_NE
 #define N ICNDM_RTI_N
 
-static int finite_at_least(icr_real v, icr_real low) { return v >= low && isfinite(v); }
-
-int icr_monitor_valid(const icndm_rti_settings *s) {
-    int i;
-    if (!s->model_monitor) return 1; /* the other fields are not read */
-    if (s->monitor_window < 1 || !(s->monitor_alarm > 0.0 && s->monitor_alarm < 1.0) ||
-        !finite_at_least(s->monitor_w, 0.0) || !finite_at_least(s->monitor_noise, 0.0) ||
-        !finite_at_least(s->monitor_rms, 0.0) || !finite_at_least(s->monitor_bias_factor, 0.0) ||
-        s->monitor_reaction < 0 || s->monitor_reaction > 2)
-        return 0;
-    for (i = 0; i < NX; ++i)
-        if (!isfinite(s->region_x_low[i]) || !isfinite(s->region_x_high[i])) return 0;
-    for (i = 0; i < NE; ++i)
-        if (!isfinite(s->region_w_low[i]) || !isfinite(s->region_w_high[i])) return 0;
-    for (i = 0; i < N; ++i)
-        if (!finite_at_least(s->tube_margin0[i], 0.0) ||
-            !finite_at_least(s->tube_margin_w[i], 0.0))
-            return 0;
-    return 1;
-}
-
 /* The tube of scale s, lowered by the derating st->mon.derate, into st->cur_shift and
  * st->mon.margins: at 1 and no derating the calibrated tube of current_tightening (as
  * icndm_rti_init sets it), else E_k (1 - ((I_MAX - c_k) / I_MAX)^2), c_k = c0_k + s cw_k +

@@ -43,8 +43,11 @@ int icf_model_start(icf_instance *c) {
     icf_controller *m = (icf_controller *)c->model;
     icndm_rti_settings s = icndm_rti_defaults;
     ICF_SETTINGS(s, c); /* the parameters into the library's settings (icndm_fmu_vars.h) */
-    if (icndm_rti_init(&m->ws, &s) != ICNDM_RTI_OK) {
-        icf_log(c, fmi2Error, "parameters: refused by icndm_rti_init (a setting out of range)");
+    int rc = icndm_rti_init(&m->ws, &s);
+    if (rc != ICNDM_RTI_OK) {
+        const char *why = icndm_rti_bad_setting(rc);
+        icf_log(c, fmi2Error, "parameters: refused by icndm_rti_init (%s)",
+                why ? why : "OSQP refused its tolerances");
         return -1;
     }
     return 0;
