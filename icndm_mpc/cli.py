@@ -33,6 +33,12 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="sample time in s (default: the motor file's, else the plant's)")
     p.add_argument("--motor", default=None, help="motor file (motors/*.toml) of a PMSM plant "
                    f"({', '.join(_MOTOR_SYSTEMS)}); default: the plant's own parameters")
+    p.add_argument("--inverter", choices=("motor", "ideal"), default="motor",
+                   help="pmsm: the truth behind the motor file's (or the default) inverter, or "
+                        "behind an ideal one (the command acts; the shipped models' data)")
+    p.add_argument("--reach", choices=("rated", "earlier"), default="rated",
+                   help="pmsm, pmsm_nominal: references up to i_max and speeds at n_max, or "
+                        "the earlier reach the shipped models' data were simulated with")
     p.add_argument("--out", help="output file (.npz; metadata goes to the .json beside it)")
     p.add_argument("--csv", default=None, help="also (or only) write the trajectories as one "
                    "measurement CSV (columns traj, t, states, inputs), as a test bench would")
@@ -75,6 +81,16 @@ def _run_simulate(args: argparse.Namespace) -> int:
         params, extra = {"params": motor.params}, {"motor": motor.to_dict()}
         if args.system == "pmsm":  # the truth behind the motor file's inverter
             params["inverter"] = motor.inverter
+    if args.inverter == "ideal":
+        if args.system != "pmsm":
+            raise _UsageError(f"--inverter ideal: expected the plant pmsm (the others have "
+                              f"no inverter), got {args.system!r}")
+        params["inverter"] = None
+    if args.reach != "rated":
+        if args.system not in ("pmsm", "pmsm_nominal"):
+            raise _UsageError(f"--reach {args.reach}: expected the plant pmsm or pmsm_nominal, "
+                              f"got {args.system!r}")
+        params["reach"] = args.reach
     ds = simulate_dataset(args.system, args.trajectories, args.steps, seed=args.seed, ts=ts,
                           **params)
     if extra:

@@ -1,16 +1,16 @@
 """Which model for the PMSM: the flux-form ICNDM, ICODE, the Neural ODE and the paper-form ICNDM
 on one data set and one training budget (issue #16).
 
-The data set is the shipped one (``icndm-mpc simulate pmsm --trajectories 24 --steps 4000
---seed 0``, written to ``out/model_choice/pmsm.npz`` when missing), split as ``icndm-mpc
-train`` splits it (split seed 0); the budget is the shipped ICNDM's (``models/pmsm_icndm.toml``:
-epochs, steps, batch, window, learning-rate schedule, certificate settings). Per candidate and
-seed (:mod:`icndm_mpc.campaigns.bench.choice`): rollout errors on the test split, training time, the
-certificate, the exported step's cost and the main scenario's closed loop (NMPC and RTI on the
-model). Cells are cached in ``OUT/cells`` and a rerun resumes; ``--render`` writes the report
-from the cache without computing. Writes ``report.md``, ``results.json`` and
-``rollout.png`` to ``reports/pmsm_model_choice/`` (or ``--out``); ``OUT/notes.md``, where
-present, is the report's closing interpretation.
+The data set is the shipped one (``icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed
+0 --inverter ideal --reach earlier``, written to ``out/model_choice/pmsm.npz`` when missing),
+split as ``icndm-mpc train`` splits it (split seed 0); the budget is the shipped ICNDM's
+(``models/pmsm_icndm.toml``: epochs, steps, batch, window, learning-rate schedule, certificate
+settings). Per candidate and seed (:mod:`icndm_mpc.campaigns.bench.choice`): rollout errors on
+the test split, training time, the certificate, the exported step's cost and the main scenario's
+closed loop (NMPC and RTI on the model). Cells are cached in ``OUT/cells`` and a rerun resumes;
+``--render`` writes the report from the cache without computing. Writes ``report.md``,
+``results.json`` and ``rollout.png`` to ``reports/pmsm_model_choice/`` (or ``--out``);
+``OUT/notes.md``, where present, is the report's closing interpretation.
 
 Usage: ``python scenarios/pmsm_model_choice.py [--seeds 0,1,2] [--models a,b]
 [--duration S] [--out DIR] [--render] [--quick]``.
@@ -74,7 +74,9 @@ def ensure_data(path: str, size: tuple[int, int, int]) -> str:
         n, steps, seed = size
         print(f"simulating pmsm: {n} trajectories x {steps} steps, seed {seed} -> {path}",
               flush=True)
-        save_dataset(simulate_dataset("pmsm", n, steps, seed=seed), path)
+        # the shipped models' data: behind an ideal inverter, the excitation's earlier reach
+        save_dataset(simulate_dataset("pmsm", n, steps, seed=seed, inverter=None,
+                                      reach="earlier"), path)
     return dataset_digest(load_dataset(path))
 
 

@@ -44,14 +44,17 @@ __all__ = ["CONTROLLERS", "RETRAIN_COMMANDS", "main", "parse_args", "retrain"]
 
 #: The commands that regenerate the shipped models (also recorded in their cards/configs).
 RETRAIN_COMMANDS = (
-    "simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz",
+    # the data the shipped models were trained on: behind an ideal inverter, the earlier reach
+    "simulate pmsm --trajectories 24 --steps 4000 --seed 0 --inverter ideal --reach earlier "
+    "--out out/pmsm.npz",
     "train out/pmsm.npz --model icndm --out models/pmsm_icndm --config models/pmsm_icndm.toml",
     "train out/pmsm.npz --model node --out models/pmsm_node --config models/pmsm_node.toml",
     # the ICNDM's tube and monitor: its m-step bounds on data it was not trained on (seed 1)
-    "simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz",
+    "simulate pmsm --trajectories 96 --steps 4000 --seed 1 --inverter ideal --reach earlier "
+    "--out out/pmsm_cal.npz",
     "calibrate models/pmsm_icndm out/pmsm_cal.npz --eps 0.001 --delta 0.01 --stride 10 "
     "--steps 11 --write --data-command 'icndm-mpc simulate pmsm --trajectories 96 --steps 4000 "
-    "--seed 1 --out out/pmsm_cal.npz'",
+    "--seed 1 --inverter ideal --reach earlier --out out/pmsm_cal.npz'",
 )
 
 

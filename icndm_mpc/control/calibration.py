@@ -40,7 +40,8 @@ training dataset's generator seed is refused (:class:`~icndm_mpc._core.errors.Co
 
 Command line (``--write`` stores the record as the card's ``model_error_bound``)::
 
-    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz
+    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --inverter ideal \
+        --reach earlier --out out/pmsm_cal.npz
     python -m icndm_mpc.control.calibration models/pmsm_icndm out/pmsm_cal.npz --write
 
 (``icndm-mpc calibrate`` is the same command.) The data are checked first

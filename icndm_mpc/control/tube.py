@@ -50,9 +50,11 @@ and ``kappa`` makes it ``10.6 w``. With the calibrated ``b_2 = 2.29 A`` it is 2.
 
 Command lines (``--write`` stores the record in the card; ``--key`` under another key)::
 
-    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz
+    icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --inverter ideal \
+        --reach earlier --out out/pmsm_cal.npz
     python -m icndm_mpc.control.calibration models/pmsm_icndm out/pmsm_cal.npz --write
-    icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz
+    icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --inverter ideal \
+        --reach earlier --out out/pmsm.npz
     python -m icndm_mpc.control.tube models/pmsm_icndm out/pmsm.npz --write \
         --key model_error_bound_test_max
 """

@@ -2,15 +2,15 @@
 budget for every candidate model, so that the shipped choice is compared on equal terms.
 
 One cell (:class:`ChoiceSpec`, :func:`run_choice_cell`) trains one model on the one data set
-(``icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0``, split as ``icndm-mpc
-train`` splits it) with one training seed, then measures on the test split: 200- and 500-step
-rollout errors (normalised MSE, RMSE in amperes and in % of the test split's range), the
-contraction certificate (:func:`~icndm_mpc.training.certify_checkpoint`, the same for every
-model), the cost of the exported step (RK4 ``F`` and ``FJ`` with its Jacobians, CasADi virtual
-machine, float64) and the closed loop of the main scenario (NMPC and RTI on the model, with and
-without the disturbance estimator). Cells are cached and resumed by
-:func:`~icndm_mpc.campaigns.bench.grid.run_cells` like any grid's.
-"""
+(``icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --inverter ideal --reach
+earlier``, split as ``icndm-mpc train`` splits it) with one training seed, then measures on the
+test split: 200- and 500-step rollout errors (normalised MSE, RMSE in amperes and in % of the
+test split's range), the contraction certificate
+(:func:`~icndm_mpc.training.certify_checkpoint`, the same for every model), the cost of the
+exported step (RK4 ``F`` and ``FJ`` with its Jacobians, CasADi virtual machine, float64) and the
+closed loop of the main scenario (NMPC and RTI on the model, with and without the disturbance
+estimator). Cells are cached and resumed by :func:`~icndm_mpc.campaigns.bench.grid.run_cells`
+like any grid's."""
 
 from __future__ import annotations
 

@@ -235,7 +235,8 @@ def _intro(data: Mapping[str, Any], budget: str, ran: Mapping[str, list],
         "# PMSM model choice: one data set, one budget", "",
         *(["**Quick configuration**: tiny data and budget; it checks the pipeline and its "
            "numbers are not results.", ""] if quick else []),
-        f"Data: `icndm-mpc simulate pmsm --trajectories {n} --steps {steps} --seed {seed}` "
+        f"Data: `icndm-mpc simulate pmsm --trajectories {n} --steps {steps} --seed {seed} "
+        "--inverter ideal --reach earlier` "
         f"(`{data['file']}`, file checksum `{data.get('file_sha256', '-')}`), split by "
         "trajectory with split "
         "seed 0 as `icndm-mpc train` splits it (70/15/15 %); every number below is on the "

@@ -21,7 +21,12 @@ from icndm_mpc.plants.pmsm.flux import (
 from icndm_mpc.plants.pmsm.integration import newton_dq, rk4_flux_dq, rk4_nominal_dq
 from icndm_mpc.plants.pmsm.params import PMSMParams, resolve_params
 
-__all__ = ["PMSMBase", "PMSMTruth", "PMSMNominal", "motor_state"]
+__all__ = ["REACHES", "PMSMBase", "PMSMTruth", "PMSMNominal", "motor_state"]
+
+#: The excitation's reach (:func:`~icndm_mpc.plants.pmsm.excitation.excite`'s ``rated``):
+#: ``"rated"`` references up to ``i_max`` and speeds at ``n_max`` (the default), ``"earlier"``
+#: the reach the shipped models' data were simulated with.
+REACHES = ("rated", "earlier")
 
 
 class PMSMBase(System):
@@ -48,9 +53,14 @@ class PMSMBase(System):
         if inverter is not None and not isinstance(inverter, Inverter):
             raise ConfigError(f"inverter: expected None or an Inverter, got "
                               f"{type(inverter).__name__}")
+        reach = overrides.pop("reach", REACHES[0])
+        if reach not in REACHES:
+            raise ConfigError(f"reach: expected one of {REACHES}, got {reach!r}")
         #: The inverter of the excitation's data (:func:`~icndm_mpc.plants.pmsm.excite`):
         #: by default the typical one for the truth, none for the nominal model.
         self.inverter = inverter
+        #: The excitation's reach (:data:`REACHES`; ``excite``'s ``rated``).
+        self.reach = reach
         self.motor_params = resolve_params(params, overrides)
 
     def _casadi_currents(self, x: Any, u: Any) -> tuple[Any, Any]:
@@ -90,11 +100,15 @@ class PMSMBase(System):
         truth = isinstance(self, PMSMTruth)
         inv = self.inverter
         x, u = excite(n_trajectories, n_steps, seed, ts=ts, params=self.motor_params,
-                      truth=truth, inverter=inv)
+                      truth=truth, inverter=inv, rated=self.reach == "rated")
         meta = {"kind": "closed-loop PI excitation (icndm_mpc.plants.pmsm.excite)",
                 "truth": truth}
         if inv is not None and inv.enabled:  # the commands were recorded, not the terminals'
             meta["inverter"] = inv.to_dict()
+        # recorded where it is the rated one: a dataset of the earlier reach (all the shipped
+        # models' data) keeps the metadata, and so the hash, it was simulated with
+        if self.reach == "rated":
+            meta["reach"] = "rated"
         return x, u, meta
 
     def _check(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
