@@ -16,7 +16,10 @@ against its glitch-free run; its own profile, so ``--duration`` does not apply) 
 noise and a -10 % / -20 % drift of r_s and psi_p, with the fixed, calibrated and adaptive tubes
 side by side, ``tubes.md``) and ``sensor-faults`` (:mod:`icndm_mpc.campaigns.stress_sensors`:
 a current sensor 1 % low with the tolerance undeclared and declared, 5 % low with the
-monitor's reaction ``none`` and ``derate``, ``sensors.md``) run by default and with
+monitor's reaction ``none`` and ``derate``, ``sensors.md``) and ``limit-transients``
+(:mod:`icndm_mpc.campaigns.stress_transients`: 90 degree steps and a torque reversal along the
+current limit, nominal and with r_s and psi_p 20 % low and high, without a tube and with the
+calibrated one, ``limit_transients.md``) run by default and with
 ``--cases``; ``--quick`` leaves them out
 unless ``--cases`` names them. Their tables join the report; run alone, they replace only
 their own table (the other cases' stored runs are re-rendered), and a rerun of the other
@@ -38,13 +41,16 @@ from icndm_mpc.campaigns.speed_glitch import write_glitch_report  # noqa: E402
 from icndm_mpc.campaigns.stress import CASES, run_stress  # noqa: E402
 from icndm_mpc.campaigns.stress_report import render  # noqa: E402
 from icndm_mpc.campaigns.stress_sensors import write_sensor_report  # noqa: E402
+from icndm_mpc.campaigns.stress_transients import write_transient_report  # noqa: E402
 from icndm_mpc.campaigns.stress_tubes import write_tube_report  # noqa: E402
 
 GLITCH = "speed-glitch"
 TUBES = "current-limit-tubes"
 SENSORS = "sensor-faults"
+TRANSIENTS = "limit-transients"
 #: The separately run cases and their tables.
-TABLES = ((GLITCH, "speed_glitch.md"), (TUBES, "tubes.md"), (SENSORS, "sensors.md"))
+TABLES = ((GLITCH, "speed_glitch.md"), (TUBES, "tubes.md"), (SENSORS, "sensors.md"),
+          (TRANSIENTS, "limit_transients.md"))
 
 DEFAULT_DURATION = 0.04
 QUICK_DURATION = 0.016
@@ -53,7 +59,8 @@ QUICK_DURATION = 0.016
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default=None,
-                   help=f"comma-separated subset of {','.join([*CASES, GLITCH, TUBES, SENSORS])}")
+                   help="comma-separated subset of "
+                        f"{','.join([*CASES, *(name for name, _ in TABLES)])}")
     p.add_argument("--duration", type=float, default=None,
                    help=f"seconds of motor time per case (default {DEFAULT_DURATION:g}, "
                         f"--quick {QUICK_DURATION:g})")
@@ -86,6 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_tube_report(args.out, duration, seed=args.seed, progress=not args.quiet)
         if SENSORS in cases:
             write_sensor_report(args.out, duration, seed=args.seed, progress=not args.quiet)
+        if TRANSIENTS in cases:
+            write_transient_report(args.out, duration, seed=args.seed, progress=not args.quiet)
         if not stress:  # the other cases' stored runs, re-rendered with the new tables
             last = next(table for name, table in reversed(TABLES) if name in cases)
             report = render(args.out) if (out / "metrics.json").is_file() else out / last

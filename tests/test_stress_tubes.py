@@ -89,3 +89,56 @@ def test_closed_loop_records_the_python_mpcs_monitor():
                       SimSettings(ts=1e-4, delay_steps=1, progress=False))
     assert res.model_outside is not None and res.model_outside.shape == (40,)
     assert summarize(res)["model_monitor"]["verdict"] == "inside its calibrated envelope"
+
+
+def test_the_limit_transients_profile_jumps_along_the_limit():
+    from icndm_mpc.campaigns.stress import stress_profile
+    from icndm_mpc.campaigns.stress_transients import ANGLES_DEG, transient_case
+    from icndm_mpc.plants.pmsm import PMSMParams
+
+    p = PMSMParams()
+    refs, speed, segments = stress_profile(transient_case(2200.0), 0.03, 1e-4, p)
+    assert len(segments) == len(ANGLES_DEG)
+    assert np.allclose(speed, p.rpm_to_omega_e(2200.0))  # held
+    angles = []
+    for s in segments:
+        i_d, i_q = s["references_A"]
+        assert math.hypot(i_d, i_q) == pytest.approx(p.i_max)  # on the limit
+        assert np.allclose(refs[s["k0"]:s["k1"]], (i_d, i_q))
+        angles.append(math.degrees(math.atan2(-i_d, i_q)))
+    steps = np.diff(angles)
+    assert np.count_nonzero(np.isclose(np.abs(steps), 90.0)) == 4  # +90 and back, twice
+    reversals = [k for k in range(len(segments) - 1)
+                 if np.isclose(segments[k]["references_A"][0], segments[k + 1]["references_A"][0])
+                 and segments[k]["references_A"][1] * segments[k + 1]["references_A"][1] < 0]
+    assert len(reversals) == 4  # i_q reversed at the same i_d, and back, twice
+
+
+def test_the_limit_transients_goal_names_each_miss():
+    from icndm_mpc.campaigns.stress_transients import goal_misses
+
+    ok = {"samples_above_i_max": 0, "error": None, "max_current_A": 399.0}
+    bad = {"samples_above_i_max": 3, "error": None, "max_current_A": 400.8}
+    m = {"speeds": {"1500": {"runs": {"a": {"nominal": {"none": bad, "calibrated": ok}}}},
+                    "3000": {"runs": {"b": {"drift+20%": {"calibrated": bad}}}}}}
+    assert goal_misses(m) == ["3000 rpm b/drift+20%: 3 samples, max 400.8 A"]  # tightened only
+
+
+@pytest.mark.slow
+def test_the_limit_transients_report_small(tmp_path):
+    import json
+
+    from icndm_mpc.campaigns.stress_transients import write_transient_report
+
+    path = write_transient_report(tmp_path, 0.03, controllers=("icndm-rti-py",),
+                                  conditions=("nominal",), tubes=("calibrated",),
+                                  speeds=(2200.0,), progress=False)
+    text = path.read_text()
+    m = json.loads((tmp_path / "limit_transients.json").read_text())
+    o = m["speeds"]["2200"]["runs"]["icndm-rti-py"]["nominal"]["calibrated"]
+    assert m["speeds"]["2200"]["config"]["case"] == "limit-transients 2200 rpm"
+    assert o["error"] is None and o["max_current_A"] > 0.9 * 400.0  # it drove to the limit
+    assert m["goal"]["met"] == (o["samples_above_i_max"] == 0)
+    assert ("Goal, 0 samples above i_max with the calibrated tube: "
+            + ("met" if m["goal"]["met"] else "missed in 1 runs")) in text
+    assert "### 2200 rpm" in text and text.count("| icndm-rti-py | nominal | calibrated |") == 1

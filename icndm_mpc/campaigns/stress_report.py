@@ -133,8 +133,8 @@ def render(out_dir: str | Path) -> Path:
         marks = [int(k) for k in metrics["case_info"][name]["glitch_samples"]]
         currents_figure(out / f"case_{name}.png", results, name, marks)
         lines += case_section(name, metrics)
-    # stress_tubes, stress_sensors, speed_glitch, when they ran
-    for table in ("tubes.md", "sensors.md", "speed_glitch.md"):
+    # stress_tubes, stress_transients, stress_sensors, speed_glitch, when they ran
+    for table in ("tubes.md", "limit_transients.md", "sensors.md", "speed_glitch.md"):
         if (out / table).is_file():
             lines += [(out / table).read_text()]
     path = out / "report.md"

@@ -43,20 +43,27 @@ from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
 from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.campaigns.registry import build_controller, shipped_model
-from icndm_mpc.campaigns.stress import CASES, settings_dir, stress_profile
+from icndm_mpc.campaigns.stress import CASES, StressCase, settings_dir, stress_profile
 from icndm_mpc.closedloop.metrics import monitor_summary
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
-__all__ = ["CONDITIONS", "TUBES", "TUBE_CONTROLLERS", "noise_bound", "run_tube", "run_tubes",
-           "tube_table", "write_tube_report"]
+__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "SQP_TUBE", "SQP_ITERATIONS",
+           "TUBE_CONTROLLERS", "noise_bound",
+           "run_tube", "run_tubes", "tube_table", "write_tube_report"]
 
 #: Conditions: (sensor noise std per axis in A, relative drift of r_s and psi_p).
 CONDITIONS: dict[str, tuple[float, float]] = {
     "nominal": (0.0, 0.0), "noise-2A": (2.0, 0.0), "drift-10%": (0.0, -0.1),
-    "drift-20%": (0.0, -0.2)}
+    "drift-20%": (0.0, -0.2), "drift+20%": (0.0, 0.2)}
+#: The conditions of the current-limit-tubes table.
+TUBE_CONDITIONS = ("nominal", "noise-2A", "drift-10%", "drift-20%")
 #: The tubes (module docstring).
 TUBES = ("none", "fixed", "calibrated", "adaptive")
+#: The calibrated tube with the RTIs' sample iterated: ``sqp_iterations`` extra SQP iterations
+#: (the one QP of a real-time iteration is linearised along the last plan, which a step of the
+#: reference leaves behind; the NMPC solves to convergence and is not run with it).
+SQP_TUBE, SQP_ITERATIONS = "calibrated+sqp3", 3
 #: The controllers: the NMPC, the Python RTI and the compiled RTI (its C step runs the same
 #: monitor and adaptive tube).
 TUBE_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
@@ -87,21 +94,23 @@ def _source(tube: str) -> Any:
 
 def _settings_dir(root: Path, tube: str, nu: float) -> Path:
     on = {"current_tightening": tube != "none", "adaptive_tightening": tube == "adaptive",
-          "measurement_noise": nu if tube in ("calibrated", "adaptive") else 0.0}
-    return settings_dir({"nmpc.toml": on, "rti.toml": on}, root)
+          "measurement_noise": nu if tube in ("calibrated", "adaptive", SQP_TUBE) else 0.0}
+    rti = {**on, "sqp_iterations": SQP_ITERATIONS} if tube == SQP_TUBE else on
+    return settings_dir({"nmpc.toml": on, "rti.toml": rti}, root)
 
 
 def run_tube(controller: str, condition: str, tube: str, duration: float,
-             seed: int = 0) -> dict[str, Any]:
-    """One run (module docstring); returns its outcome."""
-    if condition not in CONDITIONS or tube not in TUBES:
-        raise ConfigError(f"expected a condition of {list(CONDITIONS)} and a tube of {TUBES}, "
+             seed: int = 0, case: StressCase = CASES["current-limit"]) -> dict[str, Any]:
+    """One run (module docstring) of the case's profile; returns its outcome."""
+    if condition not in CONDITIONS or tube not in (*TUBES, SQP_TUBE):
+        raise ConfigError(f"expected a condition of {list(CONDITIONS)} and a tube of "
+                          f"{(*TUBES, SQP_TUBE)}, "
                           f"got {condition!r}, {tube!r}")
     sigma, drift = CONDITIONS[condition]
     params = PMSMParams()
     sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed, noise_std=sigma, stop_on_error=False,
                       progress=False)
-    refs, speed, segments = stress_profile(CASES["current-limit"], duration, sim.ts, params)
+    refs, speed, segments = stress_profile(case, duration, sim.ts, params)
     with tempfile.TemporaryDirectory(prefix="tubes-") as tmp:
         folder = _settings_dir(Path(tmp), tube, noise_bound(sigma) if sigma else 0.0)
         # the plant is behind an ideal inverter: no dead-time feed-forward
@@ -123,25 +132,29 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
             "wall_time_s": time.perf_counter() - t0}
 
 
-def run_tubes(duration: float, *, conditions: Sequence[str] = tuple(CONDITIONS),
+def run_tubes(duration: float, *, conditions: Sequence[str] = TUBE_CONDITIONS,
               tubes: Sequence[str] = TUBES, controllers: Sequence[str] = TUBE_CONTROLLERS,
-              seed: int = 0, progress: bool = True) -> dict[str, Any]:
-    """Every (controller, condition, tube); ``{"runs": {CONTROLLER: {CONDITION: {TUBE: ..}}}}``
-    with the configuration."""
+              seed: int = 0, progress: bool = True,
+              case: StressCase = CASES["current-limit"]) -> dict[str, Any]:
+    """Every (controller, condition, tube) on the case's profile; ``{"runs": {CONTROLLER:
+    {CONDITION: {TUBE: ..}}}}`` with the configuration."""
     runs: dict[str, Any] = {}
     t0 = time.perf_counter()
     for c in controllers:
         for cond in conditions:
             for tube in tubes:
-                o = run_tube(c, cond, tube, duration, seed)
+                if tube == SQP_TUBE and "nmpc" in c:
+                    continue  # (SQP_TUBE)
+                o = run_tube(c, cond, tube, duration, seed, case)
                 runs.setdefault(c, {}).setdefault(cond, {})[tube] = o
                 if progress:
                     mon = o["model_monitor"] or {}
-                    print(f"[tubes] {c:12s} {cond:9s} {tube:10s} above "
+                    print(f"[{case.name}] {c:12s} {cond:9s} {tube:10s} above "
                           f"{o['samples_above_i_max']:3d}  shortfall {o['shortfall_A']:6.2f} A"
                           f"  first flag {mon.get('first_flag_s')}  ({o['wall_time_s']:.1f} s)",
                           flush=True)
     return {"runs": runs, "config": {"duration_s": duration, "seed": seed, "eps": _EPS,
+                                     "case": case.name,
                                      "controllers": list(controllers),
                                      "conditions": {k: CONDITIONS[k] for k in conditions},
                                      "tubes": list(tubes),
