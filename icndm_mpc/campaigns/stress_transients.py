@@ -21,7 +21,14 @@ from typing import Any
 
 from icndm_mpc._core.io import atomic_write_text, write_json
 from icndm_mpc.campaigns.stress import StressCase
-from icndm_mpc.campaigns.stress_tubes import SQP_TUBE, TUBE_CONTROLLERS, run_tubes, tube_table
+from icndm_mpc.campaigns.stress_tubes import (
+    LOOP_SQP_TUBE,
+    LOOP_TUBE,
+    SQP_TUBE,
+    TUBE_CONTROLLERS,
+    run_tubes,
+    tube_table,
+)
 from icndm_mpc.plants.pmsm import PMSMParams
 
 __all__ = ["TRANSIENTS", "ANGLES_DEG", "SPEEDS_RPM", "CONDITIONS", "TUBES", "on_limit_at",
@@ -36,7 +43,7 @@ ANGLES_DEG = (40.0, 130.0, 40.0, 140.0, 40.0, 60.0, 150.0, 60.0, 120.0, 60.0)
 SPEEDS_RPM = (1500.0, 2200.0, 3000.0)
 #: The conditions and tubes run (:data:`~icndm_mpc.campaigns.stress_tubes.CONDITIONS`).
 CONDITIONS = ("nominal", "drift-20%", "drift+20%")
-TUBES = ("none", "calibrated", SQP_TUBE)
+TUBES = ("none", "calibrated", SQP_TUBE, LOOP_TUBE, LOOP_SQP_TUBE)
 
 
 def on_limit_at(angle_deg: float, i_max: float) -> tuple[float, float]:
@@ -87,8 +94,9 @@ def write_transient_report(out_dir: str | Path, duration: float, *, seed: int = 
     misses = goal_misses(metrics)
     metrics["goal"] = {"rule": "0 samples above i_max with the calibrated tube",
                        "met": not misses, "misses": misses}
-    if SQP_TUBE in kw["tubes"]:
-        metrics["goal"][SQP_TUBE] = goal_misses(metrics, SQP_TUBE)
+    others = [t for t in kw["tubes"] if t not in ("none", "calibrated")]
+    for t in others:
+        metrics["goal"][t] = goal_misses(metrics, t)
     write_json(out / "limit_transients.json", metrics)
     seg = duration / len(ANGLES_DEG)
     verdict = ("met: no sample above i_max with the calibrated tube in any run" if not misses
@@ -105,15 +113,20 @@ def write_transient_report(out_dir: str | Path, duration: float, *, seed: int = 
         "the certified propagation, current_tightening = true), and for the two RTIs "
         f"`{SQP_TUBE}`: the calibrated tube with sqp_iterations = 3 (a real-time iteration's "
         "one QP is linearised along the last plan, which a step of the reference leaves "
-        "behind: the tube covers the model's error, not that linearisation's). Columns as in "
+        "behind: the tube covers the model's error, not that linearisation's); "
+        f"`{LOOP_TUBE}`: the bound calibrated on closed-loop data beside the open-loop set "
+        "(the card's model_error_bound_closed_loop: the controllers' own transients, "
+        "icndm-mpc calibrate --closed-loop), and for the RTIs with 3 SQP iterations "
+        f"(`{LOOP_SQP_TUBE}`). Columns as in "
         "current-limit-tubes; the shortfall here includes references the voltage limit "
         "leaves unreachable at the higher speeds.", "",
         f"Goal, 0 samples above i_max with the calibrated tube: {verdict}.", ""]
-    if SQP_TUBE in metrics["goal"]:
-        sqp = metrics["goal"][SQP_TUBE]
-        lines += [f"With `{SQP_TUBE}` (the RTIs): "
-                  + ("no sample above i_max in any run." if not sqp else
-                     f"{len(sqp)} runs above i_max: " + "; ".join(sqp) + "."), ""]
+    for t in others:
+        got = metrics["goal"][t]
+        who = " (the RTIs)" if t in (SQP_TUBE, LOOP_SQP_TUBE) else ""
+        lines += [f"With `{t}`{who}: "
+                  + ("no sample above i_max in any run." if not got else
+                     f"{len(got)} runs above i_max: " + "; ".join(got) + "."), ""]
     for rpm, m in metrics["speeds"].items():
         lines += [f"### {rpm} rpm", "", tube_table(m), ""]
     path = out / "limit_transients.md"

@@ -48,7 +48,8 @@ from icndm_mpc.closedloop.metrics import monitor_summary
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
-__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "SQP_TUBE", "SQP_ITERATIONS",
+__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "SQP_TUBE", "SQP_ITERATIONS", "LOOP_TUBE",
+           "LOOP_SQP_TUBE", "VARIANTS",
            "TUBE_CONTROLLERS", "noise_bound",
            "run_tube", "run_tubes", "tube_table", "write_tube_report"]
 
@@ -64,6 +65,13 @@ TUBES = ("none", "fixed", "calibrated", "adaptive")
 #: (the one QP of a real-time iteration is linearised along the last plan, which a step of the
 #: reference leaves behind; the NMPC solves to convergence and is not run with it).
 SQP_TUBE, SQP_ITERATIONS = "calibrated+sqp3", 3
+#: The bound calibrated on closed-loop data beside the open-loop set (the card's
+#: ``model_error_bound_closed_loop``, ``icndm-mpc calibrate --closed-loop``), and the same with
+#: the RTIs' sample iterated.
+LOOP_TUBE, LOOP_SQP_TUBE = "closed-loop", "closed-loop+sqp3"
+#: The tubes beyond :data:`TUBES`.
+VARIANTS = (SQP_TUBE, LOOP_TUBE, LOOP_SQP_TUBE)
+_LOOP_KEY = "model_error_bound_closed_loop"
 #: The controllers: the NMPC, the Python RTI and the compiled RTI (its C step runs the same
 #: monitor and adaptive tube).
 TUBE_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
@@ -80,31 +88,34 @@ def noise_bound(sigma: float, eps: float = _EPS) -> float:
 def _source(tube: str) -> Any:
     """The ICNDM source of a tube: the shipped card, or with the test split's max as bound."""
     card = json.loads((_MODEL / "card.json").read_text())
-    if tube == "fixed" and _OLD_KEY not in card:
-        raise ConfigError(f"{_MODEL}/card.json: expected {_OLD_KEY!r} (python -m "
-                          "icndm_mpc.control.tube ... --key model_error_bound_test_max --write)")
+    key = {"fixed": _OLD_KEY, LOOP_TUBE: _LOOP_KEY, LOOP_SQP_TUBE: _LOOP_KEY}.get(tube)
+    if key is not None and key not in card:
+        raise ConfigError(f"{_MODEL}/card.json: expected {key!r} (its card's commands: "
+                          f"python -m icndm_mpc.control.tube ... --key {_OLD_KEY} --write, "
+                          f"icndm-mpc calibrate ... --closed-loop ... --key {_LOOP_KEY} --write)")
 
     def build(params: PMSMParams) -> Any:
         model = shipped_model(_MODEL)
-        if tube == "fixed":
-            model.update_card(model_error_bound=card[_OLD_KEY])
+        if key is not None:
+            model.update_card(model_error_bound=card[key])
         return model
     return build
 
 
 def _settings_dir(root: Path, tube: str, nu: float) -> Path:
     on = {"current_tightening": tube != "none", "adaptive_tightening": tube == "adaptive",
-          "measurement_noise": nu if tube in ("calibrated", "adaptive", SQP_TUBE) else 0.0}
-    rti = {**on, "sqp_iterations": SQP_ITERATIONS} if tube == SQP_TUBE else on
+          "measurement_noise": nu if tube in ("calibrated", "adaptive", *VARIANTS) else 0.0}
+    sqp = tube in (SQP_TUBE, LOOP_SQP_TUBE)
+    rti = {**on, "sqp_iterations": SQP_ITERATIONS} if sqp else on
     return settings_dir({"nmpc.toml": on, "rti.toml": rti}, root)
 
 
 def run_tube(controller: str, condition: str, tube: str, duration: float,
              seed: int = 0, case: StressCase = CASES["current-limit"]) -> dict[str, Any]:
     """One run (module docstring) of the case's profile; returns its outcome."""
-    if condition not in CONDITIONS or tube not in (*TUBES, SQP_TUBE):
+    if condition not in CONDITIONS or tube not in (*TUBES, *VARIANTS):
         raise ConfigError(f"expected a condition of {list(CONDITIONS)} and a tube of "
-                          f"{(*TUBES, SQP_TUBE)}, "
+                          f"{(*TUBES, *VARIANTS)}, "
                           f"got {condition!r}, {tube!r}")
     sigma, drift = CONDITIONS[condition]
     params = PMSMParams()
@@ -143,7 +154,7 @@ def run_tubes(duration: float, *, conditions: Sequence[str] = TUBE_CONDITIONS,
     for c in controllers:
         for cond in conditions:
             for tube in tubes:
-                if tube == SQP_TUBE and "nmpc" in c:
+                if tube in (SQP_TUBE, LOOP_SQP_TUBE) and "nmpc" in c:
                     continue  # (SQP_TUBE)
                 o = run_tube(c, cond, tube, duration, seed, case)
                 runs.setdefault(c, {}).setdefault(cond, {})[tube] = o

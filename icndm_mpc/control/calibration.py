@@ -64,15 +64,32 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_int, positive
 
-__all__ = ["RULE", "STEPS", "STRIDE", "MAX_STEPS", "COVERAGE_MIN", "UNIT_FACTOR", "SHRINK_MAX",
+__all__ = ["RULE", "CLOSED_LOOP_RULE", "STEPS", "STRIDE", "LOOP_STRIDE", "MAX_STEPS",
+           "COVERAGE_MIN", "UNIT_FACTOR", "SHRINK_MAX", "HELD_OUT_GOAL", "REGIONS", "LOOP_KIND",
            "conformal_rank", "calibrate_model_error", "check_calibration_data", "check_shrink",
-           "add_arguments", "run", "main"]
+           "held_out_exceedance", "loop_command", "add_arguments", "run", "main"]
 
 #: Open-loop steps calibrated by default: N + 1 of the shipped settings (N = 10 with delay
 #: compensation).
 STEPS = 11
 #: Every this-many-th sample starts a rollout by default (starts 10 apart are less correlated).
 STRIDE = 10
+
+#: The generator ``kind`` of closed-loop calibration data (:mod:`icndm_mpc.campaigns.loop_data`).
+LOOP_KIND = "closed-loop transients (icndm_mpc.campaigns.loop_data)"
+#: Every this-many-th sample of a closed-loop set starts a rollout by default.
+LOOP_STRIDE = 5
+#: The held-out exceedance the closed-loop calibration aims at, in units of eps.
+HELD_OUT_GOAL = 2.0
+#: Regions of :func:`held_out_exceedance`: (speed share of the top speed, current share of
+#: i_max) intervals.
+REGIONS = tuple(((w_lo, w_hi), (i_lo, i_hi))
+                for w_lo, w_hi in ((0.0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.01))
+                for i_lo, i_hi in ((0.0, 0.9), (0.9, 2.0)))
+#: How closed-loop data join the bound.
+CLOSED_LOOP_RULE = ("the open-loop and the closed-loop sets each at delta / 2 (delta / (4 M) "
+                    "per bound, union bound), every b_m and g_m the larger of the two: it "
+                    "bounds the (1 - eps)-quantile of either set's distribution of starts")
 
 #: The rule, as the card states it.
 RULE = ("k-th largest of n one-step errors, k the largest with BinomCDF(k - 1; n, eps) <= "
@@ -248,8 +265,10 @@ def _stride(stride: int | None, ds: Any, steps: int, eps: float, delta_each: flo
 def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 1e-3,
                           delta: float = 1e-2, stride: int | None = STRIDE,
                           data_command: str = "",
-                          steps: int = STEPS, coverage: float = COVERAGE_MIN
-                          ) -> dict[str, Any]:
+                          steps: int = STEPS, coverage: float = COVERAGE_MIN,
+                          closed_loop: Sequence[str | Path] = (),
+                          held_out: Sequence[str | Path] = (),
+                          loop_stride: int = LOOP_STRIDE) -> dict[str, Any]:
     """The calibrated bounds of the exported model on a calibration dataset (module docstring).
 
     Parameters
@@ -270,6 +289,14 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     coverage
         The least share of the model's data region the data must span per variable
         (:func:`check_calibration_data`; recorded).
+    closed_loop
+        Closed-loop datasets (:mod:`icndm_mpc.campaigns.loop_data`: the controllers' own
+        transients), calibrated beside ``data``: each family then at ``delta / 2`` (``delta /
+        (4 steps)`` per bound), and every ``b_m``, ``g_m`` the larger of the two
+        (:data:`CLOSED_LOOP_RULE`); every ``loop_stride``-th sample of them starts a rollout.
+    held_out
+        Closed-loop datasets the calibration does not see: the exceedance of the bounds on
+        every start of them, overall and per region (:func:`held_out_exceedance`; recorded).
 
     Returns
     -------
@@ -304,14 +331,46 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
                           f"{data} drawn with the training data's seed {train.get('seed')} "
                           f"(simulate it with another --seed)")
     check_calibration_data(info, ds, str(data), coverage)
-    stride = _stride(stride, ds, steps, eps, delta / (2 * steps))
+    families = 2 if closed_loop else 1
+    delta_each = float(delta) / (2 * steps * families)
+    stride = _stride(stride, ds, steps, eps, delta_each)
+    # the open-loop set covers the model's region; the closed-loop ones add what the loop
+    # visits (i_d <= 0 only, e.g.), checked for all but coverage
+    loops = [_loop_set(f, info, train, 0.0) for f in closed_loop]
+    held = [_loop_set(f, info, train, 0.0) for f in held_out]
     torch_model = load_model(model_dir).double()
     pm = to_casadi(torch_model)
-    err, gain = _rollout_errors(pm.discrete(ds.ts), pm.jacobians(ds.ts), ds, steps, stride)
-    delta_each = float(delta) / (2 * steps)
+    F, FJ = pm.discrete(ds.ts), pm.jacobians(ds.ts)
+    err, gain = _rollout_errors(F, FJ, ds, steps, stride)
     k = conformal_rank(err.shape[1], eps, delta_each)
     b = np.sort(err, axis=1)[:, ::-1][:, k - 1]
     g = np.sort(gain, axis=1)[:, ::-1][:, k - 1]
+    extra: dict[str, Any] = {}
+    if loops:
+        check_int(loop_stride, "loop_stride", 1)
+        parts = [_rollout_errors(F, FJ, d, steps, loop_stride) for _, d in loops]
+        e_cl = np.concatenate([e for e, _ in parts], axis=1)
+        g_cl = np.concatenate([gg for _, gg in parts], axis=1)
+        k_cl = conformal_rank(e_cl.shape[1], eps, delta_each)
+        b_cl = np.sort(e_cl, axis=1)[:, ::-1][:, k_cl - 1]
+        gb_cl = np.sort(g_cl, axis=1)[:, ::-1][:, k_cl - 1]
+        extra["open_loop"] = {"m_step": [float(v) for v in b],
+                              "sensitivity": [float(v) for v in g],
+                              "n_samples": int(err.shape[1]), "rank": k}
+        extra["closed_loop"] = {
+            "m_step": [float(v) for v in b_cl], "sensitivity": [float(v) for v in gb_cl],
+            "n_samples": int(e_cl.shape[1]), "rank": k_cl, "stride": int(loop_stride),
+            "max": float(e_cl[0].max()), "data": [str(f) for f in closed_loop],
+            "data_with_meta_sha256": [dataset_sha256(f) for f in closed_loop],
+            "controllers": [d.meta.get("generator", {}).get("controller") for _, d in loops],
+            "data_commands": [loop_command(f, d.meta) for f, d in loops],
+            "rule": CLOSED_LOOP_RULE}
+        b, g = np.maximum(b, b_cl), np.maximum(g, gb_cl)
+    if held:
+        extra["held_out"] = held_out_exceedance(F, FJ, [d for _, d in held], b, eps)
+        extra["held_out"]["data"] = [str(f) for f in held_out]
+        extra["held_out"]["data_commands"] = [loop_command(f, d.meta) for f, d in held]
+        extra["held_out"]["data_with_meta_sha256"] = [dataset_sha256(f) for f in held_out]
     return {
         "value": float(b[0]), "m_step": [float(v) for v in b],
         "sensitivity": [float(v) for v in g], "statistic": "calibrated", "rule": RULE,
@@ -325,10 +384,73 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         "data": str(data), "data_with_meta_sha256": dataset_sha256(data),
         "data_command": data_command, "data_seed": ds.meta.get("seed"),
         "weights_sha256": torch_model.weights_sha256(), "ts": float(ds.ts),
+        **extra,
         "command": (f"python -m icndm_mpc.control.calibration {model_dir} {data} --eps {eps:g} "
                     f"--delta {delta:g} --stride {stride} --steps {steps} --write"
-                    + (f" --data-command '{data_command}'" if data_command else "")),
+                    + (f" --data-command '{data_command}'" if data_command else "")
+                    + (f" --closed-loop {','.join(map(str, closed_loop))} --loop-stride "
+                       f"{loop_stride}" if closed_loop else "")
+                    + (f" --held-out {','.join(map(str, held_out))}" if held_out else "")),
     }
+
+
+def loop_command(path: str | Path, meta: dict[str, Any]) -> str:
+    """The command that regenerates a closed-loop dataset, from its metadata."""
+    g = meta.get("generator") or {}
+    return (f"python -m icndm_mpc.campaigns.loop_data --model {g.get('model')} --controller "
+            f"{g.get('controller')} --runs {g.get('runs')} --steps {g.get('steps')} --seed "
+            f"{meta.get('seed')} --out {path}")
+
+
+def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
+              coverage: float) -> tuple[Path, Any]:
+    """A closed-loop dataset, checked as the open-loop one (not the training seed's)."""
+    from icndm_mpc.data import load_dataset
+
+    ds = load_dataset(path)
+    gen = ds.meta.get("generator") or {}
+    if gen.get("kind") != LOOP_KIND:
+        raise ConfigError(f"closed-loop data {path}: expected a dataset of "
+                          f"icndm_mpc.campaigns.loop_data, got generator {gen.get('kind')!r}")
+    if "seed" in train and ds.meta.get("seed") == train.get("seed"):
+        raise ConfigError(f"closed-loop data {path}: expected another seed than the training "
+                          f"data's {train.get('seed')}")
+    check_calibration_data(info, ds, str(path), coverage)
+    return Path(path), ds
+
+
+def held_out_exceedance(F: Any, FJ: Any, sets: Sequence[Any], b: np.ndarray,
+                        eps: float) -> dict[str, Any]:
+    """The share of starts (every sample of ``sets``) whose ``m``-step error exceeds ``b_m``,
+    in units of ``eps``, for ``b_1``, ``b_2`` and ``b_M``: overall and per region of the start
+    (:data:`REGIONS`: its speed as a share of the motor's top speed ``n_max``, its current as a
+    share of ``i_max``, both from each set's metadata)."""
+    steps = len(b)
+    errs, feats = [], []
+    for d in sets:
+        e, _ = _rollout_errors(F, FJ, d, steps, 1)
+        starts = np.arange(0, d.u.shape[1] - steps + 1)
+        x0 = d.x[:, starts].reshape(-1, d.n_states)
+        w0 = np.abs(d.u[:, starts, -1].reshape(-1))
+        p = d.meta.get("params") or {}
+        i_max = float(p.get("i_max", np.linalg.norm(d.x, axis=-1).max()))
+        w_max = float(p["n_max"]) * float(p["p"]) * 2 * np.pi / 60 if "n_max" in p else w0.max()
+        errs.append(e)
+        feats.append(np.column_stack([w0 / w_max, np.linalg.norm(x0, axis=1) / i_max]))
+    e, f = np.concatenate(errs, axis=1), np.concatenate(feats)
+    ms = sorted({0, 1, steps - 1})
+
+    def share(sel: np.ndarray) -> dict[str, float]:
+        return {f"b_{m + 1}": float(np.mean(e[m, sel] > b[m]) / eps) for m in ms}
+
+    regions = []
+    for (w_lo, w_hi), (i_lo, i_hi) in REGIONS:
+        sel = (f[:, 0] >= w_lo) & (f[:, 0] < w_hi) & (f[:, 1] >= i_lo) & (f[:, 1] < i_hi)
+        if sel.any():
+            regions.append({"speed_share": [w_lo, w_hi], "current_share": [i_lo, i_hi],
+                            "starts": int(sel.sum()), "exceedance_eps": share(sel)})
+    return {"starts": int(e.shape[1]), "exceedance_eps": share(np.ones(e.shape[1], bool)),
+            "regions": regions, "goal_eps": HELD_OUT_GOAL}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -342,6 +464,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=STEPS,
                    help=f"open-loop steps M calibrated (1..{MAX_STEPS})")
     p.add_argument("--data-command", default="", help="the command that regenerated DATA")
+    p.add_argument("--closed-loop", default="", help="closed-loop datasets (comma-"
+                   "separated; python -m icndm_mpc.campaigns.loop_data) calibrated beside DATA")
+    p.add_argument("--loop-stride", type=int, default=LOOP_STRIDE,
+                   help=f"every n-th closed-loop sample starts a rollout (default {LOOP_STRIDE})")
+    p.add_argument("--held-out", default="", help="closed-loop datasets (comma-separated) the "
+                   "calibration does not see: the bound's exceedance on them is recorded")
+    p.add_argument("--key", default="model_error_bound",
+                   help="card key to write (default model_error_bound, the one the tube uses)")
     p.add_argument("--write", action="store_true", help="store it as the card's bound")
     p.add_argument("--force", action="store_true", help=f"with --write: accept a bound more "
                    f"than {SHRINK_MAX:g}x below the card's")
@@ -360,13 +490,20 @@ def run(args: argparse.Namespace) -> int:
     check_size(args.steps, "--steps", 1, MAX_STEPS)
     if args.write:  # a read-only or full model folder refused before the calibration's work
         check_writable(Path(args.model_dir) / "card.json")
+    def files(text: str) -> list[str]:
+        return [f.strip() for f in text.split(",") if f.strip()]
+
     rec = calibrate_model_error(args.model_dir, args.data, args.eps, args.delta, args.stride,
-                                args.data_command, args.steps)
-    if args.write:
+                                args.data_command, args.steps,
+                                closed_loop=files(args.closed_loop),
+                                held_out=files(args.held_out), loop_stride=args.loop_stride)
+    if args.key != "model_error_bound":
+        rec["command"] += f" --key {args.key}"
+    elif args.write:
         check_shrink(args.model_dir, rec, args.force)
     print(json.dumps(rec, indent=2))
     if args.write:
-        print(f"wrote {write_model_error_bound(args.model_dir, rec)}")
+        print(f"wrote {write_model_error_bound(args.model_dir, rec, args.key)}")
     return 0
 
 
