@@ -4,6 +4,8 @@ held-out closed-loop starts per region (icndm_mpc.control.calibration)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -94,6 +96,9 @@ def test_the_bound_is_the_larger_of_both_families_and_held_out_is_counted(sets):
     assert ho["starts"] == e1.size
     assert ho["exceedance_eps"]["b_1"] == pytest.approx(np.mean(e1 > rec["value"]) / 0.05)
     assert sum(r["starts"] for r in ho["regions"]) == ho["starts"]
+    alone_ex = ho["exceedance_eps_open_loop_bound"]  # the open-loop family's bound alone
+    assert set(alone_ex) == set(ho["exceedance_eps"])
+    assert all(ho["exceedance_eps"][k] <= alone_ex[k] for k in alone_ex)  # b >= b_open
     assert len(ho["regions"]) <= len(REGIONS)
 
 
@@ -103,3 +108,18 @@ def test_open_loop_data_are_refused_as_closed_loop_data(sets):
     with pytest.raises(ConfigError, match="expected a dataset of icndm_mpc.campaigns.loop_data"):
         calibrate_model_error(model, paths["open"], eps=0.05, delta=0.1, stride=5, steps=3,
                               closed_loop=[paths["open"]])
+
+
+def test_a_closed_loop_tube_needs_the_cards_record(tmp_path, monkeypatch, root):
+    import shutil
+
+    import icndm_mpc.campaigns.stress_tubes as st
+
+    folder = tmp_path / "m"
+    shutil.copytree(root / "models" / "pmsm_icndm", folder)
+    card = json.loads((folder / "card.json").read_text())
+    card.pop("model_error_bound_closed_loop", None)
+    (folder / "card.json").write_text(json.dumps(card))
+    monkeypatch.setattr(st, "_MODEL", folder)
+    with pytest.raises(ConfigError, match="expected 'model_error_bound_closed_loop'"):
+        st._source(st.LOOP_TUBE)

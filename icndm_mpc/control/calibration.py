@@ -367,7 +367,8 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
             "rule": CLOSED_LOOP_RULE}
         b, g = np.maximum(b, b_cl), np.maximum(g, gb_cl)
     if held:
-        extra["held_out"] = held_out_exceedance(F, FJ, [d for _, d in held], b, eps)
+        b_alone = np.array(extra["open_loop"]["m_step"]) if loops else None
+        extra["held_out"] = held_out_exceedance(F, FJ, [d for _, d in held], b, eps, b_alone)
         extra["held_out"]["data"] = [str(f) for f in held_out]
         extra["held_out"]["data_commands"] = [loop_command(f, d.meta) for f, d in held]
         extra["held_out"]["data_with_meta_sha256"] = [dataset_sha256(f) for f in held_out]
@@ -420,11 +421,12 @@ def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
 
 
 def held_out_exceedance(F: Any, FJ: Any, sets: Sequence[Any], b: np.ndarray,
-                        eps: float) -> dict[str, Any]:
+                        eps: float, b_open: np.ndarray | None = None) -> dict[str, Any]:
     """The share of starts (every sample of ``sets``) whose ``m``-step error exceeds ``b_m``,
     in units of ``eps``, for ``b_1``, ``b_2`` and ``b_M``: overall and per region of the start
     (:data:`REGIONS`: its speed as a share of the motor's top speed ``n_max``, its current as a
-    share of ``i_max``, both from each set's metadata)."""
+    share of ``i_max``, both from each set's metadata); with ``b_open`` (the open-loop
+    family's bounds alone) also theirs overall, what the closed-loop data change."""
     steps = len(b)
     errs, feats = [], []
     for d in sets:
@@ -449,8 +451,12 @@ def held_out_exceedance(F: Any, FJ: Any, sets: Sequence[Any], b: np.ndarray,
         if sel.any():
             regions.append({"speed_share": [w_lo, w_hi], "current_share": [i_lo, i_hi],
                             "starts": int(sel.sum()), "exceedance_eps": share(sel)})
-    return {"starts": int(e.shape[1]), "exceedance_eps": share(np.ones(e.shape[1], bool)),
-            "regions": regions, "goal_eps": HELD_OUT_GOAL}
+    out = {"starts": int(e.shape[1]), "exceedance_eps": share(np.ones(e.shape[1], bool)),
+           "regions": regions, "goal_eps": HELD_OUT_GOAL}
+    if b_open is not None:
+        out["exceedance_eps_open_loop_bound"] = {f"b_{m + 1}": float(np.mean(e[m] > b_open[m])
+                                                                      / eps) for m in ms}
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
