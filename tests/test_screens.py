@@ -219,4 +219,6 @@ def test_the_glitch_campaign_judges_against_the_glitch_free_run(nominal_model, t
     assert not r0["done"] and r0["speed_flagged_in_glitch"] == 0
     assert r0["rmse_excess_A"] > 1.0 and 1 <= r0["flagged_good"] <= 5
     head, rows = glitch_table({"c-library": [r], "rti-py": [r0]})
-    assert len(rows) == 2 and rows[0][-1] == "yes" and rows[1][-1] == "no"
+    done = head.index("within 5 flags and 1 A")
+    assert len(rows) == 2 and rows[0][done] == "yes" and rows[1][done] == "no"
+    assert [row[head.index("outside the data region")] for row in rows] == ["-", "-"]  # no card

@@ -159,5 +159,8 @@ def test_quick_variant_writes_the_report_from_its_metrics(tmp_path: Path) -> Non
                        if ln.startswith(f"| {label} |"))
             assert f"| {o['rmse_A']:.2f} | {o['rmse_excess_over_oracle_A']:.2f} |" in row
         assert (tmp_path / f"case_{name}.png").stat().st_size > 0
+        # the case's data coverage, one line per controller with a model card's region
+        cov = report.split(f"### Data coverage: {name}\n", 1)[1].split("\n#", 1)[0]
+        assert "- `icndm-nmpc`:" in cov and "- `oracle-nmpc`" not in cov
     glitch = metrics["case_info"]["sensor-glitch"]["glitch_samples"]
     assert len(glitch) == 8  # two per segment

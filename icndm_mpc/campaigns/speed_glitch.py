@@ -32,6 +32,7 @@ import numpy as np
 from icndm_mpc._core.errors import ExportError
 from icndm_mpc.campaigns.profile import Segment, build_profile
 from icndm_mpc.campaigns.registry import build_controller, shipped_model
+from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import MOTOR_INVERTER, SimSettings, build_plant, closed_loop
 from icndm_mpc.control.base import Action, Controller, ControllerWrapper, SampleContext
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
@@ -177,6 +178,7 @@ def run_glitch(ctrl: Controller, value: float, count: int, params: PMSMParams,
                                                                strict=True)) if ok else None)
             out["speed_flagged_in_glitch"] = sum(fl["exogenous_implausible"][_K0:_K0 + count])
             out["reanchored"] = sum(fl["reanchored"])
+            out["data_coverage"] = coverage_metrics(res)  # None: no model card's region
     r, r0 = out["rmse_glitch_A"], out["rmse_free_A"]
     out["rmse_excess_A"] = None if r is None or r0 is None else r - r0
     out["done"] = bool(out["flagged_good"] is not None and out["flagged_good"] <= 5
@@ -217,10 +219,11 @@ def glitch_table(results: Mapping[str, Sequence[Mapping[str, Any]]]) -> tuple[li
 
     rows = [[name, f"{r['value_rad_s']:.0e} x {r['count']}", str(r["speed_flagged_in_glitch"]),
              str(r["flagged_good"]), num(r["rmse_glitch_A"]), num(r["rmse_free_A"]),
-             "yes" if r["done"] else "no"]
+             "yes" if r["done"] else "no", coverage_cell(r.get("data_coverage"))]
             for name, runs in results.items() for r in runs]
     return (["controller", "glitch", "speed flagged in it", f"flagged of the {GOOD} after",
-             "RMSE after [A]", "glitch-free [A]", "within 5 flags and 1 A"], rows)
+             "RMSE after [A]", "glitch-free [A]", "within 5 flags and 1 A",
+             "outside the data region"], rows)
 
 
 def write_glitch_report(out_dir: str | Path, controllers: Sequence[str] = GLITCH_CONTROLLERS,

@@ -13,7 +13,12 @@ from pathlib import Path
 from typing import Any
 
 from icndm_mpc._core.io import atomic_write_text, markdown_table
-from icndm_mpc.closedloop.report import currents_figure, format_value
+from icndm_mpc.closedloop.report import (
+    coverage_metrics,
+    coverage_section,
+    currents_figure,
+    format_value,
+)
 from icndm_mpc.closedloop.result import ClosedLoopResult
 
 __all__ = ["COMPARISONS", "TIE_A", "TIE_SHARE", "case_section", "compare", "render", "verdicts"]
@@ -108,6 +113,14 @@ def case_section(name: str, metrics: Mapping[str, Any]) -> list[str]:
     return lines + [""] + errors + ([""] if errors else []) + [f"![{name}](case_{name}.png)", ""]
 
 
+def _coverage(name: str, results: Mapping[str, ClosedLoopResult]) -> list[str]:
+    """A case's data-coverage lines (:func:`~icndm_mpc.closedloop.report.coverage_section`
+    on its stored runs), under a heading of the case."""
+    lines = coverage_section({label: {"data_coverage": coverage_metrics(res)}
+                              for label, res in results.items()})
+    return [f"### Data coverage: {name}", *lines[1:]] if lines else []
+
+
 def render(out_dir: str | Path) -> Path:
     """``report.md`` and one figure per case from ``metrics.json`` and ``results/``."""
     out = Path(out_dir)
@@ -133,6 +146,7 @@ def render(out_dir: str | Path) -> Path:
         marks = [int(k) for k in metrics["case_info"][name]["glitch_samples"]]
         currents_figure(out / f"case_{name}.png", results, name, marks)
         lines += case_section(name, metrics)
+        lines += _coverage(name, results)
     # stress_tubes, stress_transients, stress_sensors, speed_glitch, when they ran
     for table in ("tubes.md", "limit_transients.md", "sensors.md", "speed_glitch.md"):
         if (out / table).is_file():

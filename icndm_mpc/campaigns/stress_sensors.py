@@ -33,6 +33,7 @@ from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
 from icndm_mpc.campaigns.registry import build_controller
 from icndm_mpc.campaigns.stress import CASES, settings_dir, stress_profile
 from icndm_mpc.closedloop.metrics import monitor_summary
+from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.plants.drive import CurrentSensor
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
@@ -82,6 +83,7 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
     return {"gain": gain, "declared_tolerance": tol, "reaction": reaction,
             "samples_above_i_max": int(above.size), "max_current_A": float(i.max()),
             "last_above_after_flag_ms": after, "model_monitor": mon or None,
+            "data_coverage": coverage_metrics(res),
             "error": res.error, "wall_time_s": time.perf_counter() - t0}
 
 
@@ -124,10 +126,12 @@ def sensor_table(metrics: Mapping[str, Any]) -> str:
                              "-" if first is None else f"{1e3 * first:.1f}",
                              _cell(o["last_above_after_flag_ms"], ".1f"),
                              str(mon.get("samples_derated", "-")),
-                             _cell(mon.get("derate_max_A"), ".1f")])
+                             _cell(mon.get("derate_max_A"), ".1f"),
+                             coverage_cell(o.get("data_coverage"))])
     return markdown_table(["controller", "sensor", "variant", "samples > i_max", "max |i| [A]",
                            "first flagged [ms]", "last > i_max after the flag [ms]",
-                           "samples derated", "largest derating [A]"], rows)
+                           "samples derated", "largest derating [A]",
+                           "outside the data region"], rows)
 
 
 def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,

@@ -45,6 +45,7 @@ from icndm_mpc._core.resources import RESOURCES
 from icndm_mpc.campaigns.registry import build_controller, shipped_model
 from icndm_mpc.campaigns.stress import CASES, StressCase, settings_dir, stress_profile
 from icndm_mpc.closedloop.metrics import monitor_summary
+from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
@@ -139,6 +140,7 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
             "max_current_A": float(i.max()), "shortfall_A": max(short),
             "margin_stage1_A": None if tube_obj is None else float(tube_obj.margins[0]),
             "model_monitor": monitor_summary(res), "error": res.error,
+            "data_coverage": coverage_metrics(res),
             "noise_bound_A": noise_bound(sigma) if sigma else 0.0,
             "wall_time_s": time.perf_counter() - t0}
 
@@ -187,10 +189,13 @@ def tube_table(metrics: Mapping[str, Any]) -> str:
                              f"{o['margin_stage1_A']:.2f}", str(o["samples_above_i_max"]),
                              f"{o['max_current_A']:.1f}", f"{o['shortfall_A']:.2f}",
                              mon.get("verdict", "-"), _ms(mon.get("first_flag_s")),
-                             str(mon.get("samples_flagged", "-"))])
+                             str(mon.get("samples_flagged", "-")),
+                             coverage_cell(o.get("data_coverage"))])
     return markdown_table(["controller", "condition", "tube", "c_1 [A]", "samples > i_max",
                            "max |i| [A]", "shortfall [A]", "model monitor",
-                           "first flagged [ms]", "samples flagged"], rows)
+                           "first flagged [ms]", "samples flagged",
+                           "outside the data region"], rows)
+
 
 
 def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,

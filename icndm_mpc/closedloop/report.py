@@ -35,6 +35,7 @@ __all__ = [
     "ORACLE",
     "SEGMENT_KEYS",
     "STEADY_KEYS",
+    "coverage_cell",
     "coverage_metrics",
     "coverage_section",
     "currents_figure",
@@ -385,6 +386,12 @@ def coverage_metrics(res: ClosedLoopResult) -> dict[str, Any] | None:
     names = list(region)
     values = {names[0]: res.i_true[:-1, 0], names[1]: res.i_true[:-1, 1], names[2]: res.omega_e}
     return outside_region(values, {k: tuple(v) for k, v in region.items()})
+
+
+def coverage_cell(cov: Mapping[str, Any] | None) -> str:
+    """A table cell of :func:`coverage_metrics`: ``"N of M"`` samples outside the model's
+    data-covered region, ``"-"`` where nothing was recorded (no model card's region)."""
+    return "-" if not cov else f"{cov['outside']} of {cov['samples']}"
 
 
 def coverage_section(controllers: Mapping[str, Mapping[str, Any]]) -> list[str]:
