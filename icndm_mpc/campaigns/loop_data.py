@@ -61,9 +61,13 @@ def loop_references(rng: np.random.Generator, n_steps: int, i_max: float) -> np.
 
 
 def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, *,
-                  steps: int = STEPS, params: Any = None, progress: bool = True) -> Any:
+                  steps: int = STEPS, params: Any = None, progress: bool = True,
+                  motor_file: str | None = None, ts: float = 1e-4) -> Any:
     """The closed-loop dataset (module docstring) of ``controller`` (a registry name:
-    ``icndm-nmpc``, ``icndm-rti-py``, ``icndm-rti``, ...) on the model in ``model_dir``.
+    ``icndm-nmpc``, ``icndm-rti-py``, ``icndm-rti``, ...) on the model in ``model_dir``, the
+    plant and limits those of ``params`` (:class:`~icndm_mpc.plants.pmsm.PMSMParams`, default
+    the default motor's; ``motor_file``: the file they came from, recorded for the
+    regenerating command; ``ts`` the sample time, s).
 
     Raises
     ------
@@ -90,7 +94,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
     for r in range(runs):
         w = p.rpm_to_omega_e(rng.uniform(0.0, 0.95 * p.n_max))
         refs = loop_references(rng, steps, p.i_max)
-        sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed + r, stop_on_error=False,
+        sim = SimSettings(ts=ts, delay_steps=1, seed=seed + r, stop_on_error=False,
                           progress=False)
         ctrl.reset()
         res = closed_loop(build_plant(PMSMTruth(p), sim, inverter=None), ctrl, refs,
@@ -109,8 +113,9 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
             "substeps": int(plant.default_substeps),
             "generator": {"kind": GENERATOR_KIND, "truth": True, "controller": controller,
                           "runs": runs, "steps": steps, "model": str(model_dir),
-                          "current_tightening": True, "delay_steps": 1}}
-    return Dataset(np.stack(xs), np.stack(us), 1e-4, meta)
+                          "current_tightening": True, "delay_steps": 1,
+                          **({"motor": str(motor_file)} if motor_file else {})}}
+    return Dataset(np.stack(xs), np.stack(us), ts, meta)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -125,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=100, help="closed-loop runs")
     p.add_argument("--steps", type=int, default=STEPS, help="samples per run")
     p.add_argument("--seed", type=int, default=0, help="seed of speeds and references")
+    p.add_argument("--motor", default=None, help="motor file of the plant and the "
+                   "controllers' limits (default: the default motor)")
     p.add_argument("--out", required=True, help="dataset to write (.npz + .json)")
     p.add_argument("--quiet", action="store_true", help="no progress")
 
@@ -133,8 +140,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         from icndm_mpc.data import save_dataset
 
         check_writable(args.out)
+        params, ts = None, 1e-4
+        if args.motor is not None:
+            from icndm_mpc.plants.motor import load_motor
+
+            motor = load_motor(args.motor)
+            params, ts = motor.params, motor.ts
         ds = simulate_loop(args.model, args.controller, args.runs, args.seed,
-                           steps=args.steps, progress=not args.quiet)
+                           steps=args.steps, params=params, progress=not args.quiet,
+                           motor_file=args.motor, ts=ts)
         print(f"wrote {save_dataset(ds, args.out)}: {args.runs} closed-loop runs of "
               f"{args.controller} x {args.steps} samples")
         return 0

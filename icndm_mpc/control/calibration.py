@@ -400,7 +400,8 @@ def loop_command(path: str | Path, meta: dict[str, Any]) -> str:
     g = meta.get("generator") or {}
     return (f"python -m icndm_mpc.campaigns.loop_data --model {g.get('model')} --controller "
             f"{g.get('controller')} --runs {g.get('runs')} --steps {g.get('steps')} --seed "
-            f"{meta.get('seed')} --out {path}")
+            f"{meta.get('seed')}" + (f" --motor {g['motor']}" if g.get("motor") else "")
+            + f" --out {path}")
 
 
 def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
