@@ -142,3 +142,21 @@ def test_the_limit_transients_report_small(tmp_path):
     assert ("Goal, 0 samples above i_max with the calibrated tube: "
             + ("met" if m["goal"]["met"] else "missed in 1 runs")) in text
     assert "### 2200 rpm" in text and text.count("| icndm-rti-py | nominal | calibrated |") == 1
+
+
+def test_a_wrapped_controller_keeps_its_models_data_region():
+    from conftest import MODELS
+
+    from icndm_mpc.campaigns.registry import shipped_model
+    from icndm_mpc.campaigns.speed_glitch import SpeedSensorFault
+    from icndm_mpc.closedloop.sim import _coverage_region
+    from icndm_mpc.control.rti import RTIController
+    from icndm_mpc.control.settings import RTISettings
+    from icndm_mpc.plants.pmsm import PMSMParams
+
+    p = PMSMParams()
+    ctrl = RTIController(shipped_model(MODELS / "pmsm_icndm"), RTISettings(horizon=3),
+                         p.u_max, p.i_max)
+    region = _coverage_region(ctrl)
+    assert region is not None and set(region) == {"i_d", "i_q", "omega_e"}
+    assert _coverage_region(SpeedSensorFault(SpeedSensorFault(ctrl, {}), {})) == region

@@ -160,6 +160,8 @@ def _coverage_region(controller: Controller) -> dict[str, list[float]] | None:
     one (the report's coverage section, :func:`~icndm_mpc.closedloop.report.coverage_section`)."""
     from icndm_mpc.data.coverage import region_from_box
 
+    while getattr(controller, "model", None) is None and hasattr(controller, "inner"):
+        controller = controller.inner  # a wrapper (a sensor fault, the dead-time feed-forward)
     model = getattr(controller, "model", None)
     card = getattr(model, "card", None)
     if not isinstance(card, Mapping) or not isinstance(card.get("data_region"), Mapping):
