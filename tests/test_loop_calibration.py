@@ -96,6 +96,8 @@ def test_the_bound_is_the_larger_of_both_families_and_held_out_is_counted(sets):
     assert ho["starts"] == e1.size
     assert ho["exceedance_eps"]["b_1"] == pytest.approx(np.mean(e1 > rec["value"]) / 0.05)
     assert sum(r["starts"] for r in ho["regions"]) == ho["starts"]
+    assert sum(r["exceeded"]["b_1"] for r in ho["regions"]) == ho["exceeded"]["b_1"]
+    assert ho["exceeded"]["b_1"] == int(np.count_nonzero(e1 > rec["value"]))
     alone_ex = ho["exceedance_eps_open_loop_bound"]  # the open-loop family's bound alone
     assert set(alone_ex) == set(ho["exceedance_eps"])
     assert all(ho["exceedance_eps"][k] <= alone_ex[k] for k in alone_ex)  # b >= b_open
@@ -108,6 +110,9 @@ def test_open_loop_data_are_refused_as_closed_loop_data(sets):
     with pytest.raises(ConfigError, match="expected a dataset of icndm_mpc.campaigns.loop_data"):
         calibrate_model_error(model, paths["open"], eps=0.05, delta=0.1, stride=5, steps=3,
                               closed_loop=[paths["open"]])
+    with pytest.raises(ConfigError, match="expected runs the calibration does not see"):
+        calibrate_model_error(model, paths["open"], eps=0.05, delta=0.1, stride=5, steps=3,
+                              closed_loop=[paths["cal"]], held_out=[paths["cal"]])
 
 
 def test_a_closed_loop_tube_needs_the_cards_record(tmp_path, monkeypatch, root):

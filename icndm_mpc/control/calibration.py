@@ -338,6 +338,7 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     # visits (i_d <= 0 only, e.g.), checked for all but coverage
     loops = [_loop_set(f, info, train, 0.0) for f in closed_loop]
     held = [_loop_set(f, info, train, 0.0) for f in held_out]
+    _check_held_out(loops, held)
     torch_model = load_model(model_dir).double()
     pm = to_casadi(torch_model)
     F, FJ = pm.discrete(ds.ts), pm.jacobians(ds.ts)
@@ -356,7 +357,8 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         gb_cl = np.sort(g_cl, axis=1)[:, ::-1][:, k_cl - 1]
         extra["open_loop"] = {"m_step": [float(v) for v in b],
                               "sensitivity": [float(v) for v in g],
-                              "n_samples": int(err.shape[1]), "rank": k}
+                              "n_samples": int(err.shape[1]), "rank": k,
+                              "max": float(err[0].max())}
         extra["closed_loop"] = {
             "m_step": [float(v) for v in b_cl], "sensitivity": [float(v) for v in gb_cl],
             "n_samples": int(e_cl.shape[1]), "rank": k_cl, "stride": int(loop_stride),
@@ -378,7 +380,10 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         "eps": float(eps), "delta": float(delta), "delta_each": delta_each,
         "n_samples": int(err.shape[1]), "rank": k, "stride": stride, "steps": steps,
         **({} if coverage == COVERAGE_MIN else {"coverage_min": float(coverage)}),
-        "max": float(err[0].max()), "rms": float(np.sqrt(np.mean(err[0] ** 2))),
+        # max: the largest one-step error of every set calibrated; rms: the open-loop set's
+        # (the monitor's bias rule compares the mean residual with it)
+        "max": float(max(err[0].max(), extra.get("closed_loop", {}).get("max", 0.0))),
+        "rms": float(np.sqrt(np.mean(err[0] ** 2))),
         "norm": ("Euclidean open-loop error |x_{s+m} - F^m(x_s, u_s..u_{s+m-1})| in A, m = "
                  "1..steps (value: m = 1), exported model (float64); sensitivity: the largest "
                  "singular value of dF^m/dx_s"),
@@ -402,6 +407,19 @@ def loop_command(path: str | Path, meta: dict[str, Any]) -> str:
             f"{g.get('controller')} --runs {g.get('runs')} --steps {g.get('steps')} --seed "
             f"{meta.get('seed')}" + (f" --motor {g['motor']}" if g.get("motor") else "")
             + f" --out {path}")
+
+
+def _check_held_out(loops: Sequence[tuple[Path, Any]], held: Sequence[tuple[Path, Any]]) -> None:
+    """Refuse a held-out set that the calibration saw: the same file, or the same controller
+    and seed (the same runs)."""
+    def key(d: Any) -> tuple[Any, Any]:
+        return (d.meta.get("generator", {}).get("controller"), d.meta.get("seed"))
+
+    seen = {p.resolve(): key(d) for p, d in loops}
+    for p, d in held:
+        if p.resolve() in seen or key(d) in seen.values():
+            raise ConfigError(f"held-out data {p}: expected runs the calibration does not see, "
+                              f"got the controller and seed {key(d)} of a --closed-loop set")
 
 
 def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
@@ -446,13 +464,20 @@ def held_out_exceedance(F: Any, FJ: Any, sets: Sequence[Any], b: np.ndarray,
     def share(sel: np.ndarray) -> dict[str, float]:
         return {f"b_{m + 1}": float(np.mean(e[m, sel] > b[m]) / eps) for m in ms}
 
+    def count(sel: np.ndarray) -> dict[str, int]:
+        return {f"b_{m + 1}": int(np.count_nonzero(e[m, sel] > b[m])) for m in ms}
+
+    # counts beside the shares: in a region of 1,500 starts one exceedance is 0.67 eps, and
+    # neighbouring starts of a run are correlated
     regions = []
     for (w_lo, w_hi), (i_lo, i_hi) in REGIONS:
         sel = (f[:, 0] >= w_lo) & (f[:, 0] < w_hi) & (f[:, 1] >= i_lo) & (f[:, 1] < i_hi)
         if sel.any():
             regions.append({"speed_share": [w_lo, w_hi], "current_share": [i_lo, i_hi],
-                            "starts": int(sel.sum()), "exceedance_eps": share(sel)})
-    out = {"starts": int(e.shape[1]), "exceedance_eps": share(np.ones(e.shape[1], bool)),
+                            "starts": int(sel.sum()), "exceedance_eps": share(sel),
+                            "exceeded": count(sel)})
+    every = np.ones(e.shape[1], bool)
+    out = {"starts": int(e.shape[1]), "exceedance_eps": share(every), "exceeded": count(every),
            "regions": regions, "goal_eps": HELD_OUT_GOAL}
     if b_open is not None:
         out["exceedance_eps_open_loop_bound"] = {f"b_{m + 1}": float(np.mean(e[m] > b_open[m])

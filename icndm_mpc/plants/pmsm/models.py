@@ -106,7 +106,8 @@ class PMSMBase(System):
         if inv is not None and inv.enabled:  # the commands were recorded, not the terminals'
             meta["inverter"] = inv.to_dict()
         # recorded where it is the rated one: a dataset of the earlier reach (all the shipped
-        # models' data) keeps the metadata, and so the hash, it was simulated with
+        # models' data) keeps the metadata, and so the hash, it was simulated with (rated-reach
+        # data simulated before this record existed carry none, and read as the earlier reach)
         if self.reach == "rated":
             meta["reach"] = "rated"
         return x, u, meta

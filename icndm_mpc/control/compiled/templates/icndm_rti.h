@@ -90,7 +90,9 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_SOLVER_ERROR (-4)    /* the max_failures-th failed QP in a row; u unchanged
                                           (the solver restarted as after every failed QP: a
                                           later sample may solve, and resets the count) */
-#define ICNDM_RTI_BAD_SETTINGS (-5)    /* icndm_rti_init: a setting out of range */
+#define ICNDM_RTI_BAD_SETTINGS (-5)    /* a NULL or uninitialised workspace, NULL settings, or
+                                          OSQP refused its tolerances (a bad field has
+                                          its own code, ICNDM_RTI_BAD_SETTING_<NAME>) */
 #define ICNDM_RTI_BAD_LIMIT (-6)       /* u_max not finite and > 0; nothing changed */
 #define ICNDM_RTI_BAD_APPLIED (-7)     /* non-finite applied voltage; nothing changed */
 #define ICNDM_RTI_IMPLAUSIBLE (-8)     /* the max_implausible-th y out of the sensor range in
