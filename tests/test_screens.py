@@ -163,12 +163,14 @@ def test_speed_screen_and_reanchoring_equal_in_python_and_c(nominal_model, cache
         out[name] = run(ctrl, speed, refs, spike=offset)
     (a_py, i_py), (a_c, i_c) = out["py"], out["c"]
     assert np.abs(i_c - i_py).max() < 1e-6
-    for key in ("implausible", "reanchored", "exogenous_implausible"):
+    for key in ("implausible", "reanchored", "exogenous_implausible", "exogenous_reanchored"):
         f_py, f_c = [a.info[key] for a in a_py], [a.info[key] for a in a_c]
         assert f_c == f_py, key
         assert all(type(f) is bool for f in f_c)
     w_flags = [k for k, a in enumerate(a_c) if a.info["exogenous_implausible"]]
     assert w_flags == [20, 21, 22, 60, 61, 62, 63, 64]
+    # the 5th speed in a row above the rate bound is accepted: the screen re-anchors on it
+    assert [k for k, a in enumerate(a_c) if a.info["exogenous_reanchored"]] == [64]
     i_flags = [k for k, a in enumerate(a_c) if a.info["implausible"]]
     assert i_flags == [100, 101, 102, 103, 104]
     assert [k for k, a in enumerate(a_c) if a.info["reanchored"]] == [104]

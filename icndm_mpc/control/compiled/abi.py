@@ -77,6 +77,7 @@ def info_type(nx: int, horizon: int) -> type[ctypes.Structure]:
             ("applied_implausible", ctypes.c_int),
             ("reference_clipped", ctypes.c_int),
             ("recovered", ctypes.c_int),
+            ("exogenous_reanchored", ctypes.c_int),
         ]
 
     return CInfo

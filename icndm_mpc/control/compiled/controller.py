@@ -97,7 +97,7 @@ _INFO = operator.attrgetter("message", "qp_status", "qps", "step", "converged", 
                             "implausible_total", "reanchored", "reanchor_total",
                             "exogenous_implausible", "exogenous_implausible_total",
                             "iterations", "applied_implausible", "reference_clipped",
-                            "recovered")
+                            "recovered", "exogenous_reanchored")
 #: The QP form of the compiled RTI unless told otherwise: the condensed one was faster at the
 #: p99 (and the median) on recorded closed-loop QPs of the shipped ICNDM (benchmarks/rti_c.py).
 DEFAULT_FORM = "condensed"
@@ -330,7 +330,7 @@ class CompiledRTIController(Controller):
             self._raise(rc, args)
         (msg, qs, qps, sqp_step, converged, implausible, implausible_total, reanchored,
          reanchor_total, exo, exo_total, iterations, applied_bad, ref_clipped,
-         recovered) = _INFO(info)
+         recovered, exo_reanchored) = _INFO(info)
         out: dict[str, Any] = {}
         if msg == _INJECTED:
             out["message"] = INJECTED
@@ -350,6 +350,7 @@ class CompiledRTIController(Controller):
         out["reanchor_total"] = reanchor_total
         out["exogenous_implausible"] = bool(exo)
         out["exogenous_implausible_total"] = exo_total
+        out["exogenous_reanchored"] = bool(exo_reanchored)
         out["applied_implausible"] = bool(applied_bad)
         out["reference_clipped"] = bool(ref_clipped)
         out["recovered"] = bool(recovered)

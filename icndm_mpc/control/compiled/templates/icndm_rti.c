@@ -522,6 +522,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
     if (st->S.plausibility_check) w_flag = screen_exogenous(st, w, wv);
     w = wv; /* from here on the screened input */
     info->exogenous_implausible = w_flag != 0;
+    info->exogenous_reanchored = w_flag == 2;
     info->exogenous_implausible_total = st->w_total;
     info->reanchored = 0;
     have_p = predict_measurement(st, applied, p);

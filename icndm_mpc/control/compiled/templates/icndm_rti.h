@@ -166,6 +166,9 @@ typedef struct {
     int reference_clipped;   /* 1: ref was scaled onto REFERENCE_RANGE * I_MAX */
     int recovered;           /* 1: the QP failed; the solver's warm start and the disturbance
                                 estimate were reset for the next sample */
+    int exogenous_reanchored; /* 1: w was accepted after max_implausible rate violations in a
+                                 row (exogenous_implausible is 1 too); the estimate restarted
+                                 from this sample's residual with it */
 } icndm_rti_info;
 
 /* The monitor's statistics (icndm_rti_monitor). */
