@@ -78,6 +78,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
     from icndm_mpc.campaigns.stress import settings_dir
     from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
     from icndm_mpc.data import Dataset
+    from icndm_mpc.data.simulate import system_meta
     from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
     runs, steps = check_int(runs, "runs", 1), check_int(steps, "steps", 30)
@@ -97,7 +98,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
         sim = SimSettings(ts=ts, delay_steps=1, seed=seed + r, stop_on_error=False,
                           progress=False)
         ctrl.reset()
-        res = closed_loop(build_plant(PMSMTruth(p), sim, inverter=None), ctrl, refs,
+        res = closed_loop(build_plant(plant, sim, inverter=None), ctrl, refs,
                           np.full(steps, w), sim)
         if res.error is not None:
             raise ConfigError(f"loop data: run {r} of {controller} ended in {res.error}")
@@ -106,11 +107,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
         if progress and (r + 1) % max(1, runs // 10) == 0:
             print(f"[loop data] {controller}: {r + 1}/{runs} runs "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    meta = {"system": plant.name, "params": plant.params(), "seed": seed,
-            "state_names": list(plant.state_names), "state_units": list(plant.state_units),
-            "input_names": list(plant.input_names), "input_units": list(plant.input_units),
-            "exogenous_inputs": list(plant.input_names[plant.n_inputs - plant.n_exogenous:]),
-            "substeps": int(plant.default_substeps),
+    meta = {**system_meta(plant, plant.name, seed),
             "generator": {"kind": GENERATOR_KIND, "truth": True, "controller": controller,
                           "runs": runs, "steps": steps, "model": str(model_dir),
                           "current_tightening": True, "delay_steps": 1,

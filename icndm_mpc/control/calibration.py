@@ -336,8 +336,8 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     stride = _stride(stride, ds, steps, eps, delta_each)
     # the open-loop set covers the model's region; the closed-loop ones add what the loop
     # visits (i_d <= 0 only, e.g.), checked for all but coverage
-    loops = [_loop_set(f, info, train, 0.0) for f in closed_loop]
-    held = [_loop_set(f, info, train, 0.0) for f in held_out]
+    loops = [_loop_set(f, info, train) for f in closed_loop]
+    held = [_loop_set(f, info, train) for f in held_out]
     _check_held_out(loops, held)
     torch_model = load_model(model_dir).double()
     pm = to_casadi(torch_model)
@@ -422,9 +422,10 @@ def _check_held_out(loops: Sequence[tuple[Path, Any]], held: Sequence[tuple[Path
                               f"got the controller and seed {key(d)} of a --closed-loop set")
 
 
-def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
-              coverage: float) -> tuple[Path, Any]:
-    """A closed-loop dataset, checked as the open-loop one (not the training seed's)."""
+def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any]
+              ) -> tuple[Path, Any]:
+    """A closed-loop dataset, checked as the open-loop one but for its coverage (not the
+    training seed's)."""
     from icndm_mpc.data import load_dataset
 
     ds = load_dataset(path)
@@ -435,7 +436,7 @@ def _loop_set(path: str | Path, info: dict[str, Any], train: dict[str, Any],
     if "seed" in train and ds.meta.get("seed") == train.get("seed"):
         raise ConfigError(f"closed-loop data {path}: expected another seed than the training "
                           f"data's {train.get('seed')}")
-    check_calibration_data(info, ds, str(path), coverage)
+    check_calibration_data(info, ds, str(path), 0.0)
     return Path(path), ds
 
 

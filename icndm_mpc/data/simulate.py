@@ -164,21 +164,23 @@ def simulate_dataset(
     seeded = {k: seed for k in system_class(system).dataset_seed_params if k not in params}
     plant = get_system(system, **params, **seeded)
     ts = positive(plant.default_ts if ts is None else ts, "ts")
-    meta: dict[str, Any] = {"system": system, "params": plant.params(), "seed": seed}
     x, u, generator = plant.excite(n_traj, n_steps, seed, ts)
     if not np.all(np.isfinite(x)):
         raise SolverError(
             f"simulate {system}: expected finite states, got a diverging simulation at "
             f"ts={ts:g} s (try a smaller ts)"
         )
-    meta.update(
-        state_names=list(plant.state_names),
-        state_units=list(plant.state_units),
-        input_names=list(plant.input_names),
-        input_units=list(plant.input_units),
-        exogenous_inputs=list(plant.input_names[plant.n_inputs - plant.n_exogenous:]),
-        substeps=int(plant.default_substeps),
-        generator=generator,
-        **plant.dataset_meta(n_steps, ts),
-    )
+    meta = {**system_meta(plant, system, seed), "generator": generator,
+            **plant.dataset_meta(n_steps, ts)}
     return Dataset(x, u, ts, meta)
+
+
+def system_meta(plant: Any, system: str, seed: int) -> dict[str, Any]:
+    """A simulated dataset's metadata of its plant: ``system``, ``params``, ``seed``, the
+    states' and inputs' names and units, the exogenous inputs and the RK4 substeps (in this
+    order: the order is part of the dataset's hash)."""
+    return {"system": system, "params": plant.params(), "seed": seed,
+            "state_names": list(plant.state_names), "state_units": list(plant.state_units),
+            "input_names": list(plant.input_names), "input_units": list(plant.input_units),
+            "exogenous_inputs": list(plant.input_names[plant.n_inputs - plant.n_exogenous:]),
+            "substeps": int(plant.default_substeps)}
