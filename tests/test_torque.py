@@ -159,11 +159,46 @@ def test_lut_lookup_save_and_load(nominal_gen, tmp_path):
     for name in ReferenceLUT._ARRAYS:
         np.testing.assert_array_equal(getattr(back, name), getattr(lut, name))
     assert back.meta["voltage_margin"] == 0.9
+    np.testing.assert_array_equal(back.fmap.psi_d, nominal_gen.fmap.psi_d)
+    assert float(back.lookup(20.0, 1000.0).i_q) == float(lut.lookup(20.0, 1000.0).i_q)
     with pytest.raises(ShapeError, match="increasing"):
         reference_lut(nominal_gen, [1.0, 0.0], [0.0, 1.0])
     np.savez(tmp_path / "bad.npz", torque_Nm=np.zeros(2))
     with pytest.raises(DataFileError, match="missing"):
         ReferenceLUT.load(tmp_path / "bad.npz")
+
+
+def test_the_lookup_meets_the_command_where_bilinear_reading_misses_it(nominal_gen, tmp_path):
+    # MTPA bends most near zero torque: a coarse axis read bilinearly misses the command by
+    # about 1 % of rated between its points; the correction along the table's torque direction
+    # meets it on the model's torque, with no more current than the corners' and only where
+    # the cell's four corners are reached
+    lut = reference_lut(nominal_gen, np.linspace(-150.0, 150.0, 7), [0.0, 2000.0, 4000.0])
+    t = np.array([12.5, 37.5, 75.0, 125.0, -60.0])
+    n = np.array([500.0, 1000.0, 1500.0, 1000.0, 3000.0])
+    plain, read = lut.lookup(t, n, correct=False), lut.lookup(t, n)
+    miss = np.abs(nominal_gen.fmap.torque(plain.i_d, plain.i_q) - t)
+    got = np.abs(nominal_gen.fmap.torque(read.i_d, read.i_q) - t)
+    assert miss.max() > 1.0
+    assert read.corrected.any() and np.all(got[read.corrected] < 1e-6)
+    np.testing.assert_array_equal(read.torque_Nm, nominal_gen.fmap.torque(read.i_d, read.i_q))
+    ok = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
+    a = np.searchsorted(lut.torque_Nm, t) - 1
+    b = np.searchsorted(lut.speed_rpm, n) - 1
+    four = ok[a, b] & ok[a + 1, b] & ok[a, b + 1] & ok[a + 1, b + 1]
+    assert read.corrected.tolist() == four.tolist()
+    corners = np.hypot(lut.i_d, lut.i_q)[np.where(ok)].max()
+    assert np.hypot(read.i_d, read.i_q).max() <= corners + 1e-9
+    # a table saved without its flux map (before the correction) still reads, bilinearly
+    path = tmp_path / "old.npz"
+    lut.save(path)
+    with np.load(path) as z:
+        np.savez(path, **{k: z[k] for k in z.files if not k.startswith("fmap_")})
+    old = ReferenceLUT.load(path)
+    assert old.fmap is None
+    again = old.lookup(t, n)
+    assert not again.corrected.any()
+    np.testing.assert_array_equal(again.i_q, plain.i_q)
 
 
 def test_flux_map_save_and_load(truth_map, tmp_path):
@@ -194,7 +229,9 @@ def test_references_command(tmp_path):
     t_nom = load_motor().t_nom
     assert lut.meta["rated_torque_Nm"] == t_nom and "t_nom" in lut.meta["rated_torque_source"]
     assert lut.torque_Nm[-1] == pytest.approx(1.5 * t_nom) and lut.speed_rpm[-1] == P.n_max
-    assert lut.meta["interpolation"]["cells"] > 0
+    interp = lut.meta["interpolation"]
+    assert interp["cells"] > 0 and interp["corrected"] == interp["cells"]
+    assert interp["max_error_pct_rated"] <= 0.2 < interp["bilinear_max_error_pct_rated"]
     for top, want in (("200%", 2.0 * t_nom), ("50", 50.0)):
         assert main(["references", "nominal", "--out", str(out), "--torques", "3", "--speeds",
                      "2", "--max-torque", top, "--max-speed", "1000"]) == 0

@@ -105,25 +105,43 @@ def motor_lut(model: Any, params: PMSMParams, torques: int = 21, speeds: int = 1
 
 
 def interpolation_error(lut: ReferenceLUT, gen: ReferenceGenerator, rated: float) -> dict:
-    """What the table's bilinear interpolation adds, in % of ``rated``: the model's torque at
-    the looked-up currents against the command, at the centre of every cell whose four corners
-    the generator reached (MTPA or field weakening), beside the generator's own error there."""
+    """What reading the table adds, in % of ``rated``: the model's torque at the looked-up
+    currents against the command, at the centre of every cell whose four corners the generator
+    reached (MTPA or field weakening), beside the generator's own error there.
+
+    ``max_error_pct_rated`` is the lookup as it is used (with its torque correction,
+    :meth:`~icndm_mpc.control.references.ReferenceLUT.lookup`), ``bilinear_max_error_pct_rated``
+    the bilinear read alone; ``max_excess_current_pct`` is how much more current (% of
+    ``i_max``) the looked-up reference takes than the generator's own at the same point (what
+    the correction costs off the optimal path), ``max_voltage_pct_limit`` its steady-state
+    voltage in % of the generator's voltage limit."""
     ok = np.isin(lut.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
     inner = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
     a, b = np.nonzero(inner)
     t = 0.5 * (lut.torque_Nm[:-1] + lut.torque_Nm[1:])[a]
     n = 0.5 * (lut.speed_rpm[:-1] + lut.speed_rpm[1:])[b]
     if t.size == 0:
-        return {"cells": 0, "max_error_pct_rated": 0.0, "generator_max_error_pct_rated": 0.0,
-                "worst_at": None}
+        return {"cells": 0, "max_error_pct_rated": 0.0, "bilinear_max_error_pct_rated": 0.0,
+                "generator_max_error_pct_rated": 0.0, "max_excess_current_pct": 0.0,
+                "max_voltage_pct_limit": 0.0, "worst_at": None}
+
+    def error(read: Any) -> np.ndarray:
+        return 100.0 * np.abs(np.asarray(gen.fmap.torque(read.i_d, read.i_q), float) - t) / rated
+
     read = lut.lookup(t, n)  # all centres at once: one interpolation, one flux-map call
-    err = 100.0 * np.abs(np.asarray(gen.fmap.torque(read.i_d, read.i_q), float) - t) / rated
-    direct = [gen.reference(tk, gen.params.rpm_to_omega_e(nk)).torque
-              for tk, nk in zip(t, n, strict=True)]
+    err = error(read)
+    direct = [gen.reference(tk, gen.params.rpm_to_omega_e(nk)) for tk, nk in zip(t, n, strict=True)]
+    excess = np.hypot(read.i_d, read.i_q) - np.array([np.hypot(r.i_d, r.i_q) for r in direct])
+    volt = np.hypot(*gen.fmap.steady_state_voltage(read.i_d, read.i_q,
+                                                   gen.params.rpm_to_omega_e(n)))
     j = int(np.argmax(err))
     return {"cells": int(t.size), "max_error_pct_rated": float(err[j]),
+            "bilinear_max_error_pct_rated": float(np.max(error(lut.lookup(t, n, correct=False)))),
             "generator_max_error_pct_rated": float(100.0 * np.max(np.abs(
-                np.asarray(direct) - t)) / rated),
+                np.array([r.torque for r in direct]) - t)) / rated),
+            "max_excess_current_pct": float(100.0 * max(0.0, excess.max()) / gen.params.i_max),
+            "max_voltage_pct_limit": float(100.0 * volt.max() / gen.u_lim),
+            "corrected": int(read.corrected.sum()),
             "worst_at": {"torque_Nm": float(t[j]), "speed_rpm": float(n[j])}}
 
 
@@ -241,6 +259,10 @@ def write_references(name: str, motor: Any, out: str | Path, torques: int = 21,
     return (f"{out}: {lut.i_d.size} references ({int(reached.sum())} reached, the rest at the "
             f"limits), torque axis +-{lut.torque_Nm[-1]:.4g} N m, speeds 0-"
             f"{lut.speed_rpm[-1]:.0f} rpm; rated torque {rated:.4g} N m ({where}); "
-            f"interpolation adds at most {interp['max_error_pct_rated']:.3f} % of rated at the "
-            f"centres of {interp['cells']} reached cells (the generator alone "
-            f"{interp['generator_max_error_pct_rated']:.3f} %); plot {png}")
+            f"the lookup adds at most {interp['max_error_pct_rated']:.3f} % of rated at the "
+            f"centres of {interp['cells']} reached cells (bilinear alone "
+            f"{interp['bilinear_max_error_pct_rated']:.3f} %, the generator alone "
+            f"{interp['generator_max_error_pct_rated']:.3f} %; its torque correction takes at "
+            f"most {interp['max_excess_current_pct']:.3f} % of i_max more current than the "
+            f"generator, at up to {interp['max_voltage_pct_limit']:.1f} % of the voltage "
+            f"limit); plot {png}")

@@ -183,6 +183,8 @@ class ReferenceGenerator:
 
 #: What :meth:`ReferenceLUT.lookup` does with a point beyond the table's axes.
 LOOKUP_OUTSIDE = ("flag", "raise")
+_NEWTON = 4  # torque corrections per lookup: the error falls quadratically, 2 are usually enough
+_FLUX_ARRAYS = ("i_d", "i_q", "psi_d", "psi_q", "v0_d", "v0_q", "covered")
 
 
 @dataclass(frozen=True)
@@ -194,12 +196,16 @@ class LUTPoint:
     i_d, i_q
         The current references (A).
     torque_Nm
-        The model's torque at them (interpolated): below the command where the table's own
-        reference is at the limits, or where the command lay beyond the torque axis.
+        The model's torque at them (from the table's flux map; interpolated where the table
+        has none): below the command where the table's own reference is at the limits, or
+        where the command lay beyond the torque axis.
     torque_read_Nm, speed_read_rpm
         Where the table was read: the command, clipped to the axes.
     outside
         Per point: the command lay beyond the table's axes (read at the edge instead).
+    corrected
+        Per point: the interpolated currents were moved along the table's torque direction
+        until the model's torque met the command (:meth:`ReferenceLUT.lookup`).
     """
 
     i_d: np.ndarray
@@ -208,6 +214,7 @@ class LUTPoint:
     torque_read_Nm: np.ndarray
     speed_read_rpm: np.ndarray
     outside: np.ndarray
+    corrected: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,6 +234,9 @@ class ReferenceLUT:
         The torque-speed envelope: largest torque within the limits per speed.
     meta
         Where it came from (model, motor, margins).
+    fmap
+        The model's flux map the references were found on (``None`` in a table saved without
+        one): the lookup's torque correction reads it.
     """
 
     torque_Nm: np.ndarray
@@ -238,12 +248,71 @@ class ReferenceLUT:
     mode: np.ndarray
     max_torque_Nm: np.ndarray
     meta: dict
+    fmap: ModelFluxMap | None = None
 
     _ARRAYS = ("torque_Nm", "speed_rpm", "i_d", "i_q", "torque_model_Nm", "voltage_V", "mode",
                "max_torque_Nm")
 
-    def lookup(self, torque: Any, speed_rpm: Any, *, outside: str = "flag") -> LUTPoint:
-        """References for torque commands (N m) at speeds (rpm), by bilinear interpolation.
+    def _read(self, tau: np.ndarray, n: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """Bilinear reads at torque coordinates ``tau`` and speeds ``n`` (both on the axes):
+        the cells ``(a, b)`` and, per array, its value and its slope along the torque axis."""
+        T, N = self.torque_Nm, self.speed_rpm
+        a = np.clip(np.searchsorted(T, tau, side="right") - 1, 0, len(T) - 2)
+        b = np.clip(np.searchsorted(N, n, side="right") - 1, 0, len(N) - 2)
+        width = T[a + 1] - T[a]
+        wt, wn = (tau - T[a]) / width, (n - N[b]) / (N[b + 1] - N[b])
+        out = {}
+        for name in ("i_d", "i_q", "torque_model_Nm"):
+            z = getattr(self, name)
+            lo = z[a, b] + wn * (z[a, b + 1] - z[a, b])
+            hi = z[a + 1, b] + wn * (z[a + 1, b + 1] - z[a + 1, b])
+            out[name] = (lo + wt * (hi - lo), (hi - lo) / width)
+        return a, b, out
+
+    def _corrected(self, t: np.ndarray, n: np.ndarray, skip: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i_d, i_q, corrected)``: where the read's cell has four reached corners, the
+        torque coordinate ``tau`` at which the model's torque along the table's bilinear
+        currents equals the command ``t`` (Newton on ``tau``; each step moves the currents
+        along the table's own torque direction, so a reference on the MTPA or the field
+        weakening path stays between its neighbours), else the plain read."""
+        _, _, read = self._read(t, n)
+        i_d, i_q = read["i_d"][0], read["i_q"][0]
+        if self.fmap is None:
+            return i_d, i_q, np.zeros(t.shape, bool)
+        ok = np.isin(self.mode, [MODES.index("mtpa"), MODES.index("field weakening")])
+        inner = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+        tol = 1e-9 * np.maximum(1.0, np.abs(t))
+        err0 = t - self.fmap.torque(i_d, i_q)
+        tau, live = t.copy(), ~skip & (np.abs(err0) > tol)
+        for _ in range(_NEWTON):
+            if not live.any():
+                break
+            a, b, read = self._read(tau, n)
+            (jd, sd), (jq, sq) = read["i_d"], read["i_q"]
+            err = t - self.fmap.torque(jd, jq)
+            gd, gq = self.fmap.torque_gradient(jd, jq)
+            slope = gd * sd + gq * sq
+            live &= inner[a, b] & (slope > 0) & (np.abs(err) > tol)
+            step = np.where(live, err / np.where(live, slope, 1.0), 0.0)
+            tau = np.clip(tau + step, self.torque_Nm[0], self.torque_Nm[-1])
+        a, b, read = self._read(tau, n)
+        jd, jq = read["i_d"][0], read["i_q"][0]
+        better = np.abs(t - self.fmap.torque(jd, jq)) < np.abs(err0)
+        done = ~skip & inner[a, b] & better
+        return np.where(done, jd, i_d), np.where(done, jq, i_q), done
+
+    def lookup(self, torque: Any, speed_rpm: Any, *, outside: str = "flag",
+               correct: bool = True) -> LUTPoint:
+        """References for torque commands (N m) at speeds (rpm).
+
+        Bilinear interpolation alone misses the command between the axes' points (the
+        references bend along the torque axis, most near zero torque where MTPA turns from
+        the i_q axis, and along the speed axis where field weakening begins); so, where the
+        table holds its model's flux map and the point's cell has four reached corners, the
+        torque coordinate is solved for the model's torque instead (``correct``,
+        :meth:`_corrected`). Elsewhere, and with ``correct=False``, the read is bilinear.
 
         Parameters
         ----------
@@ -252,6 +321,8 @@ class ReferenceLUT:
         outside
             A point beyond the table's axes: ``"flag"`` reads the table at its edge (the point
             it reached) and flags it in :attr:`LUTPoint.outside`; ``"raise"`` refuses it.
+        correct
+            Correct the bilinear read along the model's torque (above).
 
         Raises
         ------
@@ -259,8 +330,6 @@ class ReferenceLUT:
             With ``outside="raise"``, naming the first point outside and the axes' ranges; or
             on another ``outside``.
         """
-        from scipy.interpolate import RegularGridInterpolator
-
         if outside not in LOOKUP_OUTSIDE:
             raise ConfigError(f"outside: expected one of {LOOKUP_OUTSIDE}, got {outside!r}")
         t0, n0 = np.broadcast_arrays(np.asarray(torque, float), np.asarray(speed_rpm, float))
@@ -274,21 +343,32 @@ class ReferenceLUT:
                 f"N m and speed in [{self.speed_rpm[0]:g}, {self.speed_rpm[-1]:g}] rpm (the "
                 f"table's axes), got {t0.ravel()[k]:g} N m at {n0.ravel()[k]:g} rpm "
                 f"({int(out.sum())} of {out.size} points outside)")
-        pts = np.stack([t.ravel(), n.ravel()], axis=-1)
-        axes = (self.torque_Nm, self.speed_rpm)
-        read = {k: RegularGridInterpolator(axes, getattr(self, k))(pts).reshape(t.shape)
-                for k in ("i_d", "i_q", "torque_model_Nm")}
-        return LUTPoint(read["i_d"], read["i_q"], read["torque_model_Nm"], t, n, out)
+        tf, nf = np.nan_to_num(t.ravel()), np.nan_to_num(n.ravel())
+        skip = out.ravel() | (not correct)
+        i_d, i_q, done = self._corrected(tf, nf, skip)
+        if self.fmap is not None:
+            torque_at = self.fmap.torque(i_d, i_q)
+        else:
+            torque_at = self._read(tf, nf)[2]["torque_model_Nm"][0]
+        shape = t.shape
+        return LUTPoint(i_d.reshape(shape), i_q.reshape(shape), torque_at.reshape(shape), t, n,
+                        out, done.reshape(shape))
 
     def save(self, path: str | Path) -> None:
-        """Write the table as one ``.npz`` (atomically; ``meta`` as JSON)."""
+        """Write the table as one ``.npz`` (atomically; ``meta`` as JSON; the flux map as
+        ``fmap_*`` arrays)."""
+        fmap = {}
+        if self.fmap is not None:
+            fmap = {f"fmap_{k}": getattr(self.fmap, k) for k in _FLUX_ARRAYS}
+            fmap["fmap_meta"] = np.array(json.dumps({"pole_pairs": int(self.fmap.pole_pairs),
+                                                     "source": self.fmap.source}))
         atomic_write_npz(path, meta=np.array(json.dumps(self.meta)),
                          modes=np.array(json.dumps(MODES)),
-                         **{k: getattr(self, k) for k in self._ARRAYS})
+                         **{k: getattr(self, k) for k in self._ARRAYS}, **fmap)
 
     @classmethod
     def load(cls, path: str | Path) -> ReferenceLUT:
-        """Read a table written by :meth:`save`.
+        """Read a table written by :meth:`save` (one without a flux map reads bilinearly).
 
         Raises
         ------
@@ -297,10 +377,19 @@ class ReferenceLUT:
         """
         with np.load(path) as z:
             missing = [k for k in (*cls._ARRAYS, "meta") if k not in z]
+            if "fmap_meta" in z:
+                missing += [f"fmap_{k}" for k in _FLUX_ARRAYS if f"fmap_{k}" not in z]
             if missing:
                 raise DataFileError(f"{path}: expected a reference table with "
-                                    f"{[*cls._ARRAYS, 'meta']}, missing {missing}")
-            return cls(*(z[k] for k in cls._ARRAYS), meta=json.loads(str(z["meta"])))
+                                    f"{[*cls._ARRAYS, 'meta']} (and a flux map's "
+                                    f"fmap_{{{', '.join(_FLUX_ARRAYS)}}}), missing {missing}")
+            fmap = None
+            if "fmap_meta" in z:
+                fm = json.loads(str(z["fmap_meta"]))
+                fmap = ModelFluxMap(*(z[f"fmap_{k}"] for k in _FLUX_ARRAYS),
+                                    pole_pairs=fm["pole_pairs"], source=fm["source"])
+            return cls(*(z[k] for k in cls._ARRAYS), meta=json.loads(str(z["meta"])),
+                       fmap=fmap)
 
 
 def reference_lut(gen: ReferenceGenerator, torque_Nm: Any, speed_rpm: Any,
@@ -326,4 +415,4 @@ def reference_lut(gen: ReferenceGenerator, torque_Nm: Any, speed_rpm: Any,
             "current_margin": gen.settings.current_margin, "u_max": gen.params.u_max,
             "i_max": gen.params.i_max, "source": gen.fmap.source, **(meta or {})}
     return ReferenceLUT(t, n, out["i_d"], out["i_q"], out["torque_model_Nm"], out["voltage_V"],
-                        mode, envelope, info)
+                        mode, envelope, info, gen.fmap)

@@ -176,9 +176,9 @@ class ModelFluxMap:
         for name in ("psi_d", "psi_q", "v0_d", "v0_q"):
             self._splines[name] = RectBivariateSpline(self.i_d, self.i_q, getattr(self, name))
 
-    def _ev(self, name: str, i_d: Any, i_q: Any) -> np.ndarray:
+    def _ev(self, name: str, i_d: Any, i_q: Any, dx: int = 0, dy: int = 0) -> np.ndarray:
         a, b = np.broadcast_arrays(np.asarray(i_d, float), np.asarray(i_q, float))
-        return self._splines[name].ev(a, b)
+        return self._splines[name].ev(a, b, dx=dx, dy=dy)
 
     def flux(self, i_d: Any, i_q: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(psi_d, psi_q)`` in Wb at the currents (arrays broadcast together)."""
@@ -188,6 +188,16 @@ class ModelFluxMap:
         """Electromagnetic torque ``3/2 p (psi_d i_q - psi_q i_d)`` in N m."""
         psi_d, psi_q = self.flux(i_d, i_q)
         return 1.5 * self.pole_pairs * (psi_d * np.asarray(i_q) - psi_q * np.asarray(i_d))
+
+    def torque_gradient(self, i_d: Any, i_q: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(dT/di_d, dT/di_q)`` in N m/A at the currents: the torque's derivative on the same
+        splines as :meth:`torque`."""
+        i_d, i_q = np.broadcast_arrays(np.asarray(i_d, float), np.asarray(i_q, float))
+        psi_d, psi_q = self.flux(i_d, i_q)
+        dd_d, dq_d = self._ev("psi_d", i_d, i_q, dx=1), self._ev("psi_q", i_d, i_q, dx=1)
+        dd_q, dq_q = self._ev("psi_d", i_d, i_q, dy=1), self._ev("psi_q", i_d, i_q, dy=1)
+        k = 1.5 * self.pole_pairs
+        return (k * (dd_d * i_q - dq_d * i_d - psi_q), k * (dd_q * i_q + psi_d - dq_q * i_d))
 
     def steady_state_voltage(self, i_d: Any, i_q: Any, omega_e: Any
                              ) -> tuple[np.ndarray, np.ndarray]:
