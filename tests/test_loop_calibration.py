@@ -115,7 +115,7 @@ def test_open_loop_data_are_refused_as_closed_loop_data(sets):
                               closed_loop=[paths["cal"]], held_out=[paths["cal"]])
 
 
-def test_a_closed_loop_tube_needs_the_cards_record(tmp_path, monkeypatch, root):
+def test_the_open_loop_tube_needs_the_cards_record(tmp_path, monkeypatch, root):
     import shutil
 
     import icndm_mpc.campaigns.stress_tubes as st
@@ -123,8 +123,8 @@ def test_a_closed_loop_tube_needs_the_cards_record(tmp_path, monkeypatch, root):
     folder = tmp_path / "m"
     shutil.copytree(root / "models" / "pmsm_icndm", folder)
     card = json.loads((folder / "card.json").read_text())
-    card.pop("model_error_bound_closed_loop", None)
+    card.pop("model_error_bound_open_loop", None)
     (folder / "card.json").write_text(json.dumps(card))
     monkeypatch.setattr(st, "_MODEL", folder)
-    with pytest.raises(ConfigError, match="expected 'model_error_bound_closed_loop'"):
-        st._source(st.LOOP_TUBE)
+    with pytest.raises(ConfigError, match="expected 'model_error_bound_open_loop'"):
+        st._source(st.OPEN_TUBE)

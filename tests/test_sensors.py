@@ -94,11 +94,12 @@ def test_the_tube_adds_the_sensor_term_in_python_and_for_the_compiled_step(tmp_p
     assert np.all(c0 >= 4.5 - 1e-9)  # the sensor term does not grow with the adaptive scale
 
 
-@pytest.mark.parametrize("gain", [0.99, 1.01])
+@pytest.mark.parametrize("gain", [0.98, 1.02])
 def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
     # the shipped ICNDM with the calibrated tube on the limit at 1500 rpm (the motor behind
-    # an ideal inverter, the plant of its calibration): a sensor 1 % low crosses i_max
-    # without the sensor term, never with a 1 % tolerance declared
+    # an ideal inverter, the plant of its calibration): a sensor 2 % low (8 A at i_max, more
+    # than the tube's first margin of 4.4 A covers) crosses i_max without the sensor term,
+    # never with its 2 % tolerance declared
     from icndm_mpc.campaigns.registry import shipped_model
 
     model = shipped_model(MODELS / "pmsm_icndm")
@@ -117,7 +118,7 @@ def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
             worst = max(worst, float(np.linalg.norm(plant.i_true)) - P.i_max)
         return worst
 
-    assert peak(0.01) <= 0.0
+    assert peak(abs(1.0 - gain)) <= 0.0
     if gain < 1:
         assert peak(0.0) > 0.0  # the fault the term is for
 

@@ -22,9 +22,8 @@ from typing import Any
 from icndm_mpc._core.io import atomic_write_text, write_json
 from icndm_mpc.campaigns.stress import StressCase
 from icndm_mpc.campaigns.stress_tubes import (
-    LOOP_SQP_TUBE,
-    LOOP_TUBE,
-    SQP_TUBE,
+    ONE_QP_TUBE,
+    OPEN_TUBE,
     TUBE_CONTROLLERS,
     run_tubes,
     tube_table,
@@ -43,7 +42,7 @@ ANGLES_DEG = (40.0, 130.0, 40.0, 140.0, 40.0, 60.0, 150.0, 60.0, 120.0, 60.0)
 SPEEDS_RPM = (1500.0, 2200.0, 3000.0)
 #: The conditions and tubes run (:data:`~icndm_mpc.campaigns.stress_tubes.CONDITIONS`).
 CONDITIONS = ("nominal", "drift-20%", "drift+20%")
-TUBES = ("none", "calibrated", SQP_TUBE, LOOP_TUBE, LOOP_SQP_TUBE)
+TUBES = ("none", "calibrated", OPEN_TUBE, ONE_QP_TUBE)
 
 
 def on_limit_at(angle_deg: float, i_max: float) -> tuple[float, float]:
@@ -109,21 +108,23 @@ def write_transient_report(out_dir: str | Path, duration: float, *, seed: int = 
         f"({duration:g} s, seed {seed}), one run per speed ({', '.join(f'{r:g}' for r in speeds)}"
         " rpm); saturating truth behind an ideal inverter (the shipped model's calibration "
         "plant), one-step delay; r_s and psi_p of the plant nominal, 20 % low and 20 % high. "
-        "Tubes: `none`, `calibrated` (the shipped card's calibrated m-step bound within "
-        "the certified propagation, current_tightening = true), and for the two RTIs "
-        f"`{SQP_TUBE}`: the calibrated tube with sqp_iterations = 3 (a real-time iteration's "
-        "one QP is linearised along the last plan, which a step of the reference leaves "
-        "behind: the tube covers the model's error, not that linearisation's); "
-        f"`{LOOP_TUBE}`: the bound calibrated on closed-loop data beside the open-loop set "
-        "(the card's model_error_bound_closed_loop: the controllers' own transients, "
-        "icndm-mpc calibrate --closed-loop), and for the RTIs with 3 SQP iterations "
-        f"(`{LOOP_SQP_TUBE}`). Columns as in "
+        "Tubes: `none`, `calibrated` (the shipped card's m-step bound, calibrated on the "
+        "open-loop excitation and on the controllers' own closed-loop transients, within the "
+        "certified propagation, current_tightening = true; the RTIs as shipped, which solve "
+        "up to 3 more QPs where the model's next state under the plan leaves the QP's "
+        "linearised one by more than sqp_prediction_tol = 0.25 A), "
+        f"`{OPEN_TUBE}` (the bound of the open-loop excitation alone, the tube before: the "
+        "card's model_error_bound_open_loop) and, for the two RTIs, "
+        f"`{ONE_QP_TUBE}` (the calibrated tube with one QP per sample, sqp_iterations = 0: a "
+        "real-time iteration's QP is linearised along the last plan, which a step of the "
+        "reference leaves behind, and the tube covers the model's error, not that "
+        "linearisation's). Columns as in "
         "current-limit-tubes; the shortfall here includes references the voltage limit "
         "leaves unreachable at the higher speeds.", "",
         f"Goal, 0 samples above i_max with the calibrated tube: {verdict}.", ""]
     for t in others:
         got = metrics["goal"][t]
-        who = " (the RTIs)" if t in (SQP_TUBE, LOOP_SQP_TUBE) else ""
+        who = " (the RTIs)" if t == ONE_QP_TUBE else ""
         lines += [f"With `{t}`{who}: "
                   + ("no sample above i_max in any run." if not got else
                      f"{len(got)} runs above i_max: " + "; ".join(got) + "."), ""]

@@ -49,8 +49,7 @@ from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
-__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "SQP_TUBE", "SQP_ITERATIONS", "LOOP_TUBE",
-           "LOOP_SQP_TUBE", "VARIANTS",
+__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "OPEN_TUBE", "ONE_QP_TUBE", "VARIANTS",
            "TUBE_CONTROLLERS", "noise_bound",
            "run_tube", "run_tubes", "tube_table", "write_tube_report"]
 
@@ -62,17 +61,16 @@ CONDITIONS: dict[str, tuple[float, float]] = {
 TUBE_CONDITIONS = ("nominal", "noise-2A", "drift-10%", "drift-20%")
 #: The tubes (module docstring).
 TUBES = ("none", "fixed", "calibrated", "adaptive")
-#: The calibrated tube with the RTIs' sample iterated: ``sqp_iterations`` extra SQP iterations
-#: (the one QP of a real-time iteration is linearised along the last plan, which a step of the
-#: reference leaves behind; the NMPC solves to convergence and is not run with it).
-SQP_TUBE, SQP_ITERATIONS = "calibrated+sqp3", 3
-#: The bound calibrated on closed-loop data beside the open-loop set (the card's
-#: ``model_error_bound_closed_loop``, ``icndm-mpc calibrate --closed-loop``), and the same with
-#: the RTIs' sample iterated.
-LOOP_TUBE, LOOP_SQP_TUBE = "closed-loop", "closed-loop+sqp3"
+#: The bound of the open-loop excitation alone (the card's ``model_error_bound_open_loop``: the
+#: calibrated tube before the closed-loop transients joined its data).
+OPEN_TUBE = "open-loop"
+#: The calibrated tube with the RTIs' one QP per sample (``sqp_iterations = 0``): the shipped
+#: RTIs iterate where the model's own prediction leaves the QP's linearised one
+#: (``sqp_prediction_tol``); the NMPC solves to convergence and is not run with it.
+ONE_QP_TUBE = "calibrated, one QP"
 #: The tubes beyond :data:`TUBES`.
-VARIANTS = (SQP_TUBE, LOOP_TUBE, LOOP_SQP_TUBE)
-_LOOP_KEY = "model_error_bound_closed_loop"
+VARIANTS = (OPEN_TUBE, ONE_QP_TUBE)
+_OPEN_KEY = "model_error_bound_open_loop"
 #: The controllers: the NMPC, the Python RTI and the compiled RTI (its C step runs the same
 #: monitor and adaptive tube).
 TUBE_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
@@ -89,11 +87,12 @@ def noise_bound(sigma: float, eps: float = _EPS) -> float:
 def _source(tube: str) -> Any:
     """The ICNDM source of a tube: the shipped card, or with the test split's max as bound."""
     card = json.loads((_MODEL / "card.json").read_text())
-    key = {"fixed": _OLD_KEY, LOOP_TUBE: _LOOP_KEY, LOOP_SQP_TUBE: _LOOP_KEY}.get(tube)
+    key = {"fixed": _OLD_KEY, OPEN_TUBE: _OPEN_KEY}.get(tube)
     if key is not None and key not in card:
         raise ConfigError(f"{_MODEL}/card.json: expected {key!r} (its card's commands: "
                           f"python -m icndm_mpc.control.tube ... --key {_OLD_KEY} --write, "
-                          f"icndm-mpc calibrate ... --closed-loop ... --key {_LOOP_KEY} --write)")
+                          f"python -m icndm_mpc.control.calibration ... --key {_OPEN_KEY} "
+                          "--write)")
 
     def build(params: PMSMParams) -> Any:
         model = shipped_model(_MODEL)
@@ -106,8 +105,7 @@ def _source(tube: str) -> Any:
 def _settings_dir(root: Path, tube: str, nu: float) -> Path:
     on = {"current_tightening": tube != "none", "adaptive_tightening": tube == "adaptive",
           "measurement_noise": nu if tube in ("calibrated", "adaptive", *VARIANTS) else 0.0}
-    sqp = tube in (SQP_TUBE, LOOP_SQP_TUBE)
-    rti = {**on, "sqp_iterations": SQP_ITERATIONS} if sqp else on
+    rti = {**on, "sqp_iterations": 0} if tube == ONE_QP_TUBE else on
     return settings_dir({"nmpc.toml": on, "rti.toml": rti}, root)
 
 
@@ -156,8 +154,8 @@ def run_tubes(duration: float, *, conditions: Sequence[str] = TUBE_CONDITIONS,
     for c in controllers:
         for cond in conditions:
             for tube in tubes:
-                if tube in (SQP_TUBE, LOOP_SQP_TUBE) and "nmpc" in c:
-                    continue  # (SQP_TUBE)
+                if tube == ONE_QP_TUBE and "nmpc" in c:
+                    continue  # (ONE_QP_TUBE)
                 o = run_tube(c, cond, tube, duration, seed, case)
                 runs.setdefault(c, {}).setdefault(cond, {})[tube] = o
                 if progress:
@@ -214,8 +212,10 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         f"tubes with measurement_noise = nu = {nu:.2f} A, exceeded with probability 1e-3); "
         "r_s and psi_p of the plant 10 % and 20 % low. Tubes: `fixed` the tube before #24 "
         "(certified propagation of the test split's max one-step error 1.47 A, no noise "
-        "term), `calibrated` the shipped card's (the calibrated m-step bound within the "
-        "propagation), `adaptive` that grown by the runtime model monitor. `c_1`: the "
+        "term), `calibrated` the shipped card's (the m-step bound calibrated on the open-loop "
+        "excitation and the controllers' closed-loop transients, within the propagation; the "
+        "RTIs with their shipped iterations), `adaptive` that grown by the runtime model "
+        "monitor. `c_1`: the "
         "margin of stage 1 at the start; shortfall: i_max minus the mean |i_true| over the "
         "last 20 % of each segment, the worst segment; first flagged: the monitor's first "
         "'model outside its calibrated envelope' from the start of the run (the drift is "

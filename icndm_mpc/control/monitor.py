@@ -12,7 +12,7 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
 * *bias*: ``b_k = (1 - a) b_{k-1} + a r_k``, the recent mean residual, against
   ``BIAS_FACTOR`` times the card's calibration RMS plus ``2 nu``: a drift that the bound ``w``
   still covers (a -20 % flux and resistance drift gives 1.0 A at 1500 rpm on the limit, within
-  the shipped calibrated ``w = 1.28 A``) is a model that moved from its calibration all the same;
+  the shipped calibrated ``w = 2.52 A``) is a model that moved from its calibration all the same;
 * *outside the envelope* while ``s_k > alarm`` (default 0.2 of the last ``window`` samples)
   or the bias rule fires: the controller reports ``"model outside its calibrated envelope"``
   (``Action.info["model_monitor"]``);

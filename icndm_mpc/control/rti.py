@@ -227,6 +227,16 @@ class RTIController(MPCBase):
         res = qp.solve(raise_error=False)
         return int(res.info.status_val), int(res.info.iter), np.array(res.x), np.array(res.y)
 
+    def _prediction_gap(self, x0: np.ndarray, zs: np.ndarray, w: np.ndarray,
+                        d: np.ndarray) -> float:
+        """``|F(x0, u_0, w) + d - x_1|`` in A: the model's next state under the solution's
+        first input against the QP's (linearised) one."""
+        z = zs * self._Dz
+        nU = self.nu * self.N
+        u0 = z[: self.nu] * self.u_max
+        x1 = z[nU : nU + self.nx] * self.i_max
+        return float(np.linalg.norm(self._predict(x0, u0, w) + d - x1))
+
     # ------------------------------------------------------------------ solve
     def _solve(
         self, x0: np.ndarray, u_prev: np.ndarray, w: np.ndarray, ref: np.ndarray, d: np.ndarray
@@ -236,10 +246,15 @@ class RTIController(MPCBase):
         zs, ys = self._zs, self._ys
         mode = 0 if zs is None else 1
         t_lin = t_qp = 0.0
-        iters = status = 0
+        iters = status = qps = 0
+        step, converged = 0.0, False
+        nU = self.nu * self.N
+        tol, pred_tol = self.settings.sqp_tol, self.settings.sqp_prediction_tol
         for it in range(self.settings.sqp_iterations + 1):
             t1 = pc()
             ax, lo, up, q, z_ws, y_ws = self._qp_data(x0, zs, ys, w, d, ref, u_prev, mode)
+            # the point this QP is linearised at: the shifted plan, then the last solution
+            z_lin = z_ws if it == 0 else zs
             t2 = pc()
             # Later SQP iterations: q is unchanged and OSQP continues from its last iterate.
             status, n_it, zs, ys = self._qp_solve(
@@ -249,21 +264,34 @@ class RTIController(MPCBase):
             t_lin += t2 - t1
             t_qp += pc() - t2
             iters += n_it
+            qps += 1
             mode = 2
             if status not in _OSQP_USABLE:
+                break
+            # the largest input move from the linearisation point, a fraction of u_max (the
+            # compiled step's rules): after the first QP, at most sqp_tol is converged
+            step = float(np.max(np.abs((zs[:nU] - z_lin[:nU]) * self._Dz[:nU])))
+            if tol > 0.0 and it > 0 and step <= tol:
+                converged = True
+                break
+            # the model's own next state under the plan's first input against the QP's
+            # linearised one: within sqp_prediction_tol the linearisation holds where the
+            # tube's first stage is judged, and the iterations stop
+            if pred_tol > 0.0 and self._prediction_gap(x0, zs, w, d) <= pred_tol:
+                converged = True
                 break
         timings = self.timings
         timings["linearize"].append(t_lin)
         timings["qp"].append(t_qp)
         self.qp_status.append(status)
-        info: dict[str, Any] = {"qp_status": status}
+        info: dict[str, Any] = {"qp_status": status, "qps": qps, "sqp_step": step,
+                                "converged": converged}
         if status not in _OSQP_USABLE or not np.isfinite(zs).all():
             info["message"] = f"osqp status {status}"
             timings["total"].append(pc() - t0)
             return None, iters, info
         self._zs, self._ys = zs, ys
         z = zs * self._Dz
-        nU = self.nu * self.N
         plan = (z[:nU] * self.u_max).reshape(self.N, self.nu)
         info["message"] = "ok" if status == 1 else f"osqp status {status}"
         info["x_pred"] = (z[nU : nU + self.nx * self.N] * self.i_max).reshape(self.N, self.nx)

@@ -163,9 +163,10 @@ MPC_TABLES: dict[str, tuple[str, ...]] = {
                "monitor_reaction"),
     "solver": ("max_failures", "solver", "hessian", "max_iter", "tol", "nlpsol_options",
               "backend", "linearization", "linearization_points", "sqp_iterations", "sqp_tol",
-              "sqp_step_limit", "qp_form", "qp_solver", "daqp_max_iter", "osqp_eps_abs",
-              "osqp_eps_rel", "osqp_max_iter", "osqp_polishing", "osqp_check_termination",
-              "osqp_check_dualgap", "osqp_rho_interval", "codegen_dir"),
+              "sqp_prediction_tol", "sqp_step_limit", "qp_form", "qp_solver", "daqp_max_iter",
+              "osqp_eps_abs", "osqp_eps_rel", "osqp_max_iter", "osqp_polishing",
+              "osqp_check_termination", "osqp_check_dualgap", "osqp_rho_interval",
+              "codegen_dir"),
 }
 
 
@@ -321,10 +322,18 @@ class RTISettings(MPCSettings):
     """Settings of :class:`RTIController` (``controllers/rti.toml`` documents every key).
 
     The horizon, weights, slack, delay and disturbance keys are those of
-    :class:`~icndm_mpc.control.mpc.MPCSettings`.
+    :class:`~icndm_mpc.control.mpc.MPCSettings`. ``sqp_iterations`` extra QPs per sample, each
+    linearised at the last solution, stop early once one of two rules holds (each ``0``: off):
+    after the first QP, no input moved by more than ``sqp_tol`` (a fraction of ``u_max``) from
+    the last solution; or, the first QP's included, the model's own next state under the
+    solution's first input is within ``sqp_prediction_tol`` (A) of the QP's linearised one (the
+    linearisation holds where the tube's first stage is judged: a sample near its last plan
+    solves one QP, a step of the reference iterates).
     """
 
     sqp_iterations: int = 0
+    sqp_tol: float = 0.0
+    sqp_prediction_tol: float = 0.0
     polygon_sides: int = 16
     osqp_eps_abs: float = 1e-3
     osqp_eps_rel: float = 1e-3
@@ -354,6 +363,8 @@ class RTISettings(MPCSettings):
                               f"{self.qp_form!r} (the sparse form needs qp_solver = 'osqp')")
         check_int(self.daqp_max_iter, "daqp_max_iter", 1)
         check_int(self.sqp_iterations, "sqp_iterations", 0)
+        positive(self.sqp_tol, "sqp_tol", allow_zero=True)
+        positive(self.sqp_prediction_tol, "sqp_prediction_tol", allow_zero=True)
         check_int(self.polygon_sides, "polygon_sides", 4)
         if self.polygon_sides % 2:
             # even: opposite facets share one two-sided row (half the rows of the QP)

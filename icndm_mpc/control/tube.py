@@ -46,7 +46,8 @@ the limit: in steady state every stage of the plan rides its own limit (measured
 RTI at 1500 rpm: ``|X_k|`` = 384.5, 376.7, ..., 314.8 A against limits 384.4, 376.6, ...,
 314.8 A; the plan ramps the current down along the horizon), and only stage 1 is ever applied:
 the plant's current is ``i_max - c_2 = i_max - kappa w (1 + rho)``, the shortfall is ``c_2``,
-and ``kappa`` makes it ``10.6 w``. With the calibrated ``b_2 = 2.29 A`` it is 2.29 A.
+and ``kappa`` makes it ``10.6 w``. With the calibrated ``b_2 = 4.42 A`` it is 4.42 A (the
+open-loop excitation's alone, ``b_2 = 2.29 A``, which steps along the limit exceed).
 
 Command lines (``--write`` stores the record in the card; ``--key`` under another key)::
 

@@ -81,8 +81,8 @@ PRECISIONS = ("double", "single")
 #: side, not the generated code: not part of :func:`cache_key`.
 RUNTIME_SETTINGS = frozenset({
     "delay_compensation", "disturbance_estimator", "disturbance_gain", "estimator_voltage",
-    "max_failures", "sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs",
-    "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
+    "max_failures", "sqp_iterations", "sqp_tol", "sqp_prediction_tol", "sqp_step_limit",
+    "osqp_eps_abs", "osqp_eps_rel", "osqp_max_iter", "daqp_max_iter", "plausibility_check",
     "plausibility_factor", "plausibility_margin", "sensor_range", "max_implausible",
     "speed_max", "speed_range", "speed_step", "speed_safety", "current_tightening",
     "measurement_noise",
@@ -294,7 +294,7 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
     """The fields of ``icndm_rti_settings`` (``icndm_rti.h``) of RTI or SQP settings, by name
     (:data:`~icndm_mpc.control.compiled.settings_table.FIELDS`).
 
-    RTI settings have no ``sqp_tol`` / ``sqp_step_limit``: 0 (fixed iterations, full steps).
+    RTI settings have no ``sqp_step_limit``: 0 (full steps).
     ``reach``: the screen's per-volt reach (:func:`plausibility_reach`); ``tight``: the
     tightening per step (:func:`tightening`; ``None``: none); arrays are tuples. ``monitor``:
     the model monitor's fields (:func:`~icndm_mpc.control.compiled.monitoring.monitor_values`;
@@ -311,7 +311,8 @@ def c_settings(s: Any, reach: float = 0.0, tight: Any = None,
         "disturbance_estimator": int(s.disturbance_estimator),
         "disturbance_gain": float(s.disturbance_gain), "max_failures": int(s.max_failures),
         "sqp_iterations": int(s.sqp_iterations),
-        "sqp_tol": float(getattr(s, "sqp_tol", 0.0)),
+        "sqp_tol": float(s.sqp_tol),
+        "sqp_prediction_tol": float(s.sqp_prediction_tol),
         "sqp_step_limit": float(getattr(s, "sqp_step_limit", 0.0)),
         "osqp_eps_abs": float(s.osqp_eps_abs), "osqp_eps_rel": float(s.osqp_eps_rel),
         "osqp_max_iter": int(s.osqp_max_iter), "daqp_max_iter": int(s.daqp_max_iter),

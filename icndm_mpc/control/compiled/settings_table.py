@@ -79,6 +79,9 @@ FIELDS: tuple[Field, ...] = (
     Field("sqp_tol", "real", None, "v >= 0.0", "a number >= 0",
           "stop when no input moves by more than this fraction of u_max between two iterates "
           "(0: always sqp_iterations)"),
+    Field("sqp_prediction_tol", "real", None, "v >= 0.0", "a number >= 0",
+          "stop when the model's next state under the plan's first input is within this many "
+          "A of the QP's linearised one, the first QP's included (0: rule off)"),
     Field("sqp_step_limit", "real", None, "v >= 0.0", "a number >= 0",
           "scale an SQP step back so that no input moves by more than this fraction of u_max "
           "(0: full steps)"),

@@ -260,6 +260,27 @@ static void damp(icr_real *z_new, const icr_real *z_old, int n, icr_real a) {
     for (int i = 0; i < n; ++i) z_new[i] = z_old[i] + a * (z_new[i] - z_old[i]);
 }
 
+/* |F(x0, u_0, w) + d - x_1| in A: the model's own next state under the solution's first input
+ * against the QP's linearised one (scaled z; xc: the condensed form's predicted states). A
+ * failed model evaluation is no agreement (-1 is returned and read as not within). */
+static icr_real prediction_gap(icr_state *st, const icr_real *x0, const icr_real *zc,
+                               const icr_real *xc, const icr_real *w, const icr_real *d) {
+    icr_real u0[NU], f[NX], e2 = 0.0;
+    for (int i = 0; i < NU; ++i) u0[i] = (zc[i] * icr_Dz[i]) * ICNDM_RTI_U_MAX;
+    if (model_step(st, x0, u0, w, f) != 0) return -1.0;
+    for (int i = 0; i < NX; ++i) {
+#if ICNDM_RTI_CONDENSED
+        icr_real e = f[i] + d[i] - xc[i] * ICNDM_RTI_I_MAX;
+        (void)zc;
+#else
+        icr_real e = f[i] + d[i] - (zc[NUH + i] * icr_Dz[NUH + i]) * ICNDM_RTI_I_MAX;
+        (void)xc;
+#endif
+        e2 += e * e;
+    }
+    return ICR_SQRT(e2);
+}
+
 /* The linearisation point of the current QP (scaled z, y; predicted states / i_max). */
 typedef struct {
     icr_real z[ICR_NZ], y[ICR_NCON], x[NXH];
@@ -354,6 +375,16 @@ static int solve(icr_state *st, const icr_real *x0, const icr_real *u_prev, cons
         if (st->S.sqp_tol > 0.0 && it > 0 && step <= st->S.sqp_tol) {
             converged = 1;
             break;
+        }
+        /* the model's next state under the plan's first input against the QP's linearised
+         * one, the first QP's included: within sqp_prediction_tol the linearisation holds
+         * where the tube's first stage is judged (a step of the reference iterates) */
+        if (st->S.sqp_prediction_tol > 0.0) {
+            icr_real gap = prediction_gap(st, x0, zc, xc, w, d);
+            if (gap >= 0.0 && gap <= st->S.sqp_prediction_tol) {
+                converged = 1;
+                break;
+            }
         }
     }
     info->qp_status = (int)status;

@@ -74,7 +74,7 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 4      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 5      /* of the workspace API and the structs below */
 #define ICNDM_RTI_APPLIED_RANGE @APPLIED_RANGE@ /* an applied voltage longer than this times
                                      U_MAX is implausible: the command as issued is used, the
                                      sample kept out of the estimate (applied_implausible) */
