@@ -245,6 +245,44 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
     assert abs(c - py) <= 1, (c, py)
 
 
+def test_declared_noise_hides_no_drift_in_python_and_c(cache):
+    # the shipped ICNDM with the calibrated tube on the limit at 1500 rpm, 2 A of sensor noise
+    # per axis declared (measurement_noise = 7.43 A): r_s and psi_p 20 % low are flagged by
+    # the drift rule (measured: at sample 634 in both), the nominal plant with the same noise
+    # never; the sparse OSQP form at tight tolerances makes the two loops the same, so the
+    # drift statistics agree to the QPs' tolerance
+    from icndm_mpc.campaigns.registry import shipped_model
+
+    model = shipped_model(MODELS / "pmsm_icndm")
+    s = RTISettings(codegen_dir=cache, qp_solver="osqp", qp_form="sparse",
+                    current_tightening=True, measurement_noise=7.43, osqp_eps_abs=1e-9,
+                    osqp_eps_rel=1e-9, osqp_max_iter=20000, linearization="casadi")
+    ref = np.array([-400 * np.sin(np.pi / 3), 400 * np.cos(np.pi / 3)])
+    got = {}
+    for name in ("py", "c"):
+        for drift in (0.0, -0.2):
+            ctrl = (RTIController(model, dataclasses.replace(s, backend="python"), P.u_max,
+                                  P.i_max) if name == "py"
+                    else CompiledRTIController(model, s, P.u_max, P.i_max))
+            p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
+            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=None,
+                              noise_std=2.0)
+            y, flags, stat = plant.reset(), [], []
+            for _ in range(800):
+                a = ctrl.step(y, ref, np.array([W_1500]))
+                y = plant.step(a.u, W_1500)
+                flags.append(a.info["model_monitor"] == OUTSIDE)
+                stat.append(a.info["monitor_drift"])
+                assert a.info["monitor_bias"] < 2 * 7.43  # the bias rule: blind under noise
+            got[name, drift] = (np.array(flags), np.array(stat))
+    for name in ("py", "c"):
+        assert not got[name, 0.0][0].any()
+        assert got[name, -0.2][0].any()
+    np.testing.assert_allclose(got["c", -0.2][1], got["py", -0.2][1], atol=1e-6)
+    first = [int(np.argmax(got[n, -0.2][0])) for n in ("py", "c")]
+    assert abs(first[0] - first[1]) <= 1
+
+
 @pytest.mark.slow
 def test_the_harness_prints_the_monitor_verdict(tmp_path):
     # the standalone harness (constant-inductance plant, reference steps) with the shipped

@@ -47,6 +47,41 @@ def test_the_rules():
     assert ModelMonitor.from_card({"certificate": {}}, 2, 1, 0.0, 10, 0.2) is None
 
 
+def test_declared_noise_does_not_hide_a_bias():
+    # the residual of a noisy sensor is n_k - A n_{k-1} (here A = 0.95 I) plus the model's
+    # error: 2 A of Gaussian noise per axis, declared as nu = 7.43 A (exceeded with 1e-3), and
+    # a 1 A bias within w. The bias rule's threshold carries 2 nu (15.5 A) and never fires;
+    # the drift rule averages the signed residual, where the noise cancels, and flags the bias
+    # alone; fed norms only (no vector) it stays silent, as the bias rule does
+    from icndm_mpc.control.monitor import DRIFT_WINDOWS
+
+    card = {"model_error_bound": {"value": 2.5, "rms": 0.13}}
+    rng = np.random.default_rng(0)
+    n = rng.normal(0.0, 2.0, (5000, 2))
+    noise = n[1:] - 0.95 * n[:-1]
+    x, w = np.zeros(2), np.array([500.0])
+
+    def run(bias, vectors=True):
+        mon = ModelMonitor.from_card(card, 2, 1, 7.43, 50, 0.2)
+        flags = []
+        for e in noise + bias:
+            flags.append(mon.update(e if vectors else float(np.linalg.norm(e)), x, w)
+                         ["model_monitor"] == OUTSIDE)
+        return np.array(flags), mon
+
+    healthy, mon = run(np.zeros(2))
+    assert not healthy.any() and mon.bias < BIAS_FACTOR * 0.13 + 2 * 7.43
+    assert mon.drift_threshold() == pytest.approx(BIAS_FACTOR * 0.13
+                                                  + 4 * 7.43 / (DRIFT_WINDOWS * 50))
+    drift, mon = run(np.array([0.8, -0.6]))
+    first = int(np.argmax(drift))
+    # flagged within 0.1 s (measured 61.5 ms, flickering for 14 samples as the mean crosses)
+    # and from then on
+    assert drift.any() and first * 1e-4 <= 0.1 and drift[first + 100:].all()
+    assert mon.drift_norm() == pytest.approx(1.0, abs=0.15)
+    assert not run(np.array([0.8, -0.6]), vectors=False)[0].any()
+
+
 @pytest.mark.slow
 def test_the_monitor_flags_a_drift_the_bound_still_covers():
     # the shipped ICNDM in the Python RTI, on the limit at 1500 rpm: nominal plant never

@@ -13,9 +13,17 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
   ``BIAS_FACTOR`` times the card's calibration RMS plus ``2 nu``: a drift that the bound ``w``
   still covers (a -20 % flux and resistance drift gives 1.0 A at 1500 rpm on the limit, within
   the shipped calibrated ``w = 2.52 A``) is a model that moved from its calibration all the same;
+* *drift*: ``d_k = (1 - a_d) d_{k-1} + a_d (y_k - p_k)``, the mean of the *signed* residual
+  over ``DRIFT_WINDOWS`` windows (``a_d = a / DRIFT_WINDOWS``), against ``BIAS_FACTOR`` times
+  the calibration RMS plus ``4 a_d nu``. Declared zero-mean noise averages out of it where it
+  inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise declared a -20 % drift
+  never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
+  the state, near the identity at 10 kHz), whose sample-to-sample difference ``n_k - n_{k-1}``
+  averages to at most ``2 a_d nu`` (it telescopes), and the rest, ``(I - A) n_{k-1}``, averages
+  down as ``sqrt(a_d)``; the second ``2 a_d nu`` is its allowance;
 * *outside the envelope* while ``s_k > alarm`` (default 0.2 of the last ``window`` samples)
-  or the bias rule fires: the controller reports ``"model outside its calibrated envelope"``
-  (``Action.info["model_monitor"]``);
+  or the bias or the drift rule fires: the controller reports ``"model outside its calibrated
+  envelope"`` (``Action.info["model_monitor"]``);
 * *adaptive tightening* (``adaptive_tightening``): the residual peak ``m_k = max(r_k - 2 nu,
   lam m_{k-1})``, ``lam = exp(-1 / (10 window))``, replaces ``w`` in the tube while it is above
   it and the model is outside its envelope: ``w_k = max(w, m_k)`` (the tube's margins scale
@@ -59,13 +67,19 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
 
-__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "REACTIONS", "GAIN_STEP", "DERATE_KEEP"]
+__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_WINDOWS", "REACTIONS", "GAIN_STEP",
+           "DERATE_KEEP"]
 
 #: The bias rule's threshold, in units of the calibration RMS: the shipped ICNDM's closed-loop
 #: residual at nominal parameters is 1.6 RMS (median, 1500 rpm on the limit), at a -20 % drift
 #: of r_s and psi_p 10.7 RMS (measured against the test split's RMS 0.096 A; 1.2 and 8.0 of the
 #: calibrated card's 0.129 A).
 BIAS_FACTOR = 5.0
+
+#: The drift rule's averaging, in monitor windows: long enough that declared noise averages
+#: out of the signed residual (module docstring), short enough to flag a drift within tens of
+#: milliseconds (500 samples at the default window of 50).
+DRIFT_WINDOWS = 10
 
 #: The message of a model outside its calibrated envelope.
 OUTSIDE = "model outside its calibrated envelope"
@@ -110,6 +124,7 @@ class ModelMonitor:
     reaction: str = "none"
     share: float = field(default=0.0, init=False)
     bias: float = field(default=0.0, init=False)
+    drift: np.ndarray | None = field(default=None, init=False)
     peak: float = field(default=0.0, init=False)
     outside: bool = field(default=False, init=False)
     samples_outside: int = field(default=0, init=False)
@@ -148,16 +163,34 @@ class ModelMonitor:
         """Forget the statistics."""
         self.share, self.peak, self.outside, self.samples_outside = 0.0, 0.0, False, 0
         self.bias = self.rv = self.vv = self.derating = 0.0
+        self.drift = None
         self.stopped = False
 
-    def update(self, residual: float | None, x: np.ndarray, w_exo: np.ndarray,
+    def drift_norm(self) -> float:
+        """``|d_k|``: the norm of the drift rule's mean signed residual (A)."""
+        return 0.0 if self.drift is None else float(np.sqrt(self.drift @ self.drift))
+
+    def drift_threshold(self) -> float:
+        """The drift rule's threshold: ``BIAS_FACTOR rms + 4 a_d nu`` (A)."""
+        return BIAS_FACTOR * self.rms + 4.0 * self.noise / (DRIFT_WINDOWS * self.window)
+
+    def update(self, residual: np.ndarray | None, x: np.ndarray, w_exo: np.ndarray,
                gain_terms: tuple[float, float] | None = None) -> dict[str, Any]:
-        """One sample: the residual (``None``: no prediction, e.g. a flagged measurement), the
+        """One sample: the residual vector ``y_k - p_k`` (``None``: no prediction, e.g. a
+        flagged measurement; a number: its norm alone, which does not feed the drift rule), the
         state and exogenous inputs used and, for ``"derate"``, ``(r . v, v . v)`` of the
         sensor-gain estimate (``None``: not computed); returns the diagnostics of
         ``Action.info``."""
         a = 1.0 / self.window
+        vec = None if residual is None else np.asarray(residual, dtype=float)
+        if vec is not None and vec.ndim == 0:
+            residual, vec = float(vec), None
+        elif vec is not None:
+            residual = math.sqrt(float(vec @ vec))
         if residual is not None and math.isfinite(residual):
+            if vec is not None:
+                ad = a / DRIFT_WINDOWS
+                self.drift = ad * vec if self.drift is None else (1 - ad) * self.drift + ad * vec
             self.share = (1 - a) * self.share + a * float(residual > self.w + 2 * self.noise)
             lam = math.exp(-1.0 / (10 * self.window))
             self.peak = max(residual - 2 * self.noise, lam * self.peak)
@@ -166,7 +199,8 @@ class ModelMonitor:
                 self.rv = (1 - a) * self.rv + a * float(gain_terms[0])
                 self.vv = (1 - a) * self.vv + a * float(gain_terms[1])
         biased = self.rms > 0 and self.bias > BIAS_FACTOR * self.rms + 2 * self.noise
-        self.outside = self.share > self.alarm or biased
+        drifted = self.rms > 0 and self.drift_norm() > self.drift_threshold()
+        self.outside = self.share > self.alarm or biased or drifted
         self.samples_outside += int(self.outside)
         if self.reaction == "safe" and self.outside:
             self.stopped = True
@@ -179,6 +213,7 @@ class ModelMonitor:
                             or np.any(w_exo > wh))
         return {"model_monitor": OUTSIDE if self.outside else "ok",
                 "monitor_share": self.share, "monitor_bias": self.bias,
+                "monitor_drift": self.drift_norm(),
                 "monitor_residual": residual,
                 "outside_data": off_data}
 

@@ -226,7 +226,7 @@ class MPCBase(Controller):
         if mon.reaction == "derate" and r is not None:
             v = self._gain_secant(p_y, applied)
             terms = (float(r @ v), float(v @ v))
-        out = mon.update(None if r is None else math.sqrt(float(r @ r)), y, w, terms)
+        out = mon.update(r, y, w, terms)
         base = self._base_tube
         if self.settings.adaptive_tightening and self._tube0 is not None:
             want = mon.w_scale()

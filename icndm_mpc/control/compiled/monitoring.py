@@ -47,9 +47,10 @@ def off_values(nx: int, ne: int, horizon: int) -> dict[str, Any]:
     z = (0.0,)
     return {"model_monitor": 0, "adaptive_tightening": 0, "monitor_window": 1,
             "monitor_alarm": 0.5, "monitor_w": 0.0, "monitor_noise": 0.0, "monitor_rms": 0.0,
-            "monitor_bias_factor": 0.0, "monitor_region": 0, "region_x_low": z * nx,
-            "region_x_high": z * nx, "region_w_low": z * ne, "region_w_high": z * ne,
-            "tube_margin0": z * horizon, "tube_margin_w": z * horizon, "monitor_reaction": 0}
+            "monitor_bias_factor": 0.0, "monitor_drift_windows": 1, "monitor_region": 0,
+            "region_x_low": z * nx, "region_x_high": z * nx, "region_w_low": z * ne,
+            "region_w_high": z * ne, "tube_margin0": z * horizon, "tube_margin_w": z * horizon,
+            "monitor_reaction": 0}
 
 
 def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
@@ -60,7 +61,7 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
     ``current_tightening``). The monitor is off (``model_monitor = 0``) where the Python MPCs
     have none: ``model_monitor`` false or a card without a numeric ``model_error_bound``.
     """
-    from icndm_mpc.control.monitor import BIAS_FACTOR, REACTIONS, ModelMonitor
+    from icndm_mpc.control.monitor import BIAS_FACTOR, DRIFT_WINDOWS, REACTIONS, ModelMonitor
 
     mon = (ModelMonitor.from_card(card, nx, ne, s.measurement_noise, s.monitor_window,
                                   s.monitor_alarm, s.monitor_reaction)
@@ -83,6 +84,7 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
             "monitor_window": int(mon.window), "monitor_alarm": float(mon.alarm),
             "monitor_w": float(mon.w), "monitor_noise": float(mon.noise),
             "monitor_rms": float(mon.rms), "monitor_bias_factor": float(BIAS_FACTOR),
+            "monitor_drift_windows": int(DRIFT_WINDOWS),
             "monitor_region": int(mon.region is not None), **lows_highs,
             "tube_margin0": tuple(map(float, c0)), "tube_margin_w": tuple(map(float, cw)),
             "monitor_reaction": REACTIONS.index(mon.reaction)}
@@ -93,7 +95,8 @@ def info_fields() -> list[tuple[str, Any]]:
     ``exogenous_implausible_total``)."""
     d, i = ctypes.c_double, ctypes.c_int
     return [("monitor_flags", i), ("have_residual", i), ("monitor_residual", d),
-            ("monitor_share", d), ("monitor_bias", d), ("tube_w", d), ("derate", d),
+            ("monitor_share", d), ("monitor_bias", d), ("monitor_drift", d), ("tube_w", d),
+            ("derate", d),
             ("sensor_gain", d), ("safe_stop", i)]
 
 
@@ -103,15 +106,17 @@ def stats_type(horizon: int) -> type[ctypes.Structure]:
 
     class CMonitorStats(ctypes.Structure):
         _fields_ = [("active", i), ("adaptive", i), ("flags", i), ("samples_outside", i),
-                    ("share", d), ("bias", d), ("peak", d), ("w_scale", d), ("tube_w", d),
+                    ("share", d), ("bias", d), ("drift", d), ("peak", d), ("w_scale", d),
+                    ("tube_w", d),
                     ("margins", d * horizon)]
 
     return CMonitorStats
 
 
 #: The monitor's fields of ``icndm_rti_info``, read in one call (a step's hot path).
-_INFO = operator.attrgetter("monitor_flags", "monitor_share", "monitor_bias", "monitor_residual",
-                            "have_residual", "tube_w", "derate", "sensor_gain", "safe_stop")
+_INFO = operator.attrgetter("monitor_flags", "monitor_share", "monitor_bias", "monitor_drift",
+                            "monitor_residual", "have_residual", "tube_w", "derate",
+                            "sensor_gain", "safe_stop")
 
 
 def action_info(info: Any, adaptive: bool, derating: bool = False) -> dict[str, Any]:
@@ -119,9 +124,10 @@ def action_info(info: Any, adaptive: bool, derating: bool = False) -> dict[str, 
     Python MPCs (``model_monitor``, ``monitor_share``, ``monitor_bias``, ``monitor_residual``,
     ``outside_data``, ``safe_stop``; with the adaptive tube ``tube_w``, ``tube_at_limit``;
     with the derate reaction ``derate``, ``sensor_gain``)."""
-    f, share, bias, residual, have, tube_w, derate, gain, stop = _INFO(info)
+    f, share, bias, drift, residual, have, tube_w, derate, gain, stop = _INFO(info)
     out = {"model_monitor": OUTSIDE if f & _OUTSIDE else "ok", "monitor_share": share,
-           "monitor_bias": bias, "monitor_residual": residual if have else None,
+           "monitor_bias": bias, "monitor_drift": drift,
+           "monitor_residual": residual if have else None,
            "outside_data": bool(f & _DATA)}
     if adaptive:
         out["tube_w"] = tube_w
@@ -141,12 +147,13 @@ def stats(st: Any) -> dict[str, Any]:
             "outside_data": bool(f & FLAGS["OUTSIDE_DATA"]),
             "tube_at_limit": bool(f & FLAGS["TUBE_AT_LIMIT"]),
             "samples_outside": int(st.samples_outside), "share": float(st.share),
-            "bias": float(st.bias), "peak": float(st.peak), "w_scale": float(st.w_scale),
+            "bias": float(st.bias), "drift": float(st.drift), "peak": float(st.peak),
+            "w_scale": float(st.w_scale),
             "tube_w": float(st.tube_w), "margins": np.ctypeslib.as_array(st.margins).copy()}
 
 
 def monitor_reals(nx: int, ne: int, horizon: int) -> int:
     """Reals the monitor adds to ``icr_state``: its settings (twice the box, two margin
-    arrays, seven scalars) and its state (ten scalars, the margins in use); ints counted as
-    reals (a bound)."""
-    return 2 * nx + 2 * ne + 3 * horizon + 26
+    arrays, eight scalars) and its state (ten scalars, the drift vector, the margins in use);
+    ints counted as reals (a bound)."""
+    return 3 * nx + 2 * ne + 3 * horizon + 27

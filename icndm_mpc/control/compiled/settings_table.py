@@ -134,6 +134,8 @@ FIELDS: tuple[Field, ...] = (
           _MON),
     Field("monitor_bias_factor", "real", None, *_NONNEG,
           "the bias rule's factor on monitor_rms (>= 0)", _MON),
+    Field("monitor_drift_windows", "int", None, *_POS_INT,
+          "the drift rule's averaging of the signed residual, in monitor windows (>= 1)", _MON),
     Field("monitor_region", "int", None, *_FLAG,
           "1: check y and w against the data-covered box below", _MON),
     Field("region_x_low", "real", "NX", "isfinite(v)", "each finite",

@@ -74,7 +74,7 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 5      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 6      /* of the workspace API and the structs below */
 #define ICNDM_RTI_APPLIED_RANGE @APPLIED_RANGE@ /* an applied voltage longer than this times
                                      U_MAX is implausible: the command as issued is used, the
                                      sample kept out of the estimate (applied_implausible) */
@@ -111,8 +111,10 @@ typedef @REAL@ icndm_rti_real;
  * (icndm_rti_monitor.c; icndm_mpc.control.monitor's rules: the one-step residual
  * r = |y - F(y_prev, u_a)| (no disturbance estimate; none for an implausible y) against the
  * card's calibrated bound w + 2 nu: the exceedance share s = (1 - a) s + a [r > w + 2 nu],
- * a = 1 / monitor_window, and the bias b = (1 - a) b + a r; outside while s > monitor_alarm or
- * b > monitor_bias_factor * monitor_rms + 2 nu (rms > 0); with adaptive_tightening the
+ * a = 1 / monitor_window, the bias b = (1 - a) b + a r and the drift d = (1 - a_d) d + a_d
+ * (y - F(y_prev, u_a)), a_d = a / monitor_drift_windows, the signed residual's mean; outside
+ * while s > monitor_alarm, b > monitor_bias_factor * monitor_rms + 2 nu or |d| >
+ * monitor_bias_factor * monitor_rms + 4 a_d nu (both with rms > 0); with adaptive_tightening the
  * tube's margins become c0 + (w_k / w) cw, w_k = max(w, m), m = max(r - 2 nu, lam m),
  * lam = exp(-1 / (10 window)), recomputed on a 5 % change of w_k / w, while outside). */
 #define ICNDM_RTI_MSG_OUTSIDE_ENVELOPE 4 /* model outside its calibrated envelope */
@@ -157,6 +159,7 @@ typedef struct {
     icndm_rti_real monitor_residual; /* |y - F(y_prev, u_a)| (A) */
     icndm_rti_real monitor_share;    /* the exceedance share s after this sample */
     icndm_rti_real monitor_bias;     /* the mean residual b after this sample (A) */
+    icndm_rti_real monitor_drift;    /* |d|, the drift rule's mean signed residual (A) */
     icndm_rti_real tube_w;           /* w_k of the tube used in this sample (A; w unless the
                                         adaptive tube grew) */
     icndm_rti_real derate;      /* the derating of the current limit in this sample (A) */
@@ -179,6 +182,7 @@ typedef struct {
     int samples_outside;  /* samples outside the envelope since the last reset */
     icndm_rti_real share; /* exceedance share s */
     icndm_rti_real bias;  /* mean residual b (A) */
+    icndm_rti_real drift; /* |d|, the drift rule's mean signed residual (A) */
     icndm_rti_real peak;  /* residual peak m (A, less 2 nu) */
     icndm_rti_real w_scale; /* w_k / w of the tube in use (1: the calibrated tube) */
     icndm_rti_real tube_w;  /* w_k (A) */

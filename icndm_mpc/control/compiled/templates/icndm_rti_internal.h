@@ -66,6 +66,7 @@ typedef struct {
 /* The runtime model monitor's state (icndm_rti_monitor.c). */
 typedef struct {
     icr_real share, bias, peak; /* ModelMonitor's s, b, m */
+    icr_real drift[ICNDM_RTI_NX]; /* its d: the mean signed residual of the drift rule */
     icr_real lam;               /* the peak's decay exp(-1 / (10 window)) */
     icr_real scale;             /* w_k / w of the tube in use */
     icr_real margins[ICNDM_RTI_N]; /* the tube's margins in use (A) */

@@ -43,6 +43,7 @@ static void apply_scale(icr_state *st, icr_real s) {
 void icr_monitor_reset(icr_state *st) {
     icr_monitor *m = &st->mon;
     m->share = m->bias = m->peak = 0.0;
+    memset(m->drift, 0, sizeof m->drift);
     m->outside = m->flags = m->samples_outside = m->clamped = m->stopped = 0;
     m->rv = m->vv = m->derating = m->derate = 0.0;
     m->lam = st->S.model_monitor ? ICR_EXP(-1.0 / (10.0 * st->S.monitor_window)) : 0.0;
@@ -96,7 +97,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
                         icndm_rti_info *info) {
     const icndm_rti_settings *S = &st->S;
     icr_monitor *m = &st->mon;
-    icr_real a, r = 0.0, nu2, want, scale0 = m->scale;
+    icr_real a, r = 0.0, nu2, want, scale0 = m->scale, dd = 0.0, drift_thr;
     int i, off = 0, have_r = p && !flagged;
     info->monitor_flags = 0;
     info->have_residual = 0;
@@ -106,7 +107,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     info->sensor_gain = 1.0;
     info->safe_stop = m->stopped;
     if (!S->model_monitor) {
-        info->monitor_share = info->monitor_bias = 0.0;
+        info->monitor_share = info->monitor_bias = info->monitor_drift = 0.0;
         return;
     }
     a = 1.0 / (icr_real)S->monitor_window;
@@ -123,6 +124,11 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         m->share = (1 - a) * m->share + a * (r > S->monitor_w + nu2 ? 1.0 : 0.0);
         m->peak = r - nu2 >= decayed ? r - nu2 : decayed;
         m->bias = (1 - a) * m->bias + a * r;
+        {
+            /* ModelMonitor's drift rule: the signed residual averaged over drift_windows */
+            icr_real ad = a / (icr_real)S->monitor_drift_windows;
+            for (i = 0; i < NX; ++i) m->drift[i] = (1 - ad) * m->drift[i] + ad * (y_raw[i] - p[i]);
+        }
         if (v) {
             icr_real rv = 0.0, vv = 0.0;
             for (i = 0; i < NX; ++i) {
@@ -135,8 +141,13 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
             }
         }
     }
+    for (i = 0; i < NX; ++i) dd += m->drift[i] * m->drift[i];
+    dd = ICR_SQRT(dd);
+    drift_thr = S->monitor_bias_factor * S->monitor_rms +
+                4.0 * S->monitor_noise / ((icr_real)S->monitor_drift_windows * S->monitor_window);
     m->outside = m->share > S->monitor_alarm ||
-                 (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2);
+                 (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2) ||
+                 (S->monitor_rms > 0.0 && dd > drift_thr);
     if (m->outside && m->samples_outside < INT_MAX) ++m->samples_outside; /* saturates */
     if (S->monitor_reaction == 2 && m->outside) m->stopped = 1;
     if (S->monitor_reaction == 1) {
@@ -166,6 +177,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     info->monitor_flags = m->flags;
     info->monitor_share = m->share;
     info->monitor_bias = m->bias;
+    info->monitor_drift = dd;
     info->tube_w = S->monitor_w * m->scale;
 }
 
@@ -178,6 +190,11 @@ int icndm_rti_monitor(const icndm_rti_workspace *ws, icndm_rti_monitor_stats *ou
     out->samples_outside = st->mon.samples_outside;
     out->share = st->mon.share;
     out->bias = st->mon.bias;
+    {
+        icr_real dd = 0.0;
+        for (int i = 0; i < NX; ++i) dd += st->mon.drift[i] * st->mon.drift[i];
+        out->drift = ICR_SQRT(dd);
+    }
     out->peak = st->mon.peak;
     out->w_scale = st->mon.scale;
     out->tube_w = st->S.monitor_w * st->mon.scale;
