@@ -162,3 +162,35 @@ def test_a_healthy_encoder_raises_no_speed_flag_from_standstill_to_n_max(tmp_pat
         assert res.error is None and len(res.i_ref) == speed.size
         flagged[label] = sum(ctrl.flags["exogenous_implausible"])
     assert flagged["declared"] == 0 and flagged["undeclared"] > 10, flagged
+
+
+@pytest.mark.slow
+def test_a_healthy_encoder_raises_no_monitor_flag_where_its_speed_is_declared(tmp_path):
+    # the shipped ICNDM (Python and compiled RTI, behind the motor's inverter with the
+    # dead-time feed-forward) over the same sweep, the 1024-line encoder's speed: quantised by
+    # 4.6 rad/s a count, the one-step residual carries some of it, and the monitor flags it
+    # where the speed sensor is not declared (the same speeds, the motor file without it);
+    # declared, each residual is shortened by what two counts explain (speed_tolerance = 2 q)
+    # and the monitor stays silent
+    from icndm_mpc.campaigns.registry import build_controller
+    from icndm_mpc.campaigns.speed_glitch import SpeedSensorFault
+    from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
+
+    declared = load_motor(motor_file(tmp_path, ENCODER))
+    speed = _sweep(declared)
+    measured = declared.sensors.measure_speed(speed, declared.ts, declared.params.p)
+    q = declared.sensors.speed_quantum(declared.params.p)
+    refs = np.tile([-20.0, 60.0], (speed.size, 1))
+    sim = SimSettings(ts=declared.ts, delay_steps=1, progress=False, stop_on_error=False)
+    flags = {}
+    for name in ("icndm-rti-py", "icndm-rti"):
+        for label, motor in (("declared", declared), ("undeclared", load_motor())):
+            ctrl = build_controller(name, motor, known=(name,))
+            want = 2 * q if label == "declared" else 0.0
+            assert getattr(ctrl, "inner", ctrl).settings.speed_tolerance == pytest.approx(want)
+            res = closed_loop(build_plant(declared, sim), SpeedSensorFault(
+                ctrl, dict(enumerate(measured))), refs, speed, sim)
+            assert res.error is None
+            flags[name, label] = int(np.sum(res.model_outside))
+    assert flags["icndm-rti-py", "declared"] == 0 and flags["icndm-rti", "declared"] == 0, flags
+    assert flags["icndm-rti-py", "undeclared"] > 0 and flags["icndm-rti", "undeclared"] > 0, flags

@@ -226,6 +226,8 @@ class MPCBase(Controller):
         if mon.reaction == "derate" and r is not None:
             v = self._gain_secant(p_y, applied)
             terms = (float(r @ v), float(v @ v))
+        if r is not None and self.settings.speed_tolerance > 0:
+            r = self._speed_allowed(r, p_y, applied)
         out = mon.update(r, y, w, terms)
         base = self._base_tube
         if self.settings.adaptive_tightening and self._tube0 is not None:
@@ -265,6 +267,18 @@ class MPCBase(Controller):
         h = GAIN_STEP
         scaled = self._predict(self._y_prev / (1.0 + h), self._u_assumed(applied), self._w_prev)
         return ((1.0 + h) * scaled - p_y) / h
+
+    def _speed_allowed(self, r: np.ndarray, p_y: np.ndarray,
+                       applied: np.ndarray | None) -> np.ndarray:
+        """The residual ``r`` shortened by ``s = |F(y_prev, u_a, w_prev + e) - p_y|``, what the
+        declared speed error ``e = speed_tolerance`` (on the first exogenous input, the speed)
+        explains: ``r (|r| - s) / |r|``, zero where ``|r| <= s``."""
+        w = np.array(self._w_prev, dtype=float)
+        w[0] += self.settings.speed_tolerance
+        d = self._predict(self._y_prev, self._u_assumed(applied), w) - p_y
+        s = math.sqrt(float(d @ d))
+        n = math.sqrt(float(r @ r))
+        return r * ((n - s) / n) if n > s else np.zeros_like(r)
 
     def _derate_tube(self, base_changed: bool) -> None:
         """The tube of this sample's derating: the base tube's margins plus ``delta`` at every

@@ -261,9 +261,11 @@ def for_drive(settings: Any, drive: Any) -> Any:
         ``[mechanics]`` and ``speed_safety > 0``, ``speed_step = (speed_safety * speed_rate +
         2 q) / speed_max`` (the rate bound per unit of ``speed_max``; ``q`` the declared speed
         sensor's quantum, :meth:`~icndm_mpc.plants.motor.Sensors.speed_quantum`, 0 without
-        one: a healthy quantised speed is no glitch); otherwise as given; and,
-        where both are 0, the current sensor's tolerances of the motor file's ``[sensors]``
-        (``current_gain_tolerance``, ``current_offset_tolerance``: the tube's sensor term).
+        one: a healthy quantised speed is no glitch); otherwise as given; where both are 0,
+        the current sensor's tolerances of the motor file's ``[sensors]``
+        (``current_gain_tolerance``, ``current_offset_tolerance``: the tube's sensor term);
+        and, where it is 0 and the file declares a speed sensor, ``speed_tolerance = 2 q``
+        (two counts: the monitor's allowance for the measured speed's quantisation).
     """
     import dataclasses
 
@@ -283,6 +285,8 @@ def for_drive(settings: Any, drive: Any) -> Any:
         rate = rate * float(settings.ts) / float(drive.ts)
     quantum = (sensors.speed_quantum(int(params.p), float(drive.ts)) if sensors is not None
                and hasattr(sensors, "speed_quantum") else None)
+    if quantum and settings.speed_tolerance == 0:
+        settings = dataclasses.replace(settings, speed_tolerance=2.0 * quantum)
     if rate is not None and settings.speed_safety > 0 and settings.speed_max > 0:
         # a quantised speed moves by up to two counts a sample (one entering the filter's
         # window, one leaving it) on top of what the shaft can do

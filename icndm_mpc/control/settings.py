@@ -132,6 +132,7 @@ def _validate_common(s: Any) -> None:
         raise ConfigError(f"current_gain_tolerance: expected a fraction in [0, 0.5), got "
                           f"{s.current_gain_tolerance!r}")
     positive(s.current_offset_tolerance, "current_offset_tolerance", allow_zero=True)
+    positive(s.speed_tolerance, "speed_tolerance", allow_zero=True)
     if s.monitor_reaction not in REACTIONS:
         raise ConfigError(f"monitor_reaction: expected one of {REACTIONS}, got "
                           f"{s.monitor_reaction!r}")
@@ -160,7 +161,7 @@ MPC_TABLES: dict[str, tuple[str, ...]] = {
                "sensor_range", "max_implausible", "speed_max", "speed_range", "speed_step",
                "speed_safety"),
     "monitor": ("model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening",
-               "monitor_reaction"),
+               "monitor_reaction", "speed_tolerance"),
     "solver": ("max_failures", "solver", "hessian", "max_iter", "tol", "nlpsol_options",
               "backend", "linearization", "linearization_points", "sqp_iterations", "sqp_tol",
               "sqp_prediction_tol", "sqp_step_limit", "qp_form", "qp_solver", "daqp_max_iter",
@@ -201,7 +202,9 @@ class MPCSettings:
     (zero current, held until ``reset``); ``current_gain_tolerance`` (a fraction) and
     ``current_offset_tolerance`` (A): the current sensor's declared tolerances (a motor file's
     ``[sensors]``, :func:`~icndm_mpc.control.plausibility.for_drive`), which the tube adds to
-    every stage's margin as ``gain_tol i_max + offset_tol``.
+    every stage's margin as ``gain_tol i_max + offset_tol``; ``speed_tolerance`` (rad/s
+    electrical): the measured speed's declared error bound (a motor file's speed sensor), which
+    the monitor allows for: each residual is shortened by what a speed off by it explains.
     """
 
     #: The file's tables (:data:`MPC_TABLES`).
@@ -238,6 +241,7 @@ class MPCSettings:
     monitor_reaction: str = "none"
     current_gain_tolerance: float = 0.0
     current_offset_tolerance: float = 0.0
+    speed_tolerance: float = 0.0
 
     def __post_init__(self) -> None:
         _validate_common(self)

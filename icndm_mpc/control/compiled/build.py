@@ -87,7 +87,8 @@ RUNTIME_SETTINGS = frozenset({
     "speed_max", "speed_range", "speed_step", "speed_safety", "current_tightening",
     "measurement_noise",
     "model_monitor", "monitor_window", "monitor_alarm", "adaptive_tightening",
-    "monitor_reaction", "current_gain_tolerance", "current_offset_tolerance", "codegen_dir",
+    "monitor_reaction", "current_gain_tolerance", "current_offset_tolerance", "speed_tolerance",
+    "codegen_dir",
     "backend",
     "linearization"})
 

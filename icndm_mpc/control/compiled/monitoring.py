@@ -47,7 +47,8 @@ def off_values(nx: int, ne: int, horizon: int) -> dict[str, Any]:
     z = (0.0,)
     return {"model_monitor": 0, "adaptive_tightening": 0, "monitor_window": 1,
             "monitor_alarm": 0.5, "monitor_w": 0.0, "monitor_noise": 0.0, "monitor_rms": 0.0,
-            "monitor_bias_factor": 0.0, "monitor_drift_windows": 1, "monitor_region": 0,
+            "monitor_bias_factor": 0.0, "monitor_drift_windows": 1, "speed_tolerance": 0.0,
+            "monitor_region": 0,
             "region_x_low": z * nx, "region_x_high": z * nx, "region_w_low": z * ne,
             "region_w_high": z * ne, "tube_margin0": z * horizon, "tube_margin_w": z * horizon,
             "monitor_reaction": 0}
@@ -85,6 +86,7 @@ def monitor_values(card: Mapping[str, Any] | None, s: Any, nx: int, ne: int,
             "monitor_w": float(mon.w), "monitor_noise": float(mon.noise),
             "monitor_rms": float(mon.rms), "monitor_bias_factor": float(BIAS_FACTOR),
             "monitor_drift_windows": int(DRIFT_WINDOWS),
+            "speed_tolerance": float(s.speed_tolerance),
             "monitor_region": int(mon.region is not None), **lows_highs,
             "tube_margin0": tuple(map(float, c0)), "tube_margin_w": tuple(map(float, cw)),
             "monitor_reaction": REACTIONS.index(mon.reaction)}
@@ -154,6 +156,6 @@ def stats(st: Any) -> dict[str, Any]:
 
 def monitor_reals(nx: int, ne: int, horizon: int) -> int:
     """Reals the monitor adds to ``icr_state``: its settings (twice the box, two margin
-    arrays, eight scalars) and its state (ten scalars, the drift vector, the margins in use);
+    arrays, nine scalars) and its state (ten scalars, the drift vector, the margins in use);
     ints counted as reals (a bound)."""
-    return 3 * nx + 2 * ne + 3 * horizon + 27
+    return 3 * nx + 2 * ne + 3 * horizon + 28

@@ -136,6 +136,9 @@ FIELDS: tuple[Field, ...] = (
           "the bias rule's factor on monitor_rms (>= 0)", _MON),
     Field("monitor_drift_windows", "int", None, *_POS_INT,
           "the drift rule's averaging of the signed residual, in monitor windows (>= 1)", _MON),
+    Field("speed_tolerance", "real", None, *_NONNEG,
+          "the measured speed's declared error (rad/s electrical, >= 0; each residual is "
+          "shortened by what a speed off by it explains; 0: none)", _MON),
     Field("monitor_region", "int", None, *_FLAG,
           "1: check y and w against the data-covered box below", _MON),
     Field("region_x_low", "real", "NX", "isfinite(v)", "each finite",

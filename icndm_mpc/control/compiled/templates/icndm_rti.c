@@ -467,6 +467,19 @@ static void gain_secant(icr_state *st, const icr_real *applied, const icr_real *
     for (i = 0; i < NX; ++i) v[i] = ((1.0 + h) * fs[i] - p[i]) / h;
 }
 
+/* |F(y_prev, u_a, w_prev + e) - p|, e = speed_tolerance on the first exogenous input (the
+ * speed): the residual a speed measured off by its declared error explains
+ * (MPCBase._speed_allowed). */
+static icr_real speed_allowance(icr_state *st, const icr_real *applied, const icr_real *p) {
+    icr_real we[NE], fs[NX], ee = 0.0;
+    int i;
+    memcpy(we, st->w_prev, sizeof we);
+    we[0] += st->S.speed_tolerance;
+    model_step(st, st->y_prev, applied ? applied : st->u_applied, we, fs);
+    for (i = 0; i < NX; ++i) ee += (fs[i] - p[i]) * (fs[i] - p[i]);
+    return ICR_SQRT(ee);
+}
+
 /* Whether y is implausible (PlausibilityCheck.verdict): 2 out of the sensor range, 1 farther
  * from pred (NULL: none) than R = factor reach (u_max + |u_a|) + margin (or a non-finite
  * distance), 0 plausible. */
@@ -526,7 +539,7 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
                        icndm_rti_info *info) {
     icndm_rti_info scratch;
     icr_real pred_now[NX], x0[NX], un[NU], ua[NU], yv[NX], p[NX], pd[NX], wv[NE], rv[NX];
-    icr_real sv[NX];
+    icr_real sv[NX], s_speed;
     int ok, i, have_p, have_v, flagged = 0, w_flag = 0, reanchored = 0, applied_flag = 0;
     icr_state *st;
     if (!info) info = &scratch;
@@ -599,8 +612,11 @@ int icndm_rti_step_ctx(icndm_rti_workspace *ws, const icr_real *y, const icr_rea
      * reaction) */
     have_v = st->S.model_monitor && st->S.monitor_reaction == 1 && have_p && !flagged;
     if (have_v) gain_secant(st, applied, p, sv);
+    s_speed = st->S.model_monitor && st->S.speed_tolerance > 0.0 && have_p && !flagged
+                  ? speed_allowance(st, applied, p)
+                  : 0.0;
     icr_monitor_sample(st, y, have_p ? p : (const icr_real *)0, flagged != 0, yv, w,
-                       have_v ? sv : (const icr_real *)0, info);
+                       have_v ? sv : (const icr_real *)0, s_speed, info);
     if (st->mon.stopped) memset(rv, 0, sizeof rv); /* the safe reaction: held until reset */
     if (w_flag == 2) {
         /* the speed screen re-anchored: the estimate learnt with the old speed restarts from

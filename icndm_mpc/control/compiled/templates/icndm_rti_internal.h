@@ -125,12 +125,13 @@ int icr_settings_check(const icndm_rti_settings *s);
 /* icndm_rti_monitor.c: the monitor's reset (the
  * calibrated tube back in st->cur_shift); one sample: y_raw the measurement, p its prediction
  * without the disturbance (NULL: none), flagged whether y_raw was implausible, yv and w the
- * state and exogenous inputs used, v the sensor-gain secant (NULL: none); this sample's
+ * state and exogenous inputs used, v the sensor-gain secant (NULL: none), s the residual the
+ * declared speed error explains (0: none; the residual is shortened by it); this sample's
  * verdict into info, and with adaptive_tightening or the derate reaction the tube's shift of
  * the current rows into st->cur_shift. */
 void icr_monitor_reset(icr_state *st);
 void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
-                        const icr_real *yv, const icr_real *w, const icr_real *v,
+                        const icr_real *yv, const icr_real *w, const icr_real *v, icr_real s,
                         icndm_rti_info *info);
 
 #if ICNDM_RTI_DAQP

@@ -93,11 +93,12 @@ static void derate(icr_state *st, int rescaled) {
 static icr_real gain(const icr_monitor *m) { return m->vv > 0.0 ? 1.0 + m->rv / m->vv : 1.0; }
 
 void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p, int flagged,
-                        const icr_real *yv, const icr_real *w, const icr_real *v,
+                        const icr_real *yv, const icr_real *w, const icr_real *v, icr_real s,
                         icndm_rti_info *info) {
     const icndm_rti_settings *S = &st->S;
     icr_monitor *m = &st->mon;
-    icr_real a, r = 0.0, nu2, want, scale0 = m->scale, dd = 0.0, drift_thr;
+    icr_real a, r = 0.0, nu2, want, scale0 = m->scale, dd = 0.0, drift_thr, f = 1.0;
+    icr_real e[NX];
     int i, off = 0, have_r = p && !flagged;
     info->monitor_flags = 0;
     info->have_residual = 0;
@@ -116,6 +117,14 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         icr_real ee = 0.0;
         for (i = 0; i < NX; ++i) ee += (y_raw[i] - p[i]) * (y_raw[i] - p[i]);
         r = ICR_SQRT(ee);
+        /* MPCBase._speed_allowed: shortened by what the declared speed error explains */
+        if (s > 0.0) f = r > s ? (r - s) / r : 0.0;
+        for (i = 0; i < NX; ++i) e[i] = (y_raw[i] - p[i]) * f;
+        if (s > 0.0) {
+            ee = 0.0;
+            for (i = 0; i < NX; ++i) ee += e[i] * e[i];
+            r = ICR_SQRT(ee);
+        }
         info->have_residual = 1;
         info->monitor_residual = r;
     }
@@ -127,7 +136,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         {
             /* ModelMonitor's drift rule: the signed residual averaged over drift_windows */
             icr_real ad = a / (icr_real)S->monitor_drift_windows;
-            for (i = 0; i < NX; ++i) m->drift[i] = (1 - ad) * m->drift[i] + ad * (y_raw[i] - p[i]);
+            for (i = 0; i < NX; ++i) m->drift[i] = (1 - ad) * m->drift[i] + ad * e[i];
         }
         if (v) {
             icr_real rv = 0.0, vv = 0.0;
