@@ -16,7 +16,8 @@ against its glitch-free run; its own profile, so ``--duration`` does not apply) 
 noise and a -10 % / -20 % drift of r_s and psi_p, with the fixed, calibrated and adaptive tubes
 side by side, ``tubes.md``) and ``sensor-faults`` (:mod:`icndm_mpc.campaigns.stress_sensors`:
 a current sensor 1 % low with the tolerance undeclared and declared, 5 % low with the
-monitor's reaction ``none`` and ``derate``, ``sensors.md``) and ``limit-transients``
+monitor's reaction ``none`` and ``derate``, an 8 A offset undeclared and declared, and a healthy
+encoder over a speed sweep, declared and not, ``sensors.md``) and ``limit-transients``
 (:mod:`icndm_mpc.campaigns.stress_transients`: 90 degree steps and a torque reversal along the
 current limit, nominal and with r_s and psi_p 20 % low and high, without a tube and with the
 calibrated one, ``limit_transients.md``) run by default and with

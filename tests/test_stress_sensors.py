@@ -27,3 +27,13 @@ def test_the_sensor_case_measures_the_reaction():
     with pytest.raises(ConfigError, match="expected a \\(condition, variant\\)"):
         run_sensor("icndm-rti-py", "gain-5%", "safe", 0.012)
     assert ("gain-1%", "declared") in VARIANTS
+
+
+def test_a_declared_offset_keeps_the_current_under_the_limit():
+    # the Python RTI, 12 ms on the limit: the q current read 8 A low (beyond the tube's
+    # model-error margin) crosses i_max undeclared and never with its 8 A declared
+    undeclared = run_sensor("icndm-rti-py", "offset-8A", "undeclared", 0.012)
+    declared = run_sensor("icndm-rti-py", "offset-8A", "declared", 0.012)
+    assert undeclared["offset_A"] == declared["offset_A"] == -8.0
+    assert undeclared["samples_above_i_max"] > 0 and declared["samples_above_i_max"] == 0
+    assert declared["declared_offset_tolerance_A"] == 8.0 and not declared["error"]

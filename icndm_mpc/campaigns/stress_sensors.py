@@ -10,7 +10,16 @@ never had, the monitor flags the healthy drive). :data:`VARIANTS`:
   controllers without and with ``current_gain_tolerance = 0.01`` (a motor file's
   ``[sensors] current_gain_tol``: the tube's sensor term ``0.01 i_max``);
 * ``gain-5%``, ``none`` / ``derate``: a sensor 5 % low, beyond that declared 1 %, with the
-  monitor's reaction ``none`` and ``derate`` (:mod:`icndm_mpc.control.monitor`).
+  monitor's reaction ``none`` and ``derate`` (:mod:`icndm_mpc.control.monitor`);
+* ``offset-8A``, ``undeclared`` / ``declared``: the q current read 8 A low (more than the tube's
+  model-error margin covers), without and with ``current_offset_tolerance = 8`` A (a motor
+  file's ``current_offset_tol``: the tube's sensor term).
+
+:func:`run_encoder`: a healthy 1024-line encoder differenced over 1 ms over a speed sweep from
+standstill (100 rpm held) to ``n_max`` (:func:`encoder_sweep`), the motor behind its inverter
+(the dead-time feed-forward on), ``i* = (-20, 60)`` A, the speed sensor declared in the motor
+file's ``[sensors]`` or not: the speed screen's and the monitor's flags. The speed faults
+(stuck, sign flip) are the ``speed-glitch`` case's and the fault-ending report's.
 
 Per run: ``samples_above_i_max`` (true current), ``max_current_A``, the monitor's first flag,
 ``last_above_after_flag_ms`` (from the first flag to the last sample above ``i_max``; 0 when
@@ -38,16 +47,22 @@ from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.plants.drive import CurrentSensor
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
 
-__all__ = ["VARIANTS", "SENSOR_CONTROLLERS", "run_sensor", "run_sensors", "sensor_table",
+__all__ = ["VARIANTS", "SENSOR_CONTROLLERS", "ENCODER", "run_sensor", "run_sensors",
+           "sensor_table", "encoder_sweep", "run_encoder", "encoder_table",
            "write_sensor_report"]
 
-#: ``(condition, variant)``: (sensor gain, declared gain tolerance, monitor reaction).
-VARIANTS: dict[tuple[str, str], tuple[float, float, str]] = {
-    ("gain-1%", "undeclared"): (0.99, 0.0, "none"),
-    ("gain-1%", "declared"): (0.99, 0.01, "none"),
-    ("gain-5%", "none"): (0.95, 0.01, "none"),
-    ("gain-5%", "derate"): (0.95, 0.01, "derate"),
+#: ``(condition, variant)``: (sensor gain, q-axis offset in A, declared gain tolerance,
+#: declared offset tolerance in A, monitor reaction).
+VARIANTS: dict[tuple[str, str], tuple[float, float, float, float, str]] = {
+    ("gain-1%", "undeclared"): (0.99, 0.0, 0.0, 0.0, "none"),
+    ("gain-1%", "declared"): (0.99, 0.0, 0.01, 0.0, "none"),
+    ("gain-5%", "none"): (0.95, 0.0, 0.01, 0.0, "none"),
+    ("gain-5%", "derate"): (0.95, 0.0, 0.01, 0.0, "derate"),
+    ("offset-8A", "undeclared"): (1.0, -8.0, 0.0, 0.0, "none"),
+    ("offset-8A", "declared"): (1.0, -8.0, 0.0, 8.0, "none"),
 }
+#: The encoder sweep's speed sensor (a motor file's ``[sensors]`` table).
+ENCODER = "\n[sensors]\nencoder_lines = 1024\nspeed_filter = 1e-3\n"
 #: The NMPC, the Python RTI and the compiled RTI.
 SENSOR_CONTROLLERS = ("icndm-nmpc", "icndm-rti-py", "icndm-rti")
 
@@ -58,18 +73,19 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
     if (condition, variant) not in VARIANTS:
         raise ConfigError(f"expected a (condition, variant) of {list(VARIANTS)}, got "
                           f"{(condition, variant)!r}")
-    gain, tol, reaction = VARIANTS[(condition, variant)]
+    gain, offset, tol, offset_tol, reaction = VARIANTS[(condition, variant)]
     params = PMSMParams()
-    sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False, progress=False)
+    sim = SimSettings(ts=1e-4, delay_steps=1, seed=seed, stop_on_error=False, progress=False,
+                      offset=(0.0, offset))
     refs, speed, _ = stress_profile(CASES["current-limit"], duration, sim.ts, params)
     keys = {"current_tightening": True, "current_gain_tolerance": tol,
-            "monitor_reaction": reaction}
+            "current_offset_tolerance": offset_tol, "monitor_reaction": reaction}
     with tempfile.TemporaryDirectory(prefix="sensors-") as tmp:
         folder = settings_dir({"nmpc.toml": keys, "rti.toml": keys}, Path(tmp))
         # the plant is behind an ideal inverter: no dead-time feed-forward
         ctrl = build_controller(controller, params, settings_dir=folder, deadtime=False)
     plant = PMSMPlant(PMSMTruth(params), delay_steps=1, seed=seed, inverter=None)
-    plant.sensor = CurrentSensor(0.0, (0.0, 0.0), seed, gain)
+    plant.sensor = CurrentSensor(0.0, (0.0, offset), seed, gain)
     t0 = time.perf_counter()
     res = closed_loop(plant, ctrl, refs, speed, sim)
     i = np.linalg.norm(res.i_true[1:], axis=1)  # after each sample's command
@@ -80,11 +96,19 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
     if first is not None:
         late = above[above >= round(first / sim.ts)]
         after = 0.0 if late.size == 0 else float((late[-1] + 1) * sim.ts - first) * 1e3
-    return {"gain": gain, "declared_tolerance": tol, "reaction": reaction,
+    return {"gain": gain, "offset_A": offset, "declared_tolerance": tol,
+            "declared_offset_tolerance_A": offset_tol, "reaction": reaction,
             "samples_above_i_max": int(above.size), "max_current_A": float(i.max()),
             "last_above_after_flag_ms": after, "model_monitor": mon or None,
             "data_coverage": coverage_metrics(res),
             "error": res.error, "wall_time_s": time.perf_counter() - t0}
+
+
+def _quantum() -> float:
+    from icndm_mpc.plants.motor import Sensors
+
+    sensors = Sensors(encoder_lines=1024, speed_filter=1e-3)
+    return float(sensors.speed_quantum(PMSMParams().p))
 
 
 def run_sensors(duration: float, *, variants: Sequence[tuple[str, str]] = tuple(VARIANTS),
@@ -107,6 +131,54 @@ def run_sensors(duration: float, *, variants: Sequence[tuple[str, str]] = tuple(
                                      "controllers": list(controllers),
                                      "variants": [list(v) for v in variants],
                                      "wall_time_s": time.perf_counter() - t0}}
+
+
+def encoder_sweep(motor: Any) -> np.ndarray:
+    """The true electrical speed of the sweep (module docstring): 20 samples at standstill,
+    100 rpm for 300, then up to ``n_max`` at 72 % of the mechanics' rate, ``n_max`` for 60."""
+    p = motor.params
+    w100 = p.rpm_to_omega_e(100.0)
+    ramp = np.arange(w100, p.omega_e_max, 0.72 * motor.speed_rate())
+    return np.concatenate([np.zeros(20), np.full(300, w100), ramp, np.full(60, p.omega_e_max)])
+
+
+def run_encoder(controller: str, declared: bool) -> dict[str, Any]:
+    """The encoder sweep (module docstring) of one controller, the speed sensor declared or
+    not; the speed screen's and the monitor's flagged samples."""
+    from icndm_mpc._core.resources import RESOURCES
+    from icndm_mpc.campaigns.speed_glitch import SpeedSensorFault
+    from icndm_mpc.closedloop.sim import build_plant
+    from icndm_mpc.plants.motor import load_motor
+
+    with tempfile.TemporaryDirectory(prefix="encoder-") as tmp:
+        path = Path(tmp) / "encoder.toml"
+        path.write_text((RESOURCES / "motors" / "default.toml").read_text() + ENCODER)
+        sensed = load_motor(path)
+    motor = sensed if declared else load_motor()
+    speed = encoder_sweep(sensed)
+    measured = sensed.sensors.measure_speed(speed, sensed.ts, sensed.params.p)
+    refs = np.tile([-20.0, 60.0], (speed.size, 1))
+    sim = SimSettings(ts=sensed.ts, delay_steps=1, progress=False, stop_on_error=False)
+    ctrl = SpeedSensorFault(build_controller(controller, motor, known=(controller,)),
+                            dict(enumerate(measured)))
+    t0 = time.perf_counter()
+    res = closed_loop(build_plant(sensed, sim), ctrl, refs, speed, sim)
+    return {"declared": declared, "samples": int(speed.size),
+            "speed_flagged": int(sum(ctrl.flags["exogenous_implausible"])),
+            "monitor_flagged": int(np.sum(res.model_outside)),
+            "outside_data": int(np.sum(res.outside_data)),
+            "max_speed_error": float(np.abs(measured - speed).max()),
+            "error": res.error, "wall_time_s": time.perf_counter() - t0}
+
+
+def encoder_table(runs: Mapping[str, Any]) -> str:
+    """One row per (controller, declared)."""
+    rows = [[c, "declared" if o["declared"] else "undeclared", str(o["speed_flagged"]),
+             str(o["monitor_flagged"]), f"{o['outside_data']} of {o['samples']}",
+             o["error"] or "-"]
+            for c, by in runs.items() for o in by.values()]
+    return markdown_table(["controller", "speed sensor", "speed-screen flags", "monitor flags",
+                           "outside the data region", "error"], rows)
 
 
 def _cell(v: float | None, fmt: str) -> str:
@@ -139,6 +211,16 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
     """Run :func:`run_sensors`, write ``sensors.json`` and ``sensors.md`` to ``out_dir``."""
     out = Path(out_dir)
     metrics = run_sensors(duration, seed=seed, progress=progress, **kw)
+    enc: dict[str, Any] = {}
+    for c in kw.get("controllers", SENSOR_CONTROLLERS):
+        for declared in (True, False):
+            o = run_encoder(c, declared)
+            enc.setdefault(c, {})["declared" if declared else "undeclared"] = o
+            if progress:
+                print(f"[encoder] {c:12s} declared={declared!s:5s} speed flags "
+                      f"{o['speed_flagged']:3d}  monitor flags {o['monitor_flagged']:3d}  "
+                      f"({o['wall_time_s']:.1f} s)", flush=True)
+    metrics["encoder"] = enc
     write_json(out / "sensors.json", metrics)
     text = "\n".join([
         "## sensor-faults", "",
@@ -149,9 +231,20 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         "`declared` (current_gain_tolerance = 0.01: the tube's margin grows by 0.01 i_max); "
         "`gain-5%`: 5 % low, beyond the declared 1 %, with the monitor's reaction `none` or "
         "`derate` (the limit lowered by (1 - g) i_max, g the gain the residual implies). "
+        "`offset-8A`: the q current read 8 A low, the tolerance `undeclared` or `declared` "
+        "(current_offset_tolerance = 8 A: the tube's margin grows by 8 A). "
         "Last > i_max after the flag: from the first flag to the last sample of the run above "
         "i_max (0: none after the flag).", "",
-        sensor_table(metrics), ""])
+        sensor_table(metrics), "",
+        "### A healthy encoder", "",
+        "A 1024-line encoder differenced over 1 ms (a count is "
+        f"{_quantum():.2f} rad/s electrical) over a sweep from standstill (100 rpm held) to "
+        "n_max at 72 % of the mechanics' rate, the motor behind its inverter (the dead-time "
+        "feed-forward on), i* = (-20, 60) A; the speed sensor declared in the motor file's "
+        "[sensors] (the speed screen's rate bound widened by two counts, the monitor's "
+        "residual shortened by what two counts explain) or not. The samples at n_max lie "
+        "beyond the shipped model's training speeds (outside the data region).", "",
+        encoder_table(enc), ""])
     path = out / "sensors.md"
     atomic_write_text(path, text)
     return path
