@@ -49,16 +49,19 @@ from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
 
-__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "TUBES", "OPEN_TUBE", "ONE_QP_TUBE", "VARIANTS",
-           "TUBE_CONTROLLERS", "noise_bound",
+__all__ = ["CONDITIONS", "TUBE_CONDITIONS", "NOISE_DRIFT", "NOISE_DRIFT_DURATION", "TUBES",
+           "OPEN_TUBE", "ONE_QP_TUBE", "VARIANTS", "TUBE_CONTROLLERS", "noise_bound",
            "run_tube", "run_tubes", "tube_table", "write_tube_report"]
 
 #: Conditions: (sensor noise std per axis in A, relative drift of r_s and psi_p).
 CONDITIONS: dict[str, tuple[float, float]] = {
     "nominal": (0.0, 0.0), "noise-2A": (2.0, 0.0), "drift-10%": (0.0, -0.1),
-    "drift-20%": (0.0, -0.2), "drift+20%": (0.0, 0.2)}
+    "drift-20%": (0.0, -0.2), "drift+20%": (0.0, 0.2), "noise-2A+drift-20%": (2.0, -0.2)}
 #: The conditions of the current-limit-tubes table.
 TUBE_CONDITIONS = ("nominal", "noise-2A", "drift-10%", "drift-20%")
+#: Declared noise alone and with a drift (the monitor's drift rule, which averages 500
+#: samples: run for :data:`NOISE_DRIFT_DURATION`), with the calibrated tube.
+NOISE_DRIFT, NOISE_DRIFT_DURATION = ("noise-2A", "noise-2A+drift-20%"), 0.1
 #: The tubes (module docstring).
 TUBES = ("none", "fixed", "calibrated", "adaptive")
 #: The bound of the open-loop excitation alone (the card's ``model_error_bound_open_loop``: the
@@ -201,6 +204,10 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
     """Run :func:`run_tubes`, write ``tubes.json`` and ``tubes.md`` to ``out_dir``."""
     out = Path(out_dir)
     metrics = run_tubes(duration, seed=seed, progress=progress, **kw)
+    nd = run_tubes(NOISE_DRIFT_DURATION, conditions=NOISE_DRIFT, tubes=("calibrated",),
+                   controllers=kw.get("controllers", TUBE_CONTROLLERS), seed=seed,
+                   progress=progress)
+    metrics["noise_drift"] = nd
     write_json(out / "tubes.json", metrics)
     nu = noise_bound(2.0)
     text = "\n".join([
@@ -220,7 +227,14 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         "last 20 % of each segment, the worst segment; first flagged: the monitor's first "
         "'model outside its calibrated envelope' from the start of the run (the drift is "
         "there from t = 0).", "",
-        tube_table(metrics), ""])
+        tube_table(metrics), "",
+        "### Declared noise does not hide a drift", "",
+        f"The same references over {NOISE_DRIFT_DURATION:g} s, 2 A of sensor noise per axis "
+        f"declared (measurement_noise = nu = {nu:.2f} A), the calibrated tube, the plant "
+        "nominal and with r_s and psi_p 20 % low: the bias rule's threshold carries 2 nu; "
+        "the drift rule averages the signed residual over 500 samples, where the noise "
+        "cancels.", "",
+        tube_table(nd), ""])
     path = out / "tubes.md"
     atomic_write_text(path, text)
     return path
