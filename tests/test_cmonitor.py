@@ -275,6 +275,8 @@ def test_declared_noise_hides_no_drift_in_python_and_c(cache):
                 stat.append(a.info["monitor_drift"])
                 assert a.info["monitor_bias"] < 2 * 7.43  # the bias rule: blind under noise
             got[name, drift] = (np.array(flags), np.array(stat))
+            if name == "c":  # the statistics the C step returns: the same drift
+                assert ctrl.monitor_stats()["drift"] == pytest.approx(stat[-1], abs=1e-12)
     for name in ("py", "c"):
         assert not got[name, 0.0][0].any()
         assert got[name, -0.2][0].any()

@@ -85,6 +85,28 @@ def test_the_iterations_stop_where_the_prediction_holds_in_python_and_c(icndm, c
     assert {a.info["qps"] for a in _loop(off)} == {4}
 
 
+def test_the_shipped_form_stops_only_where_the_prediction_holds(icndm, cache):
+    # the shipped compiled RTI (condensed QP, DAQP; rti.toml's rule): its gap is the condensed
+    # form's predicted states, checked here against the model's own step
+    from icndm_mpc.control.settings import load_settings, sqp_settings
+
+    shipped = load_settings(RTISettings, MODELS.parent / "controllers" / "rti.toml")
+    assert (shipped.sqp_prediction_tol, shipped.qp_form, shipped.qp_solver) == \
+        (TOL, "condensed", "daqp")
+    s = dataclasses.replace(shipped, codegen_dir=cache, current_tightening=True)
+    ref = RTIController(icndm, dataclasses.replace(s, backend="python", qp_solver="osqp",
+                                                   qp_form="sparse"), P.u_max, P.i_max)
+    acts = _loop(CompiledRTIController(icndm, s, P.u_max, P.i_max))
+    q = np.array([a.info["qps"] for a in acts])
+    assert q.max() > 1 and np.mean(q == 1) > 0.8
+    for a in acts:
+        if a.info["qps"] < 4:
+            assert a.info["converged"] and _gap(ref.F, a) <= TOL + 1e-6
+    # an SQP built from these settings keeps its own rule: iterated to sqp_tol, not stopped
+    # on the first stage's prediction
+    assert sqp_settings(shipped).sqp_prediction_tol == 0.0
+
+
 @pytest.mark.slow
 def test_one_qp_crosses_the_limit_where_the_rule_does_not():
     # the limit-transients case at 2200 rpm, nominal plant, the calibrated tube: the Python

@@ -187,8 +187,15 @@ def test_the_lookup_meets_the_command_where_bilinear_reading_misses_it(nominal_g
     b = np.searchsorted(lut.speed_rpm, n) - 1
     four = ok[a, b] & ok[a + 1, b] & ok[a, b + 1] & ok[a + 1, b + 1]
     assert read.corrected.tolist() == four.tolist()
-    corners = np.hypot(lut.i_d, lut.i_q)[np.where(ok)].max()
-    assert np.hypot(read.i_d, read.i_q).max() <= corners + 1e-9
+    # within its cell (or the neighbour the correction moved to): no more current than the
+    # largest of the two cells' corners along the torque axis
+    mag = np.hypot(lut.i_d, lut.i_q)
+    for k in np.flatnonzero(read.corrected):
+        lo, hi = max(a[k] - 1, 0), min(a[k] + 3, len(lut.torque_Nm))
+        assert np.hypot(read.i_d[k], read.i_q[k]) <= mag[lo:hi, b[k]:b[k] + 2].max() + 1e-9
+    # a non-finite command has no reference
+    nan = lut.lookup([np.nan, 30.0], [1000.0, np.nan])
+    assert np.isnan(nan.i_d).all() and np.isnan(nan.i_q).all() and nan.outside.all()
     # a table saved without its flux map (before the correction) still reads, bilinearly
     path = tmp_path / "old.npz"
     lut.save(path)

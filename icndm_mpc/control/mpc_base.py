@@ -272,12 +272,15 @@ class MPCBase(Controller):
                        applied: np.ndarray | None) -> np.ndarray:
         """The residual ``r`` shortened by ``s = |F(y_prev, u_a, w_prev + e) - p_y|``, what the
         declared speed error ``e = speed_tolerance`` (on the first exogenous input, the speed)
-        explains: ``r (|r| - s) / |r|``, zero where ``|r| <= s``."""
+        explains: ``r (|r| - s) / |r|``, zero where ``|r| <= s``; ``r`` itself where either is
+        not finite (as the compiled step)."""
         w = np.array(self._w_prev, dtype=float)
         w[0] += self.settings.speed_tolerance
         d = self._predict(self._y_prev, self._u_assumed(applied), w) - p_y
         s = math.sqrt(float(d @ d))
         n = math.sqrt(float(r @ r))
+        if not (math.isfinite(n) and math.isfinite(s)):
+            return r  # judged as it is (a non-finite residual is skipped by the monitor)
         return r * ((n - s) / n) if n > s else np.zeros_like(r)
 
     def _derate_tube(self, base_changed: bool) -> None:

@@ -200,7 +200,8 @@ class LUTPoint:
         has none): below the command where the table's own reference is at the limits, or
         where the command lay beyond the torque axis.
     torque_read_Nm, speed_read_rpm
-        Where the table was read: the command, clipped to the axes.
+        The command, clipped to the axes (a corrected read is taken at the torque coordinate
+        the correction solved for, not at this one); a non-finite command reads NaN.
     outside
         Per point: the command lay beyond the table's axes (read at the edge instead).
     corrected
@@ -343,13 +344,16 @@ class ReferenceLUT:
                 f"N m and speed in [{self.speed_rpm[0]:g}, {self.speed_rpm[-1]:g}] rpm (the "
                 f"table's axes), got {t0.ravel()[k]:g} N m at {n0.ravel()[k]:g} rpm "
                 f"({int(out.sum())} of {out.size} points outside)")
-        tf, nf = np.nan_to_num(t.ravel()), np.nan_to_num(n.ravel())
+        bad = ~(np.isfinite(t) & np.isfinite(n)).ravel()
+        tf, nf = np.where(bad, self.torque_Nm[0], t.ravel()), np.where(bad, 0.0, n.ravel())
         skip = out.ravel() | (not correct)
         i_d, i_q, done = self._corrected(tf, nf, skip)
         if self.fmap is not None:
             torque_at = self.fmap.torque(i_d, i_q)
         else:
             torque_at = self._read(tf, nf)[2]["torque_model_Nm"][0]
+        # a non-finite command has no reference: NaN, not a point of the table
+        i_d, i_q, torque_at = (np.where(bad, np.nan, a) for a in (i_d, i_q, torque_at))
         shape = t.shape
         return LUTPoint(i_d.reshape(shape), i_q.reshape(shape), torque_at.reshape(shape), t, n,
                         out, done.reshape(shape))

@@ -22,7 +22,10 @@ construction is :func:`icndm_mpc.control.qp.build_qp` (the compiled controller's
 form); how it is evaluated (C or CasADi) is a
 strategy of :mod:`icndm_mpc.control.linearization`.
 With ``sqp_iterations > 0`` the model is relinearised around the new solution and the QP is
-solved again (full SQP steps); the fixed point is a KKT point of the NMPC problem with the
+solved again (full SQP steps), until a stop rule holds: no input moved by more than
+``sqp_tol`` from the last solution, or the model's own next state under the solution's first
+input is within ``sqp_prediction_tol`` (A) of the QP's linearised one (the first QP's
+included; the compiled step's rules); the fixed point is a KKT point of the NMPC problem with the
 polygon in place of the circle. ADMM meets the polygon only to its tolerance, so the applied
 command is projected onto the circle (the same guard as the NMPC's).
 
@@ -60,7 +63,9 @@ DIAGNOSTICS_KEPT = 10_000
 
 
 class RTIController(MPCBase):
-    """Real-time-iteration MPC: one linearisation and one sparse OSQP solve per sample.
+    """Real-time-iteration MPC: one linearisation and one sparse OSQP solve per sample, and up
+    to ``sqp_iterations`` more where a stop rule (``sqp_tol``, ``sqp_prediction_tol``) is not
+    met.
 
     Parameters
     ----------

@@ -399,6 +399,9 @@ class SQPSettings(RTISettings):
     ----------
     sqp_iterations
         The most SQP iterations after the first QP (``>= 1``).
+    sqp_prediction_tol
+        ``0``: the RTI's early stop on the first stage's prediction is off (an SQP iterates to
+        ``sqp_tol``, its fixed point the NMPC's).
     sqp_tol
         Converged when no input moves by more than this fraction of ``u_max`` between two
         iterates (``> 0``; ``2e-3`` = 0.35 V on the default motor).
@@ -440,8 +443,8 @@ class SQPSettings(RTISettings):
 
 
 #: The keys whose SQP defaults differ in meaning or value from the RTI's (``rti.toml``).
-SQP_KEYS = ("sqp_iterations", "sqp_tol", "sqp_step_limit", "osqp_eps_abs", "osqp_eps_rel",
-            "osqp_max_iter", "osqp_rho_interval", "linearization_points")
+SQP_KEYS = ("sqp_iterations", "sqp_tol", "sqp_prediction_tol", "sqp_step_limit", "osqp_eps_abs",
+            "osqp_eps_rel", "osqp_max_iter", "osqp_rho_interval", "linearization_points")
 
 
 def sqp_settings(rti: RTISettings, **overrides: Any) -> SQPSettings:

@@ -1,7 +1,7 @@
 """A converged SQP at RTI speed: the compiled RTI iterating to a tolerance (``sqp-c``).
 
 :class:`CompiledSQPController` is :class:`~icndm_mpc.control.compiled.CompiledRTIController` with
-three changes that make its fixed point the NMPC's solution (:class:`~icndm_mpc.control.mpc
+four changes that make its fixed point the NMPC's solution (:class:`~icndm_mpc.control.mpc
 .NMPC`, the reference):
 
 * the voltage circle is linearised at the iterate, ``2 ub.u <= rho^2 + |ub|^2`` per step
@@ -12,6 +12,8 @@ three changes that make its fixed point the NMPC's solution (:class:`~icndm_mpc.
   limit and the circle are relinearised at the new iterate and the QP is solved again, up to
   ``sqp_iterations`` more times, until no input moves by more than ``sqp_tol`` (a fraction of
   ``u_max``) from one iterate to the next;
+* the RTI's early stop on the first stage's prediction (``sqp_prediction_tol``) is off:
+  :func:`~icndm_mpc.control.settings.sqp_settings` takes the SQP's 0, not the RTI file's;
 * globalisation by a step limit: an SQP step (after the first QP) that moves an input by more
   than ``sqp_step_limit * u_max`` is scaled back to that length (primal, dual and the predicted
   states alike). The Gauss-Newton Hessian (the exact cost Hessian) is positive definite, and the

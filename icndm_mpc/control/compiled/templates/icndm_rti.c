@@ -475,9 +475,10 @@ static icr_real speed_allowance(icr_state *st, const icr_real *applied, const ic
     int i;
     memcpy(we, st->w_prev, sizeof we);
     we[0] += st->S.speed_tolerance;
-    model_step(st, st->y_prev, applied ? applied : st->u_applied, we, fs);
+    if (model_step(st, st->y_prev, applied ? applied : st->u_applied, we, fs) != 0) return 0.0;
     for (i = 0; i < NX; ++i) ee += (fs[i] - p[i]) * (fs[i] - p[i]);
-    return ICR_SQRT(ee);
+    ee = ICR_SQRT(ee);
+    return isfinite(ee) ? ee : 0.0; /* not finite: the residual is judged as it is */
 }
 
 /* Whether y is implausible (PlausibilityCheck.verdict): 2 out of the sensor range, 1 farther

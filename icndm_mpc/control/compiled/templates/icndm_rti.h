@@ -135,7 +135,7 @@ typedef struct {
     int message;      /* ICNDM_RTI_MSG_* */
     int failures;     /* failed QPs in a row */
     int qps;          /* QPs solved this sample (1 + SQP iterations) */
-    int converged;    /* 1: the SQP met sqp_tol */
+    int converged;    /* 1: the iterations stopped early: sqp_tol or sqp_prediction_tol met */
     icndm_rti_real step;      /* the last SQP step: largest input change / u_max */
     icndm_rti_real disturbance[ICNDM_RTI_NX];             /* estimate used in this step (A) */
     icndm_rti_real x0[ICNDM_RTI_NX];                      /* start of the horizon (A) */
@@ -156,7 +156,8 @@ typedef struct {
     int monitor_flags;     /* ICNDM_RTI_MSG_OUTSIDE_ENVELOPE | _OUTSIDE_DATA | _TUBE_AT_LIMIT
                               (0 with the monitor off) */
     int have_residual;     /* 1: monitor_residual holds this sample's residual */
-    icndm_rti_real monitor_residual; /* |y - F(y_prev, u_a)| (A) */
+    icndm_rti_real monitor_residual; /* |y - F(y_prev, u_a)| (A), less what speed_tolerance
+                                        explains */
     icndm_rti_real monitor_share;    /* the exceedance share s after this sample */
     icndm_rti_real monitor_bias;     /* the mean residual b after this sample (A) */
     icndm_rti_real monitor_drift;    /* |d|, the drift rule's mean signed residual (A) */

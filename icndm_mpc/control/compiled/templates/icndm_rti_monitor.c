@@ -118,7 +118,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
         for (i = 0; i < NX; ++i) ee += (y_raw[i] - p[i]) * (y_raw[i] - p[i]);
         r = ICR_SQRT(ee);
         /* MPCBase._speed_allowed: shortened by what the declared speed error explains */
-        if (s > 0.0) f = r > s ? (r - s) / r : 0.0;
+        if (s > 0.0 && isfinite(r)) f = r > s ? (r - s) / r : 0.0;
         for (i = 0; i < NX; ++i) e[i] = (y_raw[i] - p[i]) * f;
         if (s > 0.0) {
             ee = 0.0;
