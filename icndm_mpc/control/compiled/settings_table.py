@@ -74,11 +74,10 @@ FIELDS: tuple[Field, ...] = (
     Field("max_failures", "int", None, *_POS_INT,
           "the max_failures-th failed QP in a row is an error (>= 1)"),
     Field("sqp_iterations", "int", None, "v >= 0", "an int >= 0",
-          "extra SQP iterations per sample (>= 0; with sqp_tol > 0 the most: it stops when "
-          "converged)"),
+          "extra SQP iterations per sample (>= 0; with a stop rule below on, the most)"),
     Field("sqp_tol", "real", None, "v >= 0.0", "a number >= 0",
           "stop when no input moves by more than this fraction of u_max between two iterates "
-          "(0: always sqp_iterations)"),
+          "(0: rule off)"),
     Field("sqp_prediction_tol", "real", None, "v >= 0.0", "a number >= 0",
           "stop when the model's next state under the plan's first input is within this many "
           "A of the QP's linearised one, the first QP's included (0: rule off)"),
