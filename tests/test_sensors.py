@@ -11,6 +11,7 @@ import pytest
 from conftest import MODELS
 
 from icndm_mpc._core.errors import ConfigError
+from icndm_mpc.campaigns import stress_sensors
 from icndm_mpc.control.plausibility import for_drive
 from icndm_mpc.control.rti import RTIController
 from icndm_mpc.control.settings import RTISettings
@@ -123,16 +124,8 @@ def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
         assert peak(0.0) > 0.0  # the fault the term is for
 
 
-ENCODER = "\n[sensors]\nencoder_lines = 1024\nspeed_filter = 1e-3\n"
-
-
-def _sweep(motor):
-    """The true electrical speed of a sweep from standstill: 100 rpm held, then up to n_max at
-    72 % of the mechanics' rate, n_max held."""
-    p = motor.params
-    w100 = p.rpm_to_omega_e(100.0)
-    ramp = np.arange(w100, p.omega_e_max, 0.72 * motor.speed_rate())
-    return np.concatenate([np.zeros(20), np.full(300, w100), ramp, np.full(60, p.omega_e_max)])
+# the stress case's encoder and sweep: the test runs what the report runs
+ENCODER, _sweep = stress_sensors.ENCODER, stress_sensors.encoder_sweep
 
 
 @pytest.mark.slow

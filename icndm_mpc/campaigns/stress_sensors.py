@@ -104,13 +104,6 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
             "error": res.error, "wall_time_s": time.perf_counter() - t0}
 
 
-def _quantum() -> float:
-    from icndm_mpc.plants.motor import Sensors
-
-    sensors = Sensors(encoder_lines=1024, speed_filter=1e-3)
-    return float(sensors.speed_quantum(PMSMParams().p))
-
-
 def run_sensors(duration: float, *, variants: Sequence[tuple[str, str]] = tuple(VARIANTS),
                 controllers: Sequence[str] = SENSOR_CONTROLLERS, seed: int = 0,
                 progress: bool = True) -> dict[str, Any]:
@@ -168,6 +161,7 @@ def run_encoder(controller: str, declared: bool) -> dict[str, Any]:
             "monitor_flagged": int(np.sum(res.model_outside)),
             "outside_data": int(np.sum(res.outside_data)),
             "max_speed_error": float(np.abs(measured - speed).max()),
+            "speed_quantum": float(sensed.sensors.speed_quantum(sensed.params.p)),
             "error": res.error, "wall_time_s": time.perf_counter() - t0}
 
 
@@ -238,7 +232,8 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         sensor_table(metrics), "",
         "### A healthy encoder", "",
         "A 1024-line encoder differenced over 1 ms (a count is "
-        f"{_quantum():.2f} rad/s electrical) over a sweep from standstill (100 rpm held) to "
+        f"{next(iter(next(iter(enc.values())).values()))['speed_quantum']:.2f} rad/s "
+        "electrical) over a sweep from standstill (100 rpm held) to "
         "n_max at 72 % of the mechanics' rate, the motor behind its inverter (the dead-time "
         "feed-forward on), i* = (-20, 60) A; the speed sensor declared in the motor file's "
         "[sensors] (the speed screen's rate bound widened by two counts, the monitor's "
