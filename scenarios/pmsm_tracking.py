@@ -42,32 +42,75 @@ from icndm_mpc.campaigns.registry import CONTROLLERS  # noqa: E402
 
 __all__ = ["CONTROLLERS", "RETRAIN_COMMANDS", "main", "parse_args", "retrain"]
 
-#: The commands that regenerate the shipped models (also recorded in their cards/configs).
+#: The loop data of the ICNDM's closed-loop calibration: (controller, runs, seed, file stem),
+#: and the held-out runs beside them.
+_LOOPS = (("icndm-rti-py", 400, 100, "rti_py"), ("icndm-rti", 300, 200, "rti"),
+          ("icndm-nmpc", 20, 300, "nmpc"))
+_HELD = (("icndm-rti-py", 30, 7, "rti_py"), ("icndm-rti", 30, 8, "rti"),
+         ("icndm-nmpc", 10, 9, "nmpc"))
+_DATA = "icndm-mpc simulate pmsm --trajectories 24 --steps 4000 --seed 0 --out out/pmsm.npz"
+_CAL = "icndm-mpc simulate pmsm --trajectories 96 --steps 4000 --seed 1 --out out/pmsm_cal.npz"
+_SMALL = "icndm-mpc simulate pmsm --trajectories 5 --steps 4000 --seed 0 --out out/pmsm_small.npz"
+_OPEN = ("icndm-mpc calibrate models/pmsm_icndm out/pmsm_cal.npz --eps 0.001 --delta 0.01 "
+         f"--stride 10 --steps 11 --write --data-command '{_CAL}'")
+
+
+def _loop(stem: str, controller: str, runs: int, seed: int) -> str:
+    return (f"python -m icndm_mpc.campaigns.loop_data --model models/pmsm_icndm --controller "
+            f"{controller} --runs {runs} --steps 400 --seed {seed} --out out/pmsm_{stem}.npz")
+
+
+#: The commands that regenerate the shipped PMSM models (also recorded in their cards and
+#: configs), in order: the data behind the motor's inverter reaching i_max and n_max; the
+#: training; the ICNDM's open-loop bound (kept under its own key, and the tube the loop data
+#: run with); its controllers' closed-loop transients and held-out runs; the calibration on both;
+#: the test split's maximum (the stress campaign's ``fixed`` tube); the scarce-data twins.
 RETRAIN_COMMANDS = (
-    # the data the shipped models were trained on: behind an ideal inverter, the earlier reach
-    "simulate pmsm --trajectories 24 --steps 4000 --seed 0 --inverter ideal --reach earlier "
-    "--out out/pmsm.npz",
-    "train out/pmsm.npz --model icndm --out models/pmsm_icndm --config models/pmsm_icndm.toml",
-    "train out/pmsm.npz --model node --out models/pmsm_node --config models/pmsm_node.toml",
-    # the ICNDM's tube and monitor: its m-step bounds on data it was not trained on (seed 1)
-    "simulate pmsm --trajectories 96 --steps 4000 --seed 1 --inverter ideal --reach earlier "
-    "--out out/pmsm_cal.npz",
-    "calibrate models/pmsm_icndm out/pmsm_cal.npz --eps 0.001 --delta 0.01 --stride 10 "
-    "--steps 11 --write --data-command 'icndm-mpc simulate pmsm --trajectories 96 --steps 4000 "
-    "--seed 1 --inverter ideal --reach earlier --out out/pmsm_cal.npz'",
+    _DATA,
+    "icndm-mpc train out/pmsm.npz --model icndm --out models/pmsm_icndm "
+    "--config models/pmsm_icndm.toml",
+    "icndm-mpc train out/pmsm.npz --model node --out models/pmsm_node "
+    "--config models/pmsm_node.toml",
+    _CAL,
+    f"{_OPEN} --key model_error_bound_open_loop",
+    _OPEN,
+    *(_loop(f"loop_{stem}", c, r, s) for c, r, s, stem in _LOOPS),
+    *(_loop(f"loop_held_{stem}", c, r, s) for c, r, s, stem in _HELD),
+    f"{_OPEN} --closed-loop "
+    + ",".join(f"out/pmsm_loop_{stem}.npz" for *_, stem in _LOOPS) + " --loop-stride 5 "
+    "--held-out " + ",".join(f"out/pmsm_loop_held_{stem}.npz" for *_, stem in _HELD),
+    "python -m icndm_mpc.control.tube models/pmsm_icndm out/pmsm.npz --split test --write "
+    f"--data-command '{_DATA}' --key model_error_bound_test_max",
+    _SMALL,
+    "icndm-mpc train out/pmsm_small.npz --model icndm --out models/pmsm_icndm_small "
+    "--config models/pmsm_icndm_small.toml",
+    "icndm-mpc train out/pmsm_small.npz --model node --out models/pmsm_node_small "
+    "--config models/pmsm_node_small.toml",
+    "python -m icndm_mpc.control.tube models/pmsm_icndm_small out/pmsm_small.npz --split test "
+    f"--write --data-command '{_SMALL}'",
 )
 
 
-def retrain() -> None:
-    """Regenerate ``models/pmsm_icndm`` (trained, certified, calibrated) and ``models/pmsm_node``
-    (``icndm-mpc`` commands)."""
+def _argv(command: str) -> list[str]:
+    """A command line of :data:`RETRAIN_COMMANDS` as this interpreter's argv."""
     import shlex
+
+    argv = shlex.split(command)
+    if argv[0] == "icndm-mpc":
+        return [sys.executable, "-m", "icndm_mpc.cli", *argv[1:]]
+    if argv[:2] == ["python", "-m"]:
+        return [sys.executable, *argv[1:]]
+    raise ValueError(f"expected an icndm-mpc or python -m command, got {command!r}")
+
+
+def retrain() -> None:
+    """Regenerate the shipped PMSM models (:data:`RETRAIN_COMMANDS`: trained, calibrated in
+    open and closed loop, the scarce-data twins)."""
     import subprocess
 
     for cmd in RETRAIN_COMMANDS:
-        print("+ icndm-mpc", cmd, flush=True)
-        subprocess.run([sys.executable, "-m", "icndm_mpc.cli", *shlex.split(cmd)], cwd=ROOT,
-                       check=True)
+        print("+", cmd, flush=True)
+        subprocess.run(_argv(cmd), cwd=ROOT, check=True)
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:

@@ -41,6 +41,16 @@ def doc_commands(doc: Path, marker: str) -> list[list[str]]:
             if line.strip() and not line.lstrip().startswith("#")]
 
 
+def calibration_inverter() -> Any:
+    """The shipped ICNDM's calibration plant's inverter: the one its training data recorded
+    (:func:`~icndm_mpc.campaigns.registry.model_inverter`). A test of the shipped model's tube
+    or monitor runs its truth plant behind it: behind another, the model's error is not the
+    one calibrated."""
+    from icndm_mpc.campaigns.registry import model_inverter
+
+    return model_inverter(MODELS / "pmsm_icndm")
+
+
 def with_bound(card: dict, drop: tuple[str, ...] = (), **values: Any) -> dict:
     """``card`` with its model-error bound's ``values`` set and its keys ``drop`` left out,
     sealed again (``record_sha256``): the tests' own bounds, which the controllers would

@@ -12,7 +12,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import MODELS, with_bound
+from conftest import MODELS, calibration_inverter, with_bound
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.compiled import CompiledRTIController, monitoring
@@ -168,7 +168,8 @@ def test_the_adaptive_tube_in_closed_loop_equals_the_python_rti(tight_card, cach
     # the calibrated tube alone (no adaptive tightening) runs another loop
     off = loop(CompiledRTIController(model, dataclasses.replace(s, adaptive_tightening=False),
                                      P.u_max, P.i_max, card=card))
-    assert max(np.abs(a[0] - b[0]).max() for a, b in zip(off, c, strict=True)) > 1.0
+    # another loop: by 0.52 A at most (measured; the parity above is 1e-6 A)
+    assert max(np.abs(a[0] - b[0]).max() for a, b in zip(off, c, strict=True)) > 0.25
     assert all(r[4] is None for r in off)
 
 
@@ -204,14 +205,14 @@ def test_the_monitor_off_and_a_bad_monitor_setting(tight_card, cache, monkeypatc
 def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
     # the registry's icndm-rti (compiled, DAQP) and icndm-rti-py (Python, OSQP) with the tube
     # and the adaptive tightening, on the limit at 1500 rpm: nominal plant never flagged;
-    # r_s and psi_p -20 %: flagged by the bias rule within one sample of each other
-    # (measured: sample 58 in both with the calibrated card; 41 in C and 40 in Python with the
-    # card before, at w = 1.47 A: 4.1 / 4.0 ms). The two loops differ by up to
-    # 0.03 A (DAQP's exact QP against OSQP's eps 1e-3 in rti.toml), which moves the residual
-    # mean the bias rule averages: it crosses its threshold one sample apart, hence the
-    # one-sample allowance (with tight OSQP tolerances both flag at 41). The plant has no
-    # inverter: its uncompensated dead time is a model error of its own, which the monitor
-    # rightly flags (at sample 14 on the nominal plant), not the drift under test
+    # r_s and psi_p -20 %: flagged by the drift rule within one sample of each other, within
+    # 80 ms (the model's residual carries the inverter's sixth harmonic, which it cannot know:
+    # the drift needs the rule's averaging). The two loops differ by up to 0.03 A (DAQP's
+    # exact QP against OSQP's eps 1e-3 in rti.toml), which moves the residual mean the rule
+    # averages: it may cross its threshold one sample apart, hence the one-sample allowance.
+    # The plant is behind
+    # the inverter of the model's training data (its calibration plant): behind another, the
+    # inverter's difference is a model error of its own, not the drift under test
     from icndm_mpc._core.resources import RESOURCES
     from icndm_mpc.campaigns.registry import build_controller
 
@@ -228,11 +229,12 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
         assert isinstance(ctrl, CompiledRTIController) == (name == "icndm-rti")
         for drift in (0.0, -0.2):
             p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
-            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=None)
+            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2,
+                              inverter=calibration_inverter())
             y = plant.reset()
             ctrl.reset()
             first[name, drift] = None
-            for k in range(150):
+            for k in range(800 if drift else 150):
                 a = ctrl.step(y, ref, np.array([W_1500]))
                 y = plant.step(a.u, W_1500)
                 assert np.linalg.norm(plant.i_true) <= P.i_max
@@ -241,7 +243,7 @@ def test_icndm_rti_flags_a_drift_as_icndm_rti_py(tmp_path):
             assert a.info["outside_data"] is False
     assert first["icndm-rti", 0.0] is None and first["icndm-rti-py", 0.0] is None
     c, py = first["icndm-rti", -0.2], first["icndm-rti-py", -0.2]
-    assert c is not None and py is not None and c * 1e-4 <= 10e-3
+    assert c is not None and py is not None and c * 1e-4 <= 80e-3
     assert abs(c - py) <= 1, (c, py)
 
 
@@ -265,8 +267,8 @@ def test_declared_noise_hides_no_drift_in_python_and_c(cache):
                                   P.i_max) if name == "py"
                     else CompiledRTIController(model, s, P.u_max, P.i_max))
             p = dataclasses.replace(P, r_s=P.r_s * (1 + drift), psi_p=P.psi_p * (1 + drift))
-            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=None,
-                              noise_std=2.0)
+            plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2,
+                              inverter=calibration_inverter(), noise_std=2.0)
             y, flags, stat = plant.reset(), [], []
             for _ in range(800):
                 a = ctrl.step(y, ref, np.array([W_1500]))

@@ -119,7 +119,9 @@ def test_certify_reports_the_data_beside_the_certified_domain(tiny_model, capsys
 
 
 @pytest.mark.slow
-def test_certify_of_the_shipped_model_names_the_unseen_speeds(capsys):
+def test_certify_of_the_shipped_model_covers_the_rated_speeds_and_names_the_rest(capsys):
+    # its data reach n_max (both signs): the speed certified is the speed seen; the states'
+    # certified box is the data's widened by the training margin, named as never seen
     from icndm_mpc.cli import main
     from icndm_mpc.plants.pmsm import PMSMParams
 
@@ -127,13 +129,15 @@ def test_certify_of_the_shipped_model_names_the_unseen_speeds(capsys):
     main(["certify", str(folder), "--samples", "64", "--pairs", "1", "--horizon", "10",
           "--json"])
     cov = json.loads(capsys.readouterr().out)["data_coverage"]
-    w = {r["name"]: r for r in cov["variables"]}["omega_e"]
-    w_max = PMSMParams(**json.loads((folder / "model.json").read_text())["dataset_meta"][
-        "params"]).omega_e_max
-    assert w["certified"] == pytest.approx([-w_max, w_max])  # the rated range
-    lo, hi = w["data"]
-    assert -w_max < lo < 0 < hi < w_max
-    np.testing.assert_allclose(w["certified_not_seen"], [[-w_max, lo], [hi, w_max]])
+    by = {r["name"]: r for r in cov["variables"]}
+    p = PMSMParams(**json.loads((folder / "model.json").read_text())["dataset_meta"]["params"])
+    w = by["omega_e"]
+    assert w["certified"] == pytest.approx([-p.omega_e_max, p.omega_e_max])  # the rated range
+    assert w["data"] == pytest.approx(w["certified"]) and not w["certified_not_seen"]
+    for name in ("i_d", "i_q"):
+        lo, hi = by[name]["data"]
+        assert lo < -0.95 * p.i_max and hi > 0.95 * p.i_max  # to the current limit
+        assert by[name]["certified_not_seen"]
 
 
 def test_evaluate_warns_on_data_outside_the_covered_region(tiny_model, tmp_path, capsys):

@@ -120,6 +120,7 @@ MODELS = {
         n, m, norm, hidden=(8,), bilinear=True, bilinear_features=4
     ),
     "icndm-flux": lambda n, m, norm: ICNDM(n, m, norm, flux_units=4),
+    "icndm-flux-diss": lambda n, m, norm: ICNDM(n, m, norm, flux_units=4, dissipation_units=3),
     "node": lambda n, m, norm: NeuralODE(n, m, norm, hidden=(16, 16)),
     "icode": lambda n, m, norm: ICODE(n, m, norm, hidden=(16,)),
     "csode": lambda n, m, norm: ControlSynthNODE(n, m, norm, width=8),
@@ -207,8 +208,8 @@ def test_neural_parity_random_states(name):
 
 @pytest.mark.parametrize(
     "name",
-    ["icndm", "icndm-bilinear", "icndm-bilinear-features", "icndm-flux", "node", "icode", "csode",
-     "dnn"],
+    ["icndm", "icndm-bilinear", "icndm-bilinear-features", "icndm-flux", "icndm-flux-diss",
+     "node", "icode", "csode", "dnn"],
 )
 @pytest.mark.parametrize("symbolic", ["SX", "MX"])
 def test_neural_parity_pmsm_data(name, symbolic, pmsm_data):
@@ -580,7 +581,7 @@ def test_example_do_mpc_with_exported_icndm(exported_icndm):
 # ------------------------------------------------------- one RK4, shipped models, lazy import
 
 
-@pytest.mark.parametrize("name", ["icndm", "icndm-flux", "node", "dnn"])
+@pytest.mark.parametrize("name", ["icndm", "icndm-flux", "icndm-flux-diss", "node", "dnn"])
 def test_exported_step_is_the_torch_rollout(name, pmsm_data):
     """The exported discrete step (CasADi) is the map the torch rollout trains on (float64)."""
     _, _, x_all, u_all = pmsm_data

@@ -202,13 +202,16 @@ FLUX_NORM = {"x_mean": [10.0, -5.0], "x_std": [100.0, 150.0], "u_mean": [0.0, 0.
              "u_std": [100.0, 100.0, 700.0], "dx_scale": [1e5, 1.2e5]}
 
 
-def _flux_model(seed: int, scale: float = 0.5) -> ICNDM:
+def _flux_model(seed: int, scale: float = 0.5, diss: int = 0) -> ICNDM:
     torch.manual_seed(seed)
-    m = ICNDM(2, 3, FLUX_NORM, flux_units=6).double()
+    m = ICNDM(2, 3, FLUX_NORM, flux_units=6, dissipation_units=diss).double()
     with torch.no_grad():
         for p in m.parameters():
             p.add_(scale * torch.randn_like(p))
         m.flux_rot.mul_(20.0)  # a rotation far faster than the dissipation, as in a PMSM
+        if diss:  # steep, heavy ridges: a dead time's voltage around the zero crossing
+            m.diss_a.mul_(10.0)
+            m.diss_c.add_(6.0)
     return m
 
 
@@ -220,11 +223,12 @@ def _pmsm_like_samples(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tenso
     return x, u
 
 
-def test_flux_form_jacobians_match_finite_differences():
+@pytest.mark.parametrize("diss", [0, 4])
+def test_flux_form_jacobians_match_finite_differences(diss):
     # guards the Cholesky solve: torch 2.13's vmap(jacfwd(linalg.solve)) is wrong
     from icndm_mpc.contraction import jacobians, time_unit
 
-    m = _flux_model(3)
+    m = _flux_model(3, diss=diss)
     x, u = _pmsm_like_samples(5)
     z, v = (x - m.x_mean) / m.x_std, (u - m.u_mean) / m.u_std
 
@@ -239,11 +243,13 @@ def test_flux_form_jacobians_match_finite_differences():
     torch.testing.assert_close(a, a_fd, rtol=1e-6, atol=1e-7)
 
 
-def test_flux_form_contracts_for_random_weights_at_its_structural_rate():
+@pytest.mark.parametrize("diss", [0, 4])
+def test_flux_form_contracts_for_random_weights_at_its_structural_rate(diss):
+    # the dissipation potential's Hessian only adds to the contraction (module docstring)
     from icndm_mpc.contraction import psi, time_unit
 
     for seed in range(3):
-        m = _flux_model(seed)
+        m = _flux_model(seed, diss=diss)
         x, u = _pmsm_like_samples(2000, seed)
         with torch.no_grad():
             p, mm, _ = psi(m, x, u)
@@ -279,12 +285,17 @@ def test_flux_form_settings_and_round_trip():
         ICNDM(2, 3, bilinear=True, flux_units=4)
     with pytest.raises(ConfigError, match="flux_units"):
         ICNDM(2, 3, flux_units=-1)
-    m = _flux_model(1)
+    with pytest.raises(ConfigError, match="dissipation_units.*flux_units = 0"):
+        ICNDM(2, 3, dissipation_units=4)
+    with pytest.raises(ConfigError, match="dissipation_units"):
+        ICNDM(2, 3, flux_units=4, dissipation_units=-2)
+    m = _flux_model(1, diss=3)
     m2 = ICNDM(2, 3, FLUX_NORM, **m.hparams()).double()
     m2.load_state_dict(m.state_dict())
     x, u = _pmsm_like_samples(4)
     torch.testing.assert_close(m2(x, u), m(x, u), rtol=0, atol=0)
     assert m.hparams()["flux_units"] == 6 and not hasattr(m, "metric_net")
+    assert m.hparams()["dissipation_units"] == 3
 
 
 def test_identity_encoder_is_no_encoder_in_torch_and_in_the_export():

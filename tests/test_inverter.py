@@ -211,7 +211,7 @@ def test_the_feed_forward_goes_where_the_model_lacks_the_inverter():
     assert data_inverter({"source": "measured.csv"}) is None and data_inverter(None) is None
     motor = load_motor()
     shipped = shipped_model("models/pmsm_icndm")
-    assert shipped.card["data_inverter"] is False  # its data predate the plant's inverter
+    assert shipped.card["data_inverter"] is True  # trained behind the motor's inverter
     cards = {"ideal": False, "through": True, "unknown": None}
     wrapped = {}
     for label, flag in cards.items():
@@ -222,6 +222,65 @@ def test_the_feed_forward_goes_where_the_model_lacks_the_inverter():
         ctrl = build_controller("icndm-rti-py", motor, models={"icndm": source})
         wrapped[label] = isinstance(ctrl, DeadTimeCompensated)
     assert wrapped == {"ideal": True, "through": False, "unknown": False}
-    # deadtime=False (the campaigns whose plant is behind an ideal inverter): none fed forward
+    # deadtime=False (a campaign whose plant is behind an ideal inverter): none fed forward
     assert not isinstance(build_controller("icndm-rti-py", motor, deadtime=False),
                           DeadTimeCompensated)
+
+
+def test_a_models_calibration_plant_is_its_training_datas_inverter(tmp_path):
+    # the plant a check of a model's own calibration runs: the inverter its data recorded
+    import json
+    import shutil
+
+    from icndm_mpc.campaigns.registry import MODEL_DIRS, model_inverter
+    from icndm_mpc.plants.pmsm.inverter import (
+        EXCITATION_KIND,
+        TYPICAL,
+        describe,
+        recorded_inverter,
+    )
+
+    kind = f"{EXCITATION_KIND} (icndm_mpc.plants.pmsm.excite)"
+    rec = {"enabled": True, "dead_time": 2e-6, "v_device": 0.4, "i_zero": 3.0,
+           "rotation": False}
+    assert recorded_inverter({"generator": {"kind": kind, "truth": True, "inverter": rec}}) \
+        == Inverter(**rec)
+    assert recorded_inverter({"generator": {"kind": kind, "truth": True}}) is None  # ideal
+    assert recorded_inverter({"source": "bench.csv"}, default=TYPICAL) is TYPICAL
+    with pytest.raises(ConfigError, match="inverter record.*'gate'"):
+        recorded_inverter({"generator": {"kind": kind, "inverter": {**rec, "gate": 1}}})
+    with pytest.raises(ConfigError, match="dead_time"):
+        recorded_inverter({"generator": {"kind": kind, "inverter": {**rec, "dead_time": -1}}})
+    # the shipped ICNDM: the motor file's inverter, as its generator recorded it
+    assert model_inverter(MODEL_DIRS["icndm"]) == load_motor().inverter
+    assert "1.5 us dead time" in describe(model_inverter(MODEL_DIRS["icndm"]))
+    folder = tmp_path / "m"
+    shutil.copytree(MODEL_DIRS["icndm"], folder)
+    info = json.loads((folder / "model.json").read_text())
+    info["dataset_meta"]["generator"].pop("inverter")  # the excitation before the inverter
+    (folder / "model.json").write_text(json.dumps(info))
+    assert model_inverter(folder) is None and describe(None).startswith("an ideal inverter")
+    info.pop("dataset_meta")
+    (folder / "model.json").write_text(json.dumps(info))
+    assert model_inverter(folder) is TYPICAL  # nothing recorded: the typical inverter
+
+
+def test_the_inverter_floor_is_what_no_dq_model_knows(tmp_path, root, capsys):
+    # benchmarks/inverter_floor.py: the truth stepped under the angle-mean inverter error leaves
+    # the sixth harmonic only (well below ignoring the inverter); data that acted as commanded
+    # are refused
+    import importlib.util
+
+    from icndm_mpc.data import save_dataset, simulate_dataset
+
+    spec = importlib.util.spec_from_file_location("inverter_floor",
+                                                  root / "benchmarks" / "inverter_floor.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    path = save_dataset(simulate_dataset("pmsm", 2, 300, seed=3), tmp_path / "inv.npz")
+    res = bench.floor(str(path))
+    assert 0.0 < np.sqrt(np.mean(res["floor"] ** 2)) < 0.5 * np.sqrt(np.mean(res["ignored"] ** 2))
+    ideal = save_dataset(simulate_dataset("pmsm", 1, 50, seed=3, inverter=None),
+                         tmp_path / "ideal.npz")
+    assert bench.main([str(ideal)]) == 2
+    assert "expected data simulated behind an inverter" in capsys.readouterr().err

@@ -37,7 +37,7 @@ def sets(tmp_path_factory, root):
     for name, seed, runs in (("cal", 11, 6), ("held", 12, 3)):
         ds = simulate_loop(model, "icndm-rti-py", runs, seed, steps=120, progress=False)
         paths[name] = save_dataset(ds, d / f"{name}.npz")
-    open_loop = simulate_dataset("pmsm", 6, 600, seed=1, inverter=None, reach="earlier")
+    open_loop = simulate_dataset("pmsm", 6, 600, seed=1)  # the model's data plant: its inverter
     paths["open"] = save_dataset(open_loop, d / "open.npz")
     return model, paths
 
@@ -51,6 +51,11 @@ def test_closed_loop_data_record_the_applied_voltage_and_the_generator(sets):
     assert ds.x.shape == (6, 121, 2) and ds.u.shape == (6, 120, 3)
     gen = ds.meta["generator"]
     assert gen["kind"] == GENERATOR_KIND and gen["controller"] == "icndm-rti-py"
+    # behind the inverter the model's own training data recorded (its calibration plant)
+    from icndm_mpc.campaigns.registry import model_inverter
+    from icndm_mpc.plants.pmsm.inverter import recorded_inverter
+
+    assert recorded_inverter(ds.meta) == model_inverter(sets[0]) is not None
     # it drove towards the limit (the small model's tube keeps it some amperes inside)
     assert np.linalg.norm(ds.x, axis=-1).max() > 0.8 * P.i_max
     assert np.all(np.linalg.norm(ds.u[..., :2], axis=-1) <= P.u_max * (1 + 1e-9))

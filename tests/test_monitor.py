@@ -84,37 +84,39 @@ def test_declared_noise_does_not_hide_a_bias():
 
 @pytest.mark.slow
 def test_the_monitor_flags_a_drift_the_bound_still_covers():
-    # the shipped ICNDM in the Python RTI, on the limit at 1500 rpm: nominal plant never
-    # flagged; r_s and psi_p -20 %: one-step residual ~1.0 A, within w = 1.47 A, flagged by
-    # the bias rule within 10 ms (measured 4.0 ms)
+    # the shipped ICNDM in the Python RTI, on the limit at 1500 rpm, the motor behind the
+    # inverter of the model's data (its calibration plant): nominal plant never flagged;
+    # r_s and psi_p -20 %: a one-step residual within w, flagged by the drift rule within
+    # 80 ms (measured 43 ms: the residual's sixth harmonic, which the model cannot know,
+    # needs the averaging); the same motor behind an ideal inverter, whose dead time the
+    # model learned and which is not there, is flagged at once
     from icndm_mpc.campaigns.registry import shipped_model
 
     model = shipped_model(MODELS / "pmsm_icndm")
     assert "data_region" in model.card
     ref = np.array([-400 * np.sin(np.pi / 3), 400 * np.cos(np.pi / 3)])
     first = {}
-    # the plant of the shipped model's data and calibration: the motor behind an ideal
-    # inverter (behind the typical one, last, the model is outside its envelope: it never saw
-    # the dead time)
-    for drift, inverter in ((0.0, None), (-0.2, None), ("inverter", TYPICAL)):
-        k_drift = 0.0 if drift == "inverter" else drift
+    for drift, inverter in ((0.0, TYPICAL), (-0.2, TYPICAL), ("ideal", None)):
+        k_drift = 0.0 if drift == "ideal" else drift
         p = dataclasses.replace(P, r_s=P.r_s * (1 + k_drift), psi_p=P.psi_p * (1 + k_drift))
         plant = PMSMPlant(PMSMTruth(p), delay_steps=1, seed=2, inverter=inverter)
         ctrl = RTIController(model, RTISettings(linearization="casadi", current_tightening=True,
                                                 adaptive_tightening=True), P.u_max, P.i_max)
         y = plant.reset()
         first[drift] = None
-        for k in range(150):
+        for k in range(800 if drift == -0.2 else 150):
             a = ctrl.step(y, ref, np.array([W_1500]))
             y = plant.step(a.u, W_1500)
             assert np.linalg.norm(plant.i_true) <= P.i_max
             if a.info["model_monitor"] == OUTSIDE and first[drift] is None:
                 first[drift] = k
+            assert a.info["monitor_residual"] is None \
+                or a.info["monitor_residual"] < a.info["tube_w"] or drift == "ideal"
         assert a.info["tube_w"] == pytest.approx(model.card["model_error_bound"]["value"]) \
-            or drift == "inverter"
+            or drift == "ideal"
     assert first[0.0] is None
-    assert first[-0.2] is not None and first[-0.2] * 1e-4 <= 10e-3
-    assert first["inverter"] is not None
+    assert first[-0.2] is not None and first[-0.2] * 1e-4 <= 80e-3
+    assert first["ideal"] is not None and first["ideal"] * 1e-4 <= 5e-3
 
 
 @pytest.mark.parametrize("kind", ["rti", "nmpc"])

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import MODELS
+from conftest import MODELS, calibration_inverter
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.campaigns import stress_sensors
@@ -98,9 +98,9 @@ def test_the_tube_adds_the_sensor_term_in_python_and_for_the_compiled_step(tmp_p
 @pytest.mark.parametrize("gain", [0.98, 1.02])
 def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
     # the shipped ICNDM with the calibrated tube on the limit at 1500 rpm (the motor behind
-    # an ideal inverter, the plant of its calibration): a sensor 2 % low (8 A at i_max, more
-    # than the tube's first margin of 4.4 A covers) crosses i_max without the sensor term,
-    # never with its 2 % tolerance declared
+    # its training data's inverter, the plant of its calibration): a sensor 2 % low (8 A at
+    # i_max, more than the tube's first margin covers) crosses i_max without the sensor
+    # term, never with its 2 % tolerance declared
     from icndm_mpc.campaigns.registry import shipped_model
 
     model = shipped_model(MODELS / "pmsm_icndm")
@@ -109,7 +109,7 @@ def test_a_gain_error_at_the_tolerance_never_crosses_the_limit(gain):
         s = RTISettings(linearization="casadi", current_tightening=True,
                         current_gain_tolerance=tol)
         ctrl = RTIController(model, s, P.u_max, P.i_max)
-        plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=3, inverter=None)
+        plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=3, inverter=calibration_inverter())
         plant.sensor = CurrentSensor(0.0, (0.0, 0.0), 3, gain)
         y = plant.reset()
         worst = -math.inf
@@ -159,12 +159,13 @@ def test_a_healthy_encoder_raises_no_speed_flag_from_standstill_to_n_max(tmp_pat
 
 @pytest.mark.slow
 def test_a_healthy_encoder_raises_no_monitor_flag_where_its_speed_is_declared(tmp_path):
-    # the shipped ICNDM (Python and compiled RTI, behind the motor's inverter with the
-    # dead-time feed-forward) over the same sweep, the 1024-line encoder's speed: quantised by
-    # 4.6 rad/s a count, the one-step residual carries some of it, and the monitor flags it
-    # where the speed sensor is not declared (the same speeds, the motor file without it);
-    # declared, each residual is shortened by what two counts explain (speed_tolerance = 2 q)
-    # and the monitor stays silent
+    # the shipped ICNDM (Python and compiled RTI, behind the motor's inverter, which the model
+    # learned) over the same sweep, the 1024-line encoder's speed: quantised by 4.6 rad/s a
+    # count, the one-step residual carries some of it; declared, each residual is shortened
+    # by what two counts explain (speed_tolerance = 2 q) and the monitor stays silent. (The
+    # model trained behind an ideal inverter flagged the undeclared sensor; this one's bound
+    # holds the inverter's sixth harmonic, which covers the quantisation too: both silent,
+    # the sensors report's encoder table.)
     from icndm_mpc.campaigns.registry import build_controller
     from icndm_mpc.campaigns.speed_glitch import SpeedSensorFault
     from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
@@ -186,4 +187,3 @@ def test_a_healthy_encoder_raises_no_monitor_flag_where_its_speed_is_declared(tm
             assert res.error is None
             flags[name, label] = int(np.sum(res.model_outside))
     assert flags["icndm-rti-py", "declared"] == 0 and flags["icndm-rti", "declared"] == 0, flags
-    assert flags["icndm-rti-py", "undeclared"] > 0 and flags["icndm-rti", "undeclared"] > 0, flags

@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import MODELS
+from conftest import MODELS, calibration_inverter
 
 from icndm_mpc.campaigns.stress_transients import on_limit_at, transient_case
 from icndm_mpc.campaigns.stress_tubes import ONE_QP_TUBE, run_tube
@@ -41,7 +41,7 @@ def icndm():
 
 
 def _loop(ctrl):
-    plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=0, inverter=None)
+    plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=0, inverter=calibration_inverter())
     y, acts = plant.reset(), []
     for ref in REFS:
         a = ctrl.step(y, ref, np.array([W]))

@@ -8,8 +8,9 @@ speed held by the dynamometer (uniform in ``[0, 0.95 n_max]``), its references p
 constant for 20-80 samples, 60 % on the limit circle ``|i*| = i_max`` at an angle uniform in
 0-160 degrees from +q towards -d (reversals and 90 degree steps among them), the others
 uniform in the half disc ``i_d <= 0``; one-step delay, the controller's calibrated tube on
-(``current_tightening``), no noise, the plant behind an ideal inverter (the calibration plant
-of the shipped models' open-loop set).
+(``current_tightening``), no noise, the plant behind the inverter of the model's own training
+data (:func:`~icndm_mpc.campaigns.registry.model_inverter`: the one its open-loop calibration
+set was simulated behind; an ideal one for data that acted as commanded).
 
 What is recorded is what the model predicts from: the true currents and the voltage that
 acted during each sample (``v_applied``: the one-step delay's command) with the speed, as a
@@ -74,7 +75,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
     ConfigError
         On bad counts, an unknown controller, or a run that ends in a solver error.
     """
-    from icndm_mpc.campaigns.registry import build_controller, shipped_model
+    from icndm_mpc.campaigns.registry import build_controller, model_inverter, shipped_model
     from icndm_mpc.campaigns.stress import settings_dir
     from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
     from icndm_mpc.data import Dataset
@@ -90,7 +91,10 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
         folder = settings_dir({"nmpc.toml": on, "rti.toml": on}, Path(tmp))
         ctrl = build_controller(controller, p, models={"icndm": lambda _: shipped_model(
             model_dir)}, settings_dir=folder, deadtime=False)
-    plant = PMSMTruth(p, inverter=None)
+    # the model's data plant: a model trained behind an inverter learned it (no feed-forward),
+    # one trained on commands that acted is calibrated where they act
+    inverter = model_inverter(model_dir)
+    plant = PMSMTruth(p, inverter=inverter)
     xs, us, t0 = [], [], time.perf_counter()
     for r in range(runs):
         w = p.rpm_to_omega_e(rng.uniform(0.0, 0.95 * p.n_max))
@@ -98,7 +102,7 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
         sim = SimSettings(ts=ts, delay_steps=1, seed=seed + r, stop_on_error=False,
                           progress=False)
         ctrl.reset()
-        res = closed_loop(build_plant(plant, sim, inverter=None), ctrl, refs,
+        res = closed_loop(build_plant(plant, sim, inverter=inverter), ctrl, refs,
                           np.full(steps, w), sim)
         if res.error is not None:
             raise ConfigError(f"loop data: run {r} of {controller} ended in {res.error}")
@@ -111,7 +115,10 @@ def simulate_loop(model_dir: str | Path, controller: str, runs: int, seed: int, 
             "generator": {"kind": GENERATOR_KIND, "truth": True, "controller": controller,
                           "runs": runs, "steps": steps, "model": str(model_dir),
                           "current_tightening": True, "delay_steps": 1,
-                          **({"motor": str(motor_file)} if motor_file else {})}}
+                          **({"motor": str(motor_file)} if motor_file else {}),
+                          # recorded where it acts, as the excitation records it
+                          **({"inverter": inverter.to_dict()} if inverter is not None
+                             and inverter.enabled else {})}}
     return Dataset(np.stack(xs), np.stack(us), ts, meta)
 
 

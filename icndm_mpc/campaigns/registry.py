@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ __all__ = [
     "controller_label",
     "from_settings",
     "model_identity",
+    "model_inverter",
     "parse_label",
     "shipped_model",
     "standard_model_sources",
@@ -98,6 +100,20 @@ def shipped_model(folder: str | Path) -> Any:
     model = attach_card(model, folder)
     check_card_binding(model.card, model, require=False)  # a recorded hash must match
     return model
+
+
+def model_inverter(folder: str | Path) -> Any:
+    """The inverter behind which the model in ``folder`` was trained and calibrated: its
+    training data's record (``model.json``'s ``dataset_meta``,
+    :func:`~icndm_mpc.plants.pmsm.inverter.recorded_inverter`), ``None`` for data that acted
+    as commanded, the typical inverter where the record says nothing. A check of the model's
+    own calibration (its tube, its monitor, its closed-loop calibration data) runs the truth
+    plant behind it."""
+    from icndm_mpc.plants.pmsm.inverter import TYPICAL, recorded_inverter
+
+    info = Path(folder) / "model.json"
+    meta = json.loads(info.read_text()).get("dataset_meta") if info.is_file() else None
+    return recorded_inverter(meta, default=TYPICAL)
 
 
 def user_model(path: str | Path) -> Any:

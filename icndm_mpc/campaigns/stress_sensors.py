@@ -2,15 +2,16 @@
 
 References on the current limit ``|i*| = i_max`` (the ``current-limit`` stress case's four
 segments at 1500 rpm), the shipped ICNDM's NMPC, Python RTI and compiled RTI with the
-calibrated tube (``current_tightening``), one-step delay, the motor behind an ideal inverter
-(the plant of the model's data and calibration: behind the typical inverter, which its data
-never had, the monitor flags the healthy drive). :data:`VARIANTS`:
+calibrated tube (``current_tightening``), one-step delay, the motor behind the inverter of the
+model's training data (its calibration plant,
+:func:`~icndm_mpc.campaigns.registry.model_inverter`). :data:`VARIANTS`:
 
 * ``gain-1%``, ``undeclared`` / ``declared``: a current sensor reading 1 % low, the
   controllers without and with ``current_gain_tolerance = 0.01`` (a motor file's
   ``[sensors] current_gain_tol``: the tube's sensor term ``0.01 i_max``);
-* ``gain-5%``, ``none`` / ``derate``: a sensor 5 % low, beyond that declared 1 %, with the
-  monitor's reaction ``none`` and ``derate`` (:mod:`icndm_mpc.control.monitor`);
+* ``gain-5%`` and ``gain-10%``, ``none`` / ``derate``: a sensor 5 % or 10 % low, beyond that
+  declared 1 %, with the monitor's reaction ``none`` and ``derate``
+  (:mod:`icndm_mpc.control.monitor`);
 * ``offset-8A``, ``undeclared`` / ``declared``: the q current read 8 A low (more than the tube's
   model-error margin covers), without and with ``current_offset_tolerance = 8`` A (a motor
   file's ``current_offset_tol``: the tube's sensor term).
@@ -39,13 +40,14 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
-from icndm_mpc.campaigns.registry import build_controller
+from icndm_mpc.campaigns.registry import MODEL_DIRS, build_controller, model_inverter
 from icndm_mpc.campaigns.stress import CASES, settings_dir, stress_profile
 from icndm_mpc.closedloop.metrics import monitor_summary
 from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, closed_loop
 from icndm_mpc.plants.drive import CurrentSensor
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
+from icndm_mpc.plants.pmsm.inverter import describe
 
 __all__ = ["VARIANTS", "SENSOR_CONTROLLERS", "ENCODER", "run_sensor", "run_sensors",
            "sensor_table", "encoder_sweep", "run_encoder", "encoder_table",
@@ -58,6 +60,8 @@ VARIANTS: dict[tuple[str, str], tuple[float, float, float, float, str]] = {
     ("gain-1%", "declared"): (0.99, 0.0, 0.01, 0.0, "none"),
     ("gain-5%", "none"): (0.95, 0.0, 0.01, 0.0, "none"),
     ("gain-5%", "derate"): (0.95, 0.0, 0.01, 0.0, "derate"),
+    ("gain-10%", "none"): (0.90, 0.0, 0.01, 0.0, "none"),
+    ("gain-10%", "derate"): (0.90, 0.0, 0.01, 0.0, "derate"),
     ("offset-8A", "undeclared"): (1.0, -8.0, 0.0, 0.0, "none"),
     ("offset-8A", "declared"): (1.0, -8.0, 0.0, 8.0, "none"),
 }
@@ -82,9 +86,11 @@ def run_sensor(controller: str, condition: str, variant: str, duration: float,
             "current_offset_tolerance": offset_tol, "monitor_reaction": reaction}
     with tempfile.TemporaryDirectory(prefix="sensors-") as tmp:
         folder = settings_dir({"nmpc.toml": keys, "rti.toml": keys}, Path(tmp))
-        # the plant is behind an ideal inverter: no dead-time feed-forward
-        ctrl = build_controller(controller, params, settings_dir=folder, deadtime=False)
-    plant = PMSMPlant(PMSMTruth(params), delay_steps=1, seed=seed, inverter=None)
+        # the model's calibration plant; the feed-forward where the controller lacks its inverter
+        inverter = model_inverter(MODEL_DIRS["icndm"])
+        ctrl = build_controller(controller, params, settings_dir=folder,
+                                deadtime=inverter is not None)
+    plant = PMSMPlant(PMSMTruth(params), delay_steps=1, seed=seed, inverter=inverter)
     plant.sensor = CurrentSensor(0.0, (0.0, offset), seed, gain)
     t0 = time.perf_counter()
     res = closed_loop(plant, ctrl, refs, speed, sim)
@@ -220,7 +226,8 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         "## sensor-faults", "",
         f"References on the current limit |i*| = i_max = 400 A at 1500 rpm (the current-limit "
         f"case's four segments, {duration:g} s, seed {seed}), the calibrated tube, one-step "
-        "delay, the motor behind an ideal inverter (the shipped model's calibration plant). "
+        f"delay, the motor behind {describe(model_inverter(MODEL_DIRS['icndm']))} (the "
+        "shipped model's calibration plant: its training data's). "
         "`gain-1%`: the current sensor reads 1 % low, the tolerance `undeclared` or "
         "`declared` (current_gain_tolerance = 0.01: the tube's margin grows by 0.01 i_max); "
         "`gain-5%`: 5 % low, beyond the declared 1 %, with the monitor's reaction `none` or "

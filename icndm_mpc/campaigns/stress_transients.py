@@ -4,8 +4,8 @@
 The reference stays on the limit circle ``|i*| = i_max`` and jumps along it: 90 degree steps and
 reversals of the torque (the q current's sign at the same ``i_d``) from two base angles, in
 equal segments (:data:`ANGLES_DEG`), at each of :data:`SPEEDS_RPM` (one run per speed: the speed
-is held, as a dynamometer holds it), on the saturating truth behind an ideal inverter (the
-shipped model's calibration plant), one-step delay, for the NMPC, the Python RTI and the
+is held, as a dynamometer holds it), on the saturating truth behind the inverter of the shipped
+model's training data (its calibration plant), one-step delay, for the NMPC, the Python RTI and the
 compiled RTI, without a tube and with the calibrated one (``current_tightening = true``), at
 nominal parameters and with ``r_s`` and ``psi_p`` of the plant 20 % below and above the model's
 (:data:`CONDITIONS`). The runs are :func:`~icndm_mpc.campaigns.stress_tubes.run_tubes`' on this
@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from icndm_mpc._core.io import atomic_write_text, write_json
+from icndm_mpc.campaigns.registry import MODEL_DIRS, model_inverter
 from icndm_mpc.campaigns.stress import StressCase
 from icndm_mpc.campaigns.stress_tubes import (
     ONE_QP_TUBE,
@@ -29,6 +30,7 @@ from icndm_mpc.campaigns.stress_tubes import (
     tube_table,
 )
 from icndm_mpc.plants.pmsm import PMSMParams
+from icndm_mpc.plants.pmsm.inverter import describe
 
 __all__ = ["TRANSIENTS", "ANGLES_DEG", "SPEEDS_RPM", "CONDITIONS", "TUBES", "on_limit_at",
            "transient_case", "goal_misses", "write_transient_report"]
@@ -106,8 +108,9 @@ def write_transient_report(out_dir: str | Path, duration: float, *, seed: int = 
         f"{', '.join(f'{a:g}' for a in ANGLES_DEG)} degrees from +q towards -d (90 degree "
         f"steps and torque reversals from 40 and from 60 degrees), {seg * 1e3:g} ms each "
         f"({duration:g} s, seed {seed}), one run per speed ({', '.join(f'{r:g}' for r in speeds)}"
-        " rpm); saturating truth behind an ideal inverter (the shipped model's calibration "
-        "plant), one-step delay; r_s and psi_p of the plant nominal, 20 % low and 20 % high. "
+        f" rpm); saturating truth behind {describe(model_inverter(MODEL_DIRS['icndm']))} (the "
+        "shipped model's calibration plant: its training data's), one-step delay; r_s and "
+        "psi_p of the plant nominal, 20 % low and 20 % high. "
         "Tubes: `none`, `calibrated` (the shipped card's m-step bound, calibrated on the "
         "open-loop excitation and on the controllers' own closed-loop transients, within the "
         "certified propagation, current_tightening = true; the RTIs as shipped, which solve "

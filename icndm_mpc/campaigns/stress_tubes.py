@@ -1,16 +1,16 @@
 """The current limit under noise and drift, three tubes side by side (issue #24 item 6).
 
 References on the current limit ``|i*| = i_max`` (the ``current-limit`` stress case's four
-segments at 1500 rpm) on the saturating truth plant behind an ideal inverter (the shipped
-model's data and calibration plant: behind the typical inverter its monitor would flag the
-dead time it never saw, at every condition), one-step delay, under four
+segments at 1500 rpm) on the saturating truth plant behind the inverter of the shipped model's
+training data (its calibration plant, :func:`~icndm_mpc.campaigns.registry.model_inverter`),
+one-step delay, under four
 :data:`CONDITIONS`: nominal, 2 A current-sensor noise (std per axis), and ``r_s`` and ``psi_p``
 of the plant both 10 % and 20 % below the values the model was trained on. Each runs with
 four :data:`TUBES`:
 
 * ``none``: no current tightening;
 * ``fixed``: the tube before issue #24, the certified propagation of the test split's largest
-  one-step error (the card's ``model_error_bound_test_max``, ``w = 1.47 A``), no noise term;
+  one-step error (the card's ``model_error_bound_test_max``), no noise term;
 * ``calibrated``: the shipped card's calibrated ``m``-step bound within the propagation
   (:mod:`icndm_mpc.control.tube`), with the noise term ``nu`` under noise;
 * ``adaptive``: the calibrated tube grown by the runtime model monitor
@@ -42,12 +42,13 @@ import numpy as np
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.io import atomic_write_text, markdown_table, write_json
 from icndm_mpc._core.resources import RESOURCES
-from icndm_mpc.campaigns.registry import build_controller, shipped_model
+from icndm_mpc.campaigns.registry import build_controller, model_inverter, shipped_model
 from icndm_mpc.campaigns.stress import CASES, StressCase, settings_dir, stress_profile
 from icndm_mpc.closedloop.metrics import monitor_summary
 from icndm_mpc.closedloop.report import coverage_cell, coverage_metrics
 from icndm_mpc.closedloop.sim import SimSettings, build_plant, closed_loop
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
+from icndm_mpc.plants.pmsm.inverter import describe
 
 __all__ = ["CONDITIONS", "TUBE_CONDITIONS", "NOISE_DRIFT", "NOISE_DRIFT_DURATION", "TUBES",
            "OPEN_TUBE", "ONE_QP_TUBE", "VARIANTS", "TUBE_CONTROLLERS", "noise_bound",
@@ -85,6 +86,11 @@ _OLD_KEY = "model_error_bound_test_max"
 def noise_bound(sigma: float, eps: float = _EPS) -> float:
     """``nu`` with ``P(|n| > nu) = eps`` for ``n`` Gaussian, ``sigma`` per axis (2 axes)."""
     return float(sigma * math.sqrt(2.0 * math.log(1.0 / eps)))
+
+
+def _test_max() -> float:
+    """The card's test-split maximum one-step error (the ``fixed`` tube's ``w``), A."""
+    return float(json.loads((_MODEL / "card.json").read_text())[_OLD_KEY]["value"])
 
 
 def _source(tube: str) -> Any:
@@ -126,13 +132,14 @@ def run_tube(controller: str, condition: str, tube: str, duration: float,
     refs, speed, segments = stress_profile(case, duration, sim.ts, params)
     with tempfile.TemporaryDirectory(prefix="tubes-") as tmp:
         folder = _settings_dir(Path(tmp), tube, noise_bound(sigma) if sigma else 0.0)
-        # the plant is behind an ideal inverter: no dead-time feed-forward
+        # the model's calibration plant; the feed-forward where the controller lacks its inverter
+        inverter = model_inverter(_MODEL)
         ctrl = build_controller(controller, params, models={"icndm": _source(tube)},
-                                settings_dir=folder, deadtime=False)
+                                settings_dir=folder, deadtime=inverter is not None)
     truth = dataclasses.replace(params, r_s=params.r_s * (1 + drift),
                                 psi_p=params.psi_p * (1 + drift))
     t0 = time.perf_counter()
-    res = closed_loop(build_plant(PMSMTruth(truth), sim, inverter=None), ctrl, refs, speed, sim)
+    res = closed_loop(build_plant(PMSMTruth(truth), sim, inverter=inverter), ctrl, refs, speed, sim)
     i = np.linalg.norm(res.i_true, axis=1)
     short = [params.i_max - float(np.mean(i[s["k1"] - max(1, (s["k1"] - s["k0"]) // 5):
                                             s["k1"]])) for s in segments]
@@ -213,12 +220,14 @@ def write_tube_report(out_dir: str | Path, duration: float, *, seed: int = 0,
     text = "\n".join([
         "## current-limit-tubes", "",
         f"References on the current limit |i*| = i_max = 400 A at 1500 rpm (the current-limit "
-        f"case's four segments, {duration:g} s, seed {seed}), saturating truth behind an ideal "
-        f"inverter (the shipped model's calibration plant), one-step delay. Conditions: "
+        f"case's four segments, {duration:g} s, seed {seed}), saturating truth behind "
+        f"{describe(model_inverter(_MODEL))} (the shipped model's calibration plant: its "
+        f"training data's), one-step delay. Conditions: "
         f"nominal; 2 A sensor noise per axis (the calibrated and adaptive "
         f"tubes with measurement_noise = nu = {nu:.2f} A, exceeded with probability 1e-3); "
         "r_s and psi_p of the plant 10 % and 20 % low. Tubes: `fixed` the tube before #24 "
-        "(certified propagation of the test split's max one-step error 1.47 A, no noise "
+        "(certified propagation of the test split's max one-step error "
+        f"{_test_max():.2f} A, no noise "
         "term), `calibrated` the shipped card's (the m-step bound calibrated on the open-loop "
         "excitation and the controllers' closed-loop transients, within the propagation; the "
         "RTIs with their shipped iterations), `adaptive` that grown by the runtime model "

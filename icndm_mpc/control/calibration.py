@@ -65,6 +65,7 @@ from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import check_int, positive
 
 __all__ = ["RULE", "CLOSED_LOOP_RULE", "STEPS", "STRIDE", "LOOP_STRIDE", "MAX_STEPS",
+           "DRIFT_WINDOW", "drift_maximum",
            "COVERAGE_MIN", "UNIT_FACTOR", "SHRINK_MAX", "HELD_OUT_GOAL", "REGIONS", "LOOP_KIND",
            "conformal_rank", "calibrate_model_error", "check_calibration_data", "check_shrink",
            "held_out_exceedance", "loop_command", "add_arguments", "run", "main"]
@@ -161,6 +162,32 @@ COVERAGE_MIN = 0.5
 UNIT_FACTOR = 10.0
 #: The most a new bound may shrink the card's previous one without ``--force``.
 SHRINK_MAX = 2.0
+
+
+#: The monitor window the drift rule's level is calibrated at (the shipped controllers'
+#: ``monitor_window``): its average runs over ``DRIFT_WINDOWS`` such windows.
+DRIFT_WINDOW = 50
+
+
+def drift_maximum(F: Any, sets: Sequence[Any], samples: int) -> float:
+    """The largest norm the monitor's drift statistic reaches on ``sets``: the exponentially
+    weighted mean of the *signed* one-step error ``x_{k+1} - F(x_k, u_k)``, weight
+    ``1 / samples``, along each trajectory from its first sample (as the monitor starts), A.
+
+    The drift rule compares its statistic with this level (:mod:`icndm_mpc.control.monitor`):
+    a zero-mean error the model cannot predict (an inverter's sixth harmonic of the rotor
+    angle) averages out of it where it inflates the per-sample RMS."""
+    from scipy.signal import lfilter
+
+    a = 1.0 / float(samples)
+    top = 0.0
+    for ds in sets:
+        n_tr, t = ds.u.shape[:2]
+        x, u = ds.x[:, :-1].reshape(-1, ds.n_states), ds.u.reshape(-1, ds.n_inputs)
+        e = ds.x[:, 1:].reshape(-1, ds.n_states) - np.asarray(F.map(x.shape[0])(x.T, u.T)).T
+        d = lfilter([a], [1.0, -(1.0 - a)], e.reshape(n_tr, t, -1), axis=1)
+        top = max(top, float(np.linalg.norm(d, axis=-1).max()))
+    return top
 
 
 def check_calibration_data(info: dict[str, Any], ds: Any, where: str,
@@ -347,6 +374,10 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
     b = np.sort(err, axis=1)[:, ::-1][:, k - 1]
     g = np.sort(gain, axis=1)[:, ::-1][:, k - 1]
     extra: dict[str, Any] = {}
+    from icndm_mpc.control.monitor import DRIFT_WINDOWS
+
+    drift_samples = DRIFT_WINDOW * DRIFT_WINDOWS
+    drift = drift_maximum(F, [ds, *(d for _, d in loops)], drift_samples)
     if loops:
         check_int(loop_stride, "loop_stride", 1)
         parts = [_rollout_errors(F, FJ, d, steps, loop_stride) for _, d in loops]
@@ -384,6 +415,8 @@ def calibrate_model_error(model_dir: str | Path, data: str | Path, eps: float = 
         # (the monitor's bias rule compares the mean residual with it)
         "max": float(max(err[0].max(), extra.get("closed_loop", {}).get("max", 0.0))),
         "rms": float(np.sqrt(np.mean(err[0] ** 2))),
+        # the drift rule's level: its statistic's largest norm on every set calibrated
+        "drift_max": drift, "drift_samples": drift_samples,
         "norm": ("Euclidean open-loop error |x_{s+m} - F^m(x_s, u_s..u_{s+m-1})| in A, m = "
                  "1..steps (value: m = 1), exported model (float64); sensitivity: the largest "
                  "singular value of dF^m/dx_s"),

@@ -14,8 +14,12 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
   still covers (a -20 % flux and resistance drift gives 1.0 A at 1500 rpm on the limit, within
   the shipped calibrated ``w = 2.52 A``) is a model that moved from its calibration all the same;
 * *drift*: ``d_k = (1 - a_d) d_{k-1} + a_d (y_k - p_k)``, the mean of the *signed* residual
-  over ``DRIFT_WINDOWS`` windows (``a_d = a / DRIFT_WINDOWS``), against ``BIAS_FACTOR`` times
-  the calibration RMS plus ``4 a_d nu``. Declared zero-mean noise averages out of it where it
+  over ``DRIFT_WINDOWS`` windows (``a_d = a / DRIFT_WINDOWS``), against the drift level plus
+  ``4 a_d nu``. The level is ``DRIFT_MARGIN`` times the largest ``|d_k|`` on the calibration
+  data (the card's ``drift_max``, :func:`~icndm_mpc.control.calibration.drift_maximum`;
+  ``BIAS_FACTOR`` times the calibration RMS for a card without it): an error the model cannot
+  predict but that averages to zero (an inverter's sixth harmonic of the rotor angle, which a
+  dq model does not see) inflates the RMS, not ``d_k``. Declared zero-mean noise averages out of it where it
   inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise declared a -20 % drift
   never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
   the state, near the identity at 10 kHz), whose sample-to-sample difference ``n_k - n_{k-1}``
@@ -67,7 +71,8 @@ import numpy as np
 
 from icndm_mpc._core.errors import ConfigError
 
-__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_WINDOWS", "REACTIONS", "GAIN_STEP",
+__all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_MARGIN", "DRIFT_WINDOWS", "REACTIONS",
+           "GAIN_STEP",
            "DERATE_KEEP"]
 
 #: The bias rule's threshold, in units of the calibration RMS: the shipped ICNDM's closed-loop
@@ -75,6 +80,10 @@ __all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_WINDOWS", "REACTIONS
 #: of r_s and psi_p 10.7 RMS (measured against the test split's RMS 0.096 A; 1.2 and 8.0 of the
 #: calibrated card's 0.129 A).
 BIAS_FACTOR = 5.0
+
+#: The drift rule's level, in units of the drift statistic's largest norm on the calibration
+#: data (module docstring): room above what the calibrated model did there.
+DRIFT_MARGIN = 1.5
 
 #: The drift rule's averaging, in monitor windows: long enough that declared noise averages
 #: out of the signed residual (module docstring), short enough to flag a drift within tens of
@@ -113,6 +122,13 @@ class ModelMonitor:
     region
         ``(x_low, x_high, w_low, w_high)``: the data-covered state box and exogenous-input
         range, or ``None``.
+    rms
+        The calibration's one-step RMS (A; 0: no bias or drift rule).
+    reaction
+        What the controller does outside the envelope (:data:`REACTIONS`).
+    drift_max
+        The drift statistic's largest norm on the calibration data (A; 0: not calibrated, the
+        drift level is then ``BIAS_FACTOR rms``).
     """
 
     w: float
@@ -122,6 +138,7 @@ class ModelMonitor:
     region: tuple[np.ndarray, ...] | None = None
     rms: float = 0.0
     reaction: str = "none"
+    drift_max: float = 0.0
     share: float = field(default=0.0, init=False)
     bias: float = field(default=0.0, init=False)
     drift: np.ndarray | None = field(default=None, init=False)
@@ -154,10 +171,12 @@ class ModelMonitor:
         if isinstance(reg, Mapping) and all(k in reg for k in keys) and n_exogenous > 0:
             xl, xh, ul, uh = (np.asarray(reg[k], dtype=float) for k in keys)
             region = (xl[:n_states], xh[:n_states], ul[-n_exogenous:], uh[-n_exogenous:])
-        rms = bound.get("rms")
-        rms = float(rms) if isinstance(rms, int | float) and math.isfinite(rms) else 0.0
-        return cls(float(bound["value"]), float(noise), int(window), float(alarm), region, rms,
-                   reaction)
+        def number(key: str) -> float:
+            v = bound.get(key)
+            return float(v) if isinstance(v, int | float) and math.isfinite(v) and v > 0 else 0.0
+
+        return cls(float(bound["value"]), float(noise), int(window), float(alarm), region,
+                   number("rms"), reaction, number("drift_max"))
 
     def reset(self) -> None:
         """Forget the statistics."""
@@ -170,9 +189,14 @@ class ModelMonitor:
         """``|d_k|``: the norm of the drift rule's mean signed residual (A)."""
         return 0.0 if self.drift is None else float(np.sqrt(self.drift @ self.drift))
 
+    def drift_level(self) -> float:
+        """The drift rule's level without noise: ``DRIFT_MARGIN drift_max``, or
+        ``BIAS_FACTOR rms`` where the card calibrated none (A)."""
+        return DRIFT_MARGIN * self.drift_max if self.drift_max > 0 else BIAS_FACTOR * self.rms
+
     def drift_threshold(self) -> float:
-        """The drift rule's threshold: ``BIAS_FACTOR rms + 4 a_d nu`` (A)."""
-        return BIAS_FACTOR * self.rms + 4.0 * self.noise / (DRIFT_WINDOWS * self.window)
+        """The drift rule's threshold: the level plus ``4 a_d nu`` (A)."""
+        return self.drift_level() + 4.0 * self.noise / (DRIFT_WINDOWS * self.window)
 
     def update(self, residual: np.ndarray | None, x: np.ndarray, w_exo: np.ndarray,
                gain_terms: tuple[float, float] | None = None) -> dict[str, Any]:

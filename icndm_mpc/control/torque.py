@@ -259,18 +259,20 @@ def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int
     axis = np.linspace(-extent * params.i_max, extent * params.i_max, points)
     gd, gq = np.meshgrid(axis, axis, indexing="ij")
     cur = np.c_[gd.ravel(), gq.ravel()]
+    terminal = _terminal(model, cur, params.u_dc)
     v0, ok0 = steady_state_inputs(model, cur, 0.0, strict=False)
-    v0 = np.where(ok0[:, None], v0, 0.0)  # no steady state: no number (filled below)
+    v0 = np.where(ok0[:, None], terminal(v0, 0.0), 0.0)  # no steady state: no number
     num_d, num_q, den = np.zeros(len(cur)), np.zeros(len(cur)), np.zeros(len(cur))
     first = np.full((len(cur), 2), np.nan)  # slope at the lowest speed that solved
     for w in np.linspace(params.omega_e_max / speeds, params.omega_e_max, speeds):
         v, ok = steady_state_inputs(model, cur, w, strict=False)
         ok &= ok0
-        v = np.where(ok[:, None], v, 0.0)  # unsolved points are not used below
+        use_u = ok & (np.hypot(*v.T) <= params.u_max)  # the command within the limit
+        v = np.where(ok[:, None], terminal(v, w), 0.0)  # unsolved points are not used below
         dv = np.where(ok[:, None], v - v0, 0.0)
         new = ok & np.isnan(first[:, 0])
         first[new] = np.c_[dv[new, 1] / w, -dv[new, 0] / w]
-        use = ok & (np.hypot(*v.T) <= params.u_max)
+        use = use_u
         num_d += use * w * dv[:, 1]
         num_q -= use * w * dv[:, 0]
         den += use * w * w
@@ -282,6 +284,28 @@ def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int
     fields = _fill_unsolved(np.c_[psi, v0], ~np.isnan(psi[:, 0]), shape, repr(model))
     return ModelFluxMap(axis, axis.copy(), *fields, covered.reshape(shape), int(params.p),
                         repr(model))
+
+
+def _terminal(model: Any, cur: np.ndarray, u_dc: float) -> Any:
+    """``f(v, w)``: a model's steady-state commands ``v`` (N, 2) at currents ``cur`` and speed
+    ``w`` as the terminal voltage they give, where the model's data acted through an inverter
+    (its card's ``data_inverter_record``): the PWM's rotation undone and the angle-mean dead
+    time added (:func:`~icndm_mpc.plants.pmsm.inverter.terminal_voltage` without the sixth
+    harmonic). The flux is the terminal voltage's; the commands also hold the inverter."""
+    from icndm_mpc.plants.pmsm.inverter import INVERTER_KEYS, Inverter, mean_dead_time_error
+
+    rec = (getattr(model, "card", None) or {}).get("data_inverter_record")
+    if not isinstance(rec, dict) or not rec.get("enabled", False):
+        return lambda v, w: v
+    inv = Inverter(**{k: rec[k] for k in INVERTER_KEYS})
+    ts = float(rec["ts"])
+    md, mq = mean_dead_time_error(cur[:, 0], cur[:, 1], inv.phase_voltage(u_dc, ts), inv.i_zero)
+
+    def f(v: np.ndarray, w: float) -> np.ndarray:
+        half = 0.5 * w * ts if inv.rotation else 0.0
+        c, s = np.cos(half), np.sin(half)
+        return np.c_[c * v[:, 0] + s * v[:, 1] + md, c * v[:, 1] - s * v[:, 0] + mq]
+    return f
 
 
 def _fill_unsolved(values: np.ndarray, solved: np.ndarray, shape: tuple[int, int],

@@ -403,7 +403,7 @@ def attach_card(model: Any, model_dir: str | Path) -> Any:
     whether the training data's commands acted through an inverter's dead time as
     ``data_inverter`` (:func:`~icndm_mpc.plants.pmsm.inverter.data_inverter`)."""
     from icndm_mpc.data.coverage import data_region
-    from icndm_mpc.plants.pmsm.inverter import data_inverter
+    from icndm_mpc.plants.pmsm.inverter import data_inverter, recorded_inverter
 
     card = json.loads((Path(model_dir) / "card.json").read_text())
     model.update_card(**{k: card[k] for k in ("certificate", CARD_KEY) if k in card})
@@ -417,6 +417,11 @@ def attach_card(model: Any, model_dir: str | Path) -> Any:
                 "x_low": [r[0] for r in rng[:n]], "x_high": [r[1] for r in rng[:n]],
                 "u_low": [r[0] for r in rng[n:]], "u_high": [r[1] for r in rng[n:]]})
         model.update_card(data_inverter=data_inverter(info.get("dataset_meta")))
+        inv = recorded_inverter(info.get("dataset_meta"))
+        if inv is not None and isinstance(info.get("ts"), int | float):
+            # what the commands acted through, for reading the model's steady states as
+            # terminal voltages (control.torque.model_flux_map)
+            model.update_card(data_inverter_record={**inv.to_dict(), "ts": float(info["ts"])})
     return model
 
 

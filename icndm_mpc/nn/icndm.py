@@ -23,16 +23,23 @@ the PMSM) the field is written in learned flux coordinates ``lam = h(q)`` of the
 ``Phi(q) = q^T Q q / 2 + sum_k log cosh(w_k . q + b_k)``::
 
     J(q) = dh/dq = Q + W^T diag(1 - tanh^2(W q + b)) W          (symmetric, >= Q > 0)
-    dlam/dtau = -rho q + K(un) lam + G cat[un, encoder(un)]     (tau = t / t_unit)
+    dlam/dtau = -rho q - grad R(lam) + K(un) lam + G cat[un, encoder(un)]   (tau = t / t_unit)
     K(un) = S_0 + sum_j un_j S_j                                 (S_j skew-symmetric)
     xdot = s / t_unit * J(q)^-1 dlam/dtau
 
 and the metric is the one this structure induces, ``M = (J D)^T (J D)`` with
 ``D = diag(x_std) / s`` (the identity in flux coordinates), not a separate network. In flux
-coordinates the symmetric part of the Jacobian is ``-rho J^-1``: the input-modulated rotation
-``K`` (the PMSM's ``omega_e J psi``) cancels exactly, so the model contracts at
-``2 rho / (t_unit lambda_max(J))`` for *any* weights. The barrier then only has to keep that rate
-above ``beta``; the certificate checks it numerically like any other.
+coordinates the symmetric part of the Jacobian is ``-rho J^-1 - H_R(lam)``: the
+input-modulated rotation ``K`` (the PMSM's ``omega_e J psi``) cancels exactly, so the model
+contracts at ``2 rho / (t_unit lambda_max(J))`` for *any* weights. The barrier then only has to
+keep that rate above ``beta``; the certificate checks it numerically like any other.
+
+``R(lam) = sum_k c_k log cosh(a_k . lam + d_k)`` (``c_k = softplus(.) >= 0``,
+``dissipation_units`` of them; none by default) is a convex potential: its gradient is a
+monotone state-dependent voltage, as an inverter's dead time and device drop are (a voltage
+against the current, steep around its zero crossing, which the linear ``-rho q`` cannot
+represent), and its Hessian ``H_R >= 0`` only adds to the contraction. Written in ``q``
+instead of ``lam`` it would not: ``H(q) J^-1`` is not symmetric.
 
 ``encoder``, ``field`` and ``metric_net`` are plain :func:`~icndm_mpc.nn.mlp.mlp` Sequentials
 (``skip`` an ``nn.Linear``) so that the CasADi exporter can re-express them layer by layer. With
@@ -110,6 +117,9 @@ class ICNDM(DynamicsModel):
         ``p > 0``: the flux-form field and induced metric of the module docstring with ``p``
         log-cosh units in the potential (``hidden``, ``metric_hidden`` and ``bilinear`` are
         then unused; ``bilinear`` must be false). Default 0: the paper's field.
+    dissipation_units
+        With ``flux_units``: the units ``k`` of the dissipation potential ``R`` (module
+        docstring). Default 0: none (the flux form without it).
 
     Notes
     -----
@@ -136,6 +146,7 @@ class ICNDM(DynamicsModel):
         bilinear: bool = False,
         bilinear_features: int = 0,
         flux_units: int = 0,
+        dissipation_units: int = 0,
     ) -> None:
         super().__init__(n_states, n_inputs, norm)
         if int(latent) < 1:
@@ -163,6 +174,12 @@ class ICNDM(DynamicsModel):
                 f"got {flux_units!r} with bilinear = {bilinear}"
             )
         self.flux_units = int(flux_units)
+        if isinstance(dissipation_units, bool) or int(dissipation_units) < 0 or (
+                int(dissipation_units) and not self.flux_units):
+            raise ConfigError(
+                "dissipation_units: expected an integer >= 0 (> 0 only with flux_units > 0), "
+                f"got {dissipation_units!r} with flux_units = {self.flux_units}")
+        self.dissipation_units = int(dissipation_units)
         n = self.n_states
         if encoder not in ENCODERS:
             raise ConfigError(f"encoder: expected one of {ENCODERS}, got {encoder!r}")
@@ -203,6 +220,13 @@ class ICNDM(DynamicsModel):
         self.flux_rho = nn.Parameter(torch.tensor(-2.0))  # softplus: 0.13 in q per t_unit
         self.flux_rot = nn.Parameter(torch.zeros(m + 1, n, n))
         self.flux_gain = nn.Linear(m + self.latent, n)
+        if self.dissipation_units:
+            d = self.dissipation_units
+            # steep ridges through the origin (a dead time's zero crossing is a few % of the
+            # current's range), weights softplus(-4) = 0.018: the model starts as without them
+            self.diss_a = nn.Parameter(4.0 * torch.randn(d, n))
+            self.diss_d = nn.Parameter(0.1 * torch.randn(d))
+            self.diss_c = nn.Parameter(torch.full((d,), -4.0))
 
     def flux_jacobian(self, xn: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Flux form: ``(q, lam, J)`` at normalised states ``xn`` (B, n); see the module doc."""
@@ -223,6 +247,9 @@ class ICNDM(DynamicsModel):
         e = torch.cat([un, self.encoder(un)], dim=-1)
         rhs = (-torch.nn.functional.softplus(self.flux_rho) * q
                + torch.einsum("bnm,bm->bn", rot, lam) + self.flux_gain(e))
+        if self.dissipation_units:  # - grad R(lam)
+            th = torch.tanh(lam @ self.diss_a.T + self.diss_d)
+            rhs = rhs - (torch.nn.functional.softplus(self.diss_c) * th) @ self.diss_a
         # Cholesky (J is SPD): torch 2.13's vmap(jacfwd(linalg.solve)) returns wrong
         # Jacobians, cholesky_solve's are right (checked against finite differences in tests).
         dq = torch.cholesky_solve(rhs.unsqueeze(-1), torch.linalg.cholesky(jac)).squeeze(-1)
@@ -242,6 +269,7 @@ class ICNDM(DynamicsModel):
             "bilinear": self.bilinear,
             "bilinear_features": self.bilinear_features,
             "flux_units": self.flux_units,
+            "dissipation_units": self.dissipation_units,
         }
 
     def encode(self, un: torch.Tensor) -> torch.Tensor:
@@ -323,6 +351,11 @@ class ICNDM(DynamicsModel):
         e = ca.vertcat(un, mlp_to_casadi(self.encoder, un, "encoder"))
         rhs = (-softplus(self.flux_rho) * q + ca.mtimes(k, lam)
                + mlp_to_casadi(self.flux_gain, e, "flux_gain"))
+        if self.dissipation_units:  # - grad R(lam)
+            a = as_numpy64(self.diss_a)
+            th = ca.tanh(ca.mtimes(ca.DM(a), lam) + ca.DM(as_numpy64(self.diss_d)))
+            c = np.logaddexp(0.0, as_numpy64(self.diss_c))  # softplus of the weights, float64
+            rhs = rhs - ca.mtimes(ca.DM(a.T), ca.DM(c) * th)
         dq = spd_solve(jac, rhs)  # unrolled Cholesky: expandable to SX, generates C
         norm = self.normalization()
         rate = float(np.max(norm["dx_scale"] / norm["x_std"]))

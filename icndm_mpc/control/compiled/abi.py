@@ -29,7 +29,7 @@ MESSAGES = {"OK": 0, "SOLVER": 1, "INJECTED": 2}
 #: Return code of the max_implausible-th implausible measurement in a row.
 IMPLAUSIBLE = CODES["IMPLAUSIBLE"]
 #: ``ICNDM_RTI_LAYOUT_VERSION`` of the structs mirrored here.
-LAYOUT_VERSION = 6
+LAYOUT_VERSION = 7
 #: DAQP's failure exit flags (its ``constants.h``).
 DAQP_EXIT_FLAGS = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
                    -5: "nonconvex", -6: "overdetermined initial working set"}

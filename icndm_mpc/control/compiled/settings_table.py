@@ -135,6 +135,9 @@ FIELDS: tuple[Field, ...] = (
           "the bias rule's factor on monitor_rms (>= 0)", _MON),
     Field("monitor_drift_windows", "int", None, *_POS_INT,
           "the drift rule's averaging of the signed residual, in monitor windows (>= 1)", _MON),
+    Field("monitor_drift_level", "real", None, *_NONNEG,
+          "the drift rule's level without noise (A, >= 0): DRIFT_MARGIN times the card's "
+          "calibrated drift_max, else monitor_bias_factor * monitor_rms", _MON),
     Field("speed_tolerance", "real", None, *_NONNEG,
           "the measured speed's declared error (rad/s electrical, >= 0; each residual is "
           "shortened by what a speed off by it explains; 0: none)", _MON),

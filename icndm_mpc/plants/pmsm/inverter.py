@@ -35,7 +35,7 @@ from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["Inverter", "TYPICAL", "INVERTER_KEYS", "phase_currents", "dq_of_phases",
            "dead_time_error", "terminal_voltage", "mean_dead_time_error", "data_inverter",
-           "EXCITATION_KIND"]
+           "recorded_inverter", "describe", "EXCITATION_KIND"]
 
 #: The ``generator.kind`` of the datasets the toolkit's PMSM excitation simulates
 #: (:func:`icndm_mpc.plants.pmsm.excite`); before the inverter they recorded none.
@@ -176,3 +176,38 @@ def data_inverter(meta: Any) -> bool | None:
     if str(gen.get("kind", "")).startswith(EXCITATION_KIND) and gen.get("truth"):
         return False
     return None
+
+
+def describe(inverter: Inverter | None) -> str:
+    """A report's words for the inverter a plant runs behind."""
+    if inverter is None or not inverter.enabled:
+        return "an ideal inverter (the command acts)"
+    return (f"an inverter of {inverter.dead_time * 1e6:g} us dead time and "
+            f"{inverter.v_device:g} V device drop")
+
+
+def recorded_inverter(meta: Any, default: Inverter | None = None) -> Inverter | None:
+    """The inverter a dataset's commands acted through, from its metadata: an
+    :class:`Inverter` with the generator record's parameters where it recorded one enabled,
+    ``None`` (the command acts) where the data acted as commanded (:func:`data_inverter`
+    false), ``default`` where nothing says (measured data).
+
+    This is the plant a model trained on the data was calibrated against: a closed-loop
+    calibration or a check of the model's tube runs its truth plant behind it.
+
+    Raises
+    ------
+    ConfigError
+        On a recorded inverter with a key or value :class:`Inverter` does not take.
+    """
+    known = data_inverter(meta)
+    if known is None:
+        return default
+    if not known:
+        return None
+    rec = meta["generator"]["inverter"]
+    extra = sorted(set(rec) - set(INVERTER_KEYS))
+    if extra:
+        raise ConfigError(f"the data's inverter record: expected keys of {list(INVERTER_KEYS)}, "
+                          f"got {extra}")
+    return Inverter(**rec)

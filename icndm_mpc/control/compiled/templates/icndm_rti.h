@@ -74,7 +74,7 @@ typedef @REAL@ icndm_rti_real;
 #define ICNDM_RTI_DAQP @DAQP@           /* QP solver: 1 DAQP (dual active set), 0 OSQP */
 #define ICNDM_RTI_WORKSPACE_SIZE @WS_SIZE@ /* bytes of icndm_rti_workspace (a bound, checked
                                              against the state's size when compiled) */
-#define ICNDM_RTI_LAYOUT_VERSION 6      /* of the workspace API and the structs below */
+#define ICNDM_RTI_LAYOUT_VERSION 7      /* of the workspace API and the structs below */
 #define ICNDM_RTI_APPLIED_RANGE @APPLIED_RANGE@ /* an applied voltage longer than this times
                                      U_MAX is implausible: the command as issued is used, the
                                      sample kept out of the estimate (applied_implausible) */
@@ -114,7 +114,7 @@ typedef @REAL@ icndm_rti_real;
  * a = 1 / monitor_window, the bias b = (1 - a) b + a r and the drift d = (1 - a_d) d + a_d
  * (y - F(y_prev, u_a)), a_d = a / monitor_drift_windows, the signed residual's mean; outside
  * while s > monitor_alarm, b > monitor_bias_factor * monitor_rms + 2 nu or |d| >
- * monitor_bias_factor * monitor_rms + 4 a_d nu (both with rms > 0); with adaptive_tightening the
+ * monitor_drift_level + 4 a_d nu (both with rms > 0); with adaptive_tightening the
  * tube's margins become c0 + (w_k / w) cw, w_k = max(w, m), m = max(r - 2 nu, lam m),
  * lam = exp(-1 / (10 window)), recomputed on a 5 % change of w_k / w, while outside). */
 #define ICNDM_RTI_MSG_OUTSIDE_ENVELOPE 4 /* model outside its calibrated envelope */

@@ -152,7 +152,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     }
     for (i = 0; i < NX; ++i) dd += m->drift[i] * m->drift[i];
     dd = ICR_SQRT(dd);
-    drift_thr = S->monitor_bias_factor * S->monitor_rms +
+    drift_thr = S->monitor_drift_level +
                 4.0 * S->monitor_noise / ((icr_real)S->monitor_drift_windows * S->monitor_window);
     m->outside = m->share > S->monitor_alarm ||
                  (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2) ||
