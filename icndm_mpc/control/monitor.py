@@ -20,8 +20,8 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
   ``BIAS_FACTOR`` times the calibration RMS for a card without it): an error the model cannot
   predict but that averages to zero (an inverter's sixth harmonic of the rotor angle, which a
   dq model does not see) inflates the RMS, not ``d_k``. Declared zero-mean noise averages out
-  of it where it inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise declared a -20 % drift
-  never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
+  of it where it inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise
+  declared a -20 % drift never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
   the state, near the identity at 10 kHz), whose sample-to-sample difference ``n_k - n_{k-1}``
   averages to at most ``2 a_d nu`` (it telescopes), and the rest, ``(I - A) n_{k-1}``, averages
   down as ``sqrt(a_d)``; the second ``2 a_d nu`` is its allowance;
