@@ -12,16 +12,18 @@ the noise of ``y_k`` and of the state ``p_k`` starts from). The rules:
 * *bias*: ``b_k = (1 - a) b_{k-1} + a r_k``, the recent mean residual, against
   ``BIAS_FACTOR`` times the card's calibration RMS plus ``2 nu``: a drift that the bound ``w``
   still covers (a -20 % flux and resistance drift gives 1.0 A at 1500 rpm on the limit, within
-  the shipped calibrated ``w = 2.52 A``) is a model that moved from its calibration all the same;
-* *drift*: ``d_k = (1 - a_d) d_{k-1} + a_d (y_k - p_k)``, the mean of the *signed* residual
-  over ``DRIFT_WINDOWS`` windows (``a_d = a / DRIFT_WINDOWS``), against the drift level plus
-  ``4 a_d nu``. The level is ``DRIFT_MARGIN`` times the largest ``|d_k|`` on the calibration
-  data (the card's ``drift_max``, :func:`~icndm_mpc.control.calibration.drift_maximum`;
-  ``BIAS_FACTOR`` times the calibration RMS for a card without it): an error the model cannot
-  predict but that averages to zero (an inverter's sixth harmonic of the rotor angle, which a
-  dq model does not see) inflates the RMS, not ``d_k``. Declared zero-mean noise averages out
-  of it where it inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise
-  declared a -20 % drift never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
+  the shipped calibrated ``w = 2.16 A``) is a model that moved from its calibration all the same
+  (where the model's unpredictable error is small against its RMS: the shipped model's residual
+  carries the inverter's sixth harmonic, which this mean of ``|r_k|`` does not average out);
+* *drift*: ``d_k = (1 - a_d) d_{k-1} + a_d (y_k - p_k)``, the mean of the *signed* residual over
+  ``DRIFT_WINDOWS`` windows (``a_d = a / DRIFT_WINDOWS``), against the drift level plus ``4 a_d
+  nu``. The level is ``DRIFT_MARGIN`` times the largest ``|d_k|`` on the calibration data (the
+  card's ``drift_max``, :func:`~icndm_mpc.control.calibration.drift_maximum`; ``BIAS_FACTOR``
+  times the calibration RMS for a card without it): an error the model cannot predict but that
+  averages to zero (an inverter's sixth harmonic of the rotor angle, which a dq model does not
+  see) inflates the RMS, not ``d_k``. Declared zero-mean noise averages out of it where it
+  inflates ``b_k`` (whose threshold carries ``2 nu``: with 2 A of noise declared a -20 % drift
+  never reaches it): the residual's noise is ``n_k - A n_{k-1}`` (``A`` the model's Jacobian in
   the state, near the identity at 10 kHz), whose sample-to-sample difference ``n_k - n_{k-1}``
   averages to at most ``2 a_d nu`` (it telescopes), and the rest, ``(I - A) n_{k-1}``, averages
   down as ``sqrt(a_d)``; the second ``2 a_d nu`` is its allowance;
@@ -75,10 +77,9 @@ __all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_MARGIN", "DRIFT_WIND
            "GAIN_STEP",
            "DERATE_KEEP"]
 
-#: The bias rule's threshold, in units of the calibration RMS: the shipped ICNDM's closed-loop
-#: residual at nominal parameters is 1.6 RMS (median, 1500 rpm on the limit), at a -20 % drift
-#: of r_s and psi_p 10.7 RMS (measured against the test split's RMS 0.096 A; 1.2 and 8.0 of the
-#: calibrated card's 0.129 A).
+#: The bias rule's threshold, in units of the calibration RMS: the ICNDM trained behind an ideal
+#: inverter had a closed-loop residual of 1.6 RMS at nominal parameters (median, 1500 rpm on the
+#: limit) and 10.7 RMS at a -20 % drift of r_s and psi_p (against its test split's RMS 0.096 A).
 BIAS_FACTOR = 5.0
 
 #: The drift rule's level, in units of the drift statistic's largest norm on the calibration
