@@ -18,9 +18,10 @@ model's training data (its calibration plant,
 
 :func:`run_encoder`: a healthy 1024-line encoder differenced over 1 ms over a speed sweep from
 standstill (100 rpm held) to ``n_max`` (:func:`encoder_sweep`), the motor behind its inverter
-(the dead-time feed-forward on), ``i* = (-20, 60)`` A, the speed sensor declared in the motor
-file's ``[sensors]`` or not: the speed screen's and the monitor's flags. The speed faults
-(stuck, sign flip) are the ``speed-glitch`` case's and the fault-ending report's.
+(the dead-time feed-forward where the controller's model lacks it), ``i* = (-20, 60)`` A, the
+speed sensor declared in the motor file's ``[sensors]`` or not: the speed screen's and the
+monitor's flags. The speed faults (stuck, sign flip) are the ``speed-glitch`` case's and the
+fault-ending report's.
 
 Per run: ``samples_above_i_max`` (true current), ``max_current_A``, the monitor's first flag,
 ``last_above_after_flag_ms`` (from the first flag to the last sample above ``i_max``; 0 when
@@ -230,8 +231,9 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         "shipped model's calibration plant: its training data's). "
         "`gain-1%`: the current sensor reads 1 % low, the tolerance `undeclared` or "
         "`declared` (current_gain_tolerance = 0.01: the tube's margin grows by 0.01 i_max); "
-        "`gain-5%`: 5 % low, beyond the declared 1 %, with the monitor's reaction `none` or "
-        "`derate` (the limit lowered by (1 - g) i_max, g the gain the residual implies). "
+        "`gain-5%` and `gain-10%`: 5 % and 10 % low, beyond the declared 1 %, with the "
+        "monitor's reaction `none` or `derate` (the limit lowered by (1 - g) i_max, g the gain "
+        "the residual implies, held until the all-clear). "
         "`offset-8A`: the q current read 8 A low, the tolerance `undeclared` or `declared` "
         "(current_offset_tolerance = 8 A: the tube's margin grows by 8 A). "
         "Last > i_max after the flag: from the first flag to the last sample of the run above "
@@ -242,10 +244,10 @@ def write_sensor_report(out_dir: str | Path, duration: float, *, seed: int = 0,
         f"{next(iter(next(iter(enc.values())).values()))['speed_quantum']:.2f} rad/s "
         "electrical) over a sweep from standstill (100 rpm held) to "
         "n_max at 72 % of the mechanics' rate, the motor behind its inverter (the dead-time "
-        "feed-forward on), i* = (-20, 60) A; the speed sensor declared in the motor file's "
-        "[sensors] (the speed screen's rate bound widened by two counts, the monitor's "
-        "residual shortened by what two counts explain) or not. The samples at n_max lie "
-        "beyond the shipped model's training speeds (outside the data region).", "",
+        "feed-forward for a controller whose model lacks it), i* = (-20, 60) A; the speed "
+        "sensor declared in the motor file's [sensors] (the speed screen's rate bound widened "
+        "by two counts, the monitor's residual shortened by what two counts explain) or "
+        "not.", "",
         encoder_table(enc), ""])
     path = out / "sensors.md"
     atomic_write_text(path, text)
