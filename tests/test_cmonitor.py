@@ -251,8 +251,9 @@ def test_declared_noise_hides_no_drift_in_python_and_c(cache):
     # the shipped ICNDM with the calibrated tube on the limit at 1500 rpm, 2 A of sensor noise
     # per axis declared (measurement_noise = 7.43 A): r_s and psi_p 20 % low are flagged by
     # the drift rule (in both at the same sample; 21.7 ms in the stress report's noise-drift
-    # table), the nominal plant with the same noise never; the sparse OSQP form at tight tolerances makes the two loops the same, so the
-    # drift statistics agree to the QPs' tolerance
+    # table), the nominal plant with the same noise never; the sparse OSQP form at tight
+    # tolerances makes the two loops the same, so the drift statistics agree to the QPs'
+    # tolerance
     from icndm_mpc.campaigns.registry import shipped_model
 
     model = shipped_model(MODELS / "pmsm_icndm")
