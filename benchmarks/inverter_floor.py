@@ -46,6 +46,7 @@ def floor(data: str, model: str | None = None) -> dict[str, np.ndarray]:
     from icndm_mpc.plants.pmsm import PMSMParams, PMSMTruth
     from icndm_mpc.plants.pmsm.inverter import (
         mean_dead_time_error,
+        pwm_rotation,
         recorded_inverter,
         terminal_voltage,
     )
@@ -73,10 +74,9 @@ def floor(data: str, model: str | None = None) -> dict[str, np.ndarray]:
     if np.abs(acted - nxt).max() > 1e-6:
         raise ConfigError(f"{data}: the truth under the terminal voltage does not reproduce the "
                           f"recorded states (by {np.abs(acted - nxt).max():.3g} A): another plant")
-    half = 0.5 * w * ts if inv.rotation else np.zeros_like(w)
-    c, s = np.cos(half), np.sin(half)
+    vd, vq = pwm_rotation(u[:, 0], u[:, 1], w, ts) if inv.rotation else (u[:, 0], u[:, 1])
     md, mq = mean_dead_time_error(x[:, 0], x[:, 1], inv.phase_voltage(p.u_dc, ts), inv.i_zero)
-    known = step(c * u[:, 0] + s * u[:, 1] + md, c * u[:, 1] - s * u[:, 0] + mq)
+    known = step(vd + md, vq + mq)
     out = {"floor": np.linalg.norm(nxt - known, axis=1),
            "ignored": np.linalg.norm(nxt - step(u[:, 0], u[:, 1]), axis=1)}
     if model is not None:

@@ -267,12 +267,11 @@ def model_flux_map(model: Any, params: PMSMParams, points: int = 61, speeds: int
     for w in np.linspace(params.omega_e_max / speeds, params.omega_e_max, speeds):
         v, ok = steady_state_inputs(model, cur, w, strict=False)
         ok &= ok0
-        use_u = ok & (np.hypot(*v.T) <= params.u_max)  # the command within the limit
+        use = ok & (np.hypot(*v.T) <= params.u_max)  # the command within the limit
         v = np.where(ok[:, None], terminal(v, w), 0.0)  # unsolved points are not used below
         dv = np.where(ok[:, None], v - v0, 0.0)
         new = ok & np.isnan(first[:, 0])
         first[new] = np.c_[dv[new, 1] / w, -dv[new, 0] / w]
-        use = use_u
         num_d += use * w * dv[:, 1]
         num_q -= use * w * dv[:, 0]
         den += use * w * w
@@ -292,7 +291,12 @@ def _terminal(model: Any, cur: np.ndarray, u_dc: float) -> Any:
     (its card's ``data_inverter_record``): the PWM's rotation undone and the angle-mean dead
     time added (:func:`~icndm_mpc.plants.pmsm.inverter.terminal_voltage` without the sixth
     harmonic). The flux is the terminal voltage's; the commands also hold the inverter."""
-    from icndm_mpc.plants.pmsm.inverter import INVERTER_KEYS, Inverter, mean_dead_time_error
+    from icndm_mpc.plants.pmsm.inverter import (
+        INVERTER_KEYS,
+        Inverter,
+        mean_dead_time_error,
+        pwm_rotation,
+    )
 
     rec = (getattr(model, "card", None) or {}).get("data_inverter_record")
     if not isinstance(rec, dict) or not rec.get("enabled", False):
@@ -302,9 +306,8 @@ def _terminal(model: Any, cur: np.ndarray, u_dc: float) -> Any:
     md, mq = mean_dead_time_error(cur[:, 0], cur[:, 1], inv.phase_voltage(u_dc, ts), inv.i_zero)
 
     def f(v: np.ndarray, w: float) -> np.ndarray:
-        half = 0.5 * w * ts if inv.rotation else 0.0
-        c, s = np.cos(half), np.sin(half)
-        return np.c_[c * v[:, 0] + s * v[:, 1] + md, c * v[:, 1] - s * v[:, 0] + mq]
+        vd, vq = pwm_rotation(v[:, 0], v[:, 1], w, ts) if inv.rotation else (v[:, 0], v[:, 1])
+        return np.c_[vd + md, vq + mq]
     return f
 
 

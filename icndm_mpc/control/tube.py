@@ -401,7 +401,10 @@ def attach_card(model: Any, model_dir: str | Path) -> Any:
     data-covered region: ``model.json``'s ``domain`` without the training margin,
     :func:`icndm_mpc.data.coverage.data_region`, as certify and evaluate report it), and
     whether the training data's commands acted through an inverter's dead time as
-    ``data_inverter`` (:func:`~icndm_mpc.plants.pmsm.inverter.data_inverter`)."""
+    ``data_inverter`` (:func:`~icndm_mpc.plants.pmsm.inverter.data_inverter`), and that
+    inverter with the data's sample time as ``data_inverter_record``
+    (:func:`~icndm_mpc.plants.pmsm.inverter.recorded_inverter`; read by
+    :func:`~icndm_mpc.control.torque.model_flux_map`)."""
     from icndm_mpc.data.coverage import data_region
     from icndm_mpc.plants.pmsm.inverter import data_inverter, recorded_inverter
 

@@ -35,7 +35,7 @@ from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["Inverter", "TYPICAL", "INVERTER_KEYS", "phase_currents", "dq_of_phases",
            "dead_time_error", "terminal_voltage", "mean_dead_time_error", "data_inverter",
-           "recorded_inverter", "describe", "EXCITATION_KIND"]
+           "recorded_inverter", "describe", "pwm_rotation", "EXCITATION_KIND"]
 
 #: The ``generator.kind`` of the datasets the toolkit's PMSM excitation simulates
 #: (:func:`icndm_mpc.plants.pmsm.excite`); before the inverter they recorded none.
@@ -126,6 +126,14 @@ def dead_time_error(i_d: Any, i_q: Any, theta_i: Any, theta_v: Any, v_phase: flo
     return dq_of_phases(*e, theta_v)
 
 
+def pwm_rotation(v_d: Any, v_q: Any, omega_e: Any, ts: float) -> tuple[Any, Any]:
+    """The mean rotor-frame voltage of a command held in the stationary frame over one sample:
+    the command rotated by ``-omega_e ts / 2`` (module docstring)."""
+    half = 0.5 * omega_e * ts
+    c, s = np.cos(half), np.sin(half)
+    return c * v_d + s * v_q, c * v_q - s * v_d
+
+
 def terminal_voltage(v_d: Any, v_q: Any, i_d: Any, i_q: Any, theta: Any, omega_e: Any,
                      u_dc: Any, ts: float, inverter: Inverter) -> tuple[Any, Any]:
     """The mean dq voltage at the motor's terminals over one sample.
@@ -140,8 +148,7 @@ def terminal_voltage(v_d: Any, v_q: Any, i_d: Any, i_q: Any, theta: Any, omega_e
         return v_d, v_q
     half = 0.5 * omega_e * ts
     if inverter.rotation:
-        c, s = np.cos(half), np.sin(half)
-        v_d, v_q = c * v_d + s * v_q, c * v_q - s * v_d
+        v_d, v_q = pwm_rotation(v_d, v_q, omega_e, ts)
     dv_d, dv_q = dead_time_error(i_d, i_q, theta, theta + half,
                                  inverter.phase_voltage(u_dc, ts), inverter.i_zero)
     return v_d + dv_d, v_q + dv_q
