@@ -12,7 +12,7 @@ import pytest
 from conftest import MODELS, calibration_inverter
 
 from icndm_mpc._core.errors import ConfigError
-from icndm_mpc.control.monitor import OUTSIDE, ModelMonitor
+from icndm_mpc.control.monitor import DERATE_RELEASE, OUTSIDE, ModelMonitor
 from icndm_mpc.control.rti import RTIController
 from icndm_mpc.control.settings import NMPCSettings, RTISettings
 from icndm_mpc.plants.drive import CurrentSensor
@@ -44,15 +44,18 @@ def cache(tmp_path_factory):
     return str(tmp_path_factory.mktemp("reaction"))
 
 
-def run(ctrl, gain, steps=150, seed=2):
-    """The closed loop on the limit with a current sensor of ``gain``; the plant of the shipped
-    model's data and calibration (the motor behind its training data's inverter): per sample
-    the true current's excess over i_max, the verdict and the info."""
+def run(ctrl, gain, steps=150, seed=2, healthy_from=None):
+    """The closed loop on the limit with a current sensor of ``gain`` (a healthy one from
+    sample ``healthy_from`` on); the plant of the shipped model's data and calibration (the
+    motor behind its training data's inverter): per sample the true current's excess over
+    i_max, the verdict and the info."""
     plant = PMSMPlant(PMSMTruth(P), delay_steps=1, seed=seed, inverter=calibration_inverter())
     plant.sensor = CurrentSensor(0.0, (0.0, 0.0), seed, gain)
     y = plant.reset()
     rows = []
-    for _ in range(steps):
+    for k in range(steps):
+        if k == healthy_from:
+            plant.sensor = CurrentSensor(0.0, (0.0, 0.0), seed, 1.0)
         a = ctrl.step(y, REF, np.array([W_1500]))
         y = plant.step(a.u, W_1500)
         rows.append((float(np.linalg.norm(plant.i_true)) - P.i_max, a.info))
@@ -75,22 +78,50 @@ def test_the_rules():
     assert mon.gain() == pytest.approx(0.96) and not mon.outside
     assert mon.derate(400.0, 400.0) == 0.0
     # outside: (1 - g_hat) i_max, the largest since the flag held, capped at 90 % of the
-    # last stage's limit, released by the all-clear
+    # last stage's limit
     for _ in range(5):
         mon.update(3.0, x, w, (-0.04 * 100.0, 100.0))
     assert mon.outside and mon.derate(400.0, 400.0) == pytest.approx(0.04 * 400.0)
     mon.update(3.0, x, w, (0.0, 100.0))  # a gain estimate moving back to 1: held
     assert mon.outside and mon.derate(400.0, 400.0) == pytest.approx(0.04 * 400.0)
     assert mon.derate(400.0, 10.0) == pytest.approx(9.0)
-    for _ in range(40):
+    # back inside, it is held while a statistic is above DERATE_RELEASE of its threshold
+    # (the exceedance share's alarm 0.2, the bias rule's 5 rms = 0.5 A), released below
+    held = 0
+    for _ in range(60):
         mon.update(0.1, x, w, (0.0, 100.0))
-    assert not mon.outside and mon.derate(400.0, 400.0) == 0.0
+        if mon.derate(400.0, 400.0) == 0.0:
+            break
+        if not mon.outside:
+            held += 1
+            assert mon.derate(400.0, 400.0) == pytest.approx(0.04 * 400.0)
+            assert mon.share > 0.1 or mon.bias > 0.25
+    assert held >= 3 and not mon.outside and mon.derate(400.0, 400.0) == 0.0
+    assert mon.share <= 0.1 and mon.bias <= 0.25
+    # the drift rule's slow statistic alone holds it: a signed residual that flagged (0.45 A
+    # against the level 1.5 drift_max = 0.3 A), then almost none: the bias and the share are
+    # back within a sample or two, the signed mean decays over 100 samples
+    card = {"model_error_bound": {"value": 1.0, "rms": 0.1, "drift_max": 0.2}}
+    drift = ModelMonitor.from_card(card, 2, 1, 0.0, 10, 0.2, "derate")
+    for _ in range(400):
+        drift.update(np.array([0.45, 0.0]), x, w, (-0.04 * 100.0, 100.0))
+    assert drift.outside and drift.bias < 0.5 and drift.derate(400.0, 400.0) > 0
+    held = 0
+    for _ in range(300):
+        drift.update(np.array([1e-4, 0.0]), x, w, (0.0, 100.0))
+        if drift.derate(400.0, 400.0) == 0.0:
+            break
+        if not drift.outside:
+            held += 1
+            assert drift.bias <= 0.25 and drift.share <= 0.1
+            assert drift.drift_norm() > DERATE_RELEASE * drift.drift_threshold()
+    assert held >= 30 and drift.derate(400.0, 400.0) == 0.0
     # a sensor reading high needs no derating
     high = ModelMonitor.from_card(CARD, 2, 1, 0.0, 10, 0.2, "derate")
     for _ in range(5):
         high.update(3.0, x, w, (0.05 * 100.0, 100.0))
     assert high.outside and high.derate(400.0, 400.0) == 0.0
-    # safe: latched on the first flag, not released by the all-clear, only by reset
+    # safe: latched on the first flag, not released when back inside, only by reset
     safe = ModelMonitor.from_card(CARD, 2, 1, 0.0, 10, 0.2, "safe")
     for _ in range(5):
         safe.update(3.0, x, w)
@@ -176,6 +207,30 @@ def test_the_compiled_step_reacts_as_the_python_rti(model, cache, reaction):
         np.testing.assert_allclose([i["sensor_gain"] for _, i in c],
                                    [i["sensor_gain"] for _, i in py], rtol=1e-9)
         assert c[-1][1]["derate"] > 0.03 * P.i_max
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+def test_the_compiled_step_holds_and_releases_the_derating_as_the_python_rti(model, cache):
+    # the sensor 10 % low for 30 samples, then healthy: flagged, derated, back inside while
+    # the statistics decay (the derating held), released below DERATE_RELEASE of the
+    # thresholds; the same samples in both
+    from icndm_mpc.control.compiled import CompiledRTIController
+
+    s = RTISettings(codegen_dir=cache, qp_solver="osqp",
+                    qp_form="sparse", current_tightening=True, monitor_reaction="derate",
+                    osqp_eps_abs=1e-10, osqp_eps_rel=1e-10, osqp_max_iter=40000)
+    steps = 110
+    c = run(CompiledRTIController(model, s, P.u_max, P.i_max), GAIN, steps, healthy_from=30)
+    py = run(RTIController(model, dataclasses.replace(s, linearization="casadi"), P.u_max,
+                           P.i_max), GAIN, steps, healthy_from=30)
+    assert [i["model_monitor"] for _, i in c] == [i["model_monitor"] for _, i in py]
+    np.testing.assert_allclose([i["derate"] for _, i in c], [i["derate"] for _, i in py],
+                               rtol=1e-6, atol=1e-9)
+    held = [i["model_monitor"] == "ok" and i["derate"] > 0 for _, i in c]
+    derated = [i["derate"] > 0 for _, i in c]
+    assert sum(held) >= 5 and derated[-1] is False  # held back inside, then released
+    last_out = max(k for k, (_, i) in enumerate(c) if i["model_monitor"] == OUTSIDE)
+    assert all(held[last_out + 1:last_out + 1 + sum(held)])  # held right after the flag's end
 
 
 def test_the_reaction_is_recorded_counted_and_reported(model, tmp_path):

@@ -55,8 +55,12 @@ its envelope:
   same inputs), the estimate ``g_hat = 1 + E[r . v] / E[v . v]`` (averages over ``window``
   samples, the weighting of ``b_k``). Keeping ``|y| <= L`` keeps ``|i| <= L / g``: the limit
   drops by ``delta = (1 - g_hat) i_max`` (0 for a sensor that reads high), the largest
-  ``delta`` since the flag is held until the monitor's all-clear (no longer outside), and at
-  most ``0.9`` of the last stage's limit (10 % is kept, as with the adaptive tube).
+  ``delta`` since the flag is held, at most ``0.9`` of the last stage's limit (10 % is kept,
+  as with the adaptive tube), until every rule's statistic is back below
+  :data:`DERATE_RELEASE` of its threshold. The all-clear alone would not do: a derated
+  current shrinks the residual a gain error leaves, so a fault that only just crosses a
+  threshold would cross back at once and the limit would return with the fault (a drop-out
+  ratio below 1, as a protection relay has).
 * ``"safe"``: a defined stop: from the first flagged sample on, the current reference is zero
   and held there until :meth:`reset` (the all-clear does not release it: a drive stopped for an
   untrusted model or sensor restarts on the operator's reset, not on its own).
@@ -75,7 +79,7 @@ from icndm_mpc._core.errors import ConfigError
 
 __all__ = ["ModelMonitor", "OUTSIDE", "BIAS_FACTOR", "DRIFT_MARGIN", "DRIFT_WINDOWS", "REACTIONS",
            "GAIN_STEP",
-           "DERATE_KEEP"]
+           "DERATE_KEEP", "DERATE_RELEASE"]
 
 #: The bias rule's threshold, in units of the calibration RMS: the ICNDM trained behind an ideal
 #: inverter had a closed-loop residual of 1.6 RMS at nominal parameters (median, 1500 rpm on the
@@ -104,6 +108,10 @@ GAIN_STEP = 0.05
 
 #: Share of the last stage's limit that a derating keeps.
 DERATE_KEEP = 0.1
+
+#: A derating is released where every rule's statistic is below this share of its threshold
+#: (module docstring); the compiled step's ``ICNDM_RTI_DERATE_RELEASE``.
+DERATE_RELEASE = 0.5
 
 
 @dataclass
@@ -223,14 +231,21 @@ class ModelMonitor:
             if gain_terms is not None and all(map(math.isfinite, gain_terms)):
                 self.rv = (1 - a) * self.rv + a * float(gain_terms[0])
                 self.vv = (1 - a) * self.vv + a * float(gain_terms[1])
-        biased = self.rms > 0 and self.bias > BIAS_FACTOR * self.rms + 2 * self.noise
+        bias_thr = BIAS_FACTOR * self.rms + 2 * self.noise
+        biased = self.rms > 0 and self.bias > bias_thr
         drifted = self.rms > 0 and self.drift_norm() > self.drift_threshold()
         self.outside = self.share > self.alarm or biased or drifted
         self.samples_outside += int(self.outside)
         if self.reaction == "safe" and self.outside:
             self.stopped = True
         if self.reaction == "derate":
-            self.derating = max(self.derating, 1.0 - self.gain()) if self.outside else 0.0
+            if self.outside:
+                self.derating = max(self.derating, 1.0 - self.gain())
+            elif (self.share <= DERATE_RELEASE * self.alarm
+                  and (self.rms <= 0 or (self.bias <= DERATE_RELEASE * bias_thr
+                                         and self.drift_norm()
+                                         <= DERATE_RELEASE * self.drift_threshold()))):
+                self.derating = 0.0
         off_data = False
         if self.region is not None:
             xl, xh, wl, wh = self.region

@@ -56,6 +56,7 @@ from icndm_mpc.control.compiled import monitoring as monitoring_module
 from icndm_mpc.control.compiled.abi import workspace_bound
 from icndm_mpc.control.compiled.daqp_layout import c_array as _c_array
 from icndm_mpc.control.compiled.daqp_layout import daqp_layout, patterns
+from icndm_mpc.control.monitor import DERATE_RELEASE
 from icndm_mpc.control.plausibility import APPLIED_RANGE, REFERENCE_RANGE
 from icndm_mpc.control.qp import QPForm, build_qp
 from icndm_mpc.control.settings import osqp_rho_interval
@@ -187,7 +188,7 @@ def cache_key(spec: ControllerSpec) -> str:
     h = hashlib.sha256()
     for part in (fj.serialize(), F.serialize(), repr(code),
                  repr((float(spec.u_max), float(spec.i_max), spec.form, spec.circle,
-                       spec.precision, APPLIED_RANGE, REFERENCE_RANGE)),
+                       spec.precision, APPLIED_RANGE, REFERENCE_RANGE, DERATE_RELEASE)),
                  osqp.__version__, ca.__version__, daqp_source.DAQP_VERSION, _cpu_tag(),
                  *(_template(n) for n in SOURCES),
                  *(Path(f).read_text() for f in (__file__, qp_module.__file__,
@@ -367,6 +368,7 @@ def write_sources(spec: ControllerSpec, directory: str | os.PathLike,
         "SINGLE": int(spec.precision == "single"),
         "APPLIED_RANGE": repr(float(APPLIED_RANGE)),
         "REFERENCE_RANGE": repr(float(REFERENCE_RANGE)),
+        "DERATE_RELEASE": repr(float(DERATE_RELEASE)),
         "REAL": "float" if spec.precision == "single" else "double",
     }
     work = generated_work([qp.fun, F])

@@ -161,7 +161,8 @@ FIELDS: tuple[Field, ...] = (
     Field("monitor_reaction", "int", None, "v >= 0 && v <= 2", "0, 1 or 2",
           "while outside the envelope: 0 none (a verdict only), 1 derate (the current limit "
           "lowered by (1 - g) I_MAX, g the sensor gain the residual implies, the largest since "
-          "the flag held until the all-clear, at most 90 % of the last stage's limit), 2 safe "
+          "the flag held until every statistic is below 0.5 of its threshold, at most 90 % of "
+          "the last stage's limit), 2 safe "
           "(zero current reference from the first flag, held until icndm_rti_reset); "
           "icndm_mpc.control.monitor's REACTIONS", _MON),
 )

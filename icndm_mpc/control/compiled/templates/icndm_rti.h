@@ -80,6 +80,9 @@ typedef @REAL@ icndm_rti_real;
                                      sample kept out of the estimate (applied_implausible) */
 #define ICNDM_RTI_REFERENCE_RANGE @REFERENCE_RANGE@ /* a reference longer than this times I_MAX
                                      is scaled onto that circle (reference_clipped) */
+#define ICNDM_RTI_DERATE_RELEASE @DERATE_RELEASE@ /* the derate reaction is released where
+                                     every monitor statistic is below this share of its
+                                     threshold */
 
 /* Return codes of icndm_rti_step and icndm_rti_init. */
 #define ICNDM_RTI_OK 0                 /* the QP solved; u is its first input */

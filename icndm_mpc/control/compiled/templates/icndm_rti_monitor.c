@@ -97,7 +97,7 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
                         icndm_rti_info *info) {
     const icndm_rti_settings *S = &st->S;
     icr_monitor *m = &st->mon;
-    icr_real a, r = 0.0, nu2, want, scale0 = m->scale, dd = 0.0, drift_thr, f = 1.0;
+    icr_real a, r = 0.0, nu2, want, scale0 = m->scale, dd = 0.0, drift_thr, bias_thr, f = 1.0;
     icr_real e[NX];
     int i, off = 0, have_r = p && !flagged;
     info->monitor_flags = 0;
@@ -154,14 +154,20 @@ void icr_monitor_sample(icr_state *st, const icr_real *y_raw, const icr_real *p,
     dd = ICR_SQRT(dd);
     drift_thr = S->monitor_drift_level +
                 4.0 * S->monitor_noise / ((icr_real)S->monitor_drift_windows * S->monitor_window);
+    bias_thr = S->monitor_bias_factor * S->monitor_rms + nu2;
     m->outside = m->share > S->monitor_alarm ||
-                 (S->monitor_rms > 0.0 && m->bias > S->monitor_bias_factor * S->monitor_rms + nu2) ||
+                 (S->monitor_rms > 0.0 && m->bias > bias_thr) ||
                  (S->monitor_rms > 0.0 && dd > drift_thr);
     if (m->outside && m->samples_outside < INT_MAX) ++m->samples_outside; /* saturates */
     if (S->monitor_reaction == 2 && m->outside) m->stopped = 1;
     if (S->monitor_reaction == 1) {
         icr_real lack = 1.0 - gain(m);
-        m->derating = !m->outside ? 0.0 : (lack > m->derating ? lack : m->derating);
+        const icr_real rel = ICNDM_RTI_DERATE_RELEASE;
+        if (m->outside)
+            m->derating = lack > m->derating ? lack : m->derating;
+        else if (m->share <= rel * S->monitor_alarm &&
+                 (S->monitor_rms <= 0.0 || (m->bias <= rel * bias_thr && dd <= rel * drift_thr)))
+            m->derating = 0.0; /* released: every statistic below its share of the threshold */
     }
     if (S->monitor_region) {
         for (i = 0; i < NX; ++i)
