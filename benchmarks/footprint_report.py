@@ -11,7 +11,7 @@ of the code before the change) and each run's own ``footprint.md``.
 Usage::
 
     python benchmarks/footprint_report.py [--single DIR --double DIR]
-        [--before-single JSON] [--before-double JSON]
+        [--before-single JSON] [--before-double JSON] [--before-label TEXT]
 """
 
 from __future__ import annotations
@@ -48,7 +48,11 @@ def main() -> None:
     ap.add_argument("--double")
     ap.add_argument("--before-single")
     ap.add_argument("--before-double")
+    ap.add_argument("--before-label", default="",
+                    help="what the 'before' rows are (the change they precede)")
     args = ap.parse_args()
+    if (args.before_single or args.before_double) and not args.before_label.strip():
+        ap.error("--before-label: expected a description of the 'before' rows, got none")
     work = Path(tempfile.mkdtemp(prefix="footprint_"))
     dirs = {}
     for prec in ("single", "double"):
@@ -77,10 +81,8 @@ def main() -> None:
           "`-ffp-contract=off` so that the host's operations are the target's), newlib's "
           "libm, replayed over the host's recorded closed loop in unicorn configured as a "
           "Cortex-M7 (`icndm_mpc.control.compiled.target`); the x86 callgrind count stays "
-          "as a cross-check. Before: the code before single-precision library files got "
-          "`-fsingle-precision-constant` (double constants promoted float arithmetic to "
-          "double: software floating point on fpv5-sp-d16); the double library's code is the "
-          "same before and after.", "",
+          "as a cross-check." + (f" Before: {args.before_label.strip()}"
+                                 if args.before_label.strip() else ""), "",
           "Goals (issue: real time on the drive's processor): median <= 30,000 and worst <= "
           "60,000 instructions per step (60,000: one 100 us sample at 600 MHz at one cycle "
           "per instruction), 0 soft-float calls, workspace + stack <= 32,768 B.", "",
