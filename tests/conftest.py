@@ -22,6 +22,18 @@ MODELS = RESOURCES / "models"
 CONTROLLERS = RESOURCES / "controllers"
 
 
+
+def shared_codegen(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """One compiled-code folder for the session, both xdist workers' modules included: a
+    controller or Jacobian library that several modules build (the same content key) is
+    compiled once. The builds lock and rename atomically
+    (``tests/test_reliability.py``); a test about building itself uses its own folder."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if base.name.startswith("popen-gw") else base
+    folder = root / "codegen_shared"
+    folder.mkdir(mode=0o700, exist_ok=True)
+    return str(folder)
+
 #: The markers (``<!-- NAME -->`` before a ```bash block in docs/) whose commands a test runs,
 #: with the test file that runs them (every other block holds the suite's own make targets).
 DOC_BLOCKS = {"tutorial": "test_your_motor.py", "fmu-commands": "test_fmu.py"}

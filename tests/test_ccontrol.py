@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_codegen
 
 from icndm_mpc._core.errors import ConfigError, IcndmError, SolverError
 from icndm_mpc._core.resources import RESOURCES
@@ -52,7 +53,7 @@ def nominal(nominal_model):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("ccontrol"))
+    return shared_codegen(tmp_path_factory)
 
 
 def _profile(steps: int) -> tuple[np.ndarray, np.ndarray]:

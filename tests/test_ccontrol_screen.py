@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import MODELS
+from conftest import MODELS, shared_codegen
 
 from icndm_mpc._core.errors import ConfigError, SolverError
 from icndm_mpc.control.base import SampleContext
@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("ccontrol_screen"))
+    return shared_codegen(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

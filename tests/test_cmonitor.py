@@ -12,7 +12,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import MODELS, calibration_inverter, with_bound
+from conftest import MODELS, calibration_inverter, shared_codegen, with_bound
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.compiled import CompiledRTIController, monitoring
@@ -30,7 +30,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("cmonitor"))
+    return shared_codegen(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

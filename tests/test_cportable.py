@@ -10,6 +10,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from conftest import shared_codegen
 
 from icndm_mpc._core.errors import ConfigError, ExportError
 from icndm_mpc.control.compiled import CompiledRTIController, daqp_source
@@ -37,7 +38,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("cportable"))
+    return shared_codegen(tmp_path_factory)
 
 
 def _settings(cache, **kw):

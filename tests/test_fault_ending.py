@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_codegen
 
 from icndm_mpc._core.errors import SolverError
 from icndm_mpc.campaigns.fault_ending import fuzz, recovery_summary
@@ -37,7 +38,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("fault_ending"))
+    return shared_codegen(tmp_path_factory)
 
 
 def pair(model, cache, **kw):

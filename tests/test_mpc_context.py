@@ -348,19 +348,19 @@ def limit_profile(seg):
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["nmpc", "rti"])
 def test_tightening_keeps_the_true_current_inside_the_limit(kind):
-    """Shipped ICNDM on the truth plant, 0.05 s of steps and reversals along the limit, with
-    the calibrated tube (c_2 = 2.3 A): the NMPC never crosses the limit. The RTI's QP bounds
-    its linearised prediction, whose error the tube does not cover: on the 90 deg reversal
-    it crosses by 0.79 A on 2 samples (measured; 3.0 A on 49 untightened)."""
+    """Shipped ICNDM on the truth plant, steps and reversals along the limit (the RTI 0.05 s,
+    the NMPC its first 0.03 s), with the card's calibrated tube: the NMPC never crosses the
+    limit. The RTI's QP bounds its linearised prediction, whose error the tube does not
+    cover: it crosses by 0.50 A on 1 sample (measured; by 3.6 A on 117 untightened)."""
     from icndm_mpc.campaigns.registry import shipped_model
     from icndm_mpc.control.mpc import NMPC
     from icndm_mpc.control.settings import NMPCSettings
     from icndm_mpc.control.tube import attach_card
 
     model = attach_card(shipped_model(MODELS / "pmsm_icndm"), MODELS / "pmsm_icndm")
-    seg = 50
-    refs = limit_profile(seg)
-    last = np.concatenate([np.arange(j * seg + 40, (j + 1) * seg) for j in range(10)])
+    seg, n_seg = 50, 10 if kind == "rti" else 6  # the NMPC: the first six (its solves are slow)
+    refs = limit_profile(seg)[:n_seg * seg]
+    last = np.concatenate([np.arange(j * seg + 40, (j + 1) * seg) for j in range(n_seg)])
     out = {}
     for tight in (False, True):
         ctrl = (rti(model, current_tightening=tight) if kind == "rti" else

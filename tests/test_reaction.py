@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import MODELS, calibration_inverter
+from conftest import MODELS, calibration_inverter, shared_codegen
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.monitor import DERATE_RELEASE, OUTSIDE, ModelMonitor
@@ -41,7 +41,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("reaction"))
+    return shared_codegen(tmp_path_factory)
 
 
 def run(ctrl, gain, steps=150, seed=2, healthy_from=None):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import shared_codegen
 
 from icndm_mpc._core.errors import ConfigError, NonFiniteError, SolverError
 from icndm_mpc.closedloop.sim import SimSettings, closed_loop
@@ -33,7 +34,7 @@ def truth_model():
 
 @pytest.fixture(scope="module")
 def codegen_dir(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("codegen"))
+    return shared_codegen(tmp_path_factory)
 
 
 def rti(model, codegen_dir, **kw):

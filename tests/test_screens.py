@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import shared_codegen
 
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc.control.compiled import CompiledRTIController
@@ -32,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("quiet_runtime")
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("screens"))
+    return shared_codegen(tmp_path_factory)
 
 
 def run(ctrl, speed, refs, spike=None, seed=1):

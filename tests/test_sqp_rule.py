@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import MODELS, calibration_inverter
+from conftest import MODELS, calibration_inverter, shared_codegen
 
 from icndm_mpc.campaigns.stress_transients import on_limit_at, transient_case
 from icndm_mpc.campaigns.stress_tubes import ONE_QP_TUBE, run_tube
@@ -30,7 +30,7 @@ pytestmark = [pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C 
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("sqp_rule"))
+    return shared_codegen(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -110,7 +110,13 @@ int main(void) {
         refr[0] = (icndm_rti_real)ref[0];
         refr[1] = (icndm_rti_real)ref[1];
         int rc = icndm_rti_step(&ws, xr, refr, wr, ur, &info);
-        if (rc < 0) return 3;
+        if (rc < 0) {
+#if ICR_MODE == ICR_RECORD
+            fprintf(stderr, "step %ld: icndm_rti_step returned %d%s\n", k, rc,
+                    rc == ICNDM_RTI_SOLVER_ERROR ? " (max_failures failed QPs in a row)" : "");
+#endif
+            return 3;
+        }
         fallbacks += rc == ICNDM_RTI_FALLBACK;
 #if ICR_MODE == ICR_RECORD
         printf("%a %a %a %a %a %d %d %d %a %a\n", (double)xr[0], (double)xr[1],
