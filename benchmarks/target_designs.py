@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import tempfile
 from pathlib import Path
 
@@ -72,8 +73,9 @@ def _verdict(data: dict) -> str:
 
 def _row(name: str, m: dict) -> list[str]:
     """The table's row of one design's figures."""
-    if "error" in m:
-        return [name, "failed: " + m["error"][:80], *[""] * 8]
+    if "error" in m:  # the program's name without its temporary folder
+        why = re.sub(r"\S*/([\w.-]+) exited", r"\1 exited", m["error"])
+        return [name, "failed: " + why[:200], *[""] * 8]
     return [name, f"{m['median']:,.0f}", f"{m['p99']:,.0f}", f"{m['max']:,}",
             f"{m['soft_float_calls_per_step']:.0f}", f"{m['ram']:,} B", f"{m['rmse_A']:.3f}",
             str(m["qp_iterations_max"]), str(m["fallbacks"]),
