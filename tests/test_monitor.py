@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 from conftest import MODELS, with_bound
 
-from icndm_mpc.control.monitor import BIAS_FACTOR, OUTSIDE, ModelMonitor
+from icndm_mpc.control.monitor import (
+    BIAS_FACTOR,
+    DRIFT_MARGIN,
+    DRIFT_WINDOWS,
+    OUTSIDE,
+    ModelMonitor,
+)
 from icndm_mpc.control.rti import RTIController
 from icndm_mpc.control.settings import RTISettings
 from icndm_mpc.plants.pmsm import PMSMParams, PMSMPlant, PMSMTruth
@@ -46,6 +52,21 @@ def test_the_rules():
     assert noisy.update(None, x, np.array([1200.0]))["outside_data"] is True
     assert ModelMonitor.from_card({"certificate": {}}, 2, 1, 0.0, 10, 0.2) is None
 
+
+
+def test_the_drift_level_is_the_cards_only_at_its_calibrated_averaging():
+    # the card's drift_max was calibrated over drift_samples = DRIFT_WINDOWS x window: a monitor
+    # that averages over as many takes DRIFT_MARGIN drift_max; another window (here 20 and 500
+    # samples) falls back to the uncalibrated BIAS_FACTOR rms, as does a card without drift_max
+    bound = {"value": 1.0, "rms": 0.1, "drift_max": 0.04, "drift_samples": DRIFT_WINDOWS * 10}
+    card = {"model_error_bound": bound}
+    assert ModelMonitor.from_card(card, 2, 1, 0.0, 10, 0.2).drift_level() == pytest.approx(
+        DRIFT_MARGIN * 0.04)
+    for window in (2, 50):
+        mon = ModelMonitor.from_card(card, 2, 1, 0.0, window, 0.2)
+        assert mon.drift_max == 0.0 and mon.drift_level() == pytest.approx(BIAS_FACTOR * 0.1)
+    assert ModelMonitor.from_card(CARD, 2, 1, 0.0, 10, 0.2).drift_level() == pytest.approx(
+        BIAS_FACTOR * 0.1)
 
 def test_declared_noise_does_not_hide_a_bias():
     # the residual of a noisy sensor is n_k - A n_{k-1} (here A = 0.95 I) plus the model's

@@ -137,7 +137,8 @@ class ModelMonitor:
         What the controller does outside the envelope (:data:`REACTIONS`).
     drift_max
         The drift statistic's largest norm on the calibration data (A; 0: not calibrated, the
-        drift level is then ``BIAS_FACTOR rms``).
+        drift level is then ``BIAS_FACTOR rms``; :meth:`from_card` takes the card's only where
+        its ``drift_samples`` are this monitor's ``DRIFT_WINDOWS * window``).
     """
 
     w: float
@@ -184,8 +185,14 @@ class ModelMonitor:
             v = bound.get(key)
             return float(v) if isinstance(v, int | float) and math.isfinite(v) and v > 0 else 0.0
 
+        # drift_max holds for the averaging it was calibrated at: another monitor window
+        # averages over other samples (a shorter one reaches higher on the same data), so the
+        # level falls back to the uncalibrated BIAS_FACTOR rms
+        samples = bound.get("drift_samples")
+        calibrated = (not isinstance(samples, int | float)
+                      or int(samples) == DRIFT_WINDOWS * int(window))
         return cls(float(bound["value"]), float(noise), int(window), float(alarm), region,
-                   number("rms"), reaction, number("drift_max"))
+                   number("rms"), reaction, number("drift_max") if calibrated else 0.0)
 
     def reset(self) -> None:
         """Forget the statistics."""
