@@ -14,10 +14,19 @@ from typing import Any
 from icndm_mpc._core.errors import ConfigError
 from icndm_mpc._core.validate import from_mapping, positive
 
-__all__ = ["CODE_VERSION", "BenchConfig", "CellSpec", "DataSpec", "cells_of", "train_budget"]
+__all__ = ["CODE_VERSION", "DATA_VERSIONS", "BenchConfig", "CellSpec", "DataSpec", "cells_of",
+           "train_budget"]
 
 #: Bumped whenever a change alters what a cell computes; part of every cache key.
 CODE_VERSION = 1
+
+#: Per system, the version of the data its generator simulates (``simulate_dataset``):
+#: bumped where a plant's simulation or excitation changes those data, so that a rerun does
+#: not reuse cells computed on the old ones. Part of the key of the cells that simulate their
+#: data where it is above 0 (0, absent: the key as before this table); cells that name their
+#: data set by its digest (``data["sha256"]``) are keyed by that instead. ``pmsm`` 1: its
+#: excitation reaches the rated region (references to i_max, speeds to n_max).
+DATA_VERSIONS: dict[str, int] = {"pmsm": 1}
 
 
 def _int_tuple(values: Any, name: str, minimum: int) -> tuple[int, ...]:
@@ -223,13 +232,15 @@ class CellSpec:
     @property
     def key(self) -> str:
         """Hash of the configuration, the resolved ``TrainConfig`` (so that a change of its
-        defaults invalidates the cache) and :data:`CODE_VERSION`: the cache key."""
+        defaults invalidates the cache), :data:`CODE_VERSION` and the system's
+        :data:`DATA_VERSIONS` entry: the cache key."""
         # Plain json.dumps (not icndm_mpc._core.io): these exact bytes are hashed, and the cached
         # cells of committed reports are found by them.
-        blob = json.dumps(
-            {"spec": self.to_json(), "train": train_budget(self.train), "code": CODE_VERSION},
-            sort_keys=True,
-        )
+        parts = {"spec": self.to_json(), "train": train_budget(self.train), "code": CODE_VERSION}
+        version = DATA_VERSIONS.get(self.system, 0)
+        if version and "sha256" not in self.data:
+            parts["data_version"] = version
+        blob = json.dumps(parts, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     @property
