@@ -267,3 +267,18 @@ def test_identical_cells_are_reused_from_another_grid(local_run, tmp_path) -> No
     assert [r["status"] for r in missing] == ["missing", "missing"]
     found = cached_records(cells_of(_tiny()), tmp_path / "nowhere", [out])
     assert _numbers(found) == _numbers(records)
+
+
+def test_a_systems_data_version_keys_its_simulated_cells_only(monkeypatch) -> None:
+    # a bumped DATA_VERSIONS entry changes the key of that system's cells (a rerun recomputes
+    # them on the new data), not another system's, nor a cell that names its data by digest
+    from icndm_mpc.campaigns.bench import spec as bench_spec
+
+    cells = {c.system: c for c in cells_of(paper_config(quick=True))}
+    pmsm, duffing = cells["pmsm"], cells["duffing"]
+    digest = bench_spec.CellSpec.from_json({**pmsm.to_json(),
+                                           "data": {**pmsm.data, "sha256": "0" * 16}})
+    keys = (pmsm.key, duffing.key, digest.key)
+    monkeypatch.setitem(bench_spec.DATA_VERSIONS, "pmsm", bench_spec.DATA_VERSIONS["pmsm"] + 1)
+    assert pmsm.key != keys[0]
+    assert (duffing.key, digest.key) == keys[1:]
