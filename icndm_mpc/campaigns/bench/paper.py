@@ -31,9 +31,10 @@ statement about this budget and these data. It raises two questions, answered el
 - On the PMSM, ICODE is the most accurate model of this grid, but the shipped PMSM model is the
   flux-form ICNDM, trained on another data set with another budget.
   [`reports/pmsm_model_choice/`](../pmsm_model_choice/report.md) compares the shipped
-  architecture with ICODE, the NODE and the paper-form ICNDM on the shipped data set and budget:
-  rollout error in amperes, training time, certificate, cost of the exported step and the closed
-  loop of the main scenario (NMPC and RTI on each model).
+  architecture with ICODE, the NODE and the paper-form ICNDM on one data set (the size of the
+  shipped one, behind an ideal inverter) and the shipped budget: rollout error in amperes,
+  training time, certificate, cost of the exported step and the closed loop of the main
+  scenario (NMPC and RTI on each model).
 - On Duffing and Van der Pol the ICNDM loses to the plain NODE here, the opposite of the seed
   paper's Table 1. [`reports/paper_ablation/`](../paper_ablation/report.md) removes one ingredient
   at a time (contraction barrier, input-Jacobian penalty, encoder, contraction rate) on the
