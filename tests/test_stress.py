@@ -131,9 +131,10 @@ def test_compare_order_of_criteria() -> None:
     assert compare(base, {**base, "rmse_A": 1.0, "current_limit_violations": 1})[0] == "win"
 
 
-#: The end-to-end test's cases: a sensor fault with the PI, and the tube at the current limit
-#: (every case's profile and plan are checked above; the full run is the scenario's).
-E2E_CASES = ("sensor-glitch", "current-limit")
+#: The end-to-end test's case: a sensor fault with the PI (every case's profile and plan are
+#: checked above, the tube at the current limit in tests/test_mpc_context.py and
+#: tests/test_stress_tubes.py; the full run is the scenario's).
+E2E_CASES = ("sensor-glitch",)
 
 
 @pytest.mark.slow
