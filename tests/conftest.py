@@ -22,7 +22,6 @@ MODELS = RESOURCES / "models"
 CONTROLLERS = RESOURCES / "controllers"
 
 
-
 def shared_codegen(tmp_path_factory: pytest.TempPathFactory) -> str:
     """One compiled-code folder for the session, both xdist workers' modules included: a
     controller or Jacobian library that several modules build (the same content key) is
@@ -33,6 +32,7 @@ def shared_codegen(tmp_path_factory: pytest.TempPathFactory) -> str:
     folder = root / "codegen_shared"
     folder.mkdir(mode=0o700, exist_ok=True)
     return str(folder)
+
 
 #: The markers (``<!-- NAME -->`` before a ```bash block in docs/) whose commands a test runs,
 #: with the test file that runs them (every other block holds the suite's own make targets).

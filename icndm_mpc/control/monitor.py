@@ -210,6 +210,17 @@ class ModelMonitor:
         ``BIAS_FACTOR rms`` where the card calibrated none (A)."""
         return DRIFT_MARGIN * self.drift_max if self.drift_max > 0 else BIAS_FACTOR * self.rms
 
+    def bias_threshold(self) -> float:
+        """The bias rule's threshold: ``BIAS_FACTOR rms + 2 nu`` (A)."""
+        return BIAS_FACTOR * self.rms + 2 * self.noise
+
+    def released(self) -> bool:
+        """Every rule's statistic below :data:`DERATE_RELEASE` of its threshold: where a
+        derating ends."""
+        return self.share <= DERATE_RELEASE * self.alarm and (
+            self.rms <= 0 or (self.bias <= DERATE_RELEASE * self.bias_threshold()
+                              and self.drift_norm() <= DERATE_RELEASE * self.drift_threshold()))
+
     def drift_threshold(self) -> float:
         """The drift rule's threshold: the level plus ``4 a_d nu`` (A)."""
         return self.drift_level() + 4.0 * self.noise / (DRIFT_WINDOWS * self.window)
@@ -238,8 +249,7 @@ class ModelMonitor:
             if gain_terms is not None and all(map(math.isfinite, gain_terms)):
                 self.rv = (1 - a) * self.rv + a * float(gain_terms[0])
                 self.vv = (1 - a) * self.vv + a * float(gain_terms[1])
-        bias_thr = BIAS_FACTOR * self.rms + 2 * self.noise
-        biased = self.rms > 0 and self.bias > bias_thr
+        biased = self.rms > 0 and self.bias > self.bias_threshold()
         drifted = self.rms > 0 and self.drift_norm() > self.drift_threshold()
         self.outside = self.share > self.alarm or biased or drifted
         self.samples_outside += int(self.outside)
@@ -248,10 +258,7 @@ class ModelMonitor:
         if self.reaction == "derate":
             if self.outside:
                 self.derating = max(self.derating, 1.0 - self.gain())
-            elif (self.share <= DERATE_RELEASE * self.alarm
-                  and (self.rms <= 0 or (self.bias <= DERATE_RELEASE * bias_thr
-                                         and self.drift_norm()
-                                         <= DERATE_RELEASE * self.drift_threshold()))):
+            elif self.released():
                 self.derating = 0.0
         off_data = False
         if self.region is not None:
